@@ -1,0 +1,105 @@
+//! Image comparison for tests and benchmarks: 8-bit against 8-bit (the course's references
+//! are PNG), and HDR against HDR (relative MSE), each metric named where it is reported.
+
+use std::path::Path;
+
+use crate::image::{HdrImage, LdrImage};
+
+/// Differences between two 8-bit images of the same size.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LdrDiff {
+    /// Mean absolute difference per channel, in 1/255 units.
+    pub mean_abs: f64,
+    /// Share of pixels whose channels all differ by at most 4/255.
+    pub within_4: f64,
+    /// Share of pixels whose channels all differ by at most 8/255.
+    pub within_8: f64,
+    pub max_abs: u8,
+}
+
+impl std::fmt::Display for LdrDiff {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "mean abs diff {:.3}/255 per channel, {:.2}% of pixels within 4/255, {:.2}% within 8/255, max {}/255",
+            self.mean_abs,
+            self.within_4 * 100.0,
+            self.within_8 * 100.0,
+            self.max_abs
+        )
+    }
+}
+
+pub fn read_png(path: &Path) -> Result<LdrImage, String> {
+    let img = image::open(path)
+        .map_err(|e| format!("{}: {e}", path.display()))?
+        .to_rgb8();
+    Ok(LdrImage {
+        width: img.width(),
+        height: img.height(),
+        data: img.into_raw(),
+    })
+}
+
+pub fn diff_ldr(a: &LdrImage, b: &LdrImage) -> Result<LdrDiff, String> {
+    if (a.width, a.height) != (b.width, b.height) {
+        return Err(format!(
+            "sizes differ: {}x{} vs {}x{}",
+            a.width, a.height, b.width, b.height
+        ));
+    }
+    let mut sum = 0u64;
+    let (mut w4, mut w8, mut max) = (0usize, 0usize, 0u8);
+    for (pa, pb) in a.data.chunks_exact(3).zip(b.data.chunks_exact(3)) {
+        let d = [0, 1, 2].map(|c| pa[c].abs_diff(pb[c]));
+        let m = *d.iter().max().expect("three channels");
+        sum += d.iter().map(|&x| x as u64).sum::<u64>();
+        w4 += (m <= 4) as usize;
+        w8 += (m <= 8) as usize;
+        max = max.max(m);
+    }
+    let n = (a.data.len() / 3).max(1) as f64;
+    Ok(LdrDiff {
+        mean_abs: sum as f64 / (n * 3.0),
+        within_4: w4 as f64 / n,
+        within_8: w8 as f64 / n,
+        max_abs: max,
+    })
+}
+
+/// A false-colour picture of |a − b|: black where equal, through red to yellow to white.
+pub fn diff_picture(a: &LdrImage, b: &LdrImage) -> LdrImage {
+    let data = a
+        .data
+        .chunks_exact(3)
+        .zip(b.data.chunks_exact(3))
+        .flat_map(|(pa, pb)| {
+            let m = (0..3).map(|c| pa[c].abs_diff(pb[c])).max().unwrap_or(0) as f32 / 32.0;
+            let m = m.min(3.0);
+            [
+                (m * 255.0).min(255.0) as u8,
+                ((m - 1.0) * 255.0).clamp(0.0, 255.0) as u8,
+                ((m - 2.0) * 255.0).clamp(0.0, 255.0) as u8,
+            ]
+        })
+        .collect();
+    LdrImage {
+        width: a.width,
+        height: a.height,
+        data,
+    }
+}
+
+/// Relative MSE of `a` against reference `r`: mean over channels of (a − r)² / (r² + 0.01).
+pub fn relative_mse(a: &HdrImage, r: &HdrImage) -> f64 {
+    let n = a.data.len().max(1) as f64;
+    a.data
+        .iter()
+        .zip(&r.data)
+        .map(|(&x, &y)| {
+            let d = (x - y) as f64;
+            d * d / ((y as f64) * (y as f64) + 0.01)
+        })
+        .sum::<f64>()
+        / n
+}

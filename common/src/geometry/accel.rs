@@ -1,0 +1,531 @@
+//! The two-level acceleration structure. Each distinct mesh has one bottom-level CWBVH in
+//! its own object space, shared by every instance of it; spheres are instances of the unit
+//! sphere. The top level is a CWBVH over instance bounds, and its traversal carries each
+//! ray into instance space (obvhs' own TLAS helper does not transform rays). Meshes that
+//! no instance shares are flattened into one world-space mesh, which saves a level of
+//! traversal and the per-ray transform where there is nothing to share.
+
+use glam::{Affine3A, Mat3A, Vec2, Vec3A};
+use obvhs::aabb::Aabb;
+use obvhs::cwbvh::builder::{build_cwbvh, build_cwbvh_from_tris};
+use obvhs::cwbvh::CwBvh;
+use obvhs::ray::{Ray, RayHit};
+use obvhs::BvhBuildParams;
+use std::time::Duration;
+
+use super::sphere::intersect_unit;
+use super::triangle::{intersect, ShearRay};
+
+/// Triangle geometry with its BVH. Triangle data is stored in BVH leaf order.
+#[derive(Debug)]
+pub struct MeshGeometry {
+    bvh: Option<CwBvh>,
+    tri_verts: Vec<[Vec3A; 3]>,
+    /// Per BVH-order triangle: its index in `triangles`.
+    tri_ids: Vec<u32>,
+    pub positions: Vec<Vec3A>,
+    pub triangles: Vec<[u32; 3]>,
+    /// Per-vertex shading normals, present when any triangle is smooth-shaded.
+    pub normals: Option<Vec<Vec3A>>,
+    pub uvs: Option<Vec<Vec2>>,
+    /// Per triangle: material index << 1 | smooth flag.
+    pub tri_flags: Vec<u32>,
+    pub bounds: Aabb,
+}
+
+impl MeshGeometry {
+    pub fn new(
+        positions: Vec<Vec3A>,
+        triangles: Vec<[u32; 3]>,
+        normals: Option<Vec<Vec3A>>,
+        uvs: Option<Vec<Vec2>>,
+        tri_flags: Vec<u32>,
+    ) -> Self {
+        let tris: Vec<obvhs::triangle::Triangle> = triangles
+            .iter()
+            .map(|t| obvhs::triangle::Triangle {
+                v0: positions[t[0] as usize],
+                v1: positions[t[1] as usize],
+                v2: positions[t[2] as usize],
+            })
+            .collect();
+        let mut bounds = Aabb::empty();
+        for p in &positions {
+            bounds.extend(*p);
+        }
+        let bvh = (!tris.is_empty()).then(|| {
+            build_cwbvh_from_tris(
+                &tris,
+                BvhBuildParams::medium_build(),
+                &mut Duration::default(),
+            )
+        });
+        let (tri_verts, tri_ids) = match &bvh {
+            Some(b) => b
+                .primitive_indices
+                .iter()
+                .map(|&i| {
+                    let t = &tris[i as usize];
+                    ([t.v0, t.v1, t.v2], i)
+                })
+                .unzip(),
+            None => (Vec::new(), Vec::new()),
+        };
+        MeshGeometry {
+            bvh,
+            tri_verts,
+            tri_ids,
+            positions,
+            triangles,
+            normals,
+            uvs,
+            tri_flags,
+            bounds,
+        }
+    }
+
+    pub fn triangle_count(&self) -> usize {
+        self.triangles.len()
+    }
+
+    /// Closest hit: (t, triangle index, barycentrics).
+    #[inline]
+    fn closest(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<(f32, u32, [f32; 3])> {
+        let bvh = self.bvh.as_ref()?;
+        let sr = ShearRay::new(o, d);
+        let mut best = None;
+        let mut rh = RayHit::none();
+        bvh.ray_traverse(Ray::new(o, d, 0.0, tmax), &mut rh, |r, id| {
+            let [a, b, c] = self.tri_verts[id];
+            match intersect(&sr, a, b, c, r.tmax) {
+                Some(h) => {
+                    best = Some((h.t, self.tri_ids[id], h.b));
+                    h.t
+                }
+                None => f32::INFINITY,
+            }
+        });
+        best
+    }
+
+    #[inline]
+    fn occluded(&self, o: Vec3A, d: Vec3A, tmax: f32) -> bool {
+        let Some(bvh) = self.bvh.as_ref() else {
+            return false;
+        };
+        let sr = ShearRay::new(o, d);
+        !bvh.ray_traverse_miss(Ray::new(o, d, 0.0, tmax), |r, id| {
+            let [a, b, c] = self.tri_verts[id];
+            intersect(&sr, a, b, c, r.tmax).map_or(f32::INFINITY, |h| h.t)
+        })
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+pub enum InstanceShape {
+    Mesh(u32),
+    Sphere,
+}
+
+/// One placement of a shape in the world.
+#[derive(Debug, Clone)]
+pub struct Instance {
+    pub shape: InstanceShape,
+    /// The material of the whole instance; `None` takes each triangle's own.
+    pub material: Option<u32>,
+    pub object_to_world: Affine3A,
+    pub world_to_object: Affine3A,
+    /// Inverse transpose of the linear part: carries normals to world space.
+    pub normal_to_world: Mat3A,
+    pub identity: bool,
+}
+
+impl Instance {
+    pub fn new(shape: InstanceShape, material: Option<u32>, object_to_world: Affine3A) -> Self {
+        let identity = object_to_world == Affine3A::IDENTITY;
+        Instance {
+            shape,
+            material,
+            object_to_world,
+            world_to_object: object_to_world.inverse(),
+            normal_to_world: object_to_world.matrix3.inverse().transpose(),
+            identity,
+        }
+    }
+
+    fn world_bounds(&self, object: &Aabb) -> Aabb {
+        let mut out = Aabb::empty();
+        for k in 0..8 {
+            let c = Vec3A::new(
+                if k & 1 == 0 {
+                    object.min.x
+                } else {
+                    object.max.x
+                },
+                if k & 2 == 0 {
+                    object.min.y
+                } else {
+                    object.max.y
+                },
+                if k & 4 == 0 {
+                    object.min.z
+                } else {
+                    object.max.z
+                },
+            );
+            out.extend(self.object_to_world.transform_point3a(c));
+        }
+        out
+    }
+}
+
+/// What the closest-hit query found; `surface` turns it into shading data.
+#[derive(Debug, Clone, Copy)]
+pub struct Hit {
+    pub t: f32,
+    pub instance: u32,
+    pub primitive: u32,
+    /// Barycentrics for triangles; the object-space hit point for spheres.
+    pub local: [f32; 3],
+}
+
+/// A hit point in world space with its normals.
+#[derive(Debug, Clone, Copy)]
+pub struct SurfacePoint {
+    pub p: Vec3A,
+    /// Geometric normal, unit length, as the geometry is oriented (not flipped to the ray).
+    pub ng: Vec3A,
+    /// Shading normal, on the same side as `ng`.
+    pub ns: Vec3A,
+    pub uv: Vec2,
+    pub material: u32,
+}
+
+#[derive(Debug)]
+pub struct Accel {
+    pub meshes: Vec<MeshGeometry>,
+    pub instances: Vec<Instance>,
+    tlas: Option<CwBvh>,
+    pub bounds: Aabb,
+}
+
+impl Accel {
+    pub fn new(meshes: Vec<MeshGeometry>, instances: Vec<Instance>) -> Self {
+        let unit = Aabb::new(Vec3A::splat(-1.0), Vec3A::splat(1.0));
+        let boxes: Vec<Aabb> = instances
+            .iter()
+            .map(|i| match i.shape {
+                InstanceShape::Mesh(m) => i.world_bounds(&meshes[m as usize].bounds),
+                InstanceShape::Sphere => i.world_bounds(&unit),
+            })
+            .collect();
+        let mut bounds = Aabb::empty();
+        for b in &boxes {
+            bounds = bounds.union(b);
+        }
+        let tlas = (!boxes.is_empty()).then(|| {
+            build_cwbvh(
+                &boxes,
+                BvhBuildParams::medium_build(),
+                &mut Duration::default(),
+            )
+        });
+        Accel {
+            meshes,
+            instances,
+            tlas,
+            bounds,
+        }
+    }
+
+    #[inline]
+    fn to_local(inst: &Instance, o: Vec3A, d: Vec3A) -> (Vec3A, Vec3A) {
+        if inst.identity {
+            (o, d)
+        } else {
+            (
+                inst.world_to_object.transform_point3a(o),
+                inst.world_to_object.transform_vector3a(d),
+            )
+        }
+    }
+
+    /// The closest hit along o + t·d for t in (0, tmax). `d` need not be unit length;
+    /// instance-space rays keep the world's t because their direction is not renormalised.
+    pub fn closest(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<Hit> {
+        let tlas = self.tlas.as_ref()?;
+        let mut best: Option<Hit> = None;
+        let mut rh = RayHit::none();
+        tlas.ray_traverse(Ray::new(o, d, 0.0, tmax), &mut rh, |r, id| {
+            let index = tlas.primitive_indices[id];
+            let inst = &self.instances[index as usize];
+            let (lo, ld) = Self::to_local(inst, o, d);
+            match inst.shape {
+                InstanceShape::Sphere => match intersect_unit(lo, ld, 0.0, r.tmax) {
+                    Some(t) => {
+                        let p = lo + ld * t;
+                        best = Some(Hit {
+                            t,
+                            instance: index,
+                            primitive: 0,
+                            local: p.to_array(),
+                        });
+                        t
+                    }
+                    None => f32::INFINITY,
+                },
+                InstanceShape::Mesh(m) => match self.meshes[m as usize].closest(lo, ld, r.tmax) {
+                    Some((t, prim, b)) => {
+                        best = Some(Hit {
+                            t,
+                            instance: index,
+                            primitive: prim,
+                            local: b,
+                        });
+                        t
+                    }
+                    None => f32::INFINITY,
+                },
+            }
+        });
+        best
+    }
+
+    /// Whether anything lies along o + t·d for t in (0, tmax); stops at the first hit.
+    pub fn occluded(&self, o: Vec3A, d: Vec3A, tmax: f32) -> bool {
+        let Some(tlas) = self.tlas.as_ref() else {
+            return false;
+        };
+        !tlas.ray_traverse_miss(Ray::new(o, d, 0.0, tmax), |r, id| {
+            let inst = &self.instances[tlas.primitive_indices[id] as usize];
+            let (lo, ld) = Self::to_local(inst, o, d);
+            let hit = match inst.shape {
+                InstanceShape::Sphere => intersect_unit(lo, ld, 0.0, r.tmax).is_some(),
+                InstanceShape::Mesh(m) => self.meshes[m as usize].occluded(lo, ld, r.tmax),
+            };
+            if hit {
+                0.0
+            } else {
+                f32::INFINITY
+            }
+        })
+    }
+
+    /// World-space position, normals, uv and material of a hit.
+    pub fn surface(&self, hit: &Hit) -> SurfacePoint {
+        let inst = &self.instances[hit.instance as usize];
+        match inst.shape {
+            InstanceShape::Sphere => {
+                // Project onto the sphere: exact in object space, whatever t's rounding.
+                let local = Vec3A::from_array(hit.local).normalize_or(Vec3A::Z);
+                let p = inst.object_to_world.transform_point3a(local);
+                let ng = (inst.normal_to_world * local).normalize_or(Vec3A::Z);
+                let uv = Vec2::new(
+                    (-local.z).atan2(local.x) * 0.5 / std::f32::consts::PI + 0.5,
+                    local.y.clamp(-1.0, 1.0).acos() / std::f32::consts::PI,
+                );
+                SurfacePoint {
+                    p,
+                    ng,
+                    ns: ng,
+                    uv,
+                    material: inst.material.unwrap_or(0),
+                }
+            }
+            InstanceShape::Mesh(m) => {
+                let g = &self.meshes[m as usize];
+                let tri = g.triangles[hit.primitive as usize];
+                let [b0, b1, b2] = hit.local;
+                let [p0, p1, p2] = tri.map(|i| g.positions[i as usize]);
+                let local = p0 * b0 + p1 * b1 + p2 * b2;
+                let ng_obj = (p1 - p0).cross(p2 - p0);
+                let to_world = |n: Vec3A| {
+                    if inst.identity {
+                        n.normalize_or(Vec3A::Z)
+                    } else {
+                        (inst.normal_to_world * n).normalize_or(Vec3A::Z)
+                    }
+                };
+                let ng = to_world(ng_obj);
+                let flags = g.tri_flags[hit.primitive as usize];
+                let ns = match (&g.normals, flags & 1) {
+                    (Some(n), 1) => {
+                        let s = n[tri[0] as usize] * b0
+                            + n[tri[1] as usize] * b1
+                            + n[tri[2] as usize] * b2;
+                        let s = to_world(s);
+                        if s.dot(ng) < 0.0 {
+                            -s
+                        } else {
+                            s
+                        }
+                    }
+                    _ => ng,
+                };
+                let uv = match &g.uvs {
+                    Some(uv) => {
+                        uv[tri[0] as usize] * b0
+                            + uv[tri[1] as usize] * b1
+                            + uv[tri[2] as usize] * b2
+                    }
+                    None => Vec2::ZERO,
+                };
+                let p = if inst.identity {
+                    local
+                } else {
+                    inst.object_to_world.transform_point3a(local)
+                };
+                SurfacePoint {
+                    p,
+                    ng,
+                    ns,
+                    uv,
+                    material: inst.material.unwrap_or(flags >> 1),
+                }
+            }
+        }
+    }
+
+    pub fn triangle_count(&self) -> usize {
+        self.meshes.iter().map(MeshGeometry::triangle_count).sum()
+    }
+}
+
+/// Area-weighted vertex normals, for smooth shading where the file gives none (or NaNs).
+pub fn vertex_normals(positions: &[Vec3A], triangles: &[[u32; 3]]) -> Vec<Vec3A> {
+    let mut n = vec![Vec3A::ZERO; positions.len()];
+    for t in triangles {
+        let [a, b, c] = t.map(|i| positions[i as usize]);
+        let f = (b - a).cross(c - a);
+        for &i in t {
+            n[i as usize] += f;
+        }
+    }
+    n.iter().map(|v| v.normalize_or_zero()).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::{vec3a, Vec3};
+
+    fn cube() -> MeshGeometry {
+        // A closed unit cube, 12 triangles sharing edges and vertices.
+        let p: Vec<Vec3A> = (0..8)
+            .map(|k| vec3a((k & 1) as f32, ((k >> 1) & 1) as f32, ((k >> 2) & 1) as f32))
+            .collect();
+        let quads = [
+            [0, 1, 3, 2],
+            [4, 6, 7, 5],
+            [0, 4, 5, 1],
+            [2, 3, 7, 6],
+            [0, 2, 6, 4],
+            [1, 5, 7, 3],
+        ];
+        let mut tris = Vec::new();
+        for q in quads {
+            tris.push([q[0], q[1], q[2]]);
+            tris.push([q[0], q[2], q[3]]);
+        }
+        let flags = vec![0; tris.len()];
+        MeshGeometry::new(p, tris, None, None, flags)
+    }
+
+    #[test]
+    fn rays_through_cube_edges_and_vertices_never_leak() {
+        let accel = Accel::new(
+            vec![cube()],
+            vec![Instance::new(
+                InstanceShape::Mesh(0),
+                Some(0),
+                Affine3A::IDENTITY,
+            )],
+        );
+        let mut s = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut rnd = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let edge_points = |r: f32, k: usize| -> Vec3A {
+            // A point on one of the cube's 12 edges or 8 vertices.
+            let mut c = [(k & 1) as f32, ((k >> 1) & 1) as f32, ((k >> 2) & 1) as f32];
+            if k < 12 {
+                c[k % 3] = r;
+            }
+            Vec3A::from_array(c)
+        };
+        for i in 0..20000 {
+            let target = edge_points(rnd(), i % 20);
+            // From outside: a ray towards an edge point must hit the cube.
+            let dir = vec3a(rnd() - 0.5, rnd() - 0.5, rnd() - 0.5).normalize();
+            let o = target - dir * 3.0;
+            if Aabb::new(Vec3A::ZERO, Vec3A::ONE).intersect_ray(&Ray::new(o, dir, 0.0, 10.0)) < 10.0
+            {
+                let h = accel.closest(o, dir, f32::INFINITY);
+                assert!(h.is_some(), "leak from outside: o={o} d={dir}");
+            }
+            // From inside: every ray hits a wall.
+            let inside = vec3a(0.1 + 0.8 * rnd(), 0.1 + 0.8 * rnd(), 0.1 + 0.8 * rnd());
+            let d = (target - inside).normalize();
+            assert!(
+                accel.closest(inside, d, f32::INFINITY).is_some(),
+                "leak from inside: o={inside} d={d}"
+            );
+            assert!(accel.occluded(inside, d, f32::INFINITY));
+        }
+    }
+
+    #[test]
+    fn instances_share_geometry_and_transform_rays() {
+        let m = Affine3A::from_scale_rotation_translation(
+            Vec3::splat(2.0),
+            glam::Quat::from_rotation_y(0.5),
+            Vec3::new(10.0, 0.0, 0.0),
+        );
+        let accel = Accel::new(
+            vec![cube()],
+            vec![
+                Instance::new(InstanceShape::Mesh(0), Some(0), Affine3A::IDENTITY),
+                Instance::new(InstanceShape::Mesh(0), Some(1), m),
+            ],
+        );
+        assert_eq!(accel.meshes.len(), 1);
+        let center = m.transform_point3a(vec3a(0.5, 0.5, 0.5));
+        let o = center + vec3a(0.0, 10.0, 0.0);
+        let h = accel
+            .closest(o, vec3a(0.0, -1.0, 0.0), f32::INFINITY)
+            .unwrap();
+        assert_eq!(h.instance, 1);
+        let sp = accel.surface(&h);
+        assert!(
+            (sp.p.y - 2.0).abs() < 1e-4,
+            "top face of the scaled cube at y=2: {}",
+            sp.p
+        );
+        assert!((sp.ng.dot(vec3a(0.0, 1.0, 0.0)).abs() - 1.0).abs() < 1e-5);
+        assert_eq!(sp.material, 1);
+    }
+
+    #[test]
+    fn ellipsoid_normals_use_the_inverse_transpose() {
+        let m = Affine3A::from_scale(Vec3::new(4.0, 1.0, 1.0));
+        let accel = Accel::new(
+            vec![],
+            vec![Instance::new(InstanceShape::Sphere, Some(0), m)],
+        );
+        let d = vec3a(-1.0, -1.0, 0.0).normalize();
+        let h = accel
+            .closest(vec3a(2.0, 0.866_025_4, 0.0) - d * 5.0, d, f32::INFINITY)
+            .unwrap();
+        let sp = accel.surface(&h);
+        // On x²/16 + y² = 1 the normal is ∝ (x/16, y).
+        let expect = vec3a(sp.p.x / 16.0, sp.p.y, 0.0).normalize();
+        assert!(sp.ng.dot(expect) > 0.9999, "{} vs {}", sp.ng, expect);
+        // A camera inside a sphere sees its inside.
+        assert!(accel
+            .closest(Vec3A::ZERO, vec3a(0.0, 1.0, 0.0), f32::INFINITY)
+            .is_some());
+    }
+}

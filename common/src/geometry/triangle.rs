@@ -1,0 +1,201 @@
+//! Watertight ray/triangle intersection (Woop, Benthin and Wald, JCGT 2013): a ray through
+//! an edge or a vertex shared by two triangles hits at least one of them, whatever its
+//! direction, because the edge tests are exact in the ray's shear space (with an f64 retry
+//! when an edge function is exactly zero).
+
+use glam::Vec3A;
+
+/// Per-ray constants of the shear transform, computed once per ray and shared by every
+/// triangle the ray is tested against.
+#[derive(Clone, Copy, Debug)]
+pub struct ShearRay {
+    pub origin: Vec3A,
+    kx: usize,
+    ky: usize,
+    kz: usize,
+    sx: f32,
+    sy: f32,
+    sz: f32,
+}
+
+impl ShearRay {
+    pub fn new(origin: Vec3A, dir: Vec3A) -> Self {
+        let a = dir.abs();
+        let kz = if a.x > a.y {
+            if a.x > a.z {
+                0
+            } else {
+                2
+            }
+        } else if a.y > a.z {
+            1
+        } else {
+            2
+        };
+        let mut kx = (kz + 1) % 3;
+        let mut ky = (kx + 1) % 3;
+        if dir[kz] < 0.0 {
+            std::mem::swap(&mut kx, &mut ky);
+        }
+        ShearRay {
+            origin,
+            kx,
+            ky,
+            kz,
+            sx: dir[kx] / dir[kz],
+            sy: dir[ky] / dir[kz],
+            sz: 1.0 / dir[kz],
+        }
+    }
+}
+
+/// A hit: distance along the ray and barycentric weights of v0, v1, v2.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TriHit {
+    pub t: f32,
+    pub b: [f32; 3],
+}
+
+/// Intersects the ray with triangle (v0, v1, v2), both faces, for t in (0, tmax).
+#[inline(always)]
+pub fn intersect(r: &ShearRay, v0: Vec3A, v1: Vec3A, v2: Vec3A, tmax: f32) -> Option<TriHit> {
+    let a = v0 - r.origin;
+    let b = v1 - r.origin;
+    let c = v2 - r.origin;
+    let (kx, ky, kz) = (r.kx, r.ky, r.kz);
+    let ax = a[kx] - r.sx * a[kz];
+    let ay = a[ky] - r.sy * a[kz];
+    let bx = b[kx] - r.sx * b[kz];
+    let by = b[ky] - r.sy * b[kz];
+    let cx = c[kx] - r.sx * c[kz];
+    let cy = c[ky] - r.sy * c[kz];
+    let mut u = cx * by - cy * bx;
+    let mut v = ax * cy - ay * cx;
+    let mut w = bx * ay - by * ax;
+    if u == 0.0 || v == 0.0 || w == 0.0 {
+        let (ax, ay, bx, by, cx, cy) = (
+            ax as f64, ay as f64, bx as f64, by as f64, cx as f64, cy as f64,
+        );
+        u = (cx * by - cy * bx) as f32;
+        v = (ax * cy - ay * cx) as f32;
+        w = (bx * ay - by * ax) as f32;
+    }
+    if (u < 0.0 || v < 0.0 || w < 0.0) && (u > 0.0 || v > 0.0 || w > 0.0) {
+        return None;
+    }
+    let det = u + v + w;
+    if det == 0.0 {
+        return None;
+    }
+    let az = r.sz * a[kz];
+    let bz = r.sz * b[kz];
+    let cz = r.sz * c[kz];
+    let t_scaled = u * az + v * bz + w * cz;
+    // Compare before dividing so that the sign of det decides, as in the paper.
+    if det > 0.0 {
+        if t_scaled <= 0.0 || t_scaled >= tmax * det {
+            return None;
+        }
+    } else if t_scaled >= 0.0 || t_scaled <= tmax * det {
+        return None;
+    }
+    let inv = 1.0 / det;
+    Some(TriHit {
+        t: t_scaled * inv,
+        b: [u * inv, v * inv, w * inv],
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::vec3a;
+
+    fn hit(o: Vec3A, d: Vec3A, t: [Vec3A; 3]) -> Option<TriHit> {
+        intersect(&ShearRay::new(o, d), t[0], t[1], t[2], f32::INFINITY)
+    }
+
+    const T: [Vec3A; 3] = [
+        Vec3A::new(0.0, 0.0, 0.0),
+        Vec3A::new(1.0, 0.0, 0.0),
+        Vec3A::new(0.0, 1.0, 0.0),
+    ];
+
+    #[test]
+    fn hits_inside_and_both_faces() {
+        let h = hit(vec3a(0.25, 0.25, 1.0), vec3a(0.0, 0.0, -1.0), T).unwrap();
+        assert!((h.t - 1.0).abs() < 1e-6);
+        assert!((h.b.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        assert!(hit(vec3a(0.25, 0.25, -1.0), vec3a(0.0, 0.0, 1.0), T).is_some());
+        assert!(hit(vec3a(2.0, 2.0, 1.0), vec3a(0.0, 0.0, -1.0), T).is_none());
+    }
+
+    #[test]
+    fn behind_and_beyond_tmax_miss() {
+        assert!(hit(vec3a(0.25, 0.25, -1.0), vec3a(0.0, 0.0, -1.0), T).is_none());
+        let r = ShearRay::new(vec3a(0.25, 0.25, 1.0), vec3a(0.0, 0.0, -1.0));
+        assert!(intersect(&r, T[0], T[1], T[2], 0.5).is_none());
+    }
+
+    #[test]
+    fn shared_edge_and_vertex_never_leak() {
+        // Two triangles sharing the diagonal of the unit square, and a fan around a vertex.
+        let q = [
+            [vec3a(0., 0., 0.), vec3a(1., 0., 0.), vec3a(1., 1., 0.)],
+            [vec3a(0., 0., 0.), vec3a(1., 1., 0.), vec3a(0., 1., 0.)],
+        ];
+        let mut rng = 0x1234_5678_u64;
+        let mut next = || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            (rng >> 40) as f32 / (1u64 << 24) as f32
+        };
+        for _ in 0..20000 {
+            let s = next();
+            let target = vec3a(s, s, 0.0); // on the shared edge
+            let o = vec3a(next() * 4.0 - 2.0, next() * 4.0 - 2.0, 1.0 + next() * 3.0);
+            let o = if next() < 0.5 {
+                o
+            } else {
+                vec3a(o.x, o.y, -o.z)
+            };
+            let d = target - o;
+            let n = q.iter().filter(|t| hit(o, d, **t).is_some()).count();
+            assert!(n >= 1, "ray through the shared edge leaked: o={o} d={d}");
+        }
+        // Vertex shared by a fan of 6 triangles.
+        let fan: Vec<[Vec3A; 3]> = (0..6)
+            .map(|k| {
+                let a0 = k as f32 * std::f32::consts::TAU / 6.0;
+                let a1 = (k + 1) as f32 * std::f32::consts::TAU / 6.0;
+                [
+                    Vec3A::ZERO,
+                    vec3a(a0.cos(), a0.sin(), 0.0),
+                    vec3a(a1.cos(), a1.sin(), 0.0),
+                ]
+            })
+            .collect();
+        for _ in 0..20000 {
+            let o = vec3a(next() * 2.0 - 1.0, next() * 2.0 - 1.0, 0.5 + next());
+            let n = fan.iter().filter(|t| hit(o, -o, **t).is_some()).count();
+            assert!(n >= 1, "ray through the shared vertex leaked: o={o}");
+        }
+    }
+
+    #[test]
+    fn grazing_and_degenerate() {
+        // A ray in the triangle's plane does not report a hit.
+        assert!(hit(vec3a(-1.0, 0.25, 0.0), vec3a(1.0, 0.0, 0.0), T).is_none());
+        // A zero-area triangle never hits.
+        let d = [Vec3A::ZERO, vec3a(1., 1., 0.), vec3a(2., 2., 0.)];
+        assert!(hit(vec3a(1.0, 1.0, 1.0), vec3a(0.0, 0.0, -1.0), d).is_none());
+        let p = [Vec3A::ZERO, Vec3A::ZERO, Vec3A::ZERO];
+        assert!(hit(vec3a(0.0, 0.0, 1.0), vec3a(0.0, 0.0, -1.0), p).is_none());
+    }
+
+    #[test]
+    fn ray_starting_on_the_surface_does_not_hit_it() {
+        assert!(hit(vec3a(0.25, 0.25, 0.0), vec3a(0.0, 0.3, 1.0), T).is_none());
+    }
+}

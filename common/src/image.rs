@@ -1,0 +1,213 @@
+//! HDR image buffers and their files: EXR (float RGB, ZIP — lossless) in and out, and
+//! 8-bit PNG/PPM out. Which files a camera writes is decided by its ImageName.
+
+use std::path::{Path, PathBuf};
+
+use crate::scene::desc::TonemapDesc;
+use crate::tonemap::{clamp_to_8bit, tonemap_photographic};
+
+/// Linear RGB, row-major from the top-left, three f32 per pixel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HdrImage {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<f32>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ImageError {
+    #[error("{}: {message}", path.display())]
+    Io { path: PathBuf, message: String },
+}
+
+fn io_err(path: &Path, message: impl std::fmt::Display) -> ImageError {
+    ImageError::Io {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
+}
+
+impl HdrImage {
+    pub fn new(width: u32, height: u32) -> Self {
+        HdrImage {
+            width,
+            height,
+            data: vec![0.0; width as usize * height as usize * 3],
+        }
+    }
+
+    pub fn pixel(&self, x: u32, y: u32) -> [f32; 3] {
+        let i = (y as usize * self.width as usize + x as usize) * 3;
+        [self.data[i], self.data[i + 1], self.data[i + 2]]
+    }
+
+    pub fn write_exr(&self, path: &Path) -> Result<(), ImageError> {
+        use exr::prelude::*;
+        let (w, h) = (self.width as usize, self.height as usize);
+        let data = &self.data;
+        let channels = SpecificChannels::rgb(|p: Vec2<usize>| {
+            let i = (p.y() * w + p.x()) * 3;
+            (data[i], data[i + 1], data[i + 2])
+        });
+        let layer = Layer::new(
+            (w, h),
+            LayerAttributes::named("tessera"),
+            Encoding {
+                compression: Compression::ZIP16,
+                ..Encoding::FAST_LOSSLESS
+            },
+            channels,
+        );
+        Image::from_layer(layer)
+            .write()
+            .to_file(path)
+            .map_err(|e| io_err(path, format!("cannot write EXR: {e}")))
+    }
+
+    pub fn write_exr_bytes(&self) -> Result<Vec<u8>, ImageError> {
+        let dir = std::env::temp_dir().join(format!(
+            "tessera-exr-{}-{:?}",
+            std::process::id(),
+            std::thread::current().id()
+        ));
+        std::fs::create_dir_all(&dir).map_err(|e| io_err(&dir, e))?;
+        let p = dir.join("image.exr");
+        self.write_exr(&p)?;
+        let bytes = std::fs::read(&p).map_err(|e| io_err(&p, e))?;
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(bytes)
+    }
+
+    /// Reads the first RGB(A) layer of an EXR file as f32.
+    pub fn read_exr(path: &Path) -> Result<HdrImage, ImageError> {
+        use exr::prelude::*;
+        let image = read()
+            .no_deep_data()
+            .largest_resolution_level()
+            .rgba_channels(
+                |res, _| HdrImage::new(res.width() as u32, res.height() as u32),
+                |img: &mut HdrImage, pos, (r, g, b, _a): (f32, f32, f32, f32)| {
+                    let i = (pos.y() * img.width as usize + pos.x()) * 3;
+                    img.data[i] = r;
+                    img.data[i + 1] = g;
+                    img.data[i + 2] = b;
+                },
+            )
+            .first_valid_layer()
+            .all_attributes()
+            .from_file(path)
+            .map_err(|e| io_err(path, format!("cannot read EXR: {e}")))?;
+        Ok(image.layer_data.channel_data.pixels)
+    }
+}
+
+/// An 8-bit RGB image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LdrImage {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<u8>,
+}
+
+impl LdrImage {
+    pub fn encode_png(&self) -> Result<Vec<u8>, String> {
+        let mut out = Vec::new();
+        let enc = image::codecs::png::PngEncoder::new(&mut out);
+        image::ImageEncoder::write_image(
+            enc,
+            &self.data,
+            self.width,
+            self.height,
+            image::ExtendedColorType::Rgb8,
+        )
+        .map_err(|e| e.to_string())?;
+        Ok(out)
+    }
+
+    pub fn write(&self, path: &Path) -> Result<(), ImageError> {
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .unwrap_or("")
+            .to_ascii_lowercase();
+        let bytes = if ext == "ppm" {
+            let mut b = format!("P6\n{} {}\n255\n", self.width, self.height).into_bytes();
+            b.extend_from_slice(&self.data);
+            b
+        } else {
+            self.encode_png()
+                .map_err(|e| io_err(path, format!("cannot encode PNG: {e}")))?
+        };
+        std::fs::write(path, bytes).map_err(|e| io_err(path, e))
+    }
+}
+
+/// What a camera's image becomes: the 8-bit image, and whether the HDR file is asked for.
+pub struct Outputs {
+    pub ldr: LdrImage,
+    /// The 8-bit file's name (ImageName, or its stem + .png for HDR names).
+    pub ldr_name: String,
+    /// The HDR file's name, when ImageName ends in .exr or .hdr.
+    pub hdr_name: Option<String>,
+}
+
+/// Applies the camera's settings to a complete image: tone mapping if it asks for it,
+/// clamping otherwise. Never call it on part of an image.
+pub fn finish_outputs(
+    image: &HdrImage,
+    image_name: &str,
+    tonemap: Option<&TonemapDesc>,
+) -> Outputs {
+    let path = Path::new(image_name);
+    let stem = path
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or(image_name);
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let hdr = ext == "exr" || ext == "hdr";
+    let ldr = match tonemap {
+        Some(t) => tonemap_photographic(image, t),
+        None => clamp_to_8bit(image),
+    };
+    Outputs {
+        ldr,
+        ldr_name: if hdr || (ext != "png" && ext != "ppm") {
+            format!("{stem}.png")
+        } else {
+            image_name.to_string()
+        },
+        hdr_name: hdr.then(|| image_name.to_string()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exr_round_trip_is_exact() {
+        let mut img = HdrImage::new(5, 3);
+        for (i, v) in img.data.iter_mut().enumerate() {
+            *v = i as f32 * 0.37 + 1e-3;
+        }
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("a.exr");
+        img.write_exr(&p).unwrap();
+        assert_eq!(HdrImage::read_exr(&p).unwrap(), img);
+    }
+
+    #[test]
+    fn hdr_names_write_png_beside_them() {
+        let img = HdrImage::new(1, 1);
+        let o = finish_outputs(&img, "x.exr", None);
+        assert_eq!(o.ldr_name, "x.png");
+        assert_eq!(o.hdr_name.as_deref(), Some("x.exr"));
+        let o = finish_outputs(&img, "y.ppm", None);
+        assert_eq!(o.ldr_name, "y.ppm");
+        assert!(o.hdr_name.is_none());
+    }
+}

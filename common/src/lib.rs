@@ -1,0 +1,23 @@
+//! Tessera's shared tracer: scene loading, acceleration, shading, the tile rendering API,
+//! images and tone mapping, and the wire types that the server and workers exchange.
+//!
+//! The path of a render: `scene::load_scene` (file → `SceneDesc`) → `World::build`
+//! (→ BVHs and render types) → `render::render_rect` (any rectangle and sample range →
+//! sample sums) → `render::finish_pixel` (pass sums → pixel) → `image::finish_outputs`.
+
+pub mod camera;
+pub mod compare;
+pub mod geometry;
+pub mod image;
+pub mod render;
+pub mod sampling;
+pub mod scene;
+pub mod tonemap;
+pub mod whitted;
+pub mod wire;
+pub mod world;
+
+pub use image::HdrImage;
+pub use render::{render_image, render_rect, Rect};
+pub use scene::{load_scene, SceneDesc, SceneError};
+pub use world::World;

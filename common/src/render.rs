@@ -1,0 +1,172 @@
+//! The rendering API: any rectangle of a camera's image, for any range of sample
+//! indices, into an f32 RGB buffer of per-pixel sample sums. Passes of samples have fixed
+//! boundaries (a function of the sample count alone), and the final pixel is the sum of
+//! its pass sums in pass order divided by the count, so that a whole-image render and a
+//! farm's tiles round identically.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::ops::Range;
+
+use crate::image::HdrImage;
+use crate::sampling::{pixel_offset, SampleRng};
+use crate::whitted::Whitted;
+use crate::world::World;
+
+/// Samples per pass: the unit of work in sample space.
+pub const PASS_SAMPLES: u32 = 64;
+
+/// A rectangle of an image, in pixels from the top-left corner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct Rect {
+    pub x: u32,
+    pub y: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Rect {
+    pub fn full(width: u32, height: u32) -> Self {
+        Rect {
+            x: 0,
+            y: 0,
+            width,
+            height,
+        }
+    }
+    pub fn area(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+}
+
+/// The fixed sample passes of a pixel with `num_samples` samples.
+pub fn sample_passes(num_samples: u32) -> Vec<Range<u32>> {
+    let n = num_samples.max(1);
+    (0..n.div_ceil(PASS_SAMPLES))
+        .map(|p| p * PASS_SAMPLES..((p + 1) * PASS_SAMPLES).min(n))
+        .collect()
+}
+
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq)]
+pub struct RenderStats {
+    pub rays: u64,
+}
+
+/// One pixel's radiance summed over `samples`, accumulated in f64 so that long passes
+/// do not drift.
+pub fn render_pixel(
+    tracer: &mut Whitted,
+    camera: usize,
+    x: u32,
+    y: u32,
+    samples: Range<u32>,
+) -> [f32; 3] {
+    let cam = &tracer.world.cameras[camera];
+    let n = cam.num_samples;
+    let hash = SampleRng::pixel_hash(camera as u32, x, y);
+    let mut sum = [0.0f64; 3];
+    for s in samples {
+        let (dx, dy) = pixel_offset(hash, s, n);
+        let (o, d) = cam.ray(x as f32 + dx, y as f32 + dy);
+        let c = tracer.trace(o, d, 0, None);
+        sum[0] += c.x as f64;
+        sum[1] += c.y as f64;
+        sum[2] += c.z as f64;
+    }
+    sum.map(|v| v as f32)
+}
+
+/// Renders `rect` of camera `camera` for sample indices `samples` into RGB sample sums,
+/// row-major within the rectangle. Parallel over rows; no locks.
+pub fn render_rect(
+    world: &World,
+    camera: usize,
+    rect: Rect,
+    samples: Range<u32>,
+) -> (Vec<f32>, RenderStats) {
+    let mut out = vec![0.0f32; rect.area() * 3];
+    let rays: u64 = out
+        .par_chunks_mut(rect.width as usize * 3)
+        .enumerate()
+        .map(|(row, line)| {
+            let mut tracer = Whitted::new(world);
+            let y = rect.y + row as u32;
+            for col in 0..rect.width {
+                let px = render_pixel(&mut tracer, camera, rect.x + col, y, samples.clone());
+                line[col as usize * 3..col as usize * 3 + 3].copy_from_slice(&px);
+            }
+            tracer.rays
+        })
+        .sum();
+    (out, RenderStats { rays })
+}
+
+/// Combines the pass sums of one pixel (in pass order) into its final value.
+#[inline]
+pub fn finish_pixel(pass_sums: impl Iterator<Item = [f32; 3]>, num_samples: u32) -> [f32; 3] {
+    let mut acc = [0.0f64; 3];
+    for p in pass_sums {
+        for c in 0..3 {
+            acc[c] += p[c] as f64;
+        }
+    }
+    acc.map(|v| (v / num_samples.max(1) as f64) as f32)
+}
+
+/// Renders a camera's whole image, pass by pass, as the farm assembles it.
+pub fn render_image(
+    world: &World,
+    camera: usize,
+    mut progress: impl FnMut(usize, usize),
+) -> (HdrImage, RenderStats) {
+    let cam = &world.cameras[camera];
+    let rect = Rect::full(cam.width, cam.height);
+    let passes = sample_passes(cam.num_samples);
+    let mut stats = RenderStats::default();
+    let mut sums: Vec<Vec<f32>> = Vec::with_capacity(passes.len());
+    // Bands of rows keep the progress bar moving on large single-pass images.
+    let band = 16u32;
+    let total = passes.len() * cam.height.div_ceil(band) as usize;
+    let mut done = 0;
+    for pass in &passes {
+        let mut buf = vec![0.0f32; rect.area() * 3];
+        for y0 in (0..cam.height).step_by(band as usize) {
+            let r = Rect {
+                x: 0,
+                y: y0,
+                width: cam.width,
+                height: band.min(cam.height - y0),
+            };
+            let (px, s) = render_rect(world, camera, r, pass.clone());
+            let start = (y0 * cam.width) as usize * 3;
+            buf[start..start + px.len()].copy_from_slice(&px);
+            stats.rays += s.rays;
+            done += 1;
+            progress(done, total);
+        }
+        sums.push(buf);
+    }
+    let mut img = HdrImage::new(cam.width, cam.height);
+    for (i, px) in img.data.chunks_exact_mut(3).enumerate() {
+        let v = finish_pixel(
+            sums.iter().map(|s| [s[i * 3], s[i * 3 + 1], s[i * 3 + 2]]),
+            cam.num_samples,
+        );
+        px.copy_from_slice(&v);
+    }
+    (img, stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn passes_cover_the_samples_in_order() {
+        assert_eq!(sample_passes(1), vec![0..1]);
+        assert_eq!(sample_passes(100), vec![0..64, 64..100]);
+        let p = sample_passes(1600);
+        assert_eq!(p.len(), 25);
+        assert_eq!(p.last().unwrap().end, 1600);
+    }
+}

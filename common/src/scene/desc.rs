@@ -1,0 +1,120 @@
+//! The scene description: plain data resolved from the file (ids turned into indices,
+//! transformation names into matrices, meshes into their own vertex arrays), but no
+//! acceleration structures. `build` turns it into the immutable world the tracer renders.
+
+use glam::{Mat4, Vec2, Vec3};
+use std::path::PathBuf;
+
+#[derive(Debug, Clone)]
+pub struct SceneDesc {
+    /// The XML file the scene came from; asset paths are relative to its folder.
+    pub file: PathBuf,
+    pub max_recursion_depth: u32,
+    pub background: Vec3,
+    pub shadow_ray_epsilon: f32,
+    pub intersection_test_epsilon: f32,
+    pub cameras: Vec<CameraDesc>,
+    pub ambient_light: Vec3,
+    pub point_lights: Vec<PointLightDesc>,
+    pub materials: Vec<MaterialDesc>,
+    pub meshes: Vec<MeshDesc>,
+    pub spheres: Vec<SphereDesc>,
+    pub instances: Vec<InstanceDesc>,
+    /// Features the file uses that this tracer does not render yet, each with the
+    /// place it was found. Building a scene that lists any is an error.
+    pub unsupported: Vec<String>,
+    /// One line per unknown element name or capped value.
+    pub warnings: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraDesc {
+    pub id: String,
+    pub position: Vec3,
+    pub gaze: Vec3,
+    pub up: Vec3,
+    /// left, right, bottom, top on the image plane at `near_distance`.
+    pub near_plane: [f32; 4],
+    pub near_distance: f32,
+    pub width: u32,
+    pub height: u32,
+    pub image_name: String,
+    pub num_samples: u32,
+    pub left_handed: bool,
+    pub tonemap: Option<TonemapDesc>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Gamma {
+    Power(f32),
+    Srgb,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TonemapDesc {
+    pub key: f32,
+    pub burn_percent: f32,
+    pub saturation: f32,
+    pub gamma: Gamma,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointLightDesc {
+    pub position: Vec3,
+    pub intensity: Vec3,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MaterialKind {
+    Plain,
+    Mirror,
+    Conductor,
+    Dielectric,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct MaterialDesc {
+    pub id: String,
+    pub kind: MaterialKind,
+    pub ambient: Vec3,
+    pub diffuse: Vec3,
+    pub specular: Vec3,
+    pub phong_exponent: f32,
+    pub mirror: Vec3,
+    pub refraction_index: f32,
+    pub absorption_index: f32,
+    pub absorption_coefficient: Vec3,
+}
+
+/// A triangle mesh in its own object space, with the transform that places it.
+#[derive(Debug, Clone)]
+pub struct MeshDesc {
+    pub id: String,
+    pub positions: Vec<Vec3>,
+    /// Per-vertex normals from a PLY file; smooth shading computes them otherwise.
+    pub normals: Option<Vec<Vec3>>,
+    pub uvs: Option<Vec<Vec2>>,
+    pub triangles: Vec<[u32; 3]>,
+    pub smooth: bool,
+    pub material: usize,
+    pub transform: Mat4,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct SphereDesc {
+    pub id: String,
+    pub center: Vec3,
+    pub radius: f32,
+    pub material: usize,
+    pub transform: Mat4,
+}
+
+/// Another placement of a mesh: shares its geometry, with its own transform and material.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InstanceDesc {
+    pub id: String,
+    /// Index into `SceneDesc::meshes`.
+    pub mesh: usize,
+    pub material: usize,
+    pub transform: Mat4,
+}

@@ -1,0 +1,12 @@
+//! Scene description: the CENG795 XML format read into plain data (`desc`), with its
+//! element tree (`dom`), PLY reader (`ply`) and errors (`error`).
+
+pub mod desc;
+pub mod dom;
+pub mod error;
+pub mod parse;
+pub mod ply;
+
+pub use desc::SceneDesc;
+pub use error::SceneError;
+pub use parse::{load_scene, parse_scene};

@@ -1,0 +1,893 @@
+//! CENG795 XML → `SceneDesc`: ids resolved, transformations composed, meshes read
+//! (inline faces or PLY files relative to the XML). Every error names the file, the line
+//! and the element, and says what was expected.
+
+use glam::{Mat4, Vec2, Vec3};
+use std::collections::{BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+
+use super::desc::*;
+use super::dom::{parse_document, Element};
+use super::error::SceneError;
+use super::ply::read_ply;
+
+/// Largest accepted image side; larger resolutions are capped with a warning.
+pub const MAX_IMAGE_SIDE: u32 = 16384;
+
+/// Reads and resolves a scene file.
+pub fn load_scene(path: &Path) -> Result<SceneDesc, SceneError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| SceneError::file(path, format!("cannot read scene file: {e}")))?;
+    parse_scene(path, &text)
+}
+
+/// Parses a scene from its text; `path` names it in errors and anchors relative assets.
+pub fn parse_scene(path: &Path, text: &str) -> Result<SceneDesc, SceneError> {
+    let root = parse_document(path, text)?;
+    if root.name != "Scene" {
+        return Err(Parser::new(path).err(&root, "the root element must be <Scene>"));
+    }
+    Parser::new(path).scene(&root)
+}
+
+struct Parser {
+    file: PathBuf,
+    dir: PathBuf,
+    unknown: BTreeSet<String>,
+    unsupported: Vec<String>,
+    warnings: Vec<String>,
+}
+
+/// Element names the parser knows, by parent; anything else warns once.
+const KNOWN_SCENE_CHILDREN: &[&str] = &[
+    "MaxRecursionDepth",
+    "BackgroundColor",
+    "ShadowRayEpsilon",
+    "IntersectionTestEpsilon",
+    "ZeroBasedIndexing",
+    "Cameras",
+    "Camera",
+    "Lights",
+    "Materials",
+    "Transformations",
+    "VertexData",
+    "TexCoordData",
+    "Objects",
+    "Textures",
+    "BackgroundTexture",
+    "BRDFs",
+    "BackfaceCulling",
+    "Integrator",
+    "IntegratorParams",
+];
+
+fn split_floats(s: &str) -> impl Iterator<Item = &str> {
+    s.split_whitespace()
+}
+
+impl Parser {
+    fn new(file: &Path) -> Self {
+        Parser {
+            file: file.to_path_buf(),
+            dir: file.parent().map(Path::to_path_buf).unwrap_or_default(),
+            unknown: BTreeSet::new(),
+            unsupported: Vec::new(),
+            warnings: Vec::new(),
+        }
+    }
+
+    fn err(&self, el: &Element, message: impl Into<String>) -> SceneError {
+        SceneError::Element {
+            file: self.file.clone(),
+            line: el.line,
+            element: el.name.clone(),
+            message: message.into(),
+        }
+    }
+
+    fn unsupported(&mut self, el: &Element, what: &str) {
+        self.unsupported
+            .push(format!("{what} (<{}> at line {})", el.name, el.line));
+    }
+
+    fn warn_unknown(&mut self, parent: &str, el: &Element) {
+        let key = format!("{parent}/{}", el.name);
+        if self.unknown.insert(key.clone()) {
+            self.warnings
+                .push(format!("line {}: unknown element <{key}> ignored", el.line));
+        }
+    }
+
+    fn floats(&self, el: &Element) -> Result<Vec<f32>, SceneError> {
+        split_floats(&el.text)
+            .map(|w| {
+                let x: f32 = w
+                    .parse()
+                    .map_err(|_| self.err(el, format!("expected a number, found `{w}`")))?;
+                if !x.is_finite() {
+                    return Err(self.err(el, format!("expected a finite number, found `{w}`")));
+                }
+                Ok(x)
+            })
+            .collect()
+    }
+
+    fn floats_n<const N: usize>(&self, el: &Element) -> Result<[f32; N], SceneError> {
+        let v = self.floats(el)?;
+        v.as_slice()
+            .try_into()
+            .map_err(|_| self.err(el, format!("expected {N} numbers, found {}", v.len())))
+    }
+
+    fn f32_of(&self, el: &Element) -> Result<f32, SceneError> {
+        Ok(self.floats_n::<1>(el)?[0])
+    }
+
+    fn vec3_of(&self, el: &Element) -> Result<Vec3, SceneError> {
+        Ok(Vec3::from_array(self.floats_n::<3>(el)?))
+    }
+
+    fn child<'a>(&self, el: &'a Element, name: &str) -> Result<&'a Element, SceneError> {
+        el.child(name)
+            .ok_or_else(|| self.err(el, format!("missing required child <{name}>")))
+    }
+
+    fn opt_f32(&self, el: &Element, name: &str, default: f32) -> Result<f32, SceneError> {
+        el.child(name).map_or(Ok(default), |c| self.f32_of(c))
+    }
+
+    fn opt_vec3(&self, el: &Element, name: &str, default: Vec3) -> Result<Vec3, SceneError> {
+        el.child(name).map_or(Ok(default), |c| self.vec3_of(c))
+    }
+
+    fn req_vec3(&self, el: &Element, name: &str) -> Result<Vec3, SceneError> {
+        self.vec3_of(self.child(el, name)?)
+    }
+
+    fn uints(&self, el: &Element) -> Result<Vec<i64>, SceneError> {
+        el.text
+            .split_whitespace()
+            .map(|w| {
+                w.parse::<i64>()
+                    .map_err(|_| self.err(el, format!("expected an integer, found `{w}`")))
+            })
+            .collect()
+    }
+
+    fn id_attr(&self, el: &Element) -> String {
+        el.attr("id").unwrap_or("").trim().to_string()
+    }
+
+    fn bool_text(&self, el: &Element) -> Result<bool, SceneError> {
+        match el.text.trim() {
+            "true" | "1" | "True" | "TRUE" => Ok(true),
+            "false" | "0" | "False" | "FALSE" => Ok(false),
+            other => Err(self.err(el, format!("expected true or false, found `{other}`"))),
+        }
+    }
+
+    fn scene(mut self, root: &Element) -> Result<SceneDesc, SceneError> {
+        for c in &root.children {
+            if !KNOWN_SCENE_CHILDREN.contains(&c.name.as_str()) {
+                self.warn_unknown("Scene", c);
+            }
+        }
+        let max_recursion_depth = match root.child("MaxRecursionDepth") {
+            Some(el) => {
+                let v = self.f32_of(el)?;
+                if v < 0.0 {
+                    return Err(self.err(el, "expected a non-negative depth"));
+                }
+                (v as u32).min(64)
+            }
+            None => 0,
+        };
+        let background = self.opt_vec3(root, "BackgroundColor", Vec3::ZERO)?;
+        let shadow_ray_epsilon = self.opt_f32(root, "ShadowRayEpsilon", 1e-3)?.abs();
+        let intersection_test_epsilon = self.opt_f32(root, "IntersectionTestEpsilon", 1e-6)?.abs();
+        let zero_based = match root.child("ZeroBasedIndexing") {
+            Some(el) => self.bool_text(el)?,
+            None => false,
+        };
+        for name in ["Textures", "BackgroundTexture", "BRDFs", "Integrator"] {
+            if let Some(el) = root.child(name) {
+                if name != "Textures" || !el.children.is_empty() {
+                    self.unsupported(el, name);
+                }
+            }
+        }
+
+        let transforms = match root.child("Transformations") {
+            Some(el) => self.transformations(el)?,
+            None => HashMap::new(),
+        };
+
+        let mut cameras = Vec::new();
+        if let Some(cams) = root.child("Cameras") {
+            for c in &cams.children {
+                if c.name == "Camera" {
+                    cameras.push(self.camera(c, &transforms)?);
+                } else {
+                    self.warn_unknown("Cameras", c);
+                }
+            }
+        }
+        for c in root.children_named("Camera") {
+            cameras.push(self.camera(c, &transforms)?);
+        }
+        if cameras.is_empty() {
+            return Err(self.err(root, "the scene has no camera (expected <Cameras><Camera>)"));
+        }
+
+        let mut ambient_light = Vec3::ZERO;
+        let mut point_lights = Vec::new();
+        if let Some(lights) = root.child("Lights") {
+            for l in &lights.children {
+                match l.name.as_str() {
+                    "AmbientLight" => ambient_light = self.vec3_of(l)?,
+                    "PointLight" => {
+                        if l.child("EdgeVector1").is_some() {
+                            self.unsupported(l, "area light (PointLight with EdgeVector1/2)");
+                            continue;
+                        }
+                        point_lights.push(PointLightDesc {
+                            position: self.req_vec3(l, "Position")?,
+                            intensity: self.req_vec3(l, "Intensity")?,
+                        })
+                    }
+                    "AreaLight"
+                    | "DirectionalLight"
+                    | "SpotLight"
+                    | "SphericalDirectionalLight" => {
+                        let name = l.name.clone();
+                        self.unsupported(l, &name)
+                    }
+                    _ => self.warn_unknown("Lights", l),
+                }
+            }
+        }
+
+        let mut materials = Vec::new();
+        let mut material_ids = HashMap::new();
+        if let Some(mats) = root.child("Materials") {
+            for m in &mats.children {
+                if m.name != "Material" {
+                    self.warn_unknown("Materials", m);
+                    continue;
+                }
+                let desc = self.material(m)?;
+                material_ids.insert(desc.id.clone(), materials.len());
+                materials.push(desc);
+            }
+        }
+
+        let vertices: Vec<Vec3> = match root.child("VertexData") {
+            Some(el) => {
+                if el.attr("binaryFile").is_some() {
+                    self.unsupported(el, "VertexData@binaryFile");
+                }
+                let f = self.floats(el)?;
+                if f.len() % 3 != 0 {
+                    return Err(self.err(
+                        el,
+                        format!("expected x y z triples, found {} numbers", f.len()),
+                    ));
+                }
+                f.chunks_exact(3)
+                    .map(|c| Vec3::new(c[0], c[1], c[2]))
+                    .collect()
+            }
+            None => Vec::new(),
+        };
+        let texcoords: Vec<Vec2> = match root.child("TexCoordData") {
+            Some(el) => {
+                let f = self.floats(el)?;
+                if f.len() % 2 != 0 {
+                    return Err(
+                        self.err(el, format!("expected u v pairs, found {} numbers", f.len()))
+                    );
+                }
+                f.chunks_exact(2).map(|c| Vec2::new(c[0], c[1])).collect()
+            }
+            None => Vec::new(),
+        };
+
+        let ctx = GeometryContext {
+            vertices: &vertices,
+            texcoords: &texcoords,
+            base: if zero_based { 0 } else { 1 },
+            materials: &material_ids,
+            transforms: &transforms,
+        };
+        let mut meshes = Vec::new();
+        let mut mesh_ids: HashMap<String, usize> = HashMap::new();
+        let mut spheres = Vec::new();
+        let mut instances = Vec::new();
+        if let Some(objects) = root.child("Objects") {
+            for o in &objects.children {
+                match o.name.as_str() {
+                    "Mesh" | "Triangle" => {
+                        let mesh = self.mesh(o, &ctx)?;
+                        mesh_ids.insert(mesh.id.clone(), meshes.len());
+                        meshes.push(mesh);
+                    }
+                    "Sphere" => spheres.push(self.sphere(o, &ctx)?),
+                    "MeshInstance" => {}
+                    "LightMesh" | "LightSphere" => {
+                        let name = o.name.clone();
+                        self.unsupported(o, &name)
+                    }
+                    _ => self.warn_unknown("Objects", o),
+                }
+            }
+            // Instances after meshes: an instance may name a mesh declared after it.
+            let mut instance_ids: HashMap<String, usize> = HashMap::new();
+            for o in objects.children_named("MeshInstance") {
+                let inst = self.instance(o, &ctx, &meshes, &mesh_ids, &instances, &instance_ids)?;
+                instance_ids.insert(inst.id.clone(), instances.len());
+                instances.push(inst);
+            }
+        }
+
+        Ok(SceneDesc {
+            file: self.file,
+            max_recursion_depth,
+            background,
+            shadow_ray_epsilon,
+            intersection_test_epsilon,
+            cameras,
+            ambient_light,
+            point_lights,
+            materials,
+            meshes,
+            spheres,
+            instances,
+            unsupported: self.unsupported,
+            warnings: self.warnings,
+        })
+    }
+
+    fn transformations(&mut self, el: &Element) -> Result<HashMap<String, Mat4>, SceneError> {
+        let mut out = HashMap::new();
+        for t in &el.children {
+            let prefix = match t.name.as_str() {
+                "Translation" => "t",
+                "Scaling" => "s",
+                "Rotation" => "r",
+                "Composite" => "c",
+                _ => {
+                    self.warn_unknown("Transformations", t);
+                    continue;
+                }
+            };
+            let m = match prefix {
+                "t" => Mat4::from_translation(self.vec3_of(t)?),
+                "s" => Mat4::from_scale(self.vec3_of(t)?),
+                "r" => {
+                    let [angle, x, y, z] = self.floats_n::<4>(t)?;
+                    let axis = Vec3::new(x, y, z);
+                    if axis.length_squared() == 0.0 {
+                        return Err(self.err(
+                            t,
+                            "rotation axis is zero; expected `angle ax ay az` with a non-zero axis",
+                        ));
+                    }
+                    Mat4::from_axis_angle(axis.normalize(), angle.to_radians())
+                }
+                _ => {
+                    let v = self.floats_n::<16>(t)?;
+                    Mat4::from_cols_array(&v).transpose()
+                }
+            };
+            out.insert(format!("{prefix}{}", self.id_attr(t)), m);
+        }
+        Ok(out)
+    }
+
+    /// `t1 s2 r1`: applied in the order written, so the first listed acts first.
+    fn transform_list(
+        &self,
+        el: Option<&Element>,
+        transforms: &HashMap<String, Mat4>,
+    ) -> Result<Mat4, SceneError> {
+        let Some(el) = el else {
+            return Ok(Mat4::IDENTITY);
+        };
+        let mut m = Mat4::IDENTITY;
+        for name in el.text.split_whitespace() {
+            let t = transforms.get(name).ok_or_else(|| {
+                self.err(el, format!("unknown transformation `{name}` (expected t/s/r/c followed by an id declared in <Transformations>)"))
+            })?;
+            m = *t * m;
+        }
+        Ok(m)
+    }
+
+    fn camera(
+        &mut self,
+        c: &Element,
+        transforms: &HashMap<String, Mat4>,
+    ) -> Result<CameraDesc, SceneError> {
+        let known = [
+            "Position",
+            "Gaze",
+            "GazePoint",
+            "Up",
+            "NearPlane",
+            "NearDistance",
+            "FovY",
+            "ImageResolution",
+            "ImageName",
+            "NumSamples",
+            "Tonemap",
+            "Transformations",
+            "FocusDistance",
+            "ApertureSize",
+            "Renderer",
+            "RendererParams",
+            "GammaCorrection",
+            "ClampSamples",
+        ];
+        for ch in &c.children {
+            if !known.contains(&ch.name.as_str()) {
+                self.warn_unknown("Camera", ch);
+            }
+        }
+        for name in ["ApertureSize", "Renderer"] {
+            if let Some(el) = c.child(name) {
+                self.unsupported(el, &format!("Camera/{name}"));
+            }
+        }
+        let res_el = self.child(c, "ImageResolution")?;
+        let [w, h] = self.floats_n::<2>(res_el)?;
+        if w < 1.0 || h < 1.0 || w.fract() != 0.0 || h.fract() != 0.0 {
+            return Err(self.err(
+                res_el,
+                format!("expected a positive whole width and height, found {w} {h}"),
+            ));
+        }
+        let (mut width, mut height) =
+            (w.min(u32::MAX as f32) as u32, h.min(u32::MAX as f32) as u32);
+        if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
+            let s = MAX_IMAGE_SIDE as f32 / width.max(height) as f32;
+            let (nw, nh) = (
+                ((width as f32 * s) as u32).max(1),
+                ((height as f32 * s) as u32).max(1),
+            );
+            self.warnings.push(format!(
+                "line {}: resolution {width}x{height} exceeds {MAX_IMAGE_SIDE} per side; capped to {nw}x{nh}",
+                res_el.line
+            ));
+            (width, height) = (nw, nh);
+        }
+        let mut position = self.req_vec3(c, "Position")?;
+        let up_el = self.child(c, "Up")?;
+        let mut up = self.vec3_of(up_el)?;
+        let near_distance = self.f32_of(self.child(c, "NearDistance")?)?;
+        if near_distance <= 0.0 {
+            return Err(self.err(c, "NearDistance must be positive"));
+        }
+        let look_at = c.attr("type") == Some("lookAt");
+        let (mut gaze, near_plane) = if look_at {
+            let target = self.req_vec3(c, "GazePoint")?;
+            let fov_el = self.child(c, "FovY")?;
+            let fovy = self.f32_of(fov_el)?;
+            if !(0.0 < fovy && fovy < 180.0) {
+                return Err(self.err(
+                    fov_el,
+                    format!("FovY must be between 0 and 180 degrees, found {fovy}"),
+                ));
+            }
+            let t = near_distance * (fovy.to_radians() / 2.0).tan();
+            let r = t * width as f32 / height as f32;
+            (target - position, [-r, r, -t, t])
+        } else {
+            let np_el = self.child(c, "NearPlane")?;
+            let v = self.floats(np_el)?;
+            if v.len() < 4 {
+                return Err(self.err(
+                    np_el,
+                    format!(
+                        "expected 4 numbers (left right bottom top), found {}",
+                        v.len()
+                    ),
+                ));
+            }
+            if v.len() > 4 {
+                self.warnings.push(format!(
+                    "line {}: <NearPlane> has {} numbers; the first 4 are used",
+                    np_el.line,
+                    v.len()
+                ));
+            }
+            let np = [v[0], v[1], v[2], v[3]];
+            if np[0] == np[1] || np[2] == np[3] {
+                return Err(self.err(np_el, "NearPlane has zero width or height"));
+            }
+            (self.req_vec3(c, "Gaze")?, np)
+        };
+        let m = self.transform_list(c.child("Transformations"), transforms)?;
+        position = m.transform_point3(position);
+        gaze = m.transform_vector3(gaze);
+        up = m.transform_vector3(up);
+        if gaze.length_squared() == 0.0 || !gaze.is_finite() {
+            return Err(self.err(c, "the gaze direction has zero length"));
+        }
+        if up.length_squared() == 0.0 || gaze.normalize().cross(up.normalize()).length() < 1e-6 {
+            return Err(self.err(up_el, "Up is zero or parallel to the gaze direction"));
+        }
+        let num_samples = match c.child("NumSamples") {
+            Some(el) => {
+                let n = self.f32_of(el)?;
+                if n < 1.0 || n > 1_000_000.0 {
+                    return Err(self.err(el, format!("expected 1 to 1000000 samples, found {n}")));
+                }
+                n as u32
+            }
+            None => 1,
+        };
+        let image_name = self.child(c, "ImageName")?.text.trim().to_string();
+        if image_name.is_empty() {
+            return Err(self.err(c, "ImageName is empty"));
+        }
+        let tonemap = match c.child("Tonemap") {
+            Some(t) => Some(self.tonemap(t)?),
+            None => None,
+        };
+        let left_handed = match c.attr("handedness") {
+            None | Some("right") => false,
+            Some("left") => true,
+            Some(other) => {
+                return Err(self.err(
+                    c,
+                    format!("handedness must be left or right, found `{other}`"),
+                ))
+            }
+        };
+        Ok(CameraDesc {
+            id: self.id_attr(c),
+            position,
+            gaze,
+            up,
+            near_plane,
+            near_distance,
+            width,
+            height,
+            image_name,
+            num_samples,
+            left_handed,
+            tonemap,
+        })
+    }
+
+    fn tonemap(&self, t: &Element) -> Result<TonemapDesc, SceneError> {
+        let tmo = self.child(t, "TMO")?;
+        if tmo.text.trim() != "Photographic" {
+            return Err(self.err(
+                tmo,
+                format!(
+                    "only the Photographic operator is known, found `{}`",
+                    tmo.text.trim()
+                ),
+            ));
+        }
+        let opts = self.child(t, "TMOOptions")?;
+        let [key, burn_percent] = self.floats_n::<2>(opts)?;
+        let saturation = self.opt_f32(t, "Saturation", 1.0)?;
+        let gamma = match t.child("Gamma") {
+            None => Gamma::Power(2.2),
+            Some(g) if g.text.trim().eq_ignore_ascii_case("srgb") => Gamma::Srgb,
+            Some(g) => {
+                let v = self.f32_of(g)?;
+                if v <= 0.0 {
+                    return Err(self.err(g, "Gamma must be positive or `sRGB`"));
+                }
+                Gamma::Power(v)
+            }
+        };
+        if !(0.0..=100.0).contains(&burn_percent) || key <= 0.0 {
+            return Err(self.err(
+                opts,
+                "expected `key burn_percent` with key > 0 and burn in [0, 100]",
+            ));
+        }
+        Ok(TonemapDesc {
+            key,
+            burn_percent,
+            saturation,
+            gamma,
+        })
+    }
+
+    fn material(&mut self, m: &Element) -> Result<MaterialDesc, SceneError> {
+        let known = [
+            "AmbientReflectance",
+            "DiffuseReflectance",
+            "SpecularReflectance",
+            "PhongExponent",
+            "MirrorReflectance",
+            "RefractionIndex",
+            "AbsorptionIndex",
+            "AbsorptionCoefficient",
+            "Transparency",
+            "Roughness",
+        ];
+        for ch in &m.children {
+            if !known.contains(&ch.name.as_str()) {
+                self.warn_unknown("Material", ch);
+            }
+        }
+        if m.attr("BRDF").is_some() {
+            self.unsupported(m, "Material@BRDF");
+        }
+        if let Some(r) = m.child("Roughness") {
+            if self.f32_of(r)? != 0.0 {
+                self.unsupported(r, "Material/Roughness");
+            }
+        }
+        let transparency = self.opt_vec3(m, "Transparency", Vec3::ZERO)?;
+        let mirror = self.opt_vec3(m, "MirrorReflectance", Vec3::ZERO)?;
+        let kind = match m.attr("type") {
+            Some("mirror") => MaterialKind::Mirror,
+            Some("conductor") => MaterialKind::Conductor,
+            Some("dielectric") => MaterialKind::Dielectric,
+            None | Some("") => {
+                if transparency != Vec3::ZERO {
+                    self.unsupported(m, "Material/Transparency (the 2017-2018 glass form)");
+                }
+                MaterialKind::Plain
+            }
+            Some(other) => return Err(self.err(
+                m,
+                format!(
+                    "unknown material type `{other}` (expected mirror, conductor or dielectric)"
+                ),
+            )),
+        };
+        let degamma = m.attr("degamma") == Some("true");
+        let lin = |c: Vec3| if degamma { c.powf(2.2) } else { c };
+        Ok(MaterialDesc {
+            id: self.id_attr(m),
+            kind,
+            ambient: lin(self.opt_vec3(m, "AmbientReflectance", Vec3::ZERO)?),
+            diffuse: lin(self.opt_vec3(m, "DiffuseReflectance", Vec3::ZERO)?),
+            specular: lin(self.opt_vec3(m, "SpecularReflectance", Vec3::ZERO)?),
+            phong_exponent: self.opt_f32(m, "PhongExponent", 1.0)?,
+            mirror: lin(mirror),
+            refraction_index: self.opt_f32(m, "RefractionIndex", 1.0)?,
+            absorption_index: self.opt_f32(m, "AbsorptionIndex", 0.0)?,
+            absorption_coefficient: self.opt_vec3(m, "AbsorptionCoefficient", Vec3::ZERO)?,
+        })
+    }
+
+    fn material_ref(&self, o: &Element, ctx: &GeometryContext) -> Result<usize, SceneError> {
+        let el = self.child(o, "Material")?;
+        let id = el.text.trim();
+        ctx.materials
+            .get(id)
+            .copied()
+            .ok_or_else(|| self.err(el, format!("unknown material id `{id}`")))
+    }
+
+    fn object_extras(&mut self, o: &Element) {
+        for name in ["Texture", "Textures", "MotionBlur"] {
+            if let Some(el) = o.child(name) {
+                self.unsupported(el, &format!("{}/{name}", o.name));
+            }
+        }
+    }
+
+    fn mesh(&mut self, o: &Element, ctx: &GeometryContext) -> Result<MeshDesc, SceneError> {
+        self.object_extras(o);
+        let material = self.material_ref(o, ctx)?;
+        let transform = self.transform_list(o.child("Transformations"), ctx.transforms)?;
+        let smooth = match o.attr("shadingMode") {
+            None | Some("flat") => false,
+            Some("smooth") => true,
+            Some(other) => {
+                return Err(self.err(
+                    o,
+                    format!("shadingMode must be smooth or flat, found `{other}`"),
+                ))
+            }
+        };
+        let id = self.id_attr(o);
+        let (faces_el, indices) = if o.name == "Triangle" {
+            let el = self.child(o, "Indices")?;
+            let idx = self.uints(el)?;
+            if idx.len() != 3 {
+                return Err(self.err(
+                    el,
+                    format!("expected 3 vertex indices, found {}", idx.len()),
+                ));
+            }
+            (el, idx)
+        } else {
+            let el = self.child(o, "Faces")?;
+            if let Some(ply) = el.attr("plyFile") {
+                if el.attr("binaryFile").is_some() {
+                    self.unsupported(el, "Faces@binaryFile");
+                }
+                let path = self.dir.join(ply.trim());
+                let p = read_ply(&path).map_err(|e| self.err(el, e.to_string()))?;
+                return Ok(MeshDesc {
+                    id,
+                    positions: p.positions,
+                    normals: p.normals,
+                    uvs: p.uvs,
+                    triangles: p.triangles,
+                    smooth,
+                    material,
+                    transform,
+                });
+            }
+            if el.attr("binaryFile").is_some() {
+                self.unsupported(el, "Faces@binaryFile");
+                return Ok(MeshDesc {
+                    id,
+                    positions: vec![],
+                    normals: None,
+                    uvs: None,
+                    triangles: vec![],
+                    smooth,
+                    material,
+                    transform,
+                });
+            }
+            (el, self.uints(el)?)
+        };
+        if indices.len() % 3 != 0 {
+            return Err(self.err(
+                faces_el,
+                format!(
+                    "expected vertex index triples, found {} indices",
+                    indices.len()
+                ),
+            ));
+        }
+        let attr_offset = |name: &str| -> Result<i64, SceneError> {
+            match faces_el.attr(name) {
+                None => Ok(0),
+                Some(v) => v.trim().parse().map_err(|_| {
+                    self.err(faces_el, format!("{name} must be an integer, found `{v}`"))
+                }),
+            }
+        };
+        let vertex_offset = attr_offset("vertexOffset")?;
+        let texture_offset = attr_offset("textureOffset")?;
+        let has_uvs = !ctx.texcoords.is_empty();
+        // Compact the shared VertexData into this mesh's own vertex array.
+        let mut remap: HashMap<i64, u32> = HashMap::new();
+        let mut positions = Vec::new();
+        let mut uvs = Vec::new();
+        let mut triangles = Vec::with_capacity(indices.len() / 3);
+        for tri in indices.chunks_exact(3) {
+            let mut out = [0u32; 3];
+            for (k, &raw) in tri.iter().enumerate() {
+                let vi = raw + vertex_offset - ctx.base;
+                if vi < 0 || vi as usize >= ctx.vertices.len() {
+                    return Err(self.err(faces_el, format!(
+                        "vertex index {raw} is out of range (VertexData has {} vertices, indexing is {}-based{})",
+                        ctx.vertices.len(), ctx.base,
+                        if vertex_offset != 0 { format!(", vertexOffset {vertex_offset}") } else { String::new() }
+                    )));
+                }
+                let next = positions.len() as u32;
+                out[k] = *remap.entry(vi).or_insert_with(|| {
+                    positions.push(ctx.vertices[vi as usize]);
+                    if has_uvs {
+                        let ti = raw + texture_offset - ctx.base;
+                        uvs.push(
+                            ctx.texcoords
+                                .get(ti.max(0) as usize)
+                                .copied()
+                                .unwrap_or(Vec2::ZERO),
+                        );
+                    }
+                    next
+                });
+            }
+            triangles.push(out);
+        }
+        Ok(MeshDesc {
+            id,
+            positions,
+            normals: None,
+            uvs: has_uvs.then_some(uvs),
+            triangles,
+            smooth,
+            material,
+            transform,
+        })
+    }
+
+    fn sphere(&mut self, o: &Element, ctx: &GeometryContext) -> Result<SphereDesc, SceneError> {
+        self.object_extras(o);
+        let material = self.material_ref(o, ctx)?;
+        let transform = self.transform_list(o.child("Transformations"), ctx.transforms)?;
+        let c_el = self.child(o, "Center")?;
+        let idx = self.uints(c_el)?;
+        let [raw] = idx.as_slice() else {
+            return Err(self.err(c_el, "expected one vertex index"));
+        };
+        let vi = raw - ctx.base;
+        let center = *usize::try_from(vi)
+            .ok()
+            .and_then(|i| ctx.vertices.get(i))
+            .ok_or_else(|| {
+                self.err(
+                    c_el,
+                    format!(
+                        "vertex index {raw} is out of range (VertexData has {} vertices)",
+                        ctx.vertices.len()
+                    ),
+                )
+            })?;
+        let r_el = self.child(o, "Radius")?;
+        let radius = self.f32_of(r_el)?;
+        if radius < 0.0 {
+            return Err(self.err(r_el, "Radius must not be negative"));
+        }
+        Ok(SphereDesc {
+            id: self.id_attr(o),
+            center,
+            radius,
+            material,
+            transform,
+        })
+    }
+
+    fn instance(
+        &mut self,
+        o: &Element,
+        ctx: &GeometryContext,
+        meshes: &[MeshDesc],
+        mesh_ids: &HashMap<String, usize>,
+        instances: &[InstanceDesc],
+        instance_ids: &HashMap<String, usize>,
+    ) -> Result<InstanceDesc, SceneError> {
+        self.object_extras(o);
+        let base = o
+            .attr("baseMeshId")
+            .ok_or_else(|| self.err(o, "MeshInstance needs a baseMeshId attribute"))?
+            .trim();
+        // The base may itself be an instance; it then carries that instance's transform.
+        let (mesh, base_material, base_transform) = if let Some(&m) = mesh_ids.get(base) {
+            (m, meshes[m].material, meshes[m].transform)
+        } else if let Some(&i) = instance_ids.get(base) {
+            (
+                instances[i].mesh,
+                instances[i].material,
+                instances[i].transform,
+            )
+        } else {
+            return Err(self.err(
+                o,
+                format!(
+                    "unknown baseMeshId `{base}` (no Mesh or earlier MeshInstance has that id)"
+                ),
+            ));
+        };
+        let reset = o.attr("resetTransform") == Some("true");
+        let own = self.transform_list(o.child("Transformations"), ctx.transforms)?;
+        let transform = if reset { own } else { own * base_transform };
+        let material = match o.child("Material") {
+            Some(_) => self.material_ref(o, ctx)?,
+            None => base_material,
+        };
+        Ok(InstanceDesc {
+            id: self.id_attr(o),
+            mesh,
+            material,
+            transform,
+        })
+    }
+}
+
+struct GeometryContext<'a> {
+    vertices: &'a [Vec3],
+    texcoords: &'a [Vec2],
+    base: i64,
+    materials: &'a HashMap<String, usize>,
+    transforms: &'a HashMap<String, Mat4>,
+}

@@ -1,0 +1,152 @@
+//! From a complete HDR image to 8 bits: clamping for LDR scenes, and Reinhard's global
+//! photographic operator for scenes that ask for it. Both take the whole image, because the
+//! operator's log-average and white point are properties of the whole image.
+
+use crate::image::{HdrImage, LdrImage};
+use crate::scene::desc::{Gamma, TonemapDesc};
+
+/// The δ in the log-average luminance exp(mean(ln(δ + Lw))): keeps black pixels finite.
+pub const LOG_AVERAGE_DELTA: f64 = 1e-5;
+
+#[inline]
+fn to_byte(v: f32) -> u8 {
+    // Round to nearest; NaN maps to 0.
+    (v.clamp(0.0, 255.0) + 0.5).floor().min(255.0) as u8
+}
+
+/// Clamps radiance to [0, 255] and rounds, as the course's LDR images are written.
+pub fn clamp_to_8bit(img: &HdrImage) -> LdrImage {
+    LdrImage {
+        width: img.width,
+        height: img.height,
+        data: img.data.iter().map(|&v| to_byte(v)).collect(),
+    }
+}
+
+#[inline]
+fn luminance(c: [f32; 3]) -> f64 {
+    0.2126 * c[0].max(0.0) as f64 + 0.7152 * c[1].max(0.0) as f64 + 0.0722 * c[2].max(0.0) as f64
+}
+
+fn srgb_encode(v: f64) -> f64 {
+    if v <= 0.003_130_8 {
+        12.92 * v
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+/// Reinhard et al. 2002, global operator with the white point at the (100 − burn)th
+/// percentile of scaled luminance; colour = Ld·(C/Lw)^s, then gamma, then 8 bits.
+pub fn tonemap_photographic(img: &HdrImage, t: &TonemapDesc) -> LdrImage {
+    let n = (img.width as usize * img.height as usize).max(1);
+    let lum: Vec<f64> = img
+        .data
+        .chunks_exact(3)
+        .map(|c| {
+            let l = luminance([c[0], c[1], c[2]]);
+            if l.is_finite() {
+                l
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let log_avg = (lum
+        .iter()
+        .map(|&l| (LOG_AVERAGE_DELTA + l).ln())
+        .sum::<f64>()
+        / n as f64)
+        .exp();
+    let scale = t.key as f64 / log_avg;
+    let mut scaled: Vec<f64> = lum.iter().map(|&l| l * scale).collect();
+    let l_white = {
+        let mut sorted = scaled.clone();
+        sorted.sort_by(|a, b| a.total_cmp(b));
+        let burn = t.burn_percent as f64 / 100.0;
+        let idx = (((1.0 - burn) * n as f64).ceil() as usize).clamp(1, n) - 1;
+        sorted.get(idx).copied().unwrap_or(0.0)
+    };
+    let lw2 = l_white * l_white;
+    let mut out = Vec::with_capacity(img.data.len());
+    for (c, (l_in, l)) in img
+        .data
+        .chunks_exact(3)
+        .zip(lum.iter().zip(scaled.iter_mut()))
+    {
+        let ld = if lw2 > 0.0 && lw2.is_finite() {
+            *l * (1.0 + *l / lw2) / (1.0 + *l)
+        } else {
+            *l / (1.0 + *l)
+        };
+        for &ch in c {
+            let ratio = if *l_in > 0.0 {
+                (ch.max(0.0) as f64 / l_in).powf(t.saturation as f64)
+            } else {
+                0.0
+            };
+            let v = (ld * ratio).clamp(0.0, 1.0);
+            let v = match t.gamma {
+                Gamma::Srgb => srgb_encode(v),
+                Gamma::Power(g) => v.powf(1.0 / g as f64),
+            };
+            out.push(to_byte((v * 255.0) as f32));
+        }
+    }
+    LdrImage {
+        width: img.width,
+        height: img.height,
+        data: out,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn img(px: &[[f32; 3]]) -> HdrImage {
+        HdrImage {
+            width: px.len() as u32,
+            height: 1,
+            data: px.iter().flatten().copied().collect(),
+        }
+    }
+
+    const T: TonemapDesc = TonemapDesc {
+        key: 0.18,
+        burn_percent: 0.0,
+        saturation: 1.0,
+        gamma: Gamma::Power(1.0),
+    };
+
+    #[test]
+    fn grey_image_maps_the_key_through_the_curve() {
+        // Uniform grey: L̄w = Lw, so L = key; the white point is key; Ld = key(1+1/key)/(1+key) = 1.
+        let out = tonemap_photographic(&img(&[[2.0; 3]; 4]), &T);
+        assert!(out.data.iter().all(|&v| v == 255), "{:?}", out.data);
+        // With burn 100% the white point is the minimum, which is the same here.
+        let out = tonemap_photographic(
+            &img(&[[0.0; 3], [1.0; 3]]),
+            &TonemapDesc {
+                burn_percent: 50.0,
+                ..T
+            },
+        );
+        assert_eq!(&out.data[0..3], &[0, 0, 0]);
+    }
+
+    #[test]
+    fn extremes_stay_finite_and_black_stays_black() {
+        let out = tonemap_photographic(&img(&[[0.0; 3]; 3]), &T);
+        assert!(out.data.iter().all(|&v| v == 0));
+        let out = tonemap_photographic(&img(&[[1e30, 1e30, 1e30], [0.1, 0.2, 0.3], [0.0; 3]]), &T);
+        assert_eq!(&out.data[6..9], &[0, 0, 0]);
+        assert_eq!(&out.data[0..3], &[255, 255, 255]);
+    }
+
+    #[test]
+    fn clamp_rounds() {
+        let out = clamp_to_8bit(&img(&[[-1.0, 127.4, 127.6], [300.0, f32::NAN, 0.5]]));
+        assert_eq!(out.data, vec![0, 127, 128, 255, 0, 1]);
+    }
+}

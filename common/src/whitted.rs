@@ -1,0 +1,162 @@
+//! The course's Whitted integrator: ambient, Lambert and Blinn-Phong from point lights
+//! with shadow rays, and recursive mirror, conductor and dielectric bounces up to
+//! MaxRecursionDepth, with Beer–Lambert absorption inside dielectrics.
+
+use glam::Vec3A;
+
+use crate::geometry::offset::spawn_origin;
+use crate::scene::desc::MaterialKind;
+use crate::world::World;
+
+/// Traces rays through one world and counts them.
+pub struct Whitted<'a> {
+    pub world: &'a World,
+    pub rays: u64,
+}
+
+#[inline]
+fn reflect(d: Vec3A, n: Vec3A) -> Vec3A {
+    d - n * (2.0 * d.dot(n))
+}
+
+/// Fresnel reflectance of a dielectric interface; `None` on total internal reflection.
+/// Returns (reflectance, cos of the transmitted angle).
+#[inline]
+pub fn fresnel_dielectric(cos_i: f32, n1: f32, n2: f32) -> Option<(f32, f32)> {
+    let ratio = n1 / n2;
+    let sin2_t = ratio * ratio * (1.0 - cos_i * cos_i).max(0.0);
+    if sin2_t >= 1.0 {
+        return None;
+    }
+    let cos_t = (1.0 - sin2_t).sqrt();
+    let r_par = (n2 * cos_i - n1 * cos_t) / (n2 * cos_i + n1 * cos_t);
+    let r_perp = (n1 * cos_i - n2 * cos_t) / (n1 * cos_i + n2 * cos_t);
+    Some(((r_par * r_par + r_perp * r_perp) * 0.5, cos_t))
+}
+
+/// Fresnel reflectance of a conductor with complex index η + iκ.
+#[inline]
+pub fn fresnel_conductor(cos_i: f32, eta: f32, k: f32) -> f32 {
+    let c2 = cos_i * cos_i;
+    let nk = eta * eta + k * k;
+    let two_n_c = 2.0 * eta * cos_i;
+    let rs = (nk - two_n_c + c2) / (nk + two_n_c + c2);
+    let rp = (nk * c2 - two_n_c + 1.0) / (nk * c2 + two_n_c + 1.0);
+    (rs + rp) * 0.5
+}
+
+impl<'a> Whitted<'a> {
+    pub fn new(world: &'a World) -> Self {
+        Whitted { world, rays: 0 }
+    }
+
+    /// Radiance along o + t·d (d unit length). `absorption` is the coefficient of the
+    /// dielectric the ray travels through, if it starts inside one.
+    pub fn trace(&mut self, o: Vec3A, d: Vec3A, depth: u32, absorption: Option<Vec3A>) -> Vec3A {
+        let w = self.world;
+        self.rays += 1;
+        let Some(hit) = w.accel.closest(o, d, f32::INFINITY) else {
+            return w.background;
+        };
+        let sp = w.accel.surface(&hit);
+        let m = &w.materials[sp.material as usize];
+        let front = d.dot(sp.ng) < 0.0;
+        // Shade the side the ray arrived on.
+        let (ng, ns) = if front {
+            (sp.ng, sp.ns)
+        } else {
+            (-sp.ng, -sp.ns)
+        };
+        let eps = w.shadow_epsilon;
+        let wo = -d;
+
+        // Inside a dielectric, a hit on its own surface from within is not lit: only the
+        // Fresnel split continues (as the course's references show).
+        let lit = front || m.kind != MaterialKind::Dielectric;
+        let mut color = if lit {
+            m.ambient * w.ambient
+        } else {
+            Vec3A::ZERO
+        };
+        if lit && (m.diffuse != Vec3A::ZERO || m.specular != Vec3A::ZERO) {
+            let shadow_origin = spawn_origin(sp.p, ng, eps);
+            for light in &w.point_lights {
+                let to_light = light.position - shadow_origin;
+                let dist2 = to_light.length_squared();
+                let dist = dist2.sqrt();
+                let wi = to_light / dist;
+                if wi.dot(ng) <= 0.0 {
+                    continue;
+                }
+                self.rays += 1;
+                if w.accel.occluded(shadow_origin, wi, dist) {
+                    continue;
+                }
+                let irradiance = light.intensity / (light.position - sp.p).length_squared();
+                let cos = ns.dot(wi).max(0.0);
+                let h = (wi + wo).normalize_or_zero();
+                let spec = ns.dot(h).max(0.0).powf(m.phong_exponent);
+                color += (m.diffuse * cos + m.specular * spec) * irradiance;
+            }
+        }
+
+        if depth < w.max_depth {
+            let cos_i = wo.dot(ns).clamp(0.0, 1.0);
+            let reflected = || (spawn_origin(sp.p, ng, eps), reflect(d, ns).normalize());
+            match m.kind {
+                MaterialKind::Plain => {}
+                MaterialKind::Mirror => {
+                    if m.mirror != Vec3A::ZERO {
+                        let (ro, rd) = reflected();
+                        color += m.mirror * self.trace(ro, rd, depth + 1, absorption);
+                    }
+                }
+                MaterialKind::Conductor => {
+                    let (ro, rd) = reflected();
+                    let fr = fresnel_conductor(cos_i, m.eta, m.k);
+                    color += m.mirror * fr * self.trace(ro, rd, depth + 1, absorption);
+                }
+                MaterialKind::Dielectric => {
+                    let (n1, n2) = if front { (1.0, m.eta) } else { (m.eta, 1.0) };
+                    let (ro, rd) = reflected();
+                    match fresnel_dielectric(cos_i, n1, n2) {
+                        None => color += self.trace(ro, rd, depth + 1, absorption),
+                        Some((fr, cos_t)) => {
+                            let ratio = n1 / n2;
+                            let td = (d * ratio + ns * (ratio * cos_i - cos_t)).normalize();
+                            let to = spawn_origin(sp.p, -ng, eps);
+                            let inside = if front { Some(m.absorption) } else { None };
+                            if fr > 0.0 {
+                                color += fr * self.trace(ro, rd, depth + 1, absorption);
+                            }
+                            color += (1.0 - fr) * self.trace(to, td, depth + 1, inside);
+                        }
+                    }
+                }
+            }
+        }
+        match absorption {
+            Some(c) if c != Vec3A::ZERO => color * (-c * hit.t).exp(),
+            _ => color,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fresnel_limits() {
+        // Normal incidence on glass: ((1.5−1)/(1.5+1))² = 0.04.
+        let (fr, _) = fresnel_dielectric(1.0, 1.0, 1.5).unwrap();
+        assert!((fr - 0.04).abs() < 1e-6);
+        // Index 1 passes everything.
+        let (fr, ct) = fresnel_dielectric(0.3, 1.0, 1.0).unwrap();
+        assert!(fr.abs() < 1e-7 && (ct - 0.3).abs() < 1e-6);
+        // Total internal reflection past the critical angle.
+        assert!(fresnel_dielectric(0.1, 1.5, 1.0).is_none());
+        // A conductor reflects everything at grazing angles.
+        assert!((fresnel_conductor(0.0, 0.37, 2.82) - 1.0).abs() < 1e-5);
+    }
+}

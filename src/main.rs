@@ -1,0 +1,183 @@
+//! `tessera`: the command line. Renders scenes directly (`render`), and talks to a farm
+//! (`submit`, `status`, `fetch`).
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use tessera_common::compare::{diff_ldr, diff_picture, read_png};
+use tessera_common::image::finish_outputs;
+use tessera_common::{load_scene, render_image, World};
+
+mod client;
+
+#[derive(Parser)]
+#[command(
+    name = "tessera",
+    version,
+    about = "Tessera: ray-traced HDR images, locally or on a render farm"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Render a scene's cameras directly, without a server.
+    Render {
+        /// The scene's XML file (assets are read relative to it).
+        scene: PathBuf,
+        /// Where to write the images (default: the current directory).
+        #[arg(long, default_value = ".")]
+        out: PathBuf,
+        /// Render only the camera with this id.
+        #[arg(long)]
+        camera: Option<String>,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Also write the linear image as STEM.exr.
+        #[arg(long)]
+        exr: bool,
+    },
+    /// Compare two 8-bit images: mean absolute difference and pixels within 4 and 8 /255.
+    Compare {
+        image: PathBuf,
+        reference: PathBuf,
+        /// Write a false-colour difference image here.
+        #[arg(long)]
+        diff: Option<PathBuf>,
+    },
+    #[command(flatten)]
+    Farm(client::FarmCommand),
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Render {
+            scene,
+            out,
+            camera,
+            threads,
+            exr,
+        } => render(scene, out, camera, threads, exr),
+        Command::Compare {
+            image,
+            reference,
+            diff,
+        } => {
+            let a = read_png(&image).map_err(anyhow::Error::msg)?;
+            let b = read_png(&reference).map_err(anyhow::Error::msg)?;
+            let d = diff_ldr(&a, &b).map_err(anyhow::Error::msg)?;
+            println!("{}: {d}", image.display());
+            if let Some(p) = diff {
+                diff_picture(&a, &b).write(&p)?;
+            }
+            Ok(())
+        }
+        Command::Farm(cmd) => client::run(cmd),
+    }
+}
+
+fn render(
+    scene: PathBuf,
+    out: PathBuf,
+    camera: Option<String>,
+    threads: Option<usize>,
+    exr: bool,
+) -> Result<()> {
+    if let Some(n) = threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .context("cannot set the thread count")?;
+    }
+    let t0 = Instant::now();
+    let desc = load_scene(&scene)?;
+    let t_parse = t0.elapsed();
+    for w in &desc.warnings {
+        eprintln!("warning: {}: {w}", scene.display());
+    }
+    let t1 = Instant::now();
+    let world = World::build(&desc)?;
+    let t_build = t1.elapsed();
+    let cameras: Vec<usize> = match &camera {
+        Some(id) => match world.camera_index(id) {
+            Some(i) => vec![i],
+            None => bail!("{}: no camera with id `{id}`", scene.display()),
+        },
+        None => (0..world.cameras.len()).collect(),
+    };
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    println!(
+        "{}: parsed in {:.3} s, built in {:.3} s ({} triangles, {} instances)",
+        scene.display(),
+        t_parse.as_secs_f64(),
+        t_build.as_secs_f64(),
+        world.accel.triangle_count(),
+        world.accel.instances.len()
+    );
+    let tty = std::io::stderr().is_terminal();
+    for ci in cameras {
+        let cam = &world.cameras[ci];
+        let bar = indicatif::ProgressBar::new(1);
+        if !tty {
+            bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+        }
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{msg} [{bar:40}] {percent}% {elapsed}/{duration}",
+            )
+            .expect("static template")
+            .progress_chars("=> "),
+        );
+        bar.set_message(cam.image_name.clone());
+        let t2 = Instant::now();
+        let (img, stats) = render_image(&world, ci, |done, total| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+        });
+        bar.finish_and_clear();
+        let t_render = t2.elapsed().as_secs_f64();
+        let outputs = finish_outputs(&img, &cam.image_name, cam.tonemap.as_ref());
+        let ldr_path = out.join(&outputs.ldr_name);
+        outputs.ldr.write(&ldr_path)?;
+        let mut written = vec![ldr_path.display().to_string()];
+        let hdr_name = outputs
+            .hdr_name
+            .clone()
+            .or_else(|| exr.then(|| format!("{}.exr", cam.image_stem())));
+        if let Some(h) = hdr_name {
+            let p = out.join(h);
+            if p.extension().is_some_and(|e| e == "hdr") {
+                bail!(
+                    "{}: writing Radiance .hdr output is not implemented yet",
+                    p.display()
+                );
+            }
+            img.write_exr(&p)?;
+            written.push(p.display().to_string());
+        }
+        println!(
+            "  camera {} {}x{} x{} spp: rendered in {:.3} s, {} rays, {:.2} Mrays/s -> {}",
+            cam.id,
+            cam.width,
+            cam.height,
+            cam.num_samples,
+            t_render,
+            stats.rays,
+            stats.rays as f64 / t_render.max(1e-9) / 1e6,
+            written.join(", ")
+        );
+    }
+    Ok(())
+}
