@@ -18,6 +18,6 @@ pub mod wire;
 pub mod world;
 
 pub use image::HdrImage;
-pub use render::{render_image, render_rect, Rect};
+pub use render::{render_image, render_rect, ImageAccumulator, Rect};
 pub use scene::{load_scene, SceneDesc, SceneError};
 pub use world::World;

@@ -101,16 +101,71 @@ pub fn render_rect(
     (out, RenderStats { rays })
 }
 
-/// Combines the pass sums of one pixel (in pass order) into its final value.
-#[inline]
-pub fn finish_pixel(pass_sums: impl Iterator<Item = [f32; 3]>, num_samples: u32) -> [f32; 3] {
-    let mut acc = [0.0f64; 3];
-    for p in pass_sums {
-        for c in 0..3 {
-            acc[c] += p[c] as f64;
+/// Sums tiles of sample sums into a whole image. Every pixel must receive its passes in
+/// pass order (tiles of one pass in any order): then the f64 sum, and so the final f32,
+/// is the same bit for bit however the image was cut into tiles.
+#[derive(Debug, Clone)]
+pub struct ImageAccumulator {
+    pub width: u32,
+    pub height: u32,
+    sums: Vec<f64>,
+    /// Samples received per pixel (for previews of incomplete images).
+    samples: Vec<u32>,
+}
+
+impl ImageAccumulator {
+    pub fn new(width: u32, height: u32) -> Self {
+        let n = width as usize * height as usize;
+        ImageAccumulator {
+            width,
+            height,
+            sums: vec![0.0; n * 3],
+            samples: vec![0; n],
         }
     }
-    acc.map(|v| (v / num_samples.max(1) as f64) as f32)
+
+    /// Adds a tile's sample sums for `sample_count` samples per pixel.
+    pub fn add(&mut self, rect: Rect, pixels: &[f32], sample_count: u32) {
+        for row in 0..rect.height {
+            let y = (rect.y + row) as usize;
+            for col in 0..rect.width {
+                let i = y * self.width as usize + (rect.x + col) as usize;
+                let j = (row * rect.width + col) as usize * 3;
+                for c in 0..3 {
+                    self.sums[i * 3 + c] += pixels[j + c] as f64;
+                }
+                self.samples[i] += sample_count;
+            }
+        }
+    }
+
+    /// The final image of a pixel count of `num_samples` each.
+    pub fn finish(&self, num_samples: u32) -> HdrImage {
+        let n = num_samples.max(1) as f64;
+        HdrImage {
+            width: self.width,
+            height: self.height,
+            data: self.sums.iter().map(|&v| (v / n) as f32).collect(),
+        }
+    }
+
+    /// The image so far: each pixel divided by the samples it has received.
+    pub fn preview(&self) -> HdrImage {
+        let data = self
+            .sums
+            .chunks_exact(3)
+            .zip(&self.samples)
+            .flat_map(|(c, &s)| {
+                let n = s.max(1) as f64;
+                [(c[0] / n) as f32, (c[1] / n) as f32, (c[2] / n) as f32]
+            })
+            .collect();
+        HdrImage {
+            width: self.width,
+            height: self.height,
+            data,
+        }
+    }
 }
 
 /// Renders a camera's whole image, pass by pass, as the farm assembles it.
@@ -120,16 +175,14 @@ pub fn render_image(
     mut progress: impl FnMut(usize, usize),
 ) -> (HdrImage, RenderStats) {
     let cam = &world.cameras[camera];
-    let rect = Rect::full(cam.width, cam.height);
     let passes = sample_passes(cam.num_samples);
     let mut stats = RenderStats::default();
-    let mut sums: Vec<Vec<f32>> = Vec::with_capacity(passes.len());
+    let mut acc = ImageAccumulator::new(cam.width, cam.height);
     // Bands of rows keep the progress bar moving on large single-pass images.
     let band = 16u32;
     let total = passes.len() * cam.height.div_ceil(band) as usize;
     let mut done = 0;
     for pass in &passes {
-        let mut buf = vec![0.0f32; rect.area() * 3];
         for y0 in (0..cam.height).step_by(band as usize) {
             let r = Rect {
                 x: 0,
@@ -138,23 +191,13 @@ pub fn render_image(
                 height: band.min(cam.height - y0),
             };
             let (px, s) = render_rect(world, camera, r, pass.clone());
-            let start = (y0 * cam.width) as usize * 3;
-            buf[start..start + px.len()].copy_from_slice(&px);
+            acc.add(r, &px, pass.len() as u32);
             stats.rays += s.rays;
             done += 1;
             progress(done, total);
         }
-        sums.push(buf);
     }
-    let mut img = HdrImage::new(cam.width, cam.height);
-    for (i, px) in img.data.chunks_exact_mut(3).enumerate() {
-        let v = finish_pixel(
-            sums.iter().map(|s| [s[i * 3], s[i * 3 + 1], s[i * 3 + 2]]),
-            cam.num_samples,
-        );
-        px.copy_from_slice(&v);
-    }
-    (img, stats)
+    (acc.finish(cam.num_samples), stats)
 }
 
 #[cfg(test)]

@@ -1,1 +1,395 @@
+//! Tessera's render worker: registers with a server, asks for tiles, renders each with
+//! the shared tracer and uploads its HDR sample sums, heartbeating while it renders.
+//! Scene bundles are fetched once by content hash and cached on disk; the built world is
+//! kept in memory for the next tile of the same job.
 
+use anyhow::{anyhow, bail, Context, Result};
+use clap::Parser;
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use tessera_common::render::render_rect;
+use tessera_common::wire::*;
+use tessera_common::{load_scene, World};
+
+#[derive(Parser, Debug, Clone)]
+#[command(
+    name = "tessera-worker",
+    version,
+    about = "Renders tiles for a Tessera server"
+)]
+pub struct Config {
+    /// The server's base URL, e.g. http://127.0.0.1:8080.
+    #[arg(long, env = "TESSERA_SERVER")]
+    pub server: String,
+    /// Render threads (default: all cores).
+    #[arg(long, env = "TESSERA_THREADS")]
+    pub threads: Option<usize>,
+    /// Where scene bundles are cached (default: a folder in the system's temp dir).
+    #[arg(long, env = "TESSERA_CACHE")]
+    pub cache: Option<PathBuf>,
+    /// Exit when the process that started this one exits (the server's local pool uses
+    /// this, so that a killed server leaves no workers behind).
+    #[arg(long)]
+    pub exit_with_parent: bool,
+}
+
+/// Exits the process if its parent has gone (we were re-parented).
+fn exit_if_orphaned(parent: Option<u32>) {
+    #[cfg(unix)]
+    if let Some(p) = parent {
+        if std::os::unix::process::parent_id() != p {
+            tracing::info!("the parent process is gone; exiting");
+            std::process::exit(0);
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = parent;
+}
+
+/// How many built scenes stay in memory: the current job's and one more.
+const WORLD_CACHE: usize = 2;
+/// Back-off while the server cannot be reached.
+const RECONNECT_DELAY: Duration = Duration::from_millis(500);
+
+struct Client {
+    agent: ureq::Agent,
+    base: String,
+}
+
+enum CallError {
+    /// The server no longer knows this worker (it restarted): register again.
+    Unregistered,
+    Other(anyhow::Error),
+}
+
+impl From<ureq::Error> for CallError {
+    fn from(e: ureq::Error) -> Self {
+        CallError::Other(e.into())
+    }
+}
+
+impl From<std::io::Error> for CallError {
+    fn from(e: std::io::Error) -> Self {
+        CallError::Other(e.into())
+    }
+}
+
+type HttpResult = Result<ureq::http::Response<ureq::Body>, ureq::Error>;
+
+/// The body of a successful answer; 401 means the server no longer knows us.
+fn answer(r: HttpResult) -> Result<ureq::http::Response<ureq::Body>, CallError> {
+    let r = r?;
+    match r.status().as_u16() {
+        200..=299 => Ok(r),
+        401 => Err(CallError::Unregistered),
+        code => {
+            let mut r = r;
+            let body = r.body_mut().read_to_string().unwrap_or_default();
+            Err(CallError::Other(anyhow!("server answered {code}: {body}")))
+        }
+    }
+}
+
+fn json<T: serde::de::DeserializeOwned>(r: HttpResult) -> Result<T, CallError> {
+    Ok(answer(r)?.body_mut().read_json::<T>()?)
+}
+
+impl Client {
+    fn url(&self, path: &str) -> String {
+        format!("{}{API_PREFIX}{path}", self.base)
+    }
+}
+
+struct Worker {
+    parent: Option<u32>,
+    client: Client,
+    cache_dir: PathBuf,
+    worlds: Vec<((String, String), Arc<World>)>,
+    threads: usize,
+    pool: rayon::ThreadPool,
+}
+
+pub fn run(config: Config) -> Result<()> {
+    let threads = config.threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
+    let cache_dir = config
+        .cache
+        .clone()
+        .unwrap_or_else(|| std::env::temp_dir().join("tessera-worker-cache"));
+    std::fs::create_dir_all(&cache_dir)
+        .with_context(|| format!("cannot create {}", cache_dir.display()))?;
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_connect(Some(Duration::from_secs(5)))
+        .timeout_global(Some(Duration::from_secs(600)))
+        .build()
+        .into();
+    #[cfg(unix)]
+    let parent = config
+        .exit_with_parent
+        .then(std::os::unix::process::parent_id);
+    #[cfg(not(unix))]
+    let parent: Option<u32> = None;
+    let mut w = Worker {
+        parent,
+        client: Client {
+            agent,
+            base: config.server.trim_end_matches('/').to_string(),
+        },
+        cache_dir,
+        worlds: Vec::new(),
+        threads,
+        pool,
+    };
+    loop {
+        exit_if_orphaned(w.parent);
+        let reg = match w.register() {
+            Ok(r) => r,
+            Err(_) => {
+                tracing::debug!("cannot register yet");
+                std::thread::sleep(RECONNECT_DELAY);
+                continue;
+            }
+        };
+        tracing::info!(worker = %reg.worker_id, threads, "registered");
+        match w.serve(&reg) {
+            CallError::Unregistered => {
+                tracing::warn!("the server forgot this worker; registering again")
+            }
+            CallError::Other(e) => {
+                tracing::warn!("lost the server: {e:#}");
+                std::thread::sleep(RECONNECT_DELAY);
+            }
+        }
+    }
+}
+
+impl Worker {
+    fn register(&self) -> Result<RegisterResponse, CallError> {
+        let hostname = std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".into());
+        json(
+            self.client
+                .agent
+                .post(&self.client.url("/workers"))
+                .send_json(RegisterRequest {
+                    hostname,
+                    threads: self.threads,
+                }),
+        )
+    }
+
+    /// Renders tiles until the connection is lost or the server forgets us.
+    fn serve(&mut self, reg: &RegisterResponse) -> CallError {
+        let wid = &reg.worker_id;
+        loop {
+            exit_if_orphaned(self.parent);
+            let resp: Result<WorkResponse, CallError> = json(
+                self.client
+                    .agent
+                    .post(&self.client.url(&format!("/workers/{wid}/work")))
+                    .send_empty(),
+            );
+            match resp {
+                Err(e) => return e,
+                Ok(WorkResponse::Idle { retry_ms }) => {
+                    std::thread::sleep(Duration::from_millis(retry_ms.clamp(10, 5000)))
+                }
+                Ok(WorkResponse::Tile(a)) => {
+                    if let Err(e) = self.do_tile(reg, &a) {
+                        return e;
+                    }
+                }
+            }
+        }
+    }
+
+    fn do_tile(&mut self, reg: &RegisterResponse, a: &TileAssignment) -> Result<(), CallError> {
+        let wid = &reg.worker_id;
+        let key = TileKey {
+            job_id: a.job_id.clone(),
+            tile: a.tile,
+        };
+        let dropped = Arc::new(AtomicBool::new(false));
+        let (stop, stopped) = std::sync::mpsc::channel::<()>();
+        let beat = {
+            let (agent, url) = (
+                self.client.agent.clone(),
+                self.client.url(&format!("/workers/{wid}/heartbeat")),
+            );
+            let (dropped, key) = (dropped.clone(), key.clone());
+            let period = Duration::from_millis((reg.lease_ms / 3).max(10));
+            std::thread::spawn(move || {
+                while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+                    stopped.recv_timeout(period)
+                {
+                    let r = agent.post(&url).send_json(HeartbeatRequest {
+                        tiles: vec![key.clone()],
+                    });
+                    if let Ok(h) = json::<HeartbeatResponse>(r) {
+                        if h.drop.contains(&key) {
+                            dropped.store(true, Ordering::Relaxed);
+                        }
+                    }
+                }
+            })
+        };
+        let result = self.render(a);
+        drop(stop);
+        let _ = beat.join();
+        let tile_url = self.client.url(&format!(
+            "/workers/{wid}/jobs/{}/tiles/{}",
+            a.job_id, a.tile
+        ));
+        match result {
+            Ok(px) => {
+                if dropped.load(Ordering::Relaxed) {
+                    tracing::info!(job = %a.job_id, tile = a.tile, "tile dropped by the server");
+                    return Ok(());
+                }
+                let bytes = encode_pixels(&px);
+                let r = self
+                    .client
+                    .agent
+                    .put(&tile_url)
+                    .header("Content-Type", "application/octet-stream")
+                    .send(&bytes[..]);
+                match answer(r) {
+                    Ok(_) => Ok(()),
+                    // Refused (the job was cancelled meanwhile): nothing to retry.
+                    Err(CallError::Other(e)) if e.to_string().contains("answered 409") => Ok(()),
+                    Err(e) => Err(e),
+                }
+            }
+            Err(e) => {
+                tracing::error!(job = %a.job_id, tile = a.tile, "tile failed: {e:#}");
+                answer(
+                    self.client
+                        .agent
+                        .post(&format!("{tile_url}/failure"))
+                        .send_json(TileFailure {
+                            error: format!("{e:#}"),
+                        }),
+                )?;
+                Ok(())
+            }
+        }
+    }
+
+    fn render(&mut self, a: &TileAssignment) -> Result<Vec<f32>> {
+        let world = self.world(&a.bundle, &a.scene_path)?;
+        if a.camera as usize >= world.cameras.len() {
+            bail!("the scene has no camera {}", a.camera);
+        }
+        let range = a.samples_start..a.samples_end;
+        let out = self.pool.install(|| {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                render_rect(&world, a.camera as usize, a.rect, range)
+            }))
+        });
+        match out {
+            Ok((px, _stats)) => Ok(px),
+            Err(p) => {
+                let msg = p
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()));
+                bail!(
+                    "the tracer panicked: {}",
+                    msg.unwrap_or_else(|| "unknown panic".into())
+                )
+            }
+        }
+    }
+
+    /// The built world of a job, from memory, the disk cache, or the server.
+    fn world(&mut self, bundle: &str, scene_path: &str) -> Result<Arc<World>> {
+        let key = (bundle.to_string(), scene_path.to_string());
+        if let Some(pos) = self.worlds.iter().position(|(k, _)| *k == key) {
+            let entry = self.worlds.remove(pos);
+            let w = entry.1.clone();
+            self.worlds.push(entry);
+            return Ok(w);
+        }
+        let dir = self.fetch_bundle(bundle)?;
+        let desc = load_scene(&dir.join(scene_path)).map_err(|e| {
+            anyhow!(
+                "{}",
+                e.to_string().replace(&format!("{}/", dir.display()), "")
+            )
+        })?;
+        let world = Arc::new(self.pool.install(|| World::build(&desc))?);
+        self.worlds.push((key, world.clone()));
+        if self.worlds.len() > WORLD_CACHE {
+            self.worlds.remove(0);
+        }
+        Ok(world)
+    }
+
+    fn fetch_bundle(&self, hash: &str) -> Result<PathBuf> {
+        if hash.len() != 64 || !hash.bytes().all(|b| b.is_ascii_hexdigit()) {
+            bail!("bad bundle hash `{hash}`");
+        }
+        let dir = self.cache_dir.join(hash);
+        if dir.is_dir() {
+            return Ok(dir);
+        }
+        let bytes = match answer(
+            self.client
+                .agent
+                .get(&self.client.url(&format!("/bundles/{hash}")))
+                .call(),
+        ) {
+            Ok(mut r) => r.body_mut().with_config().limit(u64::MAX).read_to_vec()?,
+            Err(CallError::Unregistered) => bail!("the server refused the bundle download"),
+            Err(CallError::Other(e)) => return Err(e),
+        };
+        let got: String = Sha256::digest(&bytes)
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        if got != hash {
+            bail!("bundle {hash} arrived with hash {got}");
+        }
+        unpack(&bytes, &self.cache_dir, &dir)?;
+        Ok(dir)
+    }
+}
+
+/// Unpacks into a temporary folder, then renames it into place, so that a worker killed
+/// mid-unpack never leaves a half bundle that looks complete.
+fn unpack(bytes: &[u8], cache: &Path, dir: &Path) -> Result<()> {
+    let tmp = tempfile_dir(cache)?;
+    tar::Archive::new(bytes)
+        .unpack(&tmp)
+        .context("cannot unpack the scene bundle")?;
+    match std::fs::rename(&tmp, dir) {
+        Ok(()) => Ok(()),
+        // Another worker sharing the cache got there first.
+        Err(_) if dir.is_dir() => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            Ok(())
+        }
+        Err(e) => Err(e).context("cannot move the bundle into the cache"),
+    }
+}
+
+fn tempfile_dir(cache: &Path) -> Result<PathBuf> {
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let p = cache.join(format!(
+        ".unpack-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    ));
+    std::fs::create_dir_all(&p)?;
+    Ok(p)
+}

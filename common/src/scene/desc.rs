@@ -44,13 +44,13 @@ pub struct CameraDesc {
     pub tonemap: Option<TonemapDesc>,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum Gamma {
     Power(f32),
     Srgb,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TonemapDesc {
     pub key: f32,
     pub burn_percent: f32,

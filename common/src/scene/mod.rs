@@ -1,6 +1,7 @@
 //! Scene description: the CENG795 XML format read into plain data (`desc`), with its
 //! element tree (`dom`), PLY reader (`ply`) and errors (`error`).
 
+pub mod assets;
 pub mod desc;
 pub mod dom;
 pub mod error;

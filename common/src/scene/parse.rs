@@ -637,12 +637,14 @@ impl Parser {
                 }
                 MaterialKind::Plain
             }
-            Some(other) => return Err(self.err(
-                m,
-                format!(
+            Some(other) => {
+                return Err(self.err(
+                    m,
+                    format!(
                     "unknown material type `{other}` (expected mirror, conductor or dielectric)"
                 ),
-            )),
+                ))
+            }
         };
         let degamma = m.attr("degamma") == Some("true");
         let lin = |c: Vec3| if degamma { c.powf(2.2) } else { c };

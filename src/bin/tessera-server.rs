@@ -1,0 +1,13 @@
+//! `tessera-server`: the job server with its embedded store and local worker pool.
+
+use clap::Parser;
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    tessera_server::run(tessera_server::Config::parse()).await
+}

@@ -1,0 +1,12 @@
+//! `tessera-worker`: joins a farm and renders its tiles.
+
+use clap::Parser;
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    tessera_worker::run(tessera_worker::Config::parse())
+}
