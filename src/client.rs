@@ -64,10 +64,7 @@ fn agent() -> ureq::Agent {
         .into()
 }
 
-fn read_answer(
-    r: Result<ureq::http::Response<ureq::Body>, ureq::Error>,
-    what: &str,
-) -> Result<Vec<u8>> {
+fn read_answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>, what: &str) -> Result<Vec<u8>> {
     let mut r = r.with_context(|| format!("{what}: cannot reach the server"))?;
     let status = r.status().as_u16();
     let body = r.body_mut().with_config().limit(u64::MAX).read_to_vec()?;
@@ -82,42 +79,28 @@ fn read_answer(
 }
 
 fn get_json(url: &str) -> Result<Value> {
-    Ok(serde_json::from_slice(&read_answer(
-        agent().get(url).call(),
-        url,
-    )?)?)
+    Ok(serde_json::from_slice(&read_answer(agent().get(url).call(), url)?)?)
 }
 
 /// Uploads a scene with every file it references; returns the job's JSON answer.
 pub fn submit(server: &str, scene: &Path, priority: i64, tile_size: Option<u32>) -> Result<Value> {
-    let text = std::fs::read_to_string(scene)
-        .with_context(|| format!("cannot read {}", scene.display()))?;
+    let text = std::fs::read_to_string(scene).with_context(|| format!("cannot read {}", scene.display()))?;
     let dir = scene.parent().unwrap_or(Path::new("."));
     let refs = referenced_files(scene, &text)?;
-    let scene_name = scene
-        .file_name()
-        .and_then(|n| n.to_str())
-        .ok_or_else(|| anyhow!("bad scene file name"))?
-        .to_string();
+    let scene_name =
+        scene.file_name().and_then(|n| n.to_str()).ok_or_else(|| anyhow!("bad scene file name"))?.to_string();
     let mut files: Vec<(String, Vec<u8>)> = Vec::new();
     for r in &refs {
         let p = dir.join(&r.path);
         let bytes = std::fs::read(&p).with_context(|| {
-            format!(
-                "{}:{}: <{}> names {}, which cannot be read",
-                scene.display(),
-                r.line,
-                r.element,
-                p.display()
-            )
+            format!("{}:{}: <{}> names {}, which cannot be read", scene.display(), r.line, r.element, p.display())
         })?;
         files.push((r.path.clone(), bytes));
     }
     let priority = priority.to_string();
     let tile = tile_size.map(|t| t.to_string());
-    let mut form = Form::new()
-        .part("scene", Part::bytes(text.as_bytes()).file_name(&scene_name))
-        .text("priority", &priority);
+    let mut form =
+        Form::new().part("scene", Part::bytes(text.as_bytes()).file_name(&scene_name)).text("priority", &priority);
     if let Some(t) = &tile {
         form = form.text("tile_size", t);
     }
@@ -125,10 +108,7 @@ pub fn submit(server: &str, scene: &Path, priority: i64, tile_size: Option<u32>)
         form = form.part("assets", Part::bytes(bytes).file_name(name));
     }
     let url = format!("{server}/api/v1/jobs");
-    Ok(serde_json::from_slice(&read_answer(
-        agent().post(&url).send(form),
-        "submit",
-    )?)?)
+    Ok(serde_json::from_slice(&read_answer(agent().post(&url).send(form), "submit")?)?)
 }
 
 /// Polls a job until it ends; returns its final JSON.
@@ -163,13 +143,7 @@ pub fn fetch(server: &str, job: &str, out: &Path) -> Result<Vec<PathBuf>> {
 
 pub fn run(cmd: FarmCommand) -> Result<()> {
     match cmd {
-        FarmCommand::Submit {
-            scene,
-            server,
-            priority,
-            tile_size,
-            wait: wait_dir,
-        } => {
+        FarmCommand::Submit { scene, server, priority, tile_size, wait: wait_dir } => {
             let v = submit(&server.server, &scene, priority, tile_size)?;
             let id = v["id"].as_str().unwrap_or_default().to_string();
             println!("{id}");
@@ -194,8 +168,7 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
         }
         FarmCommand::Cancel { job, server } => {
             let url = format!("{}/api/v1/jobs/{job}", server.server);
-            let v: Value =
-                serde_json::from_slice(&read_answer(agent().delete(&url).call(), "cancel")?)?;
+            let v: Value = serde_json::from_slice(&read_answer(agent().delete(&url).call(), "cancel")?)?;
             println!("{}", v["state"].as_str().unwrap_or("?"));
         }
     }

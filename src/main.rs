@@ -4,21 +4,18 @@
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use std::io::IsTerminal;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use tessera_common::compare::{diff_ldr, diff_picture, read_png};
+use tessera_common::compare::{diff_ldr, diff_picture, read_png, relative_mse};
 use tessera_common::image::finish_outputs;
+use tessera_common::HdrImage;
 use tessera_common::{load_scene, render_image, World};
 
 mod client;
 
 #[derive(Parser)]
-#[command(
-    name = "tessera",
-    version,
-    about = "Tessera: ray-traced HDR images, locally or on a render farm"
-)]
+#[command(name = "tessera", version, about = "Tessera: ray-traced HDR images, locally or on a render farm")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -43,7 +40,8 @@ enum Command {
         #[arg(long)]
         exr: bool,
     },
-    /// Compare two 8-bit images: mean absolute difference and pixels within 4 and 8 /255.
+    /// Compare two images: 8-bit PNGs (mean absolute difference, pixels within 4 and 8 /255)
+    /// or EXRs (relative MSE, bitwise equality).
     Compare {
         image: PathBuf,
         reference: PathBuf,
@@ -55,51 +53,56 @@ enum Command {
     Farm(client::FarmCommand),
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
-        )
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
         .init();
-    match Cli::parse().command {
-        Command::Render {
-            scene,
-            out,
-            camera,
-            threads,
-            exr,
-        } => render(scene, out, camera, threads, exr),
-        Command::Compare {
-            image,
-            reference,
-            diff,
-        } => {
-            let a = read_png(&image).map_err(anyhow::Error::msg)?;
-            let b = read_png(&reference).map_err(anyhow::Error::msg)?;
-            let d = diff_ldr(&a, &b).map_err(anyhow::Error::msg)?;
-            println!("{}: {d}", image.display());
-            if let Some(p) = diff {
-                diff_picture(&a, &b).write(&p)?;
-            }
-            Ok(())
-        }
+    let result = match Cli::parse().command {
+        Command::Render { scene, out, camera, threads, exr } => render(scene, out, camera, threads, exr),
+        Command::Compare { image, reference, diff } => compare(&image, &reference, diff.as_deref()),
         Command::Farm(cmd) => client::run(cmd),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            // The error chain, without a backtrace: errors here are the user's to read.
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
     }
 }
 
-fn render(
-    scene: PathBuf,
-    out: PathBuf,
-    camera: Option<String>,
-    threads: Option<usize>,
-    exr: bool,
-) -> Result<()> {
+fn compare(image: &Path, reference: &Path, diff: Option<&Path>) -> Result<()> {
+    if image.extension().is_some_and(|e| e == "exr") {
+        let a = HdrImage::read_exr(image)?;
+        let b = HdrImage::read_exr(reference)?;
+        if (a.width, a.height) != (b.width, b.height) {
+            bail!("sizes differ: {}x{} vs {}x{}", a.width, a.height, b.width, b.height);
+        }
+        let differing = a.data.iter().zip(&b.data).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+        let max = a.data.iter().zip(&b.data).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        println!(
+            "{}: relative MSE {:.3e}, max abs diff {max:.3e}, {differing} of {} values differ in their bits",
+            image.display(),
+            relative_mse(&a, &b),
+            a.data.len()
+        );
+        return Ok(());
+    }
+    let a = read_png(image).map_err(anyhow::Error::msg)?;
+    let b = read_png(reference).map_err(anyhow::Error::msg)?;
+    let d = diff_ldr(&a, &b).map_err(anyhow::Error::msg)?;
+    println!("{}: {d}", image.display());
+    if let Some(p) = diff {
+        diff_picture(&a, &b).write(p)?;
+    }
+    Ok(())
+}
+
+fn render(scene: PathBuf, out: PathBuf, camera: Option<String>, threads: Option<usize>, exr: bool) -> Result<()> {
     if let Some(n) = threads {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .build_global()
-            .context("cannot set the thread count")?;
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("cannot set the thread count")?;
     }
     let t0 = Instant::now();
     let desc = load_scene(&scene)?;
@@ -134,11 +137,9 @@ fn render(
             bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
         }
         bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{msg} [{bar:40}] {percent}% {elapsed}/{duration}",
-            )
-            .expect("static template")
-            .progress_chars("=> "),
+            indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {percent}% {elapsed}/{duration}")
+                .expect("static template")
+                .progress_chars("=> "),
         );
         bar.set_message(cam.image_name.clone());
         let t2 = Instant::now();
@@ -152,17 +153,11 @@ fn render(
         let ldr_path = out.join(&outputs.ldr_name);
         outputs.ldr.write(&ldr_path)?;
         let mut written = vec![ldr_path.display().to_string()];
-        let hdr_name = outputs
-            .hdr_name
-            .clone()
-            .or_else(|| exr.then(|| format!("{}.exr", cam.image_stem())));
+        let hdr_name = outputs.hdr_name.clone().or_else(|| exr.then(|| format!("{}.exr", cam.image_stem())));
         if let Some(h) = hdr_name {
             let p = out.join(h);
             if p.extension().is_some_and(|e| e == "hdr") {
-                bail!(
-                    "{}: writing Radiance .hdr output is not implemented yet",
-                    p.display()
-                );
+                bail!("{}: writing Radiance .hdr output is not implemented yet", p.display());
             }
             img.write_exr(&p)?;
             written.push(p.display().to_string());

@@ -56,9 +56,6 @@ impl Camera {
 
     /// The image's file stem (ImageName without its extension).
     pub fn image_stem(&self) -> &str {
-        std::path::Path::new(&self.image_name)
-            .file_stem()
-            .and_then(|s| s.to_str())
-            .unwrap_or(&self.image_name)
+        std::path::Path::new(&self.image_name).file_stem().and_then(|s| s.to_str()).unwrap_or(&self.image_name)
     }
 }

@@ -31,22 +31,13 @@ impl std::fmt::Display for LdrDiff {
 }
 
 pub fn read_png(path: &Path) -> Result<LdrImage, String> {
-    let img = image::open(path)
-        .map_err(|e| format!("{}: {e}", path.display()))?
-        .to_rgb8();
-    Ok(LdrImage {
-        width: img.width(),
-        height: img.height(),
-        data: img.into_raw(),
-    })
+    let img = image::open(path).map_err(|e| format!("{}: {e}", path.display()))?.to_rgb8();
+    Ok(LdrImage { width: img.width(), height: img.height(), data: img.into_raw() })
 }
 
 pub fn diff_ldr(a: &LdrImage, b: &LdrImage) -> Result<LdrDiff, String> {
     if (a.width, a.height) != (b.width, b.height) {
-        return Err(format!(
-            "sizes differ: {}x{} vs {}x{}",
-            a.width, a.height, b.width, b.height
-        ));
+        return Err(format!("sizes differ: {}x{} vs {}x{}", a.width, a.height, b.width, b.height));
     }
     let mut sum = 0u64;
     let (mut w4, mut w8, mut max) = (0usize, 0usize, 0u8);
@@ -59,12 +50,7 @@ pub fn diff_ldr(a: &LdrImage, b: &LdrImage) -> Result<LdrDiff, String> {
         max = max.max(m);
     }
     let n = (a.data.len() / 3).max(1) as f64;
-    Ok(LdrDiff {
-        mean_abs: sum as f64 / (n * 3.0),
-        within_4: w4 as f64 / n,
-        within_8: w8 as f64 / n,
-        max_abs: max,
-    })
+    Ok(LdrDiff { mean_abs: sum as f64 / (n * 3.0), within_4: w4 as f64 / n, within_8: w8 as f64 / n, max_abs: max })
 }
 
 /// A false-colour picture of |a − b|: black where equal, through red to yellow to white.
@@ -83,11 +69,7 @@ pub fn diff_picture(a: &LdrImage, b: &LdrImage) -> LdrImage {
             ]
         })
         .collect();
-    LdrImage {
-        width: a.width,
-        height: a.height,
-        data,
-    }
+    LdrImage { width: a.width, height: a.height, data }
 }
 
 /// Relative MSE of `a` against reference `r`: mean over channels of (a − r)² / (r² + 0.01).

@@ -21,19 +21,12 @@ pub enum ImageError {
 }
 
 fn io_err(path: &Path, message: impl std::fmt::Display) -> ImageError {
-    ImageError::Io {
-        path: path.to_path_buf(),
-        message: message.to_string(),
-    }
+    ImageError::Io { path: path.to_path_buf(), message: message.to_string() }
 }
 
 impl HdrImage {
     pub fn new(width: u32, height: u32) -> Self {
-        HdrImage {
-            width,
-            height,
-            data: vec![0.0; width as usize * height as usize * 3],
-        }
+        HdrImage { width, height, data: vec![0.0; width as usize * height as usize * 3] }
     }
 
     pub fn pixel(&self, x: u32, y: u32) -> [f32; 3] {
@@ -52,24 +45,17 @@ impl HdrImage {
         let layer = Layer::new(
             (w, h),
             LayerAttributes::named("tessera"),
-            Encoding {
-                compression: Compression::ZIP16,
-                ..Encoding::FAST_LOSSLESS
-            },
+            // Increasing line order makes the file's bytes independent of how many
+            // threads compressed it, so equal images give equal files.
+            Encoding { compression: Compression::ZIP16, blocks: Blocks::ScanLines, line_order: LineOrder::Increasing },
             channels,
         );
-        Image::from_layer(layer)
-            .write()
-            .to_file(path)
-            .map_err(|e| io_err(path, format!("cannot write EXR: {e}")))
+        Image::from_layer(layer).write().to_file(path).map_err(|e| io_err(path, format!("cannot write EXR: {e}")))
     }
 
     pub fn write_exr_bytes(&self) -> Result<Vec<u8>, ImageError> {
-        let dir = std::env::temp_dir().join(format!(
-            "tessera-exr-{}-{:?}",
-            std::process::id(),
-            std::thread::current().id()
-        ));
+        let dir =
+            std::env::temp_dir().join(format!("tessera-exr-{}-{:?}", std::process::id(), std::thread::current().id()));
         std::fs::create_dir_all(&dir).map_err(|e| io_err(&dir, e))?;
         let p = dir.join("image.exr");
         self.write_exr(&p)?;
@@ -113,30 +99,19 @@ impl LdrImage {
     pub fn encode_png(&self) -> Result<Vec<u8>, String> {
         let mut out = Vec::new();
         let enc = image::codecs::png::PngEncoder::new(&mut out);
-        image::ImageEncoder::write_image(
-            enc,
-            &self.data,
-            self.width,
-            self.height,
-            image::ExtendedColorType::Rgb8,
-        )
-        .map_err(|e| e.to_string())?;
+        image::ImageEncoder::write_image(enc, &self.data, self.width, self.height, image::ExtendedColorType::Rgb8)
+            .map_err(|e| e.to_string())?;
         Ok(out)
     }
 
     pub fn write(&self, path: &Path) -> Result<(), ImageError> {
-        let ext = path
-            .extension()
-            .and_then(|e| e.to_str())
-            .unwrap_or("")
-            .to_ascii_lowercase();
+        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
         let bytes = if ext == "ppm" {
             let mut b = format!("P6\n{} {}\n255\n", self.width, self.height).into_bytes();
             b.extend_from_slice(&self.data);
             b
         } else {
-            self.encode_png()
-                .map_err(|e| io_err(path, format!("cannot encode PNG: {e}")))?
+            self.encode_png().map_err(|e| io_err(path, format!("cannot encode PNG: {e}")))?
         };
         std::fs::write(path, bytes).map_err(|e| io_err(path, e))
     }
@@ -153,21 +128,10 @@ pub struct Outputs {
 
 /// Applies the camera's settings to a complete image: tone mapping if it asks for it,
 /// clamping otherwise. Never call it on part of an image.
-pub fn finish_outputs(
-    image: &HdrImage,
-    image_name: &str,
-    tonemap: Option<&TonemapDesc>,
-) -> Outputs {
+pub fn finish_outputs(image: &HdrImage, image_name: &str, tonemap: Option<&TonemapDesc>) -> Outputs {
     let path = Path::new(image_name);
-    let stem = path
-        .file_stem()
-        .and_then(|s| s.to_str())
-        .unwrap_or(image_name);
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .unwrap_or("")
-        .to_ascii_lowercase();
+    let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or(image_name);
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
     let hdr = ext == "exr" || ext == "hdr";
     let ldr = match tonemap {
         Some(t) => tonemap_photographic(image, t),
@@ -175,11 +139,7 @@ pub fn finish_outputs(
     };
     Outputs {
         ldr,
-        ldr_name: if hdr || (ext != "png" && ext != "ppm") {
-            format!("{stem}.png")
-        } else {
-            image_name.to_string()
-        },
+        ldr_name: if hdr || (ext != "png" && ext != "ppm") { format!("{stem}.png") } else { image_name.to_string() },
         hdr_name: hdr.then(|| image_name.to_string()),
     }
 }

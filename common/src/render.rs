@@ -27,12 +27,7 @@ pub struct Rect {
 
 impl Rect {
     pub fn full(width: u32, height: u32) -> Self {
-        Rect {
-            x: 0,
-            y: 0,
-            width,
-            height,
-        }
+        Rect { x: 0, y: 0, width, height }
     }
     pub fn area(&self) -> usize {
         self.width as usize * self.height as usize
@@ -42,9 +37,7 @@ impl Rect {
 /// The fixed sample passes of a pixel with `num_samples` samples.
 pub fn sample_passes(num_samples: u32) -> Vec<Range<u32>> {
     let n = num_samples.max(1);
-    (0..n.div_ceil(PASS_SAMPLES))
-        .map(|p| p * PASS_SAMPLES..((p + 1) * PASS_SAMPLES).min(n))
-        .collect()
+    (0..n.div_ceil(PASS_SAMPLES)).map(|p| p * PASS_SAMPLES..((p + 1) * PASS_SAMPLES).min(n)).collect()
 }
 
 #[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq)]
@@ -54,13 +47,7 @@ pub struct RenderStats {
 
 /// One pixel's radiance summed over `samples`, accumulated in f64 so that long passes
 /// do not drift.
-pub fn render_pixel(
-    tracer: &mut Whitted,
-    camera: usize,
-    x: u32,
-    y: u32,
-    samples: Range<u32>,
-) -> [f32; 3] {
+pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples: Range<u32>) -> [f32; 3] {
     let cam = &tracer.world.cameras[camera];
     let n = cam.num_samples;
     let hash = SampleRng::pixel_hash(camera as u32, x, y);
@@ -78,12 +65,7 @@ pub fn render_pixel(
 
 /// Renders `rect` of camera `camera` for sample indices `samples` into RGB sample sums,
 /// row-major within the rectangle. Parallel over rows; no locks.
-pub fn render_rect(
-    world: &World,
-    camera: usize,
-    rect: Rect,
-    samples: Range<u32>,
-) -> (Vec<f32>, RenderStats) {
+pub fn render_rect(world: &World, camera: usize, rect: Rect, samples: Range<u32>) -> (Vec<f32>, RenderStats) {
     let mut out = vec![0.0f32; rect.area() * 3];
     let rays: u64 = out
         .par_chunks_mut(rect.width as usize * 3)
@@ -116,12 +98,7 @@ pub struct ImageAccumulator {
 impl ImageAccumulator {
     pub fn new(width: u32, height: u32) -> Self {
         let n = width as usize * height as usize;
-        ImageAccumulator {
-            width,
-            height,
-            sums: vec![0.0; n * 3],
-            samples: vec![0; n],
-        }
+        ImageAccumulator { width, height, sums: vec![0.0; n * 3], samples: vec![0; n] }
     }
 
     /// Adds a tile's sample sums for `sample_count` samples per pixel.
@@ -142,11 +119,7 @@ impl ImageAccumulator {
     /// The final image of a pixel count of `num_samples` each.
     pub fn finish(&self, num_samples: u32) -> HdrImage {
         let n = num_samples.max(1) as f64;
-        HdrImage {
-            width: self.width,
-            height: self.height,
-            data: self.sums.iter().map(|&v| (v / n) as f32).collect(),
-        }
+        HdrImage { width: self.width, height: self.height, data: self.sums.iter().map(|&v| (v / n) as f32).collect() }
     }
 
     /// The image so far: each pixel divided by the samples it has received.
@@ -160,20 +133,12 @@ impl ImageAccumulator {
                 [(c[0] / n) as f32, (c[1] / n) as f32, (c[2] / n) as f32]
             })
             .collect();
-        HdrImage {
-            width: self.width,
-            height: self.height,
-            data,
-        }
+        HdrImage { width: self.width, height: self.height, data }
     }
 }
 
 /// Renders a camera's whole image, pass by pass, as the farm assembles it.
-pub fn render_image(
-    world: &World,
-    camera: usize,
-    mut progress: impl FnMut(usize, usize),
-) -> (HdrImage, RenderStats) {
+pub fn render_image(world: &World, camera: usize, mut progress: impl FnMut(usize, usize)) -> (HdrImage, RenderStats) {
     let cam = &world.cameras[camera];
     let passes = sample_passes(cam.num_samples);
     let mut stats = RenderStats::default();
@@ -184,12 +149,7 @@ pub fn render_image(
     let mut done = 0;
     for pass in &passes {
         for y0 in (0..cam.height).step_by(band as usize) {
-            let r = Rect {
-                x: 0,
-                y: y0,
-                width: cam.width,
-                height: band.min(cam.height - y0),
-            };
+            let r = Rect { x: 0, y: y0, width: cam.width, height: band.min(cam.height - y0) };
             let (px, s) = render_rect(world, camera, r, pass.clone());
             acc.add(r, &px, pass.len() as u32);
             stats.rays += s.rays;
@@ -211,5 +171,73 @@ mod tests {
         let p = sample_passes(1600);
         assert_eq!(p.len(), 25);
         assert_eq!(p.last().unwrap().end, 1600);
+    }
+}
+
+#[cfg(test)]
+mod determinism_tests {
+    use super::*;
+    use crate::{load_scene, World};
+
+    fn showcase() -> World {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/demo/showcase.xml");
+        World::build(&load_scene(&p).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn whole_image_equals_odd_tiles_bit_for_bit() {
+        let world = showcase();
+        for cam in 0..world.cameras.len() {
+            let (whole, _) = render_image(&world, cam, |_, _| {});
+            let c = &world.cameras[cam];
+            let mut acc = ImageAccumulator::new(c.width, c.height);
+            for pass in sample_passes(c.num_samples) {
+                // Odd tile sizes, visited in a scrambled order.
+                let (tw, th) = (37u32, 23u32);
+                let mut rects = Vec::new();
+                for y in (0..c.height).step_by(th as usize) {
+                    for x in (0..c.width).step_by(tw as usize) {
+                        rects.push(Rect { x, y, width: tw.min(c.width - x), height: th.min(c.height - y) });
+                    }
+                }
+                rects.reverse();
+                for r in rects {
+                    let (px, _) = render_rect(&world, cam, r, pass.clone());
+                    acc.add(r, &px, pass.len() as u32);
+                }
+            }
+            let tiled = acc.finish(c.num_samples);
+            let same = whole.data.iter().zip(&tiled.data).all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "camera {cam}: tiled render differs from the whole image");
+        }
+    }
+
+    #[test]
+    fn sample_ranges_split_in_two_sum_to_the_whole() {
+        let world = showcase();
+        let r = Rect { x: 100, y: 50, width: 8, height: 4 };
+        let (whole, _) = render_rect(&world, 0, r, 0..4);
+        let (a, _) = render_rect(&world, 0, r, 0..2);
+        let (b, _) = render_rect(&world, 0, r, 2..4);
+        for i in 0..whole.len() {
+            assert!((whole[i] - (a[i] + b[i])).abs() <= 1e-4 * whole[i].abs().max(1.0), "{i}");
+        }
+    }
+
+    #[test]
+    fn thread_count_does_not_change_pixels() {
+        let world = showcase();
+        let r = Rect { x: 0, y: 0, width: 64, height: 32 };
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| render_rect(&world, 0, r, 0..4).0);
+        let two = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap()
+            .install(|| render_rect(&world, 0, r, 0..4).0);
+        assert_eq!(one, two);
     }
 }

@@ -19,12 +19,8 @@ fn mix(mut z: u64) -> u64 {
 
 impl SampleRng {
     pub fn new(camera: u32, x: u32, y: u32, sample: u32) -> Self {
-        let pixel =
-            mix(((camera as u64) << 48) ^ ((y as u64) << 24) ^ x as u64 ^ 0x5851_f42d_4c95_7f2d);
-        SampleRng {
-            key: mix(pixel ^ (sample as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)),
-            counter: 0,
-        }
+        let pixel = mix(((camera as u64) << 48) ^ ((y as u64) << 24) ^ x as u64 ^ 0x5851_f42d_4c95_7f2d);
+        SampleRng { key: mix(pixel ^ (sample as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)), counter: 0 }
     }
 
     /// A per-pixel value shared by all of the pixel's samples (for sequence scrambling).
@@ -85,10 +81,7 @@ mod tests {
             }
             // Each quadrant holds about a quarter of the samples.
             for c in cells {
-                assert!(
-                    (c as f32 - n as f32 / 4.0).abs() <= 1.0 + n as f32 * 0.05,
-                    "n={n}: {c}"
-                );
+                assert!((c as f32 - n as f32 / 4.0).abs() <= 1.0 + n as f32 * 0.05, "n={n}: {c}");
             }
         }
     }

@@ -11,16 +11,15 @@ pub const LOG_AVERAGE_DELTA: f64 = 1e-5;
 #[inline]
 fn to_byte(v: f32) -> u8 {
     // Round to nearest; NaN maps to 0.
+    if v.is_nan() {
+        return 0;
+    }
     (v.clamp(0.0, 255.0) + 0.5).floor().min(255.0) as u8
 }
 
 /// Clamps radiance to [0, 255] and rounds, as the course's LDR images are written.
 pub fn clamp_to_8bit(img: &HdrImage) -> LdrImage {
-    LdrImage {
-        width: img.width,
-        height: img.height,
-        data: img.data.iter().map(|&v| to_byte(v)).collect(),
-    }
+    LdrImage { width: img.width, height: img.height, data: img.data.iter().map(|&v| to_byte(v)).collect() }
 }
 
 #[inline]
@@ -52,12 +51,7 @@ pub fn tonemap_photographic(img: &HdrImage, t: &TonemapDesc) -> LdrImage {
             }
         })
         .collect();
-    let log_avg = (lum
-        .iter()
-        .map(|&l| (LOG_AVERAGE_DELTA + l).ln())
-        .sum::<f64>()
-        / n as f64)
-        .exp();
+    let log_avg = (lum.iter().map(|&l| (LOG_AVERAGE_DELTA + l).ln()).sum::<f64>() / n as f64).exp();
     let scale = t.key as f64 / log_avg;
     let mut scaled: Vec<f64> = lum.iter().map(|&l| l * scale).collect();
     let l_white = {
@@ -69,22 +63,10 @@ pub fn tonemap_photographic(img: &HdrImage, t: &TonemapDesc) -> LdrImage {
     };
     let lw2 = l_white * l_white;
     let mut out = Vec::with_capacity(img.data.len());
-    for (c, (l_in, l)) in img
-        .data
-        .chunks_exact(3)
-        .zip(lum.iter().zip(scaled.iter_mut()))
-    {
-        let ld = if lw2 > 0.0 && lw2.is_finite() {
-            *l * (1.0 + *l / lw2) / (1.0 + *l)
-        } else {
-            *l / (1.0 + *l)
-        };
+    for (c, (l_in, l)) in img.data.chunks_exact(3).zip(lum.iter().zip(scaled.iter_mut())) {
+        let ld = if lw2 > 0.0 && lw2.is_finite() { *l * (1.0 + *l / lw2) / (1.0 + *l) } else { *l / (1.0 + *l) };
         for &ch in c {
-            let ratio = if *l_in > 0.0 {
-                (ch.max(0.0) as f64 / l_in).powf(t.saturation as f64)
-            } else {
-                0.0
-            };
+            let ratio = if *l_in > 0.0 { (ch.max(0.0) as f64 / l_in).powf(t.saturation as f64) } else { 0.0 };
             let v = (ld * ratio).clamp(0.0, 1.0);
             let v = match t.gamma {
                 Gamma::Srgb => srgb_encode(v),
@@ -93,11 +75,7 @@ pub fn tonemap_photographic(img: &HdrImage, t: &TonemapDesc) -> LdrImage {
             out.push(to_byte((v * 255.0) as f32));
         }
     }
-    LdrImage {
-        width: img.width,
-        height: img.height,
-        data: out,
-    }
+    LdrImage { width: img.width, height: img.height, data: out }
 }
 
 #[cfg(test)]
@@ -105,19 +83,10 @@ mod tests {
     use super::*;
 
     fn img(px: &[[f32; 3]]) -> HdrImage {
-        HdrImage {
-            width: px.len() as u32,
-            height: 1,
-            data: px.iter().flatten().copied().collect(),
-        }
+        HdrImage { width: px.len() as u32, height: 1, data: px.iter().flatten().copied().collect() }
     }
 
-    const T: TonemapDesc = TonemapDesc {
-        key: 0.18,
-        burn_percent: 0.0,
-        saturation: 1.0,
-        gamma: Gamma::Power(1.0),
-    };
+    const T: TonemapDesc = TonemapDesc { key: 0.18, burn_percent: 0.0, saturation: 1.0, gamma: Gamma::Power(1.0) };
 
     #[test]
     fn grey_image_maps_the_key_through_the_curve() {
@@ -125,13 +94,7 @@ mod tests {
         let out = tonemap_photographic(&img(&[[2.0; 3]; 4]), &T);
         assert!(out.data.iter().all(|&v| v == 255), "{:?}", out.data);
         // With burn 100% the white point is the minimum, which is the same here.
-        let out = tonemap_photographic(
-            &img(&[[0.0; 3], [1.0; 3]]),
-            &TonemapDesc {
-                burn_percent: 50.0,
-                ..T
-            },
-        );
+        let out = tonemap_photographic(&img(&[[0.0; 3], [1.0; 3]]), &TonemapDesc { burn_percent: 50.0, ..T });
         assert_eq!(&out.data[0..3], &[0, 0, 0]);
     }
 

@@ -62,22 +62,14 @@ impl<'a> Whitted<'a> {
         let m = &w.materials[sp.material as usize];
         let front = d.dot(sp.ng) < 0.0;
         // Shade the side the ray arrived on.
-        let (ng, ns) = if front {
-            (sp.ng, sp.ns)
-        } else {
-            (-sp.ng, -sp.ns)
-        };
+        let (ng, ns) = if front { (sp.ng, sp.ns) } else { (-sp.ng, -sp.ns) };
         let eps = w.shadow_epsilon;
         let wo = -d;
 
         // Inside a dielectric, a hit on its own surface from within is not lit: only the
         // Fresnel split continues (as the course's references show).
         let lit = front || m.kind != MaterialKind::Dielectric;
-        let mut color = if lit {
-            m.ambient * w.ambient
-        } else {
-            Vec3A::ZERO
-        };
+        let mut color = if lit { m.ambient * w.ambient } else { Vec3A::ZERO };
         if lit && (m.diffuse != Vec3A::ZERO || m.specular != Vec3A::ZERO) {
             let shadow_origin = spawn_origin(sp.p, ng, eps);
             for light in &w.point_lights {

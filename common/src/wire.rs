@@ -75,15 +75,10 @@ pub fn encode_pixels(px: &[f32]) -> Vec<u8> {
 }
 
 pub fn decode_pixels(bytes: &[u8]) -> Option<Vec<f32>> {
-    if bytes.len() % 4 != 0 {
+    if !bytes.len().is_multiple_of(4) {
         return None;
     }
-    Some(
-        bytes
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect(),
-    )
+    Some(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
 }
 
 #[cfg(test)]
@@ -94,10 +89,7 @@ mod tests {
     fn pixels_round_trip_bit_for_bit() {
         let px = [0.0f32, -0.0, 1.5, f32::MIN_POSITIVE, 3.4e38];
         let back = decode_pixels(&encode_pixels(&px)).unwrap();
-        assert_eq!(
-            px.map(f32::to_bits).to_vec(),
-            back.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-        );
+        assert_eq!(px.map(f32::to_bits).to_vec(), back.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
         assert!(decode_pixels(&[1, 2, 3]).is_none());
     }
 }

@@ -50,10 +50,7 @@ fn affine(m: &Mat4) -> Affine3A {
 impl World {
     pub fn build(desc: &SceneDesc) -> Result<World, SceneError> {
         if !desc.unsupported.is_empty() {
-            return Err(SceneError::Unsupported {
-                file: desc.file.clone(),
-                feature: desc.unsupported.join("; "),
-            });
+            return Err(SceneError::Unsupported { file: desc.file.clone(), feature: desc.unsupported.join("; ") });
         }
         let mut warnings = desc.warnings.clone();
         let materials = desc
@@ -85,11 +82,7 @@ impl World {
             .collect();
         if !flat.is_empty() {
             meshes.push(merge_world_space(&flat));
-            instances.push(Instance::new(
-                InstanceShape::Mesh(0),
-                None,
-                Affine3A::IDENTITY,
-            ));
+            instances.push(Instance::new(InstanceShape::Mesh(0), None, Affine3A::IDENTITY));
         }
         // Shared meshes: one object-space BVH, one instance per placement.
         let mut geometry_of = std::collections::HashMap::new();
@@ -112,27 +105,15 @@ impl World {
         }
         for s in &desc.spheres {
             if s.radius <= 0.0 {
-                warnings.push(format!(
-                    "sphere {}: radius {} draws nothing; skipped",
-                    s.id, s.radius
-                ));
+                warnings.push(format!("sphere {}: radius {} draws nothing; skipped", s.id, s.radius));
                 continue;
             }
-            let m = s.transform
-                * Mat4::from_translation(s.center)
-                * Mat4::from_scale(Vec3::splat(s.radius));
+            let m = s.transform * Mat4::from_translation(s.center) * Mat4::from_scale(Vec3::splat(s.radius));
             if m.determinant().abs() < 1e-30 || !m.is_finite() {
-                warnings.push(format!(
-                    "sphere {}: its transformation is degenerate; skipped",
-                    s.id
-                ));
+                warnings.push(format!("sphere {}: its transformation is degenerate; skipped", s.id));
                 continue;
             }
-            instances.push(Instance::new(
-                InstanceShape::Sphere,
-                Some(s.material as u32),
-                affine(&m),
-            ));
+            instances.push(Instance::new(InstanceShape::Sphere, Some(s.material as u32), affine(&m)));
         }
         let accel = Accel::new(meshes, instances);
         Ok(World {
@@ -141,10 +122,7 @@ impl World {
             point_lights: desc
                 .point_lights
                 .iter()
-                .map(|l| PointLight {
-                    position: l.position.into(),
-                    intensity: l.intensity.into(),
-                })
+                .map(|l| PointLight { position: l.position.into(), intensity: l.intensity.into() })
                 .collect(),
             ambient: desc.ambient_light.into(),
             background: desc.background.into(),
@@ -187,13 +165,7 @@ fn object_space(m: &MeshDesc) -> MeshGeometry {
     let positions: Vec<Vec3A> = m.positions.iter().map(|&p| p.into()).collect();
     let normals = shading_normals(m, &positions);
     let flags = vec![(m.material as u32) << 1 | m.smooth as u32; m.triangles.len()];
-    MeshGeometry::new(
-        positions,
-        m.triangles.clone(),
-        normals,
-        m.uvs.clone(),
-        flags,
-    )
+    MeshGeometry::new(positions, m.triangles.clone(), normals, m.uvs.clone(), flags)
 }
 
 fn merge_world_space(meshes: &[&MeshDesc]) -> MeshGeometry {
@@ -224,16 +196,7 @@ fn merge_world_space(meshes: &[&MeshDesc]) -> MeshGeometry {
         }
         positions.extend(world);
         triangles.extend(m.triangles.iter().map(|t| t.map(|i| i + base)));
-        flags.extend(std::iter::repeat_n(
-            (m.material as u32) << 1 | m.smooth as u32,
-            m.triangles.len(),
-        ));
+        flags.extend(std::iter::repeat_n((m.material as u32) << 1 | m.smooth as u32, m.triangles.len()));
     }
-    MeshGeometry::new(
-        positions,
-        triangles,
-        any_smooth.then_some(normals),
-        any_uv.then_some(uvs),
-        flags,
-    )
+    MeshGeometry::new(positions, triangles, any_smooth.then_some(normals), any_uv.then_some(uvs), flags)
 }

@@ -29,10 +29,7 @@ pub fn router(state: Arc<AppState>) -> Router {
     let limit = state.limits.max_upload_bytes;
     Router::new()
         .route("/", get(dashboard))
-        .route(
-            "/api/v1/health",
-            get(|| async { Json(json!({ "ok": true })) }),
-        )
+        .route("/api/v1/health", get(|| async { Json(json!({ "ok": true })) }))
         .route("/api/v1/jobs", post(submit_job).get(list_jobs))
         .route("/api/v1/jobs/{id}", get(get_job).delete(cancel_job))
         .route("/api/v1/jobs/{id}/images/{file}", get(get_image))
@@ -40,14 +37,8 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/api/v1/workers", post(register_worker))
         .route("/api/v1/workers/{wid}/work", post(request_work))
         .route("/api/v1/workers/{wid}/heartbeat", post(heartbeat))
-        .route(
-            "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}",
-            put(upload_tile),
-        )
-        .route(
-            "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}/failure",
-            post(report_failure),
-        )
+        .route("/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}", put(upload_tile))
+        .route("/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}/failure", post(report_failure))
         .fallback(|| async { ApiError::not_found("no such route") })
         .layer(DefaultBodyLimit::max(limit))
         .with_state(state)
@@ -58,17 +49,11 @@ async fn dashboard() -> Html<&'static str> {
 }
 
 fn now_unix() -> i64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs() as i64)
-        .unwrap_or(0)
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs() as i64).unwrap_or(0)
 }
 
 fn new_job_id(seq: i64) -> String {
-    let nanos = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_nanos())
-        .unwrap_or(0);
+    let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
     let h = sha256_hex(format!("{seq}-{nanos}-{}", std::process::id()).as_bytes());
     format!("j{seq}-{}", &h[..10])
 }
@@ -96,10 +81,7 @@ fn bundle_tar(files: &FileMap) -> anyhow::Result<Vec<u8>> {
     Ok(b.into_inner()?)
 }
 
-async fn submit_job(
-    State(st): State<Arc<AppState>>,
-    mut mp: Multipart,
-) -> ApiResult<impl IntoResponse> {
+async fn submit_job(State(st): State<Arc<AppState>>, mut mp: Multipart) -> ApiResult<impl IntoResponse> {
     let mut files = FileMap::new();
     let mut scene_file: Option<String> = None;
     let mut scene_field: Option<String> = None;
@@ -125,11 +107,17 @@ async fn submit_job(
             ("bundle", Some(f)) => bundle = Some((f, field.bytes().await.map_err(multipart_err)?)),
             ("priority", None) => {
                 let t = field.text().await.map_err(multipart_err)?;
-                priority = t.trim().parse().map_err(|_| ApiError::bad_request(format!("priority must be an integer, got `{t}`")))?;
+                priority = t
+                    .trim()
+                    .parse()
+                    .map_err(|_| ApiError::bad_request(format!("priority must be an integer, got `{t}`")))?;
             }
             ("tile_size", None) => {
                 let t = field.text().await.map_err(multipart_err)?;
-                tile_size = t.trim().parse().map_err(|_| ApiError::bad_request(format!("tile_size must be a whole number, got `{t}`")))?;
+                tile_size = t
+                    .trim()
+                    .parse()
+                    .map_err(|_| ApiError::bad_request(format!("tile_size must be a whole number, got `{t}`")))?;
             }
             (other, _) => {
                 return Err(ApiError::bad_request(format!(
@@ -142,32 +130,24 @@ async fn submit_job(
     let scene_path = match bundle {
         Some((name, bytes)) => {
             if scene_file.is_some() || !files.is_empty() {
-                return Err(ApiError::bad_request(
-                    "send either a bundle or scene and assets parts, not both",
-                ));
+                return Err(ApiError::bad_request("send either a bundle or scene and assets parts, not both"));
             }
             files = tokio::task::spawn_blocking(move || unpack_archive(&name, &bytes, &limits))
                 .await
                 .map_err(ApiError::internal)??;
             choose_scene(&files, scene_field.as_deref())?
         }
-        None => scene_file.ok_or_else(|| {
-            ApiError::bad_request("the upload has no `scene` file part and no `bundle`")
-        })?,
+        None => {
+            scene_file.ok_or_else(|| ApiError::bad_request("the upload has no `scene` file part and no `bundle`"))?
+        }
     };
     let total: u64 = files.values().map(|v| v.len() as u64).sum();
     if total > limits.max_job_bytes {
-        return Err(ApiError::too_large(format!(
-            "the job's files exceed the limit of {} bytes",
-            limits.max_job_bytes
-        )));
+        return Err(ApiError::too_large(format!("the job's files exceed the limit of {} bytes", limits.max_job_bytes)));
     }
 
     let store = st.store.clone();
-    let work = tempfile::Builder::new()
-        .prefix("upload-")
-        .tempdir_in(store.tmp_dir())
-        .map_err(ApiError::internal)?;
+    let work = tempfile::Builder::new().prefix("upload-").tempdir_in(store.tmp_dir()).map_err(ApiError::internal)?;
     let work_path = work.path().to_path_buf();
     let validated = tokio::task::spawn_blocking(move || validate(files, scene_path, &work_path))
         .await
@@ -223,11 +203,7 @@ fn job_json(j: &Job, now: Instant) -> Value {
                 (None, Some(t)) => now.duration_since(t).as_secs_f64(),
                 _ => 0.0,
             };
-            let frac = if p.work_total > 0 {
-                p.work_done as f64 / p.work_total as f64
-            } else {
-                0.0
-            };
+            let frac = if p.work_total > 0 { p.work_done as f64 / p.work_total as f64 } else { 0.0 };
             let eta = if p.assembled {
                 Some(0.0)
             } else if frac > 0.0 && !j.rec.state.is_final() {
@@ -275,26 +251,14 @@ async fn list_jobs(State(st): State<Arc<AppState>>) -> Json<Value> {
     Json(json!({ "jobs": jobs.iter().map(|j| job_json(j, now)).collect::<Vec<_>>() }))
 }
 
-async fn get_job(
-    State(st): State<Arc<AppState>>,
-    Path(id): Path<String>,
-) -> ApiResult<Json<Value>> {
+async fn get_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Json<Value>> {
     let s = st.sched();
-    let j = s
-        .jobs
-        .get(&id)
-        .ok_or_else(|| ApiError::not_found(format!("no job `{id}`")))?;
+    let j = s.jobs.get(&id).ok_or_else(|| ApiError::not_found(format!("no job `{id}`")))?;
     Ok(Json(job_json(j, Instant::now())))
 }
 
-async fn cancel_job(
-    State(st): State<Arc<AppState>>,
-    Path(id): Path<String>,
-) -> ApiResult<Json<Value>> {
-    let changed = st
-        .sched()
-        .cancel(&id)
-        .ok_or_else(|| ApiError::not_found(format!("no job `{id}`")))?;
+async fn cancel_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Json<Value>> {
+    let changed = st.sched().cancel(&id).ok_or_else(|| ApiError::not_found(format!("no job `{id}`")))?;
     if changed {
         st.store.set_job_state(&id, JobState::Cancelled, None)?;
     }
@@ -312,33 +276,18 @@ async fn get_image(
     Path((id, file)): Path<(String, String)>,
     Query(q): Query<ImageQuery>,
 ) -> ApiResult<Response> {
-    let (stem, ext) = file
-        .rsplit_once('.')
-        .ok_or_else(|| ApiError::not_found(format!("`{file}`: ask for NAME.exr or NAME.png")))?;
+    let (stem, ext) =
+        file.rsplit_once('.').ok_or_else(|| ApiError::not_found(format!("`{file}`: ask for NAME.exr or NAME.png")))?;
     let content_type = match ext {
         "exr" => "image/x-exr",
         "png" => "image/png",
-        "hdr" => {
-            return Err(ApiError::not_found(
-                "Radiance .hdr output is not implemented yet; ask for .exr",
-            ))
-        }
-        _ => {
-            return Err(ApiError::not_found(format!(
-                "`{file}`: images are served as .exr or .png"
-            )))
-        }
+        "hdr" => return Err(ApiError::not_found("Radiance .hdr output is not implemented yet; ask for .exr")),
+        _ => return Err(ApiError::not_found(format!("`{file}`: images are served as .exr or .png"))),
     };
-    let preview = q
-        .preview
-        .as_deref()
-        .is_some_and(|v| v == "1" || v == "true");
+    let preview = q.preview.as_deref().is_some_and(|v| v == "1" || v == "true");
     let (info, assembled, done_tiles) = {
         let s = st.sched();
-        let j = s
-            .jobs
-            .get(&id)
-            .ok_or_else(|| ApiError::not_found(format!("no job `{id}`")))?;
+        let j = s.jobs.get(&id).ok_or_else(|| ApiError::not_found(format!("no job `{id}`")))?;
         let (ii, info) = j
             .rec
             .images
@@ -357,9 +306,7 @@ async fn get_image(
     let store = st.store.clone();
     let bytes = if assembled {
         let p = store.output_path(&id, &format!("{stem}.{ext}"));
-        tokio::fs::read(&p)
-            .await
-            .map_err(|e| ApiError::internal(format!("{}: {e}", p.display())))?
+        tokio::fs::read(&p).await.map_err(|e| ApiError::internal(format!("{}: {e}", p.display())))?
     } else if preview {
         let png = ext == "png";
         tokio::task::spawn_blocking(move || {
@@ -379,32 +326,19 @@ async fn get_image(
     Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response())
 }
 
-async fn get_bundle(
-    State(st): State<Arc<AppState>>,
-    Path(hash): Path<String>,
-) -> ApiResult<Response> {
+async fn get_bundle(State(st): State<Arc<AppState>>, Path(hash): Path<String>) -> ApiResult<Response> {
     if hash.len() != 64 || !hash.bytes().all(|b| b.is_ascii_hexdigit()) {
-        return Err(ApiError::bad_request(
-            "a bundle is named by its SHA-256 in hex",
-        ));
+        return Err(ApiError::bad_request("a bundle is named by its SHA-256 in hex"));
     }
     let p = st.store.blob_path(&hash);
-    let bytes = tokio::fs::read(&p)
-        .await
-        .map_err(|_| ApiError::not_found(format!("no bundle `{hash}`")))?;
+    let bytes = tokio::fs::read(&p).await.map_err(|_| ApiError::not_found(format!("no bundle `{hash}`")))?;
     Ok(([(header::CONTENT_TYPE, "application/x-tar")], bytes).into_response())
 }
 
-async fn register_worker(
-    State(st): State<Arc<AppState>>,
-    Json(req): Json<RegisterRequest>,
-) -> Json<RegisterResponse> {
+async fn register_worker(State(st): State<Arc<AppState>>, Json(req): Json<RegisterRequest>) -> Json<RegisterResponse> {
     let mut s = st.sched();
     let id = s.register(req.hostname, req.threads, Instant::now());
-    Json(RegisterResponse {
-        worker_id: id,
-        lease_ms: s.lease.as_millis() as u64,
-    })
+    Json(RegisterResponse { worker_id: id, lease_ms: s.lease.as_millis() as u64 })
 }
 
 fn unknown_worker(wid: &str) -> ApiError {
@@ -415,10 +349,7 @@ fn unknown_worker(wid: &str) -> ApiError {
     )
 }
 
-async fn request_work(
-    State(st): State<Arc<AppState>>,
-    Path(wid): Path<String>,
-) -> ApiResult<Json<WorkResponse>> {
+async fn request_work(State(st): State<Arc<AppState>>, Path(wid): Path<String>) -> ApiResult<Json<WorkResponse>> {
     let (next, started) = {
         let mut s = st.sched();
         if !s.knows_worker(&wid) {

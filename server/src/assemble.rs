@@ -38,12 +38,7 @@ fn accumulate<'a>(
 
 /// Assembles a complete image and writes `{name}.exr` and `{name}.png` (tone-mapped or
 /// clamped as the camera asks).
-pub fn assemble_image(
-    store: &Store,
-    job: &str,
-    info: &ImageInfo,
-    tiles: &[TileRecord],
-) -> Result<()> {
+pub fn assemble_image(store: &Store, job: &str, info: &ImageInfo, tiles: &[TileRecord]) -> Result<()> {
     let acc = accumulate(store, job, info, tiles.iter())?;
     let img = acc.finish(info.num_samples);
     write_outputs(store, job, info, &img)
@@ -59,24 +54,14 @@ pub fn write_outputs(store: &Store, job: &str, info: &ImageInfo, img: &HdrImage)
 }
 
 /// The image so far, tone-mapped as a whole, as PNG bytes.
-pub fn preview_png(
-    store: &Store,
-    job: &str,
-    info: &ImageInfo,
-    done: &[TileRecord],
-) -> Result<Vec<u8>> {
+pub fn preview_png(store: &Store, job: &str, info: &ImageInfo, done: &[TileRecord]) -> Result<Vec<u8>> {
     let acc = accumulate(store, job, info, done.iter())?;
     let out = finish_outputs(&acc.preview(), &info.image_name, info.tonemap.as_ref());
     out.ldr.encode_png().map_err(anyhow::Error::msg)
 }
 
 /// The image so far as EXR bytes.
-pub fn preview_exr(
-    store: &Store,
-    job: &str,
-    info: &ImageInfo,
-    done: &[TileRecord],
-) -> Result<Vec<u8>> {
+pub fn preview_exr(store: &Store, job: &str, info: &ImageInfo, done: &[TileRecord]) -> Result<Vec<u8>> {
     let acc = accumulate(store, job, info, done.iter())?;
     Ok(acc.preview().write_exr_bytes()?)
 }

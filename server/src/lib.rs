@@ -27,11 +27,7 @@ use store::{JobState, Store};
 use upload::Limits;
 
 #[derive(Parser, Debug, Clone)]
-#[command(
-    name = "tessera-server",
-    version,
-    about = "Tessera's render farm server, with a local worker pool"
-)]
+#[command(name = "tessera-server", version, about = "Tessera's render farm server, with a local worker pool")]
 pub struct Config {
     /// Address to listen on.
     #[arg(long, env = "TESSERA_LISTEN", default_value = "127.0.0.1:8080")]
@@ -80,12 +76,7 @@ impl AppState {
             let (info, tiles) = {
                 let s = st.sched();
                 let Some(j) = s.jobs.get(&job) else { return };
-                let tiles: Vec<_> = j
-                    .tiles
-                    .iter()
-                    .filter(|t| t.rec.image == image)
-                    .map(|t| t.rec)
-                    .collect();
+                let tiles: Vec<_> = j.tiles.iter().filter(|t| t.rec.image == image).map(|t| t.rec).collect();
                 (j.rec.images[image as usize].clone(), tiles)
             };
             let result = assemble::assemble_image(&st.store, &job, &info, &tiles);
@@ -112,7 +103,10 @@ impl AppState {
 
 /// Opens the store, reloads every job (tiles in flight go back to the queue, finished
 /// tiles stay finished), and finishes assembling images whose tiles were all in.
-pub fn open_state(config: &Config) -> Result<(Arc<AppState>, Vec<(String, u32)>)> {
+/// (job id, image index) of images whose tiles are all in but that were not assembled.
+pub type PendingAssembly = Vec<(String, u32)>;
+
+pub fn open_state(config: &Config) -> Result<(Arc<AppState>, PendingAssembly)> {
     let store = Arc::new(Store::open(&config.data)?);
     let mut sched = Scheduler::new(Duration::from_millis(config.lease_ms.max(100)));
     let mut pending = Vec::new();
@@ -148,10 +142,7 @@ pub async fn run(config: Config) -> Result<()> {
         .await
         .with_context(|| format!("cannot listen on {}", config.listen))?;
     let addr = listener.local_addr()?;
-    println!(
-        "tessera-server listening on http://{addr} (data in {})",
-        config.data.display()
-    );
+    println!("tessera-server listening on http://{addr} (data in {})", config.data.display());
     // Images whose tiles all arrived before a restart.
     for (job, image) in pending {
         st.spawn_assembly(job, image);
@@ -175,9 +166,7 @@ pub async fn run(config: Config) -> Result<()> {
         tokio::spawn(pool::run_pool(config.workers, config.threads, url, cache))
     });
     let app = api::router(st.clone());
-    axum::serve(listener, app)
-        .with_graceful_shutdown(shutdown_signal())
-        .await?;
+    axum::serve(listener, app).with_graceful_shutdown(shutdown_signal()).await?;
     expiry.abort();
     if let Some(p) = pool {
         p.abort();

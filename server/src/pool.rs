@@ -17,9 +17,7 @@ pub fn worker_binary() -> PathBuf {
     if beside.exists() {
         beside
     } else {
-        dir.parent()
-            .map(|d| d.join("tessera-worker"))
-            .unwrap_or(beside)
+        dir.parent().map(|d| d.join("tessera-worker")).unwrap_or(beside)
     }
 }
 
@@ -32,12 +30,7 @@ pub async fn run_pool(count: usize, threads: Option<usize>, server_url: String, 
         handles.push(tokio::spawn(async move {
             loop {
                 let mut cmd = Command::new(&bin);
-                cmd.arg("--server")
-                    .arg(&url)
-                    .arg("--cache")
-                    .arg(&cache)
-                    .arg("--exit-with-parent")
-                    .kill_on_drop(true);
+                cmd.arg("--server").arg(&url).arg("--cache").arg(&cache).arg("--exit-with-parent").kill_on_drop(true);
                 if let Some(t) = threads {
                     cmd.arg("--threads").arg(t.to_string());
                 }

@@ -84,12 +84,7 @@ pub struct Scheduler {
 
 impl Scheduler {
     pub fn new(lease: Duration) -> Self {
-        Scheduler {
-            jobs: HashMap::new(),
-            workers: HashMap::new(),
-            lease,
-            next_worker: 1,
-        }
+        Scheduler { jobs: HashMap::new(), workers: HashMap::new(), lease, next_worker: 1 }
     }
 
     /// Adds a job; tiles are dispatched in the order given (except those already done).
@@ -111,51 +106,23 @@ impl Scheduler {
             }
         }
         let active = !rec.state.is_final();
-        let queue = tiles
-            .iter()
-            .filter(|t| active && !t.done)
-            .map(|t| t.index)
-            .collect();
+        let queue = tiles.iter().filter(|t| active && !t.done).map(|t| t.index).collect();
         let tiles = tiles
             .into_iter()
             .map(|rec| Tile {
-                state: if rec.done {
-                    TileState::Done
-                } else {
-                    TileState::Queued
-                },
+                state: if rec.done { TileState::Done } else { TileState::Queued },
                 rec,
                 failed_on: HashSet::new(),
                 attempts: 0,
             })
             .collect();
-        self.jobs.insert(
-            rec.id.clone(),
-            Job {
-                rec,
-                tiles,
-                queue,
-                images,
-            },
-        );
+        self.jobs.insert(rec.id.clone(), Job { rec, tiles, queue, images });
     }
 
     pub fn register(&mut self, hostname: String, threads: usize, now: Instant) -> String {
-        let id = format!(
-            "w{}-{:x}",
-            self.next_worker,
-            now.elapsed().as_nanos() as u64 ^ std::process::id() as u64
-        );
+        let id = format!("w{}-{:x}", self.next_worker, now.elapsed().as_nanos() as u64 ^ std::process::id() as u64);
         self.next_worker += 1;
-        self.workers.insert(
-            id.clone(),
-            Worker {
-                hostname,
-                threads,
-                last_seen: now,
-                tiles: HashSet::new(),
-            },
-        );
+        self.workers.insert(id.clone(), Worker { hostname, threads, last_seen: now, tiles: HashSet::new() });
         id
     }
 
@@ -172,9 +139,7 @@ impl Scheduler {
         let mut candidates: Vec<&mut Job> = self
             .jobs
             .values_mut()
-            .filter(|j| {
-                matches!(j.rec.state, JobState::Queued | JobState::Running) && !j.queue.is_empty()
-            })
+            .filter(|j| matches!(j.rec.state, JobState::Queued | JobState::Running) && !j.queue.is_empty())
             .collect();
         candidates.sort_by_key(|j| (std::cmp::Reverse(j.rec.priority), j.rec.seq));
         for job in candidates {
@@ -183,20 +148,14 @@ impl Scheduler {
                 if tile.state != TileState::Queued {
                     continue;
                 }
-                tile.state = TileState::Leased {
-                    worker: worker.to_string(),
-                    expires: now + lease,
-                };
+                tile.state = TileState::Leased { worker: worker.to_string(), expires: now + lease };
                 tile.attempts += 1;
                 let image = &mut job.images[tile.rec.image as usize];
                 image.first_tile_at.get_or_insert(now);
                 let started = job.rec.state == JobState::Queued;
                 job.rec.state = JobState::Running;
                 let info = &job.rec.images[tile.rec.image as usize];
-                w.tiles.insert(TileKey {
-                    job_id: job.rec.id.clone(),
-                    tile: idx,
-                });
+                w.tiles.insert(TileKey { job_id: job.rec.id.clone(), tile: idx });
                 return Some((
                     TileAssignment {
                         job_id: job.rec.id.clone(),
@@ -245,25 +204,17 @@ impl Scheduler {
 
     /// Checks a result before it is stored. Errors say why it is refused.
     pub fn check_result(&self, job: &str, tile: u32, len: usize) -> Result<Completion, String> {
-        let j = self
-            .jobs
-            .get(job)
-            .ok_or_else(|| format!("unknown job `{job}`"))?;
+        let j = self.jobs.get(job).ok_or_else(|| format!("unknown job `{job}`"))?;
         if matches!(j.rec.state, JobState::Cancelled | JobState::Failed) {
             return Err(format!("job `{job}` is {}", j.rec.state.as_str()));
         }
-        let t = j
-            .tiles
-            .get(tile as usize)
-            .ok_or_else(|| format!("job `{job}` has no tile {tile}"))?;
+        let t = j.tiles.get(tile as usize).ok_or_else(|| format!("job `{job}` has no tile {tile}"))?;
         if t.state == TileState::Done {
             return Ok(Completion::AlreadyDone);
         }
         let expect = t.rec.rect.area() * 3 * 4;
         if len != expect {
-            return Err(format!(
-                "tile {tile} needs {expect} bytes of f32 RGB, got {len}"
-            ));
+            return Err(format!("tile {tile} needs {expect} bytes of f32 RGB, got {len}"));
         }
         Ok(Completion::Accept(t.rec))
     }
@@ -271,10 +222,7 @@ impl Scheduler {
     /// Marks a stored tile done. Returns the image index if that image is now complete.
     pub fn mark_done(&mut self, job: &str, tile: u32, worker: &str) -> Option<u32> {
         if let Some(w) = self.workers.get_mut(worker) {
-            w.tiles.remove(&TileKey {
-                job_id: job.to_string(),
-                tile,
-            });
+            w.tiles.remove(&TileKey { job_id: job.to_string(), tile });
         }
         let j = self.jobs.get_mut(job)?;
         let t = j.tiles.get_mut(tile as usize)?;
@@ -284,8 +232,7 @@ impl Scheduler {
         t.state = TileState::Done;
         let img = &mut j.images[t.rec.image as usize];
         img.tiles_done += 1;
-        img.work_done +=
-            t.rec.rect.area() as u64 * (t.rec.samples_end - t.rec.samples_start) as u64;
+        img.work_done += t.rec.rect.area() as u64 * (t.rec.samples_end - t.rec.samples_start) as u64;
         (img.tiles_done == img.tiles_total).then_some(t.rec.image)
     }
 
@@ -308,10 +255,7 @@ impl Scheduler {
     /// fails because of it.
     pub fn fail_tile(&mut self, worker: &str, job: &str, tile: u32, error: &str) -> Option<String> {
         if let Some(w) = self.workers.get_mut(worker) {
-            w.tiles.remove(&TileKey {
-                job_id: job.to_string(),
-                tile,
-            });
+            w.tiles.remove(&TileKey { job_id: job.to_string(), tile });
         }
         let j = self.jobs.get_mut(job)?;
         if j.rec.state.is_final() {
@@ -323,14 +267,9 @@ impl Scheduler {
         }
         t.failed_on.insert(worker.to_string());
         let image = t.rec.image as usize;
-        j.images[image]
-            .errors
-            .push(format!("tile {tile} on worker {worker}: {error}"));
+        j.images[image].errors.push(format!("tile {tile} on worker {worker}: {error}"));
         if t.failed_on.len() >= MAX_DISTINCT_FAILURES || t.attempts >= MAX_ATTEMPTS {
-            let msg = format!(
-                "tile {tile} failed on {} workers; last error: {error}",
-                t.failed_on.len()
-            );
+            let msg = format!("tile {tile} failed on {} workers; last error: {error}", t.failed_on.len());
             j.rec.state = JobState::Failed;
             j.rec.error = Some(msg.clone());
             j.queue.clear();
@@ -360,8 +299,7 @@ impl Scheduler {
             }
         }
         let forget = self.lease * 10;
-        self.workers
-            .retain(|_, w| now.duration_since(w.last_seen) < forget);
+        self.workers.retain(|_, w| now.duration_since(w.last_seen) < forget);
         n
     }
 
@@ -417,12 +355,7 @@ mod tests {
             .map(|i| TileRecord {
                 index: i,
                 image: 0,
-                rect: Rect {
-                    x: 0,
-                    y: i,
-                    width: 4,
-                    height: 1,
-                },
+                rect: Rect { x: 0, y: i, width: 4, height: 1 },
                 samples_start: 0,
                 samples_end: 1,
                 done: false,
@@ -449,22 +382,12 @@ mod tests {
         let w2 = s.register("h2".into(), 1, t0);
         let again = s.next_tile(&w2, t0 + Duration::from_secs(2)).unwrap().0;
         assert_eq!(again.job_id, "b");
-        assert_eq!(
-            s.check_result("a", 0, 48),
-            Ok(Completion::Accept(s.jobs["a"].tiles[0].rec))
-        );
+        assert_eq!(s.check_result("a", 0, 48), Ok(Completion::Accept(s.jobs["a"].tiles[0].rec)));
         assert_eq!(s.mark_done("a", 0, &w), None);
         assert_eq!(s.check_result("a", 0, 48), Ok(Completion::AlreadyDone));
         assert!(s.check_result("a", 1, 7).is_err());
         // The old holder is told to drop a tile that moved on.
-        let drop = s.heartbeat(
-            &w,
-            &[TileKey {
-                job_id: "b".into(),
-                tile: 0,
-            }],
-            t0,
-        );
+        let drop = s.heartbeat(&w, &[TileKey { job_id: "b".into(), tile: 0 }], t0);
         assert_eq!(drop.len(), 1);
     }
 
@@ -494,18 +417,7 @@ mod tests {
         let (t, _) = s.next_tile(&w, t0).unwrap();
         assert_eq!(s.cancel("a"), Some(true));
         assert!(s.next_tile(&w, t0).is_none());
-        assert_eq!(
-            s.heartbeat(
-                &w,
-                &[TileKey {
-                    job_id: t.job_id,
-                    tile: t.tile
-                }],
-                t0
-            )
-            .len(),
-            1
-        );
+        assert_eq!(s.heartbeat(&w, &[TileKey { job_id: t.job_id, tile: t.tile }], t0).len(), 1);
         assert!(s.check_result("a", 1, 48).is_err());
     }
 }

@@ -59,10 +59,7 @@ impl JobState {
         }
     }
     pub fn is_final(self) -> bool {
-        matches!(
-            self,
-            JobState::Done | JobState::Failed | JobState::Cancelled
-        )
+        matches!(self, JobState::Done | JobState::Failed | JobState::Cancelled)
     }
 }
 
@@ -107,8 +104,7 @@ impl Store {
             std::fs::create_dir_all(root.join(sub))
                 .with_context(|| format!("cannot create {}", root.join(sub).display()))?;
         }
-        let db = Connection::open(root.join("tessera.sqlite"))
-            .context("cannot open the job database")?;
+        let db = Connection::open(root.join("tessera.sqlite")).context("cannot open the job database")?;
         db.execute_batch(
             "PRAGMA journal_mode=WAL;
              PRAGMA synchronous=NORMAL;
@@ -125,10 +121,7 @@ impl Store {
                 PRIMARY KEY (job_id, idx));",
         )
         .context("cannot initialise the job database")?;
-        Ok(Store {
-            root: root.to_path_buf(),
-            db: Mutex::new(db),
-        })
+        Ok(Store { root: root.to_path_buf(), db: Mutex::new(db) })
     }
 
     fn db(&self) -> std::sync::MutexGuard<'_, Connection> {
@@ -169,20 +162,12 @@ impl Store {
 
     pub fn next_seq(&self) -> Result<i64> {
         let db = self.db();
-        let max: Option<i64> = db
-            .query_row("SELECT MAX(seq) FROM jobs", [], |r| r.get(0))
-            .optional()?
-            .flatten();
+        let max: Option<i64> = db.query_row("SELECT MAX(seq) FROM jobs", [], |r| r.get(0)).optional()?.flatten();
         Ok(max.unwrap_or(0) + 1)
     }
 
     /// Records an accepted job with its files and tiles, in one transaction.
-    pub fn insert_job(
-        &self,
-        job: &JobRecord,
-        files: &[(String, String)],
-        tiles: &[TileRecord],
-    ) -> Result<()> {
+    pub fn insert_job(&self, job: &JobRecord, files: &[(String, String)], tiles: &[TileRecord]) -> Result<()> {
         std::fs::create_dir_all(self.job_dir(&job.id).join("tiles"))?;
         std::fs::create_dir_all(self.job_dir(&job.id).join("out"))?;
         let mut db = self.db();
@@ -203,10 +188,7 @@ impl Store {
             ],
         )?;
         for (path, blob) in files {
-            tx.execute(
-                "INSERT INTO job_files (job_id, path, blob) VALUES (?1, ?2, ?3)",
-                params![job.id, path, blob],
-            )?;
+            tx.execute("INSERT INTO job_files (job_id, path, blob) VALUES (?1, ?2, ?3)", params![job.id, path, blob])?;
         }
         {
             let mut st = tx.prepare(
@@ -232,20 +214,15 @@ impl Store {
     }
 
     pub fn set_job_state(&self, id: &str, state: JobState, error: Option<&str>) -> Result<()> {
-        self.db().execute(
-            "UPDATE jobs SET state = ?2, error = ?3 WHERE id = ?1",
-            params![id, state.as_str(), error],
-        )?;
+        self.db()
+            .execute("UPDATE jobs SET state = ?2, error = ?3 WHERE id = ?1", params![id, state.as_str(), error])?;
         Ok(())
     }
 
     /// Writes a finished tile's pixels, then marks it done.
     pub fn save_tile(&self, job: &str, tile: u32, bytes: &[u8]) -> Result<()> {
         write_atomic(&self.tile_path(job, tile), bytes)?;
-        self.db().execute(
-            "UPDATE tiles SET done = 1 WHERE job_id = ?1 AND idx = ?2",
-            params![job, tile],
-        )?;
+        self.db().execute("UPDATE tiles SET done = 1 WHERE job_id = ?1 AND idx = ?2", params![job, tile])?;
         Ok(())
     }
 
@@ -277,21 +254,15 @@ impl Store {
             })?
             .collect::<Result<_, _>>()?;
         let mut out = Vec::new();
-        let mut tq = db.prepare(
-            "SELECT idx, image, x, y, w, h, s0, s1, done FROM tiles WHERE job_id = ?1 ORDER BY idx",
-        )?;
+        let mut tq =
+            db.prepare("SELECT idx, image, x, y, w, h, s0, s1, done FROM tiles WHERE job_id = ?1 ORDER BY idx")?;
         for job in jobs {
             let tiles = tq
                 .query_map([&job.id], |r| {
                     Ok(TileRecord {
                         index: r.get(0)?,
                         image: r.get(1)?,
-                        rect: Rect {
-                            x: r.get(2)?,
-                            y: r.get(3)?,
-                            width: r.get(4)?,
-                            height: r.get(5)?,
-                        },
+                        rect: Rect { x: r.get(2)?, y: r.get(3)?, width: r.get(4)?, height: r.get(5)? },
                         samples_start: r.get(6)?,
                         samples_end: r.get(7)?,
                         done: r.get::<_, i64>(8)? != 0,
@@ -316,7 +287,6 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         std::process::id()
     ));
     std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("cannot move {} into place", path.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} into place", path.display()))?;
     Ok(())
 }

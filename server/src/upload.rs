@@ -28,9 +28,7 @@ pub struct Limits {
 
 /// Normalises a relative path from an upload, rejecting anything that could escape the job.
 pub fn clean_path(raw: &str) -> Result<String, ApiError> {
-    let bad = |why: &str| {
-        ApiError::bad_request(format!("path `{raw}` {why}")).with_details(json!({ "path": raw }))
-    };
+    let bad = |why: &str| ApiError::bad_request(format!("path `{raw}` {why}")).with_details(json!({ "path": raw }));
     let raw_norm = raw.replace('\\', "/");
     if raw_norm.starts_with('/') || raw_norm.contains(':') {
         return Err(bad("is absolute; paths must be relative to the scene"));
@@ -38,15 +36,11 @@ pub fn clean_path(raw: &str) -> Result<String, ApiError> {
     let mut parts = Vec::new();
     for c in Path::new(&raw_norm).components() {
         match c {
-            Component::Normal(p) => {
-                parts.push(p.to_str().ok_or_else(|| bad("is not UTF-8"))?.to_string())
-            }
+            Component::Normal(p) => parts.push(p.to_str().ok_or_else(|| bad("is not UTF-8"))?.to_string()),
             Component::CurDir => {}
             Component::ParentDir => {
                 if parts.pop().is_none() {
-                    return Err(bad(
-                        "leaves the job through `..`; paths must stay inside it",
-                    ));
+                    return Err(bad("leaves the job through `..`; paths must stay inside it"));
                 }
             }
             _ => return Err(bad("is absolute; paths must be relative to the scene")),
@@ -73,10 +67,7 @@ fn add_file(
         )));
     }
     if files.len() >= limits.max_files {
-        return Err(ApiError::too_large(format!(
-            "the job has more than {} files",
-            limits.max_files
-        )));
+        return Err(ApiError::too_large(format!("the job has more than {} files", limits.max_files)));
     }
     files.insert(path, bytes);
     Ok(())
@@ -97,13 +88,10 @@ pub fn unpack_archive(name: &str, bytes: &[u8], limits: &Limits) -> Result<FileM
         Ok(buf)
     };
     if lower.ends_with(".zip") {
-        let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes)).map_err(|e| {
-            ApiError::bad_request(format!("archive `{name}` is not a readable zip: {e}"))
-        })?;
+        let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes))
+            .map_err(|e| ApiError::bad_request(format!("archive `{name}` is not a readable zip: {e}")))?;
         for i in 0..zip.len() {
-            let mut f = zip
-                .by_index(i)
-                .map_err(|e| ApiError::bad_request(format!("archive `{name}`: {e}")))?;
+            let mut f = zip.by_index(i).map_err(|e| ApiError::bad_request(format!("archive `{name}`: {e}")))?;
             if f.is_dir() {
                 continue;
             }
@@ -118,18 +106,13 @@ pub fn unpack_archive(name: &str, bytes: &[u8], limits: &Limits) -> Result<FileM
             add_file(&mut files, &mut total, limits, path, data)?;
         }
     } else if lower.ends_with(".tar") || lower.ends_with(".tar.gz") || lower.ends_with(".tgz") {
-        let reader: Box<dyn Read> = if lower.ends_with(".tar") {
-            Box::new(bytes)
-        } else {
-            Box::new(flate2::read::GzDecoder::new(bytes))
-        };
+        let reader: Box<dyn Read> =
+            if lower.ends_with(".tar") { Box::new(bytes) } else { Box::new(flate2::read::GzDecoder::new(bytes)) };
         let mut ar = tar::Archive::new(reader);
-        let entries = ar.entries().map_err(|e| {
-            ApiError::bad_request(format!("archive `{name}` is not a readable tar: {e}"))
-        })?;
+        let entries =
+            ar.entries().map_err(|e| ApiError::bad_request(format!("archive `{name}` is not a readable tar: {e}")))?;
         for entry in entries {
-            let mut e = entry
-                .map_err(|e| ApiError::bad_request(format!("archive `{name}` is corrupt: {e}")))?;
+            let mut e = entry.map_err(|e| ApiError::bad_request(format!("archive `{name}` is corrupt: {e}")))?;
             let kind = e.header().entry_type();
             let raw = e
                 .path()
@@ -158,9 +141,7 @@ pub fn unpack_archive(name: &str, bytes: &[u8], limits: &Limits) -> Result<FileM
             add_file(&mut files, &mut total, limits, path, data)?;
         }
     } else {
-        return Err(ApiError::bad_request(format!(
-            "bundle `{name}` is not a .tar, .tar.gz, .tgz or .zip archive"
-        )));
+        return Err(ApiError::bad_request(format!("bundle `{name}` is not a .tar, .tar.gz, .tgz or .zip archive")));
     }
     Ok(files)
 }
@@ -179,23 +160,14 @@ pub fn choose_scene(files: &FileMap, named: Option<&str>) -> Result<String, ApiE
         if files.contains_key(&p) {
             return Ok(p);
         }
-        return Err(ApiError::unprocessable(
-            "missing_scene",
-            format!("the bundle has no file `{p}`"),
-        ));
+        return Err(ApiError::unprocessable("missing_scene", format!("the bundle has no file `{p}`")));
     }
-    let xmls: Vec<&String> = files
-        .keys()
-        .filter(|k| k.to_ascii_lowercase().ends_with(".xml"))
-        .collect();
+    let xmls: Vec<&String> = files.keys().filter(|k| k.to_ascii_lowercase().ends_with(".xml")).collect();
     let root: Vec<&&String> = xmls.iter().filter(|k| !k.contains('/')).collect();
     match (root.as_slice(), xmls.as_slice()) {
         ([one], _) => Ok((**one).clone()),
         ([], [one]) => Ok((*one).clone()),
-        ([], []) => Err(ApiError::unprocessable(
-            "missing_scene",
-            "the bundle holds no .xml scene",
-        )),
+        ([], []) => Err(ApiError::unprocessable("missing_scene", "the bundle holds no .xml scene")),
         _ => Err(ApiError::unprocessable(
             "ambiguous_scene",
             "the bundle holds several .xml files; name the scene with a `scene` field",
@@ -206,21 +178,13 @@ pub fn choose_scene(files: &FileMap, named: Option<&str>) -> Result<String, ApiE
 
 /// Checks the files, writes them to `work_dir`, parses and builds the scene there.
 /// Runs on a blocking thread: building a large scene takes a while.
-pub fn validate(
-    files: FileMap,
-    scene_path: String,
-    work_dir: &Path,
-) -> Result<ValidatedJob, ApiError> {
-    let xml = files.get(&scene_path).ok_or_else(|| {
-        ApiError::unprocessable("missing_scene", format!("no scene file `{scene_path}`"))
-    })?;
-    let text = std::str::from_utf8(xml).map_err(|_| {
-        ApiError::unprocessable("invalid_scene", format!("`{scene_path}` is not UTF-8 text"))
-    })?;
-    let scene_dir = Path::new(&scene_path)
-        .parent()
-        .map(Path::to_path_buf)
-        .unwrap_or_default();
+pub fn validate(files: FileMap, scene_path: String, work_dir: &Path) -> Result<ValidatedJob, ApiError> {
+    let xml = files
+        .get(&scene_path)
+        .ok_or_else(|| ApiError::unprocessable("missing_scene", format!("no scene file `{scene_path}`")))?;
+    let text = std::str::from_utf8(xml)
+        .map_err(|_| ApiError::unprocessable("invalid_scene", format!("`{scene_path}` is not UTF-8 text")))?;
+    let scene_dir = Path::new(&scene_path).parent().map(Path::to_path_buf).unwrap_or_default();
     let refs = referenced_files(Path::new(&scene_path), text)
         .map_err(|e| ApiError::unprocessable("invalid_scene", e.to_string()))?;
     let mut missing = Vec::new();
@@ -229,10 +193,7 @@ pub fn validate(
         let key = clean_path(&joined.to_string_lossy()).map_err(|e| {
             ApiError::unprocessable(
                 "invalid_scene",
-                format!(
-                    "{scene_path}:{}: <{}> names `{}`: {}",
-                    r.line, r.element, r.path, e.message
-                ),
+                format!("{scene_path}:{}: <{}> names `{}`: {}", r.line, r.element, r.path, e.message),
             )
         })?;
         if !files.contains_key(&key) {
@@ -240,16 +201,10 @@ pub fn validate(
         }
     }
     if !missing.is_empty() {
-        let names: Vec<String> = missing
-            .iter()
-            .filter_map(|m| m["path"].as_str().map(String::from))
-            .collect();
+        let names: Vec<String> = missing.iter().filter_map(|m| m["path"].as_str().map(String::from)).collect();
         return Err(ApiError::unprocessable(
             "missing_files",
-            format!(
-                "the scene references files that were not uploaded: {}",
-                names.join(", ")
-            ),
+            format!("the scene references files that were not uploaded: {}", names.join(", ")),
         )
         .with_details(json!({ "missing": missing })));
     }
@@ -260,12 +215,10 @@ pub fn validate(
         }
         std::fs::write(&p, bytes).map_err(ApiError::internal)?;
     }
-    let desc = load_scene(&work_dir.join(&scene_path)).map_err(|e| {
-        ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), work_dir))
-    })?;
-    let world = World::build(&desc).map_err(|e| {
-        ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), work_dir))
-    })?;
+    let desc = load_scene(&work_dir.join(&scene_path))
+        .map_err(|e| ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), work_dir)))?;
+    let world = World::build(&desc)
+        .map_err(|e| ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), work_dir)))?;
     let mut seen = std::collections::HashSet::new();
     let mut images = Vec::new();
     for (i, cam) in world.cameras.iter().enumerate() {
@@ -273,9 +226,7 @@ pub fn validate(
         if !seen.insert(name.clone()) {
             return Err(ApiError::unprocessable(
                 "invalid_scene",
-                format!(
-                    "two cameras write the image `{name}`; each camera needs its own ImageName"
-                ),
+                format!("two cameras write the image `{name}`; each camera needs its own ImageName"),
             ));
         }
         images.push(ImageInfo {
@@ -289,11 +240,7 @@ pub fn validate(
             tonemap: cam.tonemap,
         });
     }
-    Ok(ValidatedJob {
-        files,
-        scene_path,
-        images,
-    })
+    Ok(ValidatedJob { files, scene_path, images })
 }
 
 /// Error messages name files as the user uploaded them, not by the server's folders.
@@ -320,20 +267,13 @@ mod tests {
         let mut buf = std::io::Cursor::new(Vec::new());
         {
             let mut z = zip::ZipWriter::new(&mut buf);
-            let opts = zip::write::SimpleFileOptions::default()
-                .compression_method(zip::CompressionMethod::Deflated);
+            let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Deflated);
             z.start_file("big.bin", opts).unwrap();
             std::io::Write::write_all(&mut z, &vec![0u8; 4 << 20]).unwrap();
             z.finish().unwrap();
         }
-        let limits = Limits {
-            max_upload_bytes: 1 << 30,
-            max_job_bytes: 1 << 20,
-            max_files: 10,
-        };
-        let e = unpack_archive("b.zip", buf.get_ref(), &limits)
-            .err()
-            .unwrap();
+        let limits = Limits { max_upload_bytes: 1 << 30, max_job_bytes: 1 << 20, max_files: 10 };
+        let e = unpack_archive("b.zip", buf.get_ref(), &limits).err().unwrap();
         assert_eq!(e.status, axum::http::StatusCode::PAYLOAD_TOO_LARGE);
     }
 }

@@ -16,11 +16,7 @@ use tessera_common::wire::*;
 use tessera_common::{load_scene, World};
 
 #[derive(Parser, Debug, Clone)]
-#[command(
-    name = "tessera-worker",
-    version,
-    about = "Renders tiles for a Tessera server"
-)]
+#[command(name = "tessera-worker", version, about = "Renders tiles for a Tessera server")]
 pub struct Config {
     /// The server's base URL, e.g. http://127.0.0.1:8080.
     #[arg(long, env = "TESSERA_SERVER")]
@@ -114,20 +110,10 @@ struct Worker {
 }
 
 pub fn run(config: Config) -> Result<()> {
-    let threads = config.threads.unwrap_or_else(|| {
-        std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
-    });
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()?;
-    let cache_dir = config
-        .cache
-        .clone()
-        .unwrap_or_else(|| std::env::temp_dir().join("tessera-worker-cache"));
-    std::fs::create_dir_all(&cache_dir)
-        .with_context(|| format!("cannot create {}", cache_dir.display()))?;
+    let threads = config.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+    let cache_dir = config.cache.clone().unwrap_or_else(|| std::env::temp_dir().join("tessera-worker-cache"));
+    std::fs::create_dir_all(&cache_dir).with_context(|| format!("cannot create {}", cache_dir.display()))?;
     let agent: ureq::Agent = ureq::Agent::config_builder()
         .http_status_as_error(false)
         .timeout_connect(Some(Duration::from_secs(5)))
@@ -135,17 +121,12 @@ pub fn run(config: Config) -> Result<()> {
         .build()
         .into();
     #[cfg(unix)]
-    let parent = config
-        .exit_with_parent
-        .then(std::os::unix::process::parent_id);
+    let parent = config.exit_with_parent.then(std::os::unix::process::parent_id);
     #[cfg(not(unix))]
     let parent: Option<u32> = None;
     let mut w = Worker {
         parent,
-        client: Client {
-            agent,
-            base: config.server.trim_end_matches('/').to_string(),
-        },
+        client: Client { agent, base: config.server.trim_end_matches('/').to_string() },
         cache_dir,
         worlds: Vec::new(),
         threads,
@@ -181,10 +162,7 @@ impl Worker {
             self.client
                 .agent
                 .post(&self.client.url("/workers"))
-                .send_json(RegisterRequest {
-                    hostname,
-                    threads: self.threads,
-                }),
+                .send_json(RegisterRequest { hostname, threads: self.threads }),
         )
     }
 
@@ -193,12 +171,8 @@ impl Worker {
         let wid = &reg.worker_id;
         loop {
             exit_if_orphaned(self.parent);
-            let resp: Result<WorkResponse, CallError> = json(
-                self.client
-                    .agent
-                    .post(&self.client.url(&format!("/workers/{wid}/work")))
-                    .send_empty(),
-            );
+            let resp: Result<WorkResponse, CallError> =
+                json(self.client.agent.post(&self.client.url(&format!("/workers/{wid}/work"))).send_empty());
             match resp {
                 Err(e) => return e,
                 Ok(WorkResponse::Idle { retry_ms }) => {
@@ -215,26 +189,16 @@ impl Worker {
 
     fn do_tile(&mut self, reg: &RegisterResponse, a: &TileAssignment) -> Result<(), CallError> {
         let wid = &reg.worker_id;
-        let key = TileKey {
-            job_id: a.job_id.clone(),
-            tile: a.tile,
-        };
+        let key = TileKey { job_id: a.job_id.clone(), tile: a.tile };
         let dropped = Arc::new(AtomicBool::new(false));
         let (stop, stopped) = std::sync::mpsc::channel::<()>();
         let beat = {
-            let (agent, url) = (
-                self.client.agent.clone(),
-                self.client.url(&format!("/workers/{wid}/heartbeat")),
-            );
+            let (agent, url) = (self.client.agent.clone(), self.client.url(&format!("/workers/{wid}/heartbeat")));
             let (dropped, key) = (dropped.clone(), key.clone());
             let period = Duration::from_millis((reg.lease_ms / 3).max(10));
             std::thread::spawn(move || {
-                while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
-                    stopped.recv_timeout(period)
-                {
-                    let r = agent.post(&url).send_json(HeartbeatRequest {
-                        tiles: vec![key.clone()],
-                    });
+                while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = stopped.recv_timeout(period) {
+                    let r = agent.post(&url).send_json(HeartbeatRequest { tiles: vec![key.clone()] });
                     if let Ok(h) = json::<HeartbeatResponse>(r) {
                         if h.drop.contains(&key) {
                             dropped.store(true, Ordering::Relaxed);
@@ -246,10 +210,7 @@ impl Worker {
         let result = self.render(a);
         drop(stop);
         let _ = beat.join();
-        let tile_url = self.client.url(&format!(
-            "/workers/{wid}/jobs/{}/tiles/{}",
-            a.job_id, a.tile
-        ));
+        let tile_url = self.client.url(&format!("/workers/{wid}/jobs/{}/tiles/{}", a.job_id, a.tile));
         match result {
             Ok(px) => {
                 if dropped.load(Ordering::Relaxed) {
@@ -276,9 +237,7 @@ impl Worker {
                     self.client
                         .agent
                         .post(&format!("{tile_url}/failure"))
-                        .send_json(TileFailure {
-                            error: format!("{e:#}"),
-                        }),
+                        .send_json(TileFailure { error: format!("{e:#}") }),
                 )?;
                 Ok(())
             }
@@ -299,14 +258,9 @@ impl Worker {
         match out {
             Ok((px, _stats)) => Ok(px),
             Err(p) => {
-                let msg = p
-                    .downcast_ref::<String>()
-                    .cloned()
-                    .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()));
-                bail!(
-                    "the tracer panicked: {}",
-                    msg.unwrap_or_else(|| "unknown panic".into())
-                )
+                let msg =
+                    p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()));
+                bail!("the tracer panicked: {}", msg.unwrap_or_else(|| "unknown panic".into()))
             }
         }
     }
@@ -321,12 +275,8 @@ impl Worker {
             return Ok(w);
         }
         let dir = self.fetch_bundle(bundle)?;
-        let desc = load_scene(&dir.join(scene_path)).map_err(|e| {
-            anyhow!(
-                "{}",
-                e.to_string().replace(&format!("{}/", dir.display()), "")
-            )
-        })?;
+        let desc = load_scene(&dir.join(scene_path))
+            .map_err(|e| anyhow!("{}", e.to_string().replace(&format!("{}/", dir.display()), "")))?;
         let world = Arc::new(self.pool.install(|| World::build(&desc))?);
         self.worlds.push((key, world.clone()));
         if self.worlds.len() > WORLD_CACHE {
@@ -343,20 +293,12 @@ impl Worker {
         if dir.is_dir() {
             return Ok(dir);
         }
-        let bytes = match answer(
-            self.client
-                .agent
-                .get(&self.client.url(&format!("/bundles/{hash}")))
-                .call(),
-        ) {
+        let bytes = match answer(self.client.agent.get(&self.client.url(&format!("/bundles/{hash}"))).call()) {
             Ok(mut r) => r.body_mut().with_config().limit(u64::MAX).read_to_vec()?,
             Err(CallError::Unregistered) => bail!("the server refused the bundle download"),
             Err(CallError::Other(e)) => return Err(e),
         };
-        let got: String = Sha256::digest(&bytes)
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect();
+        let got: String = Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
         if got != hash {
             bail!("bundle {hash} arrived with hash {got}");
         }
@@ -369,9 +311,7 @@ impl Worker {
 /// mid-unpack never leaves a half bundle that looks complete.
 fn unpack(bytes: &[u8], cache: &Path, dir: &Path) -> Result<()> {
     let tmp = tempfile_dir(cache)?;
-    tar::Archive::new(bytes)
-        .unpack(&tmp)
-        .context("cannot unpack the scene bundle")?;
+    tar::Archive::new(bytes).unpack(&tmp).context("cannot unpack the scene bundle")?;
     match std::fs::rename(&tmp, dir) {
         Ok(()) => Ok(()),
         // Another worker sharing the cache got there first.
@@ -385,11 +325,7 @@ fn unpack(bytes: &[u8], cache: &Path, dir: &Path) -> Result<()> {
 
 fn tempfile_dir(cache: &Path) -> Result<PathBuf> {
     static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let p = cache.join(format!(
-        ".unpack-{}-{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    ));
+    let p = cache.join(format!(".unpack-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
     std::fs::create_dir_all(&p)?;
     Ok(p)
 }

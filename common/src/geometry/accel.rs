@@ -7,7 +7,7 @@
 
 use glam::{Affine3A, Mat3A, Vec2, Vec3A};
 use obvhs::aabb::Aabb;
-use obvhs::cwbvh::builder::{build_cwbvh, build_cwbvh_from_tris};
+use obvhs::cwbvh::builder::build_cwbvh;
 use obvhs::cwbvh::CwBvh;
 use obvhs::ray::{Ray, RayHit};
 use obvhs::BvhBuildParams;
@@ -53,13 +53,9 @@ impl MeshGeometry {
         for p in &positions {
             bounds.extend(*p);
         }
-        let bvh = (!tris.is_empty()).then(|| {
-            build_cwbvh_from_tris(
-                &tris,
-                BvhBuildParams::medium_build(),
-                &mut Duration::default(),
-            )
-        });
+        let boxes: Vec<Aabb> = tris.iter().map(|t| padded(t.aabb())).collect();
+        let bvh =
+            (!tris.is_empty()).then(|| build_cwbvh(&boxes, BvhBuildParams::medium_build(), &mut Duration::default()));
         let (tri_verts, tri_ids) = match &bvh {
             Some(b) => b
                 .primitive_indices
@@ -71,17 +67,7 @@ impl MeshGeometry {
                 .unzip(),
             None => (Vec::new(), Vec::new()),
         };
-        MeshGeometry {
-            bvh,
-            tri_verts,
-            tri_ids,
-            positions,
-            triangles,
-            normals,
-            uvs,
-            tri_flags,
-            bounds,
-        }
+        MeshGeometry { bvh, tri_verts, tri_ids, positions, triangles, normals, uvs, tri_flags, bounds }
     }
 
     pub fn triangle_count(&self) -> usize {
@@ -157,21 +143,9 @@ impl Instance {
         let mut out = Aabb::empty();
         for k in 0..8 {
             let c = Vec3A::new(
-                if k & 1 == 0 {
-                    object.min.x
-                } else {
-                    object.max.x
-                },
-                if k & 2 == 0 {
-                    object.min.y
-                } else {
-                    object.max.y
-                },
-                if k & 4 == 0 {
-                    object.min.z
-                } else {
-                    object.max.z
-                },
+                if k & 1 == 0 { object.min.x } else { object.max.x },
+                if k & 2 == 0 { object.min.y } else { object.max.y },
+                if k & 4 == 0 { object.min.z } else { object.max.z },
             );
             out.extend(self.object_to_world.transform_point3a(c));
         }
@@ -215,27 +189,17 @@ impl Accel {
         let boxes: Vec<Aabb> = instances
             .iter()
             .map(|i| match i.shape {
-                InstanceShape::Mesh(m) => i.world_bounds(&meshes[m as usize].bounds),
-                InstanceShape::Sphere => i.world_bounds(&unit),
+                InstanceShape::Mesh(m) => padded(i.world_bounds(&meshes[m as usize].bounds)),
+                InstanceShape::Sphere => padded(i.world_bounds(&unit)),
             })
             .collect();
         let mut bounds = Aabb::empty();
         for b in &boxes {
             bounds = bounds.union(b);
         }
-        let tlas = (!boxes.is_empty()).then(|| {
-            build_cwbvh(
-                &boxes,
-                BvhBuildParams::medium_build(),
-                &mut Duration::default(),
-            )
-        });
-        Accel {
-            meshes,
-            instances,
-            tlas,
-            bounds,
-        }
+        let tlas =
+            (!boxes.is_empty()).then(|| build_cwbvh(&boxes, BvhBuildParams::medium_build(), &mut Duration::default()));
+        Accel { meshes, instances, tlas, bounds }
     }
 
     #[inline]
@@ -243,10 +207,7 @@ impl Accel {
         if inst.identity {
             (o, d)
         } else {
-            (
-                inst.world_to_object.transform_point3a(o),
-                inst.world_to_object.transform_vector3a(d),
-            )
+            (inst.world_to_object.transform_point3a(o), inst.world_to_object.transform_vector3a(d))
         }
     }
 
@@ -264,24 +225,14 @@ impl Accel {
                 InstanceShape::Sphere => match intersect_unit(lo, ld, 0.0, r.tmax) {
                     Some(t) => {
                         let p = lo + ld * t;
-                        best = Some(Hit {
-                            t,
-                            instance: index,
-                            primitive: 0,
-                            local: p.to_array(),
-                        });
+                        best = Some(Hit { t, instance: index, primitive: 0, local: p.to_array() });
                         t
                     }
                     None => f32::INFINITY,
                 },
                 InstanceShape::Mesh(m) => match self.meshes[m as usize].closest(lo, ld, r.tmax) {
                     Some((t, prim, b)) => {
-                        best = Some(Hit {
-                            t,
-                            instance: index,
-                            primitive: prim,
-                            local: b,
-                        });
+                        best = Some(Hit { t, instance: index, primitive: prim, local: b });
                         t
                     }
                     None => f32::INFINITY,
@@ -324,13 +275,7 @@ impl Accel {
                     (-local.z).atan2(local.x) * 0.5 / std::f32::consts::PI + 0.5,
                     local.y.clamp(-1.0, 1.0).acos() / std::f32::consts::PI,
                 );
-                SurfacePoint {
-                    p,
-                    ng,
-                    ns: ng,
-                    uv,
-                    material: inst.material.unwrap_or(0),
-                }
+                SurfacePoint { p, ng, ns: ng, uv, material: inst.material.unwrap_or(0) }
             }
             InstanceShape::Mesh(m) => {
                 let g = &self.meshes[m as usize];
@@ -350,9 +295,7 @@ impl Accel {
                 let flags = g.tri_flags[hit.primitive as usize];
                 let ns = match (&g.normals, flags & 1) {
                     (Some(n), 1) => {
-                        let s = n[tri[0] as usize] * b0
-                            + n[tri[1] as usize] * b1
-                            + n[tri[2] as usize] * b2;
+                        let s = n[tri[0] as usize] * b0 + n[tri[1] as usize] * b1 + n[tri[2] as usize] * b2;
                         let s = to_world(s);
                         if s.dot(ng) < 0.0 {
                             -s
@@ -363,25 +306,11 @@ impl Accel {
                     _ => ng,
                 };
                 let uv = match &g.uvs {
-                    Some(uv) => {
-                        uv[tri[0] as usize] * b0
-                            + uv[tri[1] as usize] * b1
-                            + uv[tri[2] as usize] * b2
-                    }
+                    Some(uv) => uv[tri[0] as usize] * b0 + uv[tri[1] as usize] * b1 + uv[tri[2] as usize] * b2,
                     None => Vec2::ZERO,
                 };
-                let p = if inst.identity {
-                    local
-                } else {
-                    inst.object_to_world.transform_point3a(local)
-                };
-                SurfacePoint {
-                    p,
-                    ng,
-                    ns,
-                    uv,
-                    material: inst.material.unwrap_or(flags >> 1),
-                }
+                let p = if inst.identity { local } else { inst.object_to_world.transform_point3a(local) };
+                SurfacePoint { p, ng, ns, uv, material: inst.material.unwrap_or(flags >> 1) }
             }
         }
     }
@@ -389,6 +318,15 @@ impl Accel {
     pub fn triangle_count(&self) -> usize {
         self.meshes.iter().map(MeshGeometry::triangle_count).sum()
     }
+}
+
+/// A box grown by a few ulps of its coordinates: the BVH's slab tests round, and a flat
+/// box (an axis-aligned face) or a ray through a shared edge would otherwise be culled by
+/// the node test even though the watertight triangle test hits.
+fn padded(b: Aabb) -> Aabb {
+    let mag = b.min.abs().max(b.max.abs()).max_element();
+    let pad = Vec3A::splat(mag * 1e-6 + f32::MIN_POSITIVE * 1e3) + (b.max - b.min) * 1e-6;
+    Aabb::new(b.min - pad, b.max + pad)
 }
 
 /// Area-weighted vertex normals, for smooth shading where the file gives none (or NaNs).
@@ -411,17 +349,9 @@ mod tests {
 
     fn cube() -> MeshGeometry {
         // A closed unit cube, 12 triangles sharing edges and vertices.
-        let p: Vec<Vec3A> = (0..8)
-            .map(|k| vec3a((k & 1) as f32, ((k >> 1) & 1) as f32, ((k >> 2) & 1) as f32))
-            .collect();
-        let quads = [
-            [0, 1, 3, 2],
-            [4, 6, 7, 5],
-            [0, 4, 5, 1],
-            [2, 3, 7, 6],
-            [0, 2, 6, 4],
-            [1, 5, 7, 3],
-        ];
+        let p: Vec<Vec3A> =
+            (0..8).map(|k| vec3a((k & 1) as f32, ((k >> 1) & 1) as f32, ((k >> 2) & 1) as f32)).collect();
+        let quads = [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]];
         let mut tris = Vec::new();
         for q in quads {
             tris.push([q[0], q[1], q[2]]);
@@ -433,19 +363,10 @@ mod tests {
 
     #[test]
     fn rays_through_cube_edges_and_vertices_never_leak() {
-        let accel = Accel::new(
-            vec![cube()],
-            vec![Instance::new(
-                InstanceShape::Mesh(0),
-                Some(0),
-                Affine3A::IDENTITY,
-            )],
-        );
+        let accel = Accel::new(vec![cube()], vec![Instance::new(InstanceShape::Mesh(0), Some(0), Affine3A::IDENTITY)]);
         let mut s = 0x9e37_79b9_7f4a_7c15_u64;
         let mut rnd = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             (s >> 40) as f32 / (1u64 << 24) as f32
         };
         let edge_points = |r: f32, k: usize| -> Vec3A {
@@ -458,21 +379,17 @@ mod tests {
         };
         for i in 0..20000 {
             let target = edge_points(rnd(), i % 20);
-            // From outside: a ray towards an edge point must hit the cube.
-            let dir = vec3a(rnd() - 0.5, rnd() - 0.5, rnd() - 0.5).normalize();
-            let o = target - dir * 3.0;
-            if Aabb::new(Vec3A::ZERO, Vec3A::ONE).intersect_ray(&Ray::new(o, dir, 0.0, 10.0)) < 10.0
-            {
-                let h = accel.closest(o, dir, f32::INFINITY);
-                assert!(h.is_some(), "leak from outside: o={o} d={dir}");
-            }
-            // From inside: every ray hits a wall.
+            // From outside, through the edge point into the inside: the first hit must be
+            // at the edge, not at the far wall.
             let inside = vec3a(0.1 + 0.8 * rnd(), 0.1 + 0.8 * rnd(), 0.1 + 0.8 * rnd());
+            let o = target + (target - inside) * (1.0 + 2.0 * rnd());
+            let dir = (inside - o).normalize();
+            let h = accel.closest(o, dir, f32::INFINITY);
+            let expect = (target - o).length();
+            assert!(h.is_some_and(|h| (h.t - expect).abs() < 1e-4), "leak from outside: o={o} d={dir} {h:?}");
+            // From inside: every ray hits a wall.
             let d = (target - inside).normalize();
-            assert!(
-                accel.closest(inside, d, f32::INFINITY).is_some(),
-                "leak from inside: o={inside} d={d}"
-            );
+            assert!(accel.closest(inside, d, f32::INFINITY).is_some(), "leak from inside: o={inside} d={d}");
             assert!(accel.occluded(inside, d, f32::INFINITY));
         }
     }
@@ -494,16 +411,10 @@ mod tests {
         assert_eq!(accel.meshes.len(), 1);
         let center = m.transform_point3a(vec3a(0.5, 0.5, 0.5));
         let o = center + vec3a(0.0, 10.0, 0.0);
-        let h = accel
-            .closest(o, vec3a(0.0, -1.0, 0.0), f32::INFINITY)
-            .unwrap();
+        let h = accel.closest(o, vec3a(0.0, -1.0, 0.0), f32::INFINITY).unwrap();
         assert_eq!(h.instance, 1);
         let sp = accel.surface(&h);
-        assert!(
-            (sp.p.y - 2.0).abs() < 1e-4,
-            "top face of the scaled cube at y=2: {}",
-            sp.p
-        );
+        assert!((sp.p.y - 2.0).abs() < 1e-4, "top face of the scaled cube at y=2: {}", sp.p);
         assert!((sp.ng.dot(vec3a(0.0, 1.0, 0.0)).abs() - 1.0).abs() < 1e-5);
         assert_eq!(sp.material, 1);
     }
@@ -511,21 +422,14 @@ mod tests {
     #[test]
     fn ellipsoid_normals_use_the_inverse_transpose() {
         let m = Affine3A::from_scale(Vec3::new(4.0, 1.0, 1.0));
-        let accel = Accel::new(
-            vec![],
-            vec![Instance::new(InstanceShape::Sphere, Some(0), m)],
-        );
+        let accel = Accel::new(vec![], vec![Instance::new(InstanceShape::Sphere, Some(0), m)]);
         let d = vec3a(-1.0, -1.0, 0.0).normalize();
-        let h = accel
-            .closest(vec3a(2.0, 0.866_025_4, 0.0) - d * 5.0, d, f32::INFINITY)
-            .unwrap();
+        let h = accel.closest(vec3a(2.0, 0.866_025_4, 0.0) - d * 5.0, d, f32::INFINITY).unwrap();
         let sp = accel.surface(&h);
         // On x²/16 + y² = 1 the normal is ∝ (x/16, y).
         let expect = vec3a(sp.p.x / 16.0, sp.p.y, 0.0).normalize();
         assert!(sp.ng.dot(expect) > 0.9999, "{} vs {}", sp.ng, expect);
         // A camera inside a sphere sees its inside.
-        assert!(accel
-            .closest(Vec3A::ZERO, vec3a(0.0, 1.0, 0.0), f32::INFINITY)
-            .is_some());
+        assert!(accel.closest(Vec3A::ZERO, vec3a(0.0, 1.0, 0.0), f32::INFINITY).is_some());
     }
 }

@@ -18,11 +18,7 @@ pub fn offset_ray_origin(p: Vec3A, n: Vec3A) -> Vec3A {
         let of = (INT_SCALE * n[i]) as i32;
         let bits = p[i].to_bits() as i32;
         let moved = f32::from_bits(bits.wrapping_add(if p[i] < 0.0 { -of } else { of }) as u32);
-        out[i] = if p[i].abs() < ORIGIN {
-            p[i] + FLOAT_SCALE * n[i]
-        } else {
-            moved
-        };
+        out[i] = if p[i].abs() < ORIGIN { p[i] + FLOAT_SCALE * n[i] } else { moved };
     }
     Vec3A::from_array(out)
 }

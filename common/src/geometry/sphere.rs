@@ -45,9 +45,7 @@ mod tests {
         assert!((t - 4.0).abs() < 1e-6);
         let t = intersect_unit(Vec3A::ZERO, vec3a(0., 2., 0.), 0.0, f32::INFINITY).unwrap();
         assert!((t - 0.5).abs() < 1e-6, "from inside, the far root: {t}");
-        assert!(
-            intersect_unit(vec3a(0., 2., 5.), vec3a(0., 0., -1.), 0.0, f32::INFINITY).is_none()
-        );
+        assert!(intersect_unit(vec3a(0., 2., 5.), vec3a(0., 0., -1.), 0.0, f32::INFINITY).is_none());
         assert!(intersect_unit(vec3a(0., 0., 5.), vec3a(0., 0., 1.), 0.0, f32::INFINITY).is_none());
     }
 
@@ -57,10 +55,7 @@ mod tests {
         let o = vec3a(0.0, 0.999, 1.0e5);
         let t = intersect_unit(o, vec3a(0., 0., -1.), 0.0, f32::INFINITY).unwrap();
         let p = o + vec3a(0., 0., -1.) * t;
-        assert!(
-            (p.length() - 1.0).abs() < 0.05,
-            "hit point off the sphere: {p}"
-        );
+        assert!((p.length() - 1.0).abs() < 0.05, "hit point off the sphere: {p}");
         // Tangent ray: hits at most at the tangent point, never NaN.
         let r = intersect_unit(vec3a(0., 1., 5.), vec3a(0., 0., -1.), 0.0, f32::INFINITY);
         assert!(r.is_none_or(|t| t.is_finite()));

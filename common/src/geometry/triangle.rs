@@ -37,15 +37,7 @@ impl ShearRay {
         if dir[kz] < 0.0 {
             std::mem::swap(&mut kx, &mut ky);
         }
-        ShearRay {
-            origin,
-            kx,
-            ky,
-            kz,
-            sx: dir[kx] / dir[kz],
-            sy: dir[ky] / dir[kz],
-            sz: 1.0 / dir[kz],
-        }
+        ShearRay { origin, kx, ky, kz, sx: dir[kx] / dir[kz], sy: dir[ky] / dir[kz], sz: 1.0 / dir[kz] }
     }
 }
 
@@ -73,9 +65,7 @@ pub fn intersect(r: &ShearRay, v0: Vec3A, v1: Vec3A, v2: Vec3A, tmax: f32) -> Op
     let mut v = ax * cy - ay * cx;
     let mut w = bx * ay - by * ax;
     if u == 0.0 || v == 0.0 || w == 0.0 {
-        let (ax, ay, bx, by, cx, cy) = (
-            ax as f64, ay as f64, bx as f64, by as f64, cx as f64, cy as f64,
-        );
+        let (ax, ay, bx, by, cx, cy) = (ax as f64, ay as f64, bx as f64, by as f64, cx as f64, cy as f64);
         u = (cx * by - cy * bx) as f32;
         v = (ax * cy - ay * cx) as f32;
         w = (bx * ay - by * ax) as f32;
@@ -100,10 +90,7 @@ pub fn intersect(r: &ShearRay, v0: Vec3A, v1: Vec3A, v2: Vec3A, tmax: f32) -> Op
         return None;
     }
     let inv = 1.0 / det;
-    Some(TriHit {
-        t: t_scaled * inv,
-        b: [u * inv, v * inv, w * inv],
-    })
+    Some(TriHit { t: t_scaled * inv, b: [u * inv, v * inv, w * inv] })
 }
 
 #[cfg(test)]
@@ -115,11 +102,7 @@ mod tests {
         intersect(&ShearRay::new(o, d), t[0], t[1], t[2], f32::INFINITY)
     }
 
-    const T: [Vec3A; 3] = [
-        Vec3A::new(0.0, 0.0, 0.0),
-        Vec3A::new(1.0, 0.0, 0.0),
-        Vec3A::new(0.0, 1.0, 0.0),
-    ];
+    const T: [Vec3A; 3] = [Vec3A::new(0.0, 0.0, 0.0), Vec3A::new(1.0, 0.0, 0.0), Vec3A::new(0.0, 1.0, 0.0)];
 
     #[test]
     fn hits_inside_and_both_faces() {
@@ -155,11 +138,7 @@ mod tests {
             let s = next();
             let target = vec3a(s, s, 0.0); // on the shared edge
             let o = vec3a(next() * 4.0 - 2.0, next() * 4.0 - 2.0, 1.0 + next() * 3.0);
-            let o = if next() < 0.5 {
-                o
-            } else {
-                vec3a(o.x, o.y, -o.z)
-            };
+            let o = if next() < 0.5 { o } else { vec3a(o.x, o.y, -o.z) };
             let d = target - o;
             let n = q.iter().filter(|t| hit(o, d, **t).is_some()).count();
             assert!(n >= 1, "ray through the shared edge leaked: o={o} d={d}");
@@ -169,11 +148,7 @@ mod tests {
             .map(|k| {
                 let a0 = k as f32 * std::f32::consts::TAU / 6.0;
                 let a1 = (k + 1) as f32 * std::f32::consts::TAU / 6.0;
-                [
-                    Vec3A::ZERO,
-                    vec3a(a0.cos(), a0.sin(), 0.0),
-                    vec3a(a1.cos(), a1.sin(), 0.0),
-                ]
+                [Vec3A::ZERO, vec3a(a0.cos(), a0.sin(), 0.0), vec3a(a1.cos(), a1.sin(), 0.0)]
             })
             .collect();
         for _ in 0..20000 {

@@ -18,11 +18,7 @@ fn walk(el: &Element, out: &mut Vec<AssetRef>) {
     let mut push = |p: &str, el: &Element| {
         let p = p.trim();
         if !p.is_empty() {
-            out.push(AssetRef {
-                path: p.to_string(),
-                line: el.line,
-                element: el.name.clone(),
-            });
+            out.push(AssetRef { path: p.to_string(), line: el.line, element: el.name.clone() });
         }
     };
     match el.name.as_str() {
@@ -75,11 +71,8 @@ mod tests {
             <Texture><ImageName>perlin</ImageName></Texture><Texture><ImageName>t/b.png</ImageName></Texture></Textures>
             <Lights><SphericalDirectionalLight><EnvMapName>env.exr</EnvMapName></SphericalDirectionalLight></Lights>
             <Objects><Mesh><Faces plyFile="ply/m.ply"/></Mesh><Mesh><Faces plyFile="ply/m.ply"/></Mesh></Objects></Scene>"#;
-        let refs: Vec<String> = referenced_files(Path::new("s.xml"), xml)
-            .unwrap()
-            .into_iter()
-            .map(|a| a.path)
-            .collect();
+        let refs: Vec<String> =
+            referenced_files(Path::new("s.xml"), xml).unwrap().into_iter().map(|a| a.path).collect();
         assert_eq!(refs, ["textures/a.jpg", "t/b.png", "env.exr", "ply/m.ply"]);
     }
 }

@@ -20,10 +20,7 @@ pub struct Element {
 
 impl Element {
     pub fn attr(&self, name: &str) -> Option<&str> {
-        self.attrs
-            .iter()
-            .find(|(k, _)| k == name)
-            .map(|(_, v)| v.as_str())
+        self.attrs.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_str())
     }
 
     pub fn child(&self, name: &str) -> Option<&Element> {
@@ -39,12 +36,7 @@ fn line_col(text: &str, offset: usize) -> (usize, usize) {
     let offset = offset.min(text.len());
     let before = &text.as_bytes()[..offset];
     let line = before.iter().filter(|&&b| b == b'\n').count() + 1;
-    let column = offset
-        - before
-            .iter()
-            .rposition(|&b| b == b'\n')
-            .map_or(0, |p| p + 1)
-        + 1;
+    let column = offset - before.iter().rposition(|&b| b == b'\n').map_or(0, |p| p + 1) + 1;
     (line, column)
 }
 
@@ -55,18 +47,11 @@ pub fn parse_document(file: &Path, text: &str) -> Result<Element, SceneError> {
     let mut root: Option<Element> = None;
     let xml_err = |pos: usize, msg: String| {
         let (line, column) = line_col(text, pos);
-        SceneError::Xml {
-            file: file.to_path_buf(),
-            line,
-            column,
-            message: msg,
-        }
+        SceneError::Xml { file: file.to_path_buf(), line, column, message: msg }
     };
     loop {
         let pos = reader.buffer_position() as usize;
-        let event = reader
-            .read_event()
-            .map_err(|e| xml_err(reader.error_position() as usize, e.to_string()))?;
+        let event = reader.read_event().map_err(|e| xml_err(reader.error_position() as usize, e.to_string()))?;
         match event {
             Event::Start(ref start) | Event::Empty(ref start) => {
                 let is_empty = matches!(event, Event::Empty(_));
@@ -82,35 +67,20 @@ pub fn parse_document(file: &Path, text: &str) -> Result<Element, SceneError> {
                         .into_owned();
                     attrs.push((key, value));
                 }
-                let element = Element {
-                    name,
-                    attrs,
-                    text: String::new(),
-                    children: Vec::new(),
-                    line,
-                    column,
-                };
+                let element = Element { name, attrs, text: String::new(), children: Vec::new(), line, column };
                 if is_empty {
-                    attach(&mut stack, &mut root, element, || {
-                        xml_err(pos, "more than one root element".into())
-                    })?;
+                    attach(&mut stack, &mut root, element, || xml_err(pos, "more than one root element".into()))?;
                 } else {
                     stack.push(element);
                 }
             }
             Event::End(_) => {
-                let element = stack
-                    .pop()
-                    .ok_or_else(|| xml_err(pos, "closing tag without an opening tag".into()))?;
-                attach(&mut stack, &mut root, element, || {
-                    xml_err(pos, "more than one root element".into())
-                })?;
+                let element = stack.pop().ok_or_else(|| xml_err(pos, "closing tag without an opening tag".into()))?;
+                attach(&mut stack, &mut root, element, || xml_err(pos, "more than one root element".into()))?;
             }
             Event::Text(t) => {
                 if let Some(top) = stack.last_mut() {
-                    let s = t
-                        .decode()
-                        .map_err(|e| xml_err(pos, format!("bad text: {e}")))?;
+                    let s = t.decode().map_err(|e| xml_err(pos, format!("bad text: {e}")))?;
                     top.text.push_str(&s);
                 }
             }
@@ -174,27 +144,20 @@ mod tests {
         let a = root.child("A").unwrap();
         assert_eq!(a.line, 2);
         assert_eq!(a.attr("x"), Some("1"));
-        assert_eq!(
-            a.text.split_whitespace().collect::<Vec<_>>(),
-            ["1", "2", "3"]
-        );
+        assert_eq!(a.text.split_whitespace().collect::<Vec<_>>(), ["1", "2", "3"]);
         assert_eq!(root.child("B").unwrap().line, 3);
     }
 
     #[test]
     fn malformed_xml_names_the_line() {
         let doc = "<Scene>\n<A>1</B>\n</Scene>";
-        let err = parse_document(Path::new("bad.xml"), doc)
-            .unwrap_err()
-            .to_string();
+        let err = parse_document(Path::new("bad.xml"), doc).unwrap_err().to_string();
         assert!(err.contains("bad.xml:2"), "{err}");
     }
 
     #[test]
     fn unclosed_element_is_an_error() {
-        let err = parse_document(Path::new("u.xml"), "<Scene>\n<A>")
-            .unwrap_err()
-            .to_string();
+        let err = parse_document(Path::new("u.xml"), "<Scene>\n<A>").unwrap_err().to_string();
         assert!(err.contains("u.xml"), "{err}");
     }
 }

@@ -16,8 +16,8 @@ pub const MAX_IMAGE_SIDE: u32 = 16384;
 
 /// Reads and resolves a scene file.
 pub fn load_scene(path: &Path) -> Result<SceneDesc, SceneError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| SceneError::file(path, format!("cannot read scene file: {e}")))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| SceneError::file(path, format!("cannot read scene file: {e}")))?;
     parse_scene(path, &text)
 }
 
@@ -86,24 +86,20 @@ impl Parser {
     }
 
     fn unsupported(&mut self, el: &Element, what: &str) {
-        self.unsupported
-            .push(format!("{what} (<{}> at line {})", el.name, el.line));
+        self.unsupported.push(format!("{what} (<{}> at line {})", el.name, el.line));
     }
 
     fn warn_unknown(&mut self, parent: &str, el: &Element) {
         let key = format!("{parent}/{}", el.name);
         if self.unknown.insert(key.clone()) {
-            self.warnings
-                .push(format!("line {}: unknown element <{key}> ignored", el.line));
+            self.warnings.push(format!("line {}: unknown element <{key}> ignored", el.line));
         }
     }
 
     fn floats(&self, el: &Element) -> Result<Vec<f32>, SceneError> {
         split_floats(&el.text)
             .map(|w| {
-                let x: f32 = w
-                    .parse()
-                    .map_err(|_| self.err(el, format!("expected a number, found `{w}`")))?;
+                let x: f32 = w.parse().map_err(|_| self.err(el, format!("expected a number, found `{w}`")))?;
                 if !x.is_finite() {
                     return Err(self.err(el, format!("expected a finite number, found `{w}`")));
                 }
@@ -114,9 +110,7 @@ impl Parser {
 
     fn floats_n<const N: usize>(&self, el: &Element) -> Result<[f32; N], SceneError> {
         let v = self.floats(el)?;
-        v.as_slice()
-            .try_into()
-            .map_err(|_| self.err(el, format!("expected {N} numbers, found {}", v.len())))
+        v.as_slice().try_into().map_err(|_| self.err(el, format!("expected {N} numbers, found {}", v.len())))
     }
 
     fn f32_of(&self, el: &Element) -> Result<f32, SceneError> {
@@ -128,8 +122,7 @@ impl Parser {
     }
 
     fn child<'a>(&self, el: &'a Element, name: &str) -> Result<&'a Element, SceneError> {
-        el.child(name)
-            .ok_or_else(|| self.err(el, format!("missing required child <{name}>")))
+        el.child(name).ok_or_else(|| self.err(el, format!("missing required child <{name}>")))
     }
 
     fn opt_f32(&self, el: &Element, name: &str, default: f32) -> Result<f32, SceneError> {
@@ -147,10 +140,7 @@ impl Parser {
     fn uints(&self, el: &Element) -> Result<Vec<i64>, SceneError> {
         el.text
             .split_whitespace()
-            .map(|w| {
-                w.parse::<i64>()
-                    .map_err(|_| self.err(el, format!("expected an integer, found `{w}`")))
-            })
+            .map(|w| w.parse::<i64>().map_err(|_| self.err(el, format!("expected an integer, found `{w}`"))))
             .collect()
     }
 
@@ -235,10 +225,7 @@ impl Parser {
                             intensity: self.req_vec3(l, "Intensity")?,
                         })
                     }
-                    "AreaLight"
-                    | "DirectionalLight"
-                    | "SpotLight"
-                    | "SphericalDirectionalLight" => {
+                    "AreaLight" | "DirectionalLight" | "SpotLight" | "SphericalDirectionalLight" => {
                         let name = l.name.clone();
                         self.unsupported(l, &name)
                     }
@@ -268,14 +255,9 @@ impl Parser {
                 }
                 let f = self.floats(el)?;
                 if f.len() % 3 != 0 {
-                    return Err(self.err(
-                        el,
-                        format!("expected x y z triples, found {} numbers", f.len()),
-                    ));
+                    return Err(self.err(el, format!("expected x y z triples, found {} numbers", f.len())));
                 }
-                f.chunks_exact(3)
-                    .map(|c| Vec3::new(c[0], c[1], c[2]))
-                    .collect()
+                f.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect()
             }
             None => Vec::new(),
         };
@@ -283,9 +265,7 @@ impl Parser {
             Some(el) => {
                 let f = self.floats(el)?;
                 if f.len() % 2 != 0 {
-                    return Err(
-                        self.err(el, format!("expected u v pairs, found {} numbers", f.len()))
-                    );
+                    return Err(self.err(el, format!("expected u v pairs, found {} numbers", f.len())));
                 }
                 f.chunks_exact(2).map(|c| Vec2::new(c[0], c[1])).collect()
             }
@@ -367,10 +347,9 @@ impl Parser {
                     let [angle, x, y, z] = self.floats_n::<4>(t)?;
                     let axis = Vec3::new(x, y, z);
                     if axis.length_squared() == 0.0 {
-                        return Err(self.err(
-                            t,
-                            "rotation axis is zero; expected `angle ax ay az` with a non-zero axis",
-                        ));
+                        return Err(
+                            self.err(t, "rotation axis is zero; expected `angle ax ay az` with a non-zero axis")
+                        );
                     }
                     Mat4::from_axis_angle(axis.normalize(), angle.to_radians())
                 }
@@ -385,11 +364,7 @@ impl Parser {
     }
 
     /// `t1 s2 r1`: applied in the order written, so the first listed acts first.
-    fn transform_list(
-        &self,
-        el: Option<&Element>,
-        transforms: &HashMap<String, Mat4>,
-    ) -> Result<Mat4, SceneError> {
+    fn transform_list(&self, el: Option<&Element>, transforms: &HashMap<String, Mat4>) -> Result<Mat4, SceneError> {
         let Some(el) = el else {
             return Ok(Mat4::IDENTITY);
         };
@@ -403,11 +378,7 @@ impl Parser {
         Ok(m)
     }
 
-    fn camera(
-        &mut self,
-        c: &Element,
-        transforms: &HashMap<String, Mat4>,
-    ) -> Result<CameraDesc, SceneError> {
+    fn camera(&mut self, c: &Element, transforms: &HashMap<String, Mat4>) -> Result<CameraDesc, SceneError> {
         let known = [
             "Position",
             "Gaze",
@@ -441,19 +412,12 @@ impl Parser {
         let res_el = self.child(c, "ImageResolution")?;
         let [w, h] = self.floats_n::<2>(res_el)?;
         if w < 1.0 || h < 1.0 || w.fract() != 0.0 || h.fract() != 0.0 {
-            return Err(self.err(
-                res_el,
-                format!("expected a positive whole width and height, found {w} {h}"),
-            ));
+            return Err(self.err(res_el, format!("expected a positive whole width and height, found {w} {h}")));
         }
-        let (mut width, mut height) =
-            (w.min(u32::MAX as f32) as u32, h.min(u32::MAX as f32) as u32);
+        let (mut width, mut height) = (w.min(u32::MAX as f32) as u32, h.min(u32::MAX as f32) as u32);
         if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
             let s = MAX_IMAGE_SIDE as f32 / width.max(height) as f32;
-            let (nw, nh) = (
-                ((width as f32 * s) as u32).max(1),
-                ((height as f32 * s) as u32).max(1),
-            );
+            let (nw, nh) = (((width as f32 * s) as u32).max(1), ((height as f32 * s) as u32).max(1));
             self.warnings.push(format!(
                 "line {}: resolution {width}x{height} exceeds {MAX_IMAGE_SIDE} per side; capped to {nw}x{nh}",
                 res_el.line
@@ -473,10 +437,7 @@ impl Parser {
             let fov_el = self.child(c, "FovY")?;
             let fovy = self.f32_of(fov_el)?;
             if !(0.0 < fovy && fovy < 180.0) {
-                return Err(self.err(
-                    fov_el,
-                    format!("FovY must be between 0 and 180 degrees, found {fovy}"),
-                ));
+                return Err(self.err(fov_el, format!("FovY must be between 0 and 180 degrees, found {fovy}")));
             }
             let t = near_distance * (fovy.to_radians() / 2.0).tan();
             let r = t * width as f32 / height as f32;
@@ -485,13 +446,7 @@ impl Parser {
             let np_el = self.child(c, "NearPlane")?;
             let v = self.floats(np_el)?;
             if v.len() < 4 {
-                return Err(self.err(
-                    np_el,
-                    format!(
-                        "expected 4 numbers (left right bottom top), found {}",
-                        v.len()
-                    ),
-                ));
+                return Err(self.err(np_el, format!("expected 4 numbers (left right bottom top), found {}", v.len())));
             }
             if v.len() > 4 {
                 self.warnings.push(format!(
@@ -519,7 +474,7 @@ impl Parser {
         let num_samples = match c.child("NumSamples") {
             Some(el) => {
                 let n = self.f32_of(el)?;
-                if n < 1.0 || n > 1_000_000.0 {
+                if !(1.0..=1_000_000.0).contains(&n) {
                     return Err(self.err(el, format!("expected 1 to 1000000 samples, found {n}")));
                 }
                 n as u32
@@ -537,12 +492,7 @@ impl Parser {
         let left_handed = match c.attr("handedness") {
             None | Some("right") => false,
             Some("left") => true,
-            Some(other) => {
-                return Err(self.err(
-                    c,
-                    format!("handedness must be left or right, found `{other}`"),
-                ))
-            }
+            Some(other) => return Err(self.err(c, format!("handedness must be left or right, found `{other}`"))),
         };
         Ok(CameraDesc {
             id: self.id_attr(c),
@@ -563,13 +513,7 @@ impl Parser {
     fn tonemap(&self, t: &Element) -> Result<TonemapDesc, SceneError> {
         let tmo = self.child(t, "TMO")?;
         if tmo.text.trim() != "Photographic" {
-            return Err(self.err(
-                tmo,
-                format!(
-                    "only the Photographic operator is known, found `{}`",
-                    tmo.text.trim()
-                ),
-            ));
+            return Err(self.err(tmo, format!("only the Photographic operator is known, found `{}`", tmo.text.trim())));
         }
         let opts = self.child(t, "TMOOptions")?;
         let [key, burn_percent] = self.floats_n::<2>(opts)?;
@@ -586,17 +530,9 @@ impl Parser {
             }
         };
         if !(0.0..=100.0).contains(&burn_percent) || key <= 0.0 {
-            return Err(self.err(
-                opts,
-                "expected `key burn_percent` with key > 0 and burn in [0, 100]",
-            ));
+            return Err(self.err(opts, "expected `key burn_percent` with key > 0 and burn in [0, 100]"));
         }
-        Ok(TonemapDesc {
-            key,
-            burn_percent,
-            saturation,
-            gamma,
-        })
+        Ok(TonemapDesc { key, burn_percent, saturation, gamma })
     }
 
     fn material(&mut self, m: &Element) -> Result<MaterialDesc, SceneError> {
@@ -638,12 +574,9 @@ impl Parser {
                 MaterialKind::Plain
             }
             Some(other) => {
-                return Err(self.err(
-                    m,
-                    format!(
-                    "unknown material type `{other}` (expected mirror, conductor or dielectric)"
-                ),
-                ))
+                return Err(
+                    self.err(m, format!("unknown material type `{other}` (expected mirror, conductor or dielectric)"))
+                )
             }
         };
         let degamma = m.attr("degamma") == Some("true");
@@ -665,10 +598,7 @@ impl Parser {
     fn material_ref(&self, o: &Element, ctx: &GeometryContext) -> Result<usize, SceneError> {
         let el = self.child(o, "Material")?;
         let id = el.text.trim();
-        ctx.materials
-            .get(id)
-            .copied()
-            .ok_or_else(|| self.err(el, format!("unknown material id `{id}`")))
+        ctx.materials.get(id).copied().ok_or_else(|| self.err(el, format!("unknown material id `{id}`")))
     }
 
     fn object_extras(&mut self, o: &Element) {
@@ -686,22 +616,14 @@ impl Parser {
         let smooth = match o.attr("shadingMode") {
             None | Some("flat") => false,
             Some("smooth") => true,
-            Some(other) => {
-                return Err(self.err(
-                    o,
-                    format!("shadingMode must be smooth or flat, found `{other}`"),
-                ))
-            }
+            Some(other) => return Err(self.err(o, format!("shadingMode must be smooth or flat, found `{other}`"))),
         };
         let id = self.id_attr(o);
         let (faces_el, indices) = if o.name == "Triangle" {
             let el = self.child(o, "Indices")?;
             let idx = self.uints(el)?;
             if idx.len() != 3 {
-                return Err(self.err(
-                    el,
-                    format!("expected 3 vertex indices, found {}", idx.len()),
-                ));
+                return Err(self.err(el, format!("expected 3 vertex indices, found {}", idx.len())));
             }
             (el, idx)
         } else {
@@ -739,20 +661,14 @@ impl Parser {
             (el, self.uints(el)?)
         };
         if indices.len() % 3 != 0 {
-            return Err(self.err(
-                faces_el,
-                format!(
-                    "expected vertex index triples, found {} indices",
-                    indices.len()
-                ),
-            ));
+            return Err(self.err(faces_el, format!("expected vertex index triples, found {} indices", indices.len())));
         }
         let attr_offset = |name: &str| -> Result<i64, SceneError> {
             match faces_el.attr(name) {
                 None => Ok(0),
-                Some(v) => v.trim().parse().map_err(|_| {
-                    self.err(faces_el, format!("{name} must be an integer, found `{v}`"))
-                }),
+                Some(v) => {
+                    v.trim().parse().map_err(|_| self.err(faces_el, format!("{name} must be an integer, found `{v}`")))
+                }
             }
         };
         let vertex_offset = attr_offset("vertexOffset")?;
@@ -768,23 +684,22 @@ impl Parser {
             for (k, &raw) in tri.iter().enumerate() {
                 let vi = raw + vertex_offset - ctx.base;
                 if vi < 0 || vi as usize >= ctx.vertices.len() {
-                    return Err(self.err(faces_el, format!(
-                        "vertex index {raw} is out of range (VertexData has {} vertices, indexing is {}-based{})",
-                        ctx.vertices.len(), ctx.base,
-                        if vertex_offset != 0 { format!(", vertexOffset {vertex_offset}") } else { String::new() }
-                    )));
+                    return Err(self.err(
+                        faces_el,
+                        format!(
+                            "vertex index {raw} is out of range (VertexData has {} vertices, indexing is {}-based{})",
+                            ctx.vertices.len(),
+                            ctx.base,
+                            if vertex_offset != 0 { format!(", vertexOffset {vertex_offset}") } else { String::new() }
+                        ),
+                    ));
                 }
                 let next = positions.len() as u32;
                 out[k] = *remap.entry(vi).or_insert_with(|| {
                     positions.push(ctx.vertices[vi as usize]);
                     if has_uvs {
                         let ti = raw + texture_offset - ctx.base;
-                        uvs.push(
-                            ctx.texcoords
-                                .get(ti.max(0) as usize)
-                                .copied()
-                                .unwrap_or(Vec2::ZERO),
-                        );
+                        uvs.push(ctx.texcoords.get(ti.max(0) as usize).copied().unwrap_or(Vec2::ZERO));
                     }
                     next
                 });
@@ -813,30 +728,18 @@ impl Parser {
             return Err(self.err(c_el, "expected one vertex index"));
         };
         let vi = raw - ctx.base;
-        let center = *usize::try_from(vi)
-            .ok()
-            .and_then(|i| ctx.vertices.get(i))
-            .ok_or_else(|| {
-                self.err(
-                    c_el,
-                    format!(
-                        "vertex index {raw} is out of range (VertexData has {} vertices)",
-                        ctx.vertices.len()
-                    ),
-                )
-            })?;
+        let center = *usize::try_from(vi).ok().and_then(|i| ctx.vertices.get(i)).ok_or_else(|| {
+            self.err(
+                c_el,
+                format!("vertex index {raw} is out of range (VertexData has {} vertices)", ctx.vertices.len()),
+            )
+        })?;
         let r_el = self.child(o, "Radius")?;
         let radius = self.f32_of(r_el)?;
         if radius < 0.0 {
             return Err(self.err(r_el, "Radius must not be negative"));
         }
-        Ok(SphereDesc {
-            id: self.id_attr(o),
-            center,
-            radius,
-            material,
-            transform,
-        })
+        Ok(SphereDesc { id: self.id_attr(o), center, radius, material, transform })
     }
 
     fn instance(
@@ -849,26 +752,16 @@ impl Parser {
         instance_ids: &HashMap<String, usize>,
     ) -> Result<InstanceDesc, SceneError> {
         self.object_extras(o);
-        let base = o
-            .attr("baseMeshId")
-            .ok_or_else(|| self.err(o, "MeshInstance needs a baseMeshId attribute"))?
-            .trim();
+        let base = o.attr("baseMeshId").ok_or_else(|| self.err(o, "MeshInstance needs a baseMeshId attribute"))?.trim();
         // The base may itself be an instance; it then carries that instance's transform.
         let (mesh, base_material, base_transform) = if let Some(&m) = mesh_ids.get(base) {
             (m, meshes[m].material, meshes[m].transform)
         } else if let Some(&i) = instance_ids.get(base) {
-            (
-                instances[i].mesh,
-                instances[i].material,
-                instances[i].transform,
-            )
+            (instances[i].mesh, instances[i].material, instances[i].transform)
         } else {
-            return Err(self.err(
-                o,
-                format!(
-                    "unknown baseMeshId `{base}` (no Mesh or earlier MeshInstance has that id)"
-                ),
-            ));
+            return Err(
+                self.err(o, format!("unknown baseMeshId `{base}` (no Mesh or earlier MeshInstance has that id)"))
+            );
         };
         let reset = o.attr("resetTransform") == Some("true");
         let own = self.transform_list(o.child("Transformations"), ctx.transforms)?;
@@ -877,12 +770,7 @@ impl Parser {
             Some(_) => self.material_ref(o, ctx)?,
             None => base_material,
         };
-        Ok(InstanceDesc {
-            id: self.id_attr(o),
-            mesh,
-            material,
-            transform,
-        })
+        Ok(InstanceDesc { id: self.id_attr(o), mesh, material, transform })
     }
 }
 

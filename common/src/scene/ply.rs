@@ -51,34 +51,21 @@ pub fn read_ply(path: &Path) -> Result<PlyMesh, SceneError> {
     let ply = Parser::<DefaultElement>::new()
         .read_ply(&mut reader)
         .map_err(|e| err(format!("malformed or truncated PLY: {e}")))?;
-    let vertices = ply
-        .payload
-        .get("vertex")
-        .ok_or_else(|| err("PLY has no `vertex` element".into()))?;
-    let faces = ply
-        .payload
-        .get("face")
-        .ok_or_else(|| err("PLY has no `face` element".into()))?;
+    let vertices = ply.payload.get("vertex").ok_or_else(|| err("PLY has no `vertex` element".into()))?;
+    let faces = ply.payload.get("face").ok_or_else(|| err("PLY has no `face` element".into()))?;
 
     let get = |v: &DefaultElement, key: &str, i: usize| -> Result<Option<f32>, SceneError> {
         match v.get(key) {
             None => Ok(None),
             Some(p) => {
-                let x = scalar(p)
-                    .ok_or_else(|| err(format!("vertex {i}: property `{key}` is not a scalar")))?
-                    as f32;
+                let x = scalar(p).ok_or_else(|| err(format!("vertex {i}: property `{key}` is not a scalar")))? as f32;
                 Ok(Some(x))
             }
         }
     };
-    let mut mesh = PlyMesh {
-        positions: Vec::with_capacity(vertices.len()),
-        ..Default::default()
-    };
+    let mut mesh = PlyMesh { positions: Vec::with_capacity(vertices.len()), ..Default::default() };
     let has_normals = vertices.first().is_some_and(|v| v.contains_key("nx"));
-    let has_uvs = vertices
-        .first()
-        .is_some_and(|v| v.contains_key("u") || v.contains_key("s"));
+    let has_uvs = vertices.first().is_some_and(|v| v.contains_key("u") || v.contains_key("s"));
     let mut normals = Vec::new();
     let mut uvs = Vec::new();
     for (i, v) in vertices.iter().enumerate() {
@@ -89,8 +76,7 @@ pub fn read_ply(path: &Path) -> Result<PlyMesh, SceneError> {
             }
             Ok(x)
         };
-        mesh.positions
-            .push(Vec3::new(coord("x")?, coord("y")?, coord("z")?));
+        mesh.positions.push(Vec3::new(coord("x")?, coord("y")?, coord("z")?));
         if has_normals {
             // A NaN normal is repaired later (the face normal is used), not rejected.
             let n = Vec3::new(
@@ -118,12 +104,9 @@ pub fn read_ply(path: &Path) -> Result<PlyMesh, SceneError> {
             .get("vertex_indices")
             .or_else(|| f.get("vertex_index"))
             .ok_or_else(|| err(format!("face {i} has no vertex_indices list")))?;
-        let idx = index_list(list)
-            .ok_or_else(|| err(format!("face {i}: vertex_indices is not an integer list")))?;
+        let idx = index_list(list).ok_or_else(|| err(format!("face {i}: vertex_indices is not an integer list")))?;
         if let Some(&bad) = idx.iter().find(|&&k| k < 0 || k >= n) {
-            return Err(err(format!(
-                "face {i}: vertex index {bad} out of range (the file has {n} vertices)"
-            )));
+            return Err(err(format!("face {i}: vertex index {bad} out of range (the file has {n} vertices)")));
         }
         let idx: Vec<u32> = idx.iter().map(|&k| k as u32).collect();
         match idx.len() {
@@ -132,11 +115,7 @@ pub fn read_ply(path: &Path) -> Result<PlyMesh, SceneError> {
                 mesh.triangles.push([idx[0], idx[1], idx[2]]);
                 mesh.triangles.push([idx[0], idx[2], idx[3]]);
             }
-            k => {
-                return Err(err(format!(
-                    "face {i} has {k} vertices; only triangles and quads are supported"
-                )))
-            }
+            k => return Err(err(format!("face {i} has {k} vertices; only triangles and quads are supported"))),
         }
     }
     Ok(mesh)
@@ -154,11 +133,7 @@ mod tests {
     }
 
     fn binary(little: bool) -> Vec<u8> {
-        let fmt = if little {
-            "binary_little_endian"
-        } else {
-            "binary_big_endian"
-        };
+        let fmt = if little { "binary_little_endian" } else { "binary_big_endian" };
         let mut b = format!(
             "ply\nformat {fmt} 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n\
              property float nx\nproperty float ny\nproperty float nz\nproperty float u\nproperty float v\n\
@@ -168,20 +143,12 @@ mod tests {
         let verts = [[0.0f32, 0., 0.], [1., 0., 0.], [1., 1., 0.], [0., 1., 0.]];
         for v in verts {
             for x in v.iter().chain(&[0.0f32, 0., 1.]).chain(&[v[0], v[1]]) {
-                b.extend(if little {
-                    x.to_le_bytes()
-                } else {
-                    x.to_be_bytes()
-                });
+                b.extend(if little { x.to_le_bytes() } else { x.to_be_bytes() });
             }
         }
         b.push(4);
         for i in [0i32, 1, 2, 3] {
-            b.extend(if little {
-                i.to_le_bytes()
-            } else {
-                i.to_be_bytes()
-            });
+            b.extend(if little { i.to_le_bytes() } else { i.to_be_bytes() });
         }
         b
     }
@@ -222,9 +189,7 @@ mod tests {
         let p = write(d.path(), "t.ply", &b);
         let e = read_ply(&p).unwrap_err().to_string();
         assert!(e.contains("t.ply") && e.contains("truncated"), "{e}");
-        let e = read_ply(&d.path().join("none.ply"))
-            .unwrap_err()
-            .to_string();
+        let e = read_ply(&d.path().join("none.ply")).unwrap_err().to_string();
         assert!(e.contains("none.ply") && e.contains("cannot open"), "{e}");
     }
 

@@ -1,0 +1,30 @@
+//! Docker cannot run here, so the compose file is checked by parsing it: the services,
+//! the binaries they run and the flags they pass must be the ones the tests exercise.
+
+mod support;
+
+use yaml_rust2::YamlLoader;
+
+fn command(service: &yaml_rust2::Yaml) -> Vec<String> {
+    service["command"].as_vec().expect("a command list").iter().map(|v| v.as_str().unwrap().to_string()).collect()
+}
+
+#[test]
+fn compose_file_runs_our_binaries_with_real_flags() {
+    let text = std::fs::read_to_string(support::repo().join("docker-compose.yml")).unwrap();
+    let docs = YamlLoader::load_from_str(&text).expect("docker-compose.yml is valid YAML");
+    let services = &docs[0]["services"];
+    let server = command(&services["server"]);
+    let worker = command(&services["worker"]);
+    assert_eq!(server[0], "tessera-server");
+    assert_eq!(worker[0], "tessera-worker");
+    // Every flag given in the file is one that the binaries accept.
+    use clap::CommandFactory;
+    let _ = tessera_server::Config::command().try_get_matches_from(&server).expect("server flags parse");
+    let _ = tessera_worker::Config::command().try_get_matches_from(&worker).expect("worker flags parse");
+    assert!(services["worker"]["depends_on"].as_vec().unwrap().iter().any(|s| s.as_str() == Some("server")));
+    let dockerfile = std::fs::read_to_string(support::repo().join("Dockerfile")).unwrap();
+    for b in ["tessera-server", "tessera-worker"] {
+        assert!(dockerfile.contains(b), "the Dockerfile does not build {b}");
+    }
+}

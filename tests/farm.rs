@@ -1,0 +1,271 @@
+//! End to end through the farm: submit over REST, poll, download, and compare with
+//! `tessera render` bit for bit; workers killed mid-tile and a server restarted mid-job
+//! lose nothing; bad uploads get the right status and a clear message.
+
+mod support;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+use support::*;
+use ureq::unversioned::multipart::{Form, Part};
+
+const SHOWCASE: &str = "scenes/demo/showcase.xml";
+const IMAGES: [&str; 2] = ["showcase_front", "showcase_top"];
+
+fn direct_render(scene: &Path, out: &Path) {
+    tessera(&["render", scene.to_str().unwrap(), "--out", out.to_str().unwrap(), "--exr"]);
+}
+
+fn assert_same_files(a: &Path, b: &Path, names: &[&str]) {
+    for n in names {
+        for ext in ["exr", "png"] {
+            let fa = std::fs::read(a.join(format!("{n}.{ext}"))).unwrap();
+            let fb = std::fs::read(b.join(format!("{n}.{ext}"))).unwrap();
+            assert!(fa == fb, "{n}.{ext} differs between {} and {}", a.display(), b.display());
+        }
+    }
+}
+
+fn submit(server: &Server, scene: &Path, tile_size: Option<u32>) -> String {
+    let mut args = vec!["submit".to_string(), scene.display().to_string(), "--server".into(), server.url.clone()];
+    if let Some(t) = tile_size {
+        args.extend(["--tile-size".into(), t.to_string()]);
+    }
+    let out = tessera(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    out.lines().next().unwrap().trim().to_string()
+}
+
+fn fetch(server: &Server, job: &str, out: &Path) {
+    tessera(&["fetch", job, "--out", out.to_str().unwrap(), "--server", &server.url]);
+}
+
+#[test]
+fn farm_output_is_bit_identical_to_direct_render() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = repo().join(SHOWCASE);
+    let direct = tmp.path().join("direct");
+    direct_render(&scene, &direct);
+
+    // One local worker, the server's own tile size, through `tessera submit --wait`.
+    {
+        let server = Server::start(&tmp.path().join("data1"), 1, &[]);
+        let out = tmp.path().join("farm1");
+        tessera(&["submit", scene.to_str().unwrap(), "--server", &server.url, "--wait", out.to_str().unwrap()]);
+        assert_same_files(&direct, &out, &IMAGES);
+    }
+    // Three workers and two tile sizes that do not divide the images.
+    let server = Server::start(&tmp.path().join("data3"), 3, &[]);
+    for tile in [16, 40] {
+        let job = submit(&server, &scene, Some(tile));
+        server.wait_state(&job, "done", Duration::from_secs(120));
+        let out = tmp.path().join(format!("farm3-{tile}"));
+        fetch(&server, &job, &out);
+        assert_same_files(&direct, &out, &IMAGES);
+    }
+}
+
+/// A slower variant of the demo scene, so that there is time to kill things mid-job.
+fn slow_scene(dir: &Path) -> PathBuf {
+    let src = repo().join("scenes/demo");
+    std::fs::create_dir_all(dir.join("ply")).unwrap();
+    for f in ["ply/icosahedron.ply", "ply/box.ply"] {
+        std::fs::copy(src.join(f), dir.join(f)).unwrap();
+    }
+    let xml = std::fs::read_to_string(src.join("showcase.xml"))
+        .unwrap()
+        .replace("<NumSamples>4</NumSamples>", "<NumSamples>96</NumSamples>")
+        .replace("<ImageResolution>640 360</ImageResolution>", "<ImageResolution>256 144</ImageResolution>")
+        .replace("<ImageResolution>360 360</ImageResolution>", "<ImageResolution>96 96</ImageResolution>");
+    let p = dir.join("slow.xml");
+    std::fs::write(&p, xml).unwrap();
+    p
+}
+
+fn start_worker(url: &str, cache: &Path) -> Child {
+    Command::new(bin("tessera-worker"))
+        .args(["--server", url, "--threads", "1", "--cache"])
+        .arg(cache)
+        .env("RUST_LOG", "error")
+        .spawn()
+        .expect("start tessera-worker")
+}
+
+fn tiles_done(server: &Server, job: &str) -> u64 {
+    server.json(&format!("/api/v1/jobs/{job}"))["tiles_done"].as_u64().unwrap()
+}
+
+fn wait_for_tiles(server: &Server, job: &str, n: u64) {
+    let start = Instant::now();
+    while tiles_done(server, job) < n {
+        assert!(start.elapsed() < Duration::from_secs(60), "no progress on {job}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+#[test]
+fn killed_worker_and_restarted_server_lose_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = slow_scene(&tmp.path().join("scene"));
+    let direct = tmp.path().join("direct");
+    direct_render(&scene, &direct);
+    let cache = tmp.path().join("cache");
+    let data = tmp.path().join("data");
+    let listen = format!("127.0.0.1:{}", free_port());
+    let args = ["--lease-ms", "600", "--tile-size", "32"];
+    // A fixed port, so that the same worker finds the restarted server.
+    let server = Server::start_at(&data, &listen, 0, &args);
+    let job = submit(&server, &scene, None);
+    let total = server.json(&format!("/api/v1/jobs/{job}"))["tiles_total"].as_u64().unwrap();
+    assert!(total > 20, "the test needs many tiles, got {total}");
+
+    // Two workers; kill one in the middle of its work.
+    let mut w1 = start_worker(&server.url, &cache);
+    let mut w2 = start_worker(&server.url, &cache);
+    wait_for_tiles(&server, &job, 4);
+    w1.kill().unwrap();
+    w1.wait().unwrap();
+
+    // Kill the server itself mid-job (no clean shutdown), start it again on the same data.
+    wait_for_tiles(&server, &job, total / 3);
+    let mut server = server;
+    server.kill();
+    let before = tiles_done_on_disk(&data);
+    let server = Server::start_at(&data, &listen, 0, &args);
+    let after = tiles_done(&server, &job);
+    assert!(after >= before && after > 0, "finished tiles were lost: {before} before, {after} after the restart");
+    // w2 re-registers with the new server and finishes the job alone.
+    server.wait_state(&job, "done", Duration::from_secs(180));
+    let out = tmp.path().join("farm");
+    fetch(&server, &job, &out);
+    assert_same_files(&direct, &out, &IMAGES);
+    w2.kill().unwrap();
+    let _ = w2.wait();
+}
+
+fn tiles_done_on_disk(data: &Path) -> u64 {
+    std::fs::read_dir(data.join("jobs"))
+        .unwrap()
+        .map(|j| std::fs::read_dir(j.unwrap().path().join("tiles")).map(|d| d.count()).unwrap_or(0) as u64)
+        .sum()
+}
+
+fn post_form(server: &Server, form: Form) -> (u16, serde_json::Value) {
+    let (code, body) = http(agent().post(&format!("{}/api/v1/jobs", server.url)).send(form));
+    (code, serde_json::from_slice(&body).unwrap_or(serde_json::Value::Null))
+}
+
+#[test]
+fn bad_uploads_get_clear_errors_and_the_server_keeps_serving() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 1, &["--max-upload-mb", "2", "--max-job-mb", "3"]);
+    let demo = repo().join("scenes/demo");
+    let xml = std::fs::read(demo.join("showcase.xml")).unwrap();
+    let ico = std::fs::read(demo.join("ply/icosahedron.ply")).unwrap();
+    let bx = std::fs::read(demo.join("ply/box.ply")).unwrap();
+
+    // Malformed XML: 422 naming the line.
+    let (code, v) = post_form(
+        &server,
+        Form::new().part("scene", Part::bytes(b"<Scene>\n<Cameras>\n</Scene>").file_name("bad.xml")),
+    );
+    assert_eq!(code, 422, "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains("bad.xml:3"), "{v}");
+
+    // A missing PLY: 422 listing it.
+    let (code, v) = post_form(
+        &server,
+        Form::new()
+            .part("scene", Part::bytes(&xml).file_name("showcase.xml"))
+            .part("assets", Part::bytes(&ico).file_name("ply/icosahedron.ply")),
+    );
+    assert_eq!(code, 422, "{v}");
+    assert_eq!(v["error"]["code"], "missing_files");
+    assert_eq!(v["error"]["details"]["missing"][0]["path"], "ply/box.ply", "{v}");
+
+    // A path escaping the job: 400.
+    let (code, v) = post_form(
+        &server,
+        Form::new()
+            .part("scene", Part::bytes(&xml).file_name("showcase.xml"))
+            .part("assets", Part::bytes(&bx).file_name("../../etc/box.ply")),
+    );
+    assert_eq!(code, 400, "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains(".."), "{v}");
+
+    // An archive that unpacks past the job limit (a bomb small enough to upload): 413.
+    let mut bomb = Vec::new();
+    {
+        let mut gz = flate2::write::GzEncoder::new(&mut bomb, flate2::Compression::best());
+        let mut t = tar::Builder::new(&mut gz);
+        let zeros = vec![0u8; 8 << 20];
+        let mut h = tar::Header::new_gnu();
+        h.set_size(zeros.len() as u64);
+        h.set_mode(0o644);
+        h.set_cksum();
+        t.append_data(&mut h, "zeros.bin", zeros.as_slice()).unwrap();
+        t.finish().unwrap();
+        drop(t);
+        gz.finish().unwrap();
+    }
+    assert!(bomb.len() < 1 << 20);
+    let (code, v) = post_form(&server, Form::new().part("bundle", Part::bytes(&bomb).file_name("bomb.tar.gz")));
+    assert_eq!(code, 413, "{v}");
+
+    // An upload over the request limit: 413.
+    let big = vec![b' '; 3 << 20];
+    let (code, v) = post_form(&server, Form::new().part("scene", Part::bytes(&big).file_name("big.xml")));
+    assert_eq!(code, 413, "{v}");
+
+    // Unknown job and image: 404 with a JSON error.
+    let (code, body) = server.get("/api/v1/jobs/nope");
+    assert_eq!(code, 404);
+    let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+    assert_eq!(v["error"]["code"], "not_found");
+
+    // A good job as a zip bundle still renders after all of that.
+    let mut zip_bytes = std::io::Cursor::new(Vec::new());
+    {
+        let mut z = zip::ZipWriter::new(&mut zip_bytes);
+        let o = zip::write::SimpleFileOptions::default();
+        for (name, data) in [("showcase.xml", &xml), ("ply/icosahedron.ply", &ico), ("ply/box.ply", &bx)] {
+            z.start_file(name, o).unwrap();
+            std::io::Write::write_all(&mut z, data).unwrap();
+        }
+        z.finish().unwrap();
+    }
+    let (code, v) =
+        post_form(&server, Form::new().part("bundle", Part::bytes(zip_bytes.get_ref()).file_name("scene.zip")));
+    assert_eq!(code, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    assert_eq!(v["images"], serde_json::json!(IMAGES));
+    server.wait_state(&id, "done", Duration::from_secs(120));
+    let (code, png) = server.get(&format!("/api/v1/jobs/{id}/images/showcase_top.png"));
+    assert_eq!(code, 200);
+    assert_eq!(&png[1..4], b"PNG");
+    let (code, _) = server.get(&format!("/api/v1/jobs/{id}/images/nothing.png"));
+    assert_eq!(code, 404);
+}
+
+#[test]
+fn cancel_stops_handing_out_tiles() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = slow_scene(&tmp.path().join("scene"));
+    let server = Server::start(&tmp.path().join("data"), 0, &["--tile-size", "16"]);
+    let job = submit(&server, &scene, None);
+    let (code, body) = http(agent().delete(&format!("{}/api/v1/jobs/{job}", server.url)).call());
+    assert_eq!(code, 200, "{}", String::from_utf8_lossy(&body));
+    let mut w = start_worker(&server.url, &tmp.path().join("cache"));
+    std::thread::sleep(Duration::from_millis(800));
+    let v = server.json(&format!("/api/v1/jobs/{job}"));
+    assert_eq!(v["state"], "cancelled");
+    assert_eq!(v["tiles_done"], 0);
+    let (code, _) = server.get(&format!("/api/v1/jobs/{job}/images/showcase_front.png"));
+    assert_eq!(code, 409);
+    w.kill().unwrap();
+    let _ = w.wait();
+}

@@ -1,0 +1,94 @@
+//! The tracer against the course's reference images, at full size: every HW1–HW2 scene
+//! with its assets renders, and those with a reference are held to it (8-bit against
+//! 8-bit: mean absolute difference ≤ 1.5/255 and ≥ 99% of pixels within 8/255). On
+//! failure the render, the reference and a false-colour difference land in target/.
+
+mod support;
+
+use std::path::Path;
+use support::*;
+use tessera_common::compare::{diff_ldr, diff_picture, read_png};
+
+/// Scenes with a course reference: (scene, reference), both relative to the course folder.
+const REFERENCED: &[(&str, &str)] = &[
+    ("hw1/simple.xml", "hw1/simple.png"),
+    ("hw1/two_spheres.xml", "hw1/two_spheres.png"),
+    ("hw1/spheres.xml", "hw1/spheres.png"),
+    ("hw1/bunny.xml", "hw1/bunny.png"),
+    ("hw1/cornellbox_recursive.xml", "hw1/cornellbox_recursive.png"),
+    ("hw1/scienceTree.xml", "hw1/scienceTree.png"),
+    ("2019/hw5/inputs/cube_point.xml", "2019/hw5/outputs/cube_point.png"),
+];
+
+/// HW1–HW2-kind scenes whose assets are all present: they must load and render.
+const RENDER_ONLY: &[&str] = &[
+    "hw1/berserker.xml",
+    "hw1/car.xml",
+    "hw1/cornellbox.xml",
+    "hw1/mirror_spheres.xml",
+    "hw1/simple_reflectance.xml",
+    "hw1/tower.xml",
+    "hw1/windmill.xml",
+    "2021/simple.xml",
+    "2021/simple_transform.xml",
+    "2021/spheres.xml",
+    "2021/spheres_recursive.xml",
+    "2021/two_spheres.xml",
+    "2021/cornellbox.xml",
+    "2021/cornellbox_recursive.xml",
+    "2021/bunny.xml",
+    "2021/ellipsoids.xml",
+    "2021/low_poly.xml",
+    "2021/windmill.xml",
+    "2021/berserker.xml",
+    "2021/car.xml",
+    "2021/tower.xml",
+    "2021/cube_point.xml",
+];
+
+fn out_dir(name: &str) -> std::path::PathBuf {
+    let d = repo().join("target/test-output").join(name);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn first_png(dir: &Path) -> std::path::PathBuf {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|e| e == "png") && !p.to_string_lossy().ends_with("_diff.png"))
+        .expect("a rendered PNG")
+}
+
+#[test]
+fn course_references_are_matched() {
+    let Some(root) = course_scenes() else { return };
+    let mut failures = Vec::new();
+    let mut report = String::new();
+    for (scene, reference) in REFERENCED {
+        let name = Path::new(scene).file_stem().unwrap().to_string_lossy().into_owned();
+        let out = out_dir(&format!("reference-{name}"));
+        tessera(&["render", root.join(scene).to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        let ours = read_png(&first_png(&out)).unwrap();
+        let theirs = read_png(&root.join(reference)).unwrap();
+        let d = diff_ldr(&ours, &theirs).unwrap();
+        report.push_str(&format!("{scene}: {d}\n"));
+        if d.mean_abs > 1.5 || d.within_8 < 0.99 {
+            let dp = out.join(format!("{name}_diff.png"));
+            diff_picture(&ours, &theirs).write(&dp).unwrap();
+            std::fs::copy(root.join(reference), out.join(format!("{name}_reference.png"))).unwrap();
+            failures.push(format!("{scene}: {d} (limit: mean ≤ 1.5/255, ≥ 99% within 8/255); see {}", dp.display()));
+        }
+    }
+    eprintln!("{report}");
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+#[test]
+fn every_hw1_hw2_scene_renders() {
+    let Some(root) = course_scenes() else { return };
+    for scene in RENDER_ONLY {
+        let out = out_dir("render-all");
+        tessera(&["render", root.join(scene).to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    }
+}

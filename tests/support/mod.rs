@@ -1,0 +1,135 @@
+//! Shared helpers of the end-to-end tests: where the course scenes are, running the
+//! `tessera` binaries, and a server on loopback started (and killed) by the test.
+
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// `../shared/scenes/ceng795`, or `None` (with a notice) outside CI when it is missing.
+/// Under CI=true a missing folder fails the test.
+pub fn course_scenes() -> Option<PathBuf> {
+    let p = repo().join("../shared/scenes/ceng795");
+    if p.join("INDEX.md").exists() {
+        return Some(p);
+    }
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("CI=true but the course scenes are missing at {}", p.display());
+    }
+    eprintln!("notice: {} is missing; skipping", p.display());
+    None
+}
+
+pub fn bin(name: &str) -> PathBuf {
+    match name {
+        "tessera" => PathBuf::from(env!("CARGO_BIN_EXE_tessera")),
+        "tessera-server" => PathBuf::from(env!("CARGO_BIN_EXE_tessera-server")),
+        "tessera-worker" => PathBuf::from(env!("CARGO_BIN_EXE_tessera-worker")),
+        _ => panic!("unknown binary {name}"),
+    }
+}
+
+/// Runs `tessera ARGS`, panicking with its output if it fails.
+pub fn tessera(args: &[&str]) -> String {
+    let out = Command::new(bin("tessera")).args(args).output().expect("run tessera");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "tessera {args:?} failed:\n{text}");
+    text
+}
+
+pub struct Server {
+    pub child: Child,
+    pub url: String,
+    pub data: PathBuf,
+}
+
+impl Server {
+    /// Starts `tessera-server` on a free loopback port with `workers` local workers.
+    pub fn start(data: &Path, workers: usize, extra: &[&str]) -> Server {
+        Self::start_at(data, "127.0.0.1:0", workers, extra)
+    }
+
+    /// Starts `tessera-server` on `listen`; returns once it is accepting connections.
+    pub fn start_at(data: &Path, listen: &str, workers: usize, extra: &[&str]) -> Server {
+        let mut child = Command::new(bin("tessera-server"))
+            .args(["--listen", listen, "--data"])
+            .arg(data)
+            .args(["--workers", &workers.to_string(), "--threads", "1"])
+            .args(extra)
+            .env("TESSERA_WORKER_BIN", bin("tessera-worker"))
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("start tessera-server");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().expect("stdout")).read_line(&mut line).expect("read the banner");
+        let url = line
+            .split_whitespace()
+            .find(|w| w.starts_with("http://"))
+            .unwrap_or_else(|| panic!("no address in the server's banner: {line}"))
+            .to_string();
+        Server { child, url, data: data.to_path_buf() }
+    }
+
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    pub fn get(&self, path: &str) -> (u16, Vec<u8>) {
+        http(agent().get(&format!("{}{path}", self.url)).call())
+    }
+
+    pub fn json(&self, path: &str) -> serde_json::Value {
+        let (code, body) = self.get(path);
+        assert_eq!(code, 200, "GET {path}: {}", String::from_utf8_lossy(&body));
+        serde_json::from_slice(&body).expect("json")
+    }
+
+    /// Polls a job until it reaches `state`, failing after `timeout`.
+    pub fn wait_state(&self, job: &str, state: &str, timeout: Duration) -> serde_json::Value {
+        let start = Instant::now();
+        loop {
+            let v = self.json(&format!("/api/v1/jobs/{job}"));
+            if v["state"] == state {
+                return v;
+            }
+            assert!(
+                !matches!(v["state"].as_str(), Some("failed") | Some("cancelled")) || state == v["state"],
+                "job {job} ended as {}: {v}",
+                v["state"]
+            );
+            assert!(start.elapsed() < timeout, "job {job} did not reach {state} in {timeout:?}: {v}");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// Status and body of a request, whatever the status.
+pub fn http(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> (u16, Vec<u8>) {
+    match r {
+        Ok(mut resp) => {
+            let code = resp.status().as_u16();
+            (code, resp.body_mut().with_config().limit(u64::MAX).read_to_vec().unwrap_or_default())
+        }
+        Err(ureq::Error::StatusCode(code)) => (code, Vec::new()),
+        Err(e) => panic!("request failed: {e}"),
+    }
+}
+
+pub fn agent() -> ureq::Agent {
+    ureq::Agent::config_builder().http_status_as_error(false).build().into()
+}
