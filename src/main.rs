@@ -12,6 +12,7 @@ use tessera_common::image::finish_outputs;
 use tessera_common::HdrImage;
 use tessera_common::{load_scene, render_image, World};
 
+mod bench;
 mod client;
 
 #[derive(Parser)]
@@ -49,6 +50,16 @@ enum Command {
         #[arg(long)]
         diff: Option<PathBuf>,
     },
+    /// Benchmarks. `--rays`: closest-hit and occlusion throughput of each scene's primary
+    /// rays, one thread and all threads, with the BVH build time.
+    Bench {
+        scenes: Vec<PathBuf>,
+        #[arg(long)]
+        rays: bool,
+        /// Runs per measurement; the best is reported.
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+    },
     #[command(flatten)]
     Farm(client::FarmCommand),
 }
@@ -61,6 +72,7 @@ fn main() -> std::process::ExitCode {
     let result = match Cli::parse().command {
         Command::Render { scene, out, camera, threads, exr } => render(scene, out, camera, threads, exr),
         Command::Compare { image, reference, diff } => compare(&image, &reference, diff.as_deref()),
+        Command::Bench { scenes, rays, reps } => bench(&scenes, rays, reps),
         Command::Farm(cmd) => client::run(cmd),
     };
     match result {
@@ -71,6 +83,29 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+fn bench(scenes: &[PathBuf], rays: bool, reps: usize) -> Result<()> {
+    if !rays {
+        bail!("the sample-count ladder harness is not implemented yet; `tessera bench --rays SCENE...` measures traversal");
+    }
+    println!("| scene | triangles | instances | BVH build (s) | primary Mrays/s 1 thread | all threads | shadow Mrays/s 1 thread | all threads |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for s in scenes {
+        let b = bench::ray_bench(s, reps.max(1))?;
+        println!(
+            "| {} | {} | {} | {:.3} | {:.2} | {:.2} | {:.2} | {:.2} |",
+            s.display(),
+            b.triangles,
+            b.instances,
+            b.build_s,
+            b.primary_1t,
+            b.primary_nt,
+            b.shadow_1t,
+            b.shadow_nt
+        );
+    }
+    Ok(())
 }
 
 fn compare(image: &Path, reference: &Path, diff: Option<&Path>) -> Result<()> {

@@ -48,11 +48,24 @@ fn affine(m: &Mat4) -> Affine3A {
 }
 
 impl World {
+    /// Builds the world; a scene that uses a feature not rendered yet is an error naming it.
     pub fn build(desc: &SceneDesc) -> Result<World, SceneError> {
         if !desc.unsupported.is_empty() {
             return Err(SceneError::Unsupported { file: desc.file.clone(), feature: desc.unsupported.join("; ") });
         }
+        Self::build_inner(desc, Vec::new())
+    }
+
+    /// Builds the world without the features not rendered yet, each listed in the
+    /// warnings: for benchmarks of geometry and traversal, never for images.
+    pub fn build_without_unsupported(desc: &SceneDesc) -> Result<World, SceneError> {
+        let dropped = desc.unsupported.iter().map(|u| format!("not rendered: {u}")).collect();
+        Self::build_inner(desc, dropped)
+    }
+
+    fn build_inner(desc: &SceneDesc, extra_warnings: Vec<String>) -> Result<World, SceneError> {
         let mut warnings = desc.warnings.clone();
+        warnings.extend(extra_warnings);
         let materials = desc
             .materials
             .iter()

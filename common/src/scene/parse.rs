@@ -781,3 +781,137 @@ struct GeometryContext<'a> {
     materials: &'a HashMap<String, usize>,
     transforms: &'a HashMap<String, Mat4>,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CAMERA: &str = r#"<Cameras><Camera id="1"><Position>0 0 0</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>
+        <NearPlane>-1 1 -1 1</NearPlane><NearDistance>1</NearDistance><ImageResolution>8 8</ImageResolution>
+        <ImageName>a.png</ImageName></Camera></Cameras>"#;
+    const MATERIAL: &str =
+        r#"<Materials><Material id="1"><DiffuseReflectance>1 1 1</DiffuseReflectance></Material></Materials>"#;
+
+    fn scene(body: &str) -> String {
+        format!("<Scene>\n{CAMERA}\n{MATERIAL}\n<VertexData>0 0 0  1 0 0  0 1 0</VertexData>\n{body}\n</Scene>")
+    }
+
+    fn err(text: &str) -> String {
+        parse_scene(Path::new("t.xml"), text).unwrap_err().to_string()
+    }
+
+    fn has(e: &str, parts: &[&str]) {
+        for p in parts {
+            assert!(e.contains(p), "`{e}` lacks `{p}`");
+        }
+    }
+
+    #[test]
+    fn a_good_scene_parses() {
+        let d = parse_scene(
+            Path::new("t.xml"),
+            &scene("<Objects><Mesh id=\"1\"><Material>1</Material><Faces>1 2 3</Faces></Mesh></Objects>"),
+        )
+        .unwrap();
+        assert_eq!(d.meshes[0].triangles, vec![[0, 1, 2]]);
+        assert!(d.warnings.is_empty(), "{:?}", d.warnings);
+    }
+
+    #[test]
+    fn unknown_ids_are_named() {
+        has(
+            &err(&scene("<Objects><Mesh id=\"1\"><Material>7</Material><Faces>1 2 3</Faces></Mesh></Objects>")),
+            &["t.xml:", "Material", "unknown material id `7`"],
+        );
+        has(
+            &err(&scene("<Objects><Mesh id=\"1\"><Material>1</Material><Transformations>t9</Transformations><Faces>1 2 3</Faces></Mesh></Objects>")),
+            &["unknown transformation `t9`"],
+        );
+        has(&err(&scene("<Objects><MeshInstance id=\"2\" baseMeshId=\"5\"/></Objects>")), &["unknown baseMeshId `5`"]);
+    }
+
+    #[test]
+    fn vertex_indices_out_of_range_are_errors() {
+        has(
+            &err(&scene("<Objects><Mesh id=\"1\"><Material>1</Material><Faces>1 2 4</Faces></Mesh></Objects>")),
+            &["vertex index 4 is out of range", "3 vertices"],
+        );
+        has(&err(&scene("<Objects><Sphere id=\"1\"><Material>1</Material><Center>9</Center><Radius>1</Radius></Sphere></Objects>")), &["vertex index 9"]);
+        has(
+            &err(&scene("<Objects><Mesh id=\"1\"><Material>1</Material><Faces>1 2</Faces></Mesh></Objects>")),
+            &["triples"],
+        );
+    }
+
+    #[test]
+    fn numbers_must_be_finite_numbers() {
+        has(
+            &err(&scene("<BackgroundColor>0 x 0</BackgroundColor>")),
+            &["BackgroundColor", "expected a number, found `x`"],
+        );
+        has(&err(&scene("<BackgroundColor>0 NaN 0</BackgroundColor>")), &["finite"]);
+        has(&err(&scene("<BackgroundColor>0 inf 0</BackgroundColor>")), &["finite"]);
+        has(&err(&scene("<BackgroundColor>0 0</BackgroundColor>")), &["expected 3 numbers, found 2"]);
+    }
+
+    #[test]
+    fn cameras_are_checked() {
+        let bad = |from: &str, to: &str| err(&scene("").replace(from, to));
+        has(&bad("<Gaze>0 0 -1</Gaze>", "<Gaze>0 0 0</Gaze>"), &["gaze direction has zero length"]);
+        has(&bad("<Up>0 1 0</Up>", "<Up>0 0 2</Up>"), &["parallel"]);
+        has(&bad("8 8</ImageResolution>", "0 8</ImageResolution>"), &["ImageResolution", "positive"]);
+        let d = parse_scene(
+            Path::new("t.xml"),
+            &scene("").replace("8 8</ImageResolution>", "100000 50000</ImageResolution>"),
+        )
+        .unwrap();
+        assert_eq!((d.cameras[0].width, d.cameras[0].height), (MAX_IMAGE_SIDE, MAX_IMAGE_SIDE / 2));
+        assert!(d.warnings.iter().any(|w| w.contains("capped")));
+    }
+
+    #[test]
+    fn zero_rotation_axis_is_an_error() {
+        has(
+            &err(&scene("<Transformations><Rotation id=\"1\">180 0 0 0</Rotation></Transformations>")),
+            &["Rotation", "axis is zero"],
+        );
+    }
+
+    #[test]
+    fn missing_ply_names_both_files() {
+        let e = err(&scene(
+            "<Objects><Mesh id=\"1\"><Material>1</Material><Faces plyFile=\"ply/none.ply\"/></Mesh></Objects>",
+        ));
+        has(&e, &["t.xml:", "Faces", "none.ply", "cannot open"]);
+    }
+
+    #[test]
+    fn malformed_xml_and_wrong_root() {
+        has(&err("<Scene><Cameras></Scene>"), &["t.xml:1:", "malformed XML"]);
+        has(&err("<Stage/>"), &["root element must be <Scene>"]);
+    }
+
+    #[test]
+    fn unknown_elements_warn_once_and_unsupported_features_fail_the_build() {
+        let d =
+            parse_scene(Path::new("t.xml"), &scene("<Fog>1</Fog><Fog>2</Fog><Lights><SpotLight id=\"1\"/></Lights>"))
+                .unwrap();
+        assert_eq!(d.warnings.iter().filter(|w| w.contains("Fog")).count(), 1);
+        let e = crate::World::build(&d).unwrap_err().to_string();
+        has(&e, &["unsupported feature", "SpotLight", "line"]);
+    }
+
+    #[test]
+    fn transformations_apply_in_the_order_written() {
+        let d = parse_scene(
+            Path::new("t.xml"),
+            &scene(
+                "<Transformations><Translation id=\"1\">1 0 0</Translation><Scaling id=\"1\">2 2 2</Scaling></Transformations>
+                 <Objects><Mesh id=\"1\"><Material>1</Material><Transformations>t1 s1</Transformations><Faces>1 2 3</Faces></Mesh></Objects>",
+            ),
+        )
+        .unwrap();
+        // Translate first, then scale: the origin goes to (2, 0, 0).
+        assert_eq!(d.meshes[0].transform.transform_point3(Vec3::ZERO), Vec3::new(2.0, 0.0, 0.0));
+    }
+}
