@@ -191,10 +191,7 @@ fn render(scene: PathBuf, out: PathBuf, camera: Option<String>, threads: Option<
         let hdr_name = outputs.hdr_name.clone().or_else(|| exr.then(|| format!("{}.exr", cam.image_stem())));
         if let Some(h) = hdr_name {
             let p = out.join(h);
-            if p.extension().is_some_and(|e| e == "hdr") {
-                bail!("{}: writing Radiance .hdr output is not implemented yet", p.display());
-            }
-            img.write_exr(&p)?;
+            img.write_hdr_file(&p)?;
             written.push(p.display().to_string());
         }
         println!(

@@ -216,10 +216,21 @@ fn bad_uploads_get_clear_errors_and_the_server_keeps_serving() {
     let (code, v) = post_form(&server, Form::new().part("bundle", Part::bytes(&bomb).file_name("bomb.tar.gz")));
     assert_eq!(code, 413, "{v}");
 
-    // An upload over the request limit: 413.
+    // An upload over the request limit: 413. The server answers as soon as the limit is
+    // passed and closes the connection; a client still sending (ureq has no
+    // `Expect: 100-continue`, curl does) may see the reset before the answer, so a reset
+    // counts too, provided the server goes on serving and accepted nothing.
     let big = vec![b' '; 3 << 20];
-    let (code, v) = post_form(&server, Form::new().part("scene", Part::bytes(&big).file_name("big.xml")));
-    assert_eq!(code, 413, "{v}");
+    let form = Form::new().part("scene", Part::bytes(&big).file_name("big.xml"));
+    match agent().post(&format!("{}/api/v1/jobs", server.url)).send(form) {
+        Ok(mut r) => {
+            let body = r.body_mut().read_to_string().unwrap_or_default();
+            assert_eq!(r.status().as_u16(), 413, "{body}");
+            assert!(body.contains("too_large"), "{body}");
+        }
+        Err(e) => eprintln!("oversize upload: connection closed before the answer was read ({e})"),
+    }
+    assert_eq!(server.json("/api/v1/jobs")["jobs"].as_array().unwrap().len(), 0);
 
     // Unknown job and image: 404 with a JSON error.
     let (code, body) = server.get("/api/v1/jobs/nope");

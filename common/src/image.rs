@@ -53,6 +53,25 @@ impl HdrImage {
         Image::from_layer(layer).write().to_file(path).map_err(|e| io_err(path, format!("cannot write EXR: {e}")))
     }
 
+    /// Writes a Radiance RGBE (.hdr) file.
+    pub fn write_hdr(&self, path: &Path) -> Result<(), ImageError> {
+        let px: Vec<image::Rgb<f32>> =
+            self.data.chunks_exact(3).map(|c| image::Rgb([c[0].max(0.0), c[1].max(0.0), c[2].max(0.0)])).collect();
+        let file = std::fs::File::create(path).map_err(|e| io_err(path, e))?;
+        image::codecs::hdr::HdrEncoder::new(std::io::BufWriter::new(file))
+            .encode(&px, self.width as usize, self.height as usize)
+            .map_err(|e| io_err(path, format!("cannot write HDR: {e}")))
+    }
+
+    /// Writes the HDR file named by `path`'s extension: `.hdr` (Radiance) or EXR.
+    pub fn write_hdr_file(&self, path: &Path) -> Result<(), ImageError> {
+        if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("hdr")) {
+            self.write_hdr(path)
+        } else {
+            self.write_exr(path)
+        }
+    }
+
     pub fn write_exr_bytes(&self) -> Result<Vec<u8>, ImageError> {
         let dir =
             std::env::temp_dir().join(format!("tessera-exr-{}-{:?}", std::process::id(), std::thread::current().id()));
@@ -98,7 +117,13 @@ pub struct LdrImage {
 impl LdrImage {
     pub fn encode_png(&self) -> Result<Vec<u8>, String> {
         let mut out = Vec::new();
-        let enc = image::codecs::png::PngEncoder::new(&mut out);
+        // Fast deflate: the files are a little larger, the encode several times quicker, and
+        // a whole render of a small scene is otherwise dominated by it.
+        let enc = image::codecs::png::PngEncoder::new_with_quality(
+            &mut out,
+            image::codecs::png::CompressionType::Fast,
+            image::codecs::png::FilterType::Adaptive,
+        );
         image::ImageEncoder::write_image(enc, &self.data, self.width, self.height, image::ExtendedColorType::Rgb8)
             .map_err(|e| e.to_string())?;
         Ok(out)
@@ -158,6 +183,25 @@ mod tests {
         let p = d.path().join("a.exr");
         img.write_exr(&p).unwrap();
         assert_eq!(HdrImage::read_exr(&p).unwrap(), img);
+    }
+
+    #[test]
+    fn radiance_hdr_round_trip_within_rgbe_precision() {
+        let mut img = HdrImage::new(4, 2);
+        for (i, v) in img.data.iter_mut().enumerate() {
+            *v = 0.01 * (i as f32 + 1.0).powi(3);
+        }
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("a.hdr");
+        img.write_hdr_file(&p).unwrap();
+        let back = image::open(&p).unwrap().to_rgb32f();
+        // RGBE shares one exponent per pixel: precision is relative to the brightest channel.
+        for (pa, pb) in img.data.chunks_exact(3).zip(back.as_raw().chunks_exact(3)) {
+            let m = pa.iter().fold(0.0f32, |x, &y| x.max(y));
+            for (a, b) in pa.iter().zip(pb) {
+                assert!((a - b).abs() <= m / 128.0, "{a} vs {b}");
+            }
+        }
     }
 
     #[test]

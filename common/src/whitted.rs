@@ -86,9 +86,12 @@ impl<'a> Whitted<'a> {
                 }
                 let irradiance = light.intensity / (light.position - sp.p).length_squared();
                 let cos = ns.dot(wi).max(0.0);
-                let h = (wi + wo).normalize_or_zero();
-                let spec = ns.dot(h).max(0.0).powf(m.phong_exponent);
-                color += (m.diffuse * cos + m.specular * spec) * irradiance;
+                let mut c = m.diffuse * cos;
+                if m.specular != Vec3A::ZERO {
+                    let h = (wi + wo).normalize_or_zero();
+                    c += m.specular * ns.dot(h).max(0.0).powf(m.phong_exponent);
+                }
+                color += c * irradiance;
             }
         }
 

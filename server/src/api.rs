@@ -281,7 +281,7 @@ async fn get_image(
     let content_type = match ext {
         "exr" => "image/x-exr",
         "png" => "image/png",
-        "hdr" => return Err(ApiError::not_found("Radiance .hdr output is not implemented yet; ask for .exr")),
+        "hdr" => "image/vnd.radiance",
         _ => return Err(ApiError::not_found(format!("`{file}`: images are served as .exr or .png"))),
     };
     let preview = q.preview.as_deref().is_some_and(|v| v == "1" || v == "true");
@@ -304,9 +304,17 @@ async fn get_image(
         (info.clone(), j.images[ii].assembled, done)
     };
     let store = st.store.clone();
+    let asked_hdr = info.image_name.to_ascii_lowercase().ends_with(".hdr");
+    if ext == "hdr" && !asked_hdr {
+        return Err(ApiError::not_found(format!(
+            "image `{stem}` was not asked for as .hdr; its HDR result is {stem}.exr"
+        )));
+    }
     let bytes = if assembled {
         let p = store.output_path(&id, &format!("{stem}.{ext}"));
         tokio::fs::read(&p).await.map_err(|e| ApiError::internal(format!("{}: {e}", p.display())))?
+    } else if preview && ext == "hdr" {
+        return Err(ApiError::conflict(format!("previews are served as .png or .exr; `{stem}` is not finished")));
     } else if preview {
         let png = ext == "png";
         tokio::task::spawn_blocking(move || {

@@ -48,6 +48,9 @@ pub fn write_outputs(store: &Store, job: &str, info: &ImageInfo, img: &HdrImage)
     let out = finish_outputs(img, &info.image_name, info.tonemap.as_ref());
     let exr = store.output_path(job, &format!("{}.exr", info.name));
     img.write_exr(&exr)?;
+    if out.hdr_name.as_deref().is_some_and(|n| n.to_ascii_lowercase().ends_with(".hdr")) {
+        img.write_hdr(&store.output_path(job, &format!("{}.hdr", info.name)))?;
+    }
     let png = out.ldr.encode_png().map_err(anyhow::Error::msg)?;
     crate::store::write_atomic(&store.output_path(job, &format!("{}.png", info.name)), &png)?;
     Ok(())

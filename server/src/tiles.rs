@@ -6,9 +6,10 @@ use tessera_common::render::{sample_passes, Rect};
 
 use crate::store::{ImageInfo, TileRecord};
 
-/// Pixel-samples a tile aims at: big enough that a round trip is small beside the render,
-/// small enough that two workers share an image.
-const TARGET_TILE_WORK: u32 = 65_536;
+/// Pixel-samples a tile aims at: big enough that a round trip (about 1 ms on loopback)
+/// is small beside the render, small enough that a few workers share an image
+/// (see the farm overhead figures in BENCHMARKS.md).
+const TARGET_TILE_WORK: u32 = 262_144;
 const MIN_SIDE: u32 = 16;
 const MAX_SIDE: u32 = 128;
 

@@ -6,8 +6,10 @@
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
 use sha2::{Digest, Sha256};
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -166,82 +168,39 @@ impl Worker {
         )
     }
 
-    /// Renders tiles until the connection is lost or the server forgets us.
+    /// Renders tiles until the connection is lost or the server forgets us. A comms
+    /// thread talks to the server (requests the next tile while this one renders, uploads
+    /// results, heartbeats every tile held), so the CPU never waits for the network.
     fn serve(&mut self, reg: &RegisterResponse) -> CallError {
-        let wid = &reg.worker_id;
-        loop {
-            exit_if_orphaned(self.parent);
-            let resp: Result<WorkResponse, CallError> =
-                json(self.client.agent.post(&self.client.url(&format!("/workers/{wid}/work"))).send_empty());
-            match resp {
-                Err(e) => return e,
-                Ok(WorkResponse::Idle { retry_ms }) => {
-                    std::thread::sleep(Duration::from_millis(retry_ms.clamp(10, 5000)))
-                }
-                Ok(WorkResponse::Tile(a)) => {
-                    if let Err(e) = self.do_tile(reg, &a) {
-                        return e;
-                    }
-                }
-            }
-        }
-    }
-
-    fn do_tile(&mut self, reg: &RegisterResponse, a: &TileAssignment) -> Result<(), CallError> {
-        let wid = &reg.worker_id;
-        let key = TileKey { job_id: a.job_id.clone(), tile: a.tile };
-        let dropped = Arc::new(AtomicBool::new(false));
-        let (stop, stopped) = std::sync::mpsc::channel::<()>();
-        let beat = {
-            let (agent, url) = (self.client.agent.clone(), self.client.url(&format!("/workers/{wid}/heartbeat")));
-            let (dropped, key) = (dropped.clone(), key.clone());
-            let period = Duration::from_millis((reg.lease_ms / 3).max(10));
-            std::thread::spawn(move || {
-                while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = stopped.recv_timeout(period) {
-                    let r = agent.post(&url).send_json(HeartbeatRequest { tiles: vec![key.clone()] });
-                    if let Ok(h) = json::<HeartbeatResponse>(r) {
-                        if h.drop.contains(&key) {
-                            dropped.store(true, Ordering::Relaxed);
-                        }
-                    }
-                }
-            })
+        let (tile_tx, tile_rx) = std::sync::mpsc::sync_channel::<Result<TileAssignment, CallError>>(0);
+        let (done_tx, done_rx) = std::sync::mpsc::channel::<(TileAssignment, Result<Vec<f32>>)>();
+        let comms = Comms {
+            agent: self.client.agent.clone(),
+            base: self.client.base.clone(),
+            worker: reg.worker_id.clone(),
+            beat: Duration::from_millis((reg.lease_ms / 3).max(10)),
+            parent: self.parent,
         };
-        let result = self.render(a);
-        drop(stop);
-        let _ = beat.join();
-        let tile_url = self.client.url(&format!("/workers/{wid}/jobs/{}/tiles/{}", a.job_id, a.tile));
-        match result {
-            Ok(px) => {
-                if dropped.load(Ordering::Relaxed) {
-                    tracing::info!(job = %a.job_id, tile = a.tile, "tile dropped by the server");
-                    return Ok(());
+        let handle = std::thread::spawn(move || comms.run(tile_tx, done_rx));
+        let outcome = loop {
+            match tile_rx.recv() {
+                Ok(Ok(a)) => {
+                    let t0 = std::time::Instant::now();
+                    let result = self.render(&a);
+                    let render_ms = t0.elapsed().as_secs_f64() * 1e3;
+                    tracing::debug!(job = %a.job_id, tile = a.tile, render_ms, "rendered");
+                    if done_tx.send((a, result)).is_err() {
+                        break CallError::Other(anyhow!("the comms thread stopped"));
+                    }
                 }
-                let bytes = encode_pixels(&px);
-                let r = self
-                    .client
-                    .agent
-                    .put(&tile_url)
-                    .header("Content-Type", "application/octet-stream")
-                    .send(&bytes[..]);
-                match answer(r) {
-                    Ok(_) => Ok(()),
-                    // Refused (the job was cancelled meanwhile): nothing to retry.
-                    Err(CallError::Other(e)) if e.to_string().contains("answered 409") => Ok(()),
-                    Err(e) => Err(e),
-                }
+                Ok(Err(e)) => break e,
+                Err(_) => break CallError::Other(anyhow!("the comms thread stopped")),
             }
-            Err(e) => {
-                tracing::error!(job = %a.job_id, tile = a.tile, "tile failed: {e:#}");
-                answer(
-                    self.client
-                        .agent
-                        .post(&format!("{tile_url}/failure"))
-                        .send_json(TileFailure { error: format!("{e:#}") }),
-                )?;
-                Ok(())
-            }
-        }
+        };
+        drop(done_tx);
+        drop(tile_rx);
+        let _ = handle.join();
+        outcome
     }
 
     fn render(&mut self, a: &TileAssignment) -> Result<Vec<f32>> {
@@ -307,6 +266,130 @@ impl Worker {
     }
 }
 
+/// The worker's side of the protocol, on its own thread.
+struct Comms {
+    agent: ureq::Agent,
+    base: String,
+    worker: String,
+    beat: Duration,
+    parent: Option<u32>,
+}
+
+impl Comms {
+    fn url(&self, path: &str) -> String {
+        format!("{}{API_PREFIX}{path}", self.base)
+    }
+
+    /// One request for work: a tile, or how long to wait before asking again.
+    fn ask(&self) -> Result<Result<TileAssignment, Duration>, CallError> {
+        exit_if_orphaned(self.parent);
+        let url = self.url(&format!("/workers/{}/work", self.worker));
+        Ok(match json::<WorkResponse>(self.agent.post(&url).send_empty())? {
+            WorkResponse::Tile(a) => Ok(a),
+            WorkResponse::Idle { retry_ms } => Err(Duration::from_millis(retry_ms.clamp(10, 5000))),
+        })
+    }
+
+    fn heartbeat(&self, held: &[TileKey], dropped: &mut HashSet<TileKey>) -> Result<(), CallError> {
+        if held.is_empty() {
+            return Ok(());
+        }
+        let url = self.url(&format!("/workers/{}/heartbeat", self.worker));
+        let h: HeartbeatResponse = json(self.agent.post(&url).send_json(HeartbeatRequest { tiles: held.to_vec() }))?;
+        dropped.extend(h.drop);
+        Ok(())
+    }
+
+    fn report(&self, a: &TileAssignment, result: Result<Vec<f32>>) -> Result<(), CallError> {
+        let tile_url = self.url(&format!("/workers/{}/jobs/{}/tiles/{}", self.worker, a.job_id, a.tile));
+        match result {
+            Ok(px) => {
+                let bytes = encode_pixels(&px);
+                let r = self.agent.put(&tile_url).header("Content-Type", "application/octet-stream").send(&bytes[..]);
+                match answer(r) {
+                    Ok(_) => Ok(()),
+                    // Refused (the job was cancelled meanwhile): nothing to retry.
+                    Err(CallError::Other(e)) if e.to_string().contains("answered 409") => Ok(()),
+                    Err(e) => Err(e),
+                }
+            }
+            Err(e) => {
+                tracing::error!(job = %a.job_id, tile = a.tile, "tile failed: {e:#}");
+                let f = TileFailure { error: format!("{e:#}") };
+                answer(self.agent.post(&format!("{tile_url}/failure")).send_json(f))?;
+                Ok(())
+            }
+        }
+    }
+
+    /// Keeps one tile rendering and the next one fetched; uploads results as they come,
+    /// and heartbeats every tile it holds.
+    fn run(
+        self,
+        tiles: SyncSender<Result<TileAssignment, CallError>>,
+        done: Receiver<(TileAssignment, Result<Vec<f32>>)>,
+    ) {
+        let key = |a: &TileAssignment| TileKey { job_id: a.job_id.clone(), tile: a.tile };
+        let mut dropped = HashSet::new();
+        let step = (|| -> Result<(), CallError> {
+            let mut held: Vec<TileKey> = Vec::new();
+            let mut next: Option<TileAssignment> = None;
+            let mut rendering = false;
+            let mut last_beat = std::time::Instant::now();
+            loop {
+                let mut wait = self.beat;
+                if next.is_none() {
+                    match self.ask()? {
+                        Ok(a) => {
+                            held.push(key(&a));
+                            next = Some(a);
+                        }
+                        Err(retry) => wait = wait.min(retry),
+                    }
+                }
+                if !rendering {
+                    if let Some(a) = next.take() {
+                        if tiles.send(Ok(a)).is_err() {
+                            return Ok(());
+                        }
+                        rendering = true;
+                        continue;
+                    }
+                }
+                match done.recv_timeout(wait) {
+                    Ok((finished, result)) => {
+                        // Hand out the next tile before uploading this one: the render
+                        // threads should not wait for the network.
+                        rendering = false;
+                        if let Some(a) = next.take() {
+                            if tiles.send(Ok(a)).is_err() {
+                                return Ok(());
+                            }
+                            rendering = true;
+                        }
+                        let k = key(&finished);
+                        held.retain(|h| *h != k);
+                        if dropped.remove(&k) {
+                            tracing::info!(job = %k.job_id, tile = k.tile, "tile dropped by the server");
+                        } else {
+                            self.report(&finished, result)?;
+                        }
+                    }
+                    Err(RecvTimeoutError::Timeout) => {}
+                    Err(RecvTimeoutError::Disconnected) => return Ok(()),
+                }
+                if last_beat.elapsed() >= self.beat {
+                    self.heartbeat(&held, &mut dropped)?;
+                    last_beat = std::time::Instant::now();
+                }
+            }
+        })();
+        if let Err(e) = step {
+            let _ = tiles.send(Err(e));
+        }
+    }
+}
+
 /// Unpacks into a temporary folder, then renames it into place, so that a worker killed
 /// mid-unpack never leaves a half bundle that looks complete.
 fn unpack(bytes: &[u8], cache: &Path, dir: &Path) -> Result<()> {
@@ -324,7 +407,7 @@ fn unpack(bytes: &[u8], cache: &Path, dir: &Path) -> Result<()> {
 }
 
 fn tempfile_dir(cache: &Path) -> Result<PathBuf> {
-    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    static N: AtomicU64 = AtomicU64::new(0);
     let p = cache.join(format!(".unpack-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
     std::fs::create_dir_all(&p)?;
     Ok(p)

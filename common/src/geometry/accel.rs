@@ -55,7 +55,7 @@ impl MeshGeometry {
         }
         let boxes: Vec<Aabb> = tris.iter().map(|t| padded(t.aabb())).collect();
         let bvh =
-            (!tris.is_empty()).then(|| build_cwbvh(&boxes, BvhBuildParams::medium_build(), &mut Duration::default()));
+            (!tris.is_empty()).then(|| build_cwbvh(&boxes, mesh_build_params(tris.len()), &mut Duration::default()));
         let (tri_verts, tri_ids) = match &bvh {
             Some(b) => b
                 .primitive_indices
@@ -211,32 +211,54 @@ impl Accel {
         }
     }
 
+    /// The closest hit on instance `index` for t in (0, tmax).
+    #[inline(always)]
+    fn hit_instance(&self, index: u32, o: Vec3A, d: Vec3A, tmax: f32) -> Option<Hit> {
+        let inst = &self.instances[index as usize];
+        let (lo, ld) = Self::to_local(inst, o, d);
+        match inst.shape {
+            InstanceShape::Sphere => intersect_unit(lo, ld, 0.0, tmax).map(|t| Hit {
+                t,
+                instance: index,
+                primitive: 0,
+                local: (lo + ld * t).to_array(),
+            }),
+            InstanceShape::Mesh(m) => self.meshes[m as usize].closest(lo, ld, tmax).map(|(t, primitive, b)| Hit {
+                t,
+                instance: index,
+                primitive,
+                local: b,
+            }),
+        }
+    }
+
+    #[inline(always)]
+    fn occludes(&self, index: u32, o: Vec3A, d: Vec3A, tmax: f32) -> bool {
+        let inst = &self.instances[index as usize];
+        let (lo, ld) = Self::to_local(inst, o, d);
+        match inst.shape {
+            InstanceShape::Sphere => intersect_unit(lo, ld, 0.0, tmax).is_some(),
+            InstanceShape::Mesh(m) => self.meshes[m as usize].occluded(lo, ld, tmax),
+        }
+    }
+
     /// The closest hit along o + t·d for t in (0, tmax). `d` need not be unit length;
     /// instance-space rays keep the world's t because their direction is not renormalised.
     pub fn closest(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<Hit> {
         let tlas = self.tlas.as_ref()?;
+        // One instance (the common flattened scene): no top level to walk.
+        if self.instances.len() == 1 {
+            return self.hit_instance(0, o, d, tmax);
+        }
         let mut best: Option<Hit> = None;
         let mut rh = RayHit::none();
         tlas.ray_traverse(Ray::new(o, d, 0.0, tmax), &mut rh, |r, id| {
-            let index = tlas.primitive_indices[id];
-            let inst = &self.instances[index as usize];
-            let (lo, ld) = Self::to_local(inst, o, d);
-            match inst.shape {
-                InstanceShape::Sphere => match intersect_unit(lo, ld, 0.0, r.tmax) {
-                    Some(t) => {
-                        let p = lo + ld * t;
-                        best = Some(Hit { t, instance: index, primitive: 0, local: p.to_array() });
-                        t
-                    }
-                    None => f32::INFINITY,
-                },
-                InstanceShape::Mesh(m) => match self.meshes[m as usize].closest(lo, ld, r.tmax) {
-                    Some((t, prim, b)) => {
-                        best = Some(Hit { t, instance: index, primitive: prim, local: b });
-                        t
-                    }
-                    None => f32::INFINITY,
-                },
+            match self.hit_instance(tlas.primitive_indices[id], o, d, r.tmax) {
+                Some(h) => {
+                    best = Some(h);
+                    h.t
+                }
+                None => f32::INFINITY,
             }
         });
         best
@@ -247,14 +269,11 @@ impl Accel {
         let Some(tlas) = self.tlas.as_ref() else {
             return false;
         };
+        if self.instances.len() == 1 {
+            return self.occludes(0, o, d, tmax);
+        }
         !tlas.ray_traverse_miss(Ray::new(o, d, 0.0, tmax), |r, id| {
-            let inst = &self.instances[tlas.primitive_indices[id] as usize];
-            let (lo, ld) = Self::to_local(inst, o, d);
-            let hit = match inst.shape {
-                InstanceShape::Sphere => intersect_unit(lo, ld, 0.0, r.tmax).is_some(),
-                InstanceShape::Mesh(m) => self.meshes[m as usize].occluded(lo, ld, r.tmax),
-            };
-            if hit {
+            if self.occludes(tlas.primitive_indices[id], o, d, r.tmax) {
                 0.0
             } else {
                 f32::INFINITY
@@ -271,11 +290,8 @@ impl Accel {
                 let local = Vec3A::from_array(hit.local).normalize_or(Vec3A::Z);
                 let p = inst.object_to_world.transform_point3a(local);
                 let ng = (inst.normal_to_world * local).normalize_or(Vec3A::Z);
-                let uv = Vec2::new(
-                    (-local.z).atan2(local.x) * 0.5 / std::f32::consts::PI + 0.5,
-                    local.y.clamp(-1.0, 1.0).acos() / std::f32::consts::PI,
-                );
-                SurfacePoint { p, ng, ns: ng, uv, material: inst.material.unwrap_or(0) }
+                // Spheres have no uv until a texture asks for one (see `sphere_uv`).
+                SurfacePoint { p, ng, ns: ng, uv: Vec2::ZERO, material: inst.material.unwrap_or(0) }
             }
             InstanceShape::Mesh(m) => {
                 let g = &self.meshes[m as usize];
@@ -317,6 +333,26 @@ impl Accel {
 
     pub fn triangle_count(&self) -> usize {
         self.meshes.iter().map(MeshGeometry::triangle_count).sum()
+    }
+}
+
+/// Spherical coordinates of an object-space point on the unit sphere, as the course
+/// maps textures onto spheres: u from the azimuth about y, v from the polar angle.
+pub fn sphere_uv(local: Vec3A) -> Vec2 {
+    Vec2::new(
+        (-local.z).atan2(local.x) * 0.5 / std::f32::consts::PI + 0.5,
+        local.y.clamp(-1.0, 1.0).acos() / std::f32::consts::PI,
+    )
+}
+
+/// BVH quality for a mesh: meshes up to a few million triangles afford the slower
+/// builder's better trees (more reinsertion, a wider PLOC search); the largest take the
+/// medium preset so that building stays near-linear.
+fn mesh_build_params(triangles: usize) -> BvhBuildParams {
+    if triangles <= 2_000_000 {
+        BvhBuildParams { pre_split: false, ..BvhBuildParams::slow_build() }
+    } else {
+        BvhBuildParams::medium_build()
     }
 }
 

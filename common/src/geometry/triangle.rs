@@ -3,19 +3,18 @@
 //! direction, because the edge tests are exact in the ray's shear space (with an f64 retry
 //! when an edge function is exactly zero).
 
-use glam::Vec3A;
+use glam::{Mat3A, Vec3A};
 
 /// Per-ray constants of the shear transform, computed once per ray and shared by every
 /// triangle the ray is tested against.
 #[derive(Clone, Copy, Debug)]
 pub struct ShearRay {
     pub origin: Vec3A,
-    kx: usize,
-    ky: usize,
-    kz: usize,
-    sx: f32,
-    sy: f32,
-    sz: f32,
+    /// Rows (e_kx − Sx·e_kz, e_ky − Sy·e_kz, Sz·e_kz): one matrix product shears a vertex.
+    /// Each row has one ±1 or Sz, one −S and one zero, so `m * v` rounds exactly as the
+    /// paper's `v[kx] − Sx·v[kz]` does (adding an exact zero changes nothing), and the
+    /// test stays watertight while running on SIMD lanes.
+    m: Mat3A,
 }
 
 impl ShearRay {
@@ -37,7 +36,15 @@ impl ShearRay {
         if dir[kz] < 0.0 {
             std::mem::swap(&mut kx, &mut ky);
         }
-        ShearRay { origin, kx, ky, kz, sx: dir[kx] / dir[kz], sy: dir[ky] / dir[kz], sz: 1.0 / dir[kz] }
+        let (sx, sy, sz) = (dir[kx] / dir[kz], dir[ky] / dir[kz], 1.0 / dir[kz]);
+        let mut rows = [[0.0f32; 3]; 3];
+        rows[0][kx] = 1.0;
+        rows[0][kz] = -sx;
+        rows[1][ky] = 1.0;
+        rows[1][kz] = -sy;
+        rows[2][kz] = sz;
+        let m = Mat3A::from_cols_array_2d(&rows).transpose();
+        ShearRay { origin, m }
     }
 }
 
@@ -51,16 +58,10 @@ pub struct TriHit {
 /// Intersects the ray with triangle (v0, v1, v2), both faces, for t in (0, tmax).
 #[inline(always)]
 pub fn intersect(r: &ShearRay, v0: Vec3A, v1: Vec3A, v2: Vec3A, tmax: f32) -> Option<TriHit> {
-    let a = v0 - r.origin;
-    let b = v1 - r.origin;
-    let c = v2 - r.origin;
-    let (kx, ky, kz) = (r.kx, r.ky, r.kz);
-    let ax = a[kx] - r.sx * a[kz];
-    let ay = a[ky] - r.sy * a[kz];
-    let bx = b[kx] - r.sx * b[kz];
-    let by = b[ky] - r.sy * b[kz];
-    let cx = c[kx] - r.sx * c[kz];
-    let cy = c[ky] - r.sy * c[kz];
+    let a = r.m * (v0 - r.origin);
+    let b = r.m * (v1 - r.origin);
+    let c = r.m * (v2 - r.origin);
+    let (ax, ay, bx, by, cx, cy) = (a.x, a.y, b.x, b.y, c.x, c.y);
     let mut u = cx * by - cy * bx;
     let mut v = ax * cy - ay * cx;
     let mut w = bx * ay - by * ax;
@@ -77,9 +78,7 @@ pub fn intersect(r: &ShearRay, v0: Vec3A, v1: Vec3A, v2: Vec3A, tmax: f32) -> Op
     if det == 0.0 {
         return None;
     }
-    let az = r.sz * a[kz];
-    let bz = r.sz * b[kz];
-    let cz = r.sz * c[kz];
+    let (az, bz, cz) = (a.z, b.z, c.z);
     let t_scaled = u * az + v * bz + w * cz;
     // Compare before dividing so that the sign of det decides, as in the paper.
     if det > 0.0 {
