@@ -45,7 +45,7 @@ pub fn ray_bench(scene: &Path, reps: usize) -> Result<RayBench> {
         .map(|(x, y)| cam.ray(x as f32 + 0.5, y as f32 + 0.5))
         .collect();
     // The shadow rays: from each primary hit towards the first light (or above the scene).
-    let light = world.point_lights.first().map(|l| l.position).unwrap_or_else(|| {
+    let light = world.lights.iter().find_map(|l| l.position()).unwrap_or_else(|| {
         let b = world.accel.bounds;
         (b.min + b.max) * 0.5 + Vec3A::new(0.0, (b.max - b.min).length(), 0.0)
     });

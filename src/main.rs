@@ -9,6 +9,8 @@ use std::time::Instant;
 
 use tessera_common::compare::{diff_ldr, diff_picture, read_png, relative_mse};
 use tessera_common::image::finish_outputs;
+use tessera_common::scene::desc::{Gamma, TonemapDesc};
+use tessera_common::tonemap::tonemap_photographic;
 use tessera_common::HdrImage;
 use tessera_common::{load_scene, render_image, World};
 
@@ -50,6 +52,29 @@ enum Command {
         #[arg(long)]
         diff: Option<PathBuf>,
     },
+    /// Tone-map a complete HDR image (EXR or .hdr) to PNG, with settings given here or
+    /// taken from a scene's camera.
+    Tonemap {
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// The key value (the scene's TMOOptions, first number).
+        #[arg(long, required_unless_present = "scene")]
+        key: Option<f32>,
+        /// The burn percent (TMOOptions, second number).
+        #[arg(long, default_value_t = 0.0)]
+        burn: f32,
+        #[arg(long, default_value_t = 1.0)]
+        saturation: f32,
+        /// A number, or `sRGB`.
+        #[arg(long, default_value = "2.2")]
+        gamma: String,
+        /// Take the settings from this scene's camera instead.
+        #[arg(long, requires = "camera")]
+        scene: Option<PathBuf>,
+        #[arg(long)]
+        camera: Option<String>,
+    },
     /// Benchmarks. `--rays`: closest-hit and occlusion throughput of each scene's primary
     /// rays, one thread and all threads, with the BVH build time.
     Bench {
@@ -73,6 +98,9 @@ fn main() -> std::process::ExitCode {
         Command::Render { scene, out, camera, threads, exr } => render(scene, out, camera, threads, exr),
         Command::Compare { image, reference, diff } => compare(&image, &reference, diff.as_deref()),
         Command::Bench { scenes, rays, reps } => bench(&scenes, rays, reps),
+        Command::Tonemap { input, out, key, burn, saturation, gamma, scene, camera } => {
+            tonemap(&input, &out, key, burn, saturation, &gamma, scene.as_deref(), camera.as_deref())
+        }
         Command::Farm(cmd) => client::run(cmd),
     };
     match result {
@@ -83,6 +111,44 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn tonemap(
+    input: &Path,
+    out: &Path,
+    key: Option<f32>,
+    burn: f32,
+    saturation: f32,
+    gamma: &str,
+    scene: Option<&Path>,
+    camera: Option<&str>,
+) -> Result<()> {
+    let settings = match (scene, camera) {
+        (Some(scene), Some(id)) => {
+            let desc = load_scene(scene)?;
+            let cam = desc
+                .cameras
+                .iter()
+                .find(|c| c.id == id)
+                .with_context(|| format!("{}: no camera with id `{id}`", scene.display()))?;
+            cam.tonemap.with_context(|| format!("{}: camera `{id}` has no <Tonemap>", scene.display()))?
+        }
+        _ => TonemapDesc {
+            key: key.context("--key is required without --scene")?,
+            burn_percent: burn,
+            saturation,
+            gamma: if gamma.eq_ignore_ascii_case("srgb") {
+                Gamma::Srgb
+            } else {
+                Gamma::Power(gamma.parse().with_context(|| format!("--gamma must be a number or sRGB, not `{gamma}`"))?)
+            },
+        },
+    };
+    let img = HdrImage::read_hdr_file(input)?;
+    tonemap_photographic(&img, &settings).write(out)?;
+    println!("{}", out.display());
+    Ok(())
 }
 
 fn bench(scenes: &[PathBuf], rays: bool, reps: usize) -> Result<()> {

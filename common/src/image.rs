@@ -83,6 +83,16 @@ impl HdrImage {
         Ok(bytes)
     }
 
+    /// Reads an HDR image by its extension: Radiance `.hdr`, else EXR.
+    pub fn read_hdr_file(path: &Path) -> Result<HdrImage, ImageError> {
+        if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("hdr")) {
+            let img =
+                image::open(path).map_err(|e| io_err(path, format!("cannot read Radiance HDR: {e}")))?.to_rgb32f();
+            return Ok(HdrImage { width: img.width(), height: img.height(), data: img.into_raw() });
+        }
+        Self::read_exr(path)
+    }
+
     /// Reads the first RGB(A) layer of an EXR file as f32.
     pub fn read_exr(path: &Path) -> Result<HdrImage, ImageError> {
         use exr::prelude::*;

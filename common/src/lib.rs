@@ -9,6 +9,7 @@ pub mod camera;
 pub mod compare;
 pub mod geometry;
 pub mod image;
+pub mod lights;
 pub mod render;
 pub mod sampling;
 pub mod scene;

@@ -6,7 +6,11 @@ use crate::image::{HdrImage, LdrImage};
 use crate::scene::desc::{Gamma, TonemapDesc};
 
 /// The δ in the log-average luminance exp(mean(ln(δ + Lw))): keeps black pixels finite.
-pub const LOG_AVERAGE_DELTA: f64 = 1e-5;
+/// 1e-6 is what the course's images show: with it, its EXR outputs tone-map to its PNGs
+/// (98–99% of pixels exactly, none off by more than 1; 1e-5 gives 81% on
+/// mirror_sphere_env and errors of 60/255 on sphere_point_hdr_texture, whose black
+/// background pulls the log-average down). Tested in tests/hdr.rs.
+pub const LOG_AVERAGE_DELTA: f64 = 1e-6;
 
 #[inline]
 fn to_byte(v: f32) -> u8 {
@@ -58,7 +62,8 @@ pub fn tonemap_photographic(img: &HdrImage, t: &TonemapDesc) -> LdrImage {
         let mut sorted = scaled.clone();
         sorted.sort_by(|a, b| a.total_cmp(b));
         let burn = t.burn_percent as f64 / 100.0;
-        let idx = (((1.0 - burn) * n as f64).ceil() as usize).clamp(1, n) - 1;
+        // The luminance at the (100 − burn)th percentile; burn 0 is the maximum.
+        let idx = (((1.0 - burn) * n as f64) as usize).min(n - 1);
         sorted.get(idx).copied().unwrap_or(0.0)
     };
     let lw2 = l_white * l_white;
@@ -72,7 +77,9 @@ pub fn tonemap_photographic(img: &HdrImage, t: &TonemapDesc) -> LdrImage {
                 Gamma::Srgb => srgb_encode(v),
                 Gamma::Power(g) => v.powf(1.0 / g as f64),
             };
-            out.push(to_byte((v * 255.0) as f32));
+            // Truncation, as the course quantises tone-mapped images (rounding matches
+            // only 15% of its pixels exactly, truncation 98%).
+            out.push((v * 255.0) as u8);
         }
     }
     LdrImage { width: img.width, height: img.height, data: out }
@@ -96,6 +103,19 @@ mod tests {
         // With burn 100% the white point is the minimum, which is the same here.
         let out = tonemap_photographic(&img(&[[0.0; 3], [1.0; 3]]), &TonemapDesc { burn_percent: 50.0, ..T });
         assert_eq!(&out.data[0..3], &[0, 0, 0]);
+    }
+
+    #[test]
+    fn one_pixel_by_hand_with_saturation_and_gamma() {
+        // L = 0.294125; a single pixel is its own log-average and white point, so the
+        // scaled L is the key and Ld = 1. Saturation 0.5, gamma 2.2: (C/L)^0.5, clamped,
+        // ^(1/2.2), ×255, truncated — computed by hand as 255, 245, 209.
+        let px = img(&[[0.5, 0.25, 0.125]]);
+        let t = TonemapDesc { key: 0.18, burn_percent: 0.0, saturation: 0.5, gamma: Gamma::Power(2.2) };
+        assert_eq!(tonemap_photographic(&px, &t).data, vec![255, 245, 209]);
+        // Saturation 1 with the sRGB curve: 254, 237, 174.
+        let t = TonemapDesc { saturation: 1.0, gamma: Gamma::Srgb, ..t };
+        assert_eq!(tonemap_photographic(&px, &t).data, vec![254, 237, 174]);
     }
 
     #[test]

@@ -72,19 +72,17 @@ impl<'a> Whitted<'a> {
         let mut color = if lit { m.ambient * w.ambient } else { Vec3A::ZERO };
         if lit && (m.diffuse != Vec3A::ZERO || m.specular != Vec3A::ZERO) {
             let shadow_origin = spawn_origin(sp.p, ng, eps);
-            for light in &w.point_lights {
-                let to_light = light.position - shadow_origin;
-                let dist2 = to_light.length_squared();
-                let dist = dist2.sqrt();
-                let wi = to_light / dist;
+            for light in &w.lights {
+                let Some(ls) = light.illuminate(sp.p, shadow_origin) else { continue };
+                let wi = ls.wi;
                 if wi.dot(ng) <= 0.0 {
                     continue;
                 }
                 self.rays += 1;
-                if w.accel.occluded(shadow_origin, wi, dist) {
+                if w.accel.occluded(shadow_origin, wi, ls.distance) {
                     continue;
                 }
-                let irradiance = light.intensity / (light.position - sp.p).length_squared();
+                let irradiance = ls.irradiance;
                 let cos = ns.dot(wi).max(0.0);
                 let mut c = m.diffuse * cos;
                 if m.specular != Vec3A::ZERO {

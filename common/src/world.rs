@@ -7,6 +7,7 @@ use std::collections::HashSet;
 
 use crate::camera::Camera;
 use crate::geometry::accel::{vertex_normals, Accel, Instance, InstanceShape, MeshGeometry};
+use crate::lights::Light;
 use crate::scene::desc::{MaterialKind, MeshDesc, SceneDesc};
 use crate::scene::error::SceneError;
 
@@ -23,18 +24,12 @@ pub struct Material {
     pub absorption: Vec3A,
 }
 
-#[derive(Debug, Clone, Copy)]
-pub struct PointLight {
-    pub position: Vec3A,
-    pub intensity: Vec3A,
-}
-
 /// Everything a render needs, immutable and shared by all threads.
 #[derive(Debug)]
 pub struct World {
     pub accel: Accel,
     pub materials: Vec<Material>,
-    pub point_lights: Vec<PointLight>,
+    pub lights: Vec<Light>,
     pub ambient: Vec3A,
     pub background: Vec3A,
     pub max_depth: u32,
@@ -132,11 +127,7 @@ impl World {
         Ok(World {
             accel,
             materials,
-            point_lights: desc
-                .point_lights
-                .iter()
-                .map(|l| PointLight { position: l.position.into(), intensity: l.intensity.into() })
-                .collect(),
+            lights: desc.lights.iter().map(Light::new).collect(),
             ambient: desc.ambient_light.into(),
             background: desc.background.into(),
             max_depth: desc.max_recursion_depth,

@@ -15,7 +15,8 @@ pub struct SceneDesc {
     pub intersection_test_epsilon: f32,
     pub cameras: Vec<CameraDesc>,
     pub ambient_light: Vec3,
-    pub point_lights: Vec<PointLightDesc>,
+    /// Point, directional and spot lights, in file order.
+    pub lights: Vec<LightDesc>,
     pub materials: Vec<MaterialDesc>,
     pub meshes: Vec<MeshDesc>,
     pub spheres: Vec<SphereDesc>,
@@ -59,9 +60,24 @@ pub struct TonemapDesc {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PointLightDesc {
-    pub position: Vec3,
-    pub intensity: Vec3,
+pub enum LightDesc {
+    Point {
+        position: Vec3,
+        intensity: Vec3,
+    },
+    /// Light arriving from `-direction`'s opposite: it travels along `direction`.
+    Directional {
+        direction: Vec3,
+        radiance: Vec3,
+    },
+    /// Cone angles are full angles in degrees, as the file gives them.
+    Spot {
+        position: Vec3,
+        direction: Vec3,
+        intensity: Vec3,
+        coverage_deg: f32,
+        falloff_deg: f32,
+    },
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

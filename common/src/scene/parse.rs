@@ -210,9 +210,9 @@ impl Parser {
         }
 
         let mut ambient_light = Vec3::ZERO;
-        let mut point_lights = Vec::new();
-        if let Some(lights) = root.child("Lights") {
-            for l in &lights.children {
+        let mut lights = Vec::new();
+        if let Some(lights_el) = root.child("Lights") {
+            for l in &lights_el.children {
                 match l.name.as_str() {
                     "AmbientLight" => ambient_light = self.vec3_of(l)?,
                     "PointLight" => {
@@ -220,12 +220,39 @@ impl Parser {
                             self.unsupported(l, "area light (PointLight with EdgeVector1/2)");
                             continue;
                         }
-                        point_lights.push(PointLightDesc {
+                        lights.push(LightDesc::Point {
                             position: self.req_vec3(l, "Position")?,
                             intensity: self.req_vec3(l, "Intensity")?,
                         })
                     }
-                    "AreaLight" | "DirectionalLight" | "SpotLight" | "SphericalDirectionalLight" => {
+                    "DirectionalLight" => {
+                        let direction = self.req_vec3(l, "Direction")?;
+                        if direction.length_squared() == 0.0 {
+                            return Err(self.err(l, "Direction has zero length"));
+                        }
+                        lights.push(LightDesc::Directional { direction, radiance: self.req_vec3(l, "Radiance")? })
+                    }
+                    "SpotLight" => {
+                        let direction = self.req_vec3(l, "Direction")?;
+                        if direction.length_squared() == 0.0 {
+                            return Err(self.err(l, "Direction has zero length"));
+                        }
+                        let coverage_deg = self.f32_of(self.child(l, "CoverageAngle")?)?;
+                        let falloff_deg = self.f32_of(self.child(l, "FalloffAngle")?)?;
+                        if !(0.0..=360.0).contains(&coverage_deg) || !(0.0..=360.0).contains(&falloff_deg) {
+                            return Err(
+                                self.err(l, "CoverageAngle and FalloffAngle must be angles in degrees (0 to 360)")
+                            );
+                        }
+                        lights.push(LightDesc::Spot {
+                            position: self.req_vec3(l, "Position")?,
+                            direction,
+                            intensity: self.req_vec3(l, "Intensity")?,
+                            coverage_deg,
+                            falloff_deg,
+                        })
+                    }
+                    "AreaLight" | "SphericalDirectionalLight" => {
                         let name = l.name.clone();
                         self.unsupported(l, &name)
                     }
@@ -317,7 +344,7 @@ impl Parser {
             intersection_test_epsilon,
             cameras,
             ambient_light,
-            point_lights,
+            lights,
             materials,
             meshes,
             spheres,
@@ -894,11 +921,11 @@ mod tests {
     #[test]
     fn unknown_elements_warn_once_and_unsupported_features_fail_the_build() {
         let d =
-            parse_scene(Path::new("t.xml"), &scene("<Fog>1</Fog><Fog>2</Fog><Lights><SpotLight id=\"1\"/></Lights>"))
+            parse_scene(Path::new("t.xml"), &scene("<Fog>1</Fog><Fog>2</Fog><Lights><AreaLight id=\"1\"/></Lights>"))
                 .unwrap();
         assert_eq!(d.warnings.iter().filter(|w| w.contains("Fog")).count(), 1);
         let e = crate::World::build(&d).unwrap_err().to_string();
-        has(&e, &["unsupported feature", "SpotLight", "line"]);
+        has(&e, &["unsupported feature", "AreaLight", "line"]);
     }
 
     #[test]
