@@ -42,6 +42,12 @@ enum Command {
         /// Also write the linear image as STEM.exr.
         #[arg(long)]
         exr: bool,
+        /// Scale every camera's resolution (the view stays the same): for quick looks.
+        #[arg(long, default_value_t = 1.0)]
+        scale: f32,
+        /// Render at most this many samples per pixel.
+        #[arg(long)]
+        max_samples: Option<u32>,
     },
     /// Compare two images: 8-bit PNGs (mean absolute difference, pixels within 4 and 8 /255)
     /// or EXRs (relative MSE, bitwise equality).
@@ -95,7 +101,9 @@ fn main() -> std::process::ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let result = match Cli::parse().command {
-        Command::Render { scene, out, camera, threads, exr } => render(scene, out, camera, threads, exr),
+        Command::Render { scene, out, camera, threads, exr, scale, max_samples } => {
+            render(scene, out, camera, threads, exr, Reduce { scale, max_samples })
+        }
         Command::Compare { image, reference, diff } => compare(&image, &reference, diff.as_deref()),
         Command::Bench { scenes, rays, reps } => bench(&scenes, rays, reps),
         Command::Tonemap { input, out, key, burn, saturation, gamma, scene, camera } => {
@@ -201,12 +209,35 @@ fn compare(image: &Path, reference: &Path, diff: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
-fn render(scene: PathBuf, out: PathBuf, camera: Option<String>, threads: Option<usize>, exr: bool) -> Result<()> {
+/// Lighter renders for previews and tests: fewer pixels, fewer samples.
+struct Reduce {
+    scale: f32,
+    max_samples: Option<u32>,
+}
+
+fn render(
+    scene: PathBuf,
+    out: PathBuf,
+    camera: Option<String>,
+    threads: Option<usize>,
+    exr: bool,
+    reduce: Reduce,
+) -> Result<()> {
     if let Some(n) = threads {
         rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("cannot set the thread count")?;
     }
     let t0 = Instant::now();
-    let desc = load_scene(&scene)?;
+    let mut desc = load_scene(&scene)?;
+    if !(reduce.scale > 0.0 && reduce.scale <= 16.0) {
+        bail!("--scale must be in (0, 16], not {}", reduce.scale);
+    }
+    for c in &mut desc.cameras {
+        c.width = ((c.width as f32 * reduce.scale).round() as u32).max(1);
+        c.height = ((c.height as f32 * reduce.scale).round() as u32).max(1);
+        if let Some(m) = reduce.max_samples {
+            c.num_samples = c.num_samples.min(m.max(1));
+        }
+    }
     let t_parse = t0.elapsed();
     for w in &desc.warnings {
         eprintln!("warning: {}: {w}", scene.display());

@@ -71,3 +71,112 @@ fn directional_light_scene_matches_its_reference() {
     eprintln!("cube_directional: {d}");
     assert!(d.mean_abs <= 1.5 && d.within_8 >= 0.99, "{d}");
 }
+
+fn cc0() -> Option<std::path::PathBuf> {
+    course_scenes().map(|r| r.join("2019/hw5/inputs/cc0"))
+}
+
+fn mean_abs_over_mean(a: &HdrImage, b: &HdrImage) -> f64 {
+    let d: f64 = a.data.iter().zip(&b.data).map(|(x, y)| (x - y).abs() as f64).sum();
+    let m: f64 = b.data.iter().map(|&y| y as f64).sum();
+    d / m
+}
+
+fn out_dir(name: &str) -> std::path::PathBuf {
+    let d = repo().join("target/test-output").join(name);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn one_environment_through_both_mappings_agrees() {
+    let Some(dir) = cc0() else { return };
+    let out = out_dir("env-mappings");
+    for f in ["empty_environment_latlong", "empty_environment_probe"] {
+        tessera(&["render", dir.join(format!("{f}.xml")).to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    }
+    let a = HdrImage::read_exr(&out.join("empty_environment_latlong.exr")).unwrap();
+    let b = HdrImage::read_exr(&out.join("empty_environment_probe.exr")).unwrap();
+    let r = mean_abs_over_mean(&b, &a);
+    eprintln!("latlong vs probe: mean abs diff = {:.2}% of the mean radiance", r * 100.0);
+    assert!(r <= 0.05, "latlong and probe differ by {:.2}% of the mean radiance (limit 5%)", r * 100.0);
+}
+
+#[test]
+fn dwab_exr_reads_and_matches_its_lossless_twin() {
+    let Some(root) = course_scenes() else { return };
+    let env = root.join("../../envmaps");
+    let lossy = HdrImage::read_exr(&env.join("studio_dwab.exr")).unwrap();
+    let zip = HdrImage::read_exr(&env.join("studio_latlong.exr")).unwrap();
+    assert_eq!((lossy.width, lossy.height), (zip.width, zip.height));
+    let r = mean_abs_over_mean(&lossy, &zip);
+    eprintln!("DWAB vs ZIP: mean abs diff {:.3}% of the mean", r * 100.0);
+    assert!(r < 0.02, "DWAB decode differs by {:.3}% of the mean", r * 100.0);
+}
+
+#[test]
+fn every_cc0_scene_renders_without_nan() {
+    let Some(dir) = cc0() else { return };
+    let out = out_dir("env-cc0");
+    let mut names = Vec::new();
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "xml") {
+            names.push(p);
+        }
+    }
+    names.sort();
+    for p in names {
+        let text = std::fs::read_to_string(&p).unwrap();
+        if text.contains("<TextureMap") || text.contains("<Texture>") {
+            continue; // textures come with the distribution-and-textures issue
+        }
+        tessera(&[
+            "render",
+            p.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--scale",
+            "0.25",
+            "--max-samples",
+            "4",
+        ]);
+    }
+    let mut checked = 0;
+    for e in std::fs::read_dir(&out).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "exr") {
+            let img = HdrImage::read_exr(&p).unwrap();
+            assert!(img.data.iter().all(|v| v.is_finite()), "{} has NaN or inf", p.display());
+            checked += 1;
+        }
+    }
+    assert!(checked >= 4, "only {checked} images rendered");
+}
+
+#[test]
+fn all_three_env_samplers_converge_to_the_same_image() {
+    let Some(dir) = cc0() else { return };
+    let out = out_dir("env-samplers");
+    let xml = std::fs::read_to_string(dir.join("sphere_env_light.xml")).unwrap();
+    let mut imgs = Vec::new();
+    for sampler in ["uniform", "cosine", "importance"] {
+        let s = xml
+            .replace(
+                "<SphericalDirectionalLight id=\"1\">",
+                &format!("<SphericalDirectionalLight id=\"1\" sampler=\"{sampler}\">"),
+            )
+            .replace("textures/", &format!("{}/textures/", dir.display()))
+            .replace("<NumSamples>100</NumSamples>", "<NumSamples>256</NumSamples>")
+            .replace("sphere_env_light_cc0.exr", &format!("{sampler}.exr"));
+        let p = out.join(format!("{sampler}.xml"));
+        std::fs::write(&p, s).unwrap();
+        tessera(&["render", p.to_str().unwrap(), "--out", out.to_str().unwrap(), "--scale", "0.15"]);
+        imgs.push(HdrImage::read_exr(&out.join(format!("{sampler}.exr"))).unwrap());
+    }
+    let uniform = tessera_common::compare::relative_mse(&imgs[0], &imgs[2]);
+    let cosine = tessera_common::compare::relative_mse(&imgs[1], &imgs[2]);
+    eprintln!("relative MSE against importance at 256 spp: uniform {uniform:.2e}, cosine {cosine:.2e}");
+    // A biased sampler (a pdf off by any constant factor) gives relative MSE above 0.1.
+    assert!(uniform < 3e-3 && cosine < 1e-3, "uniform {uniform:.2e}, cosine {cosine:.2e}");
+}

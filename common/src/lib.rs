@@ -7,6 +7,7 @@
 
 pub mod camera;
 pub mod compare;
+pub mod envmap;
 pub mod geometry;
 pub mod image;
 pub mod lights;

@@ -55,7 +55,8 @@ pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples
     for s in samples {
         let (dx, dy) = pixel_offset(hash, s, n);
         let (o, d) = cam.ray(x as f32 + dx, y as f32 + dy);
-        let c = tracer.trace(o, d, 0, None);
+        let mut rng = SampleRng::new(camera as u32, x, y, s);
+        let c = tracer.trace(o, d, 0, None, &mut rng);
         sum[0] += c.x as f64;
         sum[1] += c.y as f64;
         sum[2] += c.z as f64;

@@ -5,6 +5,7 @@
 use glam::Vec3A;
 
 use crate::geometry::offset::spawn_origin;
+use crate::sampling::SampleRng;
 use crate::scene::desc::MaterialKind;
 use crate::world::World;
 
@@ -52,11 +53,15 @@ impl<'a> Whitted<'a> {
 
     /// Radiance along o + t·d (d unit length). `absorption` is the coefficient of the
     /// dielectric the ray travels through, if it starts inside one.
-    pub fn trace(&mut self, o: Vec3A, d: Vec3A, depth: u32, absorption: Option<Vec3A>) -> Vec3A {
+    /// `rng` is the pixel sample's generator: environment-light directions draw from it.
+    pub fn trace(&mut self, o: Vec3A, d: Vec3A, depth: u32, absorption: Option<Vec3A>, rng: &mut SampleRng) -> Vec3A {
         let w = self.world;
         self.rays += 1;
         let Some(hit) = w.accel.closest(o, d, f32::INFINITY) else {
-            return w.background;
+            return match &w.env {
+                Some(env) => env.radiance(d),
+                None => w.background,
+            };
         };
         let sp = w.accel.surface(&hit);
         let m = &w.materials[sp.material as usize];
@@ -91,6 +96,20 @@ impl<'a> Whitted<'a> {
                 }
                 color += c * irradiance;
             }
+            // The environment, as a directional light from one sampled direction.
+            if let Some(env) = &w.env {
+                if let Some((wi, weight)) = env.sample(ng, rng) {
+                    self.rays += 1;
+                    if !w.accel.occluded(shadow_origin, wi, f32::INFINITY) {
+                        let mut c = m.diffuse * ns.dot(wi).max(0.0);
+                        if m.specular != Vec3A::ZERO {
+                            let h = (wi + wo).normalize_or_zero();
+                            c += m.specular * ns.dot(h).max(0.0).powf(m.phong_exponent);
+                        }
+                        color += c * weight;
+                    }
+                }
+            }
         }
 
         if depth < w.max_depth {
@@ -101,28 +120,28 @@ impl<'a> Whitted<'a> {
                 MaterialKind::Mirror => {
                     if m.mirror != Vec3A::ZERO {
                         let (ro, rd) = reflected();
-                        color += m.mirror * self.trace(ro, rd, depth + 1, absorption);
+                        color += m.mirror * self.trace(ro, rd, depth + 1, absorption, rng);
                     }
                 }
                 MaterialKind::Conductor => {
                     let (ro, rd) = reflected();
                     let fr = fresnel_conductor(cos_i, m.eta, m.k);
-                    color += m.mirror * fr * self.trace(ro, rd, depth + 1, absorption);
+                    color += m.mirror * fr * self.trace(ro, rd, depth + 1, absorption, rng);
                 }
                 MaterialKind::Dielectric => {
                     let (n1, n2) = if front { (1.0, m.eta) } else { (m.eta, 1.0) };
                     let (ro, rd) = reflected();
                     match fresnel_dielectric(cos_i, n1, n2) {
-                        None => color += self.trace(ro, rd, depth + 1, absorption),
+                        None => color += self.trace(ro, rd, depth + 1, absorption, rng),
                         Some((fr, cos_t)) => {
                             let ratio = n1 / n2;
                             let td = (d * ratio + ns * (ratio * cos_i - cos_t)).normalize();
                             let to = spawn_origin(sp.p, -ng, eps);
                             let inside = if front { Some(m.absorption) } else { None };
                             if fr > 0.0 {
-                                color += fr * self.trace(ro, rd, depth + 1, absorption);
+                                color += fr * self.trace(ro, rd, depth + 1, absorption, rng);
                             }
-                            color += (1.0 - fr) * self.trace(to, td, depth + 1, inside);
+                            color += (1.0 - fr) * self.trace(to, td, depth + 1, inside, rng);
                         }
                     }
                 }

@@ -6,7 +6,9 @@ use glam::{Affine3A, Mat4, Vec3, Vec3A};
 use std::collections::HashSet;
 
 use crate::camera::Camera;
+use crate::envmap::{sanitize, EnvMap};
 use crate::geometry::accel::{vertex_normals, Accel, Instance, InstanceShape, MeshGeometry};
+use crate::image::HdrImage;
 use crate::lights::Light;
 use crate::scene::desc::{MaterialKind, MeshDesc, SceneDesc};
 use crate::scene::error::SceneError;
@@ -30,6 +32,8 @@ pub struct World {
     pub accel: Accel,
     pub materials: Vec<Material>,
     pub lights: Vec<Light>,
+    /// The environment light: escaping rays' radiance, and a light sampled per shading point.
+    pub env: Option<EnvMap>,
     pub ambient: Vec3A,
     pub background: Vec3A,
     pub max_depth: u32,
@@ -124,10 +128,27 @@ impl World {
             instances.push(Instance::new(InstanceShape::Sphere, Some(s.material as u32), affine(&m)));
         }
         let accel = Accel::new(meshes, instances);
+        let env = match &desc.env_light {
+            Some(e) => {
+                let mut img = HdrImage::read_hdr_file(&e.path).map_err(|err| SceneError::Element {
+                    file: desc.file.clone(),
+                    line: e.line,
+                    element: "SphericalDirectionalLight".into(),
+                    message: err.to_string(),
+                })?;
+                let bad = sanitize(&mut img);
+                if bad > 0 {
+                    warnings.push(format!("{}: {bad} NaN or infinite values replaced by 0", e.path.display()));
+                }
+                Some(EnvMap::new(img, e.mapping, e.sampler))
+            }
+            None => None,
+        };
         Ok(World {
             accel,
             materials,
             lights: desc.lights.iter().map(Light::new).collect(),
+            env,
             ambient: desc.ambient_light.into(),
             background: desc.background.into(),
             max_depth: desc.max_recursion_depth,

@@ -17,6 +17,7 @@ pub struct SceneDesc {
     pub ambient_light: Vec3,
     /// Point, directional and spot lights, in file order.
     pub lights: Vec<LightDesc>,
+    pub env_light: Option<EnvLightDesc>,
     pub materials: Vec<MaterialDesc>,
     pub meshes: Vec<MeshDesc>,
     pub spheres: Vec<SphereDesc>,
@@ -57,6 +58,16 @@ pub struct TonemapDesc {
     pub burn_percent: f32,
     pub saturation: f32,
     pub gamma: Gamma,
+}
+
+/// A SphericalDirectionalLight: the image (resolved against the XML's folder) and how to
+/// map and sample it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvLightDesc {
+    pub path: PathBuf,
+    pub line: usize,
+    pub mapping: crate::envmap::Mapping,
+    pub sampler: crate::envmap::EnvSampler,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -10,6 +10,7 @@ use super::desc::*;
 use super::dom::{parse_document, Element};
 use super::error::SceneError;
 use super::ply::read_ply;
+use crate::envmap::{EnvSampler, Mapping};
 
 /// Largest accepted image side; larger resolutions are capped with a warning.
 pub const MAX_IMAGE_SIDE: u32 = 16384;
@@ -179,10 +180,26 @@ impl Parser {
             Some(el) => self.bool_text(el)?,
             None => false,
         };
-        for name in ["Textures", "BackgroundTexture", "BRDFs", "Integrator"] {
+        for name in ["BackgroundTexture", "BRDFs", "Integrator"] {
             if let Some(el) = root.child(name) {
-                if name != "Textures" || !el.children.is_empty() {
-                    self.unsupported(el, name);
+                self.unsupported(el, name);
+            }
+        }
+        // Images are read here (environment maps use them); texture maps are not yet.
+        let mut images: HashMap<String, String> = HashMap::new();
+        if let Some(tex) = root.child("Textures") {
+            for c in &tex.children {
+                match c.name.as_str() {
+                    "Images" => {
+                        for im in c.children_named("Image") {
+                            images.insert(self.id_attr(im), im.text.trim().to_string());
+                        }
+                    }
+                    "TextureMap" | "Texture" => {
+                        let what = format!("Textures/{}", c.name);
+                        self.unsupported(c, &what)
+                    }
+                    _ => self.warn_unknown("Textures", c),
                 }
             }
         }
@@ -211,6 +228,7 @@ impl Parser {
 
         let mut ambient_light = Vec3::ZERO;
         let mut lights = Vec::new();
+        let mut env_light = None;
         if let Some(lights_el) = root.child("Lights") {
             for l in &lights_el.children {
                 match l.name.as_str() {
@@ -252,10 +270,14 @@ impl Parser {
                             falloff_deg,
                         })
                     }
-                    "AreaLight" | "SphericalDirectionalLight" => {
-                        let name = l.name.clone();
-                        self.unsupported(l, &name)
+                    "SphericalDirectionalLight" => {
+                        if env_light.is_some() {
+                            self.warnings
+                                .push(format!("line {}: a second environment light replaces the first", l.line));
+                        }
+                        env_light = Some(self.env_light(l, &images)?);
                     }
+                    "AreaLight" => self.unsupported(l, "AreaLight"),
                     _ => self.warn_unknown("Lights", l),
                 }
             }
@@ -349,6 +371,7 @@ impl Parser {
             meshes,
             spheres,
             instances,
+            env_light,
             unsupported: self.unsupported,
             warnings: self.warnings,
         })
@@ -535,6 +558,36 @@ impl Parser {
             left_handed,
             tonemap,
         })
+    }
+
+    fn env_light(&self, l: &Element, images: &HashMap<String, String>) -> Result<EnvLightDesc, SceneError> {
+        let path = if let Some(id_el) = l.child("ImageId") {
+            let id = id_el.text.trim();
+            images
+                .get(id)
+                .ok_or_else(|| {
+                    self.err(id_el, format!("unknown image id `{id}` (expected an id of Textures/Images/Image)"))
+                })?
+                .clone()
+        } else if let Some(n) = l.child("EnvMapName") {
+            n.text.trim().to_string()
+        } else {
+            return Err(self.err(l, "needs <ImageId> or <EnvMapName>"));
+        };
+        let mapping = match l.attr("type") {
+            None | Some("latlong") => Mapping::LatLong,
+            Some("probe") => Mapping::Probe,
+            Some(other) => return Err(self.err(l, format!("type must be latlong or probe, found `{other}`"))),
+        };
+        let sampler = match l.attr("sampler") {
+            None | Some("uniform") => EnvSampler::Uniform,
+            Some("cosine") => EnvSampler::Cosine,
+            Some("importance") => EnvSampler::Importance,
+            Some(other) => {
+                return Err(self.err(l, format!("sampler must be uniform, cosine or importance, found `{other}`")))
+            }
+        };
+        Ok(EnvLightDesc { path: self.dir.join(path), line: l.line, mapping, sampler })
     }
 
     fn tonemap(&self, t: &Element) -> Result<TonemapDesc, SceneError> {
