@@ -48,6 +48,9 @@ enum Command {
         /// Render at most this many samples per pixel.
         #[arg(long)]
         max_samples: Option<u32>,
+        /// Another independent set of sample positions (for converged references).
+        #[arg(long, default_value_t = 0)]
+        seed: u32,
     },
     /// Compare two images: 8-bit PNGs (mean absolute difference, pixels within 4 and 8 /255)
     /// or EXRs (relative MSE, bitwise equality).
@@ -101,8 +104,8 @@ fn main() -> std::process::ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let result = match Cli::parse().command {
-        Command::Render { scene, out, camera, threads, exr, scale, max_samples } => {
-            render(scene, out, camera, threads, exr, Reduce { scale, max_samples })
+        Command::Render { scene, out, camera, threads, exr, scale, max_samples, seed } => {
+            render(scene, out, camera, threads, exr, Reduce { scale, max_samples, seed })
         }
         Command::Compare { image, reference, diff } => compare(&image, &reference, diff.as_deref()),
         Command::Bench { scenes, rays, reps } => bench(&scenes, rays, reps),
@@ -213,6 +216,7 @@ fn compare(image: &Path, reference: &Path, diff: Option<&Path>) -> Result<()> {
 struct Reduce {
     scale: f32,
     max_samples: Option<u32>,
+    seed: u32,
 }
 
 fn render(
@@ -237,6 +241,7 @@ fn render(
         if let Some(m) = reduce.max_samples {
             c.num_samples = c.num_samples.min(m.max(1));
         }
+        c.seed = reduce.seed;
     }
     let t_parse = t0.elapsed();
     for w in &desc.warnings {

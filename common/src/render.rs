@@ -50,12 +50,14 @@ pub struct RenderStats {
 pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples: Range<u32>) -> [f32; 3] {
     let cam = &tracer.world.cameras[camera];
     let n = cam.num_samples;
-    let hash = SampleRng::pixel_hash(camera as u32, x, y);
+    // The seed picks another, independent sample set; 0 (the default) keeps camera ids.
+    let key = camera as u32 ^ cam.seed.wrapping_mul(0x9e37_79b9);
+    let hash = SampleRng::pixel_hash(key, x, y);
     let mut sum = [0.0f64; 3];
     for s in samples {
         let (dx, dy) = pixel_offset(hash, s, n);
         let (o, d) = cam.ray(x as f32 + dx, y as f32 + dy);
-        let mut rng = SampleRng::new(camera as u32, x, y, s);
+        let mut rng = SampleRng::new(key, x, y, s);
         let c = tracer.trace(o, d, 0, None, &mut rng);
         sum[0] += c.x as f64;
         sum[1] += c.y as f64;

@@ -42,6 +42,9 @@ pub struct CameraDesc {
     pub height: u32,
     pub image_name: String,
     pub num_samples: u32,
+    /// Chooses an independent set of sample positions (0 unless asked for): a converged
+    /// reference must not share its samples with the renders it judges.
+    pub seed: u32,
     pub left_handed: bool,
     pub tonemap: Option<TonemapDesc>,
 }

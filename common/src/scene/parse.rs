@@ -555,6 +555,7 @@ impl Parser {
             height,
             image_name,
             num_samples,
+            seed: 0,
             left_handed,
             tonemap,
         })
