@@ -280,3 +280,36 @@ fn cancel_stops_handing_out_tiles() {
     w.kill().unwrap();
     let _ = w.wait();
 }
+
+/// The pids of a process's children (Linux: each thread lists the children it started).
+fn children(pid: u32) -> Vec<u32> {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else { return Vec::new() };
+    tasks
+        .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("children")).ok())
+        .flat_map(|s| s.split_whitespace().filter_map(|p| p.parse().ok()).collect::<Vec<u32>>())
+        .collect()
+}
+
+#[test]
+fn a_local_worker_that_dies_is_restarted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 1, &[]);
+    let pid = server.child.id();
+    let start = Instant::now();
+    let first = loop {
+        if let Some(&w) = children(pid).first() {
+            break w;
+        }
+        assert!(start.elapsed() < Duration::from_secs(10), "no local worker started");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    Command::new("kill").args(["-9", &first.to_string()]).status().unwrap();
+    let start = Instant::now();
+    while !children(pid).iter().any(|&c| c != first) {
+        assert!(start.elapsed() < Duration::from_secs(10), "the dead worker was not replaced");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The replacement renders.
+    let job = submit(&server, &repo().join(SHOWCASE), None);
+    server.wait_state(&job, "done", Duration::from_secs(120));
+}
