@@ -92,3 +92,37 @@ fn every_hw1_hw2_scene_renders() {
         tessera(&["render", root.join(scene).to_str().unwrap(), "--out", out.to_str().unwrap()]);
     }
 }
+
+/// Distribution effects (HW3 kind): area lights, depth of field, glossy metals and glass
+/// render, at reduced size and samples.
+#[test]
+fn distribution_scenes_render() {
+    let Some(root) = course_scenes() else { return };
+    let out = out_dir("distribution");
+    for scene in [
+        "2021/cornellbox_area.xml",
+        "2021/spheres_dof.xml",
+        "2021/cornellbox_brushed_metal.xml",
+        "2021/metal_glass_plates.xml",
+    ] {
+        tessera(&[
+            "render",
+            root.join(scene).to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--scale",
+            "0.25",
+            "--max-samples",
+            "4",
+            "--exr",
+        ]);
+    }
+    for e in std::fs::read_dir(&out).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "exr") {
+            let img = tessera_common::HdrImage::read_exr(&p).unwrap();
+            assert!(img.data.iter().all(|v| v.is_finite()), "{} has NaN or inf", p.display());
+            assert!(img.data.iter().any(|&v| v > 0.0), "{} is black", p.display());
+        }
+    }
+}

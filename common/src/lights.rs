@@ -4,13 +4,35 @@
 
 use glam::Vec3A;
 
+use crate::sampling::SampleRng;
 use crate::scene::desc::LightDesc;
 
 #[derive(Debug, Clone, Copy)]
 pub enum Light {
-    Point { position: Vec3A, intensity: Vec3A },
-    Directional { to_light: Vec3A, radiance: Vec3A },
-    Spot { position: Vec3A, axis: Vec3A, intensity: Vec3A, cos_coverage: f32, cos_falloff: f32 },
+    Point {
+        position: Vec3A,
+        intensity: Vec3A,
+    },
+    Directional {
+        to_light: Vec3A,
+        radiance: Vec3A,
+    },
+    Spot {
+        position: Vec3A,
+        axis: Vec3A,
+        intensity: Vec3A,
+        cos_coverage: f32,
+        cos_falloff: f32,
+    },
+    /// A parallelogram, sampled uniformly over its area, lit on both sides.
+    Area {
+        corner: Vec3A,
+        edge1: Vec3A,
+        edge2: Vec3A,
+        normal: Vec3A,
+        radiance: Vec3A,
+        area: f32,
+    },
 }
 
 /// What a light brings to a point.
@@ -47,6 +69,18 @@ impl Light {
             LightDesc::Directional { direction, radiance } => {
                 Light::Directional { to_light: -Vec3A::from(direction).normalize(), radiance: radiance.into() }
             }
+            LightDesc::Area { corner, edge1, edge2, radiance } => {
+                let (e1, e2) = (Vec3A::from(edge1), Vec3A::from(edge2));
+                let n = e1.cross(e2);
+                Light::Area {
+                    corner: corner.into(),
+                    edge1: e1,
+                    edge2: e2,
+                    normal: n.normalize_or_zero(),
+                    radiance: radiance.into(),
+                    area: n.length(),
+                }
+            }
             LightDesc::Spot { position, direction, intensity, coverage_deg, falloff_deg } => Light::Spot {
                 position: position.into(),
                 axis: Vec3A::from(direction).normalize(),
@@ -61,13 +95,15 @@ impl Light {
     pub fn position(&self) -> Option<Vec3A> {
         match *self {
             Light::Point { position, .. } | Light::Spot { position, .. } => Some(position),
+            Light::Area { corner, edge1, edge2, .. } => Some(corner + (edge1 + edge2) * 0.5),
             Light::Directional { .. } => None,
         }
     }
 
-    /// What the light brings to `p`; `origin` is where the shadow ray will start.
+    /// What the light brings to `p`; `origin` is where the shadow ray will start. Area
+    /// lights draw their point from `rng` (the pixel sample's generator).
     #[inline]
-    pub fn illuminate(&self, p: Vec3A, origin: Vec3A) -> Option<LightSample> {
+    pub fn illuminate(&self, p: Vec3A, origin: Vec3A, rng: &mut SampleRng) -> Option<LightSample> {
         match *self {
             Light::Point { position, intensity } => {
                 let to = position - origin;
@@ -80,6 +116,19 @@ impl Light {
             }
             Light::Directional { to_light, radiance } => {
                 Some(LightSample { wi: to_light, distance: f32::INFINITY, irradiance: radiance })
+            }
+            Light::Area { corner, edge1, edge2, normal, radiance, area } => {
+                let q = corner + edge1 * rng.next_f32() + edge2 * rng.next_f32();
+                let to = q - origin;
+                let distance = to.length();
+                if distance <= 0.0 || area <= 0.0 {
+                    return None;
+                }
+                let wi = to / distance;
+                // Radiance × area × cos at the light / d²: one sample of the light's area.
+                let cos_light = normal.dot(wi).abs();
+                let d2 = (q - p).length_squared();
+                Some(LightSample { wi, distance, irradiance: radiance * (area * cos_light / d2) })
             }
             Light::Spot { position, axis, intensity, cos_coverage, cos_falloff } => {
                 let to = position - origin;
@@ -119,7 +168,7 @@ mod tests {
             direction: glam::Vec3::new(0.0, -2.0, 0.0),
             radiance: glam::Vec3::ONE,
         });
-        let s = l.illuminate(Vec3A::splat(1e4), Vec3A::splat(1e4)).unwrap();
+        let s = l.illuminate(Vec3A::splat(1e4), Vec3A::splat(1e4), &mut SampleRng::new(0, 0, 0, 0)).unwrap();
         assert_eq!(s.wi, Vec3A::Y);
         assert_eq!(s.irradiance, Vec3A::ONE);
         assert!(s.distance.is_infinite());

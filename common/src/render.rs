@@ -56,8 +56,13 @@ pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples
     let mut sum = [0.0f64; 3];
     for s in samples {
         let (dx, dy) = pixel_offset(hash, s, n);
-        let (o, d) = cam.ray(x as f32 + dx, y as f32 + dy);
         let mut rng = SampleRng::new(key, x, y, s);
+        let (o, d) = if cam.has_lens() {
+            let (a, b) = (rng.next_f32(), rng.next_f32());
+            cam.lens_ray(x as f32 + dx, y as f32 + dy, a, b)
+        } else {
+            cam.ray(x as f32 + dx, y as f32 + dy)
+        };
         let c = tracer.trace(o, d, 0, None, &mut rng);
         sum[0] += c.x as f64;
         sum[1] += c.y as f64;

@@ -20,6 +20,21 @@ fn reflect(d: Vec3A, n: Vec3A) -> Vec3A {
     d - n * (2.0 * d.dot(n))
 }
 
+/// The course's glossy perturbation: the direction moved within a square of side
+/// `roughness` in the plane perpendicular to it. No change (and no random numbers
+/// drawn) for a perfect mirror.
+#[inline]
+fn glossy(r: Vec3A, roughness: f32, rng: &mut SampleRng) -> Vec3A {
+    if roughness <= 0.0 {
+        return r;
+    }
+    let helper = if r.x.abs() < 0.9 { Vec3A::X } else { Vec3A::Y };
+    let u = r.cross(helper).normalize();
+    let v = r.cross(u);
+    let (a, b) = (rng.next_f32() - 0.5, rng.next_f32() - 0.5);
+    (r + (u * a + v * b) * roughness).normalize()
+}
+
 /// Fresnel reflectance of a dielectric interface; `None` on total internal reflection.
 /// Returns (reflectance, cos of the transmitted angle).
 #[inline]
@@ -78,7 +93,7 @@ impl<'a> Whitted<'a> {
         if lit && (m.diffuse != Vec3A::ZERO || m.specular != Vec3A::ZERO) {
             let shadow_origin = spawn_origin(sp.p, ng, eps);
             for light in &w.lights {
-                let Some(ls) = light.illuminate(sp.p, shadow_origin) else { continue };
+                let Some(ls) = light.illuminate(sp.p, shadow_origin, rng) else { continue };
                 let wi = ls.wi;
                 if wi.dot(ng) <= 0.0 {
                     continue;
@@ -114,28 +129,32 @@ impl<'a> Whitted<'a> {
 
         if depth < w.max_depth {
             let cos_i = wo.dot(ns).clamp(0.0, 1.0);
-            let reflected = || (spawn_origin(sp.p, ng, eps), reflect(d, ns).normalize());
+            let rough = m.roughness;
+            let reflected = |rng: &mut SampleRng| {
+                let r = glossy(reflect(d, ns).normalize(), rough, rng);
+                (spawn_origin(sp.p, ng, eps), r)
+            };
             match m.kind {
                 MaterialKind::Plain => {}
                 MaterialKind::Mirror => {
                     if m.mirror != Vec3A::ZERO {
-                        let (ro, rd) = reflected();
+                        let (ro, rd) = reflected(rng);
                         color += m.mirror * self.trace(ro, rd, depth + 1, absorption, rng);
                     }
                 }
                 MaterialKind::Conductor => {
-                    let (ro, rd) = reflected();
+                    let (ro, rd) = reflected(rng);
                     let fr = fresnel_conductor(cos_i, m.eta, m.k);
                     color += m.mirror * fr * self.trace(ro, rd, depth + 1, absorption, rng);
                 }
                 MaterialKind::Dielectric => {
                     let (n1, n2) = if front { (1.0, m.eta) } else { (m.eta, 1.0) };
-                    let (ro, rd) = reflected();
+                    let (ro, rd) = reflected(rng);
                     match fresnel_dielectric(cos_i, n1, n2) {
                         None => color += self.trace(ro, rd, depth + 1, absorption, rng),
                         Some((fr, cos_t)) => {
                             let ratio = n1 / n2;
-                            let td = (d * ratio + ns * (ratio * cos_i - cos_t)).normalize();
+                            let td = glossy((d * ratio + ns * (ratio * cos_i - cos_t)).normalize(), rough, rng);
                             let to = spawn_origin(sp.p, -ng, eps);
                             let inside = if front { Some(m.absorption) } else { None };
                             if fr > 0.0 {

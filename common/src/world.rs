@@ -24,6 +24,7 @@ pub struct Material {
     pub eta: f32,
     pub k: f32,
     pub absorption: Vec3A,
+    pub roughness: f32,
 }
 
 /// Everything a render needs, immutable and shared by all threads.
@@ -78,6 +79,7 @@ impl World {
                 eta: m.refraction_index,
                 k: m.absorption_index,
                 absorption: m.absorption_coefficient.into(),
+                roughness: m.roughness,
             })
             .collect();
 

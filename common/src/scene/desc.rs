@@ -47,6 +47,10 @@ pub struct CameraDesc {
     pub seed: u32,
     pub left_handed: bool,
     pub tonemap: Option<TonemapDesc>,
+    /// Thin-lens depth of field: the side of the square aperture (0: a pinhole) and the
+    /// distance of the plane in focus.
+    pub aperture: f32,
+    pub focus_distance: f32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -85,6 +89,14 @@ pub enum LightDesc {
         radiance: Vec3,
     },
     /// Cone angles are full angles in degrees, as the file gives them.
+    /// A parallelogram emitter from `corner` along `edge1` and `edge2`, emitting
+    /// `radiance` on both sides (the square AreaLight form is converted to this).
+    Area {
+        corner: Vec3,
+        edge1: Vec3,
+        edge2: Vec3,
+        radiance: Vec3,
+    },
     Spot {
         position: Vec3,
         direction: Vec3,
@@ -114,6 +126,8 @@ pub struct MaterialDesc {
     pub refraction_index: f32,
     pub absorption_index: f32,
     pub absorption_coefficient: Vec3,
+    /// Glossy reflection and refraction: how far bounce directions are perturbed.
+    pub roughness: f32,
 }
 
 /// A triangle mesh in its own object space, with the transform that places it.

@@ -235,7 +235,8 @@ impl Parser {
                     "AmbientLight" => ambient_light = self.vec3_of(l)?,
                     "PointLight" => {
                         if l.child("EdgeVector1").is_some() {
-                            self.unsupported(l, "area light (PointLight with EdgeVector1/2)");
+                            // One 2018 file writes a parallelogram light as a PointLight.
+                            lights.push(self.area_light(l)?);
                             continue;
                         }
                         lights.push(LightDesc::Point {
@@ -277,7 +278,7 @@ impl Parser {
                         }
                         env_light = Some(self.env_light(l, &images)?);
                     }
-                    "AreaLight" => self.unsupported(l, "AreaLight"),
+                    "AreaLight" => lights.push(self.area_light(l)?),
                     _ => self.warn_unknown("Lights", l),
                 }
             }
@@ -454,10 +455,13 @@ impl Parser {
                 self.warn_unknown("Camera", ch);
             }
         }
-        for name in ["ApertureSize", "Renderer"] {
-            if let Some(el) = c.child(name) {
-                self.unsupported(el, &format!("Camera/{name}"));
-            }
+        if let Some(el) = c.child("Renderer") {
+            self.unsupported(el, "Camera/Renderer");
+        }
+        let aperture = self.opt_f32(c, "ApertureSize", 0.0)?.max(0.0);
+        let focus_distance = self.opt_f32(c, "FocusDistance", 1.0)?;
+        if aperture > 0.0 && focus_distance <= 0.0 {
+            return Err(self.err(c, "FocusDistance must be positive when ApertureSize is set"));
         }
         let res_el = self.child(c, "ImageResolution")?;
         let [w, h] = self.floats_n::<2>(res_el)?;
@@ -558,7 +562,35 @@ impl Parser {
             seed: 0,
             left_handed,
             tonemap,
+            aperture,
+            focus_distance,
         })
+    }
+
+    /// Both forms: square (Position = centre, Normal, Size, Radiance) and parallelogram
+    /// (Position = a corner, EdgeVector1, EdgeVector2, Intensity).
+    fn area_light(&self, l: &Element) -> Result<LightDesc, SceneError> {
+        let position = self.req_vec3(l, "Position")?;
+        if let Some(e1) = l.child("EdgeVector1") {
+            let edge1 = self.vec3_of(e1)?;
+            let edge2 = self.req_vec3(l, "EdgeVector2")?;
+            let radiance = match l.child("Radiance") {
+                Some(r) => self.vec3_of(r)?,
+                None => self.req_vec3(l, "Intensity")?,
+            };
+            return Ok(LightDesc::Area { corner: position, edge1, edge2, radiance });
+        }
+        let normal = self.req_vec3(l, "Normal")?;
+        if normal.length_squared() == 0.0 {
+            return Err(self.err(l, "Normal has zero length"));
+        }
+        let size = self.f32_of(self.child(l, "Size")?)?;
+        let radiance = self.req_vec3(l, "Radiance")?;
+        let n = normal.normalize();
+        let helper = if n.x.abs() > 0.9 { Vec3::Y } else { Vec3::X };
+        let u = n.cross(helper).normalize() * size;
+        let v = n.cross(u).normalize() * size;
+        Ok(LightDesc::Area { corner: position - (u + v) * 0.5, edge1: u, edge2: v, radiance })
     }
 
     fn env_light(&self, l: &Element, images: &HashMap<String, String>) -> Result<EnvLightDesc, SceneError> {
@@ -637,11 +669,7 @@ impl Parser {
         if m.attr("BRDF").is_some() {
             self.unsupported(m, "Material@BRDF");
         }
-        if let Some(r) = m.child("Roughness") {
-            if self.f32_of(r)? != 0.0 {
-                self.unsupported(r, "Material/Roughness");
-            }
-        }
+        let roughness = self.opt_f32(m, "Roughness", 0.0)?.max(0.0);
         let transparency = self.opt_vec3(m, "Transparency", Vec3::ZERO)?;
         let mirror = self.opt_vec3(m, "MirrorReflectance", Vec3::ZERO)?;
         let kind = match m.attr("type") {
@@ -673,6 +701,7 @@ impl Parser {
             refraction_index: self.opt_f32(m, "RefractionIndex", 1.0)?,
             absorption_index: self.opt_f32(m, "AbsorptionIndex", 0.0)?,
             absorption_coefficient: self.opt_vec3(m, "AbsorptionCoefficient", Vec3::ZERO)?,
+            roughness,
         })
     }
 
@@ -974,12 +1003,14 @@ mod tests {
 
     #[test]
     fn unknown_elements_warn_once_and_unsupported_features_fail_the_build() {
-        let d =
-            parse_scene(Path::new("t.xml"), &scene("<Fog>1</Fog><Fog>2</Fog><Lights><AreaLight id=\"1\"/></Lights>"))
-                .unwrap();
+        let d = parse_scene(
+            Path::new("t.xml"),
+            &scene("<Fog>1</Fog><Fog>2</Fog><Objects><LightSphere id=\"1\"/></Objects>"),
+        )
+        .unwrap();
         assert_eq!(d.warnings.iter().filter(|w| w.contains("Fog")).count(), 1);
         let e = crate::World::build(&d).unwrap_err().to_string();
-        has(&e, &["unsupported feature", "AreaLight", "line"]);
+        has(&e, &["unsupported feature", "LightSphere", "line"]);
     }
 
     #[test]
