@@ -57,6 +57,7 @@ pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples
     for s in samples {
         let (dx, dy) = pixel_offset(hash, s, n);
         let mut rng = SampleRng::new(key, x, y, s);
+        tracer.time = if tracer.world.has_motion { rng.next_f32() } else { 0.0 };
         let (o, d) = if cam.has_lens() {
             let (a, b) = (rng.next_f32(), rng.next_f32());
             cam.lens_ray(x as f32 + dx, y as f32 + dy, a, b)

@@ -13,6 +13,8 @@ use crate::world::World;
 pub struct Whitted<'a> {
     pub world: &'a World,
     pub rays: u64,
+    /// The current camera sample's shutter time in [0, 1] (0 when nothing moves).
+    pub time: f32,
 }
 
 #[inline]
@@ -63,7 +65,7 @@ pub fn fresnel_conductor(cos_i: f32, eta: f32, k: f32) -> f32 {
 
 impl<'a> Whitted<'a> {
     pub fn new(world: &'a World) -> Self {
-        Whitted { world, rays: 0 }
+        Whitted { world, rays: 0, time: 0.0 }
     }
 
     /// Radiance along o + t·d (d unit length). `absorption` is the coefficient of the
@@ -72,7 +74,7 @@ impl<'a> Whitted<'a> {
     pub fn trace(&mut self, o: Vec3A, d: Vec3A, depth: u32, absorption: Option<Vec3A>, rng: &mut SampleRng) -> Vec3A {
         let w = self.world;
         self.rays += 1;
-        let Some(hit) = w.accel.closest(o, d, f32::INFINITY) else {
+        let Some(hit) = w.accel.closest_at(o, d, f32::INFINITY, self.time) else {
             return match &w.env {
                 Some(env) => env.radiance(d),
                 None => w.background,
@@ -99,7 +101,7 @@ impl<'a> Whitted<'a> {
                     continue;
                 }
                 self.rays += 1;
-                if w.accel.occluded(shadow_origin, wi, ls.distance) {
+                if w.accel.occluded_at(shadow_origin, wi, ls.distance, self.time) {
                     continue;
                 }
                 let irradiance = ls.irradiance;
@@ -115,7 +117,7 @@ impl<'a> Whitted<'a> {
             if let Some(env) = &w.env {
                 if let Some((wi, weight)) = env.sample(ng, rng) {
                     self.rays += 1;
-                    if !w.accel.occluded(shadow_origin, wi, f32::INFINITY) {
+                    if !w.accel.occluded_at(shadow_origin, wi, f32::INFINITY, self.time) {
                         let mut c = m.diffuse * ns.dot(wi).max(0.0);
                         if m.specular != Vec3A::ZERO {
                             let h = (wi + wo).normalize_or_zero();

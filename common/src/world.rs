@@ -35,6 +35,8 @@ pub struct World {
     pub lights: Vec<Light>,
     /// The environment light: escaping rays' radiance, and a light sampled per shading point.
     pub env: Option<EnvMap>,
+    /// Whether anything moves: only then does each camera sample draw a shutter time.
+    pub has_motion: bool,
     pub ambient: Vec3A,
     pub background: Vec3A,
     pub max_depth: u32,
@@ -83,7 +85,13 @@ impl World {
             })
             .collect();
 
-        let shared: HashSet<usize> = desc.instances.iter().map(|i| i.mesh).collect();
+        // A mesh keeps its own BVH and instance when something shares it or it moves.
+        let shared: HashSet<usize> = desc
+            .instances
+            .iter()
+            .map(|i| i.mesh)
+            .chain(desc.meshes.iter().enumerate().filter(|(_, m)| m.motion != Vec3::ZERO).map(|(i, _)| i))
+            .collect();
         let mut meshes = Vec::new();
         let mut instances = Vec::new();
         // Meshes that no instance shares: flattened into one world-space mesh.
@@ -104,18 +112,20 @@ impl World {
             let m = &desc.meshes[i];
             geometry_of.insert(i, meshes.len() as u32);
             meshes.push(object_space(m));
-            instances.push(Instance::new(
-                InstanceShape::Mesh(geometry_of[&i]),
-                Some(m.material as u32),
-                affine(&m.transform),
-            ));
+            instances.push(
+                Instance::new(InstanceShape::Mesh(geometry_of[&i]), Some(m.material as u32), affine(&m.transform))
+                    .with_motion(m.motion.into()),
+            );
         }
         for inst in &desc.instances {
-            instances.push(Instance::new(
-                InstanceShape::Mesh(geometry_of[&inst.mesh]),
-                Some(inst.material as u32),
-                affine(&inst.transform),
-            ));
+            instances.push(
+                Instance::new(
+                    InstanceShape::Mesh(geometry_of[&inst.mesh]),
+                    Some(inst.material as u32),
+                    affine(&inst.transform),
+                )
+                .with_motion(inst.motion.into()),
+            );
         }
         for s in &desc.spheres {
             if s.radius <= 0.0 {
@@ -127,8 +137,11 @@ impl World {
                 warnings.push(format!("sphere {}: its transformation is degenerate; skipped", s.id));
                 continue;
             }
-            instances.push(Instance::new(InstanceShape::Sphere, Some(s.material as u32), affine(&m)));
+            instances.push(
+                Instance::new(InstanceShape::Sphere, Some(s.material as u32), affine(&m)).with_motion(s.motion.into()),
+            );
         }
+        let has_motion = instances.iter().any(|i| i.motion != Vec3A::ZERO);
         let accel = Accel::new(meshes, instances);
         let env = match &desc.env_light {
             Some(e) => {
@@ -151,6 +164,7 @@ impl World {
             materials,
             lights: desc.lights.iter().map(Light::new).collect(),
             env,
+            has_motion,
             ambient: desc.ambient_light.into(),
             background: desc.background.into(),
             max_depth: desc.max_recursion_depth,

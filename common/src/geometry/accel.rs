@@ -124,6 +124,9 @@ pub struct Instance {
     /// Inverse transpose of the linear part: carries normals to world space.
     pub normal_to_world: Mat3A,
     pub identity: bool,
+    /// World-space translation over the shutter time [0, 1] (MotionBlur); the BVH bounds
+    /// the whole sweep, so nothing is rebuilt per ray.
+    pub motion: Vec3A,
 }
 
 impl Instance {
@@ -136,7 +139,13 @@ impl Instance {
             world_to_object: object_to_world.inverse(),
             normal_to_world: object_to_world.matrix3.inverse().transpose(),
             identity,
+            motion: Vec3A::ZERO,
         }
+    }
+
+    pub fn with_motion(mut self, motion: Vec3A) -> Self {
+        self.motion = motion;
+        self
     }
 
     fn world_bounds(&self, object: &Aabb) -> Aabb {
@@ -147,7 +156,9 @@ impl Instance {
                 if k & 2 == 0 { object.min.y } else { object.max.y },
                 if k & 4 == 0 { object.min.z } else { object.max.z },
             );
-            out.extend(self.object_to_world.transform_point3a(c));
+            let p = self.object_to_world.transform_point3a(c);
+            out.extend(p);
+            out.extend(p + self.motion);
         }
         out
     }
@@ -159,6 +170,8 @@ pub struct Hit {
     pub t: f32,
     pub instance: u32,
     pub primitive: u32,
+    /// The ray's time, for moving instances.
+    pub time: f32,
     /// Barycentrics for triangles; the object-space hit point for spheres.
     pub local: [f32; 3],
 }
@@ -203,7 +216,8 @@ impl Accel {
     }
 
     #[inline]
-    fn to_local(inst: &Instance, o: Vec3A, d: Vec3A) -> (Vec3A, Vec3A) {
+    fn to_local(inst: &Instance, o: Vec3A, d: Vec3A, time: f32) -> (Vec3A, Vec3A) {
+        let o = if inst.motion == Vec3A::ZERO { o } else { o - inst.motion * time };
         if inst.identity {
             (o, d)
         } else {
@@ -213,29 +227,31 @@ impl Accel {
 
     /// The closest hit on instance `index` for t in (0, tmax).
     #[inline(always)]
-    fn hit_instance(&self, index: u32, o: Vec3A, d: Vec3A, tmax: f32) -> Option<Hit> {
+    fn hit_instance(&self, index: u32, o: Vec3A, d: Vec3A, tmax: f32, time: f32) -> Option<Hit> {
         let inst = &self.instances[index as usize];
-        let (lo, ld) = Self::to_local(inst, o, d);
+        let (lo, ld) = Self::to_local(inst, o, d, time);
         match inst.shape {
             InstanceShape::Sphere => intersect_unit(lo, ld, 0.0, tmax).map(|t| Hit {
                 t,
                 instance: index,
                 primitive: 0,
+                time,
                 local: (lo + ld * t).to_array(),
             }),
             InstanceShape::Mesh(m) => self.meshes[m as usize].closest(lo, ld, tmax).map(|(t, primitive, b)| Hit {
                 t,
                 instance: index,
                 primitive,
+                time,
                 local: b,
             }),
         }
     }
 
     #[inline(always)]
-    fn occludes(&self, index: u32, o: Vec3A, d: Vec3A, tmax: f32) -> bool {
+    fn occludes(&self, index: u32, o: Vec3A, d: Vec3A, tmax: f32, time: f32) -> bool {
         let inst = &self.instances[index as usize];
-        let (lo, ld) = Self::to_local(inst, o, d);
+        let (lo, ld) = Self::to_local(inst, o, d, time);
         match inst.shape {
             InstanceShape::Sphere => intersect_unit(lo, ld, 0.0, tmax).is_some(),
             InstanceShape::Mesh(m) => self.meshes[m as usize].occluded(lo, ld, tmax),
@@ -245,15 +261,20 @@ impl Accel {
     /// The closest hit along o + t·d for t in (0, tmax). `d` need not be unit length;
     /// instance-space rays keep the world's t because their direction is not renormalised.
     pub fn closest(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<Hit> {
+        self.closest_at(o, d, tmax, 0.0)
+    }
+
+    /// `closest` for a ray at shutter time `time` in [0, 1].
+    pub fn closest_at(&self, o: Vec3A, d: Vec3A, tmax: f32, time: f32) -> Option<Hit> {
         let tlas = self.tlas.as_ref()?;
         // One instance (the common flattened scene): no top level to walk.
         if self.instances.len() == 1 {
-            return self.hit_instance(0, o, d, tmax);
+            return self.hit_instance(0, o, d, tmax, time);
         }
         let mut best: Option<Hit> = None;
         let mut rh = RayHit::none();
         tlas.ray_traverse(Ray::new(o, d, 0.0, tmax), &mut rh, |r, id| {
-            match self.hit_instance(tlas.primitive_indices[id], o, d, r.tmax) {
+            match self.hit_instance(tlas.primitive_indices[id], o, d, r.tmax, time) {
                 Some(h) => {
                     best = Some(h);
                     h.t
@@ -266,14 +287,19 @@ impl Accel {
 
     /// Whether anything lies along o + t·d for t in (0, tmax); stops at the first hit.
     pub fn occluded(&self, o: Vec3A, d: Vec3A, tmax: f32) -> bool {
+        self.occluded_at(o, d, tmax, 0.0)
+    }
+
+    /// `occluded` for a ray at shutter time `time` in [0, 1].
+    pub fn occluded_at(&self, o: Vec3A, d: Vec3A, tmax: f32, time: f32) -> bool {
         let Some(tlas) = self.tlas.as_ref() else {
             return false;
         };
         if self.instances.len() == 1 {
-            return self.occludes(0, o, d, tmax);
+            return self.occludes(0, o, d, tmax, time);
         }
         !tlas.ray_traverse_miss(Ray::new(o, d, 0.0, tmax), |r, id| {
-            if self.occludes(tlas.primitive_indices[id], o, d, r.tmax) {
+            if self.occludes(tlas.primitive_indices[id], o, d, r.tmax, time) {
                 0.0
             } else {
                 f32::INFINITY
@@ -288,7 +314,7 @@ impl Accel {
             InstanceShape::Sphere => {
                 // Project onto the sphere: exact in object space, whatever t's rounding.
                 let local = Vec3A::from_array(hit.local).normalize_or(Vec3A::Z);
-                let p = inst.object_to_world.transform_point3a(local);
+                let p = inst.object_to_world.transform_point3a(local) + inst.motion * hit.time;
                 let ng = (inst.normal_to_world * local).normalize_or(Vec3A::Z);
                 // Spheres have no uv until a texture asks for one (see `sphere_uv`).
                 SurfacePoint { p, ng, ns: ng, uv: Vec2::ZERO, material: inst.material.unwrap_or(0) }
@@ -326,6 +352,7 @@ impl Accel {
                     None => Vec2::ZERO,
                 };
                 let p = if inst.identity { local } else { inst.object_to_world.transform_point3a(local) };
+                let p = p + inst.motion * hit.time;
                 SurfacePoint { p, ng, ns, uv, material: inst.material.unwrap_or(flags >> 1) }
             }
         }
@@ -453,6 +480,20 @@ mod tests {
         assert!((sp.p.y - 2.0).abs() < 1e-4, "top face of the scaled cube at y=2: {}", sp.p);
         assert!((sp.ng.dot(vec3a(0.0, 1.0, 0.0)).abs() - 1.0).abs() < 1e-5);
         assert_eq!(sp.material, 1);
+    }
+
+    #[test]
+    fn moving_instances_are_hit_where_they_are_at_the_ray_time() {
+        let moving =
+            Instance::new(InstanceShape::Sphere, Some(0), Affine3A::IDENTITY).with_motion(vec3a(10.0, 0.0, 0.0));
+        let still =
+            Instance::new(InstanceShape::Sphere, Some(1), Affine3A::from_translation(Vec3::new(0.0, 50.0, 0.0)));
+        let accel = Accel::new(vec![], vec![moving, still]);
+        let (o, d) = (vec3a(10.0, 0.0, 5.0), vec3a(0.0, 0.0, -1.0));
+        assert!(accel.closest_at(o, d, f32::INFINITY, 0.0).is_none());
+        let h = accel.closest_at(o, d, f32::INFINITY, 1.0).expect("the sphere has moved into the ray");
+        assert!((accel.surface(&h).p - vec3a(10.0, 0.0, 1.0)).length() < 1e-4);
+        assert!(accel.occluded_at(o, d, f32::INFINITY, 0.5) == accel.closest_at(o, d, f32::INFINITY, 0.5).is_some());
     }
 
     #[test]

@@ -142,6 +142,8 @@ pub struct MeshDesc {
     pub smooth: bool,
     pub material: usize,
     pub transform: Mat4,
+    /// MotionBlur: a world-space translation over the shutter time [0, 1].
+    pub motion: Vec3,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -151,6 +153,8 @@ pub struct SphereDesc {
     pub radius: f32,
     pub material: usize,
     pub transform: Mat4,
+    /// MotionBlur: a world-space translation over the shutter time [0, 1].
+    pub motion: Vec3,
 }
 
 /// Another placement of a mesh: shares its geometry, with its own transform and material.
@@ -161,4 +165,6 @@ pub struct InstanceDesc {
     pub mesh: usize,
     pub material: usize,
     pub transform: Mat4,
+    /// MotionBlur: a world-space translation over the shutter time [0, 1].
+    pub motion: Vec3,
 }

@@ -711,16 +711,18 @@ impl Parser {
         ctx.materials.get(id).copied().ok_or_else(|| self.err(el, format!("unknown material id `{id}`")))
     }
 
-    fn object_extras(&mut self, o: &Element) {
-        for name in ["Texture", "Textures", "MotionBlur"] {
+    /// Children every object may have: textures (not rendered yet) and MotionBlur.
+    fn object_extras(&mut self, o: &Element) -> Result<Vec3, SceneError> {
+        for name in ["Texture", "Textures"] {
             if let Some(el) = o.child(name) {
                 self.unsupported(el, &format!("{}/{name}", o.name));
             }
         }
+        o.child("MotionBlur").map_or(Ok(Vec3::ZERO), |m| self.vec3_of(m))
     }
 
     fn mesh(&mut self, o: &Element, ctx: &GeometryContext) -> Result<MeshDesc, SceneError> {
-        self.object_extras(o);
+        let motion = self.object_extras(o)?;
         let material = self.material_ref(o, ctx)?;
         let transform = self.transform_list(o.child("Transformations"), ctx.transforms)?;
         let smooth = match o.attr("shadingMode") {
@@ -753,6 +755,7 @@ impl Parser {
                     smooth,
                     material,
                     transform,
+                    motion,
                 });
             }
             if el.attr("binaryFile").is_some() {
@@ -766,6 +769,7 @@ impl Parser {
                     smooth,
                     material,
                     transform,
+                    motion,
                 });
             }
             (el, self.uints(el)?)
@@ -825,11 +829,12 @@ impl Parser {
             smooth,
             material,
             transform,
+            motion,
         })
     }
 
     fn sphere(&mut self, o: &Element, ctx: &GeometryContext) -> Result<SphereDesc, SceneError> {
-        self.object_extras(o);
+        let motion = self.object_extras(o)?;
         let material = self.material_ref(o, ctx)?;
         let transform = self.transform_list(o.child("Transformations"), ctx.transforms)?;
         let c_el = self.child(o, "Center")?;
@@ -849,7 +854,7 @@ impl Parser {
         if radius < 0.0 {
             return Err(self.err(r_el, "Radius must not be negative"));
         }
-        Ok(SphereDesc { id: self.id_attr(o), center, radius, material, transform })
+        Ok(SphereDesc { id: self.id_attr(o), center, radius, material, transform, motion })
     }
 
     fn instance(
@@ -861,7 +866,7 @@ impl Parser {
         instances: &[InstanceDesc],
         instance_ids: &HashMap<String, usize>,
     ) -> Result<InstanceDesc, SceneError> {
-        self.object_extras(o);
+        let motion = self.object_extras(o)?;
         let base = o.attr("baseMeshId").ok_or_else(|| self.err(o, "MeshInstance needs a baseMeshId attribute"))?.trim();
         // The base may itself be an instance; it then carries that instance's transform.
         let (mesh, base_material, base_transform) = if let Some(&m) = mesh_ids.get(base) {
@@ -880,7 +885,7 @@ impl Parser {
             Some(_) => self.material_ref(o, ctx)?,
             None => base_material,
         };
-        Ok(InstanceDesc { id: self.id_attr(o), mesh, material, transform })
+        Ok(InstanceDesc { id: self.id_attr(o), mesh, material, transform, motion })
     }
 }
 
