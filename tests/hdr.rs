@@ -82,12 +82,6 @@ fn mean_abs_over_mean(a: &HdrImage, b: &HdrImage) -> f64 {
     d / m
 }
 
-fn out_dir(name: &str) -> std::path::PathBuf {
-    let d = repo().join("target/test-output").join(name);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 #[test]
 fn one_environment_through_both_mappings_agrees() {
     let Some(dir) = cc0() else { return };
@@ -131,26 +125,9 @@ fn every_cc0_scene_renders_without_nan() {
         if text.contains("<TextureMap") || text.contains("<Texture>") {
             continue; // textures come with the distribution-and-textures issue
         }
-        tessera(&[
-            "render",
-            p.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--scale",
-            "0.25",
-            "--max-samples",
-            "4",
-        ]);
+        render_quick(&p, &out);
     }
-    let mut checked = 0;
-    for e in std::fs::read_dir(&out).unwrap() {
-        let p = e.unwrap().path();
-        if p.extension().is_some_and(|x| x == "exr") {
-            let img = HdrImage::read_exr(&p).unwrap();
-            assert!(img.data.iter().all(|v| v.is_finite()), "{} has NaN or inf", p.display());
-            checked += 1;
-        }
-    }
+    let checked = assert_exrs_finite(&out).len();
     assert!(checked >= 4, "only {checked} images rendered");
 }
 

@@ -46,12 +46,6 @@ const RENDER_ONLY: &[&str] = &[
     "2021/cube_point.xml",
 ];
 
-fn out_dir(name: &str) -> std::path::PathBuf {
-    let d = repo().join("target/test-output").join(name);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 fn first_png(dir: &Path) -> std::path::PathBuf {
     std::fs::read_dir(dir)
         .unwrap()
@@ -105,28 +99,14 @@ fn distribution_scenes_render() {
         "2021/cornellbox_brushed_metal.xml",
         "2021/metal_glass_plates.xml",
     ] {
-        tessera(&[
-            "render",
-            root.join(scene).to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--scale",
-            "0.25",
-            "--max-samples",
-            "4",
-            "--exr",
-        ]);
+        render_quick(&root.join(scene), &out);
     }
-    for e in std::fs::read_dir(&out).unwrap() {
-        let p = e.unwrap().path();
-        if p.extension().is_some_and(|x| x == "exr") {
-            let img = tessera_common::HdrImage::read_exr(&p).unwrap();
-            assert!(img.data.iter().all(|v| v.is_finite()), "{} has NaN or inf", p.display());
-            // cornellbox_boxes_dynamic is black seen from outside its front wall (the
-            // course's renderers cull that wall's back face; ours is two-sided).
-            if !p.to_string_lossy().contains("boxes_dynamic") {
-                assert!(img.data.iter().any(|&v| v > 0.0), "{} is black", p.display());
-            }
+    for p in assert_exrs_finite(&out) {
+        let img = tessera_common::HdrImage::read_exr(&p).unwrap();
+        // cornellbox_boxes_dynamic is black seen from outside its front wall (the
+        // course's renderers cull that wall's back face; ours is two-sided).
+        if !p.to_string_lossy().contains("boxes_dynamic") {
+            assert!(img.data.iter().any(|&v| v > 0.0), "{} is black", p.display());
         }
     }
 }

@@ -133,3 +133,32 @@ pub fn http(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> (u16, V
 pub fn agent() -> ureq::Agent {
     ureq::Agent::config_builder().http_status_as_error(false).build().into()
 }
+
+/// A folder under target/test-output for a test's images (kept for inspection).
+pub fn out_dir(name: &str) -> PathBuf {
+    let d = repo().join("target/test-output").join(name);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Renders a scene at a quarter of its resolution with at most 4 samples, with its EXR.
+pub fn render_quick(scene: &Path, out: &Path) {
+    let args = ["--scale", "0.25", "--max-samples", "4", "--exr"];
+    let mut all = vec!["render", scene.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    all.extend(args);
+    tessera(&all);
+}
+
+/// Every EXR in `dir` is free of NaN and inf; returns the EXRs checked.
+pub fn assert_exrs_finite(dir: &Path) -> Vec<PathBuf> {
+    let mut checked = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "exr") {
+            let img = tessera_common::HdrImage::read_exr(&p).unwrap();
+            assert!(img.data.iter().all(|v| v.is_finite()), "{} has NaN or inf", p.display());
+            checked.push(p);
+        }
+    }
+    checked
+}
