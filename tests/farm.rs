@@ -127,6 +127,13 @@ fn killed_worker_and_restarted_server_lose_nothing() {
     let mut w1 = start_worker(&server.url, &cache);
     let mut w2 = start_worker(&server.url, &cache);
     wait_for_tiles(&server, &job, 4);
+    // Before completion: a preview of the tiles done so far, tone-mapped as a whole.
+    let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/showcase_front.png?preview=1"));
+    assert_eq!((code, &png[1..4]), (200, &b"PNG"[..]));
+    let (code, exr) = server.get(&format!("/api/v1/jobs/{job}/images/showcase_front.exr?preview=1"));
+    assert_eq!((code, &exr[..4]), (200, &[0x76, 0x2f, 0x31, 0x01][..]), "an EXR preview");
+    let (code, _) = server.get(&format!("/api/v1/jobs/{job}/images/showcase_front.png"));
+    assert_eq!(code, 409, "the final image is not there before the job is done");
     w1.kill().unwrap();
     w1.wait().unwrap();
 

@@ -34,7 +34,8 @@ impl HdrImage {
         [self.data[i], self.data[i + 1], self.data[i + 2]]
     }
 
-    pub fn write_exr(&self, path: &Path) -> Result<(), ImageError> {
+    /// The image as EXR bytes: float RGB, ZIP (lossless).
+    pub fn encode_exr(&self) -> Result<Vec<u8>, String> {
         use exr::prelude::*;
         let (w, h) = (self.width as usize, self.height as usize);
         let data = &self.data;
@@ -50,7 +51,14 @@ impl HdrImage {
             Encoding { compression: Compression::ZIP16, blocks: Blocks::ScanLines, line_order: LineOrder::Increasing },
             channels,
         );
-        Image::from_layer(layer).write().to_file(path).map_err(|e| io_err(path, format!("cannot write EXR: {e}")))
+        let mut out = std::io::Cursor::new(Vec::new());
+        Image::from_layer(layer).write().to_buffered(&mut out).map_err(|e| e.to_string())?;
+        Ok(out.into_inner())
+    }
+
+    pub fn write_exr(&self, path: &Path) -> Result<(), ImageError> {
+        let bytes = self.encode_exr().map_err(|e| io_err(path, format!("cannot write EXR: {e}")))?;
+        std::fs::write(path, bytes).map_err(|e| io_err(path, e))
     }
 
     /// Writes a Radiance RGBE (.hdr) file.
@@ -70,17 +78,6 @@ impl HdrImage {
         } else {
             self.write_exr(path)
         }
-    }
-
-    pub fn write_exr_bytes(&self) -> Result<Vec<u8>, ImageError> {
-        let dir =
-            std::env::temp_dir().join(format!("tessera-exr-{}-{:?}", std::process::id(), std::thread::current().id()));
-        std::fs::create_dir_all(&dir).map_err(|e| io_err(&dir, e))?;
-        let p = dir.join("image.exr");
-        self.write_exr(&p)?;
-        let bytes = std::fs::read(&p).map_err(|e| io_err(&p, e))?;
-        let _ = std::fs::remove_dir_all(&dir);
-        Ok(bytes)
     }
 
     /// Reads an HDR image by its extension: Radiance `.hdr`, else EXR.

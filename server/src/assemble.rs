@@ -66,5 +66,5 @@ pub fn preview_png(store: &Store, job: &str, info: &ImageInfo, done: &[TileRecor
 /// The image so far as EXR bytes.
 pub fn preview_exr(store: &Store, job: &str, info: &ImageInfo, done: &[TileRecord]) -> Result<Vec<u8>> {
     let acc = accumulate(store, job, info, done.iter())?;
-    Ok(acc.preview().write_exr_bytes()?)
+    acc.preview().encode_exr().map_err(anyhow::Error::msg)
 }
