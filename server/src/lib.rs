@@ -137,6 +137,15 @@ pub fn open_state(config: &Config) -> Result<(Arc<AppState>, PendingAssembly)> {
 
 /// Runs the server until ctrl-c.
 pub async fn run(config: Config) -> Result<()> {
+    if config.workers > 0 {
+        let bin = pool::worker_binary();
+        anyhow::ensure!(
+            bin.exists(),
+            "the local worker pool needs {} (build it with `cargo build --release`, set TESSERA_WORKER_BIN, \
+             or run with --workers 0 and start tessera-worker processes yourself)",
+            bin.display()
+        );
+    }
     let (st, pending) = open_state(&config)?;
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
