@@ -7,7 +7,7 @@ use glam::Vec3A;
 use crate::geometry::offset::spawn_origin;
 use crate::sampling::SampleRng;
 use crate::scene::desc::MaterialKind;
-use crate::world::World;
+use crate::world::{Material, World};
 
 /// Traces rays through one world and counts them.
 pub struct Whitted<'a> {
@@ -20,6 +20,17 @@ pub struct Whitted<'a> {
 #[inline]
 fn reflect(d: Vec3A, n: Vec3A) -> Vec3A {
     d - n * (2.0 * d.dot(n))
+}
+
+/// Lambert plus Blinn-Phong for light arriving along `wi`, per unit of irradiance.
+#[inline]
+fn blinn_phong(m: &Material, ns: Vec3A, wi: Vec3A, wo: Vec3A) -> Vec3A {
+    let mut c = m.diffuse * ns.dot(wi).max(0.0);
+    if m.specular != Vec3A::ZERO {
+        let h = (wi + wo).normalize_or_zero();
+        c += m.specular * ns.dot(h).max(0.0).powf(m.phong_exponent);
+    }
+    c
 }
 
 /// The course's glossy perturbation: the direction moved within a square of side
@@ -104,26 +115,14 @@ impl<'a> Whitted<'a> {
                 if w.accel.occluded_at(shadow_origin, wi, ls.distance, self.time) {
                     continue;
                 }
-                let irradiance = ls.irradiance;
-                let cos = ns.dot(wi).max(0.0);
-                let mut c = m.diffuse * cos;
-                if m.specular != Vec3A::ZERO {
-                    let h = (wi + wo).normalize_or_zero();
-                    c += m.specular * ns.dot(h).max(0.0).powf(m.phong_exponent);
-                }
-                color += c * irradiance;
+                color += blinn_phong(m, ns, wi, wo) * ls.irradiance;
             }
             // The environment, as a directional light from one sampled direction.
             if let Some(env) = &w.env {
                 if let Some((wi, weight)) = env.sample(ng, rng) {
                     self.rays += 1;
                     if !w.accel.occluded_at(shadow_origin, wi, f32::INFINITY, self.time) {
-                        let mut c = m.diffuse * ns.dot(wi).max(0.0);
-                        if m.specular != Vec3A::ZERO {
-                            let h = (wi + wo).normalize_or_zero();
-                            c += m.specular * ns.dot(h).max(0.0).powf(m.phong_exponent);
-                        }
-                        color += c * weight;
+                        color += blinn_phong(m, ns, wi, wo) * weight;
                     }
                 }
             }

@@ -53,6 +53,7 @@ const WORLD_CACHE: usize = 2;
 /// Back-off while the server cannot be reached.
 const RECONNECT_DELAY: Duration = Duration::from_millis(500);
 
+#[derive(Clone)]
 struct Client {
     agent: ureq::Agent,
     base: String,
@@ -175,8 +176,7 @@ impl Worker {
         let (tile_tx, tile_rx) = std::sync::mpsc::sync_channel::<Result<TileAssignment, CallError>>(0);
         let (done_tx, done_rx) = std::sync::mpsc::channel::<(TileAssignment, Result<Vec<f32>>)>();
         let comms = Comms {
-            agent: self.client.agent.clone(),
-            base: self.client.base.clone(),
+            client: self.client.clone(),
             worker: reg.worker_id.clone(),
             beat: Duration::from_millis((reg.lease_ms / 3).max(10)),
             parent: self.parent,
@@ -268,8 +268,7 @@ impl Worker {
 
 /// The worker's side of the protocol, on its own thread.
 struct Comms {
-    agent: ureq::Agent,
-    base: String,
+    client: Client,
     worker: String,
     beat: Duration,
     parent: Option<u32>,
@@ -277,14 +276,14 @@ struct Comms {
 
 impl Comms {
     fn url(&self, path: &str) -> String {
-        format!("{}{API_PREFIX}{path}", self.base)
+        self.client.url(path)
     }
 
     /// One request for work: a tile, or how long to wait before asking again.
     fn ask(&self) -> Result<Result<TileAssignment, Duration>, CallError> {
         exit_if_orphaned(self.parent);
         let url = self.url(&format!("/workers/{}/work", self.worker));
-        Ok(match json::<WorkResponse>(self.agent.post(&url).send_empty())? {
+        Ok(match json::<WorkResponse>(self.client.agent.post(&url).send_empty())? {
             WorkResponse::Tile(a) => Ok(a),
             WorkResponse::Idle { retry_ms } => Err(Duration::from_millis(retry_ms.clamp(10, 5000))),
         })
@@ -295,7 +294,8 @@ impl Comms {
             return Ok(());
         }
         let url = self.url(&format!("/workers/{}/heartbeat", self.worker));
-        let h: HeartbeatResponse = json(self.agent.post(&url).send_json(HeartbeatRequest { tiles: held.to_vec() }))?;
+        let h: HeartbeatResponse =
+            json(self.client.agent.post(&url).send_json(HeartbeatRequest { tiles: held.to_vec() }))?;
         dropped.extend(h.drop);
         Ok(())
     }
@@ -305,7 +305,12 @@ impl Comms {
         match result {
             Ok(px) => {
                 let bytes = encode_pixels(&px);
-                let r = self.agent.put(&tile_url).header("Content-Type", "application/octet-stream").send(&bytes[..]);
+                let r = self
+                    .client
+                    .agent
+                    .put(&tile_url)
+                    .header("Content-Type", "application/octet-stream")
+                    .send(&bytes[..]);
                 match answer(r) {
                     Ok(_) => Ok(()),
                     // Refused (the job was cancelled meanwhile): nothing to retry.
@@ -316,7 +321,7 @@ impl Comms {
             Err(e) => {
                 tracing::error!(job = %a.job_id, tile = a.tile, "tile failed: {e:#}");
                 let f = TileFailure { error: format!("{e:#}") };
-                answer(self.agent.post(&format!("{tile_url}/failure")).send_json(f))?;
+                answer(self.client.agent.post(&format!("{tile_url}/failure")).send_json(f))?;
                 Ok(())
             }
         }
