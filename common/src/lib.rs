@@ -14,6 +14,7 @@ pub mod lights;
 pub mod render;
 pub mod sampling;
 pub mod scene;
+pub mod texture;
 pub mod tonemap;
 pub mod whitted;
 pub mod wire;

@@ -54,10 +54,14 @@ pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples
     let key = camera as u32 ^ cam.seed.wrapping_mul(0x9e37_79b9);
     let hash = SampleRng::pixel_hash(key, x, y);
     let mut sum = [0.0f64; 3];
+    // A background image is the pixel's own: an image of the output's size maps texel
+    // for pixel, as the course's references show (per-sample positions would blur it).
+    tracer.screen = glam::Vec2::new(x as f32 / cam.width as f32, y as f32 / cam.height as f32);
     for s in samples {
         let (dx, dy) = pixel_offset(hash, s, n);
         let mut rng = SampleRng::new(key, x, y, s);
         tracer.time = if tracer.world.has_motion { rng.next_f32() } else { 0.0 };
+
         let (o, d) = if cam.has_lens() {
             let (a, b) = (rng.next_f32(), rng.next_f32());
             cam.lens_ray(x as f32 + dx, y as f32 + dy, a, b)

@@ -2,7 +2,7 @@
 //! with shadow rays, and recursive mirror, conductor and dielectric bounces up to
 //! MaxRecursionDepth, with Beer–Lambert absorption inside dielectrics.
 
-use glam::Vec3A;
+use glam::{Vec2, Vec3A};
 
 use crate::geometry::offset::spawn_origin;
 use crate::sampling::SampleRng;
@@ -15,6 +15,9 @@ pub struct Whitted<'a> {
     pub rays: u64,
     /// The current camera sample's shutter time in [0, 1] (0 when nothing moves).
     pub time: f32,
+    /// The current pixel's position on the image, in [0, 1]² from the top left: where
+    /// camera rays that miss look up a background texture.
+    pub screen: Vec2,
 }
 
 #[inline]
@@ -76,7 +79,7 @@ pub fn fresnel_conductor(cos_i: f32, eta: f32, k: f32) -> f32 {
 
 impl<'a> Whitted<'a> {
     pub fn new(world: &'a World) -> Self {
-        Whitted { world, rays: 0, time: 0.0 }
+        Whitted { world, rays: 0, time: 0.0, screen: Vec2::ZERO }
     }
 
     /// Radiance along o + t·d (d unit length). `absorption` is the coefficient of the
@@ -86,16 +89,33 @@ impl<'a> Whitted<'a> {
         let w = self.world;
         self.rays += 1;
         let Some(hit) = w.accel.closest_at(o, d, f32::INFINITY, self.time) else {
-            return match &w.env {
-                Some(env) => env.radiance(d),
-                None => w.background,
-            };
+            if let Some(env) = &w.env {
+                return env.radiance(d);
+            }
+            // A background image is behind the image plane only: reflections see the colour.
+            if depth == 0 {
+                if let Some(c) = w.textures.background(self.screen) {
+                    return c;
+                }
+            }
+            return w.background;
         };
         let sp = w.accel.surface(&hit);
-        let m = &w.materials[sp.material as usize];
+        let mut m = &w.materials[sp.material as usize];
+        let mut ns = sp.ns;
+        let textured;
+        if m.is_textured() {
+            let list = &w.textures.lists[m.textures.0 as usize..m.textures.1 as usize];
+            textured = w.textures.apply(list, m, &w.accel.texture_point(&hit, &sp));
+            if let Some(radiance) = textured.radiance {
+                return absorb(radiance, absorption, hit.t);
+            }
+            m = &textured.material;
+            ns = textured.ns;
+        }
         let front = d.dot(sp.ng) < 0.0;
         // Shade the side the ray arrived on.
-        let (ng, ns) = if front { (sp.ng, sp.ns) } else { (-sp.ng, -sp.ns) };
+        let (ng, ns) = if front { (sp.ng, ns) } else { (-sp.ng, -ns) };
         let eps = w.shadow_epsilon;
         let wo = -d;
 
@@ -167,10 +187,16 @@ impl<'a> Whitted<'a> {
                 }
             }
         }
-        match absorption {
-            Some(c) if c != Vec3A::ZERO => color * (-c * hit.t).exp(),
-            _ => color,
-        }
+        absorb(color, absorption, hit.t)
+    }
+}
+
+/// Beer–Lambert attenuation over a path of length `t` inside a dielectric.
+#[inline]
+fn absorb(color: Vec3A, absorption: Option<Vec3A>, t: f32) -> Vec3A {
+    match absorption {
+        Some(c) if c != Vec3A::ZERO => color * (-c * t).exp(),
+        _ => color,
     }
 }
 

@@ -3,15 +3,16 @@
 //! after this point looks anything up by name or id.
 
 use glam::{Affine3A, Mat4, Vec3, Vec3A};
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 
 use crate::camera::Camera;
 use crate::envmap::{sanitize, EnvMap};
 use crate::geometry::accel::{vertex_normals, Accel, Instance, InstanceShape, MeshGeometry};
 use crate::image::HdrImage;
 use crate::lights::Light;
-use crate::scene::desc::{MaterialKind, MeshDesc, SceneDesc};
+use crate::scene::desc::{DecalMode, MaterialKind, MeshDesc, SceneDesc, TextureSource};
 use crate::scene::error::SceneError;
+use crate::texture::{TexImage, Texture, Textures};
 
 #[derive(Debug, Clone, Copy)]
 pub struct Material {
@@ -25,6 +26,14 @@ pub struct Material {
     pub k: f32,
     pub absorption: Vec3A,
     pub roughness: f32,
+    /// This material's texture maps: a range of `Textures::lists` (empty for most).
+    pub textures: (u32, u32),
+}
+
+impl Material {
+    pub fn is_textured(&self) -> bool {
+        self.textures.0 != self.textures.1
+    }
 }
 
 /// Everything a render needs, immutable and shared by all threads.
@@ -35,6 +44,7 @@ pub struct World {
     pub lights: Vec<Light>,
     /// The environment light: escaping rays' radiance, and a light sampled per shading point.
     pub env: Option<EnvMap>,
+    pub textures: Textures,
     /// Whether anything moves: only then does each camera sample draw a shutter time.
     pub has_motion: bool,
     pub ambient: Vec3A,
@@ -68,7 +78,7 @@ impl World {
     fn build_inner(desc: &SceneDesc, extra_warnings: Vec<String>) -> Result<World, SceneError> {
         let mut warnings = desc.warnings.clone();
         warnings.extend(extra_warnings);
-        let materials = desc
+        let mut materials: Vec<Material> = desc
             .materials
             .iter()
             .map(|m| Material {
@@ -82,52 +92,68 @@ impl World {
                 k: m.absorption_index,
                 absorption: m.absorption_coefficient.into(),
                 roughness: m.roughness,
+                textures: (0, 0),
             })
             .collect();
+        let mut textures = build_textures(desc, &mut warnings)?;
+        let mut textured = TexturedMaterials::default();
+        let mut material_of =
+            |material: usize, list: &[usize]| -> usize { textured.material_for(&mut materials, material, list) };
+        let mesh_materials: Vec<usize> = desc.meshes.iter().map(|m| material_of(m.material, &m.textures)).collect();
+        let instance_materials: Vec<usize> =
+            desc.instances.iter().map(|i| material_of(i.material, &i.textures)).collect();
+        let sphere_materials: Vec<usize> = desc.spheres.iter().map(|s| material_of(s.material, &s.textures)).collect();
+        textures.lists = textured.lists;
 
-        // A mesh keeps its own BVH and instance when something shares it or it moves.
+        // A mesh keeps its own BVH and instance when something shares it, it moves, or a
+        // bump map displaces it in its own space.
+        let bumped = |m: &MeshDesc| m.textures.iter().any(|&t| desc.textures[t].decal == DecalMode::BumpNormal);
         let shared: HashSet<usize> = desc
             .instances
             .iter()
             .map(|i| i.mesh)
-            .chain(desc.meshes.iter().enumerate().filter(|(_, m)| m.motion != Vec3::ZERO).map(|(i, _)| i))
+            .chain(desc.meshes.iter().enumerate().filter(|(_, m)| m.motion != Vec3::ZERO || bumped(m)).map(|(i, _)| i))
             .collect();
         let mut meshes = Vec::new();
         let mut instances = Vec::new();
         // Meshes that no instance shares: flattened into one world-space mesh.
-        let flat: Vec<&MeshDesc> = desc
+        let flat: Vec<(&MeshDesc, usize)> = desc
             .meshes
             .iter()
             .enumerate()
             .filter(|(i, m)| !shared.contains(i) && !m.triangles.is_empty())
-            .map(|(_, m)| m)
+            .map(|(i, m)| (m, mesh_materials[i]))
             .collect();
         if !flat.is_empty() {
             meshes.push(merge_world_space(&flat));
             instances.push(Instance::new(InstanceShape::Mesh(0), None, Affine3A::IDENTITY));
         }
         // Shared meshes: one object-space BVH, one instance per placement.
-        let mut geometry_of = std::collections::HashMap::new();
+        let mut geometry_of = HashMap::new();
         for &i in shared.iter().collect::<std::collections::BTreeSet<_>>() {
             let m = &desc.meshes[i];
             geometry_of.insert(i, meshes.len() as u32);
-            meshes.push(object_space(m));
+            meshes.push(object_space(m, mesh_materials[i]));
             instances.push(
-                Instance::new(InstanceShape::Mesh(geometry_of[&i]), Some(m.material as u32), affine(&m.transform))
-                    .with_motion(m.motion.into()),
+                Instance::new(
+                    InstanceShape::Mesh(geometry_of[&i]),
+                    Some(mesh_materials[i] as u32),
+                    affine(&m.transform),
+                )
+                .with_motion(m.motion.into()),
             );
         }
-        for inst in &desc.instances {
+        for (inst, &material) in desc.instances.iter().zip(&instance_materials) {
             instances.push(
                 Instance::new(
                     InstanceShape::Mesh(geometry_of[&inst.mesh]),
-                    Some(inst.material as u32),
+                    Some(material as u32),
                     affine(&inst.transform),
                 )
                 .with_motion(inst.motion.into()),
             );
         }
-        for s in &desc.spheres {
+        for (s, &material) in desc.spheres.iter().zip(&sphere_materials) {
             if s.radius <= 0.0 {
                 warnings.push(format!("sphere {}: radius {} draws nothing; skipped", s.id, s.radius));
                 continue;
@@ -138,7 +164,9 @@ impl World {
                 continue;
             }
             instances.push(
-                Instance::new(InstanceShape::Sphere, Some(s.material as u32), affine(&m)).with_motion(s.motion.into()),
+                Instance::new(InstanceShape::Sphere, Some(material as u32), affine(&m))
+                    .with_motion(s.motion.into())
+                    .with_shape_scale(s.radius),
             );
         }
         let has_motion = instances.iter().any(|i| i.motion != Vec3A::ZERO);
@@ -164,6 +192,7 @@ impl World {
             materials,
             lights: desc.lights.iter().map(Light::new).collect(),
             env,
+            textures,
             has_motion,
             ambient: desc.ambient_light.into(),
             background: desc.background.into(),
@@ -202,22 +231,22 @@ fn shading_normals(m: &MeshDesc, positions: &[Vec3A]) -> Option<Vec<Vec3A>> {
     })
 }
 
-fn object_space(m: &MeshDesc) -> MeshGeometry {
+fn object_space(m: &MeshDesc, material: usize) -> MeshGeometry {
     let positions: Vec<Vec3A> = m.positions.iter().map(|&p| p.into()).collect();
     let normals = shading_normals(m, &positions);
-    let flags = vec![(m.material as u32) << 1 | m.smooth as u32; m.triangles.len()];
+    let flags = vec![(material as u32) << 1 | m.smooth as u32; m.triangles.len()];
     MeshGeometry::new(positions, m.triangles.clone(), normals, m.uvs.clone(), flags)
 }
 
-fn merge_world_space(meshes: &[&MeshDesc]) -> MeshGeometry {
+fn merge_world_space(meshes: &[(&MeshDesc, usize)]) -> MeshGeometry {
     let mut positions = Vec::new();
     let mut triangles = Vec::new();
     let mut flags = Vec::new();
-    let any_smooth = meshes.iter().any(|m| m.smooth);
-    let any_uv = meshes.iter().any(|m| m.uvs.is_some());
+    let any_smooth = meshes.iter().any(|(m, _)| m.smooth);
+    let any_uv = meshes.iter().any(|(m, _)| m.uvs.is_some());
     let mut normals = Vec::new();
     let mut uvs = Vec::new();
-    for m in meshes {
+    for &(m, material) in meshes {
         let xf = affine(&m.transform);
         let nm = xf.matrix3.inverse().transpose();
         let base = positions.len() as u32;
@@ -237,7 +266,77 @@ fn merge_world_space(meshes: &[&MeshDesc]) -> MeshGeometry {
         }
         positions.extend(world);
         triangles.extend(m.triangles.iter().map(|t| t.map(|i| i + base)));
-        flags.extend(std::iter::repeat_n((m.material as u32) << 1 | m.smooth as u32, m.triangles.len()));
+        flags.extend(std::iter::repeat_n((material as u32) << 1 | m.smooth as u32, m.triangles.len()));
     }
     MeshGeometry::new(positions, triangles, any_smooth.then_some(normals), any_uv.then_some(uvs), flags)
+}
+
+/// Textured objects shade with a copy of their material that carries their texture
+/// list; one copy per distinct (material, list) pair.
+#[derive(Default)]
+struct TexturedMaterials {
+    copies: HashMap<(usize, Vec<usize>), usize>,
+    lists: Vec<u32>,
+}
+
+impl TexturedMaterials {
+    fn material_for(&mut self, materials: &mut Vec<Material>, material: usize, list: &[usize]) -> usize {
+        if list.is_empty() {
+            return material;
+        }
+        *self.copies.entry((material, list.to_vec())).or_insert_with(|| {
+            let start = self.lists.len() as u32;
+            self.lists.extend(list.iter().map(|&t| t as u32));
+            let mut m = materials[material];
+            m.textures = (start, self.lists.len() as u32);
+            materials.push(m);
+            materials.len() - 1
+        })
+    }
+}
+
+/// Loads the images of the texture maps that objects use (each file once, however many
+/// maps name it); maps nothing uses are not loaded.
+fn build_textures(desc: &SceneDesc, warnings: &mut Vec<String>) -> Result<Textures, SceneError> {
+    let mut used = vec![false; desc.textures.len()];
+    let lists = desc
+        .meshes
+        .iter()
+        .map(|m| &m.textures)
+        .chain(desc.spheres.iter().map(|s| &s.textures))
+        .chain(desc.instances.iter().map(|i| &i.textures));
+    for list in lists {
+        for &t in list {
+            used[t] = true;
+        }
+    }
+    if let Some(b) = desc.background_texture {
+        used[b] = true;
+    }
+    let mut images: Vec<TexImage> = Vec::new();
+    let mut image_of: HashMap<&std::path::Path, u32> = HashMap::new();
+    let mut maps = Vec::with_capacity(desc.textures.len());
+    for (i, (t, &is_used)) in desc.textures.iter().zip(&used).enumerate() {
+        if !is_used {
+            warnings.push(format!("texture map {} (line {}) is not used by any object; not loaded", t.id, t.line));
+        } else if t.decal == DecalMode::ReplaceBackground && desc.background_texture != Some(i) {
+            warnings
+                .push(format!("texture map {} (line {}): replace_background on an object does nothing", t.id, t.line));
+        }
+        if let (TextureSource::Image { path, .. }, true) = (&t.source, is_used) {
+            if !image_of.contains_key(path.as_path()) {
+                let img = TexImage::load(path).map_err(|message| SceneError::Element {
+                    file: desc.file.clone(),
+                    line: t.line,
+                    element: "TextureMap".into(),
+                    message,
+                })?;
+                image_of.insert(path.as_path(), images.len() as u32);
+                images.push(img);
+            }
+        }
+        // An unused map keeps its place (lists index maps by position) but no image.
+        maps.push(Texture::new(t, |p| image_of.get(p).copied().unwrap_or(u32::MAX)));
+    }
+    Ok(Textures { maps, images, lists: Vec::new(), background: desc.background_texture.map(|b| b as u32) })
 }

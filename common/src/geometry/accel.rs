@@ -15,6 +15,7 @@ use std::time::Duration;
 
 use super::sphere::intersect_unit;
 use super::triangle::{intersect, ShearRay};
+use crate::texture::TexPoint;
 
 /// Triangle geometry with its BVH. Triangle data is stored in BVH leaf order.
 #[derive(Debug)]
@@ -127,6 +128,9 @@ pub struct Instance {
     /// World-space translation over the shutter time [0, 1] (MotionBlur); the BVH bounds
     /// the whole sweep, so nothing is rebuilt per ray.
     pub motion: Vec3A,
+    /// The size of the object's own space in the unit shape: a sphere's radius (spheres
+    /// are unit spheres scaled by it), 1 for meshes. Bump maps displace in object units.
+    pub shape_scale: f32,
 }
 
 impl Instance {
@@ -140,7 +144,13 @@ impl Instance {
             normal_to_world: object_to_world.matrix3.inverse().transpose(),
             identity,
             motion: Vec3A::ZERO,
+            shape_scale: 1.0,
         }
+    }
+
+    pub fn with_shape_scale(mut self, scale: f32) -> Self {
+        self.shape_scale = scale;
+        self
     }
 
     pub fn with_motion(mut self, motion: Vec3A) -> Self {
@@ -184,7 +194,6 @@ pub struct SurfacePoint {
     pub ng: Vec3A,
     /// Shading normal, on the same side as `ng`.
     pub ns: Vec3A,
-    pub uv: Vec2,
     pub material: u32,
 }
 
@@ -316,8 +325,7 @@ impl Accel {
                 let local = Vec3A::from_array(hit.local).normalize_or(Vec3A::Z);
                 let p = inst.object_to_world.transform_point3a(local) + inst.motion * hit.time;
                 let ng = (inst.normal_to_world * local).normalize_or(Vec3A::Z);
-                // Spheres have no uv until a texture asks for one (see `sphere_uv`).
-                SurfacePoint { p, ng, ns: ng, uv: Vec2::ZERO, material: inst.material.unwrap_or(0) }
+                SurfacePoint { p, ng, ns: ng, material: inst.material.unwrap_or(0) }
             }
             InstanceShape::Mesh(m) => {
                 let g = &self.meshes[m as usize];
@@ -347,15 +355,63 @@ impl Accel {
                     }
                     _ => ng,
                 };
-                let uv = match &g.uvs {
-                    Some(uv) => uv[tri[0] as usize] * b0 + uv[tri[1] as usize] * b1 + uv[tri[2] as usize] * b2,
-                    None => Vec2::ZERO,
-                };
                 let p = if inst.identity { local } else { inst.object_to_world.transform_point3a(local) };
                 let p = p + inst.motion * hit.time;
-                SurfacePoint { p, ng, ns, uv, material: inst.material.unwrap_or(flags >> 1) }
+                SurfacePoint { p, ng, ns, material: inst.material.unwrap_or(flags >> 1) }
             }
         }
+    }
+
+    /// Texture coordinates and world-space derivatives dp/du, dp/dv of a hit, for
+    /// textured materials only (untextured shading never pays for them). Triangles
+    /// interpolate their vertices' uv (zero without any); spheres use the course's
+    /// spherical coordinates. Where uv is degenerate the derivatives are left zero.
+    pub fn texture_point(&self, hit: &Hit, sp: &SurfacePoint) -> TexPoint {
+        let inst = &self.instances[hit.instance as usize];
+        let to_world = |v: Vec3A| if inst.identity { v } else { inst.object_to_world.matrix3 * v };
+        let (uv, dpdu, dpdv, n_object) = match inst.shape {
+            InstanceShape::Sphere => {
+                let l = Vec3A::from_array(hit.local).normalize_or(Vec3A::Z);
+                let tau = std::f32::consts::TAU;
+                let rho = (l.x * l.x + l.z * l.z).sqrt();
+                let dpdu = Vec3A::new(l.z, 0.0, -l.x) * tau;
+                let dpdv = if rho > 1e-6 {
+                    Vec3A::new(l.y * l.x / rho, -rho, l.y * l.z / rho) * std::f32::consts::PI
+                } else {
+                    Vec3A::ZERO
+                };
+                (sphere_uv(l), to_world(dpdu), to_world(dpdv), l)
+            }
+            InstanceShape::Mesh(m) => {
+                let g = &self.meshes[m as usize];
+                let tri = g.triangles[hit.primitive as usize];
+                let [p0, p1, p2] = tri.map(|i| g.positions[i as usize]);
+                let (e1, e2) = (p1 - p0, p2 - p0);
+                let n_object = e1.cross(e2).normalize_or(Vec3A::Z);
+                match &g.uvs {
+                    None => (Vec2::ZERO, Vec3A::ZERO, Vec3A::ZERO, n_object),
+                    Some(uvs) => {
+                        let [b0, b1, b2] = hit.local;
+                        let [t0, t1, t2] = tri.map(|i| uvs[i as usize]);
+                        let uv = t0 * b0 + t1 * b1 + t2 * b2;
+                        let (d1, d2) = (t1 - t0, t2 - t0);
+                        let det = d1.x * d2.y - d1.y * d2.x;
+                        if det.abs() < 1e-20 {
+                            (uv, Vec3A::ZERO, Vec3A::ZERO, n_object)
+                        } else {
+                            let inv = 1.0 / det;
+                            let dpdu = (e1 * d2.y - e2 * d1.y) * inv;
+                            let dpdv = (e2 * d1.x - e1 * d2.x) * inv;
+                            (uv, to_world(dpdu), to_world(dpdv), n_object)
+                        }
+                    }
+                }
+            }
+        };
+        // On the side of the world normal, scaled as the object's transformation scales it.
+        let up = to_world(n_object) / inst.shape_scale;
+        let up = if up.dot(sp.ng) < 0.0 { -up } else { up };
+        TexPoint { uv, p: sp.p, dpdu, dpdv, n: sp.ns, up }
     }
 
     pub fn triangle_count(&self) -> usize {

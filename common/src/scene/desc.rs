@@ -22,6 +22,11 @@ pub struct SceneDesc {
     pub meshes: Vec<MeshDesc>,
     pub spheres: Vec<SphereDesc>,
     pub instances: Vec<InstanceDesc>,
+    /// Texture maps in file order; objects refer to them by index.
+    pub textures: Vec<TextureDesc>,
+    /// A texture shown behind everything the camera rays miss (a `replace_background`
+    /// TextureMap, or the older `Scene/BackgroundTexture`): an index into `textures`.
+    pub background_texture: Option<usize>,
     /// Features the file uses that this tracer does not render yet, each with the
     /// place it was found. Building a scene that lists any is an error.
     pub unsupported: Vec<String>,
@@ -141,6 +146,8 @@ pub struct MeshDesc {
     pub triangles: Vec<[u32; 3]>,
     pub smooth: bool,
     pub material: usize,
+    /// Indices into `SceneDesc::textures`, applied in order.
+    pub textures: Vec<usize>,
     pub transform: Mat4,
     /// MotionBlur: a world-space translation over the shutter time [0, 1].
     pub motion: Vec3,
@@ -152,6 +159,8 @@ pub struct SphereDesc {
     pub center: Vec3,
     pub radius: f32,
     pub material: usize,
+    /// Indices into `SceneDesc::textures`, applied in order.
+    pub textures: Vec<usize>,
     pub transform: Mat4,
     /// MotionBlur: a world-space translation over the shutter time [0, 1].
     pub motion: Vec3,
@@ -164,7 +173,71 @@ pub struct InstanceDesc {
     /// Index into `SceneDesc::meshes`.
     pub mesh: usize,
     pub material: usize,
+    /// Indices into `SceneDesc::textures`, applied in order.
+    pub textures: Vec<usize>,
     pub transform: Mat4,
     /// MotionBlur: a world-space translation over the shutter time [0, 1].
     pub motion: Vec3,
+}
+
+/// What a texture map does to the surface it is on (the course's DecalMode).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DecalMode {
+    /// The diffuse reflectance becomes the texture's colour.
+    ReplaceKd,
+    /// The diffuse reflectance becomes the average of its own and the texture's colour.
+    BlendKd,
+    ReplaceKs,
+    /// No shading: the texture's colour is the radiance seen.
+    ReplaceAll,
+    /// A tangent-space normal map.
+    ReplaceNormal,
+    /// A bump map: the texture's intensity (or noise) is a height along the normal.
+    BumpNormal,
+    /// Shown behind everything camera rays miss, mapped to the image plane.
+    ReplaceBackground,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Interpolation {
+    Nearest,
+    Bilinear,
+}
+
+/// How image coordinates outside [0, 1] are brought back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wrap {
+    Repeat,
+    Clamp,
+}
+
+/// How Perlin noise in [-1, 1] becomes a value in [0, 1].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoiseConversion {
+    /// (n + 1) / 2 (the older schema's `patch`).
+    Linear,
+    /// |n| (the older schema's `vein`).
+    Absval,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum TextureSource {
+    Image { path: PathBuf, interpolation: Interpolation, wrap: Wrap },
+    Perlin { conversion: NoiseConversion, scale: f32 },
+    Checkerboard { black: Vec3, white: Vec3, scale: f32, offset: f32 },
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct TextureDesc {
+    pub id: String,
+    /// The element's line, for errors found when the image is read.
+    pub line: usize,
+    pub source: TextureSource,
+    pub decal: DecalMode,
+    /// Image values (0–255 for 8-bit images) are divided by this.
+    pub normalizer: f32,
+    /// Scales the height of bump maps.
+    pub bump_factor: f32,
+    /// Colours are sRGB-like: raised to the power 2.2 before use.
+    pub degamma: bool,
 }

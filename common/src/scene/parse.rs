@@ -11,6 +11,9 @@ use super::dom::{parse_document, Element};
 use super::error::SceneError;
 use super::ply::read_ply;
 use crate::envmap::{EnvSampler, Mapping};
+use textures::TextureTable;
+
+mod textures;
 
 /// Largest accepted image side; larger resolutions are capped with a warning.
 pub const MAX_IMAGE_SIDE: u32 = 16384;
@@ -180,28 +183,43 @@ impl Parser {
             Some(el) => self.bool_text(el)?,
             None => false,
         };
-        for name in ["BackgroundTexture", "BRDFs", "Integrator"] {
+        for name in ["BRDFs", "Integrator"] {
             if let Some(el) = root.child(name) {
                 self.unsupported(el, name);
             }
         }
-        // Images are read here (environment maps use them); texture maps are not yet.
+        // Images are shared by texture maps and the environment light.
         let mut images: HashMap<String, String> = HashMap::new();
-        if let Some(tex) = root.child("Textures") {
-            for c in &tex.children {
-                match c.name.as_str() {
-                    "Images" => {
-                        for im in c.children_named("Image") {
-                            images.insert(self.id_attr(im), im.text.trim().to_string());
-                        }
-                    }
-                    "TextureMap" | "Texture" => {
-                        let what = format!("Textures/{}", c.name);
-                        self.unsupported(c, &what)
-                    }
-                    _ => self.warn_unknown("Textures", c),
+        for tex in root.children_named("Textures") {
+            for c in tex.children_named("Images") {
+                for im in c.children_named("Image") {
+                    images.insert(self.id_attr(im), im.text.trim().to_string());
                 }
             }
+        }
+        let mut texture_table = match root.child("Textures") {
+            Some(tex) => self.textures(tex, &images)?,
+            None => TextureTable::default(),
+        };
+        if let Some(bg) = root.child("BackgroundTexture") {
+            let index = texture_table.textures.len();
+            texture_table.textures.push(TextureDesc {
+                id: "BackgroundTexture".into(),
+                line: bg.line,
+                source: TextureSource::Image {
+                    path: self.dir.join(bg.text.trim()),
+                    interpolation: Interpolation::Bilinear,
+                    wrap: Wrap::Repeat,
+                },
+                decal: DecalMode::ReplaceBackground,
+                normalizer: 255.0,
+                bump_factor: 1.0,
+                degamma: false,
+            });
+            if texture_table.background.is_some() {
+                self.warnings.push(format!("line {}: BackgroundTexture replaces a replace_background map", bg.line));
+            }
+            texture_table.background = Some(index);
         }
 
         let transforms = match root.child("Transformations") {
@@ -328,6 +346,7 @@ impl Parser {
             base: if zero_based { 0 } else { 1 },
             materials: &material_ids,
             transforms: &transforms,
+            textures: &texture_table,
         };
         let mut meshes = Vec::new();
         let mut mesh_ids: HashMap<String, usize> = HashMap::new();
@@ -373,6 +392,8 @@ impl Parser {
             spheres,
             instances,
             env_light,
+            background_texture: texture_table.background,
+            textures: texture_table.textures,
             unsupported: self.unsupported,
             warnings: self.warnings,
         })
@@ -711,18 +732,16 @@ impl Parser {
         ctx.materials.get(id).copied().ok_or_else(|| self.err(el, format!("unknown material id `{id}`")))
     }
 
-    /// Children every object may have: textures (not rendered yet) and MotionBlur.
-    fn object_extras(&mut self, o: &Element) -> Result<Vec3, SceneError> {
-        for name in ["Texture", "Textures"] {
-            if let Some(el) = o.child(name) {
-                self.unsupported(el, &format!("{}/{name}", o.name));
-            }
-        }
-        o.child("MotionBlur").map_or(Ok(Vec3::ZERO), |m| self.vec3_of(m))
+    /// Children every object may have: MotionBlur and its texture list (`None` when it
+    /// names none, so that an instance can tell "none given" from "an empty list").
+    fn object_extras(&mut self, o: &Element, ctx: &GeometryContext) -> Result<(Vec3, Option<Vec<usize>>), SceneError> {
+        let motion = o.child("MotionBlur").map_or(Ok(Vec3::ZERO), |m| self.vec3_of(m))?;
+        Ok((motion, self.texture_refs(o, ctx.textures)?))
     }
 
     fn mesh(&mut self, o: &Element, ctx: &GeometryContext) -> Result<MeshDesc, SceneError> {
-        let motion = self.object_extras(o)?;
+        let (motion, textures) = self.object_extras(o, ctx)?;
+        let textures = textures.unwrap_or_default();
         let material = self.material_ref(o, ctx)?;
         let transform = self.transform_list(o.child("Transformations"), ctx.transforms)?;
         let smooth = match o.attr("shadingMode") {
@@ -754,6 +773,7 @@ impl Parser {
                     triangles: p.triangles,
                     smooth,
                     material,
+                    textures,
                     transform,
                     motion,
                 });
@@ -768,6 +788,7 @@ impl Parser {
                     triangles: vec![],
                     smooth,
                     material,
+                    textures,
                     transform,
                     motion,
                 });
@@ -828,13 +849,15 @@ impl Parser {
             triangles,
             smooth,
             material,
+            textures,
             transform,
             motion,
         })
     }
 
     fn sphere(&mut self, o: &Element, ctx: &GeometryContext) -> Result<SphereDesc, SceneError> {
-        let motion = self.object_extras(o)?;
+        let (motion, textures) = self.object_extras(o, ctx)?;
+        let textures = textures.unwrap_or_default();
         let material = self.material_ref(o, ctx)?;
         let transform = self.transform_list(o.child("Transformations"), ctx.transforms)?;
         let c_el = self.child(o, "Center")?;
@@ -854,7 +877,7 @@ impl Parser {
         if radius < 0.0 {
             return Err(self.err(r_el, "Radius must not be negative"));
         }
-        Ok(SphereDesc { id: self.id_attr(o), center, radius, material, transform, motion })
+        Ok(SphereDesc { id: self.id_attr(o), center, radius, material, textures, transform, motion })
     }
 
     fn instance(
@@ -866,13 +889,13 @@ impl Parser {
         instances: &[InstanceDesc],
         instance_ids: &HashMap<String, usize>,
     ) -> Result<InstanceDesc, SceneError> {
-        let motion = self.object_extras(o)?;
+        let (motion, textures) = self.object_extras(o, ctx)?;
         let base = o.attr("baseMeshId").ok_or_else(|| self.err(o, "MeshInstance needs a baseMeshId attribute"))?.trim();
         // The base may itself be an instance; it then carries that instance's transform.
-        let (mesh, base_material, base_transform) = if let Some(&m) = mesh_ids.get(base) {
-            (m, meshes[m].material, meshes[m].transform)
+        let (mesh, base_material, base_textures, base_transform) = if let Some(&m) = mesh_ids.get(base) {
+            (m, meshes[m].material, &meshes[m].textures, meshes[m].transform)
         } else if let Some(&i) = instance_ids.get(base) {
-            (instances[i].mesh, instances[i].material, instances[i].transform)
+            (instances[i].mesh, instances[i].material, &instances[i].textures, instances[i].transform)
         } else {
             return Err(
                 self.err(o, format!("unknown baseMeshId `{base}` (no Mesh or earlier MeshInstance has that id)"))
@@ -885,7 +908,8 @@ impl Parser {
             Some(_) => self.material_ref(o, ctx)?,
             None => base_material,
         };
-        Ok(InstanceDesc { id: self.id_attr(o), mesh, material, transform, motion })
+        let textures = textures.unwrap_or_else(|| base_textures.clone());
+        Ok(InstanceDesc { id: self.id_attr(o), mesh, material, textures, transform, motion })
     }
 }
 
@@ -895,6 +919,7 @@ struct GeometryContext<'a> {
     base: i64,
     materials: &'a HashMap<String, usize>,
     transforms: &'a HashMap<String, Mat4>,
+    textures: &'a TextureTable,
 }
 
 #[cfg(test)]

@@ -1,0 +1,134 @@
+//! Texture images: loaded once per scene and shared by every map that names them. 8-bit
+//! images keep their bytes (a 4k texture costs 48 MiB, not 192 as floats); EXR and HDR
+//! images keep floats. Lookups return raw values (0–255 for 8-bit images), which the
+//! map's Normalizer divides.
+
+use glam::{Vec2, Vec3A};
+use std::path::Path;
+
+use crate::image::HdrImage;
+use crate::scene::desc::{Interpolation, Wrap};
+
+#[derive(Debug)]
+enum Texels {
+    Ldr(Vec<[u8; 3]>),
+    Hdr(Vec<[f32; 3]>),
+}
+
+#[derive(Debug)]
+pub struct TexImage {
+    pub width: u32,
+    pub height: u32,
+    texels: Texels,
+}
+
+impl TexImage {
+    /// Reads PNG, JPEG, EXR or HDR (by the file's extension).
+    pub fn load(path: &Path) -> Result<TexImage, String> {
+        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        if ext == "exr" || ext == "hdr" {
+            let img = HdrImage::read_hdr_file(path).map_err(|e| e.to_string())?;
+            let texels = img.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+            return Ok(TexImage { width: img.width, height: img.height, texels: Texels::Hdr(texels) });
+        }
+        let img = image::open(path).map_err(|e| format!("{}: cannot read the texture image: {e}", path.display()))?;
+        let rgb = img.into_rgb8();
+        let (width, height) = rgb.dimensions();
+        let texels = rgb.pixels().map(|p| p.0).collect();
+        Ok(TexImage::from_ldr(width, height, texels))
+    }
+
+    pub fn from_ldr(width: u32, height: u32, texels: Vec<[u8; 3]>) -> TexImage {
+        assert_eq!(texels.len(), width as usize * height as usize);
+        TexImage { width, height, texels: Texels::Ldr(texels) }
+    }
+
+    pub fn texel_count(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+
+    /// The texel at integer coordinates, wrapped or clamped into the image.
+    #[inline]
+    fn texel(&self, x: i64, y: i64, wrap: Wrap) -> Vec3A {
+        let (w, h) = (self.width as i64, self.height as i64);
+        let (x, y) = match wrap {
+            Wrap::Repeat => (x.rem_euclid(w), y.rem_euclid(h)),
+            Wrap::Clamp => (x.clamp(0, w - 1), y.clamp(0, h - 1)),
+        };
+        let i = (y * w + x) as usize;
+        match &self.texels {
+            Texels::Ldr(t) => Vec3A::new(t[i][0] as f32, t[i][1] as f32, t[i][2] as f32),
+            Texels::Hdr(t) => Vec3A::from_array(t[i]),
+        }
+    }
+
+    /// The value at texture coordinates `uv` (v = 0 is the image's top row). Repeat
+    /// wraps any coordinate, negative ones included, into [0, 1).
+    pub fn lookup(&self, uv: Vec2, interpolation: Interpolation, wrap: Wrap) -> Vec3A {
+        let (u, v) = match wrap {
+            Wrap::Repeat => (uv.x - uv.x.floor(), uv.y - uv.y.floor()),
+            Wrap::Clamp => (uv.x.clamp(0.0, 1.0), uv.y.clamp(0.0, 1.0)),
+        };
+        // Texel (i, j) covers [i, i+1) × [j, j+1) of the image, as the course maps it.
+        let (x, y) = (u * self.width as f32, v * self.height as f32);
+        match interpolation {
+            Interpolation::Nearest => self.texel(x as i64, y as i64, Wrap::Clamp),
+            Interpolation::Bilinear => {
+                // The course blends texel (⌊x⌋, ⌊y⌋) with its right and lower neighbours by
+                // the fractional parts: texel corners, not centres, are where a texel's
+                // own value is exact (its references match this to 0.2/255).
+                let (x0, y0) = (x.floor(), y.floor());
+                let (dx, dy) = (x - x0, y - y0);
+                let (x0, y0) = (x0 as i64, y0 as i64);
+                let top = self.texel(x0, y0, wrap) * (1.0 - dx) + self.texel(x0 + 1, y0, wrap) * dx;
+                let bottom = self.texel(x0, y0 + 1, wrap) * (1.0 - dx) + self.texel(x0 + 1, y0 + 1, wrap) * dx;
+                top * (1.0 - dy) + bottom * dy
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn two_by_two() -> TexImage {
+        TexImage::from_ldr(2, 2, vec![[0, 0, 0], [100, 0, 0], [0, 200, 0], [0, 0, 40]])
+    }
+
+    #[test]
+    fn nearest_picks_the_texel_the_point_falls_in() {
+        let t = two_by_two();
+        assert_eq!(t.lookup(Vec2::new(0.1, 0.1), Interpolation::Nearest, Wrap::Repeat), Vec3A::ZERO);
+        assert_eq!(t.lookup(Vec2::new(0.9, 0.2), Interpolation::Nearest, Wrap::Repeat).x, 100.0);
+        assert_eq!(t.lookup(Vec2::new(0.2, 0.9), Interpolation::Nearest, Wrap::Repeat).y, 200.0);
+        // u = 1 exactly is the right edge, not past it.
+        assert_eq!(t.lookup(Vec2::new(1.0, 1.0), Interpolation::Nearest, Wrap::Clamp).z, 40.0);
+    }
+
+    #[test]
+    fn repeat_wraps_negative_coordinates() {
+        let t = two_by_two();
+        for (u, v) in [(0.3, 0.7), (0.8, 0.1), (0.55, 0.45)] {
+            let at = |du: f32, dv: f32, i| t.lookup(Vec2::new(u + du, v + dv), i, Wrap::Repeat);
+            for i in [Interpolation::Nearest, Interpolation::Bilinear] {
+                let base = at(0.0, 0.0, i);
+                for (du, dv) in [(-1.0, 0.0), (0.0, -3.0), (-2.0, -1.0), (5.0, 2.0)] {
+                    assert!((at(du, dv, i) - base).abs().max_element() < 1e-3, "{i:?} ({u}+{du}, {v}+{dv})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bilinear_is_exact_at_texel_corners_and_blends_towards_the_next_texel() {
+        let t = two_by_two();
+        let b = |u, v| t.lookup(Vec2::new(u, v), Interpolation::Bilinear, Wrap::Clamp);
+        assert_eq!(b(0.5, 0.0).x, 100.0);
+        assert_eq!(b(0.25, 0.0).x, 50.0);
+        assert_eq!(b(0.0, 0.25).y, 100.0);
+        // Repeat blends the last column with the first.
+        let r = t.lookup(Vec2::new(0.75, 0.0), Interpolation::Bilinear, Wrap::Repeat);
+        assert_eq!(r.x, 50.0);
+    }
+}
