@@ -106,8 +106,13 @@ impl World {
         textures.lists = textured.lists;
 
         // A mesh keeps its own BVH and instance when something shares it, it moves, or a
-        // bump map displaces it in its own space.
-        let bumped = |m: &MeshDesc| m.textures.iter().any(|&t| desc.textures[t].decal == DecalMode::BumpNormal);
+        // texture works in its own space (solid textures, bump maps).
+        let bumped = |m: &MeshDesc| {
+            m.textures.iter().any(|&t| {
+                let t = &desc.textures[t];
+                t.decal == DecalMode::BumpNormal || !matches!(t.source, TextureSource::Image { .. })
+            })
+        };
         let shared: HashSet<usize> = desc
             .instances
             .iter()
@@ -166,7 +171,7 @@ impl World {
             instances.push(
                 Instance::new(InstanceShape::Sphere, Some(material as u32), affine(&m))
                     .with_motion(s.motion.into())
-                    .with_shape_scale(s.radius),
+                    .with_shape_placement(s.radius, s.center.into()),
             );
         }
         let has_motion = instances.iter().any(|i| i.motion != Vec3A::ZERO);

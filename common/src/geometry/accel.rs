@@ -128,9 +128,12 @@ pub struct Instance {
     /// World-space translation over the shutter time [0, 1] (MotionBlur); the BVH bounds
     /// the whole sweep, so nothing is rebuilt per ray.
     pub motion: Vec3A,
-    /// The size of the object's own space in the unit shape: a sphere's radius (spheres
-    /// are unit spheres scaled by it), 1 for meshes. Bump maps displace in object units.
+    /// Where the unit shape sits in the object's own space (the space of the file's
+    /// coordinates, before its Transformations): a sphere's radius and centre (spheres
+    /// are unit spheres scaled and moved by them); 1 and 0 for meshes. Solid textures
+    /// and bump maps work in object space.
     pub shape_scale: f32,
+    pub shape_offset: Vec3A,
 }
 
 impl Instance {
@@ -145,11 +148,13 @@ impl Instance {
             identity,
             motion: Vec3A::ZERO,
             shape_scale: 1.0,
+            shape_offset: Vec3A::ZERO,
         }
     }
 
-    pub fn with_shape_scale(mut self, scale: f32) -> Self {
+    pub fn with_shape_placement(mut self, scale: f32, offset: Vec3A) -> Self {
         self.shape_scale = scale;
+        self.shape_offset = offset;
         self
     }
 
@@ -369,7 +374,7 @@ impl Accel {
     pub fn texture_point(&self, hit: &Hit, sp: &SurfacePoint) -> TexPoint {
         let inst = &self.instances[hit.instance as usize];
         let to_world = |v: Vec3A| if inst.identity { v } else { inst.object_to_world.matrix3 * v };
-        let (uv, dpdu, dpdv, n_object) = match inst.shape {
+        let (uv, dpdu, dpdv, n_object, p_object) = match inst.shape {
             InstanceShape::Sphere => {
                 let l = Vec3A::from_array(hit.local).normalize_or(Vec3A::Z);
                 let tau = std::f32::consts::TAU;
@@ -380,7 +385,7 @@ impl Accel {
                 } else {
                     Vec3A::ZERO
                 };
-                (sphere_uv(l), to_world(dpdu), to_world(dpdv), l)
+                (sphere_uv(l), to_world(dpdu), to_world(dpdv), l, inst.shape_offset + l * inst.shape_scale)
             }
             InstanceShape::Mesh(m) => {
                 let g = &self.meshes[m as usize];
@@ -388,21 +393,22 @@ impl Accel {
                 let [p0, p1, p2] = tri.map(|i| g.positions[i as usize]);
                 let (e1, e2) = (p1 - p0, p2 - p0);
                 let n_object = e1.cross(e2).normalize_or(Vec3A::Z);
+                let [b0, b1, b2] = hit.local;
+                let p_object = p0 * b0 + p1 * b1 + p2 * b2;
                 match &g.uvs {
-                    None => (Vec2::ZERO, Vec3A::ZERO, Vec3A::ZERO, n_object),
+                    None => (Vec2::ZERO, Vec3A::ZERO, Vec3A::ZERO, n_object, p_object),
                     Some(uvs) => {
-                        let [b0, b1, b2] = hit.local;
                         let [t0, t1, t2] = tri.map(|i| uvs[i as usize]);
                         let uv = t0 * b0 + t1 * b1 + t2 * b2;
                         let (d1, d2) = (t1 - t0, t2 - t0);
                         let det = d1.x * d2.y - d1.y * d2.x;
                         if det.abs() < 1e-20 {
-                            (uv, Vec3A::ZERO, Vec3A::ZERO, n_object)
+                            (uv, Vec3A::ZERO, Vec3A::ZERO, n_object, p_object)
                         } else {
                             let inv = 1.0 / det;
                             let dpdu = (e1 * d2.y - e2 * d1.y) * inv;
                             let dpdv = (e2 * d1.x - e1 * d2.x) * inv;
-                            (uv, to_world(dpdu), to_world(dpdv), n_object)
+                            (uv, to_world(dpdu), to_world(dpdv), n_object, p_object)
                         }
                     }
                 }
@@ -411,7 +417,8 @@ impl Accel {
         // On the side of the world normal, scaled as the object's transformation scales it.
         let up = to_world(n_object) / inst.shape_scale;
         let up = if up.dot(sp.ng) < 0.0 { -up } else { up };
-        TexPoint { uv, p: sp.p, dpdu, dpdv, n: sp.ns, up }
+        let gradient_to_world = if inst.identity { Mat3A::IDENTITY } else { inst.normal_to_world * inst.shape_scale };
+        TexPoint { uv, p: p_object, dpdu, dpdv, n: sp.ns, up, gradient_to_world }
     }
 
     pub fn triangle_count(&self) -> usize {
@@ -550,6 +557,29 @@ mod tests {
         let h = accel.closest_at(o, d, f32::INFINITY, 1.0).expect("the sphere has moved into the ray");
         assert!((accel.surface(&h).p - vec3a(10.0, 0.0, 1.0)).length() < 1e-4);
         assert!(accel.occluded_at(o, d, f32::INFINITY, 0.5) == accel.closest_at(o, d, f32::INFINITY, 0.5).is_some());
+    }
+
+    #[test]
+    fn texture_frames_follow_the_transformation() {
+        // A unit quad in z = 0 with u along +x and v along +y, rotated 90° about z
+        // (u now runs along world +y), scaled by 3 and mirrored in x.
+        let p = vec![vec3a(0.0, 0.0, 0.0), vec3a(1.0, 0.0, 0.0), vec3a(1.0, 1.0, 0.0), vec3a(0.0, 1.0, 0.0)];
+        let uv = vec![Vec2::new(0.0, 0.0), Vec2::new(1.0, 0.0), Vec2::new(1.0, 1.0), Vec2::new(0.0, 1.0)];
+        let quad = MeshGeometry::new(p, vec![[0, 1, 2], [0, 2, 3]], None, Some(uv), vec![0, 0]);
+        let m = Affine3A::from_scale(Vec3::new(-1.0, 1.0, 1.0))
+            * Affine3A::from_rotation_z(std::f32::consts::FRAC_PI_2)
+            * Affine3A::from_scale(Vec3::splat(3.0));
+        let accel = Accel::new(vec![quad], vec![Instance::new(InstanceShape::Mesh(0), Some(0), m)]);
+        let target = m.transform_point3a(vec3a(0.25, 0.5, 0.0));
+        let h = accel.closest(target + Vec3A::Z * 5.0, -Vec3A::Z, f32::INFINITY).unwrap();
+        let sp = accel.surface(&h);
+        let at = accel.texture_point(&h, &sp);
+        assert!((at.uv - Vec2::new(0.25, 0.5)).length() < 1e-5, "{}", at.uv);
+        assert!((at.dpdu - vec3a(0.0, 3.0, 0.0)).length() < 1e-4, "dp/du {}", at.dpdu);
+        assert!((at.dpdv - vec3a(3.0, 0.0, 0.0)).length() < 1e-4, "dp/dv {}", at.dpdv);
+        // The object-space point stays in the file's coordinates.
+        assert!((at.p - vec3a(0.25, 0.5, 0.0)).length() < 1e-5);
+        assert!((at.up.length() - 3.0).abs() < 1e-4 && at.up.dot(sp.ns) > 0.0);
     }
 
     #[test]

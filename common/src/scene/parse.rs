@@ -1044,6 +1044,56 @@ mod tests {
     }
 
     #[test]
+    fn both_texture_schemas_resolve_to_maps() {
+        let body = r#"<Textures><Images><Image id="1">t/a.png</Image></Images>
+            <TextureMap id="1" type="image"><ImageId>1</ImageId><DecalMode>blend_kd</DecalMode>
+              <Normalizer>100</Normalizer></TextureMap>
+            <TextureMap id="2" type="perlin"><DecalMode>bump_normal</DecalMode><NoiseConversion>absval</NoiseConversion>
+              <NoiseScale>3</NoiseScale><BumpFactor>0.5</BumpFactor></TextureMap>
+            <TextureMap id="3" type="checkerboard"><BlackColor>0.1 0.1 0.1</BlackColor><Scale>4</Scale></TextureMap>
+            <Texture id="7" bumpmap="true" bumpmapMultiplier="2"><ImageName>t/b.jpg</ImageName>
+              <DecalMode>replace_kd</DecalMode><Appearance>clamp</Appearance></Texture>
+            <Texture id="8"><ImageName>perlin</ImageName><Appearance>vein</Appearance><ScalingFactor>5</ScalingFactor></Texture>
+            </Textures>
+            <VertexData>0 0 0 1 0 0 0 1 0</VertexData>
+            <Objects><Mesh id="1"><Material>1</Material><Textures>1 2</Textures><Faces>1 2 3</Faces></Mesh>
+            <Sphere id="1"><Material>1</Material><Texture>7</Texture><Center>1</Center><Radius>1</Radius></Sphere>
+            <MeshInstance id="2" baseMeshId="1"/><MeshInstance id="3" baseMeshId="1"><Textures>3</Textures></MeshInstance>
+            </Objects>"#;
+        let d = parse_scene(Path::new("/s/x.xml"), &scene(body)).unwrap();
+        assert!(d.unsupported.is_empty(), "{:?}", d.unsupported);
+        assert_eq!(d.textures.len(), 6, "the old bump texture makes two maps");
+        let t = &d.textures;
+        assert_eq!((t[0].decal, t[0].normalizer), (DecalMode::BlendKd, 100.0));
+        assert!(matches!(&t[0].source, TextureSource::Image { path, .. } if path == Path::new("/s/t/a.png")));
+        assert_eq!(t[1].source, TextureSource::Perlin { conversion: NoiseConversion::Absval, scale: 3.0 });
+        assert_eq!((t[1].decal, t[1].bump_factor), (DecalMode::BumpNormal, 0.5));
+        assert!(
+            matches!(t[2].source, TextureSource::Checkerboard { scale, white, .. } if scale == 4.0 && white == Vec3::ONE)
+        );
+        assert!(matches!(&t[3].source, TextureSource::Image { wrap: Wrap::Clamp, .. }));
+        assert_eq!((t[3].decal, t[4].decal, t[4].bump_factor), (DecalMode::ReplaceKd, DecalMode::BumpNormal, 2.0));
+        assert_eq!(t[5].source, TextureSource::Perlin { conversion: NoiseConversion::Absval, scale: 5.0 });
+        assert_eq!(d.meshes[0].textures, vec![0, 1]);
+        assert_eq!(d.spheres[0].textures, vec![3, 4]);
+        // An instance inherits its base's textures unless it names its own.
+        assert_eq!(d.instances[0].textures, vec![0, 1]);
+        assert_eq!(d.instances[1].textures, vec![2]);
+    }
+
+    #[test]
+    fn texture_errors_name_the_element() {
+        let bad_id = r#"<Textures><TextureMap id="1" type="image"><ImageId>9</ImageId></TextureMap></Textures>"#;
+        has(&err(&scene(bad_id)), &["unknown image id `9`", "<ImageId>", "t.xml:"]);
+        let bad_mode =
+            r#"<Textures><TextureMap id="1" type="perlin"><DecalMode>paint</DecalMode></TextureMap></Textures>"#;
+        has(&err(&scene(bad_mode)), &["unknown DecalMode `paint`", "DecalMode"]);
+        let bad_ref = r#"<VertexData>0 0 0</VertexData><Objects><Sphere id="1"><Material>1</Material>
+            <Textures>4</Textures><Center>1</Center><Radius>1</Radius></Sphere></Objects>"#;
+        has(&err(&scene(bad_ref)), &["unknown texture id `4`", "Textures"]);
+    }
+
+    #[test]
     fn transformations_apply_in_the_order_written() {
         let d = parse_scene(
             Path::new("t.xml"),

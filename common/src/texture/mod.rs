@@ -5,7 +5,7 @@
 pub mod perlin;
 pub mod texels;
 
-use glam::{Vec2, Vec3A};
+use glam::{Mat3A, Vec2, Vec3A};
 
 use crate::scene::desc::{DecalMode, Interpolation, NoiseConversion, TextureDesc, TextureSource, Wrap};
 use crate::world::Material;
@@ -27,8 +27,9 @@ pub struct Texture {
     degamma: bool,
 }
 
-/// Where a texture is looked up: the hit's texture coordinates, its world-space position
-/// (for solid textures) and the surface's derivatives along u and v (for normal and bump
+/// Where a texture is looked up: the hit's texture coordinates, its position in the
+/// object's own space (for solid textures, which so stay on a moving or transformed
+/// object) and the surface's world-space derivatives along u and v (for normal and bump
 /// maps), with the shading normal they perturb.
 #[derive(Debug, Clone, Copy)]
 pub struct TexPoint {
@@ -43,6 +44,9 @@ pub struct TexPoint {
     /// displacement, so that bumps keep their depth relative to the object however it
     /// is scaled.
     pub up: Vec3A,
+    /// Carries an object-space gradient (of a solid bump map) to world space: the inverse
+    /// transpose of the object's transformation.
+    pub gradient_to_world: Mat3A,
 }
 
 /// What the textures made of a surface point.
@@ -98,12 +102,15 @@ fn perlin_value(p: Vec3A, conversion: NoiseConversion, scale: f32) -> f32 {
     }
 }
 
-/// The course's 3D checkerboard: cells of side 1/scale, black where the cell
-/// coordinates' sum is odd.
+/// The course's 3D checkerboard, as its specification computes it: each coordinate's
+/// cell index truncated towards zero (so the cells either side of 0 merge into one,
+/// which keeps a floor lying at y = 0 from flickering between cells) and black where an
+/// odd number of the three indices are odd.
 #[inline]
 fn checker_is_black(p: Vec3A, scale: f32, offset: f32) -> bool {
-    let c = ((p + Vec3A::splat(offset)) * scale).floor();
-    (c.x as i64 + c.y as i64 + c.z as i64) & 1 == 1
+    let c = (p + Vec3A::splat(offset)) * scale;
+    let odd = |v: f32| (v as i64) % 2 != 0;
+    (odd(c.x) != odd(c.y)) != odd(c.z)
 }
 
 /// Any unit vector perpendicular to `n`.
@@ -209,6 +216,9 @@ impl Textures {
                     h(at.p + Vec3A::Y * e) - h(at.p - Vec3A::Y * e),
                     h(at.p + Vec3A::Z * e) - h(at.p - Vec3A::Z * e),
                 ) * (t.bump_factor / (2.0 * e));
+                // Turned into world space, but kept at its object-space length: the
+                // noise's slope is measured in the object's own units.
+                let g = (at.gradient_to_world * g).normalize_or_zero() * g.length();
                 n - (g - n * n.dot(g))
             }
             Source::Image { image, interpolation, wrap } => {
@@ -237,6 +247,147 @@ impl Textures {
             ns
         } else {
             n
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::desc::MaterialKind;
+
+    fn material() -> Material {
+        Material {
+            kind: MaterialKind::Plain,
+            ambient: Vec3A::ZERO,
+            diffuse: Vec3A::new(0.2, 0.4, 0.6),
+            specular: Vec3A::splat(0.5),
+            phong_exponent: 10.0,
+            mirror: Vec3A::ZERO,
+            eta: 1.0,
+            k: 0.0,
+            absorption: Vec3A::ZERO,
+            roughness: 0.0,
+            textures: (0, 1),
+        }
+    }
+
+    fn image_map(decal: DecalMode, normalizer: f32) -> TextureDesc {
+        TextureDesc {
+            id: "1".into(),
+            line: 1,
+            source: TextureSource::Image {
+                path: "x.png".into(),
+                interpolation: Interpolation::Nearest,
+                wrap: Wrap::Repeat,
+            },
+            decal,
+            normalizer,
+            bump_factor: 1.0,
+            degamma: false,
+        }
+    }
+
+    /// One texture over a single-texel image of `texel`.
+    fn textures(desc: &TextureDesc, texel: [u8; 3]) -> Textures {
+        Textures {
+            maps: vec![Texture::new(desc, |_| 0)],
+            images: vec![TexImage::from_ldr(1, 1, vec![texel])],
+            lists: vec![0],
+            background: None,
+        }
+    }
+
+    fn flat_point() -> TexPoint {
+        TexPoint {
+            uv: Vec2::new(0.3, 0.6),
+            p: Vec3A::ZERO,
+            dpdu: Vec3A::X,
+            dpdv: Vec3A::Y,
+            n: Vec3A::Z,
+            up: Vec3A::Z,
+            gradient_to_world: Mat3A::IDENTITY,
+        }
+    }
+
+    #[test]
+    fn decal_modes_replace_or_blend_what_they_name() {
+        let texel = [255, 51, 0];
+        let c = Vec3A::new(1.0, 0.2, 0.0);
+        let m = material();
+        let at = flat_point();
+        let apply = |decal, normalizer| textures(&image_map(decal, normalizer), texel).apply(&[0], &m, &at);
+
+        let r = apply(DecalMode::ReplaceKd, 255.0);
+        assert!((r.material.diffuse - c).abs().max_element() < 1e-6);
+        assert_eq!((r.material.specular, r.radiance, r.ns), (m.specular, None, at.n));
+
+        let r = apply(DecalMode::BlendKd, 255.0);
+        assert!((r.material.diffuse - (m.diffuse + c) * 0.5).abs().max_element() < 1e-6);
+
+        let r = apply(DecalMode::ReplaceKs, 255.0);
+        assert!((r.material.specular - c).abs().max_element() < 1e-6);
+        assert_eq!(r.material.diffuse, m.diffuse);
+
+        // replace_all: the texel over the Normalizer is the radiance itself.
+        let r = apply(DecalMode::ReplaceAll, 1.0);
+        assert_eq!(r.radiance, Some(Vec3A::new(255.0, 51.0, 0.0)));
+
+        // A flat normal-map texel (0.5, 0.5, 1) leaves the normal alone.
+        let r = apply(DecalMode::ReplaceNormal, 255.0);
+        assert_eq!(r.material.diffuse, m.diffuse);
+        let r = textures(&image_map(DecalMode::ReplaceNormal, 255.0), [128, 128, 255]).apply(&[0], &m, &at);
+        assert!(r.ns.dot(at.n) > 0.9999, "{}", r.ns);
+
+        // A bump map of constant height does not bump.
+        let r = apply(DecalMode::BumpNormal, 255.0);
+        assert!((r.ns - at.n).length() < 1e-6);
+    }
+
+    #[test]
+    fn normal_maps_tilt_along_the_tangent_frame() {
+        // (1, 0.5, 0.5) ↦ +T: the normal turns to dp/du, here world +x.
+        let t = textures(&image_map(DecalMode::ReplaceNormal, 255.0), [255, 128, 128]);
+        let r = t.apply(&[0], &material(), &flat_point());
+        assert!(r.ns.x > 0.99, "{}", r.ns);
+        // Mirrored coordinates (dp/dv flipped) flip the bitangent with them.
+        let t = textures(&image_map(DecalMode::ReplaceNormal, 255.0), [128, 255, 128]);
+        let r = t.apply(&[0], &material(), &TexPoint { dpdv: -Vec3A::Y, ..flat_point() });
+        assert!(r.ns.y < -0.99, "{}", r.ns);
+    }
+
+    #[test]
+    fn later_maps_apply_after_earlier_ones() {
+        let d = image_map(DecalMode::ReplaceKd, 255.0);
+        let mut t = textures(&d, [255, 255, 255]);
+        t.maps.push(Texture::new(&TextureDesc { decal: DecalMode::BlendKd, ..d }, |_| 0));
+        let r = t.apply(&[0, 1], &material(), &flat_point());
+        assert!((r.material.diffuse - Vec3A::ONE).abs().max_element() < 1e-6);
+    }
+
+    #[test]
+    fn perlin_and_checkerboard_colours() {
+        let perlin = TextureDesc {
+            source: TextureSource::Perlin { conversion: NoiseConversion::Absval, scale: 2.0 },
+            ..image_map(DecalMode::ReplaceKd, 255.0)
+        };
+        let t = Textures { maps: vec![Texture::new(&perlin, |_| 0)], ..Default::default() };
+        let at = TexPoint { p: Vec3A::new(0.05, 0.1, 0.15), ..flat_point() };
+        let r = t.apply(&[0], &material(), &at);
+        // |noise(0.1, 0.2, 0.3)|, the value the noise tests check by hand.
+        assert!((r.material.diffuse - Vec3A::splat(perlin::noise(0.1, 0.2, 0.3).abs())).length() < 1e-6);
+        assert!((r.material.diffuse.x - 0.351_229).abs() < 1e-5);
+
+        // Cells of side 1/scale; truncation merges the cells either side of zero.
+        for (p, black) in [
+            ([0.1, 0.1, 0.1], false),
+            ([0.6, 0.1, 0.1], true),
+            ([0.6, 0.6, 0.1], false),
+            ([0.6, 0.6, 0.6], true),
+            ([-0.1, 0.1, 0.1], false),
+            ([-0.6, 0.1, 0.1], true),
+        ] {
+            assert_eq!(checker_is_black(Vec3A::from_array(p), 2.0, 0.0), black, "{p:?}");
         }
     }
 }
