@@ -250,3 +250,32 @@ fn every_textured_scene_with_its_assets_renders() {
     let checked = assert_exrs_finite(&out);
     assert!(checked.len() >= scenes.len(), "{} EXRs for {} scenes", checked.len(), scenes.len());
 }
+
+/// The project's texture demo renders every kind of map, and each map changes the image.
+#[test]
+fn the_texture_demo_renders_and_every_map_shows() {
+    let demo = repo().join("scenes/demo/textures.xml");
+    let out = out_dir("textures-demo");
+    tessera(&["render", demo.to_str().unwrap(), "--out", out.to_str().unwrap(), "--exr", "--scale", "0.5"]);
+    assert_exrs_finite(&out);
+    let full = read_png(&out.join("textures.png")).unwrap();
+    // Without one map at a time (the scene copied beside its images), the image changes.
+    let text = std::fs::read_to_string(&demo).unwrap();
+    for (map, list, without) in [
+        ("checker", "<Textures>checker</Textures>", ""),
+        ("tiles_normal", "<Textures>tiles tiles_normal</Textures>", "<Textures>tiles</Textures>"),
+        ("bumps", "<Textures>bumps</Textures>", ""),
+        ("veins", "<Textures>veins</Textures>", ""),
+    ] {
+        let dir = out_dir(&format!("textures-demo-without-{map}"));
+        let link = dir.join("textures");
+        if !link.exists() {
+            std::os::unix::fs::symlink(repo().join("scenes/demo/textures"), &link).unwrap();
+        }
+        assert!(text.contains(list));
+        std::fs::write(dir.join("scene.xml"), text.replace(list, without)).unwrap();
+        tessera(&["render", dir.join("scene.xml").to_str().unwrap(), "--out", dir.to_str().unwrap(), "--scale", "0.5"]);
+        let d = diff_ldr(&read_png(&dir.join("textures.png")).unwrap(), &full).unwrap();
+        assert!(d.mean_abs > 0.2, "removing {map} changed nothing: {d}");
+    }
+}
