@@ -107,7 +107,7 @@ impl World {
 
         // A mesh keeps its own BVH and instance when something shares it, it moves, or a
         // texture works in its own space (solid textures, bump maps).
-        let bumped = |m: &MeshDesc| {
+        let textured_in_object_space = |m: &MeshDesc| {
             m.textures.iter().any(|&t| {
                 let t = &desc.textures[t];
                 t.decal == DecalMode::BumpNormal || !matches!(t.source, TextureSource::Image { .. })
@@ -117,7 +117,13 @@ impl World {
             .instances
             .iter()
             .map(|i| i.mesh)
-            .chain(desc.meshes.iter().enumerate().filter(|(_, m)| m.motion != Vec3::ZERO || bumped(m)).map(|(i, _)| i))
+            .chain(
+                desc.meshes
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, m)| m.motion != Vec3::ZERO || textured_in_object_space(m))
+                    .map(|(i, _)| i),
+            )
             .collect();
         let mut meshes = Vec::new();
         let mut instances = Vec::new();

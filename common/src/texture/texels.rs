@@ -43,10 +43,6 @@ impl TexImage {
         TexImage { width, height, texels: Texels::Ldr(texels) }
     }
 
-    pub fn texel_count(&self) -> usize {
-        self.width as usize * self.height as usize
-    }
-
     /// The texel at integer coordinates, wrapped or clamped into the image.
     #[inline]
     fn texel(&self, x: i64, y: i64, wrap: Wrap) -> Vec3A {
