@@ -85,3 +85,80 @@ pub fn relative_mse(a: &HdrImage, r: &HdrImage) -> f64 {
         .sum::<f64>()
         / n
 }
+
+/// Errors of an HDR image against an HDR reference, in linear radiance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HdrErrors {
+    /// Relative MSE: the mean over values of (a − r)² / (r² + 0.01).
+    pub rel_mse: f64,
+    /// The same with each value's term capped at `OUTLIER_TERM`: fireflies are counted
+    /// in `outliers` instead of dominating the mean.
+    pub rel_mse_capped: f64,
+    /// Root mean squared error.
+    pub rmse: f64,
+    /// Pixels with a channel whose relative squared error exceeds `OUTLIER_TERM`.
+    pub outliers: usize,
+}
+
+/// A value whose error is as large as the reference itself is an outlier.
+pub const OUTLIER_TERM: f64 = 1.0;
+
+pub fn hdr_errors(a: &HdrImage, r: &HdrImage) -> HdrErrors {
+    let (mut rel, mut capped, mut sq) = (0.0f64, 0.0f64, 0.0f64);
+    let mut outliers = 0;
+    for (pa, pr) in a.data.chunks_exact(3).zip(r.data.chunks_exact(3)) {
+        let mut outlier = false;
+        for c in 0..3 {
+            let (x, y) = (pa[c] as f64, pr[c] as f64);
+            let d2 = (x - y) * (x - y);
+            let term = d2 / (y * y + 0.01);
+            rel += term;
+            capped += term.min(OUTLIER_TERM);
+            sq += d2;
+            outlier |= term > OUTLIER_TERM;
+        }
+        outliers += outlier as usize;
+    }
+    let n = a.data.len().max(1) as f64;
+    HdrErrors { rel_mse: rel / n, rel_mse_capped: capped / n, rmse: (sq / n).sqrt(), outliers }
+}
+
+/// Mean squared error of two 8-bit images, in (1/255)² units.
+pub fn mse_ldr(a: &LdrImage, b: &LdrImage) -> f64 {
+    let sum: f64 = a.data.iter().zip(&b.data).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum();
+    sum / a.data.len().max(1) as f64
+}
+
+/// PSNR of two 8-bit images in dB (infinite when they are equal).
+pub fn psnr(a: &LdrImage, b: &LdrImage) -> f64 {
+    10.0 * (255.0f64 * 255.0 / mse_ldr(a, b)).log10()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn hdr(data: Vec<f32>) -> HdrImage {
+        HdrImage { width: data.len() as u32 / 3, height: 1, data }
+    }
+
+    #[test]
+    fn hdr_errors_count_and_cap_outliers() {
+        let r = hdr(vec![1.0; 6]);
+        let e = hdr_errors(&hdr(vec![1.0, 1.0, 1.0, 1.0, 1.0, 11.0]), &r);
+        // One value off by 10: term 100/1.01, capped at 1.
+        assert_eq!(e.outliers, 1);
+        assert!((e.rel_mse - 100.0 / 1.01 / 6.0).abs() < 1e-9);
+        assert!((e.rel_mse_capped - 1.0 / 6.0).abs() < 1e-9);
+        assert!((e.rmse - (100.0f64 / 6.0).sqrt()).abs() < 1e-9);
+        assert_eq!(hdr_errors(&r, &r).rel_mse, 0.0);
+    }
+
+    #[test]
+    fn psnr_of_a_known_error() {
+        let a = LdrImage { width: 1, height: 1, data: vec![10, 10, 10] };
+        let b = LdrImage { width: 1, height: 1, data: vec![20, 20, 20] };
+        assert!((psnr(&a, &b) - 10.0 * (65025.0f64 / 100.0).log10()).abs() < 1e-9);
+        assert!(psnr(&a, &a).is_infinite());
+    }
+}

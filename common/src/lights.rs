@@ -121,7 +121,7 @@ impl Light {
                 let q = corner + edge1 * rng.next_f32() + edge2 * rng.next_f32();
                 let to = q - origin;
                 let distance = to.length();
-                if distance <= 0.0 || area <= 0.0 {
+                if !(distance > 0.0 && area > 0.0) {
                     return None;
                 }
                 let wi = to / distance;

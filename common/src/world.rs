@@ -52,7 +52,102 @@ pub struct World {
     pub max_depth: u32,
     pub shadow_epsilon: f32,
     pub cameras: Vec<Camera>,
+    /// Where the world's frame sits in the file's coordinates.
+    pub frame: WorldFrame,
     pub warnings: Vec<String>,
+}
+
+/// The frame the world is built in: the file's coordinates moved so that the first
+/// camera is at the origin, and scaled by a power of two so that the scene spans at
+/// least `MIN_EXTENT` units. Both keep hit points precise: far from the file's origin,
+/// coordinates would round to the ulps of their distance from it; and absolute
+/// thresholds (obvhs' CWBVH traversal skips boxes nearer than 1e-4) would eat small
+/// scenes. A power of two changes no bit of any number's mantissa, so the image of a
+/// scene that needs no scaling is the same bit for bit (the stability suite checks it).
+/// Lights, epsilons, absorption and lenses are converted with the geometry
+/// (`SceneDesc::relocated`), so radiance is unchanged.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WorldFrame {
+    /// The file's point that is the world's origin.
+    pub origin: Vec3,
+    /// World units per file unit: a power of two, at least 1.
+    pub scale: f32,
+}
+
+/// The extent, in world units, below which the world is scaled up.
+pub const MIN_EXTENT: f32 = 1024.0;
+
+impl WorldFrame {
+    fn of(desc: &SceneDesc) -> WorldFrame {
+        let origin = desc.cameras.first().map_or(Vec3::ZERO, |c| c.position);
+        let extent = scene_extent(desc);
+        let scale = if extent.is_finite() && extent > 0.0 && extent < MIN_EXTENT {
+            // At most 2^60: beyond it the scene is degenerate, not small.
+            2f32.powi(((MIN_EXTENT / extent).log2().ceil() as i32).clamp(0, 60))
+        } else {
+            1.0
+        };
+        WorldFrame { origin, scale }
+    }
+
+    /// File coordinates → world coordinates.
+    pub fn matrix(&self) -> Mat4 {
+        Mat4::from_scale(Vec3::splat(self.scale)) * Mat4::from_translation(-self.origin)
+    }
+
+    /// The translation of `SceneDesc::relocated` that puts a file point into the world.
+    fn offset(&self) -> Vec3 {
+        -self.origin * self.scale
+    }
+
+    /// A world point back in the file's coordinates.
+    pub fn to_file(&self, p: Vec3A) -> Vec3 {
+        Vec3::from(p) / self.scale + self.origin
+    }
+}
+
+/// The largest side of the box around every object, in file units (the boxes of
+/// transformed objects are their transformed corners: an over-estimate is harmless).
+fn scene_extent(desc: &SceneDesc) -> f32 {
+    let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+    let mut add_box = |m: &Mat4, a: Vec3, b: Vec3| {
+        for i in 0..8 {
+            let c = Vec3::new(
+                if i & 1 == 0 { a.x } else { b.x },
+                if i & 2 == 0 { a.y } else { b.y },
+                if i & 4 == 0 { a.z } else { b.z },
+            );
+            let p = m.transform_point3(c);
+            lo = lo.min(p);
+            hi = hi.max(p);
+        }
+    };
+    let local: Vec<(Vec3, Vec3)> = desc
+        .meshes
+        .iter()
+        .map(|m| {
+            m.positions
+                .iter()
+                .fold((Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)), |(a, b), &p| (a.min(p), b.max(p)))
+        })
+        .collect();
+    for (m, &(a, b)) in desc.meshes.iter().zip(&local) {
+        if a.x <= b.x {
+            add_box(&m.transform, a, b);
+            add_box(&m.transform, a + m.motion, b + m.motion);
+        }
+    }
+    for i in &desc.instances {
+        let (a, b) = local[i.mesh];
+        if a.x <= b.x {
+            add_box(&i.transform, a, b);
+        }
+    }
+    for s in &desc.spheres {
+        let r = Vec3::splat(s.radius.abs());
+        add_box(&s.transform, s.center - r, s.center + r);
+    }
+    (hi - lo).max_element()
 }
 
 fn affine(m: &Mat4) -> Affine3A {
@@ -78,6 +173,7 @@ impl World {
     fn build_inner(desc: &SceneDesc, extra_warnings: Vec<String>) -> Result<World, SceneError> {
         let mut warnings = desc.warnings.clone();
         warnings.extend(extra_warnings);
+        let frame = WorldFrame::of(desc);
         let mut materials: Vec<Material> = desc
             .materials
             .iter()
@@ -90,7 +186,7 @@ impl World {
                 mirror: m.mirror.into(),
                 eta: m.refraction_index,
                 k: m.absorption_index,
-                absorption: m.absorption_coefficient.into(),
+                absorption: Vec3A::from(m.absorption_coefficient) / frame.scale,
                 roughness: m.roughness,
                 textures: (0, 0),
             })
@@ -125,6 +221,7 @@ impl World {
                     .map(|(i, _)| i),
             )
             .collect();
+        let to_origin = frame.matrix();
         let mut meshes = Vec::new();
         let mut instances = Vec::new();
         // Meshes that no instance shares: flattened into one world-space mesh.
@@ -136,7 +233,7 @@ impl World {
             .map(|(i, m)| (m, mesh_materials[i]))
             .collect();
         if !flat.is_empty() {
-            meshes.push(merge_world_space(&flat));
+            meshes.push(merge_world_space(&flat, &to_origin));
             instances.push(Instance::new(InstanceShape::Mesh(0), None, Affine3A::IDENTITY));
         }
         // Shared meshes: one object-space BVH, one instance per placement.
@@ -149,9 +246,9 @@ impl World {
                 Instance::new(
                     InstanceShape::Mesh(geometry_of[&i]),
                     Some(mesh_materials[i] as u32),
-                    affine(&m.transform),
+                    affine(&(to_origin * m.transform)),
                 )
-                .with_motion(m.motion.into()),
+                .with_motion(Vec3A::from(m.motion) * frame.scale),
             );
         }
         for (inst, &material) in desc.instances.iter().zip(&instance_materials) {
@@ -159,9 +256,9 @@ impl World {
                 Instance::new(
                     InstanceShape::Mesh(geometry_of[&inst.mesh]),
                     Some(material as u32),
-                    affine(&inst.transform),
+                    affine(&(to_origin * inst.transform)),
                 )
-                .with_motion(inst.motion.into()),
+                .with_motion(Vec3A::from(inst.motion) * frame.scale),
             );
         }
         for (s, &material) in desc.spheres.iter().zip(&sphere_materials) {
@@ -169,14 +266,15 @@ impl World {
                 warnings.push(format!("sphere {}: radius {} draws nothing; skipped", s.id, s.radius));
                 continue;
             }
-            let m = s.transform * Mat4::from_translation(s.center) * Mat4::from_scale(Vec3::splat(s.radius));
+            let m =
+                to_origin * s.transform * Mat4::from_translation(s.center) * Mat4::from_scale(Vec3::splat(s.radius));
             if m.determinant().abs() < 1e-30 || !m.is_finite() {
                 warnings.push(format!("sphere {}: its transformation is degenerate; skipped", s.id));
                 continue;
             }
             instances.push(
                 Instance::new(InstanceShape::Sphere, Some(material as u32), affine(&m))
-                    .with_motion(s.motion.into())
+                    .with_motion(Vec3A::from(s.motion) * frame.scale)
                     .with_shape_placement(s.radius, s.center.into()),
             );
         }
@@ -201,15 +299,16 @@ impl World {
         Ok(World {
             accel,
             materials,
-            lights: desc.lights.iter().map(Light::new).collect(),
+            lights: desc.lights.iter().map(|l| Light::new(&l.relocated(frame.offset(), frame.scale))).collect(),
             env,
             textures,
             has_motion,
             ambient: desc.ambient_light.into(),
             background: desc.background.into(),
             max_depth: desc.max_recursion_depth,
-            shadow_epsilon: desc.shadow_ray_epsilon,
-            cameras: desc.cameras.iter().map(Camera::new).collect(),
+            shadow_epsilon: desc.shadow_ray_epsilon * frame.scale,
+            cameras: desc.cameras.iter().map(|c| Camera::new(&c.relocated(frame.offset(), frame.scale))).collect(),
+            frame,
             warnings,
         })
     }
@@ -249,7 +348,7 @@ fn object_space(m: &MeshDesc, material: usize) -> MeshGeometry {
     MeshGeometry::new(positions, m.triangles.clone(), normals, m.uvs.clone(), flags)
 }
 
-fn merge_world_space(meshes: &[(&MeshDesc, usize)]) -> MeshGeometry {
+fn merge_world_space(meshes: &[(&MeshDesc, usize)], to_origin: &Mat4) -> MeshGeometry {
     let mut positions = Vec::new();
     let mut triangles = Vec::new();
     let mut flags = Vec::new();
@@ -258,7 +357,7 @@ fn merge_world_space(meshes: &[(&MeshDesc, usize)]) -> MeshGeometry {
     let mut normals = Vec::new();
     let mut uvs = Vec::new();
     for &(m, material) in meshes {
-        let xf = affine(&m.transform);
+        let xf = affine(&(*to_origin * m.transform));
         let nm = xf.matrix3.inverse().transpose();
         let base = positions.len() as u32;
         let local: Vec<Vec3A> = m.positions.iter().map(|&p| p.into()).collect();

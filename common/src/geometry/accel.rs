@@ -82,7 +82,7 @@ impl MeshGeometry {
         let sr = ShearRay::new(o, d);
         let mut best = None;
         let mut rh = RayHit::none();
-        bvh.ray_traverse(Ray::new(o, d, 0.0, tmax), &mut rh, |r, id| {
+        bvh.ray_traverse(bvh_ray(o, d, tmax), &mut rh, |r, id| {
             let [a, b, c] = self.tri_verts[id];
             match intersect(&sr, a, b, c, r.tmax) {
                 Some(h) => {
@@ -101,7 +101,7 @@ impl MeshGeometry {
             return false;
         };
         let sr = ShearRay::new(o, d);
-        !bvh.ray_traverse_miss(Ray::new(o, d, 0.0, tmax), |r, id| {
+        !bvh.ray_traverse_miss(bvh_ray(o, d, tmax), |r, id| {
             let [a, b, c] = self.tri_verts[id];
             intersect(&sr, a, b, c, r.tmax).map_or(f32::INFINITY, |h| h.t)
         })
@@ -287,7 +287,7 @@ impl Accel {
         }
         let mut best: Option<Hit> = None;
         let mut rh = RayHit::none();
-        tlas.ray_traverse(Ray::new(o, d, 0.0, tmax), &mut rh, |r, id| {
+        tlas.ray_traverse(bvh_ray(o, d, tmax), &mut rh, |r, id| {
             match self.hit_instance(tlas.primitive_indices[id], o, d, r.tmax, time) {
                 Some(h) => {
                     best = Some(h);
@@ -312,7 +312,7 @@ impl Accel {
         if self.instances.len() == 1 {
             return self.occludes(0, o, d, tmax, time);
         }
-        !tlas.ray_traverse_miss(Ray::new(o, d, 0.0, tmax), |r, id| {
+        !tlas.ray_traverse_miss(bvh_ray(o, d, tmax), |r, id| {
             if self.occludes(tlas.primitive_indices[id], o, d, r.tmax, time) {
                 0.0
             } else {
@@ -426,6 +426,15 @@ impl Accel {
     }
 }
 
+/// The ray obvhs traverses. A direction component of −0.0 is made +0.0: obvhs picks a
+/// ray's octant by `d < 0` (false for −0.0) but inverts it by its sign bit (−1/ε), and
+/// the disagreement makes every box look missed; reflections of axis-aligned rays give
+/// −0.0 readily.
+#[inline(always)]
+fn bvh_ray(o: Vec3A, d: Vec3A, tmax: f32) -> Ray {
+    Ray::new(o, d + Vec3A::ZERO, 0.0, tmax)
+}
+
 /// Spherical coordinates of an object-space point on the unit sphere, as the course
 /// maps textures onto spheres: u from the azimuth about y, v from the polar angle.
 pub fn sphere_uv(local: Vec3A) -> Vec2 {
@@ -485,6 +494,21 @@ mod tests {
         }
         let flags = vec![0; tris.len()];
         MeshGeometry::new(p, tris, None, None, flags)
+    }
+
+    #[test]
+    fn rays_with_negative_zero_components_still_hit() {
+        let accel = Accel::new(
+            vec![cube()],
+            vec![
+                Instance::new(InstanceShape::Mesh(0), None, Affine3A::IDENTITY),
+                Instance::new(InstanceShape::Mesh(0), None, Affine3A::from_translation(glam::Vec3::new(5.0, 0.0, 0.0))),
+            ],
+        );
+        for d in [vec3a(0.0, 0.0, -1.0), vec3a(-0.0, -0.0, -1.0), vec3a(-0.0, 0.0, -1.0)] {
+            assert!(accel.closest(vec3a(0.1, 0.2, 5.0), d, f32::INFINITY).is_some(), "missed along {d:?}");
+            assert!(accel.occluded(vec3a(0.1, 0.2, 5.0), d, f32::INFINITY), "not occluded along {d:?}");
+        }
     }
 
     #[test]

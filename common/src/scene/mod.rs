@@ -7,6 +7,7 @@ pub mod dom;
 pub mod error;
 pub mod parse;
 pub mod ply;
+pub mod relocate;
 
 pub use desc::SceneDesc;
 pub use error::SceneError;

@@ -609,8 +609,9 @@ impl Parser {
         let radiance = self.req_vec3(l, "Radiance")?;
         let n = normal.normalize();
         let helper = if n.x.abs() > 0.9 { Vec3::Y } else { Vec3::X };
-        let u = n.cross(helper).normalize() * size;
-        let v = n.cross(u).normalize() * size;
+        let u = n.cross(helper).normalize();
+        let v = n.cross(u) * size;
+        let u = u * size;
         Ok(LightDesc::Area { corner: position - (u + v) * 0.5, edge1: u, edge2: v, radiance })
     }
 
