@@ -32,9 +32,42 @@ impl Element {
     }
 }
 
+/// Line and column of byte offsets that only grow: each call scans just the bytes since
+/// the last (a scan from the start per element made large files quadratic).
+struct LineTracker<'a> {
+    text: &'a [u8],
+    offset: usize,
+    line: usize,
+    line_start: usize,
+}
+
+impl<'a> LineTracker<'a> {
+    fn new(text: &'a str) -> Self {
+        LineTracker { text: text.as_bytes(), offset: 0, line: 1, line_start: 0 }
+    }
+    fn at(&mut self, offset: usize) -> (usize, usize) {
+        let offset = offset.min(self.text.len());
+        if offset < self.offset {
+            return line_col_bytes(self.text, offset);
+        }
+        for (i, &b) in self.text[self.offset..offset].iter().enumerate() {
+            if b == b'\n' {
+                self.line += 1;
+                self.line_start = self.offset + i + 1;
+            }
+        }
+        self.offset = offset;
+        (self.line, offset - self.line_start + 1)
+    }
+}
+
 fn line_col(text: &str, offset: usize) -> (usize, usize) {
+    line_col_bytes(text.as_bytes(), offset)
+}
+
+fn line_col_bytes(text: &[u8], offset: usize) -> (usize, usize) {
     let offset = offset.min(text.len());
-    let before = &text.as_bytes()[..offset];
+    let before = &text[..offset];
     let line = before.iter().filter(|&&b| b == b'\n').count() + 1;
     let column = offset - before.iter().rposition(|&b| b == b'\n').map_or(0, |p| p + 1) + 1;
     (line, column)
@@ -45,6 +78,7 @@ pub fn parse_document(file: &Path, text: &str) -> Result<Element, SceneError> {
     let mut reader = Reader::from_str(text);
     let mut stack: Vec<Element> = Vec::new();
     let mut root: Option<Element> = None;
+    let mut lines = LineTracker::new(text);
     let xml_err = |pos: usize, msg: String| {
         let (line, column) = line_col(text, pos);
         SceneError::Xml { file: file.to_path_buf(), line, column, message: msg }
@@ -55,7 +89,7 @@ pub fn parse_document(file: &Path, text: &str) -> Result<Element, SceneError> {
         match event {
             Event::Start(ref start) | Event::Empty(ref start) => {
                 let is_empty = matches!(event, Event::Empty(_));
-                let (line, column) = line_col(text, pos);
+                let (line, column) = lines.at(pos);
                 let name = String::from_utf8_lossy(start.name().as_ref()).into_owned();
                 let mut attrs = Vec::new();
                 for attr in start.attributes() {

@@ -2,8 +2,8 @@
 //! positions, optional normals and `u v`, faces of three or four vertices (quads split).
 
 use glam::{Vec2, Vec3};
-use ply_rs_bw::parser::Parser;
-use ply_rs_bw::ply::{DefaultElement, Property};
+use ply_rs_bw::parser::{Parser, Reader};
+use ply_rs_bw::ply::{DefaultElement, Property, PropertyAccess, PropertyAccessResult};
 use std::path::Path;
 
 use super::error::SceneError;
@@ -31,85 +31,148 @@ fn scalar(p: &Property) -> Option<f64> {
     })
 }
 
-fn index_list(p: &Property) -> Option<Vec<i64>> {
-    Some(match p {
-        Property::ListChar(v) => v.iter().map(|&x| x as i64).collect(),
-        Property::ListUChar(v) => v.iter().map(|&x| x as i64).collect(),
-        Property::ListShort(v) => v.iter().map(|&x| x as i64).collect(),
-        Property::ListUShort(v) => v.iter().map(|&x| x as i64).collect(),
-        Property::ListInt(v) => v.iter().map(|&x| x as i64).collect(),
-        Property::ListUInt(v) => v.iter().map(|&x| x as i64).collect(),
-        _ => return None,
-    })
+/// One vertex, read straight into place (ply-rs' generic elements are a map per vertex:
+/// hundreds of bytes each, which a million-triangle mesh cannot afford).
+#[derive(Clone, Copy)]
+struct Vertex {
+    p: [f32; 3],
+    n: [f32; 3],
+    uv: [f32; 2],
+    /// A position, normal or uv property that is not a scalar.
+    bad: bool,
+}
+
+impl PropertyAccess for Vertex {
+    fn new() -> Self {
+        Vertex { p: [0.0; 3], n: [0.0; 3], uv: [0.0; 2], bad: false }
+    }
+    fn set_property(&mut self, key: &str, property: Property) -> PropertyAccessResult {
+        let slot = match key {
+            "x" => &mut self.p[0],
+            "y" => &mut self.p[1],
+            "z" => &mut self.p[2],
+            "nx" => &mut self.n[0],
+            "ny" => &mut self.n[1],
+            "nz" => &mut self.n[2],
+            "u" | "s" => &mut self.uv[0],
+            "v" | "t" => &mut self.uv[1],
+            _ => return PropertyAccessResult::Ignored,
+        };
+        match scalar(&property) {
+            Some(x) => *slot = x as f32,
+            None => self.bad = true,
+        }
+        PropertyAccessResult::Set
+    }
+}
+
+/// One face: up to four indices kept inline; `count` says how many the file gave.
+#[derive(Clone, Copy)]
+struct Face {
+    idx: [i64; 4],
+    count: usize,
+    /// The index list is missing or not a list of integers.
+    bad: bool,
+}
+
+impl PropertyAccess for Face {
+    fn new() -> Self {
+        Face { idx: [0; 4], count: 0, bad: true }
+    }
+    fn set_property(&mut self, key: &str, property: Property) -> PropertyAccessResult {
+        if key != "vertex_indices" && key != "vertex_index" {
+            return PropertyAccessResult::Ignored;
+        }
+        fn fill<T: Copy + Into<i64>>(f: &mut Face, v: &[T]) {
+            f.count = v.len();
+            for (slot, &x) in f.idx.iter_mut().zip(v) {
+                *slot = x.into();
+            }
+            f.bad = false;
+        }
+        match &property {
+            Property::ListChar(v) => fill(self, v),
+            Property::ListUChar(v) => fill(self, v),
+            Property::ListShort(v) => fill(self, v),
+            Property::ListUShort(v) => fill(self, v),
+            Property::ListInt(v) => fill(self, v),
+            Property::ListUInt(v) => fill(self, v),
+            _ => self.bad = true,
+        }
+        PropertyAccessResult::Set
+    }
 }
 
 /// Reads a PLY file; every failure names the file and what was wrong.
 pub fn read_ply(path: &Path) -> Result<PlyMesh, SceneError> {
     let err = |m: String| SceneError::file(path, m);
     let file = std::fs::File::open(path).map_err(|e| err(format!("cannot open PLY file: {e}")))?;
-    let mut reader = std::io::BufReader::new(file);
-    let ply = Parser::<DefaultElement>::new()
-        .read_ply(&mut reader)
-        .map_err(|e| err(format!("malformed or truncated PLY: {e}")))?;
-    let vertices = ply.payload.get("vertex").ok_or_else(|| err("PLY has no `vertex` element".into()))?;
-    let faces = ply.payload.get("face").ok_or_else(|| err("PLY has no `face` element".into()))?;
-
-    let get = |v: &DefaultElement, key: &str, i: usize| -> Result<Option<f32>, SceneError> {
-        match v.get(key) {
-            None => Ok(None),
-            Some(p) => {
-                let x = scalar(p).ok_or_else(|| err(format!("vertex {i}: property `{key}` is not a scalar")))? as f32;
-                Ok(Some(x))
-            }
-        }
-    };
-    let mut mesh = PlyMesh { positions: Vec::with_capacity(vertices.len()), ..Default::default() };
-    let has_normals = vertices.first().is_some_and(|v| v.contains_key("nx"));
-    let has_uvs = vertices.first().is_some_and(|v| v.contains_key("u") || v.contains_key("s"));
-    let mut normals = Vec::new();
-    let mut uvs = Vec::new();
-    for (i, v) in vertices.iter().enumerate() {
-        let coord = |k: &str| -> Result<f32, SceneError> {
-            let x = get(v, k, i)?.ok_or_else(|| err(format!("vertex {i} lacks `{k}`")))?;
-            if !x.is_finite() {
-                return Err(err(format!("vertex {i}: `{k}` is not finite ({x})")));
-            }
-            Ok(x)
-        };
-        mesh.positions.push(Vec3::new(coord("x")?, coord("y")?, coord("z")?));
-        if has_normals {
-            // A NaN normal is repaired later (the face normal is used), not rejected.
-            let n = Vec3::new(
-                get(v, "nx", i)?.unwrap_or(0.0),
-                get(v, "ny", i)?.unwrap_or(0.0),
-                get(v, "nz", i)?.unwrap_or(0.0),
-            );
-            normals.push(n);
-        }
-        if has_uvs {
-            let u = get(v, "u", i)?.or(get(v, "s", i)?).unwrap_or(0.0);
-            let w = get(v, "v", i)?.or(get(v, "t", i)?).unwrap_or(0.0);
-            uvs.push(Vec2::new(u, w));
+    let mut reader = Reader::new(std::io::BufReader::with_capacity(1 << 20, file));
+    let malformed = |e: ply_rs_bw::parser::ParseError| err(format!("malformed or truncated PLY: {e}"));
+    let header = Parser::<Vertex>::new().read_header(&mut reader).map_err(malformed)?;
+    let (mut vertices, mut faces) = (None, None);
+    let has = |name: &str| header.elements.get("vertex").is_some_and(|v| v.properties.contains_key(name));
+    let (has_normals, has_uvs) = (has("nx"), has("u") || has("s"));
+    for k in ["x", "y", "z"] {
+        if header.elements.contains_key("vertex") && !has(k) {
+            return Err(err(format!("PLY vertices lack `{k}`")));
         }
     }
+    // Elements must be read in the header's order; others are read and dropped.
+    for (_, element) in &header.elements {
+        match element.name.as_str() {
+            "vertex" => {
+                vertices = Some(
+                    Parser::<Vertex>::new()
+                        .read_payload_for_element(&mut reader, element, &header)
+                        .map_err(malformed)?,
+                )
+            }
+            "face" => {
+                faces = Some(
+                    Parser::<Face>::new().read_payload_for_element(&mut reader, element, &header).map_err(malformed)?,
+                )
+            }
+            _ => {
+                Parser::<DefaultElement>::new()
+                    .read_payload_for_element(&mut reader, element, &header)
+                    .map_err(malformed)?;
+            }
+        }
+    }
+    let vertices = vertices.ok_or_else(|| err("PLY has no `vertex` element".into()))?;
+    let faces = faces.ok_or_else(|| err("PLY has no `face` element".into()))?;
+
+    let mut mesh = PlyMesh { positions: Vec::with_capacity(vertices.len()), ..Default::default() };
+    for (i, v) in vertices.iter().enumerate() {
+        if v.bad {
+            return Err(err(format!("vertex {i}: a position, normal or uv property is not a scalar")));
+        }
+        if let Some(k) = (0..3).find(|&k| !v.p[k].is_finite()) {
+            return Err(err(format!("vertex {i}: `{}` is not finite ({})", ["x", "y", "z"][k], v.p[k])));
+        }
+        mesh.positions.push(Vec3::from_array(v.p));
+    }
+    // A NaN normal is repaired later (the face normal is used), not rejected.
     if has_normals {
-        mesh.normals = Some(normals);
+        mesh.normals = Some(vertices.iter().map(|v| Vec3::from_array(v.n)).collect());
     }
     if has_uvs {
-        mesh.uvs = Some(uvs);
+        mesh.uvs = Some(vertices.iter().map(|v| Vec2::from_array(v.uv)).collect());
     }
+    drop(vertices);
     let n = mesh.positions.len() as i64;
+    mesh.triangles.reserve(faces.len());
     for (i, f) in faces.iter().enumerate() {
-        let list = f
-            .get("vertex_indices")
-            .or_else(|| f.get("vertex_index"))
-            .ok_or_else(|| err(format!("face {i} has no vertex_indices list")))?;
-        let idx = index_list(list).ok_or_else(|| err(format!("face {i}: vertex_indices is not an integer list")))?;
+        if f.bad {
+            return Err(err(format!("face {i} has no vertex_indices list of integers")));
+        }
+        let idx = &f.idx[..f.count.min(4)];
         if let Some(&bad) = idx.iter().find(|&&k| k < 0 || k >= n) {
             return Err(err(format!("face {i}: vertex index {bad} out of range (the file has {n} vertices)")));
         }
-        let idx: Vec<u32> = idx.iter().map(|&k| k as u32).collect();
-        match idx.len() {
+        let idx: [u32; 4] = f.idx.map(|k| k as u32);
+        match f.count {
             3 => mesh.triangles.push([idx[0], idx[1], idx[2]]),
             4 => {
                 mesh.triangles.push([idx[0], idx[1], idx[2]]);
