@@ -8,14 +8,19 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use tessera_common::compare::{diff_ldr, diff_picture, read_png, relative_mse};
+use tessera_common::envmap::EnvSampler;
 use tessera_common::image::finish_outputs;
 use tessera_common::scene::desc::{Gamma, TonemapDesc};
 use tessera_common::tonemap::tonemap_photographic;
 use tessera_common::HdrImage;
+use tessera_common::SceneDesc;
 use tessera_common::{load_scene, render_image, World};
 
 mod bench;
 mod client;
+mod export;
+mod gen;
+mod ply_out;
 
 #[derive(Parser)]
 #[command(name = "tessera", version, about = "Tessera: ray-traced HDR images, locally or on a render farm")]
@@ -48,9 +53,19 @@ enum Command {
         /// Render at most this many samples per pixel.
         #[arg(long)]
         max_samples: Option<u32>,
+        /// Render exactly this many samples per pixel, whatever the scene asks.
+        #[arg(long, conflicts_with = "max_samples")]
+        samples: Option<u32>,
         /// Another independent set of sample positions (for converged references).
         #[arg(long, default_value_t = 0)]
         seed: u32,
+        /// Override a setting of the scene: `sampler=uniform|cosine|importance` (the
+        /// environment light's sampler). Repeatable.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        settings: Vec<String>,
+        /// Print one JSON object per camera (times, rays, peak memory, files) instead of text.
+        #[arg(long)]
+        json: bool,
     },
     /// Compare two images: 8-bit PNGs (mean absolute difference, pixels within 4 and 8 /255)
     /// or EXRs (relative MSE, bitwise equality).
@@ -84,15 +99,22 @@ enum Command {
         #[arg(long)]
         camera: Option<String>,
     },
-    /// Benchmarks. `--rays`: closest-hit and occlusion throughput of each scene's primary
-    /// rays, one thread and all threads, with the BVH build time.
-    Bench {
-        scenes: Vec<PathBuf>,
+    /// Speed against error: each scene rendered at a ladder of sample counts, timed and
+    /// judged against a reference (CSV, Markdown, plots, difference images). `--rays`:
+    /// traversal throughput of each scene's primary and shadow rays instead.
+    Bench(bench::BenchArgs),
+    /// Procedural stress scenes: a displaced sphere of N triangles, an instanced forest.
+    #[command(subcommand)]
+    Gen(gen::GenCommand),
+    /// A scene's world-space triangles as one PLY (and its first camera's primary rays),
+    /// for timing other tracers on the same geometry.
+    Export {
+        scene: PathBuf,
         #[arg(long)]
-        rays: bool,
-        /// Runs per measurement; the best is reported.
-        #[arg(long, default_value_t = 5)]
-        reps: usize,
+        ply: PathBuf,
+        /// Also write the primary rays here (raw little-endian f32, 6 per ray).
+        #[arg(long)]
+        rays: Option<PathBuf>,
     },
     #[command(flatten)]
     Farm(client::FarmCommand),
@@ -104,11 +126,14 @@ fn main() -> std::process::ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let result = match Cli::parse().command {
-        Command::Render { scene, out, camera, threads, exr, scale, max_samples, seed } => {
-            render(scene, out, camera, threads, exr, Reduce { scale, max_samples, seed })
+        Command::Render { scene, out, camera, threads, exr, scale, max_samples, samples, seed, settings, json } => {
+            let options = RenderOptions { scale, max_samples, samples, seed, settings, json };
+            render(scene, out, camera, threads, exr, options)
         }
         Command::Compare { image, reference, diff } => compare(&image, &reference, diff.as_deref()),
-        Command::Bench { scenes, rays, reps } => bench(&scenes, rays, reps),
+        Command::Bench(args) => bench::run(args),
+        Command::Gen(cmd) => gen::run(cmd),
+        Command::Export { scene, ply, rays } => export::run(&scene, &ply, rays.as_deref()),
         Command::Tonemap { input, out, key, burn, saturation, gamma, scene, camera } => {
             tonemap(&input, &out, key, burn, saturation, &gamma, scene.as_deref(), camera.as_deref())
         }
@@ -162,29 +187,6 @@ fn tonemap(
     Ok(())
 }
 
-fn bench(scenes: &[PathBuf], rays: bool, reps: usize) -> Result<()> {
-    if !rays {
-        bail!("the sample-count ladder harness is not implemented yet; `tessera bench --rays SCENE...` measures traversal");
-    }
-    println!("| scene | triangles | instances | BVH build (s) | primary Mrays/s 1 thread | all threads | shadow Mrays/s 1 thread | all threads |");
-    println!("|---|---|---|---|---|---|---|---|");
-    for s in scenes {
-        let b = bench::ray_bench(s, reps.max(1))?;
-        println!(
-            "| {} | {} | {} | {:.3} | {:.2} | {:.2} | {:.2} | {:.2} |",
-            s.display(),
-            b.triangles,
-            b.instances,
-            b.build_s,
-            b.primary_1t,
-            b.primary_nt,
-            b.shadow_1t,
-            b.shadow_nt
-        );
-    }
-    Ok(())
-}
-
 fn compare(image: &Path, reference: &Path, diff: Option<&Path>) -> Result<()> {
     if image.extension().is_some_and(|e| e == "exr") {
         let a = HdrImage::read_exr(image)?;
@@ -212,11 +214,44 @@ fn compare(image: &Path, reference: &Path, diff: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
-/// Lighter renders for previews and tests: fewer pixels, fewer samples.
-struct Reduce {
+/// How a render departs from the scene file: fewer pixels or other sample counts (for
+/// previews, tests and benchmarks), other settings, and the report's form.
+struct RenderOptions {
     scale: f32,
     max_samples: Option<u32>,
+    samples: Option<u32>,
     seed: u32,
+    settings: Vec<String>,
+    json: bool,
+}
+
+/// Applies `--set KEY=VALUE` overrides to the scene.
+fn apply_settings(desc: &mut SceneDesc, settings: &[String]) -> Result<()> {
+    for s in settings {
+        let (key, value) = s.split_once('=').with_context(|| format!("--set expects KEY=VALUE, not `{s}`"))?;
+        match key {
+            "sampler" => {
+                let sampler = match value {
+                    "uniform" => EnvSampler::Uniform,
+                    "cosine" => EnvSampler::Cosine,
+                    "importance" => EnvSampler::Importance,
+                    _ => bail!("--set sampler= takes uniform, cosine or importance, not `{value}`"),
+                };
+                let env = desc.env_light.as_mut().context("--set sampler=: the scene has no environment light")?;
+                env.sampler = sampler;
+            }
+            _ => bail!("--set: unknown setting `{key}` (known: sampler)"),
+        }
+    }
+    Ok(())
+}
+
+/// The peak resident memory of this process so far, in bytes (Linux; None elsewhere).
+fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }
 
 fn render(
@@ -225,24 +260,28 @@ fn render(
     camera: Option<String>,
     threads: Option<usize>,
     exr: bool,
-    reduce: Reduce,
+    options: RenderOptions,
 ) -> Result<()> {
     if let Some(n) = threads {
         rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("cannot set the thread count")?;
     }
     let t0 = Instant::now();
     let mut desc = load_scene(&scene)?;
-    if !(reduce.scale > 0.0 && reduce.scale <= 16.0) {
-        bail!("--scale must be in (0, 16], not {}", reduce.scale);
+    if !(options.scale > 0.0 && options.scale <= 16.0) {
+        bail!("--scale must be in (0, 16], not {}", options.scale);
     }
     for c in &mut desc.cameras {
-        c.width = ((c.width as f32 * reduce.scale).round() as u32).max(1);
-        c.height = ((c.height as f32 * reduce.scale).round() as u32).max(1);
-        if let Some(m) = reduce.max_samples {
+        c.width = ((c.width as f32 * options.scale).round() as u32).max(1);
+        c.height = ((c.height as f32 * options.scale).round() as u32).max(1);
+        if let Some(m) = options.max_samples {
             c.num_samples = c.num_samples.min(m.max(1));
         }
-        c.seed = reduce.seed;
+        if let Some(n) = options.samples {
+            c.num_samples = n.max(1);
+        }
+        c.seed = options.seed;
     }
+    apply_settings(&mut desc, &options.settings)?;
     let t_parse = t0.elapsed();
     for w in &desc.warnings {
         eprintln!("warning: {}: {w}", scene.display());
@@ -258,14 +297,20 @@ fn render(
         None => (0..world.cameras.len()).collect(),
     };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    println!(
+    let json = options.json;
+    let text = |line: String| {
+        if !json {
+            println!("{line}");
+        }
+    };
+    text(format!(
         "{}: parsed in {:.3} s, built in {:.3} s ({} triangles, {} instances)",
         scene.display(),
         t_parse.as_secs_f64(),
         t_build.as_secs_f64(),
         world.accel.triangle_count(),
         world.accel.instances.len()
-    );
+    ));
     let tty = std::io::stderr().is_terminal();
     for ci in cameras {
         let cam = &world.cameras[ci];
@@ -296,7 +341,7 @@ fn render(
             img.write_hdr_file(&p)?;
             written.push(p.display().to_string());
         }
-        println!(
+        text(format!(
             "  camera {} {}x{} x{} spp: rendered in {:.3} s, {} rays, {:.2} Mrays/s -> {}",
             cam.id,
             cam.width,
@@ -306,7 +351,27 @@ fn render(
             stats.rays,
             stats.rays as f64 / t_render.max(1e-9) / 1e6,
             written.join(", ")
-        );
+        ));
+        if json {
+            let report = serde_json::json!({
+                "scene": scene.display().to_string(),
+                "camera": cam.id,
+                "width": cam.width,
+                "height": cam.height,
+                "samples": cam.num_samples,
+                "parse_s": t_parse.as_secs_f64(),
+                "build_s": t_build.as_secs_f64(),
+                "render_s": t_render,
+                "rays": stats.rays,
+                "triangles": world.accel.triangle_count(),
+                "instanced_triangles": world.accel.instanced_triangle_count(),
+                "texels": world.texel_count(),
+                "instances": world.accel.instances.len(),
+                "peak_rss_bytes": peak_rss_bytes(),
+                "files": written,
+            });
+            println!("{report}");
+        }
     }
     Ok(())
 }

@@ -171,6 +171,11 @@ pub struct EnvMap {
 const PROBE_GRID: (usize, usize) = (1024, 512);
 
 impl EnvMap {
+    /// Texels of the map itself (the importance distribution is extra).
+    pub fn texel_count(&self) -> u64 {
+        self.image.width as u64 * self.image.height as u64
+    }
+
     /// Takes a sanitised image (no NaN, inf or negative values).
     pub fn new(image: HdrImage, mapping: Mapping, sampler: EnvSampler) -> Self {
         let mut env = EnvMap { image, mapping, sampler, dist: None };

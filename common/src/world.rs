@@ -313,6 +313,12 @@ impl World {
         })
     }
 
+    /// Texels loaded: texture images and the environment map.
+    pub fn texel_count(&self) -> u64 {
+        let images: u64 = self.textures.images.iter().map(|i| i.width as u64 * i.height as u64).sum();
+        images + self.env.as_ref().map_or(0, EnvMap::texel_count)
+    }
+
     pub fn camera_index(&self, id: &str) -> Option<usize> {
         self.cameras.iter().position(|c| c.id == id)
     }

@@ -1,6 +1,7 @@
 //! `tessera bench --rays`: traversal throughput without shading — the camera's primary
-//! rays (closest hit) and shadow rays from their hit points (occlusion), on one thread and
-//! on all threads, with the BVH build time.
+//! rays (closest hit), shadow rays from their hit points (occlusion), and as many random
+//! rays in the scene's bounds (closest hit, incoherent), on one thread and on all
+//! threads, with the BVH build time.
 
 use anyhow::{Context, Result};
 use glam::Vec3A;
@@ -9,6 +10,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use tessera_common::geometry::offset::spawn_origin;
+use tessera_common::sampling::SampleRng;
 use tessera_common::{load_scene, World};
 
 pub struct RayBench {
@@ -19,6 +21,8 @@ pub struct RayBench {
     pub primary_nt: f64,
     pub shadow_1t: f64,
     pub shadow_nt: f64,
+    pub random_1t: f64,
+    pub random_nt: f64,
 }
 
 fn time_best<F: Fn() -> usize>(reps: usize, f: F) -> (f64, usize) {
@@ -61,13 +65,28 @@ pub fn ray_bench(scene: &Path, reps: usize) -> Result<RayBench> {
             Some((so, to / dist, dist))
         })
         .collect();
+    // Random rays: origins uniform in the scene's box, directions uniform on the sphere.
+    let b = world.accel.bounds;
+    let random: Vec<(Vec3A, Vec3A)> = (0..rays.len() as u32)
+        .map(|i| {
+            let mut rng = SampleRng::new(0x5eed, i, 0, 0);
+            let o = b.min + (b.max - b.min) * Vec3A::new(rng.next_f32(), rng.next_f32(), rng.next_f32());
+            let z = 1.0 - 2.0 * rng.next_f32();
+            let phi = std::f32::consts::TAU * rng.next_f32();
+            let r = (1.0 - z * z).max(0.0).sqrt();
+            (o, Vec3A::new(r * phi.cos(), r * phi.sin(), z))
+        })
+        .collect();
     let primary = || rays.par_iter().filter(|&&(o, d)| world.accel.closest(o, d, f32::INFINITY).is_some()).count();
     let shadow = || shadows.par_iter().filter(|&&(o, d, t)| world.accel.occluded(o, d, t)).count();
+    let incoherent = || random.par_iter().filter(|&&(o, d)| world.accel.closest(o, d, f32::INFINITY).is_some()).count();
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let (p1, _) = one.install(|| time_best(reps, primary));
     let (pn, _) = time_best(reps, primary);
     let (s1, _) = one.install(|| time_best(reps, shadow));
     let (sn, _) = time_best(reps, shadow);
+    let (r1, _) = one.install(|| time_best(reps, incoherent));
+    let (rn, _) = time_best(reps, incoherent);
     let m = |n: usize, t: f64| n as f64 / t / 1e6;
     Ok(RayBench {
         triangles: world.accel.triangle_count(),
@@ -77,5 +96,7 @@ pub fn ray_bench(scene: &Path, reps: usize) -> Result<RayBench> {
         primary_nt: m(rays.len(), pn),
         shadow_1t: m(shadows.len(), s1),
         shadow_nt: m(shadows.len(), sn),
+        random_1t: m(random.len(), r1),
+        random_nt: m(random.len(), rn),
     })
 }

@@ -42,30 +42,24 @@ impl MeshGeometry {
         uvs: Option<Vec<Vec2>>,
         tri_flags: Vec<u32>,
     ) -> Self {
-        let tris: Vec<obvhs::triangle::Triangle> = triangles
-            .iter()
-            .map(|t| obvhs::triangle::Triangle {
-                v0: positions[t[0] as usize],
-                v1: positions[t[1] as usize],
-                v2: positions[t[2] as usize],
-            })
-            .collect();
+        let corners = |t: &[u32; 3]| t.map(|i| positions[i as usize]);
         let mut bounds = Aabb::empty();
         for p in &positions {
             bounds.extend(*p);
         }
-        let boxes: Vec<Aabb> = tris.iter().map(|t| padded(t.aabb())).collect();
-        let bvh =
-            (!tris.is_empty()).then(|| build_cwbvh(&boxes, mesh_build_params(tris.len()), &mut Duration::default()));
+        let boxes: Vec<Aabb> = triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = corners(t);
+                padded(Aabb::new(a.min(b).min(c), a.max(b).max(c)))
+            })
+            .collect();
+        let bvh = (!triangles.is_empty())
+            .then(|| build_cwbvh(&boxes, mesh_build_params(triangles.len()), &mut Duration::default()));
+        drop(boxes);
+        // Vertices gathered in leaf order: the intersection loop reads them in sequence.
         let (tri_verts, tri_ids) = match &bvh {
-            Some(b) => b
-                .primitive_indices
-                .iter()
-                .map(|&i| {
-                    let t = &tris[i as usize];
-                    ([t.v0, t.v1, t.v2], i)
-                })
-                .unzip(),
+            Some(b) => b.primitive_indices.iter().map(|&i| (corners(&triangles[i as usize]), i)).unzip(),
             None => (Vec::new(), Vec::new()),
         };
         MeshGeometry { bvh, tri_verts, tri_ids, positions, triangles, normals, uvs, tri_flags, bounds }
@@ -421,8 +415,20 @@ impl Accel {
         TexPoint { uv, p: p_object, dpdu, dpdv, n: sp.ns, up, gradient_to_world }
     }
 
+    /// Triangles stored: each mesh once, however many instances place it.
     pub fn triangle_count(&self) -> usize {
         self.meshes.iter().map(MeshGeometry::triangle_count).sum()
+    }
+
+    /// Triangles in the scene, every instance expanded.
+    pub fn instanced_triangle_count(&self) -> u64 {
+        self.instances
+            .iter()
+            .map(|i| match i.shape {
+                InstanceShape::Mesh(m) => self.meshes[m as usize].triangle_count() as u64,
+                InstanceShape::Sphere => 0,
+            })
+            .sum()
     }
 }
 

@@ -1,0 +1,70 @@
+//! `tessera bench`, end to end: a ladder over a small list with two variants writes its
+//! CSV, Markdown, comparison, plots and difference images; errors fall as samples grow;
+//! a converged reference is rendered once and reused.
+
+mod support;
+
+use std::process::Command;
+
+#[test]
+fn the_ladder_reports_falling_error_and_reuses_its_reference() {
+    let Some(course) = support::course_scenes() else { return };
+    let out = support::out_dir("bench");
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out).unwrap();
+    let list = out.join("list.txt");
+    let env = course.join("2019/hw5/inputs/cc0/sphere_env_light.xml");
+    std::fs::write(&list, format!("sphere_env {} scale=0.1\n", env.display())).unwrap();
+    let run = || {
+        let o = Command::new(support::bin("tessera"))
+            .args(["bench", list.to_str().unwrap(), "--spp", "1,4,16", "--ref-spp", "64"])
+            .args(["--variant", "sampler=uniform", "--variant", "sampler=importance"])
+            .arg("--out")
+            .arg(&out)
+            .arg("--refs")
+            .arg(out.join("refs"))
+            .output()
+            .unwrap();
+        let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        assert!(o.status.success(), "tessera bench failed:\n{text}");
+        text
+    };
+    let first = run();
+    assert!(first.contains("rendering a converged reference"), "{first}");
+    let csv = std::fs::read_to_string(out.join("bench.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 6, "{csv}");
+    for variant in ["sampler=uniform", "sampler=importance"] {
+        let errors: Vec<f64> = rows.iter().filter(|r| r[1] == variant).map(|r| r[9].parse().unwrap()).collect();
+        assert!(errors[0] > errors[1] && errors[1] > errors[2], "{variant}: error does not fall: {errors:?}");
+        let flips: Vec<f64> = rows.iter().filter(|r| r[1] == variant).map(|r| r[15].parse().unwrap()).collect();
+        assert!(flips.iter().all(|f| (0.0..1.0).contains(f)) && flips[0] > flips[2], "{variant}: FLIP {flips:?}");
+    }
+    let md = std::fs::read_to_string(out.join("bench.md")).unwrap();
+    assert!(md.contains("Time to reach equal error") && md.contains("converged render, 64 spp"), "{md}");
+    for f in ["plots/sphere_env.png", "diffs/sphere_env-sampler_uniform.png", "diffs/sphere_env-sampler_importance.png"]
+    {
+        let img = image::open(out.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(img.width() > 0, "{f}");
+    }
+    let second = run();
+    assert!(!second.contains("rendering a converged reference"), "the reference was not reused:\n{second}");
+}
+
+#[test]
+fn bad_lists_and_settings_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let list = dir.path().join("l.txt");
+    std::fs::write(&list, "a demo.xml scale=zero\n").unwrap();
+    let o = Command::new(support::bin("tessera")).args(["bench", list.to_str().unwrap()]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("l.txt:1: scale must be a number"), "{err}");
+    let showcase = support::repo().join("scenes/demo/showcase.xml");
+    let o = Command::new(support::bin("tessera"))
+        .args(["render", showcase.to_str().unwrap(), "--set", "sampler=importance", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("the scene has no environment light"), "{err}");
+}
