@@ -110,3 +110,26 @@ fn distribution_scenes_render() {
         }
     }
 }
+
+/// The course's tracers cull back faces for camera rays: cornellbox_boxes_dynamic's
+/// room is closed by a front wall facing inwards, which the camera (outside) must see
+/// through. Without culling the image is black.
+#[test]
+fn camera_rays_see_through_back_faces() {
+    let Some(root) = support::course_scenes() else { return };
+    let out = support::out_dir("back-faces");
+    support::tessera(&[
+        "render",
+        root.join("2021/cornellbox_boxes_dynamic.xml").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--scale",
+        "0.25",
+        "--samples",
+        "4",
+    ]);
+    let img = image::open(out.join("cornellbox_boxes_dynamic.png")).unwrap().to_rgb8();
+    // The boxes inside are lit by 20 of ambient light at least.
+    let bright = img.pixels().filter(|p| p.0.iter().any(|&c| c >= 15)).count();
+    assert!(bright * 20 > (img.width() * img.height()) as usize, "the room is hidden: {bright} bright pixels");
+}

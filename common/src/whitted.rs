@@ -88,7 +88,12 @@ impl<'a> Whitted<'a> {
     pub fn trace(&mut self, o: Vec3A, d: Vec3A, depth: u32, absorption: Option<Vec3A>, rng: &mut SampleRng) -> Vec3A {
         let w = self.world;
         self.rays += 1;
-        let Some(hit) = w.accel.closest_at(o, d, f32::INFINITY, self.time) else {
+        let hit = if depth == 0 {
+            w.accel.camera_hit(o, d, self.time)
+        } else {
+            w.accel.closest_at(o, d, f32::INFINITY, self.time)
+        };
+        let Some(hit) = hit else {
             if let Some(env) = &w.env {
                 return env.radiance(d);
             }

@@ -69,15 +69,34 @@ impl MeshGeometry {
         self.triangles.len()
     }
 
-    /// Closest hit: (t, triangle index, barycentrics).
+    /// Bytes this mesh holds on the heap: its arrays and its BVH.
+    pub fn heap_bytes(&self) -> usize {
+        fn vec<T>(v: &[T]) -> usize {
+            std::mem::size_of_val(v)
+        }
+        vec(&self.tri_verts)
+            + vec(&self.tri_ids)
+            + vec(&self.positions)
+            + vec(&self.triangles)
+            + self.normals.as_deref().map_or(0, vec)
+            + self.uvs.as_deref().map_or(0, vec)
+            + vec(&self.tri_flags)
+            + self.bvh.as_ref().map_or(0, bvh_bytes)
+    }
+
+    /// Closest hit: (t, triangle index, barycentrics). With `CULL_BACK`, triangles the
+    /// ray meets from behind (their geometric normal along the ray) are passed through.
     #[inline]
-    fn closest(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<(f32, u32, [f32; 3])> {
+    fn closest<const CULL_BACK: bool>(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<(f32, u32, [f32; 3])> {
         let bvh = self.bvh.as_ref()?;
         let sr = ShearRay::new(o, d);
         let mut best = None;
         let mut rh = RayHit::none();
         bvh.ray_traverse(bvh_ray(o, d, tmax), &mut rh, |r, id| {
             let [a, b, c] = self.tri_verts[id];
+            if CULL_BACK && (b - a).cross(c - a).dot(d) >= 0.0 {
+                return f32::INFINITY;
+            }
             match intersect(&sr, a, b, c, r.tmax) {
                 Some(h) => {
                     best = Some((h.t, self.tri_ids[id], h.b));
@@ -235,7 +254,7 @@ impl Accel {
 
     /// The closest hit on instance `index` for t in (0, tmax).
     #[inline(always)]
-    fn hit_instance(&self, index: u32, o: Vec3A, d: Vec3A, tmax: f32, time: f32) -> Option<Hit> {
+    fn hit_instance<const CULL_BACK: bool>(&self, index: u32, o: Vec3A, d: Vec3A, tmax: f32, time: f32) -> Option<Hit> {
         let inst = &self.instances[index as usize];
         let (lo, ld) = Self::to_local(inst, o, d, time);
         match inst.shape {
@@ -246,13 +265,9 @@ impl Accel {
                 time,
                 local: (lo + ld * t).to_array(),
             }),
-            InstanceShape::Mesh(m) => self.meshes[m as usize].closest(lo, ld, tmax).map(|(t, primitive, b)| Hit {
-                t,
-                instance: index,
-                primitive,
-                time,
-                local: b,
-            }),
+            InstanceShape::Mesh(m) => self.meshes[m as usize]
+                .closest::<CULL_BACK>(lo, ld, tmax)
+                .map(|(t, primitive, b)| Hit { t, instance: index, primitive, time, local: b }),
         }
     }
 
@@ -274,15 +289,28 @@ impl Accel {
 
     /// `closest` for a ray at shutter time `time` in [0, 1].
     pub fn closest_at(&self, o: Vec3A, d: Vec3A, tmax: f32, time: f32) -> Option<Hit> {
+        self.closest_impl::<false>(o, d, tmax, time)
+    }
+
+    /// The closest hit of a camera ray: triangles seen from behind are culled, as the
+    /// course's tracers cull them (2021/cornellbox_boxes_dynamic closes its box with a
+    /// front wall that faces inwards; seen from the camera, outside, it is a back face,
+    /// and without culling it would hide the whole room). Spheres are never culled.
+    pub fn camera_hit(&self, o: Vec3A, d: Vec3A, time: f32) -> Option<Hit> {
+        self.closest_impl::<true>(o, d, f32::INFINITY, time)
+    }
+
+    #[inline(always)]
+    fn closest_impl<const CULL_BACK: bool>(&self, o: Vec3A, d: Vec3A, tmax: f32, time: f32) -> Option<Hit> {
         let tlas = self.tlas.as_ref()?;
         // One instance (the common flattened scene): no top level to walk.
         if self.instances.len() == 1 {
-            return self.hit_instance(0, o, d, tmax, time);
+            return self.hit_instance::<CULL_BACK>(0, o, d, tmax, time);
         }
         let mut best: Option<Hit> = None;
         let mut rh = RayHit::none();
         tlas.ray_traverse(bvh_ray(o, d, tmax), &mut rh, |r, id| {
-            match self.hit_instance(tlas.primitive_indices[id], o, d, r.tmax, time) {
+            match self.hit_instance::<CULL_BACK>(tlas.primitive_indices[id], o, d, r.tmax, time) {
                 Some(h) => {
                     best = Some(h);
                     h.t
@@ -420,6 +448,14 @@ impl Accel {
         self.meshes.iter().map(MeshGeometry::triangle_count).sum()
     }
 
+    /// Bytes the acceleration structure holds: meshes once each, plus per instance its
+    /// placement and the top level's share.
+    pub fn heap_bytes(&self) -> usize {
+        self.meshes.iter().map(MeshGeometry::heap_bytes).sum::<usize>()
+            + std::mem::size_of_val(self.instances.as_slice())
+            + self.tlas.as_ref().map_or(0, bvh_bytes)
+    }
+
     /// Triangles in the scene, every instance expanded.
     pub fn instanced_triangle_count(&self) -> u64 {
         self.instances
@@ -453,6 +489,10 @@ pub fn sphere_uv(local: Vec3A) -> Vec2 {
 /// BVH quality for a mesh: meshes up to a few million triangles afford the slower
 /// builder's better trees (more reinsertion, a wider PLOC search); the largest take the
 /// medium preset so that building stays near-linear.
+fn bvh_bytes(b: &CwBvh) -> usize {
+    std::mem::size_of_val(b.nodes.as_slice()) + std::mem::size_of_val(b.primitive_indices.as_slice())
+}
+
 fn mesh_build_params(triangles: usize) -> BvhBuildParams {
     if triangles <= 2_000_000 {
         BvhBuildParams { pre_split: false, ..BvhBuildParams::slow_build() }
@@ -500,6 +540,38 @@ mod tests {
         }
         let flags = vec![0; tris.len()];
         MeshGeometry::new(p, tris, None, None, flags)
+    }
+
+    #[test]
+    fn camera_rays_pass_through_back_faces_and_other_rays_do_not() {
+        // One triangle facing +z, and a moving instance of it behind, facing -z.
+        let tri = || {
+            MeshGeometry::new(
+                vec![vec3a(-1.0, -1.0, 0.0), vec3a(1.0, -1.0, 0.0), vec3a(0.0, 1.0, 0.0)],
+                vec![[0, 1, 2]],
+                None,
+                None,
+                vec![0],
+            )
+        };
+        let flipped = Affine3A::from_translation(glam::Vec3::new(0.0, 0.0, -2.0))
+            * Affine3A::from_rotation_y(std::f32::consts::PI);
+        let accel = Accel::new(
+            vec![tri()],
+            vec![
+                Instance::new(InstanceShape::Mesh(0), None, Affine3A::IDENTITY),
+                Instance::new(InstanceShape::Mesh(0), None, flipped),
+            ],
+        );
+        // From +z: the first triangle faces the ray.
+        let front = accel.camera_hit(vec3a(0.0, 0.0, 5.0), -Vec3A::Z, 0.0).unwrap();
+        assert_eq!((front.instance, front.t), (0, 5.0));
+        // From -z: the flipped copy faces the ray; the first one is seen from behind.
+        let o = vec3a(0.0, 0.0, -5.0);
+        assert_eq!(accel.camera_hit(o, Vec3A::Z, 0.0).unwrap().instance, 1);
+        let o = vec3a(0.0, 0.0, -1.0);
+        assert!(accel.camera_hit(o, Vec3A::Z, 0.0).is_none(), "a back face stopped a camera ray");
+        assert_eq!(accel.closest(o, Vec3A::Z, f32::INFINITY).unwrap().instance, 0);
     }
 
     #[test]

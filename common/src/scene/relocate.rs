@@ -39,10 +39,13 @@ impl SceneDesc {
 }
 
 impl CameraDesc {
-    /// Gaze, up and the near plane keep their angles: the view is the same.
+    /// Gaze and up keep their directions, and the near plane scales with its distance
+    /// (primary rays start on it), so the view is the same.
     pub fn relocated(&self, offset: Vec3, scale: f32) -> CameraDesc {
         CameraDesc {
             position: self.position * scale + offset,
+            near_plane: self.near_plane.map(|v| v * scale),
+            near_distance: self.near_distance * scale,
             aperture: self.aperture * scale,
             focus_distance: self.focus_distance * scale,
             ..self.clone()
