@@ -366,6 +366,7 @@ fn render(
                 "triangles": world.accel.triangle_count(),
                 "instanced_triangles": world.accel.instanced_triangle_count(),
                 "texels": world.texel_count(),
+                "accel_bytes": world.accel.heap_bytes(),
                 "instances": world.accel.instances.len(),
                 "peak_rss_bytes": peak_rss_bytes(),
                 "files": written,

@@ -21,7 +21,18 @@ fn generated_scenes_render_and_export() {
     assert!((4500..=5500).contains(&tris), "{r}");
     assert!(r["rays"].as_u64().unwrap() >= 32 * 32);
 
-    let made = support::tessera(&["gen", "forest", "--instances", "50", "--triangles", "300", "--out", d, "--resolution", "32"]);
+    let made = support::tessera(&[
+        "gen",
+        "forest",
+        "--instances",
+        "50",
+        "--triangles",
+        "300",
+        "--out",
+        d,
+        "--resolution",
+        "32",
+    ]);
     let forest = made.split(':').next().unwrap().trim().to_string();
     let r = json(&support::tessera(&["render", &forest, "--out", d, "--json"]));
     // The ground (flattened) and one tree, stored once; 50 placements of the tree.

@@ -52,6 +52,8 @@ pub struct Options<'a> {
     pub scale: Option<f32>,
     pub threads: Option<usize>,
     pub this_bin: &'a Path,
+    /// SHA-256 of this binary: part of every cached reference's key.
+    pub tracer_hash: &'a [u8],
 }
 
 /// A scene's reference image and how it was obtained.
@@ -188,7 +190,8 @@ fn ldr_of(img: &HdrImage, cam: &CameraDesc) -> LdrImage {
 
 /// The course's image where the list names one; else a converged render (`ref_spp`
 /// samples, an independent seed) cached under `refs`, keyed by the scene file's bytes,
-/// the camera, the scale and the sample count.
+/// the camera, the scale, the sample count and the tracer itself (the binary's bytes:
+/// a reference from a tracer that renders differently would judge wrongly).
 pub fn reference(s: &SceneSetup, opts: &Options) -> Result<Reference> {
     if let Some(p) = &s.scene.reference {
         let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
@@ -203,7 +206,8 @@ pub fn reference(s: &SceneSetup, opts: &Options) -> Result<Reference> {
     let xml = std::fs::read(&s.scene.path).with_context(|| format!("cannot read {}", s.scene.path.display()))?;
     let mut h = Sha256::new();
     h.update(&xml);
-    h.update(format!("{}|{}|{}|{}", s.camera.id, s.scale, opts.ref_spp, env!("CARGO_PKG_VERSION")).as_bytes());
+    h.update(format!("{}|{}|{}", s.camera.id, s.scale, opts.ref_spp).as_bytes());
+    h.update(opts.tracer_hash);
     let key: String = h.finalize().iter().take(6).map(|b| format!("{b:02x}")).collect();
     let cached = opts.refs.join(format!("{}-{}spp-{key}.exr", s.scene.name, opts.ref_spp));
     if !cached.exists() {

@@ -94,6 +94,11 @@ pub fn run(args: BenchArgs) -> Result<()> {
     for dir in [&args.out, &args.refs, &args.out.join("plots"), &args.out.join("diffs")] {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
+    let tracer_hash = {
+        use sha2::Digest;
+        let bytes = std::fs::read(&this_bin).with_context(|| format!("cannot read {}", this_bin.display()))?;
+        sha2::Sha256::digest(&bytes).to_vec()
+    };
     let opts = ladder::Options {
         ladder: &args.spp,
         ref_spp: args.ref_spp,
@@ -102,6 +107,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         scale: args.scale,
         threads: args.threads,
         this_bin: &this_bin,
+        tracer_hash: &tracer_hash,
     };
     let mut points = Vec::new();
     let mut references = Vec::new();

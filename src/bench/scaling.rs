@@ -31,6 +31,8 @@ struct Row {
     parse_s: f64,
     build_s: f64,
     peak_mib: f64,
+    /// What the acceleration structure itself holds (meshes, BVHs, instances).
+    accel_mib: f64,
     render_s: f64,
     ns_per_ray: f64,
 }
@@ -58,6 +60,7 @@ fn measure(bin: &Path, xml: &Path, kind: &'static str, instances: usize) -> Resu
         parse_s: f("parse_s"),
         build_s: f("build_s"),
         peak_mib: f("peak_rss_bytes") / 1048576.0,
+        accel_mib: f("accel_bytes") / 1048576.0,
         render_s: f("render_s"),
         ns_per_ray: f("render_s") / f("rays") * 1e9,
     };
@@ -80,24 +83,36 @@ pub fn run(sizes: &Sizes, out: &Path, bin: &Path) -> Result<()> {
     let (many, tris) = sizes.instancing;
     let one = measure(bin, &gen::forest(1, tris, &scenes, sizes.resolution)?, "one copy", 1)?;
     let all = measure(bin, &gen::forest(many, tris, &scenes, sizes.resolution)?, "instanced", many)?;
-    let per_instance_kib = (all.peak_mib - one.peak_mib) * 1024.0 / (many.max(2) - 1) as f64;
+    let extra = (many.max(2) - 1) as f64;
+    let per_instance_kib = (all.peak_mib - one.peak_mib) * 1024.0 / extra;
+    let per_instance_accel = (all.accel_mib - one.accel_mib) * 1048576.0 / extra;
     rows.push(one);
     rows.push(all);
 
     let mut md = String::from(
-        "| scene | instances | triangles stored | triangles in the scene | parse (s) | BVH build (s) | peak RSS (MiB) | render (s) | ns per ray |\n|---|---|---|---|---|---|---|---|---|\n",
+        "| scene | instances | triangles stored | triangles in the scene | parse (s) | BVH build (s) | peak RSS (MiB) | acceleration structure (MiB) | render (s) | ns per ray |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in &rows {
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {:.3} | {:.3} | {:.0} | {:.3} | {:.0} |",
-            r.kind, r.instances, r.triangles, r.instanced, r.parse_s, r.build_s, r.peak_mib, r.render_s, r.ns_per_ray
+            "| {} | {} | {} | {} | {:.3} | {:.3} | {:.0} | {:.1} | {:.3} | {:.0} |",
+            r.kind,
+            r.instances,
+            r.triangles,
+            r.instanced,
+            r.parse_s,
+            r.build_s,
+            r.peak_mib,
+            r.accel_mib,
+            r.render_s,
+            r.ns_per_ray
         );
     }
     let _ = writeln!(
         md,
-        "\nInstancing: {many} copies of a {tris}-triangle mesh take {per_instance_kib:.2} KiB each beyond the first \
-         (peak RSS of the whole process, parse included)."
+        "\nInstancing: {many} copies of a {tris}-triangle mesh hold {per_instance_accel:.0} bytes each beyond the \
+         first in the acceleration structure, and add {per_instance_kib:.2} KiB each to the peak RSS of the whole \
+         process (the XML parse included)."
     );
     std::fs::write(out.join("scaling.md"), &md)?;
     println!("{md}");
