@@ -19,6 +19,9 @@ fn the_ladder_reports_falling_error_and_reuses_its_reference() {
         let o = Command::new(support::bin("tessera"))
             .args(["bench", list.to_str().unwrap(), "--spp", "1,4,16", "--ref-spp", "64"])
             .args(["--variant", "sampler=uniform", "--variant", "sampler=importance"])
+            // Another build: here the same binary, so its errors must be the same.
+            .arg("--variant")
+            .arg(format!("bin={},sampler=importance", support::bin("tessera").display()))
             .arg("--out")
             .arg(&out)
             .arg("--refs")
@@ -32,14 +35,17 @@ fn the_ladder_reports_falling_error_and_reuses_its_reference() {
     let first = run();
     assert!(first.contains("rendering a converged reference"), "{first}");
     let csv = std::fs::read_to_string(out.join("bench.csv")).unwrap();
-    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
-    assert_eq!(rows.len(), 6, "{csv}");
+    let rows: Vec<Vec<String>> = csv.lines().skip(1).map(split_csv).collect();
+    assert_eq!(rows.len(), 9, "{csv}");
     for variant in ["sampler=uniform", "sampler=importance"] {
         let errors: Vec<f64> = rows.iter().filter(|r| r[1] == variant).map(|r| r[9].parse().unwrap()).collect();
         assert!(errors[0] > errors[1] && errors[1] > errors[2], "{variant}: error does not fall: {errors:?}");
         let flips: Vec<f64> = rows.iter().filter(|r| r[1] == variant).map(|r| r[15].parse().unwrap()).collect();
         assert!(flips.iter().all(|f| (0.0..1.0).contains(f)) && flips[0] > flips[2], "{variant}: FLIP {flips:?}");
     }
+    let errors_of = |v: &str| rows.iter().filter(|r| r[1] == v).map(|r| r[9].clone()).collect::<Vec<_>>();
+    let other = rows.iter().map(|r| r[1].clone()).find(|v| v.starts_with("bin=")).expect("the other build's rows");
+    assert_eq!(errors_of("sampler=importance"), errors_of(&other), "the same tracer under another name differs");
     let md = std::fs::read_to_string(out.join("bench.md")).unwrap();
     assert!(md.contains("Time to reach equal error") && md.contains("converged render, 64 spp"), "{md}");
     for f in ["plots/sphere_env.png", "diffs/sphere_env-sampler_uniform.png", "diffs/sphere_env-sampler_importance.png"]
@@ -67,4 +73,23 @@ fn bad_lists_and_settings_are_named() {
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("the scene has no environment light"), "{err}");
+}
+
+/// Splits a CSV line, honouring quoted fields (the variant labels hold commas).
+fn split_csv(line: &str) -> Vec<String> {
+    let (mut fields, mut cur, mut quoted) = (Vec::new(), String::new(), false);
+    let mut chars = line.chars().peekable();
+    while let Some(c) = chars.next() {
+        match (c, quoted) {
+            ('"', true) if chars.peek() == Some(&'"') => {
+                cur.push('"');
+                chars.next();
+            }
+            ('"', _) => quoted = !quoted,
+            (',', false) => fields.push(std::mem::take(&mut cur)),
+            _ => cur.push(c),
+        }
+    }
+    fields.push(cur);
+    fields
 }

@@ -164,7 +164,14 @@ pub struct EnvMap {
     pub sampler: EnvSampler,
     /// Over lat-long coordinates, for importance sampling only.
     dist: Option<Distribution2D>,
+    /// For importance sampling: per normal direction (a lat-long grid of `MASS_GRID`),
+    /// the share of the map's distribution that lies above that normal's horizon.
+    upper_mass: Vec<f32>,
 }
+
+/// The normals' grid of `EnvMap::upper_mass`, and the coarse grid of the map it sums.
+const MASS_GRID: (usize, usize) = (32, 16);
+const MASS_CELLS: (usize, usize) = (64, 32);
 
 /// The lat-long grid of the importance distribution for probe maps (lat-long maps use
 /// their own resolution).
@@ -178,7 +185,7 @@ impl EnvMap {
 
     /// Takes a sanitised image (no NaN, inf or negative values).
     pub fn new(image: HdrImage, mapping: Mapping, sampler: EnvSampler) -> Self {
-        let mut env = EnvMap { image, mapping, sampler, dist: None };
+        let mut env = EnvMap { image, mapping, sampler, dist: None, upper_mass: Vec::new() };
         if sampler == EnvSampler::Importance {
             let (w, h) = match mapping {
                 Mapping::LatLong => (env.image.width as usize, env.image.height as usize),
@@ -193,9 +200,26 @@ impl EnvMap {
                 };
                 l * sin_theta
             });
+            env.upper_mass = upper_mass(&dist, w, h);
             env.dist = Some(dist);
         }
         env
+    }
+
+    /// The probability of drawing the cosine strategy at a point of normal `n`. Map
+    /// samples below the horizon carry nothing, so where little of the map's light is
+    /// above it the cosine strategy gets more of the samples, and the map more where much
+    /// is. Any such choice that depends on `n` alone keeps the one-sample MIS estimate
+    /// unbiased: `pdf` uses the same share.
+    fn cosine_share(&self, n: Vec3A) -> f32 {
+        if self.upper_mass.is_empty() {
+            return 0.5;
+        }
+        let uv = latlong_uv(n);
+        let (gw, gh) = MASS_GRID;
+        let i = ((uv.x * gw as f32) as usize).min(gw - 1);
+        let j = ((uv.y * gh as f32) as usize).min(gh - 1);
+        (1.0 - self.upper_mass[j * gw + i]).clamp(0.1, 0.9)
     }
 
     fn texel(&self, x: i64, y: i64) -> Vec3A {
@@ -240,13 +264,16 @@ impl EnvMap {
     /// The density (per solid angle, over the whole sphere) with which `sample` draws
     /// `wi` around `n`. The map's strategy also draws directions below the horizon (they
     /// carry nothing); keeping them in the density is what keeps the one-sample MIS
-    /// estimate f / (½·p_cos + ½·p_map) unbiased.
+    /// estimate f / (c·p_cos + (1 − c)·p_map) unbiased, c the `cosine_share` at `n`.
     pub fn pdf(&self, n: Vec3A, wi: Vec3A) -> f32 {
         let cos = n.dot(wi);
         match self.sampler {
             EnvSampler::Uniform if cos > 0.0 => 1.0 / (2.0 * PI),
             EnvSampler::Cosine if cos > 0.0 => cos / PI,
-            EnvSampler::Importance => 0.5 * (cos.max(0.0) / PI) + 0.5 * self.map_pdf(wi),
+            EnvSampler::Importance => {
+                let c = self.cosine_share(n);
+                c * (cos.max(0.0) / PI) + (1.0 - c) * self.map_pdf(wi)
+            }
             _ => 0.0,
         }
     }
@@ -268,7 +295,7 @@ impl EnvMap {
             EnvSampler::Cosine => cosine_dir(u1, u2, local),
             EnvSampler::Importance => {
                 let choose = rng.next_f32();
-                if choose < 0.5 {
+                if choose < self.cosine_share(n) {
                     cosine_dir(u1, u2, local)
                 } else {
                     let (uv, _) = self.dist.as_ref()?.sample(u1, u2);
@@ -282,6 +309,34 @@ impl EnvMap {
         }
         Some((wi, self.radiance(wi) / pdf))
     }
+}
+
+/// `EnvMap::upper_mass`: the distribution summed into `MASS_CELLS`, then for each normal
+/// of `MASS_GRID` the share of it whose cell centre lies above that normal's horizon.
+fn upper_mass(dist: &Distribution2D, w: usize, h: usize) -> Vec<f32> {
+    let (cw, ch) = MASS_CELLS;
+    let mut cells = vec![0.0f64; cw * ch];
+    for (y, row) in dist.rows.iter().enumerate() {
+        for (x, &f) in row.func.iter().enumerate() {
+            cells[(y * ch / h) * cw + x * cw / w] += f as f64;
+        }
+    }
+    let total: f64 = cells.iter().sum();
+    if total <= 0.0 {
+        return Vec::new();
+    }
+    let centre = |i: usize, j: usize, gw: usize, gh: usize| {
+        latlong_dir(Vec2::new((i as f32 + 0.5) / gw as f32, (j as f32 + 0.5) / gh as f32))
+    };
+    let dirs: Vec<Vec3A> = (0..cw * ch).map(|c| centre(c % cw, c / cw, cw, ch)).collect();
+    let (gw, gh) = MASS_GRID;
+    (0..gw * gh)
+        .map(|k| {
+            let n = centre(k % gw, k / gw, gw, gh);
+            let above: f64 = dirs.iter().zip(&cells).filter(|(d, _)| d.dot(n) > 0.0).map(|(_, &m)| m).sum();
+            (above / total) as f32
+        })
+        .collect()
 }
 
 fn cosine_dir(u1: f32, u2: f32, local: impl Fn(f32, f32, f32) -> Vec3A) -> Vec3A {
@@ -458,5 +513,22 @@ mod tests {
         let mut img = HdrImage { width: 2, height: 1, data: vec![f32::NAN, -1.0, 2.0, f32::INFINITY, 0.5, -0.0] };
         assert_eq!(sanitize(&mut img), 2);
         assert_eq!(img.data, vec![0.0, 0.0, 2.0, 0.0, 0.5, 0.0]);
+    }
+
+    #[test]
+    fn the_cosine_share_follows_the_light_above_the_horizon() {
+        // All the light in the top quarter of the sky (around +y).
+        let (w, h) = (64u32, 32u32);
+        let data = (0..w * h).flat_map(|i| if i / w < h / 4 { [10.0f32; 3] } else { [0.0; 3] }).collect();
+        let env = EnvMap::new(HdrImage { width: w, height: h, data }, Mapping::LatLong, EnvSampler::Importance);
+        assert!((env.cosine_share(Vec3A::Y) - 0.1).abs() < 1e-6, "facing the light: {}", env.cosine_share(Vec3A::Y));
+        assert!((env.cosine_share(-Vec3A::Y) - 0.9).abs() < 1e-6, "facing away: {}", env.cosine_share(-Vec3A::Y));
+        let side = env.cosine_share(Vec3A::X);
+        assert!(side > 0.4 && side < 0.6, "on the horizon: {side}");
+        // Whatever the share, the density integrates to one over the sphere.
+        for n in [Vec3A::Y, Vec3A::X, Vec3A::new(0.3, -0.5, 0.8).normalize()] {
+            let total: f32 = dirs().iter().map(|&d| env.pdf(n, d)).sum::<f32>() * 4.0 * PI / dirs().len() as f32;
+            assert!((total - 1.0).abs() < 0.15, "∫ pdf = {total} at {n}");
+        }
     }
 }

@@ -5,6 +5,16 @@ use std::fmt::Write as _;
 
 use super::ladder::Point;
 
+/// A CSV field, quoted when it holds a comma, a quote or a line break (RFC 4180):
+/// variant labels are `key=value,key=value`.
+fn field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
 pub fn csv(points: &[Point]) -> String {
     let mut s = String::from(
         "scene,variant,spp,render_s,wall_s,rays,peak_rss_mib,triangles,texels,rel_mse,rel_mse_capped,outliers,rmse,psnr_db,mad_255,flip\n",
@@ -15,8 +25,8 @@ pub fn csv(points: &[Point]) -> String {
         let _ = writeln!(
             s,
             "{},{},{},{:.4},{:.4},{},{},{},{},{},{},{},{},{:.3},{:.4},{:.5}",
-            p.scene,
-            p.variant,
+            field(&p.scene),
+            field(&p.variant),
             p.spp,
             p.render_s,
             p.wall_s,
@@ -159,6 +169,13 @@ mod tests {
             errors: Errors { hdr: None, psnr_db: 0.0, mse_8bit: e, mad_255: 0.0, flip: 0.0 },
             exr: Default::default(),
         }
+    }
+
+    #[test]
+    fn csv_quotes_labels_with_commas() {
+        assert_eq!(field("sampler=uniform"), "sampler=uniform");
+        assert_eq!(field("bin=/a,sampler=x"), "\"bin=/a,sampler=x\"");
+        assert_eq!(field("say \"hi\""), "\"say \"\"hi\"\"\"");
     }
 
     #[test]
