@@ -55,7 +55,7 @@ impl MeshGeometry {
             })
             .collect();
         let bvh = (!triangles.is_empty())
-            .then(|| build_cwbvh(&boxes, mesh_build_params(triangles.len()), &mut Duration::default()));
+            .then(|| build_cwbvh(&boxes, mesh_build_params(), &mut Duration::default()));
         drop(boxes);
         // Vertices gathered in leaf order: the intersection loop reads them in sequence.
         let (tri_verts, tri_ids) = match &bvh {
@@ -493,12 +493,11 @@ fn bvh_bytes(b: &CwBvh) -> usize {
     std::mem::size_of_val(b.nodes.as_slice()) + std::mem::size_of_val(b.primitive_indices.as_slice())
 }
 
-fn mesh_build_params(triangles: usize) -> BvhBuildParams {
-    if triangles <= 2_000_000 {
-        BvhBuildParams { pre_split: false, ..BvhBuildParams::slow_build() }
-    } else {
-        BvhBuildParams::medium_build()
-    }
+/// obvhs' medium build for every mesh: against its slow build (without pre-splitting) it
+/// halves the build time (1M triangles: 1.47 → 0.77 s; the Audi TT: 0.78 → 0.44 s) and
+/// traces as fast, within 2–6% either way (`tessera bench --rays`, BENCHMARKS.md).
+fn mesh_build_params() -> BvhBuildParams {
+    BvhBuildParams::medium_build()
 }
 
 /// A box grown by a few ulps of its coordinates: the BVH's slab tests round, and a flat
