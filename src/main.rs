@@ -1,5 +1,7 @@
-//! `tessera`: the command line. Renders scenes directly (`render`), and talks to a farm
-//! (`submit`, `status`, `fetch`).
+//! `tessera`: the command line. Renders scenes directly (`render`), compares and
+//! re-tone-maps images (`compare`, `tonemap`), measures speed against error (`bench`),
+//! writes stress scenes and exports geometry (`gen`, `export`), and talks to a farm
+//! (`submit`, `status`, `fetch`, `cancel`).
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
@@ -101,7 +103,8 @@ enum Command {
     },
     /// Speed against error: each scene rendered at a ladder of sample counts, timed and
     /// judged against a reference (CSV, Markdown, plots, difference images). `--rays`:
-    /// traversal throughput of each scene's primary and shadow rays instead.
+    /// traversal throughput (primary, shadow and random rays); `--scaling`: growth with
+    /// scene size on generated scenes.
     Bench(bench::BenchArgs),
     /// Procedural stress scenes: a displaced sphere of N triangles, an instanced forest.
     #[command(subcommand)]

@@ -54,8 +54,7 @@ impl MeshGeometry {
                 padded(Aabb::new(a.min(b).min(c), a.max(b).max(c)))
             })
             .collect();
-        let bvh = (!triangles.is_empty())
-            .then(|| build_cwbvh(&boxes, mesh_build_params(), &mut Duration::default()));
+        let bvh = (!triangles.is_empty()).then(|| build_cwbvh(&boxes, mesh_build_params(), &mut Duration::default()));
         drop(boxes);
         // Vertices gathered in leaf order: the intersection loop reads them in sequence.
         let (tri_verts, tri_ids) = match &bvh {
