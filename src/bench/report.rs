@@ -48,14 +48,14 @@ pub fn csv(points: &[Point]) -> String {
 
 pub fn markdown(points: &[Point], references: &[(String, String)]) -> String {
     let mut s = String::from(
-        "| scene | variant | spp | render (s) | wall (s) | Mrays | peak MiB | relMSE (HDR) | relMSE capped | outlier px | PSNR 8-bit (dB) | MAD (1/255) | FLIP |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| scene | variant | spp | render (s) | wall (s) | Mrays | peak MiB | relMSE (HDR) | relMSE capped | outlier px | RMSE (HDR) | PSNR 8-bit (dB) | MAD (1/255) | FLIP |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for p in points {
         let e = &p.errors;
         let h = e.hdr.as_ref();
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {:.3} | {:.3} | {:.2} | {} | {} | {} | {} | {:.2} | {:.3} | {:.4} |",
+            "| {} | {} | {} | {:.3} | {:.3} | {:.2} | {} | {} | {} | {} | {} | {:.2} | {:.3} | {:.4} |",
             p.scene,
             p.variant,
             p.spp,
@@ -66,6 +66,7 @@ pub fn markdown(points: &[Point], references: &[(String, String)]) -> String {
             h.map_or("-".into(), |h| format!("{:.3e}", h.rel_mse)),
             h.map_or("-".into(), |h| format!("{:.3e}", h.rel_mse_capped)),
             h.map_or("-".into(), |h| h.outliers.to_string()),
+            h.map_or("-".into(), |h| format!("{:.3e}", h.rmse)),
             e.psnr_db,
             e.mad_255,
             e.flip
