@@ -162,16 +162,38 @@ pub struct EnvMap {
     image: HdrImage,
     mapping: Mapping,
     pub sampler: EnvSampler,
-    /// Over lat-long coordinates, for importance sampling only.
-    dist: Option<Distribution2D>,
     /// For importance sampling: per normal direction (a lat-long grid of `MASS_GRID`),
-    /// the share of the map's distribution that lies above that normal's horizon.
+    /// the share of the map's light that lies above that normal's horizon.
     upper_mass: Vec<f32>,
+    /// For importance sampling: per normal direction of `MASS_GRID`, a distribution over
+    /// the map's `MASS_CELLS` of light × the cosine to that normal.
+    product: Vec<Distribution1D>,
+    /// For importance sampling: within each cell, the light of its texels.
+    cells: Vec<Cell>,
+    /// The texel grid the cells divide (the lat-long map's own, or `PROBE_GRID`).
+    fine: (usize, usize),
+}
+
+/// One cell of `MASS_CELLS`: the texels [x0, x0 + nx) × [y0, y0 + ny) of the fine grid and
+/// the distribution of light among them.
+#[derive(Debug)]
+struct Cell {
+    x0: usize,
+    y0: usize,
+    nx: usize,
+    ny: usize,
+    light: Distribution2D,
 }
 
 /// The normals' grid of `EnvMap::upper_mass`, and the coarse grid of the map it sums.
 const MASS_GRID: (usize, usize) = (32, 16);
 const MASS_CELLS: (usize, usize) = (64, 32);
+
+/// Added to the cosine in the product table: a bin's normals and a cell's directions
+/// spread over about 6° each, so a cell just below the bin centre's horizon may be above
+/// the actual normal's; weighting it as if slightly above keeps such directions from
+/// being drawn too rarely (fireflies).
+const HORIZON_SLACK: f32 = 0.2;
 
 /// The lat-long grid of the importance distribution for probe maps (lat-long maps use
 /// their own resolution).
@@ -185,23 +207,37 @@ impl EnvMap {
 
     /// Takes a sanitised image (no NaN, inf or negative values).
     pub fn new(image: HdrImage, mapping: Mapping, sampler: EnvSampler) -> Self {
-        let mut env = EnvMap { image, mapping, sampler, dist: None, upper_mass: Vec::new() };
+        let mut env = EnvMap {
+            image,
+            mapping,
+            sampler,
+            upper_mass: Vec::new(),
+            product: Vec::new(),
+            cells: Vec::new(),
+            fine: (0, 0),
+        };
         if sampler == EnvSampler::Importance {
             let (w, h) = match mapping {
                 Mapping::LatLong => (env.image.width as usize, env.image.height as usize),
                 Mapping::Probe => PROBE_GRID,
             };
-            let dist = Distribution2D::new(w, h, |x, y| {
-                let uv = Vec2::new((x as f32 + 0.5) / w as f32, (y as f32 + 0.5) / h as f32);
-                let sin_theta = (uv.y * PI).sin();
-                let l = match mapping {
-                    Mapping::LatLong => luminance(env.texel(x as i64, y as i64)),
-                    Mapping::Probe => luminance(env.radiance(latlong_dir(uv))),
-                };
-                l * sin_theta
-            });
-            env.upper_mass = upper_mass(&dist, w, h);
-            env.dist = Some(dist);
+            // Light per texel of the lat-long grid, times sin θ: light per solid angle.
+            let fine: Vec<f32> = (0..w * h)
+                .map(|k| {
+                    let (x, y) = (k % w, k / w);
+                    let uv = Vec2::new((x as f32 + 0.5) / w as f32, (y as f32 + 0.5) / h as f32);
+                    let l = match mapping {
+                        Mapping::LatLong => luminance(env.texel(x as i64, y as i64)),
+                        Mapping::Probe => luminance(env.radiance(latlong_dir(uv))),
+                    };
+                    (l * (uv.y * PI).sin()).max(0.0)
+                })
+                .collect();
+            let (masses, dirs, cells) = coarse_cells(&fine, w, h);
+            env.upper_mass = upper_mass(&masses, &dirs);
+            env.product = product_table(&masses, &dirs);
+            env.cells = cells;
+            env.fine = (w, h);
         }
         env
     }
@@ -213,13 +249,9 @@ impl EnvMap {
     /// unbiased: `pdf` uses the same share.
     fn cosine_share(&self, n: Vec3A) -> f32 {
         if self.upper_mass.is_empty() {
-            return 0.5;
+            return 1.0;
         }
-        let uv = latlong_uv(n);
-        let (gw, gh) = MASS_GRID;
-        let i = ((uv.x * gw as f32) as usize).min(gw - 1);
-        let j = ((uv.y * gh as f32) as usize).min(gh - 1);
-        (1.0 - self.upper_mass[j * gw + i]).clamp(0.1, 0.9)
+        (1.0 - self.upper_mass[normal_bin(n)]).clamp(0.1, 0.9)
     }
 
     fn texel(&self, x: i64, y: i64) -> Vec3A {
@@ -250,15 +282,30 @@ impl EnvMap {
         a * (1.0 - ty) + b * ty
     }
 
-    /// Solid-angle density of the importance distribution in direction `d`.
-    fn map_pdf(&self, d: Vec3A) -> f32 {
-        let Some(dist) = &self.dist else { return 0.0 };
+    /// Solid-angle density of the product strategy at normal `n` in direction `d`: the
+    /// probability of `d`'s cell (light × cosine), times the density of `d`'s texel among
+    /// the cell's (light alone).
+    fn product_pdf(&self, n: Vec3A, d: Vec3A) -> f32 {
+        let Some(table) = self.product.get(normal_bin(n)) else { return 0.0 };
         let uv = latlong_uv(d);
         let sin_theta = (uv.y * PI).sin();
-        if sin_theta <= 0.0 {
+        if sin_theta <= 0.0 || table.integral <= 0.0 {
             return 0.0;
         }
-        dist.pdf(uv) / (2.0 * PI * PI * sin_theta)
+        let (w, h) = self.fine;
+        let (x, y) = (((uv.x * w as f32) as usize).min(w - 1), ((uv.y * h as f32) as usize).min(h - 1));
+        let (cw, ch) = MASS_CELLS;
+        let index = (y * ch / h) * cw + x * cw / w;
+        let cell = &self.cells[index];
+        let local = Vec2::new(
+            (uv.x * w as f32 - cell.x0 as f32) / cell.nx as f32,
+            (uv.y * h as f32 - cell.y0 as f32) / cell.ny as f32,
+        );
+        let p_cell = table.pdf(index) / (cw * ch) as f32;
+        // The cell's local unit square covers nx/w × ny/h of the lat-long square.
+        let p_uv = p_cell * cell.light.pdf(local.clamp(Vec2::ZERO, Vec2::splat(0.999_999_9))) * (w * h) as f32
+            / (cell.nx * cell.ny) as f32;
+        p_uv / (2.0 * PI * PI * sin_theta)
     }
 
     /// The density (per solid angle, over the whole sphere) with which `sample` draws
@@ -272,7 +319,7 @@ impl EnvMap {
             EnvSampler::Cosine if cos > 0.0 => cos / PI,
             EnvSampler::Importance => {
                 let c = self.cosine_share(n);
-                c * (cos.max(0.0) / PI) + (1.0 - c) * self.map_pdf(wi)
+                c * (cos.max(0.0) / PI) + (1.0 - c) * self.product_pdf(n, wi)
             }
             _ => 0.0,
         }
@@ -298,8 +345,15 @@ impl EnvMap {
                 if choose < self.cosine_share(n) {
                     cosine_dir(u1, u2, local)
                 } else {
-                    let (uv, _) = self.dist.as_ref()?.sample(u1, u2);
-                    latlong_dir(uv)
+                    // A cell by light × cosine, then a texel in it by its light.
+                    let table = self.product.get(normal_bin(n))?;
+                    let (_, index) = table.sample(u1);
+                    let cell = &self.cells[index];
+                    let (local, _) = cell.light.sample(u2, rng.next_f32());
+                    let (w, h) = self.fine;
+                    let u = (cell.x0 as f32 + local.x * cell.nx as f32) / w as f32;
+                    let v = (cell.y0 as f32 + local.y * cell.ny as f32) / h as f32;
+                    latlong_dir(Vec2::new(u, v))
                 }
             }
         };
@@ -311,30 +365,87 @@ impl EnvMap {
     }
 }
 
-/// `EnvMap::upper_mass`: the distribution summed into `MASS_CELLS`, then for each normal
-/// of `MASS_GRID` the share of it whose cell centre lies above that normal's horizon.
-fn upper_mass(dist: &Distribution2D, w: usize, h: usize) -> Vec<f32> {
+/// The index of `n`'s direction in the lat-long grid `MASS_GRID`.
+fn normal_bin(n: Vec3A) -> usize {
+    let (gw, gh) = MASS_GRID;
+    latlong_cell(latlong_uv(n), gw, gh)
+}
+
+fn latlong_cell(uv: Vec2, w: usize, h: usize) -> usize {
+    let i = ((uv.x * w as f32) as usize).min(w - 1);
+    let j = ((uv.y * h as f32) as usize).min(h - 1);
+    j * w + i
+}
+
+/// The fine grid's light summed into `MASS_CELLS` (texel (x, y) belongs to cell
+/// (x·cw / w, y·ch / h)), each cell's centre direction, and each cell's own distribution.
+fn coarse_cells(fine: &[f32], w: usize, h: usize) -> (Vec<f64>, Vec<Vec3A>, Vec<Cell>) {
     let (cw, ch) = MASS_CELLS;
-    let mut cells = vec![0.0f64; cw * ch];
-    for (y, row) in dist.rows.iter().enumerate() {
-        for (x, &f) in row.func.iter().enumerate() {
-            cells[(y * ch / h) * cw + x * cw / w] += f as f64;
+    // The first texel of cell c along an axis of n texels and k cells: ⌈c·n / k⌉.
+    let start = |c: usize, n: usize, k: usize| (c * n).div_ceil(k);
+    let mut masses = Vec::with_capacity(cw * ch);
+    let mut cells = Vec::with_capacity(cw * ch);
+    for cy in 0..ch {
+        for cx in 0..cw {
+            let (x0, x1) = (start(cx, w, cw), start(cx + 1, w, cw));
+            let (y0, y1) = (start(cy, h, ch), start(cy + 1, h, ch));
+            let (nx, ny) = ((x1 - x0).max(1), (y1 - y0).max(1));
+            let at = |i: usize, j: usize| {
+                let (x, y) = ((x0 + i).min(w - 1), (y0 + j).min(h - 1));
+                if x < x1 && y < y1 {
+                    fine[y * w + x]
+                } else {
+                    0.0
+                }
+            };
+            let mut mass = 0.0f64;
+            for j in 0..ny {
+                for i in 0..nx {
+                    mass += at(i, j) as f64;
+                }
+            }
+            masses.push(mass);
+            cells.push(Cell { x0, y0, nx, ny, light: Distribution2D::new(nx, ny, at) });
         }
     }
+    let dirs = (0..cw * ch).map(|c| grid_centre(c, cw, ch)).collect();
+    (masses, dirs, cells)
+}
+
+fn grid_centre(k: usize, w: usize, h: usize) -> Vec3A {
+    latlong_dir(Vec2::new(((k % w) as f32 + 0.5) / w as f32, ((k / w) as f32 + 0.5) / h as f32))
+}
+
+/// `EnvMap::upper_mass`: for each normal of `MASS_GRID`, the share of the cells' light
+/// whose centre lies above that normal's horizon.
+fn upper_mass(cells: &[f64], dirs: &[Vec3A]) -> Vec<f32> {
     let total: f64 = cells.iter().sum();
     if total <= 0.0 {
         return Vec::new();
     }
-    let centre = |i: usize, j: usize, gw: usize, gh: usize| {
-        latlong_dir(Vec2::new((i as f32 + 0.5) / gw as f32, (j as f32 + 0.5) / gh as f32))
-    };
-    let dirs: Vec<Vec3A> = (0..cw * ch).map(|c| centre(c % cw, c / cw, cw, ch)).collect();
     let (gw, gh) = MASS_GRID;
     (0..gw * gh)
         .map(|k| {
-            let n = centre(k % gw, k / gw, gw, gh);
-            let above: f64 = dirs.iter().zip(&cells).filter(|(d, _)| d.dot(n) > 0.0).map(|(_, &m)| m).sum();
+            let n = grid_centre(k, gw, gh);
+            let above: f64 = dirs.iter().zip(cells).filter(|(d, _)| d.dot(n) > 0.0).map(|(_, &m)| m).sum();
             (above / total) as f32
+        })
+        .collect()
+}
+
+/// `EnvMap::product`: for each normal of `MASS_GRID`, the cells weighted by their light
+/// times the cosine of their centre to that normal. The cosine varies inside a cell and
+/// inside a normal's bin, so the product is approximate where it matters least; the
+/// density used is the exact one of this procedure, and the cosine strategy (always at
+/// least a tenth of the samples) covers directions the table gives no weight.
+fn product_table(cells: &[f64], dirs: &[Vec3A]) -> Vec<Distribution1D> {
+    let (gw, gh) = MASS_GRID;
+    (0..gw * gh)
+        .map(|k| {
+            let n = grid_centre(k, gw, gh);
+            Distribution1D::new(
+                dirs.iter().zip(cells).map(|(d, &m)| (m * (d.dot(n) + HORIZON_SLACK).max(0.0) as f64) as f32).collect(),
+            )
         })
         .collect()
 }
