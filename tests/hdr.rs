@@ -72,6 +72,44 @@ fn directional_light_scene_matches_its_reference() {
     assert!(d.mean_abs <= 1.5 && d.within_8 >= 0.99, "{d}");
 }
 
+/// The shared copy of the spot-light scene lost its dragon: only the floor is in the file.
+/// The floor is compared where the dragon and its shadow are not (below row 520, and
+/// left of column 140), which takes in the spot's falloff band on both sides: there the
+/// factor is s⁴ of a cosine difference 0.0014 wide, and measuring it from the shadow
+/// ray's lifted origin had made the band 7–14% too bright.
+#[test]
+fn spot_light_floor_matches_its_reference() {
+    let Some(root) = course_scenes() else { return };
+    let out = out_dir("hdr-spot");
+    tessera(&[
+        "render",
+        root.join("2019/hw5/inputs/dragon_spot_light_msaa.xml").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let ours = read_png(&out.join("dragon_spot_light_msaa.png")).unwrap();
+    let theirs = read_png(&root.join("2019/hw5/outputs/dragon_spot_light_msaa.png")).unwrap();
+    let (mut sum, mut n, mut within_4) = (0u64, 0u64, 0u64);
+    for y in 0..ours.height as usize {
+        for x in 0..ours.width as usize {
+            if y < 520 && x >= 140 {
+                continue;
+            }
+            let i = (y * ours.width as usize + x) * 3;
+            let d = (0..3).map(|c| ours.data[i + c].abs_diff(theirs.data[i + c])).collect::<Vec<_>>();
+            sum += d.iter().map(|&v| v as u64).sum::<u64>();
+            within_4 += (d.iter().all(|&v| v <= 4)) as u64;
+            n += 1;
+        }
+    }
+    let (mad, share) = (sum as f64 / (3 * n) as f64, within_4 as f64 / n as f64);
+    eprintln!(
+        "dragon_spot_light_msaa, the floor away from the dragon: mean abs diff {mad:.3}/255, {:.2}% within 4/255",
+        share * 100.0
+    );
+    assert!(mad <= 0.2 && share >= 0.999, "mean abs diff {mad:.3}/255, {:.2}% within 4/255", share * 100.0);
+}
+
 fn cc0() -> Option<std::path::PathBuf> {
     course_scenes().map(|r| r.join("2019/hw5/inputs/cc0"))
 }

@@ -134,7 +134,10 @@ impl Light {
                 let to = position - origin;
                 let distance = to.length();
                 let wi = to / distance;
-                let f = spot_factor((-wi).dot(axis), cos_coverage, cos_falloff);
+                // The cone's angle from the surface point itself: between 8° and 10° the
+                // factor is (s⁴ of) a difference of cosines 0.0014 wide, and measuring it
+                // from the shadow ray's lifted origin moved the edge by 10% of its light.
+                let f = spot_factor((p - position).normalize().dot(axis), cos_coverage, cos_falloff);
                 if f == 0.0 {
                     return None;
                 }
