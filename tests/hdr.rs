@@ -7,6 +7,7 @@ mod support;
 use std::path::Path;
 use support::*;
 use tessera_common::compare::{diff_ldr, read_png};
+use tessera_common::image::LdrImage;
 use tessera_common::scene::desc::{Gamma, TonemapDesc};
 use tessera_common::tonemap::tonemap_photographic;
 use tessera_common::HdrImage;
@@ -54,19 +55,21 @@ fn course_exrs_tone_map_to_the_course_pngs() {
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
+/// Renders `2019/hw5/inputs/NAME.xml` at full size into target/test-output/OUT and reads
+/// it with the course's `2019/hw5/outputs/NAME.png`.
+fn render_with_reference(root: &Path, name: &str, out: &str) -> (LdrImage, LdrImage) {
+    let out = out_dir(out);
+    let scene = root.join(format!("2019/hw5/inputs/{name}.xml"));
+    tessera(&["render", scene.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let ours = read_png(&out.join(format!("{name}.png"))).unwrap();
+    let theirs = read_png(&root.join(format!("2019/hw5/outputs/{name}.png"))).unwrap();
+    (ours, theirs)
+}
+
 #[test]
 fn directional_light_scene_matches_its_reference() {
     let Some(root) = course_scenes() else { return };
-    let out = repo().join("target/test-output/hdr-directional");
-    std::fs::create_dir_all(&out).unwrap();
-    tessera(&[
-        "render",
-        root.join("2019/hw5/inputs/cube_directional.xml").to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    let ours = read_png(&out.join("cube_directional.png")).unwrap();
-    let theirs = read_png(&root.join("2019/hw5/outputs/cube_directional.png")).unwrap();
+    let (ours, theirs) = render_with_reference(&root, "cube_directional", "hdr-directional");
     let d = diff_ldr(&ours, &theirs).unwrap();
     eprintln!("cube_directional: {d}");
     assert!(d.mean_abs <= 1.5 && d.within_8 >= 0.99, "{d}");
@@ -80,15 +83,7 @@ fn directional_light_scene_matches_its_reference() {
 #[test]
 fn spot_light_floor_matches_its_reference() {
     let Some(root) = course_scenes() else { return };
-    let out = out_dir("hdr-spot");
-    tessera(&[
-        "render",
-        root.join("2019/hw5/inputs/dragon_spot_light_msaa.xml").to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    let ours = read_png(&out.join("dragon_spot_light_msaa.png")).unwrap();
-    let theirs = read_png(&root.join("2019/hw5/outputs/dragon_spot_light_msaa.png")).unwrap();
+    let (ours, theirs) = render_with_reference(&root, "dragon_spot_light_msaa", "hdr-spot");
     let (mut sum, mut n, mut within_4) = (0u64, 0u64, 0u64);
     for y in 0..ours.height as usize {
         for x in 0..ours.width as usize {

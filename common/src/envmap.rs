@@ -242,16 +242,17 @@ impl EnvMap {
         env
     }
 
-    /// The probability of drawing the cosine strategy at a point of normal `n`. Map
+    /// The probability of drawing the cosine strategy at a point whose normal falls in
+    /// `bin` of `MASS_GRID` (`normal_bin`). Map
     /// samples below the horizon carry nothing, so where little of the map's light is
     /// above it the cosine strategy gets more of the samples, and the map more where much
     /// is. Any such choice that depends on `n` alone keeps the one-sample MIS estimate
     /// unbiased: `pdf` uses the same share.
-    fn cosine_share(&self, n: Vec3A) -> f32 {
-        if self.upper_mass.is_empty() {
-            return 1.0;
+    fn cosine_share(&self, bin: usize) -> f32 {
+        match self.upper_mass.get(bin) {
+            Some(&above) => (1.0 - above).clamp(0.1, 0.9),
+            None => 1.0,
         }
-        (1.0 - self.upper_mass[normal_bin(n)]).clamp(0.1, 0.9)
     }
 
     fn texel(&self, x: i64, y: i64) -> Vec3A {
@@ -282,11 +283,11 @@ impl EnvMap {
         a * (1.0 - ty) + b * ty
     }
 
-    /// Solid-angle density of the product strategy at normal `n` in direction `d`: the
-    /// probability of `d`'s cell (light × cosine), times the density of `d`'s texel among
-    /// the cell's (light alone).
-    fn product_pdf(&self, n: Vec3A, d: Vec3A) -> f32 {
-        let Some(table) = self.product.get(normal_bin(n)) else { return 0.0 };
+    /// Solid-angle density of the product strategy for normals in `bin`, in direction `d`:
+    /// the probability of `d`'s cell (light × cosine), times the density of `d`'s texel
+    /// among the cell's (light alone).
+    fn product_pdf(&self, bin: usize, d: Vec3A) -> f32 {
+        let Some(table) = self.product.get(bin) else { return 0.0 };
         let uv = latlong_uv(d);
         let sin_theta = (uv.y * PI).sin();
         if sin_theta <= 0.0 || table.integral <= 0.0 {
@@ -295,7 +296,7 @@ impl EnvMap {
         let (w, h) = self.fine;
         let (x, y) = (((uv.x * w as f32) as usize).min(w - 1), ((uv.y * h as f32) as usize).min(h - 1));
         let (cw, ch) = MASS_CELLS;
-        let index = (y * ch / h) * cw + x * cw / w;
+        let index = cell_of_texel(x, y, w, h);
         let cell = &self.cells[index];
         let local = Vec2::new(
             (uv.x * w as f32 - cell.x0 as f32) / cell.nx as f32,
@@ -317,12 +318,15 @@ impl EnvMap {
         match self.sampler {
             EnvSampler::Uniform if cos > 0.0 => 1.0 / (2.0 * PI),
             EnvSampler::Cosine if cos > 0.0 => cos / PI,
-            EnvSampler::Importance => {
-                let c = self.cosine_share(n);
-                c * (cos.max(0.0) / PI) + (1.0 - c) * self.product_pdf(n, wi)
-            }
+            EnvSampler::Importance => self.importance_pdf(normal_bin(n), cos, wi),
             _ => 0.0,
         }
+    }
+
+    /// The importance sampler's mixture density, `cos` being n·wi.
+    fn importance_pdf(&self, bin: usize, cos: f32, wi: Vec3A) -> f32 {
+        let c = self.cosine_share(bin);
+        c * (cos.max(0.0) / PI) + (1.0 - c) * self.product_pdf(bin, wi)
     }
 
     /// A direction over the hemisphere of `n` and the radiance it brings divided by its
@@ -332,6 +336,8 @@ impl EnvMap {
         let (u1, u2) = (rng.next_f32(), rng.next_f32());
         let (t, b) = basis(n);
         let local = |x: f32, y: f32, z: f32| t * x + b * y + n * z;
+        // The normal's bin, looked up once for the strategy choice and the density.
+        let bin = if self.sampler == EnvSampler::Importance { normal_bin(n) } else { 0 };
         let wi = match self.sampler {
             EnvSampler::Uniform => {
                 let z = u1;
@@ -342,11 +348,11 @@ impl EnvMap {
             EnvSampler::Cosine => cosine_dir(u1, u2, local),
             EnvSampler::Importance => {
                 let choose = rng.next_f32();
-                if choose < self.cosine_share(n) {
+                if choose < self.cosine_share(bin) {
                     cosine_dir(u1, u2, local)
                 } else {
                     // A cell by light × cosine, then a texel in it by its light.
-                    let table = self.product.get(normal_bin(n))?;
+                    let table = self.product.get(bin)?;
                     let (_, index) = table.sample(u1);
                     let cell = &self.cells[index];
                     let (local, _) = cell.light.sample(u2, rng.next_f32());
@@ -357,8 +363,12 @@ impl EnvMap {
                 }
             }
         };
-        let pdf = self.pdf(n, wi);
-        if n.dot(wi) <= 0.0 || pdf <= 0.0 || !pdf.is_finite() {
+        let cos = n.dot(wi);
+        let pdf = match self.sampler {
+            EnvSampler::Importance => self.importance_pdf(bin, cos, wi),
+            _ => self.pdf(n, wi),
+        };
+        if cos <= 0.0 || pdf <= 0.0 || !pdf.is_finite() {
             return None;
         }
         Some((wi, self.radiance(wi) / pdf))
@@ -369,6 +379,12 @@ impl EnvMap {
 fn normal_bin(n: Vec3A) -> usize {
     let (gw, gh) = MASS_GRID;
     latlong_cell(latlong_uv(n), gw, gh)
+}
+
+/// The `MASS_CELLS` cell of texel (x, y) of a w × h grid.
+fn cell_of_texel(x: usize, y: usize, w: usize, h: usize) -> usize {
+    let (cw, ch) = MASS_CELLS;
+    (y * ch / h) * cw + x * cw / w
 }
 
 fn latlong_cell(uv: Vec2, w: usize, h: usize) -> usize {
@@ -632,9 +648,10 @@ mod tests {
         let (w, h) = (64u32, 32u32);
         let data = (0..w * h).flat_map(|i| if i / w < h / 4 { [10.0f32; 3] } else { [0.0; 3] }).collect();
         let env = EnvMap::new(HdrImage { width: w, height: h, data }, Mapping::LatLong, EnvSampler::Importance);
-        assert!((env.cosine_share(Vec3A::Y) - 0.1).abs() < 1e-6, "facing the light: {}", env.cosine_share(Vec3A::Y));
-        assert!((env.cosine_share(-Vec3A::Y) - 0.9).abs() < 1e-6, "facing away: {}", env.cosine_share(-Vec3A::Y));
-        let side = env.cosine_share(Vec3A::X);
+        let share = |n: Vec3A| env.cosine_share(normal_bin(n));
+        assert!((share(Vec3A::Y) - 0.1).abs() < 1e-6, "facing the light: {}", share(Vec3A::Y));
+        assert!((share(-Vec3A::Y) - 0.9).abs() < 1e-6, "facing away: {}", share(-Vec3A::Y));
+        let side = share(Vec3A::X);
         assert!(side > 0.4 && side < 0.6, "on the horizon: {side}");
         // Whatever the share, the density integrates to one over the sphere.
         for n in [Vec3A::Y, Vec3A::X, Vec3A::new(0.3, -0.5, 0.8).normalize()] {
