@@ -24,20 +24,17 @@ const STRICT: &[&str] = &[
     "sphere_nearest_bilinear",
     "wood_box",
     "wood_box_no_specular",
+    "wood_box_all",
+    "sphere_nobump_bump",
+    "sphere_nobump_justbump",
 ];
 
 /// Scenes short of the bar, held to what they reach now: (scene, max mean abs diff,
-/// min share within 8/255). Bump maps from images (the course's exact finite
-/// differences are not known; ours fit its references best among those tried) and
-/// the earth normal map on a sphere.
-const GUARDED: &[(&str, f64, f64)] = &[
-    ("bump_mapping_transformed", 6.5, 0.77),
-    ("wood_box_all", 3.8, 0.80),
-    ("sphere_nobump_bump", 1.0, 0.983),
-    ("sphere_nobump_justbump", 1.0, 0.98),
-    ("sphere_normal", 1.7, 0.945),
-    ("veach_ajar/scene", 2.2, 0.94),
-];
+/// min share within 8/255). The bump-mapped ellipsoid (a sphere scaled by −2 along x:
+/// its floor matches, its bumps are 2.7/255 off), the earth normal map on a sphere, and
+/// veach_ajar.
+const GUARDED: &[(&str, f64, f64)] =
+    &[("bump_mapping_transformed", 1.4, 0.97), ("sphere_normal", 1.7, 0.945), ("veach_ajar/scene", 2.2, 0.94)];
 
 const PERLIN: &[&str] = &[
     "sphere_perlin",

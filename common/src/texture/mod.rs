@@ -221,17 +221,20 @@ impl Textures {
                 let g = (at.gradient_to_world * g).normalize_or_zero() * g.length();
                 n - (g - n * n.dot(g))
             }
-            Source::Image { image, interpolation, wrap } => {
+            Source::Image { image, wrap, .. } => {
                 // The course's bump maps: the height is the texel value (0–255 in 8-bit
                 // images, the mean of its channels) times BumpFactor, differentiated per
-                // texel (central differences), displacing the surface along the normal
-                // of the object's own space. Its references fit this best (see the
-                // texture tests); derivatives per unit of u over-bump them several times.
+                // texel by forward differences between nearest texels whatever the map's
+                // Interpolation, displacing the surface along the normal of the object's
+                // own space. Its references fit exactly this (see the texture tests):
+                // central differences, or bilinear heights, blur the bumps (3.5–6/255
+                // off), and derivatives per unit of u over-bump them several times.
                 let img = self.image(image);
-                let h = |uv: Vec2| img.lookup(uv, interpolation, wrap).element_sum() * (t.bump_factor / 3.0);
+                let h = |uv: Vec2| img.lookup(uv, Interpolation::Nearest, wrap).element_sum() * (t.bump_factor / 3.0);
                 let (du, dv) = (Vec2::new(1.0 / img.width as f32, 0.0), Vec2::new(0.0, 1.0 / img.height as f32));
-                let dhdu = (h(at.uv + du) - h(at.uv - du)) * 0.5;
-                let dhdv = (h(at.uv + dv) - h(at.uv - dv)) * 0.5;
+                let h0 = h(at.uv);
+                let dhdu = h(at.uv + du) - h0;
+                let dhdv = h(at.uv + dv) - h0;
                 let c = (at.dpdu + at.up * dhdu).cross(at.dpdv + at.up * dhdv);
                 // dp/du × dp/dv faces away from N where the coordinates are mirrored.
                 if n.dot(at.dpdu.cross(at.dpdv)) < 0.0 {
