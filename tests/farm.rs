@@ -65,6 +65,23 @@ fn farm_output_is_bit_identical_to_direct_render() {
     }
 }
 
+/// Textures (image maps with their images uploaded beside the scene, Perlin and
+/// checkerboard maps, a normal map and bump maps) come out of the farm as they come out
+/// of `tessera render`.
+#[test]
+fn textured_scene_through_the_farm_is_bit_identical() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = repo().join("scenes/demo/textures.xml");
+    let direct = tmp.path().join("direct");
+    direct_render(&scene, &direct);
+    let server = Server::start(&tmp.path().join("data"), 2, &[]);
+    let job = submit(&server, &scene, Some(24));
+    server.wait_state(&job, "done", Duration::from_secs(120));
+    let out = tmp.path().join("farm");
+    fetch(&server, &job, &out);
+    assert_same_files(&direct, &out, &["textures"]);
+}
+
 /// A slower variant of the demo scene, so that there is time to kill things mid-job.
 fn slow_scene(dir: &Path) -> PathBuf {
     let src = repo().join("scenes/demo");
