@@ -9,11 +9,12 @@ use glam::{Affine3A, Mat3A, Vec2, Vec3A};
 use obvhs::aabb::Aabb;
 use obvhs::cwbvh::builder::build_cwbvh;
 use obvhs::cwbvh::CwBvh;
-use obvhs::ray::{Ray, RayHit};
+use obvhs::ray::Ray;
 use obvhs::BvhBuildParams;
 use std::time::Duration;
 
 use super::sphere::intersect_unit;
+use super::traversal;
 use super::triangle::{intersect, ShearRay};
 use crate::texture::TexPoint;
 
@@ -32,6 +33,8 @@ pub struct MeshGeometry {
     /// Per triangle: material index << 1 | smooth flag.
     pub tri_flags: Vec<u32>,
     pub bounds: Aabb,
+    /// `bounds`, padded as each triangle's box is for the BVH.
+    reach: Aabb,
 }
 
 impl MeshGeometry {
@@ -61,7 +64,8 @@ impl MeshGeometry {
             Some(b) => b.primitive_indices.iter().map(|&i| (corners(&triangles[i as usize]), i)).unzip(),
             None => (Vec::new(), Vec::new()),
         };
-        MeshGeometry { bvh, tri_verts, tri_ids, positions, triangles, normals, uvs, tri_flags, bounds }
+        let reach = padded(bounds);
+        MeshGeometry { bvh, tri_verts, tri_ids, positions, triangles, normals, uvs, tri_flags, bounds, reach }
     }
 
     pub fn triangle_count(&self) -> usize {
@@ -88,10 +92,13 @@ impl MeshGeometry {
     #[inline]
     fn closest<const CULL_BACK: bool>(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<(f32, u32, [f32; 3])> {
         let bvh = self.bvh.as_ref()?;
+        let ray = bvh_ray(o, d, tmax);
+        if !self.reaches(&ray) {
+            return None;
+        }
         let sr = ShearRay::new(o, d);
         let mut best = None;
-        let mut rh = RayHit::none();
-        bvh.ray_traverse(bvh_ray(o, d, tmax), &mut rh, |r, id| {
+        traversal::closest(bvh, ray, |r, id| {
             let [a, b, c] = self.tri_verts[id];
             if CULL_BACK && (b - a).cross(c - a).dot(d) >= 0.0 {
                 return f32::INFINITY;
@@ -107,13 +114,24 @@ impl MeshGeometry {
         best
     }
 
+    /// Whether the ray passes through the mesh's padded bounds within its reach. Most
+    /// rays of a small object miss it: they skip the shear setup and the walk.
+    #[inline(always)]
+    fn reaches(&self, ray: &Ray) -> bool {
+        self.reach.intersect_ray(ray) <= ray.tmax
+    }
+
     #[inline]
     fn occluded(&self, o: Vec3A, d: Vec3A, tmax: f32) -> bool {
         let Some(bvh) = self.bvh.as_ref() else {
             return false;
         };
+        let ray = bvh_ray(o, d, tmax);
+        if !self.reaches(&ray) {
+            return false;
+        }
         let sr = ShearRay::new(o, d);
-        !bvh.ray_traverse_miss(bvh_ray(o, d, tmax), |r, id| {
+        traversal::any(bvh, ray, |r, id| {
             let [a, b, c] = self.tri_verts[id];
             intersect(&sr, a, b, c, r.tmax).map_or(f32::INFINITY, |h| h.t)
         })
@@ -307,8 +325,7 @@ impl Accel {
             return self.hit_instance::<CULL_BACK>(0, o, d, tmax, time);
         }
         let mut best: Option<Hit> = None;
-        let mut rh = RayHit::none();
-        tlas.ray_traverse(bvh_ray(o, d, tmax), &mut rh, |r, id| {
+        traversal::closest(tlas, bvh_ray(o, d, tmax), |r, id| {
             match self.hit_instance::<CULL_BACK>(tlas.primitive_indices[id], o, d, r.tmax, time) {
                 Some(h) => {
                     best = Some(h);
@@ -333,7 +350,7 @@ impl Accel {
         if self.instances.len() == 1 {
             return self.occludes(0, o, d, tmax, time);
         }
-        !tlas.ray_traverse_miss(bvh_ray(o, d, tmax), |r, id| {
+        traversal::any(tlas, bvh_ray(o, d, tmax), |r, id| {
             if self.occludes(tlas.primitive_indices[id], o, d, r.tmax, time) {
                 0.0
             } else {

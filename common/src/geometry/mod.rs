@@ -4,6 +4,7 @@
 pub mod accel;
 pub mod offset;
 pub mod sphere;
+pub mod traversal;
 pub mod triangle;
 
 pub use accel::{Accel, Hit, Instance, InstanceShape, MeshGeometry, SurfacePoint};

@@ -31,19 +31,21 @@ impl ShearRay {
         } else {
             2
         };
-        let mut kx = (kz + 1) % 3;
-        let mut ky = (kx + 1) % 3;
+        let (mut kx, mut ky) = ((kz + 1) % 3, (kz + 2) % 3);
         if dir[kz] < 0.0 {
             std::mem::swap(&mut kx, &mut ky);
         }
-        let (sx, sy, sz) = (dir[kx] / dir[kz], dir[ky] / dir[kz], 1.0 / dir[kz]);
-        let mut rows = [[0.0f32; 3]; 3];
-        rows[0][kx] = 1.0;
-        rows[0][kz] = -sx;
-        rows[1][ky] = 1.0;
-        rows[1][kz] = -sy;
-        rows[2][kz] = sz;
-        let m = Mat3A::from_cols_array_2d(&rows).transpose();
+        // One vector division: each lane rounds as its own scalar division would.
+        let s = Vec3A::new(dir[kx], dir[ky], 1.0) / dir[kz];
+        // Rows built from unit vectors rather than stored by index: scattered scalar
+        // stores read back as a vector stalled every ray on store forwarding.
+        let unit = |k: usize| match k {
+            0 => Vec3A::X,
+            1 => Vec3A::Y,
+            _ => Vec3A::Z,
+        };
+        let ez = unit(kz);
+        let m = Mat3A::from_cols(unit(kx) - ez * s.x, unit(ky) - ez * s.y, ez * s.z).transpose();
         ShearRay { origin, m }
     }
 }

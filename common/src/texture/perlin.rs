@@ -96,7 +96,8 @@ mod tests {
         // p[1] = 160, p[160] = 119, p[119] = 86: hash 6 gives +x = -0.5. Their mean is 0.
         assert_eq!(noise(0.5, 0.0, 0.0), 0.0);
         // Values of Perlin's reference (Java, f64), computed separately; f32 differs in
-        // the last digits only.
+        // the last digits only. (3.14 is a coordinate, not an approximation of π.)
+        #[allow(clippy::approx_constant)]
         for ((x, y, z), expect) in [
             ((0.1, 0.2, 0.3), 0.351_229_248_781_107_23),
             ((3.14, 42.0, 7.0), 0.136_919_958_784_000_12),
