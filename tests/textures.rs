@@ -1,6 +1,7 @@
 //! Textures against the course's HW4 references (2019/hw4/outputs), at full size. The
 //! noise-free scenes are held to mean absolute difference ≤ 1.5/255 with ≥ 99% of pixels
-//! within 8/255, the multisampled one to ≤ 3/255. Perlin scenes cannot match per pixel
+//! within 8/255 (two of them at the samples their references were evidently rendered
+//! with), the multisampled one to ≤ 3/255. Perlin scenes cannot match per pixel
 //! (the course's permutation table is not public; ours is Ken Perlin's reference one),
 //! so they are held to image statistics and their non-Perlin pixels per pixel. Scenes
 //! that miss the bar are held to their current figures (see the `GUARDED` note), so a
@@ -29,12 +30,17 @@ const STRICT: &[&str] = &[
     "sphere_nobump_justbump",
 ];
 
+/// Noise-free scenes (NumSamples 1) whose references were rendered with many samples
+/// per pixel: their edges are anti-aliased and their minified textures filtered. At one
+/// sample they miss the bar (sphere_normal 1.49/255 with 94.95% within 8/255,
+/// veach_ajar 1.90 with 94.58%); with more they converge on the reference (at 100:
+/// 0.190 and 0.680). Held to the strict bar at the samples given here.
+const MULTISAMPLED_REFERENCE: &[(&str, &str)] = &[("sphere_normal", "36"), ("veach_ajar/scene", "36")];
+
 /// Scenes short of the bar, held to what they reach now: (scene, max mean abs diff,
 /// min share within 8/255). The bump-mapped ellipsoid (a sphere scaled by −2 along x:
-/// its floor matches, its bumps are 2.7/255 off), the earth normal map on a sphere, and
-/// veach_ajar.
-const GUARDED: &[(&str, f64, f64)] =
-    &[("bump_mapping_transformed", 1.4, 0.97), ("sphere_normal", 1.7, 0.945), ("veach_ajar/scene", 2.2, 0.94)];
+/// its floor matches, its bumps are 2.7/255 off).
+const GUARDED: &[(&str, f64, f64)] = &[("bump_mapping_transformed", 1.4, 0.97)];
 
 const PERLIN: &[&str] = &[
     "sphere_perlin",
@@ -55,8 +61,12 @@ fn reference(root: &Path, scene: &str) -> PathBuf {
 
 /// Renders `xml` into its own folder and reads the camera's PNG.
 fn render(xml: &Path, name: &str) -> (LdrImage, PathBuf) {
+    render_with(xml, name, &[])
+}
+
+fn render_with(xml: &Path, name: &str, args: &[&str]) -> (LdrImage, PathBuf) {
     let out = out_dir(&format!("textures-{name}"));
-    tessera(&["render", xml.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    tessera(&[&["render", xml.to_str().unwrap(), "--out", out.to_str().unwrap()], args].concat());
     let png = std::fs::read_dir(&out)
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -123,6 +133,12 @@ fn hw4_references_are_matched() {
     let (ours, out) = render(&xml, "cube_wall");
     let theirs = read_png(&reference(&root, "cube_wall")).unwrap();
     report.check("cube_wall (bilinear)", &ours, &theirs, &out, strict, strict_limit);
+
+    for &(scene, samples) in MULTISAMPLED_REFERENCE {
+        let (ours, out) = render_with(&inputs.join(format!("{scene}.xml")), scene, &["--samples", samples]);
+        let theirs = read_png(&reference(&root, scene)).unwrap();
+        report.check(&format!("{scene} ({samples} spp)"), &ours, &theirs, &out, strict, strict_limit);
+    }
 
     for &(scene, mean, within_8) in GUARDED {
         let (ours, out) = render(&inputs.join(format!("{scene}.xml")), scene);
