@@ -80,6 +80,13 @@ pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples
 /// row-major within the rectangle. Parallel over rows; no locks.
 pub fn render_rect(world: &World, camera: usize, rect: Rect, samples: Range<u32>) -> (Vec<f32>, RenderStats) {
     let mut out = vec![0.0f32; rect.area() * 3];
+    let stats = render_rect_into(world, camera, rect, samples, &mut out);
+    (out, stats)
+}
+
+/// `render_rect` into `out` (`rect.area() * 3` values).
+pub fn render_rect_into(world: &World, camera: usize, rect: Rect, samples: Range<u32>, out: &mut [f32]) -> RenderStats {
+    assert_eq!(out.len(), rect.area() * 3, "the buffer does not fit the rectangle");
     let rays: u64 = out
         .par_chunks_mut(rect.width as usize * 3)
         .enumerate()
@@ -93,7 +100,7 @@ pub fn render_rect(world: &World, camera: usize, rect: Rect, samples: Range<u32>
             tracer.rays
         })
         .sum();
-    (out, RenderStats { rays })
+    RenderStats { rays }
 }
 
 /// Sums tiles of sample sums into a whole image. Every pixel must receive its passes in
@@ -155,17 +162,43 @@ pub fn render_image(world: &World, camera: usize, mut progress: impl FnMut(usize
     let cam = &world.cameras[camera];
     let passes = sample_passes(cam.num_samples);
     let mut stats = RenderStats::default();
-    let mut acc = ImageAccumulator::new(cam.width, cam.height);
-    // Bands of rows keep the progress bar moving on large single-pass images.
-    let band = 16u32;
+    // Bands of rows keep the progress bar moving on large single-pass images; about 16
+    // of them, because threads wait for each other at the end of every band.
+    let band = cam.height.div_ceil(16).max(16);
     let total = passes.len() * cam.height.div_ceil(band) as usize;
     let mut done = 0;
+    let bands = || {
+        (0..cam.height).step_by(band as usize).map(|y0| Rect {
+            x: 0,
+            y: y0,
+            width: cam.width,
+            height: band.min(cam.height - y0),
+        })
+    };
+    let n = cam.num_samples.max(1) as f64;
+    if let [pass] = passes.as_slice() {
+        // One pass (up to 64 samples): rendered in place. The values are those
+        // `ImageAccumulator` would give (0 + x, then x / n in f64), without its f64 copy
+        // of the image.
+        let mut data = vec![0.0f32; cam.width as usize * cam.height as usize * 3];
+        for r in bands() {
+            let start = r.y as usize * cam.width as usize * 3;
+            stats.rays += render_rect_into(world, camera, r, pass.clone(), &mut data[start..start + r.area() * 3]).rays;
+            done += 1;
+            progress(done, total);
+        }
+        if n != 1.0 {
+            data.iter_mut().for_each(|v| *v = (*v as f64 / n) as f32);
+        }
+        return (HdrImage { width: cam.width, height: cam.height, data }, stats);
+    }
+    let mut acc = ImageAccumulator::new(cam.width, cam.height);
+    let mut buf = vec![0.0f32; cam.width as usize * band as usize * 3];
     for pass in &passes {
-        for y0 in (0..cam.height).step_by(band as usize) {
-            let r = Rect { x: 0, y: y0, width: cam.width, height: band.min(cam.height - y0) };
-            let (px, s) = render_rect(world, camera, r, pass.clone());
-            acc.add(r, &px, pass.len() as u32);
-            stats.rays += s.rays;
+        for r in bands() {
+            let px = &mut buf[..r.area() * 3];
+            stats.rays += render_rect_into(world, camera, r, pass.clone(), px).rays;
+            acc.add(r, px, pass.len() as u32);
             done += 1;
             progress(done, total);
         }

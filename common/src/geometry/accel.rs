@@ -15,7 +15,7 @@ use std::time::Duration;
 
 use super::sphere::intersect_unit;
 use super::traversal;
-use super::triangle::{intersect, ShearRay};
+use super::triangle::{intersect, intersect_facing, ShearRay};
 use crate::texture::TexPoint;
 
 /// Triangle geometry with its BVH. Triangle data is stored in BVH leaf order.
@@ -100,10 +100,7 @@ impl MeshGeometry {
         let mut best = None;
         traversal::closest(bvh, ray, |r, id| {
             let [a, b, c] = self.tri_verts[id];
-            if CULL_BACK && (b - a).cross(c - a).dot(d) >= 0.0 {
-                return f32::INFINITY;
-            }
-            match intersect(&sr, a, b, c, r.tmax) {
+            match intersect_facing::<CULL_BACK>(&sr, a, b, c, r.tmax) {
                 Some(h) => {
                     best = Some((h.t, self.tri_ids[id], h.b));
                     h.t

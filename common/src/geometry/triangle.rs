@@ -60,6 +60,21 @@ pub struct TriHit {
 /// Intersects the ray with triangle (v0, v1, v2), both faces, for t in (0, tmax).
 #[inline(always)]
 pub fn intersect(r: &ShearRay, v0: Vec3A, v1: Vec3A, v2: Vec3A, tmax: f32) -> Option<TriHit> {
+    intersect_facing::<false>(r, v0, v1, v2, tmax)
+}
+
+/// `intersect`; with `CULL_BACK`, a triangle the ray meets from behind (its normal
+/// (v1 − v0) × (v2 − v0) along the ray) is not hit. The side is the sign of the
+/// determinant the test computes anyway: in shear space it is the triangle's signed
+/// area as the ray sees it.
+#[inline(always)]
+pub fn intersect_facing<const CULL_BACK: bool>(
+    r: &ShearRay,
+    v0: Vec3A,
+    v1: Vec3A,
+    v2: Vec3A,
+    tmax: f32,
+) -> Option<TriHit> {
     let a = r.m * (v0 - r.origin);
     let b = r.m * (v1 - r.origin);
     let c = r.m * (v2 - r.origin);
@@ -77,7 +92,7 @@ pub fn intersect(r: &ShearRay, v0: Vec3A, v1: Vec3A, v2: Vec3A, tmax: f32) -> Op
         return None;
     }
     let det = u + v + w;
-    if det == 0.0 {
+    if det == 0.0 || (CULL_BACK && det < 0.0) {
         return None;
     }
     let (az, bz, cz) = (a.z, b.z, c.z);
@@ -168,6 +183,40 @@ mod tests {
         assert!(hit(vec3a(1.0, 1.0, 1.0), vec3a(0.0, 0.0, -1.0), d).is_none());
         let p = [Vec3A::ZERO, Vec3A::ZERO, Vec3A::ZERO];
         assert!(hit(vec3a(0.0, 0.0, 1.0), vec3a(0.0, 0.0, -1.0), p).is_none());
+    }
+
+    #[test]
+    fn culling_passes_exactly_the_back_faces() {
+        let mut s = 0x2545_f491_u64;
+        let mut next = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+        };
+        let (mut front, mut back) = (0, 0);
+        for _ in 0..20000 {
+            let t = [vec3a(next(), next(), next()), vec3a(next(), next(), next()), vec3a(next(), next(), next())];
+            let o = vec3a(next(), next(), next()) * 4.0;
+            let target = t[0] * 0.3 + t[1] * 0.3 + t[2] * 0.4;
+            let d = target - o;
+            let facing = (t[1] - t[0]).cross(t[2] - t[0]).dot(d);
+            if facing.abs() < 1e-3 {
+                continue;
+            }
+            let r = ShearRay::new(o, d);
+            let both = intersect(&r, t[0], t[1], t[2], f32::INFINITY);
+            let culled = intersect_facing::<true>(&r, t[0], t[1], t[2], f32::INFINITY);
+            assert!(both.is_some());
+            assert_eq!(culled.is_some(), facing < 0.0, "o {o} d {d} facing {facing}");
+            if facing < 0.0 {
+                assert_eq!(culled, both);
+                front += 1;
+            } else {
+                back += 1;
+            }
+        }
+        assert!(front > 5000 && back > 5000, "{front} front, {back} back");
     }
 
     #[test]
