@@ -205,6 +205,7 @@ impl FastStack<UVec2> for Stack {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::test_rng;
     use glam::vec3a;
     use obvhs::aabb::Aabb;
     use obvhs::cwbvh::builder::build_cwbvh;
@@ -212,24 +213,24 @@ mod tests {
     use obvhs::BvhBuildParams;
     use std::time::Duration;
 
-    /// Over random boxes and rays, both walks find what obvhs' own walks find.
-    #[test]
-    fn walks_agree_with_obvhs() {
-        let mut s = 0x9e37_79b9_7f4a_7c15_u64;
-        let mut next = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        };
+    /// 3,000 random boxes, a share `flat` of them flat in y, and their CWBVH.
+    fn random_tree(next: &mut impl FnMut() -> f32, flat: f32) -> (Vec<Aabb>, CwBvh) {
         let boxes: Vec<Aabb> = (0..3000)
             .map(|_| {
                 let c = vec3a(next(), next(), next()) * 100.0 - 50.0;
-                let e = vec3a(next(), next(), next()) * 3.0;
+                let e = vec3a(next(), next() * (next() >= flat) as u8 as f32, next()) * 3.0;
                 Aabb::new(c - e, c + e)
             })
             .collect();
         let bvh = build_cwbvh(&boxes, BvhBuildParams::medium_build(), &mut Duration::default());
+        (boxes, bvh)
+    }
+
+    /// Over random boxes and rays, both walks find what obvhs' own walks find.
+    #[test]
+    fn walks_agree_with_obvhs() {
+        let mut next = test_rng(0x9e37_79b9_7f4a_7c15);
+        let (boxes, bvh) = random_tree(&mut next, 0.0);
         // A box's "hit": its entry distance.
         let entry = |r: &Ray, id: usize| {
             let t = boxes[bvh.primitive_indices[id] as usize].intersect_ray(r);
@@ -264,22 +265,9 @@ mod tests {
     /// Every node test of random rays against a random tree gives obvhs' own mask.
     #[test]
     fn node_masks_match_obvhs() {
-        let mut s = 0x9e37_79b9_7f4a_7c15_u64;
-        let mut next = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        };
-        let boxes: Vec<Aabb> = (0..3000)
-            .map(|_| {
-                let c = vec3a(next(), next(), next()) * 100.0 - 50.0;
-                // Some boxes flat on an axis, as axis-aligned triangles make them.
-                let e = vec3a(next(), next() * (next() > 0.2) as u8 as f32, next()) * 3.0;
-                Aabb::new(c - e, c + e)
-            })
-            .collect();
-        let bvh = build_cwbvh(&boxes, BvhBuildParams::medium_build(), &mut Duration::default());
+        let mut next = test_rng(0x9e37_79b9_7f4a_7c15);
+        // Some boxes flat on an axis, as axis-aligned triangles make them.
+        let (_, bvh) = random_tree(&mut next, 0.2);
         let mut checked = 0;
         for _ in 0..2000 {
             let o = vec3a(next(), next(), next()) * 160.0 - 80.0;

@@ -187,13 +187,8 @@ mod tests {
 
     #[test]
     fn culling_passes_exactly_the_back_faces() {
-        let mut s = 0x2545_f491_u64;
-        let mut next = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-        };
+        let mut rng = crate::geometry::test_rng(0x2545_f491);
+        let mut next = move || rng() * 2.0 - 1.0;
         let (mut front, mut back) = (0, 0);
         for _ in 0..20000 {
             let t = [vec3a(next(), next(), next()), vec3a(next(), next(), next()), vec3a(next(), next(), next())];
