@@ -4,6 +4,7 @@
 
 use crate::image::{HdrImage, LdrImage};
 use crate::scene::desc::{Gamma, TonemapDesc};
+use rayon::prelude::*;
 
 /// The δ in the log-average luminance exp(mean(ln(δ + Lw))): keeps black pixels finite.
 /// 1e-6 is what the course's images show: with it, its EXR outputs tone-map to its PNGs
@@ -12,18 +13,16 @@ use crate::scene::desc::{Gamma, TonemapDesc};
 /// background pulls the log-average down). Tested in tests/hdr.rs.
 pub const LOG_AVERAGE_DELTA: f64 = 1e-6;
 
+/// Rounds to nearest in [0, 255]; NaN maps to 0 (a float-to-int `as` sends NaN to 0).
+/// Branch-free, so that a whole image's conversion vectorises.
 #[inline]
 fn to_byte(v: f32) -> u8 {
-    // Round to nearest; NaN maps to 0.
-    if v.is_nan() {
-        return 0;
-    }
-    (v.clamp(0.0, 255.0) + 0.5).floor().min(255.0) as u8
+    (v.clamp(0.0, 255.0) + 0.5).floor() as u8
 }
 
 /// Clamps radiance to [0, 255] and rounds, as the course's LDR images are written.
 pub fn clamp_to_8bit(img: &HdrImage) -> LdrImage {
-    LdrImage { width: img.width, height: img.height, data: img.data.iter().map(|&v| to_byte(v)).collect() }
+    LdrImage { width: img.width, height: img.height, data: img.data.par_iter().map(|&v| to_byte(v)).collect() }
 }
 
 #[inline]
@@ -94,6 +93,27 @@ mod tests {
     }
 
     const T: TonemapDesc = TonemapDesc { key: 0.18, burn_percent: 0.0, saturation: 1.0, gamma: Gamma::Power(1.0) };
+
+    #[test]
+    fn bytes_round_to_nearest_and_clamp() {
+        let cases = [
+            (f32::NAN, 0),
+            (f32::NEG_INFINITY, 0),
+            (-3.0, 0),
+            (-0.0, 0),
+            (0.49, 0),
+            (0.5, 1),
+            (127.5, 128),
+            (254.49, 254),
+            (254.5, 255),
+            (255.0, 255),
+            (1e9, 255),
+            (f32::INFINITY, 255),
+        ];
+        for (v, b) in cases {
+            assert_eq!(to_byte(v), b, "{v}");
+        }
+    }
 
     #[test]
     fn grey_image_maps_the_key_through_the_curve() {
