@@ -111,8 +111,9 @@ impl MeshGeometry {
         best
     }
 
-    /// Whether the ray passes through the mesh's padded bounds within its reach. Most
-    /// rays of a small object miss it: they skip the shear setup and the walk.
+    /// Whether the ray passes through the mesh's padded bounds within its reach. Rays
+    /// that miss an object (camera rays into the background) skip the shear set-up and
+    /// the walk.
     #[inline(always)]
     fn reaches(&self, ray: &Ray) -> bool {
         self.reach.intersect_ray(ray) <= ray.tmax
