@@ -182,6 +182,8 @@ impl FastStack<UVec2> for Stack {
     }
     #[inline(always)]
     fn pop_fast(&mut self) -> UVec2 {
+        // obvhs' walk pops only after `is_empty`; the check keeps the read in bounds anyway.
+        assert!(self.len > 0, "pop from an empty traversal stack");
         self.len -= 1;
         // SAFETY: every slot below `len` was written by `push`.
         unsafe { self.items.as_ptr().cast::<UVec2>().add(self.len).read() }
