@@ -13,18 +13,16 @@ use obvhs::ray::Ray;
 use obvhs::BvhBuildParams;
 use std::time::Duration;
 
+use super::bvh8::Bvh8;
 use super::sphere::intersect_unit;
 use super::traversal;
-use super::triangle::{intersect, intersect_facing, ShearRay};
 use crate::texture::TexPoint;
 
 /// Triangle geometry with its BVH. Triangle data is stored in BVH leaf order.
 #[derive(Debug)]
 pub struct MeshGeometry {
-    bvh: Option<CwBvh>,
-    tri_verts: Vec<[Vec3A; 3]>,
-    /// Per BVH-order triangle: its index in `triangles`.
-    tri_ids: Vec<u32>,
+    /// The BVH, which holds its own copy of the triangles' vertices in leaf order.
+    bvh: Option<Bvh8>,
     pub positions: Vec<Vec3A>,
     pub triangles: Vec<[u32; 3]>,
     /// Per-vertex shading normals, present when any triangle is smooth-shaded.
@@ -33,8 +31,6 @@ pub struct MeshGeometry {
     /// Per triangle: material index << 1 | smooth flag.
     pub tri_flags: Vec<u32>,
     pub bounds: Aabb,
-    /// `bounds`, padded as each triangle's box is for the BVH.
-    reach: Aabb,
 }
 
 impl MeshGeometry {
@@ -45,27 +41,17 @@ impl MeshGeometry {
         uvs: Option<Vec<Vec2>>,
         tri_flags: Vec<u32>,
     ) -> Self {
-        let corners = |t: &[u32; 3]| t.map(|i| positions[i as usize]);
         let mut bounds = Aabb::empty();
         for p in &positions {
             bounds.extend(*p);
         }
-        let boxes: Vec<Aabb> = triangles
-            .iter()
-            .map(|t| {
-                let [a, b, c] = corners(t);
-                padded(Aabb::new(a.min(b).min(c), a.max(b).max(c)))
-            })
-            .collect();
-        let bvh = (!triangles.is_empty()).then(|| build_cwbvh(&boxes, mesh_build_params(), &mut Duration::default()));
-        drop(boxes);
-        // Vertices gathered in leaf order: the intersection loop reads them in sequence.
-        let (tri_verts, tri_ids) = match &bvh {
-            Some(b) => b.primitive_indices.iter().map(|&i| (corners(&triangles[i as usize]), i)).unzip(),
-            None => (Vec::new(), Vec::new()),
-        };
-        let reach = padded(bounds);
-        MeshGeometry { bvh, tri_verts, tri_ids, positions, triangles, normals, uvs, tri_flags, bounds, reach }
+        let bvh = (!triangles.is_empty()).then(|| {
+            let corners: Vec<[Vec3A; 3]> = triangles.iter().map(|t| t.map(|i| positions[i as usize])).collect();
+            let boxes: Vec<Aabb> =
+                corners.iter().map(|&[a, b, c]| padded(Aabb::new(a.min(b).min(c), a.max(b).max(c)))).collect();
+            Bvh8::build(&corners, &boxes)
+        });
+        MeshGeometry { bvh, positions, triangles, normals, uvs, tri_flags, bounds }
     }
 
     pub fn triangle_count(&self) -> usize {
@@ -77,62 +63,24 @@ impl MeshGeometry {
         fn vec<T>(v: &[T]) -> usize {
             std::mem::size_of_val(v)
         }
-        vec(&self.tri_verts)
-            + vec(&self.tri_ids)
-            + vec(&self.positions)
+        vec(&self.positions)
             + vec(&self.triangles)
             + self.normals.as_deref().map_or(0, vec)
             + self.uvs.as_deref().map_or(0, vec)
             + vec(&self.tri_flags)
-            + self.bvh.as_ref().map_or(0, bvh_bytes)
+            + self.bvh.as_ref().map_or(0, Bvh8::heap_bytes)
     }
 
     /// Closest hit: (t, triangle index, barycentrics). With `CULL_BACK`, triangles the
     /// ray meets from behind (their geometric normal along the ray) are passed through.
     #[inline]
     fn closest<const CULL_BACK: bool>(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<(f32, u32, [f32; 3])> {
-        let bvh = self.bvh.as_ref()?;
-        let ray = bvh_ray(o, d, tmax);
-        if !self.reaches(&ray) {
-            return None;
-        }
-        let sr = ShearRay::new(o, d);
-        let mut best = None;
-        traversal::closest(bvh, ray, |r, id| {
-            let [a, b, c] = self.tri_verts[id];
-            match intersect_facing::<CULL_BACK>(&sr, a, b, c, r.tmax) {
-                Some(h) => {
-                    best = Some((h.t, self.tri_ids[id], h.b));
-                    h.t
-                }
-                None => f32::INFINITY,
-            }
-        });
-        best
-    }
-
-    /// Whether the ray passes through the mesh's padded bounds within its reach. Rays
-    /// that miss an object (camera rays into the background) skip the shear set-up and
-    /// the walk.
-    #[inline(always)]
-    fn reaches(&self, ray: &Ray) -> bool {
-        self.reach.intersect_ray(ray) <= ray.tmax
+        self.bvh.as_ref()?.closest::<CULL_BACK>(o, d, tmax)
     }
 
     #[inline]
     fn occluded(&self, o: Vec3A, d: Vec3A, tmax: f32) -> bool {
-        let Some(bvh) = self.bvh.as_ref() else {
-            return false;
-        };
-        let ray = bvh_ray(o, d, tmax);
-        if !self.reaches(&ray) {
-            return false;
-        }
-        let sr = ShearRay::new(o, d);
-        traversal::any(bvh, ray, |r, id| {
-            let [a, b, c] = self.tri_verts[id];
-            intersect(&sr, a, b, c, r.tmax).map_or(f32::INFINITY, |h| h.t)
-        })
+        self.bvh.as_ref().is_some_and(|b| b.occluded(o, d, tmax))
     }
 }
 
@@ -500,24 +448,14 @@ pub fn sphere_uv(local: Vec3A) -> Vec2 {
     )
 }
 
-/// BVH quality for a mesh: meshes up to a few million triangles afford the slower
-/// builder's better trees (more reinsertion, a wider PLOC search); the largest take the
-/// medium preset so that building stays near-linear.
 fn bvh_bytes(b: &CwBvh) -> usize {
     std::mem::size_of_val(b.nodes.as_slice()) + std::mem::size_of_val(b.primitive_indices.as_slice())
-}
-
-/// obvhs' medium build for every mesh: against its slow build (without pre-splitting) it
-/// halves the build time (1M triangles: 1.47 → 0.77 s; the Audi TT: 0.78 → 0.44 s) and
-/// traces as fast, within 2–6% either way (`tessera bench --rays`, BENCHMARKS.md).
-fn mesh_build_params() -> BvhBuildParams {
-    BvhBuildParams::medium_build()
 }
 
 /// A box grown by a few ulps of its coordinates: the BVH's slab tests round, and a flat
 /// box (an axis-aligned face) or a ray through a shared edge would otherwise be culled by
 /// the node test even though the watertight triangle test hits.
-fn padded(b: Aabb) -> Aabb {
+pub(crate) fn padded(b: Aabb) -> Aabb {
     let mag = b.min.abs().max(b.max.abs()).max_element();
     let pad = Vec3A::splat(mag * 1e-6 + f32::MIN_POSITIVE * 1e3) + (b.max - b.min) * 1e-6;
     Aabb::new(b.min - pad, b.max + pad)

@@ -2,6 +2,7 @@
 //! per-mesh bottom-level BVHs and the two-level traversal over their instances.
 
 pub mod accel;
+pub mod bvh8;
 pub mod offset;
 pub mod sphere;
 pub mod traversal;

@@ -1,9 +1,11 @@
 //! Watertight ray/triangle intersection (Woop, Benthin and Wald, JCGT 2013): a ray through
 //! an edge or a vertex shared by two triangles hits at least one of them, whatever its
 //! direction, because the edge tests are exact in the ray's shear space (with an f64 retry
-//! when an edge function is exactly zero).
+//! when an edge function is exactly zero). `intersect_pack` runs the same test on four
+//! triangles at once, lane by lane with the same operations, so it finds what four calls
+//! of `intersect_facing` would.
 
-use glam::{Mat3A, Vec3A};
+use glam::{Mat3A, Vec3A, Vec4};
 
 /// Per-ray constants of the shear transform, computed once per ray and shared by every
 /// triangle the ray is tested against.
@@ -15,6 +17,9 @@ pub struct ShearRay {
     /// paper's `v[kx] − Sx·v[kz]` does (adding an exact zero changes nothing), and the
     /// test stays watertight while running on SIMD lanes.
     m: Mat3A,
+    /// The paper's kx, ky, kz (kz the dominant axis) and Sx, Sy, Sz, for the packed test.
+    axes: [usize; 3],
+    s: Vec3A,
 }
 
 impl ShearRay {
@@ -46,7 +51,31 @@ impl ShearRay {
         };
         let ez = unit(kz);
         let m = Mat3A::from_cols(unit(kx) - ez * s.x, unit(ky) - ez * s.y, ez * s.z).transpose();
-        ShearRay { origin, m }
+        ShearRay { origin, m, axes: [kx, ky, kz], s }
+    }
+}
+
+/// Four triangles, vertex by vertex and axis by axis: `v[j][a]` holds coordinate `a` of
+/// vertex `j` of each triangle, a lane each. A pack of fewer triangles repeats its first.
+#[derive(Clone, Copy, Debug)]
+pub struct TriPack {
+    pub v: [[Vec4; 3]; 3],
+}
+
+impl TriPack {
+    /// Packs up to four triangles (at least one); the missing lanes repeat the first.
+    pub fn new(tris: &[[Vec3A; 3]]) -> TriPack {
+        assert!((1..=4).contains(&tris.len()), "a pack holds one to four triangles");
+        let lane = |i: usize| tris.get(i).unwrap_or(&tris[0]);
+        let v = std::array::from_fn(|j| {
+            std::array::from_fn(|a| Vec4::new(lane(0)[j][a], lane(1)[j][a], lane(2)[j][a], lane(3)[j][a]))
+        });
+        TriPack { v }
+    }
+
+    /// Triangle `lane`'s vertices.
+    pub fn triangle(&self, lane: usize) -> [Vec3A; 3] {
+        self.v.map(|p| Vec3A::new(p[0][lane], p[1][lane], p[2][lane]))
     }
 }
 
@@ -107,6 +136,71 @@ pub fn intersect_facing<const CULL_BACK: bool>(
     }
     let inv = 1.0 / det;
     Some(TriHit { t: t_scaled * inv, b: [u * inv, v * inv, w * inv] })
+}
+
+/// The closest of a pack's triangles the ray hits within (0, tmax), with its lane; equal
+/// distances go to the lower lane. Each lane's hit, distance and barycentrics, is bit for
+/// bit what `intersect_facing` gives for that triangle.
+#[inline(always)]
+pub fn intersect_pack<const CULL_BACK: bool>(r: &ShearRay, pack: &TriPack, tmax: f32) -> Option<(usize, TriHit)> {
+    let [kx, ky, kz] = r.axes;
+    let (ox, oy, oz) = (Vec4::splat(r.origin[kx]), Vec4::splat(r.origin[ky]), Vec4::splat(r.origin[kz]));
+    let (sx, sy, sz) = (Vec4::splat(r.s.x), Vec4::splat(r.s.y), Vec4::splat(r.s.z));
+    // `m * (v − o)` of the scalar test: one row is a unit vector, one −S and one zero, so
+    // this rounds as it does.
+    let shear = |v: &[Vec4; 3]| {
+        let z = v[kz] - oz;
+        ((v[kx] - ox) - sx * z, (v[ky] - oy) - sy * z, sz * z)
+    };
+    let (ax, ay, az) = shear(&pack.v[0]);
+    let (bx, by, bz) = shear(&pack.v[1]);
+    let (cx, cy, cz) = shear(&pack.v[2]);
+    let u = cx * by - cy * bx;
+    let v = ax * cy - ay * cx;
+    let w = bx * ay - by * ax;
+    let zero = Vec4::ZERO;
+    if (u.cmpeq(zero) | v.cmpeq(zero) | w.cmpeq(zero)).any() {
+        // An edge through the ray: the scalar test's f64 retry, lane by lane.
+        return one_by_one::<CULL_BACK>(r, pack, tmax);
+    }
+    let mixed = (u.cmplt(zero) | v.cmplt(zero) | w.cmplt(zero)) & (u.cmpgt(zero) | v.cmpgt(zero) | w.cmpgt(zero));
+    let det = u + v + w;
+    let t_scaled = u * az + v * bz + w * cz;
+    let reach = Vec4::splat(tmax) * det;
+    let front = det.cmpgt(zero) & t_scaled.cmpgt(zero) & t_scaled.cmplt(reach);
+    let back = det.cmplt(zero) & t_scaled.cmplt(zero) & t_scaled.cmpgt(reach);
+    let ok = if CULL_BACK { front } else { front | back };
+    let mut lanes = ok.bitmask() & !mixed.bitmask();
+    if lanes == 0 {
+        return None;
+    }
+    let inv = Vec4::ONE / det;
+    let t = t_scaled * inv;
+    let mut best = lanes.trailing_zeros() as usize;
+    lanes &= lanes - 1;
+    while lanes != 0 {
+        let i = lanes.trailing_zeros() as usize;
+        if t[i] < t[best] {
+            best = i;
+        }
+        lanes &= lanes - 1;
+    }
+    let b = [u[best] * inv[best], v[best] * inv[best], w[best] * inv[best]];
+    Some((best, TriHit { t: t[best], b }))
+}
+
+#[cold]
+fn one_by_one<const CULL_BACK: bool>(r: &ShearRay, pack: &TriPack, tmax: f32) -> Option<(usize, TriHit)> {
+    let mut best: Option<(usize, TriHit)> = None;
+    for lane in 0..4 {
+        let [a, b, c] = pack.triangle(lane);
+        if let Some(h) = intersect_facing::<CULL_BACK>(r, a, b, c, tmax) {
+            if best.is_none_or(|(_, b)| h.t < b.t) {
+                best = Some((lane, h));
+            }
+        }
+    }
+    best
 }
 
 #[cfg(test)]
@@ -212,6 +306,50 @@ mod tests {
             }
         }
         assert!(front > 5000 && back > 5000, "{front} front, {back} back");
+    }
+
+    /// Each lane's hit is the scalar test's, bit for bit, and the pack reports the
+    /// closest: over random triangles, rays aimed at their edges among them.
+    #[test]
+    fn packs_find_what_the_scalar_test_finds() {
+        let mut rng = crate::geometry::test_rng(0x7ac4_5eed);
+        let mut next = move || rng() * 2.0 - 1.0;
+        let mut hits = 0;
+        for k in 0..20000 {
+            let tris: Vec<[Vec3A; 3]> = (0..1 + k % 4)
+                .map(|_| [vec3a(next(), next(), next()), vec3a(next(), next(), next()), vec3a(next(), next(), next())])
+                .collect();
+            let pack = TriPack::new(&tris);
+            let o = vec3a(next(), next(), next()) * 3.0;
+            // Every eighth ray through an edge's midpoint: the f64 retry's case.
+            let target = if k % 8 == 0 { (tris[0][0] + tris[0][1]) * 0.5 } else { vec3a(next(), next(), next()) * 0.5 };
+            let r = ShearRay::new(o, target - o);
+            let tmax = if k % 3 == 0 { 0.8 } else { f32::INFINITY };
+            for cull in [false, true] {
+                let scalar = |t: &[Vec3A; 3]| {
+                    if cull {
+                        intersect_facing::<true>(&r, t[0], t[1], t[2], tmax)
+                    } else {
+                        intersect_facing::<false>(&r, t[0], t[1], t[2], tmax)
+                    }
+                };
+                let packed = if cull {
+                    intersect_pack::<true>(&r, &pack, tmax)
+                } else {
+                    intersect_pack::<false>(&r, &pack, tmax)
+                };
+                let expect = tris.iter().enumerate().filter_map(|(i, t)| scalar(t).map(|h| (i, h))).fold(
+                    None,
+                    |best: Option<(usize, TriHit)>, (i, h)| match best {
+                        Some((_, b)) if b.t <= h.t => best,
+                        _ => Some((i, h)),
+                    },
+                );
+                assert_eq!(packed, expect, "k {k} cull {cull}");
+                hits += packed.is_some() as u32;
+            }
+        }
+        assert!(hits > 2000, "{hits} hits");
     }
 
     #[test]

@@ -1,0 +1,438 @@
+//! A mesh's bottom-level BVH: eight-wide nodes with float child boxes, walked nearest
+//! child first, over leaves of four triangles tested at once (`triangle::intersect_pack`).
+//! obvhs builds the binary tree (PLOC, reinsertion, leaves of up to four triangles by
+//! SAH); this module collapses it to eight wide, as Embree's BVH8 is laid out. Its CWBVH
+//! (quantised boxes, children visited in ray-octant order, one triangle per test) traced
+//! camera rays at ~0.65× Embree's rate; the float boxes cost no decoding, the distance
+//! order lets a closest-hit walk skip boxes beyond its hit, and a leaf is one test.
+
+use glam::Vec3A;
+use obvhs::aabb::Aabb;
+use obvhs::bvh2::builder::build_bvh2;
+use obvhs::bvh2::Bvh2;
+use obvhs::BvhBuildParams;
+use std::mem::MaybeUninit;
+use std::time::Duration;
+
+use super::triangle::{intersect_pack, ShearRay, TriPack};
+
+/// A child reference with this bit set is a leaf: the rest is its pack's index.
+const LEAF: u32 = 1 << 31;
+
+/// Eight child boxes, a lane each, and what they hold.
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(32))]
+struct Node {
+    /// Rows 0–2: the children's minimum x, y, z; rows 3–5: their maximum. An empty slot
+    /// has min +∞ and max −∞, which no ray enters.
+    bounds: [[f32; 8]; 6],
+    /// Per child: a node's index, or `LEAF` | a pack's index.
+    child: [u32; 8],
+}
+
+const EMPTY_NODE: Node = Node {
+    bounds: [
+        [f32::INFINITY; 8],
+        [f32::INFINITY; 8],
+        [f32::INFINITY; 8],
+        [f32::NEG_INFINITY; 8],
+        [f32::NEG_INFINITY; 8],
+        [f32::NEG_INFINITY; 8],
+    ],
+    child: [0; 8],
+};
+
+#[derive(Debug)]
+pub struct Bvh8 {
+    nodes: Vec<Node>,
+    packs: Vec<TriPack>,
+    /// Per pack and lane: the triangle's index in the mesh.
+    ids: Vec<[u32; 4]>,
+}
+
+/// What a closest-hit walk found: distance, triangle index and barycentrics.
+pub type MeshHit = (f32, u32, [f32; 3]);
+
+impl Bvh8 {
+    /// Builds over `tris` (at least one), whose boxes `boxes` are padded as the node test
+    /// needs (see `accel::padded`).
+    pub fn build(tris: &[[Vec3A; 3]], boxes: &[Aabb]) -> Bvh8 {
+        assert!(!tris.is_empty() && tris.len() == boxes.len());
+        let bvh2 = build_bvh2(boxes, build_params(), &mut Duration::default());
+        let mut out = Bvh8 { nodes: vec![EMPTY_NODE], packs: Vec::new(), ids: Vec::new() };
+        out.collapse(&bvh2, tris, 0, 0);
+        out
+    }
+
+    /// Bytes on the heap.
+    pub fn heap_bytes(&self) -> usize {
+        std::mem::size_of_val(self.nodes.as_slice())
+            + std::mem::size_of_val(self.packs.as_slice())
+            + std::mem::size_of_val(self.ids.as_slice())
+    }
+
+    /// Fills node `slot` from the subtree of binary node `at`: its children, opened
+    /// largest surface first until there are eight or only leaves remain.
+    fn collapse(&mut self, bvh2: &Bvh2, tris: &[[Vec3A; 3]], at: usize, slot: usize) {
+        let n2 = &bvh2.nodes;
+        let mut kids = [0usize; 8];
+        let mut count = if n2[at].is_leaf() {
+            kids[0] = at; // a tree that is one leaf
+            1
+        } else {
+            kids[0] = n2[at].first_index as usize;
+            kids[1] = kids[0] + 1;
+            2
+        };
+        while count < 8 {
+            let widest = (0..count)
+                .filter(|&i| !n2[kids[i]].is_leaf())
+                .max_by(|&a, &b| n2[kids[a]].aabb.half_area().total_cmp(&n2[kids[b]].aabb.half_area()));
+            let Some(i) = widest else { break };
+            let first = n2[kids[i]].first_index as usize;
+            kids[i] = first;
+            kids[count] = first + 1;
+            count += 1;
+        }
+        let mut node = EMPTY_NODE;
+        for (lane, &k) in kids[..count].iter().enumerate() {
+            let b = &n2[k].aabb;
+            for a in 0..3 {
+                node.bounds[a][lane] = b.min[a];
+                node.bounds[a + 3][lane] = b.max[a];
+            }
+            node.child[lane] = if n2[k].is_leaf() {
+                let first = n2[k].first_index as usize;
+                let prims = &bvh2.primitive_indices[first..first + n2[k].prim_count as usize];
+                assert!(prims.len() <= 4, "obvhs made a leaf of {} triangles (asked for 4 at most)", prims.len());
+                let verts: Vec<[Vec3A; 3]> = prims.iter().map(|&p| tris[p as usize]).collect();
+                self.packs.push(TriPack::new(&verts));
+                self.ids.push(std::array::from_fn(|i| prims[i.min(prims.len() - 1)]));
+                LEAF | (self.packs.len() - 1) as u32
+            } else {
+                self.nodes.push(EMPTY_NODE);
+                let index = self.nodes.len() - 1;
+                self.collapse(bvh2, tris, k, index);
+                index as u32
+            };
+        }
+        self.nodes[slot] = node;
+    }
+
+    /// The closest hit along o + t·d for t in (0, tmax). With `CULL_BACK`, triangles met
+    /// from behind are passed through.
+    #[inline(always)]
+    pub fn closest<const CULL_BACK: bool>(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<MeshHit> {
+        self.walk::<false, CULL_BACK>(o, d, tmax)
+    }
+
+    /// Whether any triangle lies along o + t·d for t in (0, tmax); stops at the first.
+    #[inline(always)]
+    pub fn occluded(&self, o: Vec3A, d: Vec3A, tmax: f32) -> bool {
+        self.walk::<true, false>(o, d, tmax).is_some()
+    }
+
+    #[inline(always)]
+    fn walk<const ANY: bool, const CULL_BACK: bool>(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<MeshHit> {
+        let ray = NodeRay::new(o, d);
+        let mut tmax = tmax;
+        let mut best = None;
+        // Built at the first leaf: a ray that misses every box never needs it.
+        let mut shear: Option<ShearRay> = None;
+        let mut stack = Stack::new();
+        let mut at = 0u32;
+        loop {
+            if at & LEAF == 0 {
+                let node = &self.nodes[at as usize];
+                let (mut mask, near) = ray.enter(node, tmax);
+                if mask != 0 {
+                    let first = mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    if mask == 0 {
+                        at = node.child[first];
+                        continue;
+                    }
+                    // Several: the nearest next, the others on the stack, farthest deepest.
+                    let mut order = [(0f32, 0u32); 8];
+                    order[0] = (near[first], node.child[first]);
+                    let mut n = 1;
+                    while mask != 0 {
+                        let i = mask.trailing_zeros() as usize;
+                        mask &= mask - 1;
+                        let entry = (near[i], node.child[i]);
+                        let mut j = n;
+                        while j > 0 && order[j - 1].0 < entry.0 {
+                            order[j] = order[j - 1];
+                            j -= 1;
+                        }
+                        order[j] = entry;
+                        n += 1;
+                    }
+                    for &(t, child) in &order[..n - 1] {
+                        stack.push(Entry { child, t });
+                    }
+                    at = order[n - 1].1;
+                    continue;
+                }
+            } else {
+                let pack = (at & !LEAF) as usize;
+                let sr = shear.get_or_insert_with(|| ShearRay::new(o, d));
+                if let Some((lane, h)) = intersect_pack::<CULL_BACK>(sr, &self.packs[pack], tmax) {
+                    let hit = (h.t, self.ids[pack][lane], h.b);
+                    if ANY {
+                        return Some(hit);
+                    }
+                    tmax = h.t;
+                    best = Some(hit);
+                }
+            }
+            // The nearest box left that starts before the closest hit so far.
+            loop {
+                let Some(e) = stack.pop() else { return best };
+                if e.t <= tmax {
+                    at = e.child;
+                    break;
+                }
+            }
+        }
+    }
+}
+
+/// Binary tree for collapsing: obvhs' medium build, with leaves of at most four
+/// triangles, a pack's worth.
+fn build_params() -> BvhBuildParams {
+    BvhBuildParams { max_prims_per_leaf: 4, ..BvhBuildParams::medium_build() }
+}
+
+/// The node test's per-ray constants.
+struct NodeRay {
+    origin: [f32; 3],
+    inv: [f32; 3],
+    /// Per axis, the bounds row of the near plane (the minimum where the direction is
+    /// positive) and of the far plane.
+    near: [usize; 3],
+    far: [usize; 3],
+}
+
+impl NodeRay {
+    fn new(o: Vec3A, d: Vec3A) -> NodeRay {
+        // 1/d exactly: ±∞ on an axis the ray is parallel to, with the sign of its zero,
+        // so that the sign picks the planes consistently with the products.
+        let inv = Vec3A::ONE / d;
+        let row = |a: usize, far: bool| if inv[a].is_sign_negative() != far { a + 3 } else { a };
+        NodeRay {
+            origin: o.to_array(),
+            inv: inv.to_array(),
+            near: [row(0, false), row(1, false), row(2, false)],
+            far: [row(0, true), row(1, true), row(2, true)],
+        }
+    }
+
+    /// The children the ray enters within [0, tmax], as a bit mask, and the distance at
+    /// which it enters each. A NaN slab distance (a ray in a box's plane, 0·∞) constrains
+    /// nothing: the comparison order drops it, so the test errs towards entering.
+    #[inline(always)]
+    fn enter(&self, node: &Node, tmax: f32) -> (u32, [f32; 8]) {
+        #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+        {
+            // SAFETY: AVX2 is enabled for this build (the cfg above); `Node` is 32-byte aligned.
+            unsafe { self.enter_avx2(node, tmax) }
+        }
+        #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+        {
+            self.enter_scalar(node, tmax)
+        }
+    }
+
+    /// `enter` lane by lane: max and min as SSE's `maxps` and `minps` take them (the
+    /// second operand when either is NaN).
+    #[cfg_attr(all(target_arch = "x86_64", target_feature = "avx2"), allow(dead_code))]
+    fn enter_scalar(&self, node: &Node, tmax: f32) -> (u32, [f32; 8]) {
+        let max = |a: f32, b: f32| if a > b { a } else { b };
+        let min = |a: f32, b: f32| if a < b { a } else { b };
+        let mut mask = 0;
+        let mut near = [0f32; 8];
+        for (i, t) in near.iter_mut().enumerate() {
+            let slab = |row: usize, a: usize| (node.bounds[row][i] - self.origin[a]) * self.inv[a];
+            let n = max(slab(self.near[0], 0), max(slab(self.near[1], 1), max(slab(self.near[2], 2), 0.0)));
+            let f = min(slab(self.far[0], 0), min(slab(self.far[1], 1), min(slab(self.far[2], 2), tmax)));
+            mask |= ((n <= f) as u32) << i;
+            *t = n;
+        }
+        (mask, near)
+    }
+
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    #[inline(always)]
+    unsafe fn enter_avx2(&self, node: &Node, tmax: f32) -> (u32, [f32; 8]) {
+        use std::arch::x86_64::*;
+        let slab = |row: usize, a: usize| {
+            let b = _mm256_load_ps(node.bounds[row].as_ptr());
+            _mm256_mul_ps(_mm256_sub_ps(b, _mm256_set1_ps(self.origin[a])), _mm256_set1_ps(self.inv[a]))
+        };
+        let (nx, ny, nz) = (slab(self.near[0], 0), slab(self.near[1], 1), slab(self.near[2], 2));
+        let (fx, fy, fz) = (slab(self.far[0], 0), slab(self.far[1], 1), slab(self.far[2], 2));
+        let n = _mm256_max_ps(nx, _mm256_max_ps(ny, _mm256_max_ps(nz, _mm256_setzero_ps())));
+        let f = _mm256_min_ps(fx, _mm256_min_ps(fy, _mm256_min_ps(fz, _mm256_set1_ps(tmax))));
+        let mask = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(n, f)) as u32;
+        let mut near = [0f32; 8];
+        _mm256_storeu_ps(near.as_mut_ptr(), n);
+        (mask, near)
+    }
+}
+
+/// A child waiting on the stack, with the distance at which the ray enters it.
+#[derive(Clone, Copy)]
+struct Entry {
+    child: u32,
+    t: f32,
+}
+
+/// Entries kept in place; a deeper stack spills to the heap. The unit tests keep few, so
+/// that every walk they make spills.
+const INLINE: usize = if cfg!(test) { 4 } else { 64 };
+
+struct Stack {
+    len: usize,
+    items: [MaybeUninit<Entry>; INLINE],
+    spill: Vec<Entry>,
+}
+
+impl Stack {
+    #[inline(always)]
+    fn new() -> Stack {
+        Stack { len: 0, items: [MaybeUninit::uninit(); INLINE], spill: Vec::new() }
+    }
+
+    #[inline(always)]
+    fn push(&mut self, e: Entry) {
+        if self.len < INLINE {
+            self.items[self.len].write(e);
+            self.len += 1;
+        } else {
+            self.spill.push(e);
+        }
+    }
+
+    #[inline(always)]
+    fn pop(&mut self) -> Option<Entry> {
+        if !self.spill.is_empty() {
+            return self.spill.pop();
+        }
+        if self.len == 0 {
+            return None;
+        }
+        self.len -= 1;
+        // SAFETY: every slot below `len` was written by `push`.
+        Some(unsafe { self.items[self.len].assume_init() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::test_rng;
+    use crate::geometry::triangle::intersect_facing;
+    use glam::vec3a;
+
+    fn boxes(tris: &[[Vec3A; 3]]) -> Vec<Aabb> {
+        tris.iter()
+            .map(|&[a, b, c]| crate::geometry::accel::padded(Aabb::new(a.min(b).min(c), a.max(b).max(c))))
+            .collect()
+    }
+
+    /// Random triangles: small ones anywhere, some flat in an axis, some repeated.
+    fn soup(next: &mut impl FnMut() -> f32, n: usize) -> Vec<[Vec3A; 3]> {
+        let mut tris = Vec::new();
+        while tris.len() < n {
+            let c = vec3a(next(), next(), next()) * 20.0 - 10.0;
+            let mut t = [0; 3].map(|_| c + (vec3a(next(), next(), next()) - 0.5) * 2.0);
+            if next() < 0.2 {
+                let y = t[0].y;
+                t.iter_mut().for_each(|p| p.y = y); // axis-aligned, as floors are
+            }
+            tris.push(t);
+            if next() < 0.05 {
+                tris.push(t); // a duplicate: equal distances
+            }
+        }
+        tris
+    }
+
+    fn brute(tris: &[[Vec3A; 3]], o: Vec3A, d: Vec3A, tmax: f32, cull: bool) -> Option<f32> {
+        let sr = ShearRay::new(o, d);
+        let hit = |t: &[Vec3A; 3]| {
+            if cull {
+                intersect_facing::<true>(&sr, t[0], t[1], t[2], tmax)
+            } else {
+                intersect_facing::<false>(&sr, t[0], t[1], t[2], tmax)
+            }
+        };
+        tris.iter().filter_map(|t| hit(t).map(|h| h.t)).min_by(f32::total_cmp)
+    }
+
+    /// Closest and any hits agree with testing every triangle, for random rays,
+    /// axis-parallel ones and ones with negative zeros among them.
+    #[test]
+    fn walks_find_what_testing_every_triangle_finds() {
+        let mut next = test_rng(0x0dd_b1a5);
+        let tris = soup(&mut next, 3000);
+        let bvh = Bvh8::build(&tris, &boxes(&tris));
+        let (mut hits, mut culled) = (0, 0);
+        for k in 0..4000 {
+            let o = vec3a(next(), next(), next()) * 30.0 - 15.0;
+            let mut d = vec3a(next(), next(), next()) * 2.0 - 1.0;
+            match k % 5 {
+                0 => d.x = 0.0,
+                1 => d = vec3a(-0.0, if d.y < 0.0 { -0.0 } else { 0.0 }, d.z),
+                _ => {}
+            }
+            let tmax = if next() < 0.5 { f32::INFINITY } else { 12.0 };
+            let ours = bvh.closest::<false>(o, d, tmax);
+            let expect = brute(&tris, o, d, tmax, false);
+            assert_eq!(ours.map(|h| h.0), expect, "o {o} d {d}");
+            if let Some((t, id, b)) = ours {
+                let [p0, p1, p2] = tris[id as usize];
+                let p = p0 * b[0] + p1 * b[1] + p2 * b[2];
+                assert!((p - (o + d * t)).length() < 1e-3, "triangle {id} is not where the hit is");
+                hits += 1;
+            }
+            assert_eq!(bvh.occluded(o, d, tmax), expect.is_some());
+            let front = bvh.closest::<true>(o, d, tmax).map(|h| h.0);
+            assert_eq!(front, brute(&tris, o, d, tmax, true));
+            culled += (front != expect) as u32;
+        }
+        assert!(hits > 500 && culled > 100, "{hits} hits, {culled} changed by culling");
+    }
+
+    #[test]
+    fn a_single_triangle_is_a_tree() {
+        let t = [[vec3a(0.0, 0.0, 0.0), vec3a(1.0, 0.0, 0.0), vec3a(0.0, 1.0, 0.0)]];
+        let bvh = Bvh8::build(&t, &boxes(&t));
+        let h = bvh.closest::<false>(vec3a(0.25, 0.25, 2.0), vec3a(0.0, 0.0, -1.0), f32::INFINITY).unwrap();
+        assert_eq!((h.0, h.1), (2.0, 0));
+        assert!(bvh.closest::<false>(vec3a(0.25, 0.25, 2.0), vec3a(0.0, 0.0, 1.0), f32::INFINITY).is_none());
+    }
+
+    /// The AVX2 node test (where built) gives the scalar one's mask and distances.
+    #[test]
+    fn node_test_lanes_match_the_scalar_test() {
+        let mut next = test_rng(0x5ca1_ab1e);
+        let tris = soup(&mut next, 2000);
+        let bvh = Bvh8::build(&tris, &boxes(&tris));
+        for k in 0..500 {
+            let o = vec3a(next(), next(), next()) * 30.0 - 15.0;
+            let mut d = vec3a(next(), next(), next()) * 2.0 - 1.0;
+            if k % 3 == 0 {
+                d.z = 0.0;
+            }
+            let ray = NodeRay::new(o, d);
+            for node in &bvh.nodes {
+                let (m, n) = ray.enter(node, 9.0);
+                let (ms, ns) = ray.enter_scalar(node, 9.0);
+                assert_eq!(m, ms);
+                assert_eq!(n.map(f32::to_bits), ns.map(f32::to_bits));
+            }
+        }
+    }
+}
