@@ -143,7 +143,8 @@ impl Bvh8 {
         let mut at = 0u32;
         loop {
             if at & LEAF == 0 {
-                let node = &self.nodes[at as usize];
+                // SAFETY: child references are built by `collapse`, in bounds of `nodes`.
+                let node = unsafe { self.nodes.get_unchecked(at as usize) };
                 let (mut mask, near) = ray.enter(node, tmax);
                 if mask != 0 {
                     let first = mask.trailing_zeros() as usize;
@@ -177,7 +178,9 @@ impl Bvh8 {
             } else {
                 let pack = (at & !LEAF) as usize;
                 let sr = shear.get_or_insert_with(|| ShearRay::new(o, d));
-                if let Some((lane, h)) = intersect_pack::<CULL_BACK>(sr, &self.packs[pack], tmax) {
+                // SAFETY: leaf references are built by `collapse`, in bounds of `packs`.
+                let tris = unsafe { self.packs.get_unchecked(pack) };
+                if let Some((lane, h)) = intersect_pack::<CULL_BACK>(sr, tris, tmax) {
                     let hit = (h.t, self.ids[pack][lane], h.b);
                     if ANY {
                         return Some(hit);
