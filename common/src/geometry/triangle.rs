@@ -5,53 +5,45 @@
 //! triangles at once, lane by lane with the same operations, so it finds what four calls
 //! of `intersect_facing` would.
 
-use glam::{Mat3A, Vec3A, Vec4};
+use glam::{Vec3A, Vec4};
 
 /// Per-ray constants of the shear transform, computed once per ray and shared by every
-/// triangle the ray is tested against.
+/// triangle the ray is tested against: the paper's kx, ky, kz (kz the dominant axis) and
+/// Sx, Sy, Sz.
 #[derive(Clone, Copy, Debug)]
 pub struct ShearRay {
     pub origin: Vec3A,
-    /// Rows (e_kx − Sx·e_kz, e_ky − Sy·e_kz, Sz·e_kz): one matrix product shears a vertex.
-    /// Each row has one ±1 or Sz, one −S and one zero, so `m * v` rounds exactly as the
-    /// paper's `v[kx] − Sx·v[kz]` does (adding an exact zero changes nothing), and the
-    /// test stays watertight while running on SIMD lanes.
-    m: Mat3A,
-    /// The paper's kx, ky, kz (kz the dominant axis) and Sx, Sy, Sz, for the packed test.
     axes: [usize; 3],
     s: Vec3A,
 }
 
 impl ShearRay {
+    #[inline(always)]
     pub fn new(origin: Vec3A, dir: Vec3A) -> Self {
+        // Chosen by selects rather than branches: for incoherent rays the branches went
+        // either way at random, on the path to the first triangle test.
         let a = dir.abs();
-        let kz = if a.x > a.y {
-            if a.x > a.z {
-                0
-            } else {
-                2
-            }
-        } else if a.y > a.z {
-            1
-        } else {
-            2
-        };
-        let (mut kx, mut ky) = ((kz + 1) % 3, (kz + 2) % 3);
-        if dir[kz] < 0.0 {
-            std::mem::swap(&mut kx, &mut ky);
-        }
+        let x_wins = (a.x > a.y) & (a.x > a.z);
+        let kz = if x_wins { 0 } else { 2 - (a.y > a.z) as usize };
+        let d = dir.to_array();
+        const NEXT: [usize; 3] = [1, 2, 0];
+        const PREV: [usize; 3] = [2, 0, 1];
+        // A negative dominant axis swaps kx and ky, keeping the triangle's winding.
+        let negative = d[kz] < 0.0;
+        let (kx, ky) = if negative { (PREV[kz], NEXT[kz]) } else { (NEXT[kz], PREV[kz]) };
         // One vector division: each lane rounds as its own scalar division would.
-        let s = Vec3A::new(dir[kx], dir[ky], 1.0) / dir[kz];
-        // Rows built from unit vectors rather than stored by index: scattered scalar
-        // stores read back as a vector stalled every ray on store forwarding.
-        let unit = |k: usize| match k {
-            0 => Vec3A::X,
-            1 => Vec3A::Y,
-            _ => Vec3A::Z,
-        };
-        let ez = unit(kz);
-        let m = Mat3A::from_cols(unit(kx) - ez * s.x, unit(ky) - ez * s.y, ez * s.z).transpose();
-        ShearRay { origin, m, axes: [kx, ky, kz], s }
+        let s = Vec3A::new(d[kx], d[ky], 1.0) / d[kz];
+        ShearRay { origin, axes: [kx, ky, kz], s }
+    }
+
+    /// A vertex in the ray's shear space, as the paper computes it: (v − o)[kx] − Sx·(v − o)[kz],
+    /// (v − o)[ky] − Sy·(v − o)[kz], Sz·(v − o)[kz].
+    #[inline(always)]
+    fn shear(&self, v: Vec3A) -> Vec3A {
+        let p = (v - self.origin).to_array();
+        let [kx, ky, kz] = self.axes;
+        let z = p[kz];
+        Vec3A::new(p[kx] - self.s.x * z, p[ky] - self.s.y * z, self.s.z * z)
     }
 }
 
@@ -104,9 +96,7 @@ pub fn intersect_facing<const CULL_BACK: bool>(
     v2: Vec3A,
     tmax: f32,
 ) -> Option<TriHit> {
-    let a = r.m * (v0 - r.origin);
-    let b = r.m * (v1 - r.origin);
-    let c = r.m * (v2 - r.origin);
+    let (a, b, c) = (r.shear(v0), r.shear(v1), r.shear(v2));
     let (ax, ay, bx, by, cx, cy) = (a.x, a.y, b.x, b.y, c.x, c.y);
     let mut u = cx * by - cy * bx;
     let mut v = ax * cy - ay * cx;
@@ -146,8 +136,7 @@ pub fn intersect_pack<const CULL_BACK: bool>(r: &ShearRay, pack: &TriPack, tmax:
     let [kx, ky, kz] = r.axes;
     let (ox, oy, oz) = (Vec4::splat(r.origin[kx]), Vec4::splat(r.origin[ky]), Vec4::splat(r.origin[kz]));
     let (sx, sy, sz) = (Vec4::splat(r.s.x), Vec4::splat(r.s.y), Vec4::splat(r.s.z));
-    // `m * (v − o)` of the scalar test: one row is a unit vector, one −S and one zero, so
-    // this rounds as it does.
+    // `ShearRay::shear`, four lanes at a time: the same operations, so the same bits.
     let shear = |v: &[Vec4; 3]| {
         let z = v[kz] - oz;
         ((v[kx] - ox) - sx * z, (v[ky] - oy) - sy * z, sz * z)
