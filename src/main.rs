@@ -370,6 +370,7 @@ fn render(
                 "instanced_triangles": world.accel.instanced_triangle_count(),
                 "texels": world.texel_count(),
                 "accel_bytes": world.accel.heap_bytes(),
+                "instance_bytes": world.accel.instance_bytes(),
                 "instances": world.accel.instances.len(),
                 "peak_rss_bytes": peak_rss_bytes(),
                 "files": written,

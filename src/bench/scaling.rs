@@ -33,6 +33,8 @@ struct Row {
     peak_mib: f64,
     /// What the acceleration structure itself holds (meshes, BVHs, instances).
     accel_mib: f64,
+    /// Of that, the instances and the top level.
+    instance_bytes: f64,
     render_s: f64,
     ns_per_ray: f64,
 }
@@ -61,6 +63,7 @@ fn measure(bin: &Path, xml: &Path, kind: &'static str, instances: usize) -> Resu
         build_s: f("build_s"),
         peak_mib: f("peak_rss_bytes") / 1048576.0,
         accel_mib: f("accel_bytes") / 1048576.0,
+        instance_bytes: f("instance_bytes"),
         render_s: f("render_s"),
         ns_per_ray: f("render_s") / f("rays") * 1e9,
     };
@@ -85,7 +88,9 @@ pub fn run(sizes: &Sizes, out: &Path, bin: &Path) -> Result<()> {
     let all = measure(bin, &gen::forest(many, tris, &scenes, sizes.resolution)?, "instanced", many)?;
     let extra = (many.max(2) - 1) as f64;
     let per_instance_kib = (all.peak_mib - one.peak_mib) * 1024.0 / extra;
-    let per_instance_accel = (all.accel_mib - one.accel_mib) * 1048576.0 / extra;
+    // Placements only: the two scenes' mesh BVHs differ a little (one is built in world
+    // space, the other in object space), by more than the instances weigh.
+    let per_instance_accel = (all.instance_bytes - one.instance_bytes) / extra;
     rows.push(one);
     rows.push(all);
 

@@ -1,7 +1,8 @@
-//! The two-level acceleration structure. Each distinct mesh has one bottom-level CWBVH in
-//! its own object space, shared by every instance of it; spheres are instances of the unit
-//! sphere. The top level is a CWBVH over instance bounds, and its traversal carries each
-//! ray into instance space (obvhs' own TLAS helper does not transform rays). Meshes that
+//! The two-level acceleration structure. Each distinct mesh has one bottom-level BVH
+//! (`bvh8::Bvh8`) in its own object space, shared by every instance of it; spheres are
+//! instances of the unit sphere. The top level is an obvhs CWBVH over instance bounds,
+//! and its traversal carries each ray into instance space (obvhs' own TLAS helper does
+//! not transform rays). Meshes that
 //! no instance shares are flattened into one world-space mesh, which saves a level of
 //! traversal and the per-ray transform where there is nothing to share.
 
@@ -413,9 +414,12 @@ impl Accel {
     /// Bytes the acceleration structure holds: meshes once each, plus per instance its
     /// placement and the top level's share.
     pub fn heap_bytes(&self) -> usize {
-        self.meshes.iter().map(MeshGeometry::heap_bytes).sum::<usize>()
-            + std::mem::size_of_val(self.instances.as_slice())
-            + self.tlas.as_ref().map_or(0, bvh_bytes)
+        self.meshes.iter().map(MeshGeometry::heap_bytes).sum::<usize>() + self.instance_bytes()
+    }
+
+    /// Bytes for the placements alone: the instances and the top level over them.
+    pub fn instance_bytes(&self) -> usize {
+        std::mem::size_of_val(self.instances.as_slice()) + self.tlas.as_ref().map_or(0, bvh_bytes)
     }
 
     /// Triangles in the scene, every instance expanded.
