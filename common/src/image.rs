@@ -125,11 +125,13 @@ impl LdrImage {
     pub fn encode_png(&self) -> Result<Vec<u8>, String> {
         let mut out = Vec::new();
         // Fast deflate: the files are a little larger, the encode several times quicker, and
-        // a whole render of a small scene is otherwise dominated by it.
+        // a whole render of a small scene is otherwise dominated by it. The Sub filter
+        // rather than the adaptive choice among all five: on scienceTree's image 1.4–1.6
+        // against 2.1–2.4 ms, and a smaller file (195 against 198 KB).
         let enc = image::codecs::png::PngEncoder::new_with_quality(
             &mut out,
             image::codecs::png::CompressionType::Fast,
-            image::codecs::png::FilterType::Adaptive,
+            image::codecs::png::FilterType::Sub,
         );
         image::ImageEncoder::write_image(enc, &self.data, self.width, self.height, image::ExtendedColorType::Rgb8)
             .map_err(|e| e.to_string())?;

@@ -13,11 +13,17 @@ use rayon::prelude::*;
 /// background pulls the log-average down). Tested in tests/hdr.rs.
 pub const LOG_AVERAGE_DELTA: f64 = 1e-6;
 
-/// Rounds to nearest in [0, 255]; NaN maps to 0 (a float-to-int `as` sends NaN to 0).
-/// Branch-free, so that a whole image's conversion vectorises.
+/// Rounds to nearest in [0, 255]; NaN maps to 0 (`max` passes over NaN). Before the
+/// conversion the value lies in [0.5, 255.5], where truncating is flooring and nothing
+/// can overflow, so it needs no saturating `as`: without one a whole image's conversion
+/// vectorises (a 1440×720 image: 3.3–5.5 ms with it on one thread, 1.8–2.7 without).
 #[inline]
+// Not `clamp`: it keeps NaN, which the unchecked conversion must never see.
+#[allow(clippy::manual_clamp)]
 fn to_byte(v: f32) -> u8 {
-    (v.clamp(0.0, 255.0) + 0.5).floor() as u8
+    let c = v.max(0.0).min(255.0) + 0.5;
+    // SAFETY: c is finite and within [0.5, 255.5], so it fits an i32.
+    unsafe { c.to_int_unchecked::<i32>() as u8 }
 }
 
 /// Clamps radiance to [0, 255] and rounds, as the course's LDR images are written.
