@@ -1,10 +1,11 @@
 //! A mesh's bottom-level BVH: eight-wide nodes with float child boxes, walked nearest
 //! child first, over leaves of four triangles tested at once (`triangle::intersect_pack`).
 //! obvhs builds the binary tree (PLOC, reinsertion, leaves of up to four triangles by
-//! SAH); this module collapses it to eight wide, as Embree's BVH8 is laid out. Its CWBVH
-//! (quantised boxes, children visited in ray-octant order, one triangle per test) traced
-//! camera rays at ~0.65× Embree's rate; the float boxes cost no decoding, the distance
-//! order lets a closest-hit walk skip boxes beyond its hit, and a leaf is one test.
+//! SAH); this module collapses it to eight wide, as Embree's BVH8 is laid out. obvhs' own
+//! CWBVH (quantised boxes, children visited in ray-octant order, one triangle per test)
+//! traced camera rays at ~0.65× Embree's rate; here the float boxes cost no decoding, the
+//! distance order lets a closest-hit walk skip boxes beyond its hit, and a leaf is one
+//! test.
 
 use glam::Vec3A;
 use obvhs::aabb::Aabb;
@@ -60,7 +61,7 @@ impl Bvh8 {
         assert!(!tris.is_empty() && tris.len() == boxes.len());
         let bvh2 = build_bvh2(boxes, build_params(), &mut Duration::default());
         let mut out = Bvh8 { nodes: vec![EMPTY_NODE], packs: Vec::new(), ids: Vec::new() };
-        out.collapse(&bvh2, tris, 0, 0);
+        out.collapse(&bvh2, tris);
         out
     }
 
@@ -71,52 +72,59 @@ impl Bvh8 {
             + std::mem::size_of_val(self.ids.as_slice())
     }
 
-    /// Fills node `slot` from the subtree of binary node `at`: its children, opened
-    /// largest surface first until there are eight or only leaves remain.
-    fn collapse(&mut self, bvh2: &Bvh2, tris: &[[Vec3A; 3]], at: usize, slot: usize) {
+    /// Collapses the binary tree: each node takes its binary node's two children, opened
+    /// largest surface first until there are eight or only leaves remain. A loop over a
+    /// work list rather than recursion, since nothing bounds a binary tree's depth much.
+    fn collapse(&mut self, bvh2: &Bvh2, tris: &[[Vec3A; 3]]) {
         let n2 = &bvh2.nodes;
-        let mut kids = [0usize; 8];
-        let mut count = if n2[at].is_leaf() {
-            kids[0] = at; // a tree that is one leaf
-            1
-        } else {
-            kids[0] = n2[at].first_index as usize;
-            kids[1] = kids[0] + 1;
-            2
-        };
-        while count < 8 {
-            let widest = (0..count)
-                .filter(|&i| !n2[kids[i]].is_leaf())
-                .max_by(|&a, &b| n2[kids[a]].aabb.half_area().total_cmp(&n2[kids[b]].aabb.half_area()));
-            let Some(i) = widest else { break };
-            let first = n2[kids[i]].first_index as usize;
-            kids[i] = first;
-            kids[count] = first + 1;
-            count += 1;
-        }
-        let mut node = EMPTY_NODE;
-        for (lane, &k) in kids[..count].iter().enumerate() {
-            let b = &n2[k].aabb;
-            for a in 0..3 {
-                node.bounds[a][lane] = b.min[a];
-                node.bounds[a + 3][lane] = b.max[a];
-            }
-            node.child[lane] = if n2[k].is_leaf() {
-                let first = n2[k].first_index as usize;
-                let prims = &bvh2.primitive_indices[first..first + n2[k].prim_count as usize];
-                assert!(prims.len() <= 4, "obvhs made a leaf of {} triangles (asked for 4 at most)", prims.len());
-                let verts: Vec<[Vec3A; 3]> = prims.iter().map(|&p| tris[p as usize]).collect();
-                self.packs.push(TriPack::new(&verts));
-                self.ids.push(std::array::from_fn(|i| prims[i.min(prims.len() - 1)]));
-                LEAF | (self.packs.len() - 1) as u32
+        // Binary nodes waiting, each with the node it fills.
+        let mut work = vec![(0usize, 0usize)];
+        while let Some((at, slot)) = work.pop() {
+            let mut kids = [0usize; 8];
+            let mut count = if n2[at].is_leaf() {
+                kids[0] = at; // a tree that is one leaf
+                1
             } else {
-                self.nodes.push(EMPTY_NODE);
-                let index = self.nodes.len() - 1;
-                self.collapse(bvh2, tris, k, index);
-                index as u32
+                kids[0] = n2[at].first_index as usize;
+                kids[1] = kids[0] + 1;
+                2
             };
+            while count < 8 {
+                let widest = (0..count)
+                    .filter(|&i| !n2[kids[i]].is_leaf())
+                    .max_by(|&a, &b| n2[kids[a]].aabb.half_area().total_cmp(&n2[kids[b]].aabb.half_area()));
+                let Some(i) = widest else { break };
+                let first = n2[kids[i]].first_index as usize;
+                kids[i] = first;
+                kids[count] = first + 1;
+                count += 1;
+            }
+            let mut node = EMPTY_NODE;
+            for (lane, &k) in kids[..count].iter().enumerate() {
+                let b = &n2[k].aabb;
+                for a in 0..3 {
+                    node.bounds[a][lane] = b.min[a];
+                    node.bounds[a + 3][lane] = b.max[a];
+                }
+                node.child[lane] = if n2[k].is_leaf() {
+                    let first = n2[k].first_index as usize;
+                    let prims = &bvh2.primitive_indices[first..first + n2[k].prim_count as usize];
+                    assert!(prims.len() <= 4, "obvhs made a leaf of {} triangles (asked for 4 at most)", prims.len());
+                    let mut verts = [[Vec3A::ZERO; 3]; 4];
+                    for (v, &p) in verts.iter_mut().zip(prims) {
+                        *v = tris[p as usize];
+                    }
+                    self.packs.push(TriPack::new(&verts[..prims.len()]));
+                    self.ids.push(std::array::from_fn(|i| prims[i.min(prims.len() - 1)]));
+                    LEAF | (self.packs.len() - 1) as u32
+                } else {
+                    self.nodes.push(EMPTY_NODE);
+                    work.push((k, self.nodes.len() - 1));
+                    (self.nodes.len() - 1) as u32
+                };
+            }
+            self.nodes[slot] = node;
         }
-        self.nodes[slot] = node;
     }
 
     /// The closest hit along o + t·d for t in (0, tmax). With `CULL_BACK`, triangles met
