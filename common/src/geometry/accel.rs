@@ -6,7 +6,7 @@
 //! no instance shares are flattened into one world-space mesh, which saves a level of
 //! traversal and the per-ray transform where there is nothing to share.
 
-use glam::{Affine3A, Mat3A, Vec2, Vec3A};
+use glam::{Affine3A, Mat3A, Vec2, Vec3, Vec3A};
 use obvhs::aabb::Aabb;
 use obvhs::cwbvh::builder::build_cwbvh;
 use obvhs::cwbvh::CwBvh;
@@ -31,6 +31,11 @@ pub struct MeshGeometry {
     pub uvs: Option<Vec<Vec2>>,
     /// Per triangle: material index << 1 | smooth flag.
     pub tri_flags: Vec<u32>,
+    /// Per triangle: its unit geometric normal, (p1 − p0) × (p2 − p0) normalised, read at
+    /// every hit of an untransformed instance instead of computed: the cross product and
+    /// the square root lay on the path from one hit to the next ray (4% of a scienceTree
+    /// or bunny render). Three floats rather than an aligned four: 12 bytes a triangle.
+    face_normals: Vec<Vec3>,
     pub bounds: Aabb,
 }
 
@@ -52,7 +57,14 @@ impl MeshGeometry {
                 corners.iter().map(|&[a, b, c]| padded(Aabb::new(a.min(b).min(c), a.max(b).max(c)))).collect();
             Bvh8::build(&corners, &boxes)
         });
-        MeshGeometry { bvh, positions, triangles, normals, uvs, tri_flags, bounds }
+        let face_normals = triangles
+            .iter()
+            .map(|t| {
+                let [p0, p1, p2] = t.map(|i| positions[i as usize]);
+                Vec3::from((p1 - p0).cross(p2 - p0).normalize_or(Vec3A::Z))
+            })
+            .collect();
+        MeshGeometry { bvh, positions, triangles, normals, uvs, tri_flags, face_normals, bounds }
     }
 
     pub fn triangle_count(&self) -> usize {
@@ -69,6 +81,7 @@ impl MeshGeometry {
             + self.normals.as_deref().map_or(0, vec)
             + self.uvs.as_deref().map_or(0, vec)
             + vec(&self.tri_flags)
+            + vec(&self.face_normals)
             + self.bvh.as_ref().map_or(0, Bvh8::heap_bytes)
     }
 
@@ -323,7 +336,6 @@ impl Accel {
                 let [b0, b1, b2] = hit.local;
                 let [p0, p1, p2] = tri.map(|i| g.positions[i as usize]);
                 let local = p0 * b0 + p1 * b1 + p2 * b2;
-                let ng_obj = (p1 - p0).cross(p2 - p0);
                 let to_world = |n: Vec3A| {
                     if inst.identity {
                         n.normalize_or(Vec3A::Z)
@@ -331,7 +343,11 @@ impl Accel {
                         (inst.normal_to_world * n).normalize_or(Vec3A::Z)
                     }
                 };
-                let ng = to_world(ng_obj);
+                let ng = if inst.identity {
+                    Vec3A::from(g.face_normals[hit.primitive as usize])
+                } else {
+                    to_world((p1 - p0).cross(p2 - p0))
+                };
                 let flags = g.tri_flags[hit.primitive as usize];
                 let ns = match (&g.normals, flags & 1) {
                     (Some(n), 1) => {
