@@ -27,7 +27,8 @@ struct Node {
     /// Rows 0–2: the children's minimum x, y, z; rows 3–5: their maximum. An empty slot
     /// has min +∞ and max −∞, which no ray enters.
     bounds: [[f32; 8]; 6],
-    /// Per child: a node's index, or `LEAF` | a pack's index.
+    /// Per child: a node's index, or `LEAF` | a pack's index. An empty slot refers to
+    /// pack 0: a ray with a NaN in it enters every box, and must not enter the root again.
     child: [u32; 8],
 }
 
@@ -40,7 +41,7 @@ const EMPTY_NODE: Node = Node {
         [f32::NEG_INFINITY; 8],
         [f32::NEG_INFINITY; 8],
     ],
-    child: [0; 8],
+    child: [LEAF; 8],
 };
 
 #[derive(Debug)]
@@ -423,6 +424,27 @@ mod tests {
         let h = bvh.closest::<false>(vec3a(0.25, 0.25, 2.0), vec3a(0.0, 0.0, -1.0), f32::INFINITY).unwrap();
         assert_eq!((h.0, h.1), (2.0, 0));
         assert!(bvh.closest::<false>(vec3a(0.25, 0.25, 2.0), vec3a(0.0, 0.0, 1.0), f32::INFINITY).is_none());
+    }
+
+    /// A ray with a NaN in it (a degenerate normalisation upstream) enters every box; the
+    /// walk still ends, and finds nothing. (When empty slots led back to the root it never
+    /// ended: the walk runs on a thread so that such a loop fails the test, not hangs it.)
+    #[test]
+    fn rays_with_nans_end_without_a_hit() {
+        let (done, finished) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut next = test_rng(0xbad_f00d);
+            let tris = soup(&mut next, 500);
+            let bvh = Bvh8::build(&tris, &boxes(&tris));
+            let nan = f32::NAN;
+            let rays =
+                [(Vec3A::ZERO, vec3a(nan, 0.0, 1.0)), (Vec3A::splat(nan), Vec3A::Z), (Vec3A::ZERO, Vec3A::splat(nan))];
+            let found = rays
+                .map(|(o, d)| (bvh.closest::<false>(o, d, f32::INFINITY).is_some(), bvh.occluded(o, d, f32::INFINITY)));
+            done.send(found).unwrap();
+        });
+        let found = finished.recv_timeout(std::time::Duration::from_secs(20)).expect("a walk did not end");
+        assert_eq!(found, [(false, false); 3]);
     }
 
     /// The AVX2 node test (where built) gives the scalar one's mask and distances.
