@@ -60,9 +60,9 @@ pub struct World {
 /// The frame the world is built in: the file's coordinates moved so that the first
 /// camera is at the origin, and scaled by a power of two so that the scene spans at
 /// least `MIN_EXTENT` units. Both keep hit points precise: far from the file's origin,
-/// coordinates would round to the ulps of their distance from it; and absolute
-/// thresholds (obvhs' CWBVH traversal skips boxes nearer than 1e-4) would eat small
-/// scenes. A power of two changes no bit of any number's mantissa, so the image of a
+/// coordinates would round to the ulps of their distance from it; and any absolute
+/// threshold (a BVH walk that skips boxes nearer than 1e-4, as obvhs' own does) would
+/// eat small scenes. A power of two changes no bit of any number's mantissa, so the image of a
 /// scene that needs no scaling is the same bit for bit (the stability suite checks it).
 /// Lights, epsilons, absorption and lenses are converted with the geometry
 /// (`SceneDesc::relocated`), so radiance is unchanged.

@@ -1,29 +1,22 @@
 //! The two-level acceleration structure. Each distinct mesh has one bottom-level BVH
 //! (`bvh8::Bvh8`) in its own object space, shared by every instance of it; spheres are
-//! instances of the unit sphere. The top level is an obvhs CWBVH over instance bounds,
-//! and its traversal carries each ray into instance space (obvhs' own TLAS helper does
-//! not transform rays). Meshes that
+//! instances of the unit sphere. The top level is a `Bvh8` over instance bounds, a leaf
+//! an instance, and its leaf test carries each ray into instance space. Meshes that
 //! no instance shares are flattened into one world-space mesh, which saves a level of
 //! traversal and the per-ray transform where there is nothing to share.
 
 use glam::{Affine3A, Mat3A, Vec2, Vec3, Vec3A};
 use obvhs::aabb::Aabb;
-use obvhs::cwbvh::builder::build_cwbvh;
-use obvhs::cwbvh::CwBvh;
-use obvhs::ray::Ray;
-use obvhs::BvhBuildParams;
-use std::time::Duration;
 
-use super::bvh8::Bvh8;
+use super::bvh8::{Bvh8, MeshBvh};
 use super::sphere::intersect_unit;
-use super::traversal;
 use crate::texture::TexPoint;
 
 /// Triangle geometry with its BVH. Triangle data is stored in BVH leaf order.
 #[derive(Debug)]
 pub struct MeshGeometry {
     /// The BVH, which holds its own copy of the triangles' vertices in leaf order.
-    bvh: Option<Bvh8>,
+    bvh: Option<MeshBvh>,
     pub positions: Vec<Vec3A>,
     pub triangles: Vec<[u32; 3]>,
     /// Per-vertex shading normals, present when any triangle is smooth-shaded.
@@ -55,7 +48,7 @@ impl MeshGeometry {
             let corners: Vec<[Vec3A; 3]> = triangles.iter().map(|t| t.map(|i| positions[i as usize])).collect();
             let boxes: Vec<Aabb> =
                 corners.iter().map(|&[a, b, c]| padded(Aabb::new(a.min(b).min(c), a.max(b).max(c)))).collect();
-            Bvh8::build(&corners, &boxes)
+            MeshBvh::over_triangles(&corners, &boxes)
         });
         let face_normals = triangles
             .iter()
@@ -82,7 +75,7 @@ impl MeshGeometry {
             + self.uvs.as_deref().map_or(0, vec)
             + vec(&self.tri_flags)
             + vec(&self.face_normals)
-            + self.bvh.as_ref().map_or(0, Bvh8::heap_bytes)
+            + self.bvh.as_ref().map_or(0, MeshBvh::heap_bytes)
     }
 
     /// Closest hit: (t, triangle index, barycentrics). With `CULL_BACK`, triangles the
@@ -196,7 +189,10 @@ pub struct SurfacePoint {
 pub struct Accel {
     pub meshes: Vec<MeshGeometry>,
     pub instances: Vec<Instance>,
-    tlas: Option<CwBvh>,
+    /// Over the instances' bounds, a leaf an instance: each keeps its own box in its
+    /// node, so that a ray tests only the instances whose boxes it enters (leaves of
+    /// four traced the 100,000-tree forest 10–30% slower).
+    tlas: Option<Bvh8<u32>>,
     pub bounds: Aabb,
 }
 
@@ -214,8 +210,7 @@ impl Accel {
         for b in &boxes {
             bounds = bounds.union(b);
         }
-        let tlas =
-            (!boxes.is_empty()).then(|| build_cwbvh(&boxes, BvhBuildParams::medium_build(), &mut Duration::default()));
+        let tlas = (!boxes.is_empty()).then(|| Bvh8::build(&boxes, 1, |ids| ids[0]));
         Accel { meshes, instances, tlas, bounds }
     }
 
@@ -284,17 +279,10 @@ impl Accel {
         if self.instances.len() == 1 {
             return self.hit_instance::<CULL_BACK>(0, o, d, tmax, time);
         }
-        let mut best: Option<Hit> = None;
-        traversal::closest(tlas, bvh_ray(o, d, tmax), |r, id| {
-            match self.hit_instance::<CULL_BACK>(tlas.primitive_indices[id], o, d, r.tmax, time) {
-                Some(h) => {
-                    best = Some(h);
-                    h.t
-                }
-                None => f32::INFINITY,
-            }
+        let hit = tlas.walk::<false, _>(o, d, tmax, |&id, tmax| {
+            self.hit_instance::<CULL_BACK>(id, o, d, tmax, time).map(|h| (h.t, h))
         });
-        best
+        hit.map(|(_, h)| h)
     }
 
     /// Whether anything lies along o + t·d for t in (0, tmax); stops at the first hit.
@@ -310,13 +298,9 @@ impl Accel {
         if self.instances.len() == 1 {
             return self.occludes(0, o, d, tmax, time);
         }
-        traversal::any(tlas, bvh_ray(o, d, tmax), |r, id| {
-            if self.occludes(tlas.primitive_indices[id], o, d, r.tmax, time) {
-                0.0
-            } else {
-                f32::INFINITY
-            }
-        })
+        let hit =
+            tlas.walk::<true, _>(o, d, tmax, |&id, tmax| self.occludes(id, o, d, tmax, time).then_some((0.0, ())));
+        hit.is_some()
     }
 
     /// World-space position, normals, uv and material of a hit.
@@ -435,7 +419,7 @@ impl Accel {
 
     /// Bytes for the placements alone: the instances and the top level over them.
     pub fn instance_bytes(&self) -> usize {
-        std::mem::size_of_val(self.instances.as_slice()) + self.tlas.as_ref().map_or(0, bvh_bytes)
+        std::mem::size_of_val(self.instances.as_slice()) + self.tlas.as_ref().map_or(0, Bvh8::heap_bytes)
     }
 
     /// Triangles in the scene, every instance expanded.
@@ -450,15 +434,6 @@ impl Accel {
     }
 }
 
-/// The ray obvhs traverses. A direction component of −0.0 is made +0.0: obvhs picks a
-/// ray's octant by `d < 0` (false for −0.0) but inverts it by its sign bit (−1/ε), and
-/// the disagreement makes every box look missed; reflections of axis-aligned rays give
-/// −0.0 readily.
-#[inline(always)]
-fn bvh_ray(o: Vec3A, d: Vec3A, tmax: f32) -> Ray {
-    Ray::new(o, d + Vec3A::ZERO, 0.0, tmax)
-}
-
 /// Spherical coordinates of an object-space point on the unit sphere, as the course
 /// maps textures onto spheres: u from the azimuth about y, v from the polar angle.
 pub fn sphere_uv(local: Vec3A) -> Vec2 {
@@ -466,10 +441,6 @@ pub fn sphere_uv(local: Vec3A) -> Vec2 {
         (-local.z).atan2(local.x) * 0.5 / std::f32::consts::PI + 0.5,
         local.y.clamp(-1.0, 1.0).acos() / std::f32::consts::PI,
     )
-}
-
-fn bvh_bytes(b: &CwBvh) -> usize {
-    std::mem::size_of_val(b.nodes.as_slice()) + std::mem::size_of_val(b.primitive_indices.as_slice())
 }
 
 /// A box grown by a few ulps of its coordinates: the BVH's slab tests round, and a flat
@@ -616,6 +587,42 @@ mod tests {
         assert!((sp.p.y - 2.0).abs() < 1e-4, "top face of the scaled cube at y=2: {}", sp.p);
         assert!((sp.ng.dot(vec3a(0.0, 1.0, 0.0)).abs() - 1.0).abs() < 1e-5);
         assert_eq!(sp.material, 1);
+    }
+
+    /// The top level finds what testing every instance finds: 400 spheres and boxes
+    /// scattered, scaled and rotated, and random rays (some axis-parallel).
+    #[test]
+    fn the_top_level_finds_what_testing_every_instance_finds() {
+        let mut next = crate::geometry::test_rng(0x7_1a5);
+        let instances: Vec<Instance> = (0..400)
+            .map(|k| {
+                let m = Affine3A::from_scale_rotation_translation(
+                    Vec3::splat(1.0 + 2.0 * next()),
+                    glam::Quat::from_rotation_y(next() * 6.0),
+                    Vec3::new(next(), next(), next()) * 40.0 - 20.0,
+                );
+                let shape = if k % 2 == 0 { InstanceShape::Sphere } else { InstanceShape::Mesh(0) };
+                Instance::new(shape, Some(0), m)
+            })
+            .collect();
+        let accel = Accel::new(vec![cube()], instances);
+        let mut hits = 0;
+        for k in 0..3000 {
+            let o = vec3a(next(), next(), next()) * 60.0 - 30.0;
+            let mut d = vec3a(next(), next(), next()) * 2.0 - 1.0;
+            if k % 4 == 0 {
+                d.y = 0.0;
+            }
+            let tmax = if k % 3 == 0 { 15.0 } else { f32::INFINITY };
+            let expect = (0..accel.instances.len() as u32)
+                .filter_map(|i| accel.hit_instance::<false>(i, o, d, tmax, 0.0))
+                .min_by(|a, b| a.t.total_cmp(&b.t));
+            let found = accel.closest(o, d, tmax);
+            assert_eq!(found.map(|h| (h.instance, h.t)), expect.map(|h| (h.instance, h.t)), "o {o} d {d}");
+            assert_eq!(accel.occluded(o, d, tmax), expect.is_some());
+            hits += found.is_some() as u32;
+        }
+        assert!(hits > 600, "{hits} hits");
     }
 
     #[test]

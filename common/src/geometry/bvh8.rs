@@ -1,11 +1,11 @@
-//! A mesh's bottom-level BVH: eight-wide nodes with float child boxes, walked nearest
-//! child first, over leaves of four triangles tested at once (`triangle::intersect_pack`).
-//! obvhs builds the binary tree (PLOC, reinsertion, leaves of up to four triangles by
-//! SAH); this module collapses it to eight wide, as Embree's BVH8 is laid out. obvhs' own
-//! CWBVH (quantised boxes, children visited in ray-octant order, one triangle per test)
-//! traced camera rays at ~0.65× Embree's rate; here the float boxes cost no decoding, the
-//! distance order lets a closest-hit walk skip boxes beyond its hit, and a leaf is one
-//! test.
+//! Eight-wide BVHs with float child boxes, walked nearest child first: a mesh's, over
+//! leaves of four triangles tested at once (`triangle::intersect_pack`), and the top
+//! level's, over leaves of one instance each. obvhs builds the binary tree (PLOC,
+//! reinsertion, leaves of up to four triangles by SAH); this module collapses it to
+//! eight wide, as Embree's BVH8 is laid out. obvhs' own CWBVH (quantised boxes, children
+//! visited in ray-octant order, one primitive per test) traced camera rays at ~0.65×
+//! Embree's rate; here the float boxes cost no decoding, the distance order lets a
+//! closest-hit walk skip boxes beyond its hit, and a mesh's leaf is one test.
 
 use glam::Vec3A;
 use obvhs::aabb::Aabb;
@@ -17,7 +17,7 @@ use std::time::Duration;
 
 use super::triangle::{intersect_pack, ShearRay, TriPack};
 
-/// A child reference with this bit set is a leaf: the rest is its pack's index.
+/// A child reference with this bit set is a leaf: the rest is its index in `leaves`.
 const LEAF: u32 = 1 << 31;
 
 /// Eight child boxes, a lane each, and what they hold.
@@ -27,8 +27,8 @@ struct Node {
     /// Rows 0–2: the children's minimum x, y, z; rows 3–5: their maximum. An empty slot
     /// has min +∞ and max −∞, which no ray enters.
     bounds: [[f32; 8]; 6],
-    /// Per child: a node's index, or `LEAF` | a pack's index. An empty slot refers to
-    /// pack 0: a ray with a NaN in it enters every box, and must not enter the root again.
+    /// Per child: a node's index, or `LEAF` | a leaf's index. An empty slot refers to
+    /// leaf 0: a ray with a NaN in it enters every box, and must not enter the root again.
     child: [u32; 8],
 }
 
@@ -44,39 +44,50 @@ const EMPTY_NODE: Node = Node {
     child: [LEAF; 8],
 };
 
+/// An eight-wide BVH whose leaves are `L`s.
 #[derive(Debug)]
-pub struct Bvh8 {
+pub struct Bvh8<L> {
     nodes: Vec<Node>,
-    packs: Vec<TriPack>,
-    /// Per pack and lane: the triangle's index in the mesh.
-    ids: Vec<[u32; 4]>,
+    leaves: Vec<L>,
 }
 
-/// What a closest-hit walk found: distance, triangle index and barycentrics.
+/// A mesh's leaf: up to four triangles, and their indices in the mesh (a leaf of fewer
+/// repeats its first in both).
+#[derive(Debug)]
+pub struct TriLeaf {
+    pack: TriPack,
+    ids: [u32; 4],
+}
+
+/// A mesh's BVH.
+pub type MeshBvh = Bvh8<TriLeaf>;
+
+/// What a closest-hit walk of a mesh found: distance, triangle index and barycentrics.
 pub type MeshHit = (f32, u32, [f32; 3]);
 
-impl Bvh8 {
-    /// Builds over `tris` (at least one), whose boxes `boxes` are padded as the node test
-    /// needs (see `accel::padded`).
-    pub fn build(tris: &[[Vec3A; 3]], boxes: &[Aabb]) -> Bvh8 {
-        assert!(!tris.is_empty() && tris.len() == boxes.len());
-        let bvh2 = build_bvh2(boxes, build_params(), &mut Duration::default());
-        let mut out = Bvh8 { nodes: vec![EMPTY_NODE], packs: Vec::new(), ids: Vec::new() };
-        out.collapse(&bvh2, tris);
+impl<L> Bvh8<L> {
+    /// Builds over primitives whose boxes are `boxes` (at least one), padded as the node
+    /// test needs (see `accel::padded`); `leaf` makes a leaf of one to `per_leaf` (at
+    /// most four) primitives' indices.
+    pub fn build(boxes: &[Aabb], per_leaf: u32, leaf: impl FnMut(&[u32]) -> L) -> Bvh8<L> {
+        assert!(!boxes.is_empty(), "a BVH over nothing");
+        assert!((1..=4).contains(&per_leaf));
+        let params = BvhBuildParams { max_prims_per_leaf: per_leaf, ..BvhBuildParams::medium_build() };
+        let bvh2 = build_bvh2(boxes, params, &mut Duration::default());
+        let mut out = Bvh8 { nodes: vec![EMPTY_NODE], leaves: Vec::new() };
+        out.collapse(&bvh2, leaf);
         out
     }
 
     /// Bytes on the heap.
     pub fn heap_bytes(&self) -> usize {
-        std::mem::size_of_val(self.nodes.as_slice())
-            + std::mem::size_of_val(self.packs.as_slice())
-            + std::mem::size_of_val(self.ids.as_slice())
+        std::mem::size_of_val(self.nodes.as_slice()) + std::mem::size_of_val(self.leaves.as_slice())
     }
 
     /// Collapses the binary tree: each node takes its binary node's two children, opened
     /// largest surface first until there are eight or only leaves remain. A loop over a
     /// work list rather than recursion, since nothing bounds a binary tree's depth much.
-    fn collapse(&mut self, bvh2: &Bvh2, tris: &[[Vec3A; 3]]) {
+    fn collapse(&mut self, bvh2: &Bvh2, mut leaf: impl FnMut(&[u32]) -> L) {
         let n2 = &bvh2.nodes;
         // Binary nodes waiting, each with the node it fills.
         let mut work = vec![(0usize, 0usize)];
@@ -110,14 +121,9 @@ impl Bvh8 {
                 node.child[lane] = if n2[k].is_leaf() {
                     let first = n2[k].first_index as usize;
                     let prims = &bvh2.primitive_indices[first..first + n2[k].prim_count as usize];
-                    assert!(prims.len() <= 4, "obvhs made a leaf of {} triangles (asked for 4 at most)", prims.len());
-                    let mut verts = [[Vec3A::ZERO; 3]; 4];
-                    for (v, &p) in verts.iter_mut().zip(prims) {
-                        *v = tris[p as usize];
-                    }
-                    self.packs.push(TriPack::new(&verts[..prims.len()]));
-                    self.ids.push(std::array::from_fn(|i| prims[i.min(prims.len() - 1)]));
-                    LEAF | (self.packs.len() - 1) as u32
+                    assert!((1..=4).contains(&prims.len()), "obvhs made a leaf of {} primitives", prims.len());
+                    self.leaves.push(leaf(prims));
+                    LEAF | (self.leaves.len() - 1) as u32
                 } else {
                     self.nodes.push(EMPTY_NODE);
                     work.push((k, self.nodes.len() - 1));
@@ -128,26 +134,20 @@ impl Bvh8 {
         }
     }
 
-    /// The closest hit along o + t·d for t in (0, tmax). With `CULL_BACK`, triangles met
-    /// from behind are passed through.
+    /// Walks the boxes along o + t·d for t in [0, tmax], nearest first. `test(leaf,
+    /// tmax)` returns the leaf's closest hit within (0, tmax), if any; its distance then
+    /// bounds the rest of the walk. With `ANY` the walk stops at the first hit.
     #[inline(always)]
-    pub fn closest<const CULL_BACK: bool>(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<MeshHit> {
-        self.walk::<false, CULL_BACK>(o, d, tmax)
-    }
-
-    /// Whether any triangle lies along o + t·d for t in (0, tmax); stops at the first.
-    #[inline(always)]
-    pub fn occluded(&self, o: Vec3A, d: Vec3A, tmax: f32) -> bool {
-        self.walk::<true, false>(o, d, tmax).is_some()
-    }
-
-    #[inline(always)]
-    fn walk<const ANY: bool, const CULL_BACK: bool>(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<MeshHit> {
+    pub fn walk<const ANY: bool, H>(
+        &self,
+        o: Vec3A,
+        d: Vec3A,
+        tmax: f32,
+        mut test: impl FnMut(&L, f32) -> Option<(f32, H)>,
+    ) -> Option<(f32, H)> {
         let ray = NodeRay::new(o, d);
         let mut tmax = tmax;
         let mut best = None;
-        // Built at the first leaf: a ray that misses every box never needs it.
-        let mut shear: Option<ShearRay> = None;
         let mut stack = Stack::new();
         let mut at = 0u32;
         loop {
@@ -185,16 +185,14 @@ impl Bvh8 {
                     continue;
                 }
             } else {
-                let pack = (at & !LEAF) as usize;
-                let sr = shear.get_or_insert_with(|| ShearRay::new(o, d));
-                // SAFETY: leaf references are built by `collapse`, in bounds of `packs`.
-                let tris = unsafe { self.packs.get_unchecked(pack) };
-                if let Some((lane, h)) = intersect_pack::<CULL_BACK>(sr, tris, tmax) {
-                    let hit = (h.t, self.ids[pack][lane], h.b);
+                // SAFETY: leaf references are built by `collapse`, in bounds of `leaves`
+                // (an empty slot's refers to leaf 0, and there is always one).
+                let leaf = unsafe { self.leaves.get_unchecked((at & !LEAF) as usize) };
+                if let Some(hit) = test(leaf, tmax) {
                     if ANY {
                         return Some(hit);
                     }
-                    tmax = h.t;
+                    tmax = hit.0;
                     best = Some(hit);
                 }
             }
@@ -210,10 +208,46 @@ impl Bvh8 {
     }
 }
 
-/// Binary tree for collapsing: obvhs' medium build, with leaves of at most four
-/// triangles, a pack's worth.
-fn build_params() -> BvhBuildParams {
-    BvhBuildParams { max_prims_per_leaf: 4, ..BvhBuildParams::medium_build() }
+impl MeshBvh {
+    /// A mesh's BVH over `tris` (at least one), whose boxes `boxes` are padded as the
+    /// node test needs.
+    pub fn over_triangles(tris: &[[Vec3A; 3]], boxes: &[Aabb]) -> MeshBvh {
+        assert_eq!(tris.len(), boxes.len());
+        Bvh8::build(boxes, 4, |prims| {
+            let mut verts = [[Vec3A::ZERO; 3]; 4];
+            for (v, &p) in verts.iter_mut().zip(prims) {
+                *v = tris[p as usize];
+            }
+            TriLeaf {
+                pack: TriPack::new(&verts[..prims.len()]),
+                ids: std::array::from_fn(|i| prims[i.min(prims.len() - 1)]),
+            }
+        })
+    }
+
+    /// The closest hit along o + t·d for t in (0, tmax). With `CULL_BACK`, triangles met
+    /// from behind are passed through.
+    #[inline(always)]
+    pub fn closest<const CULL_BACK: bool>(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<MeshHit> {
+        self.triangles::<false, CULL_BACK>(o, d, tmax)
+    }
+
+    /// Whether any triangle lies along o + t·d for t in (0, tmax); stops at the first.
+    #[inline(always)]
+    pub fn occluded(&self, o: Vec3A, d: Vec3A, tmax: f32) -> bool {
+        self.triangles::<true, false>(o, d, tmax).is_some()
+    }
+
+    #[inline(always)]
+    fn triangles<const ANY: bool, const CULL_BACK: bool>(&self, o: Vec3A, d: Vec3A, tmax: f32) -> Option<MeshHit> {
+        // Built at the first leaf: a ray that misses every box never needs it.
+        let mut shear: Option<ShearRay> = None;
+        let hit = self.walk::<ANY, _>(o, d, tmax, |leaf, tmax| {
+            let sr = shear.get_or_insert_with(|| ShearRay::new(o, d));
+            intersect_pack::<CULL_BACK>(sr, &leaf.pack, tmax).map(|(lane, h)| (h.t, (leaf.ids[lane], h.b)))
+        });
+        hit.map(|(t, (id, b))| (t, id, b))
+    }
 }
 
 /// The node test's per-ray constants.
@@ -389,7 +423,7 @@ mod tests {
     fn walks_find_what_testing_every_triangle_finds() {
         let mut next = test_rng(0x0dd_b1a5);
         let tris = soup(&mut next, 3000);
-        let bvh = Bvh8::build(&tris, &boxes(&tris));
+        let bvh = MeshBvh::over_triangles(&tris, &boxes(&tris));
         let (mut hits, mut culled) = (0, 0);
         for k in 0..4000 {
             let o = vec3a(next(), next(), next()) * 30.0 - 15.0;
@@ -420,7 +454,7 @@ mod tests {
     #[test]
     fn a_single_triangle_is_a_tree() {
         let t = [[vec3a(0.0, 0.0, 0.0), vec3a(1.0, 0.0, 0.0), vec3a(0.0, 1.0, 0.0)]];
-        let bvh = Bvh8::build(&t, &boxes(&t));
+        let bvh = MeshBvh::over_triangles(&t, &boxes(&t));
         let h = bvh.closest::<false>(vec3a(0.25, 0.25, 2.0), vec3a(0.0, 0.0, -1.0), f32::INFINITY).unwrap();
         assert_eq!((h.0, h.1), (2.0, 0));
         assert!(bvh.closest::<false>(vec3a(0.25, 0.25, 2.0), vec3a(0.0, 0.0, 1.0), f32::INFINITY).is_none());
@@ -435,7 +469,7 @@ mod tests {
         std::thread::spawn(move || {
             let mut next = test_rng(0xbad_f00d);
             let tris = soup(&mut next, 500);
-            let bvh = Bvh8::build(&tris, &boxes(&tris));
+            let bvh = MeshBvh::over_triangles(&tris, &boxes(&tris));
             let nan = f32::NAN;
             let rays =
                 [(Vec3A::ZERO, vec3a(nan, 0.0, 1.0)), (Vec3A::splat(nan), Vec3A::Z), (Vec3A::ZERO, Vec3A::splat(nan))];
@@ -452,7 +486,7 @@ mod tests {
     fn node_test_lanes_match_the_scalar_test() {
         let mut next = test_rng(0x5ca1_ab1e);
         let tris = soup(&mut next, 2000);
-        let bvh = Bvh8::build(&tris, &boxes(&tris));
+        let bvh = MeshBvh::over_triangles(&tris, &boxes(&tris));
         for k in 0..500 {
             let o = vec3a(next(), next(), next()) * 30.0 - 15.0;
             let mut d = vec3a(next(), next(), next()) * 2.0 - 1.0;

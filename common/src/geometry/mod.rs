@@ -5,7 +5,6 @@ pub mod accel;
 pub mod bvh8;
 pub mod offset;
 pub mod sphere;
-pub mod traversal;
 pub mod triangle;
 
 pub use accel::{Accel, Hit, Instance, InstanceShape, MeshGeometry, SurfacePoint};
