@@ -12,10 +12,9 @@ use super::bvh8::{Bvh8, MeshBvh};
 use super::sphere::intersect_unit;
 use crate::texture::TexPoint;
 
-/// Triangle geometry with its BVH. Triangle data is stored in BVH leaf order.
+/// Triangle geometry with its BVH (which keeps its own copy of the vertices, in leaf order).
 #[derive(Debug)]
 pub struct MeshGeometry {
-    /// The BVH, which holds its own copy of the triangles' vertices in leaf order.
     bvh: Option<MeshBvh>,
     pub positions: Vec<Vec3A>,
     pub triangles: Vec<[u32; 3]>,
