@@ -75,7 +75,7 @@ impl<L> Bvh8<L> {
         let params = BvhBuildParams { max_prims_per_leaf: per_leaf, ..BvhBuildParams::medium_build() };
         let bvh2 = build_bvh2(boxes, params, &mut Duration::default());
         let mut out = Bvh8 { nodes: vec![EMPTY_NODE], leaves: Vec::new() };
-        out.collapse(&bvh2, leaf);
+        out.collapse(&bvh2, per_leaf as usize, leaf);
         out
     }
 
@@ -87,7 +87,7 @@ impl<L> Bvh8<L> {
     /// Collapses the binary tree: each node takes its binary node's two children, opened
     /// largest surface first until there are eight or only leaves remain. A loop over a
     /// work list rather than recursion, since nothing bounds a binary tree's depth much.
-    fn collapse(&mut self, bvh2: &Bvh2, mut leaf: impl FnMut(&[u32]) -> L) {
+    fn collapse(&mut self, bvh2: &Bvh2, per_leaf: usize, mut leaf: impl FnMut(&[u32]) -> L) {
         let n2 = &bvh2.nodes;
         // Binary nodes waiting, each with the node it fills.
         let mut work = vec![(0usize, 0usize)];
@@ -121,7 +121,12 @@ impl<L> Bvh8<L> {
                 node.child[lane] = if n2[k].is_leaf() {
                     let first = n2[k].first_index as usize;
                     let prims = &bvh2.primitive_indices[first..first + n2[k].prim_count as usize];
-                    assert!((1..=4).contains(&prims.len()), "obvhs made a leaf of {} primitives", prims.len());
+                    // A leaf larger than asked would lose primitives in `leaf`.
+                    assert!(
+                        (1..=per_leaf).contains(&prims.len()),
+                        "obvhs made a leaf of {} primitives (asked for {per_leaf} at most)",
+                        prims.len()
+                    );
                     self.leaves.push(leaf(prims));
                     LEAF | (self.leaves.len() - 1) as u32
                 } else {
