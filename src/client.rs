@@ -1,13 +1,14 @@
 //! Farm commands of the command line: submit a scene (with every file it references) to a
-//! server, poll jobs, fetch results, cancel.
+//! server, poll jobs, fetch results, cancel and delete. Answers are read as the REST
+//! contract's types (`tessera_common::rest`), the same the server writes.
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Subcommand};
-use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 use ureq::unversioned::multipart::{Form, Part};
 
+use tessera_common::rest::{ErrorBody, JobPage, JobState, JobView, SubmitAnswer};
 use tessera_common::scene::assets::referenced_files;
 
 #[derive(Args, Clone)]
@@ -48,8 +49,14 @@ pub enum FarmCommand {
         #[command(flatten)]
         server: ServerArg,
     },
-    /// Cancel a job.
+    /// Cancel a queued or running job.
     Cancel {
+        job: String,
+        #[command(flatten)]
+        server: ServerArg,
+    },
+    /// Delete a job with its files (an active job is cancelled first).
+    Delete {
         job: String,
         #[command(flatten)]
         server: ServerArg,
@@ -64,26 +71,28 @@ fn agent() -> ureq::Agent {
         .into()
 }
 
-fn read_answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>, what: &str) -> Result<Vec<u8>> {
+/// The status and body of an answer; an error status becomes an error carrying the
+/// server's message.
+fn read_answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>, what: &str) -> Result<(u16, Vec<u8>)> {
     let mut r = r.with_context(|| format!("{what}: cannot reach the server"))?;
     let status = r.status().as_u16();
     let body = r.body_mut().with_config().limit(u64::MAX).read_to_vec()?;
     if !(200..300).contains(&status) {
-        let msg = serde_json::from_slice::<Value>(&body)
-            .ok()
-            .and_then(|v| v["error"]["message"].as_str().map(String::from))
-            .unwrap_or_else(|| String::from_utf8_lossy(&body).into_owned());
+        let msg = serde_json::from_slice::<ErrorBody>(&body)
+            .map(|e| e.error.message)
+            .unwrap_or_else(|_| String::from_utf8_lossy(&body).into_owned());
         bail!("{what}: the server answered {status}: {msg}");
     }
-    Ok(body)
+    Ok((status, body))
 }
 
-fn get_json(url: &str) -> Result<Value> {
-    Ok(serde_json::from_slice(&read_answer(agent().get(url).call(), url)?)?)
+fn get_json<T: serde::de::DeserializeOwned>(url: &str) -> Result<T> {
+    let (_, body) = read_answer(agent().get(url).call(), url)?;
+    serde_json::from_slice(&body).with_context(|| format!("{url}: the answer is not what this client expects"))
 }
 
 /// Uploads a scene with every file it references; returns the job's JSON answer.
-pub fn submit(server: &str, scene: &Path, priority: i64, tile_size: Option<u32>) -> Result<Value> {
+pub fn submit(server: &str, scene: &Path, priority: i64, tile_size: Option<u32>) -> Result<SubmitAnswer> {
     let text = std::fs::read_to_string(scene).with_context(|| format!("cannot read {}", scene.display()))?;
     let dir = scene.parent().unwrap_or(Path::new("."));
     let refs = referenced_files(scene, &text)?;
@@ -108,32 +117,32 @@ pub fn submit(server: &str, scene: &Path, priority: i64, tile_size: Option<u32>)
         form = form.part("assets", Part::bytes(bytes).file_name(name));
     }
     let url = format!("{server}/api/v1/jobs");
-    Ok(serde_json::from_slice(&read_answer(agent().post(&url).send(form), "submit")?)?)
+    let (_, body) = read_answer(agent().post(&url).send(form), "submit")?;
+    Ok(serde_json::from_slice(&body)?)
 }
 
-/// Polls a job until it ends; returns its final JSON.
-pub fn wait(server: &str, job: &str) -> Result<Value> {
+/// Polls a job until it ends; returns its final view.
+pub fn wait(server: &str, job: &str) -> Result<JobView> {
     loop {
-        let v = get_json(&format!("{server}/api/v1/jobs/{job}"))?;
-        match v["state"].as_str() {
-            Some("done") => return Ok(v),
-            Some("failed") => bail!("job {job} failed: {}", v["error"].as_str().unwrap_or("?")),
-            Some("cancelled") => bail!("job {job} was cancelled"),
-            _ => std::thread::sleep(Duration::from_millis(250)),
+        let v: JobView = get_json(&format!("{server}/api/v1/jobs/{job}"))?;
+        match v.state {
+            JobState::Done => return Ok(v),
+            JobState::Failed => bail!("job {job} failed: {}", v.error.as_deref().unwrap_or("no reason given")),
+            JobState::Cancelled => bail!("job {job} was cancelled"),
+            JobState::Queued | JobState::Running => std::thread::sleep(Duration::from_millis(250)),
         }
     }
 }
 
 pub fn fetch(server: &str, job: &str, out: &Path) -> Result<Vec<PathBuf>> {
-    let v = get_json(&format!("{server}/api/v1/jobs/{job}"))?;
+    let v: JobView = get_json(&format!("{server}/api/v1/jobs/{job}"))?;
     std::fs::create_dir_all(out)?;
     let mut written = Vec::new();
-    for img in v["images"].as_array().cloned().unwrap_or_default() {
-        let name = img["name"].as_str().unwrap_or_default();
+    for img in &v.images {
         for ext in ["exr", "png"] {
-            let url = format!("{server}/api/v1/jobs/{job}/images/{name}.{ext}");
-            let bytes = read_answer(agent().get(&url).call(), &url)?;
-            let p = out.join(format!("{name}.{ext}"));
+            let url = format!("{server}/api/v1/jobs/{job}/images/{}.{ext}", img.name);
+            let (_, bytes) = read_answer(agent().get(&url).call(), &url)?;
+            let p = out.join(format!("{}.{ext}", img.name));
             std::fs::write(&p, bytes)?;
             written.push(p);
         }
@@ -141,25 +150,33 @@ pub fn fetch(server: &str, job: &str, out: &Path) -> Result<Vec<PathBuf>> {
     Ok(written)
 }
 
+/// DELETE once: the job's view if it was cancelled, `None` if it was removed.
+fn delete_once(server: &str, job: &str) -> Result<Option<JobView>> {
+    let url = format!("{server}/api/v1/jobs/{job}");
+    let (status, body) = read_answer(agent().delete(&url).call(), &format!("DELETE {url}"))?;
+    Ok(if status == 204 { None } else { Some(serde_json::from_slice(&body)?) })
+}
+
 pub fn run(cmd: FarmCommand) -> Result<()> {
     match cmd {
         FarmCommand::Submit { scene, server, priority, tile_size, wait: wait_dir } => {
-            let v = submit(&server.server, &scene, priority, tile_size)?;
-            let id = v["id"].as_str().unwrap_or_default().to_string();
-            println!("{id}");
+            let answer = submit(&server.server, &scene, priority, tile_size)?;
+            println!("{}", answer.id);
             if let Some(dir) = wait_dir {
-                wait(&server.server, &id)?;
-                for p in fetch(&server.server, &id, &dir)? {
+                wait(&server.server, &answer.id)?;
+                for p in fetch(&server.server, &answer.id, &dir)? {
                     println!("{}", p.display());
                 }
             }
         }
         FarmCommand::Status { job, server } => {
-            let url = match &job {
-                Some(j) => format!("{}/api/v1/jobs/{j}", server.server),
-                None => format!("{}/api/v1/jobs", server.server),
+            let text = match &job {
+                Some(j) => {
+                    serde_json::to_string_pretty(&get_json::<JobView>(&format!("{}/api/v1/jobs/{j}", server.server))?)?
+                }
+                None => serde_json::to_string_pretty(&get_json::<JobPage>(&format!("{}/api/v1/jobs", server.server))?)?,
             };
-            println!("{}", serde_json::to_string_pretty(&get_json(&url)?)?);
+            println!("{text}");
         }
         FarmCommand::Fetch { job, out, server } => {
             for p in fetch(&server.server, &job, &out)? {
@@ -167,9 +184,19 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
             }
         }
         FarmCommand::Cancel { job, server } => {
-            let url = format!("{}/api/v1/jobs/{job}", server.server);
-            let v: Value = serde_json::from_slice(&read_answer(agent().delete(&url).call(), "cancel")?)?;
-            println!("{}", v["state"].as_str().unwrap_or("?"));
+            let url = format!("{}/api/v1/jobs/{job}/cancel", server.server);
+            let (_, body) = read_answer(agent().post(&url).send_empty(), &format!("cancel {job}"))?;
+            let v: JobView = serde_json::from_slice(&body)?;
+            println!("job {job} is {}", v.state);
+        }
+        FarmCommand::Delete { job, server } => {
+            if let Some(v) = delete_once(&server.server, &job)? {
+                println!("job {job} was {}; cancelled it", v.state);
+                if delete_once(&server.server, &job)?.is_some() {
+                    bail!("job {job} is still there after cancelling and deleting it");
+                }
+            }
+            println!("job {job} deleted");
         }
     }
     Ok(())

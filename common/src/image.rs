@@ -61,17 +61,23 @@ impl HdrImage {
         std::fs::write(path, bytes).map_err(|e| io_err(path, e))
     }
 
-    /// Writes a Radiance RGBE (.hdr) file.
-    pub fn write_hdr(&self, path: &Path) -> Result<(), ImageError> {
+    /// The image as a Radiance RGBE (.hdr) file's bytes (negative values clamp to 0).
+    pub fn encode_hdr(&self) -> Result<Vec<u8>, String> {
         let px: Vec<image::Rgb<f32>> =
             self.data.chunks_exact(3).map(|c| image::Rgb([c[0].max(0.0), c[1].max(0.0), c[2].max(0.0)])).collect();
-        let file = std::fs::File::create(path).map_err(|e| io_err(path, e))?;
-        image::codecs::hdr::HdrEncoder::new(std::io::BufWriter::new(file))
+        let mut out = Vec::new();
+        image::codecs::hdr::HdrEncoder::new(&mut out)
             .encode(&px, self.width as usize, self.height as usize)
-            .map_err(|e| io_err(path, format!("cannot write HDR: {e}")))
+            .map_err(|e| e.to_string())?;
+        Ok(out)
     }
 
-    /// Writes the HDR file named by `path`'s extension: `.hdr` (Radiance) or EXR.
+    /// Writes a Radiance RGBE (.hdr) file.
+    pub fn write_hdr(&self, path: &Path) -> Result<(), ImageError> {
+        let bytes = self.encode_hdr().map_err(|e| io_err(path, format!("cannot write HDR: {e}")))?;
+        std::fs::write(path, bytes).map_err(|e| io_err(path, e))
+    }
+
     pub fn write_hdr_file(&self, path: &Path) -> Result<(), ImageError> {
         if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("hdr")) {
             self.write_hdr(path)

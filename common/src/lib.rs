@@ -1,5 +1,6 @@
 //! Tessera's shared tracer: scene loading, acceleration, shading, the tile rendering API,
-//! images and tone mapping, and the wire types that the server and workers exchange.
+//! images and tone mapping, the wire types that the server and workers exchange, and the
+//! REST contract between the server and its users.
 //!
 //! The path of a render: `scene::load_scene` (file → `SceneDesc`) → `World::build`
 //! (→ BVHs and render types) → `render::render_rect` (any rectangle and sample range →
@@ -12,6 +13,7 @@ pub mod geometry;
 pub mod image;
 pub mod lights;
 pub mod render;
+pub mod rest;
 pub mod sampling;
 pub mod scene;
 pub mod texture;

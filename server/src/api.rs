@@ -1,5 +1,6 @@
 //! The HTTP API under /api/v1: jobs for users, work and results for workers, bundles for
-//! both. Handlers are thin: extract, call the scheduler or the store, map the result.
+//! both. Handlers extract, call the job book (or read a file), and map the result; the
+//! book's refusals map to statuses in one place (`impl From<BookError> for ApiError`).
 
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, Multipart, Path, Query, State};
@@ -10,15 +11,15 @@ use axum::{Json, Router};
 use serde::Deserialize;
 use serde_json::{json, Value};
 use std::sync::Arc;
-use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
+use tessera_common::rest::{JobPage, JobState, JobView, SubmitAnswer};
 use tessera_common::wire::*;
 
 use crate::assemble;
+use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome, WorkerView};
 use crate::error::ApiError;
-use crate::scheduler::{Completion, Job};
-use crate::store::{sha256_hex, JobRecord, JobState};
-use crate::tiles::plan_tiles;
+use crate::files::{is_sha256_hex, sha256_hex};
+use crate::tiles::{check_caps, plan_tiles, MAX_TILE_BYTES};
 use crate::upload::{choose_scene, clean_path, unpack_archive, validate, FileMap};
 use crate::AppState;
 
@@ -31,31 +32,47 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/", get(dashboard))
         .route("/api/v1/health", get(|| async { Json(json!({ "ok": true })) }))
         .route("/api/v1/jobs", post(submit_job).get(list_jobs))
-        .route("/api/v1/jobs/{id}", get(get_job).delete(cancel_job))
+        .route("/api/v1/jobs/{id}", get(get_job).delete(delete_job))
+        .route("/api/v1/jobs/{id}/cancel", post(cancel_job))
         .route("/api/v1/jobs/{id}/images/{file}", get(get_image))
         .route("/api/v1/bundles/{hash}", get(get_bundle))
-        .route("/api/v1/workers", post(register_worker))
+        .route("/api/v1/workers", post(register_worker).get(list_workers))
         .route("/api/v1/workers/{wid}/work", post(request_work))
         .route("/api/v1/workers/{wid}/heartbeat", post(heartbeat))
-        .route("/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}", put(upload_tile))
+        // A tile body is refused past the largest tile before it is read whole.
+        .route(
+            "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}",
+            put(upload_tile).layer(DefaultBodyLimit::max(MAX_TILE_BYTES)),
+        )
         .route("/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}/failure", post(report_failure))
         .fallback(|| async { ApiError::not_found("no such route") })
         .layer(DefaultBodyLimit::max(limit))
         .with_state(state)
 }
 
+impl From<BookError> for ApiError {
+    fn from(e: BookError) -> Self {
+        match e {
+            BookError::Refused(r) => {
+                let msg = r.to_string();
+                match r {
+                    Refusal::UnknownJob(_) | Refusal::UnknownTile { .. } => ApiError::not_found(msg),
+                    Refusal::UnknownWorker(_) => ApiError::new(StatusCode::UNAUTHORIZED, "unknown_worker", msg),
+                    Refusal::NotLeaseHolder { .. } => ApiError::new(StatusCode::CONFLICT, "not_lease_holder", msg),
+                    Refusal::JobEnded { .. } => ApiError::new(StatusCode::CONFLICT, "job_ended", msg),
+                    Refusal::TileDone { .. } => ApiError::new(StatusCode::CONFLICT, "tile_done", msg),
+                    Refusal::ImageIncomplete { .. } => ApiError::conflict(msg),
+                    Refusal::WrongSize { .. } => ApiError::unprocessable("wrong_size", msg),
+                    Refusal::BadValues { .. } => ApiError::unprocessable("bad_values", msg),
+                }
+            }
+            BookError::Store(e) => ApiError::internal(format!("{e:#}")),
+        }
+    }
+}
+
 async fn dashboard() -> Html<&'static str> {
     Html(include_str!("dashboard.html"))
-}
-
-fn now_unix() -> i64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs() as i64).unwrap_or(0)
-}
-
-fn new_job_id(seq: i64) -> String {
-    let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
-    let h = sha256_hex(format!("{seq}-{nanos}-{}", std::process::id()).as_bytes());
-    format!("j{seq}-{}", &h[..10])
 }
 
 fn multipart_err(e: axum::extract::multipart::MultipartError) -> ApiError {
@@ -79,6 +96,10 @@ fn bundle_tar(files: &FileMap) -> anyhow::Result<Vec<u8>> {
         b.append_data(&mut h, path, bytes.as_slice())?;
     }
     Ok(b.into_inner()?)
+}
+
+async fn blocking<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> ApiResult<T> {
+    tokio::task::spawn_blocking(f).await.map_err(ApiError::internal)
 }
 
 async fn submit_job(State(st): State<Arc<AppState>>, mut mp: Multipart) -> ApiResult<impl IntoResponse> {
@@ -132,9 +153,7 @@ async fn submit_job(State(st): State<Arc<AppState>>, mut mp: Multipart) -> ApiRe
             if scene_file.is_some() || !files.is_empty() {
                 return Err(ApiError::bad_request("send either a bundle or scene and assets parts, not both"));
             }
-            files = tokio::task::spawn_blocking(move || unpack_archive(&name, &bytes, &limits))
-                .await
-                .map_err(ApiError::internal)??;
+            files = blocking(move || unpack_archive(&name, &bytes, &limits)).await??;
             choose_scene(&files, scene_field.as_deref())?
         }
         None => {
@@ -146,124 +165,75 @@ async fn submit_job(State(st): State<Arc<AppState>>, mut mp: Multipart) -> ApiRe
         return Err(ApiError::too_large(format!("the job's files exceed the limit of {} bytes", limits.max_job_bytes)));
     }
 
-    let store = st.store.clone();
-    let work = tempfile::Builder::new().prefix("upload-").tempdir_in(store.tmp_dir()).map_err(ApiError::internal)?;
+    let work =
+        tempfile::Builder::new().prefix("upload-").tempdir_in(st.files().tmp_dir()).map_err(ApiError::internal)?;
     let work_path = work.path().to_path_buf();
-    let validated = tokio::task::spawn_blocking(move || validate(files, scene_path, &work_path))
-        .await
-        .map_err(ApiError::internal)??;
+    let validated = blocking(move || validate(files, scene_path, &work_path)).await??;
     drop(work);
+    let tiles_total = check_caps(&validated.images, tile_size, &st.caps)?;
 
     let st2 = st.clone();
-    let (rec, tiles) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
-        let store = &st2.store;
-        let mut manifest = Vec::new();
-        for (path, bytes) in &validated.files {
-            manifest.push((path.clone(), store.put_blob(bytes)?));
-        }
-        let bundle = store.put_blob(&bundle_tar(&validated.files)?)?;
-        let _guard = st2.submit_lock.lock().unwrap_or_else(|e| e.into_inner());
-        let seq = store.next_seq()?;
-        let rec = JobRecord {
-            id: new_job_id(seq),
-            seq,
-            created_unix: now_unix(),
+    let rec = blocking(move || -> ApiResult<_> {
+        let tar = bundle_tar(&validated.files)?;
+        let bundle = st2.files().put_blob(&tar)?;
+        let manifest = validated.files.iter().map(|(p, b)| (p.clone(), sha256_hex(b))).collect();
+        let tiles = plan_tiles(&validated.images, tile_size);
+        debug_assert_eq!(tiles.len() as u64, tiles_total);
+        let sub = Submission {
             priority,
-            state: JobState::Queued,
-            error: None,
             bundle,
             scene_path: validated.scene_path,
             images: validated.images,
+            files: manifest,
+            tiles,
         };
-        let tiles = plan_tiles(&rec.images, tile_size);
-        store.insert_job(&rec, &manifest, &tiles)?;
-        Ok((rec, tiles))
+        Ok(st2.book.submit(sub, &tar)?)
     })
-    .await
-    .map_err(ApiError::internal)??;
-    let body = json!({
-        "id": rec.id,
-        "images": rec.images.iter().map(|i| i.name.clone()).collect::<Vec<_>>(),
-        "tiles": tiles.len(),
-    });
-    tracing::info!(job = %rec.id, tiles = tiles.len(), "job accepted");
-    st.sched().add_job(rec, tiles);
-    Ok((StatusCode::CREATED, Json(body)))
+    .await??;
+    tracing::info!(job = %rec.id, tiles = tiles_total, "job accepted");
+    let answer =
+        SubmitAnswer { id: rec.id, images: rec.images.iter().map(|i| i.name.clone()).collect(), tiles: tiles_total };
+    Ok((StatusCode::CREATED, Json(answer)))
 }
 
-fn job_json(j: &Job, now: Instant) -> Value {
-    let images: Vec<Value> = j
-        .rec
-        .images
-        .iter()
-        .zip(&j.images)
-        .map(|(info, p)| {
-            let elapsed = match (p.finished_after, p.first_tile_at) {
-                (Some(d), _) => d.as_secs_f64(),
-                (None, Some(t)) => now.duration_since(t).as_secs_f64(),
-                _ => 0.0,
-            };
-            let frac = if p.work_total > 0 { p.work_done as f64 / p.work_total as f64 } else { 0.0 };
-            let eta = if p.assembled {
-                Some(0.0)
-            } else if frac > 0.0 && !j.rec.state.is_final() {
-                Some(elapsed * (1.0 - frac) / frac)
-            } else {
-                None
-            };
-            json!({
-                "name": info.name,
-                "image_name": info.image_name,
-                "camera": info.camera_id,
-                "width": info.width,
-                "height": info.height,
-                "samples": info.num_samples,
-                "tiles_done": p.tiles_done,
-                "tiles_total": p.tiles_total,
-                "progress": frac,
-                "done": p.assembled,
-                "elapsed_s": elapsed,
-                "eta_s": eta,
-                "errors": p.errors,
-            })
-        })
-        .collect();
-    let done: u32 = j.images.iter().map(|i| i.tiles_done).sum();
-    let total: u32 = j.images.iter().map(|i| i.tiles_total).sum();
-    json!({
-        "id": j.rec.id,
-        "state": j.rec.state.as_str(),
-        "priority": j.rec.priority,
-        "created": j.rec.created_unix,
-        "scene": j.rec.scene_path,
-        "error": j.rec.error,
-        "tiles_done": done,
-        "tiles_total": total,
-        "images": images,
-    })
+/// The most jobs one list page holds.
+const MAX_PAGE: usize = 1000;
+
+#[derive(Deserialize)]
+struct ListQuery {
+    limit: Option<usize>,
+    after: Option<String>,
+    state: Option<String>,
 }
 
-async fn list_jobs(State(st): State<Arc<AppState>>) -> Json<Value> {
-    let s = st.sched();
-    let now = Instant::now();
-    let mut jobs: Vec<&Job> = s.jobs.values().collect();
-    jobs.sort_by_key(|j| std::cmp::Reverse(j.rec.seq));
-    Json(json!({ "jobs": jobs.iter().map(|j| job_json(j, now)).collect::<Vec<_>>() }))
+async fn list_jobs(State(st): State<Arc<AppState>>, Query(q): Query<ListQuery>) -> ApiResult<Json<JobPage>> {
+    let state = match q.state.as_deref() {
+        None | Some("") => None,
+        Some(s) => Some(JobState::parse(s).ok_or_else(|| {
+            ApiError::bad_request(format!("state `{s}` is none of queued, running, done, failed, cancelled"))
+        })?),
+    };
+    let limit = q.limit.unwrap_or(100).clamp(1, MAX_PAGE);
+    Ok(Json(st.book.list(state, q.after.as_deref(), limit)?))
 }
 
-async fn get_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Json<Value>> {
-    let s = st.sched();
-    let j = s.jobs.get(&id).ok_or_else(|| ApiError::not_found(format!("no job `{id}`")))?;
-    Ok(Json(job_json(j, Instant::now())))
+async fn get_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
+    st.book.view(&id).map(Json).ok_or_else(|| ApiError::not_found(format!("no job `{id}`")))
 }
 
-async fn cancel_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Json<Value>> {
-    let changed = st.sched().cancel(&id).ok_or_else(|| ApiError::not_found(format!("no job `{id}`")))?;
-    if changed {
-        st.store.set_job_state(&id, JobState::Cancelled, None)?;
+/// DELETE: an active job is cancelled (200 with its view); an ended one is removed (204).
+async fn delete_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Response> {
+    let st2 = st.clone();
+    match blocking(move || st2.book.cancel_or_delete(&id)).await?? {
+        Removal::Cancelled(view) => Ok(Json(view).into_response()),
+        Removal::Deleted => Ok(StatusCode::NO_CONTENT.into_response()),
     }
-    let s = st.sched();
-    Ok(Json(job_json(&s.jobs[&id], Instant::now())))
+}
+
+/// Cancels an active job (200 with its view); an ended job is 409 and keeps its results.
+async fn cancel_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
+    let st2 = st.clone();
+    Ok(Json(blocking(move || st2.book.cancel(&id)).await??))
 }
 
 #[derive(Deserialize)]
@@ -285,47 +255,30 @@ async fn get_image(
         _ => return Err(ApiError::not_found(format!("`{file}`: images are served as .exr or .png"))),
     };
     let preview = q.preview.as_deref().is_some_and(|v| v == "1" || v == "true");
-    let (info, assembled, done_tiles) = {
-        let s = st.sched();
-        let j = s.jobs.get(&id).ok_or_else(|| ApiError::not_found(format!("no job `{id}`")))?;
-        let (ii, info) = j
-            .rec
-            .images
-            .iter()
-            .enumerate()
-            .find(|(_, i)| i.name == stem)
-            .ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{stem}`")))?;
-        let done: Vec<_> = j
-            .tiles
-            .iter()
-            .filter(|t| t.rec.image == ii as u32 && t.state == crate::scheduler::TileState::Done)
-            .map(|t| t.rec)
-            .collect();
-        (info.clone(), j.images[ii].assembled, done)
-    };
-    let store = st.store.clone();
-    let asked_hdr = info.image_name.to_ascii_lowercase().ends_with(".hdr");
-    if ext == "hdr" && !asked_hdr {
+    let found =
+        st.book.image(&id, stem)?.ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{stem}`")))?;
+    let (info, assembled, done_tiles) = (found.info, found.assembled, found.done_tiles);
+    if ext == "hdr" && !info.wants_hdr() {
         return Err(ApiError::not_found(format!(
             "image `{stem}` was not asked for as .hdr; its HDR result is {stem}.exr"
         )));
     }
     let bytes = if assembled {
-        let p = store.output_path(&id, &format!("{stem}.{ext}"));
+        let p = st.files().output_path(&id, &format!("{}.{ext}", info.name));
         tokio::fs::read(&p).await.map_err(|e| ApiError::internal(format!("{}: {e}", p.display())))?
     } else if preview && ext == "hdr" {
         return Err(ApiError::conflict(format!("previews are served as .png or .exr; `{stem}` is not finished")));
     } else if preview {
         let png = ext == "png";
-        tokio::task::spawn_blocking(move || {
+        let st2 = st.clone();
+        blocking(move || {
             if png {
-                assemble::preview_png(&store, &id, &info, &done_tiles)
+                assemble::preview_png(st2.files(), &id, &info, &done_tiles)
             } else {
-                assemble::preview_exr(&store, &id, &info, &done_tiles)
+                assemble::preview_exr(st2.files(), &id, &info, &done_tiles)
             }
         })
-        .await
-        .map_err(ApiError::internal)??
+        .await??
     } else {
         return Err(ApiError::conflict(format!(
             "image `{stem}` is not finished; add ?preview=1 for the tiles done so far"
@@ -335,48 +288,29 @@ async fn get_image(
 }
 
 async fn get_bundle(State(st): State<Arc<AppState>>, Path(hash): Path<String>) -> ApiResult<Response> {
-    if hash.len() != 64 || !hash.bytes().all(|b| b.is_ascii_hexdigit()) {
-        return Err(ApiError::bad_request("a bundle is named by its SHA-256 in hex"));
+    if !is_sha256_hex(&hash) {
+        return Err(ApiError::bad_request("a bundle is named by its SHA-256 in lower-case hex"));
     }
-    let p = st.store.blob_path(&hash);
+    let p = st.files().blob_path(&hash);
     let bytes = tokio::fs::read(&p).await.map_err(|_| ApiError::not_found(format!("no bundle `{hash}`")))?;
     Ok(([(header::CONTENT_TYPE, "application/x-tar")], bytes).into_response())
 }
 
 async fn register_worker(State(st): State<Arc<AppState>>, Json(req): Json<RegisterRequest>) -> Json<RegisterResponse> {
-    let mut s = st.sched();
-    let id = s.register(req.hostname, req.threads, Instant::now());
-    Json(RegisterResponse { worker_id: id, lease_ms: s.lease.as_millis() as u64 })
+    let (id, lease) = st.book.register(req.hostname, req.threads);
+    Json(RegisterResponse { worker_id: id, lease_ms: lease.as_millis() as u64 })
 }
 
-fn unknown_worker(wid: &str) -> ApiError {
-    ApiError::new(
-        StatusCode::UNAUTHORIZED,
-        "unknown_worker",
-        format!("worker `{wid}` is not registered; register again"),
-    )
+async fn list_workers(State(st): State<Arc<AppState>>) -> Json<Vec<WorkerView>> {
+    Json(st.book.workers())
 }
 
 async fn request_work(State(st): State<Arc<AppState>>, Path(wid): Path<String>) -> ApiResult<Json<WorkResponse>> {
-    let (next, started) = {
-        let mut s = st.sched();
-        if !s.knows_worker(&wid) {
-            return Err(unknown_worker(&wid));
-        }
-        match s.next_tile(&wid, Instant::now()) {
-            Some((a, started)) => (Some(a), started),
-            None => (None, false),
-        }
-    };
-    match next {
-        Some(a) => {
-            if started {
-                st.store.set_job_state(&a.job_id, JobState::Running, None)?;
-            }
-            Ok(Json(WorkResponse::Tile(a)))
-        }
-        None => Ok(Json(WorkResponse::Idle { retry_ms: 200 })),
-    }
+    let st2 = st.clone();
+    Ok(Json(match blocking(move || st2.book.lease_next(&wid)).await?? {
+        Some(a) => WorkResponse::Tile(a),
+        None => WorkResponse::Idle { retry_ms: 200 },
+    }))
 }
 
 async fn heartbeat(
@@ -384,12 +318,7 @@ async fn heartbeat(
     Path(wid): Path<String>,
     Json(req): Json<HeartbeatRequest>,
 ) -> ApiResult<Json<HeartbeatResponse>> {
-    let mut s = st.sched();
-    if !s.knows_worker(&wid) {
-        return Err(unknown_worker(&wid));
-    }
-    let drop = s.heartbeat(&wid, &req.tiles, Instant::now());
-    Ok(Json(HeartbeatResponse { drop }))
+    Ok(Json(HeartbeatResponse { drop: st.book.heartbeat(&wid, &req.tiles)? }))
 }
 
 async fn upload_tile(
@@ -397,21 +326,18 @@ async fn upload_tile(
     Path((wid, job, tile)): Path<(String, String, u32)>,
     body: Bytes,
 ) -> ApiResult<Json<Value>> {
-    let check = st.sched().check_result(&job, tile, body.len());
-    let rec = match check.map_err(|m| ApiError::new(StatusCode::CONFLICT, "tile_refused", m))? {
-        Completion::AlreadyDone => return Ok(Json(json!({ "accepted": true, "duplicate": true }))),
-        Completion::Accept(rec) => rec,
-    };
-    let store = st.store.clone();
-    let (job2, body2) = (job.clone(), body.clone());
-    tokio::task::spawn_blocking(move || store.save_tile(&job2, rec.index, &body2))
-        .await
-        .map_err(ApiError::internal)??;
-    let complete = st.sched().mark_done(&job, tile, &wid);
-    if let Some(image) = complete {
-        st.spawn_assembly(job.clone(), image);
+    let st2 = st.clone();
+    let job2 = job.clone();
+    let outcome = blocking(move || st2.book.complete_tile(&wid, &job2, tile, &body)).await??;
+    match outcome {
+        TileOutcome::Duplicate => Ok(Json(json!({ "accepted": true, "duplicate": true }))),
+        TileOutcome::Stored { image_complete } => {
+            if let Some(image) = image_complete {
+                st.spawn_assembly(job, image);
+            }
+            Ok(Json(json!({ "accepted": true, "duplicate": false })))
+        }
     }
-    Ok(Json(json!({ "accepted": true, "duplicate": false })))
 }
 
 async fn report_failure(
@@ -420,9 +346,7 @@ async fn report_failure(
     Json(f): Json<TileFailure>,
 ) -> ApiResult<Json<Value>> {
     tracing::warn!(worker = %wid, job = %job, tile, "tile failed: {}", f.error);
-    let failed = st.sched().fail_tile(&wid, &job, tile, &f.error);
-    if let Some(msg) = &failed {
-        st.store.set_job_state(&job, JobState::Failed, Some(msg))?;
-    }
-    Ok(Json(json!({ "job_failed": failed.is_some() })))
+    let st2 = st.clone();
+    let failed = blocking(move || st2.book.fail_tile(&wid, &job, tile, &f.error)).await??;
+    Ok(Json(json!({ "job_failed": failed })))
 }

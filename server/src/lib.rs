@@ -1,17 +1,19 @@
 //! Tessera's job server: accepts scene uploads over REST, cuts every camera's image into
 //! tiles, leases them to workers, reassembles the HDR results and serves EXR and PNG.
 //!
-//! Modules: `api` (routes and handlers), `upload` (multipart and archives → validated
-//! files), `tiles` (tile planning), `scheduler` (job/tile state machines and leases),
-//! `store` (SQLite + content-addressed files), `assemble` (tiles → images), `pool`
-//! (local worker processes), `error` (the JSON error type).
+//! Modules: `api` (routes and handlers), `book` (the job book: the one owner of job,
+//! tile and worker state, over SQLite), `job` (the domain types), `files` (the data
+//! folder), `upload` (multipart and archives → checked files), `tiles` (tile planning
+//! and the job caps), `assemble` (tiles → images), `pool` (local worker processes),
+//! `error` (the JSON error type).
 
 pub mod api;
 pub mod assemble;
+pub mod book;
 pub mod error;
+pub mod files;
+pub mod job;
 pub mod pool;
-pub mod scheduler;
-pub mod store;
 pub mod tiles;
 pub mod upload;
 
@@ -19,11 +21,12 @@ use anyhow::{Context, Result};
 use clap::Parser;
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::{Duration, Instant};
+use std::sync::Arc;
+use std::time::Duration;
 
-use scheduler::Scheduler;
-use store::{JobState, Store};
+use book::{JobBook, PendingAssembly};
+use files::DataDir;
+use tiles::JobCaps;
 use upload::Limits;
 
 #[derive(Parser, Debug, Clone)]
@@ -53,89 +56,81 @@ pub struct Config {
     /// Largest total size of a job's files once unpacked, in MiB.
     #[arg(long, env = "TESSERA_MAX_JOB_MB", default_value_t = 4096)]
     pub max_job_mb: u64,
+    /// Most pixel-samples (width × height × samples, summed over cameras) one job may ask for.
+    #[arg(long, env = "TESSERA_MAX_PIXEL_SAMPLES", default_value_t = 100_000_000_000)]
+    pub max_pixel_samples: u64,
+    /// Most tiles one job may be cut into.
+    #[arg(long, env = "TESSERA_MAX_TILES", default_value_t = 100_000)]
+    pub max_tiles: u64,
+    /// Smallest tile side a submission may ask for, in pixels.
+    #[arg(long, env = "TESSERA_MIN_TILE_SIZE", default_value_t = 8)]
+    pub min_tile_size: u32,
+    /// Remove jobs this many days after they ended (0: keep them until deleted).
+    #[arg(long, env = "TESSERA_KEEP_DAYS", default_value_t = 0.0)]
+    pub keep_days: f64,
+    /// Keep the tile files of assembled images (for debugging); by default they are
+    /// removed once the image's outputs are on disk.
+    #[arg(long, env = "TESSERA_KEEP_TILES")]
+    pub keep_tiles: bool,
 }
 
 pub struct AppState {
-    pub store: Arc<Store>,
-    sched: Mutex<Scheduler>,
+    pub book: JobBook,
     pub limits: Limits,
+    pub caps: JobCaps,
     pub config_tile_size: u32,
-    /// Serialises job-number allocation.
-    pub submit_lock: Mutex<()>,
 }
 
 impl AppState {
-    pub fn sched(&self) -> MutexGuard<'_, Scheduler> {
-        self.sched.lock().unwrap_or_else(|e| e.into_inner())
+    pub fn files(&self) -> &DataDir {
+        self.book.files()
     }
 
-    /// Assembles a complete image off the request path; marks the job done or failed.
+    /// Assembles a complete image off the request path; the book marks it (and the job,
+    /// when it was the last) done, or the job failed.
     pub fn spawn_assembly(self: &Arc<Self>, job: String, image: u32) {
         let st = self.clone();
         tokio::task::spawn_blocking(move || {
-            let (info, tiles) = {
-                let s = st.sched();
-                let Some(j) = s.jobs.get(&job) else { return };
-                let tiles: Vec<_> = j.tiles.iter().filter(|t| t.rec.image == image).map(|t| t.rec).collect();
-                (j.rec.images[image as usize].clone(), tiles)
-            };
-            let result = assemble::assemble_image(&st.store, &job, &info, &tiles);
+            let Some((info, tiles)) = st.book.assembly_input(&job, image) else { return };
+            let result = assemble::assemble_image(st.files(), &job, &info, &tiles)
+                .and_then(|()| st.book.image_assembled(&job, image).map_err(anyhow::Error::from));
             match result {
-                Ok(()) => {
-                    let done = st.sched().image_assembled(&job, image, Instant::now());
-                    if done {
-                        if let Err(e) = st.store.set_job_state(&job, JobState::Done, None) {
-                            tracing::error!(job = %job, "cannot record completion: {e:#}");
-                        }
-                        tracing::info!(job = %job, "job done");
-                    }
-                }
+                Ok(true) => tracing::info!(job = %job, "job done"),
+                Ok(false) => tracing::info!(job = %job, image = %info.name, "image assembled"),
                 Err(e) => {
                     let msg = format!("assembling image `{}` failed: {e:#}", info.name);
                     tracing::error!(job = %job, "{msg}");
-                    st.sched().fail_job(&job, &msg);
-                    let _ = st.store.set_job_state(&job, JobState::Failed, Some(&msg));
+                    if let Err(e) = st.book.assembly_failed(&job, &msg) {
+                        tracing::error!(job = %job, "cannot record the failure: {e:#}");
+                    }
                 }
             }
         });
     }
 }
 
-/// Opens the store, reloads every job (tiles in flight go back to the queue, finished
-/// tiles stay finished), and finishes assembling images whose tiles were all in.
-/// (job id, image index) of images whose tiles are all in but that were not assembled.
-pub type PendingAssembly = Vec<(String, u32)>;
-
+/// Opens the data folder (locking it) and the job book on it.
 pub fn open_state(config: &Config) -> Result<(Arc<AppState>, PendingAssembly)> {
-    let store = Arc::new(Store::open(&config.data)?);
-    let mut sched = Scheduler::new(Duration::from_millis(config.lease_ms.max(100)));
-    let mut pending = Vec::new();
-    for (rec, tiles) in store.load_all()? {
-        if rec.state == JobState::Running || rec.state == JobState::Queued {
-            for (i, _) in rec.images.iter().enumerate() {
-                let img_tiles: Vec<_> = tiles.iter().filter(|t| t.image == i as u32).collect();
-                if !img_tiles.is_empty() && img_tiles.iter().all(|t| t.done) {
-                    pending.push((rec.id.clone(), i as u32));
-                }
-            }
-        }
-        sched.add_job(rec, tiles);
-    }
+    let files = Arc::new(DataDir::open(&config.data)?);
+    let (book, pending) = JobBook::open(files, Duration::from_millis(config.lease_ms.max(100)), config.keep_tiles)?;
     let st = Arc::new(AppState {
-        store,
-        sched: Mutex::new(sched),
+        book,
         limits: Limits {
             max_upload_bytes: config.max_upload_mb.saturating_mul(1 << 20),
             max_job_bytes: config.max_job_mb.saturating_mul(1 << 20),
             max_files: 100_000,
         },
+        caps: JobCaps {
+            max_pixel_samples: config.max_pixel_samples,
+            max_tiles: config.max_tiles,
+            min_tile_side: config.min_tile_size.max(1),
+        },
         config_tile_size: config.tile_size,
-        submit_lock: Mutex::new(()),
     });
     Ok((st, pending))
 }
 
-/// Runs the server until ctrl-c.
+/// Runs the server until ctrl-c or SIGTERM.
 pub async fn run(config: Config) -> Result<()> {
     if config.workers > 0 {
         let bin = pool::worker_binary();
@@ -158,17 +153,33 @@ pub async fn run(config: Config) -> Result<()> {
     }
     let expiry = {
         let st = st.clone();
-        let period = (st.sched().lease / 4).max(Duration::from_millis(25));
+        let period = (st.book.lease_duration() / 4).max(Duration::from_millis(25));
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(period).await;
-                let n = st.sched().expire(Instant::now());
+                let n = st.book.expire();
                 if n > 0 {
                     tracing::warn!("{n} tiles lost their lease and were queued again");
                 }
             }
         })
     };
+    let retention = (config.keep_days > 0.0).then(|| {
+        let st = st.clone();
+        let age = Duration::from_secs_f64(config.keep_days * 86_400.0);
+        tokio::spawn(async move {
+            loop {
+                let book = st.clone();
+                match tokio::task::spawn_blocking(move || book.book.remove_ended_before(age)).await {
+                    Ok(Err(e)) => tracing::error!("retention: {e:#}"),
+                    Err(e) => tracing::error!("retention: {e}"),
+                    Ok(Ok(_)) => {}
+                }
+                // Often enough that a job is removed soon after its time, never busier than 1/s.
+                tokio::time::sleep((age / 4).clamp(Duration::from_secs(1), Duration::from_secs(60))).await;
+            }
+        })
+    });
     let pool = (config.workers > 0).then(|| {
         let url = format!("http://{addr}");
         let cache = config.data.join("worker-cache");
@@ -177,6 +188,9 @@ pub async fn run(config: Config) -> Result<()> {
     let app = api::router(st.clone());
     axum::serve(listener, app).with_graceful_shutdown(shutdown_signal()).await?;
     expiry.abort();
+    if let Some(r) = retention {
+        r.abort();
+    }
     if let Some(p) = pool {
         p.abort();
         let _ = p.await;

@@ -1,10 +1,90 @@
 //! Cutting a job's images into tiles: a rectangle of one image over one sample pass.
 //! Tiles carry about the same work whatever the sample count, and are ordered so that
-//! a preview fills in evenly over the whole image rather than row by row.
+//! a preview fills in evenly over the whole image rather than row by row. The job caps
+//! are checked here too, by arithmetic before any tile is planned, so that a small upload
+//! that asks for a huge render costs nothing.
 
-use tessera_common::render::{sample_passes, Rect};
+use serde_json::json;
+use tessera_common::render::{sample_passes, Rect, PASS_SAMPLES};
 
-use crate::store::{ImageInfo, TileRecord};
+use crate::error::ApiError;
+use crate::job::{ImageInfo, TileRecord};
+
+/// The largest tile side: a tile result is at most this² × 12 bytes (12 MiB), which is
+/// what the tile upload route reads at most.
+pub const MAX_TILE_SIDE: u32 = 1024;
+pub const MAX_TILE_BYTES: usize = (MAX_TILE_SIDE * MAX_TILE_SIDE * 12) as usize;
+
+/// What one job may ask for (each a server flag).
+#[derive(Debug, Clone, Copy)]
+pub struct JobCaps {
+    pub max_pixel_samples: u64,
+    pub max_tiles: u64,
+    pub min_tile_side: u32,
+}
+
+fn cap_error(cap: &str, flag: &str, limit: u64, value: u64, msg: String) -> ApiError {
+    ApiError::unprocessable("job_too_large", msg)
+        .with_details(json!({ "cap": cap, "limit": limit, "value": value, "flag": flag }))
+}
+
+/// Checks a job against the caps; returns the number of tiles it will have.
+pub fn check_caps(images: &[ImageInfo], requested_side: u32, caps: &JobCaps) -> Result<u64, ApiError> {
+    if requested_side > 0 && requested_side < caps.min_tile_side {
+        return Err(cap_error(
+            "min_tile_size",
+            "--min-tile-size",
+            caps.min_tile_side as u64,
+            requested_side as u64,
+            format!(
+                "tile_size {requested_side} is below the server's minimum of {} pixels (--min-tile-size)",
+                caps.min_tile_side
+            ),
+        ));
+    }
+    if requested_side > MAX_TILE_SIDE {
+        return Err(ApiError::unprocessable(
+            "bad_tile_size",
+            format!("tile_size {requested_side} is above the largest tile side, {MAX_TILE_SIDE} pixels"),
+        ));
+    }
+    let work: u64 = images.iter().map(|i| i.work()).fold(0u64, u64::saturating_add);
+    if work > caps.max_pixel_samples {
+        return Err(cap_error(
+            "max_pixel_samples",
+            "--max-pixel-samples",
+            caps.max_pixel_samples,
+            work,
+            format!(
+                "the job asks for {work} pixel-samples (width × height × samples over its cameras), more than the \
+                 server's limit of {} (--max-pixel-samples)",
+                caps.max_pixel_samples
+            ),
+        ));
+    }
+    let tiles: u64 = images.iter().map(|i| tile_count(i, requested_side)).fold(0u64, u64::saturating_add);
+    if tiles > caps.max_tiles {
+        return Err(cap_error(
+            "max_tiles",
+            "--max-tiles",
+            caps.max_tiles,
+            tiles,
+            format!(
+                "the job would be cut into {tiles} tiles, more than the server's limit of {} (--max-tiles); \
+                 ask for larger tiles or fewer samples",
+                caps.max_tiles
+            ),
+        ));
+    }
+    Ok(tiles)
+}
+
+/// How many tiles `plan_tiles` cuts an image into, without planning them.
+pub fn tile_count(info: &ImageInfo, requested_side: u32) -> u64 {
+    let side = tile_side(info, requested_side).max(1) as u64;
+    let passes = info.num_samples.max(1).div_ceil(PASS_SAMPLES) as u64;
+    (info.width as u64).div_ceil(side) * (info.height as u64).div_ceil(side) * passes
+}
 
 /// Pixel-samples a tile aims at: big enough that a round trip (about 1 ms on loopback)
 /// is small beside the render, small enough that a few workers share an image
@@ -16,9 +96,10 @@ const MAX_SIDE: u32 = 128;
 /// The tile side for an image: `requested` if non-zero, else from the work target.
 pub fn tile_side(info: &ImageInfo, requested: u32) -> u32 {
     if requested > 0 {
-        return requested.clamp(1, 4096);
+        return requested.clamp(1, MAX_TILE_SIDE);
     }
-    let pass = sample_passes(info.num_samples)[0].len() as u32;
+    // The first pass's length (not `sample_passes`, which lists every pass).
+    let pass = info.num_samples.clamp(1, PASS_SAMPLES);
     let side = ((TARGET_TILE_WORK / pass.max(1)) as f64).sqrt() as u32;
     // At least 16 tiles per image, so that a few workers balance.
     let cap = (((info.width * info.height) as f64 / 16.0).sqrt() as u32).max(MIN_SIDE);
@@ -104,6 +185,52 @@ mod tests {
                 assert!(cover.iter().all(|&c| c == 1), "{w}x{h} spp {spp}");
             }
             assert!(t.iter().enumerate().all(|(i, t)| t.index == i as u32));
+            assert_eq!(t.len() as u64, tile_count(&info(w, h, spp), side));
         }
+    }
+
+    /// Property: for random sizes, sample counts and tile sides, the tiles of each image
+    /// cover every pixel-sample exactly once, and `tile_count` counts them.
+    #[test]
+    fn tiles_cover_every_pixel_sample_exactly_once() {
+        let mut rng = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move |n: u32| {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            (rng % n as u64) as u32
+        };
+        for _ in 0..300 {
+            let images: Vec<ImageInfo> =
+                (0..1 + next(3)).map(|_| info(1 + next(90), 1 + next(70), 1 + next(200))).collect();
+            let side = if next(3) == 0 { 0 } else { 1 + next(40) };
+            let tiles = plan_tiles(&images, side);
+            assert_eq!(tiles.len() as u64, images.iter().map(|i| tile_count(i, side)).sum::<u64>());
+            for (k, img) in images.iter().enumerate() {
+                let mut cover = vec![0u32; (img.width * img.height) as usize];
+                for t in tiles.iter().filter(|t| t.image == k as u32) {
+                    assert!(t.samples_start < t.samples_end && t.samples_end <= img.num_samples);
+                    for y in t.rect.y..t.rect.y + t.rect.height {
+                        for x in t.rect.x..t.rect.x + t.rect.width {
+                            cover[(y * img.width + x) as usize] += t.samples_end - t.samples_start;
+                        }
+                    }
+                }
+                assert!(cover.iter().all(|&c| c == img.num_samples), "{img:?} side {side}");
+            }
+        }
+    }
+
+    #[test]
+    fn caps_refuse_before_planning() {
+        let caps = JobCaps { max_pixel_samples: 100_000_000_000, max_tiles: 100_000, min_tile_side: 8 };
+        let huge = info(16384, 16384, 1_000_000);
+        let e = check_caps(&[huge], 0, &caps).unwrap_err();
+        assert_eq!((e.status.as_u16(), e.details["flag"].as_str()), (422, Some("--max-pixel-samples")));
+        let e = check_caps(&[info(16384, 16384, 1)], 8, &caps).unwrap_err();
+        assert_eq!(e.details["flag"], "--max-tiles");
+        let e = check_caps(&[info(64, 64, 1)], 4, &caps).unwrap_err();
+        assert_eq!(e.details["flag"], "--min-tile-size");
+        assert_eq!(check_caps(&[info(64, 64, 100)], 16, &caps).unwrap(), 16 * 2);
     }
 }

@@ -12,7 +12,7 @@ use tessera_common::scene::assets::referenced_files;
 use tessera_common::{load_scene, World};
 
 use crate::error::ApiError;
-use crate::store::ImageInfo;
+use crate::job::ImageInfo;
 
 /// The files of one job, by normalised relative path.
 pub type FileMap = BTreeMap<String, Vec<u8>>;
@@ -223,6 +223,13 @@ pub fn validate(files: FileMap, scene_path: String, work_dir: &Path) -> Result<V
     let mut images = Vec::new();
     for (i, cam) in world.cameras.iter().enumerate() {
         let name = cam.image_stem().to_string();
+        check_image_name(&name).map_err(|why| {
+            ApiError::unprocessable(
+                "invalid_scene",
+                format!("camera `{}`: ImageName `{}` {why}; it must be a plain file name", cam.id, cam.image_name),
+            )
+            .with_details(json!({ "camera": cam.id, "image_name": cam.image_name }))
+        })?;
         if !seen.insert(name.clone()) {
             return Err(ApiError::unprocessable(
                 "invalid_scene",
@@ -243,6 +250,27 @@ pub fn validate(files: FileMap, scene_path: String, work_dir: &Path) -> Result<V
     Ok(ValidatedJob { files, scene_path, images })
 }
 
+/// Why an image's served name (ImageName without its extension) is not a plain file
+/// name, which every output path is built from.
+pub fn check_image_name(name: &str) -> Result<(), &'static str> {
+    if name.is_empty() || name == "." || name == ".." {
+        return Err("has no file name");
+    }
+    if name.contains(['/', '\\']) || name.contains("..") {
+        return Err("names a folder");
+    }
+    if name.starts_with('.') {
+        return Err("starts with a dot");
+    }
+    if name.chars().any(char::is_control) {
+        return Err("holds a control character");
+    }
+    if name.len() > 200 {
+        return Err("is longer than 200 bytes");
+    }
+    Ok(())
+}
+
 /// Error messages name files as the user uploaded them, not by the server's folders.
 fn strip_dir(msg: &str, dir: &Path) -> String {
     let d = format!("{}/", dir.display());
@@ -259,6 +287,16 @@ mod tests {
         assert_eq!(clean_path("in/../tex/a.png").unwrap(), "tex/a.png");
         for bad in ["/etc/passwd", "../x", "a/../../b", "C:/x", ""] {
             assert!(clean_path(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn image_names_are_plain_file_names() {
+        for ok in ["a", "front view", "a#1", "100%", "x.y"] {
+            assert!(check_image_name(ok).is_ok(), "{ok}");
+        }
+        for bad in ["", "..", "/srv/x/escape", "a/b", "a\\b", "..x", ".hidden", "a\nb"] {
+            assert!(check_image_name(bad).is_err(), "{bad:?}");
         }
     }
 

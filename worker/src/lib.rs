@@ -62,6 +62,12 @@ struct Client {
 enum CallError {
     /// The server no longer knows this worker (it restarted): register again.
     Unregistered,
+    /// The server refused this call for good (409, 422: the lease moved on, the job
+    /// ended, the result was bad); retrying would not change its mind.
+    Refused {
+        status: u16,
+        message: String,
+    },
     Other(anyhow::Error),
 }
 
@@ -85,6 +91,13 @@ fn answer(r: HttpResult) -> Result<ureq::http::Response<ureq::Body>, CallError> 
     match r.status().as_u16() {
         200..=299 => Ok(r),
         401 => Err(CallError::Unregistered),
+        code @ (409 | 422) => {
+            let mut r = r;
+            let body = r.body_mut().read_to_string().unwrap_or_default();
+            let message =
+                serde_json::from_str::<tessera_common::rest::ErrorBody>(&body).map(|e| e.error.message).unwrap_or(body);
+            Err(CallError::Refused { status: code, message })
+        }
         code => {
             let mut r = r;
             let body = r.body_mut().read_to_string().unwrap_or_default();
@@ -149,6 +162,10 @@ pub fn run(config: Config) -> Result<()> {
         match w.serve(&reg) {
             CallError::Unregistered => {
                 tracing::warn!("the server forgot this worker; registering again")
+            }
+            CallError::Refused { status, message } => {
+                tracing::warn!("the server refused a call ({status}): {message}");
+                std::thread::sleep(RECONNECT_DELAY);
             }
             CallError::Other(e) => {
                 tracing::warn!("lost the server: {e:#}");
@@ -255,6 +272,7 @@ impl Worker {
         let bytes = match answer(self.client.agent.get(&self.client.url(&format!("/bundles/{hash}"))).call()) {
             Ok(mut r) => r.body_mut().with_config().limit(u64::MAX).read_to_vec()?,
             Err(CallError::Unregistered) => bail!("the server refused the bundle download"),
+            Err(CallError::Refused { status, message }) => bail!("the server refused the bundle ({status}): {message}"),
             Err(CallError::Other(e)) => return Err(e),
         };
         let got: String = Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
@@ -313,16 +331,21 @@ impl Comms {
                     .send(&bytes[..]);
                 match answer(r) {
                     Ok(_) => Ok(()),
-                    // Refused (the job was cancelled meanwhile): nothing to retry.
-                    Err(CallError::Other(e)) if e.to_string().contains("answered 409") => Ok(()),
+                    // The job ended or the tile moved on meanwhile: nothing to retry.
+                    Err(CallError::Refused { status, message }) => {
+                        tracing::warn!(job = %a.job_id, tile = a.tile, status, "result refused: {message}");
+                        Ok(())
+                    }
                     Err(e) => Err(e),
                 }
             }
             Err(e) => {
                 tracing::error!(job = %a.job_id, tile = a.tile, "tile failed: {e:#}");
                 let f = TileFailure { error: format!("{e:#}") };
-                answer(self.client.agent.post(&format!("{tile_url}/failure")).send_json(f))?;
-                Ok(())
+                match answer(self.client.agent.post(&format!("{tile_url}/failure")).send_json(f)) {
+                    Ok(_) | Err(CallError::Refused { .. }) => Ok(()),
+                    Err(e) => Err(e),
+                }
             }
         }
     }

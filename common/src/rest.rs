@@ -1,0 +1,136 @@
+//! The farm's REST contract for users: what `GET /api/v1/jobs…` and `POST /api/v1/jobs`
+//! answer, and the error body of every refusal. The server serialises these types and
+//! the `tessera` client deserialises them, so the two cannot drift apart.
+
+use serde::{Deserialize, Serialize};
+
+/// Where a job is in its life. `queued` and `running` are active; the rest are final.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobState {
+    Queued,
+    Running,
+    Done,
+    Failed,
+    Cancelled,
+}
+
+impl JobState {
+    pub const ALL: [JobState; 5] =
+        [JobState::Queued, JobState::Running, JobState::Done, JobState::Failed, JobState::Cancelled];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Done => "done",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+
+    /// The state named by `s` (as `as_str` spells it), or `None`.
+    pub fn parse(s: &str) -> Option<JobState> {
+        JobState::ALL.into_iter().find(|st| st.as_str() == s)
+    }
+
+    pub fn is_final(self) -> bool {
+        matches!(self, JobState::Done | JobState::Failed | JobState::Cancelled)
+    }
+}
+
+impl std::fmt::Display for JobState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// One camera's image within a job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImageView {
+    /// ImageName without its extension: results are served as `{name}.exr` and `{name}.png`.
+    pub name: String,
+    pub image_name: String,
+    pub camera: String,
+    pub width: u32,
+    pub height: u32,
+    pub samples: u32,
+    pub tiles_done: u32,
+    pub tiles_total: u32,
+    /// Share of the image's pixel-samples finished, 0 to 1.
+    pub progress: f64,
+    /// The outputs are written and can be downloaded.
+    pub done: bool,
+    pub elapsed_s: f64,
+    /// Seconds left at the rate so far; `None` before the first tile or after the job ended.
+    pub eta_s: Option<f64>,
+    /// The latest tile failures of this image (at most `MAX_IMAGE_ERRORS`).
+    pub errors: Vec<String>,
+}
+
+/// How many tile errors an image keeps for its view.
+pub const MAX_IMAGE_ERRORS: usize = 20;
+
+/// A job as users see it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobView {
+    pub id: String,
+    pub state: JobState,
+    pub priority: i64,
+    /// Unix seconds.
+    pub created: i64,
+    /// Unix seconds when the job reached a final state.
+    pub finished: Option<i64>,
+    /// The scene XML's path within the job's files.
+    pub scene: String,
+    pub error: Option<String>,
+    pub tiles_done: u32,
+    pub tiles_total: u32,
+    pub images: Vec<ImageView>,
+}
+
+/// One page of `GET /api/v1/jobs`, newest first.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobPage {
+    pub jobs: Vec<JobView>,
+    /// Pass as `?after=` for the next page; `None` on the last page.
+    pub next: Option<String>,
+}
+
+/// The answer to an accepted `POST /api/v1/jobs` (201).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SubmitAnswer {
+    pub id: String,
+    /// The job's image names, in camera order.
+    pub images: Vec<String>,
+    pub tiles: u64,
+}
+
+/// Every error answer: `{"error": {"code", "message", "details"}}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorBody {
+    pub error: ErrorDetail,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorDetail {
+    /// A stable, machine-readable code such as `not_found` or `job_too_large`.
+    pub code: String,
+    pub message: String,
+    #[serde(default)]
+    pub details: serde_json::Value,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn states_round_trip_by_name() {
+        for s in JobState::ALL {
+            assert_eq!(JobState::parse(s.as_str()), Some(s));
+            assert_eq!(serde_json::to_value(s).unwrap(), s.as_str());
+        }
+        assert_eq!(JobState::parse("Running"), None);
+    }
+}

@@ -1,0 +1,540 @@
+//! The job book's SQLite database: its schema and versions, its own row types, and one
+//! function per write the book makes. WAL with `synchronous=FULL`: a commit is on disk
+//! when it returns, which is what lets the book acknowledge after committing.
+//!
+//! Schema versions (`PRAGMA user_version`):
+//! - 1 (the first, `user_version` 0): `jobs` with the images as a JSON column in the
+//!   tracer's serde shape, `job_files` naming one blob per file, `tiles`.
+//! - 2: `images` rows (`settings` JSON in this module's own `StoredImage` shape, and
+//!   whether the image is assembled), `jobs.finished`, a `counters` table (job numbers
+//!   are never reused); files are hashed but stored only inside the bundle.
+
+use anyhow::{anyhow, bail, Context, Result};
+use rusqlite::{params, Connection, Transaction};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+use tessera_common::render::Rect;
+use tessera_common::scene::desc::{Gamma, TonemapDesc};
+
+use crate::job::{ImageInfo, JobRecord, JobState, TileRecord};
+
+pub const SCHEMA_VERSION: i64 = 2;
+
+const SCHEMA_V2: &str = "
+    CREATE TABLE jobs (
+        id TEXT PRIMARY KEY, seq INTEGER NOT NULL UNIQUE, created INTEGER NOT NULL, finished INTEGER,
+        priority INTEGER NOT NULL, state TEXT NOT NULL, error TEXT,
+        bundle TEXT NOT NULL, scene_path TEXT NOT NULL);
+    CREATE TABLE images (
+        job_id TEXT NOT NULL, idx INTEGER NOT NULL, settings TEXT NOT NULL, assembled INTEGER NOT NULL,
+        PRIMARY KEY (job_id, idx));
+    CREATE TABLE job_files (
+        job_id TEXT NOT NULL, path TEXT NOT NULL, blob TEXT NOT NULL, PRIMARY KEY (job_id, path));
+    CREATE TABLE tiles (
+        job_id TEXT NOT NULL, idx INTEGER NOT NULL, image INTEGER NOT NULL,
+        x INTEGER NOT NULL, y INTEGER NOT NULL, w INTEGER NOT NULL, h INTEGER NOT NULL,
+        s0 INTEGER NOT NULL, s1 INTEGER NOT NULL, done INTEGER NOT NULL,
+        PRIMARY KEY (job_id, idx));
+    CREATE TABLE counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
+    INSERT INTO counters VALUES ('job_seq', 0);";
+
+/// An image's settings as the database keeps them: this module's own shape, so that a
+/// change to the tracer's types cannot change what old rows mean.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StoredImage {
+    camera: u32,
+    camera_id: String,
+    image_name: String,
+    name: String,
+    width: u32,
+    height: u32,
+    num_samples: u32,
+    tonemap: Option<StoredTonemap>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct StoredTonemap {
+    key: f32,
+    burn_percent: f32,
+    saturation: f32,
+    gamma: StoredGamma,
+}
+
+/// Externally tagged, as version 1 stored the tracer's `Gamma`: `{"Power": 2.2}` or `"Srgb"`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+enum StoredGamma {
+    Power(f32),
+    Srgb,
+}
+
+impl From<&ImageInfo> for StoredImage {
+    fn from(i: &ImageInfo) -> Self {
+        StoredImage {
+            camera: i.camera,
+            camera_id: i.camera_id.clone(),
+            image_name: i.image_name.clone(),
+            name: i.name.clone(),
+            width: i.width,
+            height: i.height,
+            num_samples: i.num_samples,
+            tonemap: i.tonemap.map(|t| StoredTonemap {
+                key: t.key,
+                burn_percent: t.burn_percent,
+                saturation: t.saturation,
+                gamma: match t.gamma {
+                    Gamma::Power(g) => StoredGamma::Power(g),
+                    Gamma::Srgb => StoredGamma::Srgb,
+                },
+            }),
+        }
+    }
+}
+
+impl From<StoredImage> for ImageInfo {
+    fn from(s: StoredImage) -> Self {
+        ImageInfo {
+            camera: s.camera,
+            camera_id: s.camera_id,
+            image_name: s.image_name,
+            name: s.name,
+            width: s.width,
+            height: s.height,
+            num_samples: s.num_samples,
+            tonemap: s.tonemap.map(|t| TonemapDesc {
+                key: t.key,
+                burn_percent: t.burn_percent,
+                saturation: t.saturation,
+                gamma: match t.gamma {
+                    StoredGamma::Power(g) => Gamma::Power(g),
+                    StoredGamma::Srgb => Gamma::Srgb,
+                },
+            }),
+        }
+    }
+}
+
+/// A job as loaded at start: its record, which images are assembled, its tiles.
+pub struct LoadedJob {
+    pub rec: JobRecord,
+    pub assembled: Vec<bool>,
+    pub tiles: Vec<TileRecord>,
+}
+
+/// What a submission stores; the database gives it its sequence number and id.
+pub struct NewJob<'a> {
+    pub created_unix: i64,
+    pub priority: i64,
+    pub bundle: &'a str,
+    pub scene_path: &'a str,
+    pub images: &'a [ImageInfo],
+    /// Each file's path and SHA-256 (the bytes are in the bundle).
+    pub files: &'a [(String, String)],
+    pub tiles: &'a [TileRecord],
+}
+
+pub struct Db {
+    conn: Connection,
+}
+
+impl Db {
+    /// Opens (or creates) the database and brings it to `SCHEMA_VERSION`.
+    pub fn open(path: &Path) -> Result<Db> {
+        let mut conn =
+            Connection::open(path).with_context(|| format!("cannot open the job database {}", path.display()))?;
+        conn.execute_batch("PRAGMA journal_mode=WAL; PRAGMA synchronous=FULL; PRAGMA foreign_keys=ON;")
+            .context("cannot configure the job database")?;
+        migrate(&mut conn)
+            .with_context(|| format!("cannot bring {} to schema version {SCHEMA_VERSION}", path.display()))?;
+        Ok(Db { conn })
+    }
+
+    /// Stores an accepted job with its images, files and tiles in one transaction;
+    /// returns its record (state `queued`).
+    pub fn insert_job(&mut self, new: &NewJob, make_id: impl FnOnce(i64) -> String) -> Result<JobRecord> {
+        let tx = self.conn.transaction()?;
+        // A counter, not MAX(seq): a deleted job's number is never handed out again.
+        let seq: i64 =
+            tx.query_row("UPDATE counters SET value = value + 1 WHERE name = 'job_seq' RETURNING value", [], |r| {
+                r.get(0)
+            })?;
+        let rec = JobRecord {
+            id: make_id(seq),
+            seq,
+            created_unix: new.created_unix,
+            finished_unix: None,
+            priority: new.priority,
+            state: JobState::Queued,
+            error: None,
+            bundle: new.bundle.to_string(),
+            scene_path: new.scene_path.to_string(),
+            images: new.images.to_vec(),
+        };
+        tx.execute(
+            "INSERT INTO jobs (id, seq, created, finished, priority, state, error, bundle, scene_path)
+             VALUES (?1, ?2, ?3, NULL, ?4, ?5, NULL, ?6, ?7)",
+            params![rec.id, seq, rec.created_unix, rec.priority, rec.state.as_str(), rec.bundle, rec.scene_path],
+        )?;
+        insert_images(&tx, &rec.id, new.images.iter().map(|i| (StoredImage::from(i), false)))?;
+        {
+            let mut st = tx.prepare("INSERT INTO job_files (job_id, path, blob) VALUES (?1, ?2, ?3)")?;
+            for (path, hash) in new.files {
+                st.execute(params![rec.id, path, hash])?;
+            }
+            let mut st = tx.prepare(
+                "INSERT INTO tiles (job_id, idx, image, x, y, w, h, s0, s1, done) VALUES (?1,?2,?3,?4,?5,?6,?7,?8,?9,0)",
+            )?;
+            for t in new.tiles {
+                st.execute(params![
+                    rec.id,
+                    t.index,
+                    t.image,
+                    t.rect.x,
+                    t.rect.y,
+                    t.rect.width,
+                    t.rect.height,
+                    t.samples_start,
+                    t.samples_end
+                ])?;
+            }
+        }
+        tx.commit()?;
+        Ok(rec)
+    }
+
+    pub fn set_state(&mut self, id: &str, state: JobState, error: Option<&str>, finished: Option<i64>) -> Result<()> {
+        let n = self.conn.execute(
+            "UPDATE jobs SET state = ?2, error = ?3, finished = ?4 WHERE id = ?1",
+            params![id, state.as_str(), error, finished],
+        )?;
+        ensure_one(n, id)
+    }
+
+    pub fn mark_tile_done(&mut self, job: &str, tile: u32) -> Result<()> {
+        let n = self.conn.execute("UPDATE tiles SET done = 1 WHERE job_id = ?1 AND idx = ?2", params![job, tile])?;
+        ensure_one(n, job)
+    }
+
+    /// Records an assembled image, and the job done when `finished` is given, in one
+    /// transaction.
+    pub fn assemble_image(&mut self, job: &str, image: u32, finished: Option<i64>) -> Result<()> {
+        let tx = self.conn.transaction()?;
+        let n = tx.execute("UPDATE images SET assembled = 1 WHERE job_id = ?1 AND idx = ?2", params![job, image])?;
+        ensure_one(n, job)?;
+        if let Some(t) = finished {
+            tx.execute("UPDATE jobs SET state = 'done', finished = ?2 WHERE id = ?1", params![job, t])?;
+        }
+        tx.commit()?;
+        Ok(())
+    }
+
+    /// Removes every row of a job, in one transaction.
+    pub fn delete_job(&mut self, id: &str) -> Result<()> {
+        let tx = self.conn.transaction()?;
+        for table in ["tiles", "job_files", "images"] {
+            tx.execute(&format!("DELETE FROM {table} WHERE job_id = ?1"), [id])?;
+        }
+        let n = tx.execute("DELETE FROM jobs WHERE id = ?1", [id])?;
+        ensure_one(n, id)?;
+        tx.commit()?;
+        Ok(())
+    }
+
+    /// Every bundle some job still references.
+    pub fn referenced_bundles(&self) -> Result<std::collections::HashSet<String>> {
+        let mut st = self.conn.prepare("SELECT DISTINCT bundle FROM jobs")?;
+        let rows = st.query_map([], |r| r.get::<_, String>(0))?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+
+    /// Every job, oldest first. A row that does not parse is an error naming its job.
+    pub fn load_all(&self) -> Result<Vec<LoadedJob>> {
+        let mut st = self.conn.prepare(
+            "SELECT id, seq, created, finished, priority, state, error, bundle, scene_path FROM jobs ORDER BY seq",
+        )?;
+        let rows: Vec<(JobRecord, String)> = st
+            .query_map([], |r| {
+                let state: String = r.get(5)?;
+                Ok((
+                    JobRecord {
+                        id: r.get(0)?,
+                        seq: r.get(1)?,
+                        created_unix: r.get(2)?,
+                        finished_unix: r.get(3)?,
+                        priority: r.get(4)?,
+                        state: JobState::Queued,
+                        error: r.get(6)?,
+                        bundle: r.get(7)?,
+                        scene_path: r.get(8)?,
+                        images: Vec::new(),
+                    },
+                    state,
+                ))
+            })?
+            .collect::<Result<_, _>>()?;
+        let mut images =
+            self.conn.prepare("SELECT idx, settings, assembled FROM images WHERE job_id = ?1 ORDER BY idx")?;
+        let mut tiles = self
+            .conn
+            .prepare("SELECT idx, image, x, y, w, h, s0, s1, done FROM tiles WHERE job_id = ?1 ORDER BY idx")?;
+        let mut out = Vec::with_capacity(rows.len());
+        for (mut rec, state) in rows {
+            let id = rec.id.clone();
+            rec.state = JobState::parse(&state).ok_or_else(|| anyhow!("job `{id}` has an unknown state `{state}`"))?;
+            let mut assembled = Vec::new();
+            let rows = images
+                .query_map([&id], |r| Ok((r.get::<_, u32>(0)?, r.get::<_, String>(1)?, r.get::<_, bool>(2)?)))?
+                .collect::<Result<Vec<_>, _>>()?;
+            for (k, (idx, settings, done)) in rows.into_iter().enumerate() {
+                if idx as usize != k {
+                    bail!("job `{id}`: image rows skip from {k} to {idx}");
+                }
+                let s: StoredImage = serde_json::from_str(&settings)
+                    .with_context(|| format!("job `{id}`: image {idx}'s stored settings do not parse"))?;
+                rec.images.push(s.into());
+                assembled.push(done);
+            }
+            if rec.images.is_empty() {
+                bail!("job `{id}` has no images stored");
+            }
+            let t: Vec<TileRecord> = tiles
+                .query_map([&id], |r| {
+                    Ok(TileRecord {
+                        index: r.get(0)?,
+                        image: r.get(1)?,
+                        rect: Rect { x: r.get(2)?, y: r.get(3)?, width: r.get(4)?, height: r.get(5)? },
+                        samples_start: r.get(6)?,
+                        samples_end: r.get(7)?,
+                        done: r.get::<_, i64>(8)? != 0,
+                    })
+                })?
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("job `{id}`: a tile row does not parse"))?;
+            for (k, tile) in t.iter().enumerate() {
+                if tile.index as usize != k
+                    || tile.image as usize >= rec.images.len()
+                    || tile.samples_end <= tile.samples_start
+                {
+                    bail!("job `{id}`: tile row {k} is inconsistent ({tile:?})");
+                }
+            }
+            out.push(LoadedJob { rec, assembled, tiles: t });
+        }
+        Ok(out)
+    }
+
+    /// `PRAGMA integrity_check`'s answer ("ok" when sound).
+    pub fn integrity_check(&self) -> Result<String> {
+        Ok(self.conn.query_row("PRAGMA integrity_check", [], |r| r.get(0))?)
+    }
+}
+
+fn ensure_one(n: usize, id: &str) -> Result<()> {
+    if n == 0 {
+        bail!("the job database has no row for `{id}`");
+    }
+    Ok(())
+}
+
+fn insert_images(tx: &Transaction, job: &str, images: impl Iterator<Item = (StoredImage, bool)>) -> Result<()> {
+    let mut st = tx.prepare("INSERT INTO images (job_id, idx, settings, assembled) VALUES (?1, ?2, ?3, ?4)")?;
+    for (k, (img, assembled)) in images.enumerate() {
+        st.execute(params![job, k as i64, serde_json::to_string(&img)?, assembled])?;
+    }
+    Ok(())
+}
+
+/// Brings the schema to `SCHEMA_VERSION`, one version a step, each step one transaction.
+fn migrate(conn: &mut Connection) -> Result<()> {
+    let mut version: i64 = conn.query_row("PRAGMA user_version", [], |r| r.get(0))?;
+    if version == 0 {
+        let has_jobs: bool =
+            conn.query_row("SELECT COUNT(*) FROM sqlite_master WHERE type = 'table' AND name = 'jobs'", [], |r| {
+                r.get::<_, i64>(0).map(|n| n > 0)
+            })?;
+        if !has_jobs {
+            let tx = conn.transaction()?;
+            tx.execute_batch(SCHEMA_V2)?;
+            tx.pragma_update(None, "user_version", SCHEMA_VERSION)?;
+            tx.commit()?;
+            return Ok(());
+        }
+        // Version 1 never set user_version.
+        version = 1;
+    }
+    if version > SCHEMA_VERSION {
+        bail!("the database is of schema version {version}, newer than this server's {SCHEMA_VERSION}: run a newer tessera-server");
+    }
+    if version == 1 {
+        let tx = conn.transaction()?;
+        migrate_v1_to_v2(&tx)?;
+        tx.pragma_update(None, "user_version", 2)?;
+        tx.commit()?;
+    }
+    Ok(())
+}
+
+fn migrate_v1_to_v2(tx: &Transaction) -> Result<()> {
+    tx.execute_batch(
+        "CREATE TABLE images (
+            job_id TEXT NOT NULL, idx INTEGER NOT NULL, settings TEXT NOT NULL, assembled INTEGER NOT NULL,
+            PRIMARY KEY (job_id, idx));
+         ALTER TABLE jobs ADD COLUMN finished INTEGER;",
+    )?;
+    let jobs: Vec<(String, String, String)> = {
+        let mut st = tx.prepare("SELECT id, state, images FROM jobs")?;
+        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?;
+        rows.collect::<Result<_, _>>()?
+    };
+    for (id, state, images) in jobs {
+        // Version 1 stored the images in the tracer's serde shape, which `StoredImage`
+        // repeats field for field.
+        let imgs: Vec<StoredImage> = serde_json::from_str(&images)
+            .with_context(|| format!("job `{id}`: its version-1 image list does not parse"))?;
+        let done = state == "done";
+        insert_images(tx, &id, imgs.into_iter().map(|i| (i, done)))?;
+    }
+    tx.execute_batch(
+        "ALTER TABLE jobs DROP COLUMN images;
+         UPDATE jobs SET finished = created WHERE state IN ('done', 'failed', 'cancelled');
+         CREATE TABLE counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
+         INSERT INTO counters SELECT 'job_seq', COALESCE(MAX(seq), 0) FROM jobs;",
+    )?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The schema of version 1, exactly as the first server created it.
+    const SCHEMA_V1: &str = "
+        PRAGMA journal_mode=WAL;
+        CREATE TABLE IF NOT EXISTS jobs (
+            id TEXT PRIMARY KEY, seq INTEGER NOT NULL, created INTEGER NOT NULL,
+            priority INTEGER NOT NULL, state TEXT NOT NULL, error TEXT,
+            bundle TEXT NOT NULL, scene_path TEXT NOT NULL, images TEXT NOT NULL);
+        CREATE TABLE IF NOT EXISTS job_files (
+            job_id TEXT NOT NULL, path TEXT NOT NULL, blob TEXT NOT NULL, PRIMARY KEY (job_id, path));
+        CREATE TABLE IF NOT EXISTS tiles (
+            job_id TEXT NOT NULL, idx INTEGER NOT NULL, image INTEGER NOT NULL,
+            x INTEGER NOT NULL, y INTEGER NOT NULL, w INTEGER NOT NULL, h INTEGER NOT NULL,
+            s0 INTEGER NOT NULL, s1 INTEGER NOT NULL, done INTEGER NOT NULL,
+            PRIMARY KEY (job_id, idx));";
+
+    /// A version-1 row's images, as version 1 wrote them (the tracer's TonemapDesc).
+    const V1_IMAGES: &str = r#"[{"camera":0,"camera_id":"1","image_name":"a.exr","name":"a","width":4,"height":2,"num_samples":1,"tonemap":{"key":0.18,"burn_percent":1.0,"saturation":1.0,"gamma":{"Power":2.2}}},{"camera":1,"camera_id":"2","image_name":"b.png","name":"b","width":4,"height":2,"num_samples":1,"tonemap":null}]"#;
+
+    #[test]
+    fn a_version_1_database_is_migrated_with_its_jobs() {
+        let d = tempfile::tempdir().unwrap();
+        let path = d.path().join("tessera.sqlite");
+        {
+            let c = Connection::open(&path).unwrap();
+            c.execute_batch(SCHEMA_V1).unwrap();
+            for (id, seq, state) in [("j1-a", 1, "done"), ("j2-b", 2, "running")] {
+                c.execute(
+                    "INSERT INTO jobs VALUES (?1, ?2, 100, 0, ?3, NULL, 'bundle', 's.xml', ?4)",
+                    params![id, seq, state, V1_IMAGES],
+                )
+                .unwrap();
+                c.execute("INSERT INTO tiles VALUES (?1, 0, 0, 0, 0, 4, 2, 0, 1, 1)", [id]).unwrap();
+                c.execute("INSERT INTO tiles VALUES (?1, 1, 1, 0, 0, 4, 2, 0, 1, 0)", [id]).unwrap();
+            }
+        }
+        let db = Db::open(&path).unwrap();
+        let v: i64 = db.conn.query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
+        assert_eq!(v, SCHEMA_VERSION);
+        let jobs = db.load_all().unwrap();
+        assert_eq!(jobs.len(), 2);
+        let done = &jobs[0];
+        assert_eq!((done.rec.state, done.rec.finished_unix), (JobState::Done, Some(100)));
+        assert_eq!(done.assembled, vec![true, true]);
+        assert_eq!(done.rec.images[0].tonemap.unwrap().gamma, Gamma::Power(2.2));
+        assert_eq!(done.rec.images[1].tonemap, None);
+        assert_eq!(jobs[1].assembled, vec![false, false]);
+        assert_eq!(jobs[1].tiles.iter().map(|t| t.done).collect::<Vec<_>>(), vec![true, false]);
+        drop(db);
+        // Opening again changes nothing; numbering goes on after the old jobs.
+        let mut db = Db::open(&path).unwrap();
+        assert_eq!(db.load_all().unwrap().len(), 2);
+        assert_eq!(sample_job(&mut db).seq, 3);
+    }
+
+    fn sample_job(db: &mut Db) -> JobRecord {
+        let images = vec![ImageInfo {
+            camera: 0,
+            camera_id: "1".into(),
+            image_name: "a.png".into(),
+            name: "a".into(),
+            width: 2,
+            height: 2,
+            num_samples: 1,
+            tonemap: None,
+        }];
+        let tiles = vec![TileRecord {
+            index: 0,
+            image: 0,
+            rect: Rect { x: 0, y: 0, width: 2, height: 2 },
+            samples_start: 0,
+            samples_end: 1,
+            done: false,
+        }];
+        let new = NewJob {
+            created_unix: 5,
+            priority: 0,
+            bundle: "b",
+            scene_path: "s.xml",
+            images: &images,
+            files: &[("s.xml".into(), "h".into())],
+            tiles: &tiles,
+        };
+        db.insert_job(&new, |seq| format!("j{seq}")).unwrap()
+    }
+
+    #[test]
+    fn a_row_that_does_not_parse_names_its_job() {
+        let d = tempfile::tempdir().unwrap();
+        let mut db = Db::open(&d.path().join("t.sqlite")).unwrap();
+        let rec = sample_job(&mut db);
+        db.conn.execute("UPDATE images SET settings = '{\"camera\":\"x\"}' WHERE job_id = ?1", [&rec.id]).unwrap();
+        let e = format!("{:#}", db.load_all().err().unwrap());
+        assert!(e.contains("job `j1`") && e.contains("settings"), "{e}");
+        db.conn.execute("UPDATE jobs SET state = 'lost' WHERE id = ?1", [&rec.id]).unwrap();
+        let e = format!("{:#}", db.load_all().err().unwrap());
+        assert!(e.contains("job `j1`") && e.contains("lost"), "{e}");
+    }
+
+    #[test]
+    fn a_newer_schema_is_refused() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("t.sqlite");
+        drop(Db::open(&p).unwrap());
+        Connection::open(&p).unwrap().pragma_update(None, "user_version", 99).unwrap();
+        let e = format!("{:#}", Db::open(&p).err().unwrap());
+        assert!(e.contains("version 99"), "{e}");
+    }
+
+    #[test]
+    fn deleting_a_job_removes_every_row() {
+        let d = tempfile::tempdir().unwrap();
+        let mut db = Db::open(&d.path().join("t.sqlite")).unwrap();
+        let a = sample_job(&mut db);
+        let b = sample_job(&mut db);
+        assert_eq!((a.seq, b.seq), (1, 2));
+        db.delete_job(&b.id).unwrap();
+        assert_eq!(sample_job(&mut db).seq, 3, "the deleted newest job's number is not reused");
+        db.delete_job(&a.id).unwrap();
+        assert!(db.delete_job(&a.id).is_err(), "a second delete finds nothing");
+        let left = db.load_all().unwrap();
+        assert_eq!(left.len(), 1);
+        for table in ["tiles", "job_files", "images"] {
+            let n: i64 = db
+                .conn
+                .query_row(&format!("SELECT COUNT(*) FROM {table} WHERE job_id = ?1"), [&a.id], |r| r.get(0))
+                .unwrap();
+            assert_eq!(n, 0, "{table}");
+        }
+        assert_eq!(db.integrity_check().unwrap(), "ok");
+    }
+}

@@ -1,0 +1,502 @@
+//! The job book: the one owner of job, tile and worker state. It holds the in-memory
+//! scheduler and the SQLite database behind one lock, and every change goes through one
+//! of its methods, which checks the transition, commits it to the database and only then
+//! applies it in memory, all under that lock. Handlers extract, call and map; nothing
+//! else can change a state (the scheduler and the database are private to this module).
+//!
+//! Files are written before the lock is taken (a tile's pixels, a bundle, the outputs)
+//! and durably, so the commit that acknowledges them comes after they are on disk. What
+//! is not persisted: leases and worker registrations. A restarted server hands every
+//! leased tile out again and workers register again.
+
+mod db;
+mod scheduler;
+
+use anyhow::{Context, Result};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use tessera_common::rest::{ImageView, JobPage, JobView};
+use tessera_common::wire::{decode_pixels, TileAssignment, TileKey};
+
+use crate::files::{sha256_hex, DataDir};
+use crate::job::{ImageInfo, JobRecord, JobState, TileRecord};
+use db::{Db, NewJob};
+use scheduler::{Completion, FailureOutcome, Job, Scheduler};
+
+pub use db::SCHEMA_VERSION;
+pub use scheduler::{MAX_ATTEMPTS, MAX_DISTINCT_FAILURES, MAX_WORKER_FAILURES};
+
+/// Why the book refused a call: the caller's mistake or a transition the state machine
+/// does not allow. Each maps to one HTTP status.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Refusal {
+    #[error("no job `{0}`")]
+    UnknownJob(String),
+    #[error("worker `{0}` is not registered; register again")]
+    UnknownWorker(String),
+    #[error("job `{job}` has no tile or image {tile}")]
+    UnknownTile { job: String, tile: u32 },
+    #[error("worker `{worker}` does not hold the lease of tile {tile} of job `{job}`")]
+    NotLeaseHolder { job: String, tile: u32, worker: String },
+    #[error("job `{job}` is {state}")]
+    JobEnded { job: String, state: JobState },
+    #[error("tile {tile} of job `{job}` is already done")]
+    TileDone { job: String, tile: u32 },
+    #[error("tile {tile} needs {expected} bytes of f32 RGB, got {got}")]
+    WrongSize { tile: u32, expected: usize, got: usize },
+    #[error("tile {tile}: {bad} of its {total} values are NaN, infinite or negative; the tile goes back to the queue")]
+    BadValues { tile: u32, bad: usize, total: usize },
+    #[error("image {image} of job `{job}` is not complete")]
+    ImageIncomplete { job: String, image: u32 },
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BookError {
+    #[error(transparent)]
+    Refused(#[from] Refusal),
+    /// The database or the disk failed; nothing changed in memory.
+    #[error("the job store failed: {0:#}")]
+    Store(#[from] anyhow::Error),
+}
+
+impl From<rusqlite::Error> for BookError {
+    fn from(e: rusqlite::Error) -> Self {
+        BookError::Store(e.into())
+    }
+}
+
+pub type BookResult<T> = Result<T, BookError>;
+
+/// What a submission hands the book, its files already checked.
+pub struct Submission {
+    pub priority: i64,
+    /// The bundle (a tar of the job's files), already stored as a blob under this hash.
+    pub bundle: String,
+    pub scene_path: String,
+    pub images: Vec<ImageInfo>,
+    /// Each file's path and SHA-256.
+    pub files: Vec<(String, String)>,
+    pub tiles: Vec<TileRecord>,
+}
+
+/// What a tile result did.
+#[derive(Debug, PartialEq)]
+pub enum TileOutcome {
+    /// Stored; the image is complete (and wants assembling) when `Some`.
+    Stored { image_complete: Option<u32> },
+    /// The tile was done already; the copy was dropped.
+    Duplicate,
+}
+
+/// What DELETE did.
+#[derive(Debug)]
+pub enum Removal {
+    /// The job was active and is cancelled now (a second DELETE removes it).
+    Cancelled(JobView),
+    /// The job had ended; its rows and files are gone.
+    Deleted,
+}
+
+/// An image found by name: its settings, whether its outputs are written, and (when
+/// not) its finished tiles, for a preview.
+#[derive(Debug, Clone)]
+pub struct ImageLookup {
+    pub index: u32,
+    pub info: ImageInfo,
+    pub assembled: bool,
+    pub done_tiles: Vec<TileRecord>,
+}
+
+/// A worker as operators see it.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct WorkerView {
+    pub id: String,
+    pub hostname: String,
+    pub threads: usize,
+    pub tiles: usize,
+    pub last_seen_ms: u64,
+}
+
+struct Inner {
+    sched: Scheduler,
+    db: Db,
+}
+
+pub struct JobBook {
+    inner: Mutex<Inner>,
+    files: Arc<DataDir>,
+    keep_tiles: bool,
+}
+
+/// (job, image) pairs whose tiles were all in at start but that were not assembled.
+pub type PendingAssembly = Vec<(String, u32)>;
+
+pub fn now_unix() -> i64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs() as i64).unwrap_or(0)
+}
+
+fn new_job_id(seq: i64) -> String {
+    let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    let h = sha256_hex(format!("{seq}-{nanos}-{}", std::process::id()).as_bytes());
+    format!("j{seq}-{}", &h[..10])
+}
+
+impl JobBook {
+    /// Opens the book on a data folder: loads every job (tiles in flight go back to the
+    /// queue, finished tiles stay finished), removes what no job owns any more (tile
+    /// files of assembled images unless `keep_tiles`, folders and bundles of no job), and
+    /// returns the images that still need assembling.
+    pub fn open(files: Arc<DataDir>, lease: Duration, keep_tiles: bool) -> Result<(JobBook, PendingAssembly)> {
+        let db = Db::open(&files.database_path())?;
+        let mut sched = Scheduler::new(lease);
+        let mut pending = Vec::new();
+        let loaded = db.load_all().context("cannot load the jobs")?;
+        let mut ids = std::collections::HashSet::new();
+        for job in loaded {
+            let id = job.rec.id.clone();
+            for (i, assembled) in job.assembled.iter().enumerate() {
+                let tiles = job.tiles.iter().filter(|t| t.image == i as u32);
+                if *assembled {
+                    if !keep_tiles {
+                        for t in tiles {
+                            files.remove_tile(&id, t.index)?;
+                        }
+                    }
+                } else if !job.rec.state.is_final() && tiles.clone().all(|t| t.done) {
+                    pending.push((id.clone(), i as u32));
+                }
+            }
+            ids.insert(id);
+            sched.add_job(job.rec, &job.assembled, job.tiles);
+        }
+        for folder in files.job_folders()? {
+            if !ids.contains(&folder) {
+                tracing::info!(folder, "removing the files of a job that is no longer in the book");
+                files.remove_job(&folder)?;
+            }
+        }
+        let book = JobBook { inner: Mutex::new(Inner { sched, db }), files, keep_tiles };
+        book.collect_blobs(&book.lock())?;
+        Ok((book, pending))
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Inner> {
+        // Every method commits before it applies, and applying cannot fail, so state
+        // behind a poisoned lock is still consistent.
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub fn files(&self) -> &DataDir {
+        &self.files
+    }
+
+    pub fn lease_duration(&self) -> Duration {
+        self.lock().sched.lease()
+    }
+
+    /// Removes every bundle that no job references. Runs under the lock, so a
+    /// submission (which checks its bundle under the lock) never loses its own.
+    fn collect_blobs(&self, inner: &Inner) -> Result<usize> {
+        let used = inner.db.referenced_bundles()?;
+        let mut n = 0;
+        for b in self.files.blobs()? {
+            if !used.contains(&b) {
+                self.files.remove_blob(&b)?;
+                n += 1;
+            }
+        }
+        Ok(n)
+    }
+
+    /// Accepts a job: its rows in one transaction, then it is queued.
+    pub fn submit(&self, sub: Submission, bundle_bytes: &[u8]) -> BookResult<JobRecord> {
+        let mut inner = self.lock();
+        // Blob collection runs under this lock; the bundle stored before it may be gone.
+        if !self.files.blob_path(&sub.bundle).exists() {
+            self.files.put_blob(bundle_bytes)?;
+        }
+        let new = NewJob {
+            created_unix: now_unix(),
+            priority: sub.priority,
+            bundle: &sub.bundle,
+            scene_path: &sub.scene_path,
+            images: &sub.images,
+            files: &sub.files,
+            tiles: &sub.tiles,
+        };
+        let rec = inner.db.insert_job(&new, new_job_id)?;
+        inner.sched.add_job(rec.clone(), &vec![false; rec.images.len()], sub.tiles);
+        Ok(rec)
+    }
+
+    pub fn register(&self, hostname: String, threads: usize) -> (String, Duration) {
+        let mut inner = self.lock();
+        let id = inner.sched.register(hostname, threads, Instant::now());
+        (id, inner.sched.lease())
+    }
+
+    /// Leases the next tile to a worker; the job's start is committed first.
+    pub fn lease_next(&self, worker: &str) -> BookResult<Option<TileAssignment>> {
+        let mut inner = self.lock();
+        let Some(pick) = inner.sched.pick(worker)? else { return Ok(None) };
+        if pick.starts_job {
+            inner.db.set_state(&pick.job, JobState::Running, None, None)?;
+        }
+        Ok(Some(inner.sched.apply_lease(&pick, worker, Instant::now())))
+    }
+
+    pub fn heartbeat(&self, worker: &str, tiles: &[TileKey]) -> BookResult<Vec<TileKey>> {
+        Ok(self.lock().sched.heartbeat(worker, tiles, Instant::now())?)
+    }
+
+    /// A worker's result for a tile: checked (the lease holder, the size, every value
+    /// finite and ≥ 0), written durably, then committed.
+    pub fn complete_tile(&self, worker: &str, job: &str, tile: u32, bytes: &[u8]) -> BookResult<TileOutcome> {
+        if self.lock().sched.check_result(worker, job, tile, bytes.len())? == Completion::AlreadyDone {
+            return Ok(TileOutcome::Duplicate);
+        }
+        let px = decode_pixels(bytes).unwrap_or_default();
+        let bad = px.iter().filter(|v| !(v.is_finite() && **v >= 0.0)).count();
+        if bad > 0 {
+            let refusal = Refusal::BadValues { tile, bad, total: px.len() };
+            self.record_failure(worker, job, tile, &refusal.to_string())?;
+            return Err(refusal.into());
+        }
+        self.files.write_tile(job, tile, bytes)?;
+        let mut inner = self.lock();
+        // Things may have moved while the file was written (a cancel, a delete, a lease
+        // that ran out and was taken by another worker).
+        match inner.sched.check_result(worker, job, tile, bytes.len()) {
+            Ok(Completion::Accept(_)) => {}
+            Ok(Completion::AlreadyDone) => return Ok(TileOutcome::Duplicate),
+            Err(r) => {
+                if let Refusal::UnknownJob(_) = r {
+                    // Deleted meanwhile: the file just written recreated its folder.
+                    drop(inner);
+                    self.files.remove_job(job)?;
+                }
+                return Err(r.into());
+            }
+        }
+        inner.db.mark_tile_done(job, tile)?;
+        Ok(TileOutcome::Stored { image_complete: inner.sched.apply_done(job, tile, worker) })
+    }
+
+    fn record_failure(&self, worker: &str, job: &str, tile: u32, error: &str) -> BookResult<bool> {
+        let mut inner = self.lock();
+        let outcome = inner.sched.check_failure(worker, job, tile)?;
+        if let FailureOutcome::FailJob(msg) = &outcome {
+            let msg = format!("{msg}; last error: {error}");
+            inner.db.set_state(job, JobState::Failed, Some(&msg), Some(now_unix()))?;
+        }
+        inner.sched.apply_failure(worker, job, tile, error, &outcome, now_unix());
+        Ok(matches!(outcome, FailureOutcome::FailJob(_)))
+    }
+
+    /// A worker could not render a tile it holds. Returns whether the job failed.
+    pub fn fail_tile(&self, worker: &str, job: &str, tile: u32, error: &str) -> BookResult<bool> {
+        self.record_failure(worker, job, tile, error)
+    }
+
+    /// Cancels an active job; an ended one is refused (its results stay).
+    pub fn cancel(&self, job: &str) -> BookResult<JobView> {
+        let mut inner = self.lock();
+        if !inner.sched.check_cancel(job)? {
+            let state = inner.sched.job(job).map(|j| j.rec.state).unwrap_or(JobState::Done);
+            return Err(Refusal::JobEnded { job: job.to_string(), state }.into());
+        }
+        let now = now_unix();
+        inner.db.set_state(job, JobState::Cancelled, None, Some(now))?;
+        inner.sched.apply_end(job, JobState::Cancelled, None, now);
+        Ok(job_view(inner.sched.job(job).expect("checked above"), Instant::now()))
+    }
+
+    /// DELETE: cancels an active job; removes an ended one (rows, files, its bundle if
+    /// no other job uses it).
+    pub fn cancel_or_delete(&self, job: &str) -> BookResult<Removal> {
+        let mut inner = self.lock();
+        if inner.sched.check_cancel(job)? {
+            let now = now_unix();
+            inner.db.set_state(job, JobState::Cancelled, None, Some(now))?;
+            inner.sched.apply_end(job, JobState::Cancelled, None, now);
+            let j = inner.sched.job(job).expect("checked above");
+            return Ok(Removal::Cancelled(job_view(j, Instant::now())));
+        }
+        self.delete_locked(&mut inner, job)?;
+        Ok(Removal::Deleted)
+    }
+
+    fn delete_locked(&self, inner: &mut Inner, job: &str) -> Result<()> {
+        inner.db.delete_job(job)?;
+        inner.sched.remove_job(job);
+        // The rows are gone: a crash from here on leaves files that the next start removes.
+        self.files.remove_job(job)?;
+        self.collect_blobs(inner)?;
+        Ok(())
+    }
+
+    /// Removes every job that ended more than `age` ago. Returns how many.
+    pub fn remove_ended_before(&self, age: Duration) -> Result<usize> {
+        let cutoff = now_unix() - age.as_secs() as i64;
+        let mut inner = self.lock();
+        let ids = inner.sched.ended_before(cutoff);
+        for id in &ids {
+            self.delete_locked(&mut inner, id)?;
+            tracing::info!(job = %id, "removed by the retention setting");
+        }
+        Ok(ids.len())
+    }
+
+    /// What assembling an image needs: its settings and its tiles.
+    pub fn assembly_input(&self, job: &str, image: u32) -> Option<(ImageInfo, Vec<TileRecord>)> {
+        let inner = self.lock();
+        let j = inner.sched.job(job)?;
+        Some((j.rec.images.get(image as usize)?.clone(), j.image_tiles(image, false)))
+    }
+
+    /// Records an image whose outputs are on disk; then removes its tile files (unless
+    /// kept). Returns whether the job is done.
+    pub fn image_assembled(&self, job: &str, image: u32) -> BookResult<bool> {
+        let (finishes, tiles) = {
+            let mut inner = self.lock();
+            let finishes = inner.sched.check_assembled(job, image)?;
+            let now = now_unix();
+            inner.db.assemble_image(job, image, finishes.then_some(now))?;
+            inner.sched.apply_assembled(job, image, finishes, Instant::now(), now);
+            (finishes, inner.sched.job(job).map(|j| j.image_tiles(image, false)).unwrap_or_default())
+        };
+        if !self.keep_tiles {
+            for t in tiles {
+                self.files.remove_tile(job, t.index)?;
+            }
+        }
+        Ok(finishes)
+    }
+
+    /// Assembly failed: the job fails with `msg`.
+    pub fn assembly_failed(&self, job: &str, msg: &str) -> BookResult<()> {
+        let mut inner = self.lock();
+        if inner.sched.check_cancel(job)? {
+            let now = now_unix();
+            inner.db.set_state(job, JobState::Failed, Some(msg), Some(now))?;
+            inner.sched.apply_end(job, JobState::Failed, Some(msg), now);
+        }
+        Ok(())
+    }
+
+    /// Hands tiles whose lease ran out to the queue again. Returns how many.
+    pub fn expire(&self) -> usize {
+        self.lock().sched.expire(Instant::now())
+    }
+
+    /// An image of a job by its served name, with what serving it needs.
+    pub fn image(&self, job: &str, name: &str) -> BookResult<Option<ImageLookup>> {
+        let inner = self.lock();
+        let j = inner.sched.job(job).ok_or_else(|| Refusal::UnknownJob(job.to_string()))?;
+        let Some(k) = j.rec.images.iter().position(|i| i.name == name) else { return Ok(None) };
+        let assembled = j.images[k].assembled;
+        let done_tiles = if assembled { Vec::new() } else { j.image_tiles(k as u32, true) };
+        Ok(Some(ImageLookup { index: k as u32, info: j.rec.images[k].clone(), assembled, done_tiles }))
+    }
+
+    pub fn view(&self, job: &str) -> Option<JobView> {
+        let inner = self.lock();
+        inner.sched.job(job).map(|j| job_view(j, Instant::now()))
+    }
+
+    /// A page of jobs, newest first, after the job `after`, of one state if given.
+    pub fn list(&self, state: Option<JobState>, after: Option<&str>, limit: usize) -> BookResult<JobPage> {
+        let inner = self.lock();
+        let after_seq = match after {
+            Some(id) => Some(inner.sched.job(id).ok_or_else(|| Refusal::UnknownJob(id.to_string()))?.rec.seq),
+            None => None,
+        };
+        let now = Instant::now();
+        let mut jobs = Vec::with_capacity(limit.min(256));
+        let mut more = false;
+        for j in inner.sched.jobs_newest_first(after_seq).filter(|j| state.is_none_or(|s| j.rec.state == s)) {
+            if jobs.len() == limit {
+                more = true;
+                break;
+            }
+            jobs.push(job_view(j, now));
+        }
+        let next = if more { jobs.last().map(|j: &JobView| j.id.clone()) } else { None };
+        Ok(JobPage { jobs, next })
+    }
+
+    pub fn workers(&self) -> Vec<WorkerView> {
+        let inner = self.lock();
+        let now = Instant::now();
+        let mut v: Vec<WorkerView> = inner
+            .sched
+            .workers()
+            .map(|(id, w)| WorkerView {
+                id: id.clone(),
+                hostname: w.hostname.clone(),
+                threads: w.threads,
+                tiles: w.tiles.len(),
+                last_seen_ms: now.duration_since(w.last_seen).as_millis() as u64,
+            })
+            .collect();
+        v.sort_by(|a, b| a.id.cmp(&b.id));
+        v
+    }
+
+    /// The database's own consistency check ("ok").
+    pub fn integrity_check(&self) -> Result<String> {
+        self.lock().db.integrity_check()
+    }
+}
+
+fn job_view(j: &Job, now: Instant) -> JobView {
+    let images: Vec<ImageView> = j
+        .rec
+        .images
+        .iter()
+        .zip(&j.images)
+        .map(|(info, p)| {
+            let elapsed = match (p.finished_after, p.first_tile_at) {
+                (Some(d), _) => d.as_secs_f64(),
+                (None, Some(t)) => now.duration_since(t).as_secs_f64(),
+                _ => 0.0,
+            };
+            let frac = if p.work_total > 0 { p.work_done as f64 / p.work_total as f64 } else { 0.0 };
+            let eta = if p.assembled {
+                Some(0.0)
+            } else if frac > 0.0 && !j.rec.state.is_final() {
+                Some(elapsed * (1.0 - frac) / frac)
+            } else {
+                None
+            };
+            ImageView {
+                name: info.name.clone(),
+                image_name: info.image_name.clone(),
+                camera: info.camera_id.clone(),
+                width: info.width,
+                height: info.height,
+                samples: info.num_samples,
+                tiles_done: p.tiles_done,
+                tiles_total: p.tiles_total,
+                progress: frac,
+                done: p.assembled,
+                elapsed_s: elapsed,
+                eta_s: eta,
+                errors: p.errors.iter().cloned().collect(),
+            }
+        })
+        .collect();
+    JobView {
+        id: j.rec.id.clone(),
+        state: j.rec.state,
+        priority: j.rec.priority,
+        created: j.rec.created_unix,
+        finished: j.rec.finished_unix,
+        scene: j.rec.scene_path.clone(),
+        error: j.rec.error.clone(),
+        tiles_done: images.iter().map(|i| i.tiles_done).sum(),
+        tiles_total: images.iter().map(|i| i.tiles_total).sum(),
+        images,
+    }
+}

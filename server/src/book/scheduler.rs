@@ -1,0 +1,810 @@
+//! The job book's in-memory state: job and tile state machines, worker leases and fair
+//! dispatch. Only the book calls it. Every transition the database must know of comes
+//! in two halves: a check (`&self`, which says whether and what) and an apply (`&mut
+//! self`, which cannot fail), so the book writes the database between them and memory
+//! never runs ahead of disk.
+//!
+//! Transitions, all here:
+//! - tile: queued → leased (handed out; the worker becomes its last holder) → done
+//!   (result stored). leased → queued when the lease runs out or the holder reports a
+//!   failure or sends bad values. A result is accepted from the worker holding the lease,
+//!   or, once the lease ran out and before anyone else took the tile, from its last
+//!   holder (the same pixels, so a late result is not rendered again). A result for a
+//!   done tile is a duplicate and is ignored.
+//! - job: queued → running (first tile handed out) → done (every image assembled);
+//!   queued/running → cancelled (DELETE), or failed (a tile failed on
+//!   `MAX_DISTINCT_FAILURES` workers or `MAX_ATTEMPTS` times, or assembly failed). Final
+//!   jobs change no more; deletion removes them.
+//! - worker: registered → forgotten after ten leases of silence. A worker whose results
+//!   for a job failed `MAX_WORKER_FAILURES` times gets no more of that job's tiles.
+
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
+use std::time::{Duration, Instant};
+
+use tessera_common::rest::MAX_IMAGE_ERRORS;
+use tessera_common::wire::{TileAssignment, TileKey};
+
+use super::Refusal;
+use crate::job::{JobRecord, JobState, TileRecord};
+
+/// A tile that fails on this many different workers fails its job: one bad worker should
+/// not sink a job, but a scene that cannot render should not retry forever.
+pub const MAX_DISTINCT_FAILURES: usize = 3;
+/// Attempts of one tile in all (the same worker may fail it repeatedly).
+pub const MAX_ATTEMPTS: usize = 10;
+/// Failed or refused results after which a worker is kept off a job.
+pub const MAX_WORKER_FAILURES: u32 = 3;
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum TileState {
+    Queued,
+    Leased { worker: String, expires: Instant },
+    Done,
+}
+
+#[derive(Debug)]
+struct Tile {
+    rec: TileRecord,
+    state: TileState,
+    /// Who was last handed the tile (kept when its lease runs out).
+    last_holder: Option<String>,
+    failed_on: HashSet<String>,
+    attempts: usize,
+}
+
+#[derive(Debug, Default, Clone)]
+pub struct ImageProgress {
+    pub tiles_total: u32,
+    pub tiles_done: u32,
+    /// Pixel-samples finished, for the fraction done when tiles differ in size.
+    pub work_done: u64,
+    pub work_total: u64,
+    pub assembled: bool,
+    pub first_tile_at: Option<Instant>,
+    pub finished_after: Option<Duration>,
+    /// The latest tile failures, at most `MAX_IMAGE_ERRORS`.
+    pub errors: VecDeque<String>,
+}
+
+#[derive(Debug)]
+pub struct Job {
+    pub rec: JobRecord,
+    tiles: Vec<Tile>,
+    /// Tiles to hand out, front first. May hold tiles that left the queued state since
+    /// (a late result finished them); those are skipped.
+    queue: VecDeque<u32>,
+    pub images: Vec<ImageProgress>,
+    failures_by_worker: HashMap<String, u32>,
+}
+
+impl Job {
+    /// Tiles of one image, optionally only the finished ones.
+    pub fn image_tiles(&self, image: u32, done_only: bool) -> Vec<TileRecord> {
+        self.tiles
+            .iter()
+            .filter(|t| t.rec.image == image && (!done_only || t.state == TileState::Done))
+            .map(|t| t.rec)
+            .collect()
+    }
+
+    fn accepts_worker(&self, worker: &str) -> bool {
+        self.failures_by_worker.get(worker).is_none_or(|&n| n < MAX_WORKER_FAILURES)
+    }
+}
+
+#[derive(Debug)]
+pub struct Worker {
+    pub hostname: String,
+    pub threads: usize,
+    pub last_seen: Instant,
+    pub tiles: HashSet<TileKey>,
+}
+
+/// What a result means, once checked.
+#[derive(Debug, PartialEq)]
+pub enum Completion {
+    /// Store it and mark the tile done.
+    Accept(TileRecord),
+    /// The tile is already done: an equal copy, ignored.
+    AlreadyDone,
+}
+
+/// What a reported failure (or a refused result) does, once checked.
+#[derive(Debug, PartialEq)]
+pub enum FailureOutcome {
+    /// The tile goes back to the queue.
+    Requeue,
+    /// The job fails with this message.
+    FailJob(String),
+}
+
+/// The next tile for a worker, before it is leased.
+#[derive(Debug, PartialEq)]
+pub struct Pick {
+    pub job: String,
+    pub tile: u32,
+    /// The job is queued: leasing this tile starts it.
+    pub starts_job: bool,
+}
+
+#[derive(Debug)]
+pub struct Scheduler {
+    jobs: HashMap<String, Job>,
+    /// Job ids by submission order.
+    order: BTreeMap<i64, String>,
+    workers: HashMap<String, Worker>,
+    lease: Duration,
+    next_worker: u64,
+}
+
+impl Scheduler {
+    pub fn new(lease: Duration) -> Self {
+        Scheduler { jobs: HashMap::new(), order: BTreeMap::new(), workers: HashMap::new(), lease, next_worker: 1 }
+    }
+
+    pub fn lease(&self) -> Duration {
+        self.lease
+    }
+
+    pub fn job(&self, id: &str) -> Option<&Job> {
+        self.jobs.get(id)
+    }
+
+    /// Jobs newest first, starting after the job `after` (exclusive) when given.
+    pub fn jobs_newest_first(&self, after: Option<i64>) -> impl Iterator<Item = &Job> {
+        let upper = after.unwrap_or(i64::MAX);
+        self.order.range(..upper).rev().filter_map(|(_, id)| self.jobs.get(id))
+    }
+
+    pub fn workers(&self) -> impl Iterator<Item = (&String, &Worker)> {
+        self.workers.iter()
+    }
+
+    /// Adds a stored job; tiles are dispatched in the order given (except those done).
+    pub fn add_job(&mut self, rec: JobRecord, assembled: &[bool], tiles: Vec<TileRecord>) {
+        let mut images = vec![ImageProgress::default(); rec.images.len()];
+        for t in &tiles {
+            let img = &mut images[t.image as usize];
+            img.tiles_total += 1;
+            img.work_total += t.work();
+            if t.done {
+                img.tiles_done += 1;
+                img.work_done += t.work();
+            }
+        }
+        for (img, &a) in images.iter_mut().zip(assembled) {
+            img.assembled = a;
+        }
+        let active = !rec.state.is_final();
+        let queue = tiles.iter().filter(|t| active && !t.done).map(|t| t.index).collect();
+        let tiles = tiles
+            .into_iter()
+            .map(|rec| Tile {
+                state: if rec.done { TileState::Done } else { TileState::Queued },
+                rec,
+                last_holder: None,
+                failed_on: HashSet::new(),
+                attempts: 0,
+            })
+            .collect();
+        self.order.insert(rec.seq, rec.id.clone());
+        self.jobs.insert(rec.id.clone(), Job { rec, tiles, queue, images, failures_by_worker: HashMap::new() });
+    }
+
+    pub fn register(&mut self, hostname: String, threads: usize, now: Instant) -> String {
+        let id = format!("w{}-{:x}", self.next_worker, now.elapsed().as_nanos() as u64 ^ std::process::id() as u64);
+        self.next_worker += 1;
+        self.workers.insert(id.clone(), Worker { hostname, threads, last_seen: now, tiles: HashSet::new() });
+        id
+    }
+
+    pub fn knows_worker(&self, id: &str) -> bool {
+        self.workers.contains_key(id)
+    }
+
+    fn worker_known(&self, id: &str) -> Result<(), Refusal> {
+        if self.knows_worker(id) {
+            Ok(())
+        } else {
+            Err(Refusal::UnknownWorker(id.to_string()))
+        }
+    }
+
+    /// The tile a worker would get next: the highest priority first, then the oldest
+    /// job, skipping jobs that keep this worker off. Drops stale queue entries on the way.
+    pub fn pick(&mut self, worker: &str) -> Result<Option<Pick>, Refusal> {
+        self.worker_known(worker)?;
+        let mut candidates: Vec<&mut Job> = self
+            .jobs
+            .values_mut()
+            .filter(|j| !j.rec.state.is_final() && !j.queue.is_empty() && j.accepts_worker(worker))
+            .collect();
+        candidates.sort_by_key(|j| (std::cmp::Reverse(j.rec.priority), j.rec.seq));
+        for job in candidates {
+            while let Some(&idx) = job.queue.front() {
+                if job.tiles[idx as usize].state == TileState::Queued {
+                    return Ok(Some(Pick {
+                        job: job.rec.id.clone(),
+                        tile: idx,
+                        starts_job: job.rec.state == JobState::Queued,
+                    }));
+                }
+                job.queue.pop_front();
+            }
+        }
+        Ok(None)
+    }
+
+    /// Leases a picked tile (the job is running from here on).
+    pub fn apply_lease(&mut self, pick: &Pick, worker: &str, now: Instant) -> TileAssignment {
+        let lease = self.lease;
+        let job = self.jobs.get_mut(&pick.job).expect("a pick names a job");
+        debug_assert_eq!(job.queue.front(), Some(&pick.tile));
+        job.queue.pop_front();
+        let tile = &mut job.tiles[pick.tile as usize];
+        tile.state = TileState::Leased { worker: worker.to_string(), expires: now + lease };
+        tile.last_holder = Some(worker.to_string());
+        tile.attempts += 1;
+        job.images[tile.rec.image as usize].first_tile_at.get_or_insert(now);
+        job.rec.state = JobState::Running;
+        let info = &job.rec.images[tile.rec.image as usize];
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.last_seen = now;
+            w.tiles.insert(TileKey { job_id: pick.job.clone(), tile: pick.tile });
+        }
+        TileAssignment {
+            job_id: job.rec.id.clone(),
+            tile: pick.tile,
+            bundle: job.rec.bundle.clone(),
+            scene_path: job.rec.scene_path.clone(),
+            camera: info.camera,
+            rect: tile.rec.rect,
+            samples_start: tile.rec.samples_start,
+            samples_end: tile.rec.samples_end,
+        }
+    }
+
+    /// Extends the leases a worker still holds; returns the tiles it should drop.
+    pub fn heartbeat(&mut self, worker: &str, tiles: &[TileKey], now: Instant) -> Result<Vec<TileKey>, Refusal> {
+        self.worker_known(worker)?;
+        let lease = self.lease;
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.last_seen = now;
+        }
+        let mut drop = Vec::new();
+        for key in tiles {
+            let held = self.jobs.get_mut(&key.job_id).and_then(|j| {
+                if j.rec.state.is_final() {
+                    return None;
+                }
+                let t = j.tiles.get_mut(key.tile as usize)?;
+                match &mut t.state {
+                    TileState::Leased { worker: w, expires } if w == worker => {
+                        *expires = now + lease;
+                        Some(())
+                    }
+                    _ => None,
+                }
+            });
+            if held.is_none() {
+                drop.push(key.clone());
+            }
+        }
+        Ok(drop)
+    }
+
+    fn tile_of(&self, job: &str, tile: u32) -> Result<(&Job, &Tile), Refusal> {
+        let j = self.jobs.get(job).ok_or_else(|| Refusal::UnknownJob(job.to_string()))?;
+        let t = j.tiles.get(tile as usize).ok_or_else(|| Refusal::UnknownTile { job: job.to_string(), tile })?;
+        Ok((j, t))
+    }
+
+    /// Whether `worker` may hand in `tile` (see the module's rules).
+    fn check_holder(t: &Tile, worker: &str, job: &str) -> Result<(), Refusal> {
+        let holds = match &t.state {
+            TileState::Leased { worker: w, .. } => w == worker,
+            TileState::Queued => t.last_holder.as_deref() == Some(worker),
+            TileState::Done => true,
+        };
+        if holds {
+            Ok(())
+        } else {
+            Err(Refusal::NotLeaseHolder { job: job.to_string(), tile: t.rec.index, worker: worker.to_string() })
+        }
+    }
+
+    /// Checks a result of `len` bytes before it is stored.
+    pub fn check_result(&self, worker: &str, job: &str, tile: u32, len: usize) -> Result<Completion, Refusal> {
+        self.worker_known(worker)?;
+        let (j, t) = self.tile_of(job, tile)?;
+        if matches!(j.rec.state, JobState::Cancelled | JobState::Failed) {
+            return Err(Refusal::JobEnded { job: job.to_string(), state: j.rec.state });
+        }
+        Self::check_holder(t, worker, job)?;
+        if t.state == TileState::Done {
+            return Ok(Completion::AlreadyDone);
+        }
+        let expected = t.rec.result_bytes();
+        if len != expected {
+            return Err(Refusal::WrongSize { tile, expected, got: len });
+        }
+        Ok(Completion::Accept(t.rec))
+    }
+
+    /// Marks a stored tile done. Returns the image index if that image is now complete.
+    pub fn apply_done(&mut self, job: &str, tile: u32, worker: &str) -> Option<u32> {
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.tiles.remove(&TileKey { job_id: job.to_string(), tile });
+        }
+        let j = self.jobs.get_mut(job)?;
+        let t = j.tiles.get_mut(tile as usize)?;
+        if t.state == TileState::Done {
+            return None;
+        }
+        t.state = TileState::Done;
+        let img = &mut j.images[t.rec.image as usize];
+        img.tiles_done += 1;
+        img.work_done += t.rec.work();
+        (img.tiles_done == img.tiles_total).then_some(t.rec.image)
+    }
+
+    /// Checks a worker's failure report for a tile it holds (or a result refused for
+    /// its values): what it does to the tile and the job.
+    pub fn check_failure(&self, worker: &str, job: &str, tile: u32) -> Result<FailureOutcome, Refusal> {
+        self.worker_known(worker)?;
+        let (j, t) = self.tile_of(job, tile)?;
+        if j.rec.state.is_final() {
+            return Err(Refusal::JobEnded { job: job.to_string(), state: j.rec.state });
+        }
+        if t.state == TileState::Done {
+            return Err(Refusal::TileDone { job: job.to_string(), tile });
+        }
+        Self::check_holder(t, worker, job)?;
+        let distinct = t.failed_on.len() + usize::from(!t.failed_on.contains(worker));
+        if distinct >= MAX_DISTINCT_FAILURES || t.attempts >= MAX_ATTEMPTS {
+            return Ok(FailureOutcome::FailJob(format!("tile {tile} failed on {distinct} workers")));
+        }
+        Ok(FailureOutcome::Requeue)
+    }
+
+    /// Applies a checked failure; `error` is what the worker said.
+    pub fn apply_failure(
+        &mut self,
+        worker: &str,
+        job: &str,
+        tile: u32,
+        error: &str,
+        outcome: &FailureOutcome,
+        finished_unix: i64,
+    ) {
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.tiles.remove(&TileKey { job_id: job.to_string(), tile });
+        }
+        let Some(j) = self.jobs.get_mut(job) else { return };
+        *j.failures_by_worker.entry(worker.to_string()).or_default() += 1;
+        let t = &mut j.tiles[tile as usize];
+        t.failed_on.insert(worker.to_string());
+        let errors = &mut j.images[t.rec.image as usize].errors;
+        errors.push_back(format!("tile {tile} on worker {worker}: {error}"));
+        if errors.len() > MAX_IMAGE_ERRORS {
+            errors.pop_front();
+        }
+        match outcome {
+            FailureOutcome::Requeue => {
+                t.state = TileState::Queued;
+                j.queue.push_front(tile);
+            }
+            FailureOutcome::FailJob(msg) => {
+                j.rec.state = JobState::Failed;
+                j.rec.error = Some(format!("{msg}; last error: {error}"));
+                j.rec.finished_unix = Some(finished_unix);
+                j.queue.clear();
+            }
+        }
+    }
+
+    /// Puts tiles whose lease ran out back at the front of their job's queue, and forgets
+    /// workers silent for ten leases. Returns how many tiles were requeued.
+    pub fn expire(&mut self, now: Instant) -> usize {
+        let mut n = 0;
+        for j in self.jobs.values_mut() {
+            if j.rec.state.is_final() {
+                continue;
+            }
+            for t in j.tiles.iter_mut().rev() {
+                if let TileState::Leased { expires, .. } = &t.state {
+                    if *expires <= now {
+                        t.state = TileState::Queued;
+                        j.queue.push_front(t.rec.index);
+                        n += 1;
+                    }
+                }
+            }
+        }
+        let forget = self.lease * 10;
+        self.workers.retain(|_, w| now.duration_since(w.last_seen) < forget);
+        n
+    }
+
+    /// Whether a job can be cancelled: `Ok(true)` if active, `Ok(false)` if final.
+    pub fn check_cancel(&self, job: &str) -> Result<bool, Refusal> {
+        let j = self.jobs.get(job).ok_or_else(|| Refusal::UnknownJob(job.to_string()))?;
+        Ok(!j.rec.state.is_final())
+    }
+
+    /// Ends an active job as cancelled or failed (assembly trouble).
+    pub fn apply_end(&mut self, job: &str, state: JobState, error: Option<&str>, finished_unix: i64) {
+        debug_assert!(matches!(state, JobState::Cancelled | JobState::Failed));
+        if let Some(j) = self.jobs.get_mut(job) {
+            if j.rec.state.is_final() {
+                return;
+            }
+            j.rec.state = state;
+            j.rec.error = error.map(str::to_string);
+            j.rec.finished_unix = Some(finished_unix);
+            j.queue.clear();
+        }
+    }
+
+    /// Whether assembling `image` finishes the job (every other image is assembled).
+    pub fn check_assembled(&self, job: &str, image: u32) -> Result<bool, Refusal> {
+        let j = self.jobs.get(job).ok_or_else(|| Refusal::UnknownJob(job.to_string()))?;
+        if j.rec.state.is_final() {
+            return Err(Refusal::JobEnded { job: job.to_string(), state: j.rec.state });
+        }
+        let img =
+            j.images.get(image as usize).ok_or_else(|| Refusal::UnknownTile { job: job.to_string(), tile: image })?;
+        if img.tiles_done != img.tiles_total {
+            return Err(Refusal::ImageIncomplete { job: job.to_string(), image });
+        }
+        Ok(j.images.iter().enumerate().all(|(k, i)| i.assembled || k == image as usize))
+    }
+
+    /// Records an assembled image (and the job done, when `finishes`).
+    pub fn apply_assembled(&mut self, job: &str, image: u32, finishes: bool, now: Instant, finished_unix: i64) {
+        let Some(j) = self.jobs.get_mut(job) else { return };
+        let img = &mut j.images[image as usize];
+        img.assembled = true;
+        img.finished_after = img.first_tile_at.map(|t| now.duration_since(t));
+        if finishes {
+            j.rec.state = JobState::Done;
+            j.rec.finished_unix = Some(finished_unix);
+            // Entries of tiles that a late result finished may still be queued.
+            j.queue.clear();
+        }
+    }
+
+    /// Forgets a deleted job.
+    pub fn remove_job(&mut self, job: &str) {
+        if let Some(j) = self.jobs.remove(job) {
+            self.order.remove(&j.rec.seq);
+            for w in self.workers.values_mut() {
+                w.tiles.retain(|k| k.job_id != job);
+            }
+        }
+    }
+
+    /// Final jobs that ended before `cutoff_unix`.
+    pub fn ended_before(&self, cutoff_unix: i64) -> Vec<String> {
+        self.jobs
+            .values()
+            .filter(|j| j.rec.state.is_final() && j.rec.finished_unix.unwrap_or(j.rec.created_unix) < cutoff_unix)
+            .map(|j| j.rec.id.clone())
+            .collect()
+    }
+
+    /// Checks the invariants every transition keeps; panics naming the first broken one.
+    /// (Tests call it after every step.)
+    #[cfg(test)]
+    pub fn assert_invariants(&self) {
+        for (id, j) in &self.jobs {
+            for (k, img) in j.images.iter().enumerate() {
+                let tiles: Vec<&Tile> = j.tiles.iter().filter(|t| t.rec.image == k as u32).collect();
+                let done = tiles.iter().filter(|t| t.state == TileState::Done).count() as u32;
+                assert_eq!(img.tiles_done, done, "{id} image {k}: done count");
+                assert_eq!(img.tiles_total, tiles.len() as u32, "{id} image {k}: total");
+                assert!(!img.assembled || done == img.tiles_total, "{id} image {k}: assembled before complete");
+            }
+            if j.rec.state == JobState::Done {
+                assert!(j.images.iter().all(|i| i.assembled), "{id}: done with an image unassembled");
+            }
+            if j.rec.state.is_final() {
+                assert!(j.queue.is_empty(), "{id}: a final job has a queue");
+            } else {
+                for t in &j.tiles {
+                    if t.state == TileState::Queued {
+                        assert!(
+                            j.queue.contains(&t.rec.index),
+                            "{id}: queued tile {} is not in the queue",
+                            t.rec.index
+                        );
+                    }
+                }
+            }
+            assert_eq!(self.order.get(&j.rec.seq), Some(id), "{id}: missing from the order");
+        }
+        assert_eq!(self.order.len(), self.jobs.len(), "order and jobs differ");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::job::ImageInfo;
+    use tessera_common::render::Rect;
+
+    pub(crate) fn job(id: &str, seq: i64, priority: i64, tiles: u32) -> (JobRecord, Vec<TileRecord>) {
+        let rec = JobRecord {
+            id: id.into(),
+            seq,
+            created_unix: 0,
+            finished_unix: None,
+            priority,
+            state: JobState::Queued,
+            error: None,
+            bundle: "b".into(),
+            scene_path: "s.xml".into(),
+            images: vec![ImageInfo {
+                camera: 0,
+                camera_id: "1".into(),
+                image_name: "a.png".into(),
+                name: "a".into(),
+                width: 4,
+                height: 4,
+                num_samples: 1,
+                tonemap: None,
+            }],
+        };
+        let tiles = (0..tiles)
+            .map(|i| TileRecord {
+                index: i,
+                image: 0,
+                rect: Rect { x: 0, y: i, width: 4, height: 1 },
+                samples_start: 0,
+                samples_end: 1,
+                done: false,
+            })
+            .collect();
+        (rec, tiles)
+    }
+
+    fn lease(s: &mut Scheduler, w: &str, now: Instant) -> Option<TileAssignment> {
+        let p = s.pick(w).unwrap()?;
+        Some(s.apply_lease(&p, w, now))
+    }
+
+    #[test]
+    fn priority_then_fifo_and_expired_leases_first() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(1));
+        let (a, at) = job("a", 1, 0, 2);
+        let (b, bt) = job("b", 2, 5, 1);
+        s.add_job(a, &[false], at);
+        s.add_job(b, &[false], bt);
+        let w = s.register("h".into(), 1, t0);
+        assert_eq!(lease(&mut s, &w, t0).unwrap().job_id, "b");
+        let p = s.pick(&w).unwrap().unwrap();
+        assert_eq!(p, Pick { job: "a".into(), tile: 0, starts_job: true });
+        s.apply_lease(&p, &w, t0);
+        assert!(!s.pick(&w).unwrap().unwrap().starts_job);
+        assert_eq!(s.expire(t0 + Duration::from_secs(2)), 2);
+        let w2 = s.register("h2".into(), 1, t0);
+        assert_eq!(lease(&mut s, &w2, t0 + Duration::from_secs(2)).unwrap().job_id, "b");
+        s.assert_invariants();
+    }
+
+    #[test]
+    fn only_the_lease_holder_hands_in_a_tile() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(1));
+        let (a, at) = job("a", 1, 0, 2);
+        s.add_job(a, &[false], at);
+        let w1 = s.register("h1".into(), 1, t0);
+        let w2 = s.register("h2".into(), 1, t0);
+        let t = lease(&mut s, &w1, t0).unwrap();
+        // Another worker, an unknown worker, a tile never leased.
+        assert!(matches!(s.check_result(&w2, "a", t.tile, 48), Err(Refusal::NotLeaseHolder { .. })));
+        assert!(matches!(s.check_result("w9-forged", "a", t.tile, 48), Err(Refusal::UnknownWorker(_))));
+        assert!(matches!(s.check_result(&w1, "a", 1, 48), Err(Refusal::NotLeaseHolder { .. })));
+        assert!(matches!(s.check_result(&w1, "a", t.tile, 47), Err(Refusal::WrongSize { .. })));
+        // The lease runs out: its last holder may still hand it in, until someone else has it.
+        s.expire(t0 + Duration::from_secs(2));
+        assert!(matches!(s.check_result(&w1, "a", t.tile, 48), Ok(Completion::Accept(_))));
+        let again = lease(&mut s, &w2, t0 + Duration::from_secs(2)).unwrap();
+        assert_eq!(again.tile, t.tile);
+        assert!(matches!(s.check_result(&w1, "a", t.tile, 48), Err(Refusal::NotLeaseHolder { .. })));
+        assert!(matches!(s.check_result(&w2, "a", t.tile, 48), Ok(Completion::Accept(_))));
+        assert_eq!(s.apply_done("a", t.tile, &w2), None);
+        assert_eq!(s.check_result(&w2, "a", t.tile, 48), Ok(Completion::AlreadyDone));
+        s.assert_invariants();
+    }
+
+    #[test]
+    fn a_late_result_from_the_last_holder_is_not_rendered_again() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(1));
+        let (a, at) = job("a", 1, 0, 1);
+        s.add_job(a, &[false], at);
+        let w = s.register("h".into(), 1, t0);
+        lease(&mut s, &w, t0).unwrap();
+        s.expire(t0 + Duration::from_secs(2));
+        assert!(matches!(s.check_result(&w, "a", 0, 48), Ok(Completion::Accept(_))));
+        assert_eq!(s.apply_done("a", 0, &w), Some(0));
+        // The stale queue entry is skipped: nothing left to hand out.
+        assert_eq!(s.pick(&w).unwrap(), None);
+        s.assert_invariants();
+    }
+
+    #[test]
+    fn three_distinct_failures_fail_the_job() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(10));
+        let (a, at) = job("a", 1, 0, 1);
+        s.add_job(a, &[false], at);
+        for k in 0..3 {
+            let w = s.register(format!("h{k}"), 1, t0);
+            let t = lease(&mut s, &w, t0).unwrap();
+            let o = s.check_failure(&w, &t.job_id, t.tile).unwrap();
+            assert_eq!(matches!(o, FailureOutcome::FailJob(_)), k == 2);
+            s.apply_failure(&w, &t.job_id, t.tile, "boom", &o, 0);
+            s.assert_invariants();
+        }
+        let j = s.job("a").unwrap();
+        assert_eq!(j.rec.state, JobState::Failed);
+        assert!(j.rec.error.as_ref().unwrap().contains("boom"));
+    }
+
+    #[test]
+    fn a_worker_that_keeps_failing_is_kept_off_the_job() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(10));
+        let (a, at) = job("a", 1, 0, 8);
+        s.add_job(a, &[false], at);
+        let bad = s.register("bad".into(), 1, t0);
+        for _ in 0..MAX_WORKER_FAILURES {
+            let t = lease(&mut s, &bad, t0).unwrap();
+            let o = s.check_failure(&bad, "a", t.tile).unwrap();
+            assert_eq!(o, FailureOutcome::Requeue);
+            s.apply_failure(&bad, "a", t.tile, "garbage", &o, 0);
+        }
+        assert_eq!(s.pick(&bad).unwrap(), None, "kept off the job");
+        let good = s.register("good".into(), 1, t0);
+        assert!(s.pick(&good).unwrap().is_some());
+        // Someone else's failure report for a tile they do not hold is refused.
+        assert!(matches!(s.check_failure(&good, "a", 0), Err(Refusal::NotLeaseHolder { .. })));
+        s.assert_invariants();
+    }
+
+    #[test]
+    fn cancelled_jobs_hand_out_nothing_and_refuse_results() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(10));
+        let (a, at) = job("a", 1, 0, 3);
+        s.add_job(a, &[false], at);
+        let w = s.register("h".into(), 1, t0);
+        let t = lease(&mut s, &w, t0).unwrap();
+        assert_eq!(s.check_cancel("a"), Ok(true));
+        s.apply_end("a", JobState::Cancelled, None, 1);
+        assert_eq!(s.check_cancel("a"), Ok(false));
+        assert!(s.pick(&w).unwrap().is_none());
+        assert_eq!(s.heartbeat(&w, &[TileKey { job_id: t.job_id, tile: t.tile }], t0).unwrap().len(), 1);
+        assert!(matches!(s.check_result(&w, "a", t.tile, 48), Err(Refusal::JobEnded { .. })));
+        s.assert_invariants();
+        s.remove_job("a");
+        assert!(s.job("a").is_none());
+        s.assert_invariants();
+    }
+
+    #[test]
+    fn assembly_finishes_the_job_only_with_every_image() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(10));
+        let (a, at) = job("a", 1, 0, 1);
+        s.add_job(a, &[false], at);
+        let w = s.register("h".into(), 1, t0);
+        assert!(matches!(s.check_assembled("a", 0), Err(Refusal::ImageIncomplete { .. })));
+        let t = lease(&mut s, &w, t0).unwrap();
+        s.check_result(&w, "a", t.tile, 48).unwrap();
+        assert_eq!(s.apply_done("a", t.tile, &w), Some(0));
+        assert_eq!(s.check_assembled("a", 0), Ok(true));
+        s.apply_assembled("a", 0, true, t0, 2);
+        assert_eq!(s.job("a").unwrap().rec.state, JobState::Done);
+        assert!(matches!(s.check_assembled("a", 0), Err(Refusal::JobEnded { .. })));
+        s.assert_invariants();
+    }
+
+    /// Random sequences of every event, from several workers over several jobs, never
+    /// break an invariant, and every job that can still finish does once the events stop.
+    #[test]
+    fn random_event_sequences_keep_the_invariants() {
+        let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move |n: u64| {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            rng % n
+        };
+        for round in 0..200 {
+            let t0 = Instant::now();
+            let mut s = Scheduler::new(Duration::from_millis(100));
+            let mut now = t0;
+            let jobs: Vec<String> = (0..3).map(|k| format!("j{k}")).collect();
+            for (k, id) in jobs.iter().enumerate() {
+                let (rec, tiles) = job(id, k as i64 + 1, (k % 2) as i64, 1 + next(6) as u32);
+                s.add_job(rec, &[false], tiles);
+            }
+            let workers: Vec<String> = (0..3).map(|k| s.register(format!("h{k}"), 1, t0)).collect();
+            let mut held: Vec<(String, String, u32)> = Vec::new();
+            for _ in 0..60 {
+                let w = &workers[next(3) as usize];
+                match next(7) {
+                    0 | 1 => {
+                        if let Some(p) = s.pick(w).unwrap() {
+                            let a = s.apply_lease(&p, w, now);
+                            held.push((w.clone(), a.job_id, a.tile));
+                        }
+                    }
+                    2 | 3 if !held.is_empty() => {
+                        let (w, j, t) = held.swap_remove(next(held.len() as u64) as usize);
+                        if let Ok(Completion::Accept(_)) = s.check_result(&w, &j, t, 48) {
+                            if let Some(img) = s.apply_done(&j, t, &w) {
+                                if let Ok(f) = s.check_assembled(&j, img) {
+                                    s.apply_assembled(&j, img, f, now, 0);
+                                }
+                            }
+                        }
+                    }
+                    4 if !held.is_empty() => {
+                        let (w, j, t) = held.swap_remove(next(held.len() as u64) as usize);
+                        if let Ok(o) = s.check_failure(&w, &j, t) {
+                            s.apply_failure(&w, &j, t, "x", &o, 0);
+                        }
+                    }
+                    5 => {
+                        now += Duration::from_millis(60);
+                        s.expire(now);
+                    }
+                    6 if next(4) == 0 => {
+                        let j = &jobs[next(3) as usize];
+                        if s.check_cancel(j) == Ok(true) {
+                            s.apply_end(j, JobState::Cancelled, None, 0);
+                        }
+                    }
+                    _ => {}
+                }
+                s.assert_invariants();
+            }
+            // Drain: one fresh worker renders whatever is left, and every active job ends.
+            let w = s.register("drain".into(), 1, now);
+            while let Some(p) = s.pick(&w).unwrap() {
+                let a = s.apply_lease(&p, &w, now);
+                assert_eq!(
+                    s.check_result(&w, &a.job_id, a.tile, 48),
+                    Ok(Completion::Accept(s.job(&a.job_id).unwrap().tiles[a.tile as usize].rec))
+                );
+                if let Some(img) = s.apply_done(&a.job_id, a.tile, &w) {
+                    let f = s.check_assembled(&a.job_id, img).unwrap();
+                    s.apply_assembled(&a.job_id, img, f, now, 0);
+                }
+                s.assert_invariants();
+            }
+            // Tiles still leased to the others expire and are drained too.
+            now += Duration::from_secs(1);
+            s.expire(now);
+            let w = s.register("drain2".into(), 1, now);
+            while let Some(p) = s.pick(&w).unwrap() {
+                let a = s.apply_lease(&p, &w, now);
+                s.check_result(&w, &a.job_id, a.tile, 48).unwrap();
+                if let Some(img) = s.apply_done(&a.job_id, a.tile, &w) {
+                    let f = s.check_assembled(&a.job_id, img).unwrap();
+                    s.apply_assembled(&a.job_id, img, f, now, 0);
+                }
+            }
+            s.assert_invariants();
+            for id in &jobs {
+                let st = s.job(id).unwrap().rec.state;
+                assert!(st.is_final(), "round {round}: {id} is still {st}");
+            }
+        }
+    }
+}

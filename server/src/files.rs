@@ -1,0 +1,273 @@
+//! The server's data folder and the files in it: the lock that keeps a second server
+//! off it, content-addressed bundles, one file per finished tile, the finished images,
+//! and the upload scratch space. Every file is written durably (a temporary file,
+//! fsynced, renamed into place, the folder fsynced) so that what the job book
+//! acknowledges survives a crash; temporaries a crash left behind are removed at start.
+//!
+//! Layout: `lock`, `tessera.sqlite` (the job book's), `blobs/{sha256}`,
+//! `jobs/{id}/tiles/{index}.f32`, `jobs/{id}/out/{name}.{exr,png,hdr}`, `tmp/`.
+
+use anyhow::{bail, Context, Result};
+use sha2::{Digest, Sha256};
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Prefix of the temporary files `write_durable` creates beside their target.
+const TEMP_PREFIX: &str = ".tmp-";
+
+pub struct DataDir {
+    root: PathBuf,
+    /// Held (locked) for the server's lifetime; the OS releases it when the process dies.
+    _lock: File,
+}
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex(&Sha256::digest(bytes))
+}
+
+fn hex(d: &[u8]) -> String {
+    d.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Whether `s` is a SHA-256 in lower-case hex (the only names blobs have).
+pub fn is_sha256_hex(s: &str) -> bool {
+    s.len() == 64 && s.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+}
+
+impl DataDir {
+    /// Creates the layout, locks the folder (a second server on it fails here, naming the
+    /// folder), and removes temporaries that a crash left behind.
+    pub fn open(root: &Path) -> Result<DataDir> {
+        for sub in ["blobs", "jobs", "tmp"] {
+            std::fs::create_dir_all(root.join(sub))
+                .with_context(|| format!("cannot create {}", root.join(sub).display()))?;
+        }
+        let lock_path = root.join("lock");
+        let lock = File::options()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock_path)
+            .with_context(|| format!("cannot open {}", lock_path.display()))?;
+        match lock.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => bail!(
+                "another tessera-server is using the data folder {} (it holds {}); stop it, or give this one \
+                 its own --data",
+                root.display(),
+                lock_path.display()
+            ),
+            Err(std::fs::TryLockError::Error(e)) => {
+                return Err(e).with_context(|| format!("cannot lock {}", lock_path.display()))
+            }
+        }
+        let dir = DataDir { root: root.to_path_buf(), _lock: lock };
+        let removed = dir.remove_temporaries()?;
+        if removed > 0 {
+            tracing::info!("removed {removed} temporary files left by an earlier run");
+        }
+        Ok(dir)
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    pub fn database_path(&self) -> PathBuf {
+        self.root.join("tessera.sqlite")
+    }
+
+    /// Scratch space for uploads being received and checked.
+    pub fn tmp_dir(&self) -> PathBuf {
+        self.root.join("tmp")
+    }
+
+    pub fn blob_path(&self, hash: &str) -> PathBuf {
+        self.root.join("blobs").join(hash)
+    }
+
+    pub fn job_dir(&self, id: &str) -> PathBuf {
+        self.root.join("jobs").join(id)
+    }
+
+    pub fn tile_path(&self, job: &str, tile: u32) -> PathBuf {
+        self.job_dir(job).join("tiles").join(format!("{tile}.f32"))
+    }
+
+    pub fn output_path(&self, job: &str, file: &str) -> PathBuf {
+        self.job_dir(job).join("out").join(file)
+    }
+
+    /// Stores bytes under their SHA-256; a blob already present is not written again.
+    pub fn put_blob(&self, bytes: &[u8]) -> Result<String> {
+        let hash = sha256_hex(bytes);
+        let path = self.blob_path(&hash);
+        if !path.exists() {
+            write_durable(&path, bytes)?;
+        }
+        Ok(hash)
+    }
+
+    /// The hashes of every stored blob.
+    pub fn blobs(&self) -> Result<Vec<String>> {
+        let mut out = Vec::new();
+        for e in std::fs::read_dir(self.root.join("blobs"))? {
+            let name = e?.file_name();
+            if let Some(n) = name.to_str().filter(|n| is_sha256_hex(n)) {
+                out.push(n.to_string());
+            }
+        }
+        Ok(out)
+    }
+
+    pub fn remove_blob(&self, hash: &str) -> Result<()> {
+        remove_file_if_present(&self.blob_path(hash))
+    }
+
+    /// Writes a finished tile's pixels durably.
+    pub fn write_tile(&self, job: &str, tile: u32, bytes: &[u8]) -> Result<()> {
+        write_durable(&self.tile_path(job, tile), bytes)
+    }
+
+    pub fn load_tile(&self, job: &str, tile: u32) -> Result<Vec<u8>> {
+        let p = self.tile_path(job, tile);
+        std::fs::read(&p).with_context(|| format!("cannot read tile {}", p.display()))
+    }
+
+    pub fn remove_tile(&self, job: &str, tile: u32) -> Result<()> {
+        remove_file_if_present(&self.tile_path(job, tile))
+    }
+
+    /// Writes one of a job's finished images durably.
+    pub fn write_output(&self, job: &str, file: &str, bytes: &[u8]) -> Result<()> {
+        write_durable(&self.output_path(job, file), bytes)
+    }
+
+    /// Removes everything of a job on disk (its rows are the book's to remove).
+    pub fn remove_job(&self, id: &str) -> Result<()> {
+        let d = self.job_dir(id);
+        match std::fs::remove_dir_all(&d) {
+            Ok(()) => Ok(()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            Err(e) => Err(e).with_context(|| format!("cannot remove {}", d.display())),
+        }
+    }
+
+    /// Every job folder's name, for finding folders whose job is gone.
+    pub fn job_folders(&self) -> Result<Vec<String>> {
+        let mut out = Vec::new();
+        for e in std::fs::read_dir(self.root.join("jobs"))? {
+            let e = e?;
+            if e.file_type()?.is_dir() {
+                if let Some(n) = e.file_name().to_str() {
+                    out.push(n.to_string());
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Removes `tmp/*` and every `.tmp-*` file under `blobs/` and the job folders.
+    fn remove_temporaries(&self) -> Result<usize> {
+        let mut n = 0;
+        for e in std::fs::read_dir(self.tmp_dir())? {
+            let p = e?.path();
+            let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+            r.with_context(|| format!("cannot remove {}", p.display()))?;
+            n += 1;
+        }
+        let mut dirs = vec![self.root.join("blobs")];
+        for job in self.job_folders()? {
+            dirs.push(self.job_dir(&job).join("tiles"));
+            dirs.push(self.job_dir(&job).join("out"));
+        }
+        for d in dirs {
+            let Ok(entries) = std::fs::read_dir(&d) else { continue };
+            for e in entries {
+                let e = e?;
+                if e.file_name().to_str().is_some_and(|n| n.starts_with(TEMP_PREFIX)) {
+                    std::fs::remove_file(e.path()).with_context(|| format!("cannot remove {}", e.path().display()))?;
+                    n += 1;
+                }
+            }
+        }
+        Ok(n)
+    }
+}
+
+fn remove_file_if_present(p: &Path) -> Result<()> {
+    match std::fs::remove_file(p) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(e).with_context(|| format!("cannot remove {}", p.display())),
+    }
+}
+
+/// Writes `bytes` so that `path` either keeps its old content or has all of the new,
+/// and the new content is on disk when this returns: a temporary file beside it is
+/// written and fsynced, renamed over `path`, and the folder is fsynced (the rename
+/// itself is durable only then).
+pub fn write_durable(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().context("a path without a folder")?;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut tmp = tempfile::Builder::new()
+        .prefix(TEMP_PREFIX)
+        .tempfile_in(dir)
+        .with_context(|| format!("cannot create a temporary file in {}", dir.display()))?;
+    tmp.write_all(bytes).with_context(|| format!("cannot write {}", tmp.path().display()))?;
+    tmp.as_file().sync_all().with_context(|| format!("cannot sync {}", tmp.path().display()))?;
+    tmp.persist(path).with_context(|| format!("cannot move a file into place at {}", path.display()))?;
+    sync_dir(dir)
+}
+
+/// Makes a folder's entries (a rename, a new file) durable.
+pub fn sync_dir(dir: &Path) -> Result<()> {
+    File::open(dir).and_then(|d| d.sync_all()).with_context(|| format!("cannot sync the folder {}", dir.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_second_server_cannot_open_the_same_folder() {
+        let d = tempfile::tempdir().unwrap();
+        let first = DataDir::open(d.path()).unwrap();
+        let e = DataDir::open(d.path()).err().expect("the second open must fail").to_string();
+        assert!(e.contains("another tessera-server") && e.contains("--data"), "{e}");
+        drop(first);
+        DataDir::open(d.path()).expect("the lock goes with its holder");
+    }
+
+    #[test]
+    fn temporaries_left_by_a_crash_are_removed_at_start() {
+        let d = tempfile::tempdir().unwrap();
+        let keep;
+        {
+            let dir = DataDir::open(d.path()).unwrap();
+            keep = dir.put_blob(b"kept").unwrap();
+            std::fs::create_dir_all(dir.tmp_dir().join("upload-x")).unwrap();
+            std::fs::write(dir.tmp_dir().join("upload-x/big"), b"half an upload").unwrap();
+            std::fs::write(dir.blob_path(".tmp-abc"), b"half a blob").unwrap();
+            dir.write_tile("j1", 0, b"tile").unwrap();
+            std::fs::write(dir.job_dir("j1").join("tiles/.tmp-1"), b"half a tile").unwrap();
+        }
+        let dir = DataDir::open(d.path()).unwrap();
+        assert_eq!(std::fs::read_dir(dir.tmp_dir()).unwrap().count(), 0);
+        assert_eq!(dir.blobs().unwrap(), vec![keep]);
+        assert!(!dir.blob_path(".tmp-abc").exists());
+        assert!(!dir.job_dir("j1").join("tiles/.tmp-1").exists());
+        assert_eq!(dir.load_tile("j1", 0).unwrap(), b"tile");
+    }
+
+    #[test]
+    fn durable_writes_replace_whole_files() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("sub/a.bin");
+        write_durable(&p, b"first").unwrap();
+        write_durable(&p, b"second").unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"second");
+        assert_eq!(std::fs::read_dir(d.path().join("sub")).unwrap().count(), 1, "no temporary left");
+    }
+}

@@ -1,0 +1,79 @@
+//! The farm's domain types: a job, its images and tiles, as the job book and the
+//! planner see them. The database keeps its own row types (`book::db`) and the REST
+//! answers theirs (`tessera_common::rest`); these are what the code between them shares.
+
+use tessera_common::render::Rect;
+use tessera_common::scene::desc::TonemapDesc;
+
+pub use tessera_common::rest::JobState;
+
+/// What the server needs to know of one camera's image without reading the scene again.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageInfo {
+    /// The camera's index in the scene (what workers render).
+    pub camera: u32,
+    /// The camera's id in the XML (what users see).
+    pub camera_id: String,
+    pub image_name: String,
+    /// ImageName without its extension: the name under which results are served.
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+    pub num_samples: u32,
+    pub tonemap: Option<TonemapDesc>,
+}
+
+impl ImageInfo {
+    /// Whether the scene asked for a Radiance `.hdr` file (served beside the EXR).
+    pub fn wants_hdr(&self) -> bool {
+        self.image_name.to_ascii_lowercase().ends_with(".hdr")
+    }
+
+    /// Pixel-samples of the whole image.
+    pub fn work(&self) -> u64 {
+        self.width as u64 * self.height as u64 * self.num_samples.max(1) as u64
+    }
+}
+
+/// An accepted job, as it is stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobRecord {
+    pub id: String,
+    /// Submission order; FIFO among equal priorities, newest first in lists.
+    pub seq: i64,
+    pub created_unix: i64,
+    /// When the job reached a final state (retention counts from here).
+    pub finished_unix: Option<i64>,
+    pub priority: i64,
+    pub state: JobState,
+    pub error: Option<String>,
+    /// The SHA-256 of the job's bundle: a tar of its files, what workers fetch.
+    pub bundle: String,
+    /// The scene XML's path within the bundle.
+    pub scene_path: String,
+    pub images: Vec<ImageInfo>,
+}
+
+/// One unit of work: a rectangle of one image over one pass of samples.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TileRecord {
+    pub index: u32,
+    /// Index into the job's images.
+    pub image: u32,
+    pub rect: Rect,
+    pub samples_start: u32,
+    pub samples_end: u32,
+    pub done: bool,
+}
+
+impl TileRecord {
+    /// Pixel-samples of the tile.
+    pub fn work(&self) -> u64 {
+        self.rect.area() as u64 * (self.samples_end - self.samples_start) as u64
+    }
+
+    /// Bytes of a result: f32 RGB per pixel.
+    pub fn result_bytes(&self) -> usize {
+        self.rect.area() * 3 * 4
+    }
+}

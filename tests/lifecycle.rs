@@ -1,0 +1,321 @@
+//! The job lifecycle end to end, against a real server on loopback: results are taken
+//! only from the worker holding the lease and only when every value is sound; jobs over
+//! the caps are refused before anything is stored; DELETE cancels, then removes; lists
+//! page; a second server cannot open the same data folder; tile files go once their
+//! image is assembled; a cancel survives a restart; old jobs are retired.
+
+mod support;
+
+use serde_json::{json, Value};
+use std::path::Path;
+use std::time::{Duration, Instant};
+use support::*;
+use ureq::unversioned::multipart::{Form, Part};
+
+/// A one-sphere scene of `w`×`h` pixels at `spp` samples.
+fn sphere_xml(w: u32, h: u32, spp: u64) -> String {
+    format!(
+        r#"<Scene>
+  <BackgroundColor>10 10 10</BackgroundColor>
+  <Cameras><Camera id="c">
+    <Position>0 0 5</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>
+    <NearPlane>-1 1 -1 1</NearPlane><NearDistance>2</NearDistance>
+    <ImageResolution>{w} {h}</ImageResolution><NumSamples>{spp}</NumSamples>
+    <ImageName>ball.png</ImageName>
+  </Camera></Cameras>
+  <Lights><AmbientLight>20 20 20</AmbientLight>
+    <PointLight id="1"><Position>4 4 6</Position><Intensity>40000 40000 40000</Intensity></PointLight></Lights>
+  <Materials><Material id="1">
+    <AmbientReflectance>1 1 1</AmbientReflectance><DiffuseReflectance>0.8 0.3 0.2</DiffuseReflectance>
+    <SpecularReflectance>0 0 0</SpecularReflectance></Material></Materials>
+  <VertexData>0 0 0</VertexData>
+  <Objects><Sphere id="1"><Material>1</Material><Center>1</Center><Radius>1</Radius></Sphere></Objects>
+</Scene>"#
+    )
+}
+
+fn post_scene(server: &Server, xml: &str, tile_size: Option<u32>) -> (u16, Value) {
+    let mut form = Form::new().part("scene", Part::bytes(xml.as_bytes()).file_name("ball.xml"));
+    let t = tile_size.map(|t| t.to_string());
+    if let Some(t) = &t {
+        form = form.text("tile_size", t);
+    }
+    let (code, body) = http(agent().post(&format!("{}/api/v1/jobs", server.url)).send(form));
+    (code, serde_json::from_slice(&body).unwrap_or(Value::Null))
+}
+
+fn submit_ok(server: &Server, xml: &str, tile_size: Option<u32>) -> String {
+    let (code, v) = post_scene(server, xml, tile_size);
+    assert_eq!(code, 201, "{v}");
+    v["id"].as_str().unwrap().to_string()
+}
+
+fn post_json(server: &Server, path: &str, body: Value) -> (u16, Value) {
+    let (code, b) = http(agent().post(&format!("{}{path}", server.url)).send_json(body));
+    (code, serde_json::from_slice(&b).unwrap_or(Value::Null))
+}
+
+fn put_bytes(server: &Server, path: &str, bytes: &[u8]) -> (u16, Value) {
+    let (code, b) = http(agent().put(&format!("{}{path}", server.url)).send(bytes));
+    (code, serde_json::from_slice(&b).unwrap_or(Value::Null))
+}
+
+fn delete(server: &Server, path: &str) -> (u16, Value) {
+    let (code, b) = http(agent().delete(&format!("{}{path}", server.url)).call());
+    (code, serde_json::from_slice(&b).unwrap_or(Value::Null))
+}
+
+fn register(server: &Server) -> String {
+    let (code, v) = post_json(server, "/api/v1/workers", json!({ "hostname": "test", "threads": 1 }));
+    assert_eq!(code, 200, "{v}");
+    v["worker_id"].as_str().unwrap().to_string()
+}
+
+fn lease(server: &Server, worker: &str) -> Value {
+    let (code, v) = post_json(server, &format!("/api/v1/workers/{worker}/work"), json!(null));
+    assert_eq!(code, 200, "{v}");
+    assert_eq!(v["kind"], "tile", "{v}");
+    v
+}
+
+fn pixels(n: usize, value: f32) -> Vec<u8> {
+    std::iter::repeat_n(value.to_le_bytes(), n * 3).flatten().collect()
+}
+
+fn vm_hwm_kb(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let line = s.lines().find(|l| l.starts_with("VmHWM:")).unwrap();
+    line.split_whitespace().nth(1).unwrap().parse().unwrap()
+}
+
+#[test]
+fn results_are_taken_only_from_the_lease_holder_and_only_when_sound() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let job = submit_ok(&server, &sphere_xml(32, 32, 1), Some(16));
+    let tile_path = |w: &str, t: u64| format!("/api/v1/workers/{w}/jobs/{job}/tiles/{t}");
+    let good = pixels(16 * 16, 0.5);
+
+    // Unregistered workers: 401, nothing stored.
+    let (code, v) = put_bytes(&server, &tile_path("w1-forged", 0), &good);
+    assert_eq!((code, v["error"]["code"].as_str()), (401, Some("unknown_worker")), "{v}");
+    // A registered worker that was never handed the tile: 409.
+    let thief = register(&server);
+    let (code, v) = put_bytes(&server, &tile_path(&thief, 0), &good);
+    assert_eq!((code, v["error"]["code"].as_str()), (409, Some("not_lease_holder")), "{v}");
+    let (code, v) = post_json(&server, &format!("{}/failure", tile_path(&thief, 0)), json!({ "error": "x" }));
+    assert_eq!(code, 409, "a failure report for someone else's tile: {v}");
+
+    // The holder: a wrong size is 422; NaN, inf or a negative value is 422 and the tile
+    // goes back to the queue.
+    let holder = register(&server);
+    let a = lease(&server, &holder);
+    let t = a["tile"].as_u64().unwrap();
+    let (code, v) = put_bytes(&server, &tile_path(&holder, t), &good[..good.len() - 4]);
+    assert_eq!((code, v["error"]["code"].as_str()), (422, Some("wrong_size")), "{v}");
+    for bad in [f32::NAN, f32::INFINITY, -1e30] {
+        let mut px = good.clone();
+        px[40..44].copy_from_slice(&bad.to_le_bytes());
+        let (code, v) = put_bytes(&server, &tile_path(&holder, t), &px);
+        assert_eq!((code, v["error"]["code"].as_str()), (422, Some("bad_values")), "{bad}: {v}");
+        // Refused values put the tile back in the queue: lease it again.
+        if bad != -1e30 {
+            assert_eq!(lease(&server, &holder)["tile"].as_u64(), Some(t));
+        }
+    }
+    // Three refused results keep that worker off the job.
+    let (code, v) = post_json(&server, &format!("/api/v1/workers/{holder}/work"), json!(null));
+    assert_eq!((code, v["kind"].as_str()), (200, Some("idle")), "kept off the job: {v}");
+    let view = server.json(&format!("/api/v1/jobs/{job}"));
+    assert_eq!(view["tiles_done"], 0, "{view}");
+    assert!(view["images"][0]["errors"].as_array().unwrap().len() >= 3, "{view}");
+
+    // A real worker renders the job; the forged attempts left no trace in the image.
+    let mut w = std::process::Command::new(bin("tessera-worker"))
+        .args(["--server", &server.url, "--threads", "1", "--cache"])
+        .arg(tmp.path().join("cache"))
+        .env("RUST_LOG", "error")
+        .spawn()
+        .unwrap();
+    server.wait_state(&job, "done", Duration::from_secs(60));
+    w.kill().unwrap();
+    let _ = w.wait();
+    let scene = tmp.path().join("ball.xml");
+    std::fs::write(&scene, sphere_xml(32, 32, 1)).unwrap();
+    let direct = tmp.path().join("direct");
+    tessera(&["render", scene.to_str().unwrap(), "--out", direct.to_str().unwrap(), "--exr"]);
+    let (code, exr) = server.get(&format!("/api/v1/jobs/{job}/images/ball.exr"));
+    assert_eq!(code, 200);
+    assert!(exr == std::fs::read(direct.join("ball.exr")).unwrap(), "the farm's EXR differs from tessera render");
+    // A duplicate from the old holder of a done tile changes nothing.
+    let (code, _) = put_bytes(&server, &tile_path(&thief, 0), &pixels(16 * 16, 9.0));
+    assert!(code == 200 || code == 409, "{code}");
+    let (_, again) = server.get(&format!("/api/v1/jobs/{job}/images/ball.exr"));
+    assert!(again == exr);
+}
+
+#[test]
+fn jobs_over_the_caps_are_refused_at_once_without_memory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let pid = server.child.id();
+    // Warm up (the first upload allocates the server's pools).
+    submit_ok(&server, &sphere_xml(16, 16, 1), None);
+    let before = vm_hwm_kb(pid);
+    let t0 = Instant::now();
+    let (code, v) = post_scene(&server, &sphere_xml(16384, 16384, 1_000_000), None);
+    let took = t0.elapsed();
+    assert_eq!((code, v["error"]["code"].as_str()), (422, Some("job_too_large")), "{v}");
+    assert_eq!(v["error"]["details"]["flag"], "--max-pixel-samples", "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains("--max-pixel-samples"), "{v}");
+    let (code, v) = post_scene(&server, &sphere_xml(16384, 16384, 1), Some(8));
+    assert_eq!((code, v["error"]["details"]["flag"].as_str()), (422, Some("--max-tiles")), "{v}");
+    let (code, v) = post_scene(&server, &sphere_xml(64, 64, 1), Some(1));
+    assert_eq!((code, v["error"]["details"]["flag"].as_str()), (422, Some("--min-tile-size")), "{v}");
+    let grew = vm_hwm_kb(pid).saturating_sub(before);
+    eprintln!("caps: refused in {took:?}; the server's peak memory grew by {grew} KiB");
+    assert!(grew < 20 * 1024, "refusing grew the server's peak memory by {grew} KiB");
+    // Nothing was stored: only the warm-up job exists.
+    assert_eq!(server.json("/api/v1/jobs")["jobs"].as_array().unwrap().len(), 1);
+    // The caps are flags.
+    let server2 = Server::start(&tmp.path().join("data2"), 0, &["--max-pixel-samples", "100"]);
+    let (code, v) = post_scene(&server2, &sphere_xml(16, 16, 1), None);
+    assert_eq!((code, v["error"]["details"]["limit"].as_u64()), (422, Some(100)), "{v}");
+}
+
+fn dir_files(p: &Path) -> usize {
+    std::fs::read_dir(p).map(|d| d.count()).unwrap_or(0)
+}
+
+#[test]
+fn delete_cancels_then_removes_and_the_list_pages() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let server = Server::start(&data, 1, &["--tile-size", "16"]);
+    let done = submit_ok(&server, &sphere_xml(32, 32, 1), None);
+    server.wait_state(&done, "done", Duration::from_secs(60));
+    // Tiles go once the image's outputs are on disk (just after the job shows done).
+    let start = Instant::now();
+    while dir_files(&data.join("jobs").join(&done).join("tiles")) > 0 {
+        assert!(start.elapsed() < Duration::from_secs(5), "tile files outlived assembly");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(dir_files(&data.join("jobs").join(&done).join("out")), 2, "ball.exr and ball.png");
+    let blobs = dir_files(&data.join("blobs"));
+    assert_eq!(blobs, 1, "one bundle, the upload stored once");
+
+    // An ended job: DELETE removes it (204), then it is 404 and its files are gone.
+    let (code, _) = delete(&server, &format!("/api/v1/jobs/{done}"));
+    assert_eq!(code, 204);
+    let (code, _) = server.get(&format!("/api/v1/jobs/{done}"));
+    assert_eq!(code, 404);
+    assert!(!data.join("jobs").join(&done).exists(), "the job's folder is still there");
+    assert_eq!(dir_files(&data.join("blobs")), 0, "the bundle no job uses is still there");
+    let (code, _) = delete(&server, &format!("/api/v1/jobs/{done}"));
+    assert_eq!(code, 404);
+
+    // Jobs that cannot run (no samples to spare: a long one ahead of them on one worker).
+    let long = submit_ok(&server, &sphere_xml(256, 256, 4096), None);
+    let ids: Vec<String> = (0..5).map(|k| submit_ok(&server, &sphere_xml(8 + k, 8, 1), None)).collect();
+    // A queued job: the first DELETE cancels (200 with its view), the second removes it.
+    let (code, v) = delete(&server, &format!("/api/v1/jobs/{}", ids[0]));
+    assert_eq!((code, v["state"].as_str()), (200, Some("cancelled")), "{v}");
+    // `tessera cancel` refuses an ended job; `tessera delete` removes it.
+    let out =
+        std::process::Command::new(bin("tessera")).args(["cancel", &ids[0], "--server", &server.url]).output().unwrap();
+    assert!(!out.status.success(), "cancel of a cancelled job must fail");
+    let text = tessera(&["delete", &ids[0], "--server", &server.url]);
+    assert!(text.contains("deleted"), "{text}");
+    let (code, _) = server.get(&format!("/api/v1/jobs/{}", ids[0]));
+    assert_eq!(code, 404);
+
+    // The list pages newest first and filters by state.
+    let mut seen = Vec::new();
+    let mut after: Option<String> = None;
+    loop {
+        let q = match &after {
+            Some(a) => format!("/api/v1/jobs?limit=2&after={a}"),
+            None => "/api/v1/jobs?limit=2".to_string(),
+        };
+        let page = server.json(&q);
+        let jobs = page["jobs"].as_array().unwrap();
+        assert!(jobs.len() <= 2);
+        seen.extend(jobs.iter().map(|j| j["id"].as_str().unwrap().to_string()));
+        match page["next"].as_str() {
+            Some(n) => after = Some(n.to_string()),
+            None => break,
+        }
+    }
+    let mut expect: Vec<String> = ids[1..].iter().rev().cloned().collect();
+    expect.push(long.clone());
+    assert_eq!(seen, expect);
+    let queued = server.json("/api/v1/jobs?state=queued");
+    let queued: Vec<&Value> = queued["jobs"].as_array().unwrap().iter().collect();
+    assert!(queued.iter().all(|j| j["state"] == "queued"), "{queued:?}");
+    for id in &ids[1..] {
+        assert!(queued.iter().any(|j| j["id"] == id.as_str()), "{id} is missing from {queued:?}");
+    }
+    let (code, _) = server.get("/api/v1/jobs?state=sleeping");
+    assert_eq!(code, 400);
+    let (code, _) = delete(&server, &format!("/api/v1/jobs/{long}"));
+    assert_eq!(code, 200);
+}
+
+#[test]
+fn a_second_server_on_the_same_data_refuses_to_start() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let _first = Server::start(&data, 0, &[]);
+    let out = std::process::Command::new(bin("tessera-server"))
+        .args(["--listen", "127.0.0.1:0", "--workers", "0", "--data"])
+        .arg(&data)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the second server started");
+    assert!(err.contains("another tessera-server") && err.contains("--data"), "{err}");
+}
+
+#[test]
+fn a_cancel_survives_a_restart_and_old_jobs_are_retired() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let mut server = Server::start(&data, 0, &[]);
+    let cancelled = submit_ok(&server, &sphere_xml(64, 64, 16), Some(16));
+    // Lease a tile so the job is running, then cancel it.
+    let w = register(&server);
+    lease(&server, &w);
+    let (code, v) = post_json(&server, &format!("/api/v1/jobs/{cancelled}/cancel"), json!(null));
+    assert_eq!((code, v["state"].as_str()), (200, Some("cancelled")), "{v}");
+    let (code, _) = post_json(&server, &format!("/api/v1/jobs/{cancelled}/cancel"), json!(null));
+    assert_eq!(code, 409, "cancelling an ended job");
+    server.kill();
+    // Restarted with a worker and a retention of about 9 s.
+    let server = Server::start(&data, 1, &["--keep-days", "0.0001"]);
+    let v = server.json(&format!("/api/v1/jobs/{cancelled}"));
+    assert_eq!(v["state"], "cancelled", "{v}");
+    assert_eq!(v["tiles_done"], 0, "a cancelled job rendered after the restart: {v}");
+    let job = submit_ok(&server, &sphere_xml(16, 16, 1), None);
+    server.wait_state(&job, "done", Duration::from_secs(60));
+    let start = Instant::now();
+    loop {
+        let (a, _) = server.get(&format!("/api/v1/jobs/{cancelled}"));
+        let (b, _) = server.get(&format!("/api/v1/jobs/{job}"));
+        if a == 404 && b == 404 {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "old jobs were not retired ({a}, {b})");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    assert!(!data.join("jobs").join(&job).exists());
+}
+
+#[test]
+fn tiles_are_kept_on_request() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let server = Server::start(&data, 1, &["--keep-tiles"]);
+    let job = submit_ok(&server, &sphere_xml(32, 32, 1), Some(16));
+    server.wait_state(&job, "done", Duration::from_secs(60));
+    assert_eq!(dir_files(&data.join("jobs").join(&job).join("tiles")), 4);
+}
