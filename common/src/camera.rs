@@ -81,7 +81,7 @@ impl Camera {
 
     /// The image's file stem (ImageName without its extension).
     pub fn image_stem(&self) -> &str {
-        std::path::Path::new(&self.image_name).file_stem().and_then(|s| s.to_str()).unwrap_or(&self.image_name)
+        crate::image::image_stem(&self.image_name)
     }
 }
 

@@ -166,11 +166,18 @@ pub struct Outputs {
     pub hdr_name: Option<String>,
 }
 
+/// The name an image's outputs are written and served under: ImageName without its
+/// extension (`{stem}.exr`, `{stem}.png`, `{stem}.hdr`). The one rule for every place
+/// that names an output.
+pub fn image_stem(image_name: &str) -> &str {
+    Path::new(image_name).file_stem().and_then(|s| s.to_str()).unwrap_or(image_name)
+}
+
 /// Applies the camera's settings to a complete image: tone mapping if it asks for it,
 /// clamping otherwise. Never call it on part of an image.
 pub fn finish_outputs(image: &HdrImage, image_name: &str, tonemap: Option<&TonemapDesc>) -> Outputs {
     let path = Path::new(image_name);
-    let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or(image_name);
+    let stem = image_stem(image_name);
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
     let hdr = ext == "exr" || ext == "hdr";
     let ldr = match tonemap {

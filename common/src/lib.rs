@@ -6,6 +6,7 @@
 //! (→ BVHs and render types) → `render::render_rect` (any rectangle and sample range →
 //! sample sums) → `render::finish_pixel` (pass sums → pixel) → `image::finish_outputs`.
 
+pub mod bundle;
 pub mod camera;
 pub mod compare;
 pub mod envmap;

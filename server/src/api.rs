@@ -15,12 +15,11 @@ use std::sync::Arc;
 use tessera_common::rest::{JobPage, JobState, JobView, SubmitAnswer};
 use tessera_common::wire::*;
 
-use crate::assemble;
 use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome, WorkerView};
 use crate::error::ApiError;
-use crate::files::{is_sha256_hex, sha256_hex};
+use crate::files::is_sha256_hex;
 use crate::tiles::{check_caps, plan_tiles, MAX_TILE_BYTES};
-use crate::upload::{choose_scene, clean_path, unpack_archive, validate, FileMap};
+use crate::upload::{choose_scene, clean_path, validate, Upload};
 use crate::AppState;
 
 type ApiResult<T> = Result<T, ApiError>;
@@ -84,57 +83,77 @@ fn multipart_err(e: axum::extract::multipart::MultipartError) -> ApiError {
     }
 }
 
-/// A canonical tar of the job's files: the same files always give the same bundle hash.
-fn bundle_tar(files: &FileMap) -> anyhow::Result<Vec<u8>> {
-    let mut b = tar::Builder::new(Vec::new());
-    for (path, bytes) in files {
-        let mut h = tar::Header::new_gnu();
-        h.set_size(bytes.len() as u64);
-        h.set_mode(0o644);
-        h.set_mtime(0);
-        h.set_cksum();
-        b.append_data(&mut h, path, bytes.as_slice())?;
-    }
-    Ok(b.into_inner()?)
-}
-
 async fn blocking<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> ApiResult<T> {
     tokio::task::spawn_blocking(f).await.map_err(ApiError::internal)
 }
 
+/// Streams one multipart file part to `path`, counting its bytes as they arrive.
+async fn receive_part(
+    field: &mut axum::extract::multipart::Field<'_>,
+    path: &std::path::Path,
+    mut count: impl FnMut(u64) -> ApiResult<()>,
+) -> ApiResult<()> {
+    use tokio::io::AsyncWriteExt;
+    let mut f = tokio::fs::File::create(path).await.map_err(ApiError::internal)?;
+    while let Some(chunk) = field.chunk().await.map_err(multipart_err)? {
+        count(chunk.len() as u64)?;
+        f.write_all(&chunk).await.map_err(ApiError::internal)?;
+    }
+    f.flush().await.map_err(ApiError::internal)
+}
+
+/// A short text field, refused past 4 KiB before more of it is read.
+async fn small_text(mut field: axum::extract::multipart::Field<'_>, what: &str) -> ApiResult<String> {
+    let mut buf = Vec::new();
+    while let Some(chunk) = field.chunk().await.map_err(multipart_err)? {
+        buf.extend_from_slice(&chunk);
+        if buf.len() > 4096 {
+            return Err(ApiError::bad_request(format!("the `{what}` field is longer than 4096 bytes")));
+        }
+    }
+    String::from_utf8(buf).map_err(|_| ApiError::bad_request(format!("the `{what}` field is not UTF-8")))
+}
+
+/// POST /api/v1/jobs: the upload is streamed to disk, checked, packed into its bundle
+/// (the one copy kept) and handed to the book; 201 with the job's id and images.
 async fn submit_job(State(st): State<Arc<AppState>>, mut mp: Multipart) -> ApiResult<impl IntoResponse> {
-    let mut files = FileMap::new();
+    let mut up = Upload::new(&st.files().tmp_dir(), st.limits)?;
     let mut scene_file: Option<String> = None;
     let mut scene_field: Option<String> = None;
-    let mut bundle: Option<(String, Bytes)> = None;
+    let mut bundle: Option<String> = None;
     let mut priority = 0i64;
     let mut tile_size = st.config_tile_size;
-    while let Some(field) = mp.next_field().await.map_err(multipart_err)? {
+    while let Some(mut field) = mp.next_field().await.map_err(multipart_err)? {
         let name = field.name().unwrap_or("").to_string();
         let file_name = field.file_name().map(str::to_string);
         match (name.as_str(), file_name) {
-            ("scene", Some(f)) => {
-                let p = clean_path(&f)?;
-                let data = field.bytes().await.map_err(multipart_err)?;
-                files.insert(p.clone(), data.to_vec());
-                scene_file = Some(p);
+            ("scene" | "assets", Some(f)) => {
+                let rel = clean_path(&f)?;
+                let path = up.begin_file(&rel)?;
+                receive_part(&mut field, &path, |n| up.add_bytes(&rel, n)).await?;
+                if name == "scene" {
+                    scene_file = Some(rel);
+                }
             }
-            ("scene", None) => scene_field = Some(field.text().await.map_err(multipart_err)?),
-            ("assets", Some(f)) => {
-                let p = clean_path(&f)?;
-                let data = field.bytes().await.map_err(multipart_err)?;
-                files.insert(p, data.to_vec());
+            ("scene", None) => scene_field = Some(small_text(field, "scene").await?),
+            ("bundle", Some(f)) => {
+                if bundle.is_some() {
+                    return Err(ApiError::bad_request("the upload holds two bundles"));
+                }
+                // The request's own size limit bounds the archive; what it unpacks to is
+                // bounded as it unpacks.
+                receive_part(&mut field, &up.scratch("bundle"), |_| Ok(())).await?;
+                bundle = Some(f);
             }
-            ("bundle", Some(f)) => bundle = Some((f, field.bytes().await.map_err(multipart_err)?)),
             ("priority", None) => {
-                let t = field.text().await.map_err(multipart_err)?;
+                let t = small_text(field, "priority").await?;
                 priority = t
                     .trim()
                     .parse()
                     .map_err(|_| ApiError::bad_request(format!("priority must be an integer, got `{t}`")))?;
             }
             ("tile_size", None) => {
-                let t = field.text().await.map_err(multipart_err)?;
+                let t = small_text(field, "tile_size").await?;
                 tile_size = t
                     .trim()
                     .parse()
@@ -147,47 +166,48 @@ async fn submit_job(State(st): State<Arc<AppState>>, mut mp: Multipart) -> ApiRe
             }
         }
     }
-    let limits = st.limits;
-    let scene_path = match bundle {
-        Some((name, bytes)) => {
-            if scene_file.is_some() || !files.is_empty() {
+    let (up, scene_path) = match bundle {
+        Some(name) => {
+            if scene_file.is_some() || !up.is_empty() {
                 return Err(ApiError::bad_request("send either a bundle or scene and assets parts, not both"));
             }
-            files = blocking(move || unpack_archive(&name, &bytes, &limits)).await??;
-            choose_scene(&files, scene_field.as_deref())?
+            blocking(move || -> ApiResult<_> {
+                let mut up = up;
+                let archive = up.scratch("bundle");
+                up.unpack_archive(&archive, &name)?;
+                let _ = std::fs::remove_file(&archive);
+                let scene = choose_scene(&up, scene_field.as_deref())?;
+                Ok((up, scene))
+            })
+            .await??
         }
         None => {
-            scene_file.ok_or_else(|| ApiError::bad_request("the upload has no `scene` file part and no `bundle`"))?
+            let scene = scene_file
+                .ok_or_else(|| ApiError::bad_request("the upload has no `scene` file part and no `bundle`"))?;
+            (up, scene)
         }
     };
-    let total: u64 = files.values().map(|v| v.len() as u64).sum();
-    if total > limits.max_job_bytes {
-        return Err(ApiError::too_large(format!("the job's files exceed the limit of {} bytes", limits.max_job_bytes)));
-    }
-
-    let work =
-        tempfile::Builder::new().prefix("upload-").tempdir_in(st.files().tmp_dir()).map_err(ApiError::internal)?;
-    let work_path = work.path().to_path_buf();
-    let validated = blocking(move || validate(files, scene_path, &work_path)).await??;
-    drop(work);
-    let tiles_total = check_caps(&validated.images, tile_size, &st.caps)?;
 
     let st2 = st.clone();
-    let rec = blocking(move || -> ApiResult<_> {
-        let tar = bundle_tar(&validated.files)?;
-        let bundle = st2.files().put_blob(&tar)?;
-        let manifest = validated.files.iter().map(|(p, b)| (p.clone(), sha256_hex(b))).collect();
+    let (rec, tiles_total) = blocking(move || -> ApiResult<_> {
+        let validated = validate(&up, scene_path)?;
+        let tiles_total = check_caps(&validated.images, tile_size, &st2.caps)?;
+        let files = up.file_map();
+        let packed = st2.files().store_bundle(&files)?;
         let tiles = plan_tiles(&validated.images, tile_size);
         debug_assert_eq!(tiles.len() as u64, tiles_total);
         let sub = Submission {
             priority,
-            bundle,
+            bundle: packed.hash.clone(),
             scene_path: validated.scene_path,
             images: validated.images,
-            files: manifest,
+            files: packed.files.into_iter().map(|(p, h, _)| (p, h)).collect(),
             tiles,
         };
-        Ok(st2.book.submit(sub, &tar)?)
+        let rec = st2.book.submit(sub, || st2.files().store_bundle(&files).map(drop))?;
+        // `up` (the received files) is removed here: the bundle is the one copy kept.
+        drop(up);
+        Ok((rec, tiles_total))
     })
     .await??;
     tracing::info!(job = %rec.id, tiles = tiles_total, "job accepted");
@@ -224,6 +244,7 @@ async fn get_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> Api
 /// DELETE: an active job is cancelled (200 with its view); an ended one is removed (204).
 async fn delete_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Response> {
     let st2 = st.clone();
+    st.previews.forget(&id);
     match blocking(move || st2.book.cancel_or_delete(&id)).await?? {
         Removal::Cancelled(view) => Ok(Json(view).into_response()),
         Removal::Deleted => Ok(StatusCode::NO_CONTENT.into_response()),
@@ -257,7 +278,7 @@ async fn get_image(
     let preview = q.preview.as_deref().is_some_and(|v| v == "1" || v == "true");
     let found =
         st.book.image(&id, stem)?.ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{stem}`")))?;
-    let (info, assembled, done_tiles) = (found.info, found.assembled, found.done_tiles);
+    let (info, assembled, done_tiles) = (found.info.clone(), found.assembled, found.done_tiles.clone());
     if ext == "hdr" && !info.wants_hdr() {
         return Err(ApiError::not_found(format!(
             "image `{stem}` was not asked for as .hdr; its HDR result is {stem}.exr"
@@ -271,14 +292,8 @@ async fn get_image(
     } else if preview {
         let png = ext == "png";
         let st2 = st.clone();
-        blocking(move || {
-            if png {
-                assemble::preview_png(st2.files(), &id, &info, &done_tiles)
-            } else {
-                assemble::preview_exr(st2.files(), &id, &info, &done_tiles)
-            }
-        })
-        .await??
+        let index = found.index;
+        blocking(move || st2.previews.render(st2.files(), &id, index, &info, &done_tiles, png)).await??
     } else {
         return Err(ApiError::conflict(format!(
             "image `{stem}` is not finished; add ?preview=1 for the tiles done so far"

@@ -1,7 +1,6 @@
 //! Reassembly: an image's tiles summed in floating point in pass order (the same
 //! `ImageAccumulator` that `tessera render` uses, so the farm's EXR is bit-identical),
-//! then the outputs written durably from the complete image. Previews tone-map whatever
-//! is done so far, as a whole.
+//! then the outputs written durably from the complete image.
 
 use anyhow::{Context, Result};
 
@@ -56,17 +55,4 @@ pub fn write_outputs(files: &DataDir, job: &str, info: &ImageInfo, img: &HdrImag
     let png = out.ldr.encode_png().map_err(anyhow::Error::msg)?;
     files.write_output(job, &format!("{}.png", info.name), &png)?;
     Ok(())
-}
-
-/// The image so far, tone-mapped as a whole, as PNG bytes.
-pub fn preview_png(files: &DataDir, job: &str, info: &ImageInfo, done: &[TileRecord]) -> Result<Vec<u8>> {
-    let acc = accumulate(files, job, info, done.iter())?;
-    let out = finish_outputs(&acc.preview(), &info.image_name, info.tonemap.as_ref());
-    out.ldr.encode_png().map_err(anyhow::Error::msg)
-}
-
-/// The image so far as EXR bytes.
-pub fn preview_exr(files: &DataDir, job: &str, info: &ImageInfo, done: &[TileRecord]) -> Result<Vec<u8>> {
-    let acc = accumulate(files, job, info, done.iter())?;
-    acc.preview().encode_exr().map_err(anyhow::Error::msg)
 }

@@ -12,6 +12,7 @@ use sha2::{Digest, Sha256};
 use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use tessera_common::bundle::{self, Packed};
 
 /// Prefix of the temporary files `write_durable` creates beside their target.
 const TEMP_PREFIX: &str = ".tmp-";
@@ -99,14 +100,24 @@ impl DataDir {
         self.job_dir(job).join("out").join(file)
     }
 
-    /// Stores bytes under their SHA-256; a blob already present is not written again.
-    pub fn put_blob(&self, bytes: &[u8]) -> Result<String> {
-        let hash = sha256_hex(bytes);
-        let path = self.blob_path(&hash);
+    /// Packs a job's files (relative path → file) into a bundle blob, streamed to disk
+    /// and hashed on the way; stored durably under its hash (once, however many jobs
+    /// share it).
+    pub fn store_bundle(&self, files: &std::collections::BTreeMap<String, PathBuf>) -> Result<Packed> {
+        let blobs = self.root.join("blobs");
+        let tmp = tempfile::Builder::new()
+            .prefix(TEMP_PREFIX)
+            .tempfile_in(&blobs)
+            .with_context(|| format!("cannot create a temporary file in {}", blobs.display()))?;
+        let (packed, writer) = bundle::pack(files, std::io::BufWriter::new(tmp))?;
+        let tmp = writer.into_inner().map_err(|e| e.into_error()).context("cannot write the bundle")?;
+        let path = self.blob_path(&packed.hash);
         if !path.exists() {
-            write_durable(&path, bytes)?;
+            tmp.as_file().sync_all().context("cannot sync the bundle")?;
+            tmp.persist(&path).with_context(|| format!("cannot move the bundle into place at {}", path.display()))?;
+            sync_dir(&blobs)?;
         }
-        Ok(hash)
+        Ok(packed)
     }
 
     /// The hashes of every stored blob.
@@ -246,7 +257,8 @@ mod tests {
         let keep;
         {
             let dir = DataDir::open(d.path()).unwrap();
-            keep = dir.put_blob(b"kept").unwrap();
+            keep = sha256_hex(b"kept");
+            write_durable(&dir.blob_path(&keep), b"kept").unwrap();
             std::fs::create_dir_all(dir.tmp_dir().join("upload-x")).unwrap();
             std::fs::write(dir.tmp_dir().join("upload-x/big"), b"half an upload").unwrap();
             std::fs::write(dir.blob_path(".tmp-abc"), b"half a blob").unwrap();

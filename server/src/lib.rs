@@ -4,8 +4,8 @@
 //! Modules: `api` (routes and handlers), `book` (the job book: the one owner of job,
 //! tile and worker state, over SQLite), `job` (the domain types), `files` (the data
 //! folder), `upload` (multipart and archives → checked files), `tiles` (tile planning
-//! and the job caps), `assemble` (tiles → images), `pool` (local worker processes),
-//! `error` (the JSON error type).
+//! and the job caps), `assemble` (tiles → images), `preview` (bounded previews of
+//! unfinished images), `pool` (local worker processes), `error` (the JSON error type).
 
 pub mod api;
 pub mod assemble;
@@ -14,6 +14,7 @@ pub mod error;
 pub mod files;
 pub mod job;
 pub mod pool;
+pub mod preview;
 pub mod tiles;
 pub mod upload;
 
@@ -56,6 +57,12 @@ pub struct Config {
     /// Largest total size of a job's files once unpacked, in MiB.
     #[arg(long, env = "TESSERA_MAX_JOB_MB", default_value_t = 4096)]
     pub max_job_mb: u64,
+    /// Largest scene XML, in MiB (it is parsed in memory).
+    #[arg(long, env = "TESSERA_MAX_SCENE_MB", default_value_t = 64)]
+    pub max_scene_mb: u64,
+    /// How many times its own size an uploaded archive may unpack to (past 64 MiB).
+    #[arg(long, env = "TESSERA_MAX_UNPACK_RATIO", default_value_t = 100)]
+    pub max_unpack_ratio: u64,
     /// Most pixel-samples (width × height × samples, summed over cameras) one job may ask for.
     #[arg(long, env = "TESSERA_MAX_PIXEL_SAMPLES", default_value_t = 100_000_000_000)]
     pub max_pixel_samples: u64,
@@ -79,6 +86,7 @@ pub struct AppState {
     pub limits: Limits,
     pub caps: JobCaps,
     pub config_tile_size: u32,
+    pub previews: preview::Previews,
 }
 
 impl AppState {
@@ -94,6 +102,9 @@ impl AppState {
             let Some((info, tiles)) = st.book.assembly_input(&job, image) else { return };
             let result = assemble::assemble_image(st.files(), &job, &info, &tiles)
                 .and_then(|()| st.book.image_assembled(&job, image).map_err(anyhow::Error::from));
+            if result.is_ok() {
+                st.previews.forget(&job);
+            }
             match result {
                 Ok(true) => tracing::info!(job = %job, "job done"),
                 Ok(false) => tracing::info!(job = %job, image = %info.name, "image assembled"),
@@ -119,6 +130,8 @@ pub fn open_state(config: &Config) -> Result<(Arc<AppState>, PendingAssembly)> {
             max_upload_bytes: config.max_upload_mb.saturating_mul(1 << 20),
             max_job_bytes: config.max_job_mb.saturating_mul(1 << 20),
             max_files: 100_000,
+            max_scene_bytes: config.max_scene_mb.saturating_mul(1 << 20),
+            max_unpack_ratio: config.max_unpack_ratio.max(1),
         },
         caps: JobCaps {
             max_pixel_samples: config.max_pixel_samples,
@@ -126,6 +139,7 @@ pub fn open_state(config: &Config) -> Result<(Arc<AppState>, PendingAssembly)> {
             min_tile_side: config.min_tile_size.max(1),
         },
         config_tile_size: config.tile_size,
+        previews: preview::Previews::default(),
     });
     Ok((st, pending))
 }

@@ -1,21 +1,23 @@
-//! Turning an upload into an accepted job: multipart parts or an archive (tar, tar.gz,
-//! zip) into a map of relative paths to bytes, with every path checked (no absolute paths,
-//! no `..`, no links), every size within limits, every referenced file present, and the
-//! scene parsed and built before the job is accepted.
+//! Turning an upload into checked files on disk: multipart parts or an archive (tar,
+//! tar.gz, zip) are streamed into a temporary folder under the data folder's `tmp/`,
+//! every path checked (no absolute paths, no `..`, no links, no duplicates), every size
+//! counted against the limits as it arrives (and an archive's unpacked size against its
+//! own size), so memory never follows what a client sends. Then the scene's XML is
+//! parsed (without its meshes' contents), its referenced files checked present and its
+//! cameras read: what a job needs, not the whole world.
 
 use std::collections::BTreeMap;
-use std::io::Read;
+use std::fs::File;
+use std::io::{Read, Write};
 use std::path::{Component, Path, PathBuf};
 
 use serde_json::json;
+use tessera_common::image::image_stem;
 use tessera_common::scene::assets::referenced_files;
-use tessera_common::{load_scene, World};
+use tessera_common::scene::parse_scene_outline;
 
 use crate::error::ApiError;
 use crate::job::ImageInfo;
-
-/// The files of one job, by normalised relative path.
-pub type FileMap = BTreeMap<String, Vec<u8>>;
 
 #[derive(Debug, Clone, Copy)]
 pub struct Limits {
@@ -24,7 +26,15 @@ pub struct Limits {
     /// Largest total size of a job's files once unpacked.
     pub max_job_bytes: u64,
     pub max_files: usize,
+    /// Largest scene XML (it is parsed in memory).
+    pub max_scene_bytes: u64,
+    /// How many times its own size an archive may unpack to (past `RATIO_FLOOR`).
+    pub max_unpack_ratio: u64,
 }
+
+/// Unpacked bytes an archive may reach whatever its ratio: small archives of text
+/// compress far better than the ratio allows, and cost nothing.
+const RATIO_FLOOR: u64 = 64 << 20;
 
 /// Normalises a relative path from an upload, rejecting anything that could escape the job.
 pub fn clean_path(raw: &str) -> Result<String, ApiError> {
@@ -32,6 +42,9 @@ pub fn clean_path(raw: &str) -> Result<String, ApiError> {
     let raw_norm = raw.replace('\\', "/");
     if raw_norm.starts_with('/') || raw_norm.contains(':') {
         return Err(bad("is absolute; paths must be relative to the scene"));
+    }
+    if raw_norm.chars().any(char::is_control) {
+        return Err(bad("holds a control character"));
     }
     let mut parts = Vec::new();
     for c in Path::new(&raw_norm).components() {
@@ -52,117 +65,200 @@ pub fn clean_path(raw: &str) -> Result<String, ApiError> {
     Ok(parts.join("/"))
 }
 
-fn add_file(
-    files: &mut FileMap,
-    total: &mut u64,
-    limits: &Limits,
-    path: String,
-    bytes: Vec<u8>,
-) -> Result<(), ApiError> {
-    *total += bytes.len() as u64;
-    if *total > limits.max_job_bytes {
-        return Err(ApiError::too_large(format!(
-            "the job's files exceed the limit of {} bytes once unpacked",
-            limits.max_job_bytes
-        )));
-    }
-    if files.len() >= limits.max_files {
-        return Err(ApiError::too_large(format!("the job has more than {} files", limits.max_files)));
-    }
-    files.insert(path, bytes);
-    Ok(())
+/// An upload being received: its files under a temporary folder, removed when dropped.
+pub struct Upload {
+    dir: tempfile::TempDir,
+    /// Relative path → size.
+    files: BTreeMap<String, u64>,
+    total: u64,
+    limits: Limits,
+    /// While an archive unpacks: its own size, for the ratio limit.
+    archive_size: Option<u64>,
 }
 
-/// Unpacks an archive by its name's ending, enforcing the limits while reading so that a
-/// compressed bomb stops at the limit rather than filling the disk.
-pub fn unpack_archive(name: &str, bytes: &[u8], limits: &Limits) -> Result<FileMap, ApiError> {
-    let lower = name.to_ascii_lowercase();
-    let mut files = FileMap::new();
-    let mut total = 0u64;
-    let read_limited = |r: &mut dyn Read, total: u64| -> Result<Vec<u8>, ApiError> {
-        let room = limits.max_job_bytes.saturating_sub(total) + 1;
-        let mut buf = Vec::new();
-        r.take(room)
-            .read_to_end(&mut buf)
-            .map_err(|e| ApiError::bad_request(format!("archive `{name}` is corrupt: {e}")))?;
-        Ok(buf)
-    };
-    if lower.ends_with(".zip") {
-        let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes))
-            .map_err(|e| ApiError::bad_request(format!("archive `{name}` is not a readable zip: {e}")))?;
-        for i in 0..zip.len() {
-            let mut f = zip.by_index(i).map_err(|e| ApiError::bad_request(format!("archive `{name}`: {e}")))?;
-            if f.is_dir() {
-                continue;
-            }
-            if f.is_symlink() {
-                return Err(ApiError::bad_request(format!(
-                    "archive `{name}` holds a symbolic link `{}`; links are not allowed",
-                    f.name()
-                )));
-            }
-            let path = clean_path(f.name())?;
-            let data = read_limited(&mut f, total)?;
-            add_file(&mut files, &mut total, limits, path, data)?;
-        }
-    } else if lower.ends_with(".tar") || lower.ends_with(".tar.gz") || lower.ends_with(".tgz") {
-        let reader: Box<dyn Read> =
-            if lower.ends_with(".tar") { Box::new(bytes) } else { Box::new(flate2::read::GzDecoder::new(bytes)) };
-        let mut ar = tar::Archive::new(reader);
-        let entries =
-            ar.entries().map_err(|e| ApiError::bad_request(format!("archive `{name}` is not a readable tar: {e}")))?;
-        for entry in entries {
-            let mut e = entry.map_err(|e| ApiError::bad_request(format!("archive `{name}` is corrupt: {e}")))?;
-            let kind = e.header().entry_type();
-            let raw = e
-                .path()
-                .map_err(|er| ApiError::bad_request(format!("archive `{name}`: {er}")))?
-                .to_string_lossy()
-                .into_owned();
-            if kind.is_dir()
-                || kind.is_pax_global_extensions()
-                || kind.is_pax_local_extensions()
-                || kind.is_gnu_longname()
-            {
-                continue;
-            }
-            if kind.is_symlink() || kind.is_hard_link() {
-                return Err(ApiError::bad_request(format!(
-                    "archive `{name}` holds a link `{raw}`; links are not allowed"
-                )));
-            }
-            if !kind.is_file() {
-                return Err(ApiError::bad_request(format!(
-                    "archive `{name}` holds `{raw}`, which is not a regular file"
-                )));
-            }
-            let path = clean_path(&raw)?;
-            let data = read_limited(&mut e, total)?;
-            add_file(&mut files, &mut total, limits, path, data)?;
-        }
-    } else {
-        return Err(ApiError::bad_request(format!("bundle `{name}` is not a .tar, .tar.gz, .tgz or .zip archive")));
+impl Upload {
+    pub fn new(tmp: &Path, limits: Limits) -> Result<Upload, ApiError> {
+        let dir = tempfile::Builder::new().prefix("upload-").tempdir_in(tmp).map_err(ApiError::internal)?;
+        std::fs::create_dir(dir.path().join("files")).map_err(ApiError::internal)?;
+        Ok(Upload { dir, files: BTreeMap::new(), total: 0, limits, archive_size: None })
     }
-    Ok(files)
+
+    pub fn path_of(&self, rel: &str) -> PathBuf {
+        self.dir.path().join("files").join(rel)
+    }
+
+    /// A scratch file beside the job's files (an archive being received).
+    pub fn scratch(&self, name: &str) -> PathBuf {
+        self.dir.path().join(name)
+    }
+
+    pub fn contains(&self, rel: &str) -> bool {
+        self.files.contains_key(rel)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.files.is_empty()
+    }
+
+    /// Every file: relative path → where it is.
+    pub fn file_map(&self) -> BTreeMap<String, PathBuf> {
+        self.files.keys().map(|k| (k.clone(), self.path_of(k))).collect()
+    }
+
+    pub fn total_bytes(&self) -> u64 {
+        self.total
+    }
+
+    /// Starts a new file at `rel` (already cleaned); returns where to write it.
+    pub fn begin_file(&mut self, rel: &str) -> Result<PathBuf, ApiError> {
+        if self.files.contains_key(rel) {
+            return Err(
+                ApiError::bad_request(format!("the upload holds `{rel}` twice")).with_details(json!({ "path": rel }))
+            );
+        }
+        if self.files.len() >= self.limits.max_files {
+            return Err(ApiError::too_large(format!("the job has more than {} files", self.limits.max_files)));
+        }
+        let p = self.path_of(rel);
+        // A file and a folder of the same name (`a` and `a/b`) cannot both be.
+        if self.files.keys().any(|k| k.starts_with(&format!("{rel}/")) || rel.starts_with(&format!("{k}/"))) {
+            return Err(ApiError::bad_request(format!("`{rel}` is both a file and a folder in the upload")));
+        }
+        if let Some(d) = p.parent() {
+            std::fs::create_dir_all(d).map_err(ApiError::internal)?;
+        }
+        self.files.insert(rel.to_string(), 0);
+        Ok(p)
+    }
+
+    /// Counts `n` more bytes of the file `rel` against the limits.
+    pub fn add_bytes(&mut self, rel: &str, n: u64) -> Result<(), ApiError> {
+        self.total += n;
+        *self.files.get_mut(rel).expect("begun") += n;
+        if self.total > self.limits.max_job_bytes {
+            return Err(ApiError::too_large(format!(
+                "the job's files exceed the limit of {} MiB once unpacked (--max-job-mb)",
+                self.limits.max_job_bytes >> 20
+            )));
+        }
+        if let Some(size) = self.archive_size {
+            if self.total > RATIO_FLOOR && self.total > size.saturating_mul(self.limits.max_unpack_ratio) {
+                return Err(ApiError::too_large(format!(
+                    "the archive unpacks to more than {} times its size (--max-unpack-ratio)",
+                    self.limits.max_unpack_ratio
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes a file from a reader, counting as it goes.
+    fn copy_in(&mut self, rel: &str, r: &mut dyn Read, archive: &str) -> Result<(), ApiError> {
+        let p = self.begin_file(rel)?;
+        let mut f = File::create(&p).map_err(ApiError::internal)?;
+        let mut buf = vec![0u8; 1 << 16];
+        loop {
+            let n =
+                r.read(&mut buf).map_err(|e| ApiError::bad_request(format!("archive `{archive}` is corrupt: {e}")))?;
+            if n == 0 {
+                break;
+            }
+            self.add_bytes(rel, n as u64)?;
+            f.write_all(&buf[..n]).map_err(ApiError::internal)?;
+        }
+        Ok(())
+    }
+
+    /// Unpacks an archive (by its name's ending) into the upload, streaming each entry to
+    /// disk with the limits checked as it goes, so a bomb stops at the first limit.
+    pub fn unpack_archive(&mut self, archive: &Path, name: &str) -> Result<(), ApiError> {
+        let lower = name.to_ascii_lowercase();
+        let file = File::open(archive).map_err(ApiError::internal)?;
+        self.archive_size = Some(file.metadata().map_err(ApiError::internal)?.len());
+        let r = self.unpack(file, name, &lower);
+        self.archive_size = None;
+        r
+    }
+
+    fn unpack(&mut self, file: File, name: &str, lower: &str) -> Result<(), ApiError> {
+        if lower.ends_with(".zip") {
+            let mut zip = zip::ZipArchive::new(file)
+                .map_err(|e| ApiError::bad_request(format!("archive `{name}` is not a readable zip: {e}")))?;
+            for i in 0..zip.len() {
+                let mut f = zip.by_index(i).map_err(|e| ApiError::bad_request(format!("archive `{name}`: {e}")))?;
+                if f.is_dir() {
+                    continue;
+                }
+                if f.is_symlink() {
+                    return Err(ApiError::bad_request(format!(
+                        "archive `{name}` holds a symbolic link `{}`; links are not allowed",
+                        f.name()
+                    )));
+                }
+                let path = clean_path(f.name())?;
+                self.copy_in(&path, &mut f, name)?;
+            }
+        } else if lower.ends_with(".tar") || lower.ends_with(".tar.gz") || lower.ends_with(".tgz") {
+            let reader: Box<dyn Read> = if lower.ends_with(".tar") {
+                Box::new(std::io::BufReader::new(file))
+            } else {
+                Box::new(flate2::read::GzDecoder::new(std::io::BufReader::new(file)))
+            };
+            let mut ar = tar::Archive::new(reader);
+            let entries = ar
+                .entries()
+                .map_err(|e| ApiError::bad_request(format!("archive `{name}` is not a readable tar: {e}")))?;
+            for entry in entries {
+                let mut e = entry.map_err(|e| ApiError::bad_request(format!("archive `{name}` is corrupt: {e}")))?;
+                let kind = e.header().entry_type();
+                let raw = e
+                    .path()
+                    .map_err(|er| ApiError::bad_request(format!("archive `{name}`: {er}")))?
+                    .to_string_lossy()
+                    .into_owned();
+                if kind.is_dir()
+                    || kind.is_pax_global_extensions()
+                    || kind.is_pax_local_extensions()
+                    || kind.is_gnu_longname()
+                {
+                    continue;
+                }
+                if kind.is_symlink() || kind.is_hard_link() {
+                    return Err(ApiError::bad_request(format!(
+                        "archive `{name}` holds a link `{raw}`; links are not allowed"
+                    )));
+                }
+                if !kind.is_file() {
+                    return Err(ApiError::bad_request(format!(
+                        "archive `{name}` holds `{raw}`, which is not a regular file"
+                    )));
+                }
+                let path = clean_path(&raw)?;
+                self.copy_in(&path, &mut e, name)?;
+            }
+        } else {
+            return Err(ApiError::bad_request(format!("bundle `{name}` is not a .tar, .tar.gz, .tgz or .zip archive")));
+        }
+        Ok(())
+    }
 }
 
 /// What an upload becomes once validated.
 pub struct ValidatedJob {
-    pub files: FileMap,
     pub scene_path: String,
     pub images: Vec<ImageInfo>,
 }
 
 /// Picks the scene XML of a bundle: the named one, or the only XML at the archive's root.
-pub fn choose_scene(files: &FileMap, named: Option<&str>) -> Result<String, ApiError> {
+pub fn choose_scene(up: &Upload, named: Option<&str>) -> Result<String, ApiError> {
     if let Some(n) = named {
         let p = clean_path(n)?;
-        if files.contains_key(&p) {
+        if up.contains(&p) {
             return Ok(p);
         }
         return Err(ApiError::unprocessable("missing_scene", format!("the bundle has no file `{p}`")));
     }
-    let xmls: Vec<&String> = files.keys().filter(|k| k.to_ascii_lowercase().ends_with(".xml")).collect();
+    let xmls: Vec<&String> = up.files.keys().filter(|k| k.to_ascii_lowercase().ends_with(".xml")).collect();
     let root: Vec<&&String> = xmls.iter().filter(|k| !k.contains('/')).collect();
     match (root.as_slice(), xmls.as_slice()) {
         ([one], _) => Ok((**one).clone()),
@@ -176,13 +272,23 @@ pub fn choose_scene(files: &FileMap, named: Option<&str>) -> Result<String, ApiE
     }
 }
 
-/// Checks the files, writes them to `work_dir`, parses and builds the scene there.
-/// Runs on a blocking thread: building a large scene takes a while.
-pub fn validate(files: FileMap, scene_path: String, work_dir: &Path) -> Result<ValidatedJob, ApiError> {
-    let xml = files
+/// Checks a received upload: the scene's XML parses (meshes are not read), every file
+/// it references is there, no feature it uses is one the tracer does not render, and its
+/// cameras name distinct, plain images. Runs on a blocking thread.
+pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiError> {
+    let scene_size = *up
+        .files
         .get(&scene_path)
         .ok_or_else(|| ApiError::unprocessable("missing_scene", format!("no scene file `{scene_path}`")))?;
-    let text = std::str::from_utf8(xml)
+    if scene_size > up.limits.max_scene_bytes {
+        return Err(ApiError::too_large(format!(
+            "the scene XML `{scene_path}` is {} MiB, above the limit of {} MiB (--max-scene-mb)",
+            scene_size >> 20,
+            up.limits.max_scene_bytes >> 20
+        )));
+    }
+    let xml = std::fs::read(up.path_of(&scene_path)).map_err(ApiError::internal)?;
+    let text = std::str::from_utf8(&xml)
         .map_err(|_| ApiError::unprocessable("invalid_scene", format!("`{scene_path}` is not UTF-8 text")))?;
     let scene_dir = Path::new(&scene_path).parent().map(Path::to_path_buf).unwrap_or_default();
     let refs = referenced_files(Path::new(&scene_path), text)
@@ -196,7 +302,7 @@ pub fn validate(files: FileMap, scene_path: String, work_dir: &Path) -> Result<V
                 format!("{scene_path}:{}: <{}> names `{}`: {}", r.line, r.element, r.path, e.message),
             )
         })?;
-        if !files.contains_key(&key) {
+        if !up.contains(&key) {
             missing.push(json!({ "path": key, "line": r.line, "element": r.element }));
         }
     }
@@ -208,21 +314,24 @@ pub fn validate(files: FileMap, scene_path: String, work_dir: &Path) -> Result<V
         )
         .with_details(json!({ "missing": missing })));
     }
-    for (path, bytes) in &files {
-        let p: PathBuf = work_dir.join(path);
-        if let Some(d) = p.parent() {
-            std::fs::create_dir_all(d).map_err(ApiError::internal)?;
-        }
-        std::fs::write(&p, bytes).map_err(ApiError::internal)?;
+    // Parsed where the files are, so that errors naming assets resolve; the folder is
+    // stripped from messages again.
+    let root = up.dir.path().join("files");
+    let desc = parse_scene_outline(&root.join(&scene_path), text)
+        .map_err(|e| ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), &root)))?;
+    if !desc.unsupported.is_empty() {
+        return Err(ApiError::unprocessable(
+            "unsupported_feature",
+            format!("{scene_path}: not rendered yet: {}", desc.unsupported.join("; ")),
+        ));
     }
-    let desc = load_scene(&work_dir.join(&scene_path))
-        .map_err(|e| ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), work_dir)))?;
-    let world = World::build(&desc)
-        .map_err(|e| ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), work_dir)))?;
+    if desc.cameras.is_empty() {
+        return Err(ApiError::unprocessable("invalid_scene", format!("{scene_path}: the scene has no camera")));
+    }
     let mut seen = std::collections::HashSet::new();
     let mut images = Vec::new();
-    for (i, cam) in world.cameras.iter().enumerate() {
-        let name = cam.image_stem().to_string();
+    for (i, cam) in desc.cameras.iter().enumerate() {
+        let name = image_stem(&cam.image_name).to_string();
         check_image_name(&name).map_err(|why| {
             ApiError::unprocessable(
                 "invalid_scene",
@@ -247,7 +356,7 @@ pub fn validate(files: FileMap, scene_path: String, work_dir: &Path) -> Result<V
             tonemap: cam.tonemap,
         });
     }
-    Ok(ValidatedJob { files, scene_path, images })
+    Ok(ValidatedJob { scene_path, images })
 }
 
 /// Why an image's served name (ImageName without its extension) is not a plain file
@@ -302,16 +411,42 @@ mod tests {
 
     #[test]
     fn zip_bomb_stops_at_the_limit() {
-        let mut buf = std::io::Cursor::new(Vec::new());
+        let d = tempfile::tempdir().unwrap();
+        let archive = d.path().join("b.zip");
         {
-            let mut z = zip::ZipWriter::new(&mut buf);
+            let mut z = zip::ZipWriter::new(File::create(&archive).unwrap());
             let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Deflated);
             z.start_file("big.bin", opts).unwrap();
             std::io::Write::write_all(&mut z, &vec![0u8; 4 << 20]).unwrap();
             z.finish().unwrap();
         }
-        let limits = Limits { max_upload_bytes: 1 << 30, max_job_bytes: 1 << 20, max_files: 10 };
-        let e = unpack_archive("b.zip", buf.get_ref(), &limits).err().unwrap();
+        let limits = Limits {
+            max_upload_bytes: 1 << 30,
+            max_job_bytes: 1 << 20,
+            max_files: 10,
+            max_scene_bytes: 1 << 20,
+            max_unpack_ratio: 100,
+        };
+        let mut up = Upload::new(d.path(), limits).unwrap();
+        let e = up.unpack_archive(&archive, "b.zip").err().unwrap();
         assert_eq!(e.status, axum::http::StatusCode::PAYLOAD_TOO_LARGE);
+        assert!(up.total_bytes() <= (1 << 20) + (1 << 16), "stopped at the limit, not after it");
+    }
+
+    #[test]
+    fn duplicate_and_clashing_names_are_refused() {
+        let d = tempfile::tempdir().unwrap();
+        let limits = Limits {
+            max_upload_bytes: 1 << 30,
+            max_job_bytes: 1 << 30,
+            max_files: 10,
+            max_scene_bytes: 1 << 20,
+            max_unpack_ratio: 100,
+        };
+        let mut up = Upload::new(d.path(), limits).unwrap();
+        up.begin_file("a/b.ply").unwrap();
+        assert!(up.begin_file("a/b.ply").is_err());
+        assert!(up.begin_file("a").is_err());
+        assert!(up.begin_file("a/b.ply/c").is_err());
     }
 }

@@ -5,14 +5,13 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
-use sha2::{Digest, Sha256};
 use std::collections::HashSet;
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::path::PathBuf;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
 use std::sync::Arc;
 use std::time::Duration;
 
+use tessera_common::bundle;
 use tessera_common::render::render_rect;
 use tessera_common::wire::*;
 use tessera_common::{load_scene, World};
@@ -269,18 +268,14 @@ impl Worker {
         if dir.is_dir() {
             return Ok(dir);
         }
-        let bytes = match answer(self.client.agent.get(&self.client.url(&format!("/bundles/{hash}"))).call()) {
-            Ok(mut r) => r.body_mut().with_config().limit(u64::MAX).read_to_vec()?,
+        let mut r = match answer(self.client.agent.get(&self.client.url(&format!("/bundles/{hash}"))).call()) {
+            Ok(r) => r,
             Err(CallError::Unregistered) => bail!("the server refused the bundle download"),
             Err(CallError::Refused { status, message }) => bail!("the server refused the bundle ({status}): {message}"),
             Err(CallError::Other(e)) => return Err(e),
         };
-        let got: String = Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
-        if got != hash {
-            bail!("bundle {hash} arrived with hash {got}");
-        }
-        unpack(&bytes, &self.cache_dir, &dir)?;
-        Ok(dir)
+        let body = r.body_mut().with_config().limit(u64::MAX).reader();
+        Ok(bundle::receive(body, hash, &self.cache_dir)?)
     }
 }
 
@@ -416,27 +411,4 @@ impl Comms {
             let _ = tiles.send(Err(e));
         }
     }
-}
-
-/// Unpacks into a temporary folder, then renames it into place, so that a worker killed
-/// mid-unpack never leaves a half bundle that looks complete.
-fn unpack(bytes: &[u8], cache: &Path, dir: &Path) -> Result<()> {
-    let tmp = tempfile_dir(cache)?;
-    tar::Archive::new(bytes).unpack(&tmp).context("cannot unpack the scene bundle")?;
-    match std::fs::rename(&tmp, dir) {
-        Ok(()) => Ok(()),
-        // Another worker sharing the cache got there first.
-        Err(_) if dir.is_dir() => {
-            let _ = std::fs::remove_dir_all(&tmp);
-            Ok(())
-        }
-        Err(e) => Err(e).context("cannot move the bundle into the cache"),
-    }
-}
-
-fn tempfile_dir(cache: &Path) -> Result<PathBuf> {
-    static N: AtomicU64 = AtomicU64::new(0);
-    let p = cache.join(format!(".unpack-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
-    std::fs::create_dir_all(&p)?;
-    Ok(p)
 }

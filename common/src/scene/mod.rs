@@ -11,4 +11,4 @@ pub mod relocate;
 
 pub use desc::SceneDesc;
 pub use error::SceneError;
-pub use parse::{load_scene, parse_scene};
+pub use parse::{load_scene, parse_scene, parse_scene_outline};

@@ -27,11 +27,24 @@ pub fn load_scene(path: &Path) -> Result<SceneDesc, SceneError> {
 
 /// Parses a scene from its text; `path` names it in errors and anchors relative assets.
 pub fn parse_scene(path: &Path, text: &str) -> Result<SceneDesc, SceneError> {
+    parse_with(path, text, true)
+}
+
+/// Parses a scene's XML without reading its PLY files (their meshes come back empty):
+/// everything the XML says, its errors and warnings, at the cost of the XML alone. What
+/// the server checks an upload with; never render from it.
+pub fn parse_scene_outline(path: &Path, text: &str) -> Result<SceneDesc, SceneError> {
+    parse_with(path, text, false)
+}
+
+fn parse_with(path: &Path, text: &str, read_meshes: bool) -> Result<SceneDesc, SceneError> {
     let root = parse_document(path, text)?;
+    let mut parser = Parser::new(path);
     if root.name != "Scene" {
-        return Err(Parser::new(path).err(&root, "the root element must be <Scene>"));
+        return Err(parser.err(&root, "the root element must be <Scene>"));
     }
-    Parser::new(path).scene(&root)
+    parser.read_meshes = read_meshes;
+    parser.scene(&root)
 }
 
 struct Parser {
@@ -40,6 +53,8 @@ struct Parser {
     unknown: BTreeSet<String>,
     unsupported: Vec<String>,
     warnings: Vec<String>,
+    /// Read PLY files (false: their meshes stay empty, see `parse_scene_outline`).
+    read_meshes: bool,
 }
 
 /// Element names the parser knows, by parent; anything else warns once.
@@ -77,6 +92,7 @@ impl Parser {
             unknown: BTreeSet::new(),
             unsupported: Vec::new(),
             warnings: Vec::new(),
+            read_meshes: true,
         }
     }
 
@@ -765,7 +781,11 @@ impl Parser {
                     self.unsupported(el, "Faces@binaryFile");
                 }
                 let path = self.dir.join(ply.trim());
-                let p = read_ply(&path).map_err(|e| self.err(el, e.to_string()))?;
+                let p = if self.read_meshes {
+                    read_ply(&path).map_err(|e| self.err(el, e.to_string()))?
+                } else {
+                    Default::default()
+                };
                 return Ok(MeshDesc {
                     id,
                     positions: p.positions,

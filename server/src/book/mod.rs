@@ -209,12 +209,13 @@ impl JobBook {
         Ok(n)
     }
 
-    /// Accepts a job: its rows in one transaction, then it is queued.
-    pub fn submit(&self, sub: Submission, bundle_bytes: &[u8]) -> BookResult<JobRecord> {
+    /// Accepts a job: its rows in one transaction, then it is queued. `store_bundle`
+    /// stores the job's bundle again should blob collection have removed it since it was
+    /// first stored (collection runs under this lock, so it cannot strike after the check).
+    pub fn submit(&self, sub: Submission, store_bundle: impl FnOnce() -> Result<()>) -> BookResult<JobRecord> {
         let mut inner = self.lock();
-        // Blob collection runs under this lock; the bundle stored before it may be gone.
         if !self.files.blob_path(&sub.bundle).exists() {
-            self.files.put_blob(bundle_bytes)?;
+            store_bundle()?;
         }
         let new = NewJob {
             created_unix: now_unix(),

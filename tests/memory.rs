@@ -1,0 +1,218 @@
+//! The server's memory follows its configuration, not what clients send: large uploads
+//! (multipart and tar) stream to disk, compressed bombs are refused as they unpack, and
+//! a preview of a huge image is drawn small. Each test reads the server's peak resident
+//! memory (`VmHWM`) before and after, on a server of its own.
+
+mod support;
+
+use serde_json::{json, Value};
+use std::io::{Read, Write};
+use std::path::Path;
+use std::time::Instant;
+use support::*;
+use ureq::unversioned::multipart::{Form, Part};
+
+const MIB: u64 = 1 << 20;
+
+fn vm_hwm(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: u64 =
+        s.lines().find(|l| l.starts_with("VmHWM:")).unwrap().split_whitespace().nth(1).unwrap().parse().unwrap();
+    kb * 1024
+}
+
+fn scene(w: u32, h: u32) -> String {
+    format!(
+        r#"<Scene><Cameras><Camera id="c"><Position>0 0 5</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>
+  <NearPlane>-1 1 -1 1</NearPlane><NearDistance>2</NearDistance><ImageResolution>{w} {h}</ImageResolution>
+  <ImageName>big.exr</ImageName></Camera></Cameras>
+  <Lights><AmbientLight>20 20 20</AmbientLight></Lights>
+  <Materials><Material id="1"><AmbientReflectance>1 1 1</AmbientReflectance></Material></Materials>
+  <VertexData>0 0 0</VertexData>
+  <Objects><Sphere id="1"><Material>1</Material><Center>1</Center><Radius>1</Radius></Sphere></Objects></Scene>"#
+    )
+}
+
+/// A server whose idle peak memory has been reached (one small job accepted).
+fn warm_server(dir: &Path) -> (Server, u64) {
+    let server = Server::start(dir, 0, &["--max-job-mb", "6000", "--max-upload-mb", "6000"]);
+    let xml = scene(8, 8);
+    let form = Form::new().part("scene", Part::bytes(xml.as_bytes()).file_name("s.xml"));
+    let (code, _) = http(agent().post(&format!("{}/api/v1/jobs", server.url)).send(form));
+    assert_eq!(code, 201);
+    let idle = vm_hwm(server.child.id());
+    (server, idle)
+}
+
+fn post(server: &Server, form: Form) -> (u16, Value) {
+    let (code, body) = http(agent().post(&format!("{}/api/v1/jobs", server.url)).send(form));
+    (code, serde_json::from_slice(&body).unwrap_or(Value::Null))
+}
+
+fn files_under(p: &Path) -> u64 {
+    let mut total = 0;
+    for e in std::fs::read_dir(p).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_dir() {
+            total += files_under(&e.path());
+        } else {
+            total += e.metadata().unwrap().len();
+        }
+    }
+    total
+}
+
+#[test]
+fn a_300_mb_upload_streams_to_disk_and_is_stored_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let (server, idle) = warm_server(&data);
+    let size = 300 * MIB;
+    // Multipart: the scene and a 300 MB asset beside it.
+    let xml = scene(8, 8);
+    let form = Form::new()
+        .part("scene", Part::bytes(xml.as_bytes()).file_name("s.xml"))
+        .part("assets", Part::owned_reader(std::io::repeat(7).take(size)).file_name("data/big.bin"));
+    let (code, v) = post(&server, form);
+    assert_eq!(code, 201, "{v}");
+    let grew = vm_hwm(server.child.id()).saturating_sub(idle);
+    eprintln!("multipart 300 MB: peak memory +{} MiB", grew / MIB);
+    assert!(grew < 100 * MIB, "a 300 MB multipart upload grew the server's peak memory by {} MiB", grew / MIB);
+    // Stored once: the bundle, nothing else of it left in the data folder.
+    let stored = files_under(&data.join("blobs"));
+    assert!(stored > size && stored < size + 2 * MIB, "blobs hold {stored} bytes");
+    assert_eq!(files_under(&data.join("tmp")), 0, "the upload's temporary files were not removed");
+
+    // The same as one tar archive.
+    let tar_path = tmp.path().join("job.tar");
+    {
+        let mut b = tar::Builder::new(std::io::BufWriter::new(std::fs::File::create(&tar_path).unwrap()));
+        let mut h = tar::Header::new_gnu();
+        h.set_size(xml.len() as u64);
+        h.set_mode(0o644);
+        h.set_cksum();
+        b.append_data(&mut h, "s.xml", xml.as_bytes()).unwrap();
+        let mut h = tar::Header::new_gnu();
+        h.set_size(size);
+        h.set_mode(0o644);
+        h.set_cksum();
+        b.append_data(&mut h, "data/other.bin", std::io::repeat(9).take(size)).unwrap();
+        b.into_inner().unwrap().flush().unwrap();
+    }
+    let form = Form::new().part("bundle", Part::file(&tar_path).unwrap().file_name("job.tar"));
+    let (code, v) = post(&server, form);
+    assert_eq!(code, 201, "{v}");
+    let grew = vm_hwm(server.child.id()).saturating_sub(idle);
+    eprintln!("tar 300 MB: peak memory +{} MiB", grew / MIB);
+    assert!(grew < 100 * MIB, "a 300 MB tar upload grew the server's peak memory by {} MiB", grew / MIB);
+}
+
+/// Writes a compressed archive of one file of `size` zeros.
+fn bomb(path: &Path, size: u64, zip: bool) {
+    let zeros = vec![0u8; MIB as usize];
+    let f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    if zip {
+        let mut z = zip::ZipWriter::new(f);
+        let opts = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Deflated)
+            .large_file(true);
+        z.start_file("zeros.bin", opts).unwrap();
+        for _ in 0..size / MIB {
+            z.write_all(&zeros).unwrap();
+        }
+        z.finish().unwrap();
+    } else {
+        let gz = flate2::write::GzEncoder::new(f, flate2::Compression::best());
+        let mut b = tar::Builder::new(gz);
+        let mut h = tar::Header::new_gnu();
+        h.set_size(size);
+        h.set_mode(0o644);
+        h.set_cksum();
+        b.append_data(&mut h, "zeros.bin", std::io::repeat(0).take(size)).unwrap();
+        b.into_inner().unwrap().finish().unwrap();
+    }
+}
+
+#[test]
+fn five_gib_bombs_are_refused_without_memory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (server, idle) = warm_server(&tmp.path().join("data"));
+    let kinds = [("bomb.zip", true), ("bomb.tar.gz", false)];
+    // Compressing 5 GiB takes about 11 s each; both at once.
+    let t0 = Instant::now();
+    std::thread::scope(|s| {
+        for (name, zip) in kinds {
+            let path = tmp.path().join(name);
+            s.spawn(move || bomb(&path, 5 << 30, zip));
+        }
+    });
+    let made = t0.elapsed();
+    for (name, _) in kinds {
+        let path = tmp.path().join(name);
+        let t0 = Instant::now();
+        let form = Form::new().part("bundle", Part::file(&path).unwrap().file_name(name));
+        let (code, v) = post(&server, form);
+        let grew = vm_hwm(server.child.id()).saturating_sub(idle);
+        eprintln!(
+            "{name}: {} KiB made in {made:?}, refused in {:?}; peak memory +{} MiB",
+            std::fs::metadata(&path).unwrap().len() >> 10,
+            t0.elapsed(),
+            grew / MIB
+        );
+        assert_eq!(code, 413, "{v}");
+        assert!(v["error"]["message"].as_str().unwrap().contains("--max-unpack-ratio"), "{v}");
+        assert!(grew < 100 * MIB, "{name} grew the server's peak memory by {} MiB", grew / MIB);
+    }
+    assert_eq!(files_under(&tmp.path().join("data/tmp")), 0);
+}
+
+#[test]
+fn a_preview_of_a_16k_image_is_drawn_small() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (server, idle) = warm_server(&tmp.path().join("data"));
+    let xml = scene(16384, 16384);
+    let form = Form::new().part("scene", Part::bytes(xml.as_bytes()).file_name("s.xml")).text("tile_size", "512");
+    let (code, v) = post(&server, form);
+    assert_eq!(code, 201, "{v}");
+    let job = v["id"].as_str().unwrap().to_string();
+    // A worker of our own hands in a few tiles (the job's tiles are 512², 1,024 of them).
+    let (_, b) = http(
+        agent().post(&format!("{}/api/v1/workers", server.url)).send_json(json!({ "hostname": "t", "threads": 1 })),
+    );
+    let w: Value = serde_json::from_slice(&b).unwrap();
+    let wid = w["worker_id"].as_str().unwrap();
+    let px: Vec<u8> = std::iter::repeat_n(0.25f32.to_le_bytes(), 512 * 512 * 3).flatten().collect();
+    for _ in 0..8 {
+        let (_, b) = http(agent().post(&format!("{}/api/v1/workers/{wid}/work", server.url)).send_empty());
+        let a: Value = serde_json::from_slice(&b).unwrap();
+        let (jid, tile) = (a["job_id"].as_str().unwrap(), a["tile"].as_u64().unwrap());
+        if jid != job {
+            // The warm-up job's one tile comes first.
+            let (code, _) = http(
+                agent()
+                    .put(&format!("{}/api/v1/workers/{wid}/jobs/{jid}/tiles/{tile}", server.url))
+                    .send(&pixels_for(&a)[..]),
+            );
+            assert_eq!(code, 200);
+            continue;
+        }
+        let (code, body) =
+            http(agent().put(&format!("{}/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}", server.url)).send(&px[..]));
+        assert_eq!(code, 200, "{}", String::from_utf8_lossy(&body));
+    }
+    let t0 = Instant::now();
+    let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/big.png?preview=1"));
+    assert_eq!(code, 200);
+    let img = image::load_from_memory(&png).unwrap();
+    assert_eq!((img.width(), img.height()), (1024, 1024));
+    let (code, _) = server.get(&format!("/api/v1/jobs/{job}/images/big.exr?preview=1"));
+    assert_eq!(code, 200);
+    let grew = vm_hwm(server.child.id()).saturating_sub(idle);
+    eprintln!("16384² preview: {:?}, peak memory +{} MiB", t0.elapsed(), grew / MIB);
+    assert!(grew < 200 * MIB, "a 16384² preview grew the server's peak memory by {} MiB", grew / MIB);
+}
+
+fn pixels_for(a: &Value) -> Vec<u8> {
+    let n = a["rect"]["width"].as_u64().unwrap() * a["rect"]["height"].as_u64().unwrap() * 3;
+    std::iter::repeat_n(0.5f32.to_le_bytes(), n as usize).flatten().collect()
+}
