@@ -13,7 +13,7 @@ services:
     volumes:
       - tessera-data:/data
     healthcheck:
-      test: ["CMD", "tessera", "status", "--server", "http://127.0.0.1:8080"]
+      test: ["CMD", "tessera-server", "--listen", "0.0.0.0:8080", "--probe"]
       interval: 10s
       timeout: 5s
       retries: 3

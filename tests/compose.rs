@@ -23,8 +23,33 @@ fn compose_file_runs_our_binaries_with_real_flags() {
     let _ = tessera_server::Config::command().try_get_matches_from(&server).expect("server flags parse");
     let _ = tessera_worker::Config::command().try_get_matches_from(&worker).expect("worker flags parse");
     assert!(services["worker"]["depends_on"].as_vec().unwrap().iter().any(|s| s.as_str() == Some("server")));
+    // The health check is the server's own probe of /api/v1/health.
+    let health: Vec<String> = services["server"]["healthcheck"]["test"]
+        .as_vec()
+        .expect("a health check")
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(health[..2], ["CMD", "tessera-server"]);
+    let probe = tessera_server::Config::command().try_get_matches_from(&health[1..]).expect("health check flags parse");
+    assert!(probe.get_flag("probe"));
     let dockerfile = std::fs::read_to_string(support::repo().join("Dockerfile")).unwrap();
     for b in ["tessera-server", "tessera-worker"] {
         assert!(dockerfile.contains(b), "the Dockerfile does not build {b}");
     }
+}
+
+#[test]
+fn the_probe_answers_for_a_live_server_and_fails_for_none() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = support::Server::start(&tmp.path().join("data"), 0, &[]);
+    let listen = server.url.trim_start_matches("http://").to_string();
+    let probe = |addr: &str| {
+        std::process::Command::new(support::bin("tessera-server")).args(["--listen", addr, "--probe"]).output().unwrap()
+    };
+    assert!(probe(&listen).status.success());
+    let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().to_string();
+    let out = probe(&free);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("does not answer"));
 }

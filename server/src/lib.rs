@@ -79,6 +79,22 @@ pub struct Config {
     /// removed once the image's outputs are on disk.
     #[arg(long, env = "TESSERA_KEEP_TILES")]
     pub keep_tiles: bool,
+    /// Do not serve: ask the server at --listen for /api/v1/health and exit 0 if it
+    /// answers (a container health check).
+    #[arg(long)]
+    pub probe: bool,
+}
+
+/// `--probe`: whether the server listening at `listen` answers its health check.
+pub fn probe(listen: SocketAddr) -> Result<()> {
+    let mut addr = listen;
+    if addr.ip().is_unspecified() {
+        addr.set_ip(std::net::Ipv4Addr::LOCALHOST.into());
+    }
+    let url = format!("http://{addr}/api/v1/health");
+    let agent: ureq::Agent = ureq::Agent::config_builder().timeout_global(Some(Duration::from_secs(5))).build().into();
+    agent.get(&url).call().with_context(|| format!("{url} does not answer"))?;
+    Ok(())
 }
 
 pub struct AppState {

@@ -26,11 +26,31 @@ pub fn course_scenes() -> Option<PathBuf> {
     None
 }
 
+/// A binary of the workspace, built for this test run. `tessera` is this package's own;
+/// the server and the worker live in their crates, and cargo builds another package's
+/// binaries only when asked, so the first call builds them (a no-op when they are fresh).
 pub fn bin(name: &str) -> PathBuf {
+    static BUILT: std::sync::Once = std::sync::Once::new();
+    let tessera = PathBuf::from(env!("CARGO_BIN_EXE_tessera"));
     match name {
-        "tessera" => PathBuf::from(env!("CARGO_BIN_EXE_tessera")),
-        "tessera-server" => PathBuf::from(env!("CARGO_BIN_EXE_tessera-server")),
-        "tessera-worker" => PathBuf::from(env!("CARGO_BIN_EXE_tessera-worker")),
+        "tessera" => tessera,
+        "tessera-server" | "tessera-worker" => {
+            BUILT.call_once(|| {
+                let mut cmd = Command::new(env!("CARGO"));
+                cmd.current_dir(repo()).args(["build", "-p", "tessera-server", "-p", "tessera-worker", "--bins"]);
+                // The same profile as this run's `tessera` (target/release or target/debug).
+                if tessera.parent().is_some_and(|d| d.ends_with("release")) {
+                    cmd.arg("--release");
+                }
+                let out = cmd.output().expect("run cargo build");
+                assert!(
+                    out.status.success(),
+                    "cannot build the server and worker:\n{}",
+                    String::from_utf8_lossy(&out.stderr)
+                );
+            });
+            tessera.with_file_name(name)
+        }
         _ => panic!("unknown binary {name}"),
     }
 }

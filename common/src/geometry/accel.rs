@@ -198,18 +198,25 @@ pub struct Accel {
 impl Accel {
     pub fn new(meshes: Vec<MeshGeometry>, instances: Vec<Instance>) -> Self {
         let unit = Aabb::new(Vec3A::splat(-1.0), Vec3A::splat(1.0));
-        let boxes: Vec<Aabb> = instances
+        // Instances of empty meshes have nothing to hit and stay out of the tree: their
+        // bounds are the empty box (±inf), which a transform turns into NaN corners.
+        let (ids, boxes): (Vec<u32>, Vec<Aabb>) = instances
             .iter()
-            .map(|i| match i.shape {
-                InstanceShape::Mesh(m) => padded(i.world_bounds(&meshes[m as usize].bounds)),
-                InstanceShape::Sphere => padded(i.world_bounds(&unit)),
+            .enumerate()
+            .filter_map(|(k, i)| {
+                let object = match i.shape {
+                    InstanceShape::Mesh(m) => &meshes[m as usize].bounds,
+                    InstanceShape::Sphere => &unit,
+                };
+                let valid = object.min.cmple(object.max).all();
+                valid.then(|| (k as u32, padded(i.world_bounds(object))))
             })
-            .collect();
+            .unzip();
         let mut bounds = Aabb::empty();
         for b in &boxes {
             bounds = bounds.union(b);
         }
-        let tlas = (!boxes.is_empty()).then(|| Bvh8::build(&boxes, 1, |ids| ids[0]));
+        let tlas = (!boxes.is_empty()).then(|| Bvh8::build(&boxes, 1, |leaf| ids[leaf[0] as usize]));
         Accel { meshes, instances, tlas, bounds }
     }
 
@@ -586,6 +593,27 @@ mod tests {
         assert!((sp.p.y - 2.0).abs() < 1e-4, "top face of the scaled cube at y=2: {}", sp.p);
         assert!((sp.ng.dot(vec3a(0.0, 1.0, 0.0)).abs() - 1.0).abs() < 1e-5);
         assert_eq!(sp.material, 1);
+    }
+
+    /// An instance of an empty mesh (a PLY without faces, `<Faces/>`) sits beside real
+    /// ones: it stays out of the top level (its empty box would turn NaN under a
+    /// rotation, found by fuzzing the scene reader), and the others are still hit.
+    #[test]
+    fn instances_of_empty_meshes_are_left_out_of_the_top_level() {
+        let empty = MeshGeometry::new(vec![], vec![], None, None, vec![]);
+        let rot = Affine3A::from_rotation_y(0.7);
+        let accel = Accel::new(
+            vec![empty, cube()],
+            vec![
+                Instance::new(InstanceShape::Mesh(0), Some(0), rot),
+                Instance::new(InstanceShape::Mesh(1), Some(1), Affine3A::IDENTITY),
+                Instance::new(InstanceShape::Mesh(0), Some(0), Affine3A::from_translation(Vec3::X)),
+            ],
+        );
+        assert!(accel.bounds.min.is_finite() && accel.bounds.max.is_finite(), "{:?}", accel.bounds);
+        let h = accel.closest(vec3a(0.5, 0.5, 5.0), vec3a(0.0, 0.0, -1.0), f32::INFINITY).unwrap();
+        assert_eq!(h.instance, 1, "the cube keeps its own index");
+        assert!(accel.closest(vec3a(5.0, 5.0, 5.0), vec3a(0.0, 0.0, -1.0), f32::INFINITY).is_none());
     }
 
     /// The top level finds what testing every instance finds: 400 spheres and boxes
