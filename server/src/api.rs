@@ -36,6 +36,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/api/v1/jobs/{id}/images/{file}", get(get_image))
         .route("/api/v1/bundles/{hash}", get(get_bundle))
         .route("/api/v1/workers", post(register_worker).get(list_workers))
+        .route("/api/v1/workers/{wid}", axum::routing::delete(sign_off))
         .route("/api/v1/workers/{wid}/work", post(request_work))
         .route("/api/v1/workers/{wid}/heartbeat", post(heartbeat))
         // A tile body is refused past the largest tile before it is read whole.
@@ -318,6 +319,13 @@ async fn register_worker(State(st): State<Arc<AppState>>, Json(req): Json<Regist
 
 async fn list_workers(State(st): State<Arc<AppState>>) -> Json<Vec<WorkerView>> {
     Json(st.book.workers())
+}
+
+/// A worker leaving (SIGTERM): its tiles go back to the queue at once. 204.
+async fn sign_off(State(st): State<Arc<AppState>>, Path(wid): Path<String>) -> ApiResult<StatusCode> {
+    let n = st.book.sign_off(&wid)?;
+    tracing::info!(worker = %wid, handed_back = n, "worker signed off");
+    Ok(StatusCode::NO_CONTENT)
 }
 
 async fn request_work(State(st): State<Arc<AppState>>, Path(wid): Path<String>) -> ApiResult<Json<WorkResponse>> {

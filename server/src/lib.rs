@@ -103,6 +103,8 @@ pub struct AppState {
     pub caps: JobCaps,
     pub config_tile_size: u32,
     pub previews: preview::Previews,
+    /// Assemblies running, awaited at shutdown (their outputs are being written).
+    assemblies: std::sync::Mutex<tokio::task::JoinSet<()>>,
 }
 
 impl AppState {
@@ -114,7 +116,9 @@ impl AppState {
     /// when it was the last) done, or the job failed.
     pub fn spawn_assembly(self: &Arc<Self>, job: String, image: u32) {
         let st = self.clone();
-        tokio::task::spawn_blocking(move || {
+        let mut running = self.assemblies.lock().unwrap_or_else(|e| e.into_inner());
+        while running.try_join_next().is_some() {}
+        running.spawn_blocking(move || {
             let Some((info, tiles)) = st.book.assembly_input(&job, image) else { return };
             let result = assemble::assemble_image(st.files(), &job, &info, &tiles)
                 .and_then(|()| st.book.image_assembled(&job, image).map_err(anyhow::Error::from));
@@ -156,6 +160,7 @@ pub fn open_state(config: &Config) -> Result<(Arc<AppState>, PendingAssembly)> {
         },
         config_tile_size: config.tile_size,
         previews: preview::Previews::default(),
+        assemblies: Default::default(),
     });
     Ok((st, pending))
 }
@@ -185,8 +190,18 @@ pub async fn run(config: Config) -> Result<()> {
         let st = st.clone();
         let period = (st.book.lease_duration() / 4).max(Duration::from_millis(25));
         tokio::spawn(async move {
+            let mut last = std::time::Instant::now();
             loop {
                 tokio::time::sleep(period).await;
+                // A tick far later than asked means the process was stopped meanwhile:
+                // leases do not run out for time the server itself was away.
+                let gap = last.elapsed();
+                last = std::time::Instant::now();
+                if gap > period * 4 {
+                    let away = gap - period;
+                    tracing::warn!("the server was not running for {away:?}; leases are extended by that");
+                    st.book.extend_leases(away);
+                }
                 let n = st.book.expire();
                 if n > 0 {
                     tracing::warn!("{n} tiles lost their lease and were queued again");
@@ -216,7 +231,12 @@ pub async fn run(config: Config) -> Result<()> {
         tokio::spawn(pool::run_pool(config.workers, config.threads, url, cache))
     });
     let app = api::router(st.clone());
+    // SIGTERM: no new connections, requests in flight finish (their writes included),
+    // then the assemblies still running finish writing their outputs.
     axum::serve(listener, app).with_graceful_shutdown(shutdown_signal()).await?;
+    let running = std::mem::take(&mut *st.assemblies.lock().unwrap_or_else(|e| e.into_inner()));
+    running.join_all().await;
+    tracing::info!("stopped");
     expiry.abort();
     if let Some(r) = retention {
         r.abort();

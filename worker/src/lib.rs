@@ -7,6 +7,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
 use std::collections::HashSet;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
 use std::sync::Arc;
 use std::time::Duration;
@@ -61,13 +62,60 @@ struct Client {
 enum CallError {
     /// The server no longer knows this worker (it restarted): register again.
     Unregistered,
-    /// The server refused this call for good (409, 422: the lease moved on, the job
-    /// ended, the result was bad); retrying would not change its mind.
+    /// The server refused this call for good (a 4xx other than 401: the lease moved on,
+    /// the job ended or was deleted, the result was bad); retrying would not change its mind.
     Refused {
         status: u16,
         message: String,
     },
+    /// SIGTERM or SIGINT: the worker finished its tile, signed off and stops.
+    Stopped,
     Other(anyhow::Error),
+}
+
+/// Set by SIGTERM or SIGINT: finish the tile in hand, hand back the rest, sign off. A
+/// second signal ends the process at once.
+static STOP: std::sync::LazyLock<Arc<AtomicBool>> = std::sync::LazyLock::new(|| Arc::new(AtomicBool::new(false)));
+
+fn stopping() -> bool {
+    STOP.load(Ordering::Relaxed)
+}
+
+fn handle_signals() -> Result<()> {
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register_conditional_shutdown(sig, 1, STOP.clone())?;
+        signal_hook::flag::register(sig, STOP.clone())?;
+    }
+    Ok(())
+}
+
+/// Capped, jittered exponential backoff for calls to a server that cannot be reached:
+/// 100 ms doubling to 5 s, each wait drawn from half to all of that, so that a farm's
+/// workers do not all come back at the same instant.
+struct Backoff {
+    delay: Duration,
+    rng: u64,
+}
+
+impl Backoff {
+    const FIRST: Duration = Duration::from_millis(100);
+    const CAP: Duration = Duration::from_secs(5);
+
+    fn new() -> Self {
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
+        Backoff { delay: Self::FIRST, rng: (now ^ ((std::process::id() as u64) << 32)) | 1 }
+    }
+
+    /// The next wait; the one after it doubles, up to the cap.
+    fn next_wait(&mut self) -> Duration {
+        // xorshift64: a few bits of spread, not a random-number service.
+        self.rng ^= self.rng << 13;
+        self.rng ^= self.rng >> 7;
+        self.rng ^= self.rng << 17;
+        let wait = self.delay.mul_f64(0.5 + (self.rng % 1000) as f64 / 2000.0);
+        self.delay = (self.delay * 2).min(Self::CAP);
+        wait
+    }
 }
 
 impl From<ureq::Error> for CallError {
@@ -90,7 +138,9 @@ fn answer(r: HttpResult) -> Result<ureq::http::Response<ureq::Body>, CallError> 
     match r.status().as_u16() {
         200..=299 => Ok(r),
         401 => Err(CallError::Unregistered),
-        code @ (409 | 422) => {
+        // Any other 4xx is the server's considered answer (409: the lease moved on or
+        // the job ended; 422: a bad result; 404: the job was deleted): final.
+        code @ 400..=499 => {
             let mut r = r;
             let body = r.body_mut().read_to_string().unwrap_or_default();
             let message =
@@ -147,18 +197,30 @@ pub fn run(config: Config) -> Result<()> {
         threads,
         pool,
     };
+    handle_signals().context("cannot handle SIGTERM")?;
+    let mut backoff = Backoff::new();
     loop {
         exit_if_orphaned(w.parent);
+        if stopping() {
+            return Ok(());
+        }
         let reg = match w.register() {
             Ok(r) => r,
-            Err(_) => {
-                tracing::debug!("cannot register yet");
-                std::thread::sleep(RECONNECT_DELAY);
+            Err(e) => {
+                if let CallError::Other(e) = &e {
+                    tracing::warn!("cannot register with {}: {e:#}", w.client.base);
+                }
+                std::thread::sleep(backoff.next_wait());
                 continue;
             }
         };
+        backoff = Backoff::new();
         tracing::info!(worker = %reg.worker_id, threads, "registered");
         match w.serve(&reg) {
+            CallError::Stopped => {
+                tracing::info!(worker = %reg.worker_id, "signed off");
+                return Ok(());
+            }
             CallError::Unregistered => {
                 tracing::warn!("the server forgot this worker; registering again")
             }
@@ -270,7 +332,7 @@ impl Worker {
         }
         let mut r = match answer(self.client.agent.get(&self.client.url(&format!("/bundles/{hash}"))).call()) {
             Ok(r) => r,
-            Err(CallError::Unregistered) => bail!("the server refused the bundle download"),
+            Err(CallError::Unregistered | CallError::Stopped) => bail!("the server refused the bundle download"),
             Err(CallError::Refused { status, message }) => bail!("the server refused the bundle ({status}): {message}"),
             Err(CallError::Other(e)) => return Err(e),
         };
@@ -292,14 +354,55 @@ impl Comms {
         self.client.url(path)
     }
 
+    /// Makes a call, retrying with backoff while the server cannot be reached (or
+    /// answers 5xx), so that a server away for a while finds its workers, their ids and
+    /// their finished tiles still there when it is back. Refusals and "unregistered"
+    /// come back at once.
+    fn retrying<T>(&self, what: &str, mut call: impl FnMut() -> Result<T, CallError>) -> Result<T, CallError> {
+        let mut backoff = Backoff::new();
+        let mut failures = 0u32;
+        loop {
+            match call() {
+                Err(CallError::Other(e)) => {
+                    exit_if_orphaned(self.parent);
+                    failures += 1;
+                    if failures == 1 || failures.is_power_of_two() {
+                        tracing::warn!(worker = %self.worker, "{what}: {e:#}; retrying ({failures} tries so far)");
+                    }
+                    std::thread::sleep(backoff.next_wait());
+                }
+                other => return other,
+            }
+        }
+    }
+
     /// One request for work: a tile, or how long to wait before asking again.
     fn ask(&self) -> Result<Result<TileAssignment, Duration>, CallError> {
         exit_if_orphaned(self.parent);
         let url = self.url(&format!("/workers/{}/work", self.worker));
-        Ok(match json::<WorkResponse>(self.client.agent.post(&url).send_empty())? {
-            WorkResponse::Tile(a) => Ok(a),
-            WorkResponse::Idle { retry_ms } => Err(Duration::from_millis(retry_ms.clamp(10, 5000))),
-        })
+        Ok(
+            match self
+                .retrying("asking for work", || json::<WorkResponse>(self.client.agent.post(&url).send_empty()))?
+            {
+                WorkResponse::Tile(a) => Ok(a),
+                WorkResponse::Idle { retry_ms } => Err(Duration::from_millis(retry_ms.clamp(10, 5000))),
+            },
+        )
+    }
+
+    /// Tells the server this worker is leaving: the tiles it still holds go back to the
+    /// queue at once instead of when their lease runs out. Best effort: a server that
+    /// does not answer lets the leases run out.
+    fn sign_off(&self) {
+        let url = self.url(&format!("/workers/{}", self.worker));
+        if let Err(e) = answer(self.client.agent.delete(&url).call()) {
+            let msg = match e {
+                CallError::Other(e) => format!("{e:#}"),
+                CallError::Refused { message, .. } => message,
+                CallError::Unregistered | CallError::Stopped => return,
+            };
+            tracing::warn!(worker = %self.worker, "cannot sign off: {msg}");
+        }
     }
 
     fn heartbeat(&self, held: &[TileKey], dropped: &mut HashSet<TileKey>) -> Result<(), CallError> {
@@ -307,8 +410,9 @@ impl Comms {
             return Ok(());
         }
         let url = self.url(&format!("/workers/{}/heartbeat", self.worker));
-        let h: HeartbeatResponse =
-            json(self.client.agent.post(&url).send_json(HeartbeatRequest { tiles: held.to_vec() }))?;
+        let h: HeartbeatResponse = self.retrying("heartbeat", || {
+            json(self.client.agent.post(&url).send_json(HeartbeatRequest { tiles: held.to_vec() }))
+        })?;
         dropped.extend(h.drop);
         Ok(())
     }
@@ -318,13 +422,16 @@ impl Comms {
         match result {
             Ok(px) => {
                 let bytes = encode_pixels(&px);
-                let r = self
-                    .client
-                    .agent
-                    .put(&tile_url)
-                    .header("Content-Type", "application/octet-stream")
-                    .send(&bytes[..]);
-                match answer(r) {
+                let put = || {
+                    answer(
+                        self.client
+                            .agent
+                            .put(&tile_url)
+                            .header("Content-Type", "application/octet-stream")
+                            .send(&bytes[..]),
+                    )
+                };
+                match self.retrying("uploading a tile", put) {
                     Ok(_) => Ok(()),
                     // The job ended or the tile moved on meanwhile: nothing to retry.
                     Err(CallError::Refused { status, message }) => {
@@ -337,7 +444,8 @@ impl Comms {
             Err(e) => {
                 tracing::error!(job = %a.job_id, tile = a.tile, "tile failed: {e:#}");
                 let f = TileFailure { error: format!("{e:#}") };
-                match answer(self.client.agent.post(&format!("{tile_url}/failure")).send_json(f)) {
+                let post = || answer(self.client.agent.post(&format!("{tile_url}/failure")).send_json(&f));
+                match self.retrying("reporting a failure", post) {
                     Ok(_) | Err(CallError::Refused { .. }) => Ok(()),
                     Err(e) => Err(e),
                 }
@@ -360,8 +468,14 @@ impl Comms {
             let mut rendering = false;
             let mut last_beat = std::time::Instant::now();
             loop {
+                if stopping() && !rendering {
+                    // The tile in hand is uploaded; the one fetched ahead (if any) goes
+                    // back to the queue with the sign-off.
+                    self.sign_off();
+                    return Err(CallError::Stopped);
+                }
                 let mut wait = self.beat;
-                if next.is_none() {
+                if next.is_none() && !stopping() {
                     match self.ask()? {
                         Ok(a) => {
                             held.push(key(&a));
@@ -384,7 +498,7 @@ impl Comms {
                         // Hand out the next tile before uploading this one: the render
                         // threads should not wait for the network.
                         rendering = false;
-                        if let Some(a) = next.take() {
+                        if let Some(a) = next.take_if(|_| !stopping()) {
                             if tiles.send(Ok(a)).is_err() {
                                 return Ok(());
                             }

@@ -247,6 +247,11 @@ impl JobBook {
         Ok(Some(inner.sched.apply_lease(&pick, worker, Instant::now())))
     }
 
+    /// A worker leaves; its tiles are handed out again at once. Returns how many.
+    pub fn sign_off(&self, worker: &str) -> BookResult<usize> {
+        Ok(self.lock().sched.sign_off(worker)?)
+    }
+
     pub fn heartbeat(&self, worker: &str, tiles: &[TileKey]) -> BookResult<Vec<TileKey>> {
         Ok(self.lock().sched.heartbeat(worker, tiles, Instant::now())?)
     }
@@ -384,6 +389,11 @@ impl JobBook {
             inner.sched.apply_end(job, JobState::Failed, Some(msg), now);
         }
         Ok(())
+    }
+
+    /// The server was not running for `by` (see `Scheduler::extend_leases`).
+    pub fn extend_leases(&self, by: Duration) {
+        self.lock().sched.extend_leases(by)
     }
 
     /// Hands tiles whose lease ran out to the queue again. Returns how many.

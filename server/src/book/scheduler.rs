@@ -403,6 +403,42 @@ impl Scheduler {
         }
     }
 
+    /// Moves every lease's expiry and every worker's last sign of life `by` later: the
+    /// server itself was not running for that long (stopped, suspended), so nobody's
+    /// silence in that time says anything about them.
+    pub fn extend_leases(&mut self, by: Duration) {
+        for j in self.jobs.values_mut() {
+            for t in &mut j.tiles {
+                if let TileState::Leased { expires, .. } = &mut t.state {
+                    *expires += by;
+                }
+            }
+        }
+        for w in self.workers.values_mut() {
+            w.last_seen += by;
+        }
+    }
+
+    /// A worker leaves: the tiles it holds go back to the front of their queues.
+    /// Returns how many.
+    pub fn sign_off(&mut self, worker: &str) -> Result<usize, Refusal> {
+        let w = self.workers.remove(worker).ok_or_else(|| Refusal::UnknownWorker(worker.to_string()))?;
+        let mut n = 0;
+        for key in w.tiles {
+            let Some(j) = self.jobs.get_mut(&key.job_id) else { continue };
+            if j.rec.state.is_final() {
+                continue;
+            }
+            let t = &mut j.tiles[key.tile as usize];
+            if matches!(&t.state, TileState::Leased { worker: w, .. } if w == worker) {
+                t.state = TileState::Queued;
+                j.queue.push_front(key.tile);
+                n += 1;
+            }
+        }
+        Ok(n)
+    }
+
     /// Puts tiles whose lease ran out back at the front of their job's queue, and forgets
     /// workers silent for ten leases. Returns how many tiles were requeued.
     pub fn expire(&mut self, now: Instant) -> usize {
@@ -632,6 +668,23 @@ mod tests {
         assert_eq!(s.apply_done("a", 0, &w), Some(0));
         // The stale queue entry is skipped: nothing left to hand out.
         assert_eq!(s.pick(&w).unwrap(), None);
+        s.assert_invariants();
+    }
+
+    #[test]
+    fn a_worker_that_signs_off_hands_its_tiles_back() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(60));
+        let (a, at) = job("a", 1, 0, 3);
+        s.add_job(a, &[false], at);
+        let w = s.register("h".into(), 1, t0);
+        let first = lease(&mut s, &w, t0).unwrap();
+        lease(&mut s, &w, t0).unwrap();
+        assert_eq!(s.sign_off(&w), Ok(2));
+        assert!(!s.knows_worker(&w));
+        let w2 = s.register("h2".into(), 1, t0);
+        assert_eq!(lease(&mut s, &w2, t0).unwrap().tile, first.tile, "handed out again at once, in order");
+        assert!(matches!(s.sign_off(&w), Err(Refusal::UnknownWorker(_))));
         s.assert_invariants();
     }
 
