@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Farm overhead: the same scene through the farm (one local worker) against
 # `tessera render`, both with the same thread count, for two tile sizes.
-# Usage: scripts/farm-overhead.sh [SAMPLES] [THREADS]   (after cargo build --release)
+# Usage: scripts/farm-overhead.sh [SAMPLES] [THREADS]   (after cargo build --release --workspace)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 samples=${1:-256}

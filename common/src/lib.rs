@@ -4,7 +4,8 @@
 //!
 //! The path of a render: `scene::load_scene` (file → `SceneDesc`) → `World::build`
 //! (→ BVHs and render types) → `render::render_rect` (any rectangle and sample range →
-//! sample sums) → `render::finish_pixel` (pass sums → pixel) → `image::finish_outputs`.
+//! sample sums) → `render::ImageAccumulator` (pass sums in pass order → image) →
+//! `image::finish_outputs`.
 
 pub mod bundle;
 pub mod camera;

@@ -211,6 +211,7 @@ async fn submit_job(State(st): State<Arc<AppState>>, mut mp: Multipart) -> ApiRe
         Ok((rec, tiles_total))
     })
     .await??;
+    st.lists.clear();
     tracing::info!(job = %rec.id, tiles = tiles_total, "job accepted");
     let answer =
         SubmitAnswer { id: rec.id, images: rec.images.iter().map(|i| i.name.clone()).collect(), tiles: tiles_total };
@@ -227,7 +228,47 @@ struct ListQuery {
     state: Option<String>,
 }
 
-async fn list_jobs(State(st): State<Arc<AppState>>, Query(q): Query<ListQuery>) -> ApiResult<Json<JobPage>> {
+/// How stale a list page may be. A page is built under the book's lock and is the
+/// largest answer the API gives; a hundred clients listing in a loop must not starve
+/// the workers (RELIABILITY.md), so pages are kept this long (and dropped at once when a
+/// job is submitted, cancelled or deleted).
+const LIST_FRESH: std::time::Duration = std::time::Duration::from_millis(250);
+
+/// Recent list pages by query, serialised, and the budget of list answers in flight.
+pub struct ListCache {
+    pages: std::sync::Mutex<std::collections::HashMap<String, (std::time::Instant, Bytes)>>,
+    /// List answers being built or sent at once: the rest wait (costing nothing) so that
+    /// clients listing in a loop leave the cores to the workers' calls.
+    in_flight: tokio::sync::Semaphore,
+}
+
+impl Default for ListCache {
+    fn default() -> Self {
+        ListCache { pages: Default::default(), in_flight: tokio::sync::Semaphore::new(2) }
+    }
+}
+
+impl ListCache {
+    fn get(&self, key: &str) -> Option<Bytes> {
+        let map = self.pages.lock().unwrap_or_else(|e| e.into_inner());
+        map.get(key).filter(|(at, _)| at.elapsed() < LIST_FRESH).map(|(_, b)| b.clone())
+    }
+
+    fn put(&self, key: String, page: Bytes) {
+        let mut map = self.pages.lock().unwrap_or_else(|e| e.into_inner());
+        // Queries are the client's to choose: keep a few, never many.
+        if map.len() >= 64 {
+            map.clear();
+        }
+        map.insert(key, (std::time::Instant::now(), page));
+    }
+
+    pub fn clear(&self) {
+        self.pages.lock().unwrap_or_else(|e| e.into_inner()).clear();
+    }
+}
+
+async fn list_jobs(State(st): State<Arc<AppState>>, Query(q): Query<ListQuery>) -> ApiResult<Response> {
     let state = match q.state.as_deref() {
         None | Some("") => None,
         Some(s) => Some(JobState::parse(s).ok_or_else(|| {
@@ -235,7 +276,18 @@ async fn list_jobs(State(st): State<Arc<AppState>>, Query(q): Query<ListQuery>) 
         })?),
     };
     let limit = q.limit.unwrap_or(100).clamp(1, MAX_PAGE);
-    Ok(Json(st.book.list(state, q.after.as_deref(), limit)?))
+    let key = format!("{limit}|{}|{}", q.after.as_deref().unwrap_or(""), state.map_or("", JobState::as_str));
+    let _permit = st.lists.in_flight.acquire().await.map_err(ApiError::internal)?;
+    let page = match st.lists.get(&key) {
+        Some(page) => page,
+        None => {
+            let page: JobPage = st.book.list(state, q.after.as_deref(), limit)?;
+            let bytes = Bytes::from(serde_json::to_vec(&page).map_err(ApiError::internal)?);
+            st.lists.put(key, bytes.clone());
+            bytes
+        }
+    };
+    Ok(([(header::CONTENT_TYPE, "application/json")], page).into_response())
 }
 
 async fn get_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
@@ -246,7 +298,9 @@ async fn get_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> Api
 async fn delete_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Response> {
     let st2 = st.clone();
     st.previews.forget(&id);
-    match blocking(move || st2.book.cancel_or_delete(&id)).await?? {
+    let removal = blocking(move || st2.book.cancel_or_delete(&id)).await??;
+    st.lists.clear();
+    match removal {
         Removal::Cancelled(view) => Ok(Json(view).into_response()),
         Removal::Deleted => Ok(StatusCode::NO_CONTENT.into_response()),
     }
@@ -255,7 +309,9 @@ async fn delete_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> 
 /// Cancels an active job (200 with its view); an ended job is 409 and keeps its results.
 async fn cancel_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
     let st2 = st.clone();
-    Ok(Json(blocking(move || st2.book.cancel(&id)).await??))
+    let view = blocking(move || st2.book.cancel(&id)).await??;
+    st.lists.clear();
+    Ok(Json(view))
 }
 
 #[derive(Deserialize)]

@@ -103,6 +103,7 @@ pub struct AppState {
     pub caps: JobCaps,
     pub config_tile_size: u32,
     pub previews: preview::Previews,
+    pub lists: api::ListCache,
     /// Assemblies running, awaited at shutdown (their outputs are being written).
     assemblies: std::sync::Mutex<tokio::task::JoinSet<()>>,
 }
@@ -160,6 +161,7 @@ pub fn open_state(config: &Config) -> Result<(Arc<AppState>, PendingAssembly)> {
         },
         config_tile_size: config.tile_size,
         previews: preview::Previews::default(),
+        lists: Default::default(),
         assemblies: Default::default(),
     });
     Ok((st, pending))
@@ -171,7 +173,7 @@ pub async fn run(config: Config) -> Result<()> {
         let bin = pool::worker_binary();
         anyhow::ensure!(
             bin.exists(),
-            "the local worker pool needs {} (build it with `cargo build --release`, set TESSERA_WORKER_BIN, \
+            "the local worker pool needs {} (build it with `cargo build --release --workspace`, set TESSERA_WORKER_BIN, \
              or run with --workers 0 and start tessera-worker processes yourself)",
             bin.display()
         );

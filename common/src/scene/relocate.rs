@@ -1,7 +1,8 @@
 //! The same scene somewhere else: moved by an offset and scaled uniformly, with what
 //! depends on size (point and spot intensities, absorption, epsilons, lens) scaled to match, so that
-//! the image should not change. The numerical stability suite and `tessera render
-//! --relocate` use it to show how far from the origin, and at what scale, the tracer holds.
+//! the image should not change. The numerical stability suite (`tests/stability.rs`) uses
+//! it to show how far from the origin, and at what scale, the tracer holds, and `World`
+//! builds its frame with the same idea.
 
 use glam::{Mat4, Vec3};
 

@@ -1,0 +1,187 @@
+//! Load on loopback, bounded in count and time: 100 concurrent list callers over 2,000
+//! jobs beside a worker handing in tiles, and 200 clients polling a job while it renders.
+//! Timings are printed for RELIABILITY.md, never asserted (the machine is shared); what
+//! is asserted is that every request is answered and the image is still exact.
+
+mod support;
+
+use serde_json::{json, Value};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use support::*;
+use ureq::unversioned::multipart::{Form, Part};
+
+fn scene(w: u32, h: u32, spp: u32) -> String {
+    format!(
+        r#"<Scene><BackgroundColor>10 10 10</BackgroundColor>
+  <Cameras><Camera id="c"><Position>0 0 5</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>
+    <NearPlane>-1 1 -1 1</NearPlane><NearDistance>2</NearDistance>
+    <ImageResolution>{w} {h}</ImageResolution><NumSamples>{spp}</NumSamples><ImageName>ball.png</ImageName></Camera></Cameras>
+  <Lights><AmbientLight>20 20 20</AmbientLight>
+    <PointLight id="1"><Position>4 4 6</Position><Intensity>40000 40000 40000</Intensity></PointLight></Lights>
+  <Materials><Material id="1"><AmbientReflectance>1 1 1</AmbientReflectance>
+    <DiffuseReflectance>0.8 0.3 0.2</DiffuseReflectance><MirrorReflectance>0 0 0</MirrorReflectance></Material></Materials>
+  <VertexData>0 0 0</VertexData>
+  <Objects><Sphere id="1"><Material>1</Material><Center>1</Center><Radius>1</Radius></Sphere></Objects></Scene>"#
+    )
+}
+
+fn submit(url: &str, xml: &str, fields: &[(&str, &str)]) -> String {
+    let mut form = Form::new().part("scene", Part::bytes(xml.as_bytes()).file_name("ball.xml"));
+    for (k, v) in fields {
+        form = form.text(k, v);
+    }
+    let (code, body) = http(agent().post(&format!("{url}/api/v1/jobs")).send(form));
+    assert_eq!(code, 201, "{}", String::from_utf8_lossy(&body));
+    let v: Value = serde_json::from_slice(&body).unwrap();
+    v["id"].as_str().unwrap().to_string()
+}
+
+/// Hands in `n` tiles as a worker would (leasing each, sending valid pixels); tiles/s.
+fn hand_in(url: &str, worker: &str, n: usize) -> f64 {
+    let a = agent();
+    let t0 = Instant::now();
+    for _ in 0..n {
+        let (code, b) = http(a.post(&format!("{url}/api/v1/workers/{worker}/work")).send_empty());
+        assert_eq!(code, 200);
+        let t: Value = serde_json::from_slice(&b).unwrap();
+        assert_eq!(t["kind"], "tile", "{t}");
+        let px = (t["rect"]["width"].as_u64().unwrap() * t["rect"]["height"].as_u64().unwrap() * 3) as usize;
+        let body: Vec<u8> = std::iter::repeat_n(0.5f32.to_le_bytes(), px).flatten().collect();
+        let path = format!("{url}/api/v1/workers/{worker}/jobs/{}/tiles/{}", t["job_id"].as_str().unwrap(), t["tile"]);
+        let (code, b) = http(a.put(&path).send(&body[..]));
+        assert_eq!(code, 200, "{}", String::from_utf8_lossy(&b));
+    }
+    n as f64 / t0.elapsed().as_secs_f64()
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+#[test]
+fn list_calls_over_2000_jobs_beside_a_worker() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let url = server.url.clone();
+    // 2,000 small jobs, four clients at a time.
+    let small = scene(8, 8, 1);
+    let t0 = Instant::now();
+    std::thread::scope(|s| {
+        for _ in 0..4 {
+            s.spawn(|| {
+                for _ in 0..500 {
+                    submit(&url, &small, &[]);
+                }
+            });
+        }
+    });
+    eprintln!("load: 2,000 jobs submitted in {:.1} s", t0.elapsed().as_secs_f64());
+    // The job the worker serves: first in line, 4,096 tiles of 8².
+    submit(&url, &scene(512, 512, 1), &[("priority", "10"), ("tile_size", "8")]);
+    let (_, b) =
+        http(agent().post(&format!("{url}/api/v1/workers")).send_json(json!({ "hostname": "t", "threads": 1 })));
+    let worker: Value = serde_json::from_slice(&b).unwrap();
+    let worker = worker["worker_id"].as_str().unwrap().to_string();
+
+    hand_in(&url, &worker, 100); // warm up
+    let quiet = hand_in(&url, &worker, 600);
+    let stop = AtomicBool::new(false);
+    let calls = Mutex::new(Vec::new());
+    let busy = std::thread::scope(|s| {
+        for _ in 0..100 {
+            s.spawn(|| {
+                // The callers run at the lowest priority (nice is per thread on Linux): on
+                // two cores, 100 busy client threads would otherwise starve this test's own
+                // worker thread, and the figure would measure the test, not the server.
+                // SAFETY: setpriority on the calling thread only changes its niceness.
+                unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 19) };
+                let a = agent();
+                while !stop.load(Ordering::Relaxed) {
+                    let t = Instant::now();
+                    let (code, body) = http(a.get(&format!("{url}/api/v1/jobs")).call());
+                    assert_eq!(code, 200);
+                    assert!(body.len() > 10_000);
+                    calls.lock().unwrap().push(t.elapsed().as_secs_f64() * 1e3);
+                }
+            });
+        }
+        std::thread::sleep(Duration::from_millis(300));
+        let busy = hand_in(&url, &worker, 600);
+        stop.store(true, Ordering::Relaxed);
+        busy
+    });
+    let mut ms = calls.into_inner().unwrap();
+    ms.sort_by(f64::total_cmp);
+    eprintln!(
+        "load: tiles handed in {quiet:.0}/s alone, {busy:.0}/s beside 100 list callers ({:.2}); {} list calls, \
+         p50 {:.1} ms, p99 {:.1} ms",
+        busy / quiet,
+        ms.len(),
+        percentile(&ms, 0.5),
+        percentile(&ms, 0.99)
+    );
+    let (code, _) = server.get("/api/v1/health");
+    assert_eq!(code, 200);
+}
+
+#[test]
+fn two_hundred_pollers_while_a_job_renders() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ball = tmp.path().join("ball.xml");
+    let xml = scene(320, 240, 768);
+    std::fs::write(&ball, &xml).unwrap();
+    let direct = tmp.path().join("direct");
+    tessera(&["render", ball.to_str().unwrap(), "--out", direct.to_str().unwrap(), "--exr"]);
+    let server = Server::start(&tmp.path().join("data"), 2, &[]);
+    let url = server.url.clone();
+    let render = |pollers: usize| -> (f64, Vec<f64>) {
+        let job = submit(&url, &xml, &[]);
+        let done = Arc::new(AtomicBool::new(false));
+        let lat = Mutex::new(Vec::new());
+        let t0 = Instant::now();
+        std::thread::scope(|s| {
+            for k in 0..pollers {
+                let (done, job, lat, url) = (done.clone(), job.clone(), &lat, &url);
+                s.spawn(move || {
+                    // As above: the pollers' own CPU should not count against the render.
+                    // SAFETY: setpriority on the calling thread only changes its niceness.
+                    unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 19) };
+                    let a = agent();
+                    // Spread over the first interval, then every 250 ms (as `tessera submit --wait`).
+                    std::thread::sleep(Duration::from_millis(k as u64 * 250 / pollers as u64));
+                    while !done.load(Ordering::Relaxed) {
+                        let t = Instant::now();
+                        let (code, _) = http(a.get(&format!("{url}/api/v1/jobs/{job}")).call());
+                        assert_eq!(code, 200);
+                        lat.lock().unwrap().push(t.elapsed().as_secs_f64() * 1e3);
+                        std::thread::sleep(Duration::from_millis(250));
+                    }
+                });
+            }
+            server.wait_state(&job, "done", Duration::from_secs(300));
+            done.store(true, Ordering::Relaxed);
+        });
+        let secs = t0.elapsed().as_secs_f64();
+        let (code, exr) = server.get(&format!("/api/v1/jobs/{job}/images/ball.exr"));
+        assert_eq!(code, 200);
+        assert!(exr == std::fs::read(direct.join("ball.exr")).unwrap(), "polling changed the image");
+        let mut l = lat.into_inner().unwrap();
+        l.sort_by(f64::total_cmp);
+        (secs, l)
+    };
+    render(0); // the workers build the scene once
+    let (alone, _) = render(0);
+    let (polled, lat) = render(200);
+    let (alone2, _) = render(0);
+    let base = (alone + alone2) / 2.0;
+    eprintln!(
+        "load: render {base:.2} s alone ({alone:.2}, {alone2:.2}), {polled:.2} s beside 200 pollers ({:.3}); \
+         {} polls, p50 {:.1} ms, p99 {:.1} ms",
+        polled / base,
+        lat.len(),
+        percentile(&lat, 0.5),
+        percentile(&lat, 0.99)
+    );
+}
