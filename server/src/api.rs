@@ -335,22 +335,31 @@ async fn get_image(
     let preview = q.preview.as_deref().is_some_and(|v| v == "1" || v == "true");
     let found =
         st.book.image(&id, stem)?.ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{stem}`")))?;
-    let (info, assembled, done_tiles) = (found.info.clone(), found.assembled, found.done_tiles.clone());
+    let crate::book::ImageLookup { index, info, assembled, done_tiles } = found;
     if ext == "hdr" && !info.wants_hdr() {
         return Err(ApiError::not_found(format!(
             "image `{stem}` was not asked for as .hdr; its HDR result is {stem}.exr"
         )));
     }
+    let output = st.files().output_path(&id, &format!("{}.{ext}", info.name));
+    let read_output = || async {
+        tokio::fs::read(&output).await.map_err(|e| ApiError::internal(format!("{}: {e}", output.display())))
+    };
     let bytes = if assembled {
-        let p = st.files().output_path(&id, &format!("{}.{ext}", info.name));
-        tokio::fs::read(&p).await.map_err(|e| ApiError::internal(format!("{}: {e}", p.display())))?
+        read_output().await?
     } else if preview && ext == "hdr" {
         return Err(ApiError::conflict(format!("previews are served as .png or .exr; `{stem}` is not finished")));
     } else if preview {
         let png = ext == "png";
-        let st2 = st.clone();
-        let index = found.index;
-        blocking(move || st2.previews.render(st2.files(), &id, index, &info, &done_tiles, png)).await??
+        let (st2, job) = (st.clone(), id.clone());
+        match blocking(move || st2.previews.render(st2.files(), &job, index, &info, &done_tiles, png)).await? {
+            Ok(bytes) => bytes,
+            // The image may have been assembled meanwhile (its tile files go then).
+            Err(e) => match st.book.image(&id, stem)? {
+                Some(now) if now.assembled => read_output().await?,
+                _ => return Err(e.into()),
+            },
+        }
     } else {
         return Err(ApiError::conflict(format!(
             "image `{stem}` is not finished; add ?preview=1 for the tiles done so far"

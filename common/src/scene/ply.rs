@@ -195,6 +195,30 @@ mod tests {
         p
     }
 
+    /// A header that claims far more than the file holds is an error, found without
+    /// allocating for the claim (the process's peak memory is the check).
+    #[test]
+    fn huge_claimed_counts_are_errors_not_allocations() {
+        let d = tempfile::tempdir().unwrap();
+        for format in ["ascii", "binary_little_endian"] {
+            let header = format!(
+                "ply\nformat {format} 1.0\nelement vertex 2147483648\nproperty float x\nproperty float y\n\
+                 property float z\nelement face 2147483648\nproperty list uchar int vertex_indices\nend_header\n"
+            );
+            let p = write(d.path(), "huge.ply", format!("{header}0 0 0\n").as_bytes());
+            let before = peak_rss_kib();
+            let e = read_ply(&p).expect_err("a truncated PLY must be refused");
+            assert!(e.to_string().contains("huge.ply"), "{e}");
+            let grew = peak_rss_kib().saturating_sub(before);
+            assert!(grew < 64 * 1024, "{format}: reading grew peak memory by {grew} KiB");
+        }
+    }
+
+    fn peak_rss_kib() -> u64 {
+        let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+        s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse().ok()).unwrap_or(0)
+    }
+
     fn binary(little: bool) -> Vec<u8> {
         let fmt = if little { "binary_little_endian" } else { "binary_big_endian" };
         let mut b = format!(
