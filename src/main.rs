@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use tessera_common::compare::{diff_ldr, diff_picture, read_png, relative_mse};
 use tessera_common::envmap::EnvSampler;
-use tessera_common::image::finish_outputs;
+use tessera_common::output::finish_outputs;
 use tessera_common::scene::desc::{Gamma, TonemapDesc};
 use tessera_common::tonemap::tonemap_photographic;
 use tessera_common::HdrImage;

@@ -9,7 +9,8 @@ use glam::Vec3;
 use std::path::Path;
 
 use tessera_common::compare::diff_ldr;
-use tessera_common::image::{finish_outputs, LdrImage};
+use tessera_common::image::LdrImage;
+use tessera_common::output::finish_outputs;
 use tessera_common::{load_scene, render_image, HdrImage, SceneDesc, World};
 
 /// Renders camera 0 of `desc` and returns the HDR image and its 8-bit output.

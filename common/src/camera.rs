@@ -81,7 +81,7 @@ impl Camera {
 
     /// The image's file stem (ImageName without its extension).
     pub fn image_stem(&self) -> &str {
-        crate::image::image_stem(&self.image_name)
+        crate::output::image_stem(&self.image_name)
     }
 }
 

@@ -5,7 +5,7 @@
 //! The path of a render: `scene::load_scene` (file → `SceneDesc`) → `World::build`
 //! (→ BVHs and render types) → `render::render_rect` (any rectangle and sample range →
 //! sample sums) → `render::ImageAccumulator` (pass sums in pass order → image) →
-//! `image::finish_outputs`.
+//! `output::finish_outputs`.
 
 pub mod bundle;
 pub mod camera;
@@ -14,6 +14,8 @@ pub mod envmap;
 pub mod geometry;
 pub mod image;
 pub mod lights;
+pub mod material;
+pub mod output;
 pub mod render;
 pub mod rest;
 pub mod sampling;

@@ -5,9 +5,10 @@
 use glam::{Vec2, Vec3A};
 
 use crate::geometry::offset::spawn_origin;
+use crate::material::Material;
 use crate::sampling::SampleRng;
 use crate::scene::desc::MaterialKind;
-use crate::world::{Material, World};
+use crate::world::World;
 
 /// Traces rays through one world and counts them.
 pub struct Whitted<'a> {

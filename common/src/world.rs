@@ -10,31 +10,11 @@ use crate::envmap::{sanitize, EnvMap};
 use crate::geometry::accel::{vertex_normals, Accel, Instance, InstanceShape, MeshGeometry};
 use crate::image::HdrImage;
 use crate::lights::Light;
-use crate::scene::desc::{DecalMode, MaterialKind, MeshDesc, SceneDesc, TextureSource};
+use crate::scene::desc::{DecalMode, MeshDesc, SceneDesc, TextureSource};
 use crate::scene::error::SceneError;
 use crate::texture::{TexImage, Texture, Textures};
 
-#[derive(Debug, Clone, Copy)]
-pub struct Material {
-    pub kind: MaterialKind,
-    pub ambient: Vec3A,
-    pub diffuse: Vec3A,
-    pub specular: Vec3A,
-    pub phong_exponent: f32,
-    pub mirror: Vec3A,
-    pub eta: f32,
-    pub k: f32,
-    pub absorption: Vec3A,
-    pub roughness: f32,
-    /// This material's texture maps: a range of `Textures::lists` (empty for most).
-    pub textures: (u32, u32),
-}
-
-impl Material {
-    pub fn is_textured(&self) -> bool {
-        self.textures.0 != self.textures.1
-    }
-}
+use crate::material::Material;
 
 /// Everything a render needs, immutable and shared by all threads.
 #[derive(Debug)]

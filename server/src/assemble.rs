@@ -4,7 +4,8 @@
 
 use anyhow::{Context, Result};
 
-use tessera_common::image::{finish_outputs, HdrImage};
+use tessera_common::image::HdrImage;
+use tessera_common::output::finish_outputs;
 use tessera_common::render::ImageAccumulator;
 use tessera_common::wire::decode_pixels;
 

@@ -9,7 +9,8 @@ use anyhow::{Context, Result};
 use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 
-use tessera_common::image::{finish_outputs, HdrImage};
+use tessera_common::image::HdrImage;
+use tessera_common::output::finish_outputs;
 use tessera_common::wire::decode_pixels;
 
 use crate::files::DataDir;

@@ -12,7 +12,7 @@ use std::io::{Read, Write};
 use std::path::{Component, Path, PathBuf};
 
 use serde_json::json;
-use tessera_common::image::image_stem;
+use tessera_common::output::image_stem;
 use tessera_common::scene::assets::referenced_files;
 use tessera_common::scene::parse_scene_outline;
 

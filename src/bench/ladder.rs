@@ -9,7 +9,8 @@ use std::process::Command;
 use std::time::Instant;
 
 use tessera_common::compare::{diff_ldr, hdr_errors, mse_ldr, psnr, HdrErrors};
-use tessera_common::image::{finish_outputs, LdrImage};
+use tessera_common::image::LdrImage;
+use tessera_common::output::finish_outputs;
 use tessera_common::scene::desc::CameraDesc;
 use tessera_common::{load_scene, HdrImage};
 

@@ -121,7 +121,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             // The false-colour difference of the most-sampled render against the reference.
             if let Some(last) = ladder_points.last() {
                 let img = tessera_common::HdrImage::read_hdr_file(&last.exr)?;
-                let ldr = tessera_common::image::finish_outputs(
+                let ldr = tessera_common::output::finish_outputs(
                     &img,
                     &setup.camera.image_name,
                     setup.camera.tonemap.as_ref(),

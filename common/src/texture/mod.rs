@@ -7,8 +7,8 @@ pub mod texels;
 
 use glam::{Mat3A, Vec2, Vec3A};
 
+use crate::material::Material;
 use crate::scene::desc::{DecalMode, Interpolation, NoiseConversion, TextureDesc, TextureSource, Wrap};
-use crate::world::Material;
 pub use texels::TexImage;
 
 #[derive(Debug, Clone, Copy)]
