@@ -189,36 +189,30 @@ mod tests {
         }
     }
 
-    /// Property: for random sizes, sample counts and tile sides, the tiles of each image
+    proptest::proptest! {
+    /// Property: for any sizes, sample counts and tile sides, the tiles of each image
     /// cover every pixel-sample exactly once, and `tile_count` counts them.
     #[test]
-    fn tiles_cover_every_pixel_sample_exactly_once() {
-        let mut rng = 0x2545_f491_4f6c_dd1du64;
-        let mut next = move |n: u32| {
-            rng ^= rng << 13;
-            rng ^= rng >> 7;
-            rng ^= rng << 17;
-            (rng % n as u64) as u32
-        };
-        for _ in 0..300 {
-            let images: Vec<ImageInfo> =
-                (0..1 + next(3)).map(|_| info(1 + next(90), 1 + next(70), 1 + next(200))).collect();
-            let side = if next(3) == 0 { 0 } else { 1 + next(40) };
-            let tiles = plan_tiles(&images, side);
-            assert_eq!(tiles.len() as u64, images.iter().map(|i| tile_count(i, side)).sum::<u64>());
-            for (k, img) in images.iter().enumerate() {
-                let mut cover = vec![0u32; (img.width * img.height) as usize];
-                for t in tiles.iter().filter(|t| t.image == k as u32) {
-                    assert!(t.samples_start < t.samples_end && t.samples_end <= img.num_samples);
-                    for y in t.rect.y..t.rect.y + t.rect.height {
-                        for x in t.rect.x..t.rect.x + t.rect.width {
-                            cover[(y * img.width + x) as usize] += t.samples_end - t.samples_start;
-                        }
+    fn tiles_cover_every_pixel_sample_exactly_once(
+        sizes in proptest::collection::vec((1u32..90, 1u32..70, 1u32..200), 1..4),
+        side in proptest::prop_oneof![proptest::strategy::Just(0u32), 1u32..40],
+    ) {
+        let images: Vec<ImageInfo> = sizes.iter().map(|&(w, h, spp)| info(w, h, spp)).collect();
+        let tiles = plan_tiles(&images, side);
+        assert_eq!(tiles.len() as u64, images.iter().map(|i| tile_count(i, side)).sum::<u64>());
+        for (k, img) in images.iter().enumerate() {
+            let mut cover = vec![0u32; (img.width * img.height) as usize];
+            for t in tiles.iter().filter(|t| t.image == k as u32) {
+                assert!(t.samples_start < t.samples_end && t.samples_end <= img.num_samples);
+                for y in t.rect.y..t.rect.y + t.rect.height {
+                    for x in t.rect.x..t.rect.x + t.rect.width {
+                        cover[(y * img.width + x) as usize] += t.samples_end - t.samples_start;
                     }
                 }
-                assert!(cover.iter().all(|&c| c == img.num_samples), "{img:?} side {side}");
             }
+            assert!(cover.iter().all(|&c| c == img.num_samples), "{img:?} side {side}");
         }
+    }
     }
 
     #[test]

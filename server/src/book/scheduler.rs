@@ -766,18 +766,18 @@ mod tests {
         s.assert_invariants();
     }
 
+    proptest::proptest! {
     /// Random sequences of every event, from several workers over several jobs, never
     /// break an invariant, and every job that can still finish does once the events stop.
+    /// The events are read off a tape of choices that proptest draws (and shrinks).
     #[test]
-    fn random_event_sequences_keep_the_invariants() {
-        let mut rng = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = move |n: u64| {
-            rng ^= rng << 13;
-            rng ^= rng >> 7;
-            rng ^= rng << 17;
-            rng % n
+    fn random_event_sequences_keep_the_invariants(tape in proptest::collection::vec(proptest::prelude::any::<u64>(), 1..400)) {
+        let mut at = 0;
+        let mut next = |n: u64| {
+            at += 1;
+            tape[(at - 1) % tape.len()] % n
         };
-        for round in 0..200 {
+        {
             let t0 = Instant::now();
             let mut s = Scheduler::new(Duration::from_millis(100));
             let mut now = t0;
@@ -856,8 +856,9 @@ mod tests {
             s.assert_invariants();
             for id in &jobs {
                 let st = s.job(id).unwrap().rec.state;
-                assert!(st.is_final(), "round {round}: {id} is still {st}");
+                assert!(st.is_final(), "{id} is still {st}");
             }
         }
+    }
     }
 }
