@@ -190,6 +190,12 @@ mod tests {
     }
 
     proptest::proptest! {
+    // A fixed seed: the suite is deterministic (a failure reproduces as it is).
+    #![proptest_config(proptest::test_runner::Config {
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x5eed_0002),
+        failure_persistence: None,
+        ..proptest::test_runner::Config::default()
+    })]
     /// Property: for any sizes, sample counts and tile sides, the tiles of each image
     /// cover every pixel-sample exactly once, and `tile_count` counts them.
     #[test]

@@ -424,7 +424,10 @@ impl Scheduler {
     pub fn sign_off(&mut self, worker: &str) -> Result<usize, Refusal> {
         let w = self.workers.remove(worker).ok_or_else(|| Refusal::UnknownWorker(worker.to_string()))?;
         let mut n = 0;
-        for key in w.tiles {
+        // Last first, each to the front: the queue gets them back in their own order.
+        let mut keys: Vec<TileKey> = w.tiles.into_iter().collect();
+        keys.sort_by(|a, b| (&b.job_id, b.tile).cmp(&(&a.job_id, a.tile)));
+        for key in keys {
             let Some(j) = self.jobs.get_mut(&key.job_id) else { continue };
             if j.rec.state.is_final() {
                 continue;
@@ -767,6 +770,12 @@ mod tests {
     }
 
     proptest::proptest! {
+    // A fixed seed: the suite is deterministic (a failure reproduces as it is).
+    #![proptest_config(proptest::test_runner::Config {
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x5eed_0001),
+        failure_persistence: None,
+        ..proptest::test_runner::Config::default()
+    })]
     /// Random sequences of every event, from several workers over several jobs, never
     /// break an invariant, and every job that can still finish does once the events stop.
     /// The events are read off a tape of choices that proptest draws (and shrinks).
@@ -786,10 +795,15 @@ mod tests {
                 let (rec, tiles) = job(id, k as i64 + 1, (k % 2) as i64, 1 + next(6) as u32);
                 s.add_job(rec, &[false], tiles);
             }
-            let workers: Vec<String> = (0..3).map(|k| s.register(format!("h{k}"), 1, t0)).collect();
+            let mut workers: Vec<String> = (0..3).map(|k| s.register(format!("h{k}"), 1, t0)).collect();
             let mut held: Vec<(String, String, u32)> = Vec::new();
             for _ in 0..60 {
-                let w = &workers[next(3) as usize];
+                let k = next(3) as usize;
+                // Ten leases of silence and a worker is forgotten; it registers again.
+                if !s.knows_worker(&workers[k]) {
+                    workers[k] = s.register(format!("h{k}"), 1, now);
+                }
+                let w = &workers[k];
                 match next(7) {
                     0 | 1 => {
                         if let Some(p) = s.pick(w).unwrap() {
