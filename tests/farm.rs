@@ -120,10 +120,6 @@ fn wait_for_tiles(server: &Server, job: &str, n: u64) {
     }
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
 #[test]
 fn killed_worker_and_restarted_server_lose_nothing() {
     let tmp = tempfile::tempdir().unwrap();

@@ -82,12 +82,6 @@ fn pixels(n: usize, value: f32) -> Vec<u8> {
     std::iter::repeat_n(value.to_le_bytes(), n * 3).flatten().collect()
 }
 
-fn vm_hwm_kb(pid: u32) -> u64 {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    let line = s.lines().find(|l| l.starts_with("VmHWM:")).unwrap();
-    line.split_whitespace().nth(1).unwrap().parse().unwrap()
-}
-
 #[test]
 fn results_are_taken_only_from_the_lease_holder_and_only_when_sound() {
     let tmp = tempfile::tempdir().unwrap();
@@ -161,7 +155,7 @@ fn jobs_over_the_caps_are_refused_at_once_without_memory() {
     let pid = server.child.id();
     // Warm up (the first upload allocates the server's pools).
     submit_ok(&server, &sphere_xml(16, 16, 1), None);
-    let before = vm_hwm_kb(pid);
+    let before = vm_hwm(pid) / 1024;
     let t0 = Instant::now();
     let (code, v) = post_scene(&server, &sphere_xml(16384, 16384, 1_000_000), None);
     let took = t0.elapsed();
@@ -172,7 +166,7 @@ fn jobs_over_the_caps_are_refused_at_once_without_memory() {
     assert_eq!((code, v["error"]["details"]["flag"].as_str()), (422, Some("--max-tiles")), "{v}");
     let (code, v) = post_scene(&server, &sphere_xml(64, 64, 1), Some(1));
     assert_eq!((code, v["error"]["details"]["flag"].as_str()), (422, Some("--min-tile-size")), "{v}");
-    let grew = vm_hwm_kb(pid).saturating_sub(before);
+    let grew = (vm_hwm(pid) / 1024).saturating_sub(before);
     eprintln!("caps: refused in {took:?}; the server's peak memory grew by {grew} KiB");
     assert!(grew < 20 * 1024, "refusing grew the server's peak memory by {grew} KiB");
     // Nothing was stored: only the warm-up job exists.
@@ -257,6 +251,21 @@ fn delete_cancels_then_removes_and_the_list_pages() {
     }
     let (code, _) = server.get("/api/v1/jobs?state=sleeping");
     assert_eq!(code, 400);
+    for bad in ["0", "1001"] {
+        let (code, body) = server.get(&format!("/api/v1/jobs?limit={bad}"));
+        assert_eq!(code, 400, "limit={bad} must be refused, not capped");
+        assert!(String::from_utf8_lossy(&body).contains("limit must be 1 to 1000"));
+    }
+    // A worker's JSON bodies are small: a 2 MiB heartbeat is refused unread.
+    let w = register(&server);
+    let big = format!("{{\"tiles\":[{}]}}", vec!["{\"job_id\":\"x\",\"tile\":0}"; 80_000].join(","));
+    let (code, _) = http(
+        agent()
+            .post(&format!("{}/api/v1/workers/{w}/heartbeat", server.url))
+            .content_type("application/json")
+            .send(big.as_bytes()),
+    );
+    assert_eq!(code, 413);
     let (code, _) = delete(&server, &format!("/api/v1/jobs/{long}"));
     assert_eq!(code, 200);
 }

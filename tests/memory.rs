@@ -14,13 +14,6 @@ use ureq::unversioned::multipart::{Form, Part};
 
 const MIB: u64 = 1 << 20;
 
-fn vm_hwm(pid: u32) -> u64 {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    let kb: u64 =
-        s.lines().find(|l| l.starts_with("VmHWM:")).unwrap().split_whitespace().nth(1).unwrap().parse().unwrap();
-    kb * 1024
-}
-
 fn scene(w: u32, h: u32) -> String {
     format!(
         r#"<Scene><Cameras><Camera id="c"><Position>0 0 5</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>

@@ -24,6 +24,10 @@ use crate::AppState;
 
 type ApiResult<T> = Result<T, ApiError>;
 
+/// The largest JSON body a worker sends (a registration, a heartbeat listing the tiles
+/// it holds, a failure report); the upload limit is for uploads only.
+const MAX_JSON_BYTES: usize = 1 << 20;
+
 /// Every route of the API, in one place.
 pub fn router(state: Arc<AppState>) -> Router {
     let limit = state.limits.max_upload_bytes;
@@ -35,16 +39,19 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/api/v1/jobs/{id}/cancel", post(cancel_job))
         .route("/api/v1/jobs/{id}/images/{file}", get(get_image))
         .route("/api/v1/bundles/{hash}", get(get_bundle))
-        .route("/api/v1/workers", post(register_worker).get(list_workers))
+        .route("/api/v1/workers", post(register_worker).layer(DefaultBodyLimit::max(MAX_JSON_BYTES)).get(list_workers))
         .route("/api/v1/workers/{wid}", axum::routing::delete(sign_off))
         .route("/api/v1/workers/{wid}/work", post(request_work))
-        .route("/api/v1/workers/{wid}/heartbeat", post(heartbeat))
+        .route("/api/v1/workers/{wid}/heartbeat", post(heartbeat).layer(DefaultBodyLimit::max(MAX_JSON_BYTES)))
         // A tile body is refused past the largest tile before it is read whole.
         .route(
             "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}",
             put(upload_tile).layer(DefaultBodyLimit::max(MAX_TILE_BYTES)),
         )
-        .route("/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}/failure", post(report_failure))
+        .route(
+            "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}/failure",
+            post(report_failure).layer(DefaultBodyLimit::max(MAX_JSON_BYTES)),
+        )
         .fallback(|| async { ApiError::not_found("no such route") })
         .layer(DefaultBodyLimit::max(limit))
         .with_state(state)
@@ -275,7 +282,10 @@ async fn list_jobs(State(st): State<Arc<AppState>>, Query(q): Query<ListQuery>) 
             ApiError::bad_request(format!("state `{s}` is none of queued, running, done, failed, cancelled"))
         })?),
     };
-    let limit = q.limit.unwrap_or(100).clamp(1, MAX_PAGE);
+    let limit = q.limit.unwrap_or(100);
+    if !(1..=MAX_PAGE).contains(&limit) {
+        return Err(ApiError::bad_request(format!("limit must be 1 to {MAX_PAGE}, got {limit}")));
+    }
     let key = format!("{limit}|{}|{}", q.after.as_deref().unwrap_or(""), state.map_or("", JobState::as_str));
     let _permit = st.lists.in_flight.acquire().await.map_err(ApiError::internal)?;
     let page = match st.lists.get(&key) {
@@ -433,8 +443,10 @@ async fn report_failure(
     Path((wid, job, tile)): Path<(String, String, u32)>,
     Json(f): Json<TileFailure>,
 ) -> ApiResult<Json<Value>> {
-    tracing::warn!(worker = %wid, job = %job, tile, "tile failed: {}", f.error);
+    tracing::warn!(worker = %wid, job = %job, tile, "tile failed: {:.1000}", f.error);
     let st2 = st.clone();
-    let failed = blocking(move || st2.book.fail_tile(&wid, &job, tile, &f.error)).await??;
+    // The worker's words are kept on the image (20 at most): a line's worth of each.
+    let error: String = f.error.chars().take(1000).collect();
+    let failed = blocking(move || st2.book.fail_tile(&wid, &job, tile, &error)).await??;
     Ok(Json(json!({ "job_failed": failed })))
 }

@@ -24,11 +24,7 @@ pub struct DataDir {
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
-    hex(&Sha256::digest(bytes))
-}
-
-fn hex(d: &[u8]) -> String {
-    d.iter().map(|b| format!("{b:02x}")).collect()
+    bundle::hex(&Sha256::digest(bytes))
 }
 
 /// Whether `s` is a SHA-256 in lower-case hex (the only names blobs have).

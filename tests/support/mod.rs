@@ -182,3 +182,16 @@ pub fn assert_exrs_finite(dir: &Path) -> Vec<PathBuf> {
     }
     checked
 }
+
+/// A loopback port free at the time of asking (for a server that must come back on it).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// A process's peak resident memory (`VmHWM`), in bytes.
+pub fn vm_hwm(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: u64 =
+        s.lines().find(|l| l.starts_with("VmHWM:")).unwrap().split_whitespace().nth(1).unwrap().parse().unwrap();
+    kb * 1024
+}

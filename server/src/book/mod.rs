@@ -266,7 +266,7 @@ impl JobBook {
         let bad = px.iter().filter(|v| !(v.is_finite() && **v >= 0.0)).count();
         if bad > 0 {
             let refusal = Refusal::BadValues { tile, bad, total: px.len() };
-            self.record_failure(worker, job, tile, &refusal.to_string())?;
+            self.fail_tile(worker, job, tile, &refusal.to_string())?;
             return Err(refusal.into());
         }
         self.files.write_tile(job, tile, bytes)?;
@@ -289,7 +289,9 @@ impl JobBook {
         Ok(TileOutcome::Stored { image_complete: inner.sched.apply_done(job, tile, worker) })
     }
 
-    fn record_failure(&self, worker: &str, job: &str, tile: u32, error: &str) -> BookResult<bool> {
+    /// A worker could not render a tile it holds (or sent bad values for it). Returns
+    /// whether the job failed.
+    pub fn fail_tile(&self, worker: &str, job: &str, tile: u32, error: &str) -> BookResult<bool> {
         let mut inner = self.lock();
         let outcome = inner.sched.check_failure(worker, job, tile)?;
         if let FailureOutcome::FailJob(msg) = &outcome {
@@ -298,11 +300,6 @@ impl JobBook {
         }
         inner.sched.apply_failure(worker, job, tile, error, &outcome, now_unix());
         Ok(matches!(outcome, FailureOutcome::FailJob(_)))
-    }
-
-    /// A worker could not render a tile it holds. Returns whether the job failed.
-    pub fn fail_tile(&self, worker: &str, job: &str, tile: u32, error: &str) -> BookResult<bool> {
-        self.record_failure(worker, job, tile, error)
     }
 
     /// Cancels an active job; an ended one is refused (its results stay).
