@@ -5,7 +5,7 @@
 mod support;
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::Command;
 use std::time::{Duration, Instant};
 use support::*;
 use ureq::unversioned::multipart::{Form, Part};
@@ -99,15 +99,6 @@ fn slow_scene(dir: &Path) -> PathBuf {
     p
 }
 
-fn start_worker(url: &str, cache: &Path) -> Child {
-    Command::new(bin("tessera-worker"))
-        .args(["--server", url, "--threads", "1", "--cache"])
-        .arg(cache)
-        .env("RUST_LOG", "error")
-        .spawn()
-        .expect("start tessera-worker")
-}
-
 fn tiles_done(server: &Server, job: &str) -> u64 {
     server.json(&format!("/api/v1/jobs/{job}"))["tiles_done"].as_u64().unwrap()
 }
@@ -137,8 +128,8 @@ fn killed_worker_and_restarted_server_lose_nothing() {
     assert!(total > 20, "the test needs many tiles, got {total}");
 
     // Two workers; kill one in the middle of its work.
-    let mut w1 = start_worker(&server.url, &cache);
-    let mut w2 = start_worker(&server.url, &cache);
+    let mut w1 = start_worker(&server.url, &cache, None);
+    let mut w2 = start_worker(&server.url, &cache, None);
     wait_for_tiles(&server, &job, 4);
     // Before completion: a preview of the tiles done so far, tone-mapped as a whole.
     let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/showcase_front.png?preview=1"));
@@ -167,11 +158,10 @@ fn killed_worker_and_restarted_server_lose_nothing() {
     let _ = w2.wait();
 }
 
+/// Tiles the killed server committed as finished.
 fn tiles_done_on_disk(data: &Path) -> u64 {
-    std::fs::read_dir(data.join("jobs"))
-        .unwrap()
-        .map(|j| std::fs::read_dir(j.unwrap().path().join("tiles")).map(|d| d.count()).unwrap_or(0) as u64)
-        .sum()
+    let db = rusqlite::Connection::open(data.join("tessera.sqlite")).unwrap();
+    db.query_row("SELECT COUNT(*) FROM tiles WHERE done = 1", [], |r| r.get::<_, i64>(0)).unwrap() as u64
 }
 
 fn post_form(server: &Server, form: Form) -> (u16, serde_json::Value) {
@@ -290,7 +280,7 @@ fn cancel_stops_handing_out_tiles() {
     let job = submit(&server, &scene, None);
     let (code, body) = http(agent().delete(&format!("{}/api/v1/jobs/{job}", server.url)).call());
     assert_eq!(code, 200, "{}", String::from_utf8_lossy(&body));
-    let mut w = start_worker(&server.url, &tmp.path().join("cache"));
+    let mut w = start_worker(&server.url, &tmp.path().join("cache"), None);
     std::thread::sleep(Duration::from_millis(800));
     let v = server.json(&format!("/api/v1/jobs/{job}"));
     assert_eq!(v["state"], "cancelled");

@@ -181,6 +181,15 @@ fn dir_files(p: &Path) -> usize {
     std::fs::read_dir(p).map(|d| d.count()).unwrap_or(0)
 }
 
+/// Bytes in a job's tile logs (`tiles-{image}.log`).
+fn tile_log_bytes(job_dir: &Path) -> u64 {
+    let Ok(d) = std::fs::read_dir(job_dir) else { return 0 };
+    d.map(|e| e.unwrap())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("tiles-"))
+        .map(|e| e.metadata().unwrap().len())
+        .sum()
+}
+
 #[test]
 fn delete_cancels_then_removes_and_the_list_pages() {
     let tmp = tempfile::tempdir().unwrap();
@@ -190,8 +199,8 @@ fn delete_cancels_then_removes_and_the_list_pages() {
     server.wait_state(&done, "done", Duration::from_secs(60));
     // Tiles go once the image's outputs are on disk (just after the job shows done).
     let start = Instant::now();
-    while dir_files(&data.join("jobs").join(&done).join("tiles")) > 0 {
-        assert!(start.elapsed() < Duration::from_secs(5), "tile files outlived assembly");
+    while tile_log_bytes(&data.join("jobs").join(&done)) > 0 {
+        assert!(start.elapsed() < Duration::from_secs(5), "the tile log outlived assembly");
         std::thread::sleep(Duration::from_millis(20));
     }
     assert_eq!(dir_files(&data.join("jobs").join(&done).join("out")), 2, "ball.exr and ball.png");
@@ -256,16 +265,27 @@ fn delete_cancels_then_removes_and_the_list_pages() {
         assert_eq!(code, 400, "limit={bad} must be refused, not capped");
         assert!(String::from_utf8_lossy(&body).contains("limit must be 1 to 1000"));
     }
-    // A worker's JSON bodies are small: a 2 MiB heartbeat is refused unread.
+    // A worker's JSON bodies are small: a 2 MiB heartbeat is refused past 1 MiB. (Sent
+    // by hand: the server answers and closes before the body ends, and a client that
+    // reads only after writing it all would see the closed connection, not the 413.)
     let w = register(&server);
-    let big = format!("{{\"tiles\":[{}]}}", vec!["{\"job_id\":\"x\",\"tile\":0}"; 80_000].join(","));
-    let (code, _) = http(
-        agent()
-            .post(&format!("{}/api/v1/workers/{w}/heartbeat", server.url))
-            .content_type("application/json")
-            .send(big.as_bytes()),
+    let mut conn = std::net::TcpStream::connect(server.url.trim_start_matches("http://")).unwrap();
+    let head = format!(
+        "POST /api/v1/workers/{w}/heartbeat HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\n\
+         Content-Length: {}\r\n\r\n",
+        2 << 20
     );
-    assert_eq!(code, 413);
+    let mut writer = conn.try_clone().unwrap();
+    let sending = std::thread::spawn(move || {
+        let _ = std::io::Write::write_all(&mut writer, head.as_bytes());
+        // The write fails once the server has answered and closed: that is the point.
+        let _ = std::io::Write::write_all(&mut writer, &vec![b' '; 2 << 20]);
+    });
+    let mut answer = [0u8; 12];
+    std::io::Read::read_exact(&mut conn, &mut answer).unwrap();
+    assert_eq!(&answer, b"HTTP/1.1 413", "{}", String::from_utf8_lossy(&answer));
+    drop(conn);
+    sending.join().unwrap();
     let (code, _) = delete(&server, &format!("/api/v1/jobs/{long}"));
     assert_eq!(code, 200);
 }
@@ -326,5 +346,6 @@ fn tiles_are_kept_on_request() {
     let server = Server::start(&data, 1, &["--keep-tiles"]);
     let job = submit_ok(&server, &sphere_xml(32, 32, 1), Some(16));
     server.wait_state(&job, "done", Duration::from_secs(60));
-    assert_eq!(dir_files(&data.join("jobs").join(&job).join("tiles")), 4);
+    // Four 16² tiles, each a 16-byte record header and f32 RGB.
+    assert_eq!(tile_log_bytes(&data.join("jobs").join(&job)), 4 * (16 + 16 * 16 * 12));
 }

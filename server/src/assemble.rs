@@ -12,19 +12,21 @@ use tessera_common::wire::decode_pixels;
 use crate::files::DataDir;
 use crate::job::{ImageInfo, TileRecord};
 
-fn accumulate<'a>(
+fn accumulate(
     files: &DataDir,
     job: &str,
+    image: u32,
     info: &ImageInfo,
-    tiles: impl Iterator<Item = &'a TileRecord>,
+    tiles: &[TileRecord],
 ) -> Result<ImageAccumulator> {
     let mut acc = ImageAccumulator::new(info.width, info.height);
-    let mut tiles: Vec<&TileRecord> = tiles.collect();
+    let mut tiles: Vec<&TileRecord> = tiles.iter().collect();
     // Pass order per pixel is what makes the sum reproducible.
     tiles.sort_by_key(|t| (t.samples_start, t.index));
+    let mut source = files.tile_source(job, image);
     for t in tiles {
-        let bytes = files.load_tile(job, t.index)?;
-        let px = decode_pixels(&bytes).context("tile file is not f32 data")?;
+        let bytes = source.read(t)?;
+        let px = decode_pixels(&bytes).context("a tile's result is not f32 data")?;
         anyhow::ensure!(
             px.len() == t.rect.area() * 3,
             "tile {} has {} values, expected {}",
@@ -39,21 +41,21 @@ fn accumulate<'a>(
 
 /// Assembles a complete image and writes `{name}.exr`, `{name}.png` (tone-mapped or
 /// clamped as the camera asks) and, when the scene asked for one, `{name}.hdr`.
-pub fn assemble_image(files: &DataDir, job: &str, info: &ImageInfo, tiles: &[TileRecord]) -> Result<()> {
-    let acc = accumulate(files, job, info, tiles.iter())?;
+pub fn assemble_image(files: &DataDir, job: &str, image: u32, info: &ImageInfo, tiles: &[TileRecord]) -> Result<()> {
+    let acc = accumulate(files, job, image, info, tiles)?;
     let img = acc.finish(info.num_samples);
     write_outputs(files, job, info, &img)
 }
 
 pub fn write_outputs(files: &DataDir, job: &str, info: &ImageInfo, img: &HdrImage) -> Result<()> {
     let out = finish_outputs(img, &info.image_name, info.tonemap.as_ref());
-    let exr = img.encode_exr().map_err(anyhow::Error::msg)?;
+    let exr = img.encode_exr()?;
     files.write_output(job, &format!("{}.exr", info.name), &exr)?;
     if info.wants_hdr() {
-        let hdr = img.encode_hdr().map_err(anyhow::Error::msg)?;
+        let hdr = img.encode_hdr()?;
         files.write_output(job, &format!("{}.hdr", info.name), &hdr)?;
     }
-    let png = out.ldr.encode_png().map_err(anyhow::Error::msg)?;
+    let png = out.ldr.encode_png()?;
     files.write_output(job, &format!("{}.png", info.name), &png)?;
     Ok(())
 }

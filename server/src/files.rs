@@ -1,11 +1,14 @@
 //! The server's data folder and the files in it: the lock that keeps a second server
-//! off it, content-addressed bundles, one file per finished tile, the finished images,
-//! and the upload scratch space. Every file is written durably (a temporary file,
-//! fsynced, renamed into place, the folder fsynced) so that what the job book
-//! acknowledges survives a crash; temporaries a crash left behind are removed at start.
+//! off it, content-addressed bundles, each image's log of finished tiles, the finished
+//! images, and the upload scratch space. Every file is written durably (a temporary
+//! file, fsynced, renamed into place, the folder fsynced; a tile record appended and
+//! fdatasynced) so that what the job book acknowledges survives a crash; temporaries a
+//! crash left behind are removed at start.
 //!
 //! Layout: `lock`, `tessera.sqlite` (the job book's), `blobs/{sha256}`,
-//! `jobs/{id}/tiles/{index}.f32`, `jobs/{id}/out/{name}.{exr,png,hdr}`, `tmp/`.
+//! `jobs/{id}/tiles-{image}.log`, `jobs/{id}/out/{name}.{exr,png,hdr}`, `tmp/`.
+//! (Servers of schema version 2 kept a file per tile, `jobs/{id}/tiles/{index}.f32`;
+//! those are still read.)
 
 use anyhow::{bail, Context, Result};
 use sha2::{Digest, Sha256};
@@ -14,6 +17,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use tessera_common::bundle::{self, Packed};
 
+use crate::job::{Stored, TileRecord};
+use crate::tile_log::{TileLogReader, TileLogs};
+
 /// Prefix of the temporary files `write_durable` creates beside their target.
 const TEMP_PREFIX: &str = ".tmp-";
 
@@ -21,6 +27,7 @@ pub struct DataDir {
     root: PathBuf,
     /// Held (locked) for the server's lifetime; the OS releases it when the process dies.
     _lock: File,
+    logs: TileLogs,
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
@@ -59,7 +66,7 @@ impl DataDir {
                 return Err(e).with_context(|| format!("cannot lock {}", lock_path.display()))
             }
         }
-        let dir = DataDir { root: root.to_path_buf(), _lock: lock };
+        let dir = DataDir { root: root.to_path_buf(), _lock: lock, logs: TileLogs::default() };
         let removed = dir.remove_temporaries()?;
         if removed > 0 {
             tracing::info!("removed {removed} temporary files left by an earlier run");
@@ -88,8 +95,13 @@ impl DataDir {
         self.root.join("jobs").join(id)
     }
 
-    pub fn tile_path(&self, job: &str, tile: u32) -> PathBuf {
+    /// Where schema-2 servers kept a finished tile (`Stored::File`).
+    fn tile_file_path(&self, job: &str, tile: u32) -> PathBuf {
         self.job_dir(job).join("tiles").join(format!("{tile}.f32"))
+    }
+
+    pub fn tile_log_path(&self, job: &str, image: u32) -> PathBuf {
+        self.job_dir(job).join(format!("tiles-{image}.log"))
     }
 
     pub fn output_path(&self, job: &str, file: &str) -> PathBuf {
@@ -132,18 +144,30 @@ impl DataDir {
         remove_file_if_present(&self.blob_path(hash))
     }
 
-    /// Writes a finished tile's pixels durably.
-    pub fn write_tile(&self, job: &str, tile: u32, bytes: &[u8]) -> Result<()> {
-        write_durable(&self.tile_path(job, tile), bytes)
+    /// Appends a finished tile's pixels to its image's log, durably; where they lie.
+    pub fn write_tile(&self, job: &str, image: u32, tile: u32, bytes: &[u8]) -> Result<Stored> {
+        let dir = self.job_dir(job);
+        if !dir.is_dir() {
+            std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            sync_dir(&self.root.join("jobs"))?;
+        }
+        Ok(Stored::Log(self.logs.append(&self.tile_log_path(job, image), tile, bytes)?))
     }
 
-    pub fn load_tile(&self, job: &str, tile: u32) -> Result<Vec<u8>> {
-        let p = self.tile_path(job, tile);
-        std::fs::read(&p).with_context(|| format!("cannot read tile {}", p.display()))
+    /// Reads finished tiles of one image.
+    pub fn tile_source(&self, job: &str, image: u32) -> TileSource<'_> {
+        TileSource { dir: self, job: job.to_string(), log: self.tile_log_path(job, image), reader: None }
     }
 
-    pub fn remove_tile(&self, job: &str, tile: u32) -> Result<()> {
-        remove_file_if_present(&self.tile_path(job, tile))
+    /// Removes an image's finished tiles (its log, and files of schema-2 servers).
+    pub fn remove_image_tiles(&self, job: &str, image: u32, tiles: &[TileRecord]) -> Result<()> {
+        let log = self.tile_log_path(job, image);
+        self.logs.forget(&log);
+        remove_file_if_present(&log)?;
+        for t in tiles.iter().filter(|t| t.stored == Some(Stored::File)) {
+            remove_file_if_present(&self.tile_file_path(job, t.index))?;
+        }
+        Ok(())
     }
 
     /// Writes one of a job's finished images durably.
@@ -154,6 +178,7 @@ impl DataDir {
     /// Removes everything of a job on disk (its rows are the book's to remove).
     pub fn remove_job(&self, id: &str) -> Result<()> {
         let d = self.job_dir(id);
+        self.logs.forget_under(&d);
         match std::fs::remove_dir_all(&d) {
             Ok(()) => Ok(()),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
@@ -200,6 +225,42 @@ impl DataDir {
             }
         }
         Ok(n)
+    }
+}
+
+/// The finished tiles of one image, read one after another (the log opened once).
+pub struct TileSource<'a> {
+    dir: &'a DataDir,
+    job: String,
+    log: PathBuf,
+    reader: Option<TileLogReader>,
+}
+
+impl TileSource<'_> {
+    /// A finished tile's pixels, exactly `t.result_bytes()` of them.
+    pub fn read(&mut self, t: &TileRecord) -> Result<Vec<u8>> {
+        match t.stored {
+            Some(Stored::Log(at)) => {
+                let reader = match &mut self.reader {
+                    Some(r) => r,
+                    None => self.reader.insert(TileLogReader::open(&self.log)?),
+                };
+                reader.read(at, t.index, t.result_bytes())
+            }
+            Some(Stored::File) => {
+                let p = self.dir.tile_file_path(&self.job, t.index);
+                let bytes = std::fs::read(&p).with_context(|| format!("cannot read tile {}", p.display()))?;
+                anyhow::ensure!(
+                    bytes.len() == t.result_bytes(),
+                    "{} has {} bytes, not {}",
+                    p.display(),
+                    bytes.len(),
+                    t.result_bytes()
+                );
+                Ok(bytes)
+            }
+            None => bail!("tile {} of job `{}` is not finished", t.index, self.job),
+        }
     }
 }
 
@@ -258,7 +319,7 @@ mod tests {
             std::fs::create_dir_all(dir.tmp_dir().join("upload-x")).unwrap();
             std::fs::write(dir.tmp_dir().join("upload-x/big"), b"half an upload").unwrap();
             std::fs::write(dir.blob_path(".tmp-abc"), b"half a blob").unwrap();
-            dir.write_tile("j1", 0, b"tile").unwrap();
+            std::fs::create_dir_all(dir.job_dir("j1").join("tiles")).unwrap();
             std::fs::write(dir.job_dir("j1").join("tiles/.tmp-1"), b"half a tile").unwrap();
         }
         let dir = DataDir::open(d.path()).unwrap();
@@ -266,7 +327,30 @@ mod tests {
         assert_eq!(dir.blobs().unwrap(), vec![keep]);
         assert!(!dir.blob_path(".tmp-abc").exists());
         assert!(!dir.job_dir("j1").join("tiles/.tmp-1").exists());
-        assert_eq!(dir.load_tile("j1", 0).unwrap(), b"tile");
+    }
+
+    fn tile(index: u32, stored: Option<Stored>) -> TileRecord {
+        let rect = tessera_common::render::Rect { x: 0, y: 0, width: 1, height: 1 };
+        TileRecord { index, image: 0, rect, samples_start: 0, samples_end: 1, stored }
+    }
+
+    #[test]
+    fn tiles_are_read_from_the_log_and_from_files_of_schema_2() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = DataDir::open(d.path()).unwrap();
+        let a = dir.write_tile("j1", 0, 0, &[1; 12]).unwrap();
+        let b = dir.write_tile("j1", 0, 1, &[2; 12]).unwrap();
+        std::fs::create_dir_all(dir.job_dir("j1").join("tiles")).unwrap();
+        std::fs::write(dir.tile_file_path("j1", 2), [3; 12]).unwrap();
+        let tiles = [tile(0, Some(a)), tile(1, Some(b)), tile(2, Some(Stored::File))];
+        let mut src = dir.tile_source("j1", 0);
+        for (k, t) in tiles.iter().enumerate() {
+            assert_eq!(src.read(t).unwrap(), [k as u8 + 1; 12]);
+        }
+        assert!(src.read(&tile(3, None)).is_err());
+        dir.remove_image_tiles("j1", 0, &tiles).unwrap();
+        assert!(!dir.tile_log_path("j1", 0).exists());
+        assert!(!dir.tile_file_path("j1", 2).exists());
     }
 
     #[test]

@@ -63,10 +63,24 @@ pub struct TileRecord {
     pub rect: Rect,
     pub samples_start: u32,
     pub samples_end: u32,
-    pub done: bool,
+    /// Where the finished result is kept; `None` while the tile is not finished.
+    pub stored: Option<Stored>,
+}
+
+/// Where a finished tile's result is kept.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stored {
+    /// At this byte offset of its image's tile log (`tile_log`).
+    Log(u64),
+    /// In a file of its own, as servers of schema version 2 kept tiles.
+    File,
 }
 
 impl TileRecord {
+    pub fn done(&self) -> bool {
+        self.stored.is_some()
+    }
+
     /// Pixel-samples of the tile.
     pub fn work(&self) -> u64 {
         self.rect.area() as u64 * (self.samples_end - self.samples_start) as u64

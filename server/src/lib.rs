@@ -15,6 +15,7 @@ pub mod files;
 pub mod job;
 pub mod pool;
 pub mod preview;
+pub mod tile_log;
 pub mod tiles;
 pub mod upload;
 
@@ -121,7 +122,7 @@ impl AppState {
         while running.try_join_next().is_some() {}
         running.spawn_blocking(move || {
             let Some((info, tiles)) = st.book.assembly_input(&job, image) else { return };
-            let result = assemble::assemble_image(st.files(), &job, &info, &tiles)
+            let result = assemble::assemble_image(st.files(), &job, image, &info, &tiles)
                 .and_then(|()| st.book.image_assembled(&job, image).map_err(anyhow::Error::from));
             if result.is_ok() {
                 st.previews.forget(&job);

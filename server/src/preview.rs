@@ -101,11 +101,12 @@ impl Previews {
     ) -> Result<Vec<u8>> {
         let grid = self.grid(job, index, info);
         let mut g = grid.lock().unwrap_or_else(|e| e.into_inner());
+        let mut source = files.tile_source(job, index);
         for t in done {
             if g.added.contains(&t.index) {
                 continue;
             }
-            let bytes = files.load_tile(job, t.index)?;
+            let bytes = source.read(t)?;
             let px = decode_pixels(&bytes).context("a tile file is not f32 data")?;
             anyhow::ensure!(px.len() == t.rect.area() * 3, "tile {} has {} values", t.index, px.len());
             g.add(t, &px);
@@ -121,8 +122,7 @@ impl Previews {
             finish_outputs(&img, &info.image_name, info.tonemap.as_ref()).ldr.encode_png()
         } else {
             img.encode_exr()
-        }
-        .map_err(anyhow::Error::msg)?;
+        }?;
         let seen = g.added.len();
         g.encoded = Some((png, seen, bytes.clone()));
         Ok(bytes)
@@ -155,6 +155,7 @@ impl Previews {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::job::Stored;
     use tessera_common::render::Rect;
 
     fn info(w: u32, h: u32) -> ImageInfo {
@@ -180,7 +181,7 @@ mod tests {
             rect: Rect { x: 0, y: 0, width: 4, height: 2 },
             samples_start: s0,
             samples_end: s1,
-            done: true,
+            stored: Some(Stored::File),
         };
         g.add(&t(0, 3), &[3.0; 24]);
         g.add(&t(3, 4), &[5.0; 24]);

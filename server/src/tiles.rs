@@ -135,7 +135,7 @@ pub fn plan_tiles(images: &[ImageInfo], requested_side: u32) -> Vec<TileRecord> 
                     rect,
                     samples_start: pass.start,
                     samples_end: pass.end,
-                    done: false,
+                    stored: None,
                 });
             }
         }

@@ -8,6 +8,8 @@
 //! - 2: `images` rows (`settings` JSON in this module's own `StoredImage` shape, and
 //!   whether the image is assembled), `jobs.finished`, a `counters` table (job numbers
 //!   are never reused); files are hashed but stored only inside the bundle.
+//! - 3: `tiles.stored_at`, a finished tile's offset in its image's tile log (NULL for
+//!   the tiles of version 2, kept in a file each).
 
 use anyhow::{anyhow, bail, Context, Result};
 use rusqlite::{params, Connection, Transaction};
@@ -17,11 +19,12 @@ use std::path::Path;
 use tessera_common::render::Rect;
 use tessera_common::scene::desc::{Gamma, TonemapDesc};
 
-use crate::job::{ImageInfo, JobRecord, JobState, TileRecord};
+use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 
-pub const SCHEMA_VERSION: i64 = 2;
+pub const SCHEMA_VERSION: i64 = 3;
 
-const SCHEMA_V2: &str = "
+/// The schema of `SCHEMA_VERSION`, for a new database.
+const SCHEMA: &str = "
     CREATE TABLE jobs (
         id TEXT PRIMARY KEY, seq INTEGER NOT NULL UNIQUE, created INTEGER NOT NULL, finished INTEGER,
         priority INTEGER NOT NULL, state TEXT NOT NULL, error TEXT,
@@ -34,7 +37,7 @@ const SCHEMA_V2: &str = "
     CREATE TABLE tiles (
         job_id TEXT NOT NULL, idx INTEGER NOT NULL, image INTEGER NOT NULL,
         x INTEGER NOT NULL, y INTEGER NOT NULL, w INTEGER NOT NULL, h INTEGER NOT NULL,
-        s0 INTEGER NOT NULL, s1 INTEGER NOT NULL, done INTEGER NOT NULL,
+        s0 INTEGER NOT NULL, s1 INTEGER NOT NULL, done INTEGER NOT NULL, stored_at INTEGER,
         PRIMARY KEY (job_id, idx));
     CREATE TABLE counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
     INSERT INTO counters VALUES ('job_seq', 0);";
@@ -210,9 +213,23 @@ impl Db {
         ensure_one(n, id)
     }
 
-    pub fn mark_tile_done(&mut self, job: &str, tile: u32) -> Result<()> {
-        let n = self.conn.execute("UPDATE tiles SET done = 1 WHERE job_id = ?1 AND idx = ?2", params![job, tile])?;
-        ensure_one(n, job)
+    /// Marks a tile finished without waiting for the disk (`synchronous=NORMAL` for this
+    /// one commit): its record in the tile log is durable already, and `JobBook::open`
+    /// finds again a commit that a power loss took. Halves the flushes per tile.
+    pub fn mark_tile_done(&mut self, job: &str, tile: u32, stored: Stored) -> Result<()> {
+        self.conn.pragma_update(None, "synchronous", "NORMAL")?;
+        let n = set_tile_done(&self.conn, job, tile, stored);
+        self.conn.pragma_update(None, "synchronous", "FULL")?;
+        ensure_one(n?, job)
+    }
+
+    /// Marks tiles that `JobBook::open` recovered from a log finished, in one commit.
+    pub fn mark_tiles_recovered(&mut self, job: &str, tiles: &[(u32, Stored)]) -> Result<()> {
+        let tx = self.conn.transaction()?;
+        for &(tile, stored) in tiles {
+            ensure_one(set_tile_done(&tx, job, tile, stored)?, job)?;
+        }
+        Ok(tx.commit()?)
     }
 
     /// Records an assembled image, and the job done when `finished` is given, in one
@@ -274,9 +291,9 @@ impl Db {
             .collect::<Result<_, _>>()?;
         let mut images =
             self.conn.prepare("SELECT idx, settings, assembled FROM images WHERE job_id = ?1 ORDER BY idx")?;
-        let mut tiles = self
-            .conn
-            .prepare("SELECT idx, image, x, y, w, h, s0, s1, done FROM tiles WHERE job_id = ?1 ORDER BY idx")?;
+        let mut tiles = self.conn.prepare(
+            "SELECT idx, image, x, y, w, h, s0, s1, done, stored_at FROM tiles WHERE job_id = ?1 ORDER BY idx",
+        )?;
         let mut out = Vec::with_capacity(rows.len());
         for (mut rec, state) in rows {
             let id = rec.id.clone();
@@ -305,7 +322,11 @@ impl Db {
                         rect: Rect { x: r.get(2)?, y: r.get(3)?, width: r.get(4)?, height: r.get(5)? },
                         samples_start: r.get(6)?,
                         samples_end: r.get(7)?,
-                        done: r.get::<_, i64>(8)? != 0,
+                        stored: match (r.get::<_, i64>(8)? != 0, r.get::<_, Option<i64>>(9)?) {
+                            (false, _) => None,
+                            (true, None) => Some(Stored::File),
+                            (true, Some(at)) => Some(Stored::Log(at.max(0) as u64)),
+                        },
                     })
                 })?
                 .collect::<Result<_, _>>()
@@ -327,6 +348,15 @@ impl Db {
     pub fn integrity_check(&self) -> Result<String> {
         Ok(self.conn.query_row("PRAGMA integrity_check", [], |r| r.get(0))?)
     }
+}
+
+fn set_tile_done(conn: &Connection, job: &str, tile: u32, stored: Stored) -> Result<usize> {
+    let at = match stored {
+        Stored::Log(at) => Some(i64::try_from(at).context("a tile log offset past 2^63")?),
+        Stored::File => None,
+    };
+    let mut st = conn.prepare_cached("UPDATE tiles SET done = 1, stored_at = ?3 WHERE job_id = ?1 AND idx = ?2")?;
+    Ok(st.execute(params![job, tile, at])?)
 }
 
 fn ensure_one(n: usize, id: &str) -> Result<()> {
@@ -354,7 +384,7 @@ fn migrate(conn: &mut Connection) -> Result<()> {
             })?;
         if !has_jobs {
             let tx = conn.transaction()?;
-            tx.execute_batch(SCHEMA_V2)?;
+            tx.execute_batch(SCHEMA)?;
             tx.pragma_update(None, "user_version", SCHEMA_VERSION)?;
             tx.commit()?;
             return Ok(());
@@ -369,6 +399,13 @@ fn migrate(conn: &mut Connection) -> Result<()> {
         let tx = conn.transaction()?;
         migrate_v1_to_v2(&tx)?;
         tx.pragma_update(None, "user_version", 2)?;
+        tx.commit()?;
+        version = 2;
+    }
+    if version == 2 {
+        let tx = conn.transaction()?;
+        tx.execute_batch("ALTER TABLE tiles ADD COLUMN stored_at INTEGER;")?;
+        tx.pragma_update(None, "user_version", 3)?;
         tx.commit()?;
     }
     Ok(())
@@ -453,7 +490,7 @@ mod tests {
         assert_eq!(done.rec.images[0].tonemap.unwrap().gamma, Gamma::Power(2.2));
         assert_eq!(done.rec.images[1].tonemap, None);
         assert_eq!(jobs[1].assembled, vec![false, false]);
-        assert_eq!(jobs[1].tiles.iter().map(|t| t.done).collect::<Vec<_>>(), vec![true, false]);
+        assert_eq!(jobs[1].tiles.iter().map(|t| t.stored).collect::<Vec<_>>(), vec![Some(Stored::File), None]);
         drop(db);
         // Opening again changes nothing; numbering goes on after the old jobs.
         let mut db = Db::open(&path).unwrap();
@@ -478,7 +515,7 @@ mod tests {
             rect: Rect { x: 0, y: 0, width: 2, height: 2 },
             samples_start: 0,
             samples_end: 1,
-            done: false,
+            stored: None,
         }];
         let new = NewJob {
             created_unix: 5,
@@ -503,6 +540,18 @@ mod tests {
         db.conn.execute("UPDATE jobs SET state = 'lost' WHERE id = ?1", [&rec.id]).unwrap();
         let e = format!("{:#}", db.load_all().err().unwrap());
         assert!(e.contains("job `j1`") && e.contains("lost"), "{e}");
+    }
+
+    #[test]
+    fn a_finished_tile_keeps_its_place_in_the_log() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("t.sqlite");
+        let mut db = Db::open(&p).unwrap();
+        let rec = sample_job(&mut db);
+        db.mark_tile_done(&rec.id, 0, Stored::Log(1 << 40)).unwrap();
+        drop(db);
+        let tiles = &Db::open(&p).unwrap().load_all().unwrap()[0].tiles;
+        assert_eq!(tiles[0].stored, Some(Stored::Log(1 << 40)));
     }
 
     #[test]

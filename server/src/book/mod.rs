@@ -20,7 +20,8 @@ use tessera_common::rest::{ImageView, JobPage, JobView};
 use tessera_common::wire::{decode_pixels, TileAssignment, TileKey};
 
 use crate::files::{sha256_hex, DataDir};
-use crate::job::{ImageInfo, JobRecord, JobState, TileRecord};
+use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
+use crate::tile_log;
 use db::{Db, NewJob};
 use scheduler::{Completion, FailureOutcome, Job, Scheduler};
 
@@ -148,22 +149,23 @@ impl JobBook {
     /// files of assembled images unless `keep_tiles`, folders and bundles of no job), and
     /// returns the images that still need assembling.
     pub fn open(files: Arc<DataDir>, lease: Duration, keep_tiles: bool) -> Result<(JobBook, PendingAssembly)> {
-        let db = Db::open(&files.database_path())?;
+        let mut db = Db::open(&files.database_path())?;
         let mut sched = Scheduler::new(lease);
         let mut pending = Vec::new();
         let loaded = db.load_all().context("cannot load the jobs")?;
         let mut ids = std::collections::HashSet::new();
-        for job in loaded {
+        for mut job in loaded {
             let id = job.rec.id.clone();
+            if !job.rec.state.is_final() {
+                recover_tiles(&files, &mut db, &mut job)?;
+            }
             for (i, assembled) in job.assembled.iter().enumerate() {
-                let tiles = job.tiles.iter().filter(|t| t.image == i as u32);
+                let tiles: Vec<TileRecord> = job.tiles.iter().filter(|t| t.image == i as u32).copied().collect();
                 if *assembled {
                     if !keep_tiles {
-                        for t in tiles {
-                            files.remove_tile(&id, t.index)?;
-                        }
+                        files.remove_image_tiles(&id, i as u32, &tiles)?;
                     }
-                } else if !job.rec.state.is_final() && tiles.clone().all(|t| t.done) {
+                } else if !job.rec.state.is_final() && tiles.iter().all(|t| t.done()) {
                     pending.push((id.clone(), i as u32));
                 }
             }
@@ -259,9 +261,10 @@ impl JobBook {
     /// A worker's result for a tile: checked (the lease holder, the size, every value
     /// finite and ≥ 0), written durably, then committed.
     pub fn complete_tile(&self, worker: &str, job: &str, tile: u32, bytes: &[u8]) -> BookResult<TileOutcome> {
-        if self.lock().sched.check_result(worker, job, tile, bytes.len())? == Completion::AlreadyDone {
-            return Ok(TileOutcome::Duplicate);
-        }
+        let image = match self.lock().sched.check_result(worker, job, tile, bytes.len())? {
+            Completion::AlreadyDone => return Ok(TileOutcome::Duplicate),
+            Completion::Accept(t) => t.image,
+        };
         let px = decode_pixels(bytes).unwrap_or_default();
         let bad = px.iter().filter(|v| !(v.is_finite() && **v >= 0.0)).count();
         if bad > 0 {
@@ -269,7 +272,7 @@ impl JobBook {
             self.fail_tile(worker, job, tile, &refusal.to_string())?;
             return Err(refusal.into());
         }
-        self.files.write_tile(job, tile, bytes)?;
+        let stored = self.files.write_tile(job, image, tile, bytes)?;
         let mut inner = self.lock();
         // Things may have moved while the file was written (a cancel, a delete, a lease
         // that ran out and was taken by another worker).
@@ -285,8 +288,8 @@ impl JobBook {
                 return Err(r.into());
             }
         }
-        inner.db.mark_tile_done(job, tile)?;
-        Ok(TileOutcome::Stored { image_complete: inner.sched.apply_done(job, tile, worker) })
+        inner.db.mark_tile_done(job, tile, stored)?;
+        Ok(TileOutcome::Stored { image_complete: inner.sched.apply_done(job, tile, worker, stored) })
     }
 
     /// A worker could not render a tile it holds (or sent bad values for it). Returns
@@ -370,9 +373,7 @@ impl JobBook {
             (finishes, inner.sched.job(job).map(|j| j.image_tiles(image, false)).unwrap_or_default())
         };
         if !self.keep_tiles {
-            for t in tiles {
-                self.files.remove_tile(job, t.index)?;
-            }
+            self.files.remove_image_tiles(job, image, &tiles)?;
         }
         Ok(finishes)
     }
@@ -458,6 +459,35 @@ impl JobBook {
     }
 }
 
+/// Finds the finished tiles of an active job's unassembled images in their logs
+/// (`tile_log::recover`) and commits those whose commit was lost (a power loss after
+/// the acknowledgement); cuts torn records off the logs' ends.
+fn recover_tiles(files: &DataDir, db: &mut Db, job: &mut db::LoadedJob) -> Result<()> {
+    let id = job.rec.id.clone();
+    let mut recovered = Vec::new();
+    for (image, _) in job.assembled.iter().enumerate().filter(|(_, a)| !**a) {
+        let tiles = &job.tiles;
+        let committed = |tile: u32, at: u64| {
+            tiles.get(tile as usize).is_some_and(|t| t.stored == Some(Stored::Log(at)) && t.image == image as u32)
+        };
+        for f in tile_log::recover(&files.tile_log_path(&id, image as u32), committed)? {
+            let Some(t) = job.tiles.get_mut(f.tile as usize) else { continue };
+            // A second copy of a finished tile (two holders), or a record that is not
+            // this image's tile: the committed state stands.
+            if t.done() || t.image != image as u32 || f.len != t.result_bytes() {
+                continue;
+            }
+            t.stored = Some(Stored::Log(f.at));
+            recovered.push((f.tile, Stored::Log(f.at)));
+        }
+    }
+    if !recovered.is_empty() {
+        tracing::info!(job = %id, tiles = recovered.len(), "recovered finished tiles from the tile logs");
+        db.mark_tiles_recovered(&id, &recovered)?;
+    }
+    Ok(())
+}
+
 fn job_view(j: &Job, now: Instant) -> JobView {
     let images: Vec<ImageView> = j
         .rec
@@ -506,5 +536,58 @@ fn job_view(j: &Job, now: Instant) -> JobView {
         tiles_done: images.iter().map(|i| i.tiles_done).sum(),
         tiles_total: images.iter().map(|i| i.tiles_total).sum(),
         images,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tiles::plan_tiles;
+
+    fn book(dir: &std::path::Path) -> JobBook {
+        let files = Arc::new(DataDir::open(dir).unwrap());
+        JobBook::open(files, Duration::from_secs(30), false).unwrap().0
+    }
+
+    fn submission() -> Submission {
+        let images = vec![ImageInfo {
+            camera: 0,
+            camera_id: "c".into(),
+            image_name: "a.png".into(),
+            name: "a".into(),
+            width: 8,
+            height: 8,
+            num_samples: 1,
+            tonemap: None,
+        }];
+        let tiles = plan_tiles(&images, 4);
+        Submission { priority: 0, bundle: "b".into(), scene_path: "s.xml".into(), images, files: vec![], tiles }
+    }
+
+    #[test]
+    fn a_tile_in_the_log_whose_commit_was_lost_is_finished_after_a_restart() {
+        let d = tempfile::tempdir().unwrap();
+        let job = {
+            let book = book(d.path());
+            let job = book.submit(submission(), || Ok(())).unwrap().id;
+            let (w, _) = book.register("h".into(), 1);
+            let a = book.lease_next(&w).unwrap().unwrap();
+            let px = vec![0u8; 4 * 4 * 12];
+            assert!(matches!(book.complete_tile(&w, &job, a.tile, &px), Ok(TileOutcome::Stored { .. })));
+            // The next result reaches its log, and the power goes before its row commits.
+            let b = book.lease_next(&w).unwrap().unwrap();
+            book.files().write_tile(&job, 0, b.tile, &px).unwrap();
+            // And the one after is torn mid-append.
+            let log = book.files().tile_log_path(&job, 0);
+            let mut f = std::fs::OpenOptions::new().append(true).open(&log).unwrap();
+            std::io::Write::write_all(&mut f, b"TLG1\x02\0\0\0").unwrap();
+            job
+        };
+        let book = book(d.path());
+        let v = book.view(&job).unwrap();
+        assert_eq!((v.tiles_done, v.tiles_total), (2, 4), "{v:?}");
+        assert_eq!(std::fs::metadata(book.files().tile_log_path(&job, 0)).unwrap().len(), 2 * (16 + 4 * 4 * 12));
+        drop(book);
+        assert_eq!(self::book(d.path()).view(&job).unwrap().tiles_done, 2, "recovered once, committed");
     }
 }

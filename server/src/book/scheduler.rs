@@ -25,7 +25,7 @@ use tessera_common::rest::MAX_IMAGE_ERRORS;
 use tessera_common::wire::{TileAssignment, TileKey};
 
 use super::Refusal;
-use crate::job::{JobRecord, JobState, TileRecord};
+use crate::job::{JobRecord, JobState, Stored, TileRecord};
 
 /// A tile that fails on this many different workers fails its job: one bad worker should
 /// not sink a job, but a scene that cannot render should not retry forever.
@@ -167,7 +167,7 @@ impl Scheduler {
             let img = &mut images[t.image as usize];
             img.tiles_total += 1;
             img.work_total += t.work();
-            if t.done {
+            if t.done() {
                 img.tiles_done += 1;
                 img.work_done += t.work();
             }
@@ -176,11 +176,11 @@ impl Scheduler {
             img.assembled = a;
         }
         let active = !rec.state.is_final();
-        let queue = tiles.iter().filter(|t| active && !t.done).map(|t| t.index).collect();
+        let queue = tiles.iter().filter(|t| active && !t.done()).map(|t| t.index).collect();
         let tiles = tiles
             .into_iter()
             .map(|rec| Tile {
-                state: if rec.done { TileState::Done } else { TileState::Queued },
+                state: if rec.done() { TileState::Done } else { TileState::Queued },
                 rec,
                 last_holder: None,
                 failed_on: HashSet::new(),
@@ -332,7 +332,7 @@ impl Scheduler {
     }
 
     /// Marks a stored tile done. Returns the image index if that image is now complete.
-    pub fn apply_done(&mut self, job: &str, tile: u32, worker: &str) -> Option<u32> {
+    pub fn apply_done(&mut self, job: &str, tile: u32, worker: &str, stored: Stored) -> Option<u32> {
         if let Some(w) = self.workers.get_mut(worker) {
             w.tiles.remove(&TileKey { job_id: job.to_string(), tile });
         }
@@ -342,6 +342,7 @@ impl Scheduler {
             return None;
         }
         t.state = TileState::Done;
+        t.rec.stored = Some(stored);
         let img = &mut j.images[t.rec.image as usize];
         img.tiles_done += 1;
         img.work_done += t.rec.work();
@@ -601,7 +602,7 @@ mod tests {
                 rect: Rect { x: 0, y: i, width: 4, height: 1 },
                 samples_start: 0,
                 samples_end: 1,
-                done: false,
+                stored: None,
             })
             .collect();
         (rec, tiles)
@@ -653,7 +654,7 @@ mod tests {
         assert_eq!(again.tile, t.tile);
         assert!(matches!(s.check_result(&w1, "a", t.tile, 48), Err(Refusal::NotLeaseHolder { .. })));
         assert!(matches!(s.check_result(&w2, "a", t.tile, 48), Ok(Completion::Accept(_))));
-        assert_eq!(s.apply_done("a", t.tile, &w2), None);
+        assert_eq!(s.apply_done("a", t.tile, &w2, Stored::Log(0)), None);
         assert_eq!(s.check_result(&w2, "a", t.tile, 48), Ok(Completion::AlreadyDone));
         s.assert_invariants();
     }
@@ -668,7 +669,7 @@ mod tests {
         lease(&mut s, &w, t0).unwrap();
         s.expire(t0 + Duration::from_secs(2));
         assert!(matches!(s.check_result(&w, "a", 0, 48), Ok(Completion::Accept(_))));
-        assert_eq!(s.apply_done("a", 0, &w), Some(0));
+        assert_eq!(s.apply_done("a", 0, &w, Stored::Log(0)), Some(0));
         // The stale queue entry is skipped: nothing left to hand out.
         assert_eq!(s.pick(&w).unwrap(), None);
         s.assert_invariants();
@@ -761,7 +762,7 @@ mod tests {
         assert!(matches!(s.check_assembled("a", 0), Err(Refusal::ImageIncomplete { .. })));
         let t = lease(&mut s, &w, t0).unwrap();
         s.check_result(&w, "a", t.tile, 48).unwrap();
-        assert_eq!(s.apply_done("a", t.tile, &w), Some(0));
+        assert_eq!(s.apply_done("a", t.tile, &w, Stored::Log(0)), Some(0));
         assert_eq!(s.check_assembled("a", 0), Ok(true));
         s.apply_assembled("a", 0, true, t0, 2);
         assert_eq!(s.job("a").unwrap().rec.state, JobState::Done);
@@ -814,7 +815,7 @@ mod tests {
                     2 | 3 if !held.is_empty() => {
                         let (w, j, t) = held.swap_remove(next(held.len() as u64) as usize);
                         if let Ok(Completion::Accept(_)) = s.check_result(&w, &j, t, 48) {
-                            if let Some(img) = s.apply_done(&j, t, &w) {
+                            if let Some(img) = s.apply_done(&j, t, &w, Stored::Log(0)) {
                                 if let Ok(f) = s.check_assembled(&j, img) {
                                     s.apply_assembled(&j, img, f, now, 0);
                                 }
@@ -849,7 +850,7 @@ mod tests {
                     s.check_result(&w, &a.job_id, a.tile, 48),
                     Ok(Completion::Accept(s.job(&a.job_id).unwrap().tiles[a.tile as usize].rec))
                 );
-                if let Some(img) = s.apply_done(&a.job_id, a.tile, &w) {
+                if let Some(img) = s.apply_done(&a.job_id, a.tile, &w, Stored::Log(0)) {
                     let f = s.check_assembled(&a.job_id, img).unwrap();
                     s.apply_assembled(&a.job_id, img, f, now, 0);
                 }
@@ -862,7 +863,7 @@ mod tests {
             while let Some(p) = s.pick(&w).unwrap() {
                 let a = s.apply_lease(&p, &w, now);
                 s.check_result(&w, &a.job_id, a.tile, 48).unwrap();
-                if let Some(img) = s.apply_done(&a.job_id, a.tile, &w) {
+                if let Some(img) = s.apply_done(&a.job_id, a.tile, &w, Stored::Log(0)) {
                     let f = s.check_assembled(&a.job_id, img).unwrap();
                     s.apply_assembled(&a.job_id, img, f, now, 0);
                 }
