@@ -52,6 +52,11 @@ fn exit_if_orphaned(parent: Option<u32>) {
 const WORLD_CACHE: usize = 2;
 /// Back-off while the server cannot be reached.
 const RECONNECT_DELAY: Duration = Duration::from_millis(500);
+/// Tiles fetched beyond the one rendering: enough that an upload and a request for work
+/// (a few milliseconds each, with durable writes) hide behind small tiles' renders.
+const AHEAD: usize = 2;
+/// How often an idle render loop looks whether it should stop.
+const STOP_POLL: Duration = Duration::from_millis(100);
 
 #[derive(Clone)]
 struct Client {
@@ -248,37 +253,52 @@ impl Worker {
     }
 
     /// Renders tiles until the connection is lost or the server forgets us. A comms
-    /// thread talks to the server (requests the next tile while this one renders, uploads
-    /// results, heartbeats every tile held), so the CPU never waits for the network.
+    /// thread talks to the server (keeps `AHEAD` tiles fetched beyond the one rendering,
+    /// uploads results, heartbeats every tile held), so the CPU never waits for the
+    /// network: the render loop takes the next tile from a queue, not from the comms
+    /// thread, which may be in the middle of an upload.
     fn serve(&mut self, reg: &RegisterResponse) -> CallError {
-        let (tile_tx, tile_rx) = std::sync::mpsc::sync_channel::<Result<TileAssignment, CallError>>(0);
+        let (tile_tx, tile_rx) = std::sync::mpsc::sync_channel::<TileAssignment>(AHEAD);
         let (done_tx, done_rx) = std::sync::mpsc::channel::<(TileAssignment, Result<Vec<f32>>)>();
+        let failed = Arc::new(AtomicBool::new(false));
         let comms = Comms {
             client: self.client.clone(),
             worker: reg.worker_id.clone(),
             beat: Duration::from_millis((reg.lease_ms / 3).max(10)),
             parent: self.parent,
         };
-        let handle = std::thread::spawn(move || comms.run(tile_tx, done_rx));
-        let outcome = loop {
-            match tile_rx.recv() {
-                Ok(Ok(a)) => {
-                    let t0 = std::time::Instant::now();
-                    let result = self.render(&a);
-                    let render_ms = t0.elapsed().as_secs_f64() * 1e3;
-                    tracing::debug!(job = %a.job_id, tile = a.tile, render_ms, "rendered");
-                    if done_tx.send((a, result)).is_err() {
-                        break CallError::Other(anyhow!("the comms thread stopped"));
-                    }
-                }
-                Ok(Err(e)) => break e,
-                Err(_) => break CallError::Other(anyhow!("the comms thread stopped")),
+        let comms_failed = failed.clone();
+        let handle = std::thread::spawn(move || {
+            let r = comms.run(tile_tx, done_rx);
+            comms_failed.store(true, Ordering::Relaxed);
+            r
+        });
+        // Tiles still queued when the comms thread fails are dropped unrendered: the
+        // server hands them out again.
+        while !stopping() && !failed.load(Ordering::Relaxed) {
+            let a = match tile_rx.recv_timeout(STOP_POLL) {
+                Ok(a) => a,
+                Err(RecvTimeoutError::Timeout) => continue,
+                Err(RecvTimeoutError::Disconnected) => break,
+            };
+            let t0 = std::time::Instant::now();
+            let result = self.render(&a);
+            let render_ms = t0.elapsed().as_secs_f64() * 1e3;
+            tracing::debug!(job = %a.job_id, tile = a.tile, render_ms, "rendered");
+            if done_tx.send((a, result)).is_err() {
+                break;
             }
-        };
+        }
+        // The comms thread uploads what was rendered, then (when stopping) signs off,
+        // which hands the tiles still queued back to the server.
         drop(done_tx);
         drop(tile_rx);
-        let _ = handle.join();
-        outcome
+        match handle.join() {
+            Ok(Err(e)) => e,
+            Ok(Ok(())) if stopping() => CallError::Stopped,
+            Ok(Ok(())) => CallError::Other(anyhow!("the comms thread stopped")),
+            Err(_) => CallError::Other(anyhow!("the comms thread panicked")),
+        }
     }
 
     fn render(&mut self, a: &TileAssignment) -> Result<Vec<f32>> {
@@ -453,76 +473,61 @@ impl Comms {
         }
     }
 
-    /// Keeps one tile rendering and the next one fetched; uploads results as they come,
-    /// and heartbeats every tile it holds.
+    /// Keeps the render loop's queue full (`AHEAD` tiles beyond the one rendering);
+    /// uploads results as they come, and heartbeats every tile it holds. Ends when the
+    /// render loop does (after uploading what it rendered; signing off when stopping),
+    /// or with the error that ended the conversation.
     fn run(
         self,
-        tiles: SyncSender<Result<TileAssignment, CallError>>,
+        tiles: SyncSender<TileAssignment>,
         done: Receiver<(TileAssignment, Result<Vec<f32>>)>,
-    ) {
+    ) -> Result<(), CallError> {
         let key = |a: &TileAssignment| TileKey { job_id: a.job_id.clone(), tile: a.tile };
         let mut dropped = HashSet::new();
-        let step = (|| -> Result<(), CallError> {
-            let mut held: Vec<TileKey> = Vec::new();
-            let mut next: Option<TileAssignment> = None;
-            let mut rendering = false;
-            let mut last_beat = std::time::Instant::now();
-            loop {
-                if stopping() && !rendering {
-                    // The tile in hand is uploaded; the one fetched ahead (if any) goes
-                    // back to the queue with the sign-off.
-                    self.sign_off();
-                    return Err(CallError::Stopped);
-                }
-                let mut wait = self.beat;
-                if next.is_none() && !stopping() {
-                    match self.ask()? {
-                        Ok(a) => {
-                            held.push(key(&a));
-                            next = Some(a);
-                        }
-                        Err(retry) => wait = wait.min(retry),
-                    }
-                }
-                if !rendering {
-                    if let Some(a) = next.take() {
-                        if tiles.send(Ok(a)).is_err() {
-                            return Ok(());
-                        }
-                        rendering = true;
-                        continue;
-                    }
-                }
-                match done.recv_timeout(wait) {
-                    Ok((finished, result)) => {
-                        // Hand out the next tile before uploading this one: the render
-                        // threads should not wait for the network.
-                        rendering = false;
-                        if let Some(a) = next.take_if(|_| !stopping()) {
-                            if tiles.send(Ok(a)).is_err() {
-                                return Ok(());
-                            }
-                            rendering = true;
-                        }
-                        let k = key(&finished);
-                        held.retain(|h| *h != k);
-                        if dropped.remove(&k) {
-                            tracing::info!(job = %k.job_id, tile = k.tile, "tile dropped by the server");
-                        } else {
-                            self.report(&finished, result)?;
+        let mut held: Vec<TileKey> = Vec::new();
+        let mut last_beat = std::time::Instant::now();
+        loop {
+            let mut wait = self.beat;
+            // One rendering and AHEAD queued is as many as the queue can take.
+            while held.len() <= AHEAD && !stopping() {
+                match self.ask()? {
+                    Ok(a) => {
+                        held.push(key(&a));
+                        // A full queue is a render loop about to take from it; a closed
+                        // one has ended (stopping), and signing off hands this tile back.
+                        if tiles.send(a).is_err() {
+                            break;
                         }
                     }
-                    Err(RecvTimeoutError::Timeout) => {}
-                    Err(RecvTimeoutError::Disconnected) => return Ok(()),
-                }
-                if last_beat.elapsed() >= self.beat {
-                    self.heartbeat(&held, &mut dropped)?;
-                    last_beat = std::time::Instant::now();
+                    Err(retry) => {
+                        wait = wait.min(retry);
+                        break;
+                    }
                 }
             }
-        })();
-        if let Err(e) = step {
-            let _ = tiles.send(Err(e));
+            match done.recv_timeout(wait) {
+                Ok((finished, result)) => {
+                    let k = key(&finished);
+                    held.retain(|h| *h != k);
+                    if dropped.remove(&k) {
+                        tracing::info!(job = %k.job_id, tile = k.tile, "tile dropped by the server");
+                    } else {
+                        self.report(&finished, result)?;
+                    }
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => {
+                    // The render loop has ended and every result it sent is uploaded.
+                    if stopping() {
+                        self.sign_off();
+                    }
+                    return Ok(());
+                }
+            }
+            if last_beat.elapsed() >= self.beat {
+                self.heartbeat(&held, &mut dropped)?;
+                last_beat = std::time::Instant::now();
+            }
         }
     }
 }
