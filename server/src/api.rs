@@ -244,14 +244,43 @@ const LIST_FRESH: std::time::Duration = std::time::Duration::from_millis(250);
 /// Recent list pages by query, serialised, and the budget of list answers in flight.
 pub struct ListCache {
     pages: std::sync::Mutex<std::collections::HashMap<String, (std::time::Instant, Bytes)>>,
-    /// List answers being built or sent at once: the rest wait (costing nothing) so that
-    /// clients listing in a loop leave the cores to the workers' calls.
-    in_flight: tokio::sync::Semaphore,
+    /// List answers being built or sent at once: the rest wait (costing nothing, and
+    /// out of the runtime's queue) so that clients listing in a loop leave the cores
+    /// and the runtime's threads to the workers' calls.
+    in_flight: Arc<tokio::sync::Semaphore>,
 }
 
 impl Default for ListCache {
     fn default() -> Self {
-        ListCache { pages: Default::default(), in_flight: tokio::sync::Semaphore::new(2) }
+        ListCache { pages: Default::default(), in_flight: Arc::new(tokio::sync::Semaphore::new(2)) }
+    }
+}
+
+/// A response body that keeps a list permit until it has been handed to the socket (a
+/// handler returns long before its answer is written, and the writing is the cost).
+struct PermitBody {
+    bytes: Option<Bytes>,
+    len: u64,
+    _permit: tokio::sync::OwnedSemaphorePermit,
+}
+
+impl http_body::Body for PermitBody {
+    type Data = Bytes;
+    type Error = std::convert::Infallible;
+
+    fn poll_frame(
+        mut self: std::pin::Pin<&mut Self>,
+        _: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<http_body::Frame<Bytes>, Self::Error>>> {
+        std::task::Poll::Ready(self.bytes.take().map(|b| Ok(http_body::Frame::data(b))))
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.bytes.is_none()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        http_body::SizeHint::with_exact(self.len)
     }
 }
 
@@ -287,7 +316,7 @@ async fn list_jobs(State(st): State<Arc<AppState>>, Query(q): Query<ListQuery>) 
         return Err(ApiError::bad_request(format!("limit must be 1 to {MAX_PAGE}, got {limit}")));
     }
     let key = format!("{limit}|{}|{}", q.after.as_deref().unwrap_or(""), state.map_or("", JobState::as_str));
-    let _permit = st.lists.in_flight.acquire().await.map_err(ApiError::internal)?;
+    let permit = st.lists.in_flight.clone().acquire_owned().await.map_err(ApiError::internal)?;
     let page = match st.lists.get(&key) {
         Some(page) => page,
         None => {
@@ -297,7 +326,8 @@ async fn list_jobs(State(st): State<Arc<AppState>>, Query(q): Query<ListQuery>) 
             bytes
         }
     };
-    Ok(([(header::CONTENT_TYPE, "application/json")], page).into_response())
+    let body = PermitBody { len: page.len() as u64, bytes: Some(page), _permit: permit };
+    Ok(([(header::CONTENT_TYPE, "application/json")], axum::body::Body::new(body)).into_response())
 }
 
 async fn get_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
