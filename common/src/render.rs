@@ -77,7 +77,7 @@ pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples
 }
 
 /// Renders `rect` of camera `camera` for sample indices `samples` into RGB sample sums,
-/// row-major within the rectangle. Parallel over rows; no locks.
+/// row-major within the rectangle. Parallel over pixels; no locks.
 pub fn render_rect(world: &World, camera: usize, rect: Rect, samples: Range<u32>) -> (Vec<f32>, RenderStats) {
     let mut out = vec![0.0f32; rect.area() * 3];
     let stats = render_rect_into(world, camera, rect, samples, &mut out);
@@ -87,16 +87,16 @@ pub fn render_rect(world: &World, camera: usize, rect: Rect, samples: Range<u32>
 /// `render_rect` into `out` (`rect.area() * 3` values).
 pub fn render_rect_into(world: &World, camera: usize, rect: Rect, samples: Range<u32>, out: &mut [f32]) -> RenderStats {
     assert_eq!(out.len(), rect.area() * 3, "the buffer does not fit the rectangle");
+    // Parallel over pixels, not rows: a farm's tile is a few dozen rows, and a thread
+    // left alone with the last row of each would idle a tenth of the time.
+    let w = rect.width as usize;
     let rays: u64 = out
-        .par_chunks_mut(rect.width as usize * 3)
+        .par_chunks_mut(3)
         .enumerate()
-        .map(|(row, line)| {
+        .map(|(i, px)| {
             let mut tracer = Whitted::new(world);
-            let y = rect.y + row as u32;
-            for col in 0..rect.width {
-                let px = render_pixel(&mut tracer, camera, rect.x + col, y, samples.clone());
-                line[col as usize * 3..col as usize * 3 + 3].copy_from_slice(&px);
-            }
+            let (col, row) = ((i % w) as u32, (i / w) as u32);
+            px.copy_from_slice(&render_pixel(&mut tracer, camera, rect.x + col, rect.y + row, samples.clone()));
             tracer.rays
         })
         .sum();
