@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use tessera_common::compare::{diff_ldr, diff_picture, read_png, relative_mse};
-use tessera_common::envmap::EnvSampler;
 use tessera_common::output::finish_outputs;
+use tessera_common::scene::desc::EnvSampler;
 use tessera_common::scene::desc::{Gamma, TonemapDesc};
 use tessera_common::tonemap::tonemap_photographic;
 use tessera_common::HdrImage;
@@ -207,9 +207,9 @@ fn compare(image: &Path, reference: &Path, diff: Option<&Path>) -> Result<()> {
         );
         return Ok(());
     }
-    let a = read_png(image).map_err(anyhow::Error::msg)?;
-    let b = read_png(reference).map_err(anyhow::Error::msg)?;
-    let d = diff_ldr(&a, &b).map_err(anyhow::Error::msg)?;
+    let a = read_png(image)?;
+    let b = read_png(reference)?;
+    let d = diff_ldr(&a, &b)?;
     println!("{}: {d}", image.display());
     if let Some(p) = diff {
         diff_picture(&a, &b).write(p)?;

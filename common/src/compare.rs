@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use crate::image::{HdrImage, LdrImage};
+use crate::image::{HdrImage, ImageError, LdrImage};
 
 /// Differences between two 8-bit images of the same size.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -30,14 +30,24 @@ impl std::fmt::Display for LdrDiff {
     }
 }
 
-pub fn read_png(path: &Path) -> Result<LdrImage, String> {
-    let img = image::open(path).map_err(|e| format!("{}: {e}", path.display()))?.to_rgb8();
+/// Two images that cannot be compared pixel for pixel.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("sizes differ: {}x{} vs {}x{}", .a.0, .a.1, .b.0, .b.1)]
+pub struct SizeMismatch {
+    pub a: (u32, u32),
+    pub b: (u32, u32),
+}
+
+/// An 8-bit image file (PNG, or any format `image` reads), as RGB.
+pub fn read_png(path: &Path) -> Result<LdrImage, ImageError> {
+    let img =
+        image::open(path).map_err(|e| ImageError::Io { path: path.to_path_buf(), message: e.to_string() })?.to_rgb8();
     Ok(LdrImage { width: img.width(), height: img.height(), data: img.into_raw() })
 }
 
-pub fn diff_ldr(a: &LdrImage, b: &LdrImage) -> Result<LdrDiff, String> {
+pub fn diff_ldr(a: &LdrImage, b: &LdrImage) -> Result<LdrDiff, SizeMismatch> {
     if (a.width, a.height) != (b.width, b.height) {
-        return Err(format!("sizes differ: {}x{} vs {}x{}", a.width, a.height, b.width, b.height));
+        return Err(SizeMismatch { a: (a.width, a.height), b: (b.width, b.height) });
     }
     let mut sum = 0u64;
     let (mut w4, mut w8, mut max) = (0usize, 0usize, 0u8);

@@ -9,19 +9,7 @@ use std::f32::consts::PI;
 
 use crate::image::HdrImage;
 use crate::sampling::SampleRng;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub enum Mapping {
-    LatLong,
-    Probe,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub enum EnvSampler {
-    Uniform,
-    Cosine,
-    Importance,
-}
+use crate::scene::desc::{EnvSampler, Mapping};
 
 /// Lat-long: u = (1 + atan2(dx, −dz)/π)/2, v = acos(dy)/π.
 pub fn latlong_uv(d: Vec3A) -> Vec2 {

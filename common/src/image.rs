@@ -15,6 +15,12 @@ pub struct HdrImage {
 pub enum ImageError {
     #[error("{}: {message}", path.display())]
     Io { path: PathBuf, message: String },
+    #[error("cannot encode {format}: {message}")]
+    Encode { format: &'static str, message: String },
+}
+
+fn encode_err(format: &'static str) -> impl FnOnce(String) -> ImageError {
+    move |message| ImageError::Encode { format, message }
 }
 
 fn io_err(path: &Path, message: impl std::fmt::Display) -> ImageError {
@@ -32,7 +38,7 @@ impl HdrImage {
     }
 
     /// The image as EXR bytes: float RGB, ZIP (lossless).
-    pub fn encode_exr(&self) -> Result<Vec<u8>, String> {
+    pub fn encode_exr(&self) -> Result<Vec<u8>, ImageError> {
         use exr::prelude::*;
         let (w, h) = (self.width as usize, self.height as usize);
         let data = &self.data;
@@ -49,29 +55,29 @@ impl HdrImage {
             channels,
         );
         let mut out = std::io::Cursor::new(Vec::new());
-        Image::from_layer(layer).write().to_buffered(&mut out).map_err(|e| e.to_string())?;
+        Image::from_layer(layer).write().to_buffered(&mut out).map_err(|e| encode_err("EXR")(e.to_string()))?;
         Ok(out.into_inner())
     }
 
     pub fn write_exr(&self, path: &Path) -> Result<(), ImageError> {
-        let bytes = self.encode_exr().map_err(|e| io_err(path, format!("cannot write EXR: {e}")))?;
+        let bytes = self.encode_exr().map_err(|e| io_err(path, e))?;
         std::fs::write(path, bytes).map_err(|e| io_err(path, e))
     }
 
     /// The image as a Radiance RGBE (.hdr) file's bytes (negative values clamp to 0).
-    pub fn encode_hdr(&self) -> Result<Vec<u8>, String> {
+    pub fn encode_hdr(&self) -> Result<Vec<u8>, ImageError> {
         let px: Vec<image::Rgb<f32>> =
             self.data.chunks_exact(3).map(|c| image::Rgb([c[0].max(0.0), c[1].max(0.0), c[2].max(0.0)])).collect();
         let mut out = Vec::new();
         image::codecs::hdr::HdrEncoder::new(&mut out)
             .encode(&px, self.width as usize, self.height as usize)
-            .map_err(|e| e.to_string())?;
+            .map_err(|e| encode_err("Radiance HDR")(e.to_string()))?;
         Ok(out)
     }
 
     /// Writes a Radiance RGBE (.hdr) file.
     pub fn write_hdr(&self, path: &Path) -> Result<(), ImageError> {
-        let bytes = self.encode_hdr().map_err(|e| io_err(path, format!("cannot write HDR: {e}")))?;
+        let bytes = self.encode_hdr().map_err(|e| io_err(path, e))?;
         std::fs::write(path, bytes).map_err(|e| io_err(path, e))
     }
 
@@ -125,7 +131,7 @@ pub struct LdrImage {
 }
 
 impl LdrImage {
-    pub fn encode_png(&self) -> Result<Vec<u8>, String> {
+    pub fn encode_png(&self) -> Result<Vec<u8>, ImageError> {
         let mut out = Vec::new();
         // Fast deflate: the files are a little larger, the encode several times quicker, and
         // a whole render of a small scene is otherwise dominated by it. The Sub filter
@@ -137,7 +143,7 @@ impl LdrImage {
             image::codecs::png::FilterType::Sub,
         );
         image::ImageEncoder::write_image(enc, &self.data, self.width, self.height, image::ExtendedColorType::Rgb8)
-            .map_err(|e| e.to_string())?;
+            .map_err(|e| encode_err("PNG")(e.to_string()))?;
         Ok(out)
     }
 
@@ -148,7 +154,7 @@ impl LdrImage {
             b.extend_from_slice(&self.data);
             b
         } else {
-            self.encode_png().map_err(|e| io_err(path, format!("cannot encode PNG: {e}")))?
+            self.encode_png().map_err(|e| io_err(path, e))?
         };
         std::fs::write(path, bytes).map_err(|e| io_err(path, e))
     }

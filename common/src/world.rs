@@ -421,11 +421,11 @@ fn build_textures(desc: &SceneDesc, warnings: &mut Vec<String>) -> Result<Textur
         }
         if let (TextureSource::Image { path, .. }, true) = (&t.source, is_used) {
             if !image_of.contains_key(path.as_path()) {
-                let img = TexImage::load(path).map_err(|message| SceneError::Element {
+                let img = TexImage::load(path).map_err(|e| SceneError::Element {
                     file: desc.file.clone(),
                     line: t.line,
                     element: "TextureMap".into(),
-                    message,
+                    message: e.to_string(),
                 })?;
                 image_of.insert(path.as_path(), images.len() as u32);
                 images.push(img);

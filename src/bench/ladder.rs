@@ -201,7 +201,7 @@ pub fn reference(s: &SceneSetup, opts: &Options) -> Result<Reference> {
             let ldr = ldr_of(&hdr, &s.camera);
             return Ok(Reference { hdr: Some(hdr), ldr, what: format!("course image {}", p.display()) });
         }
-        let ldr = tessera_common::compare::read_png(p).map_err(anyhow::Error::msg)?;
+        let ldr = tessera_common::compare::read_png(p)?;
         return Ok(Reference { hdr: None, ldr, what: format!("course image {}", p.display()) });
     }
     let xml = std::fs::read(&s.scene.path).with_context(|| format!("cannot read {}", s.scene.path.display()))?;
@@ -232,7 +232,7 @@ pub fn errors(img: &HdrImage, cam: &CameraDesc, r: &Reference) -> Result<Errors>
     if (ldr.width, ldr.height) != (r.ldr.width, r.ldr.height) {
         bail!("the render is {}x{}, its reference {}x{}", ldr.width, ldr.height, r.ldr.width, r.ldr.height);
     }
-    let d = diff_ldr(&ldr, &r.ldr).map_err(anyhow::Error::msg)?;
+    let d = diff_ldr(&ldr, &r.ldr)?;
     Ok(Errors {
         hdr: r.hdr.as_ref().map(|h| hdr_errors(img, h)),
         psnr_db: psnr(&ldr, &r.ldr),

@@ -10,7 +10,6 @@ use obvhs::aabb::Aabb;
 
 use super::bvh8::{Bvh8, MeshBvh};
 use super::sphere::intersect_unit;
-use crate::texture::TexPoint;
 
 /// Triangle geometry with its BVH (which keeps its own copy of the vertices, in leaf order).
 #[derive(Debug)]
@@ -469,6 +468,28 @@ pub fn vertex_normals(positions: &[Vec3A], triangles: &[[u32; 3]]) -> Vec<Vec3A>
         }
     }
     n.iter().map(|v| v.normalize_or_zero()).collect()
+}
+
+/// Where a texture is looked up: the hit's texture coordinates, its position in the
+/// object's own space (for solid textures, which so stay on a moving or transformed
+/// object) and the surface's world-space derivatives along u and v (for normal and bump
+/// maps), with the shading normal they perturb.
+#[derive(Debug, Clone, Copy)]
+pub struct TexPoint {
+    pub uv: Vec2,
+    pub p: Vec3A,
+    pub dpdu: Vec3A,
+    pub dpdv: Vec3A,
+    /// Unit shading normal, on the side the geometry faces.
+    pub n: Vec3A,
+    /// The object-space unit normal carried to world space by the object's own
+    /// transformation (not normalised): the direction and scale of a bump map's
+    /// displacement, so that bumps keep their depth relative to the object however it
+    /// is scaled.
+    pub up: Vec3A,
+    /// Carries an object-space gradient (of a solid bump map) to world space: the inverse
+    /// transpose of the object's transformation.
+    pub gradient_to_world: Mat3A,
 }
 
 #[cfg(test)]

@@ -78,8 +78,8 @@ pub struct TonemapDesc {
 pub struct EnvLightDesc {
     pub path: PathBuf,
     pub line: usize,
-    pub mapping: crate::envmap::Mapping,
-    pub sampler: crate::envmap::EnvSampler,
+    pub mapping: Mapping,
+    pub sampler: EnvSampler,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -240,4 +240,19 @@ pub struct TextureDesc {
     pub bump_factor: f32,
     /// Colours are sRGB-like: raised to the power 2.2 before use.
     pub degamma: bool,
+}
+
+/// How an environment image is laid out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Mapping {
+    LatLong,
+    Probe,
+}
+
+/// How an environment light picks its sample directions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum EnvSampler {
+    Uniform,
+    Cosine,
+    Importance,
 }

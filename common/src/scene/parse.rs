@@ -10,7 +10,6 @@ use super::desc::*;
 use super::dom::{parse_document, Element};
 use super::error::SceneError;
 use super::ply::read_ply;
-use crate::envmap::{EnvSampler, Mapping};
 use textures::TextureTable;
 
 mod textures;

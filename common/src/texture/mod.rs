@@ -5,8 +5,9 @@
 pub mod perlin;
 pub mod texels;
 
-use glam::{Mat3A, Vec2, Vec3A};
+use glam::{Vec2, Vec3A};
 
+use crate::geometry::accel::TexPoint;
 use crate::material::Material;
 use crate::scene::desc::{DecalMode, Interpolation, NoiseConversion, TextureDesc, TextureSource, Wrap};
 pub use texels::TexImage;
@@ -25,28 +26,6 @@ pub struct Texture {
     inv_normalizer: f32,
     bump_factor: f32,
     degamma: bool,
-}
-
-/// Where a texture is looked up: the hit's texture coordinates, its position in the
-/// object's own space (for solid textures, which so stay on a moving or transformed
-/// object) and the surface's world-space derivatives along u and v (for normal and bump
-/// maps), with the shading normal they perturb.
-#[derive(Debug, Clone, Copy)]
-pub struct TexPoint {
-    pub uv: Vec2,
-    pub p: Vec3A,
-    pub dpdu: Vec3A,
-    pub dpdv: Vec3A,
-    /// Unit shading normal, on the side the geometry faces.
-    pub n: Vec3A,
-    /// The object-space unit normal carried to world space by the object's own
-    /// transformation (not normalised): the direction and scale of a bump map's
-    /// displacement, so that bumps keep their depth relative to the object however it
-    /// is scaled.
-    pub up: Vec3A,
-    /// Carries an object-space gradient (of a solid bump map) to world space: the inverse
-    /// transpose of the object's transformation.
-    pub gradient_to_world: Mat3A,
 }
 
 /// What the textures made of a surface point.
@@ -258,6 +237,7 @@ impl Textures {
 mod tests {
     use super::*;
     use crate::scene::desc::MaterialKind;
+    use glam::Mat3A;
 
     fn material() -> Material {
         Material {

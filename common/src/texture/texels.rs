@@ -6,7 +6,7 @@
 use glam::{Vec2, Vec3A};
 use std::path::Path;
 
-use crate::image::HdrImage;
+use crate::image::{HdrImage, ImageError};
 use crate::scene::desc::{Interpolation, Wrap};
 
 #[derive(Debug)]
@@ -24,14 +24,17 @@ pub struct TexImage {
 
 impl TexImage {
     /// Reads PNG, JPEG, EXR or HDR (by the file's extension).
-    pub fn load(path: &Path) -> Result<TexImage, String> {
+    pub fn load(path: &Path) -> Result<TexImage, ImageError> {
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
         if ext == "exr" || ext == "hdr" {
-            let img = HdrImage::read_hdr_file(path).map_err(|e| e.to_string())?;
+            let img = HdrImage::read_hdr_file(path)?;
             let texels = img.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
             return Ok(TexImage { width: img.width, height: img.height, texels: Texels::Hdr(texels) });
         }
-        let img = image::open(path).map_err(|e| format!("{}: cannot read the texture image: {e}", path.display()))?;
+        let img = image::open(path).map_err(|e| ImageError::Io {
+            path: path.to_path_buf(),
+            message: format!("cannot read the texture image: {e}"),
+        })?;
         let rgb = img.into_rgb8();
         let (width, height) = rgb.dimensions();
         let texels = rgb.pixels().map(|p| p.0).collect();
