@@ -130,13 +130,17 @@ fn list_calls_over_2000_jobs_beside_a_worker() {
 fn two_hundred_pollers_while_a_job_renders() {
     let tmp = tempfile::tempdir().unwrap();
     let ball = tmp.path().join("ball.xml");
-    let xml = scene(320, 240, 768);
+    // Long enough (about 6 s alone here) that starting 200 clients is not the figure.
+    let xml = scene(320, 240, 2048);
     std::fs::write(&ball, &xml).unwrap();
     let direct = tmp.path().join("direct");
     tessera(&["render", ball.to_str().unwrap(), "--out", direct.to_str().unwrap(), "--exr"]);
     let server = Server::start(&tmp.path().join("data"), 2, &[]);
     let url = server.url.clone();
-    let render = |pollers: usize| -> (f64, Vec<f64>) {
+    let server_pid = server.child.id();
+    // (render seconds, server CPU seconds, this process's CPU seconds, poll latencies)
+    let render = |pollers: usize| -> (f64, f64, f64, Vec<f64>) {
+        let (server_cpu, own_cpu) = (cpu_seconds(server_pid), cpu_seconds(std::process::id()));
         let job = submit(&url, &xml, &[]);
         let done = Arc::new(AtomicBool::new(false));
         let lat = Mutex::new(Vec::new());
@@ -164,21 +168,24 @@ fn two_hundred_pollers_while_a_job_renders() {
             done.store(true, Ordering::Relaxed);
         });
         let secs = t0.elapsed().as_secs_f64();
+        let server_cpu = cpu_seconds(server_pid) - server_cpu;
+        let own_cpu = cpu_seconds(std::process::id()) - own_cpu;
         let (code, exr) = server.get(&format!("/api/v1/jobs/{job}/images/ball.exr"));
         assert_eq!(code, 200);
         assert!(exr == std::fs::read(direct.join("ball.exr")).unwrap(), "polling changed the image");
         let mut l = lat.into_inner().unwrap();
         l.sort_by(f64::total_cmp);
-        (secs, l)
+        (secs, server_cpu, own_cpu, l)
     };
     render(0); // the workers build the scene once
-    let (alone, _) = render(0);
-    let (polled, lat) = render(200);
-    let (alone2, _) = render(0);
+    let (alone, quiet_cpu, _, _) = render(0);
+    let (polled, busy_cpu, pollers_cpu, lat) = render(200);
+    let (alone2, _, _, _) = render(0);
     let base = (alone + alone2) / 2.0;
     eprintln!(
         "load: render {base:.2} s alone ({alone:.2}, {alone2:.2}), {polled:.2} s beside 200 pollers ({:.3}); \
-         {} polls, p50 {:.1} ms, p99 {:.1} ms",
+         {} polls, p50 {:.1} ms, p99 {:.1} ms; server CPU {quiet_cpu:.2} s alone, {busy_cpu:.2} s polled; \
+         the pollers' own CPU {pollers_cpu:.2} s",
         polled / base,
         lat.len(),
         percentile(&lat, 0.5),

@@ -9,7 +9,7 @@ mod support;
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 use support::*;
 use ureq::unversioned::multipart::{Form, Part};
@@ -61,18 +61,6 @@ fn assert_same(direct: &Path, server: &Server, job: &str, names: &[&str]) {
 }
 
 /// A worker whose debug log (one "rendered" line a tile) goes to `log`.
-fn start_worker(url: &str, cache: &Path, log: &Path) -> Child {
-    let f = std::fs::OpenOptions::new().create(true).append(true).open(log).unwrap();
-    Command::new(bin("tessera-worker"))
-        .args(["--server", url, "--threads", "1", "--cache"])
-        .arg(cache)
-        .env("RUST_LOG", "tessera_worker=debug")
-        .env("NO_COLOR", "1")
-        .stderr(Stdio::from(f))
-        .spawn()
-        .expect("start tessera-worker")
-}
-
 fn rendered_tiles(logs: &[PathBuf]) -> usize {
     logs.iter()
         .map(|l| std::fs::read_to_string(l).unwrap_or_default().lines().filter(|l| l.contains(" rendered")).count())
@@ -108,7 +96,7 @@ fn workers_killed_every_two_seconds_ten_times_lose_nothing() {
     let total = server.json(&format!("/api/v1/jobs/{job}"))["tiles_total"].as_u64().unwrap() as usize;
     let cache = tmp.path().join("cache");
     let logs: Vec<PathBuf> = (0..2).map(|k| tmp.path().join(format!("w{k}.log"))).collect();
-    let mut workers: Vec<Child> = logs.iter().map(|l| start_worker(&server.url, &cache, l)).collect();
+    let mut workers: Vec<Child> = logs.iter().map(|l| start_worker(&server.url, &cache, Some(l))).collect();
     let direct = tmp.path().join("direct");
     // The direct render runs beside the farm (it is the reference, and it takes a while).
     let reference = {
@@ -123,7 +111,7 @@ fn workers_killed_every_two_seconds_ten_times_lose_nothing() {
         let k = kills % 2;
         workers[k].kill().unwrap();
         workers[k].wait().unwrap();
-        workers[k] = start_worker(&server.url, &cache, &logs[k]);
+        workers[k] = start_worker(&server.url, &cache, Some(&logs[k]));
         kills += 1;
     }
     server.wait_state(&job, "done", Duration::from_secs(300));
@@ -184,7 +172,7 @@ fn the_server_killed_ten_times_at_random_moments_loses_nothing() {
     let main_job = submit(&server, &scene);
     let cache = tmp.path().join("cache");
     let logs: Vec<PathBuf> = (0..2).map(|k| tmp.path().join(format!("w{k}.log"))).collect();
-    let mut workers: Vec<Child> = logs.iter().map(|l| start_worker(&url, &cache, l)).collect();
+    let mut workers: Vec<Child> = logs.iter().map(|l| start_worker(&url, &cache, Some(l))).collect();
     let big = vec![0x5au8; 40 << 20];
     let mut accepted = vec![main_job.clone()];
     let mut done_before = 0;
@@ -253,7 +241,7 @@ fn a_server_stopped_for_30_s_renders_nothing_twice() {
     let total = server.json(&format!("/api/v1/jobs/{job}"))["tiles_total"].as_u64().unwrap() as usize;
     let cache = tmp.path().join("cache");
     let logs: Vec<PathBuf> = (0..2).map(|k| tmp.path().join(format!("w{k}.log"))).collect();
-    let mut workers: Vec<Child> = logs.iter().map(|l| start_worker(&server.url, &cache, l)).collect();
+    let mut workers: Vec<Child> = logs.iter().map(|l| start_worker(&server.url, &cache, Some(l))).collect();
     let start = Instant::now();
     while server.json(&format!("/api/v1/jobs/{job}"))["tiles_done"].as_u64().unwrap() < 4 {
         assert!(start.elapsed() < Duration::from_secs(60));
@@ -286,7 +274,7 @@ fn a_server_stopped_for_30_s_renders_nothing_twice() {
     // Nothing is leased any more: a new worker gets the handed-back tiles at once.
     let v = server.json(&format!("/api/v1/jobs/{second}"));
     assert_ne!(v["state"], "done");
-    let mut late = start_worker(&server.url, &cache, &tmp.path().join("late.log"));
+    let mut late = start_worker(&server.url, &cache, Some(&tmp.path().join("late.log")));
     server.wait_state(&second, "done", Duration::from_secs(120));
     assert_same(&direct, &server, &second, &IMAGES);
     let _ = late.kill();

@@ -188,6 +188,33 @@ pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
+/// A `tessera-worker` of one thread on `url`, caching bundles in `cache`. With `log`, it
+/// logs each rendered tile there (the reliability tests count them); otherwise errors
+/// only.
+pub fn start_worker(url: &str, cache: &Path, log: Option<&Path>) -> Child {
+    let mut cmd = Command::new(bin("tessera-worker"));
+    cmd.args(["--server", url, "--threads", "1", "--cache"]).arg(cache);
+    match log {
+        Some(log) => {
+            let f = std::fs::OpenOptions::new().create(true).append(true).open(log).unwrap();
+            cmd.env("RUST_LOG", "tessera_worker=debug").env("NO_COLOR", "1").stderr(Stdio::from(f));
+        }
+        None => {
+            cmd.env("RUST_LOG", "error");
+        }
+    }
+    cmd.spawn().expect("start tessera-worker")
+}
+
+/// CPU seconds (user + system) a process has used so far: `/proc/{pid}/stat`, with
+/// Linux's clock tick of 100 Hz.
+pub fn cpu_seconds(pid: u32) -> f64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // The command name may hold spaces; the fields after it do not.
+    let f: Vec<&str> = s.rsplit(')').next().unwrap().split_whitespace().collect();
+    (f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap()) / 100.0
+}
+
 /// A process's peak resident memory (`VmHWM`), in bytes.
 pub fn vm_hwm(pid: u32) -> u64 {
     let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
