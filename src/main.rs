@@ -124,6 +124,13 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    // `tessera submit ... | head -1` closes stdout early: end quietly, as a Unix tool
+    // does, rather than panic in `println!` (Rust ignores SIGPIPE by default).
+    // SAFETY: restoring a signal's default action before any thread starts.
+    #[cfg(unix)]
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)

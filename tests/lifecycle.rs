@@ -270,6 +270,7 @@ fn delete_cancels_then_removes_and_the_list_pages() {
     // reads only after writing it all would see the closed connection, not the 413.)
     let w = register(&server);
     let mut conn = std::net::TcpStream::connect(server.url.trim_start_matches("http://")).unwrap();
+    conn.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
     let head = format!(
         "POST /api/v1/workers/{w}/heartbeat HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\n\
          Content-Length: {}\r\n\r\n",

@@ -394,7 +394,7 @@ async fn get_image(
         let (st2, job) = (st.clone(), id.clone());
         match blocking(move || st2.previews.render(st2.files(), &job, index, &info, &done_tiles, png)).await? {
             Ok(bytes) => bytes,
-            // The image may have been assembled meanwhile (its tile files go then).
+            // The image may have been assembled meanwhile (its tile log goes then).
             Err(e) => match st.book.image(&id, stem)? {
                 Some(now) if now.assembled => read_output().await?,
                 _ => return Err(e.into()),

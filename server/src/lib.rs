@@ -76,7 +76,7 @@ pub struct Config {
     /// Remove jobs this many days after they ended (0: keep them until deleted).
     #[arg(long, env = "TESSERA_KEEP_DAYS", default_value_t = 0.0)]
     pub keep_days: f64,
-    /// Keep the tile files of assembled images (for debugging); by default they are
+    /// Keep the tile logs of assembled images (for debugging); by default they are
     /// removed once the image's outputs are on disk.
     #[arg(long, env = "TESSERA_KEEP_TILES")]
     pub keep_tiles: bool,
