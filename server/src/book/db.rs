@@ -1,6 +1,8 @@
 //! The job book's SQLite database: its schema and versions, its own row types, and one
 //! function per write the book makes. WAL with `synchronous=FULL`: a commit is on disk
-//! when it returns, which is what lets the book acknowledge after committing.
+//! when it returns, which is what lets the book acknowledge after committing. The one
+//! exception is a finished tile's row (`mark_tile_done`), whose tile log record is the
+//! durable copy.
 //!
 //! Schema versions (`PRAGMA user_version`):
 //! - 1 (the first, `user_version` 0): `jobs` with the images as a JSON column in the
