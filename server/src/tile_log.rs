@@ -11,7 +11,7 @@
 //! A record: the magic `TLG1`, the tile index, the payload's length and its CRC-32 (each
 //! a little-endian u32), then the payload.
 
-use anyhow::{ensure, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use std::collections::HashMap;
 use std::fs::File;
 use std::io::{Seek, SeekFrom, Write};
@@ -23,6 +23,38 @@ const MAGIC: [u8; 4] = *b"TLG1";
 const HEADER: usize = 16;
 /// Logs kept open for appending; more are opened again when needed.
 const OPEN_LOGS: usize = 64;
+
+/// A record's header, as written before its payload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Header {
+    tile: u32,
+    len: u32,
+    crc: u32,
+}
+
+impl Header {
+    fn encode(&self) -> [u8; HEADER] {
+        let mut b = [0u8; HEADER];
+        b[..4].copy_from_slice(&MAGIC);
+        b[4..8].copy_from_slice(&self.tile.to_le_bytes());
+        b[8..12].copy_from_slice(&self.len.to_le_bytes());
+        b[12..].copy_from_slice(&self.crc.to_le_bytes());
+        b
+    }
+
+    /// `None` when the bytes do not start with the magic (not a record).
+    fn decode(b: &[u8; HEADER]) -> Option<Header> {
+        let word = |i: usize| u32::from_le_bytes(b[i..i + 4].try_into().expect("4 bytes"));
+        (b[..4] == MAGIC).then(|| Header { tile: word(4), len: word(8), crc: word(12) })
+    }
+
+    /// Reads the header at `at`.
+    fn read(file: &File, at: u64) -> std::io::Result<Option<Header>> {
+        let mut b = [0u8; HEADER];
+        file.read_exact_at(&mut b, at)?;
+        Ok(Header::decode(&b))
+    }
+}
 
 /// The open logs, one lock each, so that tiles of different images append in parallel.
 #[derive(Default)]
@@ -38,11 +70,7 @@ impl TileLogs {
         let log = self.handle(path)?;
         let mut f = log.lock().unwrap_or_else(|e| e.into_inner());
         let at = f.seek(SeekFrom::End(0)).with_context(|| format!("cannot seek in {}", path.display()))?;
-        let mut header = [0u8; HEADER];
-        header[..4].copy_from_slice(&MAGIC);
-        header[4..8].copy_from_slice(&tile.to_le_bytes());
-        header[8..12].copy_from_slice(&len.to_le_bytes());
-        header[12..].copy_from_slice(&crc32fast::hash(payload).to_le_bytes());
+        let header = Header { tile, len, crc: crc32fast::hash(payload) }.encode();
         f.write_all(&header)
             .and_then(|()| f.write_all(payload))
             .and_then(|()| f.sync_data())
@@ -112,19 +140,19 @@ pub fn recover(path: &Path, committed: impl Fn(u32, u64) -> bool) -> Result<Vec<
     let mut found = Vec::new();
     let mut at = 0u64;
     while at + HEADER as u64 <= size {
-        let mut header = [0u8; HEADER];
-        file.read_exact_at(&mut header, at).with_context(|| format!("cannot read {}", path.display()))?;
-        let word = |i: usize| u32::from_le_bytes(header[i..i + 4].try_into().expect("4 bytes"));
-        let (tile, len) = (word(4), word(8) as usize);
+        let Some(h) = Header::read(&file, at).with_context(|| format!("cannot read {}", path.display()))? else {
+            break;
+        };
+        let (tile, len) = (h.tile, h.len as usize);
         let end = at + (HEADER + len) as u64;
-        if header[..4] != MAGIC || end > size {
+        if end > size {
             break;
         }
         if !committed(tile, at) {
             let mut payload = vec![0u8; len];
             file.read_exact_at(&mut payload, at + HEADER as u64)
                 .with_context(|| format!("cannot read {}", path.display()))?;
-            if crc32fast::hash(&payload) != word(12) {
+            if crc32fast::hash(&payload) != h.crc {
                 // Damaged in place (its length is still known): passed over.
                 tracing::warn!(log = %path.display(), tile, at, "a tile record fails its checksum; rendering it again");
                 at = end;
@@ -157,17 +185,13 @@ impl TileLogReader {
     /// that is not that (a wrong offset, a damaged disk) is an error naming the tile.
     pub fn read(&self, at: u64, tile: u32, len: usize) -> Result<Vec<u8>> {
         let what = || format!("tile {tile} in {} (at byte {at})", self.path.display());
-        let mut header = [0u8; HEADER];
-        self.file.read_exact_at(&mut header, at).with_context(|| format!("cannot read {}", what()))?;
-        let word = |i: usize| u32::from_le_bytes(header[i..i + 4].try_into().expect("4 bytes"));
-        ensure!(
-            header[..4] == MAGIC && word(4) == tile && word(8) as usize == len,
-            "{} is not that tile's record of {len} bytes",
-            what()
-        );
+        let h = Header::read(&self.file, at).with_context(|| format!("cannot read {}", what()))?;
+        let Some(h) = h.filter(|h| h.tile == tile && h.len as usize == len) else {
+            bail!("{} is not that tile's record of {len} bytes", what())
+        };
         let mut payload = vec![0u8; len];
         self.file.read_exact_at(&mut payload, at + HEADER as u64).with_context(|| format!("cannot read {}", what()))?;
-        ensure!(crc32fast::hash(&payload) == word(12), "{} fails its checksum", what());
+        ensure!(crc32fast::hash(&payload) == h.crc, "{} fails its checksum", what());
         Ok(payload)
     }
 }
