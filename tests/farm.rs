@@ -32,12 +32,12 @@ fn submit(server: &Server, scene: &Path, tile_size: Option<u32>) -> String {
     if let Some(t) = tile_size {
         args.extend(["--tile-size".into(), t.to_string()]);
     }
-    let out = tessera(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let out = server.tessera(&args.iter().map(String::as_str).collect::<Vec<_>>());
     out.lines().next().unwrap().trim().to_string()
 }
 
 fn fetch(server: &Server, job: &str, out: &Path) {
-    tessera(&["fetch", job, "--out", out.to_str().unwrap(), "--server", &server.url]);
+    server.tessera(&["fetch", job, "--out", out.to_str().unwrap(), "--server", &server.url]);
 }
 
 #[test]
@@ -120,7 +120,10 @@ fn killed_worker_and_restarted_server_lose_nothing() {
     let cache = tmp.path().join("cache");
     let data = tmp.path().join("data");
     let listen = format!("127.0.0.1:{}", free_port());
-    let args = ["--lease-ms", "600", "--tile-size", "32"];
+    // With tokens on: the workers and the client present theirs across the restart.
+    const WORKERS: &str = "farm-worker-token-0123";
+    let args =
+        ["--lease-ms", "600", "--tile-size", "32", "--admin-token", "farm-admin-token-0123", "--worker-token", WORKERS];
     // A fixed port, so that the same worker finds the restarted server.
     let server = Server::start_at(&data, &listen, 0, &args);
     let job = submit(&server, &scene, None);
@@ -128,8 +131,8 @@ fn killed_worker_and_restarted_server_lose_nothing() {
     assert!(total > 20, "the test needs many tiles, got {total}");
 
     // Two workers; kill one in the middle of its work.
-    let mut w1 = start_worker(&server.url, &cache, None);
-    let mut w2 = start_worker(&server.url, &cache, None);
+    let mut w1 = start_worker_with(&server.url, &cache, None, Some(WORKERS));
+    let mut w2 = start_worker_with(&server.url, &cache, None, Some(WORKERS));
     wait_for_tiles(&server, &job, 4);
     // Before completion: a preview of the tiles done so far, tone-mapped as a whole.
     let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/showcase_front.png?preview=1"));

@@ -65,17 +65,8 @@ fn delete(server: &Server, path: &str) -> (u16, Value) {
     (code, serde_json::from_slice(&b).unwrap_or(Value::Null))
 }
 
-fn register(server: &Server) -> String {
-    let (code, v) = post_json(server, "/api/v1/workers", json!({ "hostname": "test", "threads": 1 }));
-    assert_eq!(code, 200, "{v}");
-    v["worker_id"].as_str().unwrap().to_string()
-}
-
-fn lease(server: &Server, worker: &str) -> Value {
-    let (code, v) = post_json(server, &format!("/api/v1/workers/{worker}/work"), json!(null));
-    assert_eq!(code, 200, "{v}");
-    assert_eq!(v["kind"], "tile", "{v}");
-    v
+fn register(server: &Server) -> FakeWorker {
+    FakeWorker::register(&server.url, None)
 }
 
 fn pixels(n: usize, value: f32) -> Vec<u8> {
@@ -87,39 +78,38 @@ fn results_are_taken_only_from_the_lease_holder_and_only_when_sound() {
     let tmp = tempfile::tempdir().unwrap();
     let server = Server::start(&tmp.path().join("data"), 0, &[]);
     let job = submit_ok(&server, &sphere_xml(32, 32, 1), Some(16));
-    let tile_path = |w: &str, t: u64| format!("/api/v1/workers/{w}/jobs/{job}/tiles/{t}");
     let good = pixels(16 * 16, 0.5);
 
     // Unregistered workers: 401, nothing stored.
-    let (code, v) = put_bytes(&server, &tile_path("w1-forged", 0), &good);
-    assert_eq!((code, v["error"]["code"].as_str()), (401, Some("unknown_worker")), "{v}");
+    let (code, v) = put_bytes(&server, &format!("/api/v1/workers/w1-forged/jobs/{job}/tiles/0"), &good);
+    assert_eq!((code, v["error"]["code"].as_str()), (401, Some("unauthorized")), "{v}");
     // A registered worker that was never handed the tile: 409.
     let thief = register(&server);
-    let (code, v) = put_bytes(&server, &tile_path(&thief, 0), &good);
+    let (code, v) = thief.hand_in(&job, 0, &good);
     assert_eq!((code, v["error"]["code"].as_str()), (409, Some("not_lease_holder")), "{v}");
-    let (code, v) = post_json(&server, &format!("{}/failure", tile_path(&thief, 0)), json!({ "error": "x" }));
+    let (code, v) = thief.post(&format!("/jobs/{job}/tiles/0/failure"), json!({ "error": "x" }));
     assert_eq!(code, 409, "a failure report for someone else's tile: {v}");
 
     // The holder: a wrong size is 422; NaN, inf or a negative value is 422 and the tile
     // goes back to the queue.
     let holder = register(&server);
-    let a = lease(&server, &holder);
+    let a = holder.lease();
     let t = a["tile"].as_u64().unwrap();
-    let (code, v) = put_bytes(&server, &tile_path(&holder, t), &good[..good.len() - 4]);
+    let (code, v) = holder.hand_in(&job, t, &good[..good.len() - 4]);
     assert_eq!((code, v["error"]["code"].as_str()), (422, Some("wrong_size")), "{v}");
     for bad in [f32::NAN, f32::INFINITY, -1e30] {
         let mut px = good.clone();
         px[40..44].copy_from_slice(&bad.to_le_bytes());
-        let (code, v) = put_bytes(&server, &tile_path(&holder, t), &px);
+        let (code, v) = holder.hand_in(&job, t, &px);
         assert_eq!((code, v["error"]["code"].as_str()), (422, Some("bad_values")), "{bad}: {v}");
         // Refused values put the tile back in the queue: lease it again.
         if bad != -1e30 {
-            assert_eq!(lease(&server, &holder)["tile"].as_u64(), Some(t));
+            assert_eq!(holder.lease()["tile"].as_u64(), Some(t));
         }
     }
     // Three refused results keep that worker off the job.
-    let (code, v) = post_json(&server, &format!("/api/v1/workers/{holder}/work"), json!(null));
-    assert_eq!((code, v["kind"].as_str()), (200, Some("idle")), "kept off the job: {v}");
+    let v = holder.ask();
+    assert_eq!(v["kind"].as_str(), Some("idle"), "kept off the job: {v}");
     let view = server.json(&format!("/api/v1/jobs/{job}"));
     assert_eq!(view["tiles_done"], 0, "{view}");
     assert!(view["images"][0]["errors"].as_array().unwrap().len() >= 3, "{view}");
@@ -142,7 +132,7 @@ fn results_are_taken_only_from_the_lease_holder_and_only_when_sound() {
     assert_eq!(code, 200);
     assert!(exr == std::fs::read(direct.join("ball.exr")).unwrap(), "the farm's EXR differs from tessera render");
     // A duplicate from the old holder of a done tile changes nothing.
-    let (code, _) = put_bytes(&server, &tile_path(&thief, 0), &pixels(16 * 16, 9.0));
+    let (code, _) = thief.hand_in(&job, 0, &pixels(16 * 16, 9.0));
     assert!(code == 200 || code == 409, "{code}");
     let (_, again) = server.get(&format!("/api/v1/jobs/{job}/images/ball.exr"));
     assert!(again == exr);
@@ -272,8 +262,10 @@ fn delete_cancels_then_removes_and_the_list_pages() {
     let mut conn = std::net::TcpStream::connect(server.url.trim_start_matches("http://")).unwrap();
     conn.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
     let head = format!(
-        "POST /api/v1/workers/{w}/heartbeat HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\n\
-         Content-Length: {}\r\n\r\n",
+        "POST /api/v1/workers/{}/heartbeat HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n\
+         Authorization: {}\r\nContent-Length: {}\r\n\r\n",
+        w.id,
+        w.bearer(),
         2 << 20
     );
     let mut writer = conn.try_clone().unwrap();
@@ -314,7 +306,7 @@ fn a_cancel_survives_a_restart_and_old_jobs_are_retired() {
     let cancelled = submit_ok(&server, &sphere_xml(64, 64, 16), Some(16));
     // Lease a tile so the job is running, then cancel it.
     let w = register(&server);
-    lease(&server, &w);
+    w.lease();
     let (code, v) = post_json(&server, &format!("/api/v1/jobs/{cancelled}/cancel"), json!(null));
     assert_eq!((code, v["state"].as_str()), (200, Some("cancelled")), "{v}");
     let (code, _) = post_json(&server, &format!("/api/v1/jobs/{cancelled}/cancel"), json!(null));

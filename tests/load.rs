@@ -5,7 +5,7 @@
 
 mod support;
 
-use serde_json::{json, Value};
+use serde_json::Value;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -39,19 +39,14 @@ fn submit(url: &str, xml: &str, fields: &[(&str, &str)]) -> String {
 }
 
 /// Hands in `n` tiles as a worker would (leasing each, sending valid pixels); tiles/s.
-fn hand_in(url: &str, worker: &str, n: usize) -> f64 {
-    let a = agent();
+fn hand_in(worker: &FakeWorker, n: usize) -> f64 {
     let t0 = Instant::now();
     for _ in 0..n {
-        let (code, b) = http(a.post(&format!("{url}/api/v1/workers/{worker}/work")).send_empty());
-        assert_eq!(code, 200);
-        let t: Value = serde_json::from_slice(&b).unwrap();
-        assert_eq!(t["kind"], "tile", "{t}");
+        let t = worker.lease();
         let px = (t["rect"]["width"].as_u64().unwrap() * t["rect"]["height"].as_u64().unwrap() * 3) as usize;
         let body: Vec<u8> = std::iter::repeat_n(0.5f32.to_le_bytes(), px).flatten().collect();
-        let path = format!("{url}/api/v1/workers/{worker}/jobs/{}/tiles/{}", t["job_id"].as_str().unwrap(), t["tile"]);
-        let (code, b) = http(a.put(&path).send(&body[..]));
-        assert_eq!(code, 200, "{}", String::from_utf8_lossy(&b));
+        let (code, v) = worker.hand_in(t["job_id"].as_str().unwrap(), t["tile"].as_u64().unwrap(), &body);
+        assert_eq!(code, 200, "{v}");
     }
     n as f64 / t0.elapsed().as_secs_f64()
 }
@@ -80,13 +75,10 @@ fn list_calls_over_2000_jobs_beside_a_worker() {
     eprintln!("load: 2,000 jobs submitted in {:.1} s", t0.elapsed().as_secs_f64());
     // The job the worker serves: first in line, 4,096 tiles of 8².
     submit(&url, &scene(512, 512, 1), &[("priority", "10"), ("tile_size", "8")]);
-    let (_, b) =
-        http(agent().post(&format!("{url}/api/v1/workers")).send_json(json!({ "hostname": "t", "threads": 1 })));
-    let worker: Value = serde_json::from_slice(&b).unwrap();
-    let worker = worker["worker_id"].as_str().unwrap().to_string();
+    let worker = FakeWorker::register(&url, None);
 
-    hand_in(&url, &worker, 100); // warm up
-    let quiet = hand_in(&url, &worker, 600);
+    hand_in(&worker, 100); // warm up
+    let quiet = hand_in(&worker, 600);
     let stop = AtomicBool::new(false);
     let calls = Mutex::new(Vec::new());
     let busy = std::thread::scope(|s| {
@@ -108,7 +100,7 @@ fn list_calls_over_2000_jobs_beside_a_worker() {
             });
         }
         std::thread::sleep(Duration::from_millis(300));
-        let busy = hand_in(&url, &worker, 600);
+        let busy = hand_in(&worker, 600);
         stop.store(true, Ordering::Relaxed);
         busy
     });

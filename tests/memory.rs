@@ -5,7 +5,7 @@
 
 mod support;
 
-use serde_json::{json, Value};
+use serde_json::Value;
 use std::io::{Read, Write};
 use std::path::Path;
 use std::time::Instant;
@@ -169,29 +169,19 @@ fn a_preview_of_a_16k_image_is_drawn_small() {
     assert_eq!(code, 201, "{v}");
     let job = v["id"].as_str().unwrap().to_string();
     // A worker of our own hands in a few tiles (the job's tiles are 512², 1,024 of them).
-    let (_, b) = http(
-        agent().post(&format!("{}/api/v1/workers", server.url)).send_json(json!({ "hostname": "t", "threads": 1 })),
-    );
-    let w: Value = serde_json::from_slice(&b).unwrap();
-    let wid = w["worker_id"].as_str().unwrap();
+    let w = FakeWorker::register(&server.url, None);
     let px: Vec<u8> = std::iter::repeat_n(0.25f32.to_le_bytes(), 512 * 512 * 3).flatten().collect();
     for _ in 0..8 {
-        let (_, b) = http(agent().post(&format!("{}/api/v1/workers/{wid}/work", server.url)).send_empty());
-        let a: Value = serde_json::from_slice(&b).unwrap();
+        let a = w.lease();
         let (jid, tile) = (a["job_id"].as_str().unwrap(), a["tile"].as_u64().unwrap());
         if jid != job {
             // The warm-up job's one tile comes first.
-            let (code, _) = http(
-                agent()
-                    .put(&format!("{}/api/v1/workers/{wid}/jobs/{jid}/tiles/{tile}", server.url))
-                    .send(&pixels_for(&a)[..]),
-            );
+            let (code, _) = w.hand_in(jid, tile, &pixels_for(&a));
             assert_eq!(code, 200);
             continue;
         }
-        let (code, body) =
-            http(agent().put(&format!("{}/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}", server.url)).send(&px[..]));
-        assert_eq!(code, 200, "{}", String::from_utf8_lossy(&body));
+        let (code, v) = w.hand_in(&job, tile, &px);
+        assert_eq!(code, 200, "{v}");
     }
     let t0 = Instant::now();
     let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/big.png?preview=1"));

@@ -17,6 +17,8 @@ pub struct RegisterRequest {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RegisterResponse {
     pub worker_id: String,
+    /// What every later call of this worker sends as `Authorization: Bearer SECRET`.
+    pub secret: String,
     /// A tile not heartbeated within this many milliseconds is handed to another worker.
     pub lease_ms: u64,
 }

@@ -1,13 +1,16 @@
 //! The HTTP API under /api/v1: jobs for users, work and results for workers, bundles for
 //! both. Handlers extract, call the job book (or read a file), and map the result; the
 //! book's refusals map to statuses in one place (`impl From<BookError> for ApiError`).
+//! Who may call which route is decided before the handler, by `auth`'s layers: job
+//! routes take the caller they make, worker routes need that worker's secret.
 
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, Multipart, Path, Query, State};
-use axum::http::{header, StatusCode};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::middleware::from_fn_with_state;
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::{get, post, put};
-use axum::{Json, Router};
+use axum::{Extension, Json, Router};
 use serde::Deserialize;
 use serde_json::{json, Value};
 use std::sync::Arc;
@@ -15,6 +18,7 @@ use std::sync::Arc;
 use tessera_common::rest::{JobPage, JobState, JobView, SubmitAnswer};
 use tessera_common::wire::*;
 
+use crate::auth::{self, Caller};
 use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome, WorkerView};
 use crate::error::ApiError;
 use crate::files::is_sha256_hex;
@@ -31,15 +35,18 @@ const MAX_JSON_BYTES: usize = 1 << 20;
 /// Every route of the API, in one place.
 pub fn router(state: Arc<AppState>) -> Router {
     let limit = state.limits.max_upload_bytes;
-    Router::new()
-        .route("/", get(dashboard))
-        .route("/api/v1/health", get(|| async { Json(json!({ "ok": true })) }))
+    // Job routes: the caller (by client or admin token) is known before the handler.
+    let jobs = Router::new()
         .route("/api/v1/jobs", post(submit_job).get(list_jobs))
         .route("/api/v1/jobs/{id}", get(get_job).delete(delete_job))
         .route("/api/v1/jobs/{id}/cancel", post(cancel_job))
         .route("/api/v1/jobs/{id}/images/{file}", get(get_image))
-        .route("/api/v1/bundles/{hash}", get(get_bundle))
-        .route("/api/v1/workers", post(register_worker).layer(DefaultBodyLimit::max(MAX_JSON_BYTES)).get(list_workers))
+        .route_layer(from_fn_with_state(state.clone(), auth::require_client));
+    let admin = Router::new()
+        .route("/api/v1/workers", get(list_workers))
+        .route_layer(from_fn_with_state(state.clone(), auth::require_admin));
+    // Worker routes after registration: the bearer is that worker's own secret.
+    let worker = Router::new()
         .route("/api/v1/workers/{wid}", axum::routing::delete(sign_off))
         .route("/api/v1/workers/{wid}/work", post(request_work))
         .route("/api/v1/workers/{wid}/heartbeat", post(heartbeat).layer(DefaultBodyLimit::max(MAX_JSON_BYTES)))
@@ -52,7 +59,18 @@ pub fn router(state: Arc<AppState>) -> Router {
             "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}/failure",
             post(report_failure).layer(DefaultBodyLimit::max(MAX_JSON_BYTES)),
         )
+        .route_layer(from_fn_with_state(state.clone(), auth::require_worker));
+    Router::new()
+        .route("/", get(dashboard))
+        .route("/api/v1/health", get(health))
+        // Registration checks the worker token itself; bundles go to workers and owners.
+        .route("/api/v1/workers", post(register_worker).layer(DefaultBodyLimit::max(MAX_JSON_BYTES)))
+        .route("/api/v1/bundles/{hash}", get(get_bundle))
+        .merge(jobs)
+        .merge(admin)
+        .merge(worker)
         .fallback(|| async { ApiError::not_found("no such route") })
+        .layer(from_fn_with_state(state.clone(), auth::same_origin))
         .layer(DefaultBodyLimit::max(limit))
         .with_state(state)
 }
@@ -65,6 +83,7 @@ impl From<BookError> for ApiError {
                 match r {
                     Refusal::UnknownJob(_) | Refusal::UnknownTile { .. } => ApiError::not_found(msg),
                     Refusal::UnknownWorker(_) => ApiError::new(StatusCode::UNAUTHORIZED, "unknown_worker", msg),
+                    Refusal::WrongSecret(_) => ApiError::unauthorized(msg),
                     Refusal::NotLeaseHolder { .. } => ApiError::new(StatusCode::CONFLICT, "not_lease_holder", msg),
                     Refusal::JobEnded { .. } => ApiError::new(StatusCode::CONFLICT, "job_ended", msg),
                     Refusal::TileDone { .. } => ApiError::new(StatusCode::CONFLICT, "tile_done", msg),
@@ -76,6 +95,12 @@ impl From<BookError> for ApiError {
             BookError::Store(e) => ApiError::internal(format!("{e:#}")),
         }
     }
+}
+
+/// What a client needs to know before it calls anything else: whether job routes need a
+/// token, and whether the server is exposed without tokens (`--insecure`).
+async fn health(State(st): State<Arc<AppState>>) -> Json<Value> {
+    Json(json!({ "ok": true, "auth": st.tokens.clients_need_token(), "insecure": st.insecure }))
 }
 
 async fn dashboard() -> Html<&'static str> {
@@ -124,7 +149,11 @@ async fn small_text(mut field: axum::extract::multipart::Field<'_>, what: &str) 
 
 /// POST /api/v1/jobs: the upload is streamed to disk, checked, packed into its bundle
 /// (the one copy kept) and handed to the book; 201 with the job's id and images.
-async fn submit_job(State(st): State<Arc<AppState>>, mut mp: Multipart) -> ApiResult<impl IntoResponse> {
+async fn submit_job(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    mut mp: Multipart,
+) -> ApiResult<impl IntoResponse> {
     let mut up = Upload::new(&st.files().tmp_dir(), st.limits)?;
     let mut scene_file: Option<String> = None;
     let mut scene_field: Option<String> = None;
@@ -206,6 +235,7 @@ async fn submit_job(State(st): State<Arc<AppState>>, mut mp: Multipart) -> ApiRe
         debug_assert_eq!(tiles.len() as u64, tiles_total);
         let sub = Submission {
             priority,
+            owner: caller.owner,
             bundle: packed.hash.clone(),
             scene_path: validated.scene_path,
             images: validated.images,
@@ -304,7 +334,11 @@ impl ListCache {
     }
 }
 
-async fn list_jobs(State(st): State<Arc<AppState>>, Query(q): Query<ListQuery>) -> ApiResult<Response> {
+async fn list_jobs(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    Query(q): Query<ListQuery>,
+) -> ApiResult<Response> {
     let state = match q.state.as_deref() {
         None | Some("") => None,
         Some(s) => Some(JobState::parse(s).ok_or_else(|| {
@@ -315,12 +349,19 @@ async fn list_jobs(State(st): State<Arc<AppState>>, Query(q): Query<ListQuery>) 
     if !(1..=MAX_PAGE).contains(&limit) {
         return Err(ApiError::bad_request(format!("limit must be 1 to {MAX_PAGE}, got {limit}")));
     }
-    let key = format!("{limit}|{}|{}", q.after.as_deref().unwrap_or(""), state.map_or("", JobState::as_str));
+    // Pages are cached per caller: a page holds only what its caller may see.
+    let key = format!(
+        "{}|{}|{limit}|{}|{}",
+        caller.owner,
+        caller.admin,
+        q.after.as_deref().unwrap_or(""),
+        state.map_or("", JobState::as_str)
+    );
     let permit = st.lists.in_flight.clone().acquire_owned().await.map_err(ApiError::internal)?;
     let page = match st.lists.get(&key) {
         Some(page) => page,
         None => {
-            let page: JobPage = st.book.list(state, q.after.as_deref(), limit)?;
+            let page: JobPage = st.book.list(state, q.after.as_deref(), limit, &caller)?;
             let bytes = Bytes::from(serde_json::to_vec(&page).map_err(ApiError::internal)?);
             st.lists.put(key, bytes.clone());
             bytes
@@ -330,15 +371,24 @@ async fn list_jobs(State(st): State<Arc<AppState>>, Query(q): Query<ListQuery>) 
     Ok(([(header::CONTENT_TYPE, "application/json")], axum::body::Body::new(body)).into_response())
 }
 
-async fn get_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
-    st.book.view(&id).map(Json).ok_or_else(|| ApiError::not_found(format!("no job `{id}`")))
+async fn get_job(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<JobView>> {
+    Ok(Json(st.book.view(&id, &caller)?))
 }
 
 /// DELETE: an active job is cancelled (200 with its view); an ended one is removed (204).
-async fn delete_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Response> {
+async fn delete_job(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
     let st2 = st.clone();
+    let id2 = id.clone();
+    let removal = blocking(move || st2.book.cancel_or_delete(&id2, &caller)).await??;
     st.previews.forget(&id);
-    let removal = blocking(move || st2.book.cancel_or_delete(&id)).await??;
     st.lists.clear();
     match removal {
         Removal::Cancelled(view) => Ok(Json(view).into_response()),
@@ -347,9 +397,13 @@ async fn delete_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> 
 }
 
 /// Cancels an active job (200 with its view); an ended job is 409 and keeps its results.
-async fn cancel_job(State(st): State<Arc<AppState>>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
+async fn cancel_job(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<JobView>> {
     let st2 = st.clone();
-    let view = blocking(move || st2.book.cancel(&id)).await??;
+    let view = blocking(move || st2.book.cancel(&id, &caller)).await??;
     st.lists.clear();
     Ok(Json(view))
 }
@@ -361,6 +415,7 @@ struct ImageQuery {
 
 async fn get_image(
     State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
     Path((id, file)): Path<(String, String)>,
     Query(q): Query<ImageQuery>,
 ) -> ApiResult<Response> {
@@ -373,8 +428,10 @@ async fn get_image(
         _ => return Err(ApiError::not_found(format!("`{file}`: images are served as .exr or .png"))),
     };
     let preview = q.preview.as_deref().is_some_and(|v| v == "1" || v == "true");
-    let found =
-        st.book.image(&id, stem)?.ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{stem}`")))?;
+    let found = st
+        .book
+        .image(&id, stem, &caller)?
+        .ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{stem}`")))?;
     let crate::book::ImageLookup { index, info, assembled, done_tiles } = found;
     if ext == "hdr" && !info.wants_hdr() {
         return Err(ApiError::not_found(format!(
@@ -395,7 +452,7 @@ async fn get_image(
         match blocking(move || st2.previews.render(st2.files(), &job, index, &info, &done_tiles, png)).await? {
             Ok(bytes) => bytes,
             // The image may have been assembled meanwhile (its tile log goes then).
-            Err(e) => match st.book.image(&id, stem)? {
+            Err(e) => match st.book.image(&id, stem, &caller)? {
                 Some(now) if now.assembled => read_output().await?,
                 _ => return Err(e.into()),
             },
@@ -408,18 +465,39 @@ async fn get_image(
     Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response())
 }
 
-async fn get_bundle(State(st): State<Arc<AppState>>, Path(hash): Path<String>) -> ApiResult<Response> {
+/// A job's bundle, for registered workers (by their secret) and for callers who may see
+/// a job that uses it.
+async fn get_bundle(
+    State(st): State<Arc<AppState>>,
+    headers: HeaderMap,
+    Path(hash): Path<String>,
+) -> ApiResult<Response> {
     if !is_sha256_hex(&hash) {
         return Err(ApiError::bad_request("a bundle is named by its SHA-256 in lower-case hex"));
+    }
+    let caller = st.tokens.caller(&headers).ok();
+    if !st.book.may_fetch_bundle(&hash, auth::bearer(&headers), caller.as_ref()) {
+        return Err(match auth::bearer(&headers) {
+            None => ApiError::unauthorized("bundles are served to registered workers and to their jobs' owners"),
+            Some(_) => ApiError::not_found(format!("no bundle `{hash}`")),
+        });
     }
     let p = st.files().blob_path(&hash);
     let bytes = tokio::fs::read(&p).await.map_err(|_| ApiError::not_found(format!("no bundle `{hash}`")))?;
     Ok(([(header::CONTENT_TYPE, "application/x-tar")], bytes).into_response())
 }
 
-async fn register_worker(State(st): State<Arc<AppState>>, Json(req): Json<RegisterRequest>) -> Json<RegisterResponse> {
-    let (id, lease) = st.book.register(req.hostname, req.threads);
-    Json(RegisterResponse { worker_id: id, lease_ms: lease.as_millis() as u64 })
+/// Registration: the worker token (unless none is configured); the answer carries the
+/// worker's id and the secret its later calls present.
+async fn register_worker(
+    State(st): State<Arc<AppState>>,
+    headers: HeaderMap,
+    Json(req): Json<RegisterRequest>,
+) -> ApiResult<Json<RegisterResponse>> {
+    st.tokens.check_registration(&headers)?;
+    let hostname: String = req.hostname.chars().filter(|c| !c.is_control()).take(255).collect();
+    let (id, secret, lease) = st.book.register(hostname, req.threads)?;
+    Ok(Json(RegisterResponse { worker_id: id, secret, lease_ms: lease.as_millis() as u64 }))
 }
 
 async fn list_workers(State(st): State<Arc<AppState>>) -> Json<Vec<WorkerView>> {

@@ -45,6 +45,9 @@ pub struct JobRecord {
     /// When the job reached a final state (retention counts from here).
     pub finished_unix: Option<i64>,
     pub priority: i64,
+    /// Who submitted it: the SHA-256 (hex) of the client token used, "" when the server
+    /// had no client tokens (`auth::Caller`).
+    pub owner: String,
     pub state: JobState,
     pub error: Option<String>,
     /// The SHA-256 of the job's bundle: a tar of its files, what workers fetch.

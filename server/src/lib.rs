@@ -1,7 +1,8 @@
 //! Tessera's job server: accepts scene uploads over REST, cuts every camera's image into
 //! tiles, leases them to workers, reassembles the HDR results and serves EXR and PNG.
 //!
-//! Modules: `api` (routes and handlers), `book` (the job book: the one owner of job,
+//! Modules: `api` (routes and handlers), `auth` (tokens, callers, worker secrets),
+//! `listen` (connections: limits and timeouts), `book` (the job book: the one owner of job,
 //! tile and worker state, over SQLite), `job` (the domain types), `files` (the data
 //! folder), `upload` (multipart and archives → checked files), `tiles` (tile planning
 //! and the job caps), `assemble` (tiles → images), `preview` (bounded previews of
@@ -9,10 +10,12 @@
 
 pub mod api;
 pub mod assemble;
+pub mod auth;
 pub mod book;
 pub mod error;
 pub mod files;
 pub mod job;
+pub mod listen;
 pub mod pool;
 pub mod preview;
 pub mod tile_log;
@@ -80,6 +83,35 @@ pub struct Config {
     /// removed once the image's outputs are on disk.
     #[arg(long, env = "TESSERA_KEEP_TILES")]
     pub keep_tiles: bool,
+    /// A client token (several: comma-separated, or the flag repeated). When any is set,
+    /// every job route needs `Authorization: Bearer TOKEN`, and each token sees only the
+    /// jobs it submitted.
+    #[arg(long, env = "TESSERA_TOKEN", hide_env_values = true)]
+    pub token: Vec<String>,
+    /// A file of client tokens, one a line (`#` starts a comment).
+    #[arg(long, env = "TESSERA_TOKEN_FILE")]
+    pub token_file: Option<PathBuf>,
+    /// The admin token: sees and manages every job, and the workers list.
+    #[arg(long, env = "TESSERA_ADMIN_TOKEN", hide_env_values = true)]
+    pub admin_token: Vec<String>,
+    /// The token workers register with (several: comma-separated). Without it anyone who
+    /// can reach the server may register as a worker.
+    #[arg(long, env = "TESSERA_WORKER_TOKEN", hide_env_values = true)]
+    pub worker_token: Vec<String>,
+    /// Serve beyond loopback without --token and --worker-token (anyone who can reach the
+    /// server may submit, read, delete and render).
+    #[arg(long, env = "TESSERA_INSECURE")]
+    pub insecure: bool,
+    /// Most connections open at once; more wait in the kernel's queue.
+    #[arg(long, env = "TESSERA_MAX_CONNECTIONS", default_value_t = 512)]
+    pub max_connections: usize,
+    /// Seconds a client may take to send a request's headers (and an idle connection
+    /// stays open); then the connection is closed.
+    #[arg(long, env = "TESSERA_HEADER_TIMEOUT_SECS", default_value_t = 30.0)]
+    pub header_timeout_secs: f64,
+    /// Seconds a request body may go without sending a byte; then the request fails.
+    #[arg(long, env = "TESSERA_BODY_TIMEOUT_SECS", default_value_t = 60.0)]
+    pub body_timeout_secs: f64,
     /// Do not serve: ask the server at --listen for /api/v1/health and exit 0 if it
     /// answers (a container health check).
     #[arg(long)]
@@ -100,6 +132,12 @@ pub fn probe(listen: SocketAddr) -> Result<()> {
 
 pub struct AppState {
     pub book: JobBook,
+    pub tokens: auth::Tokens,
+    /// Serving beyond loopback without tokens (`--insecure`): the dashboard says so.
+    pub insecure: bool,
+    /// Loopback without client tokens: requests must name a loopback host
+    /// (`auth::same_origin`).
+    pub loopback_only: bool,
     pub limits: Limits,
     pub caps: JobCaps,
     pub config_tile_size: u32,
@@ -142,12 +180,43 @@ impl AppState {
     }
 }
 
-/// Opens the data folder (locking it) and the job book on it.
-pub fn open_state(config: &Config) -> Result<(Arc<AppState>, PendingAssembly)> {
+/// The tokens a configuration names, checked.
+pub struct ConfiguredTokens {
+    pub clients: Vec<String>,
+    pub admins: Vec<String>,
+    pub workers: Vec<String>,
+}
+
+impl ConfiguredTokens {
+    pub fn of(config: &Config) -> Result<ConfiguredTokens> {
+        Ok(ConfiguredTokens {
+            clients: auth::token_list(&config.token, config.token_file.as_deref()).context("--token")?,
+            admins: auth::token_list(&config.admin_token, None).context("--admin-token")?,
+            workers: auth::token_list(&config.worker_token, None).context("--worker-token")?,
+        })
+    }
+}
+
+/// Opens the data folder (locking it) and the job book on it. `pool_token` is the worker
+/// token the local pool's workers register with.
+pub fn open_state(config: &Config, pool_token: Option<&str>) -> Result<(Arc<AppState>, PendingAssembly)> {
+    let t = ConfiguredTokens::of(config)?;
+    let exposed = !config.listen.ip().is_loopback();
+    auth::check_exposure(
+        config.listen,
+        !t.clients.is_empty() || !t.admins.is_empty(),
+        !t.workers.is_empty(),
+        config.insecure,
+    )?;
+    let tokens = auth::Tokens::new(&t.clients, &t.admins, &t.workers, pool_token);
+    let insecure = exposed && (!tokens.clients_need_token() || t.workers.is_empty());
     let files = Arc::new(DataDir::open(&config.data)?);
     let (book, pending) = JobBook::open(files, Duration::from_millis(config.lease_ms.max(100)), config.keep_tiles)?;
     let st = Arc::new(AppState {
         book,
+        loopback_only: !exposed && !tokens.clients_need_token(),
+        tokens,
+        insecure,
         limits: Limits {
             max_upload_bytes: config.max_upload_mb.saturating_mul(1 << 20),
             max_job_bytes: config.max_job_mb.saturating_mul(1 << 20),
@@ -179,7 +248,10 @@ pub async fn run(config: Config) -> Result<()> {
             bin.display()
         );
     }
-    let (st, pending) = open_state(&config)?;
+    // The local pool's workers register with a token of their own, made here, so that
+    // the operator's worker token need not be handed to child processes.
+    let pool_token = auth::new_secret()?;
+    let (st, pending) = open_state(&config, Some(&pool_token))?;
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
         .with_context(|| format!("cannot listen on {}", config.listen))?;
@@ -231,12 +303,17 @@ pub async fn run(config: Config) -> Result<()> {
     let pool = (config.workers > 0).then(|| {
         let url = format!("http://{addr}");
         let cache = config.data.join("worker-cache");
-        tokio::spawn(pool::run_pool(config.workers, config.threads, url, cache))
+        tokio::spawn(pool::run_pool(config.workers, config.threads, url, cache, pool_token))
     });
-    let app = api::router(st.clone());
+    let app = api::router(st.clone())
+        .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(secs(config.body_timeout_secs)));
+    let limits = listen::ConnLimits {
+        max_connections: config.max_connections.max(1),
+        header_timeout: secs(config.header_timeout_secs),
+    };
     // SIGTERM: no new connections, requests in flight finish (their writes included),
     // then the assemblies still running finish writing their outputs.
-    axum::serve(listener, app).with_graceful_shutdown(shutdown_signal()).await?;
+    listen::serve(listener, app, limits, shutdown_signal()).await;
     let running = std::mem::take(&mut *st.assemblies.lock().unwrap_or_else(|e| e.into_inner()));
     running.join_all().await;
     tracing::info!("stopped");
@@ -249,6 +326,10 @@ pub async fn run(config: Config) -> Result<()> {
         let _ = p.await;
     }
     Ok(())
+}
+
+fn secs(s: f64) -> Duration {
+    Duration::try_from_secs_f64(s.max(0.1)).unwrap_or(Duration::from_secs(3600))
 }
 
 /// Ctrl-C or SIGTERM (what `docker stop` and process managers send).

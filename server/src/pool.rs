@@ -21,16 +21,19 @@ pub fn worker_binary() -> PathBuf {
     }
 }
 
-/// Keeps `count` workers alive against `server_url` until the task is dropped.
-pub async fn run_pool(count: usize, threads: Option<usize>, server_url: String, cache: PathBuf) {
+/// Keeps `count` workers alive against `server_url` until the task is dropped. They
+/// register with `token` (passed in the environment, not on the command line that `ps`
+/// shows).
+pub async fn run_pool(count: usize, threads: Option<usize>, server_url: String, cache: PathBuf, token: String) {
     let bin = worker_binary();
     let mut handles = Vec::new();
     for k in 0..count {
-        let (bin, url, cache) = (bin.clone(), server_url.clone(), cache.clone());
+        let (bin, url, cache, token) = (bin.clone(), server_url.clone(), cache.clone(), token.clone());
         handles.push(tokio::spawn(async move {
             loop {
                 let mut cmd = Command::new(&bin);
                 cmd.arg("--server").arg(&url).arg("--cache").arg(&cache).arg("--exit-with-parent").kill_on_drop(true);
+                cmd.env("TESSERA_WORKER_TOKEN", &token);
                 if let Some(t) = threads {
                     cmd.arg("--threads").arg(t.to_string());
                 }

@@ -67,6 +67,9 @@ pub struct Server {
     pub child: Child,
     pub url: String,
     pub data: PathBuf,
+    /// The admin token the server was started with (`--admin-token`), which `get`,
+    /// `json` and `wait_state` send.
+    pub token: Option<String>,
 }
 
 impl Server {
@@ -95,7 +98,9 @@ impl Server {
             .find(|w| w.starts_with("http://"))
             .unwrap_or_else(|| panic!("no address in the server's banner: {line}"))
             .to_string();
-        Server { child, url, data: data.to_path_buf() }
+        let token =
+            extra.iter().position(|a| *a == "--admin-token").and_then(|i| extra.get(i + 1)).map(|t| t.to_string());
+        Server { child, url, data: data.to_path_buf(), token }
     }
 
     pub fn kill(&mut self) {
@@ -104,7 +109,24 @@ impl Server {
     }
 
     pub fn get(&self, path: &str) -> (u16, Vec<u8>) {
-        http(agent().get(&format!("{}{path}", self.url)).call())
+        let mut r = agent().get(&format!("{}{path}", self.url));
+        if let Some(t) = &self.token {
+            r = r.header("Authorization", format!("Bearer {t}"));
+        }
+        http(r.call())
+    }
+
+    /// `tessera` with `args`, its --token this server's.
+    pub fn tessera(&self, args: &[&str]) -> String {
+        let mut cmd = Command::new(bin("tessera"));
+        cmd.args(args);
+        if let Some(t) = &self.token {
+            cmd.env("TESSERA_TOKEN", t);
+        }
+        let out = cmd.output().expect("run tessera");
+        let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(out.status.success(), "tessera {args:?} failed:\n{text}");
+        text
     }
 
     pub fn json(&self, path: &str) -> serde_json::Value {
@@ -192,8 +214,16 @@ pub fn free_port() -> u16 {
 /// logs each rendered tile there (the reliability tests count them); otherwise errors
 /// only.
 pub fn start_worker(url: &str, cache: &Path, log: Option<&Path>) -> Child {
+    start_worker_with(url, cache, log, None)
+}
+
+/// `start_worker` registering with a worker token.
+pub fn start_worker_with(url: &str, cache: &Path, log: Option<&Path>, token: Option<&str>) -> Child {
     let mut cmd = Command::new(bin("tessera-worker"));
     cmd.args(["--server", url, "--threads", "1", "--cache"]).arg(cache);
+    if let Some(t) = token {
+        cmd.env("TESSERA_WORKER_TOKEN", t);
+    }
     match log {
         Some(log) => {
             let f = std::fs::OpenOptions::new().create(true).append(true).open(log).unwrap();
@@ -221,4 +251,71 @@ pub fn vm_hwm(pid: u32) -> u64 {
     let kb: u64 =
         s.lines().find(|l| l.starts_with("VmHWM:")).unwrap().split_whitespace().nth(1).unwrap().parse().unwrap();
     kb * 1024
+}
+
+/// A worker played by the test: registered (with `token` when the server needs one), it
+/// sends its secret on every call, as `tessera-worker` does.
+pub struct FakeWorker {
+    pub id: String,
+    pub secret: String,
+    /// The server's base URL.
+    pub url: String,
+}
+
+impl FakeWorker {
+    pub fn register(url: &str, token: Option<&str>) -> FakeWorker {
+        let mut req = agent().post(&format!("{url}/api/v1/workers"));
+        if let Some(t) = token {
+            req = req.header("Authorization", format!("Bearer {t}"));
+        }
+        let (code, b) = http(req.send_json(serde_json::json!({ "hostname": "test", "threads": 1 })));
+        assert_eq!(code, 200, "registering: {}", String::from_utf8_lossy(&b));
+        let v: serde_json::Value = serde_json::from_slice(&b).unwrap();
+        FakeWorker {
+            id: v["worker_id"].as_str().unwrap().to_string(),
+            secret: v["secret"].as_str().unwrap().to_string(),
+            url: url.to_string(),
+        }
+    }
+
+    /// The URL of a path under this worker's routes (`/work`, `/jobs/J/tiles/T`, ...).
+    pub fn url(&self, path: &str) -> String {
+        format!("{}/api/v1/workers/{}{path}", self.url, self.id)
+    }
+
+    fn answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> (u16, serde_json::Value) {
+        let (code, b) = http(r);
+        (code, serde_json::from_slice(&b).unwrap_or(serde_json::Value::Null))
+    }
+
+    pub fn post(&self, path: &str, body: serde_json::Value) -> (u16, serde_json::Value) {
+        Self::answer(agent().post(&self.url(path)).header("Authorization", self.bearer()).send_json(body))
+    }
+
+    pub fn put(&self, path: &str, bytes: &[u8]) -> (u16, serde_json::Value) {
+        Self::answer(agent().put(&self.url(path)).header("Authorization", self.bearer()).send(bytes))
+    }
+
+    pub fn bearer(&self) -> String {
+        format!("Bearer {}", self.secret)
+    }
+
+    /// Asks for work; the answer (a tile or idle).
+    pub fn ask(&self) -> serde_json::Value {
+        let (code, v) = self.post("/work", serde_json::Value::Null);
+        assert_eq!(code, 200, "{v}");
+        v
+    }
+
+    /// Asks for work and expects a tile.
+    pub fn lease(&self) -> serde_json::Value {
+        let v = self.ask();
+        assert_eq!(v["kind"], "tile", "{v}");
+        v
+    }
+
+    /// Hands in a tile's result.
+    pub fn hand_in(&self, job: &str, tile: u64, bytes: &[u8]) -> (u16, serde_json::Value) {
+        self.put(&format!("/jobs/{job}/tiles/{tile}"), bytes)
+    }
 }

@@ -23,6 +23,9 @@ pub struct Config {
     /// The server's base URL, e.g. http://127.0.0.1:8080.
     #[arg(long, env = "TESSERA_SERVER")]
     pub server: String,
+    /// The token the server's --worker-token names (needed to register when it has one).
+    #[arg(long, env = "TESSERA_WORKER_TOKEN", hide_env_values = true)]
+    pub worker_token: Option<String>,
     /// Render threads (default: all cores).
     #[arg(long, env = "TESSERA_THREADS")]
     pub threads: Option<usize>,
@@ -62,6 +65,9 @@ const STOP_POLL: Duration = Duration::from_millis(100);
 struct Client {
     agent: ureq::Agent,
     base: String,
+    /// Sent as `Authorization: Bearer …`: the worker token to register, then the
+    /// worker's own secret.
+    bearer: Option<String>,
 }
 
 enum CallError {
@@ -168,11 +174,51 @@ impl Client {
     fn url(&self, path: &str) -> String {
         format!("{}{API_PREFIX}{path}", self.base)
     }
+
+    fn authed<B>(&self, r: ureq::RequestBuilder<B>) -> ureq::RequestBuilder<B> {
+        match &self.bearer {
+            Some(t) => r.header("Authorization", format!("Bearer {t}")),
+            None => r,
+        }
+    }
+
+    fn get(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithoutBody> {
+        self.authed(self.agent.get(&self.url(path)))
+    }
+
+    fn post(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithBody> {
+        self.authed(self.agent.post(&self.url(path)))
+    }
+
+    fn put(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithBody> {
+        self.authed(self.agent.put(&self.url(path)))
+    }
+
+    fn delete(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithoutBody> {
+        self.authed(self.agent.delete(&self.url(path)))
+    }
+}
+
+/// The server's URL, checked: this worker speaks plain HTTP (put a TLS proxy's
+/// plain-HTTP side, or a tunnel, between it and a server reached over HTTPS).
+fn check_server_url(url: &str) -> Result<String> {
+    let base = url.trim_end_matches('/');
+    if base.starts_with("https://") {
+        bail!(
+            "{base}: tessera-worker speaks plain HTTP only (no TLS); reach the server over http:// \
+             (on a private network, or through a tunnel or the TLS proxy's plain side)"
+        );
+    }
+    if !base.starts_with("http://") || base.len() <= "http://".len() {
+        bail!("{base}: the server's URL must start with http://, e.g. http://127.0.0.1:8080");
+    }
+    Ok(base.to_string())
 }
 
 struct Worker {
     parent: Option<u32>,
     client: Client,
+    worker_token: Option<String>,
     cache_dir: PathBuf,
     worlds: Vec<((String, String), Arc<World>)>,
     threads: usize,
@@ -180,6 +226,7 @@ struct Worker {
 }
 
 pub fn run(config: Config) -> Result<()> {
+    let base = check_server_url(&config.server)?;
     let threads = config.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let cache_dir = config.cache.clone().unwrap_or_else(|| std::env::temp_dir().join("tessera-worker-cache"));
@@ -196,7 +243,8 @@ pub fn run(config: Config) -> Result<()> {
     let parent: Option<u32> = None;
     let mut w = Worker {
         parent,
-        client: Client { agent, base: config.server.trim_end_matches('/').to_string() },
+        client: Client { agent, base, bearer: None },
+        worker_token: config.worker_token.clone().filter(|t| !t.is_empty()),
         cache_dir,
         worlds: Vec::new(),
         threads,
@@ -211,6 +259,16 @@ pub fn run(config: Config) -> Result<()> {
         }
         let reg = match w.register() {
             Ok(r) => r,
+            // A wrong or missing worker token will not right itself: say so and stop.
+            Err(CallError::Unregistered) => bail!(
+                "{} refused the registration (401): {}",
+                w.client.base,
+                if w.worker_token.is_some() {
+                    "the worker token is not one the server accepts"
+                } else {
+                    "the server needs a worker token (--worker-token or TESSERA_WORKER_TOKEN)"
+                }
+            ),
             Err(e) => {
                 if let CallError::Other(e) = &e {
                     tracing::warn!("cannot register with {}: {e:#}", w.client.base);
@@ -244,12 +302,8 @@ pub fn run(config: Config) -> Result<()> {
 impl Worker {
     fn register(&self) -> Result<RegisterResponse, CallError> {
         let hostname = std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".into());
-        json(
-            self.client
-                .agent
-                .post(&self.client.url("/workers"))
-                .send_json(RegisterRequest { hostname, threads: self.threads }),
-        )
+        let client = Client { bearer: self.worker_token.clone(), ..self.client.clone() };
+        json(client.post("/workers").send_json(RegisterRequest { hostname, threads: self.threads }))
     }
 
     /// Renders tiles until the connection is lost or the server forgets us. A comms
@@ -258,6 +312,7 @@ impl Worker {
     /// network: the render loop takes the next tile from a queue, not from the comms
     /// thread, which may be in the middle of an upload.
     fn serve(&mut self, reg: &RegisterResponse) -> CallError {
+        self.client.bearer = Some(reg.secret.clone());
         let (tile_tx, tile_rx) = std::sync::mpsc::sync_channel::<TileAssignment>(AHEAD);
         let (done_tx, done_rx) = std::sync::mpsc::channel::<(TileAssignment, Result<Vec<f32>>)>();
         let failed = Arc::new(AtomicBool::new(false));
@@ -350,7 +405,7 @@ impl Worker {
         if dir.is_dir() {
             return Ok(dir);
         }
-        let mut r = match answer(self.client.agent.get(&self.client.url(&format!("/bundles/{hash}"))).call()) {
+        let mut r = match answer(self.client.get(&format!("/bundles/{hash}")).call()) {
             Ok(r) => r,
             Err(CallError::Unregistered | CallError::Stopped) => bail!("the server refused the bundle download"),
             Err(CallError::Refused { status, message }) => bail!("the server refused the bundle ({status}): {message}"),
@@ -370,10 +425,6 @@ struct Comms {
 }
 
 impl Comms {
-    fn url(&self, path: &str) -> String {
-        self.client.url(path)
-    }
-
     /// Makes a call, retrying with backoff while the server cannot be reached (or
     /// answers 5xx), so that a server away for a while finds its workers, their ids and
     /// their finished tiles still there when it is back. Refusals and "unregistered"
@@ -399,23 +450,18 @@ impl Comms {
     /// One request for work: a tile, or how long to wait before asking again.
     fn ask(&self) -> Result<Result<TileAssignment, Duration>, CallError> {
         exit_if_orphaned(self.parent);
-        let url = self.url(&format!("/workers/{}/work", self.worker));
-        Ok(
-            match self
-                .retrying("asking for work", || json::<WorkResponse>(self.client.agent.post(&url).send_empty()))?
-            {
-                WorkResponse::Tile(a) => Ok(a),
-                WorkResponse::Idle { retry_ms } => Err(Duration::from_millis(retry_ms.clamp(10, 5000))),
-            },
-        )
+        let path = format!("/workers/{}/work", self.worker);
+        Ok(match self.retrying("asking for work", || json::<WorkResponse>(self.client.post(&path).send_empty()))? {
+            WorkResponse::Tile(a) => Ok(a),
+            WorkResponse::Idle { retry_ms } => Err(Duration::from_millis(retry_ms.clamp(10, 5000))),
+        })
     }
 
     /// Tells the server this worker is leaving: the tiles it still holds go back to the
     /// queue at once instead of when their lease runs out. Best effort: a server that
     /// does not answer lets the leases run out.
     fn sign_off(&self) {
-        let url = self.url(&format!("/workers/{}", self.worker));
-        if let Err(e) = answer(self.client.agent.delete(&url).call()) {
+        if let Err(e) = answer(self.client.delete(&format!("/workers/{}", self.worker)).call()) {
             let msg = match e {
                 CallError::Other(e) => format!("{e:#}"),
                 CallError::Refused { message, .. } => message,
@@ -429,26 +475,22 @@ impl Comms {
         if held.is_empty() {
             return Ok(());
         }
-        let url = self.url(&format!("/workers/{}/heartbeat", self.worker));
+        let path = format!("/workers/{}/heartbeat", self.worker);
         let h: HeartbeatResponse = self.retrying("heartbeat", || {
-            json(self.client.agent.post(&url).send_json(HeartbeatRequest { tiles: held.to_vec() }))
+            json(self.client.post(&path).send_json(HeartbeatRequest { tiles: held.to_vec() }))
         })?;
         dropped.extend(h.drop);
         Ok(())
     }
 
     fn report(&self, a: &TileAssignment, result: Result<Vec<f32>>) -> Result<(), CallError> {
-        let tile_url = self.url(&format!("/workers/{}/jobs/{}/tiles/{}", self.worker, a.job_id, a.tile));
+        let tile_path = format!("/workers/{}/jobs/{}/tiles/{}", self.worker, a.job_id, a.tile);
         match result {
             Ok(px) => {
                 let bytes = encode_pixels(&px);
                 let put = || {
                     answer(
-                        self.client
-                            .agent
-                            .put(&tile_url)
-                            .header("Content-Type", "application/octet-stream")
-                            .send(&bytes[..]),
+                        self.client.put(&tile_path).header("Content-Type", "application/octet-stream").send(&bytes[..]),
                     )
                 };
                 match self.retrying("uploading a tile", put) {
@@ -464,7 +506,7 @@ impl Comms {
             Err(e) => {
                 tracing::error!(job = %a.job_id, tile = a.tile, "tile failed: {e:#}");
                 let f = TileFailure { error: format!("{e:#}") };
-                let post = || answer(self.client.agent.post(&format!("{tile_url}/failure")).send_json(&f));
+                let post = || answer(self.client.post(&format!("{tile_path}/failure")).send_json(&f));
                 match self.retrying("reporting a failure", post) {
                     Ok(_) | Err(CallError::Refused { .. }) => Ok(()),
                     Err(e) => Err(e),

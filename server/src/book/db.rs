@@ -12,6 +12,9 @@
 //!   are never reused); files are hashed but stored only inside the bundle.
 //! - 3: `tiles.stored_at`, a finished tile's offset in its image's tile log (NULL for
 //!   the tiles of version 2, kept in a file each).
+//! - 4: `jobs.owner`, the SHA-256 of the client token that submitted the job ("" for
+//!   jobs of earlier versions and of servers without tokens: only the admin sees them
+//!   once tokens are configured).
 
 use anyhow::{anyhow, bail, Context, Result};
 use rusqlite::{params, Connection, Transaction};
@@ -23,14 +26,14 @@ use tessera_common::scene::desc::{Gamma, TonemapDesc};
 
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 
-pub const SCHEMA_VERSION: i64 = 3;
+pub const SCHEMA_VERSION: i64 = 4;
 
 /// The schema of `SCHEMA_VERSION`, for a new database.
 const SCHEMA: &str = "
     CREATE TABLE jobs (
         id TEXT PRIMARY KEY, seq INTEGER NOT NULL UNIQUE, created INTEGER NOT NULL, finished INTEGER,
         priority INTEGER NOT NULL, state TEXT NOT NULL, error TEXT,
-        bundle TEXT NOT NULL, scene_path TEXT NOT NULL);
+        bundle TEXT NOT NULL, scene_path TEXT NOT NULL, owner TEXT NOT NULL DEFAULT '');
     CREATE TABLE images (
         job_id TEXT NOT NULL, idx INTEGER NOT NULL, settings TEXT NOT NULL, assembled INTEGER NOT NULL,
         PRIMARY KEY (job_id, idx));
@@ -130,6 +133,7 @@ pub struct LoadedJob {
 pub struct NewJob<'a> {
     pub created_unix: i64,
     pub priority: i64,
+    pub owner: &'a str,
     pub bundle: &'a str,
     pub scene_path: &'a str,
     pub images: &'a [ImageInfo],
@@ -169,6 +173,7 @@ impl Db {
             created_unix: new.created_unix,
             finished_unix: None,
             priority: new.priority,
+            owner: new.owner.to_string(),
             state: JobState::Queued,
             error: None,
             bundle: new.bundle.to_string(),
@@ -176,9 +181,18 @@ impl Db {
             images: new.images.to_vec(),
         };
         tx.execute(
-            "INSERT INTO jobs (id, seq, created, finished, priority, state, error, bundle, scene_path)
-             VALUES (?1, ?2, ?3, NULL, ?4, ?5, NULL, ?6, ?7)",
-            params![rec.id, seq, rec.created_unix, rec.priority, rec.state.as_str(), rec.bundle, rec.scene_path],
+            "INSERT INTO jobs (id, seq, created, finished, priority, state, error, bundle, scene_path, owner)
+             VALUES (?1, ?2, ?3, NULL, ?4, ?5, NULL, ?6, ?7, ?8)",
+            params![
+                rec.id,
+                seq,
+                rec.created_unix,
+                rec.priority,
+                rec.state.as_str(),
+                rec.bundle,
+                rec.scene_path,
+                rec.owner
+            ],
         )?;
         insert_images(&tx, &rec.id, new.images.iter().map(|i| (StoredImage::from(i), false)))?;
         {
@@ -269,7 +283,7 @@ impl Db {
     /// Every job, oldest first. A row that does not parse is an error naming its job.
     pub fn load_all(&self) -> Result<Vec<LoadedJob>> {
         let mut st = self.conn.prepare(
-            "SELECT id, seq, created, finished, priority, state, error, bundle, scene_path FROM jobs ORDER BY seq",
+            "SELECT id, seq, created, finished, priority, state, error, bundle, scene_path, owner FROM jobs ORDER BY seq",
         )?;
         let rows: Vec<(JobRecord, String)> = st
             .query_map([], |r| {
@@ -281,6 +295,7 @@ impl Db {
                         created_unix: r.get(2)?,
                         finished_unix: r.get(3)?,
                         priority: r.get(4)?,
+                        owner: r.get(9)?,
                         state: JobState::Queued,
                         error: r.get(6)?,
                         bundle: r.get(7)?,
@@ -409,6 +424,13 @@ fn migrate(conn: &mut Connection) -> Result<()> {
         tx.execute_batch("ALTER TABLE tiles ADD COLUMN stored_at INTEGER;")?;
         tx.pragma_update(None, "user_version", 3)?;
         tx.commit()?;
+        version = 3;
+    }
+    if version == 3 {
+        let tx = conn.transaction()?;
+        tx.execute_batch("ALTER TABLE jobs ADD COLUMN owner TEXT NOT NULL DEFAULT '';")?;
+        tx.pragma_update(None, "user_version", 4)?;
+        tx.commit()?;
     }
     Ok(())
 }
@@ -522,6 +544,7 @@ mod tests {
         let new = NewJob {
             created_unix: 5,
             priority: 0,
+            owner: "o",
             bundle: "b",
             scene_path: "s.xml",
             images: &images,

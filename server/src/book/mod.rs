@@ -19,6 +19,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tessera_common::rest::{ImageView, JobPage, JobView};
 use tessera_common::wire::{decode_pixels, TileAssignment, TileKey};
 
+use crate::auth::{new_secret, Caller, WorkerSecret};
 use crate::files::{sha256_hex, DataDir};
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tile_log;
@@ -36,6 +37,8 @@ pub enum Refusal {
     UnknownJob(String),
     #[error("worker `{0}` is not registered; register again")]
     UnknownWorker(String),
+    #[error("the secret sent is not worker `{0}`'s")]
+    WrongSecret(String),
     #[error("job `{job}` has no tile or image {tile}")]
     UnknownTile { job: String, tile: u32 },
     #[error("worker `{worker}` does not hold the lease of tile {tile} of job `{job}`")]
@@ -72,6 +75,8 @@ pub type BookResult<T> = Result<T, BookError>;
 /// What a submission hands the book, its files already checked.
 pub struct Submission {
     pub priority: i64,
+    /// The submitting caller's owner id (`Caller::owner`).
+    pub owner: String,
     /// The bundle (a tar of the job's files), already stored as a blob under this hash.
     pub bundle: String,
     pub scene_path: String,
@@ -222,6 +227,7 @@ impl JobBook {
         let new = NewJob {
             created_unix: now_unix(),
             priority: sub.priority,
+            owner: &sub.owner,
             bundle: &sub.bundle,
             scene_path: &sub.scene_path,
             images: &sub.images,
@@ -233,10 +239,30 @@ impl JobBook {
         Ok(rec)
     }
 
-    pub fn register(&self, hostname: String, threads: usize) -> (String, Duration) {
+    /// Registers a worker: its id, the secret it must present on every later call (kept
+    /// here only as a hash), and the lease.
+    pub fn register(&self, hostname: String, threads: usize) -> BookResult<(String, String, Duration)> {
+        let secret = new_secret()?;
         let mut inner = self.lock();
-        let id = inner.sched.register(hostname, threads, Instant::now());
-        (id, inner.sched.lease())
+        let id = inner.sched.register(hostname, threads, WorkerSecret::of(&secret), Instant::now());
+        Ok((id, secret, inner.sched.lease()))
+    }
+
+    /// Whether `presented` is worker `id`'s secret.
+    pub fn authenticate_worker(&self, id: &str, presented: &str) -> BookResult<()> {
+        Ok(self.lock().sched.authenticate(id, presented)?)
+    }
+
+    /// Whether a bundle may be served: to a registered worker (by its secret), or to a
+    /// caller who may see a job that uses it.
+    pub fn may_fetch_bundle(&self, hash: &str, worker_secret: Option<&str>, caller: Option<&Caller>) -> bool {
+        let inner = self.lock();
+        if worker_secret.is_some_and(|s| inner.sched.is_worker_secret(s)) {
+            return true;
+        }
+        caller.is_some_and(|c| {
+            inner.sched.jobs_newest_first(None).any(|j| j.rec.bundle == hash && c.may_see(&j.rec.owner))
+        })
     }
 
     /// Leases the next tile to a worker; the job's start is committed first.
@@ -306,8 +332,9 @@ impl JobBook {
     }
 
     /// Cancels an active job; an ended one is refused (its results stay).
-    pub fn cancel(&self, job: &str) -> BookResult<JobView> {
+    pub fn cancel(&self, job: &str, caller: &Caller) -> BookResult<JobView> {
         let mut inner = self.lock();
+        visible(&inner, job, caller)?;
         if !inner.sched.check_cancel(job)? {
             let state = inner.sched.job(job).map(|j| j.rec.state).unwrap_or(JobState::Done);
             return Err(Refusal::JobEnded { job: job.to_string(), state }.into());
@@ -320,8 +347,9 @@ impl JobBook {
 
     /// DELETE: cancels an active job; removes an ended one (rows, files, its bundle if
     /// no other job uses it).
-    pub fn cancel_or_delete(&self, job: &str) -> BookResult<Removal> {
+    pub fn cancel_or_delete(&self, job: &str, caller: &Caller) -> BookResult<Removal> {
         let mut inner = self.lock();
+        visible(&inner, job, caller)?;
         if inner.sched.check_cancel(job)? {
             let now = now_unix();
             inner.db.set_state(job, JobState::Cancelled, None, Some(now))?;
@@ -400,31 +428,39 @@ impl JobBook {
     }
 
     /// An image of a job by its served name, with what serving it needs.
-    pub fn image(&self, job: &str, name: &str) -> BookResult<Option<ImageLookup>> {
+    pub fn image(&self, job: &str, name: &str, caller: &Caller) -> BookResult<Option<ImageLookup>> {
         let inner = self.lock();
-        let j = inner.sched.job(job).ok_or_else(|| Refusal::UnknownJob(job.to_string()))?;
+        let j = visible(&inner, job, caller)?;
         let Some(k) = j.rec.images.iter().position(|i| i.name == name) else { return Ok(None) };
         let assembled = j.images[k].assembled;
         let done_tiles = if assembled { Vec::new() } else { j.image_tiles(k as u32, true) };
         Ok(Some(ImageLookup { index: k as u32, info: j.rec.images[k].clone(), assembled, done_tiles }))
     }
 
-    pub fn view(&self, job: &str) -> Option<JobView> {
+    pub fn view(&self, job: &str, caller: &Caller) -> BookResult<JobView> {
         let inner = self.lock();
-        inner.sched.job(job).map(|j| job_view(j, Instant::now()))
+        Ok(job_view(visible(&inner, job, caller)?, Instant::now()))
     }
 
-    /// A page of jobs, newest first, after the job `after`, of one state if given.
-    pub fn list(&self, state: Option<JobState>, after: Option<&str>, limit: usize) -> BookResult<JobPage> {
+    /// A page of the caller's jobs, newest first, after the job `after`, of one state if
+    /// given.
+    pub fn list(
+        &self,
+        state: Option<JobState>,
+        after: Option<&str>,
+        limit: usize,
+        caller: &Caller,
+    ) -> BookResult<JobPage> {
         let inner = self.lock();
         let after_seq = match after {
-            Some(id) => Some(inner.sched.job(id).ok_or_else(|| Refusal::UnknownJob(id.to_string()))?.rec.seq),
+            Some(id) => Some(visible(&inner, id, caller)?.rec.seq),
             None => None,
         };
         let now = Instant::now();
         let mut jobs = Vec::with_capacity(limit.min(256));
         let mut more = false;
-        for j in inner.sched.jobs_newest_first(after_seq).filter(|j| state.is_none_or(|s| j.rec.state == s)) {
+        let mine = inner.sched.jobs_newest_first(after_seq).filter(|j| caller.may_see(&j.rec.owner));
+        for j in mine.filter(|j| state.is_none_or(|s| j.rec.state == s)) {
             if jobs.len() == limit {
                 more = true;
                 break;
@@ -457,6 +493,12 @@ impl JobBook {
     pub fn integrity_check(&self) -> Result<String> {
         self.lock().db.integrity_check()
     }
+}
+
+/// A job the caller may see; to anyone else it does not exist (404, not 403: ids are not
+/// confirmed to strangers).
+fn visible<'a>(inner: &'a Inner, job: &str, caller: &Caller) -> Result<&'a Job, Refusal> {
+    inner.sched.job(job).filter(|j| caller.may_see(&j.rec.owner)).ok_or_else(|| Refusal::UnknownJob(job.to_string()))
 }
 
 /// Finds the finished tiles of an active job's unassembled images in their logs
@@ -561,7 +603,15 @@ mod tests {
             tonemap: None,
         }];
         let tiles = plan_tiles(&images, 4);
-        Submission { priority: 0, bundle: "b".into(), scene_path: "s.xml".into(), images, files: vec![], tiles }
+        Submission {
+            priority: 0,
+            owner: String::new(),
+            bundle: "b".into(),
+            scene_path: "s.xml".into(),
+            images,
+            files: vec![],
+            tiles,
+        }
     }
 
     #[test]
@@ -570,7 +620,7 @@ mod tests {
         let job = {
             let book = book(d.path());
             let job = book.submit(submission(), || Ok(())).unwrap().id;
-            let (w, _) = book.register("h".into(), 1);
+            let (w, _, _) = book.register("h".into(), 1).unwrap();
             let a = book.lease_next(&w).unwrap().unwrap();
             let px = vec![0u8; 4 * 4 * 12];
             assert!(matches!(book.complete_tile(&w, &job, a.tile, &px), Ok(TileOutcome::Stored { .. })));
@@ -584,10 +634,14 @@ mod tests {
             job
         };
         let book = book(d.path());
-        let v = book.view(&job).unwrap();
+        let v = book.view(&job, &Caller::anyone()).unwrap();
         assert_eq!((v.tiles_done, v.tiles_total), (2, 4), "{v:?}");
         assert_eq!(std::fs::metadata(book.files().tile_log_path(&job, 0)).unwrap().len(), 2 * (16 + 4 * 4 * 12));
         drop(book);
-        assert_eq!(self::book(d.path()).view(&job).unwrap().tiles_done, 2, "recovered once, committed");
+        assert_eq!(
+            self::book(d.path()).view(&job, &Caller::anyone()).unwrap().tiles_done,
+            2,
+            "recovered once, committed"
+        );
     }
 }

@@ -15,8 +15,10 @@
 //!   queued/running → cancelled (DELETE), or failed (a tile failed on
 //!   `MAX_DISTINCT_FAILURES` workers or `MAX_ATTEMPTS` times, or assembly failed). Final
 //!   jobs change no more; deletion removes them.
-//! - worker: registered → forgotten after ten leases of silence. A worker whose results
-//!   for a job failed `MAX_WORKER_FAILURES` times gets no more of that job's tiles.
+//! - worker: registered (with its secret, which every later call presents) → forgotten
+//!   after ten leases of silence. A worker holds at most `MAX_LEASES_PER_WORKER` tiles at
+//!   once, so no one worker can sit on a job's tiles. A worker whose results for a job
+//!   failed `MAX_WORKER_FAILURES` times gets no more of that job's tiles.
 
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
@@ -25,6 +27,7 @@ use tessera_common::rest::MAX_IMAGE_ERRORS;
 use tessera_common::wire::{TileAssignment, TileKey};
 
 use super::Refusal;
+use crate::auth::WorkerSecret;
 use crate::job::{JobRecord, JobState, Stored, TileRecord};
 
 /// A tile that fails on this many different workers fails its job: one bad worker should
@@ -34,6 +37,9 @@ pub const MAX_DISTINCT_FAILURES: usize = 3;
 pub const MAX_ATTEMPTS: usize = 10;
 /// Failed or refused results after which a worker is kept off a job.
 pub const MAX_WORKER_FAILURES: u32 = 3;
+/// Tiles one worker may hold at once: `tessera-worker` holds the tile it renders and two
+/// fetched ahead (one more while an upload is in flight); asking past this gets no tile.
+pub const MAX_LEASES_PER_WORKER: usize = 4;
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum TileState {
@@ -95,6 +101,8 @@ impl Job {
 #[derive(Debug)]
 pub struct Worker {
     pub hostname: String,
+    /// What the worker presents on every call after registering (kept as a hash).
+    pub secret: WorkerSecret,
     pub threads: usize,
     pub last_seen: Instant,
     pub tiles: HashSet<TileKey>,
@@ -191,11 +199,27 @@ impl Scheduler {
         self.jobs.insert(rec.id.clone(), Job { rec, tiles, queue, images, failures_by_worker: HashMap::new() });
     }
 
-    pub fn register(&mut self, hostname: String, threads: usize, now: Instant) -> String {
+    pub fn register(&mut self, hostname: String, threads: usize, secret: WorkerSecret, now: Instant) -> String {
         let id = format!("w{}-{:x}", self.next_worker, now.elapsed().as_nanos() as u64 ^ std::process::id() as u64);
         self.next_worker += 1;
-        self.workers.insert(id.clone(), Worker { hostname, threads, last_seen: now, tiles: HashSet::new() });
+        self.workers.insert(id.clone(), Worker { hostname, threads, secret, last_seen: now, tiles: HashSet::new() });
         id
+    }
+
+    /// Whether `presented` is the secret worker `id` registered with.
+    pub fn authenticate(&self, id: &str, presented: &str) -> Result<(), Refusal> {
+        let w = self.workers.get(id).ok_or_else(|| Refusal::UnknownWorker(id.to_string()))?;
+        if w.secret.matches(presented) {
+            Ok(())
+        } else {
+            Err(Refusal::WrongSecret(id.to_string()))
+        }
+    }
+
+    /// Whether `presented` is the secret of some registered worker.
+    pub fn is_worker_secret(&self, presented: &str) -> bool {
+        // Every worker is compared, so the time says nothing of which one matched.
+        self.workers.values().fold(false, |found, w| w.secret.matches(presented) | found)
     }
 
     pub fn knows_worker(&self, id: &str) -> bool {
@@ -214,6 +238,9 @@ impl Scheduler {
     /// job, skipping jobs that keep this worker off. Drops stale queue entries on the way.
     pub fn pick(&mut self, worker: &str) -> Result<Option<Pick>, Refusal> {
         self.worker_known(worker)?;
+        if self.workers[worker].tiles.len() >= MAX_LEASES_PER_WORKER {
+            return Ok(None);
+        }
         let mut candidates: Vec<&mut Job> = self
             .jobs
             .values_mut()
@@ -564,6 +591,9 @@ impl Scheduler {
             assert_eq!(self.order.get(&j.rec.seq), Some(id), "{id}: missing from the order");
         }
         assert_eq!(self.order.len(), self.jobs.len(), "order and jobs differ");
+        for (id, w) in &self.workers {
+            assert!(w.tiles.len() <= MAX_LEASES_PER_WORKER, "worker {id} holds {} tiles", w.tiles.len());
+        }
     }
 }
 
@@ -580,6 +610,7 @@ mod tests {
             created_unix: 0,
             finished_unix: None,
             priority,
+            owner: String::new(),
             state: JobState::Queued,
             error: None,
             bundle: "b".into(),
@@ -608,6 +639,30 @@ mod tests {
         (rec, tiles)
     }
 
+    fn secret() -> WorkerSecret {
+        WorkerSecret::of("a-worker-secret")
+    }
+
+    #[test]
+    fn a_worker_holds_a_few_leases_and_calls_with_its_own_secret() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(1));
+        let (rec, tiles) = job("a", 1, 0, 10);
+        s.add_job(rec, &[false], tiles);
+        let w = s.register("h".into(), 1, WorkerSecret::of("mine"), t0);
+        for _ in 0..MAX_LEASES_PER_WORKER {
+            assert!(lease(&mut s, &w, t0).is_some());
+        }
+        assert_eq!(lease(&mut s, &w, t0), None, "a fifth lease");
+        s.check_result(&w, "a", 0, 48).unwrap();
+        s.apply_done("a", 0, &w, Stored::Log(0));
+        assert!(lease(&mut s, &w, t0).is_some(), "a lease again once one is handed in");
+        assert_eq!(s.authenticate(&w, "mine"), Ok(()));
+        assert_eq!(s.authenticate(&w, "yours"), Err(Refusal::WrongSecret(w.clone())));
+        assert!(matches!(s.authenticate("w9-forged", "mine"), Err(Refusal::UnknownWorker(_))));
+        assert!(s.is_worker_secret("mine") && !s.is_worker_secret("yours"));
+    }
+
     fn lease(s: &mut Scheduler, w: &str, now: Instant) -> Option<TileAssignment> {
         let p = s.pick(w).unwrap()?;
         Some(s.apply_lease(&p, w, now))
@@ -621,14 +676,14 @@ mod tests {
         let (b, bt) = job("b", 2, 5, 1);
         s.add_job(a, &[false], at);
         s.add_job(b, &[false], bt);
-        let w = s.register("h".into(), 1, t0);
+        let w = s.register("h".into(), 1, secret(), t0);
         assert_eq!(lease(&mut s, &w, t0).unwrap().job_id, "b");
         let p = s.pick(&w).unwrap().unwrap();
         assert_eq!(p, Pick { job: "a".into(), tile: 0, starts_job: true });
         s.apply_lease(&p, &w, t0);
         assert!(!s.pick(&w).unwrap().unwrap().starts_job);
         assert_eq!(s.expire(t0 + Duration::from_secs(2)), 2);
-        let w2 = s.register("h2".into(), 1, t0);
+        let w2 = s.register("h2".into(), 1, secret(), t0);
         assert_eq!(lease(&mut s, &w2, t0 + Duration::from_secs(2)).unwrap().job_id, "b");
         s.assert_invariants();
     }
@@ -639,8 +694,8 @@ mod tests {
         let mut s = Scheduler::new(Duration::from_secs(1));
         let (a, at) = job("a", 1, 0, 2);
         s.add_job(a, &[false], at);
-        let w1 = s.register("h1".into(), 1, t0);
-        let w2 = s.register("h2".into(), 1, t0);
+        let w1 = s.register("h1".into(), 1, secret(), t0);
+        let w2 = s.register("h2".into(), 1, secret(), t0);
         let t = lease(&mut s, &w1, t0).unwrap();
         // Another worker, an unknown worker, a tile never leased.
         assert!(matches!(s.check_result(&w2, "a", t.tile, 48), Err(Refusal::NotLeaseHolder { .. })));
@@ -665,7 +720,7 @@ mod tests {
         let mut s = Scheduler::new(Duration::from_secs(1));
         let (a, at) = job("a", 1, 0, 1);
         s.add_job(a, &[false], at);
-        let w = s.register("h".into(), 1, t0);
+        let w = s.register("h".into(), 1, secret(), t0);
         lease(&mut s, &w, t0).unwrap();
         s.expire(t0 + Duration::from_secs(2));
         assert!(matches!(s.check_result(&w, "a", 0, 48), Ok(Completion::Accept(_))));
@@ -681,12 +736,12 @@ mod tests {
         let mut s = Scheduler::new(Duration::from_secs(60));
         let (a, at) = job("a", 1, 0, 3);
         s.add_job(a, &[false], at);
-        let w = s.register("h".into(), 1, t0);
+        let w = s.register("h".into(), 1, secret(), t0);
         let first = lease(&mut s, &w, t0).unwrap();
         lease(&mut s, &w, t0).unwrap();
         assert_eq!(s.sign_off(&w), Ok(2));
         assert!(!s.knows_worker(&w));
-        let w2 = s.register("h2".into(), 1, t0);
+        let w2 = s.register("h2".into(), 1, secret(), t0);
         assert_eq!(lease(&mut s, &w2, t0).unwrap().tile, first.tile, "handed out again at once, in order");
         assert!(matches!(s.sign_off(&w), Err(Refusal::UnknownWorker(_))));
         s.assert_invariants();
@@ -699,7 +754,7 @@ mod tests {
         let (a, at) = job("a", 1, 0, 1);
         s.add_job(a, &[false], at);
         for k in 0..3 {
-            let w = s.register(format!("h{k}"), 1, t0);
+            let w = s.register(format!("h{k}"), 1, secret(), t0);
             let t = lease(&mut s, &w, t0).unwrap();
             let o = s.check_failure(&w, &t.job_id, t.tile).unwrap();
             assert_eq!(matches!(o, FailureOutcome::FailJob(_)), k == 2);
@@ -717,7 +772,7 @@ mod tests {
         let mut s = Scheduler::new(Duration::from_secs(10));
         let (a, at) = job("a", 1, 0, 8);
         s.add_job(a, &[false], at);
-        let bad = s.register("bad".into(), 1, t0);
+        let bad = s.register("bad".into(), 1, secret(), t0);
         for _ in 0..MAX_WORKER_FAILURES {
             let t = lease(&mut s, &bad, t0).unwrap();
             let o = s.check_failure(&bad, "a", t.tile).unwrap();
@@ -725,7 +780,7 @@ mod tests {
             s.apply_failure(&bad, "a", t.tile, "garbage", &o, 0);
         }
         assert_eq!(s.pick(&bad).unwrap(), None, "kept off the job");
-        let good = s.register("good".into(), 1, t0);
+        let good = s.register("good".into(), 1, secret(), t0);
         assert!(s.pick(&good).unwrap().is_some());
         // Someone else's failure report for a tile they do not hold is refused.
         assert!(matches!(s.check_failure(&good, "a", 0), Err(Refusal::NotLeaseHolder { .. })));
@@ -738,7 +793,7 @@ mod tests {
         let mut s = Scheduler::new(Duration::from_secs(10));
         let (a, at) = job("a", 1, 0, 3);
         s.add_job(a, &[false], at);
-        let w = s.register("h".into(), 1, t0);
+        let w = s.register("h".into(), 1, secret(), t0);
         let t = lease(&mut s, &w, t0).unwrap();
         assert_eq!(s.check_cancel("a"), Ok(true));
         s.apply_end("a", JobState::Cancelled, None, 1);
@@ -758,7 +813,7 @@ mod tests {
         let mut s = Scheduler::new(Duration::from_secs(10));
         let (a, at) = job("a", 1, 0, 1);
         s.add_job(a, &[false], at);
-        let w = s.register("h".into(), 1, t0);
+        let w = s.register("h".into(), 1, secret(), t0);
         assert!(matches!(s.check_assembled("a", 0), Err(Refusal::ImageIncomplete { .. })));
         let t = lease(&mut s, &w, t0).unwrap();
         s.check_result(&w, "a", t.tile, 48).unwrap();
@@ -796,13 +851,13 @@ mod tests {
                 let (rec, tiles) = job(id, k as i64 + 1, (k % 2) as i64, 1 + next(6) as u32);
                 s.add_job(rec, &[false], tiles);
             }
-            let mut workers: Vec<String> = (0..3).map(|k| s.register(format!("h{k}"), 1, t0)).collect();
+            let mut workers: Vec<String> = (0..3).map(|k| s.register(format!("h{k}"), 1, secret(), t0)).collect();
             let mut held: Vec<(String, String, u32)> = Vec::new();
             for _ in 0..60 {
                 let k = next(3) as usize;
                 // Ten leases of silence and a worker is forgotten; it registers again.
                 if !s.knows_worker(&workers[k]) {
-                    workers[k] = s.register(format!("h{k}"), 1, now);
+                    workers[k] = s.register(format!("h{k}"), 1, secret(), now);
                 }
                 let w = &workers[k];
                 match next(7) {
@@ -843,7 +898,7 @@ mod tests {
                 s.assert_invariants();
             }
             // Drain: one fresh worker renders whatever is left, and every active job ends.
-            let w = s.register("drain".into(), 1, now);
+            let w = s.register("drain".into(), 1, secret(), now);
             while let Some(p) = s.pick(&w).unwrap() {
                 let a = s.apply_lease(&p, &w, now);
                 assert_eq!(
@@ -859,7 +914,7 @@ mod tests {
             // Tiles still leased to the others expire and are drained too.
             now += Duration::from_secs(1);
             s.expire(now);
-            let w = s.register("drain2".into(), 1, now);
+            let w = s.register("drain2".into(), 1, secret(), now);
             while let Some(p) = s.pick(&w).unwrap() {
                 let a = s.apply_lease(&p, &w, now);
                 s.check_result(&w, &a.job_id, a.tile, 48).unwrap();
