@@ -438,7 +438,7 @@ async fn get_image(
             "image `{stem}` was not asked for as .hdr; its HDR result is {stem}.exr"
         )));
     }
-    let output = st.files().output_path(&id, &format!("{}.{ext}", info.name));
+    let output = st.files().output_path(&id, &format!("{}.{ext}", info.name))?;
     let read_output = || async {
         tokio::fs::read(&output).await.map_err(|e| ApiError::internal(format!("{}: {e}", output.display())))
     };

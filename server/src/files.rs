@@ -35,6 +35,11 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 }
 
 /// Whether `s` is a SHA-256 in lower-case hex (the only names blobs have).
+/// A job id as the book makes them (`j12-0123456789`): letters, digits and dashes.
+fn is_plain_id(s: &str) -> bool {
+    !s.is_empty() && s.len() <= 64 && s.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-')
+}
+
 pub fn is_sha256_hex(s: &str) -> bool {
     s.len() == 64 && s.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
 }
@@ -104,8 +109,13 @@ impl DataDir {
         self.job_dir(job).join(format!("tiles-{image}.log"))
     }
 
-    pub fn output_path(&self, job: &str, file: &str) -> PathBuf {
-        self.job_dir(job).join("out").join(file)
+    /// Where a job's output `file` is: the one function that names an output path. A
+    /// name that is not a plain file name (uploads check ImageName, so this is a second
+    /// line) is an error, never a path outside the job's folder.
+    pub fn output_path(&self, job: &str, file: &str) -> Result<PathBuf> {
+        let plain = Path::new(file).file_name().is_some_and(|n| n == file) && !file.starts_with('.');
+        anyhow::ensure!(plain && is_plain_id(job), "`{job}/{file}` is not a job id and a plain file name");
+        Ok(self.job_dir(job).join("out").join(file))
     }
 
     /// Packs a job's files (relative path → file) into a bundle blob, streamed to disk
@@ -172,7 +182,7 @@ impl DataDir {
 
     /// Writes one of a job's finished images durably.
     pub fn write_output(&self, job: &str, file: &str, bytes: &[u8]) -> Result<()> {
-        write_durable(&self.output_path(job, file), bytes)
+        write_durable(&self.output_path(job, file)?, bytes)
     }
 
     /// Removes everything of a job on disk (its rows are the book's to remove).

@@ -15,6 +15,7 @@ use serde_json::json;
 use tessera_common::output::image_stem;
 use tessera_common::scene::assets::referenced_files;
 use tessera_common::scene::parse_scene_outline;
+use tessera_common::scene::ply::check_ply_header;
 
 use crate::error::ApiError;
 use crate::job::ImageInfo;
@@ -45,6 +46,11 @@ pub fn clean_path(raw: &str) -> Result<String, ApiError> {
     }
     if raw_norm.chars().any(char::is_control) {
         return Err(bad("holds a control character"));
+    }
+    // Names are taken literally; one that looks percent-encoded (`%2e%2e%2f`) is a client
+    // that meant something else.
+    if raw_norm.as_bytes().windows(3).any(|w| w[0] == b'%' && w[1].is_ascii_hexdigit() && w[2].is_ascii_hexdigit()) {
+        return Err(bad("looks percent-encoded; send the file's plain name"));
     }
     let mut parts = Vec::new();
     for c in Path::new(&raw_norm).components() {
@@ -306,6 +312,14 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
             missing.push(json!({ "path": key, "line": r.line, "element": r.element }));
         }
     }
+    // Meshes are not read here, but a PLY header that claims more than its file holds is
+    // refused now rather than on every worker.
+    for (rel, _) in up.files.iter().filter(|(k, _)| k.to_ascii_lowercase().ends_with(".ply")) {
+        check_ply_header(&up.path_of(rel)).map_err(|e| {
+            let root = up.dir.path().join("files");
+            ApiError::unprocessable("invalid_mesh", strip_dir(&e.to_string(), &root))
+        })?;
+    }
     if !missing.is_empty() {
         let names: Vec<String> = missing.iter().filter_map(|m| m["path"].as_str().map(String::from)).collect();
         return Err(ApiError::unprocessable(
@@ -332,7 +346,8 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
     let mut images = Vec::new();
     for (i, cam) in desc.cameras.iter().enumerate() {
         let name = image_stem(&cam.image_name).to_string();
-        check_image_name(&name).map_err(|why| {
+        // ImageName itself, not only its stem: `../up.png` has the stem `up`.
+        check_image_name(&cam.image_name).and_then(|()| check_image_name(&name)).map_err(|why| {
             ApiError::unprocessable(
                 "invalid_scene",
                 format!("camera `{}`: ImageName `{}` {why}; it must be a plain file name", cam.id, cam.image_name),

@@ -103,6 +103,54 @@ impl PropertyAccess for Face {
     }
 }
 
+/// Checks a PLY file's header against the file's size without reading its payload: a
+/// header claiming more elements than the file could hold (at least one byte a value in
+/// ASCII, a scalar's size in binary) is refused. What an upload checks; `read_ply` would
+/// find the same on a worker, after the job was accepted.
+pub fn check_ply_header(path: &Path) -> Result<(), SceneError> {
+    use ply_rs_bw::ply::{Encoding, PropertyType, ScalarType};
+    let err = |m: String| SceneError::file(path, m);
+    let file = std::fs::File::open(path).map_err(|e| err(format!("cannot open PLY file: {e}")))?;
+    let size = file.metadata().map_err(|e| err(format!("cannot read PLY file: {e}")))?.len();
+    // A header is a few hundred bytes; reading stops at 1 MiB whatever the file says.
+    let mut reader = Reader::new(std::io::BufReader::new(std::io::Read::take(file, 1 << 20)));
+    let header = Parser::<DefaultElement>::new()
+        .read_header(&mut reader)
+        .map_err(|e| err(format!("malformed PLY header: {e}")))?;
+    for name in ["vertex", "face"] {
+        if !header.elements.contains_key(name) {
+            return Err(err(format!("PLY has no `{name}` element")));
+        }
+    }
+    let bytes = |t: &ScalarType| match t {
+        ScalarType::Char | ScalarType::UChar => 1u128,
+        ScalarType::Short | ScalarType::UShort => 2,
+        ScalarType::Int | ScalarType::UInt | ScalarType::Float => 4,
+        ScalarType::Double => 8,
+    };
+    let mut need = 0u128;
+    for (_, e) in &header.elements {
+        let each: u128 = e
+            .properties
+            .values()
+            .map(|p| match (&header.encoding, &p.data_type) {
+                // A digit and a separator.
+                (Encoding::Ascii, _) => 2,
+                (_, PropertyType::Scalar(t)) => bytes(t),
+                (_, PropertyType::List(count, _)) => bytes(count),
+            })
+            .sum();
+        need += e.count as u128 * each;
+        if need > size as u128 {
+            return Err(err(format!(
+                "the header claims {} `{}` elements, which need at least {need} bytes, but the file has {size}",
+                e.count, e.name
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Reads a PLY file; every failure names the file and what was wrong.
 pub fn read_ply(path: &Path) -> Result<PlyMesh, SceneError> {
     let err = |m: String| SceneError::file(path, m);
@@ -212,6 +260,18 @@ mod tests {
             let grew = peak_rss_kib().saturating_sub(before);
             assert!(grew < 64 * 1024, "{format}: reading grew peak memory by {grew} KiB");
         }
+    }
+
+    #[test]
+    fn headers_are_checked_against_the_file_size() {
+        let d = tempfile::tempdir().unwrap();
+        let huge = "ply\nformat binary_little_endian 1.0\nelement vertex 2147483648\nproperty float x\n\
+                    property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n";
+        let e = check_ply_header(&write(d.path(), "huge.ply", huge.as_bytes())).unwrap_err().to_string();
+        assert!(e.contains("huge.ply") && e.contains("2147483648 `vertex`"), "{e}");
+        assert!(check_ply_header(&write(d.path(), "ok.ply", &binary(true))).is_ok());
+        let e = check_ply_header(&write(d.path(), "junk.ply", b"not a ply")).unwrap_err().to_string();
+        assert!(e.contains("malformed PLY header"), "{e}");
     }
 
     fn peak_rss_kib() -> u64 {

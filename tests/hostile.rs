@@ -1,0 +1,242 @@
+//! Hostile uploads against a real server on loopback: each is refused with a clear error
+//! (its status and code listed in SECURITY.md), nothing is written outside the server's
+//! data folder, nothing is kept of a refused upload, and the server goes on serving.
+
+mod support;
+
+use serde_json::Value;
+use std::path::Path;
+use std::time::Duration;
+use support::*;
+use ureq::unversioned::multipart::{Form, Part};
+
+fn scene(image_name: &str, extra: &str) -> String {
+    format!(
+        r#"<Scene>
+  <BackgroundColor>10 20 30</BackgroundColor>
+  <Cameras><Camera id="front"><Position>0 0 5</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>
+    <NearPlane>-1 1 -1 1</NearPlane><NearDistance>2</NearDistance>
+    <ImageResolution>16 16</ImageResolution><ImageName>{image_name}</ImageName></Camera></Cameras>
+  <Lights><AmbientLight>40 40 40</AmbientLight></Lights>
+  <Materials><Material id="1"><AmbientReflectance>1 1 1</AmbientReflectance><DiffuseReflectance>0.5 0.3 0.2</DiffuseReflectance>
+    <SpecularReflectance>0 0 0</SpecularReflectance></Material></Materials>
+  <VertexData>0 0 0</VertexData>
+  <Objects><Sphere id="1"><Material>1</Material><Center>1</Center><Radius>1</Radius></Sphere>{extra}</Objects>
+</Scene>"#
+    )
+}
+
+fn post(server: &Server, form: Form) -> (u16, Value) {
+    let (code, body) = http(agent().post(&format!("{}/api/v1/jobs", server.url)).send(form));
+    (code, serde_json::from_slice(&body).unwrap_or(Value::Null))
+}
+
+fn xml_part(xml: &str) -> Part<'_> {
+    Part::bytes(xml.as_bytes()).file_name("s.xml")
+}
+
+/// Expects a refusal with this status and error code; returns the message.
+fn refused(what: &str, (code, v): (u16, Value), status: u16, error: &str) -> String {
+    assert_eq!((code, v["error"]["code"].as_str()), (status, Some(error)), "{what}: {v}");
+    let msg = v["error"]["message"].as_str().unwrap_or("").to_string();
+    assert!(!msg.is_empty(), "{what}: no message");
+    eprintln!("{what}: {status} {error}: {msg}");
+    msg
+}
+
+/// A tar with one entry whose header says `name` (written raw, so `..` and absolute
+/// names get in) and `kind`.
+fn tar_with(entries: &[(&str, tar::EntryType, &[u8])]) -> Vec<u8> {
+    let mut t = tar::Builder::new(Vec::new());
+    for (name, kind, data) in entries {
+        let mut h = tar::Header::new_old();
+        h.as_old_mut().name[..name.len()].copy_from_slice(name.as_bytes());
+        h.set_entry_type(*kind);
+        h.set_size(data.len() as u64);
+        if kind.is_symlink() || kind.is_hard_link() {
+            h.set_link_name("/etc/passwd").unwrap();
+            h.set_size(0);
+        }
+        h.set_mode(0o644);
+        h.set_cksum();
+        t.append(&h, if kind.is_file() { *data } else { &[][..] }).unwrap();
+    }
+    t.into_inner().unwrap()
+}
+
+fn zip_with(entries: &[(&str, &[u8])]) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    let mut z = zip::ZipWriter::new(&mut out);
+    for (name, data) in entries {
+        z.start_file(*name, zip::write::SimpleFileOptions::default()).unwrap();
+        std::io::Write::write_all(&mut z, data).unwrap();
+    }
+    z.finish().unwrap();
+    out.into_inner()
+}
+
+fn bundle<'a>(bytes: &'a [u8], name: &'a str) -> Form<'a> {
+    Form::new().part("bundle", Part::bytes(bytes).file_name(name))
+}
+
+/// Every file under `dir`, relative.
+fn files_under(dir: &Path) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p.strip_prefix(dir).unwrap().display().to_string());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn hostile_uploads_are_refused_and_nothing_lands_outside_the_job() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("srv");
+    let data = root.join("data");
+    let server = Server::start(&data, 0, &["--max-job-mb", "3"]);
+    let xml = scene("ball.png", "");
+    let sphere_ply = std::fs::read(repo().join("scenes/demo/ply/icosahedron.ply")).unwrap();
+
+    // Asset names that leave the job, or look encoded.
+    for name in ["../x.ply", "/etc/passwd", "..\\x.ply", "%2e%2e%2fx.ply", "C:\\x.ply", "ply/../../x.ply"] {
+        let form = Form::new().part("scene", xml_part(&xml)).part("assets", Part::bytes(&sphere_ply).file_name(name));
+        refused(&format!("asset `{name}`"), post(&server, form), 400, "bad_request");
+    }
+    // Archive entries: `..`, absolute, links, a device, duplicates.
+    use tar::EntryType as E;
+    let x = xml.as_bytes();
+    for (what, entries) in [
+        ("a tar entry with ..", vec![("s.xml", E::Regular, x), ("../evil.txt", E::Regular, &b"x"[..])]),
+        ("an absolute tar entry", vec![("s.xml", E::Regular, x), ("/tmp/evil.txt", E::Regular, &b"x"[..])]),
+        ("a symlink", vec![("s.xml", E::Regular, x), ("link", E::Symlink, &b""[..])]),
+        ("a hard link", vec![("s.xml", E::Regular, x), ("hard", E::Link, &b""[..])]),
+        ("a device", vec![("s.xml", E::Regular, x), ("dev", E::Char, &b""[..])]),
+        ("a duplicate", vec![("s.xml", E::Regular, x), ("s.xml", E::Regular, x)]),
+    ] {
+        refused(what, post(&server, bundle(&tar_with(&entries), "b.tar")), 400, "bad_request");
+    }
+    for (what, entries) in [
+        ("a zip entry with ..", vec![("s.xml", x), ("../evil.txt", &b"x"[..])]),
+        ("an absolute zip entry", vec![("s.xml", x), ("/tmp/evil.txt", &b"x"[..])]),
+    ] {
+        refused(what, post(&server, bundle(&zip_with(&entries), "b.zip")), 400, "bad_request");
+    }
+    // Bombs: small archives that unpack past the job's limit (3 MiB here; the 5 GiB
+    // ones are tests/memory.rs').
+    let zeros = vec![0u8; 16 << 20];
+    let zip_bomb = zip_with(&[("s.xml", x), ("zeros.bin", &zeros)]);
+    let mut gz_bomb = Vec::new();
+    {
+        let mut gz = flate2::write::GzEncoder::new(&mut gz_bomb, flate2::Compression::best());
+        std::io::Write::write_all(&mut gz, &tar_with(&[("s.xml", E::Regular, x), ("zeros.bin", E::Regular, &zeros)]))
+            .unwrap();
+        gz.finish().unwrap();
+    }
+    assert!(zip_bomb.len() < 1 << 20 && gz_bomb.len() < 1 << 20);
+    refused("a zip bomb", post(&server, bundle(&zip_bomb, "b.zip")), 413, "too_large");
+    refused("a gzip bomb", post(&server, bundle(&gz_bomb, "b.tar.gz")), 413, "too_large");
+
+    // XML: entity expansion and an external entity are not expanded.
+    let laughs = format!(
+        "<!DOCTYPE Scene [<!ENTITY a \"aaaaaaaaaa\"><!ENTITY b \"&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;\">\
+         <!ENTITY c \"&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;\">]>\n{}",
+        scene("&c;.png", "")
+    );
+    let m =
+        refused("entity expansion", post(&server, Form::new().part("scene", xml_part(&laughs))), 422, "invalid_scene");
+    assert!(m.contains("entity") && m.contains("s.xml:"), "{m}");
+    let xxe = format!("<!DOCTYPE Scene [<!ENTITY x SYSTEM \"file:///etc/passwd\">]>\n{}", scene("&x;.png", ""));
+    let m =
+        refused("an external entity", post(&server, Form::new().part("scene", xml_part(&xxe))), 422, "invalid_scene");
+    assert!(!m.contains("root:"), "{m}");
+
+    // A PLY whose header claims 2^31 vertices.
+    let huge = b"ply\nformat binary_little_endian 1.0\nelement vertex 2147483648\nproperty float x\nproperty float y\n\
+                 property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n";
+    let with_mesh = scene("ball.png", r#"<Mesh id="1"><Material>1</Material><Faces plyFile="huge.ply"/></Mesh>"#);
+    let form =
+        Form::new().part("scene", xml_part(&with_mesh)).part("assets", Part::bytes(&huge[..]).file_name("huge.ply"));
+    let m = refused("a PLY claiming 2^31 vertices", post(&server, form), 422, "invalid_mesh");
+    assert!(m.contains("huge.ply") && m.contains("2147483648"), "{m}");
+
+    // Numbers a scene needs positive (or finite).
+    for (what, from, to) in [
+        ("a negative resolution", "<ImageResolution>16 16", "<ImageResolution>-16 16"),
+        ("a zero resolution", "<ImageResolution>16 16", "<ImageResolution>0 16"),
+        ("a NaN position", "<Position>0 0 5", "<Position>0 NaN 5"),
+        ("an infinite near distance", "<NearDistance>2", "<NearDistance>inf"),
+        ("a negative radius", "<Radius>1", "<Radius>-1"),
+        ("a NaN radius", "<Radius>1", "<Radius>NaN"),
+        ("a negative sample count", "<ImageName>", "<NumSamples>-4</NumSamples><ImageName>"),
+    ] {
+        let bad = xml.replacen(from, to, 1);
+        assert_ne!(bad, xml, "{what}: the replacement did not apply");
+        let m = refused(what, post(&server, Form::new().part("scene", xml_part(&bad))), 422, "invalid_scene");
+        assert!(m.contains("s.xml:"), "{what}: the message names no line: {m}");
+    }
+
+    // Empty things.
+    refused(
+        "an empty scene",
+        post(&server, Form::new().part("scene", xml_part("<Scene></Scene>"))),
+        422,
+        "invalid_scene",
+    );
+    refused("a 0-byte scene", post(&server, Form::new().part("scene", xml_part(""))), 422, "invalid_scene");
+    let (code, body) = http(
+        agent()
+            .post(&format!("{}/api/v1/jobs", server.url))
+            .header("Content-Type", "multipart/form-data; boundary=X")
+            .send(&b""[..]),
+    );
+    assert_eq!(code, 400, "a 0-byte upload: {}", String::from_utf8_lossy(&body));
+
+    // Image names that name folders or hide: 422 naming the camera.
+    for name in ["../up.png", "a/b.png", "..png", ".hidden.png", "x\u{1}.png"] {
+        let m = refused(
+            &format!("ImageName `{name}`"),
+            post(&server, Form::new().part("scene", xml_part(&scene(name, "")))),
+            422,
+            "invalid_scene",
+        );
+        assert!(m.contains("camera `front`"), "{m}");
+    }
+
+    // Nothing refused was kept, and nothing was written outside the data folder.
+    assert_eq!(server.json("/api/v1/jobs")["jobs"].as_array().unwrap().len(), 0);
+    let outside: Vec<String> = files_under(&root).into_iter().filter(|f| !f.starts_with("data/")).collect();
+    assert!(outside.is_empty(), "written outside the data folder: {outside:?}");
+    let kept: Vec<String> = files_under(&data)
+        .into_iter()
+        .filter(|f| !(f.starts_with("tessera.sqlite") || f == "lock" || f.starts_with("worker-cache")))
+        .collect();
+    assert!(kept.is_empty(), "a refused upload left files: {kept:?}");
+}
+
+#[test]
+fn image_names_with_spaces_and_signs_are_served_by_their_encoded_names() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 1, &[]);
+    let name = "front view #1 100%";
+    let xml = scene(&format!("{name}.exr"), "");
+    let (code, v) = post(&server, Form::new().part("scene", xml_part(&xml)));
+    assert_eq!(code, 201, "{v}");
+    assert_eq!(v["images"][0], name);
+    let job = v["id"].as_str().unwrap().to_string();
+    server.wait_state(&job, "done", Duration::from_secs(60));
+    let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/front%20view%20%231%20100%25.png"));
+    assert_eq!((code, &png[1..4]), (200, &b"PNG"[..]));
+    // The command line encodes them too.
+    let out = tmp.path().join("out");
+    tessera(&["fetch", &job, "--out", out.to_str().unwrap(), "--server", &server.url]);
+    assert!(out.join(format!("{name}.exr")).exists() && out.join(format!("{name}.png")).exists());
+}
