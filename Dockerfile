@@ -11,4 +11,6 @@ COPY --from=build /src/target/release/tessera-server /src/target/release/tessera
 USER tessera
 WORKDIR /home/tessera
 EXPOSE 8080
+# Listening beyond the container's loopback needs TESSERA_TOKEN and TESSERA_WORKER_TOKEN
+# (the server refuses to start without them and says so); docker-compose.yml passes both.
 CMD ["tessera-server", "--listen", "0.0.0.0:8080", "--data", "/data"]

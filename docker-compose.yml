@@ -1,6 +1,11 @@
 # The farm in containers: one server (its store in a volume, no local workers) and a
 # worker service to multiply: `docker compose up --scale worker=4`.
 # The same binaries and flags as the local setup that the tests exercise.
+#
+# The server listens beyond the container's loopback, so it needs a client token and a
+# worker token (it refuses to start without them): copy .env.example to .env and fill
+# both in (`openssl rand -hex 32` makes one). The port is published on the host's
+# loopback only unless TESSERA_PUBLISH names another address (0.0.0.0: every interface).
 services:
   server:
     build: .
@@ -8,8 +13,11 @@ services:
     command: ["tessera-server", "--listen", "0.0.0.0:8080", "--data", "/data", "--workers", "0"]
     environment:
       RUST_LOG: info
+      TESSERA_TOKEN: ${TESSERA_TOKEN:?set TESSERA_TOKEN in .env (see .env.example)}
+      TESSERA_ADMIN_TOKEN: ${TESSERA_ADMIN_TOKEN:-}
+      TESSERA_WORKER_TOKEN: ${TESSERA_WORKER_TOKEN:?set TESSERA_WORKER_TOKEN in .env (see .env.example)}
     ports:
-      - "8080:8080"
+      - "${TESSERA_PUBLISH:-127.0.0.1}:8080:8080"
     volumes:
       - tessera-data:/data
     healthcheck:
@@ -23,6 +31,7 @@ services:
     command: ["tessera-worker", "--server", "http://server:8080", "--cache", "/tmp/tessera-cache"]
     environment:
       RUST_LOG: info
+      TESSERA_WORKER_TOKEN: ${TESSERA_WORKER_TOKEN:?set TESSERA_WORKER_TOKEN in .env (see .env.example)}
     depends_on:
       - server
     restart: unless-stopped

@@ -33,6 +33,23 @@ fn compose_file_runs_our_binaries_with_real_flags() {
     assert_eq!(health[..2], ["CMD", "tessera-server"]);
     let probe = tessera_server::Config::command().try_get_matches_from(&health[1..]).expect("health check flags parse");
     assert!(probe.get_flag("probe"));
+    // Tokens come from the environment (.env), and compose refuses to start without the
+    // two the exposed server needs; every variable it reads is in .env.example.
+    let example = std::fs::read_to_string(support::repo().join(".env.example")).unwrap();
+    for (service, var, required) in [
+        ("server", "TESSERA_TOKEN", true),
+        ("server", "TESSERA_WORKER_TOKEN", true),
+        ("server", "TESSERA_ADMIN_TOKEN", false),
+        ("worker", "TESSERA_WORKER_TOKEN", true),
+    ] {
+        let v = services[service]["environment"][var].as_str().unwrap_or_else(|| panic!("{service} has no {var}"));
+        assert!(v.starts_with(&format!("${{{var}:")), "{service}.{var} = {v}: not from the environment");
+        assert_eq!(v.contains(":?"), required, "{service}.{var} = {v}");
+        assert!(example.lines().any(|l| l.starts_with(&format!("{var}="))), ".env.example lacks {var}");
+    }
+    let ports = services["server"]["ports"][0].as_str().unwrap();
+    assert!(ports.starts_with("${TESSERA_PUBLISH:-127.0.0.1}:"), "published beyond loopback by default: {ports}");
+    assert!(example.contains("TESSERA_PUBLISH="));
     let dockerfile = std::fs::read_to_string(support::repo().join("Dockerfile")).unwrap();
     for b in ["tessera-server", "tessera-worker"] {
         assert!(dockerfile.contains(b), "the Dockerfile does not build {b}");
