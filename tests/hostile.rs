@@ -130,6 +130,16 @@ fn hostile_uploads_are_refused_and_nothing_lands_outside_the_job() {
     ] {
         refused(what, post(&server, bundle(&zip_with(&entries), "b.zip")), 400, "bad_request");
     }
+    let zip_link = {
+        let mut out = std::io::Cursor::new(Vec::new());
+        let mut z = zip::ZipWriter::new(&mut out);
+        z.start_file("s.xml", zip::write::SimpleFileOptions::default()).unwrap();
+        std::io::Write::write_all(&mut z, x).unwrap();
+        z.add_symlink("link", "/etc/passwd", zip::write::SimpleFileOptions::default()).unwrap();
+        z.finish().unwrap();
+        out.into_inner()
+    };
+    refused("a zip symlink", post(&server, bundle(&zip_link, "b.zip")), 400, "bad_request");
     // Bombs: small archives that unpack past the job's limit (3 MiB here; the 5 GiB
     // ones are tests/memory.rs').
     let zeros = vec![0u8; 16 << 20];
