@@ -69,6 +69,10 @@ pub enum FarmCommand {
         /// Wait for the job and download its images into this folder.
         #[arg(long)]
         wait: Option<PathBuf>,
+        /// Have the server refuse the scene if it has warnings (an unknown element, a
+        /// capped value).
+        #[arg(long)]
+        strict: bool,
     },
     /// Show one job, or list all.
     Status {
@@ -125,7 +129,13 @@ fn read_answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>, what: &
 }
 
 /// Uploads a scene with every file it references; returns the job's JSON answer.
-pub fn submit(server: &ServerArg, scene: &Path, priority: i64, tile_size: Option<u32>) -> Result<SubmitAnswer> {
+pub fn submit(
+    server: &ServerArg,
+    scene: &Path,
+    priority: i64,
+    tile_size: Option<u32>,
+    strict: bool,
+) -> Result<SubmitAnswer> {
     let text = std::fs::read_to_string(scene).with_context(|| format!("cannot read {}", scene.display()))?;
     let dir = scene.parent().unwrap_or(Path::new("."));
     let refs = referenced_files(scene, &text)?;
@@ -145,6 +155,9 @@ pub fn submit(server: &ServerArg, scene: &Path, priority: i64, tile_size: Option
         Form::new().part("scene", Part::bytes(text.as_bytes()).file_name(&scene_name)).text("priority", &priority);
     if let Some(t) = &tile {
         form = form.text("tile_size", t);
+    }
+    if strict {
+        form = form.text("strict", "1");
     }
     for (name, bytes) in &files {
         form = form.part("assets", Part::bytes(bytes).file_name(name));
@@ -192,8 +205,11 @@ fn delete_once(server: &ServerArg, job: &str) -> Result<Option<JobView>> {
 
 pub fn run(cmd: FarmCommand) -> Result<()> {
     match cmd {
-        FarmCommand::Submit { scene, server, priority, tile_size, wait: wait_dir } => {
-            let answer = submit(&server, &scene, priority, tile_size)?;
+        FarmCommand::Submit { scene, server, priority, tile_size, wait: wait_dir, strict } => {
+            let answer = submit(&server, &scene, priority, tile_size, strict)?;
+            for w in &answer.warnings {
+                eprintln!("warning: {w}");
+            }
             println!("{}", answer.id);
             if let Some(dir) = wait_dir {
                 wait(&server, &answer.id)?;

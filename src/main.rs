@@ -68,6 +68,10 @@ enum Command {
         /// Print one JSON object per camera (times, rays, peak memory, files) instead of text.
         #[arg(long)]
         json: bool,
+        /// Refuse a scene with warnings (an unknown element, a capped value) instead of
+        /// rendering it.
+        #[arg(long)]
+        strict: bool,
     },
     /// Compare two images: 8-bit PNGs (mean absolute difference, pixels within 4 and 8 /255)
     /// or EXRs (relative MSE, bitwise equality).
@@ -136,8 +140,21 @@ fn main() -> std::process::ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let result = match Cli::parse().command {
-        Command::Render { scene, out, camera, threads, exr, scale, max_samples, samples, seed, settings, json } => {
-            let options = RenderOptions { scale, max_samples, samples, seed, settings, json };
+        Command::Render {
+            scene,
+            out,
+            camera,
+            threads,
+            exr,
+            scale,
+            max_samples,
+            samples,
+            seed,
+            settings,
+            json,
+            strict,
+        } => {
+            let options = RenderOptions { scale, max_samples, samples, seed, settings, json, strict };
             render(scene, out, camera, threads, exr, options)
         }
         Command::Compare { image, reference, diff } => compare(&image, &reference, diff.as_deref()),
@@ -233,6 +250,7 @@ struct RenderOptions {
     seed: u32,
     settings: Vec<String>,
     json: bool,
+    strict: bool,
 }
 
 /// Applies `--set KEY=VALUE` overrides to the scene.
@@ -294,10 +312,16 @@ fn render(
     apply_settings(&mut desc, &options.settings)?;
     let t_parse = t0.elapsed();
     for w in &desc.warnings {
-        eprintln!("warning: {}: {w}", scene.display());
+        eprintln!("warning: {w}");
+    }
+    if options.strict && !desc.warnings.is_empty() {
+        bail!("{} has {} warnings (--strict)", scene.display(), desc.warnings.len());
     }
     let t1 = Instant::now();
     let world = World::build(&desc)?;
+    for w in &world.warnings {
+        eprintln!("warning: {}: {w}", scene.display());
+    }
     let t_build = t1.elapsed();
     let cameras: Vec<usize> = match &camera {
         Some(id) => match world.camera_index(id) {

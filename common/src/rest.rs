@@ -4,6 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::scene::error::SceneWarning;
+
 /// Where a job is in its life. `queued` and `running` are active; the rest are final.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -87,6 +89,10 @@ pub struct JobView {
     pub tiles_done: u32,
     pub tiles_total: u32,
     pub images: Vec<ImageView>,
+    /// What the scene reader ignored or changed (file, line, element, message, and for
+    /// an unknown element the name it is closest to).
+    #[serde(default)]
+    pub warnings: Vec<SceneWarning>,
 }
 
 /// One page of `GET /api/v1/jobs`, newest first.
@@ -104,6 +110,9 @@ pub struct SubmitAnswer {
     /// The job's image names, in camera order.
     pub images: Vec<String>,
     pub tiles: u64,
+    /// The scene's warnings (also kept on the job).
+    #[serde(default)]
+    pub warnings: Vec<SceneWarning>,
 }
 
 /// Every error answer: `{"error": {"code", "message", "details"}}`.

@@ -34,6 +34,8 @@ pub struct World {
     pub cameras: Vec<Camera>,
     /// Where the world's frame sits in the file's coordinates.
     pub frame: WorldFrame,
+    /// What building found and skipped or repaired (the scene's own warnings are
+    /// `SceneDesc::warnings`).
     pub warnings: Vec<String>,
 }
 
@@ -151,8 +153,9 @@ impl World {
     }
 
     fn build_inner(desc: &SceneDesc, extra_warnings: Vec<String>) -> Result<World, SceneError> {
-        let mut warnings = desc.warnings.clone();
-        warnings.extend(extra_warnings);
+        // The description's own warnings stay with it (`SceneDesc::warnings`); these are
+        // what building finds.
+        let mut warnings = extra_warnings;
         let frame = WorldFrame::of(desc);
         let mut materials: Vec<Material> = desc
             .materials

@@ -160,6 +160,7 @@ async fn submit_job(
     let mut bundle: Option<String> = None;
     let mut priority = 0i64;
     let mut tile_size = st.config_tile_size;
+    let mut strict = false;
     while let Some(mut field) = mp.next_field().await.map_err(multipart_err)? {
         let name = field.name().unwrap_or("").to_string();
         let file_name = field.file_name().map(str::to_string);
@@ -189,6 +190,14 @@ async fn submit_job(
                     .parse()
                     .map_err(|_| ApiError::bad_request(format!("priority must be an integer, got `{t}`")))?;
             }
+            ("strict", None) => {
+                let t = small_text(field, "strict").await?;
+                strict = match t.trim() {
+                    "1" | "true" => true,
+                    "0" | "false" | "" => false,
+                    other => return Err(ApiError::bad_request(format!("strict must be 1 or 0, got `{other}`"))),
+                };
+            }
             ("tile_size", None) => {
                 let t = small_text(field, "tile_size").await?;
                 tile_size = t
@@ -198,7 +207,7 @@ async fn submit_job(
             }
             (other, _) => {
                 return Err(ApiError::bad_request(format!(
-                    "unexpected form field `{other}` (expected scene, assets, bundle, priority, tile_size)"
+                    "unexpected form field `{other}` (expected scene, assets, bundle, priority, tile_size, strict)"
                 )))
             }
         }
@@ -228,6 +237,14 @@ async fn submit_job(
     let st2 = st.clone();
     let (rec, tiles_total) = blocking(move || -> ApiResult<_> {
         let validated = validate(&up, scene_path)?;
+        if strict && !validated.warnings.is_empty() {
+            let list: Vec<String> = validated.warnings.iter().map(ToString::to_string).collect();
+            return Err(ApiError::unprocessable(
+                "scene_warnings",
+                format!("the scene has {} warnings (strict): {}", list.len(), list.join("; ")),
+            )
+            .with_details(json!({ "warnings": validated.warnings })));
+        }
         let tiles_total = check_caps(&validated.images, tile_size, &st2.caps)?;
         let files = up.file_map();
         let packed = st2.files().store_bundle(&files)?;
@@ -239,6 +256,7 @@ async fn submit_job(
             bundle: packed.hash.clone(),
             scene_path: validated.scene_path,
             images: validated.images,
+            warnings: validated.warnings,
             files: packed.files.into_iter().map(|(p, h, _)| (p, h)).collect(),
             tiles,
         };
@@ -249,9 +267,16 @@ async fn submit_job(
     })
     .await??;
     st.lists.clear();
-    tracing::info!(job = %rec.id, tiles = tiles_total, "job accepted");
-    let answer =
-        SubmitAnswer { id: rec.id, images: rec.images.iter().map(|i| i.name.clone()).collect(), tiles: tiles_total };
+    tracing::info!(job = %rec.id, tiles = tiles_total, warnings = rec.warnings.len(), "job accepted");
+    for w in &rec.warnings {
+        tracing::warn!(job = %rec.id, "scene warning: {w}");
+    }
+    let answer = SubmitAnswer {
+        id: rec.id,
+        images: rec.images.iter().map(|i| i.name.clone()).collect(),
+        tiles: tiles_total,
+        warnings: rec.warnings,
+    };
     Ok((StatusCode::CREATED, Json(answer)))
 }
 

@@ -4,6 +4,7 @@
 
 use tessera_common::render::Rect;
 use tessera_common::scene::desc::TonemapDesc;
+use tessera_common::scene::SceneWarning;
 
 pub use tessera_common::rest::JobState;
 
@@ -55,6 +56,8 @@ pub struct JobRecord {
     /// The scene XML's path within the bundle.
     pub scene_path: String,
     pub images: Vec<ImageInfo>,
+    /// What the scene reader ignored or changed, as the submit answer gave it.
+    pub warnings: Vec<SceneWarning>,
 }
 
 /// One unit of work: a rectangle of one image over one pass of samples.

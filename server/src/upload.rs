@@ -14,8 +14,8 @@ use std::path::{Component, Path, PathBuf};
 use serde_json::json;
 use tessera_common::output::image_stem;
 use tessera_common::scene::assets::referenced_files;
-use tessera_common::scene::parse_scene_outline;
 use tessera_common::scene::ply::check_ply_header;
+use tessera_common::scene::{parse_scene_outline, SceneWarning};
 
 use crate::error::ApiError;
 use crate::job::ImageInfo;
@@ -253,6 +253,8 @@ impl Upload {
 pub struct ValidatedJob {
     pub scene_path: String,
     pub images: Vec<ImageInfo>,
+    /// The scene reader's warnings, naming the scene as uploaded.
+    pub warnings: Vec<SceneWarning>,
 }
 
 /// Picks the scene XML of a bundle: the named one, or the only XML at the archive's root.
@@ -371,7 +373,8 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
             tonemap: cam.tonemap,
         });
     }
-    Ok(ValidatedJob { scene_path, images })
+    let warnings = desc.warnings.into_iter().map(|w| SceneWarning { file: scene_path.clone(), ..w }).collect();
+    Ok(ValidatedJob { scene_path, images, warnings })
 }
 
 /// Why an image's served name (ImageName without its extension) is not a plain file

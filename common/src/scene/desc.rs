@@ -31,7 +31,7 @@ pub struct SceneDesc {
     /// place it was found. Building a scene that lists any is an error.
     pub unsupported: Vec<String>,
     /// One line per unknown element name or capped value.
-    pub warnings: Vec<String>,
+    pub warnings: Vec<super::error::SceneWarning>,
 }
 
 #[derive(Debug, Clone, PartialEq)]

@@ -10,5 +10,5 @@ pub mod ply;
 pub mod relocate;
 
 pub use desc::SceneDesc;
-pub use error::SceneError;
+pub use error::{SceneError, SceneWarning};
 pub use parse::{load_scene, parse_scene, parse_scene_outline};

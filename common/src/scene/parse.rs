@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use super::desc::*;
 use super::dom::{parse_document, Element};
-use super::error::SceneError;
+use super::error::{closest_name, SceneError, SceneWarning};
 use super::ply::read_ply;
 use textures::TextureTable;
 
@@ -51,7 +51,7 @@ struct Parser {
     dir: PathBuf,
     unknown: BTreeSet<String>,
     unsupported: Vec<String>,
-    warnings: Vec<String>,
+    warnings: Vec<SceneWarning>,
     /// Read PLY files (false: their meshes stay empty, see `parse_scene_outline`).
     read_meshes: bool,
 }
@@ -78,6 +78,12 @@ const KNOWN_SCENE_CHILDREN: &[&str] = &[
     "Integrator",
     "IntegratorParams",
 ];
+
+/// Children of `Lights` the parser reads.
+const KNOWN_LIGHTS: &[&str] =
+    &["AmbientLight", "PointLight", "DirectionalLight", "SpotLight", "SphericalDirectionalLight", "AreaLight"];
+/// Children of `Objects` the parser reads (or names as not rendered yet).
+const KNOWN_OBJECTS: &[&str] = &["Mesh", "Triangle", "Sphere", "MeshInstance", "LightMesh", "LightSphere"];
 
 fn split_floats(s: &str) -> impl Iterator<Item = &str> {
     s.split_whitespace()
@@ -108,10 +114,25 @@ impl Parser {
         self.unsupported.push(format!("{what} (<{}> at line {})", el.name, el.line));
     }
 
-    fn warn_unknown(&mut self, parent: &str, el: &Element) {
+    /// A warning about `el`, kept for the caller (and, on the farm, for the job).
+    fn warn(&mut self, el: &Element, message: impl Into<String>) {
+        self.warnings.push(SceneWarning {
+            file: self.file.display().to_string(),
+            line: el.line,
+            element: el.name.clone(),
+            message: message.into(),
+            suggestion: None,
+        });
+    }
+
+    /// An element `parent` does not know (once per name and parent), with the known
+    /// child its name is closest to.
+    fn warn_unknown(&mut self, parent: &str, el: &Element, known: &[&str]) {
         let key = format!("{parent}/{}", el.name);
         if self.unknown.insert(key.clone()) {
-            self.warnings.push(format!("line {}: unknown element <{key}> ignored", el.line));
+            self.warn(el, format!("unknown element <{key}> ignored"));
+            let w = self.warnings.last_mut().expect("just pushed");
+            w.suggestion = closest_name(&el.name, known).map(String::from);
         }
     }
 
@@ -178,7 +199,7 @@ impl Parser {
     fn scene(mut self, root: &Element) -> Result<SceneDesc, SceneError> {
         for c in &root.children {
             if !KNOWN_SCENE_CHILDREN.contains(&c.name.as_str()) {
-                self.warn_unknown("Scene", c);
+                self.warn_unknown("Scene", c, KNOWN_SCENE_CHILDREN);
             }
         }
         let max_recursion_depth = match root.child("MaxRecursionDepth") {
@@ -232,7 +253,7 @@ impl Parser {
                 degamma: false,
             });
             if texture_table.background.is_some() {
-                self.warnings.push(format!("line {}: BackgroundTexture replaces a replace_background map", bg.line));
+                self.warn(bg, "BackgroundTexture replaces a replace_background map");
             }
             texture_table.background = Some(index);
         }
@@ -248,7 +269,7 @@ impl Parser {
                 if c.name == "Camera" {
                     cameras.push(self.camera(c, &transforms)?);
                 } else {
-                    self.warn_unknown("Cameras", c);
+                    self.warn_unknown("Cameras", c, &["Camera"]);
                 }
             }
         }
@@ -306,13 +327,12 @@ impl Parser {
                     }
                     "SphericalDirectionalLight" => {
                         if env_light.is_some() {
-                            self.warnings
-                                .push(format!("line {}: a second environment light replaces the first", l.line));
+                            self.warn(l, "a second environment light replaces the first");
                         }
                         env_light = Some(self.env_light(l, &images)?);
                     }
                     "AreaLight" => lights.push(self.area_light(l)?),
-                    _ => self.warn_unknown("Lights", l),
+                    _ => self.warn_unknown("Lights", l, KNOWN_LIGHTS),
                 }
             }
         }
@@ -322,7 +342,7 @@ impl Parser {
         if let Some(mats) = root.child("Materials") {
             for m in &mats.children {
                 if m.name != "Material" {
-                    self.warn_unknown("Materials", m);
+                    self.warn_unknown("Materials", m, &["Material"]);
                     continue;
                 }
                 let desc = self.material(m)?;
@@ -381,7 +401,7 @@ impl Parser {
                         let name = o.name.clone();
                         self.unsupported(o, &name)
                     }
-                    _ => self.warn_unknown("Objects", o),
+                    _ => self.warn_unknown("Objects", o, KNOWN_OBJECTS),
                 }
             }
             // Instances after meshes: an instance may name a mesh declared after it.
@@ -423,7 +443,7 @@ impl Parser {
                 "Rotation" => "r",
                 "Composite" => "c",
                 _ => {
-                    self.warn_unknown("Transformations", t);
+                    self.warn_unknown("Transformations", t, &["Translation", "Scaling", "Rotation", "Composite"]);
                     continue;
                 }
             };
@@ -488,7 +508,7 @@ impl Parser {
         ];
         for ch in &c.children {
             if !known.contains(&ch.name.as_str()) {
-                self.warn_unknown("Camera", ch);
+                self.warn_unknown("Camera", ch, &known);
             }
         }
         if let Some(el) = c.child("Renderer") {
@@ -508,10 +528,10 @@ impl Parser {
         if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
             let s = MAX_IMAGE_SIDE as f32 / width.max(height) as f32;
             let (nw, nh) = (((width as f32 * s) as u32).max(1), ((height as f32 * s) as u32).max(1));
-            self.warnings.push(format!(
-                "line {}: resolution {width}x{height} exceeds {MAX_IMAGE_SIDE} per side; capped to {nw}x{nh}",
-                res_el.line
-            ));
+            self.warn(
+                res_el,
+                format!("resolution {width}x{height} exceeds {MAX_IMAGE_SIDE} per side; capped to {nw}x{nh}"),
+            );
             (width, height) = (nw, nh);
         }
         let mut position = self.req_vec3(c, "Position")?;
@@ -539,11 +559,7 @@ impl Parser {
                 return Err(self.err(np_el, format!("expected 4 numbers (left right bottom top), found {}", v.len())));
             }
             if v.len() > 4 {
-                self.warnings.push(format!(
-                    "line {}: <NearPlane> has {} numbers; the first 4 are used",
-                    np_el.line,
-                    v.len()
-                ));
+                self.warn(np_el, format!("<NearPlane> has {} numbers; the first 4 are used", v.len()));
             }
             let np = [v[0], v[1], v[2], v[3]];
             if np[0] == np[1] || np[2] == np[3] {
@@ -700,7 +716,7 @@ impl Parser {
         ];
         for ch in &m.children {
             if !known.contains(&ch.name.as_str()) {
-                self.warn_unknown("Material", ch);
+                self.warn_unknown("Material", ch, &known);
             }
         }
         if m.attr("BRDF").is_some() {
@@ -1026,7 +1042,7 @@ mod tests {
         )
         .unwrap();
         assert_eq!((d.cameras[0].width, d.cameras[0].height), (MAX_IMAGE_SIDE, MAX_IMAGE_SIDE / 2));
-        assert!(d.warnings.iter().any(|w| w.contains("capped")));
+        assert!(d.warnings.iter().any(|w| w.message.contains("capped")));
     }
 
     #[test]
@@ -1058,9 +1074,29 @@ mod tests {
             &scene("<Fog>1</Fog><Fog>2</Fog><Objects><LightSphere id=\"1\"/></Objects>"),
         )
         .unwrap();
-        assert_eq!(d.warnings.iter().filter(|w| w.contains("Fog")).count(), 1);
+        assert_eq!(d.warnings.iter().filter(|w| w.message.contains("Fog")).count(), 1);
         let e = crate::World::build(&d).unwrap_err().to_string();
         has(&e, &["unsupported feature", "LightSphere", "line"]);
+    }
+
+    #[test]
+    fn misspelt_elements_warn_with_the_name_meant() {
+        let xml = scene("<Lihgts><PointLight id=\"1\"/></Lihgts>")
+            .replace("<ImageName>", "<NumSample>4</NumSample><ImageName>");
+        let d = parse_scene(Path::new("t.xml"), &xml).unwrap();
+        let w = d.warnings.iter().find(|w| w.element == "NumSample").expect("a warning for <NumSample>");
+        assert_eq!(w.suggestion.as_deref(), Some("NumSamples"));
+        let said: Vec<String> = d.warnings.iter().map(|w| w.to_string()).collect();
+        assert!(
+            said.iter().any(|w| w.contains("<Scene/Lihgts>") && w.ends_with("(did you mean <Lights>?)")),
+            "{said:?}"
+        );
+        let w = d.warnings.iter().find(|w| w.element == "Lihgts").unwrap();
+        assert_eq!((w.file.as_str(), w.suggestion.as_deref()), ("t.xml", Some("Lights")));
+        assert!(w.line > 0);
+        let lights = scene("<Lights><PointLigth id=\"1\"/></Lights>");
+        let d = parse_scene(Path::new("t.xml"), &lights).unwrap();
+        assert_eq!(d.warnings[0].suggestion.as_deref(), Some("PointLight"), "{:?}", d.warnings);
     }
 
     #[test]

@@ -15,6 +15,7 @@
 //! - 4: `jobs.owner`, the SHA-256 of the client token that submitted the job ("" for
 //!   jobs of earlier versions and of servers without tokens: only the admin sees them
 //!   once tokens are configured).
+//! - 5: `jobs.warnings`, the scene's warnings as JSON (this module's `StoredWarning`).
 
 use anyhow::{anyhow, bail, Context, Result};
 use rusqlite::{params, Connection, Transaction};
@@ -23,17 +24,19 @@ use std::path::Path;
 
 use tessera_common::render::Rect;
 use tessera_common::scene::desc::{Gamma, TonemapDesc};
+use tessera_common::scene::SceneWarning;
 
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 
-pub const SCHEMA_VERSION: i64 = 4;
+pub const SCHEMA_VERSION: i64 = 5;
 
 /// The schema of `SCHEMA_VERSION`, for a new database.
 const SCHEMA: &str = "
     CREATE TABLE jobs (
         id TEXT PRIMARY KEY, seq INTEGER NOT NULL UNIQUE, created INTEGER NOT NULL, finished INTEGER,
         priority INTEGER NOT NULL, state TEXT NOT NULL, error TEXT,
-        bundle TEXT NOT NULL, scene_path TEXT NOT NULL, owner TEXT NOT NULL DEFAULT '');
+        bundle TEXT NOT NULL, scene_path TEXT NOT NULL, owner TEXT NOT NULL DEFAULT '',
+        warnings TEXT NOT NULL DEFAULT '[]');
     CREATE TABLE images (
         job_id TEXT NOT NULL, idx INTEGER NOT NULL, settings TEXT NOT NULL, assembled INTEGER NOT NULL,
         PRIMARY KEY (job_id, idx));
@@ -122,6 +125,34 @@ impl From<StoredImage> for ImageInfo {
     }
 }
 
+/// A scene warning as the database keeps it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StoredWarning {
+    file: String,
+    line: usize,
+    element: String,
+    message: String,
+    suggestion: Option<String>,
+}
+
+impl From<&SceneWarning> for StoredWarning {
+    fn from(w: &SceneWarning) -> Self {
+        StoredWarning {
+            file: w.file.clone(),
+            line: w.line,
+            element: w.element.clone(),
+            message: w.message.clone(),
+            suggestion: w.suggestion.clone(),
+        }
+    }
+}
+
+impl From<StoredWarning> for SceneWarning {
+    fn from(w: StoredWarning) -> Self {
+        SceneWarning { file: w.file, line: w.line, element: w.element, message: w.message, suggestion: w.suggestion }
+    }
+}
+
 /// A job as loaded at start: its record, which images are assembled, its tiles.
 pub struct LoadedJob {
     pub rec: JobRecord,
@@ -137,6 +168,7 @@ pub struct NewJob<'a> {
     pub bundle: &'a str,
     pub scene_path: &'a str,
     pub images: &'a [ImageInfo],
+    pub warnings: &'a [SceneWarning],
     /// Each file's path and SHA-256 (the bytes are in the bundle).
     pub files: &'a [(String, String)],
     pub tiles: &'a [TileRecord],
@@ -179,10 +211,12 @@ impl Db {
             bundle: new.bundle.to_string(),
             scene_path: new.scene_path.to_string(),
             images: new.images.to_vec(),
+            warnings: new.warnings.to_vec(),
         };
+        let warnings = serde_json::to_string(&new.warnings.iter().map(StoredWarning::from).collect::<Vec<_>>())?;
         tx.execute(
-            "INSERT INTO jobs (id, seq, created, finished, priority, state, error, bundle, scene_path, owner)
-             VALUES (?1, ?2, ?3, NULL, ?4, ?5, NULL, ?6, ?7, ?8)",
+            "INSERT INTO jobs (id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings)
+             VALUES (?1, ?2, ?3, NULL, ?4, ?5, NULL, ?6, ?7, ?8, ?9)",
             params![
                 rec.id,
                 seq,
@@ -191,7 +225,8 @@ impl Db {
                 rec.state.as_str(),
                 rec.bundle,
                 rec.scene_path,
-                rec.owner
+                rec.owner,
+                warnings
             ],
         )?;
         insert_images(&tx, &rec.id, new.images.iter().map(|i| (StoredImage::from(i), false)))?;
@@ -283,9 +318,9 @@ impl Db {
     /// Every job, oldest first. A row that does not parse is an error naming its job.
     pub fn load_all(&self) -> Result<Vec<LoadedJob>> {
         let mut st = self.conn.prepare(
-            "SELECT id, seq, created, finished, priority, state, error, bundle, scene_path, owner FROM jobs ORDER BY seq",
+            "SELECT id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings FROM jobs ORDER BY seq",
         )?;
-        let rows: Vec<(JobRecord, String)> = st
+        let rows: Vec<(JobRecord, String, String)> = st
             .query_map([], |r| {
                 let state: String = r.get(5)?;
                 Ok((
@@ -301,8 +336,10 @@ impl Db {
                         bundle: r.get(7)?,
                         scene_path: r.get(8)?,
                         images: Vec::new(),
+                        warnings: Vec::new(),
                     },
                     state,
+                    r.get(10)?,
                 ))
             })?
             .collect::<Result<_, _>>()?;
@@ -312,8 +349,11 @@ impl Db {
             "SELECT idx, image, x, y, w, h, s0, s1, done, stored_at FROM tiles WHERE job_id = ?1 ORDER BY idx",
         )?;
         let mut out = Vec::with_capacity(rows.len());
-        for (mut rec, state) in rows {
+        for (mut rec, state, warnings) in rows {
             let id = rec.id.clone();
+            let warnings: Vec<StoredWarning> = serde_json::from_str(&warnings)
+                .with_context(|| format!("job `{id}`: its stored warnings do not parse"))?;
+            rec.warnings = warnings.into_iter().map(SceneWarning::from).collect();
             rec.state = JobState::parse(&state).ok_or_else(|| anyhow!("job `{id}` has an unknown state `{state}`"))?;
             let mut assembled = Vec::new();
             let rows = images
@@ -431,6 +471,13 @@ fn migrate(conn: &mut Connection) -> Result<()> {
         tx.execute_batch("ALTER TABLE jobs ADD COLUMN owner TEXT NOT NULL DEFAULT '';")?;
         tx.pragma_update(None, "user_version", 4)?;
         tx.commit()?;
+        version = 4;
+    }
+    if version == 4 {
+        let tx = conn.transaction()?;
+        tx.execute_batch("ALTER TABLE jobs ADD COLUMN warnings TEXT NOT NULL DEFAULT '[]';")?;
+        tx.pragma_update(None, "user_version", 5)?;
+        tx.commit()?;
     }
     Ok(())
 }
@@ -545,6 +592,7 @@ mod tests {
             created_unix: 5,
             priority: 0,
             owner: "o",
+            warnings: &[],
             bundle: "b",
             scene_path: "s.xml",
             images: &images,

@@ -77,6 +77,7 @@ pub struct Submission {
     pub priority: i64,
     /// The submitting caller's owner id (`Caller::owner`).
     pub owner: String,
+    pub warnings: Vec<tessera_common::scene::SceneWarning>,
     /// The bundle (a tar of the job's files), already stored as a blob under this hash.
     pub bundle: String,
     pub scene_path: String,
@@ -228,6 +229,7 @@ impl JobBook {
             created_unix: now_unix(),
             priority: sub.priority,
             owner: &sub.owner,
+            warnings: &sub.warnings,
             bundle: &sub.bundle,
             scene_path: &sub.scene_path,
             images: &sub.images,
@@ -578,6 +580,7 @@ fn job_view(j: &Job, now: Instant) -> JobView {
         tiles_done: images.iter().map(|i| i.tiles_done).sum(),
         tiles_total: images.iter().map(|i| i.tiles_total).sum(),
         images,
+        warnings: j.rec.warnings.clone(),
     }
 }
 
@@ -606,6 +609,7 @@ mod tests {
         Submission {
             priority: 0,
             owner: String::new(),
+            warnings: vec![],
             bundle: "b".into(),
             scene_path: "s.xml".into(),
             images,

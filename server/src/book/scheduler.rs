@@ -615,6 +615,7 @@ mod tests {
             error: None,
             bundle: "b".into(),
             scene_path: "s.xml".into(),
+            warnings: vec![],
             images: vec![ImageInfo {
                 camera: 0,
                 camera_id: "1".into(),

@@ -79,7 +79,7 @@ impl Parser {
                     }
                     table.old_ids.insert(self.id_attr(c), indices);
                 }
-                _ => self.warn_unknown("Textures", c),
+                _ => self.warn_unknown("Textures", c, &["Images", "TextureMap", "Texture"]),
             }
         }
         Ok(table)
@@ -87,7 +87,7 @@ impl Parser {
 
     fn set_background(&mut self, table: &mut TextureTable, el: &Element, index: usize) {
         if table.background.is_some() {
-            self.warnings.push(format!("line {}: a second background texture replaces the first", el.line));
+            self.warn(el, "a second background texture replaces the first");
         }
         table.background = Some(index);
     }
@@ -136,7 +136,7 @@ impl Parser {
     fn texture_map(&mut self, t: &Element, images: &HashMap<String, String>) -> Result<TextureDesc, SceneError> {
         for ch in &t.children {
             if !TEXTURE_MAP_CHILDREN.contains(&ch.name.as_str()) {
-                self.warn_unknown("TextureMap", ch);
+                self.warn_unknown("TextureMap", ch, TEXTURE_MAP_CHILDREN);
             }
         }
         let source = match t.attr("type") {
@@ -200,7 +200,7 @@ impl Parser {
     fn old_texture(&mut self, t: &Element) -> Result<Vec<TextureDesc>, SceneError> {
         for ch in &t.children {
             if !OLD_TEXTURE_CHILDREN.contains(&ch.name.as_str()) {
-                self.warn_unknown("Texture", ch);
+                self.warn_unknown("Texture", ch, OLD_TEXTURE_CHILDREN);
             }
         }
         let name_el = self.child(t, "ImageName")?;
