@@ -1,56 +1,27 @@
 //! Farm commands of the command line: submit a scene (with every file it references) to a
-//! server, poll jobs, fetch results, cancel and delete. Answers are read as the REST
-//! contract's types (`tessera_common::rest`), the same the server writes.
+//! server, follow jobs with a progress bar per image, show jobs and workers as tables,
+//! fetch results, cancel and delete. Answers are read as the REST contract's types
+//! (`tessera_common::rest`), the same the server writes. Every error names the URL and
+//! says what went wrong in words.
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Subcommand};
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use ureq::unversioned::multipart::{Form, Part};
 
-use tessera_common::rest::{ErrorBody, JobPage, JobState, JobView, SubmitAnswer};
+use tessera_common::rest::{ErrorBody, JobPage, JobState, JobView, SubmitAnswer, WorkerView};
 use tessera_common::scene::assets::referenced_files;
 
 /// Which server, and the client token it wants (if any): every farm command's flags.
 #[derive(Args, Clone)]
 pub struct ServerArg {
-    /// The server's base URL.
+    /// The server's base URL (`http://` is assumed when no scheme is given).
     #[arg(long, env = "TESSERA_SERVER", default_value = "http://127.0.0.1:8080")]
     server: String,
     /// The client token, when the server has --token: sent as `Authorization: Bearer`.
     #[arg(long, env = "TESSERA_TOKEN", hide_env_values = true)]
     token: Option<String>,
-}
-
-impl ServerArg {
-    fn url(&self, path: &str) -> String {
-        format!("{}/api/v1{path}", self.server.trim_end_matches('/'))
-    }
-
-    fn authed<B>(&self, r: ureq::RequestBuilder<B>) -> ureq::RequestBuilder<B> {
-        match self.token.as_deref().filter(|t| !t.is_empty()) {
-            Some(t) => r.header("Authorization", format!("Bearer {t}")),
-            None => r,
-        }
-    }
-
-    fn get(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithoutBody> {
-        self.authed(agent().get(&self.url(path)))
-    }
-
-    fn post(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithBody> {
-        self.authed(agent().post(&self.url(path)))
-    }
-
-    fn delete(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithoutBody> {
-        self.authed(agent().delete(&self.url(path)))
-    }
-
-    fn get_json<T: serde::de::DeserializeOwned>(&self, path: &str) -> Result<T> {
-        let url = self.url(path);
-        let (_, body) = read_answer(self.get(path).call(), &url)?;
-        serde_json::from_slice(&body).with_context(|| format!("{url}: the answer is not what this client expects"))
-    }
 }
 
 #[derive(Subcommand)]
@@ -66,7 +37,8 @@ pub enum FarmCommand {
         /// Tile side in pixels (0: the server's choice).
         #[arg(long)]
         tile_size: Option<u32>,
-        /// Wait for the job and download its images into this folder.
+        /// Follow the job (a progress bar per image) and download its images into this
+        /// folder.
         #[arg(long)]
         wait: Option<PathBuf>,
         /// Have the server refuse the scene if it has warnings (an unknown element, a
@@ -74,9 +46,19 @@ pub enum FarmCommand {
         #[arg(long)]
         strict: bool,
     },
-    /// Show one job, or list all.
+    /// Show one job (its images, warnings and errors), or list the jobs, as a table.
     Status {
         job: Option<String>,
+        /// The server's JSON answer instead of a table.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        server: ServerArg,
+    },
+    /// List the workers (needs the admin token when the server has tokens).
+    Workers {
+        #[arg(long)]
+        json: bool,
         #[command(flatten)]
         server: ServerArg,
     },
@@ -85,6 +67,9 @@ pub enum FarmCommand {
         job: String,
         #[arg(long, default_value = ".")]
         out: PathBuf,
+        /// Follow the job until it ends instead of refusing an unfinished one.
+        #[arg(long)]
+        wait: bool,
         #[command(flatten)]
         server: ServerArg,
     },
@@ -102,40 +87,124 @@ pub enum FarmCommand {
     },
 }
 
-fn agent() -> ureq::Agent {
-    ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .timeout_global(Some(Duration::from_secs(3600)))
-        .build()
-        .into()
+/// A server to talk to: its normalised base URL, the token, one connection pool.
+struct Farm {
+    base: String,
+    token: Option<String>,
+    agent: ureq::Agent,
 }
 
-/// The status and body of an answer; an error status becomes an error carrying the
-/// server's message.
-fn read_answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>, what: &str) -> Result<(u16, Vec<u8>)> {
-    let mut r = r.with_context(|| format!("{what}: cannot reach the server"))?;
-    let status = r.status().as_u16();
-    let body = r.body_mut().with_config().limit(u64::MAX).read_to_vec()?;
-    if !(200..300).contains(&status) {
+/// What a call's failure was: the server's answer, or no answer at all.
+enum CallError {
+    /// The server answered this status with this message.
+    Status(u16, String),
+    /// No answer: refused, reset, timed out.
+    Transport(ureq::Error),
+}
+
+/// `http://host:port` from what a user typed: `host:port` gets `http://`, a trailing
+/// slash goes. This client speaks plain HTTP only.
+fn normalise(url: &str) -> Result<String> {
+    let url = url.trim().trim_end_matches('/');
+    let with_scheme = if url.contains("://") { url.to_string() } else { format!("http://{url}") };
+    if with_scheme.starts_with("https://") {
+        bail!("{with_scheme}: tessera speaks plain HTTP only; reach the server over http:// (or a tunnel)");
+    }
+    let rest = with_scheme
+        .strip_prefix("http://")
+        .ok_or_else(|| anyhow!("{with_scheme}: the server's URL must be http://HOST:PORT"))?;
+    if rest.is_empty() || rest.contains('/') {
+        bail!("{with_scheme}: the server's URL is http://HOST:PORT, without a path");
+    }
+    Ok(with_scheme)
+}
+
+impl Farm {
+    fn new(arg: &ServerArg) -> Result<Farm> {
+        let agent = ureq::Agent::config_builder()
+            .http_status_as_error(false)
+            .timeout_connect(Some(Duration::from_secs(10)))
+            .timeout_global(Some(Duration::from_secs(3600)))
+            .build()
+            .into();
+        Ok(Farm { base: normalise(&arg.server)?, token: arg.token.clone().filter(|t| !t.is_empty()), agent })
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("{}/api/v1{path}", self.base)
+    }
+
+    fn authed<B>(&self, r: ureq::RequestBuilder<B>) -> ureq::RequestBuilder<B> {
+        match &self.token {
+            Some(t) => r.header("Authorization", format!("Bearer {t}")),
+            None => r,
+        }
+    }
+
+    /// The body of a 2xx answer, or what went wrong.
+    fn answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> Result<(u16, Vec<u8>), CallError> {
+        let mut r = r.map_err(CallError::Transport)?;
+        let status = r.status().as_u16();
+        let body = r.body_mut().with_config().limit(u64::MAX).read_to_vec().map_err(CallError::Transport)?;
+        if (200..300).contains(&status) {
+            return Ok((status, body));
+        }
         let msg = serde_json::from_slice::<ErrorBody>(&body)
             .map(|e| e.error.message)
             .unwrap_or_else(|_| String::from_utf8_lossy(&body).into_owned());
-        if status == 401 {
-            bail!("{what}: the server answered 401: {msg} (pass --token or set TESSERA_TOKEN)");
-        }
-        bail!("{what}: the server answered {status}: {msg}");
+        Err(CallError::Status(status, msg))
     }
-    Ok((status, body))
+
+    /// A failed call as the user reads it: the URL, then the server's words or what
+    /// happened to the connection.
+    fn explain(&self, what: &str, path: &str, e: CallError) -> anyhow::Error {
+        let url = self.url(path);
+        match e {
+            CallError::Status(401, m) => anyhow!("{what}: {url} answered 401: {m} (pass --token or set TESSERA_TOKEN)"),
+            CallError::Status(403, m) => anyhow!("{what}: {url} answered 403: {m}"),
+            CallError::Status(413, m) => {
+                anyhow!("{what}: {url} answered 413: {m} (the server's limits: --max-upload-mb, --max-job-mb)")
+            }
+            CallError::Status(s, m) => anyhow!("{what}: {url} answered {s}: {m}"),
+            CallError::Transport(e) => anyhow!("{what}: {url}: {}", transport_words(&e)),
+        }
+    }
+
+    fn get(&self, what: &str, path: &str) -> Result<Vec<u8>> {
+        Self::answer(self.authed(self.agent.get(&self.url(path))).call())
+            .map(|(_, b)| b)
+            .map_err(|e| self.explain(what, path, e))
+    }
+
+    fn get_json<T: serde::de::DeserializeOwned>(&self, what: &str, path: &str) -> Result<T> {
+        let body = self.get(what, path)?;
+        serde_json::from_slice(&body)
+            .with_context(|| format!("{what}: {}: the answer is not what this client expects", self.url(path)))
+    }
 }
 
-/// Uploads a scene with every file it references; returns the job's JSON answer.
-pub fn submit(
-    server: &ServerArg,
-    scene: &Path,
-    priority: i64,
-    tile_size: Option<u32>,
-    strict: bool,
-) -> Result<SubmitAnswer> {
+/// What happened to a connection, in words.
+fn transport_words(e: &ureq::Error) -> String {
+    let text = e.to_string();
+    let io = match e {
+        ureq::Error::Io(io) => Some(io.kind()),
+        _ => None,
+    };
+    match io {
+        Some(std::io::ErrorKind::ConnectionRefused) => {
+            "nothing listens there (connection refused); is tessera-server running?".into()
+        }
+        Some(std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionReset) => format!(
+            "the server closed the connection ({text}); an upload past its limit (--max-upload-mb) is cut off so"
+        ),
+        Some(std::io::ErrorKind::TimedOut) => format!("no answer in time ({text})"),
+        _ if matches!(e, ureq::Error::HostNotFound) => "the host name does not resolve".into(),
+        _ => text,
+    }
+}
+
+/// Uploads a scene with every file it references; returns the server's answer.
+fn submit(farm: &Farm, scene: &Path, priority: i64, tile_size: Option<u32>, strict: bool) -> Result<SubmitAnswer> {
     let text = std::fs::read_to_string(scene).with_context(|| format!("cannot read {}", scene.display()))?;
     let dir = scene.parent().unwrap_or(Path::new("."));
     let refs = referenced_files(scene, &text)?;
@@ -162,34 +231,104 @@ pub fn submit(
     for (name, bytes) in &files {
         form = form.part("assets", Part::bytes(bytes).file_name(name));
     }
-    let (_, body) = read_answer(server.post("/jobs").send(form), "submit")?;
+    let r = Farm::answer(farm.authed(farm.agent.post(&farm.url("/jobs"))).send(form));
+    let (_, body) = r.map_err(|e| farm.explain("submit", "/jobs", e))?;
     Ok(serde_json::from_slice(&body)?)
 }
 
-/// Polls a job until it ends; returns its final view.
-pub fn wait(server: &ServerArg, job: &str) -> Result<JobView> {
+/// Follows a job until it ends, a bar per image on a terminal (nothing otherwise). A
+/// server that goes away is waited for (the job lives on in its store): the client
+/// retries with backoff and says so. Returns the final view if the job is done.
+fn follow(farm: &Farm, job: &str) -> Result<JobView> {
+    use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+    let bars = MultiProgress::new();
+    let style = ProgressStyle::with_template("{prefix:>24} [{bar:32}] {pos}/{len} tiles {percent:>3}% {msg}")
+        .expect("static template")
+        .progress_chars("=> ");
+    let mut per_image: Vec<ProgressBar> = Vec::new();
+    let path = format!("/jobs/{job}");
+    let mut wait = Duration::from_millis(250);
+    let mut away_since: Option<Instant> = None;
     loop {
-        let v: JobView = server.get_json(&format!("/jobs/{job}"))?;
+        let r = Farm::answer(farm.authed(farm.agent.get(&farm.url(&path))).call());
+        let v: JobView = match r {
+            Ok((_, body)) => {
+                if let Some(t) = away_since.take() {
+                    say(&bars, format!("the server is back after {:.0} s", t.elapsed().as_secs_f64()));
+                }
+                wait = Duration::from_millis(250);
+                serde_json::from_slice(&body).with_context(|| format!("{}: not a job view", farm.url(&path)))?
+            }
+            Err(CallError::Transport(e)) => {
+                if away_since.is_none() {
+                    away_since = Some(Instant::now());
+                    say(&bars, format!("{}: {}; retrying", farm.url(&path), transport_words(&e)));
+                }
+                std::thread::sleep(wait);
+                wait = (wait * 2).min(Duration::from_secs(5));
+                continue;
+            }
+            // 5xx: the server is in trouble, perhaps briefly; anything else is final.
+            Err(CallError::Status(s, m)) if s >= 500 => {
+                say(&bars, format!("{} answered {s}: {m}; retrying", farm.url(&path)));
+                std::thread::sleep(Duration::from_secs(1));
+                continue;
+            }
+            Err(e) => return Err(farm.explain("following the job", &path, e)),
+        };
+        if per_image.is_empty() {
+            for img in &v.images {
+                let b = bars.add(ProgressBar::new(img.tiles_total as u64).with_style(style.clone()));
+                b.set_prefix(img.name.clone());
+                per_image.push(b);
+            }
+        }
+        for (b, img) in per_image.iter().zip(&v.images) {
+            b.set_position(img.tiles_done as u64);
+            b.set_message(match (img.done, img.eta_s) {
+                (true, _) => "done".to_string(),
+                (false, Some(eta)) => format!("{eta:.0} s left"),
+                (false, None) => String::new(),
+            });
+        }
         match v.state {
-            JobState::Done => return Ok(v),
-            JobState::Failed => bail!("job {job} failed: {}", v.error.as_deref().unwrap_or("no reason given")),
-            JobState::Cancelled => bail!("job {job} was cancelled"),
+            JobState::Done => {
+                per_image.iter().for_each(ProgressBar::finish);
+                return Ok(v);
+            }
+            JobState::Failed => {
+                per_image.iter().for_each(ProgressBar::abandon);
+                bail!("job {job} failed: {}", v.error.as_deref().unwrap_or("no reason given"))
+            }
+            JobState::Cancelled => {
+                per_image.iter().for_each(ProgressBar::abandon);
+                bail!("job {job} was cancelled")
+            }
             JobState::Queued | JobState::Running => std::thread::sleep(Duration::from_millis(250)),
         }
     }
 }
 
-pub fn fetch(server: &ServerArg, job: &str, out: &Path) -> Result<Vec<PathBuf>> {
-    let v: JobView = server.get_json(&format!("/jobs/{job}"))?;
-    std::fs::create_dir_all(out)?;
+/// A line above the bars, or on stderr when there are none (not a terminal).
+fn say(bars: &indicatif::MultiProgress, line: String) {
+    if bars.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        let _ = bars.println(line);
+    }
+}
+
+/// Downloads a finished job's images into `out`.
+fn fetch(farm: &Farm, v: &JobView, out: &Path) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut written = Vec::new();
     for img in &v.images {
         for ext in ["exr", "png"] {
             // Image names may hold spaces, `#` or `%`: the path segment is encoded.
-            let path = format!("/jobs/{job}/images/{}", encode_segment(&format!("{}.{ext}", img.name)));
-            let (_, bytes) = read_answer(server.get(&path).call(), &server.url(&path))?;
+            let path = format!("/jobs/{}/images/{}", v.id, encode_segment(&format!("{}.{ext}", img.name)));
+            let bytes = farm.get("fetch", &path)?;
             let p = out.join(format!("{}.{ext}", img.name));
-            std::fs::write(&p, bytes)?;
+            std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))?;
             written.push(p);
         }
     }
@@ -197,53 +336,178 @@ pub fn fetch(server: &ServerArg, job: &str, out: &Path) -> Result<Vec<PathBuf>> 
 }
 
 /// DELETE once: the job's view if it was cancelled, `None` if it was removed.
-fn delete_once(server: &ServerArg, job: &str) -> Result<Option<JobView>> {
+fn delete_once(farm: &Farm, job: &str) -> Result<Option<JobView>> {
     let path = format!("/jobs/{job}");
-    let (status, body) = read_answer(server.delete(&path).call(), &format!("DELETE {}", server.url(&path)))?;
+    let r = Farm::answer(farm.authed(farm.agent.delete(&farm.url(&path))).call());
+    let (status, body) = r.map_err(|e| farm.explain("delete", &path, e))?;
     Ok(if status == 204 { None } else { Some(serde_json::from_slice(&body)?) })
+}
+
+fn percent(v: &JobView) -> f64 {
+    let total: u64 = v.images.iter().map(|i| i.tiles_total as u64).sum();
+    // Work-weighted progress per image, averaged by tiles: what the bars show.
+    let done: f64 = v.images.iter().map(|i| i.progress * i.tiles_total as f64).sum();
+    if total == 0 {
+        0.0
+    } else {
+        100.0 * done / total as f64
+    }
+}
+
+/// `YYYY-MM-DD HH:MM` (UTC) of Unix seconds.
+fn when(unix: i64) -> String {
+    match time::OffsetDateTime::from_unix_timestamp(unix) {
+        Ok(t) => format!("{:04}-{:02}-{:02} {:02}:{:02}", t.year(), t.month() as u8, t.day(), t.hour(), t.minute()),
+        Err(_) => format!("@{unix}"),
+    }
+}
+
+fn job_table(page: &JobPage) -> String {
+    let mut out = format!(
+        "{:<16} {:<9} {:>6} {:>7} {:>8}  {:<16}  SCENE\n",
+        "JOB", "STATE", "DONE", "IMAGES", "TILES", "CREATED (UTC)"
+    );
+    for j in &page.jobs {
+        out += &format!(
+            "{:<16} {:<9} {:>5.1}% {:>7} {:>8}  {:<16}  {}{}\n",
+            j.id,
+            j.state,
+            percent(j),
+            j.images.len(),
+            format!("{}/{}", j.tiles_done, j.tiles_total),
+            when(j.created),
+            j.scene,
+            if j.warnings.is_empty() { String::new() } else { format!("  ({} warnings)", j.warnings.len()) }
+        );
+    }
+    if let Some(next) = &page.next {
+        out += &format!("(more: --after is {next} in the REST API)\n");
+    }
+    out
+}
+
+fn job_details(v: &JobView) -> String {
+    let mut out = format!(
+        "job {} ({}): {}, {:.1}% done, {} of {} tiles, created {}\n",
+        v.id,
+        v.scene,
+        v.state,
+        percent(v),
+        v.tiles_done,
+        v.tiles_total,
+        when(v.created)
+    );
+    if let Some(e) = &v.error {
+        out += &format!("error: {e}\n");
+    }
+    out += &format!("{:<24} {:>11} {:>6} {:>11} {:>7} {:>9}\n", "IMAGE", "SIZE", "SPP", "TILES", "DONE", "LEFT");
+    for i in &v.images {
+        out += &format!(
+            "{:<24} {:>11} {:>6} {:>11} {:>6.1}% {:>9}\n",
+            i.name,
+            format!("{}x{}", i.width, i.height),
+            i.samples,
+            format!("{}/{}", i.tiles_done, i.tiles_total),
+            100.0 * i.progress,
+            match (i.done, i.eta_s) {
+                (true, _) => "ready".to_string(),
+                (false, Some(s)) => format!("{s:.0} s"),
+                (false, None) => "-".to_string(),
+            }
+        );
+        for e in &i.errors {
+            out += &format!("    error: {e}\n");
+        }
+    }
+    for w in &v.warnings {
+        out += &format!("warning: {w}\n");
+    }
+    out
+}
+
+fn worker_table(workers: &[WorkerView]) -> String {
+    let mut out = format!("{:<22} {:<24} {:>7} {:>5} {:>10}\n", "WORKER", "HOST", "THREADS", "TILES", "LAST SEEN");
+    for w in workers {
+        out += &format!(
+            "{:<22} {:<24} {:>7} {:>5} {:>8.1} s\n",
+            w.id,
+            w.hostname,
+            w.threads,
+            w.tiles,
+            w.last_seen_ms as f64 / 1000.0
+        );
+    }
+    out
 }
 
 pub fn run(cmd: FarmCommand) -> Result<()> {
     match cmd {
         FarmCommand::Submit { scene, server, priority, tile_size, wait: wait_dir, strict } => {
-            let answer = submit(&server, &scene, priority, tile_size, strict)?;
+            let farm = Farm::new(&server)?;
+            let answer = submit(&farm, &scene, priority, tile_size, strict)?;
             for w in &answer.warnings {
                 eprintln!("warning: {w}");
             }
             println!("{}", answer.id);
             if let Some(dir) = wait_dir {
-                wait(&server, &answer.id)?;
-                for p in fetch(&server, &answer.id, &dir)? {
+                let v = follow(&farm, &answer.id)?;
+                for p in fetch(&farm, &v, &dir)? {
                     println!("{}", p.display());
                 }
             }
         }
-        FarmCommand::Status { job, server } => {
-            let text = match &job {
-                Some(j) => serde_json::to_string_pretty(&server.get_json::<JobView>(&format!("/jobs/{j}"))?)?,
-                None => serde_json::to_string_pretty(&server.get_json::<JobPage>("/jobs")?)?,
-            };
-            println!("{text}");
+        FarmCommand::Status { job, json, server } => {
+            let farm = Farm::new(&server)?;
+            match &job {
+                Some(j) => {
+                    let v: JobView = farm.get_json("status", &format!("/jobs/{j}"))?;
+                    print!("{}", if json { serde_json::to_string_pretty(&v)? + "\n" } else { job_details(&v) });
+                }
+                None => {
+                    let page: JobPage = farm.get_json("status", "/jobs")?;
+                    print!("{}", if json { serde_json::to_string_pretty(&page)? + "\n" } else { job_table(&page) });
+                }
+            }
         }
-        FarmCommand::Fetch { job, out, server } => {
-            for p in fetch(&server, &job, &out)? {
+        FarmCommand::Workers { json, server } => {
+            let farm = Farm::new(&server)?;
+            let workers: Vec<WorkerView> = farm.get_json("workers", "/workers")?;
+            print!("{}", if json { serde_json::to_string_pretty(&workers)? + "\n" } else { worker_table(&workers) });
+        }
+        FarmCommand::Fetch { job, out, wait, server } => {
+            let farm = Farm::new(&server)?;
+            let v: JobView = if wait { follow(&farm, &job)? } else { farm.get_json("fetch", &format!("/jobs/{job}"))? };
+            match v.state {
+                JobState::Done => {}
+                JobState::Queued | JobState::Running => {
+                    bail!("job {job} is not finished: {:.1}% done ({}); add --wait to follow it", percent(&v), v.state)
+                }
+                s => bail!("job {job} is {s}: {}", v.error.as_deref().unwrap_or("it has no images")),
+            }
+            for p in fetch(&farm, &v, &out)? {
                 println!("{}", p.display());
             }
         }
         FarmCommand::Cancel { job, server } => {
-            let (_, body) =
-                read_answer(server.post(&format!("/jobs/{job}/cancel")).send_empty(), &format!("cancel {job}"))?;
+            let farm = Farm::new(&server)?;
+            let path = format!("/jobs/{job}/cancel");
+            let r = Farm::answer(farm.authed(farm.agent.post(&farm.url(&path))).send_empty());
+            let (_, body) = r.map_err(|e| match e {
+                CallError::Status(409, m) => anyhow!("job {job} cannot be cancelled: {m}"),
+                e => farm.explain("cancel", &path, e),
+            })?;
             let v: JobView = serde_json::from_slice(&body)?;
-            println!("job {job} is {}", v.state);
+            println!("job {job} is {} ({} of {} tiles were done)", v.state, v.tiles_done, v.tiles_total);
         }
         FarmCommand::Delete { job, server } => {
-            if let Some(v) = delete_once(&server, &job)? {
-                println!("job {job} was {}; cancelled it", v.state);
-                if delete_once(&server, &job)?.is_some() {
-                    bail!("job {job} is still there after cancelling and deleting it");
+            let farm = Farm::new(&server)?;
+            if let Some(v) = delete_once(&farm, &job)? {
+                println!("job {job} was active; cancelled it");
+                if delete_once(&farm, &job)?.is_some() {
+                    bail!("job {job} is still there after cancelling and deleting it ({})", v.state);
                 }
             }
-            println!("job {job} deleted");
+            println!("job {job} deleted with its files");
         }
     }
     Ok(())
@@ -258,8 +522,25 @@ fn encode_segment(s: &str) -> String {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     #[test]
     fn path_segments_are_percent_encoded() {
-        assert_eq!(super::encode_segment("front view #2 100%.png"), "front%20view%20%232%20100%25.png");
+        assert_eq!(encode_segment("front view #2 100%.png"), "front%20view%20%232%20100%25.png");
+    }
+
+    #[test]
+    fn server_urls_are_normalised() {
+        assert_eq!(normalise("127.0.0.1:8080").unwrap(), "http://127.0.0.1:8080");
+        assert_eq!(normalise("http://h:1/").unwrap(), "http://h:1");
+        assert!(normalise("https://h:1").unwrap_err().to_string().contains("plain HTTP"));
+        assert!(normalise("ftp://h").is_err());
+        assert!(normalise("http://h:1/api").unwrap_err().to_string().contains("without a path"));
+    }
+
+    #[test]
+    fn dates_are_civil() {
+        assert_eq!(when(0), "1970-01-01 00:00");
+        assert_eq!(when(1_797_325_200), "2026-12-15 09:00");
     }
 }

@@ -187,6 +187,12 @@ fn tonemap(
     scene: Option<&Path>,
     camera: Option<&str>,
 ) -> Result<()> {
+    // The operator's result is 8-bit: written as the extension says, never PNG bytes
+    // under another name.
+    let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    if ext != "png" && ext != "ppm" {
+        bail!("{}: tonemap writes an 8-bit .png or .ppm (the HDR input is already the .exr)", out.display());
+    }
     let settings = match (scene, camera) {
         (Some(scene), Some(id)) => {
             let desc = load_scene(scene)?;

@@ -138,7 +138,7 @@ fn client_tokens_own_their_jobs_and_the_admin_sees_all() {
 
     // The command line sends its token from --token or TESSERA_TOKEN.
     let out = Command::new(bin("tessera"))
-        .args(["status", &job, "--server", &server.url])
+        .args(["status", &job, "--json", "--server", &server.url])
         .env("TESSERA_TOKEN", ALICE)
         .output()
         .unwrap();

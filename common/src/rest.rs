@@ -115,6 +115,18 @@ pub struct SubmitAnswer {
     pub warnings: Vec<SceneWarning>,
 }
 
+/// A worker as operators see it (`GET /api/v1/workers`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkerView {
+    pub id: String,
+    pub hostname: String,
+    pub threads: usize,
+    /// Tiles it holds now.
+    pub tiles: usize,
+    /// Milliseconds since its last call.
+    pub last_seen_ms: u64,
+}
+
 /// Every error answer: `{"error": {"code", "message", "details"}}`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ErrorBody {

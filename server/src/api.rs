@@ -15,11 +15,11 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 use std::sync::Arc;
 
-use tessera_common::rest::{JobPage, JobState, JobView, SubmitAnswer};
+use tessera_common::rest::{JobPage, JobState, JobView, SubmitAnswer, WorkerView};
 use tessera_common::wire::*;
 
 use crate::auth::{self, Caller};
-use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome, WorkerView};
+use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome};
 use crate::error::ApiError;
 use crate::files::is_sha256_hex;
 use crate::tiles::{check_caps, plan_tiles, MAX_TILE_BYTES};

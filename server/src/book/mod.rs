@@ -16,7 +16,7 @@ use anyhow::{Context, Result};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use tessera_common::rest::{ImageView, JobPage, JobView};
+use tessera_common::rest::{ImageView, JobPage, JobView, WorkerView};
 use tessera_common::wire::{decode_pixels, TileAssignment, TileKey};
 
 use crate::auth::{new_secret, Caller, WorkerSecret};
@@ -113,16 +113,6 @@ pub struct ImageLookup {
     pub info: ImageInfo,
     pub assembled: bool,
     pub done_tiles: Vec<TileRecord>,
-}
-
-/// A worker as operators see it.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct WorkerView {
-    pub id: String,
-    pub hostname: String,
-    pub threads: usize,
-    pub tiles: usize,
-    pub last_seen_ms: u64,
 }
 
 struct Inner {

@@ -1,0 +1,153 @@
+//! The farm's command line as a user meets it: `submit --wait` riding out a server
+//! restart, tables for jobs and workers, `fetch` of an unfinished job, `cancel` of an
+//! ended one, URLs typed loosely, network errors in words, and `tonemap` refusing an
+//! extension it does not write.
+
+mod support;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+use support::*;
+
+fn run(args: &[&str]) -> Output {
+    Command::new(bin("tessera")).args(args).output().expect("run tessera")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// The demo at 96 samples and small sizes: some seconds of tiles on one thread.
+fn slow_scene(dir: &Path) -> PathBuf {
+    let src = repo().join("scenes/demo");
+    std::fs::create_dir_all(dir.join("ply")).unwrap();
+    for f in ["ply/icosahedron.ply", "ply/box.ply"] {
+        std::fs::copy(src.join(f), dir.join(f)).unwrap();
+    }
+    let xml = std::fs::read_to_string(src.join("showcase.xml"))
+        .unwrap()
+        .replace("<NumSamples>4</NumSamples>", "<NumSamples>96</NumSamples>")
+        .replace("<ImageResolution>640 360</ImageResolution>", "<ImageResolution>256 144</ImageResolution>")
+        .replace("<ImageResolution>360 360</ImageResolution>", "<ImageResolution>96 96</ImageResolution>");
+    let p = dir.join("slow.xml");
+    std::fs::write(&p, xml).unwrap();
+    p
+}
+
+#[test]
+fn submit_wait_rides_out_a_server_restart() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = slow_scene(&tmp.path().join("scene"));
+    let data = tmp.path().join("data");
+    let listen = format!("127.0.0.1:{}", free_port());
+    let args = ["--tile-size", "32"];
+    let mut server = Server::start_at(&data, &listen, 1, &args);
+    // The URL as a user might type it: no scheme, a trailing slash.
+    let loose = format!("{listen}/");
+    let out = tmp.path().join("out");
+    let client = Command::new(bin("tessera"))
+        .args(["submit", scene.to_str().unwrap(), "--server", &loose, "--wait", out.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Some tiles in, the server goes away for a while and comes back on the same data.
+    let t0 = Instant::now();
+    loop {
+        let v = server.json("/api/v1/jobs");
+        if v["jobs"].as_array().is_some_and(|j| j.first().is_some_and(|j| j["tiles_done"].as_u64() > Some(3))) {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "no progress: {v}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    server.kill();
+    std::thread::sleep(Duration::from_secs(2));
+    let server = Server::start_at(&data, &listen, 1, &args);
+    let done = client.wait_with_output().unwrap();
+    assert!(done.status.success(), "submit --wait failed across the restart: {}", stderr(&done));
+    let lines = stdout(&done);
+    assert!(lines.lines().next().unwrap().starts_with('j'), "{lines}");
+    for f in ["showcase_front.exr", "showcase_front.png", "showcase_top.exr", "showcase_top.png"] {
+        assert!(out.join(f).exists(), "{f} missing: {lines}");
+    }
+    let err = stderr(&done);
+    assert!(err.contains("retrying") && err.contains("the server is back"), "{err}");
+
+    // Tables: the job list, one job, the workers.
+    let url = server.url.clone();
+    let job = lines.lines().next().unwrap().trim().to_string();
+    let list = run(&["status", "--server", &url]);
+    assert!(list.status.success(), "{}", stderr(&list));
+    let text = stdout(&list);
+    assert!(
+        text.starts_with("JOB") && text.contains(&job) && text.contains("done") && text.contains("100.0%"),
+        "{text}"
+    );
+    let one = stdout(&run(&["status", &job, "--server", &url]));
+    assert!(
+        one.contains("IMAGE") && one.contains("showcase_front") && one.contains("256x144") && one.contains("ready"),
+        "{one}"
+    );
+    let json = stdout(&run(&["status", &job, "--json", "--server", &url]));
+    assert_eq!(serde_json::from_str::<serde_json::Value>(&json).unwrap()["state"], "done");
+    let workers = stdout(&run(&["workers", "--server", &url]));
+    assert!(workers.starts_with("WORKER") && workers.lines().count() == 2, "{workers}");
+
+    // Cancelling an ended job says so and fails.
+    let c = run(&["cancel", &job, "--server", &url]);
+    assert!(!c.status.success());
+    assert!(stderr(&c).contains("cannot be cancelled") && stderr(&c).contains("done"), "{}", stderr(&c));
+}
+
+#[test]
+fn fetch_of_an_unfinished_job_says_how_far_it_is() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = slow_scene(&tmp.path().join("scene"));
+    // No workers: the job stays queued.
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let s = run(&["submit", scene.to_str().unwrap(), "--server", &server.url]);
+    assert!(s.status.success(), "{}", stderr(&s));
+    let job = stdout(&s).trim().to_string();
+    let f = run(&["fetch", &job, "--server", &server.url, "--out", tmp.path().join("o").to_str().unwrap()]);
+    assert!(!f.status.success());
+    assert!(stderr(&f).contains("not finished: 0.0% done (queued)") && stderr(&f).contains("--wait"), "{}", stderr(&f));
+    let d = run(&["delete", &job, "--server", &server.url]);
+    assert!(d.status.success());
+    assert!(stdout(&d).contains("cancelled it") && stdout(&d).contains("deleted"), "{}", stdout(&d));
+}
+
+#[test]
+fn network_errors_name_the_url_and_say_what_happened() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Nothing listening.
+    let free = format!("127.0.0.1:{}", free_port());
+    let o = run(&["status", "--server", &free]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains(&format!("http://{free}/api/v1/jobs")) && e.contains("connection refused"), "{e}");
+    // https and paths are refused before any call.
+    let o = run(&["status", "--server", "https://127.0.0.1:9"]);
+    assert!(stderr(&o).contains("plain HTTP"), "{}", stderr(&o));
+    // An upload over the server's limit names the flag.
+    let server = Server::start(&tmp.path().join("data"), 0, &["--max-upload-mb", "1"]);
+    let dir = tmp.path().join("big");
+    std::fs::create_dir_all(&dir).unwrap();
+    let xml = std::fs::read_to_string(repo().join("scenes/demo/showcase.xml")).unwrap();
+    std::fs::write(dir.join("big.xml"), xml).unwrap();
+    std::fs::create_dir_all(dir.join("ply")).unwrap();
+    std::fs::copy(repo().join("scenes/demo/ply/box.ply"), dir.join("ply/box.ply")).unwrap();
+    std::fs::write(dir.join("ply/icosahedron.ply"), vec![b' '; 3 << 20]).unwrap();
+    let o = run(&["submit", dir.join("big.xml").to_str().unwrap(), "--server", &server.url]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--max-upload-mb"), "{}", stderr(&o));
+    // tonemap writes what the extension says or refuses.
+    let o = run(&["tonemap", "in.exr", "--key", "0.18", "--out", tmp.path().join("x.exr").to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains(".png or .ppm"), "{}", stderr(&o));
+}
