@@ -250,3 +250,71 @@ fn image_names_with_spaces_and_signs_are_served_by_their_encoded_names() {
     tessera(&["fetch", &job, "--out", out.to_str().unwrap(), "--server", &server.url]);
     assert!(out.join(format!("{name}.exr")).exists() && out.join(format!("{name}.png")).exists());
 }
+
+#[test]
+fn every_error_is_the_json_error_body() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let w = FakeWorker::register(&server.url, None);
+    let url = |p: &str| format!("{}{p}", server.url);
+    let json = |r: Result<ureq::http::Response<ureq::Body>, ureq::Error>| {
+        let (code, body) = http(r);
+        let v: Value = serde_json::from_slice(&body)
+            .unwrap_or_else(|_| panic!("{code}: not JSON: {}", String::from_utf8_lossy(&body)));
+        (code, v["error"]["code"].as_str().unwrap_or("").to_string())
+    };
+    let cases = [
+        (
+            "a method the route does not take",
+            json(agent().put(&url("/api/v1/jobs")).send(&b""[..])),
+            405,
+            "method_not_allowed",
+        ),
+        ("no such route", json(agent().get(&url("/api/v2/x")).call()), 404, "not_found"),
+        (
+            "malformed JSON",
+            json(
+                agent()
+                    .post(&w.url("/heartbeat"))
+                    .header("Authorization", w.bearer())
+                    .header("Content-Type", "application/json")
+                    .send(&b"{"[..]),
+            ),
+            400,
+            "bad_request",
+        ),
+        (
+            "JSON of the wrong shape",
+            json(
+                agent()
+                    .post(&w.url("/heartbeat"))
+                    .header("Authorization", w.bearer())
+                    .send_json(serde_json::json!({"tiles": 3})),
+            ),
+            422,
+            "invalid_body",
+        ),
+        (
+            "JSON without its content type",
+            json(agent().post(&w.url("/heartbeat")).header("Authorization", w.bearer()).send(&b"{\"tiles\":[]}"[..])),
+            415,
+            "unsupported_media_type",
+        ),
+        (
+            "a tile number that is not one",
+            json(agent().put(&w.url("/jobs/j1/tiles/abc")).header("Authorization", w.bearer()).send(&b""[..])),
+            400,
+            "bad_request",
+        ),
+        (
+            "an upload that is not multipart",
+            json(agent().post(&url("/api/v1/jobs")).send(&b"x"[..])),
+            400,
+            "bad_request",
+        ),
+        ("a bad query", json(agent().get(&url("/api/v1/jobs?limit=many")).call()), 400, "bad_request"),
+    ];
+    for (what, got, status, code) in cases {
+        assert_eq!(got, (status, code.to_string()), "{what}");
+    }
+}

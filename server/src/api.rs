@@ -5,7 +5,7 @@
 //! routes take the caller they make, worker routes need that worker's secret.
 
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, Multipart, Path, Query, State};
+use axum::extract::{DefaultBodyLimit, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::middleware::from_fn_with_state;
 use axum::response::{Html, IntoResponse, Response};
@@ -20,7 +20,7 @@ use tessera_common::wire::*;
 
 use crate::auth::{self, Caller};
 use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome};
-use crate::error::ApiError;
+use crate::error::{method_not_allowed, ApiError, JsonBody, MultipartBody, PathParams, QueryParams, RawBody};
 use crate::files::is_sha256_hex;
 use crate::tiles::{check_caps, plan_tiles, MAX_TILE_BYTES};
 use crate::upload::{choose_scene, clean_path, validate, Upload};
@@ -70,6 +70,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .merge(admin)
         .merge(worker)
         .fallback(|| async { ApiError::not_found("no such route") })
+        .method_not_allowed_fallback(method_not_allowed)
         .layer(from_fn_with_state(state.clone(), auth::same_origin))
         .layer(DefaultBodyLimit::max(limit))
         .with_state(state)
@@ -152,7 +153,7 @@ async fn small_text(mut field: axum::extract::multipart::Field<'_>, what: &str) 
 async fn submit_job(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
-    mut mp: Multipart,
+    MultipartBody(mut mp): MultipartBody,
 ) -> ApiResult<impl IntoResponse> {
     let mut up = Upload::new(&st.files().tmp_dir(), st.limits)?;
     let mut scene_file: Option<String> = None;
@@ -362,7 +363,7 @@ impl ListCache {
 async fn list_jobs(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
-    Query(q): Query<ListQuery>,
+    QueryParams(q): QueryParams<ListQuery>,
 ) -> ApiResult<Response> {
     let state = match q.state.as_deref() {
         None | Some("") => None,
@@ -399,7 +400,7 @@ async fn list_jobs(
 async fn get_job(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
-    Path(id): Path<String>,
+    PathParams(id): PathParams<String>,
 ) -> ApiResult<Json<JobView>> {
     Ok(Json(st.book.view(&id, &caller)?))
 }
@@ -408,7 +409,7 @@ async fn get_job(
 async fn delete_job(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
-    Path(id): Path<String>,
+    PathParams(id): PathParams<String>,
 ) -> ApiResult<Response> {
     let st2 = st.clone();
     let id2 = id.clone();
@@ -425,7 +426,7 @@ async fn delete_job(
 async fn cancel_job(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
-    Path(id): Path<String>,
+    PathParams(id): PathParams<String>,
 ) -> ApiResult<Json<JobView>> {
     let st2 = st.clone();
     let view = blocking(move || st2.book.cancel(&id, &caller)).await??;
@@ -441,8 +442,8 @@ struct ImageQuery {
 async fn get_image(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
-    Path((id, file)): Path<(String, String)>,
-    Query(q): Query<ImageQuery>,
+    PathParams((id, file)): PathParams<(String, String)>,
+    QueryParams(q): QueryParams<ImageQuery>,
 ) -> ApiResult<Response> {
     let (stem, ext) =
         file.rsplit_once('.').ok_or_else(|| ApiError::not_found(format!("`{file}`: ask for NAME.exr or NAME.png")))?;
@@ -495,7 +496,7 @@ async fn get_image(
 async fn get_bundle(
     State(st): State<Arc<AppState>>,
     headers: HeaderMap,
-    Path(hash): Path<String>,
+    PathParams(hash): PathParams<String>,
 ) -> ApiResult<Response> {
     if !is_sha256_hex(&hash) {
         return Err(ApiError::bad_request("a bundle is named by its SHA-256 in lower-case hex"));
@@ -517,7 +518,7 @@ async fn get_bundle(
 async fn register_worker(
     State(st): State<Arc<AppState>>,
     headers: HeaderMap,
-    Json(req): Json<RegisterRequest>,
+    JsonBody(req): JsonBody<RegisterRequest>,
 ) -> ApiResult<Json<RegisterResponse>> {
     st.tokens.check_registration(&headers)?;
     let hostname: String = req.hostname.chars().filter(|c| !c.is_control()).take(255).collect();
@@ -530,13 +531,16 @@ async fn list_workers(State(st): State<Arc<AppState>>) -> Json<Vec<WorkerView>> 
 }
 
 /// A worker leaving (SIGTERM): its tiles go back to the queue at once. 204.
-async fn sign_off(State(st): State<Arc<AppState>>, Path(wid): Path<String>) -> ApiResult<StatusCode> {
+async fn sign_off(State(st): State<Arc<AppState>>, PathParams(wid): PathParams<String>) -> ApiResult<StatusCode> {
     let n = st.book.sign_off(&wid)?;
     tracing::info!(worker = %wid, handed_back = n, "worker signed off");
     Ok(StatusCode::NO_CONTENT)
 }
 
-async fn request_work(State(st): State<Arc<AppState>>, Path(wid): Path<String>) -> ApiResult<Json<WorkResponse>> {
+async fn request_work(
+    State(st): State<Arc<AppState>>,
+    PathParams(wid): PathParams<String>,
+) -> ApiResult<Json<WorkResponse>> {
     let st2 = st.clone();
     Ok(Json(match blocking(move || st2.book.lease_next(&wid)).await?? {
         Some(a) => WorkResponse::Tile(a),
@@ -546,16 +550,16 @@ async fn request_work(State(st): State<Arc<AppState>>, Path(wid): Path<String>) 
 
 async fn heartbeat(
     State(st): State<Arc<AppState>>,
-    Path(wid): Path<String>,
-    Json(req): Json<HeartbeatRequest>,
+    PathParams(wid): PathParams<String>,
+    JsonBody(req): JsonBody<HeartbeatRequest>,
 ) -> ApiResult<Json<HeartbeatResponse>> {
     Ok(Json(HeartbeatResponse { drop: st.book.heartbeat(&wid, &req.tiles)? }))
 }
 
 async fn upload_tile(
     State(st): State<Arc<AppState>>,
-    Path((wid, job, tile)): Path<(String, String, u32)>,
-    body: Bytes,
+    PathParams((wid, job, tile)): PathParams<(String, String, u32)>,
+    RawBody(body): RawBody,
 ) -> ApiResult<Json<Value>> {
     let st2 = st.clone();
     let job2 = job.clone();
@@ -573,8 +577,8 @@ async fn upload_tile(
 
 async fn report_failure(
     State(st): State<Arc<AppState>>,
-    Path((wid, job, tile)): Path<(String, String, u32)>,
-    Json(f): Json<TileFailure>,
+    PathParams((wid, job, tile)): PathParams<(String, String, u32)>,
+    JsonBody(f): JsonBody<TileFailure>,
 ) -> ApiResult<Json<Value>> {
     tracing::warn!(worker = %wid, job = %job, tile, "tile failed: {:.1000}", f.error);
     let st2 = st.clone();

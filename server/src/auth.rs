@@ -9,7 +9,7 @@
 //! registered worker still needs its own secret for every later call.
 
 use anyhow::{bail, Result};
-use axum::extract::{Path, Request, State};
+use axum::extract::{Request, State};
 use axum::http::header::AUTHORIZATION;
 use axum::http::HeaderMap;
 use axum::middleware::Next;
@@ -20,7 +20,7 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use subtle::ConstantTimeEq;
 
-use crate::error::ApiError;
+use crate::error::{ApiError, PathParams};
 use crate::AppState;
 
 /// A token's SHA-256: what the server keeps of it.
@@ -199,7 +199,7 @@ pub async fn require_admin(State(st): State<Arc<AppState>>, req: Request, next: 
 /// Worker routes (`/workers/{wid}/…`): the bearer must be that worker's own secret.
 pub async fn require_worker(
     State(st): State<Arc<AppState>>,
-    Path(params): Path<HashMap<String, String>>,
+    PathParams(params): PathParams<HashMap<String, String>>,
     req: Request,
     next: Next,
 ) -> Response {

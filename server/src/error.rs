@@ -1,6 +1,11 @@
 //! The API's one error type: a status code and a JSON body
-//! `{"error": {"code", "message", "details"}}`.
+//! `{"error": {"code", "message", "details"}}`, and the extractors whose rejections
+//! (a malformed JSON body, a path segment of the wrong type, a body past its limit) are
+//! that error too, so that no answer of the API is axum's plain text.
 
+use axum::extract::multipart::MultipartRejection;
+use axum::extract::rejection::{BytesRejection, JsonRejection, PathRejection, QueryRejection};
+use axum::extract::{FromRequest, FromRequestParts};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -66,4 +71,56 @@ impl IntoResponse for ApiError {
         }
         r
     }
+}
+
+/// An axum rejection as the API's error: its status and its words.
+fn rejected(status: StatusCode, text: String) -> ApiError {
+    let code = match status {
+        StatusCode::PAYLOAD_TOO_LARGE => "too_large",
+        StatusCode::UNSUPPORTED_MEDIA_TYPE => "unsupported_media_type",
+        StatusCode::UNPROCESSABLE_ENTITY => "invalid_body",
+        _ => "bad_request",
+    };
+    ApiError::new(status, code, text)
+}
+
+macro_rules! rejection_is_api_error {
+    ($($t:ty),*) => {$(
+        impl From<$t> for ApiError {
+            fn from(r: $t) -> Self {
+                rejected(r.status(), r.body_text())
+            }
+        }
+    )*};
+}
+rejection_is_api_error!(JsonRejection, PathRejection, QueryRejection, BytesRejection, MultipartRejection);
+
+/// `axum::Json`, refused with the API's error.
+#[derive(FromRequest)]
+#[from_request(via(axum::Json), rejection(ApiError))]
+pub struct JsonBody<T>(pub T);
+
+/// `axum::extract::Path`, refused with the API's error.
+#[derive(FromRequestParts)]
+#[from_request(via(axum::extract::Path), rejection(ApiError))]
+pub struct PathParams<T>(pub T);
+
+/// `axum::extract::Query`, refused with the API's error.
+#[derive(FromRequestParts)]
+#[from_request(via(axum::extract::Query), rejection(ApiError))]
+pub struct QueryParams<T>(pub T);
+
+/// A whole body as bytes (within the route's limit), refused with the API's error.
+#[derive(FromRequest)]
+#[from_request(rejection(ApiError))]
+pub struct RawBody(pub axum::body::Bytes);
+
+/// A multipart body, refused with the API's error when it is not one.
+#[derive(FromRequest)]
+#[from_request(rejection(ApiError))]
+pub struct MultipartBody(pub axum::extract::Multipart);
+
+/// 405 for a route that exists with other methods.
+pub async fn method_not_allowed() -> ApiError {
+    ApiError::new(StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed", "this route does not take that method")
 }
