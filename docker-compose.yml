@@ -32,6 +32,9 @@ services:
     environment:
       RUST_LOG: info
       TESSERA_WORKER_TOKEN: ${TESSERA_WORKER_TOKEN:?set TESSERA_WORKER_TOKEN in .env (see .env.example)}
+      # Each worker's render threads: with --scale worker=N, N × this should be the
+      # host's cores (a worker takes every core when unset).
+      TESSERA_THREADS: ${TESSERA_WORKER_THREADS:-2}
     depends_on:
       - server
     restart: unless-stopped

@@ -135,10 +135,7 @@ fn main() -> std::process::ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
-        .with_writer(std::io::stderr)
-        .init();
+    tessera_common::logging::init(tessera_common::logging::LogFormat::Text, "warn");
     let result = match Cli::parse().command {
         Command::Render {
             scene,

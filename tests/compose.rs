@@ -47,6 +47,9 @@ fn compose_file_runs_our_binaries_with_real_flags() {
         assert_eq!(v.contains(":?"), required, "{service}.{var} = {v}");
         assert!(example.lines().any(|l| l.starts_with(&format!("{var}="))), ".env.example lacks {var}");
     }
+    let threads = services["worker"]["environment"]["TESSERA_THREADS"].as_str().unwrap();
+    assert!(threads.starts_with("${TESSERA_WORKER_THREADS:-"), "workers take every core: {threads}");
+    assert!(example.contains("TESSERA_WORKER_THREADS="));
     let ports = services["server"]["ports"][0].as_str().unwrap();
     assert!(ports.starts_with("${TESSERA_PUBLISH:-127.0.0.1}:"), "published beyond loopback by default: {ports}");
     assert!(example.contains("TESSERA_PUBLISH="));

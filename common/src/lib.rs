@@ -14,6 +14,7 @@ pub mod envmap;
 pub mod geometry;
 pub mod image;
 pub mod lights;
+pub mod logging;
 pub mod material;
 pub mod output;
 pub mod render;

@@ -32,6 +32,48 @@ type ApiResult<T> = Result<T, ApiError>;
 /// it holds, a failure report); the upload limit is for uploads only.
 const MAX_JSON_BYTES: usize = 1 << 20;
 
+/// Request ids: a counter, unique within the server's run (`x-request-id`, also on the
+/// answer and on every log line of the request).
+#[derive(Clone, Default)]
+struct RequestIds(Arc<std::sync::atomic::AtomicU64>);
+
+impl tower_http::request_id::MakeRequestId for RequestIds {
+    fn make_request_id<B>(&mut self, _: &axum::http::Request<B>) -> Option<tower_http::request_id::RequestId> {
+        let n = self.0.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        axum::http::HeaderValue::from_str(&format!("r{n}")).ok().map(tower_http::request_id::RequestId::new)
+    }
+}
+
+/// The request log: one line per answer with method, path, status, latency and request
+/// id. Errors (5xx) at `error`, refusals (4xx) at `warn`, the rest at `debug` (workers
+/// and pollers make thousands a second: `RUST_LOG=tower_http=debug` shows them).
+pub fn with_request_log(app: Router) -> Router {
+    use tower_http::request_id::{PropagateRequestIdLayer, SetRequestIdLayer};
+    let header = axum::http::HeaderName::from_static("x-request-id");
+    let trace = tower_http::trace::TraceLayer::new_for_http()
+        .make_span_with(|req: &axum::http::Request<axum::body::Body>| {
+            let id = req.headers().get("x-request-id").and_then(|v| v.to_str().ok()).unwrap_or("-");
+            tracing::info_span!("request", id = %id, method = %req.method(), path = %req.uri().path())
+        })
+        .on_response(
+            |res: &axum::http::Response<axum::body::Body>, latency: std::time::Duration, _: &tracing::Span| {
+                let (status, ms) = (res.status().as_u16(), latency.as_secs_f64() * 1e3);
+                if res.status().is_server_error() {
+                    tracing::error!(status, latency_ms = ms, "answered");
+                } else if res.status().is_client_error() {
+                    tracing::warn!(status, latency_ms = ms, "answered");
+                } else {
+                    tracing::debug!(status, latency_ms = ms, "answered");
+                }
+            },
+        );
+    // The last layer runs first: the id is set, the request traced, the id copied onto
+    // the answer.
+    app.layer(PropagateRequestIdLayer::new(header.clone()))
+        .layer(trace)
+        .layer(SetRequestIdLayer::new(header, RequestIds::default()))
+}
+
 /// Every route of the API, in one place.
 pub fn router(state: Arc<AppState>) -> Router {
     let limit = state.limits.max_upload_bytes;

@@ -112,6 +112,9 @@ pub struct Config {
     /// Seconds a request body may go without sending a byte; then the request fails.
     #[arg(long, env = "TESSERA_BODY_TIMEOUT_SECS", default_value_t = 60.0)]
     pub body_timeout_secs: f64,
+    /// Log lines as text or as JSON objects (one a line, for log collectors).
+    #[arg(long, env = "TESSERA_LOG_FORMAT", value_enum, default_value_t)]
+    pub log_format: tessera_common::logging::LogFormat,
     /// Do not serve: ask the server at --listen for /api/v1/health and exit 0 if it
     /// answers (a container health check).
     #[arg(long)]
@@ -305,8 +308,10 @@ pub async fn run(config: Config) -> Result<()> {
         let cache = config.data.join("worker-cache");
         tokio::spawn(pool::run_pool(config.workers, config.threads, url, cache, pool_token))
     });
-    let app = api::router(st.clone())
-        .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(secs(config.body_timeout_secs)));
+    let app = api::with_request_log(
+        api::router(st.clone())
+            .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(secs(config.body_timeout_secs))),
+    );
     let limits = listen::ConnLimits {
         max_connections: config.max_connections.max(1),
         header_timeout: secs(config.header_timeout_secs),

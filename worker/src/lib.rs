@@ -36,6 +36,9 @@ pub struct Config {
     /// this, so that a killed server leaves no workers behind).
     #[arg(long)]
     pub exit_with_parent: bool,
+    /// Log lines as text or as JSON objects.
+    #[arg(long, env = "TESSERA_LOG_FORMAT", value_enum, default_value_t)]
+    pub log_format: tessera_common::logging::LogFormat,
 }
 
 /// Exits the process if its parent has gone (we were re-parented).

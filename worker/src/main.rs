@@ -3,11 +3,9 @@
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .init();
-    match tessera_worker::run(tessera_worker::Config::parse()) {
+    let config = tessera_worker::Config::parse();
+    tessera_common::logging::init(config.log_format, "info");
+    match tessera_worker::run(config) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
