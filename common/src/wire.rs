@@ -8,6 +8,10 @@ use crate::render::Rect;
 
 pub const API_PREFIX: &str = "/api/v1";
 
+/// A tile upload's header: how long the worker took to render it, in milliseconds (for
+/// the server's metrics; never trusted for anything else).
+pub const RENDER_MS_HEADER: &str = "x-tessera-render-ms";
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RegisterRequest {
     pub hostname: String,

@@ -86,6 +86,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route_layer(from_fn_with_state(state.clone(), auth::require_client));
     let admin = Router::new()
         .route("/api/v1/workers", get(list_workers))
+        .route("/metrics", get(metrics))
         .route_layer(from_fn_with_state(state.clone(), auth::require_admin));
     // Worker routes after registration: the bearer is that worker's own secret.
     let worker = Router::new()
@@ -278,6 +279,7 @@ async fn submit_job(
     };
 
     let st2 = st.clone();
+    let uploaded = up.total_bytes();
     let (rec, tiles_total) = blocking(move || -> ApiResult<_> {
         let validated = validate(&up, scene_path)?;
         if strict && !validated.warnings.is_empty() {
@@ -310,6 +312,7 @@ async fn submit_job(
     })
     .await??;
     st.lists.clear();
+    st.metrics.job_uploaded(uploaded);
     tracing::info!(job = %rec.id, tiles = tiles_total, warnings = rec.warnings.len(), "job accepted");
     for w in &rec.warnings {
         tracing::warn!(job = %rec.id, "scene warning: {w}");
@@ -568,6 +571,12 @@ async fn register_worker(
     Ok(Json(RegisterResponse { worker_id: id, secret, lease_ms: lease.as_millis() as u64 }))
 }
 
+/// Prometheus' scrape (the admin token when the server has tokens).
+async fn metrics(State(st): State<Arc<AppState>>) -> Response {
+    let text = st.metrics.render(&st.book.counts());
+    ([(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], text).into_response()
+}
+
 async fn list_workers(State(st): State<Arc<AppState>>) -> Json<Vec<WorkerView>> {
     Json(st.book.workers())
 }
@@ -601,14 +610,23 @@ async fn heartbeat(
 async fn upload_tile(
     State(st): State<Arc<AppState>>,
     PathParams((wid, job, tile)): PathParams<(String, String, u32)>,
+    headers: HeaderMap,
     RawBody(body): RawBody,
 ) -> ApiResult<Json<Value>> {
+    // The worker's own measure, for the histogram only (a worker could lie about it).
+    let render = headers
+        .get(RENDER_MS_HEADER)
+        .and_then(|v| v.to_str().ok()?.parse::<f64>().ok())
+        .filter(|ms| ms.is_finite() && *ms >= 0.0)
+        .map(|ms| std::time::Duration::from_secs_f64(ms / 1e3));
     let st2 = st.clone();
     let job2 = job.clone();
+    let bytes = body.len();
     let outcome = blocking(move || st2.book.complete_tile(&wid, &job2, tile, &body)).await??;
     match outcome {
         TileOutcome::Duplicate => Ok(Json(json!({ "accepted": true, "duplicate": true }))),
-        TileOutcome::Stored { image_complete } => {
+        TileOutcome::Stored { image_complete, round_trip, work } => {
+            st.metrics.tile_done(bytes, render, round_trip, work);
             if let Some(image) = image_complete {
                 st.spawn_assembly(job, image);
             }

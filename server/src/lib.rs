@@ -2,7 +2,7 @@
 //! tiles, leases them to workers, reassembles the HDR results and serves EXR and PNG.
 //!
 //! Modules: `api` (routes and handlers), `auth` (tokens, callers, worker secrets),
-//! `listen` (connections: limits and timeouts), `book` (the job book: the one owner of job,
+//! `listen` (connections: limits and timeouts), `metrics` (Prometheus), `book` (the job book: the one owner of job,
 //! tile and worker state, over SQLite), `job` (the domain types), `files` (the data
 //! folder), `upload` (multipart and archives → checked files), `tiles` (tile planning
 //! and the job caps), `assemble` (tiles → images), `preview` (bounded previews of
@@ -16,6 +16,7 @@ pub mod error;
 pub mod files;
 pub mod job;
 pub mod listen;
+pub mod metrics;
 pub mod pool;
 pub mod preview;
 pub mod tile_log;
@@ -146,6 +147,7 @@ pub struct AppState {
     pub config_tile_size: u32,
     pub previews: preview::Previews,
     pub lists: api::ListCache,
+    pub metrics: metrics::Metrics,
     /// Assemblies running, awaited at shutdown (their outputs are being written).
     assemblies: std::sync::Mutex<tokio::task::JoinSet<()>>,
 }
@@ -235,6 +237,7 @@ pub fn open_state(config: &Config, pool_token: Option<&str>) -> Result<(Arc<AppS
         config_tile_size: config.tile_size,
         previews: preview::Previews::default(),
         lists: Default::default(),
+        metrics: Default::default(),
         assemblies: Default::default(),
     });
     Ok((st, pending))

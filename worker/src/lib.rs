@@ -317,7 +317,7 @@ impl Worker {
     fn serve(&mut self, reg: &RegisterResponse) -> CallError {
         self.client.bearer = Some(reg.secret.clone());
         let (tile_tx, tile_rx) = std::sync::mpsc::sync_channel::<TileAssignment>(AHEAD);
-        let (done_tx, done_rx) = std::sync::mpsc::channel::<(TileAssignment, Result<Vec<f32>>)>();
+        let (done_tx, done_rx) = std::sync::mpsc::channel::<Rendered>();
         let failed = Arc::new(AtomicBool::new(false));
         let comms = Comms {
             client: self.client.clone(),
@@ -343,7 +343,7 @@ impl Worker {
             let result = self.render(&a);
             let render_ms = t0.elapsed().as_secs_f64() * 1e3;
             tracing::debug!(job = %a.job_id, tile = a.tile, render_ms, "rendered");
-            if done_tx.send((a, result)).is_err() {
+            if done_tx.send(Rendered { tile: a, result, render_ms }).is_err() {
                 break;
             }
         }
@@ -419,6 +419,13 @@ impl Worker {
     }
 }
 
+/// A tile the render loop is done with, for the comms thread to hand in.
+struct Rendered {
+    tile: TileAssignment,
+    result: Result<Vec<f32>>,
+    render_ms: f64,
+}
+
 /// The worker's side of the protocol, on its own thread.
 struct Comms {
     client: Client,
@@ -486,14 +493,18 @@ impl Comms {
         Ok(())
     }
 
-    fn report(&self, a: &TileAssignment, result: Result<Vec<f32>>) -> Result<(), CallError> {
+    fn report(&self, a: &TileAssignment, result: Result<Vec<f32>>, render_ms: f64) -> Result<(), CallError> {
         let tile_path = format!("/workers/{}/jobs/{}/tiles/{}", self.worker, a.job_id, a.tile);
         match result {
             Ok(px) => {
                 let bytes = encode_pixels(&px);
                 let put = || {
                     answer(
-                        self.client.put(&tile_path).header("Content-Type", "application/octet-stream").send(&bytes[..]),
+                        self.client
+                            .put(&tile_path)
+                            .header("Content-Type", "application/octet-stream")
+                            .header(RENDER_MS_HEADER, format!("{render_ms:.3}"))
+                            .send(&bytes[..]),
                     )
                 };
                 match self.retrying("uploading a tile", put) {
@@ -522,11 +533,7 @@ impl Comms {
     /// uploads results as they come, and heartbeats every tile it holds. Ends when the
     /// render loop does (after uploading what it rendered; signing off when stopping),
     /// or with the error that ended the conversation.
-    fn run(
-        self,
-        tiles: SyncSender<TileAssignment>,
-        done: Receiver<(TileAssignment, Result<Vec<f32>>)>,
-    ) -> Result<(), CallError> {
+    fn run(self, tiles: SyncSender<TileAssignment>, done: Receiver<Rendered>) -> Result<(), CallError> {
         let key = |a: &TileAssignment| TileKey { job_id: a.job_id.clone(), tile: a.tile };
         let mut dropped = HashSet::new();
         let mut held: Vec<TileKey> = Vec::new();
@@ -551,13 +558,13 @@ impl Comms {
                 }
             }
             match done.recv_timeout(wait) {
-                Ok((finished, result)) => {
+                Ok(Rendered { tile: finished, result, render_ms }) => {
                     let k = key(&finished);
                     held.retain(|h| *h != k);
                     if dropped.remove(&k) {
                         tracing::info!(job = %k.job_id, tile = k.tile, "tile dropped by the server");
                     } else {
-                        self.report(&finished, result)?;
+                        self.report(&finished, result, render_ms)?;
                     }
                 }
                 Err(RecvTimeoutError::Timeout) => {}

@@ -27,7 +27,7 @@ use db::{Db, NewJob};
 use scheduler::{Completion, FailureOutcome, Job, Scheduler};
 
 pub use db::SCHEMA_VERSION;
-pub use scheduler::{MAX_ATTEMPTS, MAX_DISTINCT_FAILURES, MAX_WORKER_FAILURES};
+pub use scheduler::{Counts, MAX_ATTEMPTS, MAX_DISTINCT_FAILURES, MAX_WORKER_FAILURES};
 
 /// Why the book refused a call: the caller's mistake or a transition the state machine
 /// does not allow. Each maps to one HTTP status.
@@ -90,8 +90,9 @@ pub struct Submission {
 /// What a tile result did.
 #[derive(Debug, PartialEq)]
 pub enum TileOutcome {
-    /// Stored; the image is complete (and wants assembling) when `Some`.
-    Stored { image_complete: Option<u32> },
+    /// Stored; the image is complete (and wants assembling) when `Some`. `round_trip`
+    /// is the time since the tile was handed out; `work` its pixel-samples.
+    Stored { image_complete: Option<u32>, round_trip: Option<Duration>, work: u64 },
     /// The tile was done already; the copy was dropped.
     Duplicate,
 }
@@ -307,7 +308,10 @@ impl JobBook {
             }
         }
         inner.db.mark_tile_done(job, tile, stored)?;
-        Ok(TileOutcome::Stored { image_complete: inner.sched.apply_done(job, tile, worker, stored) })
+        let round_trip = inner.sched.lease_age(job, tile, Instant::now());
+        let work = inner.sched.job(job).and_then(|j| j.tile_record(tile)).map_or(0, |t| t.work());
+        let image_complete = inner.sched.apply_done(job, tile, worker, stored);
+        Ok(TileOutcome::Stored { image_complete, round_trip, work })
     }
 
     /// A worker could not render a tile it holds (or sent bad values for it). Returns
@@ -461,6 +465,10 @@ impl JobBook {
         }
         let next = if more { jobs.last().map(|j: &JobView| j.id.clone()) } else { None };
         Ok(JobPage { jobs, next })
+    }
+
+    pub fn counts(&self) -> Counts {
+        self.lock().sched.counts()
     }
 
     pub fn workers(&self) -> Vec<WorkerView> {

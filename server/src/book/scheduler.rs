@@ -52,8 +52,9 @@ pub enum TileState {
 struct Tile {
     rec: TileRecord,
     state: TileState,
-    /// Who was last handed the tile (kept when its lease runs out).
+    /// Who was last handed the tile (kept when its lease runs out), and when.
     last_holder: Option<String>,
+    leased_at: Option<Instant>,
     failed_on: HashSet<String>,
     attempts: usize,
 }
@@ -93,6 +94,10 @@ impl Job {
             .collect()
     }
 
+    pub fn tile_record(&self, tile: u32) -> Option<TileRecord> {
+        self.tiles.get(tile as usize).map(|t| t.rec)
+    }
+
     fn accepts_worker(&self, worker: &str) -> bool {
         self.failures_by_worker.get(worker).is_none_or(|&n| n < MAX_WORKER_FAILURES)
     }
@@ -106,6 +111,16 @@ pub struct Worker {
     pub threads: usize,
     pub last_seen: Instant,
     pub tiles: HashSet<TileKey>,
+}
+
+/// What the farm holds, counted (for `/metrics`).
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Counts {
+    pub jobs: HashMap<JobState, u64>,
+    pub tiles_queued: u64,
+    pub tiles_leased: u64,
+    pub tiles_done: u64,
+    pub workers: usize,
 }
 
 /// What a result means, once checked.
@@ -191,6 +206,7 @@ impl Scheduler {
                 state: if rec.done() { TileState::Done } else { TileState::Queued },
                 rec,
                 last_holder: None,
+                leased_at: None,
                 failed_on: HashSet::new(),
                 attempts: 0,
             })
@@ -271,6 +287,7 @@ impl Scheduler {
         let tile = &mut job.tiles[pick.tile as usize];
         tile.state = TileState::Leased { worker: worker.to_string(), expires: now + lease };
         tile.last_holder = Some(worker.to_string());
+        tile.leased_at = Some(now);
         tile.attempts += 1;
         job.images[tile.rec.image as usize].first_tile_at.get_or_insert(now);
         job.rec.state = JobState::Running;
@@ -356,6 +373,31 @@ impl Scheduler {
             return Err(Refusal::WrongSize { tile, expected, got: len });
         }
         Ok(Completion::Accept(t.rec))
+    }
+
+    /// How long ago a tile was last handed out (its round trip, when its result comes).
+    pub fn lease_age(&self, job: &str, tile: u32, now: Instant) -> Option<Duration> {
+        let t = self.jobs.get(job)?.tiles.get(tile as usize)?;
+        t.leased_at.map(|at| now.saturating_duration_since(at))
+    }
+
+    /// Jobs by state; tiles queued and leased (of active jobs) and done; workers.
+    pub fn counts(&self) -> Counts {
+        let mut c = Counts { workers: self.workers.len(), ..Counts::default() };
+        for j in self.jobs.values() {
+            *c.jobs.entry(j.rec.state).or_default() += 1;
+            c.tiles_done += j.images.iter().map(|i| i.tiles_done as u64).sum::<u64>();
+            if !j.rec.state.is_final() {
+                for t in &j.tiles {
+                    match t.state {
+                        TileState::Queued => c.tiles_queued += 1,
+                        TileState::Leased { .. } => c.tiles_leased += 1,
+                        TileState::Done => {}
+                    }
+                }
+            }
+        }
+        c
     }
 
     /// Marks a stored tile done. Returns the image index if that image is now complete.

@@ -1,0 +1,123 @@
+//! `/metrics`: the farm in Prometheus' text format. What the book holds is counted at
+//! each scrape (jobs by state, tiles queued, leased and done, workers); what passes
+//! through is counted as it happens (tile render and round-trip times, bytes uploaded,
+//! pixel-samples finished, whose rate is the farm's throughput).
+
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
+use prometheus_client::registry::Registry;
+use std::time::Duration;
+
+use crate::book::Counts;
+use crate::job::JobState;
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct StateLabel {
+    state: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct KindLabel {
+    kind: String,
+}
+
+pub struct Metrics {
+    registry: Registry,
+    jobs: Family<StateLabel, Gauge>,
+    tiles: Family<StateLabel, Gauge>,
+    workers: Gauge,
+    render_seconds: Histogram,
+    round_trip_seconds: Histogram,
+    uploaded_bytes: Family<KindLabel, Counter>,
+    pixel_samples: Counter,
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        let mut registry = Registry::with_prefix("tessera");
+        let jobs = Family::<StateLabel, Gauge>::default();
+        registry.register("jobs", "Jobs by state", jobs.clone());
+        let tiles = Family::<StateLabel, Gauge>::default();
+        registry.register("tiles", "Tiles queued and leased (of active jobs) and done", tiles.clone());
+        let workers = Gauge::default();
+        registry.register("workers", "Workers registered", workers.clone());
+        // 1 ms to about 9 minutes.
+        let render_seconds = Histogram::new(exponential_buckets(0.001, 2.0, 20));
+        registry.register("tile_render_seconds", "Tile render time, as workers report it", render_seconds.clone());
+        let round_trip_seconds = Histogram::new(exponential_buckets(0.001, 2.0, 20));
+        registry.register(
+            "tile_round_trip_seconds",
+            "From handing a tile out to storing its result",
+            round_trip_seconds.clone(),
+        );
+        let uploaded_bytes = Family::<KindLabel, Counter>::default();
+        registry.register("uploaded_bytes", "Bytes received: job uploads and tile results", uploaded_bytes.clone());
+        let pixel_samples = Counter::default();
+        registry.register("pixel_samples", "Pixel-samples of finished tiles", pixel_samples.clone());
+        Metrics { registry, jobs, tiles, workers, render_seconds, round_trip_seconds, uploaded_bytes, pixel_samples }
+    }
+}
+
+impl Metrics {
+    /// A tile's result was stored.
+    pub fn tile_done(&self, bytes: usize, render: Option<Duration>, round_trip: Option<Duration>, work: u64) {
+        if let Some(r) = render {
+            self.render_seconds.observe(r.as_secs_f64());
+        }
+        if let Some(r) = round_trip {
+            self.round_trip_seconds.observe(r.as_secs_f64());
+        }
+        self.uploaded_bytes.get_or_create(&KindLabel { kind: "tile".into() }).inc_by(bytes as u64);
+        self.pixel_samples.inc_by(work);
+    }
+
+    /// A job's upload was accepted.
+    pub fn job_uploaded(&self, bytes: u64) {
+        self.uploaded_bytes.get_or_create(&KindLabel { kind: "job".into() }).inc_by(bytes);
+    }
+
+    /// The text exposition, with the book's counts of now.
+    pub fn render(&self, counts: &Counts) -> String {
+        for s in JobState::ALL {
+            let n = counts.jobs.get(&s).copied().unwrap_or(0);
+            self.jobs.get_or_create(&StateLabel { state: s.as_str().into() }).set(n as i64);
+        }
+        for (state, n) in
+            [("queued", counts.tiles_queued), ("leased", counts.tiles_leased), ("done", counts.tiles_done)]
+        {
+            self.tiles.get_or_create(&StateLabel { state: state.into() }).set(n as i64);
+        }
+        self.workers.set(counts.workers as i64);
+        let mut out = String::new();
+        prometheus_client::encoding::text::encode(&mut out, &self.registry).expect("writing to a String");
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_exposition_names_every_metric() {
+        let m = Metrics::default();
+        m.tile_done(48, Some(Duration::from_millis(20)), Some(Duration::from_millis(30)), 16);
+        m.job_uploaded(1000);
+        let counts = Counts { tiles_done: 1, workers: 2, ..Counts::default() };
+        let text = m.render(&counts);
+        for line in [
+            "tessera_jobs{state=\"queued\"} 0",
+            "tessera_tiles{state=\"done\"} 1",
+            "tessera_workers 2",
+            "tessera_tile_render_seconds_count 1",
+            "tessera_tile_round_trip_seconds_count 1",
+            "tessera_uploaded_bytes_total{kind=\"job\"} 1000",
+            "tessera_pixel_samples_total 16",
+        ] {
+            assert!(text.contains(line), "{line} missing from\n{text}");
+        }
+    }
+}

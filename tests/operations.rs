@@ -1,0 +1,96 @@
+//! The farm as an operator watches it: the server's logs (one line per refused request
+//! with its method, path, status, latency and request id, the id also on the answer; as
+//! JSON with `--log-format json`, and text without colour codes off a terminal), and
+//! `/metrics` in Prometheus' text format.
+
+mod support;
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+use support::*;
+
+/// Runs a server with `format`, asks it for a job that does not exist, stops it; its
+/// stderr and the answer's request id.
+fn one_refusal(format: &str) -> (String, String) {
+    let tmp = tempfile::tempdir().unwrap();
+    let log = tmp.path().join("server.log");
+    let port = free_port();
+    let mut child = Command::new(bin("tessera-server"))
+        .args(["--listen", &format!("127.0.0.1:{port}"), "--workers", "0", "--log-format", format, "--data"])
+        .arg(tmp.path().join("data"))
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::from(std::fs::File::create(&log).unwrap()))
+        .spawn()
+        .unwrap();
+    let url = format!("http://127.0.0.1:{port}/api/v1/jobs/nope");
+    let t0 = Instant::now();
+    let id = loop {
+        if let Ok(r) = agent().get(&url).call() {
+            assert_eq!(r.status().as_u16(), 404);
+            break r.headers().get("x-request-id").expect("a request id on the answer").to_str().unwrap().to_string();
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "the server did not come up");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    // SIGTERM: a clean stop flushes the log.
+    Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    child.wait().unwrap();
+    (std::fs::read_to_string(&log).unwrap(), id)
+}
+
+#[test]
+fn refusals_are_logged_with_their_request_id_as_json_or_plain_text() {
+    let (json, id) = one_refusal("json");
+    let line = json
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|v| v["fields"]["status"] == 404)
+        .unwrap_or_else(|| panic!("no JSON line for the 404:\n{json}"));
+    assert_eq!(line["span"]["id"], id.as_str(), "{line}");
+    assert_eq!(line["span"]["method"], "GET");
+    assert_eq!(line["span"]["path"], "/api/v1/jobs/nope");
+    assert!(line["fields"]["latency_ms"].as_f64().is_some(), "{line}");
+    let (text, id) = one_refusal("text");
+    assert!(!text.contains('\u{1b}'), "colour codes in a log that is not a terminal:\n{text}");
+    assert!(text.lines().any(|l| l.contains("status=404") && l.contains(&format!("id={id}"))), "{text}");
+}
+
+#[test]
+fn metrics_count_jobs_tiles_workers_and_throughput() {
+    let tmp = tempfile::tempdir().unwrap();
+    const ADMIN: &str = "metrics-admin-token-0123";
+    let server = Server::start(&tmp.path().join("data"), 1, &["--admin-token", ADMIN, "--tile-size", "64"]);
+    let out = Command::new(bin("tessera"))
+        .args(["submit"])
+        .arg(repo().join("scenes/demo/showcase.xml"))
+        .args(["--server", &server.url, "--wait", tmp.path().join("out").to_str().unwrap()])
+        .env("TESSERA_TOKEN", ADMIN)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let job = server.json(&format!("/api/v1/jobs/{}", String::from_utf8_lossy(&out.stdout).lines().next().unwrap()));
+    let tiles = job["tiles_total"].as_u64().unwrap();
+    // The admin's, like the workers list.
+    let (code, _) = http(agent().get(&format!("{}/metrics", server.url)).call());
+    assert_eq!(code, 401);
+    let (code, body) = server.get("/metrics");
+    assert_eq!(code, 200);
+    let text = String::from_utf8(body).unwrap();
+    let value = |name: &str| -> f64 {
+        let line = text.lines().find(|l| l.starts_with(name) && l[name.len()..].starts_with(' '));
+        line.unwrap_or_else(|| panic!("no {name} in\n{text}")).rsplit(' ').next().unwrap().parse().unwrap()
+    };
+    assert_eq!(value("tessera_jobs{state=\"done\"}"), 1.0);
+    assert_eq!(value("tessera_jobs{state=\"running\"}"), 0.0);
+    assert_eq!(value("tessera_tiles{state=\"done\"}"), tiles as f64);
+    assert_eq!(value("tessera_tiles{state=\"queued\"}"), 0.0);
+    assert_eq!(value("tessera_workers"), 1.0);
+    assert_eq!(value("tessera_tile_render_seconds_count"), tiles as f64);
+    assert_eq!(value("tessera_tile_round_trip_seconds_count"), tiles as f64);
+    assert!(value("tessera_tile_render_seconds_sum") > 0.0);
+    // The demo: 640×360 at 4 spp and 360×360 at 1 spp.
+    assert_eq!(value("tessera_pixel_samples_total"), (640 * 360 * 4 + 360 * 360) as f64);
+    assert!(value("tessera_uploaded_bytes_total{kind=\"job\"}") > 1000.0);
+    assert_eq!(value("tessera_uploaded_bytes_total{kind=\"tile\"}"), ((640 * 360 + 360 * 360) * 12) as f64);
+}
