@@ -176,6 +176,15 @@ impl std::fmt::Debug for WorkerSecret {
     }
 }
 
+/// A refusal made before the handler read the body. What the client is still sending is
+/// read and dropped first (up to 1 MiB, for at most 2 s): a socket closed with unread
+/// bytes is reset, and the client would see a broken pipe instead of this answer.
+async fn refuse(req: Request, e: ApiError) -> Response {
+    let drain = axum::body::to_bytes(req.into_body(), 1 << 20);
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(2), drain).await;
+    e.into_response()
+}
+
 /// Job routes: the caller goes into the request's extensions, or 401 before the handler.
 pub async fn require_client(State(st): State<Arc<AppState>>, mut req: Request, next: Next) -> Response {
     match st.tokens.caller(req.headers()) {
@@ -183,16 +192,16 @@ pub async fn require_client(State(st): State<Arc<AppState>>, mut req: Request, n
             req.extensions_mut().insert(c);
             next.run(req).await
         }
-        Err(e) => e.into_response(),
+        Err(e) => refuse(req, e).await,
     }
 }
 
-/// Admin routes (the workers list): the admin token, or 401/403.
+/// Admin routes (the workers list, metrics): the admin token, or 401/403.
 pub async fn require_admin(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Response {
     match st.tokens.caller(req.headers()) {
         Ok(c) if c.admin => next.run(req).await,
-        Ok(_) => ApiError::forbidden("this route needs the admin token").into_response(),
-        Err(e) => e.into_response(),
+        Ok(_) => refuse(req, ApiError::forbidden("this route needs the admin token")).await,
+        Err(e) => refuse(req, e).await,
     }
 }
 
@@ -204,15 +213,15 @@ pub async fn require_worker(
     next: Next,
 ) -> Response {
     let Some(wid) = params.get("wid") else {
-        return ApiError::internal("a worker route without {wid}").into_response();
+        return refuse(req, ApiError::internal("a worker route without {wid}")).await;
     };
     let Some(secret) = bearer(req.headers()) else {
-        return ApiError::unauthorized("worker calls need the worker's secret: `Authorization: Bearer SECRET`")
-            .into_response();
+        let e = ApiError::unauthorized("worker calls need the worker's secret: `Authorization: Bearer SECRET`");
+        return refuse(req, e).await;
     };
     match st.book.authenticate_worker(wid, secret) {
         Ok(()) => next.run(req).await,
-        Err(e) => ApiError::from(e).into_response(),
+        Err(e) => refuse(req, ApiError::from(e)).await,
     }
 }
 
@@ -226,24 +235,26 @@ pub async fn require_worker(
 pub async fn same_origin(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Response {
     let headers = req.headers();
     let host = headers.get(axum::http::header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("");
+    let mut refusal = None;
     if let Some(origin) = headers.get(axum::http::header::ORIGIN) {
         let origin = origin.to_str().unwrap_or("null");
         let authority = origin.split_once("://").map(|(_, a)| a).unwrap_or("");
         if authority.is_empty() || !authority.eq_ignore_ascii_case(host) {
-            return ApiError::forbidden(format!(
+            refusal = Some(ApiError::forbidden(format!(
                 "requests from pages of another origin ({origin}) are refused; this server is {host}"
-            ))
-            .into_response();
+            )));
         }
     }
-    if st.loopback_only && !is_loopback_host(host) {
-        return ApiError::forbidden(format!(
+    if refusal.is_none() && st.loopback_only && !is_loopback_host(host) {
+        refusal = Some(ApiError::forbidden(format!(
             "this server answers only to loopback names without a client token (Host `{host}`); start it with --token \
              to serve other names"
-        ))
-        .into_response();
+        )));
     }
-    next.run(req).await
+    match refusal {
+        Some(e) => refuse(req, e).await,
+        None => next.run(req).await,
+    }
 }
 
 /// `localhost`, `127.x.y.z` or `[::1]`, with or without a port.
