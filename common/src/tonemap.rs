@@ -47,7 +47,13 @@ fn srgb_encode(v: f64) -> f64 {
 /// Reinhard et al. 2002, global operator with the white point at the (100 − burn)th
 /// percentile of scaled luminance; colour = Ld·(C/Lw)^s, then gamma, then 8 bits.
 pub fn tonemap_photographic(img: &HdrImage, t: &TonemapDesc) -> LdrImage {
-    let n = (img.width as usize * img.height as usize).max(1);
+    tonemap_photographic_over(img, t, None)
+}
+
+/// The operator with its statistics (log-average and white point) taken over the pixels
+/// `rendered` marks only, for a preview of an unfinished image: pixels not rendered yet
+/// would darken the log-average and wash the rest out. Unmarked pixels stay black.
+pub fn tonemap_photographic_over(img: &HdrImage, t: &TonemapDesc, rendered: Option<&[bool]>) -> LdrImage {
     let lum: Vec<f64> = img
         .data
         .chunks_exact(3)
@@ -60,11 +66,15 @@ pub fn tonemap_photographic(img: &HdrImage, t: &TonemapDesc) -> LdrImage {
             }
         })
         .collect();
-    let log_avg = (lum.iter().map(|&l| (LOG_AVERAGE_DELTA + l).ln()).sum::<f64>() / n as f64).exp();
+    let counted = |i: usize| rendered.is_none_or(|m| m.get(i).copied().unwrap_or(false));
+    let n = (0..lum.len()).filter(|&i| counted(i)).count().max(1);
+    let log_sum: f64 =
+        lum.iter().enumerate().filter(|(i, _)| counted(*i)).map(|(_, &l)| (LOG_AVERAGE_DELTA + l).ln()).sum();
+    let log_avg = (log_sum / n as f64).exp();
     let scale = t.key as f64 / log_avg;
     let mut scaled: Vec<f64> = lum.iter().map(|&l| l * scale).collect();
     let l_white = {
-        let mut sorted = scaled.clone();
+        let mut sorted: Vec<f64> = scaled.iter().enumerate().filter(|(i, _)| counted(*i)).map(|(_, &l)| l).collect();
         sorted.sort_by(|a, b| a.total_cmp(b));
         let burn = t.burn_percent as f64 / 100.0;
         // The luminance at the (100 − burn)th percentile; burn 0 is the maximum.
@@ -151,6 +161,31 @@ mod tests {
         let out = tonemap_photographic(&img(&[[1e30, 1e30, 1e30], [0.1, 0.2, 0.3], [0.0; 3]]), &T);
         assert_eq!(&out.data[6..9], &[0, 0, 0]);
         assert_eq!(&out.data[0..3], &[255, 255, 255]);
+    }
+
+    #[test]
+    fn a_preview_takes_its_statistics_from_rendered_pixels_only() {
+        let t = TonemapDesc { key: 0.18, burn_percent: 1.0, saturation: 1.0, gamma: Gamma::Power(2.2) };
+        // Fifty rendered pixels of a gradient, alone and interleaved with fifty black ones
+        // not rendered yet.
+        let lit: Vec<[f32; 3]> = (1..=50).map(|k| [k as f32 / 50.0, k as f32 / 60.0, k as f32 / 80.0]).collect();
+        let whole = tonemap_photographic(&img(&lit), &t);
+        let half = img(&lit.iter().flat_map(|&p| [p, [0.0; 3]]).collect::<Vec<_>>());
+        let mask: Vec<bool> = (0..100).map(|i| i % 2 == 0).collect();
+        let masked = tonemap_photographic_over(&half, &t, Some(&mask));
+        for k in 0..50 {
+            assert_eq!(
+                masked.data[6 * k..6 * k + 3],
+                whole.data[3 * k..3 * k + 3],
+                "pixel {k} as in the finished image"
+            );
+            assert_eq!(masked.data[6 * k + 3..6 * k + 6], [0, 0, 0]);
+        }
+        let naive = tonemap_photographic(&half, &t);
+        let sum = |d: &[u8]| d.iter().map(|&v| v as u64).sum::<u64>();
+        assert!(sum(&naive.data) > sum(&masked.data) + 500, "the black half washes the naive preview out");
+        // No mask is the operator itself, bit for bit.
+        assert_eq!(tonemap_photographic_over(&half, &t, None).data, naive.data);
     }
 
     #[test]

@@ -10,7 +10,7 @@ use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 
 use tessera_common::image::HdrImage;
-use tessera_common::output::finish_outputs;
+use tessera_common::tonemap::{clamp_to_8bit, tonemap_photographic_over};
 use tessera_common::wire::decode_pixels;
 
 use crate::files::DataDir;
@@ -88,8 +88,8 @@ pub struct Previews {
 }
 
 impl Previews {
-    /// The preview of image `index` of `job` as PNG (tone-mapped as a whole, as the
-    /// camera asks) or EXR, from the finished tiles `done`.
+    /// The preview of image `index` of `job` as PNG (tone-mapped as a whole over the
+    /// pixels rendered so far, as the camera asks) or EXR, from the finished tiles `done`.
     pub fn render(
         &self,
         files: &DataDir,
@@ -119,7 +119,14 @@ impl Previews {
         }
         let img = g.image();
         let bytes = if png {
-            finish_outputs(&img, &info.image_name, info.tonemap.as_ref()).ldr.encode_png()
+            // Tone-mapped over the rendered pixels only: the black of the rest would
+            // wash them out.
+            let rendered: Vec<bool> = g.samples.iter().map(|&n| n > 0.0).collect();
+            match &info.tonemap {
+                Some(t) => tonemap_photographic_over(&img, t, Some(&rendered)),
+                None => clamp_to_8bit(&img),
+            }
+            .encode_png()
         } else {
             img.encode_exr()
         }?;
