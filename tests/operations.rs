@@ -94,3 +94,31 @@ fn metrics_count_jobs_tiles_workers_and_throughput() {
     assert!(value("tessera_uploaded_bytes_total{kind=\"job\"}") > 1000.0);
     assert_eq!(value("tessera_uploaded_bytes_total{kind=\"tile\"}"), ((640 * 360 + 360 * 360) * 12) as f64);
 }
+
+#[test]
+fn a_render_time_past_any_duration_is_dropped_not_a_panic() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let scene = repo().join("scenes/demo/showcase.xml");
+    let out = Command::new(bin("tessera"))
+        .args(["submit", scene.to_str().unwrap(), "--server", &server.url])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let w = FakeWorker::register(&server.url, None);
+    let a = w.lease();
+    let n = (a["rect"]["width"].as_u64().unwrap() * a["rect"]["height"].as_u64().unwrap() * 3) as usize;
+    let px: Vec<u8> = std::iter::repeat_n(0.5f32.to_le_bytes(), n).flatten().collect();
+    for ms in ["1e300", "-5", "NaN", "soon"] {
+        let r = agent()
+            .put(&w.url(&format!("/jobs/{}/tiles/{}", a["job_id"].as_str().unwrap(), a["tile"])))
+            .header("Authorization", w.bearer())
+            .header("x-tessera-render-ms", ms)
+            .send(&px[..]);
+        assert_eq!(http(r).0, 200, "{ms}");
+    }
+    let (_, body) = server.get("/metrics");
+    let text = String::from_utf8(body).unwrap();
+    assert!(text.contains("tessera_tile_render_seconds_count 0"), "{text}");
+    assert!(text.contains("tessera_tile_round_trip_seconds_count 1"), "{text}");
+}

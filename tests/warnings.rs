@@ -98,3 +98,18 @@ fn the_farm_keeps_the_warnings_on_the_job_and_strict_refuses() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("422"));
 }
+
+#[test]
+fn a_job_keeps_a_bounded_number_of_warnings() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let junk: String = (0..200).map(|k| format!("<Junk{k}/>")).collect();
+    let xml = misspelt().replace("<VertexData>", &format!("{junk}<VertexData>"));
+    let form = Form::new().part("scene", Part::bytes(xml.as_bytes()).file_name("ball.xml"));
+    let (code, body) = http(agent().post(&format!("{}/api/v1/jobs", server.url)).send(form));
+    let v: Value = serde_json::from_slice(&body).unwrap();
+    assert_eq!(code, 201, "{v}");
+    let w = v["warnings"].as_array().unwrap();
+    assert_eq!(w.len(), 51, "{v}");
+    assert_eq!(w[50]["message"], "152 more warnings not kept");
+}

@@ -617,8 +617,7 @@ async fn upload_tile(
     let render = headers
         .get(RENDER_MS_HEADER)
         .and_then(|v| v.to_str().ok()?.parse::<f64>().ok())
-        .filter(|ms| ms.is_finite() && *ms >= 0.0)
-        .map(|ms| std::time::Duration::from_secs_f64(ms / 1e3));
+        .and_then(|ms| std::time::Duration::try_from_secs_f64(ms / 1e3).ok());
     let st2 = st.clone();
     let job2 = job.clone();
     let bytes = body.len();

@@ -249,6 +249,9 @@ impl Upload {
     }
 }
 
+/// The most scene warnings a job keeps.
+pub const MAX_WARNINGS_KEPT: usize = 50;
+
 /// What an upload becomes once validated.
 pub struct ValidatedJob {
     pub scene_path: String,
@@ -373,7 +376,24 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
             tonemap: cam.tonemap,
         });
     }
-    let warnings = desc.warnings.into_iter().map(|w| SceneWarning { file: scene_path.clone(), ..w }).collect();
+    // Kept on the job and answered in every view of it: a scene of many unknown names
+    // keeps the first MAX_WARNINGS_KEPT, and a last one says how many more there were.
+    let total = desc.warnings.len();
+    let mut warnings: Vec<SceneWarning> = desc
+        .warnings
+        .into_iter()
+        .take(MAX_WARNINGS_KEPT)
+        .map(|w| SceneWarning { file: scene_path.clone(), ..w })
+        .collect();
+    if total > MAX_WARNINGS_KEPT {
+        warnings.push(SceneWarning {
+            file: scene_path.clone(),
+            line: 0,
+            element: "Scene".into(),
+            message: format!("{} more warnings not kept", total - MAX_WARNINGS_KEPT),
+            suggestion: None,
+        });
+    }
     Ok(ValidatedJob { scene_path, images, warnings })
 }
 
