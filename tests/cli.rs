@@ -5,7 +5,6 @@
 
 mod support;
 
-use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 use support::*;
@@ -20,23 +19,6 @@ fn stderr(o: &Output) -> String {
 
 fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-/// The demo at 96 samples and small sizes: some seconds of tiles on one thread.
-fn slow_scene(dir: &Path) -> PathBuf {
-    let src = repo().join("scenes/demo");
-    std::fs::create_dir_all(dir.join("ply")).unwrap();
-    for f in ["ply/icosahedron.ply", "ply/box.ply"] {
-        std::fs::copy(src.join(f), dir.join(f)).unwrap();
-    }
-    let xml = std::fs::read_to_string(src.join("showcase.xml"))
-        .unwrap()
-        .replace("<NumSamples>4</NumSamples>", "<NumSamples>96</NumSamples>")
-        .replace("<ImageResolution>640 360</ImageResolution>", "<ImageResolution>256 144</ImageResolution>")
-        .replace("<ImageResolution>360 360</ImageResolution>", "<ImageResolution>96 96</ImageResolution>");
-    let p = dir.join("slow.xml");
-    std::fs::write(&p, xml).unwrap();
-    p
 }
 
 #[test]

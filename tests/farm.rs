@@ -4,7 +4,7 @@
 
 mod support;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 use support::*;
@@ -80,23 +80,6 @@ fn textured_scene_through_the_farm_is_bit_identical() {
     let out = tmp.path().join("farm");
     fetch(&server, &job, &out);
     assert_same_files(&direct, &out, &["textures"]);
-}
-
-/// A slower variant of the demo scene, so that there is time to kill things mid-job.
-fn slow_scene(dir: &Path) -> PathBuf {
-    let src = repo().join("scenes/demo");
-    std::fs::create_dir_all(dir.join("ply")).unwrap();
-    for f in ["ply/icosahedron.ply", "ply/box.ply"] {
-        std::fs::copy(src.join(f), dir.join(f)).unwrap();
-    }
-    let xml = std::fs::read_to_string(src.join("showcase.xml"))
-        .unwrap()
-        .replace("<NumSamples>4</NumSamples>", "<NumSamples>96</NumSamples>")
-        .replace("<ImageResolution>640 360</ImageResolution>", "<ImageResolution>256 144</ImageResolution>")
-        .replace("<ImageResolution>360 360</ImageResolution>", "<ImageResolution>96 96</ImageResolution>");
-    let p = dir.join("slow.xml");
-    std::fs::write(&p, xml).unwrap();
-    p
 }
 
 fn tiles_done(server: &Server, job: &str) -> u64 {

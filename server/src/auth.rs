@@ -40,7 +40,7 @@ fn contains(set: &[TokenHash], h: &TokenHash) -> bool {
 pub fn new_secret() -> Result<String> {
     let mut b = [0u8; 32];
     getrandom::fill(&mut b).map_err(|e| anyhow::anyhow!("no randomness for a secret: {e}"))?;
-    Ok(b.iter().map(|x| format!("{x:02x}")).collect())
+    Ok(tessera_common::bundle::hex(&b))
 }
 
 /// The configured tokens, as hashes.
@@ -73,10 +73,6 @@ impl Caller {
     pub fn anyone() -> Caller {
         Caller { owner: String::new(), admin: true }
     }
-}
-
-fn hex(h: &TokenHash) -> String {
-    h.iter().map(|x| format!("{x:02x}")).collect()
 }
 
 /// Splits a comma-separated token list (flags and environment variables) and a token
@@ -126,10 +122,10 @@ impl Tokens {
         })?;
         let h = hash_token(token);
         if contains(&self.admins, &h) {
-            return Ok(Caller { owner: hex(&h), admin: true });
+            return Ok(Caller { owner: tessera_common::bundle::hex(&h), admin: true });
         }
         if contains(&self.clients, &h) {
-            return Ok(Caller { owner: hex(&h), admin: false });
+            return Ok(Caller { owner: tessera_common::bundle::hex(&h), admin: false });
         }
         Err(ApiError::unauthorized("the client token is not one this server accepts"))
     }
@@ -166,7 +162,12 @@ impl WorkerSecret {
     }
 
     pub fn matches(&self, presented: &str) -> bool {
-        self.0.ct_eq(&hash_token(presented)).into()
+        self.matches_hash(&hash_token(presented))
+    }
+
+    /// `matches` for a secret already hashed (one hash for many comparisons).
+    pub fn matches_hash(&self, presented: &TokenHash) -> bool {
+        self.0.ct_eq(presented).into()
     }
 }
 

@@ -234,8 +234,10 @@ impl Scheduler {
 
     /// Whether `presented` is the secret of some registered worker.
     pub fn is_worker_secret(&self, presented: &str) -> bool {
-        // Every worker is compared, so the time says nothing of which one matched.
-        self.workers.values().fold(false, |found, w| w.secret.matches(presented) | found)
+        // Hashed once; every worker is compared, so the time says nothing of which one
+        // matched.
+        let h = crate::auth::hash_token(presented);
+        self.workers.values().fold(false, |found, w| w.secret.matches_hash(&h) | found)
     }
 
     pub fn knows_worker(&self, id: &str) -> bool {
