@@ -18,6 +18,7 @@ pub const PASS_SAMPLES: u32 = 64;
 
 /// A rectangle of an image, in pixels from the top-left corner.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Rect {
     pub x: u32,
     pub y: u32,

@@ -8,6 +8,7 @@ pub use crate::scene::error::SceneWarning;
 
 /// Where a job is in its life. `queued` and `running` are active; the rest are final.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum JobState {
     Queued,
@@ -49,6 +50,7 @@ impl std::fmt::Display for JobState {
 
 /// One camera's image within a job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ImageView {
     /// ImageName without its extension: results are served as `{name}.exr` and `{name}.png`.
     pub name: String,
@@ -75,6 +77,7 @@ pub const MAX_IMAGE_ERRORS: usize = 20;
 
 /// A job as users see it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct JobView {
     pub id: String,
     pub state: JobState,
@@ -97,6 +100,7 @@ pub struct JobView {
 
 /// One page of `GET /api/v1/jobs`, newest first.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct JobPage {
     pub jobs: Vec<JobView>,
     /// Pass as `?after=` for the next page; `None` on the last page.
@@ -105,6 +109,7 @@ pub struct JobPage {
 
 /// The answer to an accepted `POST /api/v1/jobs` (201).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct SubmitAnswer {
     pub id: String,
     /// The job's image names, in camera order.
@@ -117,23 +122,111 @@ pub struct SubmitAnswer {
 
 /// A worker as operators see it (`GET /api/v1/workers`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct WorkerView {
     pub id: String,
     pub hostname: String,
     pub threads: usize,
     /// Tiles it holds now.
     pub tiles: usize,
+    /// The tiles it holds now, by job and tile index.
+    #[serde(default)]
+    pub current: Vec<crate::wire::TileKey>,
+    /// Tiles it has handed in and the farm kept, since it registered.
+    #[serde(default)]
+    pub tiles_done: u64,
     /// Milliseconds since its last call.
     pub last_seen_ms: u64,
+    /// Milliseconds since it registered.
+    #[serde(default)]
+    pub registered_ms: u64,
+}
+
+/// Where one tile is (`GET /api/v1/jobs/{id}/tiles`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum TileStateView {
+    Queued,
+    /// A worker holds it and is rendering it.
+    Leased,
+    Done,
+}
+
+/// One tile of an image: its pixels, its samples and its state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct TileView {
+    pub index: u32,
+    pub x: u32,
+    pub y: u32,
+    pub width: u32,
+    pub height: u32,
+    pub samples_start: u32,
+    pub samples_end: u32,
+    pub state: TileStateView,
+    /// The worker holding a leased tile.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub worker: Option<String>,
+}
+
+/// The tiles of one image, in the order they are handed out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ImageTiles {
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+    pub tiles: Vec<TileView>,
+}
+
+/// Every tile of a job, by image (the dashboard draws them over the preview).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct TileMap {
+    pub job: String,
+    pub state: JobState,
+    pub images: Vec<ImageTiles>,
+}
+
+/// A file a scene XML references (`POST /api/v1/scenes/assets`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct AssetView {
+    /// As written in the XML, relative to the XML's folder.
+    pub path: String,
+    pub line: usize,
+    pub element: String,
+}
+
+/// The files a scene XML needs beside it, so that a client can list what is missing
+/// before it uploads anything.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct SceneAssets {
+    pub files: Vec<AssetView>,
+}
+
+/// `GET /api/v1/health`: what a client needs to know before it calls anything else.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Health {
+    pub ok: bool,
+    /// Job routes need a client token.
+    pub auth: bool,
+    /// The server is reachable beyond loopback without tokens (`--insecure`).
+    pub insecure: bool,
 }
 
 /// Every error answer: `{"error": {"code", "message", "details"}}`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ErrorBody {
     pub error: ErrorDetail,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ErrorDetail {
     /// A stable, machine-readable code such as `not_found` or `job_too_large`.
     pub code: String,

@@ -13,12 +13,14 @@ pub const API_PREFIX: &str = "/api/v1";
 pub const RENDER_MS_HEADER: &str = "x-tessera-render-ms";
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct RegisterRequest {
     pub hostname: String,
     pub threads: usize,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct RegisterResponse {
     pub worker_id: String,
     /// What every later call of this worker sends as `Authorization: Bearer SECRET`.
@@ -29,6 +31,7 @@ pub struct RegisterResponse {
 
 /// One unit of work: a rectangle of one camera's image over one pass of samples.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct TileAssignment {
     pub job_id: String,
     pub tile: u32,
@@ -43,6 +46,7 @@ pub struct TileAssignment {
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum WorkResponse {
     Tile(TileAssignment),
@@ -54,23 +58,27 @@ pub enum WorkResponse {
 
 /// A tile of a job, as workers name the tiles they hold.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct TileKey {
     pub job_id: String,
     pub tile: u32,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct HeartbeatRequest {
     pub tiles: Vec<TileKey>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct HeartbeatResponse {
     /// Tiles the worker should drop: their job was cancelled or their lease was lost.
     pub drop: Vec<TileKey>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct TileFailure {
     pub error: String,
 }

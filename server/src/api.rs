@@ -9,19 +9,24 @@ use axum::extract::{DefaultBodyLimit, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::middleware::from_fn_with_state;
 use axum::response::{Html, IntoResponse, Response};
-use axum::routing::{get, post, put};
 use axum::{Extension, Json, Router};
 use serde::Deserialize;
-use serde_json::{json, Value};
+use serde_json::json;
 use std::sync::Arc;
+use utoipa_axum::router::{OpenApiRouter, UtoipaMethodRouter};
+use utoipa_axum::routes;
 
-use tessera_common::rest::{JobPage, JobState, JobView, SubmitAnswer, WorkerView};
+use tessera_common::rest::{
+    AssetView, ErrorBody, Health, JobPage, JobState, JobView, SceneAssets, SubmitAnswer, WorkerView,
+};
+use tessera_common::scene::assets::referenced_files;
 use tessera_common::wire::*;
 
 use crate::auth::{self, Caller};
 use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome};
 use crate::error::{method_not_allowed, ApiError, JsonBody, MultipartBody, PathParams, QueryParams, RawBody};
-use crate::files::is_sha256_hex;
+use crate::files::{is_sha256_hex, sha256_hex};
+use crate::openapi::{add_shared_errors, ApiDoc};
 use crate::tiles::{check_caps, plan_tiles, MAX_TILE_BYTES};
 use crate::upload::{choose_scene, clean_path, validate, Upload};
 use crate::AppState;
@@ -74,49 +79,64 @@ pub fn with_request_log(app: Router) -> Router {
         .layer(SetRequestIdLayer::new(header, RequestIds::default()))
 }
 
-/// Every route of the API, in one place.
+/// Every route of the API, in one place, each registered with its OpenAPI annotation
+/// (`routes!`): the document served at /api/v1/openapi.json is what this serves.
 pub fn router(state: Arc<AppState>) -> Router {
-    let limit = state.limits.max_upload_bytes;
-    // Job routes: the caller (by client or admin token) is known before the handler.
-    let jobs = Router::new()
-        .route("/api/v1/jobs", post(submit_job).get(list_jobs))
-        .route("/api/v1/jobs/{id}", get(get_job).delete(delete_job))
-        .route("/api/v1/jobs/{id}/cancel", post(cancel_job))
-        .route("/api/v1/jobs/{id}/images/{file}", get(get_image))
-        .route_layer(from_fn_with_state(state.clone(), auth::require_client));
-    let admin = Router::new()
-        .route("/api/v1/workers", get(list_workers))
-        .route("/metrics", get(metrics))
-        .route_layer(from_fn_with_state(state.clone(), auth::require_admin));
-    // Worker routes after registration: the bearer is that worker's own secret.
-    let worker = Router::new()
-        .route("/api/v1/workers/{wid}", axum::routing::delete(sign_off))
-        .route("/api/v1/workers/{wid}/work", post(request_work))
-        .route("/api/v1/workers/{wid}/heartbeat", post(heartbeat).layer(DefaultBodyLimit::max(MAX_JSON_BYTES)))
-        // A tile body is refused past the largest tile before it is read whole.
-        .route(
-            "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}",
-            put(upload_tile).layer(DefaultBodyLimit::max(MAX_TILE_BYTES)),
-        )
-        .route(
-            "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}/failure",
-            post(report_failure).layer(DefaultBodyLimit::max(MAX_JSON_BYTES)),
-        )
-        .route_layer(from_fn_with_state(state.clone(), auth::require_worker));
-    Router::new()
-        .route("/", get(dashboard))
-        .route("/api/v1/health", get(health))
-        // Registration checks the worker token itself; bundles go to workers and owners.
-        .route("/api/v1/workers", post(register_worker).layer(DefaultBodyLimit::max(MAX_JSON_BYTES)))
-        .route("/api/v1/bundles/{hash}", get(get_bundle))
-        .merge(jobs)
-        .merge(admin)
-        .merge(worker)
+    let (app, doc) = documented(state.clone());
+    // The viewer reads the document from its own documented route.
+    let swagger = utoipa_swagger_ui::SwaggerUi::new("/api/docs")
+        .config(utoipa_swagger_ui::Config::new(["/api/v1/openapi.json"]).persist_authorization(true));
+    app.merge(swagger)
+        .layer(Extension(Arc::new(doc)))
         .fallback(|| async { ApiError::not_found("no such route") })
         .method_not_allowed_fallback(method_not_allowed)
         .layer(from_fn_with_state(state.clone(), auth::same_origin))
-        .layer(DefaultBodyLimit::max(limit))
+        .layer(DefaultBodyLimit::max(state.limits.max_upload_bytes))
         .with_state(state)
+}
+
+/// The routes and their document. The Swagger UI page (/api/docs) is the only route
+/// served outside it: it is the document's viewer, not part of the API.
+pub fn documented(state: Arc<AppState>) -> (Router<Arc<AppState>>, utoipa::openapi::OpenApi) {
+    /// A per-route body limit on a documented route.
+    fn limited(r: UtoipaMethodRouter<Arc<AppState>>, bytes: usize) -> UtoipaMethodRouter<Arc<AppState>> {
+        (r.0, r.1, r.2.layer(DefaultBodyLimit::max(bytes)))
+    }
+    // Job routes: the caller (by client or admin token) is known before the handler.
+    let jobs = OpenApiRouter::new()
+        .routes(routes!(submit_job, list_jobs))
+        .routes(routes!(get_job, delete_job))
+        .routes(routes!(cancel_job))
+        .routes(routes!(job_tiles))
+        .routes(routes!(get_image))
+        .routes(limited(routes!(scene_assets), MAX_JSON_BYTES))
+        .route_layer(from_fn_with_state(state.clone(), auth::require_client));
+    let admin = OpenApiRouter::new()
+        .routes(routes!(list_workers))
+        .routes(routes!(metrics))
+        .route_layer(from_fn_with_state(state.clone(), auth::require_admin));
+    // Worker routes after registration: the bearer is that worker's own secret.
+    let worker = OpenApiRouter::new()
+        .routes(routes!(sign_off))
+        .routes(routes!(request_work))
+        .routes(limited(routes!(heartbeat), MAX_JSON_BYTES))
+        // A tile body is refused past the largest tile before it is read whole.
+        .routes(limited(routes!(upload_tile), MAX_TILE_BYTES))
+        .routes(limited(routes!(report_failure), MAX_JSON_BYTES))
+        .route_layer(from_fn_with_state(state.clone(), auth::require_worker));
+    let (app, mut doc) = OpenApiRouter::with_openapi(<ApiDoc as utoipa::OpenApi>::openapi())
+        .routes(routes!(dashboard))
+        .routes(routes!(health))
+        .routes(routes!(openapi_json))
+        // Registration checks the worker token itself; bundles go to workers and owners.
+        .routes(limited(routes!(register_worker), MAX_JSON_BYTES))
+        .routes(routes!(get_bundle))
+        .merge(jobs)
+        .merge(admin)
+        .merge(worker)
+        .split_for_parts();
+    add_shared_errors(&mut doc);
+    (app, doc)
 }
 
 impl From<BookError> for ApiError {
@@ -143,10 +163,20 @@ impl From<BookError> for ApiError {
 
 /// What a client needs to know before it calls anything else: whether job routes need a
 /// token, and whether the server is exposed without tokens (`--insecure`).
-async fn health(State(st): State<Arc<AppState>>) -> Json<Value> {
-    Json(json!({ "ok": true, "auth": st.tokens.clients_need_token(), "insecure": st.insecure }))
+#[utoipa::path(get, path = "/api/v1/health", tag = "operations",
+    responses((status = 200, description = "The server is up; whether job routes need a token", body = Health)))]
+async fn health(State(st): State<Arc<AppState>>) -> Json<Health> {
+    Json(Health { ok: true, auth: st.tokens.clients_need_token(), insecure: st.insecure })
 }
 
+#[utoipa::path(get, path = "/api/v1/openapi.json", tag = "operations",
+    responses((status = 200, description = "This document", content_type = "application/json", body = Object)))]
+async fn openapi_json(Extension(doc): Extension<Arc<utoipa::openapi::OpenApi>>) -> Json<Arc<utoipa::openapi::OpenApi>> {
+    Json(doc)
+}
+
+#[utoipa::path(get, path = "/", tag = "operations",
+    responses((status = 200, description = "The dashboard (one page, no build step)", content_type = "text/html", body = String)))]
 async fn dashboard() -> Html<&'static str> {
     Html(include_str!("dashboard.html"))
 }
@@ -191,8 +221,39 @@ async fn small_text(mut field: axum::extract::multipart::Field<'_>, what: &str) 
     String::from_utf8(buf).map_err(|_| ApiError::bad_request(format!("the `{what}` field is not UTF-8")))
 }
 
+/// The submit form, for the document only (the handler reads the parts as they stream).
+#[derive(utoipa::ToSchema)]
+#[allow(dead_code)]
+struct SubmitForm {
+    /// The scene XML as a file part, or with `bundle` the XML's path inside the archive
+    /// as a text field (needed only when it holds several).
+    #[schema(value_type = Option<String>, format = Binary)]
+    scene: Option<Vec<u8>>,
+    /// The scene's files, each as a file part named by its path relative to the XML.
+    #[schema(value_type = Option<Vec<String>>)]
+    assets: Option<Vec<Vec<u8>>>,
+    /// A .tar, .tar.gz or .zip holding the scene and its files.
+    #[schema(value_type = Option<String>, format = Binary)]
+    bundle: Option<Vec<u8>>,
+    /// Higher first; 0 when not given.
+    priority: Option<i64>,
+    /// The tile side in pixels (the server's `--tile-size` when not given).
+    tile_size: Option<u32>,
+    /// `1` to refuse a scene with warnings (422).
+    #[schema(value_type = Option<String>, pattern = "^(1|0|true|false)?$")]
+    strict: Option<String>,
+}
+
 /// POST /api/v1/jobs: the upload is streamed to disk, checked, packed into its bundle
 /// (the one copy kept) and handed to the book; 201 with the job's id and images.
+#[utoipa::path(post, path = "/api/v1/jobs", tag = "jobs", security(("client" = [])),
+    request_body(content = inline(SubmitForm), content_type = "multipart/form-data",
+        description = "Either `bundle` (an archive) or `scene` (the XML as a file part) with `assets` parts, each named by its path beside the XML"),
+    responses(
+        (status = 201, description = "Accepted: the job's id, images, tiles and the scene's warnings", body = SubmitAnswer),
+        (status = 413, description = "The upload or a file in it is past a limit (the message names its flag)", body = ErrorBody),
+        (status = 422, description = "The scene cannot be rendered as sent: invalid XML, a missing file, a feature not implemented, warnings under `strict`, a job past the caps", body = ErrorBody),
+    ))]
 async fn submit_job(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
@@ -329,10 +390,16 @@ async fn submit_job(
 /// The most jobs one list page holds.
 const MAX_PAGE: usize = 1000;
 
-#[derive(Deserialize)]
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 struct ListQuery {
+    /// Jobs per page (100 when not given).
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<usize>,
+    /// The last job of the previous page (its `next`).
     after: Option<String>,
+    /// Only jobs in this state.
+    #[param(value_type = Option<JobState>)]
     state: Option<String>,
 }
 
@@ -344,12 +411,15 @@ const LIST_FRESH: std::time::Duration = std::time::Duration::from_millis(250);
 
 /// Recent list pages by query, serialised, and the budget of list answers in flight.
 pub struct ListCache {
-    pages: std::sync::Mutex<std::collections::HashMap<String, (std::time::Instant, Bytes)>>,
+    pages: std::sync::Mutex<std::collections::HashMap<String, CachedPage>>,
     /// List answers being built or sent at once: the rest wait (costing nothing, and
     /// out of the runtime's queue) so that clients listing in a loop leave the cores
     /// and the runtime's threads to the workers' calls.
     in_flight: Arc<tokio::sync::Semaphore>,
 }
+
+/// A serialised page, when it was built, and its entity tag.
+type CachedPage = (std::time::Instant, Bytes, String);
 
 impl Default for ListCache {
     fn default() -> Self {
@@ -386,18 +456,18 @@ impl http_body::Body for PermitBody {
 }
 
 impl ListCache {
-    fn get(&self, key: &str) -> Option<Bytes> {
+    fn get(&self, key: &str) -> Option<(Bytes, String)> {
         let map = self.pages.lock().unwrap_or_else(|e| e.into_inner());
-        map.get(key).filter(|(at, _)| at.elapsed() < LIST_FRESH).map(|(_, b)| b.clone())
+        map.get(key).filter(|(at, ..)| at.elapsed() < LIST_FRESH).map(|(_, b, t)| (b.clone(), t.clone()))
     }
 
-    fn put(&self, key: String, page: Bytes) {
+    fn put(&self, key: String, page: Bytes, etag: String) {
         let mut map = self.pages.lock().unwrap_or_else(|e| e.into_inner());
         // Queries are the client's to choose: keep a few, never many.
         if map.len() >= 64 {
             map.clear();
         }
-        map.insert(key, (std::time::Instant::now(), page));
+        map.insert(key, (std::time::Instant::now(), page, etag));
     }
 
     pub fn clear(&self) {
@@ -405,9 +475,17 @@ impl ListCache {
     }
 }
 
+#[utoipa::path(get, path = "/api/v1/jobs", tag = "jobs", security(("client" = [])), params(ListQuery),
+    responses(
+        (status = 200, description = "A page of the caller's jobs, newest first", body = JobPage,
+            headers(("etag" = String, description = "Send back as If-None-Match"))),
+        (status = 304, description = "Unchanged since the ETag sent"),
+        (status = 404, description = "`after` names no job of the caller's", body = ErrorBody),
+    ))]
 async fn list_jobs(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
+    headers: HeaderMap,
     QueryParams(q): QueryParams<ListQuery>,
 ) -> ApiResult<Response> {
     let state = match q.state.as_deref() {
@@ -429,28 +507,102 @@ async fn list_jobs(
         state.map_or("", JobState::as_str)
     );
     let permit = st.lists.in_flight.clone().acquire_owned().await.map_err(ApiError::internal)?;
-    let page = match st.lists.get(&key) {
-        Some(page) => page,
+    let (page, etag) = match st.lists.get(&key) {
+        Some(cached) => cached,
         None => {
             let page: JobPage = st.book.list(state, q.after.as_deref(), limit, &caller)?;
             let bytes = Bytes::from(serde_json::to_vec(&page).map_err(ApiError::internal)?);
-            st.lists.put(key, bytes.clone());
-            bytes
+            let etag = etag_of(&bytes);
+            st.lists.put(key, bytes.clone(), etag.clone());
+            (bytes, etag)
         }
     };
     let body = PermitBody { len: page.len() as u64, bytes: Some(page), _permit: permit };
-    Ok(([(header::CONTENT_TYPE, "application/json")], axum::body::Body::new(body)).into_response())
+    Ok(tagged(&headers, etag, "application/json", axum::body::Body::new(body)))
 }
 
+#[utoipa::path(get, path = "/api/v1/jobs/{id}", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 200, description = "The job", body = JobView, headers(("etag" = String, description = "Send back as If-None-Match"))),
+        (status = 304, description = "Unchanged since the ETag sent"),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+    ))]
 async fn get_job(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
+    headers: HeaderMap,
     PathParams(id): PathParams<String>,
-) -> ApiResult<Json<JobView>> {
-    Ok(Json(st.book.view(&id, &caller)?))
+) -> ApiResult<Response> {
+    json_tagged(&headers, &st.book.view(&id, &caller)?)
+}
+
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/tiles", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 200, description = "Every tile of the job with its state, by image", body = tessera_common::rest::TileMap,
+            headers(("etag" = String, description = "Send back as If-None-Match"))),
+        (status = 304, description = "Unchanged since the ETag sent"),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+    ))]
+async fn job_tiles(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    headers: HeaderMap,
+    PathParams(id): PathParams<String>,
+) -> ApiResult<Response> {
+    json_tagged(&headers, &st.book.tile_map(&id, &caller)?)
+}
+
+/// The files a scene XML references, read from the XML alone (nothing is stored): a
+/// client lists what is missing before it uploads.
+#[utoipa::path(post, path = "/api/v1/scenes/assets", tag = "jobs", security(("client" = [])),
+    request_body(content = String, content_type = "application/xml", description = "A scene XML"),
+    responses(
+        (status = 200, description = "The files the scene needs beside it", body = SceneAssets),
+        (status = 422, description = "The XML does not parse (the message names the line)", body = ErrorBody),
+    ))]
+async fn scene_assets(RawBody(body): RawBody) -> ApiResult<Json<SceneAssets>> {
+    let text = std::str::from_utf8(&body)
+        .map_err(|_| ApiError::unprocessable("invalid_scene", "the scene is not UTF-8 text"))?;
+    let refs = referenced_files(std::path::Path::new("scene.xml"), text)
+        .map_err(|e| ApiError::unprocessable("invalid_scene", e.to_string()))?;
+    let files = refs.into_iter().map(|r| AssetView { path: r.path, line: r.line, element: r.element }).collect();
+    Ok(Json(SceneAssets { files }))
+}
+
+/// An entity tag for a body: a prefix of its SHA-256.
+fn etag_of(bytes: &[u8]) -> String {
+    format!("\"{}\"", &sha256_hex(bytes)[..24])
+}
+
+/// Whether the client's `If-None-Match` already names `etag` (or `*`).
+fn client_has(headers: &HeaderMap, etag: &str) -> bool {
+    let Some(v) = headers.get(header::IF_NONE_MATCH).and_then(|v| v.to_str().ok()) else { return false };
+    v.split(',').map(str::trim).any(|t| t == "*" || t == etag || t.strip_prefix("W/") == Some(etag))
+}
+
+/// 304 when the client has this version, else the body with its tag. `no-cache` makes a
+/// browser ask again every time, sending the tag it has, so a poller that sees nothing
+/// new costs a status line.
+fn tagged(headers: &HeaderMap, etag: String, content_type: &'static str, body: axum::body::Body) -> Response {
+    let cache = (header::CACHE_CONTROL, "private, no-cache");
+    if client_has(headers, &etag) {
+        return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)], [cache]).into_response();
+    }
+    ([(header::CONTENT_TYPE, content_type)], [(header::ETAG, etag)], [cache], body).into_response()
+}
+
+fn json_tagged(headers: &HeaderMap, value: &impl serde::Serialize) -> ApiResult<Response> {
+    let bytes = serde_json::to_vec(value).map_err(ApiError::internal)?;
+    Ok(tagged(headers, etag_of(&bytes), "application/json", bytes.into()))
 }
 
 /// DELETE: an active job is cancelled (200 with its view); an ended one is removed (204).
+#[utoipa::path(delete, path = "/api/v1/jobs/{id}", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 200, description = "The job was active and is now cancelled", body = JobView),
+        (status = 204, description = "The job had ended and is now removed with its results"),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+    ))]
 async fn delete_job(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
@@ -468,6 +620,12 @@ async fn delete_job(
 }
 
 /// Cancels an active job (200 with its view); an ended job is 409 and keeps its results.
+#[utoipa::path(post, path = "/api/v1/jobs/{id}/cancel", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 200, description = "Cancelled", body = JobView),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+        (status = 409, description = "The job has ended; its results are kept", body = ErrorBody),
+    ))]
 async fn cancel_job(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
@@ -479,14 +637,27 @@ async fn cancel_job(
     Ok(Json(view))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 struct ImageQuery {
+    /// `1` for the tiles done so far of an unfinished image (PNG or EXR).
     preview: Option<String>,
 }
 
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/images/{file}", tag = "jobs", security(("client" = [])),
+    params(("id" = String, Path, description = "The job's id"), ("file" = String, Path, description = "NAME.exr, NAME.png, or NAME.hdr when the scene asked for .hdr"), ImageQuery),
+    responses(
+        (status = 200, description = "The image (or, with `preview=1`, the tiles done so far, tone-mapped over them)",
+            content(("image/png"), ("image/x-exr"), ("image/vnd.radiance")),
+            headers(("etag" = String, description = "Send back as If-None-Match"))),
+        (status = 304, description = "Unchanged since the ETag sent"),
+        (status = 404, description = "No such job, image or format", body = ErrorBody),
+        (status = 409, description = "The image is not finished (ask with `preview=1`)", body = ErrorBody),
+    ))]
 async fn get_image(
     State(st): State<Arc<AppState>>,
     Extension(caller): Extension<Caller>,
+    headers: HeaderMap,
     PathParams((id, file)): PathParams<(String, String)>,
     QueryParams(q): QueryParams<ImageQuery>,
 ) -> ApiResult<Response> {
@@ -508,6 +679,15 @@ async fn get_image(
         return Err(ApiError::not_found(format!(
             "image `{stem}` was not asked for as .hdr; its HDR result is {stem}.exr"
         )));
+    }
+    // A finished image never changes; a preview changes only when a tile is done.
+    let etag = if assembled {
+        format!("\"{id}-{stem}-{ext}\"")
+    } else {
+        format!("\"{id}-{stem}-{ext}-{}\"", done_tiles.len())
+    };
+    if (assembled || preview) && client_has(&headers, &etag) {
+        return Ok(tagged(&headers, etag, content_type, axum::body::Body::empty()));
     }
     let output = st.files().output_path(&id, &format!("{}.{ext}", info.name))?;
     let read_output = || async {
@@ -533,11 +713,17 @@ async fn get_image(
             "image `{stem}` is not finished; add ?preview=1 for the tiles done so far"
         )));
     };
-    Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response())
+    Ok(tagged(&headers, etag, content_type, bytes.into()))
 }
 
 /// A job's bundle, for registered workers (by their secret) and for callers who may see
 /// a job that uses it.
+#[utoipa::path(get, path = "/api/v1/bundles/{hash}", tag = "workers", security(("worker_secret" = []), ("client" = [])),
+    params(("hash" = String, Path, description = "The bundle's SHA-256, lower-case hex", pattern = "^[0-9a-f]{64}$")),
+    responses(
+        (status = 200, description = "The job's files as a tar archive", content_type = "application/x-tar", body = Vec<u8>),
+        (status = 404, description = "No such bundle (or none the caller may fetch)", body = ErrorBody),
+    ))]
 async fn get_bundle(
     State(st): State<Arc<AppState>>,
     headers: HeaderMap,
@@ -560,6 +746,9 @@ async fn get_bundle(
 
 /// Registration: the worker token (unless none is configured); the answer carries the
 /// worker's id and the secret its later calls present.
+#[utoipa::path(post, path = "/api/v1/workers", tag = "workers", security(("worker_token" = [])),
+    request_body = RegisterRequest,
+    responses((status = 200, description = "The worker's id, its secret and the lease length", body = RegisterResponse)))]
 async fn register_worker(
     State(st): State<Arc<AppState>>,
     headers: HeaderMap,
@@ -572,22 +761,30 @@ async fn register_worker(
 }
 
 /// Prometheus' scrape (the admin token when the server has tokens).
+#[utoipa::path(get, path = "/metrics", tag = "operations", security(("admin" = [])),
+    responses((status = 200, description = "Prometheus' text format (`tessera_*`)", content_type = "application/openmetrics-text", body = String)))]
 async fn metrics(State(st): State<Arc<AppState>>) -> Response {
     let text = st.metrics.render(&st.book.counts());
     ([(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], text).into_response()
 }
 
+#[utoipa::path(get, path = "/api/v1/workers", tag = "operations", security(("admin" = [])),
+    responses((status = 200, description = "The workers registered now", body = Vec<WorkerView>)))]
 async fn list_workers(State(st): State<Arc<AppState>>) -> Json<Vec<WorkerView>> {
     Json(st.book.workers())
 }
 
 /// A worker leaving (SIGTERM): its tiles go back to the queue at once. 204.
+#[utoipa::path(delete, path = "/api/v1/workers/{wid}", tag = "workers", security(("worker_secret" = [])), params(("wid" = String, Path, description = "The worker's id from registration")),
+    responses((status = 204, description = "Signed off: its tiles are queued again")))]
 async fn sign_off(State(st): State<Arc<AppState>>, PathParams(wid): PathParams<String>) -> ApiResult<StatusCode> {
     let n = st.book.sign_off(&wid)?;
     tracing::info!(worker = %wid, handed_back = n, "worker signed off");
     Ok(StatusCode::NO_CONTENT)
 }
 
+#[utoipa::path(post, path = "/api/v1/workers/{wid}/work", tag = "workers", security(("worker_secret" = [])), params(("wid" = String, Path, description = "The worker's id from registration")),
+    responses((status = 200, description = "A tile to render, or how long to wait before asking again", body = WorkResponse)))]
 async fn request_work(
     State(st): State<Arc<AppState>>,
     PathParams(wid): PathParams<String>,
@@ -599,6 +796,9 @@ async fn request_work(
     }))
 }
 
+#[utoipa::path(post, path = "/api/v1/workers/{wid}/heartbeat", tag = "workers", security(("worker_secret" = [])), params(("wid" = String, Path, description = "The worker's id from registration")),
+    request_body = HeartbeatRequest,
+    responses((status = 200, description = "The tiles to stop rendering (their jobs ended or were cancelled)", body = HeartbeatResponse)))]
 async fn heartbeat(
     State(st): State<Arc<AppState>>,
     PathParams(wid): PathParams<String>,
@@ -607,12 +807,36 @@ async fn heartbeat(
     Ok(Json(HeartbeatResponse { drop: st.book.heartbeat(&wid, &req.tiles)? }))
 }
 
+/// The answer to a tile handed in.
+#[derive(serde::Serialize, utoipa::ToSchema)]
+struct TileAccepted {
+    accepted: bool,
+    /// The tile was already done (an earlier holder's result was kept).
+    duplicate: bool,
+}
+
+/// The answer to a tile failure.
+#[derive(serde::Serialize, utoipa::ToSchema)]
+struct FailureAnswer {
+    /// The job failed with this report (the tile failed on too many workers).
+    job_failed: bool,
+}
+
+#[utoipa::path(put, path = "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}", tag = "workers", security(("worker_secret" = [])),
+    params(("wid" = String, Path, description = "The worker's id from registration"), ("job" = String, Path, description = "The job's id"), ("tile" = u32, Path, description = "The tile's index in its job"), ("x-tessera-render-ms" = Option<f64>, Header, description = "How long the worker took, for the histogram")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The tile's RGB pixels as little-endian f32, row by row"),
+    responses(
+        (status = 200, description = "Kept (or a duplicate of a tile already done)", body = TileAccepted),
+        (status = 404, description = "No such job or tile", body = ErrorBody),
+        (status = 409, description = "Not this worker's tile, or the job has ended", body = ErrorBody),
+        (status = 422, description = "The wrong number of pixels, or values that are not finite and non-negative", body = ErrorBody),
+    ))]
 async fn upload_tile(
     State(st): State<Arc<AppState>>,
     PathParams((wid, job, tile)): PathParams<(String, String, u32)>,
     headers: HeaderMap,
     RawBody(body): RawBody,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<TileAccepted>> {
     // The worker's own measure, for the histogram only (a worker could lie about it).
     let render = headers
         .get(RENDER_MS_HEADER)
@@ -623,26 +847,33 @@ async fn upload_tile(
     let bytes = body.len();
     let outcome = blocking(move || st2.book.complete_tile(&wid, &job2, tile, &body)).await??;
     match outcome {
-        TileOutcome::Duplicate => Ok(Json(json!({ "accepted": true, "duplicate": true }))),
+        TileOutcome::Duplicate => Ok(Json(TileAccepted { accepted: true, duplicate: true })),
         TileOutcome::Stored { image_complete, round_trip, work } => {
             st.metrics.tile_done(bytes, render, round_trip, work);
             if let Some(image) = image_complete {
                 st.spawn_assembly(job, image);
             }
-            Ok(Json(json!({ "accepted": true, "duplicate": false })))
+            Ok(Json(TileAccepted { accepted: true, duplicate: false }))
         }
     }
 }
 
+#[utoipa::path(post, path = "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}/failure", tag = "workers", security(("worker_secret" = [])),
+    params(("wid" = String, Path, description = "The worker's id from registration"), ("job" = String, Path, description = "The job's id"), ("tile" = u32, Path, description = "The tile's index in its job")), request_body = TileFailure,
+    responses(
+        (status = 200, description = "Recorded; whether the job failed with it", body = FailureAnswer),
+        (status = 404, description = "No such job or tile", body = ErrorBody),
+        (status = 409, description = "Not this worker's tile, or the job has ended", body = ErrorBody),
+    ))]
 async fn report_failure(
     State(st): State<Arc<AppState>>,
     PathParams((wid, job, tile)): PathParams<(String, String, u32)>,
     JsonBody(f): JsonBody<TileFailure>,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<FailureAnswer>> {
     tracing::warn!(worker = %wid, job = %job, tile, "tile failed: {:.1000}", f.error);
     let st2 = st.clone();
     // The worker's words are kept on the image (20 at most): a line's worth of each.
     let error: String = f.error.chars().take(1000).collect();
     let failed = blocking(move || st2.book.fail_tile(&wid, &job, tile, &error)).await??;
-    Ok(Json(json!({ "job_failed": failed })))
+    Ok(Json(FailureAnswer { job_failed: failed }))
 }

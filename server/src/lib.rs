@@ -17,6 +17,7 @@ pub mod files;
 pub mod job;
 pub mod listen;
 pub mod metrics;
+pub mod openapi;
 pub mod pool;
 pub mod preview;
 pub mod tile_log;

@@ -27,6 +27,7 @@ impl SceneError {
 /// capped, a second definition replacing the first. Data, so that it can travel (the
 /// farm keeps a job's warnings and shows them).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct SceneWarning {
     /// The scene file, as the caller named it.
     pub file: String,

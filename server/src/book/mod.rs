@@ -16,7 +16,7 @@ use anyhow::{Context, Result};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use tessera_common::rest::{ImageView, JobPage, JobView, WorkerView};
+use tessera_common::rest::{ImageTiles, ImageView, JobPage, JobView, TileMap, TileStateView, TileView, WorkerView};
 use tessera_common::wire::{decode_pixels, TileAssignment, TileKey};
 
 use crate::auth::{new_secret, Caller, WorkerSecret};
@@ -24,7 +24,7 @@ use crate::files::{sha256_hex, DataDir};
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tile_log;
 use db::{Db, NewJob};
-use scheduler::{Completion, FailureOutcome, Job, Scheduler};
+use scheduler::{Completion, FailureOutcome, Job, Scheduler, TileState};
 
 pub use db::SCHEMA_VERSION;
 pub use scheduler::{Counts, MAX_ATTEMPTS, MAX_DISTINCT_FAILURES, MAX_WORKER_FAILURES};
@@ -433,6 +433,39 @@ impl JobBook {
         Ok(Some(ImageLookup { index: k as u32, info: j.rec.images[k].clone(), assembled, done_tiles }))
     }
 
+    /// Every tile of a job with its state, by image.
+    pub fn tile_map(&self, job: &str, caller: &Caller) -> BookResult<TileMap> {
+        let inner = self.lock();
+        let j = visible(&inner, job, caller)?;
+        let mut images: Vec<ImageTiles> = j
+            .rec
+            .images
+            .iter()
+            .map(|i| ImageTiles { name: i.name.clone(), width: i.width, height: i.height, tiles: Vec::new() })
+            .collect();
+        for (rec, state) in j.tile_states() {
+            let (state, worker) = match state {
+                TileState::Queued => (TileStateView::Queued, None),
+                TileState::Leased { worker, .. } => (TileStateView::Leased, Some(worker.clone())),
+                TileState::Done => (TileStateView::Done, None),
+            };
+            if let Some(img) = images.get_mut(rec.image as usize) {
+                img.tiles.push(TileView {
+                    index: rec.index,
+                    x: rec.rect.x,
+                    y: rec.rect.y,
+                    width: rec.rect.width,
+                    height: rec.rect.height,
+                    samples_start: rec.samples_start,
+                    samples_end: rec.samples_end,
+                    state,
+                    worker,
+                });
+            }
+        }
+        Ok(TileMap { job: j.rec.id.clone(), state: j.rec.state, images })
+    }
+
     pub fn view(&self, job: &str, caller: &Caller) -> BookResult<JobView> {
         let inner = self.lock();
         Ok(job_view(visible(&inner, job, caller)?, Instant::now()))
@@ -482,7 +515,14 @@ impl JobBook {
                 hostname: w.hostname.clone(),
                 threads: w.threads,
                 tiles: w.tiles.len(),
+                current: {
+                    let mut held: Vec<TileKey> = w.tiles.iter().cloned().collect();
+                    held.sort_by(|a, b| (&a.job_id, a.tile).cmp(&(&b.job_id, b.tile)));
+                    held
+                },
+                tiles_done: w.tiles_done,
                 last_seen_ms: now.duration_since(w.last_seen).as_millis() as u64,
+                registered_ms: now.duration_since(w.registered).as_millis() as u64,
             })
             .collect();
         v.sort_by(|a, b| a.id.cmp(&b.id));

@@ -94,6 +94,11 @@ impl Job {
             .collect()
     }
 
+    /// Every tile with its state, in index order (for the job page's tile map).
+    pub fn tile_states(&self) -> impl Iterator<Item = (&TileRecord, &TileState)> {
+        self.tiles.iter().map(|t| (&t.rec, &t.state))
+    }
+
     pub fn tile_record(&self, tile: u32) -> Option<TileRecord> {
         self.tiles.get(tile as usize).map(|t| t.rec)
     }
@@ -110,7 +115,10 @@ pub struct Worker {
     pub secret: WorkerSecret,
     pub threads: usize,
     pub last_seen: Instant,
+    pub registered: Instant,
     pub tiles: HashSet<TileKey>,
+    /// Tiles it handed in that were kept (for the workers page).
+    pub tiles_done: u64,
 }
 
 /// What the farm holds, counted (for `/metrics`).
@@ -218,7 +226,10 @@ impl Scheduler {
     pub fn register(&mut self, hostname: String, threads: usize, secret: WorkerSecret, now: Instant) -> String {
         let id = format!("w{}-{:x}", self.next_worker, now.elapsed().as_nanos() as u64 ^ std::process::id() as u64);
         self.next_worker += 1;
-        self.workers.insert(id.clone(), Worker { hostname, threads, secret, last_seen: now, tiles: HashSet::new() });
+        self.workers.insert(
+            id.clone(),
+            Worker { hostname, threads, secret, last_seen: now, registered: now, tiles: HashSet::new(), tiles_done: 0 },
+        );
         id
     }
 
@@ -414,6 +425,9 @@ impl Scheduler {
         }
         t.state = TileState::Done;
         t.rec.stored = Some(stored);
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.tiles_done += 1;
+        }
         let img = &mut j.images[t.rec.image as usize];
         img.tiles_done += 1;
         img.work_done += t.rec.work();
