@@ -426,14 +426,16 @@ fn job_details(v: &JobView) -> String {
 }
 
 fn worker_table(workers: &[WorkerView]) -> String {
-    let mut out = format!("{:<22} {:<24} {:>7} {:>5} {:>10}\n", "WORKER", "HOST", "THREADS", "TILES", "LAST SEEN");
+    let mut out =
+        format!("{:<22} {:<24} {:>7} {:>5} {:>6} {:>10}\n", "WORKER", "HOST", "THREADS", "HELD", "DONE", "LAST SEEN");
     for w in workers {
         out += &format!(
-            "{:<22} {:<24} {:>7} {:>5} {:>8.1} s\n",
+            "{:<22} {:<24} {:>7} {:>5} {:>6} {:>8.1} s\n",
             w.id,
             w.hostname,
             w.threads,
             w.tiles,
+            w.tiles_done,
             w.last_seen_ms as f64 / 1000.0
         );
     }

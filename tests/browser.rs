@@ -1,5 +1,7 @@
 //! The dashboard in a real browser: Debian's `chromium`, headless, driven over the
-//! DevTools protocol (CDP) on loopback. Screenshots go to `target/test-output/browser/`.
+//! DevTools protocol (CDP) on loopback. Screenshots go to `target/test-output/browser/`:
+//! the job list with its thumbnails, a job page mid-render with its tiles drawn over the
+//! preview, and the workers page.
 //! Under `CI=true` a missing chromium fails the test (`.ci/run` installs it); elsewhere
 //! the test says so and passes.
 
@@ -118,9 +120,22 @@ impl Browser {
     fn wait_for(&mut self, condition: &str, timeout: Duration) {
         let t0 = Instant::now();
         while self.eval(&format!("Boolean({condition})")) != json!(true) {
-            assert!(t0.elapsed() < timeout, "the page did not reach `{condition}` in {timeout:?}");
+            if t0.elapsed() > timeout {
+                self.screenshot("timed-out.png");
+                panic!("the page did not reach `{condition}` in {timeout:?} (see timed-out.png)");
+            }
             std::thread::sleep(Duration::from_millis(100));
         }
+    }
+
+    /// Puts files into an `<input type=file>` as if the user had picked them (its
+    /// `change` event fires).
+    fn set_files(&mut self, input_id: &str, files: &[PathBuf]) {
+        let r =
+            self.call("Runtime.evaluate", json!({ "expression": format!("document.getElementById('{input_id}')") }));
+        let object = r["result"]["objectId"].as_str().unwrap_or_else(|| panic!("no #{input_id}: {r}")).to_string();
+        let files: Vec<String> = files.iter().map(|p| p.display().to_string()).collect();
+        self.call("DOM.setFileInputFiles", json!({ "files": files, "objectId": object }));
     }
 
     fn screenshot(&mut self, name: &str) {
@@ -198,4 +213,99 @@ fn the_dashboard_asks_for_the_token_then_shows_the_jobs_with_their_images() {
     // The token lives in the tab's session storage, not in a cookie.
     assert_eq!(b.eval("document.cookie"), json!(""));
     assert_eq!(b.eval("sessionStorage.getItem('tessera-token')"), json!(TOKEN));
+}
+
+const ADMIN: &str = "dashboard-admin-0123456789";
+
+#[test]
+fn the_dashboard_submits_follows_and_cancels_jobs() {
+    let Some(mut b) = browser() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 1, &["--admin-token", ADMIN]);
+    b.goto(&format!("{}/", server.url));
+    b.wait_for("!document.getElementById('login').hidden", Duration::from_secs(10));
+    b.eval(&format!(
+        "document.querySelector('#login input').value = '{ADMIN}'; document.querySelector('#login button').click(); true"
+    ));
+    b.wait_for("document.getElementById('login').hidden && document.getElementById('pick')", Duration::from_secs(10));
+
+    // The scene XML alone: the page lists the files it needs and will not submit.
+    let demo = repo().join("scenes/demo");
+    b.set_files("pick", &[demo.join("showcase.xml")]);
+    b.wait_for("document.querySelectorAll('#plan .files .missing').length > 0", Duration::from_secs(10));
+    assert_eq!(b.eval("document.getElementById('send').disabled"), json!(true));
+    let missing = b.eval("[...document.querySelectorAll('#plan .files .missing')].map(l => l.textContent).join(' ')");
+    assert!(missing.as_str().unwrap().contains("ply/box.ply"), "{missing}");
+    // With its files (picked without their folder: matched by name) it goes.
+    b.set_files("pick", &[demo.join("showcase.xml"), demo.join("ply/box.ply"), demo.join("ply/icosahedron.ply")]);
+    b.wait_for(
+        "document.querySelectorAll('#plan .files .have').length > 0 && \
+         document.querySelectorAll('#plan .files .missing').length === 0 && !document.getElementById('send').disabled",
+        Duration::from_secs(10),
+    );
+    b.eval("document.getElementById('send').click(); true");
+    b.wait_for("document.getElementById('msg').textContent.includes('accepted')", Duration::from_secs(30));
+    let job = b.eval("document.querySelector('#msg a').textContent").as_str().unwrap().to_string();
+    // It renders to the end and every thumbnail loads.
+    b.wait_for(
+        &format!(
+            "(() => {{ const r = document.querySelector('tr[data-job=\"{job}\"]'); if (!r) return false; \
+               const imgs = [...r.querySelectorAll('img.thumb')]; \
+               return r.textContent.includes('done') && imgs.length === 2 && \
+                      imgs.every(i => i.complete && i.naturalWidth > 0); }})()"
+        ),
+        Duration::from_secs(120),
+    );
+
+    // A slow job, followed on its page: the preview over the tiles done so far, the
+    // tiles being rendered outlined.
+    // Slower than `slow_scene`: long enough to look at its page, its workers and cancel it.
+    let slow = slow_scene(&tmp.path().join("slow"));
+    let xml =
+        std::fs::read_to_string(&slow).unwrap().replace("<NumSamples>96</NumSamples>", "<NumSamples>2048</NumSamples>");
+    std::fs::write(&slow, xml).unwrap();
+    let out = Command::new(bin("tessera"))
+        .args(["submit"])
+        .arg(&slow)
+        .args(["--server", &server.url, "--tile-size", "32"])
+        .env("TESSERA_TOKEN", ADMIN)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let slow_job = String::from_utf8_lossy(&out.stdout).lines().next().unwrap().trim().to_string();
+    b.wait_for(&format!("document.querySelector('tr[data-job=\"{slow_job}\"]')"), Duration::from_secs(10));
+    b.screenshot("jobs.png");
+    b.goto(&format!("{}/#/jobs/{slow_job}", server.url));
+    b.wait_for(
+        "(() => { const c = document.getElementById('tiles-0'), i = document.getElementById('img-0'); \
+           return c && +c.dataset.done > 2 && +c.dataset.leased > 0 && i.complete && i.naturalWidth > 0; })()",
+        Duration::from_secs(120),
+    );
+    b.screenshot("job-page.png");
+    assert_eq!(server.json(&format!("/api/v1/jobs/{slow_job}"))["state"], "running");
+
+    // The workers page: the local worker, the slow job's tile in its hands.
+    b.goto(&format!("{}/#/workers", server.url));
+    b.wait_for(
+        &format!("document.getElementById('workers').textContent.includes('{slow_job}')"),
+        Duration::from_secs(30),
+    );
+    b.screenshot("workers.png");
+
+    // Cancel asks first: declined, the job goes on; accepted, it is cancelled.
+    b.goto(&format!("{}/#/jobs/{slow_job}", server.url));
+    b.wait_for("document.getElementById('cancel')", Duration::from_secs(10));
+    b.eval("window.asked = []; window.confirm = m => { asked.push(m); return false; }; document.getElementById('cancel').click(); true");
+    b.wait_for("asked.length === 1", Duration::from_secs(5));
+    assert!(b.eval("asked[0]").as_str().unwrap().contains(&format!("Cancel job {slow_job}")));
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(server.json(&format!("/api/v1/jobs/{slow_job}"))["state"], "running");
+    b.eval("window.confirm = m => { asked.push(m); return true; }; document.getElementById('cancel').click(); true");
+    b.wait_for(
+        "document.querySelector('#job .badge.s-cancelled') && document.getElementById('delete')",
+        Duration::from_secs(10),
+    );
+    assert_eq!(server.json(&format!("/api/v1/jobs/{slow_job}"))["state"], "cancelled");
+    // A cancelled job shows no preview (and asks for none).
+    assert_eq!(b.eval("document.getElementById('img-0').classList.contains('hidden')"), json!(true));
 }

@@ -109,7 +109,8 @@ pub fn documented(state: Arc<AppState>) -> (Router<Arc<AppState>>, utoipa::opena
         .routes(routes!(cancel_job))
         .routes(routes!(job_tiles))
         .routes(routes!(get_image))
-        .routes(limited(routes!(scene_assets), MAX_JSON_BYTES))
+        // The XML alone, read in memory: the scene limit (--max-scene-mb) bounds it.
+        .routes(limited(routes!(scene_assets), state.limits.max_scene_bytes as usize))
         .route_layer(from_fn_with_state(state.clone(), auth::require_client));
     let admin = OpenApiRouter::new()
         .routes(routes!(list_workers))

@@ -302,11 +302,21 @@ pub fn run(config: Config) -> Result<()> {
     }
 }
 
+/// The machine's name for the workers page: `HOSTNAME` when exported (containers and
+/// pods set it), else the kernel's.
+fn host_name() -> String {
+    std::env::var("HOSTNAME")
+        .ok()
+        .or_else(|| std::fs::read_to_string("/proc/sys/kernel/hostname").ok())
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "unknown".into())
+}
+
 impl Worker {
     fn register(&self) -> Result<RegisterResponse, CallError> {
-        let hostname = std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".into());
         let client = Client { bearer: self.worker_token.clone(), ..self.client.clone() };
-        json(client.post("/workers").send_json(RegisterRequest { hostname, threads: self.threads }))
+        json(client.post("/workers").send_json(RegisterRequest { hostname: host_name(), threads: self.threads }))
     }
 
     /// Renders tiles until the connection is lost or the server forgets us. A comms
