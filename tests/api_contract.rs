@@ -75,6 +75,10 @@ fn the_document_lists_exactly_the_routes_served() {
     let (code, page) = http(agent().get(&format!("{}/api/docs/", server.url)).call());
     assert_eq!(code, 200);
     assert!(String::from_utf8_lossy(&page).contains("swagger"), "the docs page is not Swagger UI");
+    // Its scripts come from the server (vendored), not from a CDN.
+    let (code, js) = http(agent().get(&format!("{}/api/docs/swagger-ui-bundle.js", server.url)).call());
+    assert_eq!(code, 200);
+    assert!(js.len() > 100_000, "swagger-ui-bundle.js is {} bytes", js.len());
 }
 
 /// The `schemathesis` command: on PATH, or beside the Python that has the package (a
@@ -133,4 +137,46 @@ fn schemathesis_finds_no_answer_the_document_does_not_describe() {
     let text = String::from_utf8_lossy(&run.stdout);
     assert!(run.status.success(), "schemathesis found failures:\n{text}\n{}", String::from_utf8_lossy(&run.stderr));
     assert!(text.contains("passed"), "{text}");
+}
+
+#[test]
+fn entity_tags_answer_304_until_something_changes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = start(&tmp.path().join("data"));
+    let out = Command::new(bin("tessera"))
+        .args(["submit"])
+        .arg(repo().join("scenes/demo/showcase.xml"))
+        .args(["--server", &server.url])
+        .env("TESSERA_TOKEN", ADMIN)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let job = String::from_utf8_lossy(&out.stdout).lines().next().unwrap().trim().to_string();
+    let get = |path: &str, tag: Option<&str>| {
+        let mut r = agent().get(&format!("{}{path}", server.url)).header("Authorization", format!("Bearer {ADMIN}"));
+        if let Some(t) = tag {
+            r = r.header("If-None-Match", t);
+        }
+        let resp = r.call().unwrap();
+        let etag = resp.headers().get("etag").map(|v| v.to_str().unwrap().to_string());
+        (resp.status().as_u16(), etag)
+    };
+    for path in [format!("/api/v1/jobs/{job}"), format!("/api/v1/jobs/{job}/tiles"), "/api/v1/jobs".to_string()] {
+        let (code, tag) = get(&path, None);
+        let tag = tag.unwrap_or_else(|| panic!("{path}: no ETag"));
+        assert_eq!(code, 200);
+        assert_eq!(get(&path, Some(&tag)), (304, Some(tag.clone())), "{path}: unchanged, so 304");
+        assert_eq!(get(&path, Some("\"other\"")).0, 200, "{path}: another tag gets the body");
+    }
+    // A change (the job cancelled) is a new version: the old tag gets the body again.
+    let (_, before) = get(&format!("/api/v1/jobs/{job}"), None);
+    let cancel = agent()
+        .post(&format!("{}/api/v1/jobs/{job}/cancel", server.url))
+        .header("Authorization", format!("Bearer {ADMIN}"))
+        .send_empty()
+        .unwrap();
+    assert_eq!(cancel.status().as_u16(), 200);
+    let (code, after) = get(&format!("/api/v1/jobs/{job}"), before.as_deref());
+    assert_eq!(code, 200);
+    assert_ne!(after, before);
 }

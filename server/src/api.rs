@@ -84,8 +84,9 @@ pub fn with_request_log(app: Router) -> Router {
 pub fn router(state: Arc<AppState>) -> Router {
     let (app, doc) = documented(state.clone());
     // The viewer reads the document from its own documented route.
-    let swagger = utoipa_swagger_ui::SwaggerUi::new("/api/docs")
-        .config(utoipa_swagger_ui::Config::new(["/api/v1/openapi.json"]).persist_authorization(true));
+    let swagger = utoipa_swagger_ui::SwaggerUi::new("/api/docs").config(
+        utoipa_swagger_ui::Config::new(["/api/v1/openapi.json"]).persist_authorization(true).validator_url("none"),
+    );
     app.merge(swagger)
         .layer(Extension(Arc::new(doc)))
         .fallback(|| async { ApiError::not_found("no such route") })
