@@ -110,15 +110,7 @@ fn schemathesis_finds_no_answer_the_document_does_not_describe() {
     let tmp = tempfile::tempdir().unwrap();
     let server = start(&tmp.path().join("data"));
     // A job (queued: no workers) for the job routes to find.
-    let out = Command::new(bin("tessera"))
-        .args(["submit"])
-        .arg(repo().join("scenes/demo/showcase.xml"))
-        .args(["--server", &server.url])
-        .env("TESSERA_TOKEN", CLIENT)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let job = String::from_utf8_lossy(&out.stdout).lines().next().unwrap().trim().to_string();
+    let job = submit_as(&server.url, CLIENT, &repo().join("scenes/demo/showcase.xml"), &[]);
     let report = out_dir("schemathesis");
     let run = Command::new(&st)
         .args(["--config-file"])
@@ -143,15 +135,7 @@ fn schemathesis_finds_no_answer_the_document_does_not_describe() {
 fn entity_tags_answer_304_until_something_changes() {
     let tmp = tempfile::tempdir().unwrap();
     let server = start(&tmp.path().join("data"));
-    let out = Command::new(bin("tessera"))
-        .args(["submit"])
-        .arg(repo().join("scenes/demo/showcase.xml"))
-        .args(["--server", &server.url])
-        .env("TESSERA_TOKEN", ADMIN)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let job = String::from_utf8_lossy(&out.stdout).lines().next().unwrap().trim().to_string();
+    let job = submit_as(&server.url, ADMIN, &repo().join("scenes/demo/showcase.xml"), &[]);
     let get = |path: &str, tag: Option<&str>| {
         let mut r = agent().get(&format!("{}{path}", server.url)).header("Authorization", format!("Bearer {ADMIN}"));
         if let Some(t) = tag {

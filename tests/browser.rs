@@ -176,15 +176,7 @@ fn the_dashboard_asks_for_the_token_then_shows_the_jobs_with_their_images() {
     let tmp = tempfile::tempdir().unwrap();
     let server = Server::start(&tmp.path().join("data"), 1, &["--token", TOKEN]);
     // A job submitted by the command line with the token, rendered to the end.
-    let out = Command::new(bin("tessera"))
-        .args(["submit"])
-        .arg(repo().join("scenes/demo/showcase.xml"))
-        .args(["--server", &server.url])
-        .env("TESSERA_TOKEN", TOKEN)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let job = String::from_utf8_lossy(&out.stdout).lines().next().unwrap().trim().to_string();
+    let job = submit_as(&server.url, TOKEN, &repo().join("scenes/demo/showcase.xml"), &[]);
 
     // Without a token the page lists nothing and asks for one.
     b.goto(&format!("{}/", server.url));
@@ -264,15 +256,7 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
     let xml =
         std::fs::read_to_string(&slow).unwrap().replace("<NumSamples>96</NumSamples>", "<NumSamples>2048</NumSamples>");
     std::fs::write(&slow, xml).unwrap();
-    let out = Command::new(bin("tessera"))
-        .args(["submit"])
-        .arg(&slow)
-        .args(["--server", &server.url, "--tile-size", "32"])
-        .env("TESSERA_TOKEN", ADMIN)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let slow_job = String::from_utf8_lossy(&out.stdout).lines().next().unwrap().trim().to_string();
+    let slow_job = submit_as(&server.url, ADMIN, &slow, &["--tile-size", "32"]);
     b.wait_for(&format!("document.querySelector('tr[data-job=\"{slow_job}\"]')"), Duration::from_secs(10));
     b.screenshot("jobs.png");
     b.goto(&format!("{}/#/jobs/{slow_job}", server.url));

@@ -1,5 +1,6 @@
 //! The tracer against the course's reference images, at full size: every HW1–HW2 scene
-//! with its assets renders, and those with a reference are held to it (8-bit against
+//! with its assets renders, and those with a reference (HW6's BRDF spheres among them)
+//! are held to it (8-bit against
 //! 8-bit: mean absolute difference ≤ 1.5/255 and ≥ 99% of pixels within 8/255). On
 //! failure the render, the reference and a false-colour difference land in target/.
 
@@ -18,6 +19,19 @@ const REFERENCED: &[(&str, &str)] = &[
     ("hw1/cornellbox_recursive.xml", "hw1/cornellbox_recursive.png"),
     ("hw1/scienceTree.xml", "hw1/scienceTree.png"),
     ("2019/hw5/inputs/cube_point.xml", "2019/hw5/outputs/cube_point.png"),
+    ("2019/hw6/brdf/inputs/brdf_phong_original.xml", "2019/hw6/brdf/outputs/brdf_phong_original.png"),
+    ("2019/hw6/brdf/inputs/brdf_phong_modified.xml", "2019/hw6/brdf/outputs/brdf_phong_modified.png"),
+    (
+        "2019/hw6/brdf/inputs/brdf_phong_modified_normalized.xml",
+        "2019/hw6/brdf/outputs/brdf_phong_modified_normalized.png",
+    ),
+    ("2019/hw6/brdf/inputs/brdf_blinnphong_original.xml", "2019/hw6/brdf/outputs/brdf_blinnphong_original.png"),
+    ("2019/hw6/brdf/inputs/brdf_blinnphong_modified.xml", "2019/hw6/brdf/outputs/brdf_blinnphong_modified.png"),
+    (
+        "2019/hw6/brdf/inputs/brdf_blinnphong_modified_normalized.xml",
+        "2019/hw6/brdf/outputs/brdf_blinnphong_modified_normalized.png",
+    ),
+    ("2019/hw6/brdf/inputs/brdf_torrancesparrow.xml", "2019/hw6/brdf/outputs/brdf_torrancesparrow.png"),
 ];
 
 /// HW1–HW2-kind scenes whose assets are all present: they must load and render.
@@ -44,6 +58,13 @@ const RENDER_ONLY: &[&str] = &[
     "2021/car.xml",
     "2021/tower.xml",
     "2021/cube_point.xml",
+    "2021/brdf_phong_original.xml",
+    "2021/brdf_phong_modified.xml",
+    "2021/brdf_phong_modified_normalized.xml",
+    "2021/brdf_blinnphong_original.xml",
+    "2021/brdf_blinnphong_modified.xml",
+    "2021/brdf_blinnphong_modified_normalized.xml",
+    "2021/brdf_torrancesparrow.xml",
 ];
 
 fn first_png(dir: &Path) -> std::path::PathBuf {

@@ -5,11 +5,12 @@
 
 use glam::Vec3A;
 
-use crate::scene::desc::MaterialKind;
+use crate::scene::desc::{Brdf, MaterialKind};
 
 #[derive(Debug, Clone, Copy)]
 pub struct Material {
     pub kind: MaterialKind,
+    pub brdf: Brdf,
     pub ambient: Vec3A,
     pub diffuse: Vec3A,
     pub specular: Vec3A,

@@ -4,8 +4,8 @@
 
 use glam::{Vec2, Vec3A};
 
+use crate::brdf::{fresnel_conductor, fresnel_dielectric, reflect, reflected};
 use crate::geometry::offset::spawn_origin;
-use crate::material::Material;
 use crate::sampling::SampleRng;
 use crate::scene::desc::MaterialKind;
 use crate::world::World;
@@ -21,22 +21,6 @@ pub struct Whitted<'a> {
     pub screen: Vec2,
 }
 
-#[inline]
-fn reflect(d: Vec3A, n: Vec3A) -> Vec3A {
-    d - n * (2.0 * d.dot(n))
-}
-
-/// Lambert plus Blinn-Phong for light arriving along `wi`, per unit of irradiance.
-#[inline]
-fn blinn_phong(m: &Material, ns: Vec3A, wi: Vec3A, wo: Vec3A) -> Vec3A {
-    let mut c = m.diffuse * ns.dot(wi).max(0.0);
-    if m.specular != Vec3A::ZERO {
-        let h = (wi + wo).normalize_or_zero();
-        c += m.specular * ns.dot(h).max(0.0).powf(m.phong_exponent);
-    }
-    c
-}
-
 /// The course's glossy perturbation: the direction moved within a square of side
 /// `roughness` in the plane perpendicular to it. No change (and no random numbers
 /// drawn) for a perfect mirror.
@@ -50,32 +34,6 @@ fn glossy(r: Vec3A, roughness: f32, rng: &mut SampleRng) -> Vec3A {
     let v = r.cross(u);
     let (a, b) = (rng.next_f32() - 0.5, rng.next_f32() - 0.5);
     (r + (u * a + v * b) * roughness).normalize()
-}
-
-/// Fresnel reflectance of a dielectric interface; `None` on total internal reflection.
-/// Returns (reflectance, cos of the transmitted angle).
-#[inline]
-pub fn fresnel_dielectric(cos_i: f32, n1: f32, n2: f32) -> Option<(f32, f32)> {
-    let ratio = n1 / n2;
-    let sin2_t = ratio * ratio * (1.0 - cos_i * cos_i).max(0.0);
-    if sin2_t >= 1.0 {
-        return None;
-    }
-    let cos_t = (1.0 - sin2_t).sqrt();
-    let r_par = (n2 * cos_i - n1 * cos_t) / (n2 * cos_i + n1 * cos_t);
-    let r_perp = (n1 * cos_i - n2 * cos_t) / (n1 * cos_i + n2 * cos_t);
-    Some(((r_par * r_par + r_perp * r_perp) * 0.5, cos_t))
-}
-
-/// Fresnel reflectance of a conductor with complex index η + iκ.
-#[inline]
-pub fn fresnel_conductor(cos_i: f32, eta: f32, k: f32) -> f32 {
-    let c2 = cos_i * cos_i;
-    let nk = eta * eta + k * k;
-    let two_n_c = 2.0 * eta * cos_i;
-    let rs = (nk - two_n_c + c2) / (nk + two_n_c + c2);
-    let rp = (nk * c2 - two_n_c + 1.0) / (nk * c2 + two_n_c + 1.0);
-    (rs + rp) * 0.5
 }
 
 impl<'a> Whitted<'a> {
@@ -141,14 +99,14 @@ impl<'a> Whitted<'a> {
                 if w.accel.occluded_at(shadow_origin, wi, ls.distance, self.time) {
                     continue;
                 }
-                color += blinn_phong(m, ns, wi, wo) * ls.irradiance;
+                color += reflected(m, ns, wi, wo) * ls.irradiance;
             }
             // The environment, as a directional light from one sampled direction.
             if let Some(env) = &w.env {
                 if let Some((wi, weight)) = env.sample(ng, rng) {
                     self.rays += 1;
                     if !w.accel.occluded_at(shadow_origin, wi, f32::INFINITY, self.time) {
-                        color += blinn_phong(m, ns, wi, wo) * weight;
+                        color += reflected(m, ns, wi, wo) * weight;
                     }
                 }
             }
@@ -203,24 +161,5 @@ fn absorb(color: Vec3A, absorption: Option<Vec3A>, t: f32) -> Vec3A {
     match absorption {
         Some(c) if c != Vec3A::ZERO => color * (-c * t).exp(),
         _ => color,
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn fresnel_limits() {
-        // Normal incidence on glass: ((1.5−1)/(1.5+1))² = 0.04.
-        let (fr, _) = fresnel_dielectric(1.0, 1.0, 1.5).unwrap();
-        assert!((fr - 0.04).abs() < 1e-6);
-        // Index 1 passes everything.
-        let (fr, ct) = fresnel_dielectric(0.3, 1.0, 1.0).unwrap();
-        assert!(fr.abs() < 1e-7 && (ct - 0.3).abs() < 1e-6);
-        // Total internal reflection past the critical angle.
-        assert!(fresnel_dielectric(0.1, 1.5, 1.0).is_none());
-        // A conductor reflects everything at grazing angles.
-        assert!((fresnel_conductor(0.0, 0.37, 2.82) - 1.0).abs() < 1e-5);
     }
 }

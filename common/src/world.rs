@@ -162,6 +162,7 @@ impl World {
             .iter()
             .map(|m| Material {
                 kind: m.kind,
+                brdf: m.brdf,
                 ambient: m.ambient.into(),
                 diffuse: m.diffuse.into(),
                 specular: m.specular.into(),

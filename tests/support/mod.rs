@@ -321,6 +321,20 @@ impl FakeWorker {
 }
 
 /// The demo at 96 samples and small sizes: some seconds of tiles on one thread.
+/// `tessera submit SCENE --server URL [EXTRA…]` with `token` as TESSERA_TOKEN; the job's id.
+pub fn submit_as(url: &str, token: &str, scene: &Path, extra: &[&str]) -> String {
+    let out = Command::new(bin("tessera"))
+        .arg("submit")
+        .arg(scene)
+        .args(["--server", url])
+        .args(extra)
+        .env("TESSERA_TOKEN", token)
+        .output()
+        .expect("run tessera submit");
+    assert!(out.status.success(), "tessera submit failed: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).lines().next().expect("a job id").trim().to_string()
+}
+
 pub fn slow_scene(dir: &Path) -> PathBuf {
     let src = repo().join("scenes/demo");
     std::fs::create_dir_all(dir.join("ply")).unwrap();

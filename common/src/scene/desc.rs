@@ -123,6 +123,8 @@ pub enum MaterialKind {
 pub struct MaterialDesc {
     pub id: String,
     pub kind: MaterialKind,
+    /// How it reflects the lights (`Material@BRDF`); its exponent is `phong_exponent`.
+    pub brdf: Brdf,
     pub ambient: Vec3,
     pub diffuse: Vec3,
     pub specular: Vec3,
@@ -133,6 +135,26 @@ pub struct MaterialDesc {
     pub absorption_coefficient: Vec3,
     /// Glossy reflection and refraction: how far bounce directions are perturbed.
     pub roughness: f32,
+}
+
+/// The reflection models of HW6's `BRDFs` section (`brdf` evaluates them). `Default` is
+/// a material without `BRDF`: HW1's Lambert plus Blinn-Phong.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Brdf {
+    Default,
+    OriginalPhong,
+    ModifiedPhong {
+        normalized: bool,
+    },
+    OriginalBlinnPhong,
+    ModifiedBlinnPhong {
+        normalized: bool,
+    },
+    /// Fresnel from the material's RefractionIndex (and AbsorptionIndex for a conductor);
+    /// `kd_fresnel` scales the diffuse part by 1 − F.
+    TorranceSparrow {
+        kd_fresnel: bool,
+    },
 }
 
 /// A triangle mesh in its own object space, with the transform that places it.

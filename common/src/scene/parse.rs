@@ -219,10 +219,8 @@ impl Parser {
             Some(el) => self.bool_text(el)?,
             None => false,
         };
-        for name in ["BRDFs", "Integrator"] {
-            if let Some(el) = root.child(name) {
-                self.unsupported(el, name);
-            }
+        if let Some(el) = root.child("Integrator") {
+            self.unsupported(el, "Integrator");
         }
         // Images are shared by texture maps and the environment light.
         let mut images: HashMap<String, String> = HashMap::new();
@@ -337,6 +335,14 @@ impl Parser {
             }
         }
 
+        let mut brdfs = HashMap::new();
+        for section in root.children_named("BRDFs") {
+            for b in &section.children {
+                if let Some(brdf) = self.brdf(b)? {
+                    brdfs.insert(self.id_attr(b), brdf);
+                }
+            }
+        }
         let mut materials = Vec::new();
         let mut material_ids = HashMap::new();
         if let Some(mats) = root.child("Materials") {
@@ -345,7 +351,7 @@ impl Parser {
                     self.warn_unknown("Materials", m, &["Material"]);
                     continue;
                 }
-                let desc = self.material(m)?;
+                let desc = self.material(m, &brdfs)?;
                 material_ids.insert(desc.id.clone(), materials.len());
                 materials.push(desc);
             }
@@ -701,7 +707,56 @@ impl Parser {
         Ok(TonemapDesc { key, burn_percent, saturation, gamma })
     }
 
-    fn material(&mut self, m: &Element) -> Result<MaterialDesc, SceneError> {
+    /// One entry of `BRDFs`: its model and its exponent (`None` for an element that is
+    /// not a BRDF, which is warned of).
+    fn brdf(&mut self, b: &Element) -> Result<Option<(Brdf, Option<f32>)>, SceneError> {
+        const KNOWN: &[&str] =
+            &["OriginalPhong", "ModifiedPhong", "OriginalBlinnPhong", "ModifiedBlinnPhong", "TorranceSparrow"];
+        let flag = |this: &Self, name: &str| -> Result<bool, SceneError> {
+            match b.attr(name).map(str::trim) {
+                None | Some("false") | Some("0") => Ok(false),
+                Some("true") | Some("1") => Ok(true),
+                Some(other) => Err(this.err(b, format!("{name} must be true or false, found `{other}`"))),
+            }
+        };
+        let brdf = match b.name.as_str() {
+            "OriginalPhong" => Brdf::OriginalPhong,
+            "ModifiedPhong" => Brdf::ModifiedPhong { normalized: flag(self, "normalized")? },
+            "OriginalBlinnPhong" => Brdf::OriginalBlinnPhong,
+            "ModifiedBlinnPhong" => Brdf::ModifiedBlinnPhong { normalized: flag(self, "normalized")? },
+            "TorranceSparrow" => Brdf::TorranceSparrow { kd_fresnel: flag(self, "kdfresnel")? },
+            _ => {
+                self.warn_unknown("BRDFs", b, KNOWN);
+                return Ok(None);
+            }
+        };
+        for ch in &b.children {
+            if ch.name != "Exponent" {
+                self.warn_unknown(&b.name, ch, &["Exponent"]);
+            }
+        }
+        let known_attrs: &[&str] = match brdf {
+            Brdf::ModifiedPhong { .. } | Brdf::ModifiedBlinnPhong { .. } => &["id", "normalized"],
+            Brdf::TorranceSparrow { .. } => &["id", "kdfresnel"],
+            _ => &["id"],
+        };
+        for (name, _) in &b.attrs {
+            if !known_attrs.contains(&name.as_str()) {
+                self.warn(b, format!("attribute `{name}` ignored (this BRDF reads {})", known_attrs.join(", ")));
+            }
+        }
+        let exponent = match b.child("Exponent") {
+            Some(e) => Some(self.f32_of(e)?),
+            None => None,
+        };
+        Ok(Some((brdf, exponent)))
+    }
+
+    fn material(
+        &mut self,
+        m: &Element,
+        brdfs: &HashMap<String, (Brdf, Option<f32>)>,
+    ) -> Result<MaterialDesc, SceneError> {
         let known = [
             "AmbientReflectance",
             "DiffuseReflectance",
@@ -719,9 +774,10 @@ impl Parser {
                 self.warn_unknown("Material", ch, &known);
             }
         }
-        if m.attr("BRDF").is_some() {
-            self.unsupported(m, "Material@BRDF");
-        }
+        let (brdf, brdf_exponent) = match m.attr("BRDF").map(str::trim) {
+            None | Some("") => (Brdf::Default, None),
+            Some(id) => *brdfs.get(id).ok_or_else(|| self.err(m, format!("unknown BRDF id `{id}`")))?,
+        };
         let roughness = self.opt_f32(m, "Roughness", 0.0)?.max(0.0);
         let transparency = self.opt_vec3(m, "Transparency", Vec3::ZERO)?;
         let mirror = self.opt_vec3(m, "MirrorReflectance", Vec3::ZERO)?;
@@ -746,10 +802,15 @@ impl Parser {
         Ok(MaterialDesc {
             id: self.id_attr(m),
             kind,
+            brdf,
             ambient: lin(self.opt_vec3(m, "AmbientReflectance", Vec3::ZERO)?),
             diffuse: lin(self.opt_vec3(m, "DiffuseReflectance", Vec3::ZERO)?),
             specular: lin(self.opt_vec3(m, "SpecularReflectance", Vec3::ZERO)?),
-            phong_exponent: self.opt_f32(m, "PhongExponent", 1.0)?,
+            // A BRDF's own exponent takes the material's place.
+            phong_exponent: match brdf_exponent {
+                Some(p) => p,
+                None => self.opt_f32(m, "PhongExponent", 1.0)?,
+            },
             mirror: lin(mirror),
             refraction_index: self.opt_f32(m, "RefractionIndex", 1.0)?,
             absorption_index: self.opt_f32(m, "AbsorptionIndex", 0.0)?,
@@ -980,6 +1041,36 @@ mod tests {
         for p in parts {
             assert!(e.contains(p), "`{e}` lacks `{p}`");
         }
+    }
+
+    #[test]
+    fn brdfs_are_linked_with_their_exponents_and_flags() {
+        let body = |brdfs: &str, mat: &str| {
+            format!(
+                "<Scene>\n{CAMERA}\n<BRDFs>{brdfs}</BRDFs><Materials>{mat}</Materials>\n<VertexData>0 0 0  1 0 0  0 1 0</VertexData>\n\
+                 <Objects><Mesh id=\"1\"><Material>1</Material><Faces>1 2 3</Faces></Mesh></Objects></Scene>"
+            )
+        };
+        let d = parse_scene(
+            Path::new("t.xml"),
+            &body(
+                r#"<ModifiedPhong id="1" normalized="true"><Exponent>50</Exponent></ModifiedPhong>
+                   <TorranceSparrow id="2" kdfresnel="true"/><Lambert id="3"/>"#,
+                r#"<Material id="1" BRDF="1"><PhongExponent>7</PhongExponent></Material>
+                   <Material id="2" BRDF="2"><PhongExponent>7</PhongExponent></Material>"#,
+            ),
+        )
+        .unwrap();
+        assert_eq!(d.materials[0].brdf, Brdf::ModifiedPhong { normalized: true });
+        assert_eq!(d.materials[0].phong_exponent, 50.0, "the BRDF's exponent wins");
+        assert_eq!(d.materials[1].brdf, Brdf::TorranceSparrow { kd_fresnel: true });
+        assert_eq!(d.materials[1].phong_exponent, 7.0, "without one, the material's");
+        assert!(d.warnings.iter().any(|w| w.element == "Lambert"), "{:?}", d.warnings);
+        has(&err(&body("", r#"<Material id="1" BRDF="9"/>"#)), &["t.xml:", "Material", "unknown BRDF id `9`"]);
+        has(
+            &err(&body(r#"<ModifiedPhong id="1" normalized="yes"/>"#, r#"<Material id="1"/>"#)),
+            &["normalized must be true or false"],
+        );
     }
 
     #[test]

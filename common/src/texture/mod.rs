@@ -242,6 +242,7 @@ mod tests {
     fn material() -> Material {
         Material {
             kind: MaterialKind::Plain,
+            brdf: crate::scene::desc::Brdf::Default,
             ambient: Vec3A::ZERO,
             diffuse: Vec3A::new(0.2, 0.4, 0.6),
             specular: Vec3A::splat(0.5),
