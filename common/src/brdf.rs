@@ -54,16 +54,32 @@ pub fn reflect(d: Vec3A, n: Vec3A) -> Vec3A {
 }
 
 /// `f(wi, wo) cos θi` for a unit shading normal `ns` on the side `wo` is on.
-#[inline]
+#[inline(always)]
 pub fn reflected(m: &Material, ns: Vec3A, wi: Vec3A, wo: Vec3A) -> Vec3A {
+    // HW1's shading, unchanged and inlined: a scene without BRDFs pays one compare (the
+    // specular lobe is not cut at the shading normal's horizon: the caller has already
+    // skipped lights below the geometric one).
+    if m.brdf == Brdf::Default {
+        let mut c = m.diffuse * ns.dot(wi).max(0.0);
+        if m.specular != Vec3A::ZERO {
+            let h = (wi + wo).normalize_or_zero();
+            c += m.specular * ns.dot(h).max(0.0).powf(m.phong_exponent);
+        }
+        return c;
+    }
+    named(m, ns, wi, wo)
+}
+
+/// The BRDFs a material names (`Material@BRDF`), kept out of line.
+#[inline(never)]
+fn named(m: &Material, ns: Vec3A, wi: Vec3A, wo: Vec3A) -> Vec3A {
     let cos_i = ns.dot(wi).max(0.0);
     let p = m.phong_exponent;
     // cos^p of the angle between `wo` and the mirrored light direction.
     let phong = || wo.dot(reflect(-wi, ns)).max(0.0).powf(p);
     let half = || (wi + wo).normalize_or_zero();
     match m.brdf {
-        // HW1's shading, unchanged (the specular lobe is not cut at the shading normal's
-        // horizon: the caller has already skipped lights below the geometric one).
+        // The same as HW1's shading (the course's "original" Blinn-Phong).
         Brdf::Default | Brdf::OriginalBlinnPhong => {
             let mut c = m.diffuse * cos_i;
             if m.specular != Vec3A::ZERO {
