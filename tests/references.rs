@@ -32,6 +32,15 @@ const REFERENCED: &[(&str, &str)] = &[
         "2019/hw6/brdf/outputs/brdf_blinnphong_modified_normalized.png",
     ),
     ("2019/hw6/brdf/inputs/brdf_torrancesparrow.xml", "2019/hw6/brdf/outputs/brdf_torrancesparrow.png"),
+    // BRDFs under a point light, seen by a lookAt camera with a Gaze direction (2019's form).
+    (
+        "2019/hw6/directLighting/inputs/cornellbox_jaroslav_diffuse.xml",
+        "2019/hw6/directLighting/outputs/cornellbox_jaroslav_diffuse.png",
+    ),
+    (
+        "2019/hw6/directLighting/inputs/cornellbox_jaroslav_glossy.xml",
+        "2019/hw6/directLighting/outputs/cornellbox_jaroslav_glossy.png",
+    ),
 ];
 
 /// HW1–HW2-kind scenes whose assets are all present: they must load and render.

@@ -547,32 +547,70 @@ impl Parser {
         if near_distance <= 0.0 {
             return Err(self.err(c, "NearDistance must be positive"));
         }
+        // Every edition's forms: the view is a GazePoint (a point) or a Gaze (a
+        // direction), the frustum a NearPlane or a FovY, in any pairing (2019's lookAt
+        // cameras with a Gaze, 2018's simple ones with a GazePoint). Where a file gives
+        // both, `type="lookAt"` reads GazePoint and FovY, any other camera Gaze and
+        // NearPlane, and the other is warned of.
         let look_at = c.attr("type") == Some("lookAt");
-        let (mut gaze, near_plane) = if look_at {
-            let target = self.req_vec3(c, "GazePoint")?;
-            let fov_el = self.child(c, "FovY")?;
-            let fovy = self.f32_of(fov_el)?;
-            if !(0.0 < fovy && fovy < 180.0) {
-                return Err(self.err(fov_el, format!("FovY must be between 0 and 180 degrees, found {fovy}")));
+        if let Some(t) = c.attr("type") {
+            if !matches!(t, "lookAt" | "simple" | "") {
+                self.warn(
+                    c,
+                    format!("camera type `{t}` is not one the course defined (lookAt, simple); read as simple"),
+                );
             }
-            let t = near_distance * (fovy.to_radians() / 2.0).tan();
-            let r = t * width as f32 / height as f32;
-            (target - position, [-r, r, -t, t])
-        } else {
-            let np_el = self.child(c, "NearPlane")?;
-            let v = self.floats(np_el)?;
-            if v.len() < 4 {
-                return Err(self.err(np_el, format!("expected 4 numbers (left right bottom top), found {}", v.len())));
+        }
+        let gaze = match (c.child("GazePoint"), c.child("Gaze")) {
+            (Some(p), g) if look_at || g.is_none() => {
+                if let Some(g) = g {
+                    self.warn(g, "ignored: a lookAt camera looks at its GazePoint");
+                }
+                self.vec3_of(p)? - position
             }
-            if v.len() > 4 {
-                self.warn(np_el, format!("<NearPlane> has {} numbers; the first 4 are used", v.len()));
+            (p, Some(g)) => {
+                if let Some(p) = p {
+                    self.warn(p, "ignored: this camera looks along its Gaze (type=\"lookAt\" reads GazePoint)");
+                }
+                self.vec3_of(g)?
             }
-            let np = [v[0], v[1], v[2], v[3]];
-            if np[0] == np[1] || np[2] == np[3] {
-                return Err(self.err(np_el, "NearPlane has zero width or height"));
-            }
-            (self.req_vec3(c, "Gaze")?, np)
+            _ => return Err(self.err(c, "missing required child <Gaze> (or <GazePoint>)")),
         };
+        let near_plane = match (c.child("NearPlane"), c.child("FovY")) {
+            (Some(np_el), fov) if !look_at || fov.is_none() => {
+                if let Some(f) = fov {
+                    self.warn(f, "ignored: this camera's frustum is its NearPlane (type=\"lookAt\" reads FovY)");
+                }
+                let v = self.floats(np_el)?;
+                if v.len() < 4 {
+                    return Err(
+                        self.err(np_el, format!("expected 4 numbers (left right bottom top), found {}", v.len()))
+                    );
+                }
+                if v.len() > 4 {
+                    self.warn(np_el, format!("<NearPlane> has {} numbers; the first 4 are used", v.len()));
+                }
+                let np = [v[0], v[1], v[2], v[3]];
+                if np[0] == np[1] || np[2] == np[3] {
+                    return Err(self.err(np_el, "NearPlane has zero width or height"));
+                }
+                np
+            }
+            (np, Some(fov_el)) => {
+                if let Some(np) = np {
+                    self.warn(np, "ignored: a lookAt camera's frustum is its FovY");
+                }
+                let fovy = self.f32_of(fov_el)?;
+                if !(0.0 < fovy && fovy < 180.0) {
+                    return Err(self.err(fov_el, format!("FovY must be between 0 and 180 degrees, found {fovy}")));
+                }
+                let t = near_distance * (fovy.to_radians() / 2.0).tan();
+                let r = t * width as f32 / height as f32;
+                [-r, r, -t, t]
+            }
+            _ => return Err(self.err(c, "missing required child <NearPlane> (or <FovY>)")),
+        };
+        let mut gaze = gaze;
         let m = self.transform_list(c.child("Transformations"), transforms)?;
         position = m.transform_point3(position);
         gaze = m.transform_vector3(gaze);
@@ -788,6 +826,16 @@ impl Parser {
             None | Some("") => {
                 if transparency != Vec3::ZERO {
                     self.unsupported(m, "Material/Transparency (the 2017-2018 glass form)");
+                }
+                if mirror != Vec3::ZERO {
+                    // 2017–2019 files meant a mirror here; until that edition rule lands
+                    // (SCENES.md), the field is ignored, and said so.
+                    let el = m.child("MirrorReflectance").unwrap_or(m);
+                    self.warn(
+                        el,
+                        "ignored: only a material with type=\"mirror\", \"conductor\" or \"dielectric\" reflects \
+                         (untyped 2017-2019 files meant a mirror; not read that way yet)",
+                    );
                 }
                 MaterialKind::Plain
             }
@@ -1134,6 +1182,45 @@ mod tests {
         .unwrap();
         assert_eq!((d.cameras[0].width, d.cameras[0].height), (MAX_IMAGE_SIDE, MAX_IMAGE_SIDE / 2));
         assert!(d.warnings.iter().any(|w| w.message.contains("capped")));
+    }
+
+    #[test]
+    fn every_camera_form_gives_the_same_view() {
+        // The plain form: Gaze and a NearPlane of ±tan(45°/2) at distance 1, square image.
+        let t = (45f32.to_radians() / 2.0).tan();
+        let plain =
+            scene("").replace("<NearPlane>-1 1 -1 1</NearPlane>", &format!("<NearPlane>-{t} {t} -{t} {t}</NearPlane>"));
+        let forms = [
+            // 2019's lookAt with a Gaze direction and a FovY.
+            scene("")
+                .replace("<NearPlane>-1 1 -1 1</NearPlane>", "<FovY>45</FovY>")
+                .replace("<Camera id=\"1\">", "<Camera id=\"1\" type=\"lookAt\">"),
+            // The typed lookAt: a GazePoint.
+            scene("")
+                .replace("<NearPlane>-1 1 -1 1</NearPlane>", "<FovY>45</FovY>")
+                .replace("<Gaze>0 0 -1</Gaze>", "<GazePoint>0 0 -5</GazePoint>")
+                .replace("<Camera id=\"1\">", "<Camera id=\"1\" type=\"lookAt\">"),
+            // 2018's simple camera with a GazePoint and a FovY.
+            scene("")
+                .replace("<NearPlane>-1 1 -1 1</NearPlane>", "<FovY>45</FovY>")
+                .replace("<Gaze>0 0 -1</Gaze>", "<GazePoint>0 0 -5</GazePoint>")
+                .replace("<Camera id=\"1\">", "<Camera id=\"1\" type=\"simple\">"),
+        ];
+        let want = &parse_scene(Path::new("t.xml"), &plain).unwrap().cameras[0];
+        for xml in forms {
+            let d = parse_scene(Path::new("t.xml"), &xml).unwrap();
+            let c = &d.cameras[0];
+            assert!(c.gaze.normalize().abs_diff_eq(want.gaze.normalize(), 1e-6), "{xml}");
+            for k in 0..4 {
+                assert!((c.near_plane[k] - want.near_plane[k]).abs() < 1e-6, "{xml}: {:?}", c.near_plane);
+            }
+            assert!(d.warnings.is_empty(), "{:?}", d.warnings);
+        }
+        // Both given: the other is warned of, never silently dropped.
+        let both = scene("").replace("<NearPlane>", "<FovY>30</FovY><NearPlane>");
+        let d = parse_scene(Path::new("t.xml"), &both).unwrap();
+        assert!(d.warnings.iter().any(|w| w.element == "FovY" && w.message.contains("ignored")), "{:?}", d.warnings);
+        has(&err(&scene("").replace("<Gaze>0 0 -1</Gaze>", "")), &["missing required child <Gaze> (or <GazePoint>)"]);
     }
 
     #[test]
