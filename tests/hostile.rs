@@ -243,8 +243,15 @@ fn image_names_with_spaces_and_signs_are_served_by_their_encoded_names() {
     assert_eq!(v["images"][0], name);
     let job = v["id"].as_str().unwrap().to_string();
     server.wait_state(&job, "done", Duration::from_secs(60));
-    let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/front%20view%20%231%20100%25.png"));
+    let path = format!("/api/v1/jobs/{job}/images/front%20view%20%231%20100%25.png");
+    let (code, png) = server.get(&path);
     assert_eq!((code, &png[1..4]), (200, &b"PNG"[..]));
+    // Its entity tag is a well-formed one (the name is not in it), and it works.
+    let r = agent().get(&format!("{}{path}", server.url)).call().unwrap();
+    let tag = r.headers().get("etag").expect("an ETag").to_str().unwrap().to_string();
+    assert!(tag.len() > 2 && tag.starts_with('"') && tag.ends_with('"') && !tag[1..tag.len() - 1].contains(['"', ' ']));
+    let again = agent().get(&format!("{}{path}", server.url)).header("If-None-Match", &tag).call().unwrap();
+    assert_eq!(again.status().as_u16(), 304);
     // The command line encodes them too.
     let out = tmp.path().join("out");
     tessera(&["fetch", &job, "--out", out.to_str().unwrap(), "--server", &server.url]);

@@ -683,11 +683,9 @@ async fn get_image(
         )));
     }
     // A finished image never changes; a preview changes only when a tile is done.
-    let etag = if assembled {
-        format!("\"{id}-{stem}-{ext}\"")
-    } else {
-        format!("\"{id}-{stem}-{ext}-{}\"", done_tiles.len())
-    };
+    // Hashed: an image name may hold characters an entity tag may not.
+    let version = if assembled { "final".to_string() } else { done_tiles.len().to_string() };
+    let etag = etag_of(format!("{id}\n{stem}\n{ext}\n{version}").as_bytes());
     if (assembled || preview) && client_has(&headers, &etag) {
         return Ok(tagged(&headers, etag, content_type, axum::body::Body::empty()));
     }
