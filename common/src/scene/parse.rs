@@ -845,6 +845,15 @@ impl Parser {
                 )
             }
         };
+        // A BRDF's own exponent takes the material's place. A negative one would make
+        // cos^p infinite at grazing angles: refused.
+        let phong_exponent = match brdf_exponent {
+            Some(p) => p,
+            None => self.opt_f32(m, "PhongExponent", 1.0)?,
+        };
+        if phong_exponent < 0.0 {
+            return Err(self.err(m, format!("the Phong exponent must not be negative, found {phong_exponent}")));
+        }
         let degamma = m.attr("degamma") == Some("true");
         let lin = |c: Vec3| if degamma { c.powf(2.2) } else { c };
         Ok(MaterialDesc {
@@ -854,11 +863,7 @@ impl Parser {
             ambient: lin(self.opt_vec3(m, "AmbientReflectance", Vec3::ZERO)?),
             diffuse: lin(self.opt_vec3(m, "DiffuseReflectance", Vec3::ZERO)?),
             specular: lin(self.opt_vec3(m, "SpecularReflectance", Vec3::ZERO)?),
-            // A BRDF's own exponent takes the material's place.
-            phong_exponent: match brdf_exponent {
-                Some(p) => p,
-                None => self.opt_f32(m, "PhongExponent", 1.0)?,
-            },
+            phong_exponent,
             mirror: lin(mirror),
             refraction_index: self.opt_f32(m, "RefractionIndex", 1.0)?,
             absorption_index: self.opt_f32(m, "AbsorptionIndex", 0.0)?,
@@ -1118,6 +1123,13 @@ mod tests {
         has(
             &err(&body(r#"<ModifiedPhong id="1" normalized="yes"/>"#, r#"<Material id="1"/>"#)),
             &["normalized must be true or false"],
+        );
+        has(
+            &err(&body(
+                r#"<OriginalPhong id="1"><Exponent>-2</Exponent></OriginalPhong>"#,
+                r#"<Material id="1" BRDF="1"/>"#,
+            )),
+            &["t.xml:", "Material", "must not be negative"],
         );
     }
 
