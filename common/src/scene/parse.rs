@@ -346,12 +346,15 @@ impl Parser {
         let mut materials = Vec::new();
         let mut material_ids = HashMap::new();
         if let Some(mats) = root.child("Materials") {
+            // The 2017 and 2018 files (and many copies of the 2019 ones) never say `type`;
+            // a file that types any material types all it means to reflect or refract.
+            let untyped_file = !mats.children.iter().any(|m| m.name == "Material" && m.attr("type").is_some());
             for m in &mats.children {
                 if m.name != "Material" {
                     self.warn_unknown("Materials", m, &["Material"]);
                     continue;
                 }
-                let desc = self.material(m, &brdfs)?;
+                let desc = self.material(m, &brdfs, untyped_file)?;
                 material_ids.insert(desc.id.clone(), materials.len());
                 materials.push(desc);
             }
@@ -790,10 +793,13 @@ impl Parser {
         Ok(Some((brdf, exponent)))
     }
 
+    /// A material. `untyped_file`: none of the file's materials has a `type` (the 2017–2019
+    /// form, SCENES.md): there `Transparency` makes glass and `MirrorReflectance` a mirror.
     fn material(
         &mut self,
         m: &Element,
         brdfs: &HashMap<String, (Brdf, Option<f32>)>,
+        untyped_file: bool,
     ) -> Result<MaterialDesc, SceneError> {
         let known = [
             "AmbientReflectance",
@@ -819,23 +825,34 @@ impl Parser {
         let roughness = self.opt_f32(m, "Roughness", 0.0)?.max(0.0);
         let transparency = self.opt_vec3(m, "Transparency", Vec3::ZERO)?;
         let mirror = self.opt_vec3(m, "MirrorReflectance", Vec3::ZERO)?;
+        let mut absorption_coefficient = self.opt_vec3(m, "AbsorptionCoefficient", Vec3::ZERO)?;
         let kind = match m.attr("type") {
             Some("mirror") => MaterialKind::Mirror,
             Some("conductor") => MaterialKind::Conductor,
             Some("dielectric") => MaterialKind::Dielectric,
-            None | Some("") => {
+            None | Some("") if untyped_file => {
                 if transparency != Vec3::ZERO {
-                    self.unsupported(m, "Material/Transparency (the 2017-2018 glass form)");
+                    absorption_coefficient = self.absorption_of_transparency(m)?;
+                    MaterialKind::Dielectric
+                } else if mirror != Vec3::ZERO {
+                    MaterialKind::Mirror
+                } else {
+                    MaterialKind::Plain
                 }
-                if mirror != Vec3::ZERO {
-                    // 2017–2019 files meant a mirror here; until that edition rule lands
-                    // (SCENES.md), the field is ignored, and said so.
-                    let el = m.child("MirrorReflectance").unwrap_or(m);
-                    self.warn(
-                        el,
-                        "ignored: only a material with type=\"mirror\", \"conductor\" or \"dielectric\" reflects \
-                         (untyped 2017-2019 files meant a mirror; not read that way yet)",
-                    );
+            }
+            None | Some("") => {
+                for (field, fix) in [("MirrorReflectance", "type=\"mirror\""), ("Transparency", "type=\"dielectric\"")]
+                {
+                    if let Some(el) = m.child(field).filter(|el| self.has_effect(el)) {
+                        let id = self.id_attr(m);
+                        self.warn(
+                            el,
+                            format!(
+                                "ignored: material {id} has no type in a file whose other materials are typed, so it \
+                                 is plain (give it {fix} to read it)"
+                            ),
+                        );
+                    }
                 }
                 MaterialKind::Plain
             }
@@ -845,6 +862,7 @@ impl Parser {
                 )
             }
         };
+        self.warn_fields_not_read(m, kind, brdf, untyped_file);
         // A BRDF's own exponent takes the material's place. A negative one would make
         // cos^p infinite at grazing angles: refused.
         let phong_exponent = match brdf_exponent {
@@ -867,9 +885,72 @@ impl Parser {
             mirror: lin(mirror),
             refraction_index: self.opt_f32(m, "RefractionIndex", 1.0)?,
             absorption_index: self.opt_f32(m, "AbsorptionIndex", 0.0)?,
-            absorption_coefficient: self.opt_vec3(m, "AbsorptionCoefficient", Vec3::ZERO)?,
+            absorption_coefficient,
             roughness,
         })
+    }
+
+    /// The untyped glass's absorption: `Transparency` T is the share of light a unit of
+    /// the medium lets through, so the coefficient is 1 − T (the course's own restatement:
+    /// 2021's cornellbox_jaroslav_path_diffuse says Transparency 0.99 where its typed
+    /// sibling says AbsorptionCoefficient 0.01). Worked in f64 so that a restated file
+    /// gives the typed one's f32 exactly.
+    fn absorption_of_transparency(&self, m: &Element) -> Result<Vec3, SceneError> {
+        let el = self.child(m, "Transparency")?;
+        self.vec3_of(el)?;
+        let mut c = [0.0f32; 3];
+        for (k, w) in split_floats(&el.text).enumerate().take(3) {
+            let t: f64 = w.parse().map_err(|_| self.err(el, format!("expected a number, found `{w}`")))?;
+            if !(0.0..=1.0).contains(&t) {
+                return Err(self.err(el, format!("a Transparency is a share of light, from 0 to 1; found `{w}`")));
+            }
+            c[k] = (1.0 - t) as f32;
+        }
+        Ok(Vec3::from_array(c))
+    }
+
+    /// Whether a material field's value would change the image if it were read: not
+    /// zero (and, for an index of refraction, neither 0 nor 1, which files use for "none").
+    fn has_effect(&self, el: &Element) -> bool {
+        let Ok(v) = self.floats(el) else { return true };
+        match el.name.as_str() {
+            "RefractionIndex" => v.iter().any(|&x| x != 0.0 && x != 1.0),
+            _ => v.iter().any(|&x| x != 0.0),
+        }
+    }
+
+    /// A warning for each field of `m` its kind does not read and whose value matters.
+    fn warn_fields_not_read(&mut self, m: &Element, kind: MaterialKind, brdf: Brdf, untyped_file: bool) {
+        // The BRDFs with Fresnel read the conductor's indices.
+        let fresnel = matches!(brdf, Brdf::TorranceSparrow { .. });
+        let reads = |field: &str| match field {
+            "MirrorReflectance" => matches!(kind, MaterialKind::Mirror | MaterialKind::Conductor),
+            "RefractionIndex" => kind == MaterialKind::Conductor || kind == MaterialKind::Dielectric || fresnel,
+            "AbsorptionIndex" => kind == MaterialKind::Conductor || fresnel,
+            "AbsorptionCoefficient" => kind == MaterialKind::Dielectric,
+            "Transparency" => kind == MaterialKind::Dielectric && untyped_file,
+            "Roughness" => kind != MaterialKind::Plain,
+            _ => true,
+        };
+        let kind_name = match kind {
+            MaterialKind::Plain => "a plain material",
+            MaterialKind::Mirror => "a mirror",
+            MaterialKind::Conductor => "a conductor",
+            MaterialKind::Dielectric => "a dielectric",
+        };
+        // The untyped-in-a-typed-file fields have their own warning (above).
+        let own_warning =
+            |f: &str| !untyped_file && m.attr("type").is_none() && (f == "MirrorReflectance" || f == "Transparency");
+        for el in &m.children {
+            if !reads(&el.name) && !own_warning(&el.name) && self.has_effect(el) {
+                let why = match el.name.as_str() {
+                    "MirrorReflectance" if kind == MaterialKind::Dielectric => " (a dielectric reflects by Fresnel)",
+                    "AbsorptionCoefficient" if untyped_file => " (untyped glass absorbs by its Transparency)",
+                    _ => "",
+                };
+                self.warn(el, format!("ignored: {kind_name} does not read it{why}"));
+            }
+        }
     }
 
     fn material_ref(&self, o: &Element, ctx: &GeometryContext) -> Result<usize, SceneError> {
@@ -1094,6 +1175,49 @@ mod tests {
         for p in parts {
             assert!(e.contains(p), "`{e}` lacks `{p}`");
         }
+    }
+
+    #[test]
+    fn untyped_files_read_mirrors_and_glass_and_typed_files_warn() {
+        let with = |materials: &str| {
+            let text = format!(
+                "<Scene>\n{CAMERA}\n<Materials>{materials}</Materials>\n<VertexData>0 0 0  1 0 0  0 1 0</VertexData>\n\
+                 <Objects><Mesh id=\"1\"><Material>1</Material><Faces>1 2 3</Faces></Mesh></Objects>\n</Scene>"
+            );
+            parse_scene(Path::new("t.xml"), &text).unwrap()
+        };
+        let kinds = |d: &SceneDesc| d.materials.iter().map(|m| m.kind).collect::<Vec<_>>();
+        let shiny = r#"<Material id="1"><MirrorReflectance>0.5 0.5 0.5</MirrorReflectance></Material>"#;
+        let glass = r#"<Material id="2"><Transparency>0.9 1 0.75</Transparency><RefractionIndex>1.5</RefractionIndex>
+            </Material>"#;
+        let matt = r#"<Material id="3"><DiffuseReflectance>1 1 1</DiffuseReflectance>
+            <MirrorReflectance>0 0 0</MirrorReflectance></Material>"#;
+        let d = with(&format!("{shiny}{glass}{matt}"));
+        assert_eq!(kinds(&d), [MaterialKind::Mirror, MaterialKind::Dielectric, MaterialKind::Plain]);
+        assert_eq!(d.materials[1].absorption_coefficient, Vec3::new(0.1, 0.0, 0.25), "1 - Transparency, exactly");
+        assert_eq!(d.materials[1].refraction_index, 1.5);
+        assert!(d.warnings.is_empty(), "{:?}", d.warnings);
+
+        // In a typed file the same materials stay plain, each field named in a warning.
+        let typed = r#"<Material id="4" type="mirror"><MirrorReflectance>1 1 1</MirrorReflectance>
+            <AbsorptionCoefficient>0.5 0.5 0.5</AbsorptionCoefficient></Material>"#;
+        let d = with(&format!("{shiny}{glass}{typed}"));
+        assert_eq!(kinds(&d), [MaterialKind::Plain, MaterialKind::Plain, MaterialKind::Mirror]);
+        let w = |field: &str| {
+            d.warnings.iter().find(|w| w.element == field).map(|w| format!("line {}: {}", w.line, w.message)).unwrap()
+        };
+        has(&w("MirrorReflectance"), &["line 5", "material 1 has no type", "type=\"mirror\""]);
+        has(&w("Transparency"), &["material 2 has no type", "type=\"dielectric\""]);
+        has(&w("RefractionIndex"), &["a plain material does not read it"]);
+        has(&w("AbsorptionCoefficient"), &["a mirror does not read it"]);
+        assert_eq!(d.warnings.len(), 4, "{:?}", d.warnings);
+
+        let bad = r#"<Material id="1"><Transparency>1.5 1 1</Transparency></Material>"#;
+        let text = format!(
+            "<Scene>\n{CAMERA}\n<Materials>{bad}</Materials>\n<VertexData>0 0 0  1 0 0  0 1 0</VertexData>\n\
+             <Objects><Mesh id=\"1\"><Material>1</Material><Faces>1 2 3</Faces></Mesh></Objects>\n</Scene>"
+        );
+        has(&parse_scene(Path::new("t.xml"), &text).unwrap_err().to_string(), &["t.xml:5", "Transparency", "0 to 1"]);
     }
 
     #[test]
