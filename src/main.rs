@@ -9,7 +9,7 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use tessera_common::compare::{diff_ldr, diff_picture, read_png, relative_mse};
+use tessera_common::compare::{block_diff, diff_ldr, diff_picture, read_png, relative_mse};
 use tessera_common::output::finish_outputs;
 use tessera_common::scene::desc::EnvSampler;
 use tessera_common::scene::desc::{Gamma, TonemapDesc};
@@ -226,11 +226,15 @@ fn compare(image: &Path, reference: &Path, diff: Option<&Path>) -> Result<()> {
         }
         let differing = a.data.iter().zip(&b.data).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
         let max = a.data.iter().zip(&b.data).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        let blocks = block_diff(&a, &b, 8);
         println!(
-            "{}: relative MSE {:.3e}, max abs diff {max:.3e}, {differing} of {} values differ in their bits",
+            "{}: relative MSE {:.3e}, max abs diff {max:.3e}, {differing} of {} values differ in their bits; \
+             over 8x8 blocks {:.2}% mean relative difference, brightness ratio {:.4}",
             image.display(),
             relative_mse(&a, &b),
-            a.data.len()
+            a.data.len(),
+            blocks.mean_rel * 100.0,
+            blocks.ratio
         );
         return Ok(());
     }

@@ -163,3 +163,45 @@ fn camera_rays_see_through_back_faces() {
     let bright = img.pixels().filter(|p| p.0.iter().any(|&c| c >= 15)).count();
     assert!(bright * 20 > (img.width() * img.height()) as usize, "the room is hidden: {bright} bright pixels");
 }
+
+/// HW6's object lights (`LightMesh`, `LightSphere`) against the course's EXRs, which are
+/// Monte Carlo images of 4 to 100 samples: held to their noise. The metric is the mean
+/// relative difference of 8×8-block means (`compare::block_diff`); the noise floor is the
+/// same metric between two of our renders with different seeds. Ours against the
+/// course's must stay within 1.25× that floor, and the whole image's brightness within 2%.
+/// (The ellipsoid light is checked against its tessellation in `lights::tests` instead:
+/// the course's image of it is not lit by the ellipsoid it shows; SCENES.md.)
+#[test]
+fn object_lights_match_the_course_within_its_noise() {
+    use tessera_common::compare::block_diff;
+    use tessera_common::HdrImage;
+    let Some(root) = course_scenes() else { return };
+    let dir = root.join("2019/hw6/directLighting");
+    let mut failures = Vec::new();
+    let mut report = String::new();
+    for name in ["diffuse_area", "glossy_area", "glossy_area_small", "glossy_area_sphere"] {
+        let stem = format!("cornellbox_jaroslav_{name}");
+        let scene = dir.join(format!("inputs/{stem}.xml"));
+        let render = |seed: &str| {
+            let out = out_dir(&format!("object-lights-{name}-seed{seed}"));
+            tessera(&["render", scene.to_str().unwrap(), "--out", out.to_str().unwrap(), "--seed", seed]);
+            HdrImage::read_exr(&out.join(format!("{stem}.exr"))).unwrap()
+        };
+        let (ours, other) = (render("0"), render("1"));
+        let theirs = HdrImage::read_exr(&dir.join(format!("outputs/{stem}.exr"))).unwrap();
+        let (d, floor) = (block_diff(&ours, &theirs, 8), block_diff(&other, &ours, 8));
+        let line = format!(
+            "{name}: {:.2}% from the course's (brightness {:.4}), noise floor {:.2}%",
+            d.mean_rel * 100.0,
+            d.ratio,
+            floor.mean_rel * 100.0
+        );
+        report.push_str(&line);
+        report.push('\n');
+        if d.mean_rel > 1.25 * floor.mean_rel || (d.ratio - 1.0).abs() > 0.02 {
+            failures.push(line);
+        }
+    }
+    eprintln!("{report}");
+    assert!(failures.is_empty(), "beyond the noise (limit 1.25x the floor, brightness ±2%):\n{}", failures.join("\n"));
+}

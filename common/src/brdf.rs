@@ -153,6 +153,7 @@ mod tests {
             k: 2.82,
             absorption: Vec3A::ZERO,
             roughness: 0.0,
+            emission: Vec3A::ZERO,
             textures: (0, 0),
         }
     }

@@ -133,6 +133,36 @@ pub fn hdr_errors(a: &HdrImage, r: &HdrImage) -> HdrErrors {
     HdrErrors { rel_mse: rel / n, rel_mse_capped: capped / n, rmse: (sq / n).sqrt(), outliers }
 }
 
+/// How far an HDR image is from a reference once per-pixel noise is averaged out: the
+/// images cut into `block`×`block` squares, each square's mean radiance (the three
+/// channels summed) compared.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BlockDiff {
+    /// The mean over squares of |a − r| / (r + ε), with ε 1% of the reference's mean
+    /// square (so that black squares do not divide by zero).
+    pub mean_rel: f64,
+    /// The whole image's mean over the reference's: 1 when neither is brighter.
+    pub ratio: f64,
+}
+
+pub fn block_diff(a: &HdrImage, r: &HdrImage, block: u32) -> BlockDiff {
+    let block = block.max(1);
+    let (bw, bh) = (a.width.div_ceil(block), a.height.div_ceil(block));
+    let mut sums = vec![(0.0f64, 0.0f64); (bw * bh) as usize];
+    for y in 0..a.height.min(r.height) {
+        for x in 0..a.width.min(r.width) {
+            let i = (y * a.width + x) as usize * 3;
+            let s = &mut sums[((y / block) * bw + x / block) as usize];
+            s.0 += a.data[i..i + 3].iter().map(|&v| v as f64).sum::<f64>();
+            s.1 += r.data[i..i + 3].iter().map(|&v| v as f64).sum::<f64>();
+        }
+    }
+    let (total_a, total_r) = sums.iter().fold((0.0, 0.0), |(x, y), s| (x + s.0, y + s.1));
+    let eps = 0.01 * total_r / sums.len().max(1) as f64;
+    let mean_rel = sums.iter().map(|&(x, y)| (x - y).abs() / (y + eps)).sum::<f64>() / sums.len().max(1) as f64;
+    BlockDiff { mean_rel, ratio: if total_r > 0.0 { total_a / total_r } else { f64::NAN } }
+}
+
 /// Mean squared error of two 8-bit images, in (1/255)² units.
 pub fn mse_ldr(a: &LdrImage, b: &LdrImage) -> f64 {
     let sum: f64 = a.data.iter().zip(&b.data).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum();

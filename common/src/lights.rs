@@ -1,13 +1,18 @@
-//! Lights that arrive from one direction at a point: point, directional and spot lights.
-//! Each gives, for a shading point, the direction towards it, how far a shadow ray must
-//! go, and the irradiance it brings (before the cosine).
+//! Lights as the integrator samples them: point, directional and spot lights, the
+//! course's parallelogram area lights, and object lights (`LightMesh`, `LightSphere`).
+//! Each gives, for a shading point, a direction towards it, how far a shadow ray must
+//! go, and the irradiance that one sample brings (before the cosine): radiance over the
+//! sample's pdf in solid angle.
 
-use glam::Vec3A;
+use std::f32::consts::PI;
+use std::sync::Arc;
+
+use glam::{Affine3A, Mat3A, Vec3A};
 
 use crate::sampling::SampleRng;
 use crate::scene::desc::LightDesc;
 
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub enum Light {
     Point {
         position: Vec3A,
@@ -33,6 +38,126 @@ pub enum Light {
         radiance: Vec3A,
         area: f32,
     },
+    /// An emissive mesh in world space: a triangle picked by area, a point uniform on it.
+    Mesh(Arc<TriangleLight>),
+    /// An emissive sphere that stays round in the world: sampled by the cone of
+    /// directions it subtends (uniform in solid angle).
+    Sphere {
+        center: Vec3A,
+        radius: f32,
+        radiance: Vec3A,
+    },
+    /// An emissive sphere under a non-uniform scale: sampled uniformly over the unit
+    /// sphere it comes from, weighted by how the placement stretches each patch.
+    Ellipsoid(Arc<EllipsoidLight>),
+}
+
+/// The triangles of a `LightMesh`, placed in the world, with their areas' running sums.
+#[derive(Debug)]
+pub struct TriangleLight {
+    triangles: Vec<[Vec3A; 3]>,
+    /// `cdf[i]`: the area of triangles 0..=i; the last is the whole area.
+    cdf: Vec<f32>,
+    radiance: Vec3A,
+}
+
+impl TriangleLight {
+    /// `None` when the triangles have no area (nothing to emit from).
+    pub fn new(triangles: Vec<[Vec3A; 3]>, radiance: Vec3A) -> Option<TriangleLight> {
+        let mut sum = 0.0f64;
+        let cdf: Vec<f32> = triangles
+            .iter()
+            .map(|[a, b, c]| {
+                sum += 0.5 * f64::from((*b - *a).cross(*c - *a).length());
+                sum as f32
+            })
+            .collect();
+        (sum > 0.0 && sum.is_finite()).then_some(TriangleLight { triangles, cdf, radiance })
+    }
+
+    pub fn area(&self) -> f32 {
+        *self.cdf.last().expect("a light has triangles")
+    }
+
+    /// A point uniform over the mesh's area, and the geometric normal there (the side
+    /// that emits, by the winding).
+    fn sample(&self, rng: &mut SampleRng) -> (Vec3A, Vec3A) {
+        let total = self.area();
+        let pick = rng.next_f32() * total;
+        let i = self.cdf.partition_point(|&c| c <= pick).min(self.triangles.len() - 1);
+        let [a, b, c] = self.triangles[i];
+        let su = rng.next_f32().sqrt();
+        let v = rng.next_f32();
+        let p = a * (1.0 - su) + b * (su * (1.0 - v)) + c * (su * v);
+        (p, (b - a).cross(c - a).normalize_or_zero())
+    }
+}
+
+/// A `LightSphere` under a placement that does not keep it round.
+#[derive(Debug)]
+pub struct EllipsoidLight {
+    to_world: Affine3A,
+    /// The inverse transpose of the linear part: object normals to world normals.
+    normal_to_world: Mat3A,
+    /// |det| of the linear part.
+    det: f32,
+    radiance: Vec3A,
+}
+
+/// An orthonormal frame around the unit vector `n` (Duff et al. 2017).
+#[inline]
+fn frame(n: Vec3A) -> (Vec3A, Vec3A) {
+    let sign = 1f32.copysign(n.z);
+    let a = -1.0 / (sign + n.z);
+    let b = n.x * n.y * a;
+    (Vec3A::new(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x), Vec3A::new(b, sign + n.y * n.y * a, -n.y))
+}
+
+/// A point on the unit sphere, uniform in area.
+#[inline]
+fn uniform_sphere(rng: &mut SampleRng) -> Vec3A {
+    let z = 1.0 - 2.0 * rng.next_f32();
+    let r = (1.0 - z * z).max(0.0).sqrt();
+    let phi = 2.0 * PI * rng.next_f32();
+    Vec3A::new(r * phi.cos(), r * phi.sin(), z)
+}
+
+/// A shadow ray to a point on an emitter stops this far short of it (relative to the
+/// distance), so that the emitter's own surface does not shadow it.
+const SHORT_OF_EMITTER: f32 = 1.0 - 1e-4;
+
+/// One sample of an emitter's area, seen from `origin`: `pdf_area` is the density of
+/// `q` per unit area, `n` the emitting side's normal at `q`.
+#[inline]
+fn area_sample(origin: Vec3A, q: Vec3A, n: Vec3A, pdf_area: f32, radiance: Vec3A) -> Option<LightSample> {
+    let to = q - origin;
+    let d2 = to.length_squared();
+    if !(d2 > 0.0 && pdf_area > 0.0) {
+        return None;
+    }
+    let distance = d2.sqrt();
+    let wi = to / distance;
+    let cos_light = -n.dot(wi);
+    if cos_light <= 0.0 {
+        return None;
+    }
+    Some(LightSample {
+        wi,
+        distance: distance * SHORT_OF_EMITTER,
+        irradiance: radiance * (cos_light / (d2 * pdf_area)),
+    })
+}
+
+impl EllipsoidLight {
+    /// `to_world` takes the unit sphere to the ellipsoid.
+    pub fn new(to_world: Affine3A, radiance: Vec3A) -> EllipsoidLight {
+        EllipsoidLight {
+            to_world,
+            normal_to_world: to_world.matrix3.inverse().transpose(),
+            det: to_world.matrix3.determinant().abs(),
+            radiance,
+        }
+    }
 }
 
 /// What a light brings to a point.
@@ -91,11 +216,33 @@ impl Light {
         }
     }
 
+    /// An emissive sphere placed by `to_world` (the unit sphere to the world): round
+    /// when the placement scales every axis alike, an ellipsoid otherwise.
+    pub fn sphere(to_world: Affine3A, radiance: Vec3A) -> Light {
+        let m = to_world.matrix3;
+        let (x, y, z) = (m.x_axis, m.y_axis, m.z_axis);
+        let r = x.length();
+        let tol = 1e-5 * r * r;
+        let round = (y.length() - r).abs() <= 1e-5 * r
+            && (z.length() - r).abs() <= 1e-5 * r
+            && x.dot(y).abs() <= tol
+            && y.dot(z).abs() <= tol
+            && x.dot(z).abs() <= tol;
+        if round {
+            Light::Sphere { center: to_world.translation, radius: r, radiance }
+        } else {
+            Light::Ellipsoid(Arc::new(EllipsoidLight::new(to_world, radiance)))
+        }
+    }
+
     /// The light's position, for lights that have one.
     pub fn position(&self) -> Option<Vec3A> {
-        match *self {
-            Light::Point { position, .. } | Light::Spot { position, .. } => Some(position),
-            Light::Area { corner, edge1, edge2, .. } => Some(corner + (edge1 + edge2) * 0.5),
+        match self {
+            Light::Point { position, .. } | Light::Spot { position, .. } => Some(*position),
+            Light::Area { corner, edge1, edge2, .. } => Some(*corner + (*edge1 + *edge2) * 0.5),
+            Light::Sphere { center, .. } => Some(*center),
+            Light::Mesh(m) => Some(m.triangles[0][0]),
+            Light::Ellipsoid(e) => Some(e.to_world.translation),
             Light::Directional { .. } => None,
         }
     }
@@ -105,6 +252,19 @@ impl Light {
     #[inline]
     pub fn illuminate(&self, p: Vec3A, origin: Vec3A, rng: &mut SampleRng) -> Option<LightSample> {
         match *self {
+            Light::Mesh(ref m) => {
+                let (q, n) = m.sample(rng);
+                area_sample(origin, q, n, 1.0 / m.area(), m.radiance)
+            }
+            Light::Sphere { center, radius, radiance } => sphere_sample(origin, center, radius, radiance, rng),
+            Light::Ellipsoid(ref e) => {
+                let local = uniform_sphere(rng);
+                let q = e.to_world.transform_point3a(local);
+                let n = e.normal_to_world * local;
+                // dA_world = |det| · |M⁻ᵀ n| dA_object, and the object's density is 1/4π.
+                let stretch = e.det * n.length();
+                area_sample(origin, q, n.normalize_or_zero(), 1.0 / (4.0 * PI * stretch), e.radiance)
+            }
             Light::Point { position, intensity } => {
                 let to = position - origin;
                 let distance = to.length();
@@ -147,6 +307,42 @@ impl Light {
     }
 }
 
+/// A direction uniform in the cone that a sphere subtends from `origin`; from inside or on
+/// the sphere (which does not light its own inside), nothing.
+#[inline]
+fn sphere_sample(
+    origin: Vec3A,
+    center: Vec3A,
+    radius: f32,
+    radiance: Vec3A,
+    rng: &mut SampleRng,
+) -> Option<LightSample> {
+    let to_center = center - origin;
+    let d2 = to_center.length_squared();
+    let r2 = radius * radius;
+    if d2 <= r2 {
+        return None;
+    }
+    let sin2_max = r2 / d2;
+    // 1 − cos θmax without the cancellation of a small, far sphere.
+    let one_minus_cos_max = sin2_max / (1.0 + (1.0 - sin2_max).sqrt());
+    let cos_t = 1.0 - rng.next_f32() * one_minus_cos_max;
+    let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+    let phi = 2.0 * PI * rng.next_f32();
+    let axis = to_center / d2.sqrt();
+    let (u, v) = frame(axis);
+    let wi = (u * (sin_t * phi.cos()) + v * (sin_t * phi.sin()) + axis * cos_t).normalize();
+    // Where wi meets the sphere: the nearer root of |origin + t·wi − center| = r.
+    let b = wi.dot(to_center);
+    let disc = (r2 - (to_center - wi * b).length_squared()).max(0.0);
+    let distance = (b - disc.sqrt()).max(0.0);
+    Some(LightSample {
+        wi,
+        distance: distance * SHORT_OF_EMITTER,
+        irradiance: radiance * (2.0 * PI * one_minus_cos_max),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -175,5 +371,84 @@ mod tests {
         assert_eq!(s.wi, Vec3A::Y);
         assert_eq!(s.irradiance, Vec3A::ONE);
         assert!(s.distance.is_infinite());
+    }
+
+    /// The mean over `n` samples of what `light` brings to a surface at `p` facing `n_p`
+    /// (irradiance × cosine), with no occluders.
+    fn irradiance(light: &Light, p: Vec3A, n_p: Vec3A, n: u32) -> f64 {
+        let mut sum = 0.0f64;
+        for k in 0..n {
+            let mut rng = SampleRng::new(7, k, 3, 1);
+            if let Some(s) = light.illuminate(p, p, &mut rng) {
+                sum += f64::from(s.irradiance.x * s.wi.dot(n_p).max(0.0));
+            }
+        }
+        sum / f64::from(n)
+    }
+
+    /// A unit sphere cut into 2·m·(m−1)... triangles (a UV sphere), under `to_world`.
+    fn tessellated_sphere(to_world: Affine3A, m: u32) -> Vec<[Vec3A; 3]> {
+        let at = |i: u32, j: u32| {
+            let (theta, phi) = (PI * i as f32 / m as f32, 2.0 * PI * j as f32 / (2 * m) as f32);
+            to_world.transform_point3a(Vec3A::new(theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos()))
+        };
+        let mut tris = Vec::new();
+        for i in 0..m {
+            for j in 0..2 * m {
+                let (a, b, c, d) = (at(i, j), at(i + 1, j), at(i + 1, j + 1), at(i, j + 1));
+                // Wound so that the normal points out.
+                tris.push([a, b, c]);
+                tris.push([a, c, d]);
+            }
+        }
+        tris.retain(|[a, b, c]| (*b - *a).cross(*c - *a).length() > 0.0);
+        tris
+    }
+
+    #[test]
+    fn a_sphere_light_gives_its_analytic_irradiance() {
+        // Facing the centre of a sphere of radiance 1 and radius r at distance d, the
+        // irradiance is π (r/d)²; cone sampling is exact up to the estimate's noise.
+        let (r, d) = (0.5f32, 2.0f32);
+        let light = Light::sphere(
+            Affine3A::from_translation(glam::Vec3::new(0.0, 0.0, d)) * Affine3A::from_scale(glam::Vec3::splat(r)),
+            Vec3A::ONE,
+        );
+        assert!(matches!(light, Light::Sphere { .. }));
+        let e = irradiance(&light, Vec3A::ZERO, Vec3A::Z, 20_000);
+        let exact = f64::from(PI * (r / d) * (r / d));
+        assert!((e / exact - 1.0).abs() < 0.01, "{e} vs {exact}");
+        // From inside, nothing (a light does not light its own inside).
+        assert!(light
+            .illuminate(Vec3A::new(0.0, 0.0, d), Vec3A::new(0.0, 0.0, d), &mut SampleRng::new(0, 0, 0, 0))
+            .is_none());
+    }
+
+    #[test]
+    fn a_mesh_light_picks_its_triangles_by_area() {
+        // The same sphere as 1,800 triangles, sampled by area, gives the same irradiance.
+        let (r, d) = (0.5f32, 2.0f32);
+        let place =
+            Affine3A::from_translation(glam::Vec3::new(0.0, 0.0, d)) * Affine3A::from_scale(glam::Vec3::splat(r));
+        let mesh = Light::Mesh(Arc::new(TriangleLight::new(tessellated_sphere(place, 30), Vec3A::ONE).unwrap()));
+        let e = irradiance(&mesh, Vec3A::ZERO, Vec3A::Z, 200_000);
+        let exact = f64::from(PI * (r / d) * (r / d));
+        assert!((e / exact - 1.0).abs() < 0.02, "{e} vs {exact}");
+        assert!(TriangleLight::new(vec![[Vec3A::ZERO; 3]], Vec3A::ONE).is_none(), "no area, no light");
+    }
+
+    #[test]
+    fn an_ellipsoid_light_is_weighted_by_its_stretch() {
+        // Stretched 5× along x (the course's HW6 ellipsoid): the ellipsoid's own sampler
+        // and its tessellation, sampled by area, agree, from below and from the side.
+        let place = Affine3A::from_translation(glam::Vec3::new(0.0, 0.0, 1.0))
+            * Affine3A::from_scale(glam::Vec3::new(1.0, 0.2, 0.2));
+        let ellipsoid = Light::sphere(place, Vec3A::ONE);
+        assert!(matches!(ellipsoid, Light::Ellipsoid(_)));
+        let mesh = Light::Mesh(Arc::new(TriangleLight::new(tessellated_sphere(place, 40), Vec3A::ONE).unwrap()));
+        for (p, n) in [(Vec3A::ZERO, Vec3A::Z), (Vec3A::new(-1.5, 0.0, 1.0), Vec3A::X)] {
+            let (a, b) = (irradiance(&ellipsoid, p, n, 200_000), irradiance(&mesh, p, n, 200_000));
+            assert!((a / b - 1.0).abs() < 0.02, "from {p}: {a} vs {b}");
+        }
     }
 }

@@ -20,6 +20,8 @@ pub struct Material {
     pub k: f32,
     pub absorption: Vec3A,
     pub roughness: f32,
+    /// Radiance emitted from the front side: an object light's (zero for the rest).
+    pub emission: Vec3A,
     /// This material's texture maps: a range of `Textures::lists` (empty for most).
     pub textures: (u32, u32),
 }

@@ -1,6 +1,7 @@
 //! The course's Whitted integrator: ambient, Lambert and Blinn-Phong from point lights
 //! with shadow rays, and recursive mirror, conductor and dielectric bounces up to
-//! MaxRecursionDepth, with Beer–Lambert absorption inside dielectrics.
+//! MaxRecursionDepth, with Beer–Lambert absorption inside dielectrics. Area and object
+//! lights are sampled once per camera sample, and object lights are seen where rays hit them.
 
 use glam::{Vec2, Vec3A};
 
@@ -87,6 +88,11 @@ impl<'a> Whitted<'a> {
         // Fresnel split continues (as the course's references show).
         let lit = front || m.kind != MaterialKind::Dielectric;
         let mut color = if lit { m.ambient * w.ambient } else { Vec3A::ZERO };
+        // An object light, seen from its emitting side (camera and bounce rays alike; its
+        // light reaches other surfaces as a sampled light).
+        if front {
+            color += m.emission;
+        }
         if lit && (m.diffuse != Vec3A::ZERO || m.specular != Vec3A::ZERO) {
             let shadow_origin = spawn_origin(sp.p, ng, eps);
             for light in &w.lights {

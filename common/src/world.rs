@@ -9,10 +9,11 @@ use crate::camera::Camera;
 use crate::envmap::{sanitize, EnvMap};
 use crate::geometry::accel::{vertex_normals, Accel, Instance, InstanceShape, MeshGeometry};
 use crate::image::HdrImage;
-use crate::lights::Light;
+use crate::lights::{Light, TriangleLight};
 use crate::scene::desc::{DecalMode, MeshDesc, SceneDesc, TextureSource};
 use crate::scene::error::SceneError;
 use crate::texture::{TexImage, Texture, Textures};
+use std::sync::Arc;
 
 use crate::material::Material;
 
@@ -172,6 +173,7 @@ impl World {
                 k: m.absorption_index,
                 absorption: Vec3A::from(m.absorption_coefficient) / frame.scale,
                 roughness: m.roughness,
+                emission: Vec3A::ZERO,
                 textures: (0, 0),
             })
             .collect();
@@ -184,6 +186,22 @@ impl World {
             desc.instances.iter().map(|i| material_of(i.material, &i.textures)).collect();
         let sphere_materials: Vec<usize> = desc.spheres.iter().map(|s| material_of(s.material, &s.textures)).collect();
         textures.lists = textured.lists;
+        // An object light shades with a copy of its material that emits its radiance.
+        let mut emitting = |material: usize, emission: Vec3| -> usize {
+            if emission == Vec3::ZERO {
+                return material;
+            }
+            let mut m = materials[material];
+            m.emission = emission.into();
+            materials.push(m);
+            materials.len() - 1
+        };
+        let mesh_materials: Vec<usize> =
+            desc.meshes.iter().zip(mesh_materials).map(|(m, i)| emitting(i, m.emission)).collect();
+        let sphere_materials: Vec<usize> =
+            desc.spheres.iter().zip(sphere_materials).map(|(s, i)| emitting(i, s.emission)).collect();
+        let mut lights: Vec<Light> =
+            desc.lights.iter().map(|l| Light::new(&l.relocated(frame.offset(), frame.scale))).collect();
 
         // A mesh keeps its own BVH and instance when something shares it, it moves, or a
         // texture works in its own space (solid textures, bump maps).
@@ -206,6 +224,15 @@ impl World {
             )
             .collect();
         let to_origin = frame.matrix();
+        for m in desc.meshes.iter().filter(|m| m.emission != Vec3::ZERO) {
+            let xf = affine(&(to_origin * m.transform));
+            let triangles =
+                m.triangles.iter().map(|t| t.map(|i| xf.transform_point3a(m.positions[i as usize].into()))).collect();
+            match TriangleLight::new(triangles, m.emission.into()) {
+                Some(l) => lights.push(Light::Mesh(Arc::new(l))),
+                None => warnings.push(format!("light mesh {}: its faces have no area, so it lights nothing", m.id)),
+            }
+        }
         let mut meshes = Vec::new();
         let mut instances = Vec::new();
         // Meshes that no instance shares: flattened into one world-space mesh.
@@ -256,6 +283,9 @@ impl World {
                 warnings.push(format!("sphere {}: its transformation is degenerate; skipped", s.id));
                 continue;
             }
+            if s.emission != Vec3::ZERO {
+                lights.push(Light::sphere(affine(&m), s.emission.into()));
+            }
             instances.push(
                 Instance::new(InstanceShape::Sphere, Some(material as u32), affine(&m))
                     .with_motion(Vec3A::from(s.motion) * frame.scale)
@@ -283,7 +313,7 @@ impl World {
         Ok(World {
             accel,
             materials,
-            lights: desc.lights.iter().map(|l| Light::new(&l.relocated(frame.offset(), frame.scale))).collect(),
+            lights,
             env,
             textures,
             has_motion,

@@ -173,6 +173,9 @@ pub struct MeshDesc {
     pub transform: Mat4,
     /// MotionBlur: a world-space translation over the shutter time [0, 1].
     pub motion: Vec3,
+    /// A `LightMesh`'s `Radiance`, emitted from the side its faces' winding faces
+    /// (zero for a plain mesh).
+    pub emission: Vec3,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -186,6 +189,8 @@ pub struct SphereDesc {
     pub transform: Mat4,
     /// MotionBlur: a world-space translation over the shutter time [0, 1].
     pub motion: Vec3,
+    /// A `LightSphere`'s `Radiance`, emitted outwards (zero for a plain sphere).
+    pub emission: Vec3,
 }
 
 /// Another placement of a mesh: shares its geometry, with its own transform and material.

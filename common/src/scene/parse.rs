@@ -398,6 +398,7 @@ impl Parser {
         let mut instances = Vec::new();
         if let Some(objects) = root.child("Objects") {
             for o in &objects.children {
+                self.warn_unread_object_children(o);
                 match o.name.as_str() {
                     "Mesh" | "Triangle" => {
                         let mesh = self.mesh(o, &ctx)?;
@@ -406,9 +407,16 @@ impl Parser {
                     }
                     "Sphere" => spheres.push(self.sphere(o, &ctx)?),
                     "MeshInstance" => {}
-                    "LightMesh" | "LightSphere" => {
-                        let name = o.name.clone();
-                        self.unsupported(o, &name)
+                    "LightMesh" => {
+                        let mut mesh = self.mesh(o, &ctx)?;
+                        mesh.emission = self.object_radiance(o, mesh.motion)?;
+                        mesh_ids.insert(mesh.id.clone(), meshes.len());
+                        meshes.push(mesh);
+                    }
+                    "LightSphere" => {
+                        let mut sphere = self.sphere(o, &ctx)?;
+                        sphere.emission = self.object_radiance(o, sphere.motion)?;
+                        spheres.push(sphere);
                     }
                     _ => self.warn_unknown("Objects", o, KNOWN_OBJECTS),
                 }
@@ -569,7 +577,17 @@ impl Parser {
                 if let Some(g) = g {
                     self.warn(g, "ignored: a lookAt camera looks at its GazePoint");
                 }
-                self.vec3_of(p)? - position
+                let point = self.vec3_of(p)?;
+                if gaze_point_is_a_direction(point, position, up) {
+                    self.warn(
+                        p,
+                        "read as a direction: this GazePoint is a unit vector square to Up, which the point \
+                         would not be (2019 HW6 files pasted a Gaze here, and the course's images look along it)",
+                    );
+                    point
+                } else {
+                    point - position
+                }
             }
             (p, Some(g)) => {
                 if let Some(p) = p {
@@ -1007,6 +1025,7 @@ impl Parser {
                     textures,
                     transform,
                     motion,
+                    emission: Vec3::ZERO,
                 });
             }
             if el.attr("binaryFile").is_some() {
@@ -1022,6 +1041,7 @@ impl Parser {
                     textures,
                     transform,
                     motion,
+                    emission: Vec3::ZERO,
                 });
             }
             (el, self.uints(el)?)
@@ -1083,7 +1103,44 @@ impl Parser {
             textures,
             transform,
             motion,
+            emission: Vec3::ZERO,
         })
+    }
+
+    /// A warning for each child of an object that its kind does not read.
+    fn warn_unread_object_children(&mut self, o: &Element) {
+        const COMMON: [&str; 4] = ["Material", "Transformations", "MotionBlur", "Textures"];
+        let own: &[&str] = match o.name.as_str() {
+            "Mesh" => &["Faces"],
+            "Triangle" => &["Indices"],
+            "Sphere" => &["Center", "Radius"],
+            "LightMesh" => &["Faces", "Radiance"],
+            "LightSphere" => &["Center", "Radius", "Radiance"],
+            "MeshInstance" => &[],
+            _ => return,
+        };
+        let known: Vec<&str> = COMMON.iter().chain(own).copied().collect();
+        for ch in &o.children {
+            if !known.contains(&ch.name.as_str()) {
+                let parent = o.name.clone();
+                self.warn_unknown(&parent, ch, &known);
+            }
+        }
+    }
+
+    /// An object light's `Radiance`: required, finite and not negative. A moving light
+    /// is refused (its samples would have to follow the shutter time).
+    fn object_radiance(&mut self, o: &Element, motion: Vec3) -> Result<Vec3, SceneError> {
+        let el = self.child(o, "Radiance")?;
+        let radiance = self.vec3_of(el)?;
+        if radiance.min_element() < 0.0 {
+            return Err(self.err(el, "a Radiance must not be negative"));
+        }
+        if motion != Vec3::ZERO {
+            let what = format!("{} with MotionBlur (a moving light)", o.name);
+            self.unsupported(o, &what);
+        }
+        Ok(radiance)
     }
 
     fn sphere(&mut self, o: &Element, ctx: &GeometryContext) -> Result<SphereDesc, SceneError> {
@@ -1108,7 +1165,16 @@ impl Parser {
         if radius < 0.0 {
             return Err(self.err(r_el, "Radius must not be negative"));
         }
-        Ok(SphereDesc { id: self.id_attr(o), center, radius, material, textures, transform, motion })
+        Ok(SphereDesc {
+            id: self.id_attr(o),
+            center,
+            radius,
+            material,
+            textures,
+            transform,
+            motion,
+            emission: Vec3::ZERO,
+        })
     }
 
     fn instance(
@@ -1151,6 +1217,16 @@ struct GeometryContext<'a> {
     materials: &'a HashMap<String, usize>,
     transforms: &'a HashMap<String, Mat4>,
     textures: &'a TextureTable,
+}
+
+/// Whether a lookAt camera's GazePoint is a Gaze direction under the wrong name: a
+/// unit vector square to Up, from a camera whose gaze towards it as a point would not be.
+/// The 2019 HW6 Cornell boxes give their Gaze as a GazePoint this way, and the course's
+/// images of them look along it (2 pixels off otherwise, at the spheres' highlights).
+fn gaze_point_is_a_direction(point: Vec3, position: Vec3, up: Vec3) -> bool {
+    // Square to 1e-5 (files give six digits); the point's reading off by ten times that.
+    let cos_up = |d: Vec3| d.normalize_or_zero().dot(up.normalize_or_zero()).abs();
+    (point.length() - 1.0).abs() < 1e-4 && cos_up(point) < 1e-5 && cos_up(point - position) > 1e-4
 }
 
 #[cfg(test)]

@@ -252,6 +252,7 @@ mod tests {
             k: 0.0,
             absorption: Vec3A::ZERO,
             roughness: 0.0,
+            emission: Vec3A::ZERO,
             textures: (0, 1),
         }
     }
