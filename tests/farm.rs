@@ -70,8 +70,21 @@ fn farm_output_is_bit_identical_to_direct_render() {
 /// of `tessera render`.
 #[test]
 fn textured_scene_through_the_farm_is_bit_identical() {
+    farm_matches_direct("scenes/demo/textures.xml", "textures");
+}
+
+/// A path-traced scene (HW6: object lights, BRDFs, glass) comes out of the farm as it
+/// comes out of `tessera render`: each path depends only on its pixel and sample.
+#[test]
+fn path_traced_scene_through_the_farm_is_bit_identical() {
+    farm_matches_direct("scenes/demo/path_cornell.xml", "path_cornell");
+}
+
+/// `scene` (relative to the repository) rendered by two workers in 24-pixel tiles gives
+/// the images `tessera render` gives, byte for byte.
+fn farm_matches_direct(scene: &str, image: &str) {
     let tmp = tempfile::tempdir().unwrap();
-    let scene = repo().join("scenes/demo/textures.xml");
+    let scene = repo().join(scene);
     let direct = tmp.path().join("direct");
     direct_render(&scene, &direct);
     let server = Server::start(&tmp.path().join("data"), 2, &[]);
@@ -79,7 +92,7 @@ fn textured_scene_through_the_farm_is_bit_identical() {
     server.wait_state(&job, "done", Duration::from_secs(120));
     let out = tmp.path().join("farm");
     fetch(&server, &job, &out);
-    assert_same_files(&direct, &out, &["textures"]);
+    assert_same_files(&direct, &out, &[image]);
 }
 
 fn tiles_done(server: &Server, job: &str) -> u64 {

@@ -14,6 +14,7 @@ pub struct Camera {
     pub seed: u32,
     pub image_name: String,
     pub tonemap: Option<crate::scene::desc::TonemapDesc>,
+    pub renderer: crate::scene::desc::Renderer,
     origin: Vec3A,
     /// The lens: its half-extent along u and v, the gaze, and the focus distance.
     lens_u: Vec3A,
@@ -45,6 +46,7 @@ impl Camera {
             seed: d.seed,
             image_name: d.image_name.clone(),
             tonemap: d.tonemap,
+            renderer: d.renderer,
             origin,
             lens_u: u * d.aperture,
             lens_v: v * d.aperture,
@@ -108,6 +110,7 @@ mod tests {
             tonemap: None,
             aperture: 1.5,
             focus_distance: 21.0,
+            renderer: Default::default(),
         };
         let cam = Camera::new(&d);
         let (o, dir) = cam.ray(3.3, 7.1);

@@ -8,7 +8,7 @@ use glam::{Vec2, Vec3A};
 use std::f32::consts::PI;
 
 use crate::image::HdrImage;
-use crate::sampling::SampleRng;
+use crate::sampling::{basis, SampleRng};
 use crate::scene::desc::{EnvSampler, Mapping};
 
 /// Lat-long: u = (1 + atan2(dx, −dz)/π)/2, v = acos(dy)/π.
@@ -134,15 +134,6 @@ impl Distribution2D {
 #[inline]
 fn luminance(c: Vec3A) -> f32 {
     0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
-}
-
-/// An orthonormal basis around n (Duff et al. 2017).
-#[inline]
-fn basis(n: Vec3A) -> (Vec3A, Vec3A) {
-    let sign = 1.0f32.copysign(n.z);
-    let a = -1.0 / (sign + n.z);
-    let b = n.x * n.y * a;
-    (Vec3A::new(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x), Vec3A::new(b, sign + n.y * n.y * a, -n.y))
 }
 
 #[derive(Debug)]

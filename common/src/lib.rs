@@ -18,6 +18,7 @@ pub mod lights;
 pub mod logging;
 pub mod material;
 pub mod output;
+pub mod path;
 pub mod render;
 pub mod rest;
 pub mod sampling;

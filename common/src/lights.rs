@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use glam::{Affine3A, Mat3A, Vec3A};
 
-use crate::sampling::SampleRng;
+use crate::sampling::{basis, SampleRng};
 use crate::scene::desc::LightDesc;
 
 #[derive(Debug, Clone)]
@@ -97,20 +97,12 @@ impl TriangleLight {
 #[derive(Debug)]
 pub struct EllipsoidLight {
     to_world: Affine3A,
+    from_world: Affine3A,
     /// The inverse transpose of the linear part: object normals to world normals.
     normal_to_world: Mat3A,
     /// |det| of the linear part.
     det: f32,
     radiance: Vec3A,
-}
-
-/// An orthonormal frame around the unit vector `n` (Duff et al. 2017).
-#[inline]
-fn frame(n: Vec3A) -> (Vec3A, Vec3A) {
-    let sign = 1f32.copysign(n.z);
-    let a = -1.0 / (sign + n.z);
-    let b = n.x * n.y * a;
-    (Vec3A::new(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x), Vec3A::new(b, sign + n.y * n.y * a, -n.y))
 }
 
 /// A point on the unit sphere, uniform in area.
@@ -141,10 +133,12 @@ fn area_sample(origin: Vec3A, q: Vec3A, n: Vec3A, pdf_area: f32, radiance: Vec3A
     if cos_light <= 0.0 {
         return None;
     }
+    // The same as the solid-angle density d² p_A / cos: one division, as before.
     Some(LightSample {
         wi,
         distance: distance * SHORT_OF_EMITTER,
         irradiance: radiance * (cos_light / (d2 * pdf_area)),
+        pdf: d2 * pdf_area / cos_light,
     })
 }
 
@@ -153,6 +147,7 @@ impl EllipsoidLight {
     pub fn new(to_world: Affine3A, radiance: Vec3A) -> EllipsoidLight {
         EllipsoidLight {
             to_world,
+            from_world: to_world.inverse(),
             normal_to_world: to_world.matrix3.inverse().transpose(),
             det: to_world.matrix3.determinant().abs(),
             radiance,
@@ -168,6 +163,9 @@ pub struct LightSample {
     /// How far a shadow ray from the shadow origin must be clear (∞ for directional).
     pub distance: f32,
     pub irradiance: Vec3A,
+    /// The density in solid angle with which `wi` was drawn: ∞ for the lights that are
+    /// one direction (point, spot, directional), which nothing else can sample.
+    pub pdf: f32,
 }
 
 /// The spot's smooth edge: 1 inside the falloff half-angle, 0 outside the coverage
@@ -235,6 +233,42 @@ impl Light {
         }
     }
 
+    /// The density in solid angle with which `illuminate(_, origin, _)` draws the
+    /// direction to `q`, a point on this light's front with geometric normal `n` (an
+    /// object light that a bounce ray hit): what multiple importance sampling weighs the
+    /// bounce against. 0 for lights that are not geometry.
+    pub fn pdf_of_hit(&self, origin: Vec3A, q: Vec3A, n: Vec3A) -> f32 {
+        let to = q - origin;
+        let d2 = to.length_squared();
+        let cos_light = -n.dot(to) / d2.sqrt();
+        if !(cos_light > 0.0 && d2 > 0.0) {
+            return 0.0;
+        }
+        match self {
+            Light::Mesh(m) => d2 / (cos_light * m.area()),
+            Light::Sphere { center, radius, .. } => {
+                let c2 = (*center - origin).length_squared();
+                let sin2_max = radius * radius / c2;
+                if sin2_max >= 1.0 {
+                    return 0.0;
+                }
+                1.0 / (2.0 * PI * sin2_max / (1.0 + (1.0 - sin2_max).sqrt()))
+            }
+            Light::Ellipsoid(e) => {
+                let local = e.from_world.transform_point3a(q).normalize_or_zero();
+                let stretch = e.det * (e.normal_to_world * local).length();
+                d2 / (cos_light * 4.0 * PI * stretch)
+            }
+            _ => 0.0,
+        }
+    }
+
+    /// Whether the light is also geometry (a `LightMesh` or `LightSphere`): rays can hit
+    /// it, so bounce rays and light samples both reach it.
+    pub fn is_object(&self) -> bool {
+        matches!(self, Light::Mesh(_) | Light::Sphere { .. } | Light::Ellipsoid(_))
+    }
+
     /// The light's position, for lights that have one.
     pub fn position(&self) -> Option<Vec3A> {
         match self {
@@ -272,10 +306,11 @@ impl Light {
                     wi: to / distance,
                     distance,
                     irradiance: intensity / (position - p).length_squared(),
+                    pdf: f32::INFINITY,
                 })
             }
             Light::Directional { to_light, radiance } => {
-                Some(LightSample { wi: to_light, distance: f32::INFINITY, irradiance: radiance })
+                Some(LightSample { wi: to_light, distance: f32::INFINITY, irradiance: radiance, pdf: f32::INFINITY })
             }
             Light::Area { corner, edge1, edge2, normal, radiance, area } => {
                 let q = corner + edge1 * rng.next_f32() + edge2 * rng.next_f32();
@@ -288,7 +323,12 @@ impl Light {
                 // Radiance × area × cos at the light / d²: one sample of the light's area.
                 let cos_light = normal.dot(wi).abs();
                 let d2 = (q - p).length_squared();
-                Some(LightSample { wi, distance, irradiance: radiance * (area * cos_light / d2) })
+                Some(LightSample {
+                    wi,
+                    distance,
+                    irradiance: radiance * (area * cos_light / d2),
+                    pdf: d2 / (area * cos_light),
+                })
             }
             Light::Spot { position, axis, intensity, cos_coverage, cos_falloff } => {
                 let to = position - origin;
@@ -301,7 +341,12 @@ impl Light {
                 if f == 0.0 {
                     return None;
                 }
-                Some(LightSample { wi, distance, irradiance: intensity * f / (position - p).length_squared() })
+                Some(LightSample {
+                    wi,
+                    distance,
+                    irradiance: intensity * f / (position - p).length_squared(),
+                    pdf: f32::INFINITY,
+                })
             }
         }
     }
@@ -330,7 +375,7 @@ fn sphere_sample(
     let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
     let phi = 2.0 * PI * rng.next_f32();
     let axis = to_center / d2.sqrt();
-    let (u, v) = frame(axis);
+    let (u, v) = basis(axis);
     let wi = (u * (sin_t * phi.cos()) + v * (sin_t * phi.sin()) + axis * cos_t).normalize();
     // Where wi meets the sphere: the nearer root of |origin + t·wi − center| = r.
     let b = wi.dot(to_center);
@@ -340,6 +385,7 @@ fn sphere_sample(
         wi,
         distance: distance * SHORT_OF_EMITTER,
         irradiance: radiance * (2.0 * PI * one_minus_cos_max),
+        pdf: 1.0 / (2.0 * PI * one_minus_cos_max),
     })
 }
 

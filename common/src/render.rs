@@ -9,7 +9,9 @@ use serde::{Deserialize, Serialize};
 use std::ops::Range;
 
 use crate::image::HdrImage;
+use crate::path::PathTracer;
 use crate::sampling::{pixel_offset, SampleRng};
+use crate::scene::desc::Renderer;
 use crate::whitted::Whitted;
 use crate::world::World;
 
@@ -69,7 +71,17 @@ pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples
         } else {
             cam.ray(x as f32 + dx, y as f32 + dy)
         };
-        let c = tracer.trace(o, d, 0, None, &mut rng);
+        let c = match cam.renderer {
+            Renderer::Whitted => tracer.trace(o, d, 0, None, &mut rng),
+            Renderer::Path(params) => {
+                let mut path = PathTracer::new(tracer.world, params);
+                path.time = tracer.time;
+                path.screen = tracer.screen;
+                let c = path.trace(o, d, &mut rng);
+                tracer.rays += path.rays;
+                c
+            }
+        };
         sum[0] += c.x as f64;
         sum[1] += c.y as f64;
         sum[2] += c.z as f64;

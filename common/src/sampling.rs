@@ -2,6 +2,8 @@
 //! sample index, dimension), so a sample renders the same wherever and whenever it is
 //! rendered — on any tile, thread count, worker or retry.
 
+use glam::Vec3A;
+
 /// A counter-based generator for one pixel sample.
 #[derive(Clone, Copy, Debug)]
 pub struct SampleRng {
@@ -52,6 +54,34 @@ pub fn pixel_offset(pixel_hash: u64, index: u32, count: u32) -> (f32, f32) {
     let x = (s1 + a1 * i).fract() as f32;
     let y = (s2 + a2 * i).fract() as f32;
     (x.min(0.999_999_94), y.min(0.999_999_94))
+}
+
+/// An orthonormal basis around the unit vector n (Duff et al. 2017).
+#[inline]
+pub fn basis(n: Vec3A) -> (Vec3A, Vec3A) {
+    let sign = 1.0f32.copysign(n.z);
+    let a = -1.0 / (sign + n.z);
+    let b = n.x * n.y * a;
+    (Vec3A::new(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x), Vec3A::new(b, sign + n.y * n.y * a, -n.y))
+}
+
+/// A direction about the unit vector `n`, distributed by the cosine (density cos θ / π),
+/// from two uniform numbers.
+#[inline]
+pub fn cosine_about(n: Vec3A, u1: f32, u2: f32) -> Vec3A {
+    let (t, b) = basis(n);
+    let r = u1.sqrt();
+    let phi = 2.0 * std::f32::consts::PI * u2;
+    t * (r * phi.cos()) + b * (r * phi.sin()) + n * (1.0 - u1).max(0.0).sqrt()
+}
+
+/// A direction uniform over the hemisphere about `n` (density 1 / 2π).
+#[inline]
+pub fn uniform_about(n: Vec3A, u1: f32, u2: f32) -> Vec3A {
+    let (t, b) = basis(n);
+    let r = (1.0 - u1 * u1).max(0.0).sqrt();
+    let phi = 2.0 * std::f32::consts::PI * u2;
+    t * (r * phi.cos()) + b * (r * phi.sin()) + n * u1
 }
 
 #[cfg(test)]

@@ -26,7 +26,7 @@ pub struct Whitted<'a> {
 /// `roughness` in the plane perpendicular to it. No change (and no random numbers
 /// drawn) for a perfect mirror.
 #[inline]
-fn glossy(r: Vec3A, roughness: f32, rng: &mut SampleRng) -> Vec3A {
+pub(crate) fn glossy(r: Vec3A, roughness: f32, rng: &mut SampleRng) -> Vec3A {
     if roughness <= 0.0 {
         return r;
     }
@@ -163,7 +163,7 @@ impl<'a> Whitted<'a> {
 
 /// Beer–Lambert attenuation over a path of length `t` inside a dielectric.
 #[inline]
-fn absorb(color: Vec3A, absorption: Option<Vec3A>, t: f32) -> Vec3A {
+pub(crate) fn absorb(color: Vec3A, absorption: Option<Vec3A>, t: f32) -> Vec3A {
     match absorption {
         Some(c) if c != Vec3A::ZERO => color * (-c * t).exp(),
         _ => color,

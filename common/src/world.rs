@@ -23,6 +23,10 @@ pub struct World {
     pub accel: Accel,
     pub materials: Vec<Material>,
     pub lights: Vec<Light>,
+    /// Per material, the index in `lights` of the object light that emits with it
+    /// (`NO_LIGHT` for the rest): what a bounce ray that hits an emitter weighs itself
+    /// against.
+    pub light_of_material: Vec<u32>,
     /// The environment light: escaping rays' radiance, and a light sampled per shading point.
     pub env: Option<EnvMap>,
     pub textures: Textures,
@@ -56,6 +60,9 @@ pub struct WorldFrame {
     /// World units per file unit: a power of two, at least 1.
     pub scale: f32,
 }
+
+/// `World::light_of_material` for a material that no light emits with.
+pub const NO_LIGHT: u32 = u32::MAX;
 
 /// The extent, in world units, below which the world is scaled up.
 pub const MIN_EXTENT: f32 = 1024.0;
@@ -224,12 +231,16 @@ impl World {
             )
             .collect();
         let to_origin = frame.matrix();
-        for m in desc.meshes.iter().filter(|m| m.emission != Vec3::ZERO) {
+        let mut light_of_material = vec![NO_LIGHT; materials.len()];
+        for (m, &material) in desc.meshes.iter().zip(&mesh_materials).filter(|(m, _)| m.emission != Vec3::ZERO) {
             let xf = affine(&(to_origin * m.transform));
             let triangles =
                 m.triangles.iter().map(|t| t.map(|i| xf.transform_point3a(m.positions[i as usize].into()))).collect();
             match TriangleLight::new(triangles, m.emission.into()) {
-                Some(l) => lights.push(Light::Mesh(Arc::new(l))),
+                Some(l) => {
+                    light_of_material[material] = lights.len() as u32;
+                    lights.push(Light::Mesh(Arc::new(l)));
+                }
                 None => warnings.push(format!("light mesh {}: its faces have no area, so it lights nothing", m.id)),
             }
         }
@@ -284,6 +295,7 @@ impl World {
                 continue;
             }
             if s.emission != Vec3::ZERO {
+                light_of_material[material] = lights.len() as u32;
                 lights.push(Light::sphere(affine(&m), s.emission.into()));
             }
             instances.push(
@@ -314,6 +326,7 @@ impl World {
             accel,
             materials,
             lights,
+            light_of_material,
             env,
             textures,
             has_motion,

@@ -56,6 +56,32 @@ pub struct CameraDesc {
     /// distance of the plane in focus.
     pub aperture: f32,
     pub focus_distance: f32,
+    /// How its pixels are computed: `Camera/Renderer` (or 2018's `Scene/Integrator`).
+    pub renderer: Renderer,
+}
+
+/// A camera's integrator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Renderer {
+    /// The course's recursive ray tracer (HW1–HW5): direct light from the lights, and
+    /// mirror, conductor and dielectric bounces.
+    #[default]
+    Whitted,
+    /// `PathTracing` with its `RendererParams` flags.
+    Path(PathParams),
+}
+
+/// `RendererParams`: what each flag turns on (`path.rs` says how).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct PathParams {
+    /// `NextEventEstimation`: lights sampled at every diffuse or glossy bounce, with
+    /// multiple importance sampling against the bounce where both can reach a light.
+    pub next_event: bool,
+    /// `ImportanceSampling`: bounces drawn by the cosine instead of uniformly.
+    pub importance: bool,
+    /// `RussianRoulette`: paths ended at random by their throughput, the survivors
+    /// weighted up, instead of always running to MaxRecursionDepth.
+    pub russian_roulette: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]

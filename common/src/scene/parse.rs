@@ -219,9 +219,11 @@ impl Parser {
             Some(el) => self.bool_text(el)?,
             None => false,
         };
-        if let Some(el) = root.child("Integrator") {
-            self.unsupported(el, "Integrator");
-        }
+        // 2018's form: one integrator for every camera (a camera's own Renderer wins).
+        let scene_renderer = match root.child("Integrator") {
+            Some(el) => self.renderer(el, root.child("IntegratorParams"))?,
+            None => Renderer::Whitted,
+        };
         // Images are shared by texture maps and the environment light.
         let mut images: HashMap<String, String> = HashMap::new();
         for tex in root.children_named("Textures") {
@@ -265,14 +267,14 @@ impl Parser {
         if let Some(cams) = root.child("Cameras") {
             for c in &cams.children {
                 if c.name == "Camera" {
-                    cameras.push(self.camera(c, &transforms)?);
+                    cameras.push(self.camera(c, &transforms, scene_renderer)?);
                 } else {
                     self.warn_unknown("Cameras", c, &["Camera"]);
                 }
             }
         }
         for c in root.children_named("Camera") {
-            cameras.push(self.camera(c, &transforms)?);
+            cameras.push(self.camera(c, &transforms, scene_renderer)?);
         }
         if cameras.is_empty() {
             return Err(self.err(root, "the scene has no camera (expected <Cameras><Camera>)"));
@@ -502,7 +504,12 @@ impl Parser {
         Ok(m)
     }
 
-    fn camera(&mut self, c: &Element, transforms: &HashMap<String, Mat4>) -> Result<CameraDesc, SceneError> {
+    fn camera(
+        &mut self,
+        c: &Element,
+        transforms: &HashMap<String, Mat4>,
+        scene_renderer: Renderer,
+    ) -> Result<CameraDesc, SceneError> {
         let known = [
             "Position",
             "Gaze",
@@ -528,9 +535,15 @@ impl Parser {
                 self.warn_unknown("Camera", ch, &known);
             }
         }
-        if let Some(el) = c.child("Renderer") {
-            self.unsupported(el, "Camera/Renderer");
-        }
+        let renderer = match c.child("Renderer") {
+            Some(el) => self.renderer(el, c.child("RendererParams"))?,
+            None => {
+                if let Some(p) = c.child("RendererParams") {
+                    self.warn(p, "ignored: RendererParams without a Renderer");
+                }
+                scene_renderer
+            }
+        };
         let aperture = self.opt_f32(c, "ApertureSize", 0.0)?.max(0.0);
         let focus_distance = self.opt_f32(c, "FocusDistance", 1.0)?;
         if aperture > 0.0 && focus_distance <= 0.0 {
@@ -681,7 +694,42 @@ impl Parser {
             tonemap,
             aperture,
             focus_distance,
+            renderer,
         })
+    }
+
+    /// `Renderer` (or `Integrator`) and its flags. Photon mapping is refused by name; an
+    /// unknown flag is a warning.
+    fn renderer(&mut self, el: &Element, params: Option<&Element>) -> Result<Renderer, SceneError> {
+        match el.text.trim() {
+            "PathTracing" => {}
+            "RayTracing" | "" => return Ok(Renderer::Whitted),
+            "ProgressivePhotonMapping" => {
+                self.unsupported(el, "Renderer ProgressivePhotonMapping");
+                return Ok(Renderer::Whitted);
+            }
+            other => {
+                return Err(self.err(el, format!("unknown renderer `{other}` (expected PathTracing)")));
+            }
+        }
+        let mut p = PathParams::default();
+        if let Some(params) = params {
+            for flag in params.text.split_whitespace() {
+                match flag {
+                    "NextEventEstimation" => p.next_event = true,
+                    "ImportanceSampling" => p.importance = true,
+                    "RussianRoulette" => p.russian_roulette = true,
+                    other => self.warn(
+                        params,
+                        format!(
+                            "flag `{other}` ignored (path tracing reads NextEventEstimation, ImportanceSampling, \
+                             RussianRoulette)"
+                        ),
+                    ),
+                }
+            }
+        }
+        Ok(Renderer::Path(p))
     }
 
     /// Both forms: square (Position = centre, Normal, Size, Radiance) and parallelogram
@@ -1297,6 +1345,32 @@ mod tests {
     }
 
     #[test]
+    fn renderers_are_read_in_both_editions_forms() {
+        let camera_form = scene("").replace(
+            "<ImageName>",
+            "<Renderer>PathTracing</Renderer><RendererParams>NextEventEstimation RussianRoulette Bogus\
+             </RendererParams><ImageName>",
+        );
+        let d = parse_scene(Path::new("t.xml"), &camera_form).unwrap();
+        let p = PathParams { next_event: true, importance: false, russian_roulette: true };
+        assert_eq!(d.cameras[0].renderer, Renderer::Path(p));
+        assert!(d.warnings.iter().any(|w| w.message.contains("`Bogus` ignored")), "{:?}", d.warnings);
+        // 2018: one Scene/Integrator for every camera.
+        let scene_form = scene("").replace(
+            "<Scene>",
+            "<Scene><Integrator>PathTracing</Integrator><IntegratorParams>ImportanceSampling</IntegratorParams>",
+        );
+        let d = parse_scene(Path::new("t.xml"), &scene_form).unwrap();
+        let p = PathParams { importance: true, ..Default::default() };
+        assert_eq!(d.cameras[0].renderer, Renderer::Path(p));
+        assert_eq!(parse_scene(Path::new("t.xml"), &scene("")).unwrap().cameras[0].renderer, Renderer::Whitted);
+        // Photon mapping is not rendered: refused by name when built.
+        let ppm = scene("").replace("<ImageName>", "<Renderer>ProgressivePhotonMapping</Renderer><ImageName>");
+        let e = crate::World::build(&parse_scene(Path::new("t.xml"), &ppm).unwrap()).unwrap_err().to_string();
+        has(&e, &["ProgressivePhotonMapping"]);
+    }
+
+    #[test]
     fn brdfs_are_linked_with_their_exponents_and_flags() {
         let body = |brdfs: &str, mat: &str| {
             format!(
@@ -1461,12 +1535,13 @@ mod tests {
     fn unknown_elements_warn_once_and_unsupported_features_fail_the_build() {
         let d = parse_scene(
             Path::new("t.xml"),
-            &scene("<Fog>1</Fog><Fog>2</Fog><Objects><LightSphere id=\"1\"/></Objects>"),
+            &scene("<Fog>1</Fog><Fog>2</Fog>")
+                .replace("<ImageName>", "<Renderer>ProgressivePhotonMapping</Renderer><ImageName>"),
         )
         .unwrap();
         assert_eq!(d.warnings.iter().filter(|w| w.message.contains("Fog")).count(), 1);
         let e = crate::World::build(&d).unwrap_err().to_string();
-        has(&e, &["unsupported feature", "LightSphere", "line"]);
+        has(&e, &["unsupported feature", "ProgressivePhotonMapping", "line"]);
     }
 
     #[test]

@@ -1,0 +1,336 @@
+//! The path tracer (HW6's `Renderer PathTracing`): one path per camera sample, its
+//! throughput carried through diffuse, glossy and specular bounces up to
+//! MaxRecursionDepth. What each `RendererParams` flag turns on:
+//!
+//! - `NextEventEstimation`: at every bounce off a BRDF, each object light and the
+//!   environment is sampled, and weighed against the bounce ray by multiple importance
+//!   sampling (the power heuristic) where both can reach the same light. Without it,
+//!   object lights and the environment light only what bounce rays happen to hit.
+//!   Point, spot, directional and parallelogram lights are sampled either way: no ray
+//!   can hit them.
+//! - `ImportanceSampling`: bounces are drawn by the cosine (density cos θ / π) instead
+//!   of uniformly over the hemisphere (1 / 2π).
+//! - `RussianRoulette`: after the first bounce, a path goes on with the probability of
+//!   its largest throughput channel (at most 1) and is weighted up by its inverse.
+//!   MaxRecursionDepth still ends every path, so all flag sets converge to one image.
+//!
+//! A surface's BRDF is the course's (`brdf::reflected`, f · cos θi in its units), so a
+//! path-traced scene lit only by point lights is the Whitted image plus indirect light.
+//! Mirrors, conductors and dielectrics continue the path along their reflection (and a
+//! dielectric along its refraction, picked by Fresnel); a material with both a plain
+//! part and a mirror continues along one of them, picked by their weights.
+
+use glam::{Vec2, Vec3A};
+use std::f32::consts::PI;
+
+use crate::brdf::{fresnel_conductor, fresnel_dielectric, reflect, reflected};
+use crate::geometry::offset::spawn_origin;
+use crate::sampling::{cosine_about, uniform_about, SampleRng};
+use crate::scene::desc::{MaterialKind, PathParams};
+use crate::whitted::{absorb, glossy};
+use crate::world::{World, NO_LIGHT};
+
+/// Traces paths through one world and counts their rays.
+pub struct PathTracer<'a> {
+    pub world: &'a World,
+    pub params: PathParams,
+    pub rays: u64,
+    /// The camera sample's shutter time in [0, 1].
+    pub time: f32,
+    /// The pixel's position on the image, for a background texture (as in Whitted).
+    pub screen: Vec2,
+}
+
+/// The power heuristic's weight of a sample drawn with density `a` against another
+/// strategy's `b`.
+#[inline]
+fn power(a: f32, b: f32) -> f32 {
+    if a.is_infinite() {
+        return 1.0;
+    }
+    let (a2, b2) = (a * a, b * b);
+    if a2 + b2 > 0.0 {
+        a2 / (a2 + b2)
+    } else {
+        0.0
+    }
+}
+
+/// Where the last bounce off a BRDF left from: what a light the next ray hits weighs
+/// that ray against.
+#[derive(Clone, Copy)]
+struct Bounce {
+    origin: Vec3A,
+    ng: Vec3A,
+    /// The bounce direction's density; ∞ after a specular bounce (or the camera), which
+    /// no light sample could have drawn.
+    pdf: f32,
+}
+
+impl<'a> PathTracer<'a> {
+    pub fn new(world: &'a World, params: PathParams) -> Self {
+        PathTracer { world, params, rays: 0, time: 0.0, screen: Vec2::ZERO }
+    }
+
+    /// The density with which a bounce off `ns` draws `wi`.
+    #[inline]
+    fn bounce_pdf(&self, ns: Vec3A, wi: Vec3A) -> f32 {
+        let cos = ns.dot(wi);
+        if cos <= 0.0 {
+            0.0
+        } else if self.params.importance {
+            cos / PI
+        } else {
+            1.0 / (2.0 * PI)
+        }
+    }
+
+    /// Radiance along o + t·d from the camera.
+    pub fn trace(&mut self, mut o: Vec3A, mut d: Vec3A, rng: &mut SampleRng) -> Vec3A {
+        let w = self.world;
+        let nee = self.params.next_event;
+        let mut radiance = Vec3A::ZERO;
+        let mut beta = Vec3A::ONE;
+        let mut last = Bounce { origin: o, ng: Vec3A::Z, pdf: f32::INFINITY };
+        // The dielectric the path is inside, by its absorption coefficient.
+        let mut inside: Option<Vec3A> = None;
+        for depth in 0.. {
+            self.rays += 1;
+            let hit = if depth == 0 {
+                w.accel.camera_hit(o, d, self.time)
+            } else {
+                w.accel.closest_at(o, d, f32::INFINITY, self.time)
+            };
+            let Some(hit) = hit else {
+                let escaped = match &w.env {
+                    Some(env) => {
+                        // Weighed against the environment's own sample at the last bounce.
+                        let weight =
+                            if nee && last.pdf.is_finite() { power(last.pdf, env.pdf(last.ng, d)) } else { 1.0 };
+                        env.radiance(d) * weight
+                    }
+                    None if depth == 0 => w.textures.background(self.screen).unwrap_or(w.background),
+                    None => w.background,
+                };
+                radiance += beta * escaped;
+                break;
+            };
+            beta = absorb(beta, inside, hit.t);
+            let sp = w.accel.surface(&hit);
+            let mut m = &w.materials[sp.material as usize];
+            let mut ns = sp.ns;
+            let textured;
+            if m.is_textured() {
+                let list = &w.textures.lists[m.textures.0 as usize..m.textures.1 as usize];
+                textured = w.textures.apply(list, m, &w.accel.texture_point(&hit, &sp));
+                if let Some(r) = textured.radiance {
+                    radiance += beta * r;
+                    break;
+                }
+                m = &textured.material;
+                ns = textured.ns;
+            }
+            let front = d.dot(sp.ng) < 0.0;
+            let (ng, ns) = if front { (sp.ng, ns) } else { (-sp.ng, -ns) };
+            let wo = -d;
+
+            if front && m.emission != Vec3A::ZERO {
+                let light = w.light_of_material[sp.material as usize];
+                let weight = if nee && last.pdf.is_finite() && light != NO_LIGHT {
+                    power(last.pdf, w.lights[light as usize].pdf_of_hit(last.origin, sp.p, sp.ng))
+                } else {
+                    1.0
+                };
+                radiance += beta * m.emission * weight;
+            }
+            if depth >= w.max_depth {
+                break;
+            }
+
+            // Inside a dielectric its own surface is not lit (as in Whitted).
+            let lit = front || m.kind != MaterialKind::Dielectric;
+            let has_brdf = lit && (m.diffuse != Vec3A::ZERO || m.specular != Vec3A::ZERO);
+            let up = spawn_origin(sp.p, ng, w.shadow_epsilon);
+            if has_brdf {
+                radiance += beta * self.direct(m, up, sp.p, ng, ns, wo, rng);
+            }
+
+            // The specular part's weight, against the BRDF's (their largest channels).
+            let specular = match m.kind {
+                MaterialKind::Plain => 0.0,
+                MaterialKind::Mirror | MaterialKind::Conductor => m.mirror.max_element(),
+                MaterialKind::Dielectric => 1.0,
+            };
+            let plain = if has_brdf { (m.diffuse + m.specular).max_element() } else { 0.0 };
+            if specular + plain <= 0.0 {
+                break;
+            }
+            let p_specular = specular / (specular + plain);
+            if rng.next_f32() < p_specular {
+                let cos_i = wo.dot(ns).clamp(0.0, 1.0);
+                let (weight, dir, origin) = match m.kind {
+                    MaterialKind::Dielectric => {
+                        let (n1, n2) = if front { (1.0, m.eta) } else { (m.eta, 1.0) };
+                        let r = glossy(reflect(d, ns).normalize(), m.roughness, rng);
+                        match fresnel_dielectric(cos_i, n1, n2) {
+                            Some((fr, cos_t)) if rng.next_f32() >= fr => {
+                                let ratio = n1 / n2;
+                                let t =
+                                    glossy((d * ratio + ns * (ratio * cos_i - cos_t)).normalize(), m.roughness, rng);
+                                inside = if front { Some(m.absorption) } else { None };
+                                (Vec3A::ONE, t, spawn_origin(sp.p, -ng, w.shadow_epsilon))
+                            }
+                            _ => (Vec3A::ONE, r, up),
+                        }
+                    }
+                    kind => {
+                        let r = glossy(reflect(d, ns).normalize(), m.roughness, rng);
+                        let f =
+                            if kind == MaterialKind::Conductor { fresnel_conductor(cos_i, m.eta, m.k) } else { 1.0 };
+                        (m.mirror * f, r, up)
+                    }
+                };
+                beta *= weight / p_specular;
+                last = Bounce { origin, ng, pdf: f32::INFINITY };
+                o = origin;
+                d = dir;
+            } else {
+                let (u1, u2) = (rng.next_f32(), rng.next_f32());
+                let wi = if self.params.importance { cosine_about(ns, u1, u2) } else { uniform_about(ns, u1, u2) };
+                let pdf = self.bounce_pdf(ns, wi);
+                if wi.dot(ng) <= 0.0 || pdf <= 0.0 {
+                    break;
+                }
+                beta *= reflected(m, ns, wi, wo) / (pdf * (1.0 - p_specular));
+                last = Bounce { origin: up, ng, pdf };
+                o = up;
+                d = wi;
+            }
+            if beta == Vec3A::ZERO {
+                break;
+            }
+            if self.params.russian_roulette && depth >= 1 {
+                let survive = beta.max_element().min(1.0);
+                if rng.next_f32() >= survive {
+                    break;
+                }
+                beta /= survive;
+            }
+        }
+        radiance
+    }
+
+    /// Light arriving straight from the lights at a point with a BRDF: every light
+    /// sampled once, object lights and the environment only with next-event estimation.
+    #[allow(clippy::too_many_arguments)]
+    fn direct(
+        &mut self,
+        m: &crate::material::Material,
+        origin: Vec3A,
+        p: Vec3A,
+        ng: Vec3A,
+        ns: Vec3A,
+        wo: Vec3A,
+        rng: &mut SampleRng,
+    ) -> Vec3A {
+        let w = self.world;
+        let mut sum = Vec3A::ZERO;
+        for light in &w.lights {
+            let emitter = light.is_object();
+            if emitter && !self.params.next_event {
+                continue;
+            }
+            let Some(ls) = light.illuminate(p, origin, rng) else { continue };
+            if ls.wi.dot(ng) <= 0.0 {
+                continue;
+            }
+            self.rays += 1;
+            if w.accel.occluded_at(origin, ls.wi, ls.distance, self.time) {
+                continue;
+            }
+            let weight = if emitter { power(ls.pdf, self.bounce_pdf(ns, ls.wi)) } else { 1.0 };
+            sum += reflected(m, ns, ls.wi, wo) * ls.irradiance * weight;
+        }
+        if let (Some(env), true) = (&w.env, self.params.next_event) {
+            if let Some((wi, value)) = env.sample(ng, rng) {
+                self.rays += 1;
+                if !w.accel.occluded_at(origin, wi, f32::INFINITY, self.time) {
+                    let weight = power(env.pdf(ng, wi), self.bounce_pdf(ns, wi));
+                    sum += reflected(m, ns, wi, wo) * value * weight;
+                }
+            }
+        }
+        sum
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::render::{render_rect, Rect};
+    use crate::scene::parse_scene;
+    use crate::World;
+    use std::path::Path;
+
+    /// A sphere filling the view of a camera inside a uniform white background (which
+    /// every escaping path sees), with `material` and `params`.
+    fn furnace(brdf: &str, material: &str, params: &str) -> f64 {
+        let text = format!(
+            r#"<Scene><MaxRecursionDepth>40</MaxRecursionDepth><BackgroundColor>1 1 1</BackgroundColor>
+            <Cameras><Camera id="1"><Position>0 0 3</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>
+            <NearPlane>-0.05 0.05 -0.05 0.05</NearPlane><NearDistance>1</NearDistance>
+            <ImageResolution>8 8</ImageResolution><NumSamples>1024</NumSamples><ImageName>f.exr</ImageName>
+            <Renderer>PathTracing</Renderer><RendererParams>{params}</RendererParams></Camera></Cameras>
+            <BRDFs>{brdf}</BRDFs><Materials>{material}</Materials>
+            <VertexData>0 0 0</VertexData>
+            <Objects><Sphere id="1"><Material>1</Material><Center>1</Center><Radius>1</Radius></Sphere></Objects>
+            </Scene>"#
+        );
+        let desc = parse_scene(Path::new("furnace.xml"), &text).unwrap();
+        assert!(desc.warnings.is_empty(), "{:?}", desc.warnings);
+        let world = World::build(&desc).unwrap();
+        let (sums, _) = render_rect(&world, 0, Rect::full(8, 8), 0..1024);
+        sums.iter().map(|&v| f64::from(v)).sum::<f64>() / (sums.len() as f64 * 1024.0)
+    }
+
+    const ALL_FLAGS: [&str; 4] = [
+        "",
+        "ImportanceSampling",
+        "NextEventEstimation RussianRoulette",
+        "NextEventEstimation ImportanceSampling RussianRoulette",
+    ];
+
+    #[test]
+    fn a_white_lambertian_sphere_disappears_in_a_white_furnace() {
+        // The normalised BRDFs with no specular part are Lambert's kd/π: a white one
+        // scatters all it receives, so the sphere returns the background's 1 (within the
+        // noise of 1,024 samples), under every flag set.
+        for brdf in [
+            r#"<ModifiedPhong id="1" normalized="true"><Exponent>20</Exponent></ModifiedPhong>"#,
+            r#"<ModifiedBlinnPhong id="1" normalized="true"><Exponent>20</Exponent></ModifiedBlinnPhong>"#,
+        ] {
+            let white = r#"<Material id="1" BRDF="1"><DiffuseReflectance>1 1 1</DiffuseReflectance></Material>"#;
+            for flags in ALL_FLAGS {
+                let v = furnace(brdf, white, flags);
+                assert!((v - 1.0).abs() < 0.01, "{brdf} with `{flags}`: {v}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_grey_sphere_in_the_furnace_returns_its_albedo() {
+        // Albedo a: the sphere is convex, so each path leaves after one bounce and the
+        // pixel is a (the background times the albedo), whatever the flags.
+        let brdf = r#"<ModifiedPhong id="1" normalized="true"><Exponent>20</Exponent></ModifiedPhong>"#;
+        let grey = r#"<Material id="1" BRDF="1"><DiffuseReflectance>0.5 0.5 0.5</DiffuseReflectance></Material>"#;
+        for flags in ALL_FLAGS {
+            let v = furnace(brdf, grey, flags);
+            assert!((v - 0.5).abs() < 0.01, "`{flags}`: {v}");
+        }
+        // Half diffuse, half a normalised Phong lobe: energy is kept within the 5% that
+        // brdf.rs allows the course's normalisation at grazing angles.
+        let both = r#"<Material id="1" BRDF="1"><DiffuseReflectance>0.5 0.5 0.5</DiffuseReflectance>
+            <SpecularReflectance>0.5 0.5 0.5</SpecularReflectance></Material>"#;
+        let v = furnace(brdf, both, "ImportanceSampling");
+        assert!(v <= 1.05, "{v}");
+    }
+}
