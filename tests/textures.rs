@@ -147,8 +147,17 @@ fn hw4_references_are_matched() {
         report.check(scene, &ours, &theirs, &out, |d| d.mean_abs <= mean && d.within_8 >= within_8, &limit);
     }
 
-    // Motion blur, a bump map and a background image at 100 samples.
-    let (ours, out) = render(&inputs.join("galactica_dynamic.xml"), "galactica_dynamic");
+    // Motion blur, a bump map and a background image at 100 samples. The file is untyped
+    // and its one material has MirrorReflectance 1 1 1, which the untyped rule makes a
+    // mirror; this reference alone shows no reflection (SCENES.md), so it is held with
+    // the field zeroed, as its image was rendered.
+    let xml = edited_scene(&root, "galactica_dynamic", "galactica_dynamic", |s| {
+        let plain =
+            s.replace("<MirrorReflectance>1 1 1</MirrorReflectance>", "<MirrorReflectance>0 0 0</MirrorReflectance>");
+        assert_ne!(plain, s, "galactica_dynamic's mirror field moved");
+        plain
+    });
+    let (ours, out) = render(&xml, "galactica_dynamic");
     let theirs = read_png(&reference(&root, "galactica_dynamic")).unwrap();
     report.check("galactica_dynamic", &ours, &theirs, &out, |d| d.mean_abs <= 3.0, "mean ≤ 3/255");
     // Its static twin has no reference of its own: it must render.
