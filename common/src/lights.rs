@@ -263,6 +263,27 @@ impl Light {
         }
     }
 
+    /// `illuminate` for the object lights.
+    #[inline(never)]
+    fn illuminate_object(&self, origin: Vec3A, rng: &mut SampleRng) -> Option<LightSample> {
+        match *self {
+            Light::Mesh(ref m) => {
+                let (q, n) = m.sample(rng);
+                area_sample(origin, q, n, 1.0 / m.area(), m.radiance)
+            }
+            Light::Sphere { center, radius, radiance } => sphere_sample(origin, center, radius, radiance, rng),
+            Light::Ellipsoid(ref e) => {
+                let local = uniform_sphere(rng);
+                let q = e.to_world.transform_point3a(local);
+                let n = e.normal_to_world * local;
+                // dA_world = |det| · |M⁻ᵀ n| dA_object, and the object's density is 1/4π.
+                let stretch = e.det * n.length();
+                area_sample(origin, q, n.normalize_or_zero(), 1.0 / (4.0 * PI * stretch), e.radiance)
+            }
+            _ => None,
+        }
+    }
+
     /// Whether the light is also geometry (a `LightMesh` or `LightSphere`): rays can hit
     /// it, so bounce rays and light samples both reach it.
     pub fn is_object(&self) -> bool {
@@ -283,22 +304,13 @@ impl Light {
 
     /// What the light brings to `p`; `origin` is where the shadow ray will start. Area
     /// lights draw their point from `rng` (the pixel sample's generator).
-    #[inline]
+    // Always inlined: a call per light sample cost the point-lit scenes 2% of their
+    // instructions (callgrind, hw1/spheres.xml).
+    #[inline(always)]
     pub fn illuminate(&self, p: Vec3A, origin: Vec3A, rng: &mut SampleRng) -> Option<LightSample> {
         match *self {
-            Light::Mesh(ref m) => {
-                let (q, n) = m.sample(rng);
-                area_sample(origin, q, n, 1.0 / m.area(), m.radiance)
-            }
-            Light::Sphere { center, radius, radiance } => sphere_sample(origin, center, radius, radiance, rng),
-            Light::Ellipsoid(ref e) => {
-                let local = uniform_sphere(rng);
-                let q = e.to_world.transform_point3a(local);
-                let n = e.normal_to_world * local;
-                // dA_world = |det| · |M⁻ᵀ n| dA_object, and the object's density is 1/4π.
-                let stretch = e.det * n.length();
-                area_sample(origin, q, n.normalize_or_zero(), 1.0 / (4.0 * PI * stretch), e.radiance)
-            }
+            // Out of line: the point lights' code stays small enough to inline.
+            Light::Mesh(_) | Light::Sphere { .. } | Light::Ellipsoid(_) => self.illuminate_object(origin, rng),
             Light::Point { position, intensity } => {
                 let to = position - origin;
                 let distance = to.length();

@@ -96,11 +96,7 @@ impl<'a> PathTracer<'a> {
         let mut inside: Option<Vec3A> = None;
         for depth in 0.. {
             self.rays += 1;
-            let hit = if depth == 0 {
-                w.accel.camera_hit(o, d, self.time)
-            } else {
-                w.accel.closest_at(o, d, f32::INFINITY, self.time)
-            };
+            let hit = w.accel.hit_at_depth(o, d, depth, self.time);
             let Some(hit) = hit else {
                 let escaped = match &w.env {
                     Some(env) => {
@@ -117,19 +113,14 @@ impl<'a> PathTracer<'a> {
             };
             beta = absorb(beta, inside, hit.t);
             let sp = w.accel.surface(&hit);
-            let mut m = &w.materials[sp.material as usize];
-            let mut ns = sp.ns;
-            let textured;
-            if m.is_textured() {
-                let list = &w.textures.lists[m.textures.0 as usize..m.textures.1 as usize];
-                textured = w.textures.apply(list, m, &w.accel.texture_point(&hit, &sp));
-                if let Some(r) = textured.radiance {
+            let mut textured = None;
+            let (m, ns) = match w.seen(&hit, &sp, &mut textured) {
+                Ok(seen) => seen,
+                Err(r) => {
                     radiance += beta * r;
                     break;
                 }
-                m = &textured.material;
-                ns = textured.ns;
-            }
+            };
             let front = d.dot(sp.ng) < 0.0;
             let (ng, ns) = if front { (sp.ng, ns) } else { (-sp.ng, -ns) };
             let wo = -d;

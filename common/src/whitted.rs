@@ -48,11 +48,7 @@ impl<'a> Whitted<'a> {
     pub fn trace(&mut self, o: Vec3A, d: Vec3A, depth: u32, absorption: Option<Vec3A>, rng: &mut SampleRng) -> Vec3A {
         let w = self.world;
         self.rays += 1;
-        let hit = if depth == 0 {
-            w.accel.camera_hit(o, d, self.time)
-        } else {
-            w.accel.closest_at(o, d, f32::INFINITY, self.time)
-        };
+        let hit = w.accel.hit_at_depth(o, d, depth, self.time);
         let Some(hit) = hit else {
             if let Some(env) = &w.env {
                 return env.radiance(d);
@@ -66,18 +62,11 @@ impl<'a> Whitted<'a> {
             return w.background;
         };
         let sp = w.accel.surface(&hit);
-        let mut m = &w.materials[sp.material as usize];
-        let mut ns = sp.ns;
-        let textured;
-        if m.is_textured() {
-            let list = &w.textures.lists[m.textures.0 as usize..m.textures.1 as usize];
-            textured = w.textures.apply(list, m, &w.accel.texture_point(&hit, &sp));
-            if let Some(radiance) = textured.radiance {
-                return absorb(radiance, absorption, hit.t);
-            }
-            m = &textured.material;
-            ns = textured.ns;
-        }
+        let mut textured = None;
+        let (m, ns) = match w.seen(&hit, &sp, &mut textured) {
+            Ok(seen) => seen,
+            Err(radiance) => return absorb(radiance, absorption, hit.t),
+        };
         let front = d.dot(sp.ng) < 0.0;
         // Shade the side the ray arrived on.
         let (ng, ns) = if front { (sp.ng, ns) } else { (-sp.ng, -ns) };
@@ -121,26 +110,37 @@ impl<'a> Whitted<'a> {
         if depth < w.max_depth {
             let cos_i = wo.dot(ns).clamp(0.0, 1.0);
             let rough = m.roughness;
-            let reflected = |rng: &mut SampleRng| {
-                let r = glossy(reflect(d, ns).normalize(), rough, rng);
-                (spawn_origin(sp.p, ng, eps), r)
-            };
+            // The reflected ray, drawn only by the kinds that reflect (a plain fn: as a
+            // closure it was not inlined, 1.5% of a mirror scene's instructions).
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            fn reflection(
+                d: Vec3A,
+                ns: Vec3A,
+                rough: f32,
+                p: Vec3A,
+                ng: Vec3A,
+                eps: f32,
+                rng: &mut SampleRng,
+            ) -> (Vec3A, Vec3A) {
+                (spawn_origin(p, ng, eps), glossy(reflect(d, ns).normalize(), rough, rng))
+            }
             match m.kind {
                 MaterialKind::Plain => {}
                 MaterialKind::Mirror => {
                     if m.mirror != Vec3A::ZERO {
-                        let (ro, rd) = reflected(rng);
+                        let (ro, rd) = reflection(d, ns, rough, sp.p, ng, eps, rng);
                         color += m.mirror * self.trace(ro, rd, depth + 1, absorption, rng);
                     }
                 }
                 MaterialKind::Conductor => {
-                    let (ro, rd) = reflected(rng);
+                    let (ro, rd) = reflection(d, ns, rough, sp.p, ng, eps, rng);
                     let fr = fresnel_conductor(cos_i, m.eta, m.k);
                     color += m.mirror * fr * self.trace(ro, rd, depth + 1, absorption, rng);
                 }
                 MaterialKind::Dielectric => {
                     let (n1, n2) = if front { (1.0, m.eta) } else { (m.eta, 1.0) };
-                    let (ro, rd) = reflected(rng);
+                    let (ro, rd) = reflection(d, ns, rough, sp.p, ng, eps, rng);
                     match fresnel_dielectric(cos_i, n1, n2) {
                         None => color += self.trace(ro, rd, depth + 1, absorption, rng),
                         Some((fr, cos_t)) => {

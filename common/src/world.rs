@@ -7,7 +7,7 @@ use std::collections::{HashMap, HashSet};
 
 use crate::camera::Camera;
 use crate::envmap::{sanitize, EnvMap};
-use crate::geometry::accel::{vertex_normals, Accel, Instance, InstanceShape, MeshGeometry};
+use crate::geometry::accel::{vertex_normals, Accel, Hit, Instance, InstanceShape, MeshGeometry, SurfacePoint};
 use crate::image::HdrImage;
 use crate::lights::{Light, TriangleLight};
 use crate::scene::desc::{DecalMode, MeshDesc, SceneDesc, TextureSource};
@@ -338,6 +338,29 @@ impl World {
             frame,
             warnings,
         })
+    }
+
+    /// What a ray sees at `sp` (the hit's surface point): the material and shading
+    /// normal after its textures (a textured copy is kept in `slot`; an untextured
+    /// material is borrowed, with no copy and no branch per use), or `Err` with the
+    /// radiance of a `replace_all` texture, which is not shaded at all.
+    #[inline]
+    pub fn seen<'a>(
+        &'a self,
+        hit: &Hit,
+        sp: &SurfacePoint,
+        slot: &'a mut Option<Material>,
+    ) -> Result<(&'a Material, Vec3A), Vec3A> {
+        let m = &self.materials[sp.material as usize];
+        if !m.is_textured() {
+            return Ok((m, sp.ns));
+        }
+        let list = &self.textures.lists[m.textures.0 as usize..m.textures.1 as usize];
+        let t = self.textures.apply(list, m, &self.accel.texture_point(hit, sp));
+        if let Some(r) = t.radiance {
+            return Err(r);
+        }
+        Ok((slot.insert(t.material), t.ns))
     }
 
     /// Texels loaded: texture images and the environment map.

@@ -269,6 +269,17 @@ impl Accel {
         self.closest_impl::<false>(o, d, tmax, time)
     }
 
+    /// The closest hit of a ray `depth` bounces from the camera: a camera ray's
+    /// (`camera_hit`) at depth 0, any face's after.
+    #[inline]
+    pub fn hit_at_depth(&self, o: Vec3A, d: Vec3A, depth: u32, time: f32) -> Option<Hit> {
+        if depth == 0 {
+            self.camera_hit(o, d, time)
+        } else {
+            self.closest_at(o, d, f32::INFINITY, time)
+        }
+    }
+
     /// The closest hit of a camera ray: triangles seen from behind are culled, as the
     /// course's tracers cull them (2021/cornellbox_boxes_dynamic closes its box with a
     /// front wall that faces inwards; seen from the camera, outside, it is a back face,
