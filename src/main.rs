@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use tessera_common::compare::{block_diff, diff_ldr, diff_picture, read_png, relative_mse};
 use tessera_common::output::finish_outputs;
-use tessera_common::scene::desc::EnvSampler;
+use tessera_common::scene::desc::{EnvSampler, PathParams, Renderer};
 use tessera_common::scene::desc::{Gamma, TonemapDesc};
 use tessera_common::tonemap::tonemap_photographic;
 use tessera_common::HdrImage;
@@ -62,7 +62,9 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u32,
         /// Override a setting of the scene: `sampler=uniform|cosine|importance` (the
-        /// environment light's sampler). Repeatable.
+        /// environment light's sampler); `path=nee+is+rr` (every camera path traced with
+        /// those RendererParams: NextEventEstimation, ImportanceSampling, RussianRoulette;
+        /// any subset joined by `+`, or `none`). Repeatable.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         settings: Vec<String>,
         /// Print one JSON object per camera (times, rays, peak memory, files) instead of text.
@@ -275,7 +277,24 @@ fn apply_settings(desc: &mut SceneDesc, settings: &[String]) -> Result<()> {
                 let env = desc.env_light.as_mut().context("--set sampler=: the scene has no environment light")?;
                 env.sampler = sampler;
             }
-            _ => bail!("--set: unknown setting `{key}` (known: sampler)"),
+            "path" => {
+                // Every camera path traced with these RendererParams: `+`-joined nee, is,
+                // rr (NextEventEstimation, ImportanceSampling, RussianRoulette), or none.
+                let mut p = PathParams::default();
+                for flag in value.split('+') {
+                    match flag {
+                        "nee" => p.next_event = true,
+                        "is" => p.importance = true,
+                        "rr" => p.russian_roulette = true,
+                        "none" => {}
+                        _ => bail!("--set path= takes nee, is and rr joined by +, or none; not `{flag}`"),
+                    }
+                }
+                for c in &mut desc.cameras {
+                    c.renderer = Renderer::Path(p);
+                }
+            }
+            _ => bail!("--set: unknown setting `{key}` (known: sampler, path)"),
         }
     }
     Ok(())

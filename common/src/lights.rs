@@ -509,4 +509,44 @@ mod tests {
             assert!((a / b - 1.0).abs() < 0.02, "from {p}: {a} vs {b}");
         }
     }
+
+    #[test]
+    fn each_sample_pdf_is_the_density_a_bounce_ray_is_weighed_by() {
+        // For multiple importance sampling, `pdf_of_hit` at the point a light sample
+        // reached must be the sample's own `pdf`: for a triangle, a round sphere and an
+        // ellipsoid, from points around them.
+        let tri = [Vec3A::new(-1.0, 2.0, -1.0), Vec3A::new(1.0, 2.0, -1.0), Vec3A::new(0.0, 2.0, 1.0)];
+        let tri_n = (tri[1] - tri[0]).cross(tri[2] - tri[0]).normalize();
+        let mesh = Light::Mesh(Arc::new(TriangleLight::new(vec![tri], Vec3A::ONE).unwrap()));
+        let ball = Affine3A::from_translation(glam::Vec3::new(0.0, 3.0, 0.5)) * Affine3A::from_scale(glam::Vec3::splat(0.7));
+        let sphere = Light::sphere(ball, Vec3A::ONE);
+        let egg = Affine3A::from_translation(glam::Vec3::new(0.5, 3.0, 0.0))
+            * Affine3A::from_rotation_z(0.4)
+            * Affine3A::from_scale(glam::Vec3::new(1.5, 0.3, 0.6));
+        let ellipsoid = Light::sphere(egg, Vec3A::ONE);
+        // The outward normal of the unit sphere under `m` at world point q.
+        let normal_under = |m: Affine3A, q: Vec3A| {
+            let local = m.inverse().transform_point3a(q);
+            (m.matrix3.inverse().transpose() * local).normalize()
+        };
+        let mut checked = 0;
+        for (k, p) in [Vec3A::ZERO, Vec3A::new(2.0, 0.5, -1.0), Vec3A::new(-1.5, 5.5, 2.0)].into_iter().enumerate() {
+            for s in 0..200 {
+                let mut rng = SampleRng::new(9, k as u32, s, 0);
+                for (light, normal) in [
+                    (&mesh, &(|_q: Vec3A| tri_n) as &dyn Fn(Vec3A) -> Vec3A),
+                    (&sphere, &|q: Vec3A| normal_under(ball, q)),
+                    (&ellipsoid, &|q: Vec3A| normal_under(egg, q)),
+                ] {
+                    let Some(ls) = light.illuminate(p, p, &mut rng) else { continue };
+                    let q = p + ls.wi * (ls.distance / SHORT_OF_EMITTER);
+                    let back = light.pdf_of_hit(p, q, normal(q));
+                    // 1%: at grazing angles the point rebuilt from the ray rounds.
+                    assert!((back / ls.pdf - 1.0).abs() < 1e-2, "{light:?} from {p}: {back} against {}", ls.pdf);
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 1000, "only {checked} samples reached a light");
+    }
 }

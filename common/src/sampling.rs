@@ -115,4 +115,35 @@ mod tests {
             }
         }
     }
+
+    /// The share of `n` directions drawn by `draw` in each of 10 bands of cos θ about
+    /// `axis`, against each band's probability under the claimed density: both cosine
+    /// (cos θ / π: the band [a, b) holds b² − a²) and uniform (1 / 2π: b − a).
+    fn bands(axis: Vec3A, draw: impl Fn(f32, f32) -> Vec3A, expected: impl Fn(f32, f32) -> f32) {
+        let n = 200_000u32;
+        let mut counts = [0u32; 10];
+        let mut rng = SampleRng::new(1, 2, 3, 4);
+        for _ in 0..n {
+            let d = draw(rng.next_f32(), rng.next_f32());
+            assert!((d.length() - 1.0).abs() < 1e-4, "not unit: {d}");
+            let c = d.dot(axis);
+            assert!(c >= -1e-6, "below the hemisphere: {c}");
+            counts[((c * 10.0) as usize).min(9)] += 1;
+        }
+        for (k, &count) in counts.iter().enumerate() {
+            let (a, b) = (k as f32 / 10.0, (k + 1) as f32 / 10.0);
+            let (got, want) = (count as f32 / n as f32, expected(a, b));
+            // Four standard deviations of a binomial share.
+            let sigma = (want * (1.0 - want) / n as f32).sqrt();
+            assert!((got - want).abs() < 4.0 * sigma + 1e-4, "band {k}: {got} against {want}");
+        }
+    }
+
+    #[test]
+    fn hemisphere_samplers_match_their_densities() {
+        for axis in [Vec3A::Z, Vec3A::new(0.3, -0.8, 0.52).normalize(), -Vec3A::Z] {
+            bands(axis, |u, v| cosine_about(axis, u, v), |a, b| b * b - a * a);
+            bands(axis, |u, v| uniform_about(axis, u, v), |a, b| b - a);
+        }
+    }
 }
