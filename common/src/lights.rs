@@ -518,7 +518,8 @@ mod tests {
         let tri = [Vec3A::new(-1.0, 2.0, -1.0), Vec3A::new(1.0, 2.0, -1.0), Vec3A::new(0.0, 2.0, 1.0)];
         let tri_n = (tri[1] - tri[0]).cross(tri[2] - tri[0]).normalize();
         let mesh = Light::Mesh(Arc::new(TriangleLight::new(vec![tri], Vec3A::ONE).unwrap()));
-        let ball = Affine3A::from_translation(glam::Vec3::new(0.0, 3.0, 0.5)) * Affine3A::from_scale(glam::Vec3::splat(0.7));
+        let ball =
+            Affine3A::from_translation(glam::Vec3::new(0.0, 3.0, 0.5)) * Affine3A::from_scale(glam::Vec3::splat(0.7));
         let sphere = Light::sphere(ball, Vec3A::ONE);
         let egg = Affine3A::from_translation(glam::Vec3::new(0.5, 3.0, 0.0))
             * Affine3A::from_rotation_z(0.4)

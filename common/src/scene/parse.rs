@@ -1575,6 +1575,8 @@ mod tests {
             <Texture id="7" bumpmap="true" bumpmapMultiplier="2"><ImageName>t/b.jpg</ImageName>
               <DecalMode>replace_kd</DecalMode><Appearance>clamp</Appearance></Texture>
             <Texture id="8"><ImageName>perlin</ImageName><Appearance>vein</Appearance><ScalingFactor>5</ScalingFactor></Texture>
+            <Texture id="9"><ImageName>checkerboard</ImageName><WhiteColor>0.9 0.8 0.7</WhiteColor>
+              <ScalingFactor>6</ScalingFactor><Offset>0.25</Offset></Texture>
             </Textures>
             <VertexData>0 0 0 1 0 0 0 1 0</VertexData>
             <Objects><Mesh id="1"><Material>1</Material><Textures>1 2</Textures><Faces>1 2 3</Faces></Mesh>
@@ -1583,7 +1585,7 @@ mod tests {
             </Objects>"#;
         let d = parse_scene(Path::new("/s/x.xml"), &scene(body)).unwrap();
         assert!(d.unsupported.is_empty(), "{:?}", d.unsupported);
-        assert_eq!(d.textures.len(), 6, "the old bump texture makes two maps");
+        assert_eq!(d.textures.len(), 7, "the old bump texture makes two maps");
         let t = &d.textures;
         assert_eq!((t[0].decal, t[0].normalizer), (DecalMode::BlendKd, 100.0));
         assert!(matches!(&t[0].source, TextureSource::Image { path, .. } if path == Path::new("/s/t/a.png")));
@@ -1595,6 +1597,9 @@ mod tests {
         assert!(matches!(&t[3].source, TextureSource::Image { wrap: Wrap::Clamp, .. }));
         assert_eq!((t[3].decal, t[4].decal, t[4].bump_factor), (DecalMode::ReplaceKd, DecalMode::BumpNormal, 2.0));
         assert_eq!(t[5].source, TextureSource::Perlin { conversion: NoiseConversion::Absval, scale: 5.0 });
+        // 2019's procedural checkerboard, by its ImageName.
+        let white = Vec3::new(0.9, 0.8, 0.7);
+        assert_eq!(t[6].source, TextureSource::Checkerboard { black: Vec3::ZERO, white, scale: 6.0, offset: 0.25 });
         assert_eq!(d.meshes[0].textures, vec![0, 1]);
         assert_eq!(d.spheres[0].textures, vec![3, 4]);
         // An instance inherits its base's textures unless it names its own.

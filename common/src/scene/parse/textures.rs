@@ -195,7 +195,7 @@ impl Parser {
         })
     }
 
-    /// The older `Texture`: ImageName is a path or `perlin`; Appearance is the wrap mode
+    /// The older `Texture`: ImageName is a path, `perlin` or `checkerboard`; Appearance is the wrap mode
     /// of images (repeat | clamp) and the noise conversion of Perlin (patch | vein).
     fn old_texture(&mut self, t: &Element) -> Result<Vec<TextureDesc>, SceneError> {
         for ch in &t.children {
@@ -215,6 +215,18 @@ impl Parser {
                 }
             };
             TextureSource::Perlin { conversion, scale: self.positive(t, "ScalingFactor", 1.0)? }
+        } else if name == "checkerboard" {
+            // 2019's procedural checkerboard: the 2020 TextureMap's, with its scale
+            // named ScalingFactor (SCENES.md).
+            if let Some((a, _)) = appearance {
+                self.warn(a, "ignored: a checkerboard has no Appearance");
+            }
+            TextureSource::Checkerboard {
+                black: self.opt_vec3(t, "BlackColor", Vec3::ZERO)?,
+                white: self.opt_vec3(t, "WhiteColor", Vec3::ONE)?,
+                scale: self.positive(t, "ScalingFactor", 1.0)?,
+                offset: self.opt_f32(t, "Offset", 0.0)?,
+            }
         } else {
             let wrap = match appearance {
                 None | Some((_, "repeat")) => Wrap::Repeat,
