@@ -385,8 +385,10 @@ fn coarse_cells(fine: &[f32], w: usize, h: usize) -> (Vec<f64>, Vec<Vec3A>, Vec<
             let (x0, x1) = (start(cx, w, cw), start(cx + 1, w, cw));
             let (y0, y1) = (start(cy, h, ch), start(cy + 1, h, ch));
             let (nx, ny) = ((x1 - x0).max(1), (y1 - y0).max(1));
+            // Inside the cell only: an empty cell past the map's last texel (maps
+            // smaller than MASS_CELLS have some) must not count that texel again.
             let at = |i: usize, j: usize| {
-                let (x, y) = ((x0 + i).min(w - 1), (y0 + j).min(h - 1));
+                let (x, y) = (x0 + i, y0 + j);
                 if x < x1 && y < y1 {
                     fine[y * w + x]
                 } else {
@@ -636,6 +638,40 @@ mod tests {
         for n in [Vec3A::Y, Vec3A::X, Vec3A::new(0.3, -0.5, 0.8).normalize()] {
             let total: f32 = dirs().iter().map(|&d| env.pdf(n, d)).sum::<f32>() * 4.0 * PI / dirs().len() as f32;
             assert!((total - 1.0).abs() < 0.15, "∫ pdf = {total} at {n}");
+        }
+    }
+
+    #[test]
+    fn small_maps_sample_by_the_density_they_report() {
+        // Maps smaller than MASS_CELLS leave cells empty; one past the last texel once
+        // counted that texel again, and a 16×8 map's density integrated to 0.77.
+        for (w, h) in [(16u32, 8u32), (5, 3), (64, 32)] {
+            let mut img = HdrImage::new(w, h);
+            img.data.fill(1.0);
+            let env = EnvMap::new(img, Mapping::LatLong, EnvSampler::Importance);
+            for n in [Vec3A::Z, Vec3A::new(0.3, 0.8, -0.2).normalize(), Vec3A::Y] {
+                // ∫ pdf dω by a lat-long grid, and the estimate of ∫ L cos dω = π.
+                let (gw, gh) = (512usize, 256usize);
+                let mut integral = 0.0f64;
+                for j in 0..gh {
+                    for i in 0..gw {
+                        let uv = Vec2::new((i as f32 + 0.5) / gw as f32, (j as f32 + 0.5) / gh as f32);
+                        let jacobian = 2.0 * PI * PI * (uv.y * PI).sin();
+                        integral += f64::from(env.pdf(n, latlong_dir(uv)) * jacobian) / (gw * gh) as f64;
+                    }
+                }
+                assert!((integral - 1.0).abs() < 0.01, "{w}x{h} at {n}: ∫pdf = {integral}");
+                let mut rng = SampleRng::new(5, 6, 7, 8);
+                let count = 100_000;
+                let mut sum = 0.0f64;
+                for _ in 0..count {
+                    if let Some((wi, v)) = env.sample(n, &mut rng) {
+                        sum += f64::from(v.x * n.dot(wi));
+                    }
+                }
+                let e = sum / count as f64;
+                assert!((e / f64::from(PI) - 1.0).abs() < 0.02, "{w}x{h} at {n}: E[L cos / p] = {e}");
+            }
         }
     }
 }

@@ -324,4 +324,40 @@ mod tests {
         let v = furnace(brdf, both, "ImportanceSampling");
         assert!(v <= 1.05, "{v}");
     }
+
+    #[test]
+    fn a_white_sphere_disappears_under_a_uniform_environment_light() {
+        // The same furnace lit by a SphericalDirectionalLight of constant radiance 1:
+        // next-event estimation samples it (with each of its samplers) and MIS weighs
+        // those samples against the bounces that escape to it.
+        let dir = tempfile::tempdir().unwrap();
+        let mut env = crate::HdrImage::new(16, 8);
+        env.data.fill(1.0);
+        env.write_exr(&dir.path().join("white.exr")).unwrap();
+        let brdf = r#"<ModifiedPhong id="1" normalized="true"><Exponent>20</Exponent></ModifiedPhong>"#;
+        for sampler in ["uniform", "cosine", "importance"] {
+            for flags in ALL_FLAGS {
+                let text = format!(
+                    r#"<Scene><MaxRecursionDepth>40</MaxRecursionDepth>
+                    <Cameras><Camera id="1"><Position>0 0 3</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>
+                    <NearPlane>-0.05 0.05 -0.05 0.05</NearPlane><NearDistance>1</NearDistance>
+                    <ImageResolution>8 8</ImageResolution><NumSamples>1024</NumSamples><ImageName>f.exr</ImageName>
+                    <Renderer>PathTracing</Renderer><RendererParams>{flags}</RendererParams></Camera></Cameras>
+                    <Textures><Images><Image id="1">white.exr</Image></Images></Textures>
+                    <Lights><SphericalDirectionalLight id="1" sampler="{sampler}"><ImageId>1</ImageId>
+                    </SphericalDirectionalLight></Lights>
+                    <BRDFs>{brdf}</BRDFs>
+                    <Materials><Material id="1" BRDF="1"><DiffuseReflectance>1 1 1</DiffuseReflectance></Material>
+                    </Materials><VertexData>0 0 0</VertexData>
+                    <Objects><Sphere id="1"><Material>1</Material><Center>1</Center><Radius>1</Radius></Sphere></Objects>
+                    </Scene>"#
+                );
+                let desc = parse_scene(&dir.path().join("furnace.xml"), &text).unwrap();
+                let world = World::build(&desc).unwrap();
+                let (sums, _) = render_rect(&world, 0, Rect::full(8, 8), 0..1024);
+                let v = sums.iter().map(|&v| f64::from(v)).sum::<f64>() / (sums.len() as f64 * 1024.0);
+                assert!((v - 1.0).abs() < 0.01, "sampler {sampler}, `{flags}`: {v}");
+            }
+        }
+    }
 }
