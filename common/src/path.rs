@@ -8,8 +8,10 @@
 //!   object lights and the environment light only what bounce rays happen to hit.
 //!   Point, spot, directional and parallelogram lights are sampled either way: no ray
 //!   can hit them.
-//! - `ImportanceSampling`: bounces are drawn by the cosine (density cos θ / π) instead
-//!   of uniformly over the hemisphere (1 / 2π).
+//! - `ImportanceSampling`: bounces are drawn by the cosine (density cos θ / π) for the
+//!   diffuse part and from a Phong lobe cos^p about the mirror direction for the
+//!   specular part, mixed by their weights, instead of uniformly over the hemisphere
+//!   (1 / 2π).
 //! - `RussianRoulette`: after the first bounce, a path goes on with the probability of
 //!   its largest throughput channel (at most 1) and is weighted up by its inverse.
 //!   MaxRecursionDepth still ends every path, so all flag sets converge to one image.
@@ -25,7 +27,8 @@ use std::f32::consts::PI;
 
 use crate::brdf::{fresnel_conductor, fresnel_dielectric, reflect, reflected};
 use crate::geometry::offset::spawn_origin;
-use crate::sampling::{cosine_about, uniform_about, SampleRng};
+use crate::material::Material;
+use crate::sampling::{basis, cosine_about, uniform_about, SampleRng};
 use crate::scene::desc::{MaterialKind, PathParams};
 use crate::whitted::{absorb, glossy};
 use crate::world::{World, NO_LIGHT};
@@ -72,17 +75,57 @@ impl<'a> PathTracer<'a> {
         PathTracer { world, params, rays: 0, time: 0.0, screen: Vec2::ZERO }
     }
 
-    /// The density with which a bounce off `ns` draws `wi`.
+    /// With `ImportanceSampling`, the share of bounces drawn from the specular lobe
+    /// rather than by the cosine: the specular part's weight against the diffuse's, at
+    /// most 0.9 so that the cosine still reaches every direction a BRDF lights.
     #[inline]
-    fn bounce_pdf(&self, ns: Vec3A, wi: Vec3A) -> f32 {
-        let cos = ns.dot(wi);
-        if cos <= 0.0 {
-            0.0
-        } else if self.params.importance {
-            cos / PI
-        } else {
-            1.0 / (2.0 * PI)
+    fn lobe_share(&self, m: &Material) -> f32 {
+        if !self.params.importance || m.specular == Vec3A::ZERO {
+            return 0.0;
         }
+        let (kd, ks) = (m.diffuse.max_element(), m.specular.max_element());
+        (ks / (kd + ks)).min(0.9)
+    }
+
+    /// A bounce direction off `ns` (`wo` the way back): uniform; or, importance
+    /// sampled, by the cosine or from the Phong lobe cos^p about the mirror direction,
+    /// around which every course BRDF's specular part peaks.
+    #[inline]
+    fn bounce(&self, m: &Material, ns: Vec3A, wo: Vec3A, rng: &mut SampleRng) -> Vec3A {
+        let (u1, u2) = (rng.next_f32(), rng.next_f32());
+        if !self.params.importance {
+            return uniform_about(ns, u1, u2);
+        }
+        let share = self.lobe_share(m);
+        if share > 0.0 && rng.next_f32() < share {
+            let r = reflect(-wo, ns).normalize();
+            let cos_a = u1.powf(1.0 / (m.phong_exponent + 1.0));
+            let sin_a = (1.0 - cos_a * cos_a).max(0.0).sqrt();
+            let phi = 2.0 * PI * u2;
+            let (t, b) = basis(r);
+            (t * (sin_a * phi.cos()) + b * (sin_a * phi.sin()) + r * cos_a).normalize()
+        } else {
+            cosine_about(ns, u1, u2)
+        }
+    }
+
+    /// The density with which `bounce` draws `wi`.
+    #[inline]
+    fn bounce_pdf(&self, m: &Material, ns: Vec3A, wo: Vec3A, wi: Vec3A) -> f32 {
+        let cos = ns.dot(wi);
+        if !self.params.importance {
+            return if cos > 0.0 { 1.0 / (2.0 * PI) } else { 0.0 };
+        }
+        let share = self.lobe_share(m);
+        let mut pdf = (1.0 - share) * cos.max(0.0) / PI;
+        if share > 0.0 {
+            let cos_a = reflect(-wo, ns).normalize().dot(wi);
+            if cos_a > 0.0 {
+                let p = m.phong_exponent;
+                pdf += share * (p + 1.0) / (2.0 * PI) * cos_a.powf(p);
+            }
+        }
+        pdf
     }
 
     /// Radiance along o + t·d from the camera.
@@ -186,10 +229,9 @@ impl<'a> PathTracer<'a> {
                 o = origin;
                 d = dir;
             } else {
-                let (u1, u2) = (rng.next_f32(), rng.next_f32());
-                let wi = if self.params.importance { cosine_about(ns, u1, u2) } else { uniform_about(ns, u1, u2) };
-                let pdf = self.bounce_pdf(ns, wi);
-                if wi.dot(ng) <= 0.0 || pdf <= 0.0 {
+                let wi = self.bounce(m, ns, wo, rng);
+                let pdf = self.bounce_pdf(m, ns, wo, wi);
+                if wi.dot(ng) <= 0.0 || wi.dot(ns) <= 0.0 || pdf <= 0.0 {
                     break;
                 }
                 beta *= reflected(m, ns, wi, wo) / (pdf * (1.0 - p_specular));
@@ -216,7 +258,7 @@ impl<'a> PathTracer<'a> {
     #[allow(clippy::too_many_arguments)]
     fn direct(
         &mut self,
-        m: &crate::material::Material,
+        m: &Material,
         origin: Vec3A,
         p: Vec3A,
         ng: Vec3A,
@@ -239,14 +281,14 @@ impl<'a> PathTracer<'a> {
             if w.accel.occluded_at(origin, ls.wi, ls.distance, self.time) {
                 continue;
             }
-            let weight = if emitter { power(ls.pdf, self.bounce_pdf(ns, ls.wi)) } else { 1.0 };
+            let weight = if emitter { power(ls.pdf, self.bounce_pdf(m, ns, wo, ls.wi)) } else { 1.0 };
             sum += reflected(m, ns, ls.wi, wo) * ls.irradiance * weight;
         }
         if let (Some(env), true) = (&w.env, self.params.next_event) {
             if let Some((wi, value)) = env.sample(ng, rng) {
                 self.rays += 1;
                 if !w.accel.occluded_at(origin, wi, f32::INFINITY, self.time) {
-                    let weight = power(env.pdf(ng, wi), self.bounce_pdf(ns, wi));
+                    let weight = power(env.pdf(ng, wi), self.bounce_pdf(m, ns, wo, wi));
                     sum += reflected(m, ns, wi, wo) * value * weight;
                 }
             }
@@ -323,6 +365,16 @@ mod tests {
             <SpecularReflectance>0.5 0.5 0.5</SpecularReflectance></Material>"#;
         let v = furnace(brdf, both, "ImportanceSampling");
         assert!(v <= 1.05, "{v}");
+        // Drawn from the lobe or uniformly, a glossy sphere converges to one value: the
+        // lobe's density is the one its samples are weighted by.
+        for brdf in
+            [brdf, r#"<ModifiedBlinnPhong id="1" normalized="true"><Exponent>60</Exponent></ModifiedBlinnPhong>"#]
+        {
+            let glossy = r#"<Material id="1" BRDF="1"><DiffuseReflectance>0.2 0.2 0.2</DiffuseReflectance>
+                <SpecularReflectance>0.6 0.6 0.6</SpecularReflectance></Material>"#;
+            let (lobe, uniform) = (furnace(brdf, glossy, "ImportanceSampling"), furnace(brdf, glossy, ""));
+            assert!((lobe / uniform - 1.0).abs() < 0.01, "{brdf}: {lobe} drawn from the lobe, {uniform} uniformly");
+        }
     }
 
     #[test]

@@ -120,6 +120,24 @@ pub fn time_to_error(points: &[&Point], target: f64) -> Option<f64> {
     None
 }
 
+/// Past the last rung: along the line through the last two rungs in log-log (an
+/// unbiased Monte Carlo estimate's relative MSE falls as 1/time, a slope of −1), when
+/// that line's slope is within 30% of −1.
+pub fn extrapolated_time(points: &[&Point], target: f64) -> Option<f64> {
+    let [.., a, b] = points else { return None };
+    let ((t0, e0), (t1, e1)) = ((a.render_s, a.errors.primary()), (b.render_s, b.errors.primary()));
+    if !(t0 > 0.0 && t1 > t0 && e0 > e1 && e1 > target && target > 0.0) {
+        return None;
+    }
+    let slope = (e1.ln() - e0.ln()) / (t1.ln() - t0.ln());
+    // Only in the Monte Carlo regime: a ladder still dominated by fireflies falls by
+    // some other slope, and a line through it says nothing of where it will go.
+    if !(-1.3..=-0.7).contains(&slope) {
+        return None;
+    }
+    Some((t1.ln() + (target.ln() - e1.ln()) / slope).exp())
+}
+
 /// Per scene: the first variant's error at its most samples is the target; each other
 /// variant's time to reach it, as a ratio to the first's (below 1: faster).
 pub fn comparison(points: &[Point], variants: &[String]) -> String {
@@ -139,13 +157,13 @@ pub fn comparison(points: &[Point], variants: &[String]) -> String {
         let target = last.errors.primary();
         let t_base = last.render_s;
         for v in variants {
-            let t = time_to_error(&ladder(v), target);
-            let _ = writeln!(
-                s,
-                "| {scene} | {target:.3e} | {v} | {} | {} |",
-                t.map_or("not reached".into(), |t| format!("{t:.3}")),
-                t.map_or("-".into(), |t| format!("{:.3}", t / t_base))
-            );
+            let points = ladder(v);
+            let (time, ratio) = match (time_to_error(&points, target), extrapolated_time(&points, target)) {
+                (Some(t), _) => (format!("{t:.3}"), format!("{:.3}", t / t_base)),
+                (None, Some(t)) => (format!("~{t:.1} (extrapolated)"), format!("~{:.1}", t / t_base)),
+                (None, None) => ("not reached".into(), "-".into()),
+            };
+            let _ = writeln!(s, "| {scene} | {target:.3e} | {v} | {time} | {ratio} |");
         }
     }
     s
@@ -186,5 +204,11 @@ mod tests {
         assert!((t - 2.0).abs() < 1e-9, "{t}");
         assert_eq!(time_to_error(&[&a, &b], 0.1), None);
         assert_eq!(time_to_error(&[&a, &b], 2.0), Some(1.0));
+        // Past the last rung, along the slope of −1: a quarter of the error, 4× the time.
+        let t = extrapolated_time(&[&a, &b], 0.0625).unwrap();
+        assert!((t - 16.0).abs() < 1e-9, "{t}");
+        assert_eq!(extrapolated_time(&[&b, &a], 0.1), None, "a rising line is not followed");
+        let c = point(4.0, 0.8);
+        assert_eq!(extrapolated_time(&[&a, &c], 0.1), None, "nor one far from the 1/time regime");
     }
 }
