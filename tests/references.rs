@@ -169,8 +169,7 @@ fn camera_rays_see_through_back_faces() {
 /// relative difference of 8×8-block means (`compare::block_diff`); the noise floor is the
 /// same metric between two of our renders with different seeds. Ours against the
 /// course's must stay within 1.25× that floor, and the whole image's brightness within 2%.
-/// (The ellipsoid light is checked against its tessellation in `lights::tests` instead:
-/// the course's image of it is not lit by the ellipsoid it shows; SCENES.md.)
+/// (The ellipsoid is lit by the course's own rule for a stretched LightSphere; SCENES.md.)
 #[test]
 fn object_lights_match_the_course_within_its_noise() {
     use tessera_common::compare::block_diff;
@@ -179,7 +178,7 @@ fn object_lights_match_the_course_within_its_noise() {
     let dir = root.join("2019/hw6/directLighting");
     let mut failures = Vec::new();
     let mut report = String::new();
-    for name in ["diffuse_area", "glossy_area", "glossy_area_small", "glossy_area_sphere"] {
+    for name in ["diffuse_area", "glossy_area", "glossy_area_small", "glossy_area_sphere", "glossy_area_ellipsoid"] {
         let stem = format!("cornellbox_jaroslav_{name}");
         let scene = dir.join(format!("inputs/{stem}.xml"));
         let render = |seed: &str| {

@@ -7,7 +7,7 @@
 use std::f32::consts::PI;
 use std::sync::Arc;
 
-use glam::{Affine3A, Mat3A, Vec3A};
+use glam::{Affine3A, Vec3A};
 
 use crate::sampling::{basis, SampleRng};
 use crate::scene::desc::LightDesc;
@@ -47,8 +47,8 @@ pub enum Light {
         radius: f32,
         radiance: Vec3A,
     },
-    /// An emissive sphere under a non-uniform scale: sampled uniformly over the unit
-    /// sphere it comes from, weighted by how the placement stretches each patch.
+    /// An emissive sphere under a non-uniform scale: lit by the course's rule (see
+    /// `EllipsoidLight`).
     Ellipsoid(Arc<EllipsoidLight>),
 }
 
@@ -93,25 +93,18 @@ impl TriangleLight {
     }
 }
 
-/// A `LightSphere` under a placement that does not keep it round.
+/// A `LightSphere` under a placement that does not keep it round (an ellipsoid). The
+/// course's images light with it as their renderer did: the unit sphere sampled by the
+/// cone it subtends in its own space, and that cone's irradiance (L · 2π(1 − cos θmax))
+/// taken as the world's. That is not the light of the ellipsoid the camera sees, which
+/// would follow the placement's stretch; but it is the course's, and its image
+/// (`2019/hw6/directLighting/cornellbox_jaroslav_glossy_area_ellipsoid`) is matched by
+/// it to 0.6% over 8×8 blocks, where the stretched ellipsoid's light is 150% off.
 #[derive(Debug)]
 pub struct EllipsoidLight {
     to_world: Affine3A,
     from_world: Affine3A,
-    /// The inverse transpose of the linear part: object normals to world normals.
-    normal_to_world: Mat3A,
-    /// |det| of the linear part.
-    det: f32,
     radiance: Vec3A,
-}
-
-/// A point on the unit sphere, uniform in area.
-#[inline]
-fn uniform_sphere(rng: &mut SampleRng) -> Vec3A {
-    let z = 1.0 - 2.0 * rng.next_f32();
-    let r = (1.0 - z * z).max(0.0).sqrt();
-    let phi = 2.0 * PI * rng.next_f32();
-    Vec3A::new(r * phi.cos(), r * phi.sin(), z)
 }
 
 /// A shadow ray to a point on an emitter stops this far short of it (relative to the
@@ -145,13 +138,7 @@ fn area_sample(origin: Vec3A, q: Vec3A, n: Vec3A, pdf_area: f32, radiance: Vec3A
 impl EllipsoidLight {
     /// `to_world` takes the unit sphere to the ellipsoid.
     pub fn new(to_world: Affine3A, radiance: Vec3A) -> EllipsoidLight {
-        EllipsoidLight {
-            to_world,
-            from_world: to_world.inverse(),
-            normal_to_world: to_world.matrix3.inverse().transpose(),
-            det: to_world.matrix3.determinant().abs(),
-            radiance,
-        }
+        EllipsoidLight { to_world, from_world: to_world.inverse(), radiance }
     }
 }
 
@@ -254,11 +241,9 @@ impl Light {
                 }
                 1.0 / (2.0 * PI * sin2_max / (1.0 + (1.0 - sin2_max).sqrt()))
             }
-            Light::Ellipsoid(e) => {
-                let local = e.from_world.transform_point3a(q).normalize_or_zero();
-                let stretch = e.det * (e.normal_to_world * local).length();
-                d2 / (cos_light * 4.0 * PI * stretch)
-            }
+            // Sampled by the course's rule only (see `EllipsoidLight`): bounces that
+            // hit it get no weight where light samples are taken.
+            Light::Ellipsoid(_) => f32::INFINITY,
             _ => 0.0,
         }
     }
@@ -273,12 +258,21 @@ impl Light {
             }
             Light::Sphere { center, radius, radiance } => sphere_sample(origin, center, radius, radiance, rng),
             Light::Ellipsoid(ref e) => {
-                let local = uniform_sphere(rng);
-                let q = e.to_world.transform_point3a(local);
-                let n = e.normal_to_world * local;
-                // dA_world = |det| · |M⁻ᵀ n| dA_object, and the object's density is 1/4π.
-                let stretch = e.det * n.length();
-                area_sample(origin, q, n.normalize_or_zero(), 1.0 / (4.0 * PI * stretch), e.radiance)
+                // The course's rule: the cone the unit sphere subtends from the point
+                // taken to the light's own space, and that cone's irradiance.
+                let o = e.from_world.transform_point3a(origin);
+                let ls = sphere_sample(o, Vec3A::ZERO, 1.0, e.radiance, rng)?;
+                let q = e.to_world.transform_point3a(o + ls.wi * (ls.distance / SHORT_OF_EMITTER));
+                let to = q - origin;
+                let distance = to.length();
+                // No density in the world's solid angle stands behind this irradiance:
+                // ∞ keeps multiple importance sampling from weighing bounces against it.
+                Some(LightSample {
+                    wi: to / distance,
+                    distance: distance * SHORT_OF_EMITTER,
+                    irradiance: ls.irradiance,
+                    pdf: f32::INFINITY,
+                })
             }
             _ => None,
         }
@@ -496,40 +490,55 @@ mod tests {
     }
 
     #[test]
-    fn an_ellipsoid_light_is_weighted_by_its_stretch() {
-        // Stretched 5× along x (the course's HW6 ellipsoid): the ellipsoid's own sampler
-        // and its tessellation, sampled by area, agree, from below and from the side.
+    fn an_ellipsoid_light_lights_by_the_course_s_object_space_cone() {
+        // Each sample brings the cone of the unit sphere seen from the point in the
+        // light's own space (2π(1 − cos θmax) there), towards a point on the ellipsoid.
         let place = Affine3A::from_translation(glam::Vec3::new(0.0, 0.0, 1.0))
             * Affine3A::from_scale(glam::Vec3::new(1.0, 0.2, 0.2));
         let ellipsoid = Light::sphere(place, Vec3A::ONE);
         assert!(matches!(ellipsoid, Light::Ellipsoid(_)));
-        let mesh = Light::Mesh(Arc::new(TriangleLight::new(tessellated_sphere(place, 40), Vec3A::ONE).unwrap()));
-        for (p, n) in [(Vec3A::ZERO, Vec3A::Z), (Vec3A::new(-1.5, 0.0, 1.0), Vec3A::X)] {
-            let (a, b) = (irradiance(&ellipsoid, p, n, 200_000), irradiance(&mesh, p, n, 200_000));
-            assert!((a / b - 1.0).abs() < 0.02, "from {p}: {a} vs {b}");
+        for p in [Vec3A::ZERO, Vec3A::new(-1.5, 0.0, 1.0), Vec3A::new(0.3, 2.0, -1.0)] {
+            let o = place.inverse().transform_point3a(p);
+            let d2 = o.length_squared();
+            let cone = 2.0 * PI * (1.0 - (1.0 - 1.0 / d2).sqrt());
+            for s in 0..100 {
+                let ls = ellipsoid.illuminate(p, p, &mut SampleRng::new(3, s, 0, 0)).unwrap();
+                assert!((ls.irradiance.x / cone - 1.0).abs() < 1e-4, "from {p}: {} vs {cone}", ls.irradiance.x);
+                let q = place.inverse().transform_point3a(p + ls.wi * (ls.distance / SHORT_OF_EMITTER));
+                assert!((q.length() - 1.0).abs() < 1e-3, "the sample is not on the ellipsoid: {q}");
+                assert!(ls.pdf.is_infinite());
+            }
         }
+        // A placement that keeps the sphere round gives the round light, sampled by its
+        // world cone: the two rules agree there.
+        let round =
+            Affine3A::from_translation(glam::Vec3::new(0.0, 0.0, 2.0)) * Affine3A::from_scale(glam::Vec3::splat(0.5));
+        let (a, b) =
+            (Light::sphere(round, Vec3A::ONE), Light::Ellipsoid(Arc::new(EllipsoidLight::new(round, Vec3A::ONE))));
+        let e =
+            |l: &Light| l.illuminate(Vec3A::ZERO, Vec3A::ZERO, &mut SampleRng::new(0, 0, 0, 0)).unwrap().irradiance.x;
+        assert!((e(&a) / e(&b) - 1.0).abs() < 1e-4);
     }
 
     #[test]
     fn each_sample_pdf_is_the_density_a_bounce_ray_is_weighed_by() {
         // For multiple importance sampling, `pdf_of_hit` at the point a light sample
-        // reached must be the sample's own `pdf`: for a triangle, a round sphere and an
-        // ellipsoid, from points around them.
+        // reached must be the sample's own `pdf`: for a triangle and a round sphere, from
+        // points around them. (The ellipsoid's course rule has no such density: ∞ on
+        // both sides, which gives its light samples all the weight.)
         let tri = [Vec3A::new(-1.0, 2.0, -1.0), Vec3A::new(1.0, 2.0, -1.0), Vec3A::new(0.0, 2.0, 1.0)];
         let tri_n = (tri[1] - tri[0]).cross(tri[2] - tri[0]).normalize();
         let mesh = Light::Mesh(Arc::new(TriangleLight::new(vec![tri], Vec3A::ONE).unwrap()));
         let ball =
             Affine3A::from_translation(glam::Vec3::new(0.0, 3.0, 0.5)) * Affine3A::from_scale(glam::Vec3::splat(0.7));
         let sphere = Light::sphere(ball, Vec3A::ONE);
-        let egg = Affine3A::from_translation(glam::Vec3::new(0.5, 3.0, 0.0))
-            * Affine3A::from_rotation_z(0.4)
-            * Affine3A::from_scale(glam::Vec3::new(1.5, 0.3, 0.6));
-        let ellipsoid = Light::sphere(egg, Vec3A::ONE);
         // The outward normal of the unit sphere under `m` at world point q.
         let normal_under = |m: Affine3A, q: Vec3A| {
             let local = m.inverse().transform_point3a(q);
             (m.matrix3.inverse().transpose() * local).normalize()
         };
+        let egg = Light::sphere(Affine3A::from_scale(glam::Vec3::new(1.5, 0.3, 0.6)), Vec3A::ONE);
+        assert!(egg.pdf_of_hit(Vec3A::new(3.0, 0.0, 0.0), Vec3A::new(1.5, 0.0, 0.0), Vec3A::X).is_infinite());
         let mut checked = 0;
         for (k, p) in [Vec3A::ZERO, Vec3A::new(2.0, 0.5, -1.0), Vec3A::new(-1.5, 5.5, 2.0)].into_iter().enumerate() {
             for s in 0..200 {
@@ -537,7 +546,6 @@ mod tests {
                 for (light, normal) in [
                     (&mesh, &(|_q: Vec3A| tri_n) as &dyn Fn(Vec3A) -> Vec3A),
                     (&sphere, &|q: Vec3A| normal_under(ball, q)),
-                    (&ellipsoid, &|q: Vec3A| normal_under(egg, q)),
                 ] {
                     let Some(ls) = light.illuminate(p, p, &mut rng) else { continue };
                     let q = p + ls.wi * (ls.distance / SHORT_OF_EMITTER);
@@ -548,6 +556,6 @@ mod tests {
                 }
             }
         }
-        assert!(checked > 1000, "only {checked} samples reached a light");
+        assert!(checked >= 800, "only {checked} samples reached a light");
     }
 }
