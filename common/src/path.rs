@@ -350,6 +350,30 @@ mod tests {
     }
 
     #[test]
+    fn every_brdf_at_its_energy_conserving_setting_disappears_in_the_furnace() {
+        // The course's BRDFs without a 1/π (HW1's shading, the original and the
+        // unnormalised modified ones) are Lambert's at kd = 1/π; Torrance-Sparrow's
+        // diffuse part has its 1/π, so kd = 1.
+        let inv_pi = 1.0 / std::f64::consts::PI;
+        for (brdf, kd) in [
+            ("", inv_pi),
+            (r#"<OriginalPhong id="1"><Exponent>20</Exponent></OriginalPhong>"#, inv_pi),
+            (r#"<OriginalBlinnPhong id="1"><Exponent>20</Exponent></OriginalBlinnPhong>"#, inv_pi),
+            (r#"<ModifiedPhong id="1"><Exponent>20</Exponent></ModifiedPhong>"#, inv_pi),
+            (r#"<ModifiedBlinnPhong id="1"><Exponent>20</Exponent></ModifiedBlinnPhong>"#, inv_pi),
+            (r#"<TorranceSparrow id="1"><Exponent>20</Exponent></TorranceSparrow>"#, 1.0),
+        ] {
+            let link = if brdf.is_empty() { "" } else { r#" BRDF="1""# };
+            let white =
+                format!(r#"<Material id="1"{link}><DiffuseReflectance>{kd} {kd} {kd}</DiffuseReflectance></Material>"#);
+            for flags in ALL_FLAGS {
+                let v = furnace(brdf, &white, flags);
+                assert!((v - 1.0).abs() < 0.01, "`{brdf}` with `{flags}`: {v}");
+            }
+        }
+    }
+
+    #[test]
     fn a_grey_sphere_in_the_furnace_returns_its_albedo() {
         // Albedo a: the sphere is convex, so each path leaves after one bounce and the
         // pixel is a (the background times the albedo), whatever the flags.
