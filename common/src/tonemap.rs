@@ -44,6 +44,56 @@ fn srgb_encode(v: f64) -> f64 {
     }
 }
 
+/// The gamma-encoded byte of a display value v in [0, 1]: ⌊255 · encode(v)⌋ (truncation,
+/// as the course quantises tone-mapped images: rounding matches only 15% of its pixels
+/// exactly, truncation 98%). The encoding is monotone, so each byte k is reached from the
+/// least v whose encoded value reaches k. Those 255 thresholds are found once by
+/// bisection on the f64 values themselves, with the same encoding arithmetic, and a
+/// byte is then a search among them: the same byte as the pow per channel it replaces
+/// (a pow per channel was a third of a small HDR render's whole process).
+struct Quantizer {
+    /// `thresholds[k − 1]`: the least v with byte(v) ≥ k, for k = 1..=255.
+    thresholds: [f64; 255],
+}
+
+impl Quantizer {
+    fn new(gamma: Gamma) -> Quantizer {
+        let direct = |v: f64| {
+            let e = match gamma {
+                Gamma::Srgb => srgb_encode(v),
+                Gamma::Power(g) => v.powf(1.0 / g as f64),
+            };
+            (e * 255.0) as u8
+        };
+        let mut thresholds = [f64::INFINITY; 255];
+        for (k, t) in thresholds.iter_mut().enumerate() {
+            let k = (k + 1) as u8;
+            if direct(1.0) < k {
+                continue;
+            }
+            // Bisection over the ordered bit patterns of [0, 1] (non-negative f64s
+            // order as their bits do).
+            let (mut lo, mut hi) = (0u64, 1f64.to_bits());
+            while lo < hi {
+                let mid = lo + (hi - lo) / 2;
+                if direct(f64::from_bits(mid)) >= k {
+                    hi = mid;
+                } else {
+                    lo = mid + 1;
+                }
+            }
+            *t = f64::from_bits(lo);
+        }
+        Quantizer { thresholds }
+    }
+
+    /// The byte of v (NaN gives 0, as the cast did).
+    #[inline]
+    fn byte(&self, v: f64) -> u8 {
+        self.thresholds.partition_point(|&t| t <= v) as u8
+    }
+}
+
 /// Reinhard et al. 2002, global operator with the white point at the (100 − burn)th
 /// percentile of scaled luminance; colour = Ld·(C/Lw)^s, then gamma, then 8 bits.
 pub fn tonemap_photographic(img: &HdrImage, t: &TonemapDesc) -> LdrImage {
@@ -72,31 +122,45 @@ pub fn tonemap_photographic_over(img: &HdrImage, t: &TonemapDesc, rendered: Opti
         lum.iter().enumerate().filter(|(i, _)| counted(*i)).map(|(_, &l)| (LOG_AVERAGE_DELTA + l).ln()).sum();
     let log_avg = (log_sum / n as f64).exp();
     let scale = t.key as f64 / log_avg;
-    let mut scaled: Vec<f64> = lum.iter().map(|&l| l * scale).collect();
+    let scaled: Vec<f64> = lum.iter().map(|&l| l * scale).collect();
     let l_white = {
-        let mut sorted: Vec<f64> = scaled.iter().enumerate().filter(|(i, _)| counted(*i)).map(|(_, &l)| l).collect();
-        sorted.sort_by(|a, b| a.total_cmp(b));
+        let mut ranked: Vec<f64> = scaled.iter().enumerate().filter(|(i, _)| counted(*i)).map(|(_, &l)| l).collect();
         let burn = t.burn_percent as f64 / 100.0;
-        // The luminance at the (100 − burn)th percentile; burn 0 is the maximum.
+        // The luminance at the (100 − burn)th percentile; burn 0 is the maximum. Only
+        // that rank is needed: a selection, not a sort (the same element either way).
         let idx = (((1.0 - burn) * n as f64) as usize).min(n - 1);
-        sorted.get(idx).copied().unwrap_or(0.0)
+        if ranked.is_empty() {
+            0.0
+        } else {
+            let idx = idx.min(ranked.len() - 1);
+            *ranked.select_nth_unstable_by(idx, |a, b| a.total_cmp(b)).1
+        }
     };
     let lw2 = l_white * l_white;
-    let mut out = Vec::with_capacity(img.data.len());
-    for (c, (l_in, l)) in img.data.chunks_exact(3).zip(lum.iter().zip(scaled.iter_mut())) {
-        let ld = if lw2 > 0.0 && lw2.is_finite() { *l * (1.0 + *l / lw2) / (1.0 + *l) } else { *l / (1.0 + *l) };
-        for &ch in c {
-            let ratio = if *l_in > 0.0 { (ch.max(0.0) as f64 / l_in).powf(t.saturation as f64) } else { 0.0 };
-            let v = (ld * ratio).clamp(0.0, 1.0);
-            let v = match t.gamma {
-                Gamma::Srgb => srgb_encode(v),
-                Gamma::Power(g) => v.powf(1.0 / g as f64),
-            };
-            // Truncation, as the course quantises tone-mapped images (rounding matches
-            // only 15% of its pixels exactly, truncation 98%).
-            out.push((v * 255.0) as u8);
-        }
-    }
+    let gamma = Quantizer::new(t.gamma);
+    let saturation = t.saturation as f64;
+    // Each pixel on its own, in parallel (the sums above stay sequential: their order
+    // is part of the result).
+    let mut out = vec![0u8; img.data.len()];
+    out.par_chunks_exact_mut(3).zip(img.data.par_chunks_exact(3)).zip(lum.par_iter().zip(scaled.par_iter())).for_each(
+        |((o, c), (l_in, &l))| {
+            let ld = if lw2 > 0.0 && lw2.is_finite() { l * (1.0 + l / lw2) / (1.0 + l) } else { l / (1.0 + l) };
+            for (o, &ch) in o.iter_mut().zip(c) {
+                let ratio = if *l_in > 0.0 {
+                    let r = ch.max(0.0) as f64 / l_in;
+                    // x¹ is x exactly: the usual saturation of 1 costs no pow.
+                    if saturation == 1.0 {
+                        r
+                    } else {
+                        r.powf(saturation)
+                    }
+                } else {
+                    0.0
+                };
+                *o = gamma.byte((ld * ratio).clamp(0.0, 1.0));
+            }
+        },
+    );
     LdrImage { width: img.width, height: img.height, data: out }
 }
 
@@ -192,5 +256,34 @@ mod tests {
     fn clamp_rounds() {
         let out = clamp_to_8bit(&img(&[[-1.0, 127.4, 127.6], [300.0, f32::NAN, 0.5]]));
         assert_eq!(out.data, vec![0, 127, 128, 255, 0, 1]);
+    }
+
+    #[test]
+    fn the_quantizer_gives_the_byte_of_the_pow_it_replaces() {
+        for gamma in [Gamma::Srgb, Gamma::Power(2.2), Gamma::Power(1.0), Gamma::Power(1.8), Gamma::Power(0.5)] {
+            let q = Quantizer::new(gamma);
+            let direct = |v: f64| {
+                let e = match gamma {
+                    Gamma::Srgb => srgb_encode(v),
+                    Gamma::Power(g) => v.powf(1.0 / g as f64),
+                };
+                (e * 255.0) as u8
+            };
+            // Every threshold and its neighbours, where a byte changes.
+            for &t in q.thresholds.iter().filter(|t| t.is_finite()) {
+                for v in [f64::from_bits(t.to_bits() - 1), t, f64::from_bits(t.to_bits() + 1)] {
+                    assert_eq!(q.byte(v), direct(v), "{gamma:?} at {v:e}");
+                }
+            }
+            // And a million values across [0, 1], denser near 0.
+            let mut rng = crate::sampling::SampleRng::new(1, 2, 3, 4);
+            for _ in 0..1_000_000 {
+                let v = (rng.next_f32() as f64).powi(3);
+                assert_eq!(q.byte(v), direct(v), "{gamma:?} at {v:e}");
+            }
+            for v in [0.0, 1.0, f64::NAN] {
+                assert_eq!(q.byte(v), direct(v), "{gamma:?} at {v}");
+            }
+        }
     }
 }
