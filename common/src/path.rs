@@ -307,8 +307,14 @@ mod tests {
     /// A sphere filling the view of a camera inside a uniform white background (which
     /// every escaping path sees), with `material` and `params`.
     fn furnace(brdf: &str, material: &str, params: &str) -> f64 {
+        furnace_lit(Path::new("furnace.xml"), "<BackgroundColor>1 1 1</BackgroundColor>", brdf, material, params)
+    }
+
+    /// The furnace's mean pixel, with `lighting` (the background or a light) given as
+    /// scene elements, in a file at `file`.
+    fn furnace_lit(file: &Path, lighting: &str, brdf: &str, material: &str, params: &str) -> f64 {
         let text = format!(
-            r#"<Scene><MaxRecursionDepth>40</MaxRecursionDepth><BackgroundColor>1 1 1</BackgroundColor>
+            r#"<Scene><MaxRecursionDepth>40</MaxRecursionDepth>{lighting}
             <Cameras><Camera id="1"><Position>0 0 3</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>
             <NearPlane>-0.05 0.05 -0.05 0.05</NearPlane><NearDistance>1</NearDistance>
             <ImageResolution>8 8</ImageResolution><NumSamples>1024</NumSamples><ImageName>f.exr</ImageName>
@@ -318,7 +324,7 @@ mod tests {
             <Objects><Sphere id="1"><Material>1</Material><Center>1</Center><Radius>1</Radius></Sphere></Objects>
             </Scene>"#
         );
-        let desc = parse_scene(Path::new("furnace.xml"), &text).unwrap();
+        let desc = parse_scene(file, &text).unwrap();
         assert!(desc.warnings.is_empty(), "{:?}", desc.warnings);
         let world = World::build(&desc).unwrap();
         let (sums, _) = render_rect(&world, 0, Rect::full(8, 8), 0..1024);
@@ -411,27 +417,15 @@ mod tests {
         env.data.fill(1.0);
         env.write_exr(&dir.path().join("white.exr")).unwrap();
         let brdf = r#"<ModifiedPhong id="1" normalized="true"><Exponent>20</Exponent></ModifiedPhong>"#;
+        let white = r#"<Material id="1" BRDF="1"><DiffuseReflectance>1 1 1</DiffuseReflectance></Material>"#;
         for sampler in ["uniform", "cosine", "importance"] {
+            let lighting = format!(
+                r#"<Textures><Images><Image id="1">white.exr</Image></Images></Textures>
+                <Lights><SphericalDirectionalLight id="1" sampler="{sampler}"><ImageId>1</ImageId>
+                </SphericalDirectionalLight></Lights>"#
+            );
             for flags in ALL_FLAGS {
-                let text = format!(
-                    r#"<Scene><MaxRecursionDepth>40</MaxRecursionDepth>
-                    <Cameras><Camera id="1"><Position>0 0 3</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>
-                    <NearPlane>-0.05 0.05 -0.05 0.05</NearPlane><NearDistance>1</NearDistance>
-                    <ImageResolution>8 8</ImageResolution><NumSamples>1024</NumSamples><ImageName>f.exr</ImageName>
-                    <Renderer>PathTracing</Renderer><RendererParams>{flags}</RendererParams></Camera></Cameras>
-                    <Textures><Images><Image id="1">white.exr</Image></Images></Textures>
-                    <Lights><SphericalDirectionalLight id="1" sampler="{sampler}"><ImageId>1</ImageId>
-                    </SphericalDirectionalLight></Lights>
-                    <BRDFs>{brdf}</BRDFs>
-                    <Materials><Material id="1" BRDF="1"><DiffuseReflectance>1 1 1</DiffuseReflectance></Material>
-                    </Materials><VertexData>0 0 0</VertexData>
-                    <Objects><Sphere id="1"><Material>1</Material><Center>1</Center><Radius>1</Radius></Sphere></Objects>
-                    </Scene>"#
-                );
-                let desc = parse_scene(&dir.path().join("furnace.xml"), &text).unwrap();
-                let world = World::build(&desc).unwrap();
-                let (sums, _) = render_rect(&world, 0, Rect::full(8, 8), 0..1024);
-                let v = sums.iter().map(|&v| f64::from(v)).sum::<f64>() / (sums.len() as f64 * 1024.0);
+                let v = furnace_lit(&dir.path().join("furnace.xml"), &lighting, brdf, white, flags);
                 assert!((v - 1.0).abs() < 0.01, "sampler {sampler}, `{flags}`: {v}");
             }
         }
