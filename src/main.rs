@@ -9,6 +9,7 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use tessera_common::adaptive::render_adaptive;
 use tessera_common::compare::{block_diff, diff_ldr, diff_picture, read_png, relative_mse};
 use tessera_common::output::finish_outputs;
 use tessera_common::scene::desc::{EnvSampler, PathParams, Renderer};
@@ -52,12 +53,27 @@ enum Command {
         /// Scale every camera's resolution (the view stays the same): for quick looks.
         #[arg(long, default_value_t = 1.0)]
         scale: f32,
-        /// Render at most this many samples per pixel.
+        /// Render at most this many samples per pixel (with --target-error or
+        /// --time-limit: the cap, 4096 unless given).
         #[arg(long)]
         max_samples: Option<u32>,
         /// Render exactly this many samples per pixel, whatever the scene asks.
-        #[arg(long, conflicts_with = "max_samples")]
+        #[arg(long, conflicts_with_all = ["max_samples", "target_error", "time_limit"])]
         samples: Option<u32>,
+        /// Render each camera until its estimated relative MSE (the bench's capped
+        /// metric, estimated from the samples themselves) is at most this: more samples
+        /// where the estimate says the error is, up to --max-samples.
+        #[arg(long, value_name = "E")]
+        target_error: Option<f64>,
+        /// Render each camera for about this long, samples going where the estimated error
+        /// is (with --target-error: whichever comes first). The result then depends on the
+        /// machine's speed.
+        #[arg(long, value_name = "SECONDS")]
+        time_limit: Option<f64>,
+        /// With --target-error or --time-limit: also write a heat map of samples per
+        /// pixel as STEM_spp.png (log scale; dark blue few, yellow the cap).
+        #[arg(long)]
+        sample_map: bool,
         /// Another independent set of sample positions (for converged references).
         #[arg(long, default_value_t = 0)]
         seed: u32,
@@ -148,13 +164,27 @@ fn main() -> std::process::ExitCode {
             scale,
             max_samples,
             samples,
+            target_error,
+            time_limit,
+            sample_map,
             seed,
             settings,
             json,
             strict,
         } => {
-            let options = RenderOptions { scale, max_samples, samples, seed, settings, json, strict };
-            render(scene, out, camera, threads, exr, options)
+            let adaptive = (target_error.is_some() || time_limit.is_some()).then_some(Adaptive {
+                target: target_error.unwrap_or(0.0),
+                time_limit,
+                sample_map,
+            });
+            let options = RenderOptions { scale, max_samples, samples, adaptive, seed, settings, json, strict };
+            if sample_map && options.adaptive.is_none() {
+                Err(anyhow::anyhow!(
+                    "--sample-map needs --target-error or --time-limit (otherwise every pixel has the same samples)"
+                ))
+            } else {
+                render(scene, out, camera, threads, exr, options)
+            }
         }
         Command::Compare { image, reference, diff } => compare(&image, &reference, diff.as_deref()),
         Command::Bench(args) => bench::run(args),
@@ -256,10 +286,19 @@ struct RenderOptions {
     scale: f32,
     max_samples: Option<u32>,
     samples: Option<u32>,
+    adaptive: Option<Adaptive>,
     seed: u32,
     settings: Vec<String>,
     json: bool,
     strict: bool,
+}
+
+/// A render to a target error or for a time (`--target-error`, `--time-limit`).
+struct Adaptive {
+    /// The estimate to reach (0 with only a time limit: until the time or the cap).
+    target: f64,
+    time_limit: Option<f64>,
+    sample_map: bool,
 }
 
 /// Applies `--set KEY=VALUE` overrides to the scene.
@@ -324,10 +363,24 @@ fn render(
     if !(options.scale > 0.0 && options.scale <= 16.0) {
         bail!("--scale must be in (0, 16], not {}", options.scale);
     }
+    if let Some(a) = &options.adaptive {
+        if !(a.target >= 0.0 && a.target.is_finite()) {
+            bail!("--target-error must be a finite number >= 0, not {}", a.target);
+        }
+        if a.time_limit.is_some_and(|t| !(t > 0.0 && t.is_finite())) {
+            bail!("--time-limit must be a positive number of seconds");
+        }
+        if options.max_samples.is_some_and(|m| m < 2) {
+            bail!("--target-error and --time-limit estimate the error from two halves of the samples: --max-samples must be at least 2");
+        }
+    }
     for c in &mut desc.cameras {
         c.width = ((c.width as f32 * options.scale).round() as u32).max(1);
         c.height = ((c.height as f32 * options.scale).round() as u32).max(1);
-        if let Some(m) = options.max_samples {
+        if options.adaptive.is_some() {
+            // The cap is what a pixel's sample positions are laid out for.
+            c.num_samples = options.max_samples.unwrap_or(tessera_common::adaptive::DEFAULT_CAP);
+        } else if let Some(m) = options.max_samples {
             c.num_samples = c.num_samples.min(m.max(1));
         }
         if let Some(n) = options.samples {
@@ -385,10 +438,27 @@ fn render(
         );
         bar.set_message(cam.image_name.clone());
         let t2 = Instant::now();
-        let (img, stats) = render_image(&world, ci, |done, total| {
-            bar.set_length(total as u64);
-            bar.set_position(done as u64);
-        });
+        let (img, stats, adaptive) = match &options.adaptive {
+            None => {
+                let (img, stats) = render_image(&world, ci, |done, total| {
+                    bar.set_length(total as u64);
+                    bar.set_position(done as u64);
+                });
+                (img, stats, None)
+            }
+            Some(a) => {
+                let deadline = a.time_limit.map(|s| t2 + std::time::Duration::from_secs_f64(s));
+                // The bar's length is the cap: it fills as the mean sample count grows.
+                bar.set_length(cam.num_samples as u64);
+                let r = render_adaptive(&world, ci, a.target, cam.num_samples, deadline, |img| {
+                    bar.set_position(img.samples_per_pixel().mean as u64);
+                    if let Some(e) = img.estimate() {
+                        bar.set_message(format!("{} error {e:.2e} (target {:.2e})", cam.image_name, a.target));
+                    }
+                });
+                (r.image.image(), r.stats, Some(r))
+            }
+        };
         bar.finish_and_clear();
         let t_render = t2.elapsed().as_secs_f64();
         let outputs = finish_outputs(&img, &cam.image_name, cam.tonemap.as_ref());
@@ -401,19 +471,41 @@ fn render(
             img.write_hdr_file(&p)?;
             written.push(p.display().to_string());
         }
+        let spp = match &adaptive {
+            None => format!("x{} spp", cam.num_samples),
+            Some(r) => {
+                let s = r.image.samples_per_pixel();
+                let estimate = r.image.estimate().map_or("none (one pass)".into(), |e| format!("{e:.3e}"));
+                format!(
+                    "{:.1} spp (min {}, max {}, cap {}), estimated error {estimate} after {} rounds{}",
+                    s.mean,
+                    s.min,
+                    s.max,
+                    cam.num_samples,
+                    r.rounds,
+                    if r.timed_out { ", stopped by the time limit" } else { "" }
+                )
+            }
+        };
+        if let (Some(r), Some(a)) = (&adaptive, &options.adaptive) {
+            if a.sample_map {
+                let p = out.join(format!("{}_spp.png", cam.image_stem()));
+                r.image.sample_map().write(&p)?;
+                written.push(p.display().to_string());
+            }
+        }
         text(format!(
-            "  camera {} {}x{} x{} spp: rendered in {:.3} s, {} rays, {:.2} Mrays/s -> {}",
+            "  camera {} {}x{} {spp}: rendered in {:.3} s, {} rays, {:.2} Mrays/s -> {}",
             cam.id,
             cam.width,
             cam.height,
-            cam.num_samples,
             t_render,
             stats.rays,
             stats.rays as f64 / t_render.max(1e-9) / 1e6,
             written.join(", ")
         ));
         if json {
-            let report = serde_json::json!({
+            let mut report = serde_json::json!({
                 "scene": scene.display().to_string(),
                 "camera": cam.id,
                 "width": cam.width,
@@ -432,6 +524,18 @@ fn render(
                 "peak_rss_bytes": peak_rss_bytes(),
                 "files": written,
             });
+            if let (Some(r), Some(a)) = (&adaptive, &options.adaptive) {
+                let spp = r.image.samples_per_pixel();
+                let extra = serde_json::json!({
+                    "estimated_error": r.image.estimate(),
+                    "target_error": a.target,
+                    "time_limit_s": a.time_limit,
+                    "timed_out": r.timed_out,
+                    "rounds": r.rounds,
+                    "spp": { "mean": spp.mean, "min": spp.min, "max": spp.max },
+                });
+                report.as_object_mut().expect("an object").extend(extra.as_object().expect("an object").clone());
+            }
             println!("{report}");
         }
     }

@@ -7,6 +7,7 @@
 //! sample sums) → `render::ImageAccumulator` (pass sums in pass order → image) →
 //! `output::finish_outputs`.
 
+pub mod adaptive;
 pub mod brdf;
 pub mod bundle;
 pub mod camera;

@@ -23,30 +23,58 @@ pub struct Variant {
     pub bin: PathBuf,
     /// `--set KEY=VALUE` arguments for `tessera render`.
     pub settings: Vec<String>,
+    /// Rendered to each of the ladder's target errors with this sample cap
+    /// (`--target-error E --max-samples CAP`) instead of at its sample counts.
+    pub adaptive_cap: Option<u32>,
 }
 
-/// `key=value[,key=value]`: `bin=PATH` picks another build, anything else is a render
-/// setting (`sampler=importance`). The empty spec is this binary as it is.
+/// `key=value[,key=value]`: `bin=PATH` picks another build, `adaptive=CAP` renders to
+/// the `--targets` errors under that sample cap, anything else is a render setting
+/// (`sampler=importance`). The empty spec is this binary as it is.
 pub fn parse_variant(spec: &str, this_bin: &Path) -> Result<Variant> {
     let mut v = Variant {
         label: if spec.is_empty() { "default".into() } else { spec.into() },
         bin: this_bin.to_path_buf(),
         settings: Vec::new(),
+        adaptive_cap: None,
     };
     for kv in spec.split(',').filter(|s| !s.is_empty()) {
         let (k, val) = kv.split_once('=').with_context(|| format!("--variant: expected key=value, not `{kv}`"))?;
-        if k == "bin" {
-            v.bin = PathBuf::from(val);
-        } else {
-            v.settings.push(kv.to_string());
+        match k {
+            "bin" => v.bin = PathBuf::from(val),
+            "adaptive" => {
+                let cap = val.parse().ok().filter(|&c: &u32| c >= 2);
+                v.adaptive_cap =
+                    Some(cap.with_context(|| format!("--variant adaptive=CAP: a sample cap >= 2, not `{val}`"))?);
+            }
+            _ => v.settings.push(kv.to_string()),
         }
     }
     Ok(v)
 }
 
+/// A rung: a sample count, or a target error for an adaptive variant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rung {
+    Samples(u32),
+    Target { error: f64, cap: u32 },
+}
+
+/// Which error the ladder is judged by where the reference is HDR.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Metric {
+    /// Relative MSE.
+    RelMse,
+    /// Relative MSE with each value's term capped at 1 (what `--target-error` estimates).
+    Capped,
+}
+
 #[derive(Debug, Clone, Copy)]
 pub struct Options<'a> {
     pub ladder: &'a [u32],
+    /// The target errors of adaptive variants' ladders.
+    pub targets: &'a [f64],
+    pub metric: Metric,
     pub ref_spp: u32,
     pub refs: &'a Path,
     pub out: &'a Path,
@@ -75,13 +103,17 @@ pub struct Errors {
     pub mad_255: f64,
     /// Mean FLIP error (NVIDIA's perceptual metric, 67 pixels per degree), in [0, 1].
     pub flip: f64,
+    pub metric: Metric,
 }
 
 impl Errors {
-    /// The error the ladder and the comparison are judged by: relative MSE in HDR where
-    /// there is an HDR reference, else the 8-bit MSE.
+    /// The error the ladder and the comparison are judged by: relative MSE in HDR (capped
+    /// or not, as `--metric` says) where there is an HDR reference, else the 8-bit MSE.
     pub fn primary(&self) -> f64 {
-        self.hdr.map_or(self.mse_8bit, |h| h.rel_mse)
+        self.hdr.map_or(self.mse_8bit, |h| match self.metric {
+            Metric::RelMse => h.rel_mse,
+            Metric::Capped => h.rel_mse_capped,
+        })
     }
 }
 
@@ -90,7 +122,11 @@ impl Errors {
 pub struct Point {
     pub scene: String,
     pub variant: String,
+    /// Samples per pixel (an adaptive render's mean, rounded).
     pub spp: u32,
+    /// An adaptive render's target error and its own estimate at the end.
+    pub target: Option<f64>,
+    pub estimated: Option<f64>,
     pub render_s: f64,
     pub wall_s: f64,
     pub rays: u64,
@@ -106,6 +142,8 @@ pub struct Point {
 /// A finished `tessera render` of one camera.
 struct Run {
     exr: PathBuf,
+    spp: Option<f64>,
+    estimated: Option<f64>,
     render_s: f64,
     wall_s: f64,
     rays: u64,
@@ -134,7 +172,7 @@ pub fn setup(scene: &BenchScene, opts: &Options) -> Result<SceneSetup> {
 fn render(
     bin: &Path,
     s: &SceneSetup,
-    spp: u32,
+    rung: Rung,
     seed: u32,
     settings: &[String],
     dir: &Path,
@@ -143,7 +181,13 @@ fn render(
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut cmd = Command::new(bin);
     cmd.arg("render").arg(&s.scene.path).arg("--out").arg(dir);
-    cmd.args(["--camera", &s.camera.id, "--samples", &spp.to_string(), "--scale", &s.scale.to_string()]);
+    cmd.args(["--camera", &s.camera.id, "--scale", &s.scale.to_string()]);
+    match rung {
+        Rung::Samples(n) => cmd.args(["--samples", &n.to_string()]),
+        Rung::Target { error, cap } => {
+            cmd.args(["--target-error", &error.to_string(), "--max-samples", &cap.to_string()])
+        }
+    };
     cmd.args(["--seed", &seed.to_string(), "--exr", "--json"]);
     for kv in settings {
         cmd.args(["--set", kv]);
@@ -151,7 +195,7 @@ fn render(
     if let Some(t) = opts.threads {
         cmd.args(["--threads", &t.to_string()]);
     }
-    let (v, wall_s) = run_json(cmd, &format!("{} ({spp} spp)", s.scene.name))?;
+    let (v, wall_s) = run_json(cmd, &format!("{} ({rung:?})", s.scene.name))?;
     let exr = v["files"]
         .as_array()
         .and_then(|f| f.iter().filter_map(|x| x.as_str()).find(|x| x.ends_with(".exr") || x.ends_with(".hdr")))
@@ -159,6 +203,8 @@ fn render(
         .context("the render wrote no HDR image")?;
     Ok(Run {
         exr,
+        spp: v["spp"]["mean"].as_f64(),
+        estimated: v["estimated_error"].as_f64(),
         render_s: v["render_s"].as_f64().unwrap_or(f64::NAN),
         wall_s,
         rays: v["rays"].as_u64().unwrap_or(0),
@@ -214,7 +260,7 @@ pub fn reference(s: &SceneSetup, opts: &Options) -> Result<Reference> {
     if !cached.exists() {
         eprintln!("{}: rendering a converged reference ({} spp)", s.scene.name, opts.ref_spp);
         let tmp = opts.refs.join(format!("tmp-{}", s.scene.name));
-        let run = render(opts.this_bin, s, opts.ref_spp, 1, &[], &tmp, opts)?;
+        let run = render(opts.this_bin, s, Rung::Samples(opts.ref_spp), 1, &[], &tmp, opts)?;
         std::fs::rename(&run.exr, &cached).with_context(|| format!("cannot keep {}", cached.display()))?;
         let _ = std::fs::remove_dir_all(&tmp);
     }
@@ -227,7 +273,7 @@ pub fn reference(s: &SceneSetup, opts: &Options) -> Result<Reference> {
     })
 }
 
-pub fn errors(img: &HdrImage, cam: &CameraDesc, r: &Reference) -> Result<Errors> {
+pub fn errors(img: &HdrImage, cam: &CameraDesc, r: &Reference, metric: Metric) -> Result<Errors> {
     let ldr = ldr_of(img, cam);
     if (ldr.width, ldr.height) != (r.ldr.width, r.ldr.height) {
         bail!("the render is {}x{}, its reference {}x{}", ldr.width, ldr.height, r.ldr.width, r.ldr.height);
@@ -239,19 +285,33 @@ pub fn errors(img: &HdrImage, cam: &CameraDesc, r: &Reference) -> Result<Errors>
         mse_8bit: mse_ldr(&ldr, &r.ldr),
         mad_255: d.mean_abs,
         flip: super::flip::mean_flip(&ldr, &r.ldr),
+        metric,
     })
 }
 
 /// Every rung of the ladder for one scene and one variant.
 pub fn climb(s: &SceneSetup, v: &Variant, r: &Reference, opts: &Options) -> Result<Vec<Point>> {
+    let rungs: Vec<Rung> = match v.adaptive_cap {
+        None => opts.ladder.iter().map(|&n| Rung::Samples(n)).collect(),
+        Some(cap) => opts.targets.iter().map(|&error| Rung::Target { error, cap }).collect(),
+    };
     let mut points = Vec::new();
-    for &spp in opts.ladder {
-        let dir = opts.out.join("renders").join(&s.scene.name).join(slug(&v.label)).join(spp.to_string());
-        let run = render(&v.bin, s, spp, 0, &v.settings, &dir, opts)?;
+    for rung in rungs {
+        let name = match rung {
+            Rung::Samples(n) => n.to_string(),
+            Rung::Target { error, .. } => format!("e{error:e}"),
+        };
+        let dir = opts.out.join("renders").join(&s.scene.name).join(slug(&v.label)).join(name);
+        let run = render(&v.bin, s, rung, 0, &v.settings, &dir, opts)?;
         let img = HdrImage::read_hdr_file(&run.exr)?;
-        let errors = errors(&img, &s.camera, r).with_context(|| s.scene.name.clone())?;
+        let errors = errors(&img, &s.camera, r, opts.metric).with_context(|| s.scene.name.clone())?;
+        let spp = match rung {
+            Rung::Samples(n) => n,
+            Rung::Target { .. } => run.spp.unwrap_or(0.0).round() as u32,
+        };
+        let estimate = run.estimated.map_or(String::new(), |e| format!(", estimated {e:.3e}"));
         eprintln!(
-            "{} [{}] {spp} spp: {:.3} s, error {:.3e}, FLIP {:.4}",
+            "{} [{}] {spp} spp: {:.3} s, error {:.3e}{estimate}, FLIP {:.4}",
             s.scene.name,
             v.label,
             run.render_s,
@@ -262,6 +322,11 @@ pub fn climb(s: &SceneSetup, v: &Variant, r: &Reference, opts: &Options) -> Resu
             scene: s.scene.name.clone(),
             variant: v.label.clone(),
             spp,
+            target: match rung {
+                Rung::Target { error, .. } => Some(error),
+                Rung::Samples(_) => None,
+            },
+            estimated: run.estimated,
             render_s: run.render_s,
             wall_s: run.wall_s,
             rays: run.rays,
@@ -293,6 +358,8 @@ mod tests {
         assert_eq!(v.bin, Path::new("/o/tessera"));
         assert_eq!(v.settings, vec!["sampler=importance".to_string()]);
         assert!(parse_variant("sampler", me).is_err());
+        assert_eq!(parse_variant("adaptive=512", me).unwrap().adaptive_cap, Some(512));
+        assert!(parse_variant("adaptive=1", me).is_err());
         assert_eq!(slug("bin=/o/t,sampler=x"), "bin__o_t_sampler_x");
     }
 }

@@ -30,6 +30,12 @@ pub struct BenchArgs {
     /// The sample counts of the ladder.
     #[arg(long, value_delimiter = ',', default_value = "1,4,16,64,256")]
     pub spp: Vec<u32>,
+    /// The target errors of adaptive variants (`--variant adaptive=CAP`).
+    #[arg(long, value_delimiter = ',', default_value = "1e-2,3e-3,1e-3,3e-4")]
+    pub targets: Vec<f64>,
+    /// The HDR error the ladder is judged and compared by.
+    #[arg(long, value_enum, default_value = "rel-mse")]
+    pub metric: ladder::Metric,
     /// Samples of a converged reference, for scenes without the course's image.
     #[arg(long, default_value_t = 1024)]
     pub ref_spp: u32,
@@ -101,6 +107,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
     };
     let opts = ladder::Options {
         ladder: &args.spp,
+        targets: &args.targets,
+        metric: args.metric,
         ref_spp: args.ref_spp,
         refs: &args.refs,
         out: &args.out,
@@ -147,6 +155,10 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let labels: Vec<String> = variants.iter().map(|v| v.label.clone()).collect();
         md.push_str("\nTime to reach equal error (the first variant's, at its most samples):\n\n");
         md.push_str(&report::comparison(&points, &labels));
+    }
+    if points.iter().any(|p| p.estimated.is_some()) {
+        md.push_str("\nAdaptive renders' estimated error against the true one:\n\n");
+        md.push_str(&report::estimates(&points));
     }
     std::fs::write(args.out.join("bench.md"), &md)?;
     println!("{md}");

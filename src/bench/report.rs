@@ -98,6 +98,30 @@ pub fn markdown(points: &[Point], references: &[(String, String)]) -> String {
     s
 }
 
+/// Adaptive renders' own estimates against their true error (relative MSE capped per
+/// value, the form the estimate takes), as a ratio: 1 is a perfect prediction.
+pub fn estimates(points: &[Point]) -> String {
+    let mut s = String::from(
+        "| scene | variant | target | spp (mean) | render (s) | estimated | true (capped relMSE) | estimated / true |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for p in points.iter().filter(|p| p.estimated.is_some()) {
+        let est = p.estimated.unwrap_or(f64::NAN);
+        let truth = p.errors.hdr.map(|h| h.rel_mse_capped);
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {:.3} | {est:.3e} | {} | {} |",
+            p.scene,
+            p.variant,
+            p.target.map_or("-".into(), |t| format!("{t:.0e}")),
+            p.spp,
+            p.render_s,
+            truth.map_or("- (8-bit reference)".into(), |t| format!("{t:.3e}")),
+            truth.map_or("-".into(), |t| format!("{:.2}", est / t)),
+        );
+    }
+    s
+}
+
 /// The render time at which a ladder reaches `target` error, interpolated log–log between
 /// the rungs around it; `None` if it never does.
 pub fn time_to_error(points: &[&Point], target: f64) -> Option<f64> {
@@ -171,7 +195,7 @@ pub fn comparison(points: &[Point], variants: &[String]) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::super::ladder::Errors;
+    use super::super::ladder::{Errors, Metric};
     use super::*;
 
     fn point(t: f64, e: f64) -> Point {
@@ -179,13 +203,15 @@ mod tests {
             scene: "s".into(),
             variant: "v".into(),
             spp: 1,
+            target: None,
+            estimated: None,
             render_s: t,
             wall_s: t,
             rays: 0,
             peak_rss_bytes: None,
             triangles: 0,
             texels: 0,
-            errors: Errors { hdr: None, psnr_db: 0.0, mse_8bit: e, mad_255: 0.0, flip: 0.0 },
+            errors: Errors { hdr: None, psnr_db: 0.0, mse_8bit: e, mad_255: 0.0, flip: 0.0, metric: Metric::RelMse },
             exr: Default::default(),
         }
     }

@@ -1,0 +1,513 @@
+//! Rendering to a target error. An image is cut into fixed tiles (`TILE_SIDE`), each
+//! rendered in passes of a fixed length; a tile's error is estimated from its own passes
+//! (the even passes against the odd ones), and each round gives more passes to the tiles
+//! whose estimated error contributes most, until the image's estimate reaches the target
+//! or every tile has the sample cap. Every decision is a function of the tiles' pass
+//! sums alone — never of time, thread, worker or order of arrival — so whoever feeds an
+//! `AdaptiveImage` the same passes (a direct render, the farm) makes the same rounds and
+//! gets the same image to the bit.
+//!
+//! The estimator (also in ARCHITECTURE.md): for a value with mean μ over n samples,
+//! split into the even passes' mean a (m_e samples) and the odd passes' b (m_o),
+//! `(a − b)² · m_e · m_o / n²` is an unbiased estimate of Var(μ) whatever the split, and
+//! as a sum of the same independent samples it has the same spread as the error
+//! `(μ − r)²` it estimates. It is made relative as `tessera bench` makes the true error,
+//! `/ (μ² + 0.01)` (μ standing in for the reference, which slightly lowers the estimate
+//! where the noise is comparable to the value) and capped at 1 per value, like the
+//! bench's firefly-robust `rel_mse_capped`. A tile's estimate is the mean of its values',
+//! the image's the mean of its tiles' weighted by area.
+
+use rayon::prelude::*;
+use std::ops::Range;
+use std::time::Instant;
+
+use crate::compare::OUTLIER_TERM;
+use crate::image::{HdrImage, LdrImage};
+use crate::render::{render_rect_into, Rect, RenderStats};
+use crate::world::World;
+
+/// The side of the tiles whose error is estimated and refined on its own.
+pub const TILE_SIDE: u32 = 32;
+/// The longest pass: short passes keep the first round cheap and let a time limit stop
+/// close to its mark.
+pub const MAX_PASS_SAMPLES: u32 = 8;
+/// The sample cap of a render to a target error when `--max-samples` does not give one.
+pub const DEFAULT_CAP: u32 = 4096;
+
+/// The passes of a tile to render next, by pass index.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Work {
+    pub tile: usize,
+    pub passes: Range<u32>,
+}
+
+/// A pass given out of order, or a result of the wrong size.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum AdaptiveError {
+    #[error("tile {tile} has no pass {pass} to add (it expects pass {expected})")]
+    OutOfOrder { tile: usize, pass: u32, expected: u32 },
+    #[error("tile {tile}: {got} values where its rectangle holds {want}")]
+    WrongSize { tile: usize, got: usize, want: usize },
+    #[error("no tile {0}")]
+    NoTile(usize),
+}
+
+/// An image being rendered to a target error: its tiles' pass sums and the estimates made
+/// from them.
+#[derive(Debug, Clone)]
+pub struct AdaptiveImage {
+    pub width: u32,
+    pub height: u32,
+    /// Samples per pixel at most.
+    pub cap: u32,
+    pass_len: u32,
+    tiles: Vec<TileSums>,
+}
+
+/// One tile's passes so far. Each tile keeps its own sums, so that tiles render and add
+/// in parallel.
+#[derive(Debug, Clone)]
+struct TileSums {
+    rect: Rect,
+    /// Passes received: always passes `0..passes`.
+    passes: u32,
+    /// Every pass's sums, added in pass order (the image), row-major in the tile.
+    sums: Vec<f64>,
+    /// The even passes' sums alone.
+    even: Vec<f64>,
+    /// The estimate, once the tile has both an even and an odd pass.
+    error: Option<f64>,
+}
+
+impl AdaptiveImage {
+    pub fn new(width: u32, height: u32, cap: u32) -> Self {
+        let cap = cap.max(1);
+        let mut tiles = Vec::new();
+        for y in (0..height).step_by(TILE_SIDE as usize) {
+            for x in (0..width).step_by(TILE_SIDE as usize) {
+                let rect = Rect { x, y, width: TILE_SIDE.min(width - x), height: TILE_SIDE.min(height - y) };
+                let n = rect.area() * 3;
+                tiles.push(TileSums { rect, passes: 0, sums: vec![0.0; n], even: vec![0.0; n], error: None });
+            }
+        }
+        AdaptiveImage { width, height, cap, pass_len: (cap / 2).clamp(1, MAX_PASS_SAMPLES), tiles }
+    }
+
+    pub fn tile_count(&self) -> usize {
+        self.tiles.len()
+    }
+
+    pub fn tile_rect(&self, t: usize) -> Rect {
+        self.tiles[t].rect
+    }
+
+    /// How many passes make up the cap.
+    pub fn pass_count(&self) -> u32 {
+        self.cap.div_ceil(self.pass_len)
+    }
+
+    /// The sample indices of pass `p`.
+    pub fn pass_samples(&self, p: u32) -> Range<u32> {
+        p * self.pass_len..((p + 1) * self.pass_len).min(self.cap)
+    }
+
+    /// Samples per pixel after `passes` passes.
+    fn samples_after(&self, passes: u32) -> u32 {
+        (passes * self.pass_len).min(self.cap)
+    }
+
+    /// Samples tile `t` has per pixel.
+    pub fn tile_samples(&self, t: usize) -> u32 {
+        self.samples_after(self.tiles[t].passes)
+    }
+
+    /// Passes tile `t` has received.
+    pub fn tile_passes(&self, t: usize) -> u32 {
+        self.tiles[t].passes
+    }
+
+    /// Tile `t`'s estimated relative MSE, once it has an even and an odd pass.
+    pub fn tile_error(&self, t: usize) -> Option<f64> {
+        self.tiles[t].error
+    }
+
+    /// Adds the sample sums of tile `t`'s pass `pass`, which must be its next.
+    pub fn add(&mut self, t: usize, pass: u32, pixels: &[f32]) -> Result<(), AdaptiveError> {
+        if t >= self.tiles.len() {
+            return Err(AdaptiveError::NoTile(t));
+        }
+        let halves = self.halves(pass + 1);
+        let total = self.pass_count();
+        add_pass(&mut self.tiles[t], t, pass, total, halves, pixels)
+    }
+
+    /// Samples in the even and in the odd passes among the first `passes`.
+    fn halves(&self, passes: u32) -> (u32, u32) {
+        let (mut even, mut odd) = (0, 0);
+        for p in 0..passes {
+            let n = self.pass_samples(p).len() as u32;
+            if p.is_multiple_of(2) {
+                even += n
+            } else {
+                odd += n
+            }
+        }
+        (even, odd)
+    }
+
+    /// The image's estimated relative MSE: its tiles' estimates weighted by area; None
+    /// while some tile has no estimate.
+    pub fn estimate(&self) -> Option<f64> {
+        let mut sum = 0.0;
+        for tile in &self.tiles {
+            sum += tile.error? * tile.rect.area() as f64;
+        }
+        Some(sum / (self.width as f64 * self.height as f64).max(1.0))
+    }
+
+    /// The next round's work: nothing when the estimate is at most `target` or no tile
+    /// can take more samples. The first round gives every tile two passes (one of each
+    /// half); a later one doubles the samples of the tiles with the largest estimated
+    /// error per sample (estimate / samples: what a doubling removes per sample it costs),
+    /// taken in that order until the predicted estimate (each doubled tile's halved)
+    /// reaches the target. Ties go to the lower tile index, so the round is a function of
+    /// the sums alone.
+    pub fn next_round(&self, target: f64) -> Vec<Work> {
+        let total = self.pass_count();
+        if self.tiles.iter().any(|t| t.error.is_none()) {
+            // Until every tile has an estimate, nothing else is decided.
+            return (0..self.tiles.len())
+                .filter(|&t| self.tiles[t].error.is_none() && self.tiles[t].passes < total)
+                .map(|t| Work { tile: t, passes: self.tiles[t].passes..2.min(total) })
+                .collect();
+        }
+        let weighted = |t: &TileSums| t.error.unwrap_or(0.0) * t.rect.area() as f64;
+        let mut sum: f64 = self.tiles.iter().map(weighted).sum();
+        let goal = target * (self.width as f64 * self.height as f64);
+        if sum <= goal {
+            return Vec::new();
+        }
+        let mut candidates: Vec<(f64, usize)> = (0..self.tiles.len())
+            .filter(|&t| self.tiles[t].passes < total)
+            .map(|t| (self.tiles[t].error.unwrap_or(0.0) / self.tile_samples(t) as f64, t))
+            .filter(|&(score, _)| score > 0.0)
+            .collect();
+        candidates.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        let mut round = Vec::new();
+        for (_, t) in candidates {
+            let tile = &self.tiles[t];
+            let (from, to) = (tile.passes, (tile.passes * 2).min(total));
+            let (n0, n1) = (self.samples_after(from) as f64, self.samples_after(to) as f64);
+            sum -= weighted(tile) * (1.0 - n0 / n1);
+            round.push(Work { tile: t, passes: from..to });
+            if sum <= goal {
+                break;
+            }
+        }
+        round
+    }
+
+    /// The image: each pixel's sum over its tile's samples.
+    pub fn image(&self) -> HdrImage {
+        let mut data = vec![0.0f32; self.width as usize * self.height as usize * 3];
+        let w = self.width as usize;
+        for (t, tile) in self.tiles.iter().enumerate() {
+            let n = self.tile_samples(t).max(1) as f64;
+            let r = tile.rect;
+            let row_len = r.width as usize * 3;
+            for (row, sums) in tile.sums.chunks_exact(row_len).enumerate() {
+                let start = ((r.y as usize + row) * w + r.x as usize) * 3;
+                for (d, &s) in data[start..start + row_len].iter_mut().zip(sums) {
+                    *d = (s / n) as f32;
+                }
+            }
+        }
+        HdrImage { width: self.width, height: self.height, data }
+    }
+
+    /// Samples per pixel over the image: mean, least, most.
+    pub fn samples_per_pixel(&self) -> SamplesPerPixel {
+        let px = (self.width as f64 * self.height as f64).max(1.0);
+        let counts = (0..self.tiles.len()).map(|t| self.tile_samples(t));
+        let weighted: f64 = counts.clone().zip(&self.tiles).map(|(n, t)| n as f64 * t.rect.area() as f64).sum();
+        SamplesPerPixel { mean: weighted / px, min: counts.clone().min().unwrap_or(0), max: counts.max().unwrap_or(0) }
+    }
+
+    /// A heat map of samples per pixel, on a log scale from 1 to the cap (dark blue few,
+    /// yellow many).
+    pub fn sample_map(&self) -> LdrImage {
+        let mut data = vec![0u8; self.width as usize * self.height as usize * 3];
+        let top = (self.cap.max(2) as f32).ln();
+        for (t, tile) in self.tiles.iter().enumerate() {
+            let r = tile.rect;
+            let rgb = heat((self.tile_samples(t).max(1) as f32).ln() / top);
+            for row in 0..r.height as usize {
+                let start = ((r.y as usize + row) * self.width as usize + r.x as usize) * 3;
+                for px in data[start..start + r.width as usize * 3].chunks_exact_mut(3) {
+                    px.copy_from_slice(&rgb);
+                }
+            }
+        }
+        LdrImage { width: self.width, height: self.height, data }
+    }
+}
+
+/// Adds pass `pass` of tile number `t` (of `total` passes at most), after which its
+/// halves hold `halves` samples, and estimates its error again.
+fn add_pass(
+    tile: &mut TileSums,
+    t: usize,
+    pass: u32,
+    total: u32,
+    halves: (u32, u32),
+    pixels: &[f32],
+) -> Result<(), AdaptiveError> {
+    if pass != tile.passes || pass >= total {
+        return Err(AdaptiveError::OutOfOrder { tile: t, pass, expected: tile.passes });
+    }
+    if pixels.len() != tile.sums.len() {
+        return Err(AdaptiveError::WrongSize { tile: t, got: pixels.len(), want: tile.sums.len() });
+    }
+    for (s, &v) in tile.sums.iter_mut().zip(pixels) {
+        *s += v as f64;
+    }
+    if pass.is_multiple_of(2) {
+        for (s, &v) in tile.even.iter_mut().zip(pixels) {
+            *s += v as f64;
+        }
+    }
+    tile.passes += 1;
+    tile.error = estimate_tile(tile, halves);
+    Ok(())
+}
+
+/// A tile's estimate from its sums, its halves holding `(m_e, m_o)` samples.
+fn estimate_tile(tile: &TileSums, (me, mo): (u32, u32)) -> Option<f64> {
+    if me == 0 || mo == 0 {
+        return None;
+    }
+    let (me, mo) = (me as f64, mo as f64);
+    let n = me + mo;
+    let scale = me * mo / (n * n);
+    let total: f64 = tile
+        .sums
+        .iter()
+        .zip(&tile.even)
+        .map(|(&s, &e)| {
+            let (a, b, mean) = (e / me, (s - e) / mo, s / n);
+            ((a - b) * (a - b) * scale / (mean * mean + 0.01)).min(OUTLIER_TERM)
+        })
+        .sum();
+    Some(total / tile.sums.len() as f64)
+}
+
+/// A colour for `level` in [0, 1], through dark blue, magenta, orange and yellow.
+fn heat(level: f32) -> [u8; 3] {
+    const STOPS: [[f32; 3]; 5] =
+        [[13., 8., 135.], [126., 3., 168.], [204., 71., 120.], [248., 149., 64.], [240., 249., 33.]];
+    let x = level.clamp(0.0, 1.0) * (STOPS.len() - 1) as f32;
+    let i = (x as usize).min(STOPS.len() - 2);
+    let f = x - i as f32;
+    std::array::from_fn(|c| (STOPS[i][c] + (STOPS[i + 1][c] - STOPS[i][c]) * f).round() as u8)
+}
+
+/// Samples per pixel over an image.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SamplesPerPixel {
+    pub mean: f64,
+    pub min: u32,
+    pub max: u32,
+}
+
+/// What a render to a target error ended with.
+#[derive(Debug, Clone)]
+pub struct AdaptiveRender {
+    pub image: AdaptiveImage,
+    pub stats: RenderStats,
+    pub rounds: u32,
+    /// Whether the time limit ended it.
+    pub timed_out: bool,
+}
+
+/// Renders camera `camera` until its estimated error is at most `target`, every tile has
+/// `cap` samples, or `deadline` passes. The first pass reaches every tile whatever the
+/// deadline (an image needs every pixel); after it the deadline is checked before each
+/// tile's pass, so it is overrun by at most one pass of one tile per thread. Without a
+/// deadline the result is the farm's to the bit. The tiles of a round render in
+/// parallel, each its passes in order.
+pub fn render_adaptive(
+    world: &World,
+    camera: usize,
+    target: f64,
+    cap: u32,
+    deadline: Option<Instant>,
+    mut progress: impl FnMut(&AdaptiveImage),
+) -> AdaptiveRender {
+    let cam = &world.cameras[camera];
+    let mut img = AdaptiveImage::new(cam.width, cam.height, cap);
+    let (mut stats, mut rounds) = (RenderStats::default(), 0);
+    let late = || deadline.is_some_and(|d| Instant::now() >= d);
+    loop {
+        let round = img.next_round(target);
+        if round.is_empty() {
+            return AdaptiveRender { image: img, stats, rounds, timed_out: false };
+        }
+        rounds += 1;
+        // The first round pass by pass, so that the first pass covers the image before
+        // the deadline is looked at.
+        let steps: Vec<(Vec<Work>, bool)> = if rounds == 1 {
+            let only = |p: u32| {
+                round
+                    .iter()
+                    .filter(|w| w.passes.contains(&p))
+                    .map(|w| Work { tile: w.tile, passes: p..p + 1 })
+                    .collect()
+            };
+            vec![(only(0), false), (only(1), true)]
+        } else {
+            vec![(round, true)]
+        };
+        for (work, check) in steps {
+            let (rays, cut) = render_round(world, camera, &mut img, &work, if check { &late } else { &|| false });
+            stats.rays += rays;
+            progress(&img);
+            if cut {
+                return AdaptiveRender { image: img, stats, rounds, timed_out: true };
+            }
+        }
+    }
+}
+
+/// Renders `work` into `img`, tiles in parallel; returns the rays traced and whether
+/// `late` cut it short.
+fn render_round(
+    world: &World,
+    camera: usize,
+    img: &mut AdaptiveImage,
+    work: &[Work],
+    late: &(dyn Fn() -> bool + Sync),
+) -> (u64, bool) {
+    let total = img.pass_count();
+    let mut passes_of = vec![None; img.tiles.len()];
+    for w in work {
+        passes_of[w.tile] = Some(w.passes.clone());
+    }
+    // Everything a tile's passes need from the image, read before its tiles are lent out.
+    let (pass_samples, halves): (Vec<Range<u32>>, Vec<(u32, u32)>) =
+        (0..total).map(|p| (img.pass_samples(p), img.halves(p + 1))).unzip();
+    let results: Vec<(u64, bool)> = img
+        .tiles
+        .par_iter_mut()
+        .enumerate()
+        .filter_map(|(t, tile)| passes_of[t].clone().map(|passes| (t, tile, passes)))
+        .map(|(t, tile, passes)| {
+            let mut buf = vec![0.0f32; tile.rect.area() * 3];
+            let mut rays = 0;
+            for p in passes {
+                if late() {
+                    return (rays, true);
+                }
+                rays += render_rect_into(world, camera, tile.rect, pass_samples[p as usize].clone(), &mut buf).rays;
+                add_pass(tile, t, p, total, halves[p as usize], &buf).expect("passes are given in order");
+            }
+            (rays, false)
+        })
+        .collect();
+    (results.iter().map(|r| r.0).sum(), results.iter().any(|r| r.1))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Feeds an image passes whose every value is `value(tile, pass)` per sample, for
+    /// rounds until `next_round` ends.
+    fn run(img: &mut AdaptiveImage, target: f64, value: impl Fn(usize, u32) -> f32) -> u32 {
+        let mut rounds = 0;
+        loop {
+            let round = img.next_round(target);
+            if round.is_empty() {
+                return rounds;
+            }
+            rounds += 1;
+            for w in round {
+                for p in w.passes.clone() {
+                    let n = img.pass_samples(p).len() as f32;
+                    let px = vec![value(w.tile, p) * n; img.tile_rect(w.tile).area() * 3];
+                    img.add(w.tile, p, &px).unwrap();
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tiles_cover_the_image_and_passes_the_cap() {
+        let img = AdaptiveImage::new(70, 33, 100);
+        let area: usize = (0..img.tile_count()).map(|t| img.tile_rect(t).area()).sum();
+        assert_eq!(area, 70 * 33);
+        assert_eq!(img.tile_count(), 3 * 2);
+        assert_eq!(img.pass_count(), 13);
+        assert_eq!(img.pass_samples(12), 96..100);
+        assert_eq!(AdaptiveImage::new(8, 8, 3).pass_samples(1), 1..2);
+    }
+
+    #[test]
+    fn a_noiseless_image_stops_after_the_first_round() {
+        let mut img = AdaptiveImage::new(64, 64, 256);
+        assert_eq!(run(&mut img, 1e-6, |_, _| 0.5), 1);
+        assert_eq!(img.estimate(), Some(0.0));
+        assert_eq!(img.samples_per_pixel(), SamplesPerPixel { mean: 16.0, min: 16, max: 16 });
+        assert!(img.image().data.iter().all(|&v| v == 0.5));
+    }
+
+    #[test]
+    fn the_estimate_is_the_variance_of_the_mean() {
+        // A value alternating 0 and 2 between passes: the halves are 0 and 2, the mean
+        // 1, so Var(mean) = (0 − 2)² · ½ · ½ = 1, relative 1 / 1.01.
+        let mut img = AdaptiveImage::new(32, 32, 16);
+        run(&mut img, 0.0, |_, p| (p % 2) as f32 * 2.0);
+        let e = img.tile_error(0).unwrap();
+        assert!((e - 1.0 / 1.01).abs() < 1e-12, "{e}");
+    }
+
+    #[test]
+    fn rounds_go_to_the_noisy_tiles_and_stop_at_the_cap() {
+        // Tile 0 noisy, the others flat: only tile 0 is refined, up to the cap.
+        let mut img = AdaptiveImage::new(96, 32, 128);
+        let rounds = run(&mut img, 1e-9, |t, p| if t == 0 { 1.0 + (p % 2) as f32 } else { 1.0 });
+        assert_eq!(img.tile_samples(0), 128);
+        assert_eq!((img.tile_samples(1), img.tile_samples(2)), (16, 16));
+        // 16 → 32 → 64 → 128, after the first round.
+        assert_eq!(rounds, 4);
+        assert!(img.next_round(1e-9).is_empty());
+    }
+
+    #[test]
+    fn a_round_takes_tiles_until_the_prediction_meets_the_target() {
+        let mut img = AdaptiveImage::new(128, 32, 1024);
+        // Noise growing with the tile index: tile 3 the noisiest.
+        let noise = |t: usize, p: u32| 1.0 + (p % 2) as f32 * 0.1 * (t + 1) as f32;
+        run(&mut img, f64::INFINITY, noise);
+        let e: Vec<f64> = (0..4).map(|t| img.tile_error(t).unwrap()).collect();
+        let now = img.estimate().unwrap();
+        // A target that halving the worst tile alone meets.
+        let target = now - e[3] / 8.0 + 1e-9 * now;
+        let round = img.next_round(target);
+        assert_eq!(round, vec![Work { tile: 3, passes: 2..4 }]);
+        // One that needs every tile.
+        assert_eq!(img.next_round(now / 2.0 - 1e-12).len(), 4);
+        assert!(img.next_round(now).is_empty());
+    }
+
+    #[test]
+    fn passes_out_of_order_or_of_the_wrong_size_are_refused() {
+        let mut img = AdaptiveImage::new(40, 40, 64);
+        let area = img.tile_rect(1).area();
+        assert_eq!(
+            img.add(1, 1, &vec![0.0; area * 3]),
+            Err(AdaptiveError::OutOfOrder { tile: 1, pass: 1, expected: 0 })
+        );
+        assert!(matches!(img.add(1, 0, &[0.0; 3]), Err(AdaptiveError::WrongSize { .. })));
+        assert_eq!(img.add(9, 0, &[]), Err(AdaptiveError::NoTile(9)));
+    }
+}

@@ -1,0 +1,118 @@
+//! Rendering to a target error, as a user asks for it: `tessera render --target-error`
+//! and `--time-limit`. The estimate is held against the true error (a converged render
+//! with another seed), the result against itself under another thread count, and the
+//! time limit against the clock.
+
+mod support;
+
+use std::path::Path;
+use support::*;
+use tessera_common::compare::hdr_errors;
+use tessera_common::HdrImage;
+
+/// `tessera render ARGS --json`: the report of its one camera.
+fn render_json(args: &[&str]) -> serde_json::Value {
+    let mut all = vec!["render"];
+    all.extend(args);
+    all.push("--json");
+    let out = tessera(&all);
+    let line = out.lines().rfind(|l| l.starts_with('{')).expect("a JSON report");
+    serde_json::from_str(line).unwrap()
+}
+
+fn exr_of(report: &serde_json::Value) -> HdrImage {
+    let files = report["files"].as_array().unwrap();
+    let exr = files.iter().filter_map(|f| f.as_str()).find(|f| f.ends_with(".exr")).expect("an EXR");
+    HdrImage::read_exr(Path::new(exr)).unwrap()
+}
+
+/// The adaptive render's own estimate against its error from a 4096-sample render with
+/// another seed (whose own noise adds at most an eighth of the render's, at the cap of
+/// 512): the ratio is held to 0.5–2.
+fn estimate_against_truth(name: &str, scene: &Path, scale: &str, target: &str) {
+    let out = out_dir(&format!("adaptive-estimate-{name}"));
+    let (s, o) = (scene.to_str().unwrap(), out.to_str().unwrap());
+    let refdir = out.join("reference");
+    let reference =
+        render_json(&[s, "--out", refdir.to_str().unwrap(), "--scale", scale, "--samples", "4096", "--exr"]);
+    let reference = exr_of(&reference);
+    let args = [s, "--out", o, "--scale", scale, "--target-error", target, "--max-samples", "512", "--exr"];
+    let report = render_json(&args);
+    let estimate = report["estimated_error"].as_f64().expect("an estimate");
+    let truth = hdr_errors(&exr_of(&report), &reference).rel_mse_capped;
+    let ratio = estimate / truth;
+    eprintln!("{name}: estimated {estimate:.3e}, true {truth:.3e} (ratio {ratio:.2}), {}", report["spp"]);
+    assert!(estimate <= target.parse::<f64>().unwrap() || report["spp"]["min"] == 512, "the target was not met");
+    assert!((0.5..=2.0).contains(&ratio), "{name}: estimate / true error = {ratio:.2}, outside 0.5–2");
+}
+
+#[test]
+fn the_estimate_predicts_the_true_error_on_an_area_lit_box() {
+    let Some(root) = course_scenes() else { return };
+    estimate_against_truth("cornell_area", &root.join("2021/cornellbox_area.xml"), "0.125", "1e-3");
+}
+
+#[test]
+fn the_estimate_predicts_the_true_error_on_a_path_traced_box() {
+    estimate_against_truth("path_cornell", &repo().join("scenes/demo/path_cornell.xml"), "0.5", "5e-3");
+}
+
+#[test]
+fn an_adaptive_render_is_the_same_on_one_thread_and_spends_samples_unevenly() {
+    let scene = repo().join("scenes/demo/path_cornell.xml");
+    let s = scene.to_str().unwrap();
+    let mut images = Vec::new();
+    for threads in ["1", "2"] {
+        let out = out_dir(&format!("adaptive-threads-{threads}"));
+        let args = [
+            s,
+            "--out",
+            out.to_str().unwrap(),
+            "--threads",
+            threads,
+            "--target-error",
+            "5e-3",
+            "--sample-map",
+            "--exr",
+        ];
+        let report = render_json(&args);
+        let spp = &report["spp"];
+        assert!(spp["min"].as_u64() < spp["max"].as_u64(), "every tile got the same samples: {spp}");
+        let map = out.join("path_cornell_spp.png");
+        let map = tessera_common::compare::read_png(&map).unwrap();
+        assert_eq!((map.width, map.height), (128, 128));
+        images.push(std::fs::read(out.join("path_cornell.exr")).unwrap());
+    }
+    assert!(images[0] == images[1], "the EXRs differ between one and two threads");
+}
+
+#[test]
+fn the_time_limit_ends_the_render() {
+    let scene = repo().join("scenes/demo/path_cornell.xml");
+    let out = out_dir("adaptive-time-limit");
+    let args = [scene.to_str().unwrap(), "--out", out.to_str().unwrap(), "--time-limit", "1.5"];
+    let report = render_json(&[&args[..], &["--max-samples", "65536"]].concat());
+    assert_eq!(report["timed_out"], true, "{report}");
+    let took = report["render_s"].as_f64().unwrap();
+    // One 8-sample pass of this image takes about 0.05 s; the margin is for a busy machine.
+    assert!((1.5..2.0).contains(&took), "a 1.5 s limit took {took:.3} s");
+    assert!(report["estimated_error"].as_f64().is_some_and(|e| e > 0.0), "{report}");
+}
+
+#[test]
+fn adaptive_options_are_checked() {
+    let scene = repo().join("scenes/demo/path_cornell.xml");
+    let s = scene.to_str().unwrap();
+    let run = |args: &[&str]| {
+        let mut all = vec!["render", s, "--out", "/nonexistent/out"];
+        all.extend(args);
+        let o = std::process::Command::new(bin("tessera")).args(&all).output().unwrap();
+        assert!(!o.status.success(), "{args:?} was accepted");
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    assert!(run(&["--sample-map"]).contains("--sample-map needs --target-error"));
+    assert!(run(&["--target-error", "1e-3", "--max-samples", "1"]).contains("--max-samples must be at least 2"));
+    assert!(run(&["--target-error=-1"]).contains("--target-error must be"));
+    assert!(run(&["--time-limit", "0"]).contains("--time-limit must be"));
+    assert!(run(&["--target-error", "1e-3", "--samples", "4"]).contains("cannot be used with"));
+}
