@@ -45,6 +45,17 @@ pub enum FarmCommand {
         /// capped value).
         #[arg(long)]
         strict: bool,
+        /// Render each image until its estimated relative MSE is at most this (as
+        /// `tessera render --target-error`, with the same result).
+        #[arg(long, value_name = "E")]
+        target_error: Option<f64>,
+        /// Render each image for about this many seconds from its first tile.
+        #[arg(long, value_name = "SECONDS")]
+        time_limit: Option<f64>,
+        /// With --target-error or --time-limit: the most samples a pixel gets (the
+        /// server's default, 4096, when not given).
+        #[arg(long)]
+        max_samples: Option<u32>,
     },
     /// Show one job (its images, warnings and errors), or list the jobs, as a table.
     Status {
@@ -203,8 +214,19 @@ fn transport_words(e: &ureq::Error) -> String {
     }
 }
 
+/// What a submission asks of the server beside the scene.
+#[derive(Default)]
+struct SubmitOptions {
+    priority: i64,
+    tile_size: Option<u32>,
+    strict: bool,
+    target_error: Option<f64>,
+    time_limit: Option<f64>,
+    max_samples: Option<u32>,
+}
+
 /// Uploads a scene with every file it references; returns the server's answer.
-fn submit(farm: &Farm, scene: &Path, priority: i64, tile_size: Option<u32>, strict: bool) -> Result<SubmitAnswer> {
+fn submit(farm: &Farm, scene: &Path, o: &SubmitOptions) -> Result<SubmitAnswer> {
     let text = std::fs::read_to_string(scene).with_context(|| format!("cannot read {}", scene.display()))?;
     let dir = scene.parent().unwrap_or(Path::new("."));
     let refs = referenced_files(scene, &text)?;
@@ -218,15 +240,21 @@ fn submit(farm: &Farm, scene: &Path, priority: i64, tile_size: Option<u32>, stri
         })?;
         files.push((r.path.clone(), bytes));
     }
-    let priority = priority.to_string();
-    let tile = tile_size.map(|t| t.to_string());
+    let priority = o.priority.to_string();
+    let fields: Vec<(&str, String)> = [
+        ("tile_size", o.tile_size.map(|t| t.to_string())),
+        ("target_error", o.target_error.map(|t| t.to_string())),
+        ("time_limit", o.time_limit.map(|t| t.to_string())),
+        ("max_samples", o.max_samples.map(|t| t.to_string())),
+        ("strict", o.strict.then(|| "1".to_string())),
+    ]
+    .into_iter()
+    .filter_map(|(k, v)| Some((k, v?)))
+    .collect();
     let mut form =
         Form::new().part("scene", Part::bytes(text.as_bytes()).file_name(&scene_name)).text("priority", &priority);
-    if let Some(t) = &tile {
-        form = form.text("tile_size", t);
-    }
-    if strict {
-        form = form.text("strict", "1");
+    for (k, v) in &fields {
+        form = form.text(k, v);
     }
     for (name, bytes) in &files {
         form = form.part("assets", Part::bytes(bytes).file_name(name));
@@ -284,11 +312,17 @@ fn follow(farm: &Farm, job: &str) -> Result<JobView> {
             }
         }
         for (b, img) in per_image.iter().zip(&v.images) {
+            // An image rendered to a target error gains tiles round by round.
+            b.set_length(img.tiles_total as u64);
             b.set_position(img.tiles_done as u64);
-            b.set_message(match (img.done, img.eta_s) {
+            let left = match (img.done, img.eta_s) {
                 (true, _) => "done".to_string(),
                 (false, Some(eta)) => format!("{eta:.0} s left"),
                 (false, None) => String::new(),
+            };
+            b.set_message(match error_words(img) {
+                Some(e) => format!("{e}; {left}"),
+                None => left,
             });
         }
         match v.state {
@@ -386,6 +420,18 @@ fn job_table(page: &JobPage) -> String {
     out
 }
 
+/// An image rendered to a target error: its estimate against its target.
+fn error_words(i: &tessera_common::rest::ImageView) -> Option<String> {
+    let target = i.target_error?;
+    let estimate = i.estimated_error.map_or("not estimated yet".to_string(), |e| format!("{e:.2e}"));
+    let spp = i.spp.map_or(String::new(), |s| format!(", {:.0} spp (min {}, max {})", s.mean, s.min, s.max));
+    Some(if target > 0.0 {
+        format!("error {estimate} (target {target:.1e}){spp}")
+    } else {
+        format!("error {estimate}{spp}")
+    })
+}
+
 fn job_details(v: &JobView) -> String {
     let mut out = format!(
         "job {} ({}): {}, {:.1}% done, {} of {} tiles, created {}\n",
@@ -415,6 +461,9 @@ fn job_details(v: &JobView) -> String {
                 (false, None) => "-".to_string(),
             }
         );
+        if let Some(e) = error_words(i) {
+            out += &format!("    {e}\n");
+        }
         for e in &i.errors {
             out += &format!("    error: {e}\n");
         }
@@ -444,9 +493,20 @@ fn worker_table(workers: &[WorkerView]) -> String {
 
 pub fn run(cmd: FarmCommand) -> Result<()> {
     match cmd {
-        FarmCommand::Submit { scene, server, priority, tile_size, wait: wait_dir, strict } => {
+        FarmCommand::Submit {
+            scene,
+            server,
+            priority,
+            tile_size,
+            wait: wait_dir,
+            strict,
+            target_error,
+            time_limit,
+            max_samples,
+        } => {
             let farm = Farm::new(&server)?;
-            let answer = submit(&farm, &scene, priority, tile_size, strict)?;
+            let options = SubmitOptions { priority, tile_size, strict, target_error, time_limit, max_samples };
+            let answer = submit(&farm, &scene, &options)?;
             for w in &answer.warnings {
                 eprintln!("warning: {w}");
             }

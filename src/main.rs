@@ -370,8 +370,12 @@ fn render(
         if a.time_limit.is_some_and(|t| !(t > 0.0 && t.is_finite())) {
             bail!("--time-limit must be a positive number of seconds");
         }
-        if options.max_samples.is_some_and(|m| m < 2) {
-            bail!("--target-error and --time-limit estimate the error from two halves of the samples: --max-samples must be at least 2");
+        let top = tessera_common::adaptive::MAX_CAP;
+        if options.max_samples.is_some_and(|m| !(2..=top).contains(&m)) {
+            bail!(
+                "with --target-error or --time-limit, --max-samples must be from 2 (the error is estimated from two \
+                 halves of the samples) to {top}"
+            );
         }
     }
     for c in &mut desc.cameras {

@@ -111,8 +111,69 @@ fn adaptive_options_are_checked() {
         String::from_utf8_lossy(&o.stderr).into_owned()
     };
     assert!(run(&["--sample-map"]).contains("--sample-map needs --target-error"));
-    assert!(run(&["--target-error", "1e-3", "--max-samples", "1"]).contains("--max-samples must be at least 2"));
+    assert!(run(&["--target-error", "1e-3", "--max-samples", "1"]).contains("--max-samples must be from 2"));
     assert!(run(&["--target-error=-1"]).contains("--target-error must be"));
     assert!(run(&["--time-limit", "0"]).contains("--time-limit must be"));
     assert!(run(&["--target-error", "1e-3", "--samples", "4"]).contains("cannot be used with"));
+}
+
+/// The farm's image rendered to a target error is `tessera render --target-error`'s, byte
+/// for byte, with one worker (through `tessera submit --wait`) and with three; its job
+/// view reports the same estimate.
+#[test]
+fn the_farm_renders_to_a_target_error_as_tessera_render_does() {
+    let scene = repo().join("scenes/demo/path_cornell.xml");
+    let s = scene.to_str().unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let direct = tmp.path().join("direct");
+    let report = render_json(&[s, "--out", direct.to_str().unwrap(), "--target-error", "5e-3", "--exr"]);
+    let same = |dir: &Path| {
+        for ext in ["exr", "png"] {
+            let a = std::fs::read(direct.join(format!("path_cornell.{ext}"))).unwrap();
+            let b = std::fs::read(dir.join(format!("path_cornell.{ext}"))).unwrap();
+            assert!(a == b, "path_cornell.{ext} differs between the direct render and {}", dir.display());
+        }
+    };
+    {
+        let server = Server::start(&tmp.path().join("data1"), 1, &[]);
+        let out = tmp.path().join("farm1");
+        let o = out.to_str().unwrap();
+        server.tessera(&["submit", s, "--server", &server.url, "--target-error", "5e-3", "--wait", o]);
+        same(&out);
+    }
+    let server = Server::start(&tmp.path().join("data3"), 3, &[]);
+    let answer = server.tessera(&["submit", s, "--server", &server.url, "--target-error", "5e-3"]);
+    let job = answer.lines().next().unwrap().trim().to_string();
+    let view = server.wait_state(&job, "done", std::time::Duration::from_secs(120));
+    let out = tmp.path().join("farm3");
+    server.tessera(&["fetch", &job, "--out", out.to_str().unwrap(), "--server", &server.url]);
+    same(&out);
+    let image = &view["images"][0];
+    assert_eq!(image["estimated_error"], report["estimated_error"], "{image}");
+    assert_eq!(image["spp"], report["spp"], "{image}");
+    assert_eq!(image["target_error"], 5e-3);
+    let details = server.tessera(&["status", &job, "--server", &server.url]);
+    assert!(details.contains("(target 5.0e-3)"), "{details}");
+}
+
+/// A time limit on the farm stops handing out tiles when it is up: the image is
+/// assembled from what it has, with its estimate.
+#[test]
+fn the_farm_keeps_to_a_time_limit() {
+    let scene = repo().join("scenes/demo/path_cornell.xml");
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 2, &[]);
+    let args = ["submit", scene.to_str().unwrap(), "--server", &server.url, "--time-limit", "1.5"];
+    let answer = server.tessera(&[&args[..], &["--max-samples", "16384"]].concat());
+    let job = answer.lines().next().unwrap().trim().to_string();
+    let view = server.wait_state(&job, "done", std::time::Duration::from_secs(60));
+    let image = &view["images"][0];
+    let took = image["elapsed_s"].as_f64().unwrap();
+    // The last tiles handed out before the limit finish after it: a tile is at most a
+    // few tenths of a second here.
+    assert!((1.5..2.5).contains(&took), "a 1.5 s limit took {took:.3} s: {image}");
+    assert!(image["estimated_error"].as_f64().is_some_and(|e| e > 0.0), "{image}");
+    assert!(image["spp"]["max"].as_u64().unwrap() < 16384, "{image}");
+    let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/path_cornell.png"));
+    assert_eq!((code, &png[1..4]), (200, &b"PNG"[..]));
 }

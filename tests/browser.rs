@@ -235,7 +235,8 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
          document.querySelectorAll('#plan .files .missing').length === 0 && !document.getElementById('send').disabled",
         Duration::from_secs(10),
     );
-    b.eval("document.getElementById('send').click(); true");
+    // Rendered to a target error: the job's row shows each image's estimate against it.
+    b.eval("document.getElementById('target_error').value = '2e-2'; document.getElementById('send').click(); true");
     b.wait_for("document.getElementById('msg').textContent.includes('accepted')", Duration::from_secs(30));
     let job = b.eval("document.querySelector('#msg a').textContent").as_str().unwrap().to_string();
     // It renders to the end and every thumbnail loads.
@@ -248,6 +249,10 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
         ),
         Duration::from_secs(120),
     );
+    let row = b.eval(&format!("document.querySelector('tr[data-job=\"{job}\"]').textContent"));
+    assert!(row.as_str().unwrap().contains("(target 2.0e-2)"), "{row}");
+    let image = &server.json(&format!("/api/v1/jobs/{job}"))["images"][0];
+    assert!(image["estimated_error"].as_f64().is_some_and(|e| e <= 2e-2), "{image}");
 
     // A slow job, followed on its page: the preview over the tiles done so far, the
     // tiles being rendered outlined.

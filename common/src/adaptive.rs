@@ -33,6 +33,9 @@ pub const TILE_SIDE: u32 = 32;
 pub const MAX_PASS_SAMPLES: u32 = 8;
 /// The sample cap of a render to a target error when `--max-samples` does not give one.
 pub const DEFAULT_CAP: u32 = 4096;
+/// The largest cap: a round adds at most half the cap's passes to a grid tile, which at
+/// this cap is 768 KiB × 16 = 12 MiB of sums, the largest tile result the farm takes.
+pub const MAX_CAP: u32 = 16384;
 
 /// The passes of a tile to render next, by pass index.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -50,6 +53,21 @@ pub enum AdaptiveError {
     WrongSize { tile: usize, got: usize, want: usize },
     #[error("no tile {0}")]
     NoTile(usize),
+    #[error("{0:?} is not a run of whole tiles of one grid row")]
+    NotARun(Rect),
+}
+
+/// The pass length of a render capped at `cap` samples: a function of the cap alone.
+pub fn pass_len(cap: u32) -> u32 {
+    (cap.max(1) / 2).clamp(1, MAX_PASS_SAMPLES)
+}
+
+/// Tiles of one row of the grid that take the same passes in a round, as one rectangle:
+/// the farm's unit of work (one lease, one result of every pass's sums in pass order).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TileRun {
+    pub rect: Rect,
+    pub passes: Range<u32>,
 }
 
 /// An image being rendered to a target error: its tiles' pass sums and the estimates made
@@ -90,7 +108,7 @@ impl AdaptiveImage {
                 tiles.push(TileSums { rect, passes: 0, sums: vec![0.0; n], even: vec![0.0; n], error: None });
             }
         }
-        AdaptiveImage { width, height, cap, pass_len: (cap / 2).clamp(1, MAX_PASS_SAMPLES), tiles }
+        AdaptiveImage { width, height, cap, pass_len: pass_len(cap), tiles }
     }
 
     pub fn tile_count(&self) -> usize {
@@ -109,6 +127,91 @@ impl AdaptiveImage {
     /// The sample indices of pass `p`.
     pub fn pass_samples(&self, p: u32) -> Range<u32> {
         p * self.pass_len..((p + 1) * self.pass_len).min(self.cap)
+    }
+
+    /// The sample indices of passes `passes`.
+    pub fn passes_samples(&self, passes: &Range<u32>) -> Range<u32> {
+        self.pass_samples(passes.start).start..self.pass_samples(passes.end.max(passes.start + 1) - 1).end
+    }
+
+    /// A round's work as runs of neighbouring tiles of one grid row with the same passes,
+    /// each at most `max_work` pixel-samples (but at least one tile).
+    pub fn runs(&self, round: &[Work], max_work: u64) -> Vec<TileRun> {
+        let columns = self.width.div_ceil(TILE_SIDE) as usize;
+        let mut work: Vec<&Work> = round.iter().collect();
+        work.sort_by_key(|w| w.tile);
+        let mut runs: Vec<(TileRun, usize)> = Vec::new();
+        for w in work {
+            let r = self.tiles[w.tile].rect;
+            let samples = self.passes_samples(&w.passes).len() as u64;
+            if let Some((run, last)) = runs.last_mut() {
+                let next_to = *last + 1 == w.tile && w.tile % columns != 0;
+                let work = (run.rect.area() + r.area()) as u64 * samples;
+                if next_to && run.passes == w.passes && work <= max_work {
+                    run.rect.width += r.width;
+                    *last = w.tile;
+                    continue;
+                }
+            }
+            runs.push((TileRun { rect: r, passes: w.passes.clone() }, w.tile));
+        }
+        runs.into_iter().map(|(run, _)| run).collect()
+    }
+
+    /// Adds a run's result: for each of its passes in order, the sums of its whole
+    /// rectangle, row-major.
+    pub fn add_run(&mut self, run: &TileRun, data: &[f32]) -> Result<(), AdaptiveError> {
+        let area = run.rect.area();
+        let want = area * 3 * run.passes.len();
+        let first = self.tile_at(run.rect.x, run.rect.y).ok_or(AdaptiveError::NotARun(run.rect))?;
+        if data.len() != want {
+            return Err(AdaptiveError::WrongSize { tile: first, got: data.len(), want });
+        }
+        // The tiles the run covers, left to right, each with its column offset.
+        let mut covered = Vec::new();
+        let mut x = run.rect.x;
+        while x < run.rect.x + run.rect.width {
+            let t = self.tile_at(x, run.rect.y).ok_or(AdaptiveError::NotARun(run.rect))?;
+            let r = self.tiles[t].rect;
+            if r.x != x || r.y != run.rect.y || r.height != run.rect.height || x + r.width > run.rect.x + run.rect.width
+            {
+                return Err(AdaptiveError::NotARun(run.rect));
+            }
+            covered.push((t, (x - run.rect.x) as usize));
+            x += r.width;
+        }
+        for &(t, _) in &covered {
+            if self.tiles[t].passes != run.passes.start {
+                return Err(AdaptiveError::OutOfOrder {
+                    tile: t,
+                    pass: run.passes.start,
+                    expected: self.tiles[t].passes,
+                });
+            }
+        }
+        let row = run.rect.width as usize * 3;
+        let mut buf = Vec::new();
+        for (k, p) in run.passes.clone().enumerate() {
+            let pass = &data[k * area * 3..(k + 1) * area * 3];
+            for &(t, dx) in &covered {
+                let w = self.tiles[t].rect.width as usize * 3;
+                buf.clear();
+                for y in 0..run.rect.height as usize {
+                    buf.extend_from_slice(&pass[y * row + dx * 3..][..w]);
+                }
+                self.add(t, p, &buf)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The tile whose top-left corner is at or before (x, y) in its cell.
+    fn tile_at(&self, x: u32, y: u32) -> Option<usize> {
+        if x >= self.width || y >= self.height {
+            return None;
+        }
+        let columns = self.width.div_ceil(TILE_SIDE);
+        Some(((y / TILE_SIDE) * columns + x / TILE_SIDE) as usize)
     }
 
     /// Samples per pixel after `passes` passes.
@@ -313,6 +416,7 @@ fn heat(level: f32) -> [u8; 3] {
 
 /// Samples per pixel over an image.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct SamplesPerPixel {
     pub mean: f64,
     pub min: u32,
@@ -497,6 +601,44 @@ mod tests {
         // One that needs every tile.
         assert_eq!(img.next_round(now / 2.0 - 1e-12).len(), 4);
         assert!(img.next_round(now).is_empty());
+    }
+
+    #[test]
+    fn runs_join_neighbours_of_a_row_and_add_as_their_tiles() {
+        // 3 × 2 tiles; the round gives tiles 0, 1, 2 and 4 the same passes, 5 others.
+        let mut img = AdaptiveImage::new(80, 40, 64);
+        let work = |tile, passes| Work { tile, passes };
+        let round = vec![work(4, 0..2), work(0, 0..2), work(1, 0..2), work(2, 0..2), work(5, 0..1)];
+        let runs = img.runs(&round, u64::MAX);
+        let rect = |x, y, width, height| Rect { x, y, width, height };
+        assert_eq!(
+            runs,
+            vec![
+                TileRun { rect: rect(0, 0, 80, 32), passes: 0..2 },
+                TileRun { rect: rect(32, 32, 32, 8), passes: 0..2 },
+                TileRun { rect: rect(64, 32, 16, 8), passes: 0..1 },
+            ]
+        );
+        // A work cap splits a row.
+        assert_eq!(img.runs(&round, 64 * 32 * 16).len(), 4);
+        // A run's result is each pass over its rectangle; every pixel its x + pass.
+        let run = &runs[0];
+        let mut data = Vec::new();
+        for p in run.passes.clone() {
+            for _y in 0..run.rect.height {
+                for x in 0..run.rect.width {
+                    data.extend([(x + p) as f32; 3]);
+                }
+            }
+        }
+        img.add_run(run, &data).unwrap();
+        assert_eq!((img.tile_passes(1), img.tile_passes(3)), (2, 0));
+        let px = img.image().pixel(40, 5);
+        // Two passes of 16 samples in all: (40 + 41) / 16.
+        assert_eq!(px, [81.0 / 16.0; 3]);
+        assert!(matches!(img.add_run(run, &data), Err(AdaptiveError::OutOfOrder { .. })));
+        let bad = TileRun { rect: rect(16, 32, 32, 8), passes: 0..1 };
+        assert_eq!(img.add_run(&bad, &[0.0; 32 * 8 * 3]), Err(AdaptiveError::NotARun(bad.rect)));
     }
 
     #[test]

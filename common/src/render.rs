@@ -50,9 +50,11 @@ pub struct RenderStats {
 
 /// One pixel's radiance summed over `samples`, accumulated in f64 so that long passes
 /// do not drift.
-pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples: Range<u32>) -> [f32; 3] {
+/// `count` is the pixel's sample count as the image has it (one sample is the pixel's
+/// centre; more are laid out by `pixel_offset`).
+pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples: Range<u32>, count: u32) -> [f32; 3] {
     let cam = &tracer.world.cameras[camera];
-    let n = cam.num_samples;
+    let n = count;
     // The seed picks another, independent sample set; 0 (the default) keeps camera ids.
     let key = camera as u32 ^ cam.seed.wrapping_mul(0x9e37_79b9);
     let hash = SampleRng::pixel_hash(key, x, y);
@@ -97,8 +99,43 @@ pub fn render_rect(world: &World, camera: usize, rect: Rect, samples: Range<u32>
     (out, stats)
 }
 
+/// `render_rect` for each pass of `pass_len` samples in `samples` (from its start; the
+/// last may be shorter), the passes' sums one after another, for an image of `count`
+/// samples per pixel: what a farm tile of an image rendered to a target error returns.
+/// `pass_len` 0 is one pass.
+pub fn render_passes(
+    world: &World,
+    camera: usize,
+    rect: Rect,
+    samples: Range<u32>,
+    pass_len: u32,
+    count: u32,
+) -> (Vec<f32>, RenderStats) {
+    let step = if pass_len == 0 { samples.len().max(1) as u32 } else { pass_len };
+    let starts: Vec<u32> = (samples.start..samples.end).step_by(step as usize).collect();
+    let mut out = vec![0.0f32; rect.area() * 3 * starts.len()];
+    let mut stats = RenderStats::default();
+    for (s0, px) in starts.iter().zip(out.chunks_exact_mut(rect.area() * 3)) {
+        stats.rays += render_rect_counted(world, camera, rect, *s0..(s0 + step).min(samples.end), count, px).rays;
+    }
+    (out, stats)
+}
+
 /// `render_rect` into `out` (`rect.area() * 3` values).
 pub fn render_rect_into(world: &World, camera: usize, rect: Rect, samples: Range<u32>, out: &mut [f32]) -> RenderStats {
+    render_rect_counted(world, camera, rect, samples, world.cameras[camera].num_samples, out)
+}
+
+/// `render_rect_into` for an image of `count` samples per pixel whatever the camera
+/// says (a farm tile of an image rendered to a target error, whose cap is the count).
+pub fn render_rect_counted(
+    world: &World,
+    camera: usize,
+    rect: Rect,
+    samples: Range<u32>,
+    count: u32,
+    out: &mut [f32],
+) -> RenderStats {
     assert_eq!(out.len(), rect.area() * 3, "the buffer does not fit the rectangle");
     // Parallel over pixels, not rows: a farm's tile is a few dozen rows, and a thread
     // left alone with the last row of each would idle a tenth of the time.
@@ -109,7 +146,7 @@ pub fn render_rect_into(world: &World, camera: usize, rect: Rect, samples: Range
         .map(|(i, px)| {
             let mut tracer = Whitted::new(world);
             let (col, row) = ((i % w) as u32, (i / w) as u32);
-            px.copy_from_slice(&render_pixel(&mut tracer, camera, rect.x + col, rect.y + row, samples.clone()));
+            px.copy_from_slice(&render_pixel(&mut tracer, camera, rect.x + col, rect.y + row, samples.clone(), count));
             tracer.rays
         })
         .sum();

@@ -61,7 +61,9 @@ pub struct ImageView {
     pub samples: u32,
     pub tiles_done: u32,
     pub tiles_total: u32,
-    /// Share of the image's pixel-samples finished, 0 to 1.
+    /// Share of the image's pixel-samples finished, 0 to 1; for an image rendered to a
+    /// target error, how far its estimate has come from the first round's towards the
+    /// target, on a log scale.
     pub progress: f64,
     /// The outputs are written and can be downloaded.
     pub done: bool,
@@ -70,6 +72,19 @@ pub struct ImageView {
     pub eta_s: Option<f64>,
     /// The latest tile failures of this image (at most `MAX_IMAGE_ERRORS`).
     pub errors: Vec<String>,
+    /// For an image rendered to a target error (or for a time): the target (0 with only
+    /// a time limit) ...
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_error: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_limit_s: Option<f64>,
+    /// ... the relative MSE its samples estimate so far (none before its first round is
+    /// in) ...
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimated_error: Option<f64>,
+    /// ... and the samples its pixels have (`samples` is then the cap).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub spp: Option<crate::adaptive::SamplesPerPixel>,
 }
 
 /// How many tile errors an image keeps for its view.

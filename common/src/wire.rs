@@ -43,6 +43,15 @@ pub struct TileAssignment {
     pub rect: Rect,
     pub samples_start: u32,
     pub samples_end: u32,
+    /// Non-zero for an image rendered to a target error: the samples are passes of this
+    /// many (the last may be shorter), and the result is each pass's sums in turn
+    /// (`render::render_passes`), `rect.width × rect.height × 3` f32 per pass.
+    #[serde(default)]
+    pub pass_samples: u32,
+    /// The image's samples per pixel when it is not the camera's own (the cap of an
+    /// image rendered to a target error); 0: the camera's.
+    #[serde(default)]
+    pub num_samples: u32,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

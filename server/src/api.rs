@@ -26,6 +26,7 @@ use crate::auth::{self, Caller};
 use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome};
 use crate::error::{method_not_allowed, ApiError, JsonBody, MultipartBody, PathParams, QueryParams, RawBody};
 use crate::files::{is_sha256_hex, sha256_hex};
+use crate::job::AdaptiveSpec;
 use crate::openapi::{add_shared_errors, ApiDoc};
 use crate::tiles::{check_caps, plan_tiles, MAX_TILE_BYTES};
 use crate::upload::{choose_scene, clean_path, validate, Upload};
@@ -156,6 +157,10 @@ impl From<BookError> for ApiError {
                     Refusal::ImageIncomplete { .. } => ApiError::conflict(msg),
                     Refusal::WrongSize { .. } => ApiError::unprocessable("wrong_size", msg),
                     Refusal::BadValues { .. } => ApiError::unprocessable("bad_values", msg),
+                    Refusal::AdaptiveBudget { asked, limit } => {
+                        ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "adaptive_budget", msg)
+                            .with_details(json!({ "limit": limit, "value": asked, "flag": "--max-adaptive-pixels" }))
+                    }
                 }
             }
             BookError::Store(e) => ApiError::internal(format!("{e:#}")),
@@ -241,6 +246,16 @@ struct SubmitForm {
     priority: Option<i64>,
     /// The tile side in pixels (the server's `--tile-size` when not given).
     tile_size: Option<u32>,
+    /// Render each image until its estimated relative MSE (the bench's capped metric,
+    /// estimated from the samples) is at most this, samples going where the estimate says
+    /// the error is; the result is the same as `tessera render --target-error`.
+    target_error: Option<f64>,
+    /// Render each image for about this many seconds from its first tile, samples going
+    /// where the error is (with `target_error`: whichever comes first).
+    time_limit: Option<f64>,
+    /// With `target_error` or `time_limit`: the most samples a pixel gets (4096 when not
+    /// given).
+    max_samples: Option<u32>,
     /// `1` to refuse a scene with warnings (422).
     #[schema(value_type = Option<String>, pattern = "^(1|0|true|false)?$")]
     strict: Option<String>,
@@ -255,6 +270,7 @@ struct SubmitForm {
         (status = 201, description = "Accepted: the job's id, images, tiles and the scene's warnings", body = SubmitAnswer),
         (status = 413, description = "The upload or a file in it is past a limit (the message names its flag)", body = ErrorBody),
         (status = 422, description = "The scene cannot be rendered as sent: invalid XML, a missing file, a feature not implemented, warnings under `strict`, a job past the caps", body = ErrorBody),
+        (status = 503, description = "Images rendered to a target error would hold more pixels in memory than `--max-adaptive-pixels` allows with those already rendering: submit again later", body = ErrorBody),
     ))]
 async fn submit_job(
     State(st): State<Arc<AppState>>,
@@ -268,6 +284,7 @@ async fn submit_job(
     let mut priority = 0i64;
     let mut tile_size = st.config_tile_size;
     let mut strict = false;
+    let (mut target_error, mut time_limit, mut max_samples) = (None, None, None);
     while let Some(mut field) = mp.next_field().await.map_err(multipart_err)? {
         let name = field.name().unwrap_or("").to_string();
         let file_name = field.file_name().map(str::to_string);
@@ -312,12 +329,56 @@ async fn submit_job(
                     .parse()
                     .map_err(|_| ApiError::bad_request(format!("tile_size must be a whole number, got `{t}`")))?;
             }
+            ("target_error", None) => {
+                let t = small_text(field, "target_error").await?;
+                let v: f64 = t
+                    .trim()
+                    .parse()
+                    .map_err(|_| ApiError::bad_request(format!("target_error must be a number, got `{t}`")))?;
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(ApiError::bad_request(format!("target_error must be a finite number >= 0, got `{t}`")));
+                }
+                target_error = Some(v);
+            }
+            ("time_limit", None) => {
+                let t = small_text(field, "time_limit").await?;
+                let v: f64 = t
+                    .trim()
+                    .parse()
+                    .map_err(|_| ApiError::bad_request(format!("time_limit must be a number of seconds, got `{t}`")))?;
+                if !(v.is_finite() && v > 0.0) {
+                    return Err(ApiError::bad_request(format!(
+                        "time_limit must be a positive number of seconds, got `{t}`"
+                    )));
+                }
+                time_limit = Some(v);
+            }
+            ("max_samples", None) => {
+                let t = small_text(field, "max_samples").await?;
+                let v: u32 = t
+                    .trim()
+                    .parse()
+                    .map_err(|_| ApiError::bad_request(format!("max_samples must be a whole number, got `{t}`")))?;
+                if !(2..=tessera_common::adaptive::MAX_CAP).contains(&v) {
+                    return Err(ApiError::bad_request(format!(
+                        "max_samples must be from 2 (the error is estimated from two halves of the samples) to {}",
+                        tessera_common::adaptive::MAX_CAP
+                    )));
+                }
+                max_samples = Some(v);
+            }
             (other, _) => {
                 return Err(ApiError::bad_request(format!(
-                    "unexpected form field `{other}` (expected scene, assets, bundle, priority, tile_size, strict)"
+                    "unexpected form field `{other}` (expected scene, assets, bundle, priority, tile_size, \
+                     target_error, time_limit, max_samples, strict)"
                 )))
             }
         }
+    }
+    let adaptive = (target_error.is_some() || time_limit.is_some())
+        .then(|| AdaptiveSpec { target_error: target_error.unwrap_or(0.0), time_limit_s: time_limit });
+    if adaptive.is_none() && max_samples.is_some() {
+        return Err(ApiError::bad_request("max_samples caps a render to target_error or time_limit; give one of them"));
     }
     let (up, scene_path) = match bundle {
         Some(name) => {
@@ -344,7 +405,13 @@ async fn submit_job(
     let st2 = st.clone();
     let uploaded = up.total_bytes();
     let (rec, tiles_total) = blocking(move || -> ApiResult<_> {
-        let validated = validate(&up, scene_path)?;
+        let mut validated = validate(&up, scene_path)?;
+        if let Some(spec) = adaptive {
+            for i in &mut validated.images {
+                i.adaptive = Some(spec);
+                i.num_samples = max_samples.unwrap_or(tessera_common::adaptive::DEFAULT_CAP);
+            }
+        }
         if strict && !validated.warnings.is_empty() {
             let list: Vec<String> = validated.warnings.iter().map(ToString::to_string).collect();
             return Err(ApiError::unprocessable(
@@ -353,11 +420,14 @@ async fn submit_job(
             )
             .with_details(json!({ "warnings": validated.warnings })));
         }
-        let tiles_total = check_caps(&validated.images, tile_size, &st2.caps)?;
+        let bound = check_caps(&validated.images, tile_size, &st2.caps)?;
         let files = up.file_map();
         let packed = st2.files().store_bundle(&files)?;
         let tiles = plan_tiles(&validated.images, tile_size);
-        debug_assert_eq!(tiles.len() as u64, tiles_total);
+        // An image rendered to a target error is planned a round at a time: `bound` is
+        // the most its rounds can add up to.
+        debug_assert!(tiles.len() as u64 <= bound);
+        let tiles_total = tiles.len() as u64;
         let sub = Submission {
             priority,
             owner: caller.owner,

@@ -20,11 +20,34 @@ pub struct ImageInfo {
     pub name: String,
     pub width: u32,
     pub height: u32,
+    /// Samples per pixel; for an image rendered to a target error, the cap.
     pub num_samples: u32,
     pub tonemap: Option<TonemapDesc>,
+    /// Rendered to a target error or for a time (`tessera_common::adaptive`) rather than
+    /// at `num_samples` everywhere.
+    pub adaptive: Option<AdaptiveSpec>,
+}
+
+/// What an image rendered to a target error aims at (the submit fields `target_error`
+/// and `time_limit`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdaptiveSpec {
+    /// The estimated relative MSE to reach (0: until the time limit or the cap).
+    pub target_error: f64,
+    /// Seconds from the image's first tile; past them no tile is handed out.
+    pub time_limit_s: Option<f64>,
 }
 
 impl ImageInfo {
+    /// The length of the image's passes when tiles carry several (0: one pass a tile).
+    pub fn pass_samples(&self) -> u32 {
+        if self.adaptive.is_some() {
+            tessera_common::adaptive::pass_len(self.num_samples)
+        } else {
+            0
+        }
+    }
+
     /// Whether the scene asked for a Radiance `.hdr` file (served beside the EXR).
     pub fn wants_hdr(&self) -> bool {
         self.image_name.to_ascii_lowercase().ends_with(".hdr")
@@ -69,6 +92,9 @@ pub struct TileRecord {
     pub rect: Rect,
     pub samples_start: u32,
     pub samples_end: u32,
+    /// Passes of this many samples (the last may be shorter) when the tile carries
+    /// several, each pass's sums in turn (an adaptive image's tiles); 0: one pass.
+    pub pass_samples: u32,
     /// Where the finished result is kept; `None` while the tile is not finished.
     pub stored: Option<Stored>,
 }
@@ -92,8 +118,16 @@ impl TileRecord {
         self.rect.area() as u64 * (self.samples_end - self.samples_start) as u64
     }
 
-    /// Bytes of a result: f32 RGB per pixel.
+    /// The passes the tile carries.
+    pub fn pass_count(&self) -> u32 {
+        match self.pass_samples {
+            0 => 1,
+            n => (self.samples_end - self.samples_start).div_ceil(n),
+        }
+    }
+
+    /// Bytes of a result: f32 RGB per pixel and pass.
     pub fn result_bytes(&self) -> usize {
-        self.rect.area() * 3 * 4
+        self.rect.area() * 3 * 4 * self.pass_count() as usize
     }
 }

@@ -31,7 +31,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use book::{JobBook, PendingAssembly};
+use book::{AssemblyInput, JobBook, PendingAssembly};
 use files::DataDir;
 use tiles::JobCaps;
 use upload::Limits;
@@ -72,6 +72,11 @@ pub struct Config {
     /// Most pixel-samples (width × height × samples, summed over cameras) one job may ask for.
     #[arg(long, env = "TESSERA_MAX_PIXEL_SAMPLES", default_value_t = 100_000_000_000)]
     pub max_pixel_samples: u64,
+    /// Most pixels of images rendered to a target error (`target_error`, `time_limit`)
+    /// rendering at once, over all jobs: the server keeps 48 bytes of sums a pixel of them
+    /// in memory. A submission past it is refused with 503 until some finish.
+    #[arg(long, env = "TESSERA_MAX_ADAPTIVE_PIXELS", default_value_t = 16 << 20)]
+    pub max_adaptive_pixels: u64,
     /// Most tiles one job may be cut into.
     #[arg(long, env = "TESSERA_MAX_TILES", default_value_t = 100_000)]
     pub max_tiles: u64,
@@ -165,9 +170,18 @@ impl AppState {
         let mut running = self.assemblies.lock().unwrap_or_else(|e| e.into_inner());
         while running.try_join_next().is_some() {}
         running.spawn_blocking(move || {
-            let Some((info, tiles)) = st.book.assembly_input(&job, image) else { return };
-            let result = assemble::assemble_image(st.files(), &job, image, &info, &tiles)
-                .and_then(|()| st.book.image_assembled(&job, image).map_err(anyhow::Error::from));
+            let Some(input) = st.book.assembly_input(&job, image) else { return };
+            let (info, written) = match input {
+                AssemblyInput::Tiles(info, tiles) => {
+                    let r = assemble::assemble_image(st.files(), &job, image, &info, &tiles);
+                    (info, r)
+                }
+                AssemblyInput::Adaptive(info, sums) => {
+                    let r = assemble::write_outputs(st.files(), &job, &info, &sums.image());
+                    (info, r)
+                }
+            };
+            let result = written.and_then(|()| st.book.image_assembled(&job, image).map_err(anyhow::Error::from));
             if result.is_ok() {
                 st.previews.forget(&job);
             }
@@ -217,7 +231,12 @@ pub fn open_state(config: &Config, pool_token: Option<&str>) -> Result<(Arc<AppS
     let tokens = auth::Tokens::new(&t.clients, &t.admins, &t.workers, pool_token);
     let insecure = exposed && (!tokens.clients_need_token() || t.workers.is_empty());
     let files = Arc::new(DataDir::open(&config.data)?);
-    let (book, pending) = JobBook::open(files, Duration::from_millis(config.lease_ms.max(100)), config.keep_tiles)?;
+    let (book, pending) = JobBook::open(
+        files,
+        Duration::from_millis(config.lease_ms.max(100)),
+        config.keep_tiles,
+        config.max_adaptive_pixels,
+    )?;
     let st = Arc::new(AppState {
         book,
         loopback_only: !exposed && !tokens.clients_need_token(),
@@ -291,6 +310,23 @@ pub async fn run(config: Config) -> Result<()> {
             }
         })
     };
+    // Time limits end on time: a tick of its own, far shorter than the lease's.
+    let time_limits = {
+        let st = st.clone();
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+                match st.book.stop_overdue() {
+                    Ok(done) => {
+                        for (job, image) in done {
+                            st.spawn_assembly(job, image);
+                        }
+                    }
+                    Err(e) => tracing::error!("cannot stop the images whose time is up: {e:#}"),
+                }
+            }
+        })
+    };
     let retention = (config.keep_days > 0.0).then(|| {
         let st = st.clone();
         let age = Duration::from_secs_f64(config.keep_days * 86_400.0);
@@ -327,6 +363,7 @@ pub async fn run(config: Config) -> Result<()> {
     running.join_all().await;
     tracing::info!("stopped");
     expiry.abort();
+    time_limits.abort();
     if let Some(r) = retention {
         r.abort();
     }

@@ -175,6 +175,7 @@ mod tests {
             height: h,
             num_samples: 4,
             tonemap: None,
+            adaptive: None,
         }
     }
 
@@ -188,6 +189,7 @@ mod tests {
             rect: Rect { x: 0, y: 0, width: 4, height: 2 },
             samples_start: s0,
             samples_end: s1,
+            pass_samples: 0,
             stored: Some(Stored::File),
         };
         g.add(&t(0, 3), &[3.0; 24]);

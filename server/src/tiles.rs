@@ -5,6 +5,7 @@
 //! that asks for a huge render costs nothing.
 
 use serde_json::json;
+use tessera_common::adaptive::{AdaptiveImage, Work};
 use tessera_common::render::{sample_passes, Rect, PASS_SAMPLES};
 
 use crate::error::ApiError;
@@ -79,8 +80,15 @@ pub fn check_caps(images: &[ImageInfo], requested_side: u32, caps: &JobCaps) -> 
     Ok(tiles)
 }
 
-/// How many tiles `plan_tiles` cuts an image into, without planning them.
+/// How many tiles `plan_tiles` cuts an image into, without planning them; for an image
+/// rendered to a target error, the most its rounds can add up to (every grid tile in
+/// every round: the first, then one a doubling up to the cap).
 pub fn tile_count(info: &ImageInfo, requested_side: u32) -> u64 {
+    if info.adaptive.is_some() {
+        let img = AdaptiveImage::new(info.width, info.height, info.num_samples);
+        let doublings = (img.pass_count().max(2) as f64 / 2.0).log2().ceil() as u64;
+        return img.tile_count() as u64 * (1 + doublings);
+    }
     let side = tile_side(info, requested_side).max(1) as u64;
     let passes = info.num_samples.max(1).div_ceil(PASS_SAMPLES) as u64;
     (info.width as u64).div_ceil(side) * (info.height as u64).div_ceil(side) * passes
@@ -106,11 +114,47 @@ pub fn tile_side(info: &ImageInfo, requested: u32) -> u32 {
     side.clamp(MIN_SIDE, MAX_SIDE).min(cap) / 8 * 8
 }
 
+/// The tiles of one round of an image rendered to a target error (`image`, numbered from
+/// `first_index`): the round's runs of grid tiles (`AdaptiveImage::runs`), each about the
+/// work of a tile of a uniform image, every pass's sums in one result.
+pub fn plan_round(
+    image: u32,
+    info: &ImageInfo,
+    img: &AdaptiveImage,
+    round: &[Work],
+    first_index: u32,
+) -> Vec<TileRecord> {
+    img.runs(round, TARGET_TILE_WORK as u64)
+        .into_iter()
+        .enumerate()
+        .map(|(k, run)| {
+            let samples = img.passes_samples(&run.passes);
+            TileRecord {
+                index: first_index + k as u32,
+                image,
+                rect: run.rect,
+                samples_start: samples.start,
+                samples_end: samples.end,
+                pass_samples: info.pass_samples(),
+                stored: None,
+            }
+        })
+        .collect()
+}
+
 /// Every tile of every image, in dispatch order: image by image, pass by pass, and
-/// within a pass in a golden-ratio stride through the grid.
+/// within a pass in a golden-ratio stride through the grid. An image rendered to a
+/// target error gets its first round only; the job book plans the others.
 pub fn plan_tiles(images: &[ImageInfo], requested_side: u32) -> Vec<TileRecord> {
     let mut out = Vec::new();
     for (ii, info) in images.iter().enumerate() {
+        if let Some(spec) = info.adaptive {
+            let img = AdaptiveImage::new(info.width, info.height, info.num_samples);
+            let round = img.next_round(spec.target_error);
+            let first = out.len() as u32;
+            out.extend(plan_round(ii as u32, info, &img, &round, first));
+            continue;
+        }
         let side = tile_side(info, requested_side).max(1);
         let (nx, ny) = (info.width.div_ceil(side), info.height.div_ceil(side));
         let n = (nx * ny) as u64;
@@ -135,6 +179,7 @@ pub fn plan_tiles(images: &[ImageInfo], requested_side: u32) -> Vec<TileRecord> 
                     rect,
                     samples_start: pass.start,
                     samples_end: pass.end,
+                    pass_samples: 0,
                     stored: None,
                 });
             }
@@ -165,6 +210,7 @@ mod tests {
             height: h,
             num_samples: spp,
             tonemap: None,
+            adaptive: None,
         }
     }
 

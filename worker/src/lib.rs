@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use tessera_common::bundle;
-use tessera_common::render::render_rect;
+use tessera_common::render::render_passes;
 use tessera_common::wire::*;
 use tessera_common::{load_scene, World};
 
@@ -375,9 +375,10 @@ impl Worker {
             bail!("the scene has no camera {}", a.camera);
         }
         let range = a.samples_start..a.samples_end;
+        let count = if a.num_samples > 0 { a.num_samples } else { world.cameras[a.camera as usize].num_samples };
         let out = self.pool.install(|| {
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                render_rect(&world, a.camera as usize, a.rect, range)
+                render_passes(&world, a.camera as usize, a.rect, range, a.pass_samples, count)
             }))
         });
         match out {

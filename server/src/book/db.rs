@@ -16,6 +16,11 @@
 //!   jobs of earlier versions and of servers without tokens: only the admin sees them
 //!   once tokens are configured).
 //! - 5: `jobs.warnings`, the scene's warnings as JSON (this module's `StoredWarning`).
+//! - 6: for images rendered to a target error: `StoredImage.adaptive` (the target and
+//!   the time limit; absent for the images of earlier versions, a sample count each),
+//!   `images.stopped` (the time ran out: its queued tiles are not handed out again) and
+//!   `images.result` (the final estimate and samples per pixel, JSON `StoredResult`).
+//!   The tiles of their later rounds are rows like the first round's.
 
 use anyhow::{anyhow, bail, Context, Result};
 use rusqlite::{params, Connection, Transaction};
@@ -26,9 +31,9 @@ use tessera_common::render::Rect;
 use tessera_common::scene::desc::{Gamma, TonemapDesc};
 use tessera_common::scene::SceneWarning;
 
-use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
+use crate::job::{AdaptiveSpec, ImageInfo, JobRecord, JobState, Stored, TileRecord};
 
-pub const SCHEMA_VERSION: i64 = 5;
+pub const SCHEMA_VERSION: i64 = 6;
 
 /// The schema of `SCHEMA_VERSION`, for a new database.
 const SCHEMA: &str = "
@@ -39,7 +44,7 @@ const SCHEMA: &str = "
         warnings TEXT NOT NULL DEFAULT '[]');
     CREATE TABLE images (
         job_id TEXT NOT NULL, idx INTEGER NOT NULL, settings TEXT NOT NULL, assembled INTEGER NOT NULL,
-        PRIMARY KEY (job_id, idx));
+        stopped INTEGER NOT NULL DEFAULT 0, result TEXT, PRIMARY KEY (job_id, idx));
     CREATE TABLE job_files (
         job_id TEXT NOT NULL, path TEXT NOT NULL, blob TEXT NOT NULL, PRIMARY KEY (job_id, path));
     CREATE TABLE tiles (
@@ -62,6 +67,23 @@ struct StoredImage {
     height: u32,
     num_samples: u32,
     tonemap: Option<StoredTonemap>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    adaptive: Option<StoredAdaptive>,
+}
+
+/// What an image rendered to a target error ended with.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StoredResult {
+    pub estimate: Option<f64>,
+    pub spp_mean: f64,
+    pub spp_min: u32,
+    pub spp_max: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct StoredAdaptive {
+    target_error: f64,
+    time_limit_s: Option<f64>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -98,6 +120,7 @@ impl From<&ImageInfo> for StoredImage {
                     Gamma::Srgb => StoredGamma::Srgb,
                 },
             }),
+            adaptive: i.adaptive.map(|a| StoredAdaptive { target_error: a.target_error, time_limit_s: a.time_limit_s }),
         }
     }
 }
@@ -121,6 +144,7 @@ impl From<StoredImage> for ImageInfo {
                     StoredGamma::Srgb => Gamma::Srgb,
                 },
             }),
+            adaptive: s.adaptive.map(|a| AdaptiveSpec { target_error: a.target_error, time_limit_s: a.time_limit_s }),
         }
     }
 }
@@ -157,6 +181,10 @@ impl From<StoredWarning> for SceneWarning {
 pub struct LoadedJob {
     pub rec: JobRecord,
     pub assembled: Vec<bool>,
+    /// Images whose time limit stopped them.
+    pub stopped: Vec<bool>,
+    /// What each assembled image rendered to a target error ended with.
+    pub results: Vec<Option<StoredResult>>,
     pub tiles: Vec<TileRecord>,
 }
 
@@ -235,25 +263,25 @@ impl Db {
             for (path, hash) in new.files {
                 st.execute(params![rec.id, path, hash])?;
             }
-            let mut st = tx.prepare(
-                "INSERT INTO tiles (job_id, idx, image, x, y, w, h, s0, s1, done) VALUES (?1,?2,?3,?4,?5,?6,?7,?8,?9,0)",
-            )?;
-            for t in new.tiles {
-                st.execute(params![
-                    rec.id,
-                    t.index,
-                    t.image,
-                    t.rect.x,
-                    t.rect.y,
-                    t.rect.width,
-                    t.rect.height,
-                    t.samples_start,
-                    t.samples_end
-                ])?;
-            }
         }
+        insert_tiles(&tx, &rec.id, new.tiles)?;
         tx.commit()?;
         Ok(rec)
+    }
+
+    /// Adds tiles to a job (the next round of an image rendered to a target error), in
+    /// one transaction.
+    pub fn add_tiles(&mut self, job: &str, tiles: &[TileRecord]) -> Result<()> {
+        let tx = self.conn.transaction()?;
+        insert_tiles(&tx, job, tiles)?;
+        Ok(tx.commit()?)
+    }
+
+    /// Records that an image's time limit stopped it.
+    pub fn stop_image(&mut self, job: &str, image: u32) -> Result<()> {
+        let n =
+            self.conn.execute("UPDATE images SET stopped = 1 WHERE job_id = ?1 AND idx = ?2", params![job, image])?;
+        ensure_one(n, job)
     }
 
     pub fn set_state(&mut self, id: &str, state: JobState, error: Option<&str>, finished: Option<i64>) -> Result<()> {
@@ -285,9 +313,19 @@ impl Db {
 
     /// Records an assembled image, and the job done when `finished` is given, in one
     /// transaction.
-    pub fn assemble_image(&mut self, job: &str, image: u32, finished: Option<i64>) -> Result<()> {
+    pub fn assemble_image(
+        &mut self,
+        job: &str,
+        image: u32,
+        finished: Option<i64>,
+        result: Option<&StoredResult>,
+    ) -> Result<()> {
         let tx = self.conn.transaction()?;
-        let n = tx.execute("UPDATE images SET assembled = 1 WHERE job_id = ?1 AND idx = ?2", params![job, image])?;
+        let result = result.map(serde_json::to_string).transpose()?;
+        let n = tx.execute(
+            "UPDATE images SET assembled = 1, result = ?3 WHERE job_id = ?1 AND idx = ?2",
+            params![job, image, result],
+        )?;
         ensure_one(n, job)?;
         if let Some(t) = finished {
             tx.execute("UPDATE jobs SET state = 'done', finished = ?2 WHERE id = ?1", params![job, t])?;
@@ -343,8 +381,9 @@ impl Db {
                 ))
             })?
             .collect::<Result<_, _>>()?;
-        let mut images =
-            self.conn.prepare("SELECT idx, settings, assembled FROM images WHERE job_id = ?1 ORDER BY idx")?;
+        let mut images = self
+            .conn
+            .prepare("SELECT idx, settings, assembled, stopped, result FROM images WHERE job_id = ?1 ORDER BY idx")?;
         let mut tiles = self.conn.prepare(
             "SELECT idx, image, x, y, w, h, s0, s1, done, stored_at FROM tiles WHERE job_id = ?1 ORDER BY idx",
         )?;
@@ -355,11 +394,19 @@ impl Db {
                 .with_context(|| format!("job `{id}`: its stored warnings do not parse"))?;
             rec.warnings = warnings.into_iter().map(SceneWarning::from).collect();
             rec.state = JobState::parse(&state).ok_or_else(|| anyhow!("job `{id}` has an unknown state `{state}`"))?;
-            let mut assembled = Vec::new();
+            let (mut assembled, mut stopped, mut results) = (Vec::new(), Vec::new(), Vec::new());
             let rows = images
-                .query_map([&id], |r| Ok((r.get::<_, u32>(0)?, r.get::<_, String>(1)?, r.get::<_, bool>(2)?)))?
+                .query_map([&id], |r| {
+                    Ok((
+                        r.get::<_, u32>(0)?,
+                        r.get::<_, String>(1)?,
+                        r.get::<_, bool>(2)?,
+                        r.get::<_, bool>(3)?,
+                        r.get::<_, Option<String>>(4)?,
+                    ))
+                })?
                 .collect::<Result<Vec<_>, _>>()?;
-            for (k, (idx, settings, done)) in rows.into_iter().enumerate() {
+            for (k, (idx, settings, done, stop, result)) in rows.into_iter().enumerate() {
                 if idx as usize != k {
                     bail!("job `{id}`: image rows skip from {k} to {idx}");
                 }
@@ -367,6 +414,12 @@ impl Db {
                     .with_context(|| format!("job `{id}`: image {idx}'s stored settings do not parse"))?;
                 rec.images.push(s.into());
                 assembled.push(done);
+                stopped.push(stop);
+                let result = result
+                    .map(|r| serde_json::from_str::<StoredResult>(&r))
+                    .transpose()
+                    .with_context(|| format!("job `{id}`: image {idx}'s stored result does not parse"))?;
+                results.push(result);
             }
             if rec.images.is_empty() {
                 bail!("job `{id}` has no images stored");
@@ -379,6 +432,7 @@ impl Db {
                         rect: Rect { x: r.get(2)?, y: r.get(3)?, width: r.get(4)?, height: r.get(5)? },
                         samples_start: r.get(6)?,
                         samples_end: r.get(7)?,
+                        pass_samples: 0,
                         stored: match (r.get::<_, i64>(8)? != 0, r.get::<_, Option<i64>>(9)?) {
                             (false, _) => None,
                             (true, None) => Some(Stored::File),
@@ -388,7 +442,11 @@ impl Db {
                 })?
                 .collect::<Result<_, _>>()
                 .with_context(|| format!("job `{id}`: a tile row does not parse"))?;
-            for (k, tile) in t.iter().enumerate() {
+            let mut t = t;
+            for (k, tile) in t.iter_mut().enumerate() {
+                if let Some(info) = rec.images.get(tile.image as usize) {
+                    tile.pass_samples = info.pass_samples();
+                }
                 if tile.index as usize != k
                     || tile.image as usize >= rec.images.len()
                     || tile.samples_end <= tile.samples_start
@@ -396,7 +454,7 @@ impl Db {
                     bail!("job `{id}`: tile row {k} is inconsistent ({tile:?})");
                 }
             }
-            out.push(LoadedJob { rec, assembled, tiles: t });
+            out.push(LoadedJob { rec, assembled, stopped, results, tiles: t });
         }
         Ok(out)
     }
@@ -419,6 +477,26 @@ fn set_tile_done(conn: &Connection, job: &str, tile: u32, stored: Stored) -> Res
 fn ensure_one(n: usize, id: &str) -> Result<()> {
     if n == 0 {
         bail!("the job database has no row for `{id}`");
+    }
+    Ok(())
+}
+
+fn insert_tiles(tx: &Transaction, job: &str, tiles: &[TileRecord]) -> Result<()> {
+    let mut st = tx.prepare(
+        "INSERT INTO tiles (job_id, idx, image, x, y, w, h, s0, s1, done) VALUES (?1,?2,?3,?4,?5,?6,?7,?8,?9,0)",
+    )?;
+    for t in tiles {
+        st.execute(params![
+            job,
+            t.index,
+            t.image,
+            t.rect.x,
+            t.rect.y,
+            t.rect.width,
+            t.rect.height,
+            t.samples_start,
+            t.samples_end
+        ])?;
     }
     Ok(())
 }
@@ -477,6 +555,16 @@ fn migrate(conn: &mut Connection) -> Result<()> {
         let tx = conn.transaction()?;
         tx.execute_batch("ALTER TABLE jobs ADD COLUMN warnings TEXT NOT NULL DEFAULT '[]';")?;
         tx.pragma_update(None, "user_version", 5)?;
+        tx.commit()?;
+        version = 5;
+    }
+    if version == 5 {
+        let tx = conn.transaction()?;
+        tx.execute_batch(
+            "ALTER TABLE images ADD COLUMN stopped INTEGER NOT NULL DEFAULT 0;
+             ALTER TABLE images ADD COLUMN result TEXT;",
+        )?;
+        tx.pragma_update(None, "user_version", 6)?;
         tx.commit()?;
     }
     Ok(())
@@ -579,6 +667,7 @@ mod tests {
             height: 2,
             num_samples: 1,
             tonemap: None,
+            adaptive: None,
         }];
         let tiles = vec![TileRecord {
             index: 0,
@@ -586,6 +675,7 @@ mod tests {
             rect: Rect { x: 0, y: 0, width: 2, height: 2 },
             samples_start: 0,
             samples_end: 1,
+            pass_samples: 0,
             stored: None,
         }];
         let new = NewJob {

@@ -16,6 +16,7 @@ use anyhow::{Context, Result};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use tessera_common::adaptive::{AdaptiveImage, SamplesPerPixel};
 use tessera_common::rest::{ImageTiles, ImageView, JobPage, JobView, TileMap, TileStateView, TileView, WorkerView};
 use tessera_common::wire::{decode_pixels, TileAssignment, TileKey};
 
@@ -23,8 +24,9 @@ use crate::auth::{new_secret, Caller, WorkerSecret};
 use crate::files::{sha256_hex, DataDir};
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tile_log;
-use db::{Db, NewJob};
-use scheduler::{Completion, FailureOutcome, Job, Scheduler, TileState};
+use crate::tiles::plan_round;
+use db::{Db, NewJob, StoredResult};
+use scheduler::{Completion, FailureOutcome, Job, NextRound, Scheduler, TileState};
 
 pub use db::SCHEMA_VERSION;
 pub use scheduler::{Counts, MAX_ATTEMPTS, MAX_DISTINCT_FAILURES, MAX_WORKER_FAILURES};
@@ -53,6 +55,11 @@ pub enum Refusal {
     BadValues { tile: u32, bad: usize, total: usize },
     #[error("image {image} of job `{job}` is not complete")]
     ImageIncomplete { job: String, image: u32 },
+    #[error(
+        "the images rendered to a target error would hold {asked} pixels in memory with those already rendering, \
+         more than the server's {limit} (--max-adaptive-pixels); submit again when some have finished"
+    )]
+    AdaptiveBudget { asked: u64, limit: u64 },
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -125,6 +132,17 @@ pub struct JobBook {
     inner: Mutex<Inner>,
     files: Arc<DataDir>,
     keep_tiles: bool,
+    /// Pixels of images rendered to a target error that may render at once (their sums
+    /// are kept in memory, 48 bytes a pixel).
+    max_adaptive_pixels: u64,
+}
+
+/// What assembling an image takes.
+pub enum AssemblyInput {
+    /// Tiles of sample passes, summed in pass order from the tile log.
+    Tiles(ImageInfo, Vec<TileRecord>),
+    /// An image rendered to a target error: the sums of its passes.
+    Adaptive(ImageInfo, Box<AdaptiveImage>),
 }
 
 /// (job, image) pairs whose tiles were all in at start but that were not assembled.
@@ -145,15 +163,22 @@ impl JobBook {
     /// queue, finished tiles stay finished), removes what no job owns any more (tile
     /// files of assembled images unless `keep_tiles`, folders and bundles of no job), and
     /// returns the images that still need assembling.
-    pub fn open(files: Arc<DataDir>, lease: Duration, keep_tiles: bool) -> Result<(JobBook, PendingAssembly)> {
+    pub fn open(
+        files: Arc<DataDir>,
+        lease: Duration,
+        keep_tiles: bool,
+        max_adaptive_pixels: u64,
+    ) -> Result<(JobBook, PendingAssembly)> {
         let mut db = Db::open(&files.database_path())?;
         let mut sched = Scheduler::new(lease);
         let mut pending = Vec::new();
         let loaded = db.load_all().context("cannot load the jobs")?;
         let mut ids = std::collections::HashSet::new();
+        let mut adaptive = Vec::new();
         for mut job in loaded {
             let id = job.rec.id.clone();
-            if !job.rec.state.is_final() {
+            let active = !job.rec.state.is_final();
+            if active {
                 recover_tiles(&files, &mut db, &mut job)?;
             }
             for (i, assembled) in job.assembled.iter().enumerate() {
@@ -162,12 +187,23 @@ impl JobBook {
                     if !keep_tiles {
                         files.remove_image_tiles(&id, i as u32, &tiles)?;
                     }
-                } else if !job.rec.state.is_final() && tiles.iter().all(|t| t.done()) {
+                } else if job.rec.images[i].adaptive.is_some() {
+                    if active {
+                        adaptive.push((id.clone(), i as u32, tiles, job.stopped[i]));
+                    }
+                } else if active && tiles.iter().all(|t| t.done()) {
                     pending.push((id.clone(), i as u32));
                 }
             }
-            ids.insert(id);
+            let results = std::mem::take(&mut job.results);
+            ids.insert(id.clone());
             sched.add_job(job.rec, &job.assembled, job.tiles);
+            for (i, r) in results.iter().enumerate() {
+                if let Some(r) = r {
+                    let spp = SamplesPerPixel { mean: r.spp_mean, min: r.spp_min, max: r.spp_max };
+                    sched.set_adaptive_summary(&id, i as u32, r.estimate, spp);
+                }
+            }
         }
         for folder in files.job_folders()? {
             if !ids.contains(&folder) {
@@ -175,9 +211,69 @@ impl JobBook {
                 files.remove_job(&folder)?;
             }
         }
-        let book = JobBook { inner: Mutex::new(Inner { sched, db }), files, keep_tiles };
+        let book = JobBook { inner: Mutex::new(Inner { sched, db }), files, keep_tiles, max_adaptive_pixels };
+        {
+            let mut inner = book.lock();
+            // Images rendered to a target error: their finished passes added again in
+            // tile order (a grid tile's rounds are in increasing tile numbers), then the
+            // same decision as when their last tile came.
+            for (job, image, tiles, stopped) in adaptive {
+                let mut source = book.files.tile_source(&job, image);
+                for t in tiles.iter().filter(|t| t.done()) {
+                    let px = decode_pixels(&source.read(t)?).context("a tile's result is not f32 data")?;
+                    inner.sched.add_adaptive_result(&job, t.index, &px).with_context(|| format!("job `{job}`"))?;
+                }
+                if stopped {
+                    inner.sched.apply_stop(&job, image);
+                }
+                if let Some(k) = book.advance(&mut inner, &job, image)? {
+                    pending.push((job, k));
+                }
+            }
+        }
         book.collect_blobs(&book.lock())?;
         Ok((book, pending))
+    }
+
+    /// What an adaptive image does once a tile of it finished or its time ran out: the
+    /// next round planned, stored and queued; or the image complete (returned, for
+    /// assembly); or nothing yet.
+    fn advance(&self, inner: &mut Inner, job: &str, image: u32) -> BookResult<Option<u32>> {
+        let Some(info) = inner.sched.job(job).and_then(|j| j.rec.images.get(image as usize)).cloned() else {
+            return Ok(None);
+        };
+        let now = Instant::now();
+        match inner.sched.next_round(job, image, now, |sums, round, first| plan_round(image, &info, sums, round, first))
+        {
+            NextRound::Wait => Ok(None),
+            NextRound::Complete => {
+                inner.sched.apply_complete(job, image);
+                Ok(Some(image))
+            }
+            NextRound::Round(tiles) => {
+                inner.db.add_tiles(job, &tiles)?;
+                inner.sched.apply_round(job, image, tiles, now);
+                Ok(None)
+            }
+        }
+    }
+
+    /// Stops the adaptive images whose time is up (recorded, then no tile of theirs is
+    /// handed out) and returns those that are complete now, for assembly.
+    pub fn stop_overdue(&self) -> BookResult<Vec<(String, u32)>> {
+        let mut inner = self.lock();
+        let mut complete = Vec::new();
+        for (job, image, stopped) in inner.sched.overdue_images(Instant::now()) {
+            if !stopped {
+                inner.db.stop_image(&job, image)?;
+                inner.sched.apply_stop(&job, image);
+                tracing::info!(job = %job, image, "the image's time limit is up: no more of its tiles are handed out");
+            }
+            if let Some(k) = self.advance(&mut inner, &job, image)? {
+                complete.push((job, k));
+            }
+        }
+        Ok(complete)
     }
 
     fn lock(&self) -> MutexGuard<'_, Inner> {
@@ -213,6 +309,14 @@ impl JobBook {
     /// first stored (collection runs under this lock, so it cannot strike after the check).
     pub fn submit(&self, sub: Submission, store_bundle: impl FnOnce() -> Result<()>) -> BookResult<JobRecord> {
         let mut inner = self.lock();
+        let asked: u64 =
+            sub.images.iter().filter(|i| i.adaptive.is_some()).map(|i| i.width as u64 * i.height as u64).sum();
+        if asked > 0 {
+            let total = inner.sched.adaptive_pixels().saturating_add(asked);
+            if total > self.max_adaptive_pixels {
+                return Err(Refusal::AdaptiveBudget { asked: total, limit: self.max_adaptive_pixels }.into());
+            }
+        }
         if !self.files.blob_path(&sub.bundle).exists() {
             store_bundle()?;
         }
@@ -261,7 +365,7 @@ impl JobBook {
     /// Leases the next tile to a worker; the job's start is committed first.
     pub fn lease_next(&self, worker: &str) -> BookResult<Option<TileAssignment>> {
         let mut inner = self.lock();
-        let Some(pick) = inner.sched.pick(worker)? else { return Ok(None) };
+        let Some(pick) = inner.sched.pick(worker, Instant::now())? else { return Ok(None) };
         if pick.starts_job {
             inner.db.set_state(&pick.job, JobState::Running, None, None)?;
         }
@@ -310,7 +414,20 @@ impl JobBook {
         inner.db.mark_tile_done(job, tile, stored)?;
         let round_trip = inner.sched.lease_age(job, tile, Instant::now());
         let work = inner.sched.job(job).and_then(|j| j.tile_record(tile)).map_or(0, |t| t.work());
-        let image_complete = inner.sched.apply_done(job, tile, worker, stored);
+        let mut image_complete = inner.sched.apply_done(job, tile, worker, stored);
+        let adaptive = inner.sched.job(job).is_some_and(|j| j.rec.images[image as usize].adaptive.is_some());
+        if adaptive {
+            // Checked against its record's size already; a run that does not fit the
+            // sums would be a planning bug, and the image cannot go on without it.
+            if let Err(e) = inner.sched.add_adaptive_result(job, tile, &px) {
+                drop(inner);
+                let msg = format!("tile {tile} does not fit its image's sums: {e}");
+                tracing::error!(job, "{msg}");
+                self.assembly_failed(job, &msg)?;
+                return Ok(TileOutcome::Stored { image_complete: None, round_trip, work });
+            }
+            image_complete = self.advance(&mut inner, job, image)?;
+        }
         Ok(TileOutcome::Stored { image_complete, round_trip, work })
     }
 
@@ -378,11 +495,17 @@ impl JobBook {
         Ok(ids.len())
     }
 
-    /// What assembling an image needs: its settings and its tiles.
-    pub fn assembly_input(&self, job: &str, image: u32) -> Option<(ImageInfo, Vec<TileRecord>)> {
+    /// What assembling an image needs: its settings and its tiles, or an adaptive
+    /// image's sums.
+    pub fn assembly_input(&self, job: &str, image: u32) -> Option<AssemblyInput> {
         let inner = self.lock();
         let j = inner.sched.job(job)?;
-        Some((j.rec.images.get(image as usize)?.clone(), j.image_tiles(image, false)))
+        let info = j.rec.images.get(image as usize)?.clone();
+        if info.adaptive.is_some() {
+            let sums = inner.sched.adaptive_sums(job, image)?.clone();
+            return Some(AssemblyInput::Adaptive(info, Box::new(sums)));
+        }
+        Some(AssemblyInput::Tiles(info, j.image_tiles(image, false)))
     }
 
     /// Records an image whose outputs are on disk; then removes its tile files (unless
@@ -392,7 +515,10 @@ impl JobBook {
             let mut inner = self.lock();
             let finishes = inner.sched.check_assembled(job, image)?;
             let now = now_unix();
-            inner.db.assemble_image(job, image, finishes.then_some(now))?;
+            let result = inner.sched.job(job).and_then(|j| j.images[image as usize].adaptive.as_ref()).map(|a| {
+                StoredResult { estimate: a.estimate, spp_mean: a.spp.mean, spp_min: a.spp.min, spp_max: a.spp.max }
+            });
+            inner.db.assemble_image(job, image, finishes.then_some(now), result.as_ref())?;
             inner.sched.apply_assembled(job, image, finishes, Instant::now(), now);
             (finishes, inner.sched.job(job).map(|j| j.image_tiles(image, false)).unwrap_or_default())
         };
@@ -582,14 +708,36 @@ fn job_view(j: &Job, now: Instant) -> JobView {
                 (None, Some(t)) => now.duration_since(t).as_secs_f64(),
                 _ => 0.0,
             };
-            let frac = if p.work_total > 0 { p.work_done as f64 / p.work_total as f64 } else { 0.0 };
-            let eta = if p.assembled {
+            let mut frac = if p.work_total > 0 { p.work_done as f64 / p.work_total as f64 } else { 0.0 };
+            let mut eta = if p.assembled {
                 Some(0.0)
             } else if frac > 0.0 && !j.rec.state.is_final() {
                 Some(elapsed * (1.0 - frac) / frac)
             } else {
                 None
             };
+            if let (Some(a), false) = (&p.adaptive, p.assembled) {
+                // Progress in error: how far the estimate has come from the first round's
+                // towards the target, on a log scale; the time left along the log–log
+                // line of the last two rounds.
+                let first = a.history.first().map(|h| h.1);
+                frac = match (first, a.estimate) {
+                    (Some(e0), Some(e)) if e0 > a.spec.target_error && a.spec.target_error > 0.0 => {
+                        ((e0 / e).ln() / (e0 / a.spec.target_error).ln()).clamp(0.0, 0.99)
+                    }
+                    _ => 0.0,
+                };
+                eta = if j.rec.state.is_final() {
+                    None
+                } else {
+                    let to_target = a.time_to_target().map(|t| (t - elapsed).max(0.0));
+                    let to_limit = a.spec.time_limit_s.map(|l| (l - elapsed).max(0.0));
+                    match (to_target, to_limit) {
+                        (Some(a), Some(b)) => Some(a.min(b)),
+                        (a, b) => a.or(b),
+                    }
+                };
+            }
             ImageView {
                 name: info.name.clone(),
                 image_name: info.image_name.clone(),
@@ -604,6 +752,10 @@ fn job_view(j: &Job, now: Instant) -> JobView {
                 elapsed_s: elapsed,
                 eta_s: eta,
                 errors: p.errors.iter().cloned().collect(),
+                target_error: p.adaptive.as_ref().map(|a| a.spec.target_error),
+                time_limit_s: p.adaptive.as_ref().and_then(|a| a.spec.time_limit_s),
+                estimated_error: p.adaptive.as_ref().and_then(|a| a.estimate),
+                spp: p.adaptive.as_ref().map(|a| a.spp),
             }
         })
         .collect();
@@ -629,7 +781,7 @@ mod tests {
 
     fn book(dir: &std::path::Path) -> JobBook {
         let files = Arc::new(DataDir::open(dir).unwrap());
-        JobBook::open(files, Duration::from_secs(30), false).unwrap().0
+        JobBook::open(files, Duration::from_secs(30), false, 1 << 20).unwrap().0
     }
 
     fn submission() -> Submission {
@@ -642,6 +794,7 @@ mod tests {
             height: 8,
             num_samples: 1,
             tonemap: None,
+            adaptive: None,
         }];
         let tiles = plan_tiles(&images, 4);
         Submission {
@@ -685,5 +838,107 @@ mod tests {
             2,
             "recovered once, committed"
         );
+    }
+
+    /// An image of 96×64 pixels (3 × 2 grid tiles) rendered to a target error under a
+    /// cap of 64 samples.
+    fn adaptive_submission() -> Submission {
+        let spec = crate::job::AdaptiveSpec { target_error: 1e-6, time_limit_s: None };
+        let mut sub = submission();
+        sub.images[0].width = 96;
+        sub.images[0].height = 64;
+        sub.images[0].num_samples = 64;
+        sub.images[0].adaptive = Some(spec);
+        sub.tiles = plan_tiles(&sub.images, 0);
+        sub
+    }
+
+    /// A worker's result for an adaptive tile: 1 a sample everywhere, and in the grid's
+    /// left column 1 more on odd passes (noise that never averages away, so those tiles
+    /// are refined to the cap and the others stop after the first round).
+    fn result(a: &TileAssignment) -> Vec<u8> {
+        let mut px = Vec::new();
+        let len = a.pass_samples.max(1);
+        for p in a.samples_start / len..a.samples_end.div_ceil(len) {
+            let n = ((p + 1) * len).min(a.samples_end) - p * len;
+            for _ in 0..a.rect.height {
+                for col in 0..a.rect.width {
+                    let noisy = a.rect.x + col < 32 && p % 2 == 1;
+                    px.extend([n as f32 * if noisy { 2.0 } else { 1.0 }; 3]);
+                }
+            }
+        }
+        tessera_common::wire::encode_pixels(&px)
+    }
+
+    /// Hands in up to `n` tiles; returns the images that became complete.
+    fn work(book: &JobBook, w: &str, job: &str, n: usize) -> Vec<u32> {
+        let mut complete = Vec::new();
+        for _ in 0..n {
+            let Some(a) = book.lease_next(w).unwrap() else { break };
+            match book.complete_tile(w, job, a.tile, &result(&a)).unwrap() {
+                TileOutcome::Stored { image_complete: Some(k), .. } => complete.push(k),
+                TileOutcome::Stored { .. } => {}
+                TileOutcome::Duplicate => panic!("a duplicate"),
+            }
+        }
+        complete
+    }
+
+    fn final_sums(book: &JobBook, job: &str) -> Vec<f32> {
+        match book.assembly_input(job, 0) {
+            Some(AssemblyInput::Adaptive(_, sums)) => sums.image().data,
+            _ => panic!("no adaptive sums"),
+        }
+    }
+
+    #[test]
+    fn an_adaptive_image_gets_its_rounds_and_the_same_ones_after_a_restart() {
+        let straight = tempfile::tempdir().unwrap();
+        let (job, image) = {
+            let book = book(straight.path());
+            let job = book.submit(adaptive_submission(), || Ok(())).unwrap().id;
+            let (w, _, _) = book.register("h".into(), 1).unwrap();
+            assert_eq!(work(&book, &w, &job, 1000), vec![0]);
+            let v = book.view(&job, &Caller::anyone()).unwrap();
+            let spp = v.images[0].spp.unwrap();
+            // The left column (a third of the image) at the cap, the rest at 16.
+            assert_eq!((spp.min, spp.max), (16, 64), "{v:?}");
+            assert!((spp.mean - (64.0 + 2.0 * 16.0) / 3.0).abs() < 1e-9, "{spp:?}");
+            // The left column's 0.25 / (1.5² + 0.01) over a third of the image.
+            let e = v.images[0].estimated_error.unwrap();
+            assert!((e - 0.25 / 2.26 / 3.0).abs() < 1e-9, "{e}");
+            let image = final_sums(&book, &job);
+            (job, image)
+        };
+        // The same job (six tiles: a row each in the first round, the left column's two
+        // in each of the others), the server stopped mid-round and at a round's end.
+        let d = tempfile::tempdir().unwrap();
+        let job2 = book(d.path()).submit(adaptive_submission(), || Ok(())).unwrap().id;
+        for n in [1, 3] {
+            let book = book(d.path());
+            let (w, _, _) = book.register("h".into(), 1).unwrap();
+            assert!(work(&book, &w, &job2, n).is_empty());
+        }
+        let (book, pending) =
+            JobBook::open(Arc::new(DataDir::open(d.path()).unwrap()), Duration::from_secs(30), false, 1 << 20).unwrap();
+        assert!(pending.is_empty());
+        let (w, _, _) = book.register("h".into(), 1).unwrap();
+        assert_eq!(work(&book, &w, &job2, 1000), vec![0]);
+        assert!(final_sums(&book, &job2) == image, "the restarted job's image differs");
+        let tiles = |b: &JobBook, j: &str| b.view(j, &Caller::anyone()).unwrap().tiles_total;
+        assert_eq!(tiles(&book, &job2), tiles(&self::book(straight.path()), &job));
+    }
+
+    #[test]
+    fn adaptive_images_past_the_memory_budget_are_refused() {
+        let d = tempfile::tempdir().unwrap();
+        let files = Arc::new(DataDir::open(d.path()).unwrap());
+        let book = JobBook::open(files, Duration::from_secs(30), false, 96 * 64 * 3 / 2).unwrap().0;
+        book.submit(adaptive_submission(), || Ok(())).unwrap();
+        let second = book.submit(adaptive_submission(), || Ok(()));
+        assert!(matches!(second, Err(BookError::Refused(Refusal::AdaptiveBudget { .. }))));
+        // A job of sample counts is not held to it.
+        book.submit(submission(), || Ok(())).unwrap();
     }
 }

@@ -23,12 +23,13 @@
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
+use tessera_common::adaptive::{AdaptiveError, AdaptiveImage, SamplesPerPixel, TileRun};
 use tessera_common::rest::MAX_IMAGE_ERRORS;
 use tessera_common::wire::{TileAssignment, TileKey};
 
 use super::Refusal;
 use crate::auth::WorkerSecret;
-use crate::job::{JobRecord, JobState, Stored, TileRecord};
+use crate::job::{AdaptiveSpec, JobRecord, JobState, Stored, TileRecord};
 
 /// A tile that fails on this many different workers fails its job: one bad worker should
 /// not sink a job, but a scene that cannot render should not retry forever.
@@ -71,6 +72,63 @@ pub struct ImageProgress {
     pub finished_after: Option<Duration>,
     /// The latest tile failures, at most `MAX_IMAGE_ERRORS`.
     pub errors: VecDeque<String>,
+    /// An image rendered to a target error: its sums and estimates.
+    pub adaptive: Option<AdaptiveProgress>,
+    /// Its time limit stopped it: queued tiles are not handed out.
+    pub stopped: bool,
+    /// No more tiles will be added or handed out (set when an adaptive image's rounds
+    /// end): it can be assembled with the tiles it has.
+    pub complete: bool,
+}
+
+/// The state of an image rendered to a target error.
+#[derive(Debug, Clone)]
+pub struct AdaptiveProgress {
+    pub spec: AdaptiveSpec,
+    /// Every finished tile's passes, added as they arrive (a round's tiles cover
+    /// distinct grid tiles, so their order does not matter); dropped once the image is
+    /// assembled.
+    pub sums: Option<AdaptiveImage>,
+    /// The estimate and samples per pixel of the sums so far (kept after they go).
+    pub estimate: Option<f64>,
+    pub spp: SamplesPerPixel,
+    /// (seconds since the first tile, estimate) at the end of each round.
+    pub history: Vec<(f64, f64)>,
+}
+
+impl AdaptiveProgress {
+    fn refresh(&mut self) {
+        if let Some(s) = &self.sums {
+            self.estimate = s.estimate();
+            self.spp = s.samples_per_pixel();
+        }
+    }
+
+    /// When the estimate reaches the target along the log–log line through the last two
+    /// rounds, in seconds from the first tile; `None` without two falling points.
+    pub fn time_to_target(&self) -> Option<f64> {
+        let [.., (t0, e0), (t1, e1)] = self.history[..] else { return None };
+        let target = self.spec.target_error;
+        if !(t0 > 0.0 && t1 > t0 && e0 > e1 && e1 > 0.0 && target > 0.0) {
+            return None;
+        }
+        if e1 <= target {
+            return Some(t1);
+        }
+        let slope = (e1.ln() - e0.ln()) / (t1.ln() - t0.ln());
+        Some((t1.ln() + (target.ln() - e1.ln()) / slope).exp())
+    }
+}
+
+/// What an adaptive image needs once a tile of it finished or its time ran out.
+#[derive(Debug, PartialEq)]
+pub enum NextRound {
+    /// Tiles of the round are still out (or queued).
+    Wait,
+    /// The round is in: these tiles are the next one.
+    Round(Vec<TileRecord>),
+    /// Nothing more: the target is met, every tile is at the cap, or the time is up.
+    Complete,
 }
 
 #[derive(Debug)]
@@ -82,6 +140,22 @@ pub struct Job {
     queue: VecDeque<u32>,
     pub images: Vec<ImageProgress>,
     failures_by_worker: HashMap<String, u32>,
+}
+
+impl ImageProgress {
+    /// Whether no tile of the image may be handed out: stopped, or past its time limit.
+    fn closed(&self, now: Instant) -> bool {
+        self.stopped || self.overdue(now)
+    }
+
+    /// Whether the image's time limit has passed.
+    pub fn overdue(&self, now: Instant) -> bool {
+        let limit = self.adaptive.as_ref().and_then(|a| a.spec.time_limit_s);
+        match (limit, self.first_tile_at) {
+            (Some(l), Some(t)) => now.saturating_duration_since(t).as_secs_f64() >= l,
+            _ => false,
+        }
+    }
 }
 
 impl Job {
@@ -101,6 +175,25 @@ impl Job {
 
     pub fn tile_record(&self, tile: u32) -> Option<TileRecord> {
         self.tiles.get(tile as usize).map(|t| t.rec)
+    }
+
+    /// How far the job's error is from its target, for dispatch among equal priorities:
+    /// the largest estimate / target of its images with tiles to hand out; infinite for
+    /// an image without an estimate yet or a job of sample counts.
+    fn urgency(&self) -> f64 {
+        let mut u: f64 = 0.0;
+        for (k, img) in self.images.iter().enumerate() {
+            if img.assembled || img.complete || img.stopped {
+                continue;
+            }
+            let Some(a) = &img.adaptive else { return f64::INFINITY };
+            let queued = self.queue.iter().any(|&i| self.tiles[i as usize].rec.image == k as u32);
+            if queued {
+                let e = a.estimate.map_or(f64::INFINITY, |e| e / a.spec.target_error.max(f64::MIN_POSITIVE));
+                u = u.max(e);
+            }
+        }
+        u
     }
 
     fn accepts_worker(&self, worker: &str) -> bool {
@@ -206,6 +299,17 @@ impl Scheduler {
         for (img, &a) in images.iter_mut().zip(assembled) {
             img.assembled = a;
         }
+        for (img, info) in images.iter_mut().zip(&rec.images) {
+            if let (Some(spec), false) = (info.adaptive, img.assembled || rec.state.is_final()) {
+                let sums = AdaptiveImage::new(info.width, info.height, info.num_samples);
+                let spp = sums.samples_per_pixel();
+                img.adaptive =
+                    Some(AdaptiveProgress { spec, sums: Some(sums), estimate: None, spp, history: Vec::new() });
+            } else if let Some(spec) = info.adaptive {
+                let spp = SamplesPerPixel { mean: 0.0, min: 0, max: 0 };
+                img.adaptive = Some(AdaptiveProgress { spec, sums: None, estimate: None, spp, history: Vec::new() });
+            }
+        }
         let active = !rec.state.is_final();
         let queue = tiles.iter().filter(|t| active && !t.done()).map(|t| t.index).collect();
         let tiles = tiles
@@ -263,29 +367,39 @@ impl Scheduler {
         }
     }
 
-    /// The tile a worker would get next: the highest priority first, then the oldest
-    /// job, skipping jobs that keep this worker off. Drops stale queue entries on the way.
-    pub fn pick(&mut self, worker: &str) -> Result<Option<Pick>, Refusal> {
+    /// The tile a worker would get next: the highest priority first; among equals, the
+    /// job whose error is furthest from its target (an image without an estimate yet,
+    /// and a job of sample counts, count as furthest), then the oldest. Skips jobs that
+    /// keep this worker off and images whose time is up, and drops stale queue entries
+    /// on the way.
+    pub fn pick(&mut self, worker: &str, now: Instant) -> Result<Option<Pick>, Refusal> {
         self.worker_known(worker)?;
         if self.workers[worker].tiles.len() >= MAX_LEASES_PER_WORKER {
             return Ok(None);
         }
-        let mut candidates: Vec<&mut Job> = self
+        let mut candidates: Vec<(f64, &mut Job)> = self
             .jobs
             .values_mut()
             .filter(|j| !j.rec.state.is_final() && !j.queue.is_empty() && j.accepts_worker(worker))
+            .map(|j| (j.urgency(), j))
             .collect();
-        candidates.sort_by_key(|j| (std::cmp::Reverse(j.rec.priority), j.rec.seq));
-        for job in candidates {
-            while let Some(&idx) = job.queue.front() {
-                if job.tiles[idx as usize].state == TileState::Queued {
-                    return Ok(Some(Pick {
-                        job: job.rec.id.clone(),
-                        tile: idx,
-                        starts_job: job.rec.state == JobState::Queued,
-                    }));
-                }
+        candidates.sort_by(|(ua, a), (ub, b)| {
+            b.rec.priority.cmp(&a.rec.priority).then(ub.total_cmp(ua)).then(a.rec.seq.cmp(&b.rec.seq))
+        });
+        for (_, job) in candidates {
+            while job.queue.front().is_some_and(|&i| job.tiles[i as usize].state != TileState::Queued) {
                 job.queue.pop_front();
+            }
+            let open = |i: &u32| {
+                let t = &job.tiles[*i as usize];
+                t.state == TileState::Queued && !job.images[t.rec.image as usize].closed(now)
+            };
+            if let Some(&idx) = job.queue.iter().find(|i| open(i)) {
+                return Ok(Some(Pick {
+                    job: job.rec.id.clone(),
+                    tile: idx,
+                    starts_job: job.rec.state == JobState::Queued,
+                }));
             }
         }
         Ok(None)
@@ -295,8 +409,9 @@ impl Scheduler {
     pub fn apply_lease(&mut self, pick: &Pick, worker: &str, now: Instant) -> TileAssignment {
         let lease = self.lease;
         let job = self.jobs.get_mut(&pick.job).expect("a pick names a job");
-        debug_assert_eq!(job.queue.front(), Some(&pick.tile));
-        job.queue.pop_front();
+        if let Some(k) = job.queue.iter().position(|&i| i == pick.tile) {
+            job.queue.remove(k);
+        }
         let tile = &mut job.tiles[pick.tile as usize];
         tile.state = TileState::Leased { worker: worker.to_string(), expires: now + lease };
         tile.last_holder = Some(worker.to_string());
@@ -318,6 +433,8 @@ impl Scheduler {
             rect: tile.rec.rect,
             samples_start: tile.rec.samples_start,
             samples_end: tile.rec.samples_end,
+            pass_samples: tile.rec.pass_samples,
+            num_samples: if info.adaptive.is_some() { info.num_samples } else { 0 },
         }
     }
 
@@ -551,6 +668,134 @@ impl Scheduler {
         n
     }
 
+    /// Adds a finished tile's passes to its adaptive image's sums (a no-op for other
+    /// images).
+    pub fn add_adaptive_result(&mut self, job: &str, tile: u32, pixels: &[f32]) -> Result<(), AdaptiveError> {
+        let Some(j) = self.jobs.get_mut(job) else { return Ok(()) };
+        let Some(t) = j.tiles.get(tile as usize) else { return Ok(()) };
+        let rec = t.rec;
+        let Some(a) = j.images[rec.image as usize].adaptive.as_mut() else { return Ok(()) };
+        let Some(sums) = a.sums.as_mut() else { return Ok(()) };
+        let len = rec.pass_samples.max(1);
+        let passes = rec.samples_start / len..rec.samples_end.div_ceil(len);
+        sums.add_run(&TileRun { rect: rec.rect, passes }, pixels)?;
+        a.refresh();
+        Ok(())
+    }
+
+    /// An assembled adaptive image's final estimate and samples, as stored.
+    pub fn set_adaptive_summary(&mut self, job: &str, image: u32, estimate: Option<f64>, spp: SamplesPerPixel) {
+        let img = self.jobs.get_mut(job).and_then(|j| j.images.get_mut(image as usize));
+        if let Some(a) = img.and_then(|i| i.adaptive.as_mut()) {
+            a.estimate = estimate;
+            a.spp = spp;
+        }
+    }
+
+    /// The sums of an adaptive image (for its assembly).
+    pub fn adaptive_sums(&self, job: &str, image: u32) -> Option<&AdaptiveImage> {
+        self.jobs.get(job)?.images.get(image as usize)?.adaptive.as_ref()?.sums.as_ref()
+    }
+
+    /// What an adaptive image needs next (see `NextRound`); `plan` makes a round's tiles
+    /// from its grid tiles' work, numbered from the job's next tile index.
+    pub fn next_round(
+        &self,
+        job: &str,
+        image: u32,
+        now: Instant,
+        plan: impl FnOnce(&AdaptiveImage, &[tessera_common::adaptive::Work], u32) -> Vec<TileRecord>,
+    ) -> NextRound {
+        let Some(j) = self.jobs.get(job) else { return NextRound::Wait };
+        let Some(img) = j.images.get(image as usize) else { return NextRound::Wait };
+        let Some(a) = &img.adaptive else { return NextRound::Wait };
+        let Some(sums) = &a.sums else { return NextRound::Wait };
+        if j.rec.state.is_final() || img.assembled || img.complete {
+            return NextRound::Wait;
+        }
+        let tiles = j.tiles.iter().filter(|t| t.rec.image == image);
+        let leased = tiles.clone().any(|t| matches!(t.state, TileState::Leased { .. }));
+        let queued = tiles.clone().any(|t| t.state == TileState::Queued);
+        if leased {
+            return NextRound::Wait;
+        }
+        if img.closed(now) {
+            return NextRound::Complete;
+        }
+        if queued {
+            return NextRound::Wait;
+        }
+        let round = sums.next_round(a.spec.target_error);
+        if round.is_empty() {
+            return NextRound::Complete;
+        }
+        NextRound::Round(plan(sums, &round, j.tiles.len() as u32))
+    }
+
+    /// Queues a round's tiles (stored already).
+    pub fn apply_round(&mut self, job: &str, image: u32, tiles: Vec<TileRecord>, now: Instant) {
+        let Some(j) = self.jobs.get_mut(job) else { return };
+        let img = &mut j.images[image as usize];
+        if let Some(a) = img.adaptive.as_mut() {
+            if let (Some(e), Some(t0)) = (a.estimate, img.first_tile_at) {
+                a.history.push((now.saturating_duration_since(t0).as_secs_f64(), e));
+            }
+        }
+        for rec in tiles {
+            debug_assert_eq!(rec.index as usize, j.tiles.len());
+            img.tiles_total += 1;
+            img.work_total += rec.work();
+            j.queue.push_back(rec.index);
+            j.tiles.push(Tile {
+                rec,
+                state: TileState::Queued,
+                last_holder: None,
+                leased_at: None,
+                failed_on: HashSet::new(),
+                attempts: 0,
+            });
+        }
+    }
+
+    /// Marks an adaptive image complete: assembled from the tiles it has.
+    pub fn apply_complete(&mut self, job: &str, image: u32) {
+        if let Some(img) = self.jobs.get_mut(job).and_then(|j| j.images.get_mut(image as usize)) {
+            img.complete = true;
+        }
+    }
+
+    /// Images of active jobs whose time is up and that are not complete yet, each with
+    /// whether it is stopped already.
+    pub fn overdue_images(&self, now: Instant) -> Vec<(String, u32, bool)> {
+        let mut out = Vec::new();
+        for j in self.jobs.values().filter(|j| !j.rec.state.is_final()) {
+            for (k, img) in j.images.iter().enumerate() {
+                if img.closed(now) && !img.assembled && !img.complete {
+                    out.push((j.rec.id.clone(), k as u32, img.stopped));
+                }
+            }
+        }
+        out
+    }
+
+    /// Stops an image whose time ran out (recorded already): its queued tiles stay
+    /// queued but are not handed out.
+    pub fn apply_stop(&mut self, job: &str, image: u32) {
+        if let Some(img) = self.jobs.get_mut(job).and_then(|j| j.images.get_mut(image as usize)) {
+            img.stopped = true;
+        }
+    }
+
+    /// Pixels of the active adaptive images: their sums are what this many pixels × 48
+    /// bytes of memory hold.
+    pub fn adaptive_pixels(&self) -> u64 {
+        let active = self.jobs.values().filter(|j| !j.rec.state.is_final());
+        active
+            .flat_map(|j| j.images.iter().filter_map(|i| i.adaptive.as_ref()?.sums.as_ref()))
+            .map(|s| s.width as u64 * s.height as u64)
+            .sum()
+    }
+
     /// Whether a job can be cancelled: `Ok(true)` if active, `Ok(false)` if final.
     pub fn check_cancel(&self, job: &str) -> Result<bool, Refusal> {
         let j = self.jobs.get(job).ok_or_else(|| Refusal::UnknownJob(job.to_string()))?;
@@ -568,6 +813,9 @@ impl Scheduler {
             j.rec.error = error.map(str::to_string);
             j.rec.finished_unix = Some(finished_unix);
             j.queue.clear();
+            for a in j.images.iter_mut().filter_map(|i| i.adaptive.as_mut()) {
+                a.sums = None;
+            }
         }
     }
 
@@ -579,7 +827,7 @@ impl Scheduler {
         }
         let img =
             j.images.get(image as usize).ok_or_else(|| Refusal::UnknownTile { job: job.to_string(), tile: image })?;
-        if img.tiles_done != img.tiles_total {
+        if img.tiles_done != img.tiles_total && !img.complete {
             return Err(Refusal::ImageIncomplete { job: job.to_string(), image });
         }
         Ok(j.images.iter().enumerate().all(|(k, i)| i.assembled || k == image as usize))
@@ -591,6 +839,9 @@ impl Scheduler {
         let img = &mut j.images[image as usize];
         img.assembled = true;
         img.finished_after = img.first_tile_at.map(|t| now.duration_since(t));
+        if let Some(a) = img.adaptive.as_mut() {
+            a.sums = None;
+        }
         if finishes {
             j.rec.state = JobState::Done;
             j.rec.finished_unix = Some(finished_unix);
@@ -628,7 +879,10 @@ impl Scheduler {
                 let done = tiles.iter().filter(|t| t.state == TileState::Done).count() as u32;
                 assert_eq!(img.tiles_done, done, "{id} image {k}: done count");
                 assert_eq!(img.tiles_total, tiles.len() as u32, "{id} image {k}: total");
-                assert!(!img.assembled || done == img.tiles_total, "{id} image {k}: assembled before complete");
+                assert!(
+                    !img.assembled || done == img.tiles_total || img.complete,
+                    "{id} image {k}: assembled before complete"
+                );
             }
             if j.rec.state == JobState::Done {
                 assert!(j.images.iter().all(|i| i.assembled), "{id}: done with an image unassembled");
@@ -683,6 +937,7 @@ mod tests {
                 height: 4,
                 num_samples: 1,
                 tonemap: None,
+                adaptive: None,
             }],
         };
         let tiles = (0..tiles)
@@ -692,6 +947,7 @@ mod tests {
                 rect: Rect { x: 0, y: i, width: 4, height: 1 },
                 samples_start: 0,
                 samples_end: 1,
+                pass_samples: 0,
                 stored: None,
             })
             .collect();
@@ -723,7 +979,7 @@ mod tests {
     }
 
     fn lease(s: &mut Scheduler, w: &str, now: Instant) -> Option<TileAssignment> {
-        let p = s.pick(w).unwrap()?;
+        let p = s.pick(w, Instant::now()).unwrap()?;
         Some(s.apply_lease(&p, w, now))
     }
 
@@ -737,10 +993,10 @@ mod tests {
         s.add_job(b, &[false], bt);
         let w = s.register("h".into(), 1, secret(), t0);
         assert_eq!(lease(&mut s, &w, t0).unwrap().job_id, "b");
-        let p = s.pick(&w).unwrap().unwrap();
+        let p = s.pick(&w, Instant::now()).unwrap().unwrap();
         assert_eq!(p, Pick { job: "a".into(), tile: 0, starts_job: true });
         s.apply_lease(&p, &w, t0);
-        assert!(!s.pick(&w).unwrap().unwrap().starts_job);
+        assert!(!s.pick(&w, Instant::now()).unwrap().unwrap().starts_job);
         assert_eq!(s.expire(t0 + Duration::from_secs(2)), 2);
         let w2 = s.register("h2".into(), 1, secret(), t0);
         assert_eq!(lease(&mut s, &w2, t0 + Duration::from_secs(2)).unwrap().job_id, "b");
@@ -785,7 +1041,7 @@ mod tests {
         assert!(matches!(s.check_result(&w, "a", 0, 48), Ok(Completion::Accept(_))));
         assert_eq!(s.apply_done("a", 0, &w, Stored::Log(0)), Some(0));
         // The stale queue entry is skipped: nothing left to hand out.
-        assert_eq!(s.pick(&w).unwrap(), None);
+        assert_eq!(s.pick(&w, Instant::now()).unwrap(), None);
         s.assert_invariants();
     }
 
@@ -838,9 +1094,9 @@ mod tests {
             assert_eq!(o, FailureOutcome::Requeue);
             s.apply_failure(&bad, "a", t.tile, "garbage", &o, 0);
         }
-        assert_eq!(s.pick(&bad).unwrap(), None, "kept off the job");
+        assert_eq!(s.pick(&bad, Instant::now()).unwrap(), None, "kept off the job");
         let good = s.register("good".into(), 1, secret(), t0);
-        assert!(s.pick(&good).unwrap().is_some());
+        assert!(s.pick(&good, Instant::now()).unwrap().is_some());
         // Someone else's failure report for a tile they do not hold is refused.
         assert!(matches!(s.check_failure(&good, "a", 0), Err(Refusal::NotLeaseHolder { .. })));
         s.assert_invariants();
@@ -857,7 +1113,7 @@ mod tests {
         assert_eq!(s.check_cancel("a"), Ok(true));
         s.apply_end("a", JobState::Cancelled, None, 1);
         assert_eq!(s.check_cancel("a"), Ok(false));
-        assert!(s.pick(&w).unwrap().is_none());
+        assert!(s.pick(&w, Instant::now()).unwrap().is_none());
         assert_eq!(s.heartbeat(&w, &[TileKey { job_id: t.job_id, tile: t.tile }], t0).unwrap().len(), 1);
         assert!(matches!(s.check_result(&w, "a", t.tile, 48), Err(Refusal::JobEnded { .. })));
         s.assert_invariants();
@@ -921,7 +1177,7 @@ mod tests {
                 let w = &workers[k];
                 match next(7) {
                     0 | 1 => {
-                        if let Some(p) = s.pick(w).unwrap() {
+                        if let Some(p) = s.pick(w, Instant::now()).unwrap() {
                             let a = s.apply_lease(&p, w, now);
                             held.push((w.clone(), a.job_id, a.tile));
                         }
@@ -958,7 +1214,7 @@ mod tests {
             }
             // Drain: one fresh worker renders whatever is left, and every active job ends.
             let w = s.register("drain".into(), 1, secret(), now);
-            while let Some(p) = s.pick(&w).unwrap() {
+            while let Some(p) = s.pick(&w, Instant::now()).unwrap() {
                 let a = s.apply_lease(&p, &w, now);
                 assert_eq!(
                     s.check_result(&w, &a.job_id, a.tile, 48),
@@ -974,7 +1230,7 @@ mod tests {
             now += Duration::from_secs(1);
             s.expire(now);
             let w = s.register("drain2".into(), 1, secret(), now);
-            while let Some(p) = s.pick(&w).unwrap() {
+            while let Some(p) = s.pick(&w, Instant::now()).unwrap() {
                 let a = s.apply_lease(&p, &w, now);
                 s.check_result(&w, &a.job_id, a.tile, 48).unwrap();
                 if let Some(img) = s.apply_done(&a.job_id, a.tile, &w, Stored::Log(0)) {
