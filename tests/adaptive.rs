@@ -91,7 +91,7 @@ fn the_time_limit_ends_the_render() {
     let scene = repo().join("scenes/demo/path_cornell.xml");
     let out = out_dir("adaptive-time-limit");
     let args = [scene.to_str().unwrap(), "--out", out.to_str().unwrap(), "--time-limit", "1.5"];
-    let report = render_json(&[&args[..], &["--max-samples", "65536"]].concat());
+    let report = render_json(&[&args[..], &["--max-samples", "16384"]].concat());
     assert_eq!(report["timed_out"], true, "{report}");
     let took = report["render_s"].as_f64().unwrap();
     // One 8-sample pass of this image takes about 0.05 s; the margin is for a busy machine.

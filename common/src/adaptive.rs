@@ -31,6 +31,10 @@ pub const TILE_SIDE: u32 = 32;
 /// The longest pass: short passes keep the first round cheap and let a time limit stop
 /// close to its mark.
 pub const MAX_PASS_SAMPLES: u32 = 8;
+/// The least share of the mean allocation a tile is given.
+pub const FLOOR_SHARE: f64 = 0.125;
+/// How many times its samples a tile may grow by in one round.
+pub const MAX_GROWTH: f64 = 4.0;
 /// The sample cap of a render to a target error when `--max-samples` does not give one.
 pub const DEFAULT_CAP: u32 = 4096;
 /// The largest cap: a round adds at most half the cap's passes to a grid tile, which at
@@ -270,11 +274,14 @@ impl AdaptiveImage {
 
     /// The next round's work: nothing when the estimate is at most `target` or no tile
     /// can take more samples. The first round gives every tile two passes (one of each
-    /// half); a later one doubles the samples of the tiles with the largest estimated
-    /// error per sample (estimate / samples: what a doubling removes per sample it costs),
-    /// taken in that order until the predicted estimate (each doubled tile's halved)
-    /// reaches the target. Ties go to the lower tile index, so the round is a function of
-    /// the sums alone.
+    /// half). A later one moves every tile towards the allocation that would meet the
+    /// target with the fewest samples: a tile's estimate is its per-sample variance σ²
+    /// over its samples n, so the image's is Σ aσ²/n (a the tile's area), least for a
+    /// given Σ an when n ∝ σ (Lagrange), tiles that would pass the cap held at it. A tile
+    /// grows at most `MAX_GROWTH` times in a round (its σ is itself estimated), in whole
+    /// pairs of passes, and gets at least `FLOOR_SHARE` of the mean allocation. With a target of 0 (a time limit alone) each round aims at a
+    /// quarter of the estimate. Ties go to the lower tile index: the round is a function
+    /// of the sums alone.
     pub fn next_round(&self, target: f64) -> Vec<Work> {
         let total = self.pass_count();
         if self.tiles.iter().any(|t| t.error.is_none()) {
@@ -284,27 +291,73 @@ impl AdaptiveImage {
                 .map(|t| Work { tile: t, passes: self.tiles[t].passes..2.min(total) })
                 .collect();
         }
-        let weighted = |t: &TileSums| t.error.unwrap_or(0.0) * t.rect.area() as f64;
-        let mut sum: f64 = self.tiles.iter().map(weighted).sum();
-        let goal = target * (self.width as f64 * self.height as f64);
-        if sum <= goal {
+        let area = |t: &TileSums| t.rect.area() as f64;
+        let sum: f64 = self.tiles.iter().map(|t| t.error.unwrap_or(0.0) * area(t)).sum();
+        let pixels = self.width as f64 * self.height as f64;
+        if sum <= target * pixels || sum == 0.0 {
             return Vec::new();
         }
-        let mut candidates: Vec<(f64, usize)> = (0..self.tiles.len())
-            .filter(|&t| self.tiles[t].passes < total)
-            .map(|t| (self.tiles[t].error.unwrap_or(0.0) / self.tile_samples(t) as f64, t))
-            .filter(|&(score, _)| score > 0.0)
-            .collect();
-        candidates.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        let goal = if target > 0.0 { target * pixels } else { sum / 4.0 };
+        let n: Vec<f64> = (0..self.tiles.len()).map(|t| self.tile_samples(t) as f64).collect();
+        let sigma: Vec<f64> = self.tiles.iter().zip(&n).map(|(t, &n)| (t.error.unwrap_or(0.0) * n).sqrt()).collect();
+        let cap = self.cap as f64;
+        // Water-filling: k σ samples each, the tiles it would put past the cap held there.
+        let mut at_cap: Vec<bool> = n.iter().map(|&n| n >= cap).collect();
+        let k = loop {
+            let (mut fixed, mut free) = (0.0, 0.0);
+            for (t, tile) in self.tiles.iter().enumerate() {
+                if at_cap[t] {
+                    fixed += area(tile) * sigma[t] * sigma[t] / cap;
+                } else {
+                    free += area(tile) * sigma[t];
+                }
+            }
+            if goal - fixed <= 0.0 {
+                break f64::INFINITY;
+            }
+            let k = free / (goal - fixed);
+            let mut moved = false;
+            for t in 0..self.tiles.len() {
+                if !at_cap[t] && k * sigma[t] >= cap {
+                    at_cap[t] = true;
+                    moved = true;
+                }
+            }
+            if !moved {
+                break k;
+            }
+        };
+        // A floor of a share of the mean allocation: a tile whose rare bright paths no
+        // sample has found yet looks smooth, and would otherwise never be looked at again.
+        // (k is infinite when the target cannot be met under the cap: every tile with any
+        // deviation is then bound for the cap.)
+        let alloc = |t: usize| if sigma[t] == 0.0 { 0.0 } else { (k * sigma[t]).min(cap) };
+        let mean = self.tiles.iter().enumerate().map(|(t, tile)| area(tile) * alloc(t)).sum::<f64>() / pixels;
+        let floor = mean * FLOOR_SHARE;
         let mut round = Vec::new();
-        for (_, t) in candidates {
-            let tile = &self.tiles[t];
-            let (from, to) = (tile.passes, (tile.passes * 2).min(total));
-            let (n0, n1) = (self.samples_after(from) as f64, self.samples_after(to) as f64);
-            sum -= weighted(tile) * (1.0 - n0 / n1);
-            round.push(Work { tile: t, passes: from..to });
-            if sum <= goal {
-                break;
+        for (t, tile) in self.tiles.iter().enumerate() {
+            if tile.passes >= total {
+                continue;
+            }
+            let want = alloc(t).max(floor).min(n[t] * MAX_GROWTH);
+            if want <= n[t] {
+                continue;
+            }
+            let passes = ((want / self.pass_len as f64).ceil() as u32).next_multiple_of(2).min(total);
+            if passes > tile.passes {
+                round.push(Work { tile: t, passes: tile.passes..passes });
+            }
+        }
+        if round.is_empty() {
+            // The allocation is met, yet the estimate is not (passes are whole): one pair
+            // more for the tile with the most error per sample.
+            let best =
+                (0..self.tiles.len()).filter(|&t| self.tiles[t].passes < total && sigma[t] > 0.0).max_by(|&a, &b| {
+                    (sigma[a] * sigma[a] / n[a] / n[a]).total_cmp(&(sigma[b] * sigma[b] / n[b] / n[b])).then(b.cmp(&a))
+                });
+            if let Some(t) = best {
+                let from = self.tiles[t].passes;
+                round.push(Work { tile: t, passes: from..(from + 2).min(total) });
             }
         }
         round
@@ -581,25 +634,27 @@ mod tests {
         let rounds = run(&mut img, 1e-9, |t, p| if t == 0 { 1.0 + (p % 2) as f32 } else { 1.0 });
         assert_eq!(img.tile_samples(0), 128);
         assert_eq!((img.tile_samples(1), img.tile_samples(2)), (16, 16));
-        // 16 → 32 → 64 → 128, after the first round.
-        assert_eq!(rounds, 4);
+        // 16 → 64 → 128 (four times at most a round), after the first round.
+        assert_eq!(rounds, 3);
         assert!(img.next_round(1e-9).is_empty());
     }
 
     #[test]
-    fn a_round_takes_tiles_until_the_prediction_meets_the_target() {
-        let mut img = AdaptiveImage::new(128, 32, 1024);
+    fn a_round_allocates_samples_by_the_deviation_to_meet_the_target() {
+        let mut img = AdaptiveImage::new(128, 32, 4096);
         // Noise growing with the tile index: tile 3 the noisiest.
         let noise = |t: usize, p: u32| 1.0 + (p % 2) as f32 * 0.1 * (t + 1) as f32;
         run(&mut img, f64::INFINITY, noise);
-        let e: Vec<f64> = (0..4).map(|t| img.tile_error(t).unwrap()).collect();
         let now = img.estimate().unwrap();
-        // A target that halving the worst tile alone meets.
-        let target = now - e[3] / 8.0 + 1e-9 * now;
+        let target = now / 3.0;
         let round = img.next_round(target);
-        assert_eq!(round, vec![Work { tile: 3, passes: 2..4 }]);
-        // One that needs every tile.
-        assert_eq!(img.next_round(now / 2.0 - 1e-12).len(), 4);
+        assert_eq!(round.len(), 4);
+        let after: Vec<f64> = round.iter().map(|w| img.pass_samples(w.passes.end - 1).end as f64).collect();
+        // More samples where the deviation is larger, four times the first round's at most.
+        assert!(after.windows(2).all(|w| w[0] <= w[1]) && after[3] <= 64.0, "{after:?}");
+        // The allocation meets the target if each tile's variance per sample holds.
+        let predicted: f64 = (0..4).map(|t| img.tile_error(t).unwrap() * 16.0 / after[t]).sum::<f64>() / 4.0;
+        assert!(predicted <= target, "{predicted} > {target}");
         assert!(img.next_round(now).is_empty());
     }
 

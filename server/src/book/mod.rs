@@ -911,11 +911,11 @@ mod tests {
             let image = final_sums(&book, &job);
             (job, image)
         };
-        // The same job (six tiles: a row each in the first round, the left column's two
-        // in each of the others), the server stopped mid-round and at a round's end.
+        // The same job (four tiles: a row each in the first round, the left column's two
+        // in the second), the server stopped in the middle of each round.
         let d = tempfile::tempdir().unwrap();
         let job2 = book(d.path()).submit(adaptive_submission(), || Ok(())).unwrap().id;
-        for n in [1, 3] {
+        for n in [1, 2] {
             let book = book(d.path());
             let (w, _, _) = book.register("h".into(), 1).unwrap();
             assert!(work(&book, &w, &job2, n).is_empty());
