@@ -178,20 +178,14 @@ impl Job {
     }
 
     /// How far the job's error is from its target, for dispatch among equal priorities:
-    /// the largest estimate / target of its images with tiles to hand out; infinite for
-    /// an image without an estimate yet or a job of sample counts.
+    /// the largest estimate / target of its unfinished images; infinite for an image
+    /// without an estimate yet or of sample counts. (A job whose urgent image has no tile
+    /// queued just yields to the next in `pick`.)
     fn urgency(&self) -> f64 {
         let mut u: f64 = 0.0;
-        for (k, img) in self.images.iter().enumerate() {
-            if img.assembled || img.complete || img.stopped {
-                continue;
-            }
+        for img in self.images.iter().filter(|i| !(i.assembled || i.complete || i.stopped)) {
             let Some(a) = &img.adaptive else { return f64::INFINITY };
-            let queued = self.queue.iter().any(|&i| self.tiles[i as usize].rec.image == k as u32);
-            if queued {
-                let e = a.estimate.map_or(f64::INFINITY, |e| e / a.spec.target_error.max(f64::MIN_POSITIVE));
-                u = u.max(e);
-            }
+            u = u.max(a.estimate.map_or(f64::INFINITY, |e| e / a.spec.target_error.max(f64::MIN_POSITIVE)));
         }
         u
     }
@@ -981,6 +975,41 @@ mod tests {
     fn lease(s: &mut Scheduler, w: &str, now: Instant) -> Option<TileAssignment> {
         let p = s.pick(w, Instant::now()).unwrap()?;
         Some(s.apply_lease(&p, w, now))
+    }
+
+    /// A job whose one image renders to `target` under a cap of 64 samples.
+    fn adaptive_job(id: &str, seq: i64, target: f64) -> (JobRecord, Vec<TileRecord>) {
+        let (mut rec, tiles) = job(id, seq, 0, 2);
+        rec.images[0].adaptive = Some(AdaptiveSpec { target_error: target, time_limit_s: Some(1.0) });
+        rec.images[0].num_samples = 64;
+        (rec, tiles)
+    }
+
+    #[test]
+    fn equal_priorities_go_to_the_image_furthest_from_its_target_and_time_limits_close_images() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(10));
+        let spp = SamplesPerPixel { mean: 16.0, min: 16, max: 16 };
+        for (id, seq, target, estimate) in [("near", 1, 1e-3, 2e-3), ("far", 2, 1e-3, 8e-3), ("met", 3, 1e-2, 5e-3)] {
+            let (rec, tiles) = adaptive_job(id, seq, target);
+            s.add_job(rec, &[false], tiles);
+            s.set_adaptive_summary(id, 0, Some(estimate), spp);
+        }
+        let w = s.register("h".into(), 1, secret(), t0);
+        // 8 times its target before 2 times, before half of it; oldest first among equals.
+        let order: Vec<String> = (0..4).map(|_| lease(&mut s, &w, t0).unwrap().job_id).collect();
+        assert_eq!(order, ["far", "far", "near", "near"]);
+        // A job of sample counts counts as furthest.
+        let (rec, tiles) = job("uniform", 4, 0, 1);
+        s.add_job(rec, &[false], tiles);
+        let w2 = s.register("h2".into(), 1, secret(), t0);
+        assert_eq!(lease(&mut s, &w2, t0).unwrap().job_id, "uniform");
+        // Past its time limit (1 s from its first tile) no tile of an image is handed out.
+        assert!(s.jobs["met"].images[0].first_tile_at.is_none());
+        assert_eq!(lease(&mut s, &w2, t0).unwrap().job_id, "met");
+        assert!(s.pick(&w2, t0 + Duration::from_secs(2)).unwrap().is_none());
+        assert_eq!(s.overdue_images(t0 + Duration::from_secs(2)).len(), 3);
+        s.assert_invariants();
     }
 
     #[test]
