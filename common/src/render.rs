@@ -102,7 +102,9 @@ pub fn render_rect(world: &World, camera: usize, rect: Rect, samples: Range<u32>
 /// `render_rect` for each pass of `pass_len` samples in `samples` (from its start; the
 /// last may be shorter), the passes' sums one after another, for an image of `count`
 /// samples per pixel: what a farm tile of an image rendered to a target error returns.
-/// `pass_len` 0 is one pass.
+/// `pass_len` 0 is one pass. Each pixel renders all its passes in turn (the same sums as
+/// a `render_rect` per pass), so the threads meet once per tile rather than once per
+/// pass.
 pub fn render_passes(
     world: &World,
     camera: usize,
@@ -112,13 +114,31 @@ pub fn render_passes(
     count: u32,
 ) -> (Vec<f32>, RenderStats) {
     let step = if pass_len == 0 { samples.len().max(1) as u32 } else { pass_len };
-    let starts: Vec<u32> = (samples.start..samples.end).step_by(step as usize).collect();
-    let mut out = vec![0.0f32; rect.area() * 3 * starts.len()];
-    let mut stats = RenderStats::default();
-    for (s0, px) in starts.iter().zip(out.chunks_exact_mut(rect.area() * 3)) {
-        stats.rays += render_rect_counted(world, camera, rect, *s0..(s0 + step).min(samples.end), count, px).rays;
+    let passes: Vec<Range<u32>> =
+        (samples.start..samples.end).step_by(step as usize).map(|s0| s0..(s0 + step).min(samples.end)).collect();
+    let w = rect.width as usize;
+    // Pixel-major while rendering, then laid out pass by pass.
+    let mut by_pixel = vec![0.0f32; rect.area() * 3 * passes.len()];
+    let rays: u64 = by_pixel
+        .par_chunks_mut(3 * passes.len())
+        .enumerate()
+        .map(|(i, px)| {
+            let mut tracer = Whitted::new(world);
+            let (x, y) = (rect.x + (i % w) as u32, rect.y + (i / w) as u32);
+            for (k, pass) in passes.iter().enumerate() {
+                px[k * 3..k * 3 + 3].copy_from_slice(&render_pixel(&mut tracer, camera, x, y, pass.clone(), count));
+            }
+            tracer.rays
+        })
+        .sum();
+    let mut out = vec![0.0f32; by_pixel.len()];
+    let area = rect.area();
+    for (i, px) in by_pixel.chunks_exact(3 * passes.len()).enumerate() {
+        for k in 0..passes.len() {
+            out[(k * area + i) * 3..][..3].copy_from_slice(&px[k * 3..k * 3 + 3]);
+        }
     }
-    (out, stats)
+    (out, RenderStats { rays })
 }
 
 /// `render_rect` into `out` (`rect.area() * 3` values).
@@ -306,6 +326,20 @@ mod determinism_tests {
             let same = whole.data.iter().zip(&tiled.data).all(|(a, b)| a.to_bits() == b.to_bits());
             assert!(same, "camera {cam}: tiled render differs from the whole image");
         }
+    }
+
+    #[test]
+    fn passes_rendered_together_are_each_pass_rendered_alone() {
+        let world = showcase();
+        let r = Rect { x: 90, y: 40, width: 7, height: 5 };
+        let (all, _) = render_passes(&world, 0, r, 4..15, 4, 64);
+        let mut alone = Vec::new();
+        for pass in [4..8, 8..12, 12..15] {
+            let mut px = vec![0.0; r.area() * 3];
+            render_rect_counted(&world, 0, r, pass, 64, &mut px);
+            alone.extend(px);
+        }
+        assert!(all.iter().zip(&alone).all(|(a, b)| a.to_bits() == b.to_bits()) && all.len() == alone.len());
     }
 
     #[test]

@@ -860,10 +860,15 @@ async fn request_work(
     PathParams(wid): PathParams<String>,
 ) -> ApiResult<Json<WorkResponse>> {
     let st2 = st.clone();
-    Ok(Json(match blocking(move || st2.book.lease_next(&wid)).await?? {
-        Some(a) => WorkResponse::Tile(a),
-        None => WorkResponse::Idle { retry_ms: 200 },
-    }))
+    Ok(Json(
+        match blocking(move || st2.book.lease_next(&wid).map(|a| a.ok_or_else(|| st2.book.round_ending()))).await?? {
+            Ok(a) => WorkResponse::Tile(a),
+            // A round of an adaptive image ends when its tiles in flight are in, and the
+            // next is planned at once: ask again soon, so the barrier costs little.
+            Err(true) => WorkResponse::Idle { retry_ms: 20 },
+            Err(false) => WorkResponse::Idle { retry_ms: 200 },
+        },
+    ))
 }
 
 #[utoipa::path(post, path = "/api/v1/workers/{wid}/heartbeat", tag = "workers", security(("worker_secret" = [])), params(("wid" = String, Path, description = "The worker's id from registration")),

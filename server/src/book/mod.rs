@@ -372,6 +372,12 @@ impl JobBook {
         Ok(Some(inner.sched.apply_lease(&pick, worker, Instant::now())))
     }
 
+    /// Whether an adaptive image's round is in flight: its next round (new tiles) comes
+    /// as soon as those tiles are in.
+    pub fn round_ending(&self) -> bool {
+        self.lock().sched.round_ending()
+    }
+
     /// A worker leaves; its tiles are handed out again at once. Returns how many.
     pub fn sign_off(&self, worker: &str) -> BookResult<usize> {
         Ok(self.lock().sched.sign_off(worker)?)

@@ -726,6 +726,18 @@ impl Scheduler {
         NextRound::Round(plan(sums, &round, j.tiles.len() as u32))
     }
 
+    /// Whether some active adaptive image has tiles leased and will plan a round when
+    /// they are in.
+    pub fn round_ending(&self) -> bool {
+        self.jobs.values().filter(|j| !j.rec.state.is_final()).any(|j| {
+            j.images.iter().enumerate().any(|(k, img)| {
+                img.adaptive.as_ref().is_some_and(|a| a.sums.is_some())
+                    && !img.complete
+                    && j.tiles.iter().any(|t| t.rec.image == k as u32 && matches!(t.state, TileState::Leased { .. }))
+            })
+        })
+    }
+
     /// Queues a round's tiles (stored already).
     pub fn apply_round(&mut self, job: &str, image: u32, tiles: Vec<TileRecord>, now: Instant) {
         let Some(j) = self.jobs.get_mut(job) else { return };
