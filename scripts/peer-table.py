@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Our side of ../shared/perf/peer-times.md: every scene there rendered by `tessera render`
 (whole process, wall time from start to exit, both cores), the median of RUNS runs after
-one warm-up, beside the fastest correct C++ course tracer's time from that table.
+one warm-up (one run, no warm-up, for scenes whose C++ time is over 5 s), beside the
+fastest correct C++ course tracer's time from that table.
 
 Usage: scripts/peer-table.py [RUNS] [--only SUBSTRING]   (after cargo build --release)
 
@@ -47,8 +48,8 @@ def main():
         only = args[k + 1]
         del args[k:k + 2]
     runs = int(args[0]) if args else 3
-    print(f"Tessera: `tessera render SCENE --out DIR`, median of {runs} runs after a warm-up, "
-          f"{time.strftime('%Y-%m-%d')}; C++: ../shared/perf/peer-times.md.\n")
+    print(f"Tessera: `tessera render SCENE --out DIR`, median of {runs} runs after a warm-up "
+          f"(one run over 5 s), {time.strftime('%Y-%m-%d')}; C++: ../shared/perf/peer-times.md.\n")
     print("| scene | resolution x spp | C++ tracer | C++ (s) | Tessera (s) | Tessera / C++ |")
     print("|---|---|---|---|---|---|")
     over = 0
@@ -58,8 +59,10 @@ def main():
             if only and only not in scene:
                 continue
             path = SCENES / scene
-            wall(path, Path(tmp))
-            ours = statistics.median(wall(path, Path(tmp)) for _ in range(runs))
+            n = 1 if cpp > 5 else runs
+            if n > 1:
+                wall(path, Path(tmp))
+            ours = statistics.median(wall(path, Path(tmp)) for _ in range(n))
             ratio = ours / cpp
             total += 1
             over += ratio > 0.5

@@ -465,16 +465,24 @@ fn render(
         };
         bar.finish_and_clear();
         let t_render = t2.elapsed().as_secs_f64();
-        let outputs = finish_outputs(&img, &cam.image_name, cam.tonemap.as_ref());
-        let ldr_path = out.join(&outputs.ldr_name);
-        outputs.ldr.write(&ldr_path)?;
+        // The HDR file is written while the 8-bit one is tone-mapped and encoded: EXR's
+        // compression is the largest cost after the render on small HDR scenes.
+        let hdr_name = tessera_common::output::hdr_name(&cam.image_name)
+            .or_else(|| exr.then(|| format!("{}.exr", cam.image_stem())));
+        let hdr_path = hdr_name.map(|h| out.join(h));
+        let ((ldr_path, ldr_written), hdr_written) = rayon::join(
+            || {
+                let outputs = finish_outputs(&img, &cam.image_name, cam.tonemap.as_ref());
+                let p = out.join(&outputs.ldr_name);
+                let w = outputs.ldr.write(&p);
+                (p, w)
+            },
+            || hdr_path.as_ref().map(|p| img.write_hdr_file(p)).transpose(),
+        );
+        ldr_written?;
+        hdr_written?;
         let mut written = vec![ldr_path.display().to_string()];
-        let hdr_name = outputs.hdr_name.clone().or_else(|| exr.then(|| format!("{}.exr", cam.image_stem())));
-        if let Some(h) = hdr_name {
-            let p = out.join(h);
-            img.write_hdr_file(&p)?;
-            written.push(p.display().to_string());
-        }
+        written.extend(hdr_path.map(|p| p.display().to_string()));
         let spp = match &adaptive {
             None => format!("x{} spp", cam.num_samples),
             Some(r) => {

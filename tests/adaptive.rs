@@ -166,6 +166,14 @@ fn the_farm_keeps_to_a_time_limit() {
     let args = ["submit", scene.to_str().unwrap(), "--server", &server.url, "--time-limit", "1.5"];
     let answer = server.tessera(&[&args[..], &["--max-samples", "16384"]].concat());
     let job = answer.lines().next().unwrap().trim().to_string();
+    // While it renders, a preview of the tiles (of several passes each) done so far.
+    let start = std::time::Instant::now();
+    while server.json(&format!("/api/v1/jobs/{job}"))["tiles_done"].as_u64().unwrap() < 2 {
+        assert!(start.elapsed().as_secs() < 30, "no tiles done");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/path_cornell.png?preview=1"));
+    assert_eq!((code, &png[1..4]), (200, &b"PNG"[..]), "{}", String::from_utf8_lossy(&png));
     let view = server.wait_state(&job, "done", std::time::Duration::from_secs(60));
     let image = &view["images"][0];
     let took = image["elapsed_s"].as_f64().unwrap();

@@ -24,13 +24,19 @@ pub fn image_stem(image_name: &str) -> &str {
     Path::new(image_name).file_stem().and_then(|s| s.to_str()).unwrap_or(image_name)
 }
 
+/// The HDR file an ImageName asks for (itself, when it ends in .exr or .hdr).
+pub fn hdr_name(image_name: &str) -> Option<String> {
+    let ext = Path::new(image_name).extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    (ext == "exr" || ext == "hdr").then(|| image_name.to_string())
+}
+
 /// Applies the camera's settings to a complete image: tone mapping if it asks for it,
 /// clamping otherwise. Never call it on part of an image.
 pub fn finish_outputs(image: &HdrImage, image_name: &str, tonemap: Option<&TonemapDesc>) -> Outputs {
     let path = Path::new(image_name);
     let stem = image_stem(image_name);
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-    let hdr = ext == "exr" || ext == "hdr";
+    let hdr = hdr_name(image_name).is_some();
     let ldr = match tonemap {
         Some(t) => tonemap_photographic(image, t),
         None => clamp_to_8bit(image),
@@ -38,7 +44,7 @@ pub fn finish_outputs(image: &HdrImage, image_name: &str, tonemap: Option<&Tonem
     Outputs {
         ldr,
         ldr_name: if hdr || (ext != "png" && ext != "ppm") { format!("{stem}.png") } else { image_name.to_string() },
-        hdr_name: hdr.then(|| image_name.to_string()),
+        hdr_name: hdr_name(image_name),
     }
 }
 

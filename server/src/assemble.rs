@@ -48,14 +48,16 @@ pub fn assemble_image(files: &DataDir, job: &str, image: u32, info: &ImageInfo, 
 }
 
 pub fn write_outputs(files: &DataDir, job: &str, info: &ImageInfo, img: &HdrImage) -> Result<()> {
-    let out = finish_outputs(img, &info.image_name, info.tonemap.as_ref());
-    let exr = img.encode_exr()?;
-    files.write_output(job, &format!("{}.exr", info.name), &exr)?;
+    // The EXR compresses while the 8-bit image is tone-mapped and encoded.
+    let (exr, png) = rayon::join(
+        || img.encode_exr(),
+        || finish_outputs(img, &info.image_name, info.tonemap.as_ref()).ldr.encode_png(),
+    );
+    files.write_output(job, &format!("{}.exr", info.name), &exr?)?;
     if info.wants_hdr() {
         let hdr = img.encode_hdr()?;
         files.write_output(job, &format!("{}.hdr", info.name), &hdr)?;
     }
-    let png = out.ldr.encode_png()?;
-    files.write_output(job, &format!("{}.png", info.name), &png)?;
+    files.write_output(job, &format!("{}.png", info.name), &png?)?;
     Ok(())
 }

@@ -107,8 +107,16 @@ impl Previews {
                 continue;
             }
             let bytes = source.read(t)?;
-            let px = decode_pixels(&bytes).context("a tile file is not f32 data")?;
-            anyhow::ensure!(px.len() == t.rect.area() * 3, "tile {} has {} values", t.index, px.len());
+            let mut px = decode_pixels(&bytes).context("a tile file is not f32 data")?;
+            let (area, passes) = (t.rect.area() * 3, t.pass_count() as usize);
+            anyhow::ensure!(px.len() == area * passes, "tile {} has {} values", t.index, px.len());
+            // A tile of several passes (an adaptive image's) is drawn with all of them.
+            for k in 1..passes {
+                for i in 0..area {
+                    px[i] += px[k * area + i];
+                }
+            }
+            px.truncate(area);
             g.add(t, &px);
             g.added.insert(t.index);
         }

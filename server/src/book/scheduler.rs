@@ -1025,6 +1025,19 @@ mod tests {
     }
 
     #[test]
+    fn the_time_to_the_target_follows_the_last_two_rounds_in_log_log() {
+        let spec = AdaptiveSpec { target_error: 6.25e-4, time_limit_s: None };
+        let spp = SamplesPerPixel { mean: 0.0, min: 0, max: 0 };
+        let mut a = AdaptiveProgress { spec, sums: None, estimate: None, spp, history: vec![(1.0, 1e-2)] };
+        assert_eq!(a.time_to_target(), None, "one round says nothing of the slope");
+        // A quarter of the error in four times the time: slope −1, a quarter again in 16 s.
+        a.history.push((4.0, 2.5e-3));
+        assert!((a.time_to_target().unwrap() - 16.0).abs() < 1e-9);
+        a.history.push((5.0, 3e-3));
+        assert_eq!(a.time_to_target(), None, "a rising estimate is not followed");
+    }
+
+    #[test]
     fn priority_then_fifo_and_expired_leases_first() {
         let t0 = Instant::now();
         let mut s = Scheduler::new(Duration::from_secs(1));
