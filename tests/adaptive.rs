@@ -185,3 +185,25 @@ fn the_farm_keeps_to_a_time_limit() {
     let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/path_cornell.png"));
     assert_eq!((code, &png[1..4]), (200, &b"PNG"[..]));
 }
+
+/// The farm's fields are checked as the command line's are, with the field named.
+#[test]
+fn the_farm_refuses_bad_adaptive_fields() {
+    let scene = repo().join("scenes/demo/path_cornell.xml");
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let refused = |args: &[&str]| {
+        let mut all = vec!["submit", scene.to_str().unwrap(), "--server", &server.url];
+        all.extend(args);
+        let o = std::process::Command::new(bin("tessera")).args(&all).output().unwrap();
+        assert!(!o.status.success(), "{args:?} was accepted");
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    assert!(refused(&["--target-error=-1"]).contains("target_error must be a finite number >= 0"));
+    assert!(refused(&["--time-limit", "0"]).contains("time_limit must be a positive number"));
+    assert!(refused(&["--target-error", "1e-3", "--max-samples", "1"])
+        .contains("max_samples must be a whole number from 2"));
+    assert!(refused(&["--max-samples", "64"]).contains("max_samples caps a render to target_error or time_limit"));
+    let (_, body) = server.get("/api/v1/jobs");
+    assert!(String::from_utf8_lossy(&body).contains("\"jobs\":[]"), "a refused job was kept");
+}

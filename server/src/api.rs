@@ -228,6 +228,20 @@ async fn small_text(mut field: axum::extract::multipart::Field<'_>, what: &str) 
     String::from_utf8(buf).map_err(|_| ApiError::bad_request(format!("the `{what}` field is not UTF-8")))
 }
 
+/// A numeric form field, parsed and held to `valid` (`rule` says what it must be).
+async fn number_field<T: std::str::FromStr>(
+    field: axum::extract::multipart::Field<'_>,
+    name: &str,
+    rule: &str,
+    valid: impl Fn(&T) -> bool,
+) -> ApiResult<T> {
+    let t = small_text(field, name).await?;
+    match t.trim().parse::<T>() {
+        Ok(v) if valid(&v) => Ok(v),
+        _ => Err(ApiError::bad_request(format!("{name} must be {rule}, got `{t}`"))),
+    }
+}
+
 /// The submit form, for the document only (the handler reads the parts as they stream).
 #[derive(utoipa::ToSchema)]
 #[allow(dead_code)]
@@ -330,42 +344,18 @@ async fn submit_job(
                     .map_err(|_| ApiError::bad_request(format!("tile_size must be a whole number, got `{t}`")))?;
             }
             ("target_error", None) => {
-                let t = small_text(field, "target_error").await?;
-                let v: f64 = t
-                    .trim()
-                    .parse()
-                    .map_err(|_| ApiError::bad_request(format!("target_error must be a number, got `{t}`")))?;
-                if !(v.is_finite() && v >= 0.0) {
-                    return Err(ApiError::bad_request(format!("target_error must be a finite number >= 0, got `{t}`")));
-                }
-                target_error = Some(v);
+                let valid = |v: &f64| v.is_finite() && *v >= 0.0;
+                target_error = Some(number_field(field, "target_error", "a finite number >= 0", valid).await?);
             }
             ("time_limit", None) => {
-                let t = small_text(field, "time_limit").await?;
-                let v: f64 = t
-                    .trim()
-                    .parse()
-                    .map_err(|_| ApiError::bad_request(format!("time_limit must be a number of seconds, got `{t}`")))?;
-                if !(v.is_finite() && v > 0.0) {
-                    return Err(ApiError::bad_request(format!(
-                        "time_limit must be a positive number of seconds, got `{t}`"
-                    )));
-                }
-                time_limit = Some(v);
+                let valid = |v: &f64| v.is_finite() && *v > 0.0;
+                time_limit = Some(number_field(field, "time_limit", "a positive number of seconds", valid).await?);
             }
             ("max_samples", None) => {
-                let t = small_text(field, "max_samples").await?;
-                let v: u32 = t
-                    .trim()
-                    .parse()
-                    .map_err(|_| ApiError::bad_request(format!("max_samples must be a whole number, got `{t}`")))?;
-                if !(2..=tessera_common::adaptive::MAX_CAP).contains(&v) {
-                    return Err(ApiError::bad_request(format!(
-                        "max_samples must be from 2 (the error is estimated from two halves of the samples) to {}",
-                        tessera_common::adaptive::MAX_CAP
-                    )));
-                }
-                max_samples = Some(v);
+                let cap = tessera_common::adaptive::MAX_CAP;
+                // The error is estimated from two halves of the samples.
+                let rule = format!("a whole number from 2 to {cap}");
+                max_samples = Some(number_field(field, "max_samples", &rule, |v: &u32| (2..=cap).contains(v)).await?);
             }
             (other, _) => {
                 return Err(ApiError::bad_request(format!(
