@@ -93,3 +93,39 @@ fn split_csv(line: &str) -> Vec<String> {
     fields.push(cur);
     fields
 }
+
+/// An adaptive variant renders to each target instead of each sample count, and the
+/// report sets its estimates against the true error.
+#[test]
+fn adaptive_variants_climb_targets_and_report_their_estimates() {
+    let out = support::out_dir("bench-adaptive");
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out).unwrap();
+    let list = out.join("list.txt");
+    let scene = support::repo().join("scenes/demo/path_cornell.xml");
+    std::fs::write(&list, format!("box {} scale=0.5\n", scene.display())).unwrap();
+    let o = Command::new(support::bin("tessera"))
+        .args(["bench", list.to_str().unwrap(), "--spp", "16,64", "--ref-spp", "1024", "--metric", "capped"])
+        .args(["--variant", "", "--variant", "adaptive=512", "--targets", "3e-2,1e-2"])
+        .arg("--out")
+        .arg(&out)
+        .arg("--refs")
+        .arg(out.join("refs"))
+        .output()
+        .unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "tessera bench failed:\n{text}");
+    let csv = std::fs::read_to_string(out.join("bench.csv")).unwrap();
+    let rows: Vec<Vec<String>> = csv.lines().skip(1).map(split_csv).collect();
+    let adaptive: Vec<&Vec<String>> = rows.iter().filter(|r| r[1] == "adaptive=512").collect();
+    assert_eq!(adaptive.len(), 2, "{csv}");
+    let (est, truth): (Vec<f64>, Vec<f64>) =
+        adaptive.iter().map(|r| (r[17].parse::<f64>().unwrap(), r[10].parse::<f64>().unwrap())).unzip();
+    assert!(est[0] <= 3e-2 && est[1] <= 1e-2 && est[1] < est[0], "{est:?}");
+    assert!(truth[1] < truth[0], "the true error does not fall: {truth:?}");
+    let md = std::fs::read_to_string(out.join("bench.md")).unwrap();
+    assert!(
+        md.contains("estimated error against the true one") && md.contains("| box | adaptive=512 | 1e-2 |"),
+        "{md}"
+    );
+}

@@ -17,14 +17,14 @@ fn field(s: &str) -> String {
 
 pub fn csv(points: &[Point]) -> String {
     let mut s = String::from(
-        "scene,variant,spp,render_s,wall_s,rays,peak_rss_mib,triangles,texels,rel_mse,rel_mse_capped,outliers,rmse,psnr_db,mad_255,flip\n",
+        "scene,variant,spp,render_s,wall_s,rays,peak_rss_mib,triangles,texels,rel_mse,rel_mse_capped,outliers,rmse,psnr_db,mad_255,flip,target,estimated\n",
     );
     for p in points {
         let e = &p.errors;
         let hdr = |f: fn(&tessera_common::compare::HdrErrors) -> String| e.hdr.as_ref().map(f).unwrap_or_default();
         let _ = writeln!(
             s,
-            "{},{},{},{:.4},{:.4},{},{},{},{},{},{},{},{},{:.3},{:.4},{:.5}",
+            "{},{},{},{:.4},{:.4},{},{},{},{},{},{},{},{},{:.3},{:.4},{:.5},{},{}",
             field(&p.scene),
             field(&p.variant),
             p.spp,
@@ -40,7 +40,9 @@ pub fn csv(points: &[Point]) -> String {
             hdr(|h| format!("{:.4e}", h.rmse)),
             e.psnr_db,
             e.mad_255,
-            e.flip
+            e.flip,
+            p.target.map_or(String::new(), |t| format!("{t:e}")),
+            p.estimated.map_or(String::new(), |t| format!("{t:.4e}")),
         );
     }
     s
