@@ -91,7 +91,7 @@ fn the_time_limit_ends_the_render() {
     let scene = repo().join("scenes/demo/path_cornell.xml");
     let out = out_dir("adaptive-time-limit");
     let args = [scene.to_str().unwrap(), "--out", out.to_str().unwrap(), "--time-limit", "1.5"];
-    let report = render_json(&[&args[..], &["--max-samples", "16384"]].concat());
+    let report = render_json(&[&args[..], &["--max-samples", "8192"]].concat());
     assert_eq!(report["timed_out"], true, "{report}");
     let took = report["render_s"].as_f64().unwrap();
     // One 8-sample pass of this image takes about 0.05 s; the margin is for a busy machine.
@@ -164,7 +164,7 @@ fn the_farm_keeps_to_a_time_limit() {
     let tmp = tempfile::tempdir().unwrap();
     let server = Server::start(&tmp.path().join("data"), 2, &[]);
     let args = ["submit", scene.to_str().unwrap(), "--server", &server.url, "--time-limit", "1.5"];
-    let answer = server.tessera(&[&args[..], &["--max-samples", "16384"]].concat());
+    let answer = server.tessera(&[&args[..], &["--max-samples", "8192"]].concat());
     let job = answer.lines().next().unwrap().trim().to_string();
     // While it renders, a preview of the tiles (of several passes each) done so far.
     let start = std::time::Instant::now();
@@ -181,7 +181,7 @@ fn the_farm_keeps_to_a_time_limit() {
     // few tenths of a second here.
     assert!((1.5..2.5).contains(&took), "a 1.5 s limit took {took:.3} s: {image}");
     assert!(image["estimated_error"].as_f64().is_some_and(|e| e > 0.0), "{image}");
-    assert!(image["spp"]["max"].as_u64().unwrap() < 16384, "{image}");
+    assert!(image["spp"]["max"].as_u64().unwrap() < 8192, "{image}");
     let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/path_cornell.png"));
     assert_eq!((code, &png[1..4]), (200, &b"PNG"[..]));
 }

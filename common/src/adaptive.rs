@@ -37,9 +37,10 @@ pub const FLOOR_SHARE: f64 = 0.125;
 pub const MAX_GROWTH: f64 = 4.0;
 /// The sample cap of a render to a target error when `--max-samples` does not give one.
 pub const DEFAULT_CAP: u32 = 4096;
-/// The largest cap: a round adds at most half the cap's passes to a grid tile, which at
-/// this cap is 768 KiB × 16 = 12 MiB of sums, the largest tile result the farm takes.
-pub const MAX_CAP: u32 = 16384;
+/// The largest cap. A round takes a grid tile from a quarter of the cap to all of it at
+/// most: at this cap 768 passes of 12 KiB, 9 MiB of sums, under the largest tile result
+/// the farm takes (12 MiB; `server::tiles`' tests hold it).
+pub const MAX_CAP: u32 = 8192;
 
 /// The passes of a tile to render next, by pass index.
 #[derive(Debug, Clone, PartialEq, Eq)]

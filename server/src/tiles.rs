@@ -279,4 +279,34 @@ mod tests {
         assert_eq!(e.details["flag"], "--min-tile-size");
         assert_eq!(check_caps(&[info(64, 64, 100)], 16, &caps).unwrap(), 16 * 2);
     }
+
+    #[test]
+    fn the_largest_round_at_the_largest_cap_fits_a_tile_body() {
+        use tessera_common::adaptive::MAX_CAP;
+        // One grid tile whose halves always differ: refined round after round to the cap,
+        // as fast as a tile may grow.
+        let mut i = info(32, 32, MAX_CAP);
+        i.adaptive = Some(crate::job::AdaptiveSpec { target_error: 0.0, time_limit_s: None });
+        let mut img = AdaptiveImage::new(32, 32, MAX_CAP);
+        let mut largest = 0;
+        loop {
+            let round = img.next_round(1e-12);
+            if round.is_empty() {
+                break;
+            }
+            for t in plan_round(0, &i, &img, &round, 0) {
+                largest = largest.max(t.result_bytes());
+                let passes = t.samples_start / t.pass_samples..t.samples_end.div_ceil(t.pass_samples);
+                for p in passes {
+                    let n = img.pass_samples(p).len() as f32;
+                    img.add(0, p, &vec![n * (1 + p % 2) as f32; 32 * 32 * 3]).unwrap();
+                }
+            }
+        }
+        assert_eq!(img.tile_samples(0), MAX_CAP);
+        assert!((MAX_TILE_BYTES / 2..=MAX_TILE_BYTES).contains(&largest), "{largest} bytes");
+        // And the worst a round can do: a grid tile from a quarter of the cap to all of it.
+        let passes = img.pass_count() as usize;
+        assert!(32 * 32 * 12 * (passes - passes / 4) <= MAX_TILE_BYTES);
+    }
 }
