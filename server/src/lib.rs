@@ -310,13 +310,14 @@ pub async fn run(config: Config) -> Result<()> {
             }
         })
     };
-    // Time limits end on time: a tick of its own, far shorter than the lease's.
+    // Time limits end on time: a tick of its own, far shorter than the lease's. It also
+    // plans again a round whose planning failed to commit when its last tile came.
     let time_limits = {
         let st = st.clone();
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(Duration::from_millis(100)).await;
-                match st.book.stop_overdue() {
+                match st.book.advance_adaptive() {
                     Ok(done) => {
                         for (job, image) in done {
                             st.spawn_assembly(job, image);

@@ -259,12 +259,13 @@ impl JobBook {
     }
 
     /// Stops the adaptive images whose time is up (recorded, then no tile of theirs is
-    /// handed out) and returns those that are complete now, for assembly.
-    pub fn stop_overdue(&self) -> BookResult<Vec<(String, u32)>> {
+    /// handed out), plans the rounds whose planning failed to commit, and returns the
+    /// images that are complete now, for assembly.
+    pub fn advance_adaptive(&self) -> BookResult<Vec<(String, u32)>> {
         let mut inner = self.lock();
         let mut complete = Vec::new();
-        for (job, image, stopped) in inner.sched.overdue_images(Instant::now()) {
-            if !stopped {
+        for (job, image, needs_stop) in inner.sched.images_to_advance(Instant::now()) {
+            if needs_stop {
                 inner.db.stop_image(&job, image)?;
                 inner.sched.apply_stop(&job, image);
                 tracing::info!(job = %job, image, "the image's time limit is up: no more of its tiles are handed out");

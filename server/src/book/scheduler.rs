@@ -770,14 +770,16 @@ impl Scheduler {
         }
     }
 
-    /// Images of active jobs whose time is up and that are not complete yet, each with
-    /// whether it is stopped already.
-    pub fn overdue_images(&self, now: Instant) -> Vec<(String, u32, bool)> {
+    /// Adaptive images of active jobs that are not complete and have something to
+    /// decide: their time is up (each with whether it still needs stopping), or every
+    /// tile is done and no round was planned (its planning failed to commit).
+    pub fn images_to_advance(&self, now: Instant) -> Vec<(String, u32, bool)> {
         let mut out = Vec::new();
         for j in self.jobs.values().filter(|j| !j.rec.state.is_final()) {
             for (k, img) in j.images.iter().enumerate() {
-                if img.closed(now) && !img.assembled && !img.complete {
-                    out.push((j.rec.id.clone(), k as u32, img.stopped));
+                let live = img.adaptive.as_ref().is_some_and(|a| a.sums.is_some()) && !img.assembled && !img.complete;
+                if live && (img.closed(now) || img.tiles_done == img.tiles_total) {
+                    out.push((j.rec.id.clone(), k as u32, img.overdue(now) && !img.stopped));
                 }
             }
         }
@@ -1020,7 +1022,7 @@ mod tests {
         assert!(s.jobs["met"].images[0].first_tile_at.is_none());
         assert_eq!(lease(&mut s, &w2, t0).unwrap().job_id, "met");
         assert!(s.pick(&w2, t0 + Duration::from_secs(2)).unwrap().is_none());
-        assert_eq!(s.overdue_images(t0 + Duration::from_secs(2)).len(), 3);
+        assert_eq!(s.images_to_advance(t0 + Duration::from_secs(2)).len(), 3);
         s.assert_invariants();
     }
 
