@@ -15,22 +15,12 @@ fn the_ladder_reports_falling_error_and_reuses_its_reference() {
     let list = out.join("list.txt");
     let env = course.join("2019/hw5/inputs/cc0/sphere_env_light.xml");
     std::fs::write(&list, format!("sphere_env {} scale=0.1\n", env.display())).unwrap();
+    // The third variant is another build: here the same binary, so its errors must be
+    // the same.
+    let other = format!("bin={},sampler=importance", support::bin("tessera").display());
     let run = || {
-        let o = Command::new(support::bin("tessera"))
-            .args(["bench", list.to_str().unwrap(), "--spp", "1,4,16", "--ref-spp", "64"])
-            .args(["--variant", "sampler=uniform", "--variant", "sampler=importance"])
-            // Another build: here the same binary, so its errors must be the same.
-            .arg("--variant")
-            .arg(format!("bin={},sampler=importance", support::bin("tessera").display()))
-            .arg("--out")
-            .arg(&out)
-            .arg("--refs")
-            .arg(out.join("refs"))
-            .output()
-            .unwrap();
-        let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-        assert!(o.status.success(), "tessera bench failed:\n{text}");
-        text
+        let args = ["--spp", "1,4,16", "--ref-spp", "64", "--variant", "sampler=uniform", "--variant"];
+        bench(&out, &list, &[&args[..], &["sampler=importance", "--variant", &other]].concat())
     };
     let first = run();
     assert!(first.contains("rendering a converged reference"), "{first}");
@@ -75,6 +65,23 @@ fn bad_lists_and_settings_are_named() {
     assert!(!o.status.success() && err.contains("the scene has no environment light"), "{err}");
 }
 
+/// `tessera bench LIST ARGS --out OUT --refs OUT/refs`, which must succeed; its output.
+fn bench(out: &std::path::Path, list: &std::path::Path, args: &[&str]) -> String {
+    let o = Command::new(support::bin("tessera"))
+        .arg("bench")
+        .arg(list)
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .arg("--refs")
+        .arg(out.join("refs"))
+        .output()
+        .unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "tessera bench failed:\n{text}");
+    text
+}
+
 /// Splits a CSV line, honouring quoted fields (the variant labels hold commas).
 fn split_csv(line: &str) -> Vec<String> {
     let (mut fields, mut cur, mut quoted) = (Vec::new(), String::new(), false);
@@ -104,17 +111,8 @@ fn adaptive_variants_climb_targets_and_report_their_estimates() {
     let list = out.join("list.txt");
     let scene = support::repo().join("scenes/demo/path_cornell.xml");
     std::fs::write(&list, format!("box {} scale=0.5\n", scene.display())).unwrap();
-    let o = Command::new(support::bin("tessera"))
-        .args(["bench", list.to_str().unwrap(), "--spp", "16,64", "--ref-spp", "1024", "--metric", "capped"])
-        .args(["--variant", "", "--variant", "adaptive=512", "--targets", "3e-2,1e-2"])
-        .arg("--out")
-        .arg(&out)
-        .arg("--refs")
-        .arg(out.join("refs"))
-        .output()
-        .unwrap();
-    let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-    assert!(o.status.success(), "tessera bench failed:\n{text}");
+    let args = ["--spp", "16,64", "--ref-spp", "1024", "--metric", "capped", "--variant", "", "--variant"];
+    bench(&out, &list, &[&args[..], &["adaptive=512", "--targets", "3e-2,1e-2"]].concat());
     let csv = std::fs::read_to_string(out.join("bench.csv")).unwrap();
     let rows: Vec<Vec<String>> = csv.lines().skip(1).map(split_csv).collect();
     let adaptive: Vec<&Vec<String>> = rows.iter().filter(|r| r[1] == "adaptive=512").collect();

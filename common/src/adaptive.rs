@@ -251,13 +251,15 @@ impl AdaptiveImage {
 
     /// Samples in the even and in the odd passes among the first `passes`.
     fn halves(&self, passes: u32) -> (u32, u32) {
-        let (mut even, mut odd) = (0, 0);
-        for p in 0..passes {
-            let n = self.pass_samples(p).len() as u32;
-            if p.is_multiple_of(2) {
-                even += n
+        let l = self.pass_len;
+        let (mut even, mut odd) = (passes.div_ceil(2) * l, passes / 2 * l);
+        if passes == self.pass_count() {
+            // Only the last pass can be short: it stops at the cap.
+            let short = passes * l - self.cap;
+            if (passes - 1).is_multiple_of(2) {
+                even -= short
             } else {
-                odd += n
+                odd -= short
             }
         }
         (even, odd)
@@ -607,6 +609,17 @@ mod tests {
         assert_eq!(img.pass_count(), 13);
         assert_eq!(img.pass_samples(12), 96..100);
         assert_eq!(AdaptiveImage::new(8, 8, 3).pass_samples(1), 1..2);
+        // The halves' samples, pass by pass, for caps that passes divide and do not.
+        for cap in [2, 3, 16, 100, 101] {
+            let img = AdaptiveImage::new(8, 8, cap);
+            for passes in 1..=img.pass_count() {
+                let (mut even, mut odd) = (0, 0);
+                for p in 0..passes {
+                    *if p % 2 == 0 { &mut even } else { &mut odd } += img.pass_samples(p).len() as u32;
+                }
+                assert_eq!(img.halves(passes), (even, odd), "cap {cap}, {passes} passes");
+            }
+        }
     }
 
     #[test]
