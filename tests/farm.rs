@@ -159,8 +159,7 @@ fn killed_worker_and_restarted_server_lose_nothing() {
 
 /// Tiles the killed server committed as finished.
 fn tiles_done_on_disk(data: &Path) -> u64 {
-    let db = rusqlite::Connection::open(data.join("tessera.sqlite")).unwrap();
-    db.query_row("SELECT COUNT(*) FROM tiles WHERE done = 1", [], |r| r.get::<_, i64>(0)).unwrap() as u64
+    TestStore::for_data(data).tiles_done()
 }
 
 fn post_form(server: &Server, form: Form) -> (u16, serde_json::Value) {

@@ -218,9 +218,7 @@ fn the_server_killed_ten_times_at_random_moments_loses_nothing() {
         let _ = w.wait();
     }
     server.kill();
-    let db = rusqlite::Connection::open(data.join("tessera.sqlite")).unwrap();
-    let check: String = db.query_row("PRAGMA integrity_check", [], |r| r.get(0)).unwrap();
-    assert_eq!(check, "ok");
+    assert_eq!(TestStore::for_data(&data).integrity(), "ok");
     let rendered = rendered_tiles(&logs);
     eprintln!(
         "10 server kills: {} jobs accepted, {rendered} tiles rendered for {total} ({} again)",

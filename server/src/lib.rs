@@ -3,7 +3,7 @@
 //!
 //! Modules: `api` (routes and handlers), `auth` (tokens, callers, worker secrets),
 //! `listen` (connections: limits and timeouts), `metrics` (Prometheus), `book` (the job book: the one owner of job,
-//! tile and worker state, over SQLite), `job` (the domain types), `files` (the data
+//! tile and worker state, over SQLite or PostgreSQL), `job` (the domain types), `files` (the data
 //! folder), `upload` (multipart and archives → checked files), `tiles` (tile planning
 //! and the job caps), `assemble` (tiles → images), `preview` (bounded previews of
 //! unfinished images), `pool` (local worker processes), `error` (the JSON error type).
@@ -45,6 +45,10 @@ pub struct Config {
     /// Data directory: the job database, uploaded files, tiles and results.
     #[arg(long, env = "TESSERA_DATA", default_value = "./tessera-data")]
     pub data: PathBuf,
+    /// Where the job book keeps its rows: `sqlite:` (the embedded store, DATA/tessera.sqlite),
+    /// `sqlite:PATH`, or `postgres://USER[:PASSWORD]@HOST[:PORT]/DB`.
+    #[arg(long, env = "TESSERA_STORE", default_value = "sqlite:", hide_env_values = true)]
+    pub store: book::StoreSpec,
     /// Local worker processes to start (0: only external workers).
     #[arg(long, env = "TESSERA_WORKERS", default_value_t = 1)]
     pub workers: usize,
@@ -233,6 +237,7 @@ pub fn open_state(config: &Config, pool_token: Option<&str>) -> Result<(Arc<AppS
     let files = Arc::new(DataDir::open(&config.data)?);
     let (book, pending) = JobBook::open(
         files,
+        &config.store,
         Duration::from_millis(config.lease_ms.max(100)),
         config.keep_tiles,
         config.max_adaptive_pixels,
@@ -277,7 +282,12 @@ pub async fn run(config: Config) -> Result<()> {
     // The local pool's workers register with a token of their own, made here, so that
     // the operator's worker token need not be handed to child processes.
     let pool_token = auth::new_secret()?;
-    let (st, pending) = open_state(&config, Some(&pool_token))?;
+    // Opening the store blocks (and PostgreSQL's blocking client must not run on an
+    // async thread), as every store call does: each runs on a blocking thread.
+    let (st, pending) = {
+        let (config, token) = (config.clone(), pool_token.clone());
+        tokio::task::spawn_blocking(move || open_state(&config, Some(&token))).await??
+    };
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
         .with_context(|| format!("cannot listen on {}", config.listen))?;
@@ -317,13 +327,15 @@ pub async fn run(config: Config) -> Result<()> {
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(Duration::from_millis(100)).await;
-                match st.book.advance_adaptive() {
-                    Ok(done) => {
+                let book = st.clone();
+                match tokio::task::spawn_blocking(move || book.book.advance_adaptive()).await {
+                    Ok(Ok(done)) => {
                         for (job, image) in done {
                             st.spawn_assembly(job, image);
                         }
                     }
-                    Err(e) => tracing::error!("cannot stop the images whose time is up: {e:#}"),
+                    Ok(Err(e)) => tracing::error!("cannot stop the images whose time is up: {e:#}"),
+                    Err(e) => tracing::error!("the time-limit tick failed: {e}"),
                 }
             }
         })

@@ -55,6 +55,88 @@ pub fn bin(name: &str) -> PathBuf {
     }
 }
 
+/// The job book's store of a test server's data folder: the embedded SQLite file, or,
+/// when `TESSERA_TEST_STORE=postgres`, a PostgreSQL database of its own (one per data
+/// folder, made on first use under `TESSERA_TEST_POSTGRES`, `postgres://USER@HOST:PORT`)
+/// so that the farm tests run unchanged against either engine.
+pub enum TestStore {
+    Sqlite(PathBuf),
+    Postgres(String),
+}
+
+impl TestStore {
+    pub fn for_data(data: &Path) -> TestStore {
+        if std::env::var("TESSERA_TEST_STORE").as_deref() != Ok("postgres") {
+            return TestStore::Sqlite(data.join("tessera.sqlite"));
+        }
+        let base = std::env::var("TESSERA_TEST_POSTGRES").expect(
+            "TESSERA_TEST_STORE=postgres needs TESSERA_TEST_POSTGRES (scripts/throwaway-postgres.sh starts one)",
+        );
+        let base = base.trim_end_matches('/');
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        data.hash(&mut h);
+        let name = format!("t_{:016x}", h.finish());
+        let mut admin =
+            postgres::Client::connect(&format!("{base}/postgres"), postgres::NoTls).expect("reach the test PostgreSQL");
+        let exists = !admin.query("SELECT 1 FROM pg_database WHERE datname = $1", &[&name]).unwrap().is_empty();
+        if !exists {
+            admin.batch_execute(&format!("CREATE DATABASE {name}")).unwrap();
+        }
+        TestStore::Postgres(format!("{base}/{name}"))
+    }
+
+    /// The server's `--store` argument.
+    pub fn arg(&self) -> String {
+        match self {
+            TestStore::Sqlite(p) => format!("sqlite:{}", p.display()),
+            TestStore::Postgres(url) => url.clone(),
+        }
+    }
+
+    /// Tiles the store holds as finished.
+    pub fn tiles_done(&self) -> u64 {
+        match self {
+            TestStore::Sqlite(p) => rusqlite::Connection::open(p)
+                .unwrap()
+                .query_row("SELECT COUNT(*) FROM tiles WHERE done = 1", [], |r| r.get::<_, i64>(0))
+                .unwrap() as u64,
+            TestStore::Postgres(url) => {
+                let mut c = postgres::Client::connect(url, postgres::NoTls).unwrap();
+                c.query_one("SELECT COUNT(*) FROM tiles WHERE done", &[]).unwrap().get::<_, i64>(0) as u64
+            }
+        }
+    }
+
+    /// The engine's consistency check: SQLite's `integrity_check`; on PostgreSQL, that
+    /// no image, file or tile row outlives its job.
+    pub fn integrity(&self) -> String {
+        match self {
+            TestStore::Sqlite(p) => {
+                rusqlite::Connection::open(p).unwrap().query_row("PRAGMA integrity_check", [], |r| r.get(0)).unwrap()
+            }
+            TestStore::Postgres(url) => {
+                let mut c = postgres::Client::connect(url, postgres::NoTls).unwrap();
+                let mut found = Vec::new();
+                for table in ["images", "job_files", "tiles"] {
+                    let sql = format!(
+                        "SELECT COUNT(*) FROM {table} t WHERE NOT EXISTS (SELECT 1 FROM jobs j WHERE j.id = t.job_id)"
+                    );
+                    let n: i64 = c.query_one(&sql, &[]).unwrap().get(0);
+                    if n > 0 {
+                        found.push(format!("{n} {table} rows of no job"));
+                    }
+                }
+                if found.is_empty() {
+                    "ok".into()
+                } else {
+                    found.join("; ")
+                }
+            }
+        }
+    }
+}
+
 /// Runs `tessera ARGS`, panicking with its output if it fails.
 pub fn tessera(args: &[&str]) -> String {
     let out = Command::new(bin("tessera")).args(args).output().expect("run tessera");
@@ -80,9 +162,11 @@ impl Server {
 
     /// Starts `tessera-server` on `listen`; returns once it is accepting connections.
     pub fn start_at(data: &Path, listen: &str, workers: usize, extra: &[&str]) -> Server {
+        let store = TestStore::for_data(data);
         let mut child = Command::new(bin("tessera-server"))
             .args(["--listen", listen, "--data"])
             .arg(data)
+            .args(["--store", &store.arg()])
             .args(["--workers", &workers.to_string(), "--threads", "1"])
             .args(extra)
             .env("TESSERA_WORKER_BIN", bin("tessera-worker"))

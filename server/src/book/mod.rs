@@ -1,5 +1,5 @@
 //! The job book: the one owner of job, tile and worker state. It holds the in-memory
-//! scheduler and the SQLite database behind one lock, and every change goes through one
+//! scheduler and the store (SQLite or PostgreSQL) behind one lock, and every change goes through one
 //! of its methods, which checks the transition, commits it to the database and only then
 //! applies it in memory, all under that lock. Handlers extract, call and map; nothing
 //! else can change a state (the scheduler and the database are private to this module).
@@ -9,8 +9,8 @@
 //! is not persisted: leases and worker registrations. A restarted server hands every
 //! leased tile out again and workers register again.
 
-mod db;
 mod scheduler;
+mod store;
 
 use anyhow::{Context, Result};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -25,11 +25,11 @@ use crate::files::{sha256_hex, DataDir};
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tile_log;
 use crate::tiles::plan_round;
-use db::{Db, NewJob, StoredResult};
 use scheduler::{Completion, FailureOutcome, Job, NextRound, Scheduler, TileState};
+use store::{LoadedJob, NewJob, Store, StoredResult};
 
-pub use db::SCHEMA_VERSION;
 pub use scheduler::{Counts, MAX_ATTEMPTS, MAX_DISTINCT_FAILURES, MAX_WORKER_FAILURES};
+pub use store::{StoreSpec, SCHEMA_VERSION};
 
 /// Why the book refused a call: the caller's mistake or a transition the state machine
 /// does not allow. Each maps to one HTTP status.
@@ -125,7 +125,7 @@ pub struct ImageLookup {
 
 struct Inner {
     sched: Scheduler,
-    db: Db,
+    db: Box<dyn Store>,
 }
 
 pub struct JobBook {
@@ -165,11 +165,12 @@ impl JobBook {
     /// returns the images that still need assembling.
     pub fn open(
         files: Arc<DataDir>,
+        store: &StoreSpec,
         lease: Duration,
         keep_tiles: bool,
         max_adaptive_pixels: u64,
     ) -> Result<(JobBook, PendingAssembly)> {
-        let mut db = Db::open(&files.database_path())?;
+        let mut db = store::open(store, &files.database_path())?;
         let mut sched = Scheduler::new(lease);
         let mut pending = Vec::new();
         let loaded = db.load_all().context("cannot load the jobs")?;
@@ -179,7 +180,7 @@ impl JobBook {
             let id = job.rec.id.clone();
             let active = !job.rec.state.is_final();
             if active {
-                recover_tiles(&files, &mut db, &mut job)?;
+                recover_tiles(&files, db.as_mut(), &mut job)?;
             }
             for (i, assembled) in job.assembled.iter().enumerate() {
                 let tiles: Vec<TileRecord> = job.tiles.iter().filter(|t| t.image == i as u32).copied().collect();
@@ -231,7 +232,7 @@ impl JobBook {
                 }
             }
         }
-        book.collect_blobs(&book.lock())?;
+        book.collect_blobs(&mut book.lock())?;
         Ok((book, pending))
     }
 
@@ -293,7 +294,7 @@ impl JobBook {
 
     /// Removes every bundle that no job references. Runs under the lock, so a
     /// submission (which checks its bundle under the lock) never loses its own.
-    fn collect_blobs(&self, inner: &Inner) -> Result<usize> {
+    fn collect_blobs(&self, inner: &mut Inner) -> Result<usize> {
         let used = inner.db.referenced_bundles()?;
         let mut n = 0;
         for b in self.files.blobs()? {
@@ -677,7 +678,7 @@ fn visible<'a>(inner: &'a Inner, job: &str, caller: &Caller) -> Result<&'a Job, 
 /// Finds the finished tiles of an active job's unassembled images in their logs
 /// (`tile_log::recover`) and commits those whose commit was lost (a power loss after
 /// the acknowledgement); cuts torn records off the logs' ends.
-fn recover_tiles(files: &DataDir, db: &mut Db, job: &mut db::LoadedJob) -> Result<()> {
+fn recover_tiles(files: &DataDir, db: &mut dyn Store, job: &mut LoadedJob) -> Result<()> {
     let id = job.rec.id.clone();
     let mut recovered = Vec::new();
     for (image, _) in job.assembled.iter().enumerate().filter(|(_, a)| !**a) {
@@ -788,7 +789,7 @@ mod tests {
 
     fn book(dir: &std::path::Path) -> JobBook {
         let files = Arc::new(DataDir::open(dir).unwrap());
-        JobBook::open(files, Duration::from_secs(30), false, 1 << 20).unwrap().0
+        JobBook::open(files, &StoreSpec::Sqlite(None), Duration::from_secs(30), false, 1 << 20).unwrap().0
     }
 
     fn submission() -> Submission {
@@ -927,8 +928,14 @@ mod tests {
             let (w, _, _) = book.register("h".into(), 1).unwrap();
             assert!(work(&book, &w, &job2, n).is_empty());
         }
-        let (book, pending) =
-            JobBook::open(Arc::new(DataDir::open(d.path()).unwrap()), Duration::from_secs(30), false, 1 << 20).unwrap();
+        let (book, pending) = JobBook::open(
+            Arc::new(DataDir::open(d.path()).unwrap()),
+            &StoreSpec::Sqlite(None),
+            Duration::from_secs(30),
+            false,
+            1 << 20,
+        )
+        .unwrap();
         assert!(pending.is_empty());
         let (w, _, _) = book.register("h".into(), 1).unwrap();
         assert_eq!(work(&book, &w, &job2, 1000), vec![0]);
@@ -941,7 +948,8 @@ mod tests {
     fn adaptive_images_past_the_memory_budget_are_refused() {
         let d = tempfile::tempdir().unwrap();
         let files = Arc::new(DataDir::open(d.path()).unwrap());
-        let book = JobBook::open(files, Duration::from_secs(30), false, 96 * 64 * 3 / 2).unwrap().0;
+        let book =
+            JobBook::open(files, &StoreSpec::Sqlite(None), Duration::from_secs(30), false, 96 * 64 * 3 / 2).unwrap().0;
         book.submit(adaptive_submission(), || Ok(())).unwrap();
         let second = book.submit(adaptive_submission(), || Ok(()));
         assert!(matches!(second, Err(BookError::Refused(Refusal::AdaptiveBudget { .. }))));

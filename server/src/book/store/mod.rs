@@ -1,0 +1,528 @@
+//! The job book's store: one interface (`Store`), two engines. The embedded SQLite file
+//! in the data folder is the default; PostgreSQL (`--store postgres://…`) is the engine a
+//! team already runs. Both keep the same tables and the same schema versions, and every
+//! write the book makes is one method here, committed before it returns.
+//!
+//! This module holds what the engines share: the row types the database keeps (its own
+//! small shapes, never the tracer's serde types, so a change to those cannot change what
+//! old rows mean), their JSON, and the checks that turn rows back into jobs, where a row
+//! that does not parse is an error naming its job. The engines only move rows.
+
+mod postgres;
+mod sqlite;
+
+use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::HashSet;
+use std::fmt;
+use std::path::Path;
+
+use tessera_common::render::Rect;
+use tessera_common::scene::desc::{Gamma, TonemapDesc};
+use tessera_common::scene::SceneWarning;
+
+use crate::job::{AdaptiveSpec, ImageInfo, JobRecord, JobState, Stored, TileRecord};
+
+pub use self::postgres::PgStore;
+pub use sqlite::SqliteStore;
+
+/// The schema version both engines are brought to. SQLite's versions 1–5 came before
+/// the PostgreSQL store, whose databases start at 6; every later version is a step in both.
+pub const SCHEMA_VERSION: i64 = 6;
+
+/// Where the book keeps its rows: `--store`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StoreSpec {
+    /// The embedded store: a SQLite file (`DATA/tessera.sqlite` unless named).
+    Sqlite(Option<std::path::PathBuf>),
+    /// A PostgreSQL database, by its connection URL.
+    Postgres(String),
+}
+
+impl std::str::FromStr for StoreSpec {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s.starts_with("postgres://") || s.starts_with("postgresql://") {
+            Ok(StoreSpec::Postgres(s.to_string()))
+        } else if let Some(path) = s.strip_prefix("sqlite:") {
+            Ok(StoreSpec::Sqlite((!path.is_empty()).then(|| path.into())))
+        } else {
+            Err(format!(
+                "`{s}` is not a store: give sqlite:PATH, sqlite: (the data folder's) or postgres://USER@HOST/DB"
+            ))
+        }
+    }
+}
+
+impl fmt::Display for StoreSpec {
+    /// The store as a log line may name it: never a password.
+    fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        match self {
+            StoreSpec::Sqlite(None) => write!(f, "SQLite in the data folder"),
+            StoreSpec::Sqlite(Some(p)) => write!(f, "SQLite at {}", p.display()),
+            StoreSpec::Postgres(url) => write!(f, "PostgreSQL at {}", redact_password(url)),
+        }
+    }
+}
+
+/// `postgres://user:secret@host/db` → `postgres://user:***@host/db`.
+fn redact_password(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else { return url.to_string() };
+    let (auth, host) = match rest.rsplit_once('@') {
+        Some((a, h)) => (a, h),
+        None => return url.to_string(),
+    };
+    match auth.split_once(':') {
+        Some((user, _)) => format!("{scheme}://{user}:***@{host}"),
+        None => url.to_string(),
+    }
+}
+
+/// Opens the store `spec` names (the SQLite file under `data_dir` by default) at
+/// `SCHEMA_VERSION`.
+pub fn open(spec: &StoreSpec, default_sqlite: &Path) -> Result<Box<dyn Store>> {
+    Ok(match spec {
+        StoreSpec::Sqlite(path) => Box::new(SqliteStore::open(path.as_deref().unwrap_or(default_sqlite))?),
+        StoreSpec::Postgres(url) => Box::new(PgStore::open(url)?),
+    })
+}
+
+/// Every write the job book makes, each committed (durably, except where a method says)
+/// before it returns, and the one read it makes at start.
+pub trait Store: Send {
+    /// Stores an accepted job with its images, files and tiles in one transaction;
+    /// returns its record (state `queued`). Job numbers come from a counter, so a
+    /// deleted job's number is never handed out again.
+    fn insert_job(&mut self, new: &NewJob, make_id: fn(i64) -> String) -> Result<JobRecord>;
+    /// Adds tiles to a job (the next round of an image rendered to a target error).
+    fn add_tiles(&mut self, job: &str, tiles: &[TileRecord]) -> Result<()>;
+    /// Records that an image's time limit stopped it.
+    fn stop_image(&mut self, job: &str, image: u32) -> Result<()>;
+    fn set_state(&mut self, id: &str, state: JobState, error: Option<&str>, finished: Option<i64>) -> Result<()>;
+    /// Marks a tile finished without waiting for the disk: its record in the tile log is
+    /// durable already, and `JobBook::open` finds again a commit that a power loss took.
+    /// Halves the flushes per tile.
+    fn mark_tile_done(&mut self, job: &str, tile: u32, stored: Stored) -> Result<()>;
+    /// Marks tiles that `JobBook::open` recovered from a log finished, in one commit.
+    fn mark_tiles_recovered(&mut self, job: &str, tiles: &[(u32, Stored)]) -> Result<()>;
+    /// Records an assembled image, and the job done when `finished` is given, in one
+    /// transaction.
+    fn assemble_image(
+        &mut self,
+        job: &str,
+        image: u32,
+        finished: Option<i64>,
+        result: Option<&StoredResult>,
+    ) -> Result<()>;
+    /// Removes every row of a job, in one transaction.
+    fn delete_job(&mut self, id: &str) -> Result<()>;
+    /// Every bundle some job still references.
+    fn referenced_bundles(&mut self) -> Result<HashSet<String>>;
+    /// Every job, oldest first. A row that does not parse is an error naming its job.
+    fn load_all(&mut self) -> Result<Vec<LoadedJob>>;
+    /// The engine's own consistency check: "ok" when sound, else what it found.
+    fn integrity_check(&mut self) -> Result<String>;
+}
+
+/// A job as loaded at start: its record, which images are assembled, its tiles.
+pub struct LoadedJob {
+    pub rec: JobRecord,
+    pub assembled: Vec<bool>,
+    /// Images whose time limit stopped them.
+    pub stopped: Vec<bool>,
+    /// What each assembled image rendered to a target error ended with.
+    pub results: Vec<Option<StoredResult>>,
+    pub tiles: Vec<TileRecord>,
+}
+
+/// What a submission stores; the store gives it its sequence number and id.
+pub struct NewJob<'a> {
+    pub created_unix: i64,
+    pub priority: i64,
+    pub owner: &'a str,
+    pub bundle: &'a str,
+    pub scene_path: &'a str,
+    pub images: &'a [ImageInfo],
+    pub warnings: &'a [SceneWarning],
+    /// Each file's path and SHA-256 (the bytes are in the bundle).
+    pub files: &'a [(String, String)],
+    pub tiles: &'a [TileRecord],
+}
+
+impl NewJob<'_> {
+    /// The record of the job this stores as number `seq`.
+    fn record(&self, seq: i64, make_id: fn(i64) -> String) -> JobRecord {
+        JobRecord {
+            id: make_id(seq),
+            seq,
+            created_unix: self.created_unix,
+            finished_unix: None,
+            priority: self.priority,
+            owner: self.owner.to_string(),
+            state: JobState::Queued,
+            error: None,
+            bundle: self.bundle.to_string(),
+            scene_path: self.scene_path.to_string(),
+            images: self.images.to_vec(),
+            warnings: self.warnings.to_vec(),
+        }
+    }
+
+    fn warnings_json(&self) -> Result<String> {
+        Ok(serde_json::to_string(&self.warnings.iter().map(StoredWarning::from).collect::<Vec<_>>())?)
+    }
+}
+
+/// An image's settings as the database keeps them (`images.settings`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StoredImage {
+    camera: u32,
+    camera_id: String,
+    image_name: String,
+    name: String,
+    width: u32,
+    height: u32,
+    num_samples: u32,
+    tonemap: Option<StoredTonemap>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    adaptive: Option<StoredAdaptive>,
+}
+
+/// What an image rendered to a target error ended with (`images.result`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StoredResult {
+    pub estimate: Option<f64>,
+    pub spp_mean: f64,
+    pub spp_min: u32,
+    pub spp_max: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct StoredAdaptive {
+    target_error: f64,
+    time_limit_s: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct StoredTonemap {
+    key: f32,
+    burn_percent: f32,
+    saturation: f32,
+    gamma: StoredGamma,
+}
+
+/// Externally tagged, as version 1 stored the tracer's `Gamma`: `{"Power": 2.2}` or `"Srgb"`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+enum StoredGamma {
+    Power(f32),
+    Srgb,
+}
+
+impl From<&ImageInfo> for StoredImage {
+    fn from(i: &ImageInfo) -> Self {
+        StoredImage {
+            camera: i.camera,
+            camera_id: i.camera_id.clone(),
+            image_name: i.image_name.clone(),
+            name: i.name.clone(),
+            width: i.width,
+            height: i.height,
+            num_samples: i.num_samples,
+            tonemap: i.tonemap.map(|t| StoredTonemap {
+                key: t.key,
+                burn_percent: t.burn_percent,
+                saturation: t.saturation,
+                gamma: match t.gamma {
+                    Gamma::Power(g) => StoredGamma::Power(g),
+                    Gamma::Srgb => StoredGamma::Srgb,
+                },
+            }),
+            adaptive: i.adaptive.map(|a| StoredAdaptive { target_error: a.target_error, time_limit_s: a.time_limit_s }),
+        }
+    }
+}
+
+impl From<StoredImage> for ImageInfo {
+    fn from(s: StoredImage) -> Self {
+        ImageInfo {
+            camera: s.camera,
+            camera_id: s.camera_id,
+            image_name: s.image_name,
+            name: s.name,
+            width: s.width,
+            height: s.height,
+            num_samples: s.num_samples,
+            tonemap: s.tonemap.map(|t| TonemapDesc {
+                key: t.key,
+                burn_percent: t.burn_percent,
+                saturation: t.saturation,
+                gamma: match t.gamma {
+                    StoredGamma::Power(g) => Gamma::Power(g),
+                    StoredGamma::Srgb => Gamma::Srgb,
+                },
+            }),
+            adaptive: s.adaptive.map(|a| AdaptiveSpec { target_error: a.target_error, time_limit_s: a.time_limit_s }),
+        }
+    }
+}
+
+/// An image's `settings` column.
+fn image_settings(info: &ImageInfo) -> Result<String> {
+    Ok(serde_json::to_string(&StoredImage::from(info))?)
+}
+
+/// A scene warning as the database keeps it (`jobs.warnings`, a JSON list).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StoredWarning {
+    file: String,
+    line: usize,
+    element: String,
+    message: String,
+    suggestion: Option<String>,
+}
+
+impl From<&SceneWarning> for StoredWarning {
+    fn from(w: &SceneWarning) -> Self {
+        StoredWarning {
+            file: w.file.clone(),
+            line: w.line,
+            element: w.element.clone(),
+            message: w.message.clone(),
+            suggestion: w.suggestion.clone(),
+        }
+    }
+}
+
+impl From<StoredWarning> for SceneWarning {
+    fn from(w: StoredWarning) -> Self {
+        SceneWarning { file: w.file, line: w.line, element: w.element, message: w.message, suggestion: w.suggestion }
+    }
+}
+
+/// A `jobs` row as either engine reads it.
+struct JobRow {
+    id: String,
+    seq: i64,
+    created: i64,
+    finished: Option<i64>,
+    priority: i64,
+    state: String,
+    error: Option<String>,
+    bundle: String,
+    scene_path: String,
+    owner: String,
+    warnings: String,
+}
+
+/// An `images` row.
+struct ImageRow {
+    idx: i64,
+    settings: String,
+    assembled: bool,
+    stopped: bool,
+    result: Option<String>,
+}
+
+/// A `tiles` row.
+struct TileRow {
+    idx: i64,
+    image: i64,
+    rect: [i64; 4],
+    s0: i64,
+    s1: i64,
+    done: bool,
+    stored_at: Option<i64>,
+}
+
+/// A tile log offset as a column holds it.
+fn stored_at(stored: Stored) -> Result<Option<i64>> {
+    match stored {
+        Stored::Log(at) => Ok(Some(i64::try_from(at).context("a tile log offset past 2^63")?)),
+        Stored::File => Ok(None),
+    }
+}
+
+/// One job back from its rows, checked: every column parses and fits, images are
+/// numbered 0.., tiles are numbered 0.. and name an image of the job.
+fn loaded_job(row: JobRow, images: Vec<ImageRow>, tiles: Vec<TileRow>) -> Result<LoadedJob> {
+    let id = row.id;
+    let warnings: Vec<StoredWarning> =
+        serde_json::from_str(&row.warnings).with_context(|| format!("job `{id}`: its stored warnings do not parse"))?;
+    let state =
+        JobState::parse(&row.state).ok_or_else(|| anyhow!("job `{id}` has an unknown state `{}`", row.state))?;
+    let mut rec = JobRecord {
+        id: id.clone(),
+        seq: row.seq,
+        created_unix: row.created,
+        finished_unix: row.finished,
+        priority: row.priority,
+        owner: row.owner,
+        state,
+        error: row.error,
+        bundle: row.bundle,
+        scene_path: row.scene_path,
+        images: Vec::with_capacity(images.len()),
+        warnings: warnings.into_iter().map(SceneWarning::from).collect(),
+    };
+    let (mut assembled, mut stopped, mut results) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, img) in images.into_iter().enumerate() {
+        if img.idx != k as i64 {
+            bail!("job `{id}`: image rows skip from {k} to {}", img.idx);
+        }
+        let s: StoredImage = serde_json::from_str(&img.settings)
+            .with_context(|| format!("job `{id}`: image {k}'s stored settings do not parse"))?;
+        rec.images.push(s.into());
+        assembled.push(img.assembled);
+        stopped.push(img.stopped);
+        let result = img
+            .result
+            .map(|r| serde_json::from_str::<StoredResult>(&r))
+            .transpose()
+            .with_context(|| format!("job `{id}`: image {k}'s stored result does not parse"))?;
+        results.push(result);
+    }
+    if rec.images.is_empty() {
+        bail!("job `{id}` has no images stored");
+    }
+    let mut out = Vec::with_capacity(tiles.len());
+    for (k, t) in tiles.into_iter().enumerate() {
+        let u = |v: i64| u32::try_from(v).ok();
+        let [x, y, w, h] = t.rect;
+        let (Some(index), Some(image), Some(x), Some(y), Some(w), Some(h), Some(s0), Some(s1)) =
+            (u(t.idx), u(t.image), u(x), u(y), u(w), u(h), u(t.s0), u(t.s1))
+        else {
+            bail!("job `{id}`: tile row {k} holds a value out of range");
+        };
+        let Some(info) = rec.images.get(image as usize) else {
+            bail!("job `{id}`: tile row {k} names image {image}, which the job does not have");
+        };
+        if index as usize != k || s1 <= s0 {
+            bail!("job `{id}`: tile row {k} is inconsistent (index {index}, samples {s0}..{s1})");
+        }
+        out.push(TileRecord {
+            index,
+            image,
+            rect: Rect { x, y, width: w, height: h },
+            samples_start: s0,
+            samples_end: s1,
+            pass_samples: info.pass_samples(),
+            stored: match (t.done, t.stored_at) {
+                (false, _) => None,
+                (true, None) => Some(Stored::File),
+                (true, Some(at)) => Some(Stored::Log(at.max(0) as u64)),
+            },
+        });
+    }
+    Ok(LoadedJob { rec, assembled, stopped, results, tiles: out })
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    pub fn sample_new_job<'a>(
+        images: &'a [ImageInfo],
+        tiles: &'a [TileRecord],
+        files: &'a [(String, String)],
+    ) -> NewJob<'a> {
+        NewJob {
+            created_unix: 5,
+            priority: 0,
+            owner: "o",
+            warnings: &[],
+            bundle: "b",
+            scene_path: "s.xml",
+            images,
+            files,
+            tiles,
+        }
+    }
+
+    pub fn sample_image() -> ImageInfo {
+        ImageInfo {
+            camera: 0,
+            camera_id: "1".into(),
+            image_name: "a.png".into(),
+            name: "a".into(),
+            width: 2,
+            height: 2,
+            num_samples: 1,
+            tonemap: None,
+            adaptive: None,
+        }
+    }
+
+    pub fn sample_tile() -> TileRecord {
+        TileRecord {
+            index: 0,
+            image: 0,
+            rect: Rect { x: 0, y: 0, width: 2, height: 2 },
+            samples_start: 0,
+            samples_end: 1,
+            pass_samples: 0,
+            stored: None,
+        }
+    }
+
+    pub fn make_id(seq: i64) -> String {
+        format!("j{seq}")
+    }
+
+    pub fn sample_job(db: &mut dyn Store) -> JobRecord {
+        let images = [sample_image()];
+        let tiles = [sample_tile()];
+        let files = [("s.xml".to_string(), "h".to_string())];
+        db.insert_job(&sample_new_job(&images, &tiles, &files), make_id).unwrap()
+    }
+
+    /// What every engine must do the same: numbering, deletion, a tile's place in the
+    /// log, the rows of an adaptive image. Run on SQLite here and on PostgreSQL by
+    /// `postgres`'s test when one is at hand.
+    pub fn store_contract(db: &mut dyn Store) {
+        let a = sample_job(db);
+        let b = sample_job(db);
+        assert_eq!(b.seq, a.seq + 1);
+        db.mark_tile_done(&a.id, 0, Stored::Log(1 << 40)).unwrap();
+        db.delete_job(&b.id).unwrap();
+        let c = sample_job(db);
+        assert_eq!(c.seq, b.seq + 1, "the deleted newest job's number is not reused");
+        assert!(db.delete_job(&b.id).is_err(), "a second delete finds nothing");
+        let mut more = sample_tile();
+        more.index = 1;
+        db.add_tiles(&c.id, &[more]).unwrap();
+        db.mark_tiles_recovered(&c.id, &[(0, Stored::File), (1, Stored::Log(7))]).unwrap();
+        db.stop_image(&c.id, 0).unwrap();
+        let result = StoredResult { estimate: Some(1e-3), spp_mean: 12.5, spp_min: 4, spp_max: 64 };
+        db.assemble_image(&c.id, 0, Some(99), Some(&result)).unwrap();
+        db.set_state(&a.id, JobState::Failed, Some("why"), Some(42)).unwrap();
+        assert!(db.set_state("nope", JobState::Failed, None, None).is_err());
+        let jobs = db.load_all().unwrap();
+        let ids: Vec<&str> = jobs.iter().map(|j| j.rec.id.as_str()).collect();
+        assert_eq!(ids, [a.id.as_str(), c.id.as_str()]);
+        assert_eq!(jobs[0].tiles[0].stored, Some(Stored::Log(1 << 40)));
+        assert_eq!(
+            (jobs[0].rec.state, jobs[0].rec.error.as_deref(), jobs[0].rec.finished_unix),
+            (JobState::Failed, Some("why"), Some(42))
+        );
+        let c = &jobs[1];
+        assert_eq!((c.rec.state, c.rec.finished_unix), (JobState::Done, Some(99)));
+        assert_eq!(
+            (c.assembled.clone(), c.stopped.clone(), c.results.clone()),
+            (vec![true], vec![true], vec![Some(result)])
+        );
+        assert_eq!(c.tiles.iter().map(|t| t.stored).collect::<Vec<_>>(), [Some(Stored::File), Some(Stored::Log(7))]);
+        assert_eq!(c.rec.images, [sample_image()]);
+        assert_eq!(db.referenced_bundles().unwrap(), HashSet::from(["b".to_string()]));
+        assert_eq!(db.integrity_check().unwrap(), "ok");
+    }
+
+    #[test]
+    fn store_specs_parse_and_never_print_a_password() {
+        assert_eq!("sqlite:".parse::<StoreSpec>().unwrap(), StoreSpec::Sqlite(None));
+        assert_eq!("sqlite:/x/y.db".parse::<StoreSpec>().unwrap(), StoreSpec::Sqlite(Some("/x/y.db".into())));
+        let pg: StoreSpec = "postgres://tessera:hunter2@db.example:5432/farm".parse().unwrap();
+        assert_eq!(pg.to_string(), "PostgreSQL at postgres://tessera:***@db.example:5432/farm");
+        assert!("mysql://x".parse::<StoreSpec>().unwrap_err().contains("postgres://"));
+    }
+}

@@ -1,0 +1,422 @@
+//! The PostgreSQL store (`--store postgres://…`): the same tables as the embedded
+//! store's, in PostgreSQL's types, reached through the `postgres` crate's blocking
+//! client (the book commits under its own lock on blocking threads, as with SQLite, so
+//! an async driver would only be wrapped back into blocking calls).
+//!
+//! Commits are durable when they return (`synchronous_commit` on), except a finished
+//! tile's row, which turns it off for its own transaction: the tile log record is the
+//! durable copy, as with SQLite's `synchronous=NORMAL` for that commit.
+//!
+//! One server per store: the server holds a session advisory lock for as long as its
+//! connection lives, and a second server on the same database refuses to start. A
+//! connection that drops is opened again on the next call, which takes the lock again
+//! (and fails if another server took it meanwhile).
+//!
+//! Schema versions are a row of `schema_version`; the first is 6, SQLite's version 6.
+
+use anyhow::{anyhow, bail, Context, Result};
+use postgres::{Client, Config, NoTls, Transaction};
+use std::collections::{HashMap, HashSet};
+use std::str::FromStr;
+use std::time::Duration;
+
+use super::{
+    image_settings, loaded_job, stored_at, ImageRow, JobRow, LoadedJob, NewJob, Store, StoredResult, TileRow,
+    SCHEMA_VERSION,
+};
+use crate::job::{JobRecord, JobState, Stored, TileRecord};
+
+/// The advisory lock key one server holds on its store ("tessera" in ASCII).
+const SERVER_LOCK: i64 = 0x0074_6573_7365_7261;
+
+/// The schema of `SCHEMA_VERSION`, for a new database.
+const SCHEMA: &str = "
+    CREATE TABLE jobs (
+        id TEXT PRIMARY KEY, seq BIGINT NOT NULL UNIQUE, created BIGINT NOT NULL, finished BIGINT,
+        priority BIGINT NOT NULL, state TEXT NOT NULL, error TEXT,
+        bundle TEXT NOT NULL, scene_path TEXT NOT NULL, owner TEXT NOT NULL DEFAULT '',
+        warnings TEXT NOT NULL DEFAULT '[]');
+    CREATE TABLE images (
+        job_id TEXT NOT NULL, idx BIGINT NOT NULL, settings TEXT NOT NULL, assembled BOOLEAN NOT NULL,
+        stopped BOOLEAN NOT NULL DEFAULT FALSE, result TEXT, PRIMARY KEY (job_id, idx));
+    CREATE TABLE job_files (
+        job_id TEXT NOT NULL, path TEXT NOT NULL, blob TEXT NOT NULL, PRIMARY KEY (job_id, path));
+    CREATE TABLE tiles (
+        job_id TEXT NOT NULL, idx BIGINT NOT NULL, image BIGINT NOT NULL,
+        x BIGINT NOT NULL, y BIGINT NOT NULL, w BIGINT NOT NULL, h BIGINT NOT NULL,
+        s0 BIGINT NOT NULL, s1 BIGINT NOT NULL, done BOOLEAN NOT NULL, stored_at BIGINT,
+        PRIMARY KEY (job_id, idx));
+    CREATE TABLE counters (name TEXT PRIMARY KEY, value BIGINT NOT NULL);
+    INSERT INTO counters VALUES ('job_seq', 0);";
+
+pub struct PgStore {
+    config: Config,
+    /// The URL without its password, for messages.
+    name: String,
+    /// Always `Some` but while being dropped.
+    client: Option<Client>,
+}
+
+impl PgStore {
+    /// Connects, takes the store's server lock and brings the schema to `SCHEMA_VERSION`.
+    pub fn open(url: &str) -> Result<PgStore> {
+        let name = super::StoreSpec::Postgres(url.to_string()).to_string();
+        let mut config = Config::from_str(url).with_context(|| format!("{name}: not a PostgreSQL URL"))?;
+        config.application_name("tessera-server");
+        if config.get_connect_timeout().is_none() {
+            config.connect_timeout(Duration::from_secs(10));
+        }
+        let mut client = connect(&config, &name)?;
+        migrate(&mut client).with_context(|| format!("cannot bring {name} to schema version {SCHEMA_VERSION}"))?;
+        Ok(PgStore { config, name, client: Some(client) })
+    }
+
+    /// The connection, opened again (and the lock taken again) if it dropped.
+    fn client(&mut self) -> Result<&mut Client> {
+        if self.client.as_ref().is_none_or(Client::is_closed) {
+            tracing::warn!(store = %self.name, "the connection to the store dropped; connecting again");
+            self.client = Some(connect(&self.config, &self.name)?);
+        }
+        Ok(self.client.as_mut().expect("connected above"))
+    }
+}
+
+impl Drop for PgStore {
+    /// Closing the connection blocks on the client's own runtime, which must not happen
+    /// on an async thread (the server's state is dropped on one at shutdown): there it
+    /// closes on a thread of its own.
+    fn drop(&mut self) {
+        let Some(client) = self.client.take() else { return };
+        if tokio::runtime::Handle::try_current().is_ok() {
+            let _ = std::thread::spawn(move || drop(client)).join();
+        }
+    }
+}
+
+fn connect(config: &Config, name: &str) -> Result<Client> {
+    let mut client = config.connect(NoTls).with_context(|| format!("cannot connect to {name}"))?;
+    let locked: bool = client.query_one("SELECT pg_try_advisory_lock($1)", &[&SERVER_LOCK])?.get(0);
+    if !locked {
+        bail!("another tessera-server is using {name} (it holds the store's lock); one server per store");
+    }
+    Ok(client)
+}
+
+impl Store for PgStore {
+    fn insert_job(&mut self, new: &NewJob, make_id: fn(i64) -> String) -> Result<JobRecord> {
+        let mut tx = self.client()?.transaction()?;
+        let seq: i64 =
+            tx.query_one("UPDATE counters SET value = value + 1 WHERE name = 'job_seq' RETURNING value", &[])?.get(0);
+        let rec = new.record(seq, make_id);
+        tx.execute(
+            "INSERT INTO jobs (id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings)
+             VALUES ($1, $2, $3, NULL, $4, $5, NULL, $6, $7, $8, $9)",
+            &[
+                &rec.id,
+                &seq,
+                &rec.created_unix,
+                &rec.priority,
+                &rec.state.as_str(),
+                &rec.bundle,
+                &rec.scene_path,
+                &rec.owner,
+                &new.warnings_json()?,
+            ],
+        )?;
+        let settings = new.images.iter().map(image_settings).collect::<Result<Vec<_>>>()?;
+        let idx: Vec<i64> = (0..settings.len() as i64).collect();
+        tx.execute(
+            "INSERT INTO images (job_id, idx, settings, assembled)
+             SELECT $1, i, s, FALSE FROM UNNEST($2::BIGINT[], $3::TEXT[]) AS u(i, s)",
+            &[&rec.id, &idx, &settings],
+        )?;
+        let (paths, blobs): (Vec<&str>, Vec<&str>) = new.files.iter().map(|(p, h)| (p.as_str(), h.as_str())).unzip();
+        tx.execute(
+            "INSERT INTO job_files (job_id, path, blob) SELECT $1, p, b FROM UNNEST($2::TEXT[], $3::TEXT[]) AS u(p, b)",
+            &[&rec.id, &paths, &blobs],
+        )?;
+        insert_tiles(&mut tx, &rec.id, new.tiles)?;
+        tx.commit()?;
+        Ok(rec)
+    }
+
+    fn add_tiles(&mut self, job: &str, tiles: &[TileRecord]) -> Result<()> {
+        let mut tx = self.client()?.transaction()?;
+        insert_tiles(&mut tx, job, tiles)?;
+        Ok(tx.commit()?)
+    }
+
+    fn stop_image(&mut self, job: &str, image: u32) -> Result<()> {
+        let n = self
+            .client()?
+            .execute("UPDATE images SET stopped = TRUE WHERE job_id = $1 AND idx = $2", &[&job, &i64::from(image)])?;
+        ensure_one(n, job)
+    }
+
+    fn set_state(&mut self, id: &str, state: JobState, error: Option<&str>, finished: Option<i64>) -> Result<()> {
+        let n = self.client()?.execute(
+            "UPDATE jobs SET state = $2, error = $3, finished = $4 WHERE id = $1",
+            &[&id, &state.as_str(), &error, &finished],
+        )?;
+        ensure_one(n, id)
+    }
+
+    /// `synchronous_commit` off for this one transaction.
+    fn mark_tile_done(&mut self, job: &str, tile: u32, stored: Stored) -> Result<()> {
+        let mut tx = self.client()?.transaction()?;
+        tx.batch_execute("SET LOCAL synchronous_commit TO OFF")?;
+        let n = set_tile_done(&mut tx, job, tile, stored)?;
+        ensure_one(n, job)?;
+        Ok(tx.commit()?)
+    }
+
+    fn mark_tiles_recovered(&mut self, job: &str, tiles: &[(u32, Stored)]) -> Result<()> {
+        let mut tx = self.client()?.transaction()?;
+        for &(tile, stored) in tiles {
+            ensure_one(set_tile_done(&mut tx, job, tile, stored)?, job)?;
+        }
+        Ok(tx.commit()?)
+    }
+
+    fn assemble_image(
+        &mut self,
+        job: &str,
+        image: u32,
+        finished: Option<i64>,
+        result: Option<&StoredResult>,
+    ) -> Result<()> {
+        let result = result.map(serde_json::to_string).transpose()?;
+        let mut tx = self.client()?.transaction()?;
+        let n = tx.execute(
+            "UPDATE images SET assembled = TRUE, result = $3 WHERE job_id = $1 AND idx = $2",
+            &[&job, &i64::from(image), &result],
+        )?;
+        ensure_one(n, job)?;
+        if let Some(t) = finished {
+            tx.execute("UPDATE jobs SET state = 'done', finished = $2 WHERE id = $1", &[&job, &t])?;
+        }
+        Ok(tx.commit()?)
+    }
+
+    fn delete_job(&mut self, id: &str) -> Result<()> {
+        let mut tx = self.client()?.transaction()?;
+        for table in ["tiles", "job_files", "images"] {
+            tx.execute(&format!("DELETE FROM {table} WHERE job_id = $1"), &[&id])?;
+        }
+        let n = tx.execute("DELETE FROM jobs WHERE id = $1", &[&id])?;
+        ensure_one(n, id)?;
+        Ok(tx.commit()?)
+    }
+
+    fn referenced_bundles(&mut self) -> Result<HashSet<String>> {
+        let rows = self.client()?.query("SELECT DISTINCT bundle FROM jobs", &[])?;
+        rows.iter().map(|r| Ok(r.try_get(0)?)).collect()
+    }
+
+    /// Three queries in one snapshot, grouped by job here (not a query per job).
+    fn load_all(&mut self) -> Result<Vec<LoadedJob>> {
+        let mut tx = self
+            .client()?
+            .build_transaction()
+            .isolation_level(postgres::IsolationLevel::RepeatableRead)
+            .read_only(true)
+            .start()?;
+        let jobs = tx.query(
+            "SELECT id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings FROM jobs ORDER BY seq",
+            &[],
+        )?;
+        let mut images: HashMap<String, Vec<ImageRow>> = HashMap::new();
+        for r in
+            tx.query("SELECT job_id, idx, settings, assembled, stopped, result FROM images ORDER BY job_id, idx", &[])?
+        {
+            let job: String = r.try_get(0)?;
+            let row = ImageRow {
+                idx: r.try_get(1)?,
+                settings: r.try_get(2)?,
+                assembled: r.try_get(3)?,
+                stopped: r.try_get(4)?,
+                result: r.try_get(5)?,
+            };
+            images.entry(job).or_default().push(row);
+        }
+        let mut tiles: HashMap<String, Vec<TileRow>> = HashMap::new();
+        for r in tx.query(
+            "SELECT job_id, idx, image, x, y, w, h, s0, s1, done, stored_at FROM tiles ORDER BY job_id, idx",
+            &[],
+        )? {
+            let job: String = r.try_get(0)?;
+            let row = TileRow {
+                idx: r.try_get(1)?,
+                image: r.try_get(2)?,
+                rect: [r.try_get(3)?, r.try_get(4)?, r.try_get(5)?, r.try_get(6)?],
+                s0: r.try_get(7)?,
+                s1: r.try_get(8)?,
+                done: r.try_get(9)?,
+                stored_at: r.try_get(10)?,
+            };
+            tiles.entry(job).or_default().push(row);
+        }
+        tx.commit()?;
+        let mut out = Vec::with_capacity(jobs.len());
+        for r in jobs {
+            let id: String = r.try_get(0)?;
+            let row = (|| -> Result<JobRow> {
+                Ok(JobRow {
+                    id: id.clone(),
+                    seq: r.try_get(1)?,
+                    created: r.try_get(2)?,
+                    finished: r.try_get(3)?,
+                    priority: r.try_get(4)?,
+                    state: r.try_get(5)?,
+                    error: r.try_get(6)?,
+                    bundle: r.try_get(7)?,
+                    scene_path: r.try_get(8)?,
+                    owner: r.try_get(9)?,
+                    warnings: r.try_get(10)?,
+                })
+            })()
+            .with_context(|| format!("job `{id}`: its row does not parse"))?;
+            let imgs = images.remove(&id).unwrap_or_default();
+            let t = tiles.remove(&id).unwrap_or_default();
+            out.push(loaded_job(row, imgs, t)?);
+        }
+        Ok(out)
+    }
+
+    /// The rows that must hang together: no image, file or tile row of a job that is
+    /// not there, and a job counter at or past every job's number. (The engine checks
+    /// its own pages; `amcheck` is for its administrator.)
+    fn integrity_check(&mut self) -> Result<String> {
+        let c = self.client()?;
+        let mut problems = Vec::new();
+        for table in ["images", "job_files", "tiles"] {
+            let n: i64 = c
+                .query_one(
+                    &format!(
+                        "SELECT COUNT(*) FROM {table} t WHERE NOT EXISTS (SELECT 1 FROM jobs j WHERE j.id = t.job_id)"
+                    ),
+                    &[],
+                )?
+                .get(0);
+            if n > 0 {
+                problems.push(format!("{n} {table} rows of no job"));
+            }
+        }
+        let behind: bool = c
+            .query_one(
+                "SELECT COALESCE(MAX(seq), 0) > (SELECT value FROM counters WHERE name = 'job_seq') FROM jobs",
+                &[],
+            )?
+            .get(0);
+        if behind {
+            problems.push("the job counter is behind the jobs' numbers".into());
+        }
+        Ok(if problems.is_empty() { "ok".into() } else { problems.join("; ") })
+    }
+}
+
+fn set_tile_done(tx: &mut Transaction, job: &str, tile: u32, stored: Stored) -> Result<u64> {
+    Ok(tx.execute(
+        "UPDATE tiles SET done = TRUE, stored_at = $3 WHERE job_id = $1 AND idx = $2",
+        &[&job, &i64::from(tile), &stored_at(stored)?],
+    )?)
+}
+
+fn ensure_one(n: u64, id: &str) -> Result<()> {
+    if n == 0 {
+        bail!("the job database has no row for `{id}`");
+    }
+    Ok(())
+}
+
+/// A job's tiles in one statement (up to the tile cap's rows), as columns.
+fn insert_tiles(tx: &mut Transaction, job: &str, tiles: &[TileRecord]) -> Result<()> {
+    let col = |f: fn(&TileRecord) -> u32| tiles.iter().map(|t| i64::from(f(t))).collect::<Vec<i64>>();
+    tx.execute(
+        "INSERT INTO tiles (job_id, idx, image, x, y, w, h, s0, s1, done)
+         SELECT $1, i, im, x, y, w, h, s0, s1, FALSE
+         FROM UNNEST($2::BIGINT[], $3::BIGINT[], $4::BIGINT[], $5::BIGINT[], $6::BIGINT[], $7::BIGINT[], $8::BIGINT[], $9::BIGINT[])
+              AS u(i, im, x, y, w, h, s0, s1)",
+        &[
+            &job,
+            &col(|t| t.index),
+            &col(|t| t.image),
+            &col(|t| t.rect.x),
+            &col(|t| t.rect.y),
+            &col(|t| t.rect.width),
+            &col(|t| t.rect.height),
+            &col(|t| t.samples_start),
+            &col(|t| t.samples_end),
+        ],
+    )?;
+    Ok(())
+}
+
+/// Creates the schema in an empty database, or checks the version of an existing one.
+/// Each later version will be one step here, one transaction each, as in SQLite's.
+fn migrate(client: &mut Client) -> Result<()> {
+    let mut tx = client.transaction()?;
+    let exists: bool = tx.query_one("SELECT to_regclass('schema_version') IS NOT NULL", &[])?.get(0);
+    if !exists {
+        let has_jobs: bool = tx.query_one("SELECT to_regclass('jobs') IS NOT NULL", &[])?.get(0);
+        if has_jobs {
+            bail!("the database has a `jobs` table but no `schema_version`: it is not a Tessera store");
+        }
+        tx.batch_execute(SCHEMA)?;
+        tx.batch_execute("CREATE TABLE schema_version (version BIGINT NOT NULL)")?;
+        tx.execute("INSERT INTO schema_version VALUES ($1)", &[&SCHEMA_VERSION])?;
+        return Ok(tx.commit()?);
+    }
+    let version: i64 = tx
+        .query_opt("SELECT version FROM schema_version", &[])?
+        .ok_or_else(|| anyhow!("`schema_version` is empty"))?
+        .get(0);
+    if version > SCHEMA_VERSION {
+        bail!("the database is of schema version {version}, newer than this server's {SCHEMA_VERSION}: run a newer tessera-server");
+    }
+    if version < SCHEMA_VERSION {
+        bail!("the database is of schema version {version}, which no PostgreSQL store ever had (the first is 6)");
+    }
+    Ok(tx.commit()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::tests::store_contract;
+    use super::*;
+
+    /// The store contract against a real PostgreSQL, when `TESSERA_TEST_POSTGRES` names
+    /// a server to make a database on (`postgres://USER@HOST:PORT`, whose `postgres` database
+    /// the test connects to; `.ci/run` starts one); under `CI=true` it must.
+    #[test]
+    fn the_store_contract_holds_on_postgres() {
+        let Some(base) = std::env::var("TESSERA_TEST_POSTGRES").ok().filter(|s| !s.is_empty()) else {
+            assert!(std::env::var("CI").as_deref() != Ok("true"), "CI=true needs TESSERA_TEST_POSTGRES");
+            eprintln!("TESSERA_TEST_POSTGRES is not set: the PostgreSQL store is not exercised");
+            return;
+        };
+        let base = base.trim_end_matches('/');
+        let db = format!("contract_{}", std::process::id());
+        let mut admin = Client::connect(&format!("{base}/postgres"), NoTls).unwrap();
+        admin.batch_execute(&format!("DROP DATABASE IF EXISTS {db} WITH (FORCE)")).unwrap();
+        admin.batch_execute(&format!("CREATE DATABASE {db}")).unwrap();
+        let url = format!("{base}/{db}");
+        {
+            let mut store = PgStore::open(&url).unwrap();
+            let second = PgStore::open(&url).err().expect("a second server on the store is refused");
+            assert!(format!("{second:#}").contains("another tessera-server"), "{second:#}");
+            store_contract(&mut store);
+            store
+                .client()
+                .unwrap()
+                .batch_execute("INSERT INTO tiles VALUES ('ghost', 0, 0, 0, 0, 1, 1, 0, 1, FALSE, NULL)")
+                .unwrap();
+            assert_eq!(store.integrity_check().unwrap(), "1 tiles rows of no job");
+            store.client().unwrap().batch_execute("UPDATE schema_version SET version = 99").unwrap();
+        }
+        // Dropped: the lock is free again, and the newer version is refused.
+        let e = PgStore::open(&url).err().expect("a newer schema is refused");
+        assert!(format!("{e:#}").contains("version 99"), "{e:#}");
+        admin.batch_execute(&format!("DROP DATABASE {db} WITH (FORCE)")).unwrap();
+    }
+}
