@@ -124,6 +124,8 @@ fn schemathesis_finds_no_answer_the_document_does_not_describe() {
         .env("TESSERA_ADMIN_TOKEN", ADMIN)
         .env("TESSERA_WORKER_TOKEN", WORKER)
         .env("TESSERA_JOB_ID", &job)
+        // Its cache (`.schemathesis/`) goes in the working folder: the report's, not the repo.
+        .current_dir(&report)
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&run.stdout);
