@@ -816,7 +816,8 @@ async fn register_worker(
 ) -> ApiResult<Json<RegisterResponse>> {
     st.tokens.check_registration(&headers)?;
     let hostname: String = req.hostname.chars().filter(|c| !c.is_control()).take(255).collect();
-    let (id, secret, lease) = st.book.register(hostname, req.threads)?;
+    let st2 = st.clone();
+    let (id, secret, lease) = blocking(move || st2.book.register(hostname, req.threads)).await??;
     Ok(Json(RegisterResponse { worker_id: id, secret, lease_ms: lease.as_millis() as u64 }))
 }
 
@@ -838,7 +839,8 @@ async fn list_workers(State(st): State<Arc<AppState>>) -> Json<Vec<WorkerView>> 
 #[utoipa::path(delete, path = "/api/v1/workers/{wid}", tag = "workers", security(("worker_secret" = [])), params(("wid" = String, Path, description = "The worker's id from registration")),
     responses((status = 204, description = "Signed off: its tiles are queued again")))]
 async fn sign_off(State(st): State<Arc<AppState>>, PathParams(wid): PathParams<String>) -> ApiResult<StatusCode> {
-    let n = st.book.sign_off(&wid)?;
+    let (st2, wid2) = (st.clone(), wid.clone());
+    let n = blocking(move || st2.book.sign_off(&wid2)).await??;
     tracing::info!(worker = %wid, handed_back = n, "worker signed off");
     Ok(StatusCode::NO_CONTENT)
 }

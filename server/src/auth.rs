@@ -169,6 +169,22 @@ impl WorkerSecret {
     pub fn matches_hash(&self, presented: &TokenHash) -> bool {
         self.0.ct_eq(presented).into()
     }
+
+    /// The hash as the store keeps it (hex; the secret itself is never stored).
+    pub fn to_hex(&self) -> String {
+        tessera_common::bundle::hex(&self.0)
+    }
+
+    pub fn from_hex(hex: &str) -> Option<WorkerSecret> {
+        if hex.len() != 64 || !hex.is_ascii() {
+            return None;
+        }
+        let mut h = [0u8; 32];
+        for (i, b) in h.iter_mut().enumerate() {
+            *b = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).ok()?;
+        }
+        Some(WorkerSecret(h))
+    }
 }
 
 impl std::fmt::Debug for WorkerSecret {

@@ -235,9 +235,10 @@ pub fn open_state(config: &Config, pool_token: Option<&str>) -> Result<(Arc<AppS
     let tokens = auth::Tokens::new(&t.clients, &t.admins, &t.workers, pool_token);
     let insecure = exposed && (!tokens.clients_need_token() || t.workers.is_empty());
     let files = Arc::new(DataDir::open(&config.data)?);
+    let store = book::open_store(&config.store, &files.database_path())?;
     let (book, pending) = JobBook::open(
         files,
-        &config.store,
+        store,
         Duration::from_millis(config.lease_ms.max(100)),
         config.keep_tiles,
         config.max_adaptive_pixels,
@@ -313,7 +314,8 @@ pub async fn run(config: Config) -> Result<()> {
                     tracing::warn!("the server was not running for {away:?}; leases are extended by that");
                     st.book.extend_leases(away);
                 }
-                let n = st.book.expire();
+                let book = st.clone();
+                let n = tokio::task::spawn_blocking(move || book.book.expire()).await.unwrap_or(0);
                 if n > 0 {
                     tracing::warn!("{n} tiles lost their lease and were queued again");
                 }

@@ -26,10 +26,10 @@ use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tile_log;
 use crate::tiles::plan_round;
 use scheduler::{Completion, FailureOutcome, Job, NextRound, Scheduler, TileState};
-use store::{LoadedJob, NewJob, Store, StoredResult};
+use store::{LoadedJob, NewJob, StoredResult, StoredWorker};
 
 pub use scheduler::{Counts, MAX_ATTEMPTS, MAX_DISTINCT_FAILURES, MAX_WORKER_FAILURES};
-pub use store::{StoreSpec, SCHEMA_VERSION};
+pub use store::{open as open_store, Store, StoreSpec, SCHEMA_VERSION};
 
 /// Why the book refused a call: the caller's mistake or a transition the state machine
 /// does not allow. Each maps to one HTTP status.
@@ -165,17 +165,17 @@ impl JobBook {
     /// returns the images that still need assembling.
     pub fn open(
         files: Arc<DataDir>,
-        store: &StoreSpec,
+        mut db: Box<dyn Store>,
         lease: Duration,
         keep_tiles: bool,
         max_adaptive_pixels: u64,
     ) -> Result<(JobBook, PendingAssembly)> {
-        let mut db = store::open(store, &files.database_path())?;
         let mut sched = Scheduler::new(lease);
         let mut pending = Vec::new();
         let loaded = db.load_all().context("cannot load the jobs")?;
         let mut ids = std::collections::HashSet::new();
         let mut adaptive = Vec::new();
+        let mut held = Vec::new();
         for mut job in loaded {
             let id = job.rec.id.clone();
             let active = !job.rec.state.is_final();
@@ -197,6 +197,9 @@ impl JobBook {
                 }
             }
             let results = std::mem::take(&mut job.results);
+            if active {
+                held.extend(std::mem::take(&mut job.holders).into_iter().map(|(t, w)| (id.clone(), t, w)));
+            }
             ids.insert(id.clone());
             sched.add_job(job.rec, &job.assembled, job.tiles);
             for (i, r) in results.iter().enumerate() {
@@ -205,6 +208,19 @@ impl JobBook {
                     sched.set_adaptive_summary(&id, i as u32, r.estimate, spp);
                 }
             }
+        }
+        // Workers stay registered across a restart or a takeover, and get back the tiles
+        // they held, each with a fresh lease: what they finished meanwhile is taken.
+        let now = Instant::now();
+        for w in db.load_workers().context("cannot load the workers")? {
+            let secret = WorkerSecret::from_hex(&w.secret)
+                .ok_or_else(|| anyhow::anyhow!("worker `{}`: its stored secret hash does not parse", w.id))?;
+            let age = Duration::from_secs(now_unix().saturating_sub(w.registered_unix).max(0) as u64);
+            let registered = now.checked_sub(age).unwrap_or(now);
+            sched.add_worker(w.id, w.hostname, w.threads.clamp(1, 1 << 16) as usize, secret, registered, now);
+        }
+        for (job, tile, worker) in held {
+            sched.restore_lease(&job, tile, &worker, now);
         }
         for folder in files.job_folders()? {
             if !ids.contains(&folder) {
@@ -342,8 +358,18 @@ impl JobBook {
     /// here only as a hash), and the lease.
     pub fn register(&self, hostname: String, threads: usize) -> BookResult<(String, String, Duration)> {
         let secret = new_secret()?;
+        let hash = WorkerSecret::of(&secret);
         let mut inner = self.lock();
-        let id = inner.sched.register(hostname, threads, WorkerSecret::of(&secret), Instant::now());
+        let id = inner.sched.new_worker_id();
+        inner.db.add_worker(&StoredWorker {
+            id: id.clone(),
+            hostname: hostname.clone(),
+            threads: threads.min(1 << 16) as i64,
+            secret: hash.to_hex(),
+            registered_unix: now_unix(),
+        })?;
+        let now = Instant::now();
+        inner.sched.add_worker(id.clone(), hostname, threads, hash, now, now);
         Ok((id, secret, inner.sched.lease()))
     }
 
@@ -371,6 +397,8 @@ impl JobBook {
         if pick.starts_job {
             inner.db.set_state(&pick.job, JobState::Running, None, None)?;
         }
+        // The holder is in the store before the worker hears of its tile.
+        inner.db.lease_tile(&pick.job, pick.tile, worker)?;
         Ok(Some(inner.sched.apply_lease(&pick, worker, Instant::now())))
     }
 
@@ -382,7 +410,12 @@ impl JobBook {
 
     /// A worker leaves; its tiles are handed out again at once. Returns how many.
     pub fn sign_off(&self, worker: &str) -> BookResult<usize> {
-        Ok(self.lock().sched.sign_off(worker)?)
+        let mut inner = self.lock();
+        if !inner.sched.knows_worker(worker) {
+            return Err(Refusal::UnknownWorker(worker.to_string()).into());
+        }
+        inner.db.remove_workers(&[worker.to_string()])?;
+        Ok(inner.sched.sign_off(worker)?)
     }
 
     pub fn heartbeat(&self, worker: &str, tiles: &[TileKey]) -> BookResult<Vec<TileKey>> {
@@ -553,8 +586,17 @@ impl JobBook {
     }
 
     /// Hands tiles whose lease ran out to the queue again. Returns how many.
+    /// Workers silent for ten leases are forgotten, and their rows removed after: a row
+    /// the store failed to remove only comes back as a worker that is forgotten again.
     pub fn expire(&self) -> usize {
-        self.lock().sched.expire(Instant::now())
+        let mut inner = self.lock();
+        let (n, gone) = inner.sched.expire(Instant::now());
+        if !gone.is_empty() {
+            if let Err(e) = inner.db.remove_workers(&gone) {
+                tracing::warn!("cannot remove the rows of {} forgotten workers: {e:#}", gone.len());
+            }
+        }
+        n
     }
 
     /// An image of a job by its served name, with what serving it needs.
@@ -787,9 +829,13 @@ mod tests {
     use super::*;
     use crate::tiles::plan_tiles;
 
+    fn sqlite(files: &DataDir) -> Box<dyn Store> {
+        open_store(&StoreSpec::Sqlite(None), &files.database_path()).unwrap()
+    }
+
     fn book(dir: &std::path::Path) -> JobBook {
         let files = Arc::new(DataDir::open(dir).unwrap());
-        JobBook::open(files, &StoreSpec::Sqlite(None), Duration::from_secs(30), false, 1 << 20).unwrap().0
+        JobBook::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 1 << 20).unwrap().0
     }
 
     fn submission() -> Submission {
@@ -846,6 +892,41 @@ mod tests {
             2,
             "recovered once, committed"
         );
+    }
+
+    #[test]
+    fn a_restarted_book_knows_its_workers_and_gives_them_back_their_tiles() {
+        let d = tempfile::tempdir().unwrap();
+        let (job, w, secret, held, gone) = {
+            let book = book(d.path());
+            let job = book.submit(submission(), || Ok(())).unwrap().id;
+            let (w, secret, _) = book.register("h".into(), 1).unwrap();
+            let (gone, _, _) = book.register("g".into(), 1).unwrap();
+            let held = book.lease_next(&w).unwrap().unwrap();
+            let other = book.lease_next(&gone).unwrap().unwrap();
+            book.sign_off(&gone).unwrap();
+            assert_ne!(held.tile, other.tile);
+            (job, w, secret, held, gone)
+        };
+        let book = book(d.path());
+        book.authenticate_worker(&w, &secret).unwrap();
+        assert!(matches!(book.authenticate_worker(&gone, "x"), Err(BookError::Refused(Refusal::UnknownWorker(_)))));
+        // The tile w held is still w's: a new worker gets the others, never it.
+        let (w2, _, _) = book.register("h2".into(), 1).unwrap();
+        let mut handed = Vec::new();
+        while let Some(a) = book.lease_next(&w2).unwrap() {
+            handed.push(a.tile);
+            if handed.len() == 4 {
+                break;
+            }
+        }
+        assert_eq!(handed.len(), 3, "{handed:?}");
+        assert!(!handed.contains(&held.tile), "{handed:?}");
+        let px = vec![0u8; 4 * 4 * 12];
+        assert!(matches!(book.complete_tile(&w, &job, held.tile, &px), Ok(TileOutcome::Stored { .. })));
+        let ids: Vec<String> = book.workers().into_iter().map(|v| v.id).collect();
+        assert!(ids.contains(&w) && ids.contains(&w2) && !ids.contains(&gone), "{ids:?}");
+        assert_ne!(w2, w, "numbering goes on after the loaded workers");
     }
 
     /// An image of 96×64 pixels (3 × 2 grid tiles) rendered to a target error under a
@@ -928,14 +1009,9 @@ mod tests {
             let (w, _, _) = book.register("h".into(), 1).unwrap();
             assert!(work(&book, &w, &job2, n).is_empty());
         }
-        let (book, pending) = JobBook::open(
-            Arc::new(DataDir::open(d.path()).unwrap()),
-            &StoreSpec::Sqlite(None),
-            Duration::from_secs(30),
-            false,
-            1 << 20,
-        )
-        .unwrap();
+        let files = Arc::new(DataDir::open(d.path()).unwrap());
+        let (book, pending) =
+            JobBook::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 1 << 20).unwrap();
         assert!(pending.is_empty());
         let (w, _, _) = book.register("h".into(), 1).unwrap();
         assert_eq!(work(&book, &w, &job2, 1000), vec![0]);
@@ -949,7 +1025,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let files = Arc::new(DataDir::open(d.path()).unwrap());
         let book =
-            JobBook::open(files, &StoreSpec::Sqlite(None), Duration::from_secs(30), false, 96 * 64 * 3 / 2).unwrap().0;
+            JobBook::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 96 * 64 * 3 / 2).unwrap().0;
         book.submit(adaptive_submission(), || Ok(())).unwrap();
         let second = book.submit(adaptive_submission(), || Ok(()));
         assert!(matches!(second, Err(BookError::Refused(Refusal::AdaptiveBudget { .. }))));

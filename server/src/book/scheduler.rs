@@ -321,14 +321,63 @@ impl Scheduler {
         self.jobs.insert(rec.id.clone(), Job { rec, tiles, queue, images, failures_by_worker: HashMap::new() });
     }
 
+    #[cfg(test)]
     pub fn register(&mut self, hostname: String, threads: usize, secret: WorkerSecret, now: Instant) -> String {
-        let id = format!("w{}-{:x}", self.next_worker, now.elapsed().as_nanos() as u64 ^ std::process::id() as u64);
-        self.next_worker += 1;
-        self.workers.insert(
-            id.clone(),
-            Worker { hostname, threads, secret, last_seen: now, registered: now, tiles: HashSet::new(), tiles_done: 0 },
-        );
+        let id = self.new_worker_id();
+        self.add_worker(id.clone(), hostname, threads, secret, now, now);
         id
+    }
+
+    /// A worker id not used before: a number after every known worker's, and a random
+    /// part, so that the ids of a server that took over from another never collide.
+    pub fn new_worker_id(&mut self) -> String {
+        let mut r = [0u8; 4];
+        let _ = getrandom::fill(&mut r);
+        let id = format!("w{}-{:08x}", self.next_worker, u32::from_le_bytes(r));
+        self.next_worker += 1;
+        id
+    }
+
+    /// Adds a worker: just registered, or registered before and loaded from the store
+    /// (`registered` then is when, `now` its first sign of life to this server).
+    pub fn add_worker(
+        &mut self,
+        id: String,
+        hostname: String,
+        threads: usize,
+        secret: WorkerSecret,
+        registered: Instant,
+        now: Instant,
+    ) {
+        let n = id.strip_prefix('w').and_then(|r| r.split('-').next()).and_then(|n| n.parse::<u64>().ok());
+        if let Some(n) = n {
+            self.next_worker = self.next_worker.max(n + 1);
+        }
+        self.workers.insert(
+            id,
+            Worker { hostname, threads, secret, last_seen: now, registered, tiles: HashSet::new(), tiles_done: 0 },
+        );
+    }
+
+    /// Gives a loaded tile back to the worker that held it when the store was last
+    /// written, with a fresh lease: its result, finished meanwhile, is taken instead of
+    /// rendering the tile again. A tile that is not queued or a worker not known is left.
+    pub fn restore_lease(&mut self, job: &str, tile: u32, worker: &str, now: Instant) {
+        let lease = self.lease;
+        let (Some(j), Some(w)) = (self.jobs.get_mut(job), self.workers.get_mut(worker)) else { return };
+        let Some(t) = j.tiles.get_mut(tile as usize) else { return };
+        if t.state != TileState::Queued || j.rec.state.is_final() || w.tiles.len() >= MAX_LEASES_PER_WORKER {
+            return;
+        }
+        t.state = TileState::Leased { worker: worker.to_string(), expires: now + lease };
+        t.last_holder = Some(worker.to_string());
+        t.leased_at = Some(now);
+        t.attempts += 1;
+        if let Some(k) = j.queue.iter().position(|&i| i == tile) {
+            j.queue.remove(k);
+        }
+        j.images[t.rec.image as usize].first_tile_at.get_or_insert(now);
+        w.tiles.insert(TileKey { job_id: job.to_string(), tile });
     }
 
     /// Whether `presented` is the secret worker `id` registered with.
@@ -640,8 +689,9 @@ impl Scheduler {
     }
 
     /// Puts tiles whose lease ran out back at the front of their job's queue, and forgets
-    /// workers silent for ten leases. Returns how many tiles were requeued.
-    pub fn expire(&mut self, now: Instant) -> usize {
+    /// workers silent for ten leases. Returns how many tiles were requeued, and the
+    /// workers forgotten.
+    pub fn expire(&mut self, now: Instant) -> (usize, Vec<String>) {
         let mut n = 0;
         for j in self.jobs.values_mut() {
             if j.rec.state.is_final() {
@@ -658,8 +708,16 @@ impl Scheduler {
             }
         }
         let forget = self.lease * 10;
-        self.workers.retain(|_, w| now.duration_since(w.last_seen) < forget);
-        n
+        let gone: Vec<String> = self
+            .workers
+            .iter()
+            .filter(|(_, w)| now.duration_since(w.last_seen) >= forget)
+            .map(|(id, _)| id.clone())
+            .collect();
+        for id in &gone {
+            self.workers.remove(id);
+        }
+        (n, gone)
     }
 
     /// Adds a finished tile's passes to its adaptive image's sums (a no-op for other
@@ -1053,7 +1111,7 @@ mod tests {
         assert_eq!(p, Pick { job: "a".into(), tile: 0, starts_job: true });
         s.apply_lease(&p, &w, t0);
         assert!(!s.pick(&w, Instant::now()).unwrap().unwrap().starts_job);
-        assert_eq!(s.expire(t0 + Duration::from_secs(2)), 2);
+        assert_eq!(s.expire(t0 + Duration::from_secs(2)).0, 2);
         let w2 = s.register("h2".into(), 1, secret(), t0);
         assert_eq!(lease(&mut s, &w2, t0 + Duration::from_secs(2)).unwrap().job_id, "b");
         s.assert_invariants();

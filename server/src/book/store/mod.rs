@@ -26,9 +26,9 @@ use crate::job::{AdaptiveSpec, ImageInfo, JobRecord, JobState, Stored, TileRecor
 pub use self::postgres::PgStore;
 pub use sqlite::SqliteStore;
 
-/// The schema version both engines are brought to. SQLite's versions 1–5 came before
-/// the PostgreSQL store, whose databases start at 6; every later version is a step in both.
-pub const SCHEMA_VERSION: i64 = 6;
+/// The schema version both engines are brought to. SQLite's versions 1–6 came before
+/// the PostgreSQL store, whose databases start at 7; every later version is a step in both.
+pub const SCHEMA_VERSION: i64 = 7;
 
 /// Where the book keeps its rows: `--store`.
 #[derive(Debug, Clone, PartialEq)]
@@ -117,6 +117,16 @@ pub trait Store: Send {
     ) -> Result<()>;
     /// Removes every row of a job, in one transaction.
     fn delete_job(&mut self, id: &str) -> Result<()>;
+    /// A worker registered (its secret only as a hash), so that another server taking
+    /// over the store, or this one restarted, still knows it and its leases.
+    fn add_worker(&mut self, w: &StoredWorker) -> Result<()>;
+    /// Workers that signed off or went silent.
+    fn remove_workers(&mut self, ids: &[String]) -> Result<()>;
+    /// Records the worker a tile was handed to, before the worker hears of it. Not
+    /// flushed: a tile whose lease a crash of the store took is handed out again.
+    fn lease_tile(&mut self, job: &str, tile: u32, worker: &str) -> Result<()>;
+    /// Every registered worker.
+    fn load_workers(&mut self) -> Result<Vec<StoredWorker>>;
     /// Every bundle some job still references.
     fn referenced_bundles(&mut self) -> Result<HashSet<String>>;
     /// Every job, oldest first. A row that does not parse is an error naming its job.
@@ -134,6 +144,19 @@ pub struct LoadedJob {
     /// What each assembled image rendered to a target error ended with.
     pub results: Vec<Option<StoredResult>>,
     pub tiles: Vec<TileRecord>,
+    /// Unfinished tiles and the worker each was last handed to.
+    pub holders: Vec<(u32, String)>,
+}
+
+/// A registered worker as the store keeps it (`workers`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredWorker {
+    pub id: String,
+    pub hostname: String,
+    pub threads: i64,
+    /// The SHA-256 of its secret, in hex.
+    pub secret: String,
+    pub registered_unix: i64,
 }
 
 /// What a submission stores; the store gives it its sequence number and id.
@@ -333,6 +356,7 @@ struct TileRow {
     s1: i64,
     done: bool,
     stored_at: Option<i64>,
+    holder: Option<String>,
 }
 
 /// A tile log offset as a column holds it.
@@ -386,6 +410,7 @@ fn loaded_job(row: JobRow, images: Vec<ImageRow>, tiles: Vec<TileRow>) -> Result
         bail!("job `{id}` has no images stored");
     }
     let mut out = Vec::with_capacity(tiles.len());
+    let mut holders = Vec::new();
     for (k, t) in tiles.into_iter().enumerate() {
         let u = |v: i64| u32::try_from(v).ok();
         let [x, y, w, h] = t.rect;
@@ -399,6 +424,9 @@ fn loaded_job(row: JobRow, images: Vec<ImageRow>, tiles: Vec<TileRow>) -> Result
         };
         if index as usize != k || s1 <= s0 {
             bail!("job `{id}`: tile row {k} is inconsistent (index {index}, samples {s0}..{s1})");
+        }
+        if let (false, Some(h)) = (t.done, t.holder) {
+            holders.push((index, h));
         }
         out.push(TileRecord {
             index,
@@ -414,7 +442,7 @@ fn loaded_job(row: JobRow, images: Vec<ImageRow>, tiles: Vec<TileRow>) -> Result
             },
         });
     }
-    Ok(LoadedJob { rec, assembled, stopped, results, tiles: out })
+    Ok(LoadedJob { rec, assembled, stopped, results, tiles: out, holders })
 }
 
 #[cfg(test)]
@@ -515,6 +543,29 @@ pub(crate) mod tests {
         assert_eq!(c.rec.images, [sample_image()]);
         assert_eq!(db.referenced_bundles().unwrap(), HashSet::from(["b".to_string()]));
         assert_eq!(db.integrity_check().unwrap(), "ok");
+        // Workers and leases: the holder of a tile not yet done is loaded, a done one's not.
+        let w = |id: &str| StoredWorker {
+            id: id.into(),
+            hostname: "h".into(),
+            threads: 8,
+            secret: "ab".repeat(32),
+            registered_unix: 3,
+        };
+        db.add_worker(&w("w1")).unwrap();
+        db.add_worker(&w("w2")).unwrap();
+        let d = sample_job(db);
+        let mut two = sample_tile();
+        two.index = 1;
+        db.add_tiles(&d.id, &[two]).unwrap();
+        db.lease_tile(&d.id, 0, "w1").unwrap();
+        db.lease_tile(&d.id, 1, "w1").unwrap();
+        db.lease_tile(&d.id, 1, "w2").unwrap();
+        db.mark_tile_done(&d.id, 0, Stored::Log(0)).unwrap();
+        assert!(db.lease_tile(&d.id, 5, "w1").is_err(), "a lease of no tile");
+        db.remove_workers(&["w1".into()]).unwrap();
+        assert_eq!(db.load_workers().unwrap(), [w("w2")]);
+        let d = db.load_all().unwrap().into_iter().find(|j| j.rec.id == d.id).unwrap();
+        assert_eq!(d.holders, [(1, "w2".to_string())]);
     }
 
     #[test]

@@ -12,7 +12,7 @@
 //! connection that drops is opened again on the next call, which takes the lock again
 //! (and fails if another server took it meanwhile).
 //!
-//! Schema versions are a row of `schema_version`; the first is 6, SQLite's version 6.
+//! Schema versions are a row of `schema_version`; the first is 7, SQLite's version 7.
 
 use anyhow::{anyhow, bail, Context, Result};
 use postgres::{Client, Config, NoTls, Transaction};
@@ -21,8 +21,8 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use super::{
-    image_settings, loaded_job, stored_at, ImageRow, JobRow, LoadedJob, NewJob, Store, StoredResult, TileRow,
-    SCHEMA_VERSION,
+    image_settings, loaded_job, stored_at, ImageRow, JobRow, LoadedJob, NewJob, Store, StoredResult, StoredWorker,
+    TileRow, SCHEMA_VERSION,
 };
 use crate::job::{JobRecord, JobState, Stored, TileRecord};
 
@@ -44,10 +44,13 @@ const SCHEMA: &str = "
     CREATE TABLE tiles (
         job_id TEXT NOT NULL, idx BIGINT NOT NULL, image BIGINT NOT NULL,
         x BIGINT NOT NULL, y BIGINT NOT NULL, w BIGINT NOT NULL, h BIGINT NOT NULL,
-        s0 BIGINT NOT NULL, s1 BIGINT NOT NULL, done BOOLEAN NOT NULL, stored_at BIGINT,
+        s0 BIGINT NOT NULL, s1 BIGINT NOT NULL, done BOOLEAN NOT NULL, stored_at BIGINT, holder TEXT,
         PRIMARY KEY (job_id, idx));
     CREATE TABLE counters (name TEXT PRIMARY KEY, value BIGINT NOT NULL);
-    INSERT INTO counters VALUES ('job_seq', 0);";
+    INSERT INTO counters VALUES ('job_seq', 0);
+    CREATE TABLE workers (
+        id TEXT PRIMARY KEY, hostname TEXT NOT NULL, threads BIGINT NOT NULL, secret TEXT NOT NULL,
+        registered BIGINT NOT NULL);";
 
 pub struct PgStore {
     config: Config,
@@ -208,6 +211,47 @@ impl Store for PgStore {
         Ok(tx.commit()?)
     }
 
+    fn add_worker(&mut self, w: &StoredWorker) -> Result<()> {
+        self.client()?.execute(
+            "INSERT INTO workers (id, hostname, threads, secret, registered) VALUES ($1, $2, $3, $4, $5)",
+            &[&w.id, &w.hostname, &w.threads, &w.secret, &w.registered_unix],
+        )?;
+        Ok(())
+    }
+
+    fn remove_workers(&mut self, ids: &[String]) -> Result<()> {
+        self.client()?.execute("DELETE FROM workers WHERE id = ANY($1)", &[&ids])?;
+        Ok(())
+    }
+
+    /// `synchronous_commit` off for this one transaction.
+    fn lease_tile(&mut self, job: &str, tile: u32, worker: &str) -> Result<()> {
+        let mut tx = self.client()?.transaction()?;
+        tx.batch_execute("SET LOCAL synchronous_commit TO OFF")?;
+        let n = tx.execute(
+            "UPDATE tiles SET holder = $3 WHERE job_id = $1 AND idx = $2 AND NOT done",
+            &[&job, &i64::from(tile), &worker],
+        )?;
+        ensure_one(n, job)?;
+        Ok(tx.commit()?)
+    }
+
+    fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
+        let rows =
+            self.client()?.query("SELECT id, hostname, threads, secret, registered FROM workers ORDER BY id", &[])?;
+        rows.iter()
+            .map(|r| {
+                Ok(StoredWorker {
+                    id: r.try_get(0)?,
+                    hostname: r.try_get(1)?,
+                    threads: r.try_get(2)?,
+                    secret: r.try_get(3)?,
+                    registered_unix: r.try_get(4)?,
+                })
+            })
+            .collect()
+    }
+
     fn referenced_bundles(&mut self) -> Result<HashSet<String>> {
         let rows = self.client()?.query("SELECT DISTINCT bundle FROM jobs", &[])?;
         rows.iter().map(|r| Ok(r.try_get(0)?)).collect()
@@ -241,7 +285,7 @@ impl Store for PgStore {
         }
         let mut tiles: HashMap<String, Vec<TileRow>> = HashMap::new();
         for r in tx.query(
-            "SELECT job_id, idx, image, x, y, w, h, s0, s1, done, stored_at FROM tiles ORDER BY job_id, idx",
+            "SELECT job_id, idx, image, x, y, w, h, s0, s1, done, stored_at, holder FROM tiles ORDER BY job_id, idx",
             &[],
         )? {
             let job: String = r.try_get(0)?;
@@ -253,6 +297,7 @@ impl Store for PgStore {
                 s1: r.try_get(8)?,
                 done: r.try_get(9)?,
                 stored_at: r.try_get(10)?,
+                holder: r.try_get(11)?,
             };
             tiles.entry(job).or_default().push(row);
         }
@@ -375,7 +420,7 @@ fn migrate(client: &mut Client) -> Result<()> {
         bail!("the database is of schema version {version}, newer than this server's {SCHEMA_VERSION}: run a newer tessera-server");
     }
     if version < SCHEMA_VERSION {
-        bail!("the database is of schema version {version}, which no PostgreSQL store ever had (the first is 6)");
+        bail!("the database is of schema version {version}, which no PostgreSQL store ever had (the first is 7)");
     }
     Ok(tx.commit()?)
 }

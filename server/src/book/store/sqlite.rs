@@ -20,6 +20,9 @@
 //!   `images.stopped` (the time ran out: its queued tiles are not handed out again) and
 //!   `images.result` (the final estimate and samples per pixel, JSON `StoredResult`).
 //!   The tiles of their later rounds are rows like the first round's.
+//! - 7: `workers` (registered workers, their secrets as SHA-256) and `tiles.holder`
+//!   (the worker an unfinished tile was last handed to), so that a restarted server, or
+//!   another one taking the store over, still knows the workers and who holds what.
 
 use anyhow::{bail, Context, Result};
 use rusqlite::{params, Connection, Transaction};
@@ -27,8 +30,8 @@ use std::collections::HashSet;
 use std::path::Path;
 
 use super::{
-    image_settings, loaded_job, ImageRow, JobRow, LoadedJob, NewJob, Store, StoredImage, StoredResult, TileRow,
-    SCHEMA_VERSION,
+    image_settings, loaded_job, ImageRow, JobRow, LoadedJob, NewJob, Store, StoredImage, StoredResult, StoredWorker,
+    TileRow, SCHEMA_VERSION,
 };
 use crate::job::{JobRecord, JobState, Stored, TileRecord};
 
@@ -47,10 +50,13 @@ const SCHEMA: &str = "
     CREATE TABLE tiles (
         job_id TEXT NOT NULL, idx INTEGER NOT NULL, image INTEGER NOT NULL,
         x INTEGER NOT NULL, y INTEGER NOT NULL, w INTEGER NOT NULL, h INTEGER NOT NULL,
-        s0 INTEGER NOT NULL, s1 INTEGER NOT NULL, done INTEGER NOT NULL, stored_at INTEGER,
+        s0 INTEGER NOT NULL, s1 INTEGER NOT NULL, done INTEGER NOT NULL, stored_at INTEGER, holder TEXT,
         PRIMARY KEY (job_id, idx));
     CREATE TABLE counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
-    INSERT INTO counters VALUES ('job_seq', 0);";
+    INSERT INTO counters VALUES ('job_seq', 0);
+    CREATE TABLE workers (
+        id TEXT PRIMARY KEY, hostname TEXT NOT NULL, threads INTEGER NOT NULL, secret TEXT NOT NULL,
+        registered INTEGER NOT NULL);";
 
 pub struct SqliteStore {
     conn: Connection,
@@ -173,6 +179,47 @@ impl Store for SqliteStore {
         Ok(())
     }
 
+    fn add_worker(&mut self, w: &StoredWorker) -> Result<()> {
+        self.conn.execute(
+            "INSERT INTO workers (id, hostname, threads, secret, registered) VALUES (?1, ?2, ?3, ?4, ?5)",
+            params![w.id, w.hostname, w.threads, w.secret, w.registered_unix],
+        )?;
+        Ok(())
+    }
+
+    fn remove_workers(&mut self, ids: &[String]) -> Result<()> {
+        let tx = self.conn.transaction()?;
+        for id in ids {
+            tx.execute("DELETE FROM workers WHERE id = ?1", [id])?;
+        }
+        Ok(tx.commit()?)
+    }
+
+    /// `synchronous=NORMAL` for this one commit.
+    fn lease_tile(&mut self, job: &str, tile: u32, worker: &str) -> Result<()> {
+        self.conn.pragma_update(None, "synchronous", "NORMAL")?;
+        let n = self
+            .conn
+            .prepare_cached("UPDATE tiles SET holder = ?3 WHERE job_id = ?1 AND idx = ?2 AND done = 0")
+            .and_then(|mut st| st.execute(params![job, tile, worker]));
+        self.conn.pragma_update(None, "synchronous", "FULL")?;
+        ensure_one(n?, job)
+    }
+
+    fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
+        let mut st = self.conn.prepare("SELECT id, hostname, threads, secret, registered FROM workers ORDER BY id")?;
+        let rows = st.query_map([], |r| {
+            Ok(StoredWorker {
+                id: r.get(0)?,
+                hostname: r.get(1)?,
+                threads: r.get(2)?,
+                secret: r.get(3)?,
+                registered_unix: r.get(4)?,
+            })
+        })?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+
     fn referenced_bundles(&mut self) -> Result<HashSet<String>> {
         let mut st = self.conn.prepare("SELECT DISTINCT bundle FROM jobs")?;
         let rows = st.query_map([], |r| r.get::<_, String>(0))?;
@@ -204,7 +251,7 @@ impl Store for SqliteStore {
             .conn
             .prepare("SELECT idx, settings, assembled, stopped, result FROM images WHERE job_id = ?1 ORDER BY idx")?;
         let mut tiles = self.conn.prepare(
-            "SELECT idx, image, x, y, w, h, s0, s1, done, stored_at FROM tiles WHERE job_id = ?1 ORDER BY idx",
+            "SELECT idx, image, x, y, w, h, s0, s1, done, stored_at, holder FROM tiles WHERE job_id = ?1 ORDER BY idx",
         )?;
         let mut out = Vec::with_capacity(rows.len());
         for row in rows {
@@ -231,6 +278,7 @@ impl Store for SqliteStore {
                         s1: r.get(7)?,
                         done: r.get::<_, i64>(8)? != 0,
                         stored_at: r.get(9)?,
+                        holder: r.get(10)?,
                     })
                 })?
                 .collect::<Result<Vec<_>, _>>()
@@ -344,6 +392,18 @@ fn migrate(conn: &mut Connection) -> Result<()> {
              ALTER TABLE images ADD COLUMN result TEXT;",
         )?;
         tx.pragma_update(None, "user_version", 6)?;
+        tx.commit()?;
+        version = 6;
+    }
+    if version == 6 {
+        let tx = conn.transaction()?;
+        tx.execute_batch(
+            "CREATE TABLE workers (
+                id TEXT PRIMARY KEY, hostname TEXT NOT NULL, threads INTEGER NOT NULL, secret TEXT NOT NULL,
+                registered INTEGER NOT NULL);
+             ALTER TABLE tiles ADD COLUMN holder TEXT;",
+        )?;
+        tx.pragma_update(None, "user_version", 7)?;
         tx.commit()?;
     }
     Ok(())
