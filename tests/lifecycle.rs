@@ -287,7 +287,8 @@ fn delete_cancels_then_removes_and_the_list_pages() {
 fn a_second_server_on_the_same_data_refuses_to_start() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
-    let _first = Server::start(&data, 0, &[]);
+    // The embedded store's folder lock (servers of a PostgreSQL store share folders).
+    let _first = Server::start(&data, 0, &["--store", "sqlite:"]);
     let out = std::process::Command::new(bin("tessera-server"))
         .args(["--listen", "127.0.0.1:0", "--workers", "0", "--data"])
         .arg(&data)

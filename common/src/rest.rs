@@ -231,6 +231,10 @@ pub struct Health {
     pub auth: bool,
     /// The server is reachable beyond loopback without tokens (`--insecure`).
     pub insecure: bool,
+    /// The server is a standby (another owns the store): it serves nothing yet, and
+    /// answers 503 (200 with `?live`).
+    #[serde(default)]
+    pub standby: bool,
 }
 
 /// Every error answer: `{"error": {"code", "message", "details"}}`.

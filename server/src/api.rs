@@ -171,9 +171,10 @@ impl From<BookError> for ApiError {
 /// What a client needs to know before it calls anything else: whether job routes need a
 /// token, and whether the server is exposed without tokens (`--insecure`).
 #[utoipa::path(get, path = "/api/v1/health", tag = "operations",
-    responses((status = 200, description = "The server is up; whether job routes need a token", body = Health)))]
+    responses((status = 200, description = "The server is up; whether job routes need a token", body = Health),
+        (status = 503, description = "A standby: another server owns the store (200 with `?live`)", body = Health)))]
 async fn health(State(st): State<Arc<AppState>>) -> Json<Health> {
-    Json(Health { ok: true, auth: st.tokens.clients_need_token(), insecure: st.insecure })
+    Json(Health { ok: true, auth: st.tokens.clients_need_token(), insecure: st.insecure, standby: false })
 }
 
 #[utoipa::path(get, path = "/api/v1/openapi.json", tag = "operations",

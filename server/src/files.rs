@@ -26,8 +26,30 @@ const TEMP_PREFIX: &str = ".tmp-";
 pub struct DataDir {
     root: PathBuf,
     /// Held (locked) for the server's lifetime; the OS releases it when the process dies.
-    _lock: File,
+    /// None when the store keeps servers apart.
+    _lock: Option<File>,
     logs: TileLogs,
+}
+
+/// Takes `ROOT/lock`, or fails naming the folder when another server holds it.
+fn lock_folder_of(root: &Path) -> Result<File> {
+    let lock_path = root.join("lock");
+    let lock = File::options()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&lock_path)
+        .with_context(|| format!("cannot open {}", lock_path.display()))?;
+    match lock.try_lock() {
+        Ok(()) => Ok(lock),
+        Err(std::fs::TryLockError::WouldBlock) => bail!(
+            "another tessera-server is using the data folder {} (it holds {}); stop it, or give this one \
+             its own --data",
+            root.display(),
+            lock_path.display()
+        ),
+        Err(std::fs::TryLockError::Error(e)) => Err(e).with_context(|| format!("cannot lock {}", lock_path.display())),
+    }
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
@@ -48,29 +70,18 @@ impl DataDir {
     /// Creates the layout, locks the folder (a second server on it fails here, naming the
     /// folder), and removes temporaries that a crash left behind.
     pub fn open(root: &Path) -> Result<DataDir> {
+        Self::open_with(root, true)
+    }
+
+    /// `open`, with the folder lock or without it: servers that share one folder through
+    /// a PostgreSQL store are kept to one owner at a time by the store's lock instead
+    /// (only the owner opens the folder, so its clean-up removes no one else's files).
+    pub fn open_with(root: &Path, lock_folder: bool) -> Result<DataDir> {
         for sub in ["blobs", "jobs", "tmp"] {
             std::fs::create_dir_all(root.join(sub))
                 .with_context(|| format!("cannot create {}", root.join(sub).display()))?;
         }
-        let lock_path = root.join("lock");
-        let lock = File::options()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&lock_path)
-            .with_context(|| format!("cannot open {}", lock_path.display()))?;
-        match lock.try_lock() {
-            Ok(()) => {}
-            Err(std::fs::TryLockError::WouldBlock) => bail!(
-                "another tessera-server is using the data folder {} (it holds {}); stop it, or give this one \
-                 its own --data",
-                root.display(),
-                lock_path.display()
-            ),
-            Err(std::fs::TryLockError::Error(e)) => {
-                return Err(e).with_context(|| format!("cannot lock {}", lock_path.display()))
-            }
-        }
+        let lock = if lock_folder { Some(lock_folder_of(root)?) } else { None };
         let dir = DataDir { root: root.to_path_buf(), _lock: lock, logs: TileLogs::default() };
         let removed = dir.remove_temporaries()?;
         if removed > 0 {

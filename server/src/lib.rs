@@ -6,7 +6,8 @@
 //! tile and worker state, over SQLite or PostgreSQL), `job` (the domain types), `files` (the data
 //! folder), `upload` (multipart and archives → checked files), `tiles` (tile planning
 //! and the job caps), `assemble` (tiles → images), `preview` (bounded previews of
-//! unfinished images), `pool` (local worker processes), `error` (the JSON error type).
+//! unfinished images), `pool` (local worker processes), `standby` (a server waiting for
+//! the store another one owns), `error` (the JSON error type).
 
 pub mod api;
 pub mod assemble;
@@ -20,6 +21,7 @@ pub mod metrics;
 pub mod openapi;
 pub mod pool;
 pub mod preview;
+pub mod standby;
 pub mod tile_log;
 pub mod tiles;
 pub mod upload;
@@ -221,9 +223,14 @@ impl ConfiguredTokens {
     }
 }
 
-/// Opens the data folder (locking it) and the job book on it. `pool_token` is the worker
-/// token the local pool's workers register with.
-pub fn open_state(config: &Config, pool_token: Option<&str>) -> Result<(Arc<AppState>, PendingAssembly)> {
+/// Opens the store (unless `owned` is one already opened, its lock held), the data
+/// folder (locking it, with the embedded store) and the job book on them. `pool_token`
+/// is the worker token the local pool's workers register with.
+pub fn open_state(
+    config: &Config,
+    pool_token: Option<&str>,
+    owned: Option<Box<dyn book::Store>>,
+) -> Result<(Arc<AppState>, PendingAssembly)> {
     let t = ConfiguredTokens::of(config)?;
     let exposed = !config.listen.ip().is_loopback();
     auth::check_exposure(
@@ -234,8 +241,18 @@ pub fn open_state(config: &Config, pool_token: Option<&str>) -> Result<(Arc<AppS
     )?;
     let tokens = auth::Tokens::new(&t.clients, &t.admins, &t.workers, pool_token);
     let insecure = exposed && (!tokens.clients_need_token() || t.workers.is_empty());
-    let files = Arc::new(DataDir::open(&config.data)?);
-    let store = book::open_store(&config.store, &files.database_path())?;
+    let embedded = matches!(config.store, book::StoreSpec::Sqlite(_));
+    // PostgreSQL's lock first: only the store's owner opens (and cleans) the folder.
+    let owned = match owned {
+        Some(s) => Some(s),
+        None if !embedded => Some(book::open_store(&config.store, &config.data.join("tessera.sqlite"))?),
+        None => None,
+    };
+    let files = Arc::new(DataDir::open_with(&config.data, embedded)?);
+    let store = match owned {
+        Some(s) => s,
+        None => book::open_store(&config.store, &files.database_path())?,
+    };
     let (book, pending) = JobBook::open(
         files,
         store,
@@ -283,17 +300,29 @@ pub async fn run(config: Config) -> Result<()> {
     // The local pool's workers register with a token of their own, made here, so that
     // the operator's worker token need not be handed to child processes.
     let pool_token = auth::new_secret()?;
-    // Opening the store blocks (and PostgreSQL's blocking client must not run on an
-    // async thread), as every store call does: each runs on a blocking thread.
-    let (st, pending) = {
-        let (config, token) = (config.clone(), pool_token.clone());
-        tokio::task::spawn_blocking(move || open_state(&config, Some(&token))).await??
-    };
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
         .with_context(|| format!("cannot listen on {}", config.listen))?;
     let addr = listener.local_addr()?;
-    println!("tessera-server listening on http://{addr} (data in {})", config.data.display());
+    println!("tessera-server listening on http://{addr} (data in {}, {})", config.data.display(), config.store);
+    let limits = listen::ConnLimits {
+        max_connections: config.max_connections.max(1),
+        header_timeout: secs(config.header_timeout_secs),
+    };
+    // With PostgreSQL, another server may own the store: wait as its standby.
+    let owned = match &config.store {
+        book::StoreSpec::Postgres(_) => match standby::wait_for_store(&config.store, &listener, limits).await? {
+            Some(store) => Some(store),
+            None => return Ok(()),
+        },
+        book::StoreSpec::Sqlite(_) => None,
+    };
+    // Opening the store blocks (and PostgreSQL's blocking client must not run on an
+    // async thread), as every store call does: each runs on a blocking thread.
+    let (st, pending) = {
+        let (config, token) = (config.clone(), pool_token.clone());
+        tokio::task::spawn_blocking(move || open_state(&config, Some(&token), owned)).await??
+    };
     // Images whose tiles all arrived before a restart.
     for (job, image) in pending {
         st.spawn_assembly(job, image);
@@ -367,13 +396,10 @@ pub async fn run(config: Config) -> Result<()> {
         api::router(st.clone())
             .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(secs(config.body_timeout_secs))),
     );
-    let limits = listen::ConnLimits {
-        max_connections: config.max_connections.max(1),
-        header_timeout: secs(config.header_timeout_secs),
-    };
     // SIGTERM: no new connections, requests in flight finish (their writes included),
     // then the assemblies still running finish writing their outputs.
-    listen::serve(listener, app, limits, shutdown_signal()).await;
+    listen::serve(&listener, app, limits, shutdown_signal()).await;
+    drop(listener);
     let running = std::mem::take(&mut *st.assemblies.lock().unwrap_or_else(|e| e.into_inner()));
     running.join_all().await;
     tracing::info!("stopped");
@@ -394,7 +420,7 @@ fn secs(s: f64) -> Duration {
 }
 
 /// Ctrl-C or SIGTERM (what `docker stop` and process managers send).
-async fn shutdown_signal() {
+pub(crate) async fn shutdown_signal() {
     let ctrl_c = async {
         let _ = tokio::signal::ctrl_c().await;
     };

@@ -24,8 +24,9 @@ pub struct ConnLimits {
 }
 
 /// Serves `app` on `listener` until `shutdown` resolves; then stops accepting, lets the
-/// requests in flight finish and returns.
-pub async fn serve(listener: TcpListener, app: Router, limits: ConnLimits, shutdown: impl Future<Output = ()>) {
+/// requests in flight finish and returns (the listener stays open: a standby serves its
+/// refusals on it, then the server its routes).
+pub async fn serve(listener: &TcpListener, app: Router, limits: ConnLimits, shutdown: impl Future<Output = ()>) {
     let slots = Arc::new(Semaphore::new(limits.max_connections));
     let graceful = hyper_util::server::graceful::GracefulShutdown::new();
     let mut shutdown = std::pin::pin!(shutdown);
@@ -70,6 +71,5 @@ pub async fn serve(listener: TcpListener, app: Router, limits: ConnLimits, shutd
             drop(slot);
         });
     }
-    drop(listener);
     graceful.shutdown().await;
 }

@@ -69,9 +69,13 @@ impl TestStore {
         if std::env::var("TESSERA_TEST_STORE").as_deref() != Ok("postgres") {
             return TestStore::Sqlite(data.join("tessera.sqlite"));
         }
-        let base = std::env::var("TESSERA_TEST_POSTGRES").expect(
-            "TESSERA_TEST_STORE=postgres needs TESSERA_TEST_POSTGRES (scripts/throwaway-postgres.sh starts one)",
-        );
+        Self::postgres_for(data)
+    }
+
+    /// A PostgreSQL database of the data folder's own, whatever `TESSERA_TEST_STORE` says.
+    pub fn postgres_for(data: &Path) -> TestStore {
+        let base = std::env::var("TESSERA_TEST_POSTGRES")
+            .expect("a PostgreSQL store needs TESSERA_TEST_POSTGRES (scripts/throwaway-postgres.sh starts one)");
         let base = base.trim_end_matches('/');
         use std::hash::{Hash, Hasher};
         let mut h = std::collections::hash_map::DefaultHasher::new();
@@ -162,11 +166,13 @@ impl Server {
 
     /// Starts `tessera-server` on `listen`; returns once it is accepting connections.
     pub fn start_at(data: &Path, listen: &str, workers: usize, extra: &[&str]) -> Server {
-        let store = TestStore::for_data(data);
+        // The store of `TESSERA_TEST_STORE`, unless the test names one.
+        let store = TestStore::for_data(data).arg();
+        let store: &[&str] = if extra.contains(&"--store") { &[] } else { &["--store", &store] };
         let mut child = Command::new(bin("tessera-server"))
             .args(["--listen", listen, "--data"])
             .arg(data)
-            .args(["--store", &store.arg()])
+            .args(store)
             .args(["--workers", &workers.to_string(), "--threads", "1"])
             .args(extra)
             .env("TESSERA_WORKER_BIN", bin("tessera-worker"))

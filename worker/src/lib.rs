@@ -7,7 +7,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
 use std::collections::HashSet;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
 use std::sync::Arc;
 use std::time::Duration;
@@ -20,7 +20,9 @@ use tessera_common::{load_scene, World};
 #[derive(Parser, Debug, Clone)]
 #[command(name = "tessera-worker", version, about = "Renders tiles for a Tessera server")]
 pub struct Config {
-    /// The server's base URL, e.g. http://127.0.0.1:8080.
+    /// The server's base URL, e.g. http://127.0.0.1:8080; several, comma-separated, for
+    /// servers that share one store: a call that cannot reach one (or finds a standby)
+    /// goes to the next.
     #[arg(long, env = "TESSERA_SERVER")]
     pub server: String,
     /// The token the server's --worker-token names (needed to register when it has one).
@@ -67,7 +69,10 @@ const STOP_POLL: Duration = Duration::from_millis(100);
 #[derive(Clone)]
 struct Client {
     agent: ureq::Agent,
-    base: String,
+    /// The servers, in the order given; `current` is the one calls go to, shared by every
+    /// clone (the comms thread and registration move on together).
+    bases: Arc<[String]>,
+    current: Arc<AtomicUsize>,
     /// Sent as `Authorization: Bearer …`: the worker token to register, then the
     /// worker's own secret.
     bearer: Option<String>,
@@ -174,8 +179,21 @@ fn json<T: serde::de::DeserializeOwned>(r: HttpResult) -> Result<T, CallError> {
 }
 
 impl Client {
+    fn base(&self) -> &str {
+        &self.bases[self.current.load(Ordering::Relaxed) % self.bases.len()]
+    }
+
+    /// The call failed to reach the server or found it unable to serve: the next calls
+    /// go to the next server of the list (with one server, to the same).
+    fn fail_over(&self) {
+        if self.bases.len() > 1 {
+            let next = (self.current.fetch_add(1, Ordering::Relaxed) + 1) % self.bases.len();
+            tracing::info!(server = %self.bases[next], "trying the next server");
+        }
+    }
+
     fn url(&self, path: &str) -> String {
-        format!("{}{API_PREFIX}{path}", self.base)
+        format!("{}{API_PREFIX}{path}", self.base())
     }
 
     fn authed<B>(&self, r: ureq::RequestBuilder<B>) -> ureq::RequestBuilder<B> {
@@ -229,7 +247,9 @@ struct Worker {
 }
 
 pub fn run(config: Config) -> Result<()> {
-    let base = check_server_url(&config.server)?;
+    let bases = config.server.split(',').map(str::trim).filter(|s| !s.is_empty()).map(check_server_url);
+    let bases: Vec<String> = bases.collect::<Result<_>>()?;
+    anyhow::ensure!(!bases.is_empty(), "--server names no server");
     let threads = config.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let cache_dir = config.cache.clone().unwrap_or_else(|| std::env::temp_dir().join("tessera-worker-cache"));
@@ -246,7 +266,7 @@ pub fn run(config: Config) -> Result<()> {
     let parent: Option<u32> = None;
     let mut w = Worker {
         parent,
-        client: Client { agent, base, bearer: None },
+        client: Client { agent, bases: bases.into(), current: Arc::new(AtomicUsize::new(0)), bearer: None },
         worker_token: config.worker_token.clone().filter(|t| !t.is_empty()),
         cache_dir,
         worlds: Vec::new(),
@@ -265,7 +285,7 @@ pub fn run(config: Config) -> Result<()> {
             // A wrong or missing worker token will not right itself: say so and stop.
             Err(CallError::Unregistered) => bail!(
                 "{} refused the registration (401): {}",
-                w.client.base,
+                w.client.base(),
                 if w.worker_token.is_some() {
                     "the worker token is not one the server accepts"
                 } else {
@@ -274,7 +294,8 @@ pub fn run(config: Config) -> Result<()> {
             ),
             Err(e) => {
                 if let CallError::Other(e) = &e {
-                    tracing::warn!("cannot register with {}: {e:#}", w.client.base);
+                    tracing::warn!("cannot register with {}: {e:#}", w.client.base());
+                    w.client.fail_over();
                 }
                 std::thread::sleep(backoff.next_wait());
                 continue;
@@ -457,6 +478,7 @@ impl Comms {
             match call() {
                 Err(CallError::Other(e)) => {
                     exit_if_orphaned(self.parent);
+                    self.client.fail_over();
                     failures += 1;
                     if failures == 1 || failures.is_power_of_two() {
                         tracing::warn!(worker = %self.worker, "{what}: {e:#}; retrying ({failures} tries so far)");

@@ -5,9 +5,10 @@
 //! else can change a state (the scheduler and the database are private to this module).
 //!
 //! Files are written before the lock is taken (a tile's pixels, a bundle, the outputs)
-//! and durably, so the commit that acknowledges them comes after they are on disk. What
-//! is not persisted: leases and worker registrations. A restarted server hands every
-//! leased tile out again and workers register again.
+//! and durably, so the commit that acknowledges them comes after they are on disk.
+//! Workers and the holder of each leased tile are stored (a restarted server, or one
+//! taking the store over, knows them and takes what they finished); a lease's expiry
+//! and heartbeats are not (a loaded lease starts afresh).
 
 mod scheduler;
 mod store;
@@ -29,7 +30,7 @@ use scheduler::{Completion, FailureOutcome, Job, NextRound, Scheduler, TileState
 use store::{LoadedJob, NewJob, StoredResult, StoredWorker};
 
 pub use scheduler::{Counts, MAX_ATTEMPTS, MAX_DISTINCT_FAILURES, MAX_WORKER_FAILURES};
-pub use store::{open as open_store, Store, StoreSpec, SCHEMA_VERSION};
+pub use store::{open as open_store, Store, StoreHeld, StoreSpec, SCHEMA_VERSION};
 
 /// Why the book refused a call: the caller's mistake or a transition the state machine
 /// does not allow. Each maps to one HTTP status.

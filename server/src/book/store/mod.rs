@@ -79,6 +79,11 @@ fn redact_password(url: &str) -> String {
     }
 }
 
+/// Another server owns the store (holds its lock): this one may wait as a standby.
+#[derive(Debug, thiserror::Error)]
+#[error("another tessera-server is using {0} (it holds the store's lock)")]
+pub struct StoreHeld(pub String);
+
 /// Opens the store `spec` names (the SQLite file under `data_dir` by default) at
 /// `SCHEMA_VERSION`.
 pub fn open(spec: &StoreSpec, default_sqlite: &Path) -> Result<Box<dyn Store>> {

@@ -3,26 +3,31 @@
 //! client (the book commits under its own lock on blocking threads, as with SQLite, so
 //! an async driver would only be wrapped back into blocking calls).
 //!
-//! Commits are durable when they return (`synchronous_commit` on), except a finished
-//! tile's row, which turns it off for its own transaction: the tile log record is the
-//! durable copy, as with SQLite's `synchronous=NORMAL` for that commit.
+//! Commits are durable when they return, except a lease's and a finished tile's rows:
+//! the session runs with `synchronous_commit` off, and every other write is a
+//! transaction that turns it on for itself (`durable`). A finished tile's durable copy is
+//! its tile log record, as with SQLite's `synchronous=NORMAL` for that commit; a lease a
+//! crash of the database took is handed out again. Those two are one prepared statement
+//! each (one round trip), the farm's hot path.
 //!
-//! One server per store: the server holds a session advisory lock for as long as its
-//! connection lives, and a second server on the same database refuses to start. A
-//! connection that drops is opened again on the next call, which takes the lock again
-//! (and fails if another server took it meanwhile).
+//! One owner per store: the owning server holds a session advisory lock for as long as
+//! its connection lives; other servers on the same database wait as standbys
+//! (`StoreHeld`) and the first to get the lock once the owner's connection goes takes
+//! over. A connection that drops is opened again on the next call, which takes the lock
+//! again; if another server took it meanwhile, this one exits (it is fenced off: every
+//! lease and result is committed on the lock-holding connection before it counts).
 //!
 //! Schema versions are a row of `schema_version`; the first is 7, SQLite's version 7.
 
 use anyhow::{anyhow, bail, Context, Result};
-use postgres::{Client, Config, NoTls, Transaction};
+use postgres::{Client, Config, NoTls, Statement, Transaction};
 use std::collections::{HashMap, HashSet};
 use std::str::FromStr;
 use std::time::Duration;
 
 use super::{
-    image_settings, loaded_job, stored_at, ImageRow, JobRow, LoadedJob, NewJob, Store, StoredResult, StoredWorker,
-    TileRow, SCHEMA_VERSION,
+    image_settings, loaded_job, stored_at, ImageRow, JobRow, LoadedJob, NewJob, Store, StoreHeld, StoredResult,
+    StoredWorker, TileRow, SCHEMA_VERSION,
 };
 use crate::job::{JobRecord, JobState, Stored, TileRecord};
 
@@ -58,6 +63,22 @@ pub struct PgStore {
     name: String,
     /// Always `Some` but while being dropped.
     client: Option<Client>,
+    /// The hot path's statements, prepared on the current connection.
+    hot: Hot,
+}
+
+struct Hot {
+    lease: Statement,
+    done: Statement,
+}
+
+impl Hot {
+    fn prepare(c: &mut Client) -> Result<Hot> {
+        Ok(Hot {
+            lease: c.prepare("UPDATE tiles SET holder = $3 WHERE job_id = $1 AND idx = $2 AND NOT done")?,
+            done: c.prepare("UPDATE tiles SET done = TRUE, stored_at = $3 WHERE job_id = $1 AND idx = $2")?,
+        })
+    }
 }
 
 impl PgStore {
@@ -71,16 +92,39 @@ impl PgStore {
         }
         let mut client = connect(&config, &name)?;
         migrate(&mut client).with_context(|| format!("cannot bring {name} to schema version {SCHEMA_VERSION}"))?;
-        Ok(PgStore { config, name, client: Some(client) })
+        let hot = Hot::prepare(&mut client)?;
+        Ok(PgStore { config, name, client: Some(client), hot })
     }
 
     /// The connection, opened again (and the lock taken again) if it dropped.
     fn client(&mut self) -> Result<&mut Client> {
         if self.client.as_ref().is_none_or(Client::is_closed) {
             tracing::warn!(store = %self.name, "the connection to the store dropped; connecting again");
-            self.client = Some(connect(&self.config, &self.name)?);
+            match connect(&self.config, &self.name) {
+                Ok(mut c) => {
+                    self.hot = Hot::prepare(&mut c)?;
+                    self.client = Some(c);
+                }
+                // The lock went with the connection and another server has it now: this
+                // one's picture of the book is no longer the truth, and any write it made
+                // (a tile log record, a lease) could contradict the new owner's. Stop at
+                // once; a supervisor starts it again, as a standby.
+                Err(e) if e.is::<StoreHeld>() => {
+                    tracing::error!(store = %self.name, "another server took the store over; exiting");
+                    eprintln!("error: {e:#}; this server lost the store to another one and exits");
+                    std::process::exit(75);
+                }
+                Err(e) => return Err(e),
+            }
         }
         Ok(self.client.as_mut().expect("connected above"))
+    }
+
+    /// A transaction whose commit is flushed before it returns.
+    fn durable(&mut self) -> Result<Transaction<'_>> {
+        let mut tx = self.client()?.transaction()?;
+        tx.batch_execute("SET LOCAL synchronous_commit TO ON")?;
+        Ok(tx)
     }
 }
 
@@ -100,14 +144,15 @@ fn connect(config: &Config, name: &str) -> Result<Client> {
     let mut client = config.connect(NoTls).with_context(|| format!("cannot connect to {name}"))?;
     let locked: bool = client.query_one("SELECT pg_try_advisory_lock($1)", &[&SERVER_LOCK])?.get(0);
     if !locked {
-        bail!("another tessera-server is using {name} (it holds the store's lock); one server per store");
+        return Err(StoreHeld(name.to_string()).into());
     }
+    client.batch_execute("SET synchronous_commit TO OFF")?;
     Ok(client)
 }
 
 impl Store for PgStore {
     fn insert_job(&mut self, new: &NewJob, make_id: fn(i64) -> String) -> Result<JobRecord> {
-        let mut tx = self.client()?.transaction()?;
+        let mut tx = self.durable()?;
         let seq: i64 =
             tx.query_one("UPDATE counters SET value = value + 1 WHERE name = 'job_seq' RETURNING value", &[])?.get(0);
         let rec = new.record(seq, make_id);
@@ -144,37 +189,39 @@ impl Store for PgStore {
     }
 
     fn add_tiles(&mut self, job: &str, tiles: &[TileRecord]) -> Result<()> {
-        let mut tx = self.client()?.transaction()?;
+        let mut tx = self.durable()?;
         insert_tiles(&mut tx, job, tiles)?;
         Ok(tx.commit()?)
     }
 
     fn stop_image(&mut self, job: &str, image: u32) -> Result<()> {
-        let n = self
-            .client()?
-            .execute("UPDATE images SET stopped = TRUE WHERE job_id = $1 AND idx = $2", &[&job, &i64::from(image)])?;
-        ensure_one(n, job)
-    }
-
-    fn set_state(&mut self, id: &str, state: JobState, error: Option<&str>, finished: Option<i64>) -> Result<()> {
-        let n = self.client()?.execute(
-            "UPDATE jobs SET state = $2, error = $3, finished = $4 WHERE id = $1",
-            &[&id, &state.as_str(), &error, &finished],
-        )?;
-        ensure_one(n, id)
-    }
-
-    /// `synchronous_commit` off for this one transaction.
-    fn mark_tile_done(&mut self, job: &str, tile: u32, stored: Stored) -> Result<()> {
-        let mut tx = self.client()?.transaction()?;
-        tx.batch_execute("SET LOCAL synchronous_commit TO OFF")?;
-        let n = set_tile_done(&mut tx, job, tile, stored)?;
+        let mut tx = self.durable()?;
+        let n =
+            tx.execute("UPDATE images SET stopped = TRUE WHERE job_id = $1 AND idx = $2", &[&job, &i64::from(image)])?;
         ensure_one(n, job)?;
         Ok(tx.commit()?)
     }
 
+    fn set_state(&mut self, id: &str, state: JobState, error: Option<&str>, finished: Option<i64>) -> Result<()> {
+        let mut tx = self.durable()?;
+        let n = tx.execute(
+            "UPDATE jobs SET state = $2, error = $3, finished = $4 WHERE id = $1",
+            &[&id, &state.as_str(), &error, &finished],
+        )?;
+        ensure_one(n, id)?;
+        Ok(tx.commit()?)
+    }
+
+    /// One statement, not flushed (the session's `synchronous_commit` is off).
+    fn mark_tile_done(&mut self, job: &str, tile: u32, stored: Stored) -> Result<()> {
+        let at = stored_at(stored)?;
+        self.client()?;
+        let (c, hot) = (self.client.as_mut().expect("connected"), &self.hot);
+        ensure_one(c.execute(&hot.done, &[&job, &i64::from(tile), &at])?, job)
+    }
+
     fn mark_tiles_recovered(&mut self, job: &str, tiles: &[(u32, Stored)]) -> Result<()> {
-        let mut tx = self.client()?.transaction()?;
+        let mut tx = self.durable()?;
         for &(tile, stored) in tiles {
             ensure_one(set_tile_done(&mut tx, job, tile, stored)?, job)?;
         }
@@ -189,7 +236,7 @@ impl Store for PgStore {
         result: Option<&StoredResult>,
     ) -> Result<()> {
         let result = result.map(serde_json::to_string).transpose()?;
-        let mut tx = self.client()?.transaction()?;
+        let mut tx = self.durable()?;
         let n = tx.execute(
             "UPDATE images SET assembled = TRUE, result = $3 WHERE job_id = $1 AND idx = $2",
             &[&job, &i64::from(image), &result],
@@ -202,7 +249,7 @@ impl Store for PgStore {
     }
 
     fn delete_job(&mut self, id: &str) -> Result<()> {
-        let mut tx = self.client()?.transaction()?;
+        let mut tx = self.durable()?;
         for table in ["tiles", "job_files", "images"] {
             tx.execute(&format!("DELETE FROM {table} WHERE job_id = $1"), &[&id])?;
         }
@@ -212,11 +259,12 @@ impl Store for PgStore {
     }
 
     fn add_worker(&mut self, w: &StoredWorker) -> Result<()> {
-        self.client()?.execute(
+        let mut tx = self.durable()?;
+        tx.execute(
             "INSERT INTO workers (id, hostname, threads, secret, registered) VALUES ($1, $2, $3, $4, $5)",
             &[&w.id, &w.hostname, &w.threads, &w.secret, &w.registered_unix],
         )?;
-        Ok(())
+        Ok(tx.commit()?)
     }
 
     fn remove_workers(&mut self, ids: &[String]) -> Result<()> {
@@ -224,16 +272,11 @@ impl Store for PgStore {
         Ok(())
     }
 
-    /// `synchronous_commit` off for this one transaction.
+    /// One statement, not flushed (the session's `synchronous_commit` is off).
     fn lease_tile(&mut self, job: &str, tile: u32, worker: &str) -> Result<()> {
-        let mut tx = self.client()?.transaction()?;
-        tx.batch_execute("SET LOCAL synchronous_commit TO OFF")?;
-        let n = tx.execute(
-            "UPDATE tiles SET holder = $3 WHERE job_id = $1 AND idx = $2 AND NOT done",
-            &[&job, &i64::from(tile), &worker],
-        )?;
-        ensure_one(n, job)?;
-        Ok(tx.commit()?)
+        self.client()?;
+        let (c, hot) = (self.client.as_mut().expect("connected"), &self.hot);
+        ensure_one(c.execute(&hot.lease, &[&job, &i64::from(tile), &worker])?, job)
     }
 
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
