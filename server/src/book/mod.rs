@@ -11,6 +11,7 @@
 //! and heartbeats are not (a loaded lease starts afresh).
 
 mod scheduler;
+pub mod sim;
 mod store;
 
 use anyhow::{Context, Result};

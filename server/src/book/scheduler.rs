@@ -253,11 +253,25 @@ pub struct Scheduler {
     workers: HashMap<String, Worker>,
     lease: Duration,
     next_worker: u64,
+    /// Tiles one worker may hold at once (`MAX_LEASES_PER_WORKER`; the simulation's
+    /// batched leases raise it).
+    max_leases: usize,
 }
 
 impl Scheduler {
     pub fn new(lease: Duration) -> Self {
-        Scheduler { jobs: HashMap::new(), order: BTreeMap::new(), workers: HashMap::new(), lease, next_worker: 1 }
+        Scheduler {
+            jobs: HashMap::new(),
+            order: BTreeMap::new(),
+            workers: HashMap::new(),
+            lease,
+            next_worker: 1,
+            max_leases: MAX_LEASES_PER_WORKER,
+        }
+    }
+
+    pub fn set_max_leases(&mut self, n: usize) {
+        self.max_leases = n.max(1);
     }
 
     pub fn lease(&self) -> Duration {
@@ -366,7 +380,7 @@ impl Scheduler {
         let lease = self.lease;
         let (Some(j), Some(w)) = (self.jobs.get_mut(job), self.workers.get_mut(worker)) else { return };
         let Some(t) = j.tiles.get_mut(tile as usize) else { return };
-        if t.state != TileState::Queued || j.rec.state.is_final() || w.tiles.len() >= MAX_LEASES_PER_WORKER {
+        if t.state != TileState::Queued || j.rec.state.is_final() || w.tiles.len() >= self.max_leases {
             return;
         }
         t.state = TileState::Leased { worker: worker.to_string(), expires: now + lease };
@@ -416,9 +430,17 @@ impl Scheduler {
     /// keep this worker off and images whose time is up, and drops stale queue entries
     /// on the way.
     pub fn pick(&mut self, worker: &str, now: Instant) -> Result<Option<Pick>, Refusal> {
+        Ok(self.pick_batch(worker, now, 0)?.pop())
+    }
+
+    /// Tiles in the order `pick` would hand them out one at a time, until their work
+    /// reaches `max_work` pixel-samples (at least one tile, and no more than the worker
+    /// may hold): a batched lease, decided with one pass over the jobs.
+    pub fn pick_batch(&mut self, worker: &str, now: Instant, max_work: u64) -> Result<Vec<Pick>, Refusal> {
         self.worker_known(worker)?;
-        if self.workers[worker].tiles.len() >= MAX_LEASES_PER_WORKER {
-            return Ok(None);
+        let room = self.max_leases.saturating_sub(self.workers[worker].tiles.len());
+        if room == 0 {
+            return Ok(Vec::new());
         }
         let mut candidates: Vec<(f64, &mut Job)> = self
             .jobs
@@ -429,23 +451,27 @@ impl Scheduler {
         candidates.sort_by(|(ua, a), (ub, b)| {
             b.rec.priority.cmp(&a.rec.priority).then(ub.total_cmp(ua)).then(a.rec.seq.cmp(&b.rec.seq))
         });
+        let mut out = Vec::new();
+        let mut work = 0u64;
         for (_, job) in candidates {
             while job.queue.front().is_some_and(|&i| job.tiles[i as usize].state != TileState::Queued) {
                 job.queue.pop_front();
             }
-            let open = |i: &u32| {
-                let t = &job.tiles[*i as usize];
-                t.state == TileState::Queued && !job.images[t.rec.image as usize].closed(now)
-            };
-            if let Some(&idx) = job.queue.iter().find(|i| open(i)) {
-                return Ok(Some(Pick {
-                    job: job.rec.id.clone(),
-                    tile: idx,
-                    starts_job: job.rec.state == JobState::Queued,
-                }));
+            let mut starts_job = job.rec.state == JobState::Queued;
+            for &idx in &job.queue {
+                let t = &job.tiles[idx as usize];
+                if t.state != TileState::Queued || job.images[t.rec.image as usize].closed(now) {
+                    continue;
+                }
+                out.push(Pick { job: job.rec.id.clone(), tile: idx, starts_job });
+                starts_job = false;
+                work += t.rec.work();
+                if work >= max_work || out.len() >= room {
+                    return Ok(out);
+                }
             }
         }
-        Ok(None)
+        Ok(out)
     }
 
     /// Leases a picked tile (the job is running from here on).
@@ -970,7 +996,7 @@ impl Scheduler {
         }
         assert_eq!(self.order.len(), self.jobs.len(), "order and jobs differ");
         for (id, w) in &self.workers {
-            assert!(w.tiles.len() <= MAX_LEASES_PER_WORKER, "worker {id} holds {} tiles", w.tiles.len());
+            assert!(w.tiles.len() <= self.max_leases, "worker {id} holds {} tiles", w.tiles.len());
         }
     }
 }
@@ -1095,6 +1121,38 @@ mod tests {
         assert!((a.time_to_target().unwrap() - 16.0).abs() < 1e-9);
         a.history.push((5.0, 3e-3));
         assert_eq!(a.time_to_target(), None, "a rising estimate is not followed");
+    }
+
+    #[test]
+    fn a_batch_is_what_picking_one_tile_at_a_time_would_give() {
+        let t0 = Instant::now();
+        let farm = || {
+            let mut s = Scheduler::new(Duration::from_secs(10));
+            s.set_max_leases(64);
+            for (id, seq, prio) in [("a", 1, 0), ("b", 2, 5), ("c", 3, 0)] {
+                let (rec, tiles) = job(id, seq, prio, 6);
+                s.add_job(rec, &[false], tiles);
+            }
+            let w = s.register("h".into(), 1, secret(), t0);
+            (s, w)
+        };
+        let (mut one, w1) = farm();
+        let (mut batched, w2) = farm();
+        let mut singles = Vec::new();
+        for _ in 0..9 {
+            let p = one.pick(&w1, t0).unwrap().unwrap();
+            one.apply_lease(&p, &w1, t0);
+            singles.push((p.job, p.tile));
+        }
+        let work = one.job("a").unwrap().tile_record(0).unwrap().work();
+        let picks = batched.pick_batch(&w2, t0, 9 * work).unwrap();
+        let got: Vec<(String, u32)> = picks.iter().map(|p| (p.job.clone(), p.tile)).collect();
+        assert_eq!(got, singles);
+        assert_eq!(picks.iter().filter(|p| p.starts_job).count(), 2, "each job is started once");
+        for p in &picks {
+            batched.apply_lease(p, &w2, t0);
+        }
+        batched.assert_invariants();
     }
 
     #[test]

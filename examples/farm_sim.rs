@@ -1,0 +1,46 @@
+//! The 10-to-10,000-worker simulation (`tessera_server::book::sim`): the real scheduler
+//! in virtual time, with and without the batched-lease policy; prints SCALING.md's table.
+//!
+//!     cargo run --release --example farm_sim -- [--workers 10,100,1000,10000] [--seconds 120]
+
+use std::time::Duration;
+use tessera_server::book::sim::{simulate, SimConfig, BEATS, EXPIRE, LEASES, RESULTS};
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let flag = |f: &str| args.iter().position(|a| a == f).and_then(|i| args.get(i + 1).cloned());
+    let counts: Vec<usize> = flag("--workers")
+        .unwrap_or("10,100,1000,10000".into())
+        .split(',')
+        .map(|s| s.parse().expect("--workers N,N,…"))
+        .collect();
+    let seconds: f64 = flag("--seconds").map_or(120.0, |s| s.parse().expect("--seconds S"));
+    println!("| workers | cores | policy | requests/s | work / upload / heartbeat / register | utilisation | mean lease | jobs done / arrived | latency p50 / p95 | deaths | scheduler's core share: all (leases / results / beats / expiry) | wall |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for &n in &counts {
+        for policy in [None, Some(Duration::from_secs(2))] {
+            let r = simulate(&SimConfig { workers: n, seconds, policy, ..SimConfig::default() });
+            let [w, u, b, g] = r.by_kind;
+            println!(
+                "| {} | {} | {} | {:.0} | {w} / {u} / {b} / {g} | {:.1}% | {:.3} s | {} / {} | {:.1} s / {:.1} s | {} | {:.3} ({:.3} / {:.3} / {:.3} / {:.3}) | {:.1} s |",
+                n,
+                r.cores,
+                policy.map_or("one tile a request".to_string(), |d| format!("{} s batches", d.as_secs())),
+                r.requests_per_s,
+                100.0 * r.utilisation,
+                r.mean_lease_s,
+                r.jobs_done,
+                r.jobs_arrived,
+                r.latency_p50_s,
+                r.latency_p95_s,
+                r.deaths,
+                r.scheduler_share.iter().sum::<f64>(),
+                r.scheduler_share[LEASES],
+                r.scheduler_share[RESULTS],
+                r.scheduler_share[BEATS],
+                r.scheduler_share[EXPIRE],
+                r.wall_s
+            );
+        }
+    }
+}
