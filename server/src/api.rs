@@ -817,8 +817,8 @@ async fn register_worker(
 ) -> ApiResult<Json<RegisterResponse>> {
     st.tokens.check_registration(&headers)?;
     let hostname: String = req.hostname.chars().filter(|c| !c.is_control()).take(255).collect();
-    let st2 = st.clone();
-    let (id, secret, lease) = blocking(move || st2.book.register(hostname, req.threads)).await??;
+    let (st2, local) = (st.clone(), st.tokens.is_pool(&headers));
+    let (id, secret, lease) = blocking(move || st2.book.register(hostname, req.threads, local)).await??;
     Ok(Json(RegisterResponse { worker_id: id, secret, lease_ms: lease.as_millis() as u64 }))
 }
 

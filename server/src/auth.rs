@@ -52,6 +52,8 @@ pub struct Tokens {
     workers: Vec<TokenHash>,
     /// No worker token was configured: registration is open.
     open_registration: bool,
+    /// The local pool's token: its workers die with this server.
+    pool: Option<TokenHash>,
 }
 
 /// Who is calling a job route.
@@ -104,7 +106,16 @@ impl Tokens {
         let mut w = hashes(workers);
         let open_registration = w.is_empty();
         w.extend(pool_token.map(hash_token));
-        Tokens { clients: hashes(clients), admins: hashes(admins), workers: w, open_registration }
+        let pool = pool_token.map(hash_token);
+        Tokens { clients: hashes(clients), admins: hashes(admins), workers: w, open_registration, pool }
+    }
+
+    /// Whether a registration comes from this server's own local pool.
+    pub fn is_pool(&self, headers: &HeaderMap) -> bool {
+        match (bearer(headers), &self.pool) {
+            (Some(t), Some(p)) => bool::from(hash_token(t).ct_eq(p)),
+            _ => false,
+        }
     }
 
     /// Whether job routes need a token.

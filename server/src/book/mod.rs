@@ -214,7 +214,11 @@ impl JobBook {
         // Workers stay registered across a restart or a takeover, and get back the tiles
         // they held, each with a fresh lease: what they finished meanwhile is taken.
         let now = Instant::now();
-        for w in db.load_workers().context("cannot load the workers")? {
+        let (local, remote): (Vec<_>, Vec<_>) =
+            db.load_workers().context("cannot load the workers")?.into_iter().partition(|w| w.local);
+        // The local pool's workers died with the server that started them.
+        db.remove_workers(&local.into_iter().map(|w| w.id).collect::<Vec<_>>())?;
+        for w in remote {
             let secret = WorkerSecret::from_hex(&w.secret)
                 .ok_or_else(|| anyhow::anyhow!("worker `{}`: its stored secret hash does not parse", w.id))?;
             let age = Duration::from_secs(now_unix().saturating_sub(w.registered_unix).max(0) as u64);
@@ -358,7 +362,8 @@ impl JobBook {
 
     /// Registers a worker: its id, the secret it must present on every later call (kept
     /// here only as a hash), and the lease.
-    pub fn register(&self, hostname: String, threads: usize) -> BookResult<(String, String, Duration)> {
+    /// `local`: one of this server's own pool, which dies with it (not kept across a restart).
+    pub fn register(&self, hostname: String, threads: usize, local: bool) -> BookResult<(String, String, Duration)> {
         let secret = new_secret()?;
         let hash = WorkerSecret::of(&secret);
         let mut inner = self.lock();
@@ -369,6 +374,7 @@ impl JobBook {
             threads: threads.min(1 << 16) as i64,
             secret: hash.to_hex(),
             registered_unix: now_unix(),
+            local,
         })?;
         let now = Instant::now();
         inner.sched.add_worker(id.clone(), hostname, threads, hash, now, now);
@@ -871,7 +877,7 @@ mod tests {
         let job = {
             let book = book(d.path());
             let job = book.submit(submission(), || Ok(())).unwrap().id;
-            let (w, _, _) = book.register("h".into(), 1).unwrap();
+            let (w, _, _) = book.register("h".into(), 1, false).unwrap();
             let a = book.lease_next(&w).unwrap().unwrap();
             let px = vec![0u8; 4 * 4 * 12];
             assert!(matches!(book.complete_tile(&w, &job, a.tile, &px), Ok(TileOutcome::Stored { .. })));
@@ -902,19 +908,25 @@ mod tests {
         let (job, w, secret, held, gone) = {
             let book = book(d.path());
             let job = book.submit(submission(), || Ok(())).unwrap().id;
-            let (w, secret, _) = book.register("h".into(), 1).unwrap();
-            let (gone, _, _) = book.register("g".into(), 1).unwrap();
+            let (w, secret, _) = book.register("h".into(), 1, false).unwrap();
+            let (gone, _, _) = book.register("g".into(), 1, false).unwrap();
             let held = book.lease_next(&w).unwrap().unwrap();
             let other = book.lease_next(&gone).unwrap().unwrap();
             book.sign_off(&gone).unwrap();
             assert_ne!(held.tile, other.tile);
-            (job, w, secret, held, gone)
+            // A worker of the local pool dies with its server: not kept, its tile queued.
+            let (local, _, _) = book.register("l".into(), 1, true).unwrap();
+            book.lease_next(&local).unwrap().unwrap();
+            (job, w, secret, held, (gone, local))
         };
+        let (gone, local) = gone;
         let book = book(d.path());
         book.authenticate_worker(&w, &secret).unwrap();
-        assert!(matches!(book.authenticate_worker(&gone, "x"), Err(BookError::Refused(Refusal::UnknownWorker(_)))));
+        for id in [&gone, &local] {
+            assert!(matches!(book.authenticate_worker(id, "x"), Err(BookError::Refused(Refusal::UnknownWorker(_)))));
+        }
         // The tile w held is still w's: a new worker gets the others, never it.
-        let (w2, _, _) = book.register("h2".into(), 1).unwrap();
+        let (w2, _, _) = book.register("h2".into(), 1, false).unwrap();
         let mut handed = Vec::new();
         while let Some(a) = book.lease_next(&w2).unwrap() {
             handed.push(a.tile);
@@ -989,7 +1001,7 @@ mod tests {
         let (job, image) = {
             let book = book(straight.path());
             let job = book.submit(adaptive_submission(), || Ok(())).unwrap().id;
-            let (w, _, _) = book.register("h".into(), 1).unwrap();
+            let (w, _, _) = book.register("h".into(), 1, false).unwrap();
             assert_eq!(work(&book, &w, &job, 1000), vec![0]);
             let v = book.view(&job, &Caller::anyone()).unwrap();
             let spp = v.images[0].spp.unwrap();
@@ -1008,14 +1020,14 @@ mod tests {
         let job2 = book(d.path()).submit(adaptive_submission(), || Ok(())).unwrap().id;
         for n in [1, 2] {
             let book = book(d.path());
-            let (w, _, _) = book.register("h".into(), 1).unwrap();
+            let (w, _, _) = book.register("h".into(), 1, false).unwrap();
             assert!(work(&book, &w, &job2, n).is_empty());
         }
         let files = Arc::new(DataDir::open(d.path()).unwrap());
         let (book, pending) =
             JobBook::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 1 << 20).unwrap();
         assert!(pending.is_empty());
-        let (w, _, _) = book.register("h".into(), 1).unwrap();
+        let (w, _, _) = book.register("h".into(), 1, false).unwrap();
         assert_eq!(work(&book, &w, &job2, 1000), vec![0]);
         assert!(final_sums(&book, &job2) == image, "the restarted job's image differs");
         let tiles = |b: &JobBook, j: &str| b.view(j, &Caller::anyone()).unwrap().tiles_total;

@@ -162,6 +162,8 @@ pub struct StoredWorker {
     /// The SHA-256 of its secret, in hex.
     pub secret: String,
     pub registered_unix: i64,
+    /// One of the server's local pool (it dies with the server; dropped at start).
+    pub local: bool,
 }
 
 /// What a submission stores; the store gives it its sequence number and id.
@@ -555,6 +557,7 @@ pub(crate) mod tests {
             threads: 8,
             secret: "ab".repeat(32),
             registered_unix: 3,
+            local: id == "w2",
         };
         db.add_worker(&w("w1")).unwrap();
         db.add_worker(&w("w2")).unwrap();

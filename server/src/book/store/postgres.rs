@@ -55,7 +55,7 @@ const SCHEMA: &str = "
     INSERT INTO counters VALUES ('job_seq', 0);
     CREATE TABLE workers (
         id TEXT PRIMARY KEY, hostname TEXT NOT NULL, threads BIGINT NOT NULL, secret TEXT NOT NULL,
-        registered BIGINT NOT NULL);";
+        registered BIGINT NOT NULL, local BOOLEAN NOT NULL DEFAULT FALSE);";
 
 pub struct PgStore {
     config: Config,
@@ -261,8 +261,8 @@ impl Store for PgStore {
     fn add_worker(&mut self, w: &StoredWorker) -> Result<()> {
         let mut tx = self.durable()?;
         tx.execute(
-            "INSERT INTO workers (id, hostname, threads, secret, registered) VALUES ($1, $2, $3, $4, $5)",
-            &[&w.id, &w.hostname, &w.threads, &w.secret, &w.registered_unix],
+            "INSERT INTO workers (id, hostname, threads, secret, registered, local) VALUES ($1, $2, $3, $4, $5, $6)",
+            &[&w.id, &w.hostname, &w.threads, &w.secret, &w.registered_unix, &w.local],
         )?;
         Ok(tx.commit()?)
     }
@@ -280,8 +280,9 @@ impl Store for PgStore {
     }
 
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
-        let rows =
-            self.client()?.query("SELECT id, hostname, threads, secret, registered FROM workers ORDER BY id", &[])?;
+        let rows = self
+            .client()?
+            .query("SELECT id, hostname, threads, secret, registered, local FROM workers ORDER BY id", &[])?;
         rows.iter()
             .map(|r| {
                 Ok(StoredWorker {
@@ -290,6 +291,7 @@ impl Store for PgStore {
                     threads: r.try_get(2)?,
                     secret: r.try_get(3)?,
                     registered_unix: r.try_get(4)?,
+                    local: r.try_get(5)?,
                 })
             })
             .collect()

@@ -56,7 +56,7 @@ const SCHEMA: &str = "
     INSERT INTO counters VALUES ('job_seq', 0);
     CREATE TABLE workers (
         id TEXT PRIMARY KEY, hostname TEXT NOT NULL, threads INTEGER NOT NULL, secret TEXT NOT NULL,
-        registered INTEGER NOT NULL);";
+        registered INTEGER NOT NULL, local INTEGER NOT NULL DEFAULT 0);";
 
 pub struct SqliteStore {
     conn: Connection,
@@ -181,8 +181,8 @@ impl Store for SqliteStore {
 
     fn add_worker(&mut self, w: &StoredWorker) -> Result<()> {
         self.conn.execute(
-            "INSERT INTO workers (id, hostname, threads, secret, registered) VALUES (?1, ?2, ?3, ?4, ?5)",
-            params![w.id, w.hostname, w.threads, w.secret, w.registered_unix],
+            "INSERT INTO workers (id, hostname, threads, secret, registered, local) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            params![w.id, w.hostname, w.threads, w.secret, w.registered_unix, w.local],
         )?;
         Ok(())
     }
@@ -207,7 +207,8 @@ impl Store for SqliteStore {
     }
 
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
-        let mut st = self.conn.prepare("SELECT id, hostname, threads, secret, registered FROM workers ORDER BY id")?;
+        let mut st =
+            self.conn.prepare("SELECT id, hostname, threads, secret, registered, local FROM workers ORDER BY id")?;
         let rows = st.query_map([], |r| {
             Ok(StoredWorker {
                 id: r.get(0)?,
@@ -215,6 +216,7 @@ impl Store for SqliteStore {
                 threads: r.get(2)?,
                 secret: r.get(3)?,
                 registered_unix: r.get(4)?,
+                local: r.get(5)?,
             })
         })?;
         Ok(rows.collect::<Result<_, _>>()?)
@@ -400,7 +402,7 @@ fn migrate(conn: &mut Connection) -> Result<()> {
         tx.execute_batch(
             "CREATE TABLE workers (
                 id TEXT PRIMARY KEY, hostname TEXT NOT NULL, threads INTEGER NOT NULL, secret TEXT NOT NULL,
-                registered INTEGER NOT NULL);
+                registered INTEGER NOT NULL, local INTEGER NOT NULL DEFAULT 0);
              ALTER TABLE tiles ADD COLUMN holder TEXT;",
         )?;
         tx.pragma_update(None, "user_version", 7)?;
