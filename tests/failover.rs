@@ -60,6 +60,13 @@ fn the_standby_takes_over_a_killed_server_and_nothing_is_rendered_or_assembled_t
     let store = TestStore::postgres_for(&data).arg();
     let logs = [tmp.path().join("a.log"), tmp.path().join("b.log")];
     let (mut a, url_a) = start_server(&data, &store, &logs[0]);
+    // A server listens (and prints its address) before it takes the store's lock: B
+    // starts once A owns the store, or B could be the one to take it.
+    let start = Instant::now();
+    while get(&format!("{url_a}/api/v1/health")).0 != 200 {
+        assert!(start.elapsed() < Duration::from_secs(20), "A does not come up");
+        std::thread::sleep(Duration::from_millis(20));
+    }
     let (mut b, url_b) = start_server(&data, &store, &logs[1]);
     // B waits: not ready, alive, and every route says it is a standby.
     let start = Instant::now();
@@ -75,7 +82,6 @@ fn the_standby_takes_over_a_killed_server_and_nothing_is_rendered_or_assembled_t
     assert_eq!(get(&format!("{url_b}/api/v1/health?live")).0, 200);
     let (code, e) = get(&format!("{url_b}/api/v1/jobs"));
     assert_eq!((code, e["error"]["code"].as_str()), (503, Some("standby")), "{e}");
-    assert_eq!(get(&format!("{url_a}/api/v1/health")).0, 200);
 
     let scene = slow_scene(&tmp.path().join("scene"));
     let out = tessera(&["submit", scene.to_str().unwrap(), "--server", &url_a, "--tile-size", "24"]);
