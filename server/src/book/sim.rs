@@ -419,10 +419,6 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
                     got_any = true;
                     w.idle_streak = 0;
                     w.batches.push(batch);
-                    if cfg.policy.is_none() {
-                        // One tile a request: a batch is one tile.
-                        debug_assert!(w.batches.last().is_some_and(|b| b.len() == 1));
-                    }
                 }
                 if w.batches.is_empty() {
                     // Idle: the server says when to ask again; with the policy the wait

@@ -120,6 +120,12 @@ impl PgStore {
         Ok(self.client.as_mut().expect("connected above"))
     }
 
+    /// The connection and the hot path's statements, prepared on it.
+    fn hot(&mut self) -> Result<(&mut Client, &Hot)> {
+        self.client()?;
+        Ok((self.client.as_mut().expect("connected above"), &self.hot))
+    }
+
     /// A transaction whose commit is flushed before it returns.
     fn durable(&mut self) -> Result<Transaction<'_>> {
         let mut tx = self.client()?.transaction()?;
@@ -215,8 +221,7 @@ impl Store for PgStore {
     /// One statement, not flushed (the session's `synchronous_commit` is off).
     fn mark_tile_done(&mut self, job: &str, tile: u32, stored: Stored) -> Result<()> {
         let at = stored_at(stored)?;
-        self.client()?;
-        let (c, hot) = (self.client.as_mut().expect("connected"), &self.hot);
+        let (c, hot) = self.hot()?;
         ensure_one(c.execute(&hot.done, &[&job, &i64::from(tile), &at])?, job)
     }
 
@@ -274,8 +279,7 @@ impl Store for PgStore {
 
     /// One statement, not flushed (the session's `synchronous_commit` is off).
     fn lease_tile(&mut self, job: &str, tile: u32, worker: &str) -> Result<()> {
-        self.client()?;
-        let (c, hot) = (self.client.as_mut().expect("connected"), &self.hot);
+        let (c, hot) = self.hot()?;
         ensure_one(c.execute(&hot.lease, &[&job, &i64::from(tile), &worker])?, job)
     }
 
