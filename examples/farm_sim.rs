@@ -1,10 +1,16 @@
 //! The 10-to-10,000-worker simulation (`tessera_server::book::sim`): the real scheduler
-//! in virtual time, with and without the batched-lease policy; prints SCALING.md's table.
+//! in virtual time, with and without batched leases; prints SCALING.md's table and,
+//! with `--plot DIR`, draws its curves (`scaling-requests.png`, `scaling-latency.png`).
 //!
-//!     cargo run --release --example farm_sim -- [--workers 10,100,1000,10000] [--seconds 120]
+//!     cargo run --release --example farm_sim -- [--workers 10,100,1000,10000] [--seconds 120] [--plot DIR]
 
 use std::time::Duration;
 use tessera_server::book::sim::{simulate, SimConfig, BEATS, EXPIRE, LEASES, RESULTS};
+
+// The command line's charts, shared by including the file (an example cannot use a
+// binary's modules).
+#[path = "../src/chart.rs"]
+mod chart;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -17,9 +23,14 @@ fn main() {
     let seconds: f64 = flag("--seconds").map_or(120.0, |s| s.parse().expect("--seconds S"));
     println!("| workers | cores | policy | requests/s | work / upload / heartbeat / register | utilisation | mean lease | jobs done / arrived | latency p50 / p95 | deaths | scheduler's core share: all (leases / results / beats / expiry) | wall |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let names = ["one tile a request", "batched leases of 2 s"];
+    let mut requests: Vec<(String, Vec<(f64, f64)>)> = names.iter().map(|n| (n.to_string(), Vec::new())).collect();
+    let mut latency = requests.clone();
     for &n in &counts {
-        for policy in [None, Some(Duration::from_secs(2))] {
+        for (k, policy) in [None, Some(Duration::from_secs(2))].into_iter().enumerate() {
             let r = simulate(&SimConfig { workers: n, seconds, policy, ..SimConfig::default() });
+            requests[k].1.push((n as f64, r.requests_per_s));
+            latency[k].1.push((n as f64, r.latency_p50_s));
             let [w, u, b, g] = r.by_kind;
             println!(
                 "| {} | {} | {} | {:.0} | {w} / {u} / {b} / {g} | {:.1}% | {:.3} s | {} / {} | {:.1} s / {:.1} s | {} | {:.3} ({:.3} / {:.3} / {:.3} / {:.3}) | {:.1} s |",
@@ -41,6 +52,18 @@ fn main() {
                 r.scheduler_share[EXPIRE],
                 r.wall_s
             );
+        }
+    }
+    if let Some(dir) = flag("--plot") {
+        let dir = std::path::Path::new(&dir);
+        std::fs::create_dir_all(dir).expect("create the plot folder");
+        let charts = [
+            ("scaling-requests.png", "coordinator requests a second", "requests/s", &requests),
+            ("scaling-latency.png", "job latency, median (arrival to last tile)", "seconds", &latency),
+        ];
+        for (file, title, y, series) in charts {
+            chart::log_log(title, "workers", y, series, &dir.join(file)).expect("draw the chart");
+            eprintln!("wrote {}", dir.join(file).display());
         }
     }
 }

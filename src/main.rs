@@ -20,6 +20,7 @@ use tessera_common::SceneDesc;
 use tessera_common::{load_scene, render_image, World};
 
 mod bench;
+mod chart;
 mod client;
 mod export;
 mod gen;

@@ -180,6 +180,7 @@ fn the_farm_keeps_to_a_time_limit() {
     // The last tiles handed out before the limit finish after it: a tile is at most a
     // few tenths of a second here.
     assert!((1.5..2.5).contains(&took), "a 1.5 s limit took {took:.3} s: {image}");
+    eprintln!("adaptive: a 1.5 s limit on the farm took {took:.3} s from the first tile to the image");
     assert!(image["estimated_error"].as_f64().is_some_and(|e| e > 0.0), "{image}");
     assert!(image["spp"]["max"].as_u64().unwrap() < 8192, "{image}");
     let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/path_cornell.png"));

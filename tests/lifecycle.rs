@@ -115,12 +115,7 @@ fn results_are_taken_only_from_the_lease_holder_and_only_when_sound() {
     assert!(view["images"][0]["errors"].as_array().unwrap().len() >= 3, "{view}");
 
     // A real worker renders the job; the forged attempts left no trace in the image.
-    let mut w = std::process::Command::new(bin("tessera-worker"))
-        .args(["--server", &server.url, "--threads", "1", "--cache"])
-        .arg(tmp.path().join("cache"))
-        .env("RUST_LOG", "error")
-        .spawn()
-        .unwrap();
+    let mut w = start_worker(&server.url, &tmp.path().join("cache"), None);
     server.wait_state(&job, "done", Duration::from_secs(60));
     w.kill().unwrap();
     let _ = w.wait();
@@ -136,6 +131,79 @@ fn results_are_taken_only_from_the_lease_holder_and_only_when_sound() {
     assert!(code == 200 || code == 409, "{code}");
     let (_, again) = server.get(&format!("/api/v1/jobs/{job}/images/ball.exr"));
     assert!(again == exr);
+}
+
+/// A batch upload (`POST /workers/{id}/results`) of `(job, tile, pixels)`.
+fn hand_in_batch(w: &FakeWorker, results: &[(&str, u64, &[u8])]) -> (u16, Value) {
+    use tessera_common::wire::{encode_results, ResultRecord};
+    let records: Vec<ResultRecord> = results
+        .iter()
+        .map(|&(job_id, tile, pixels)| ResultRecord { job_id, tile: tile as u32, render_us: 1000, pixels })
+        .collect();
+    w.post_bytes("/results", &encode_results(&records))
+}
+
+#[test]
+fn batched_leases_take_a_share_and_batched_results_are_checked_one_by_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let xml = sphere_xml(64, 64, 1);
+    let job = submit_ok(&server, &xml, Some(16));
+    let (a, b) = (register(&server), register(&server));
+    // Sixteen tiles of 256 pixel-samples; asked for a hundred tiles' work, a gets its
+    // share of the queue between the two workers.
+    let (code, v) = a.post("/work", json!({ "work": 100 * 256 }));
+    assert_eq!((code, v["kind"].as_str()), (200, Some("tiles")), "{v}");
+    let mine: Vec<u64> = v["tiles"].as_array().unwrap().iter().map(|t| t["tile"].as_u64().unwrap()).collect();
+    assert_eq!(mine.len(), 8, "{v}");
+    let theirs = b.lease()["tile"].as_u64().unwrap();
+    assert!(!mine.contains(&theirs));
+
+    let good = pixels(16 * 16, 0.5);
+    let mut nan = good.clone();
+    nan[40..44].copy_from_slice(&f32::NAN.to_le_bytes());
+    let mut batch: Vec<(&str, u64, &[u8])> = mine[..6].iter().map(|&t| (job.as_str(), t, &good[..])).collect();
+    batch.push((&job, mine[6], &good[..good.len() - 4]));
+    batch.push((&job, mine[7], &nan));
+    batch.push((&job, theirs, &good));
+    let (code, v) = hand_in_batch(&a, &batch);
+    assert_eq!(code, 200, "{v}");
+    let got: Vec<(u64, Option<&str>)> =
+        v["results"].as_array().unwrap().iter().map(|o| (o["status"].as_u64().unwrap(), o["code"].as_str())).collect();
+    let mut want = vec![(200, None); 6];
+    want.extend([(422, Some("wrong_size")), (422, Some("bad_values")), (409, Some("not_lease_holder"))]);
+    assert_eq!(got, want, "{v}");
+    assert_eq!(server.json(&format!("/api/v1/jobs/{job}"))["tiles_done"], 6);
+    // The same batch again: the six are duplicates, kept once.
+    let (_, v) = hand_in_batch(&a, &batch[..6]);
+    assert!(v["results"].as_array().unwrap().iter().all(|o| o["status"] == 200 && o["duplicate"] == true), "{v}");
+    // A body that is not a sequence of records is refused whole, and names where.
+    let body = tessera_common::wire::encode_results(&[tessera_common::wire::ResultRecord {
+        job_id: &job,
+        tile: mine[6] as u32,
+        render_us: 0,
+        pixels: &good,
+    }]);
+    let (code, v) = a.post_bytes("/results", &body[..body.len() - 1]);
+    assert_eq!((code, v["error"]["code"].as_str()), (400, Some("bad_request")), "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains("result 0"), "{v}");
+    // An unregistered worker's batch: 401.
+    let (code, _) = hand_in_batch(&FakeWorker { secret: "forged".into(), ..register(&server) }, &batch[..1]);
+    assert_eq!(code, 401);
+
+    // A real worker (which asks for batches once it knows its speed) finishes the job.
+    // (Its image is not the direct render's: six tiles here are flat grey. The farm
+    // tests hold real workers' images to `tessera render`.)
+    let mut w = start_worker(&server.url, &tmp.path().join("cache"), None);
+    // a and b still hold tiles until their leases run out (30 s here): sign them off.
+    for fake in [&a, &b] {
+        let (code, _) = http(agent().delete(&fake.url("")).header("Authorization", fake.bearer()).call());
+        assert_eq!(code, 204);
+    }
+    let v = server.wait_state(&job, "done", Duration::from_secs(60));
+    w.kill().unwrap();
+    let _ = w.wait();
+    assert_eq!(v["tiles_done"], 16, "{v}");
 }
 
 #[test]

@@ -118,6 +118,51 @@ fn list_calls_over_2000_jobs_beside_a_worker() {
     assert_eq!(code, 200);
 }
 
+/// `clients` pollers of one URL on one thread, each on its own keep-alive connection,
+/// spread over the first interval and then asking again `every` after each answer until
+/// `done`; the latencies in ms. One async thread rather than a blocking thread per
+/// client: on two cores, 200 blocking clients' own CPU was most of the render's slowdown
+/// (0.6–0.8 CPU s a render), and the figure measured the test. It runs at normal
+/// priority: at the lowest, the render's threads would starve it, and its latencies
+/// would be its own waits for the CPU.
+fn poll_until(addr: &str, path: &str, clients: usize, every: Duration, done: Arc<AtomicBool>) -> Vec<f64> {
+    use http_body_util::{BodyExt, Empty};
+    use hyper::body::Bytes;
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let tasks: Vec<_> = (0..clients)
+            .map(|k| {
+                let (addr, path, done) = (addr.to_string(), path.to_string(), done.clone());
+                tokio::spawn(async move {
+                    tokio::time::sleep(every * k as u32 / clients as u32).await;
+                    let tcp = tokio::net::TcpStream::connect(&addr).await.unwrap();
+                    let io = hyper_util::rt::TokioIo::new(tcp);
+                    let (mut conn, driver) =
+                        hyper::client::conn::http1::handshake::<_, Empty<Bytes>>(io).await.unwrap();
+                    tokio::spawn(driver);
+                    let mut lat = Vec::new();
+                    while !done.load(Ordering::Relaxed) {
+                        let t = Instant::now();
+                        conn.ready().await.unwrap();
+                        let req = hyper::Request::get(&path).header("host", &addr).body(Empty::new()).unwrap();
+                        let res = conn.send_request(req).await.unwrap();
+                        assert_eq!(res.status(), 200);
+                        res.into_body().collect().await.unwrap();
+                        lat.push(t.elapsed().as_secs_f64() * 1e3);
+                        tokio::time::sleep(every).await;
+                    }
+                    lat
+                })
+            })
+            .collect();
+        let mut all = Vec::new();
+        for t in tasks {
+            all.extend(t.await.unwrap());
+        }
+        all
+    })
+}
+
 #[test]
 fn two_hundred_pollers_while_a_job_renders() {
     let tmp = tempfile::tempdir().unwrap();
@@ -129,35 +174,24 @@ fn two_hundred_pollers_while_a_job_renders() {
     tessera(&["render", ball.to_str().unwrap(), "--out", direct.to_str().unwrap(), "--exr"]);
     let server = Server::start(&tmp.path().join("data"), 2, &[]);
     let url = server.url.clone();
+    let addr = url.trim_start_matches("http://").to_string();
     let server_pid = server.child.id();
     // (render seconds, server CPU seconds, this process's CPU seconds, poll latencies)
     let render = |pollers: usize| -> (f64, f64, f64, Vec<f64>) {
         let (server_cpu, own_cpu) = (cpu_seconds(server_pid), cpu_seconds(std::process::id()));
         let job = submit(&url, &xml, &[]);
         let done = Arc::new(AtomicBool::new(false));
-        let lat = Mutex::new(Vec::new());
         let t0 = Instant::now();
-        std::thread::scope(|s| {
-            for k in 0..pollers {
-                let (done, job, lat, url) = (done.clone(), job.clone(), &lat, &url);
-                s.spawn(move || {
-                    // As above: the pollers' own CPU should not count against the render.
-                    // SAFETY: setpriority on the calling thread only changes its niceness.
-                    unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 19) };
-                    let a = agent();
-                    // Spread over the first interval, then every 250 ms (as `tessera submit --wait`).
-                    std::thread::sleep(Duration::from_millis(k as u64 * 250 / pollers as u64));
-                    while !done.load(Ordering::Relaxed) {
-                        let t = Instant::now();
-                        let (code, _) = http(a.get(&format!("{url}/api/v1/jobs/{job}")).call());
-                        assert_eq!(code, 200);
-                        lat.lock().unwrap().push(t.elapsed().as_secs_f64() * 1e3);
-                        std::thread::sleep(Duration::from_millis(250));
-                    }
-                });
-            }
+        let mut lat = std::thread::scope(|s| {
+            // Every 250 ms, as `tessera submit --wait` polls.
+            let path = format!("/api/v1/jobs/{job}");
+            let polls = (pollers > 0).then(|| {
+                let (addr, done) = (&addr, done.clone());
+                s.spawn(move || poll_until(addr, &path, pollers, Duration::from_millis(250), done))
+            });
             server.wait_state(&job, "done", Duration::from_secs(300));
             done.store(true, Ordering::Relaxed);
+            polls.map(|p| p.join().unwrap()).unwrap_or_default()
         });
         let secs = t0.elapsed().as_secs_f64();
         let server_cpu = cpu_seconds(server_pid) - server_cpu;
@@ -165,22 +199,28 @@ fn two_hundred_pollers_while_a_job_renders() {
         let (code, exr) = server.get(&format!("/api/v1/jobs/{job}/images/ball.exr"));
         assert_eq!(code, 200);
         assert!(exr == std::fs::read(direct.join("ball.exr")).unwrap(), "polling changed the image");
-        let mut l = lat.into_inner().unwrap();
-        l.sort_by(f64::total_cmp);
-        (secs, server_cpu, own_cpu, l)
+        lat.sort_by(f64::total_cmp);
+        (secs, server_cpu, own_cpu, lat)
     };
     render(0); // the workers build the scene once
-    let (alone, quiet_cpu, _, _) = render(0);
-    let (polled, busy_cpu, pollers_cpu, lat) = render(200);
-    let (alone2, _, _, _) = render(0);
-    let base = (alone + alone2) / 2.0;
-    eprintln!(
-        "load: render {base:.2} s alone ({alone:.2}, {alone2:.2}), {polled:.2} s beside 200 pollers ({:.3}); \
-         {} polls, p50 {:.1} ms, p99 {:.1} ms; server CPU {quiet_cpu:.2} s alone, {busy_cpu:.2} s polled; \
-         the pollers' own CPU {pollers_cpu:.2} s",
-        polled / base,
-        lat.len(),
-        percentile(&lat, 0.5),
-        percentile(&lat, 0.99)
-    );
+               // Alternated rounds, as the machine is shared: a single render's time varies by ±10%.
+    let mut rounds = Vec::new();
+    for _ in 0..3 {
+        let (alone, quiet_cpu, _, _) = render(0);
+        let (polled, busy_cpu, pollers_cpu, lat) = render(200);
+        assert!(lat.len() >= 200, "every poller was answered at least once: {} polls", lat.len());
+        let per_poll_us = (busy_cpu - quiet_cpu) / lat.len() as f64 * 1e6;
+        eprintln!(
+            "load: render {alone:.2} s alone, {polled:.2} s beside 200 pollers ({:.3}); {} polls, p50 {:.1} ms, \
+             p99 {:.1} ms; server CPU {quiet_cpu:.2} s alone, {busy_cpu:.2} s polled ({per_poll_us:.0} µs a poll); \
+             the pollers' own CPU {pollers_cpu:.2} s",
+            polled / alone,
+            lat.len(),
+            percentile(&lat, 0.5),
+            percentile(&lat, 0.99)
+        );
+        rounds.push(polled / alone);
+    }
+    rounds.sort_by(f64::total_cmp);
+    eprintln!("load: median render time beside 200 pollers over 3 rounds: {:.3} of the unpolled render", rounds[1]);
 }

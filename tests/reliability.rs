@@ -93,6 +93,7 @@ fn workers_killed_every_two_seconds_ten_times_lose_nothing() {
     let scene = three_camera_scene(&tmp.path().join("scene"), (384, 216, 1024));
     let server = Server::start(&tmp.path().join("data"), 0, &["--lease-ms", "600"]);
     let job = submit(&server, &scene);
+    let started = std::time::Instant::now();
     let total = server.json(&format!("/api/v1/jobs/{job}"))["tiles_total"].as_u64().unwrap() as usize;
     let cache = tmp.path().join("cache");
     let logs: Vec<PathBuf> = (0..2).map(|k| tmp.path().join(format!("w{k}.log"))).collect();
@@ -115,12 +116,21 @@ fn workers_killed_every_two_seconds_ten_times_lose_nothing() {
         kills += 1;
     }
     server.wait_state(&job, "done", Duration::from_secs(300));
+    let secs = started.elapsed().as_secs_f64();
     reference.join().unwrap();
     assert_same(&direct, &server, &job, &IMAGES);
     let rendered = rendered_tiles(&logs);
-    eprintln!("10 worker kills: {rendered} tiles rendered for {total} ({} lost in flight)", rendered - total);
-    // At most the tile each killed worker was rendering is rendered again.
-    assert!(rendered >= total && rendered <= total + kills, "{rendered} tiles rendered for {total} with {kills} kills");
+    // A kill loses the tile in hand and the results waiting for their upload, which a
+    // batching worker holds for at most a third of a lease (200 ms here): at most that
+    // much of one worker's rendering (with half again for the loop's own delays).
+    let per_worker = rendered as f64 / secs / 2.0;
+    let bound = kills * (1 + (per_worker * 0.3).ceil() as usize);
+    eprintln!(
+        "10 worker kills: {rendered} tiles rendered for {total} ({} lost in flight; {per_worker:.0} tiles/s a \
+         worker, at most {bound} could be)",
+        rendered - total
+    );
+    assert!(rendered >= total && rendered <= total + bound, "{rendered} tiles rendered for {total} with {kills} kills");
     for mut w in workers {
         let _ = w.kill();
         let _ = w.wait();

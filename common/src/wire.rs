@@ -54,15 +54,136 @@ pub struct TileAssignment {
     pub num_samples: u32,
 }
 
+/// A request for work (the body of `POST /workers/{id}/work`; an empty body asks for
+/// one tile, answered with `WorkResponse::Tile`).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct WorkRequest {
+    /// Pixel-samples of work wanted: about `LEASE_TARGET` of this worker's rendering, by
+    /// its own measure. The answer is a batch of tiles (`WorkResponse::Tiles`) of about
+    /// this much work, at least one tile; 0 asks for one.
+    #[serde(default)]
+    pub work: u64,
+}
+
+/// How much work a worker asks for at once: enough that a big worker on small tiles
+/// asks and uploads about once every two seconds rather than hundreds of times a
+/// second (SCALING.md), short beside the lease so a batch in hand is heartbeated long
+/// before it could run out.
+pub const LEASE_TARGET: std::time::Duration = std::time::Duration::from_secs(2);
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum WorkResponse {
     Tile(TileAssignment),
+    /// A batched lease: tiles to render in this order.
+    Tiles {
+        tiles: Vec<TileAssignment>,
+    },
     /// Nothing to do now; ask again after this many milliseconds.
     Idle {
         retry_ms: u64,
     },
+}
+
+/// One tile's result in a batch upload (`POST /workers/{id}/results`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ResultRecord<'a> {
+    pub job_id: &'a str,
+    pub tile: u32,
+    /// How long the worker took to render it, in microseconds (for the server's
+    /// metrics; never trusted for anything else).
+    pub render_us: u32,
+    /// As a single tile's upload: RGB little-endian f32 sums (`encode_pixels`).
+    pub pixels: &'a [u8],
+}
+
+/// The most results one batch upload carries.
+pub const MAX_RESULTS_PER_UPLOAD: usize = 1024;
+/// The most pixel bytes one batch upload carries: the largest tile's (1024² × 12).
+pub const MAX_RESULTS_PIXEL_BYTES: usize = 12 << 20;
+/// The longest job id a result record may name.
+pub const MAX_JOB_ID_BYTES: usize = 64;
+/// A result record's header: the job id's length, the tile, the pixels' length and the
+/// render time, each a little-endian u32; the job id (UTF-8) and the pixels follow.
+pub const RESULT_HEADER_BYTES: usize = 16;
+
+/// A batch upload's body: the records one after another, each its header, job id and
+/// pixels. Binary rather than JSON: pixels are most of it, and need no encoding.
+pub fn encode_results(records: &[ResultRecord]) -> Vec<u8> {
+    let size = records.iter().map(|r| RESULT_HEADER_BYTES + r.job_id.len() + r.pixels.len()).sum();
+    let mut out = Vec::with_capacity(size);
+    for r in records {
+        for word in [r.job_id.len() as u32, r.tile, r.pixels.len() as u32, r.render_us] {
+            out.extend_from_slice(&word.to_le_bytes());
+        }
+        out.extend_from_slice(r.job_id.as_bytes());
+        out.extend_from_slice(r.pixels);
+    }
+    out
+}
+
+/// Reads a batch upload's body back, checking every length against what is left (a
+/// hostile body gets an error naming the record, never a panic or an allocation).
+pub fn decode_results(mut body: &[u8]) -> Result<Vec<ResultRecord<'_>>, String> {
+    let mut out = Vec::new();
+    while !body.is_empty() {
+        let n = out.len();
+        if n == MAX_RESULTS_PER_UPLOAD {
+            return Err(format!("more than {MAX_RESULTS_PER_UPLOAD} results in one upload"));
+        }
+        let Some((head, rest)) = body.split_first_chunk::<RESULT_HEADER_BYTES>() else {
+            return Err(format!("result {n}: a header of {} bytes, not {RESULT_HEADER_BYTES}", body.len()));
+        };
+        let word = |i: usize| u32::from_le_bytes(head[i..i + 4].try_into().expect("4 bytes")) as usize;
+        let (id_len, tile, px_len, render_us) = (word(0), word(4) as u32, word(8), word(12) as u32);
+        if id_len == 0 || id_len > MAX_JOB_ID_BYTES {
+            return Err(format!("result {n}: a job id of {id_len} bytes (1 to {MAX_JOB_ID_BYTES})"));
+        }
+        if rest.len() < id_len + px_len {
+            return Err(format!("result {n}: {} bytes left for a record of {}", rest.len(), id_len + px_len));
+        }
+        let (id, rest) = rest.split_at(id_len);
+        let job_id = std::str::from_utf8(id).map_err(|_| format!("result {n}: the job id is not UTF-8"))?;
+        let (pixels, rest) = rest.split_at(px_len);
+        out.push(ResultRecord { job_id, tile, render_us, pixels });
+        body = rest;
+    }
+    Ok(out)
+}
+
+/// What became of one result of a batch upload.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ResultOutcome {
+    pub job_id: String,
+    pub tile: u32,
+    /// The status a single tile's upload would have had: 200 kept (or a duplicate of a
+    /// tile already done), 404, 409 or 422 refused for good, 5xx to send again.
+    pub status: u16,
+    #[serde(default)]
+    pub duplicate: bool,
+    /// Why it was refused (the error body's code and message).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub code: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub message: Option<String>,
+}
+
+/// The answer to a batch upload: one outcome per result, in order, and, when the upload
+/// asked for more (`?work=N`), the next batch, as `POST /workers/{id}/work` would answer
+/// `{"work": N}`: a worker with work in hand makes one request per batch, not two.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ResultsResponse {
+    pub results: Vec<ResultOutcome>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub next: Option<WorkResponse>,
+    /// Tiles the worker should drop unrendered (as a heartbeat's `drop`): taken back
+    /// because their image's time limit is up.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub drop: Vec<TileKey>,
 }
 
 /// A tile of a job, as workers name the tiles they hold.
@@ -114,5 +235,30 @@ mod tests {
         let back = decode_pixels(&encode_pixels(&px)).unwrap();
         assert_eq!(px.map(f32::to_bits).to_vec(), back.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
         assert!(decode_pixels(&[1, 2, 3]).is_none());
+    }
+
+    #[test]
+    fn result_batches_round_trip_and_bad_bodies_are_errors() {
+        let (a, b) = (encode_pixels(&[1.0, 2.0, 3.0]), encode_pixels(&[]));
+        let records = [
+            ResultRecord { job_id: "j-000001", tile: 7, render_us: 1500, pixels: &a },
+            ResultRecord { job_id: "j-000002", tile: 0, render_us: 0, pixels: &b },
+        ];
+        let body = encode_results(&records);
+        assert_eq!(decode_results(&body).unwrap(), records);
+        assert_eq!(decode_results(&[]).unwrap(), []);
+        // A body cut anywhere but between records is an error.
+        let first = RESULT_HEADER_BYTES + "j-000001".len() + a.len();
+        for cut in (1..body.len()).filter(|&c| c != first) {
+            assert!(decode_results(&body[..cut]).is_err(), "cut at {cut}");
+        }
+        let mut huge = body.clone();
+        huge[8..12].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(decode_results(&huge).unwrap_err().contains("result 0"));
+        let mut long_id = body.clone();
+        long_id[..4].copy_from_slice(&1000u32.to_le_bytes());
+        assert!(decode_results(&long_id).unwrap_err().contains("job id of 1000 bytes"));
+        let many = encode_results(&vec![records[1]; MAX_RESULTS_PER_UPLOAD + 1]);
+        assert!(decode_results(&many).unwrap_err().contains("more than"));
     }
 }

@@ -23,7 +23,7 @@ use tessera_common::scene::assets::referenced_files;
 use tessera_common::wire::*;
 
 use crate::auth::{self, Caller};
-use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome};
+use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome, TileResult};
 use crate::error::{method_not_allowed, ApiError, JsonBody, MultipartBody, PathParams, QueryParams, RawBody};
 use crate::files::{is_sha256_hex, sha256_hex};
 use crate::job::AdaptiveSpec;
@@ -37,6 +37,10 @@ type ApiResult<T> = Result<T, ApiError>;
 /// The largest JSON body a worker sends (a registration, a heartbeat listing the tiles
 /// it holds, a failure report); the upload limit is for uploads only.
 const MAX_JSON_BYTES: usize = 1 << 20;
+// The worker splits its batches at the wire's bound; the server's body limit follows it.
+const _: () = assert!(MAX_TILE_BYTES == MAX_RESULTS_PIXEL_BYTES);
+/// A batch upload's body: the largest tile's pixels, and the most records' heads.
+pub const MAX_RESULTS_BYTES: usize = MAX_TILE_BYTES + MAX_RESULTS_PER_UPLOAD * (RESULT_HEADER_BYTES + MAX_JOB_ID_BYTES);
 
 /// Request ids: a counter, unique within the server's run (`x-request-id`, also on the
 /// answer and on every log line of the request).
@@ -121,10 +125,12 @@ pub fn documented(state: Arc<AppState>) -> (Router<Arc<AppState>>, utoipa::opena
     // Worker routes after registration: the bearer is that worker's own secret.
     let worker = OpenApiRouter::new()
         .routes(routes!(sign_off))
-        .routes(routes!(request_work))
+        .routes(limited(routes!(request_work), MAX_JSON_BYTES))
         .routes(limited(routes!(heartbeat), MAX_JSON_BYTES))
         // A tile body is refused past the largest tile before it is read whole.
         .routes(limited(routes!(upload_tile), MAX_TILE_BYTES))
+        // A batch carries at most the largest tile's bytes of pixels, and its records' heads.
+        .routes(limited(routes!(upload_results), MAX_RESULTS_BYTES))
         .routes(limited(routes!(report_failure), MAX_JSON_BYTES))
         .route_layer(from_fn_with_state(state.clone(), auth::require_worker));
     let (app, mut doc) = OpenApiRouter::with_openapi(<ApiDoc as utoipa::OpenApi>::openapi())
@@ -472,21 +478,43 @@ struct ListQuery {
 /// job is submitted, cancelled or deleted).
 const LIST_FRESH: std::time::Duration = std::time::Duration::from_millis(250);
 
-/// Recent list pages by query, serialised, and the budget of list answers in flight.
+/// Recent list pages by query, serialised, and the budget of list answers: how many at
+/// once and how many a second.
 pub struct ListCache {
     pages: std::sync::Mutex<std::collections::HashMap<String, CachedPage>>,
     /// List answers being built or sent at once: the rest wait (costing nothing, and
     /// out of the runtime's queue) so that clients listing in a loop leave the cores
     /// and the runtime's threads to the workers' calls.
     in_flight: Arc<tokio::sync::Semaphore>,
+    /// The next free slot of the list's pace (`--max-list-rate`), and the interval
+    /// between slots; `None`: no pace. Answers are cheap one by one, but the runtime
+    /// serves connections in turn, so a hundred clients listing in a loop put a worker's
+    /// every call behind a hundred pages (its tile rate fell to 0.4 of the quiet one);
+    /// paced, they wait asleep and the worker's calls go first.
+    pace: Option<(std::sync::Mutex<tokio::time::Instant>, std::time::Duration)>,
 }
 
 /// A serialised page, when it was built, and its entity tag.
 type CachedPage = (std::time::Instant, Bytes, String);
 
-impl Default for ListCache {
-    fn default() -> Self {
-        ListCache { pages: Default::default(), in_flight: Arc::new(tokio::sync::Semaphore::new(2)) }
+impl ListCache {
+    /// A cache whose answers go out at most `rate` a second (0: no limit).
+    pub fn new(rate: u32) -> Self {
+        let pace = (rate > 0)
+            .then(|| (std::sync::Mutex::new(tokio::time::Instant::now()), std::time::Duration::from_secs(1) / rate));
+        ListCache { pages: Default::default(), in_flight: Arc::new(tokio::sync::Semaphore::new(2)), pace }
+    }
+
+    /// Waits for this answer's slot of the pace.
+    async fn paced(&self) {
+        let Some((next, interval)) = &self.pace else { return };
+        let slot = {
+            let mut next = next.lock().unwrap_or_else(|e| e.into_inner());
+            let slot = (*next).max(tokio::time::Instant::now());
+            *next = slot + *interval;
+            slot
+        };
+        tokio::time::sleep_until(slot).await;
     }
 }
 
@@ -569,6 +597,7 @@ async fn list_jobs(
         q.after.as_deref().unwrap_or(""),
         state.map_or("", JobState::as_str)
     );
+    st.lists.paced().await;
     let permit = st.lists.in_flight.clone().acquire_owned().await.map_err(ApiError::internal)?;
     let (page, etag) = match st.lists.get(&key) {
         Some(cached) => cached,
@@ -847,21 +876,41 @@ async fn sign_off(State(st): State<Arc<AppState>>, PathParams(wid): PathParams<S
 }
 
 #[utoipa::path(post, path = "/api/v1/workers/{wid}/work", tag = "workers", security(("worker_secret" = [])), params(("wid" = String, Path, description = "The worker's id from registration")),
-    responses((status = 200, description = "A tile to render, or how long to wait before asking again", body = WorkResponse)))]
+    request_body(content = Option<WorkRequest>, description = "How much work the worker wants; an empty body asks for one tile"),
+    responses((status = 200, description = "A tile (`tile`, to an empty request) or a batch of tiles (`tiles`) to render, or how long to wait before asking again", body = WorkResponse)))]
 async fn request_work(
     State(st): State<Arc<AppState>>,
     PathParams(wid): PathParams<String>,
+    RawBody(body): RawBody,
 ) -> ApiResult<Json<WorkResponse>> {
+    // No body (or JSON null) asks for one tile, as workers did before batches.
+    let asked = if body.is_empty() {
+        None
+    } else {
+        serde_json::from_slice::<Option<WorkRequest>>(&body)
+            .map_err(|e| ApiError::bad_request(format!("the request for work is not a WorkRequest: {e}")))?
+            .map(|r| r.work)
+    };
     let st2 = st.clone();
-    Ok(Json(
-        match blocking(move || st2.book.lease_next(&wid).map(|a| a.ok_or_else(|| st2.book.round_ending()))).await?? {
-            Ok(a) => WorkResponse::Tile(a),
-            // A round of an adaptive image ends when its tiles in flight are in, and the
-            // next is planned at once: ask again soon, so the barrier costs little.
-            Err(true) => WorkResponse::Idle { retry_ms: 20 },
-            Err(false) => WorkResponse::Idle { retry_ms: 200 },
-        },
-    ))
+    let tiles = blocking(move || {
+        let tiles = st2.book.lease_batch(&wid, asked.unwrap_or(0))?;
+        Ok::<_, BookError>(work_answer(&st2, tiles, asked.is_some()))
+    })
+    .await??;
+    Ok(Json(tiles))
+}
+
+/// Leased tiles as the answer to a request for work: one tile (to an empty request), a
+/// batch, or when to ask again.
+fn work_answer(st: &AppState, mut tiles: Vec<TileAssignment>, batched: bool) -> WorkResponse {
+    match tiles.len() {
+        // A round of an adaptive image ends when its tiles in flight are in, and the
+        // next is planned at once: ask again soon, so the barrier costs little.
+        0 if st.book.round_ending() => WorkResponse::Idle { retry_ms: 20 },
+        0 => WorkResponse::Idle { retry_ms: st.book.idle_retry().as_millis() as u64 },
+        _ if batched => WorkResponse::Tiles { tiles },
+        _ => WorkResponse::Tile(tiles.pop().expect("one tile")),
+    }
 }
 
 #[utoipa::path(post, path = "/api/v1/workers/{wid}/heartbeat", tag = "workers", security(("worker_secret" = [])), params(("wid" = String, Path, description = "The worker's id from registration")),
@@ -924,6 +973,73 @@ async fn upload_tile(
             Ok(Json(TileAccepted { accepted: true, duplicate: false }))
         }
     }
+}
+
+/// What a batch upload may ask for beside its results.
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+struct ResultsQuery {
+    /// Pixel-samples of work wanted next (as `WorkRequest::work`): the answer's `next`.
+    work: Option<u64>,
+}
+
+#[utoipa::path(post, path = "/api/v1/workers/{wid}/results", tag = "workers", security(("worker_secret" = [])),
+    params(("wid" = String, Path, description = "The worker's id from registration"), ResultsQuery),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "Tile results one after another (`wire::encode_results`): for each, four little-endian u32 — the job id's length, the tile, the pixels' length, the render time in µs — then the job id and the tile's RGB pixels as little-endian f32, row by row"),
+    responses(
+        (status = 200, description = "One outcome per result, in order: each as a single tile's upload would have been answered; with `work`, the next batch. The upload extends every lease the worker holds, as a heartbeat would", body = ResultsResponse),
+        (status = 400, description = "The body is not a sequence of result records", body = ErrorBody),
+    ))]
+async fn upload_results(
+    State(st): State<Arc<AppState>>,
+    PathParams(wid): PathParams<String>,
+    QueryParams(q): QueryParams<ResultsQuery>,
+    RawBody(body): RawBody,
+) -> ApiResult<Json<ResultsResponse>> {
+    let st2 = st.clone();
+    let (records, outcomes, next, drop) = blocking(move || {
+        let records = decode_results(&body).map_err(|e| ApiError::bad_request(format!("a batch of results: {e}")))?;
+        let results: Vec<TileResult> =
+            records.iter().map(|r| TileResult { job: r.job_id, tile: r.tile, bytes: r.pixels }).collect();
+        let outcomes = st2.book.complete_tiles(&wid, &results);
+        let drop = st2.book.heartbeat_all(&wid)?;
+        // The results are in whatever the lease does: a failure here only costs the
+        // worker a request of its own for work.
+        let next = match q.work.map(|w| st2.book.lease_batch(&wid, w)) {
+            None => None,
+            Some(Ok(tiles)) => Some(work_answer(&st2, tiles, true)),
+            Some(Err(e)) => {
+                tracing::warn!(worker = %wid, "no batch beside the results: {e}");
+                None
+            }
+        };
+        let keys: Vec<(String, u32, usize, u32)> =
+            records.iter().map(|r| (r.job_id.to_string(), r.tile, r.pixels.len(), r.render_us)).collect();
+        Ok::<_, ApiError>((keys, outcomes, next, drop))
+    })
+    .await??;
+    let mut results = Vec::with_capacity(records.len());
+    for ((job, tile, bytes, render_us), outcome) in records.into_iter().zip(outcomes) {
+        let mut answer =
+            ResultOutcome { job_id: job.clone(), tile, status: 200, duplicate: false, code: None, message: None };
+        match outcome {
+            Ok(TileOutcome::Duplicate) => answer.duplicate = true,
+            Ok(TileOutcome::Stored { image_complete, round_trip, work }) => {
+                let render = Some(std::time::Duration::from_micros(render_us.into()));
+                st.metrics.tile_done(bytes, render, round_trip, work);
+                if let Some(image) = image_complete {
+                    st.spawn_assembly(job, image);
+                }
+            }
+            Err(e) => {
+                let e = ApiError::from(e);
+                (answer.status, answer.code, answer.message) =
+                    (e.status.as_u16(), Some(e.code.into()), Some(e.message));
+            }
+        }
+        results.push(answer);
+    }
+    Ok(Json(ResultsResponse { results, next, drop }))
 }
 
 #[utoipa::path(post, path = "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}/failure", tag = "workers", security(("worker_secret" = [])),

@@ -23,6 +23,14 @@ use crate::tile_log::{TileLogReader, TileLogs};
 /// Prefix of the temporary files `write_durable` creates beside their target.
 const TEMP_PREFIX: &str = ".tmp-";
 
+/// A finished tile to write: its job, image and index, and its pixels.
+pub struct TileWrite<'a> {
+    pub job: &'a str,
+    pub image: u32,
+    pub tile: u32,
+    pub bytes: &'a [u8],
+}
+
 pub struct DataDir {
     root: PathBuf,
     /// Held (locked) for the server's lifetime; the OS releases it when the process dies.
@@ -167,12 +175,36 @@ impl DataDir {
 
     /// Appends a finished tile's pixels to its image's log, durably; where they lie.
     pub fn write_tile(&self, job: &str, image: u32, tile: u32, bytes: &[u8]) -> Result<Stored> {
-        let dir = self.job_dir(job);
+        self.write_tiles(&[TileWrite { job, image, tile, bytes }]).pop().expect("one result for one tile")
+    }
+
+    /// Appends a batch of finished tiles to their images' logs, then syncs each log once:
+    /// a tile's `Ok` means its record is durable. One result per tile, in order.
+    pub fn write_tiles(&self, tiles: &[TileWrite]) -> Vec<Result<Stored>> {
+        let mut out: Vec<Result<Stored>> = tiles.iter().map(|t| self.append_tile(t)).collect();
+        let mut logs: Vec<(&str, u32)> = tiles.iter().map(|t| (t.job, t.image)).collect();
+        logs.sort_unstable();
+        logs.dedup();
+        for (job, image) in logs {
+            if let Err(e) = self.logs.sync(&self.tile_log_path(job, image)) {
+                let msg = format!("{e:#}");
+                for (t, r) in tiles.iter().zip(&mut out) {
+                    if (t.job, t.image) == (job, image) && r.is_ok() {
+                        *r = Err(anyhow::anyhow!("{msg}"));
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn append_tile(&self, t: &TileWrite) -> Result<Stored> {
+        let dir = self.job_dir(t.job);
         if !dir.is_dir() {
             std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
             sync_dir(&self.root.join("jobs"))?;
         }
-        Ok(Stored::Log(self.logs.append(&self.tile_log_path(job, image), tile, bytes)?))
+        Ok(Stored::Log(self.logs.append_unsynced(&self.tile_log_path(t.job, t.image), t.tile, t.bytes)?))
     }
 
     /// Reads finished tiles of one image.

@@ -115,6 +115,10 @@ pub struct Config {
     /// server may submit, read, delete and render).
     #[arg(long, env = "TESSERA_INSECURE")]
     pub insecure: bool,
+    /// Most job-list answers a second, over all callers (0: no limit); more wait their
+    /// turn, so that clients listing in a loop cannot crowd out the workers' calls.
+    #[arg(long, env = "TESSERA_MAX_LIST_RATE", default_value_t = 1000)]
+    pub max_list_rate: u32,
     /// Most connections open at once; more wait in the kernel's queue.
     #[arg(long, env = "TESSERA_MAX_CONNECTIONS", default_value_t = 512)]
     pub max_connections: usize,
@@ -279,7 +283,7 @@ pub fn open_state(
         },
         config_tile_size: config.tile_size,
         previews: preview::Previews::default(),
-        lists: Default::default(),
+        lists: api::ListCache::new(config.max_list_rate),
         metrics: Default::default(),
         assemblies: Default::default(),
     });

@@ -66,6 +66,14 @@ impl TileLogs {
     /// Appends `payload` as tile `tile`'s record to the log at `path` (created, and its
     /// folder synced, if new) and syncs it. Returns the record's offset.
     pub fn append(&self, path: &Path, tile: u32, payload: &[u8]) -> Result<u64> {
+        let at = self.append_unsynced(path, tile, payload)?;
+        self.sync(path)?;
+        Ok(at)
+    }
+
+    /// Appends a record without waiting for the disk; `sync` makes it durable (a batch of
+    /// results syncs each of its logs once).
+    pub fn append_unsynced(&self, path: &Path, tile: u32, payload: &[u8]) -> Result<u64> {
         let len = u32::try_from(payload.len()).context("a tile result over 4 GiB")?;
         let log = self.handle(path)?;
         let mut f = log.lock().unwrap_or_else(|e| e.into_inner());
@@ -73,9 +81,16 @@ impl TileLogs {
         let header = Header { tile, len, crc: crc32fast::hash(payload) }.encode();
         f.write_all(&header)
             .and_then(|()| f.write_all(payload))
-            .and_then(|()| f.sync_data())
             .with_context(|| format!("cannot append to {}", path.display()))?;
         Ok(at)
+    }
+
+    /// Makes every record appended to the log at `path` durable. (fdatasync flushes the
+    /// file, not a handle: records appended through a handle closed since are covered.)
+    pub fn sync(&self, path: &Path) -> Result<()> {
+        let log = self.handle(path)?;
+        let f = log.lock().unwrap_or_else(|e| e.into_inner());
+        f.sync_data().with_context(|| format!("cannot sync {}", path.display()))
     }
 
     /// Closes the log at `path` (before it is removed).

@@ -136,7 +136,7 @@ pub fn run(sizes: &Sizes, out: &Path, bin: &Path) -> Result<()> {
         ("scaling-build.png", "BVH build time", "triangles (spheres) or instances (forests)", "build (s)", &build),
         ("scaling-trace.png", "cost of a ray", "triangles in the scene, instances expanded", "ns per ray", &trace),
     ] {
-        if let Err(e) = super::plot::log_log(title, x, y, s, &plots.join(name)) {
+        if let Err(e) = crate::chart::log_log(title, x, y, s, &plots.join(name)) {
             eprintln!("warning: no plot {name}: {e:#}");
         }
     }

@@ -382,6 +382,16 @@ impl FakeWorker {
         Self::answer(agent().post(&self.url(path)).header("Authorization", self.bearer()).send_json(body))
     }
 
+    pub fn post_bytes(&self, path: &str, bytes: &[u8]) -> (u16, serde_json::Value) {
+        Self::answer(
+            agent()
+                .post(&self.url(path))
+                .header("Authorization", self.bearer())
+                .header("Content-Type", "application/octet-stream")
+                .send(bytes),
+        )
+    }
+
     pub fn put(&self, path: &str, bytes: &[u8]) -> (u16, serde_json::Value) {
         Self::answer(agent().put(&self.url(path)).header("Authorization", self.bearer()).send(bytes))
     }

@@ -8,9 +8,9 @@ use clap::Parser;
 use std::collections::HashSet;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
-use std::sync::Arc;
-use std::time::Duration;
+use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, TryRecvError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use tessera_common::bundle;
 use tessera_common::render::render_passes;
@@ -60,9 +60,12 @@ fn exit_if_orphaned(parent: Option<u32>) {
 const WORLD_CACHE: usize = 2;
 /// Back-off while the server cannot be reached.
 const RECONNECT_DELAY: Duration = Duration::from_millis(500);
-/// Tiles fetched beyond the one rendering: enough that an upload and a request for work
-/// (a few milliseconds each, with durable writes) hide behind small tiles' renders.
+/// Tiles fetched beyond the one rendering before the worker knows its speed: enough that
+/// an upload and a request for work (a few milliseconds each, with durable writes) hide
+/// behind small tiles' renders. Once it knows, it asks for batches of `LEASE_TARGET`.
 const AHEAD: usize = 2;
+/// The most tiles the worker holds (the server's `MAX_LEASES_PER_WORKER`).
+const MAX_HELD: usize = 1024;
 /// How often an idle render loop looks whether it should stop.
 const STOP_POLL: Duration = Duration::from_millis(100);
 
@@ -211,10 +214,6 @@ impl Client {
         self.authed(self.agent.post(&self.url(path)))
     }
 
-    fn put(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithBody> {
-        self.authed(self.agent.put(&self.url(path)))
-    }
-
     fn delete(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithoutBody> {
         self.authed(self.agent.delete(&self.url(path)))
     }
@@ -347,14 +346,17 @@ impl Worker {
     /// thread, which may be in the middle of an upload.
     fn serve(&mut self, reg: &RegisterResponse) -> CallError {
         self.client.bearer = Some(reg.secret.clone());
-        let (tile_tx, tile_rx) = std::sync::mpsc::sync_channel::<TileAssignment>(AHEAD);
+        let (tile_tx, tile_rx) = std::sync::mpsc::channel::<TileAssignment>();
         let (done_tx, done_rx) = std::sync::mpsc::channel::<Rendered>();
         let failed = Arc::new(AtomicBool::new(false));
+        let dropped = Arc::new(Mutex::new(HashSet::new()));
         let comms = Comms {
             client: self.client.clone(),
             worker: reg.worker_id.clone(),
             beat: Duration::from_millis((reg.lease_ms / 3).max(10)),
             parent: self.parent,
+            dropped: dropped.clone(),
+            ended_jobs: Mutex::default(),
         };
         let comms_failed = failed.clone();
         let handle = std::thread::spawn(move || {
@@ -370,6 +372,14 @@ impl Worker {
                 Err(RecvTimeoutError::Timeout) => continue,
                 Err(RecvTimeoutError::Disconnected) => break,
             };
+            // A tile the server took back (its job ended) is not rendered; the comms
+            // thread forgets it.
+            if dropped.lock().unwrap_or_else(|e| e.into_inner()).contains(&tile_key(&a)) {
+                if done_tx.send(Rendered { tile: a, result: Ok(Vec::new()), render_ms: 0.0 }).is_err() {
+                    break;
+                }
+                continue;
+            }
             let t0 = std::time::Instant::now();
             let result = self.render(&a);
             let render_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -458,12 +468,92 @@ struct Rendered {
     render_ms: f64,
 }
 
+fn tile_key(a: &TileAssignment) -> TileKey {
+    TileKey { job_id: a.job_id.clone(), tile: a.tile }
+}
+
+/// A tile's work in pixel-samples, as the server counts it.
+fn tile_work(a: &TileAssignment) -> u64 {
+    u64::from(a.rect.width) * u64::from(a.rect.height) * u64::from(a.samples_end.saturating_sub(a.samples_start))
+}
+
 /// The worker's side of the protocol, on its own thread.
 struct Comms {
     client: Client,
     worker: String,
     beat: Duration,
     parent: Option<u32>,
+    /// Tiles the server took back (heartbeat answers, ended jobs), shared with the render
+    /// loop so that it skips those still queued.
+    dropped: Arc<Mutex<HashSet<TileKey>>>,
+    /// Jobs whose results the server refused because they ended or went.
+    ended_jobs: Mutex<HashSet<String>>,
+}
+
+/// What the comms thread holds: tiles handed to the render loop, results waiting for
+/// their upload, and the worker's measured speed.
+#[derive(Default)]
+struct Holding {
+    /// Every tile leased and not yet handed in (queued, rendering, or rendered and
+    /// waiting): what heartbeats name.
+    held: Vec<TileKey>,
+    /// Pixel-samples of the held tiles not yet rendered.
+    unrendered: u64,
+    /// Rendered results waiting for the next upload, and when the first arrived.
+    pending: Vec<Rendered>,
+    pending_since: Option<Instant>,
+    /// Pixel-samples a second, a moving average over rendered tiles; `None` until one is.
+    speed: Option<f64>,
+    /// Whether the last answer to a request for work was a batch of more than one tile:
+    /// after a single tile (a job's last ones, or an image with a time limit, whose tiles
+    /// the server hands out one at a time) the worker keeps only `AHEAD` queued, as
+    /// before it knew its speed.
+    batched: bool,
+}
+
+impl Holding {
+    /// Whether to ask for more: while `AHEAD` tiles or fewer wait beyond the one
+    /// rendering; and, once the speed is known and batches come, while less than half a
+    /// `LEASE_TARGET` of work is left to render.
+    fn wants_work(&self) -> bool {
+        if self.held.len() >= MAX_HELD {
+            return false;
+        }
+        let few = self.held.len().saturating_sub(self.pending.len()) <= AHEAD;
+        match self.speed {
+            Some(v) if self.batched => (self.unrendered as f64) < v * LEASE_TARGET.as_secs_f64() / 2.0,
+            _ => few,
+        }
+    }
+
+    /// How much to ask for: a `LEASE_TARGET` of work at the measured speed (0, one tile,
+    /// until it is measured).
+    fn ask_for(&self) -> u64 {
+        self.speed.map_or(0, |v| (v * LEASE_TARGET.as_secs_f64()) as u64)
+    }
+
+    fn measure(&mut self, work: u64, render_ms: f64) {
+        if work == 0 || render_ms <= 0.0 {
+            return;
+        }
+        let v = work as f64 / (render_ms / 1e3);
+        self.speed = Some(self.speed.map_or(v, |s| 0.8 * s + 0.2 * v));
+    }
+
+    /// Whether the waiting results go now: when nothing else is left to render (so a
+    /// job's last tiles are never held back), when the first has waited `wait`, or when
+    /// they fill an upload.
+    fn upload_due(&self, wait: Duration) -> bool {
+        !self.pending.is_empty()
+            && (self.unrendered == 0
+                || self.pending.len() >= MAX_RESULTS_PER_UPLOAD
+                || self.pending_bytes() >= MAX_RESULTS_PIXEL_BYTES / 2
+                || self.pending_since.is_some_and(|t| t.elapsed() >= wait))
+    }
+
+    fn pending_bytes(&self) -> usize {
+        self.pending.iter().map(|r| r.result.as_ref().map_or(0, |px| px.len() * 4)).sum()
+    }
 }
 
 impl Comms {
@@ -490,14 +580,12 @@ impl Comms {
         }
     }
 
-    /// One request for work: a tile, or how long to wait before asking again.
-    fn ask(&self) -> Result<Result<TileAssignment, Duration>, CallError> {
+    /// One request for work of `work` pixel-samples (0: one tile).
+    fn ask(&self, work: u64) -> Result<WorkResponse, CallError> {
         exit_if_orphaned(self.parent);
         let path = format!("/workers/{}/work", self.worker);
-        Ok(match self.retrying("asking for work", || json::<WorkResponse>(self.client.post(&path).send_empty()))? {
-            WorkResponse::Tile(a) => Ok(a),
-            WorkResponse::Idle { retry_ms } => Err(Duration::from_millis(retry_ms.clamp(10, 5000))),
-        })
+        let req = WorkRequest { work };
+        self.retrying("asking for work", || json::<WorkResponse>(self.client.post(&path).send_json(&req)))
     }
 
     /// Tells the server this worker is leaving: the tiles it still holds go back to the
@@ -514,105 +602,246 @@ impl Comms {
         }
     }
 
-    fn heartbeat(&self, held: &[TileKey], dropped: &mut HashSet<TileKey>) -> Result<(), CallError> {
+    /// Extends the leases of the tiles held; returns those the server took back.
+    fn heartbeat(&self, held: &[TileKey]) -> Result<Vec<TileKey>, CallError> {
         if held.is_empty() {
-            return Ok(());
+            return Ok(Vec::new());
         }
         let path = format!("/workers/{}/heartbeat", self.worker);
         let h: HeartbeatResponse = self.retrying("heartbeat", || {
             json(self.client.post(&path).send_json(HeartbeatRequest { tiles: held.to_vec() }))
         })?;
-        dropped.extend(h.drop);
+        Ok(h.drop)
+    }
+
+    /// Tells the server a tile failed here (the tracer's error), so it goes to another worker.
+    fn report_failure(&self, a: &TileAssignment, e: &anyhow::Error) -> Result<(), CallError> {
+        tracing::error!(job = %a.job_id, tile = a.tile, "tile failed: {e:#}");
+        let path = format!("/workers/{}/jobs/{}/tiles/{}/failure", self.worker, a.job_id, a.tile);
+        let f = TileFailure { error: format!("{e:#}") };
+        match self.retrying("reporting a failure", || answer(self.client.post(&path).send_json(&f))) {
+            Ok(_) | Err(CallError::Refused { .. }) => Ok(()),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Uploads rendered results in as few batches as fit (`MAX_RESULTS_PER_UPLOAD`,
+    /// `MAX_RESULTS_PIXEL_BYTES`). Results the server refuses for good are logged and
+    /// forgotten; those it failed to store (5xx) go again, with the backoff of a server
+    /// that cannot be reached.
+    /// With `want`, the last upload asks for that much work, and its answer comes back.
+    /// Tiles of jobs that ended or went (404, 409 `job_ended`) are dropped: the rest of
+    /// such a job's batch is not rendered.
+    fn upload(
+        &self,
+        results: Vec<(TileAssignment, Vec<u8>, f64)>,
+        want: Option<u64>,
+    ) -> Result<(Option<WorkResponse>, Vec<TileKey>), CallError> {
+        let mut next = None;
+        let mut drop = Vec::new();
+        let mut rest = results.as_slice();
+        while !rest.is_empty() {
+            let (mut n, mut bytes) = (0, 0);
+            while n < rest.len()
+                && n < MAX_RESULTS_PER_UPLOAD
+                && (n == 0 || bytes + rest[n].1.len() <= MAX_RESULTS_PIXEL_BYTES)
+            {
+                bytes += rest[n].1.len();
+                n += 1;
+            }
+            let (batch, after) = rest.split_at(n);
+            rest = after;
+            let mut path = format!("/workers/{}/results", self.worker);
+            if let (true, Some(w)) = (rest.is_empty(), want) {
+                path.push_str(&format!("?work={w}"));
+            }
+            let mut left: Vec<&(TileAssignment, Vec<u8>, f64)> = batch.iter().collect();
+            self.retrying("uploading results", || {
+                let records: Vec<ResultRecord> = left
+                    .iter()
+                    .map(|(a, px, ms)| ResultRecord {
+                        job_id: &a.job_id,
+                        tile: a.tile,
+                        render_us: (ms * 1e3).clamp(0.0, u32::MAX as f64) as u32,
+                        pixels: px,
+                    })
+                    .collect();
+                let body = encode_results(&records);
+                let answer: ResultsResponse =
+                    json(self.client.post(&path).header("Content-Type", "application/octet-stream").send(&body[..]))?;
+                if answer.results.len() != left.len() {
+                    return Err(CallError::Other(anyhow!(
+                        "the server answered {} outcomes for {} results",
+                        answer.results.len(),
+                        left.len()
+                    )));
+                }
+                let mut again = Vec::new();
+                for (r, o) in left.iter().zip(&answer.results) {
+                    match o.status {
+                        200..=299 => {}
+                        500.. => again.push(*r),
+                        status => {
+                            tracing::warn!(
+                                job = %o.job_id, tile = o.tile, status,
+                                "result refused: {}", o.message.as_deref().unwrap_or("")
+                            );
+                            if status == 404 || o.code.as_deref() == Some("job_ended") {
+                                self.ended_jobs.lock().unwrap_or_else(|e| e.into_inner()).insert(o.job_id.clone());
+                            }
+                        }
+                    }
+                }
+                drop.extend(answer.drop);
+                if again.is_empty() {
+                    next = answer.next;
+                    return Ok(());
+                }
+                let n = again.len();
+                left = again;
+                Err(CallError::Other(anyhow!("the server could not store {n} results")))
+            })?;
+        }
+        Ok((next, drop))
+    }
+
+    /// Keeps the render loop's queue full (`AHEAD` tiles, then batches of about
+    /// `LEASE_TARGET`'s work), uploads results in batches (`Holding::upload_due`), and
+    /// heartbeats every tile it holds. Ends when the render loop does (after uploading
+    /// what it rendered; signing off when stopping), or with the error that ended the
+    /// conversation.
+    fn run(self, tiles: Sender<TileAssignment>, done: Receiver<Rendered>) -> Result<(), CallError> {
+        let mut h = Holding::default();
+        let mut last_beat = Instant::now();
+        // Results wait at most this long for company: longer than a batch, so that they
+        // usually go with the next request for work (one request a batch), and within a
+        // lease's third, whose end they would otherwise outlive.
+        let gather = (LEASE_TARGET * 3 / 2).min(self.beat);
+        loop {
+            let mut wait = self.beat;
+            while h.wants_work() && !stopping() {
+                // Results in hand go with the request for more: one request, not two.
+                let mut answer = None;
+                if !h.pending.is_empty() {
+                    let want = h.ask_for();
+                    answer = self.upload_pending(&mut h, Some(want))?;
+                    last_beat = Instant::now();
+                }
+                let answer = match answer {
+                    Some(a) => a,
+                    None => self.ask(h.ask_for())?,
+                };
+                let batch = match answer {
+                    WorkResponse::Tile(a) => vec![a],
+                    WorkResponse::Tiles { tiles } => tiles,
+                    WorkResponse::Idle { retry_ms } => {
+                        wait = wait.min(Duration::from_millis(retry_ms.clamp(10, 5000)));
+                        break;
+                    }
+                };
+                h.batched = batch.len() > 1;
+                for a in batch {
+                    h.held.push(tile_key(&a));
+                    h.unrendered += tile_work(&a);
+                    // A closed queue is a render loop that has ended (stopping): signing
+                    // off hands these tiles back.
+                    let _ = tiles.send(a);
+                }
+            }
+            if let Some(t) = h.pending_since {
+                wait = wait.min(gather.saturating_sub(t.elapsed()));
+            }
+            // Everything rendered by now; `ended` when the render loop has stopped.
+            let mut next = done.recv_timeout(wait).map_err(|e| e == RecvTimeoutError::Disconnected);
+            let ended = loop {
+                match next {
+                    Ok(r) => self.rendered(&mut h, r)?,
+                    Err(disconnected) => break disconnected,
+                }
+                next = done.try_recv().map_err(|e| e == TryRecvError::Disconnected);
+            };
+            if ended || stopping() || h.upload_due(gather) {
+                self.upload_pending(&mut h, None)?;
+                // The upload extended every lease held.
+                last_beat = Instant::now();
+            }
+            if ended {
+                // The render loop has ended and every result it sent is uploaded.
+                if stopping() {
+                    self.sign_off();
+                }
+                return Ok(());
+            }
+            if last_beat.elapsed() >= self.beat {
+                let drop = self.heartbeat(&h.held)?;
+                self.taken_back(&mut h, drop);
+                last_beat = Instant::now();
+            }
+        }
+    }
+
+    /// Tiles the server took back: a result waiting for its upload is forgotten here; a
+    /// tile still queued or rendering, when the render loop hands it back (unrendered,
+    /// if it has not begun).
+    fn taken_back(&self, h: &mut Holding, keys: Vec<TileKey>) {
+        for k in keys {
+            if let Some(i) = h.pending.iter().position(|r| tile_key(&r.tile) == k) {
+                tracing::info!(job = %k.job_id, tile = k.tile, "tile dropped by the server");
+                h.pending.remove(i);
+                h.held.retain(|x| *x != k);
+            } else if h.held.contains(&k) {
+                self.dropped.lock().unwrap_or_else(|e| e.into_inner()).insert(k);
+            }
+        }
+        if h.pending.is_empty() {
+            h.pending_since = None;
+        }
+    }
+
+    /// A tile the render loop is done with: measured, then kept for the next upload (a
+    /// failure is reported at once).
+    fn rendered(&self, h: &mut Holding, r: Rendered) -> Result<(), CallError> {
+        let k = tile_key(&r.tile);
+        h.unrendered = h.unrendered.saturating_sub(tile_work(&r.tile));
+        if self.dropped.lock().unwrap_or_else(|e| e.into_inner()).remove(&k) {
+            tracing::info!(job = %k.job_id, tile = k.tile, "tile dropped by the server");
+            h.held.retain(|x| *x != k);
+            return Ok(());
+        }
+        match &r.result {
+            Ok(_) => {
+                h.measure(tile_work(&r.tile), r.render_ms);
+                h.pending_since.get_or_insert_with(Instant::now);
+                h.pending.push(r);
+            }
+            Err(e) => {
+                h.held.retain(|x| *x != k);
+                self.report_failure(&r.tile, e)?;
+            }
+        }
         Ok(())
     }
 
-    fn report(&self, a: &TileAssignment, result: Result<Vec<f32>>, render_ms: f64) -> Result<(), CallError> {
-        let tile_path = format!("/workers/{}/jobs/{}/tiles/{}", self.worker, a.job_id, a.tile);
-        match result {
-            Ok(px) => {
-                let bytes = encode_pixels(&px);
-                let put = || {
-                    answer(
-                        self.client
-                            .put(&tile_path)
-                            .header("Content-Type", "application/octet-stream")
-                            .header(RENDER_MS_HEADER, format!("{render_ms:.3}"))
-                            .send(&bytes[..]),
-                    )
-                };
-                match self.retrying("uploading a tile", put) {
-                    Ok(_) => Ok(()),
-                    // The job ended or the tile moved on meanwhile: nothing to retry.
-                    Err(CallError::Refused { status, message }) => {
-                        tracing::warn!(job = %a.job_id, tile = a.tile, status, "result refused: {message}");
-                        Ok(())
-                    }
-                    Err(e) => Err(e),
-                }
-            }
-            Err(e) => {
-                tracing::error!(job = %a.job_id, tile = a.tile, "tile failed: {e:#}");
-                let f = TileFailure { error: format!("{e:#}") };
-                let post = || answer(self.client.post(&format!("{tile_path}/failure")).send_json(&f));
-                match self.retrying("reporting a failure", post) {
-                    Ok(_) | Err(CallError::Refused { .. }) => Ok(()),
-                    Err(e) => Err(e),
-                }
-            }
+    /// Uploads the results waiting (asking for `want` work beside them); the answer to
+    /// that ask.
+    fn upload_pending(&self, h: &mut Holding, want: Option<u64>) -> Result<Option<WorkResponse>, CallError> {
+        if h.pending.is_empty() {
+            return Ok(None);
         }
-    }
-
-    /// Keeps the render loop's queue full (`AHEAD` tiles beyond the one rendering);
-    /// uploads results as they come, and heartbeats every tile it holds. Ends when the
-    /// render loop does (after uploading what it rendered; signing off when stopping),
-    /// or with the error that ended the conversation.
-    fn run(self, tiles: SyncSender<TileAssignment>, done: Receiver<Rendered>) -> Result<(), CallError> {
-        let key = |a: &TileAssignment| TileKey { job_id: a.job_id.clone(), tile: a.tile };
-        let mut dropped = HashSet::new();
-        let mut held: Vec<TileKey> = Vec::new();
-        let mut last_beat = std::time::Instant::now();
-        loop {
-            let mut wait = self.beat;
-            // One rendering and AHEAD queued is as many as the queue can take.
-            while held.len() <= AHEAD && !stopping() {
-                match self.ask()? {
-                    Ok(a) => {
-                        held.push(key(&a));
-                        // A full queue is a render loop about to take from it; a closed
-                        // one has ended (stopping), and signing off hands this tile back.
-                        if tiles.send(a).is_err() {
-                            break;
-                        }
-                    }
-                    Err(retry) => {
-                        wait = wait.min(retry);
-                        break;
-                    }
-                }
-            }
-            match done.recv_timeout(wait) {
-                Ok(Rendered { tile: finished, result, render_ms }) => {
-                    let k = key(&finished);
-                    held.retain(|h| *h != k);
-                    if dropped.remove(&k) {
-                        tracing::info!(job = %k.job_id, tile = k.tile, "tile dropped by the server");
-                    } else {
-                        self.report(&finished, result, render_ms)?;
-                    }
-                }
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => {
-                    // The render loop has ended and every result it sent is uploaded.
-                    if stopping() {
-                        self.sign_off();
-                    }
-                    return Ok(());
-                }
-            }
-            if last_beat.elapsed() >= self.beat {
-                self.heartbeat(&held, &mut dropped)?;
-                last_beat = std::time::Instant::now();
-            }
+        let pending = std::mem::take(&mut h.pending);
+        h.pending_since = None;
+        let keys: HashSet<TileKey> = pending.iter().map(|r| tile_key(&r.tile)).collect();
+        let results =
+            pending.into_iter().filter_map(|r| Some((r.tile, encode_pixels(&r.result.ok()?), r.render_ms))).collect();
+        let (next, drop) = self.upload(results, want)?;
+        h.held.retain(|k| !keys.contains(k));
+        self.taken_back(h, drop);
+        // The rest of a job that ended is not rendered.
+        let ended = std::mem::take(&mut *self.ended_jobs.lock().unwrap_or_else(|e| e.into_inner()));
+        if !ended.is_empty() {
+            let mut dropped = self.dropped.lock().unwrap_or_else(|e| e.into_inner());
+            dropped.extend(h.held.iter().filter(|k| ended.contains(&k.job_id)).cloned());
         }
+        Ok(next)
     }
 }

@@ -23,7 +23,7 @@ use tessera_common::rest::{ImageTiles, ImageView, JobPage, JobView, TileMap, Til
 use tessera_common::wire::{decode_pixels, TileAssignment, TileKey};
 
 use crate::auth::{new_secret, Caller, WorkerSecret};
-use crate::files::{sha256_hex, DataDir};
+use crate::files::{sha256_hex, DataDir, TileWrite};
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tile_log;
 use crate::tiles::plan_round;
@@ -94,6 +94,22 @@ pub struct Submission {
     /// Each file's path and SHA-256.
     pub files: Vec<(String, String)>,
     pub tiles: Vec<TileRecord>,
+}
+
+/// A tile result as a worker hands it in: the job, the tile's index, its pixels.
+pub struct TileResult<'a> {
+    pub job: &'a str,
+    pub tile: u32,
+    pub bytes: &'a [u8],
+}
+
+/// A result checked, written and committed, for `JobBook::apply_done`.
+struct Accepted<'a> {
+    job: &'a str,
+    tile: u32,
+    image: u32,
+    stored: Stored,
+    pixels: &'a [f32],
 }
 
 /// What a tile result did.
@@ -400,14 +416,27 @@ impl JobBook {
 
     /// Leases the next tile to a worker; the job's start is committed first.
     pub fn lease_next(&self, worker: &str) -> BookResult<Option<TileAssignment>> {
+        Ok(self.lease_batch(worker, 0)?.pop())
+    }
+
+    /// Leases tiles to a worker until their work reaches `max_work` pixel-samples (at
+    /// least one tile; `Scheduler::pick_batch` bounds the rest). The jobs' starts and the
+    /// batch's holder rows are committed before the worker hears of its tiles.
+    pub fn lease_batch(&self, worker: &str, max_work: u64) -> BookResult<Vec<TileAssignment>> {
         let mut inner = self.lock();
-        let Some(pick) = inner.sched.pick(worker, Instant::now())? else { return Ok(None) };
-        if pick.starts_job {
-            inner.db.set_state(&pick.job, JobState::Running, None, None)?;
+        let now = Instant::now();
+        let picks = inner.sched.pick_batch(worker, now, max_work)?;
+        for p in picks.iter().filter(|p| p.starts_job) {
+            inner.db.set_state(&p.job, JobState::Running, None, None)?;
         }
-        // The holder is in the store before the worker hears of its tile.
-        inner.db.lease_tile(&pick.job, pick.tile, worker)?;
-        Ok(Some(inner.sched.apply_lease(&pick, worker, Instant::now())))
+        let rows: Vec<(&str, u32)> = picks.iter().map(|p| (p.job.as_str(), p.tile)).collect();
+        inner.db.lease_tiles(worker, &rows)?;
+        Ok(picks.iter().map(|p| inner.sched.apply_lease(p, worker, now)).collect())
+    }
+
+    /// How long an idle worker waits before asking again (longer on a big farm).
+    pub fn idle_retry(&self) -> Duration {
+        self.lock().sched.idle_retry()
     }
 
     /// Whether an adaptive image's round is in flight: its next round (new tiles) comes
@@ -426,6 +455,12 @@ impl JobBook {
         Ok(inner.sched.sign_off(worker)?)
     }
 
+    /// Extends every lease the worker holds (a batch upload counts as its heartbeat);
+    /// returns the tiles it should drop, taken back since it last heard.
+    pub fn heartbeat_all(&self, worker: &str) -> BookResult<Vec<TileKey>> {
+        Ok(self.lock().sched.heartbeat_all(worker, Instant::now())?)
+    }
+
     pub fn heartbeat(&self, worker: &str, tiles: &[TileKey]) -> BookResult<Vec<TileKey>> {
         Ok(self.lock().sched.heartbeat(worker, tiles, Instant::now())?)
     }
@@ -433,49 +468,144 @@ impl JobBook {
     /// A worker's result for a tile: checked (the lease holder, the size, every value
     /// finite and ≥ 0), written durably, then committed.
     pub fn complete_tile(&self, worker: &str, job: &str, tile: u32, bytes: &[u8]) -> BookResult<TileOutcome> {
-        let image = match self.lock().sched.check_result(worker, job, tile, bytes.len())? {
-            Completion::AlreadyDone => return Ok(TileOutcome::Duplicate),
-            Completion::Accept(t) => t.image,
-        };
-        let px = decode_pixels(bytes).unwrap_or_default();
-        let bad = px.iter().filter(|v| !(v.is_finite() && **v >= 0.0)).count();
-        if bad > 0 {
-            let refusal = Refusal::BadValues { tile, bad, total: px.len() };
-            self.fail_tile(worker, job, tile, &refusal.to_string())?;
-            return Err(refusal.into());
-        }
-        let stored = self.files.write_tile(job, image, tile, bytes)?;
-        let mut inner = self.lock();
-        // Things may have moved while the file was written (a cancel, a delete, a lease
-        // that ran out and was taken by another worker).
-        match inner.sched.check_result(worker, job, tile, bytes.len()) {
-            Ok(Completion::Accept(_)) => {}
-            Ok(Completion::AlreadyDone) => return Ok(TileOutcome::Duplicate),
-            Err(r) => {
-                if let Refusal::UnknownJob(_) = r {
-                    // Deleted meanwhile: the file just written recreated its folder.
-                    drop(inner);
-                    self.files.remove_job(job)?;
-                }
-                return Err(r.into());
+        self.complete_tiles(worker, &[TileResult { job, tile, bytes }]).pop().expect("one outcome for one result")
+    }
+
+    /// A worker's batch of results, each checked as `complete_tile` checks one; one
+    /// outcome per result, in order. The batch costs one sync per tile log and one
+    /// commit: the records are appended, each log synced once, then every accepted
+    /// tile's row committed in one transaction and applied.
+    pub fn complete_tiles(&self, worker: &str, results: &[TileResult]) -> Vec<BookResult<TileOutcome>> {
+        let mut out: Vec<Option<BookResult<TileOutcome>>> = results.iter().map(|_| None).collect();
+        let mut images = vec![0u32; results.len()];
+        {
+            let inner = self.lock();
+            let mut seen = std::collections::HashSet::new();
+            for (i, r) in results.iter().enumerate() {
+                out[i] = if !seen.insert((r.job, r.tile)) {
+                    Some(Ok(TileOutcome::Duplicate))
+                } else {
+                    match inner.sched.check_result(worker, r.job, r.tile, r.bytes.len()) {
+                        Ok(Completion::AlreadyDone) => Some(Ok(TileOutcome::Duplicate)),
+                        Ok(Completion::Accept(t)) => {
+                            images[i] = t.image;
+                            None
+                        }
+                        Err(e) => Some(Err(e.into())),
+                    }
+                };
             }
         }
-        inner.db.mark_tile_done(job, tile, stored)?;
+        // The values, outside the lock.
+        let mut pixels: Vec<Vec<f32>> = results.iter().map(|_| Vec::new()).collect();
+        for i in (0..results.len()).filter(|&i| out[i].is_none()).collect::<Vec<_>>() {
+            let r = &results[i];
+            let px = decode_pixels(r.bytes).unwrap_or_default();
+            let bad = px.iter().filter(|v| !(v.is_finite() && **v >= 0.0)).count();
+            if bad > 0 {
+                let refusal = Refusal::BadValues { tile: r.tile, bad, total: px.len() };
+                out[i] = Some(match self.fail_tile(worker, r.job, r.tile, &refusal.to_string()) {
+                    Ok(_) => Err(refusal.into()),
+                    Err(e) => Err(e),
+                });
+            } else {
+                pixels[i] = px;
+            }
+        }
+        let todo: Vec<usize> = (0..results.len()).filter(|&i| out[i].is_none()).collect();
+        let writes: Vec<TileWrite> = todo
+            .iter()
+            .map(|&i| TileWrite {
+                job: results[i].job,
+                image: images[i],
+                tile: results[i].tile,
+                bytes: results[i].bytes,
+            })
+            .collect();
+        let mut stored = Vec::new();
+        for (&i, w) in todo.iter().zip(self.files.write_tiles(&writes)) {
+            match w {
+                Ok(at) => stored.push((i, at)),
+                Err(e) => out[i] = Some(Err(e.into())),
+            }
+        }
+        let mut inner = self.lock();
+        // Things may have moved while the files were written (a cancel, a delete, a lease
+        // that ran out and was taken by another worker).
+        let mut deleted = Vec::new();
+        stored.retain(|&(i, _)| {
+            let r = &results[i];
+            match inner.sched.check_result(worker, r.job, r.tile, r.bytes.len()) {
+                Ok(Completion::Accept(_)) => return true,
+                Ok(Completion::AlreadyDone) => out[i] = Some(Ok(TileOutcome::Duplicate)),
+                Err(refusal) => {
+                    if let Refusal::UnknownJob(_) = refusal {
+                        // Deleted meanwhile: the record just written recreated its folder.
+                        deleted.push(r.job);
+                    }
+                    out[i] = Some(Err(refusal.into()));
+                }
+            }
+            false
+        });
+        let rows: Vec<(&str, u32, Stored)> =
+            stored.iter().map(|&(i, at)| (results[i].job, results[i].tile, at)).collect();
+        let mut failed_jobs: Vec<(String, String)> = Vec::new();
+        match inner.db.mark_tiles_done(&rows) {
+            Err(e) => {
+                let msg = format!("{e:#}");
+                for &(i, _) in &stored {
+                    out[i] = Some(Err(BookError::Store(anyhow::anyhow!("{msg}"))));
+                }
+            }
+            Ok(()) => {
+                for &(i, stored) in &stored {
+                    let (r, image, pixels) = (&results[i], images[i], &pixels[i]);
+                    let a = Accepted { job: r.job, tile: r.tile, image, stored, pixels };
+                    out[i] = Some(self.apply_done(&mut inner, worker, a, &mut failed_jobs));
+                }
+            }
+        }
+        drop(inner);
+        for (job, msg) in failed_jobs {
+            if let Err(e) = self.assembly_failed(&job, &msg) {
+                tracing::error!(job, "cannot fail the job: {e}");
+            }
+        }
+        deleted.dedup();
+        for job in deleted {
+            if let Err(e) = self.files.remove_job(job) {
+                tracing::warn!(job, "cannot remove a deleted job's files: {e:#}");
+            }
+        }
+        out.into_iter().map(|o| o.expect("every result has an outcome")).collect()
+    }
+
+    /// Applies a committed tile in memory (and an adaptive image's next round). A tile
+    /// that does not fit its image's sums fails its job (in `failed_jobs`, once the lock
+    /// is released).
+    fn apply_done(
+        &self,
+        inner: &mut Inner,
+        worker: &str,
+        a: Accepted,
+        failed_jobs: &mut Vec<(String, String)>,
+    ) -> BookResult<TileOutcome> {
+        let Accepted { job, tile, image, stored, pixels: px } = a;
         let round_trip = inner.sched.lease_age(job, tile, Instant::now());
         let work = inner.sched.job(job).and_then(|j| j.tile_record(tile)).map_or(0, |t| t.work());
         let mut image_complete = inner.sched.apply_done(job, tile, worker, stored);
         let adaptive = inner.sched.job(job).is_some_and(|j| j.rec.images[image as usize].adaptive.is_some());
-        if adaptive {
+        if adaptive && !failed_jobs.iter().any(|(j, _)| j == job) {
             // Checked against its record's size already; a run that does not fit the
             // sums would be a planning bug, and the image cannot go on without it.
-            if let Err(e) = inner.sched.add_adaptive_result(job, tile, &px) {
-                drop(inner);
+            if let Err(e) = inner.sched.add_adaptive_result(job, tile, px) {
                 let msg = format!("tile {tile} does not fit its image's sums: {e}");
                 tracing::error!(job, "{msg}");
-                self.assembly_failed(job, &msg)?;
+                failed_jobs.push((job.to_string(), msg));
                 return Ok(TileOutcome::Stored { image_complete: None, round_trip, work });
             }
-            image_complete = self.advance(&mut inner, job, image)?;
+            image_complete = self.advance(inner, job, image)?;
         }
         Ok(TileOutcome::Stored { image_complete, round_trip, work })
     }
@@ -941,6 +1071,42 @@ mod tests {
         let ids: Vec<String> = book.workers().into_iter().map(|v| v.id).collect();
         assert!(ids.contains(&w) && ids.contains(&w2) && !ids.contains(&gone), "{ids:?}");
         assert_ne!(w2, w, "numbering goes on after the loaded workers");
+    }
+
+    #[test]
+    fn a_batch_of_results_is_checked_result_by_result_and_committed_together() {
+        let d = tempfile::tempdir().unwrap();
+        let job = {
+            let book = book(d.path());
+            let job = book.submit(submission(), || Ok(())).unwrap().id;
+            let (w, _, _) = book.register("h".into(), 1, false).unwrap();
+            let (other, _, _) = book.register("o".into(), 1, false).unwrap();
+            // Four tiles of 16 pixel-samples; asked for three tiles' work, w gets its
+            // share of the queue: half of it.
+            let batch = book.lease_batch(&w, 3 * 16).unwrap();
+            assert_eq!(batch.len(), 2);
+            let theirs = book.lease_next(&other).unwrap().unwrap();
+            let px = vec![0u8; 4 * 4 * 12];
+            let nan = tessera_common::wire::encode_pixels(&[f32::NAN; 48]);
+            let results = [
+                TileResult { job: &job, tile: batch[0].tile, bytes: &px },
+                TileResult { job: &job, tile: batch[0].tile, bytes: &px },
+                TileResult { job: &job, tile: theirs.tile, bytes: &px },
+                TileResult { job: &job, tile: batch[1].tile, bytes: &px[..12] },
+                TileResult { job: "j-nope", tile: 0, bytes: &px },
+            ];
+            let out = book.complete_tiles(&w, &results);
+            assert!(matches!(out[0], Ok(TileOutcome::Stored { image_complete: None, .. })), "{out:?}");
+            assert!(matches!(out[1], Ok(TileOutcome::Duplicate)), "the same tile twice: {out:?}");
+            assert!(matches!(out[2], Err(BookError::Refused(Refusal::NotLeaseHolder { .. }))), "{out:?}");
+            assert!(matches!(out[3], Err(BookError::Refused(Refusal::WrongSize { .. }))), "{out:?}");
+            assert!(matches!(out[4], Err(BookError::Refused(Refusal::UnknownJob(_)))), "{out:?}");
+            let out = book.complete_tiles(&w, &[TileResult { job: &job, tile: batch[1].tile, bytes: &nan }]);
+            assert!(matches!(out[0], Err(BookError::Refused(Refusal::BadValues { .. }))), "{out:?}");
+            job
+        };
+        let v = book(d.path()).view(&job, &Caller::anyone()).unwrap();
+        assert_eq!(v.tiles_done, 1, "the one good result is committed: {v:?}");
     }
 
     /// An image of 96×64 pixels (3 × 2 grid tiles) rendered to a target error under a

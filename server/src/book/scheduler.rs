@@ -16,8 +16,9 @@
 //!   `MAX_DISTINCT_FAILURES` workers or `MAX_ATTEMPTS` times, or assembly failed). Final
 //!   jobs change no more; deletion removes them.
 //! - worker: registered (with its secret, which every later call presents) → forgotten
-//!   after ten leases of silence. A worker holds at most `MAX_LEASES_PER_WORKER` tiles at
-//!   once, so no one worker can sit on a job's tiles. A worker whose results for a job
+//!   after ten leases of silence. A worker holds at most `MAX_SINGLE_LEASES` tiles asked
+//!   for one at a time, `MAX_LEASES_PER_WORKER` in batches, and a batch takes at most
+//!   its share of a job's queue, so no one worker can sit on a job's tiles. A worker whose results for a job
 //!   failed `MAX_WORKER_FAILURES` times gets no more of that job's tiles.
 
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
@@ -38,9 +39,30 @@ pub const MAX_DISTINCT_FAILURES: usize = 3;
 pub const MAX_ATTEMPTS: usize = 10;
 /// Failed or refused results after which a worker is kept off a job.
 pub const MAX_WORKER_FAILURES: u32 = 3;
-/// Tiles one worker may hold at once: `tessera-worker` holds the tile it renders and two
+/// Tiles one worker asking tile by tile may hold at once: the one it renders and two
 /// fetched ahead (one more while an upload is in flight); asking past this gets no tile.
-pub const MAX_LEASES_PER_WORKER: usize = 4;
+pub const MAX_SINGLE_LEASES: usize = 4;
+/// Tiles one worker may hold at once in batched leases: about two seconds of a big
+/// worker's work on small tiles (a 64-core worker renders a default tile in 4 ms), with
+/// the next batch fetched before the last is rendered.
+pub const MAX_LEASES_PER_WORKER: usize = 1024;
+/// Idle workers' asks a second that a farm of any size stays near: an idle worker waits
+/// 200 ms before asking again, longer on a big farm (`idle_retry`).
+pub const IDLE_ASKS_PER_SEC: u64 = 500;
+
+/// How long an idle worker waits before asking again, with `workers` registered: 200 ms
+/// up to 100 workers, then as long as keeps their asks near `IDLE_ASKS_PER_SEC`, up to
+/// 5 s (from 2,500 workers). A job submitted to an idle farm starts within that.
+pub fn idle_retry(workers: usize) -> Duration {
+    Duration::from_millis((workers as u64 * 1000 / IDLE_ASKS_PER_SEC).clamp(200, 5000))
+}
+
+/// A batched lease takes at most 1/min(workers, this) of a job's queued tiles: with two
+/// workers, half each rather than one holding the job while the other idles; on a big
+/// farm, batches that stay within few jobs (a worker keeps two scenes built). In the
+/// simulation (SCALING.md), 8 in place of 2 shortened leases to half and doubled the
+/// requests, for no gain in utilisation or latency.
+pub const BATCH_SPREAD: usize = 2;
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum TileState {
@@ -148,6 +170,12 @@ impl ImageProgress {
         self.stopped || self.overdue(now)
     }
 
+    /// Whether the image has a time limit: its tiles go one a lease (a batch in hand
+    /// when the limit is up would be rendered past it).
+    fn time_limited(&self) -> bool {
+        self.adaptive.as_ref().is_some_and(|a| a.spec.time_limit_s.is_some())
+    }
+
     /// Whether the image's time limit has passed.
     pub fn overdue(&self, now: Instant) -> bool {
         let limit = self.adaptive.as_ref().and_then(|a| a.spec.time_limit_s);
@@ -206,6 +234,9 @@ pub struct Worker {
     pub tiles: HashSet<TileKey>,
     /// Tiles it handed in that were kept (for the workers page).
     pub tiles_done: u64,
+    /// Tiles taken back from it (their image's time ran out before it began them), to
+    /// tell it on its next upload or heartbeat.
+    pub taken_back: Vec<TileKey>,
 }
 
 /// What the farm holds, counted (for `/metrics`).
@@ -369,7 +400,16 @@ impl Scheduler {
         }
         self.workers.insert(
             id,
-            Worker { hostname, threads, secret, last_seen: now, registered, tiles: HashSet::new(), tiles_done: 0 },
+            Worker {
+                hostname,
+                threads,
+                secret,
+                last_seen: now,
+                registered,
+                tiles: HashSet::new(),
+                tiles_done: 0,
+                taken_back: Vec::new(),
+            },
         );
     }
 
@@ -429,19 +469,26 @@ impl Scheduler {
     /// and a job of sample counts, count as furthest), then the oldest. Skips jobs that
     /// keep this worker off and images whose time is up, and drops stale queue entries
     /// on the way.
+    #[cfg(test)]
     pub fn pick(&mut self, worker: &str, now: Instant) -> Result<Option<Pick>, Refusal> {
         Ok(self.pick_batch(worker, now, 0)?.pop())
     }
 
     /// Tiles in the order `pick` would hand them out one at a time, until their work
     /// reaches `max_work` pixel-samples (at least one tile, and no more than the worker
-    /// may hold): a batched lease, decided with one pass over the jobs.
+    /// may hold): a batched lease, decided with one pass over the jobs. A batch takes
+    /// at most a share of each job's queue (the queue over the registered workers, up to
+    /// `BATCH_SPREAD`), so that the others find tiles of it too: batches are there to
+    /// spare the coordinator requests, not to leave workers idle at a job's end.
     pub fn pick_batch(&mut self, worker: &str, now: Instant, max_work: u64) -> Result<Vec<Pick>, Refusal> {
         self.worker_known(worker)?;
-        let room = self.max_leases.saturating_sub(self.workers[worker].tiles.len());
+        // Tile by tile, a worker holds a few; in batches, up to the most one may hold.
+        let cap = if max_work == 0 { MAX_SINGLE_LEASES.min(self.max_leases) } else { self.max_leases };
+        let room = cap.saturating_sub(self.workers[worker].tiles.len());
         if room == 0 {
             return Ok(Vec::new());
         }
+        let workers = self.workers.len().clamp(1, BATCH_SPREAD);
         let mut candidates: Vec<(f64, &mut Job)> = self
             .jobs
             .values_mut()
@@ -458,16 +505,31 @@ impl Scheduler {
                 job.queue.pop_front();
             }
             let mut starts_job = job.rec.state == JobState::Queued;
+            let share = job.queue.len().div_ceil(workers);
+            let mut taken = 0;
             for &idx in &job.queue {
                 let t = &job.tiles[idx as usize];
-                if t.state != TileState::Queued || job.images[t.rec.image as usize].closed(now) {
+                let image = &job.images[t.rec.image as usize];
+                if t.state != TileState::Queued || image.closed(now) {
                     continue;
                 }
+                // A time-limited image's tile is a batch of its own, so that neither
+                // its own next tiles nor other work keep it past the limit.
+                if image.time_limited() && !out.is_empty() {
+                    return Ok(out);
+                }
                 out.push(Pick { job: job.rec.id.clone(), tile: idx, starts_job });
+                if image.time_limited() {
+                    return Ok(out);
+                }
                 starts_job = false;
                 work += t.rec.work();
+                taken += 1;
                 if work >= max_work || out.len() >= room {
                     return Ok(out);
+                }
+                if taken >= share {
+                    break;
                 }
             }
         }
@@ -533,7 +595,24 @@ impl Scheduler {
                 drop.push(key.clone());
             }
         }
+        // Those taken back are among the tiles named (the worker still thinks it holds
+        // them), so they are in `drop` already.
+        self.take_back_notes(worker);
         Ok(drop)
+    }
+
+    /// How long an idle worker should wait before asking again (`idle_retry`).
+    pub fn idle_retry(&self) -> Duration {
+        idle_retry(self.workers.len())
+    }
+
+    /// Extends every lease a worker holds (its batch upload is its sign of life);
+    /// returns the tiles taken back from it meanwhile.
+    pub fn heartbeat_all(&mut self, worker: &str, now: Instant) -> Result<Vec<TileKey>, Refusal> {
+        self.worker_known(worker)?;
+        let held: Vec<TileKey> = self.workers[worker].tiles.iter().cloned().collect();
+        self.heartbeat(worker, &held, now)?;
+        Ok(self.take_back_notes(worker))
     }
 
     fn tile_of(&self, job: &str, tile: u32) -> Result<(&Job, &Tile), Refusal> {
@@ -871,11 +950,45 @@ impl Scheduler {
     }
 
     /// Stops an image whose time ran out (recorded already): its queued tiles stay
-    /// queued but are not handed out.
+    /// queued but are not handed out. Its tiles that workers hold but have not begun go
+    /// back to the queue too (each worker keeps its oldest lease, the one it renders
+    /// first), so that the image waits for at most one tile a worker; each worker hears
+    /// of them on its next upload or heartbeat (`take_back_notes`). In memory only: a
+    /// restarted server gives them back to their holders until their lease runs out.
     pub fn apply_stop(&mut self, job: &str, image: u32) {
-        if let Some(img) = self.jobs.get_mut(job).and_then(|j| j.images.get_mut(image as usize)) {
-            img.stopped = true;
+        let Some(j) = self.jobs.get_mut(job) else { return };
+        let Some(img) = j.images.get_mut(image as usize) else { return };
+        img.stopped = true;
+        for (id, w) in self.workers.iter_mut() {
+            let leased_at = |k: &TileKey| {
+                let t = self.jobs.get(&k.job_id)?.tiles.get(k.tile as usize)?;
+                matches!(&t.state, TileState::Leased { worker, .. } if worker == id).then_some(t.leased_at?)
+            };
+            let oldest = w.tiles.iter().filter_map(|k| Some((leased_at(k)?, k))).min_by_key(|(at, _)| *at);
+            let oldest = oldest.map(|(_, k)| k.clone());
+            let back: Vec<TileKey> = w
+                .tiles
+                .iter()
+                .filter(|k| k.job_id == job && Some(*k) != oldest.as_ref() && leased_at(k).is_some())
+                .filter(|k| self.jobs[job].tiles[k.tile as usize].rec.image == image)
+                .cloned()
+                .collect();
+            let j = self.jobs.get_mut(job).expect("looked up above");
+            for k in back {
+                let t = &mut j.tiles[k.tile as usize];
+                t.state = TileState::Queued;
+                // Not begun: a result for it would come from a worker told to drop it.
+                t.last_holder = None;
+                j.queue.push_front(k.tile);
+                w.tiles.remove(&k);
+                w.taken_back.push(k);
+            }
         }
+    }
+
+    /// The tiles taken back from a worker since it last heard (`apply_stop`).
+    pub fn take_back_notes(&mut self, worker: &str) -> Vec<TileKey> {
+        self.workers.get_mut(worker).map(|w| std::mem::take(&mut w.taken_back)).unwrap_or_default()
     }
 
     /// Pixels of the active adaptive images: their sums are what this many pixels × 48
@@ -1054,16 +1167,23 @@ mod tests {
     fn a_worker_holds_a_few_leases_and_calls_with_its_own_secret() {
         let t0 = Instant::now();
         let mut s = Scheduler::new(Duration::from_secs(1));
-        let (rec, tiles) = job("a", 1, 0, 10);
+        let (rec, tiles) = job("a", 1, 0, MAX_LEASES_PER_WORKER as u32 + 8);
         s.add_job(rec, &[false], tiles);
         let w = s.register("h".into(), 1, WorkerSecret::of("mine"), t0);
-        for _ in 0..MAX_LEASES_PER_WORKER {
+        for _ in 0..MAX_SINGLE_LEASES {
             assert!(lease(&mut s, &w, t0).is_some());
         }
-        assert_eq!(lease(&mut s, &w, t0), None, "a fifth lease");
+        assert_eq!(lease(&mut s, &w, t0), None, "a fifth tile asked for alone");
         s.check_result(&w, "a", 0, 48).unwrap();
         s.apply_done("a", 0, &w, Stored::Log(0));
         assert!(lease(&mut s, &w, t0).is_some(), "a lease again once one is handed in");
+        // In batches, up to the most one worker holds (the share of one registered worker
+        // is the whole queue).
+        let work = s.jobs["a"].tiles[0].rec.work();
+        let batch = s.pick_batch(&w, t0, u64::MAX).unwrap();
+        assert_eq!(batch.len(), MAX_LEASES_PER_WORKER - MAX_SINGLE_LEASES);
+        batch.iter().for_each(|p| drop(s.apply_lease(p, &w, t0)));
+        assert!(s.pick_batch(&w, t0, work).unwrap().is_empty(), "a batch past the most one worker holds");
         assert_eq!(s.authenticate(&w, "mine"), Ok(()));
         assert_eq!(s.authenticate(&w, "yours"), Err(Refusal::WrongSecret(w.clone())));
         assert!(matches!(s.authenticate("w9-forged", "mine"), Err(Refusal::UnknownWorker(_))));
@@ -1081,6 +1201,27 @@ mod tests {
         rec.images[0].adaptive = Some(AdaptiveSpec { target_error: target, time_limit_s: Some(1.0) });
         rec.images[0].num_samples = 64;
         (rec, tiles)
+    }
+
+    #[test]
+    fn a_stopped_image_takes_back_the_tiles_its_workers_have_not_begun() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(10));
+        let (rec, tiles) = adaptive_job("a", 1, 1e-3);
+        s.add_job(rec, &[false], tiles);
+        let w = s.register("h".into(), 1, secret(), t0);
+        // A time-limited image's tiles go one a batch, however much work is asked for.
+        assert_eq!(s.pick_batch(&w, t0, u64::MAX).unwrap().len(), 1);
+        let first = lease(&mut s, &w, t0).unwrap().tile;
+        let second = lease(&mut s, &w, t0 + Duration::from_millis(5)).unwrap().tile;
+        s.apply_stop("a", 0);
+        assert_eq!(s.take_back_notes(&w), [TileKey { job_id: "a".into(), tile: second }]);
+        assert_eq!(s.take_back_notes(&w), [], "told once");
+        // The oldest lease is the one being rendered: it stays, and its result counts.
+        assert!(matches!(s.check_result(&w, "a", first, 48), Ok(Completion::Accept(_))));
+        assert!(matches!(s.check_result(&w, "a", second, 48), Err(Refusal::NotLeaseHolder { .. })));
+        assert!(s.pick(&w, t0).unwrap().is_none(), "a stopped image's tiles are not handed out");
+        s.assert_invariants();
     }
 
     #[test]
@@ -1140,8 +1281,10 @@ mod tests {
         let (mut batched, w2) = farm();
         let mut singles = Vec::new();
         for _ in 0..9 {
+            // Each handed in at once: tile by tile, a worker holds a few at most.
             let p = one.pick(&w1, t0).unwrap().unwrap();
             one.apply_lease(&p, &w1, t0);
+            one.apply_done(&p.job, p.tile, &w1, Stored::Log(0));
             singles.push((p.job, p.tile));
         }
         let work = one.job("a").unwrap().tile_record(0).unwrap().work();
@@ -1153,6 +1296,32 @@ mod tests {
             batched.apply_lease(p, &w2, t0);
         }
         batched.assert_invariants();
+    }
+
+    #[test]
+    fn idle_workers_wait_longer_on_a_big_farm() {
+        assert_eq!(idle_retry(1), Duration::from_millis(200));
+        assert_eq!(idle_retry(100), Duration::from_millis(200));
+        assert_eq!(idle_retry(1000), Duration::from_secs(2));
+        assert_eq!(idle_retry(2500), Duration::from_secs(5));
+        assert_eq!(idle_retry(1_000_000), Duration::from_secs(5));
+    }
+
+    #[test]
+    fn a_batch_leaves_the_other_workers_their_share_of_a_job() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(10));
+        s.set_max_leases(64);
+        let (rec, tiles) = job("a", 1, 0, 9);
+        let work = tiles[0].work();
+        s.add_job(rec, &[false], tiles);
+        let (w1, w2) = (s.register("h".into(), 1, secret(), t0), s.register("h".into(), 1, secret(), t0));
+        let big = s.pick_batch(&w1, t0, 100 * work).unwrap();
+        assert_eq!(big.len(), 5, "half of nine tiles, rounded up");
+        big.iter().for_each(|p| drop(s.apply_lease(p, &w1, t0)));
+        let rest = s.pick_batch(&w2, t0, 100 * work).unwrap();
+        assert_eq!(rest.len(), 2, "half of the four left");
+        s.assert_invariants();
     }
 
     #[test]

@@ -8,9 +8,10 @@
 //!
 //! With `policy`, each lease is a batch of tiles sized to about that long on the worker
 //! that takes it (from its speed), its upload carries the request for the next batch, an
-//! upload counts as a heartbeat, and an idle worker's wait doubles with each idle answer
-//! (200 ms to 5 s): the lease policy SCALING.md describes, evaluated here before the
-//! protocol carries it.
+//! upload counts as a heartbeat, and an idle worker waits as the server says
+//! (`scheduler::idle_retry`: 200 ms, longer on a big farm): the protocol of batched
+//! leases (`WorkRequest`, `POST /workers/{id}/results?work=N`) as `tessera-worker`
+//! speaks it. Without, the protocol before batches: a tile a request, a 200 ms wait.
 
 use std::cmp::Reverse;
 use std::collections::{BinaryHeap, HashMap};
@@ -83,10 +84,8 @@ pub struct SimReport {
     pub wall_s: f64,
 }
 
-/// How long an idle worker waits before asking again (the server's idle answer).
+/// How long an idle worker waited before batches (the server's idle answer then).
 const IDLE_RETRY: Duration = Duration::from_millis(200);
-/// The policy's longest idle wait.
-const IDLE_RETRY_MAX: Duration = Duration::from_secs(5);
 
 /// `SimReport::scheduler_share`'s parts.
 pub const LEASES: usize = 0;
@@ -138,8 +137,6 @@ struct SimWorker {
     /// When the current request-free stretch began (for heartbeats).
     last_request: Duration,
     busy_since: Option<Duration>,
-    /// Idle answers in a row (with the policy, each doubles the wait before asking again).
-    idle_streak: u32,
 }
 
 /// xorshift64*: the run depends on its seed alone.
@@ -226,7 +223,6 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
             batches: Vec::new(),
             last_request: Duration::ZERO,
             busy_since: None,
-            idle_streak: 0,
         })
         .collect();
     report.cores = workers.iter().map(|w| w.cores as u64).sum();
@@ -417,17 +413,14 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
                         break;
                     }
                     got_any = true;
-                    w.idle_streak = 0;
                     w.batches.push(batch);
                 }
                 if w.batches.is_empty() {
-                    // Idle: the server says when to ask again; with the policy the wait
-                    // doubles with each idle answer in a row, up to `IDLE_RETRY_MAX`.
+                    // Idle: the server says when to ask again.
                     let wait = match cfg.policy {
                         None => IDLE_RETRY,
-                        Some(_) => (IDLE_RETRY * 2u32.saturating_pow(w.idle_streak.min(8))).min(IDLE_RETRY_MAX),
+                        Some(_) => sched.idle_retry(),
                     };
-                    w.idle_streak += 1;
                     push(&mut events, t + wait, Event::Ask { worker, gen });
                 } else if w.busy_since.is_none() && (finished || got_any) {
                     // The first held batch starts rendering now.

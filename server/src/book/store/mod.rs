@@ -105,10 +105,11 @@ pub trait Store: Send {
     /// Records that an image's time limit stopped it.
     fn stop_image(&mut self, job: &str, image: u32) -> Result<()>;
     fn set_state(&mut self, id: &str, state: JobState, error: Option<&str>, finished: Option<i64>) -> Result<()>;
-    /// Marks a tile finished without waiting for the disk: its record in the tile log is
-    /// durable already, and `JobBook::open` finds again a commit that a power loss took.
-    /// Halves the flushes per tile.
-    fn mark_tile_done(&mut self, job: &str, tile: u32, stored: Stored) -> Result<()>;
+    /// Marks tiles finished (a worker's batch of results), in one transaction that does
+    /// not wait for the disk: their records in the tile logs are durable already, and
+    /// `JobBook::open` finds again a commit that a power loss took. Halves the flushes
+    /// per result. Each names a tile of the store, or nothing is marked.
+    fn mark_tiles_done(&mut self, tiles: &[(&str, u32, Stored)]) -> Result<()>;
     /// Marks tiles that `JobBook::open` recovered from a log finished, in one commit.
     fn mark_tiles_recovered(&mut self, job: &str, tiles: &[(u32, Stored)]) -> Result<()>;
     /// Records an assembled image, and the job done when `finished` is given, in one
@@ -127,9 +128,11 @@ pub trait Store: Send {
     fn add_worker(&mut self, w: &StoredWorker) -> Result<()>;
     /// Workers that signed off or went silent.
     fn remove_workers(&mut self, ids: &[String]) -> Result<()>;
-    /// Records the worker a tile was handed to, before the worker hears of it. Not
-    /// flushed: a tile whose lease a crash of the store took is handed out again.
-    fn lease_tile(&mut self, job: &str, tile: u32, worker: &str) -> Result<()>;
+    /// Records the worker tiles were handed to (a batched lease), in one transaction,
+    /// before the worker hears of them. Not flushed: a tile whose lease a crash of the
+    /// store took is handed out again. Each names an unfinished tile, or nothing is
+    /// recorded.
+    fn lease_tiles(&mut self, worker: &str, tiles: &[(&str, u32)]) -> Result<()>;
     /// Every registered worker.
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>>;
     /// Every bundle some job still references.
@@ -518,7 +521,7 @@ pub(crate) mod tests {
         let a = sample_job(db);
         let b = sample_job(db);
         assert_eq!(b.seq, a.seq + 1);
-        db.mark_tile_done(&a.id, 0, Stored::Log(1 << 40)).unwrap();
+        db.mark_tiles_done(&[(&a.id, 0, Stored::Log(1 << 40))]).unwrap();
         db.delete_job(&b.id).unwrap();
         let c = sample_job(db);
         assert_eq!(c.seq, b.seq + 1, "the deleted newest job's number is not reused");
@@ -565,11 +568,12 @@ pub(crate) mod tests {
         let mut two = sample_tile();
         two.index = 1;
         db.add_tiles(&d.id, &[two]).unwrap();
-        db.lease_tile(&d.id, 0, "w1").unwrap();
-        db.lease_tile(&d.id, 1, "w1").unwrap();
-        db.lease_tile(&d.id, 1, "w2").unwrap();
-        db.mark_tile_done(&d.id, 0, Stored::Log(0)).unwrap();
-        assert!(db.lease_tile(&d.id, 5, "w1").is_err(), "a lease of no tile");
+        db.lease_tiles("w1", &[(&d.id, 0), (&d.id, 1)]).unwrap();
+        db.lease_tiles("w2", &[(&d.id, 1)]).unwrap();
+        db.mark_tiles_done(&[(&d.id, 0, Stored::Log(0))]).unwrap();
+        assert!(db.lease_tiles("w1", &[(&d.id, 5)]).is_err(), "a lease of no tile");
+        assert!(db.lease_tiles("w1", &[(&d.id, 1), (&d.id, 0)]).is_err(), "a lease of a finished tile");
+        assert!(db.mark_tiles_done(&[(&d.id, 1, Stored::Log(9)), (&d.id, 7, Stored::Log(9))]).is_err());
         db.remove_workers(&["w1".into()]).unwrap();
         assert_eq!(db.load_workers().unwrap(), [w("w2")]);
         let d = db.load_all().unwrap().into_iter().find(|j| j.rec.id == d.id).unwrap();

@@ -75,8 +75,16 @@ struct Hot {
 impl Hot {
     fn prepare(c: &mut Client) -> Result<Hot> {
         Ok(Hot {
-            lease: c.prepare("UPDATE tiles SET holder = $3 WHERE job_id = $1 AND idx = $2 AND NOT done")?,
-            done: c.prepare("UPDATE tiles SET done = TRUE, stored_at = $3 WHERE job_id = $1 AND idx = $2")?,
+            // A batch in one statement, its tiles as arrays: one round trip however many.
+            lease: c.prepare(
+                "UPDATE tiles SET holder = $1 FROM unnest($2::text[], $3::bigint[]) AS b(job_id, idx) \
+                 WHERE tiles.job_id = b.job_id AND tiles.idx = b.idx AND NOT tiles.done",
+            )?,
+            done: c.prepare(
+                "UPDATE tiles SET done = TRUE, stored_at = b.stored_at \
+                 FROM unnest($1::text[], $2::bigint[], $3::bigint[]) AS b(job_id, idx, stored_at) \
+                 WHERE tiles.job_id = b.job_id AND tiles.idx = b.idx",
+            )?,
         })
     }
 }
@@ -219,10 +227,18 @@ impl Store for PgStore {
     }
 
     /// One statement, not flushed (the session's `synchronous_commit` is off).
-    fn mark_tile_done(&mut self, job: &str, tile: u32, stored: Stored) -> Result<()> {
-        let at = stored_at(stored)?;
+    fn mark_tiles_done(&mut self, tiles: &[(&str, u32, Stored)]) -> Result<()> {
+        if tiles.is_empty() {
+            return Ok(());
+        }
+        let jobs: Vec<&str> = tiles.iter().map(|t| t.0).collect();
+        let idx: Vec<i64> = tiles.iter().map(|t| i64::from(t.1)).collect();
+        let at: Vec<Option<i64>> = tiles.iter().map(|t| stored_at(t.2)).collect::<Result<_>>()?;
         let (c, hot) = self.hot()?;
-        ensure_one(c.execute(&hot.done, &[&job, &i64::from(tile), &at])?, job)
+        let mut tx = c.transaction()?;
+        // Fewer rows than tiles: one is missing, and the batch is refused whole.
+        ensure_all(tx.execute(&hot.done, &[&jobs, &idx, &at])?, &jobs)?;
+        Ok(tx.commit()?)
     }
 
     fn mark_tiles_recovered(&mut self, job: &str, tiles: &[(u32, Stored)]) -> Result<()> {
@@ -278,9 +294,17 @@ impl Store for PgStore {
     }
 
     /// One statement, not flushed (the session's `synchronous_commit` is off).
-    fn lease_tile(&mut self, job: &str, tile: u32, worker: &str) -> Result<()> {
+    fn lease_tiles(&mut self, worker: &str, tiles: &[(&str, u32)]) -> Result<()> {
+        if tiles.is_empty() {
+            return Ok(());
+        }
+        let jobs: Vec<&str> = tiles.iter().map(|t| t.0).collect();
+        let idx: Vec<i64> = tiles.iter().map(|t| i64::from(t.1)).collect();
         let (c, hot) = self.hot()?;
-        ensure_one(c.execute(&hot.lease, &[&job, &i64::from(tile), &worker])?, job)
+        let mut tx = c.transaction()?;
+        // Fewer rows than tiles: one is finished or missing, and the batch is refused whole.
+        ensure_all(tx.execute(&hot.lease, &[&worker, &jobs, &idx])?, &jobs)?;
+        Ok(tx.commit()?)
     }
 
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
@@ -414,6 +438,14 @@ fn set_tile_done(tx: &mut Transaction, job: &str, tile: u32, stored: Stored) -> 
         "UPDATE tiles SET done = TRUE, stored_at = $3 WHERE job_id = $1 AND idx = $2",
         &[&job, &i64::from(tile), &stored_at(stored)?],
     )?)
+}
+
+/// A batch's statement changed a row for each of its tiles (given distinct).
+fn ensure_all(n: u64, jobs: &[&str]) -> Result<()> {
+    if n != jobs.len() as u64 {
+        bail!("the job database has rows for {n} of {} tiles (of jobs from `{}`)", jobs.len(), jobs[0]);
+    }
+    Ok(())
 }
 
 fn ensure_one(n: u64, id: &str) -> Result<()> {

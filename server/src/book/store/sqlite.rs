@@ -73,6 +73,18 @@ impl SqliteStore {
             .with_context(|| format!("cannot bring {} to schema version {SCHEMA_VERSION}", path.display()))?;
         Ok(SqliteStore { conn })
     }
+
+    /// One transaction whose commit does not wait for the disk (`synchronous=NORMAL` for
+    /// its commit alone); rolled back when `f` fails.
+    fn unflushed(&mut self, f: impl FnOnce(&Transaction) -> Result<()>) -> Result<()> {
+        self.conn.pragma_update(None, "synchronous", "NORMAL")?;
+        let done = self.conn.transaction().map_err(anyhow::Error::from).and_then(|tx| {
+            f(&tx)?;
+            Ok(tx.commit()?)
+        });
+        self.conn.pragma_update(None, "synchronous", "FULL")?;
+        done
+    }
 }
 
 impl Store for SqliteStore {
@@ -132,11 +144,16 @@ impl Store for SqliteStore {
     }
 
     /// `synchronous=NORMAL` for this one commit.
-    fn mark_tile_done(&mut self, job: &str, tile: u32, stored: Stored) -> Result<()> {
-        self.conn.pragma_update(None, "synchronous", "NORMAL")?;
-        let n = set_tile_done(&self.conn, job, tile, stored);
-        self.conn.pragma_update(None, "synchronous", "FULL")?;
-        ensure_one(n?, job)
+    fn mark_tiles_done(&mut self, tiles: &[(&str, u32, Stored)]) -> Result<()> {
+        if tiles.is_empty() {
+            return Ok(());
+        }
+        self.unflushed(|tx| {
+            for &(job, tile, stored) in tiles {
+                ensure_one(set_tile_done(tx, job, tile, stored)?, job)?;
+            }
+            Ok(())
+        })
     }
 
     fn mark_tiles_recovered(&mut self, job: &str, tiles: &[(u32, Stored)]) -> Result<()> {
@@ -196,14 +213,18 @@ impl Store for SqliteStore {
     }
 
     /// `synchronous=NORMAL` for this one commit.
-    fn lease_tile(&mut self, job: &str, tile: u32, worker: &str) -> Result<()> {
-        self.conn.pragma_update(None, "synchronous", "NORMAL")?;
-        let n = self
-            .conn
-            .prepare_cached("UPDATE tiles SET holder = ?3 WHERE job_id = ?1 AND idx = ?2 AND done = 0")
-            .and_then(|mut st| st.execute(params![job, tile, worker]));
-        self.conn.pragma_update(None, "synchronous", "FULL")?;
-        ensure_one(n?, job)
+    fn lease_tiles(&mut self, worker: &str, tiles: &[(&str, u32)]) -> Result<()> {
+        if tiles.is_empty() {
+            return Ok(());
+        }
+        self.unflushed(|tx| {
+            let mut st =
+                tx.prepare_cached("UPDATE tiles SET holder = ?3 WHERE job_id = ?1 AND idx = ?2 AND done = 0")?;
+            for &(job, tile) in tiles {
+                ensure_one(st.execute(params![job, tile, worker])?, job)?;
+            }
+            Ok(())
+        })
     }
 
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
