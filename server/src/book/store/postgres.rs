@@ -70,21 +70,32 @@ pub struct PgStore {
 struct Hot {
     lease: Statement,
     done: Statement,
+    /// The same for one tile: a primary-key update, planned in microseconds, where the
+    /// batch's statement takes a tenth of a millisecond to plan each time.
+    lease_one: Statement,
+    done_one: Statement,
 }
 
 impl Hot {
     fn prepare(c: &mut Client) -> Result<Hot> {
         Ok(Hot {
-            // A batch in one statement, its tiles as arrays: one round trip however many.
+            // A batch in one statement, its tiles as arrays: one round trip however many,
+            // and all of them or none (`whole`: every tile of the batch has its row).
             lease: c.prepare(
-                "UPDATE tiles SET holder = $1 FROM unnest($2::text[], $3::bigint[]) AS b(job_id, idx) \
-                 WHERE tiles.job_id = b.job_id AND tiles.idx = b.idx AND NOT tiles.done",
+                "WITH b AS (SELECT * FROM unnest($2::text[], $3::bigint[]) AS b(job_id, idx)), \
+                 whole AS (SELECT count(*) = cardinality($2::text[]) AS ok \
+                           FROM tiles JOIN b USING (job_id, idx) WHERE NOT tiles.done) \
+                 UPDATE tiles SET holder = $1 FROM b, whole \
+                 WHERE whole.ok AND tiles.job_id = b.job_id AND tiles.idx = b.idx",
             )?,
             done: c.prepare(
-                "UPDATE tiles SET done = TRUE, stored_at = b.stored_at \
-                 FROM unnest($1::text[], $2::bigint[], $3::bigint[]) AS b(job_id, idx, stored_at) \
-                 WHERE tiles.job_id = b.job_id AND tiles.idx = b.idx",
+                "WITH b AS (SELECT * FROM unnest($1::text[], $2::bigint[], $3::bigint[]) AS b(job_id, idx, stored_at)), \
+                 whole AS (SELECT count(*) = cardinality($1::text[]) AS ok FROM tiles JOIN b USING (job_id, idx)) \
+                 UPDATE tiles SET done = TRUE, stored_at = b.stored_at FROM b, whole \
+                 WHERE whole.ok AND tiles.job_id = b.job_id AND tiles.idx = b.idx",
             )?,
+            lease_one: c.prepare("UPDATE tiles SET holder = $1 WHERE job_id = $2 AND idx = $3 AND NOT done")?,
+            done_one: c.prepare("UPDATE tiles SET done = TRUE, stored_at = $3 WHERE job_id = $1 AND idx = $2")?,
         })
     }
 }
@@ -231,14 +242,16 @@ impl Store for PgStore {
         if tiles.is_empty() {
             return Ok(());
         }
+        if let [(job, tile, stored)] = tiles {
+            let (c, hot) = self.hot()?;
+            return ensure_one(c.execute(&hot.done_one, &[job, &i64::from(*tile), &stored_at(*stored)?])?, job);
+        }
         let jobs: Vec<&str> = tiles.iter().map(|t| t.0).collect();
         let idx: Vec<i64> = tiles.iter().map(|t| i64::from(t.1)).collect();
         let at: Vec<Option<i64>> = tiles.iter().map(|t| stored_at(t.2)).collect::<Result<_>>()?;
         let (c, hot) = self.hot()?;
-        let mut tx = c.transaction()?;
-        // Fewer rows than tiles: one is missing, and the batch is refused whole.
-        ensure_all(tx.execute(&hot.done, &[&jobs, &idx, &at])?, &jobs)?;
-        Ok(tx.commit()?)
+        // No row changed: a tile is missing, and the batch is refused whole.
+        ensure_all(c.execute(&hot.done, &[&jobs, &idx, &at])?, &jobs)
     }
 
     fn mark_tiles_recovered(&mut self, job: &str, tiles: &[(u32, Stored)]) -> Result<()> {
@@ -298,13 +311,15 @@ impl Store for PgStore {
         if tiles.is_empty() {
             return Ok(());
         }
+        if let [(job, tile)] = tiles {
+            let (c, hot) = self.hot()?;
+            return ensure_one(c.execute(&hot.lease_one, &[&worker, job, &i64::from(*tile)])?, job);
+        }
         let jobs: Vec<&str> = tiles.iter().map(|t| t.0).collect();
         let idx: Vec<i64> = tiles.iter().map(|t| i64::from(t.1)).collect();
         let (c, hot) = self.hot()?;
-        let mut tx = c.transaction()?;
-        // Fewer rows than tiles: one is finished or missing, and the batch is refused whole.
-        ensure_all(tx.execute(&hot.lease, &[&worker, &jobs, &idx])?, &jobs)?;
-        Ok(tx.commit()?)
+        // No row changed: a tile is finished or missing, and the batch is refused whole.
+        ensure_all(c.execute(&hot.lease, &[&worker, &jobs, &idx])?, &jobs)
     }
 
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
