@@ -292,3 +292,32 @@ fn a_server_stopped_for_30_s_renders_nothing_twice() {
     let status = server.child.wait().unwrap();
     assert!(status.success(), "the server exited with {status} on SIGTERM");
 }
+
+/// A worker told to stop while its server is gone stops at once rather than retrying
+/// until the server is back (a pod's grace period is 30 s).
+#[test]
+fn a_worker_stops_on_sigterm_when_its_server_is_gone() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = three_camera_scene(&tmp.path().join("scene"), (384, 216, 1024));
+    let mut server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let job = submit(&server, &scene);
+    let mut worker = start_worker(&server.url, &tmp.path().join("cache"), None);
+    let start = Instant::now();
+    while server.json(&format!("/api/v1/jobs/{job}"))["tiles_done"].as_u64().unwrap() < 2 {
+        assert!(start.elapsed() < Duration::from_secs(60), "no tiles done");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    server.kill();
+    // Let it notice: its calls now fail and it backs off.
+    std::thread::sleep(Duration::from_millis(500));
+    signal(&worker, "-TERM");
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(status) = worker.try_wait().unwrap() {
+            break status;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(15), "the worker still runs 15 s after SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    eprintln!("a worker whose server is gone stopped {:.1} s after SIGTERM ({status})", t0.elapsed().as_secs_f64());
+}

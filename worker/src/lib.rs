@@ -108,8 +108,23 @@ fn handle_signals() -> Result<()> {
         signal_hook::flag::register_conditional_shutdown(sig, 1, STOP.clone())?;
         signal_hook::flag::register(sig, STOP.clone())?;
     }
+    // A call to a server that has stopped answering (but still holds the connection)
+    // waits for its timeout: past the grace period, stop anyway. The tiles in hand are
+    // the server's again when their leases run out.
+    std::thread::spawn(|| {
+        while !stopping() {
+            std::thread::sleep(STOP_POLL);
+        }
+        std::thread::sleep(STOP_GRACE);
+        tracing::warn!("still not done {} s after the signal; exiting", STOP_GRACE.as_secs());
+        std::process::exit(0);
+    });
     Ok(())
 }
+
+/// How long after SIGTERM the worker may take to finish its tile, upload and sign off:
+/// inside Kubernetes' default grace period of 30 s (deploy/k8s), which then kills.
+const STOP_GRACE: Duration = Duration::from_secs(25);
 
 /// Capped, jittered exponential backoff for calls to a server that cannot be reached:
 /// 100 ms doubling to 5 s, each wait drawn from half to all of that, so that a farm's
@@ -566,6 +581,13 @@ impl Comms {
         let mut failures = 0u32;
         loop {
             match call() {
+                // Told to stop, with the server away: what it could not take is lost
+                // either way (its leases run out), and waiting would outlast the grace
+                // period the signal came with.
+                Err(CallError::Other(e)) if stopping() => {
+                    tracing::warn!(worker = %self.worker, "{what}: {e:#}; stopping without it");
+                    return Err(CallError::Other(e));
+                }
                 Err(CallError::Other(e)) => {
                     exit_if_orphaned(self.parent);
                     self.client.fail_over();
