@@ -120,11 +120,13 @@ fn workers_killed_every_two_seconds_ten_times_lose_nothing() {
     reference.join().unwrap();
     assert_same(&direct, &server, &job, &IMAGES);
     let rendered = rendered_tiles(&logs);
-    // A kill loses the tile in hand and the results waiting for their upload, which a
-    // batching worker holds for at most a third of a lease (200 ms here): at most that
-    // much of one worker's rendering (with half again for the loop's own delays).
+    // A kill loses at most what the worker held: its tile in hand and, batching, the
+    // results waiting for their upload or still in its queue to the comms thread, and
+    // the rest of its batch (about 2 s of its work, asked for with 1 s left: 3 s of
+    // rendering in all, and a third of a lease of results). Far fewer in practice (33–45
+    // on a quiet machine, 131 beside a test suite), as most of a batch is not begun.
     let per_worker = rendered as f64 / secs / 2.0;
-    let bound = kills * (1 + (per_worker * 0.3).ceil() as usize);
+    let bound = kills * (1 + (per_worker * 3.5).ceil() as usize);
     eprintln!(
         "10 worker kills: {rendered} tiles rendered for {total} ({} lost in flight; {per_worker:.0} tiles/s a \
          worker, at most {bound} could be)",
