@@ -310,7 +310,9 @@ pub fn start_worker(url: &str, cache: &Path, log: Option<&Path>) -> Child {
 /// `start_worker` registering with a worker token.
 pub fn start_worker_with(url: &str, cache: &Path, log: Option<&Path>, token: Option<&str>) -> Child {
     let mut cmd = Command::new(bin("tessera-worker"));
-    cmd.args(["--server", url, "--threads", "1", "--cache"]).arg(cache);
+    // A test that fails before it kills its workers must not leave them running (they
+    // would hold the test run's output open, and retry their gone server for ever).
+    cmd.args(["--server", url, "--threads", "1", "--exit-with-parent", "--cache"]).arg(cache);
     if let Some(t) = token {
         cmd.env("TESSERA_WORKER_TOKEN", t);
     }
