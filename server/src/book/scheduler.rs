@@ -60,8 +60,8 @@ pub fn idle_retry(workers: usize) -> Duration {
 /// A batched lease takes at most 1/min(workers, this) of a job's queued tiles: with two
 /// workers, half each rather than one holding the job while the other idles; on a big
 /// farm, batches that stay within few jobs (a worker keeps two scenes built). In the
-/// simulation (SCALING.md), 8 in place of 2 shortened leases to half and doubled the
-/// requests, for no gain in utilisation or latency.
+/// simulation of 1,000 workers (SCALING.md), 8 in place of 2 made leases of 0.8 s
+/// instead of 1.4 s and 40% more requests, for no gain in utilisation or latency.
 pub const BATCH_SPREAD: usize = 2;
 
 #[derive(Debug, Clone, PartialEq)]
