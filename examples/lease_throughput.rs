@@ -99,15 +99,18 @@ fn measure(url: &str, n: usize, batch: u64, secs: f64) -> (f64, f64) {
                 while !stop.load(Ordering::Relaxed) {
                     let ask = agent.post(&format!("{url}/api/v1/workers/{w}/work")).header("Authorization", &auth);
                     // A tile here is 8×8 at 1 sample: 64 pixel-samples of work.
-                    let work: WorkResponse =
-                        if batch == 1 { ask.send_empty() } else { ask.send_json(WorkRequest { work: 64 * batch }) }
-                            .unwrap()
-                            .body_mut()
-                            .read_json()
-                            .unwrap();
+                    let work: WorkResponse = if batch == 1 {
+                        ask.send_empty()
+                    } else {
+                        ask.send_json(WorkRequest { work: 64 * batch, wait_ms: 0 })
+                    }
+                    .unwrap()
+                    .body_mut()
+                    .read_json()
+                    .unwrap();
                     let tiles: Vec<TileAssignment> = match work {
                         WorkResponse::Tile(t) => vec![t],
-                        WorkResponse::Tiles { tiles } => tiles,
+                        WorkResponse::Tiles { tiles, .. } => tiles,
                         WorkResponse::Idle { .. } => {
                             std::thread::sleep(Duration::from_millis(5));
                             continue;

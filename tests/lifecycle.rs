@@ -135,12 +135,118 @@ fn results_are_taken_only_from_the_lease_holder_and_only_when_sound() {
 
 /// A batch upload (`POST /workers/{id}/results`) of `(job, tile, pixels)`.
 fn hand_in_batch(w: &FakeWorker, results: &[(&str, u64, &[u8])]) -> (u16, Value) {
+    hand_in_batch_to(w, "/results", results)
+}
+
+/// A batch upload to `path` (`/results` with a query).
+fn hand_in_batch_to(w: &FakeWorker, path: &str, results: &[(&str, u64, &[u8])]) -> (u16, Value) {
     use tessera_common::wire::{encode_results, ResultRecord};
     let records: Vec<ResultRecord> = results
         .iter()
         .map(|&(job_id, tile, pixels)| ResultRecord { job_id, tile: tile as u32, render_us: 1000, pixels })
         .collect();
-    w.post_bytes("/results", &encode_results(&records))
+    w.post_bytes(path, &encode_results(&records))
+}
+
+/// Waits until the server's metrics hold `line` (a gauge reaching a value).
+fn wait_for_metric(server: &Server, line: &str) {
+    let start = Instant::now();
+    loop {
+        let (code, body) = server.get("/metrics");
+        assert_eq!(code, 200);
+        if String::from_utf8_lossy(&body).lines().any(|l| l == line) {
+            return;
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "the metrics never said `{line}`");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn sigterm(child: &std::process::Child) {
+    let ok = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(ok.success());
+}
+
+/// An idle worker's request for work waits at the server (a long poll): it is answered
+/// with tiles as soon as a job is submitted, idle when its wait is up, and at once when
+/// the server stops; an upload of a worker's last results may wait so too, its results
+/// stored first; and a real worker waiting so still stops at once on SIGTERM.
+#[test]
+fn an_idle_workers_request_for_work_waits_for_tiles() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let a = register(&server);
+    // Nothing queued: held for its wait, then answered idle.
+    let t0 = Instant::now();
+    let (code, v) = a.post("/work", json!({ "work": 1000, "wait_ms": 300 }));
+    assert_eq!((code, v["kind"].as_str()), (200, Some("idle")), "{v}");
+    assert!(t0.elapsed() >= Duration::from_millis(300), "answered before its wait was up");
+
+    // Held when the job comes: answered with its tiles.
+    let held = |a: &FakeWorker| {
+        let a = FakeWorker { id: a.id.clone(), secret: a.secret.clone(), url: a.url.clone() };
+        std::thread::spawn(move || a.post("/work", json!({ "work": 1000, "wait_ms": 20_000 })))
+    };
+    let waiting = held(&a);
+    wait_for_metric(&server, "tessera_workers_waiting 1");
+    let job = submit_ok(&server, &sphere_xml(64, 64, 1), Some(16));
+    let (code, v) = waiting.join().unwrap();
+    assert_eq!((code, v["kind"].as_str(), v["waited"].as_bool()), (200, Some("tiles"), Some(true)), "{v}");
+    assert_eq!(server.json(&format!("/api/v1/jobs/{job}"))["state"], "running");
+    wait_for_metric(&server, "tessera_workers_waiting 0");
+    // The only worker takes the rest of the job (sixteen tiles of 256 pixel-samples),
+    // then hands all in asking for more: the results are stored at once, and the answer
+    // waits for the next job's tiles.
+    let mut mine: Vec<u64> = v["tiles"].as_array().unwrap().iter().map(|t| t["tile"].as_u64().unwrap()).collect();
+    let (_, v) = a.post("/work", json!({ "work": 16 * 256 }));
+    mine.extend(v["tiles"].as_array().unwrap().iter().map(|t| t["tile"].as_u64().unwrap()));
+    assert_eq!(mine.len(), 16, "{v}");
+    let good = pixels(16 * 16, 0.5);
+    let upload = {
+        let a = FakeWorker { id: a.id.clone(), secret: a.secret.clone(), url: a.url.clone() };
+        let job = job.clone();
+        std::thread::spawn(move || {
+            let batch: Vec<(&str, u64, &[u8])> = mine.iter().map(|&t| (job.as_str(), t, &good[..])).collect();
+            hand_in_batch_to(&a, "/results?work=1000&wait_ms=20000", &batch)
+        })
+    };
+    wait_for_metric(&server, "tessera_workers_waiting 1");
+    server.wait_state(&job, "done", Duration::from_secs(30));
+    let second = submit_ok(&server, &sphere_xml(64, 64, 1), Some(16));
+    let (code, v) = upload.join().unwrap();
+    assert_eq!(code, 200, "{v}");
+    assert!(v["results"].as_array().unwrap().iter().all(|o| o["status"] == 200), "{v}");
+    assert_eq!((v["next"]["kind"].as_str(), v["next"]["waited"].as_bool()), (Some("tiles"), Some(true)), "{v}");
+    assert_eq!(v["next"]["tiles"][0]["job_id"], second.as_str(), "{v}");
+    let (code, _) = delete(&server, &format!("/api/v1/jobs/{second}"));
+    assert_eq!(code, 200);
+
+    // A real worker with nothing to do waits at the server, and stops at once on
+    // SIGTERM rather than when its wait is up.
+    let mut w = start_worker(&server.url, &tmp.path().join("cache"), None);
+    wait_for_metric(&server, "tessera_workers_waiting 1");
+    sigterm(&w);
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = w.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "the idle worker still runs 10 s after SIGTERM");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "{status}");
+
+    // A request held when the server stops is answered, and the server does not wait
+    // for its 20 s.
+    let waiting = held(&a);
+    wait_for_metric(&server, "tessera_workers_waiting 1");
+    sigterm(&server.child);
+    let t0 = Instant::now();
+    let (code, v) = waiting.join().unwrap();
+    assert_eq!((code, v["kind"].as_str()), (200, Some("idle")), "{v}");
+    let status = server.child.wait().unwrap();
+    assert!(status.success(), "{status}");
+    assert!(t0.elapsed() < Duration::from_secs(10), "the server waited out a held request");
 }
 
 #[test]
@@ -150,9 +256,9 @@ fn batched_leases_take_a_share_and_batched_results_are_checked_one_by_one() {
     let xml = sphere_xml(64, 64, 1);
     let job = submit_ok(&server, &xml, Some(16));
     let (a, b) = (register(&server), register(&server));
-    // Sixteen tiles of 256 pixel-samples; asked for a hundred tiles' work, a gets its
+    // Sixteen tiles of 256 pixel-samples; asked for sixteen tiles' work, a gets its
     // share of the queue between the two workers.
-    let (code, v) = a.post("/work", json!({ "work": 100 * 256 }));
+    let (code, v) = a.post("/work", json!({ "work": 16 * 256 }));
     assert_eq!((code, v["kind"].as_str()), (200, Some("tiles")), "{v}");
     let mine: Vec<u64> = v["tiles"].as_array().unwrap().iter().map(|t| t["tile"].as_u64().unwrap()).collect();
     assert_eq!(mine.len(), 8, "{v}");

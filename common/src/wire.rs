@@ -64,7 +64,17 @@ pub struct WorkRequest {
     /// this much work, at least one tile; 0 asks for one.
     #[serde(default)]
     pub work: u64,
+    /// Milliseconds the server may hold the request while nothing is queued, answering
+    /// as soon as tiles are (a long poll; at most `MAX_WORK_WAIT`). An idle farm then
+    /// starts a job at once, with one request a worker every `MAX_WORK_WAIT` rather
+    /// than an ask every fraction of a second. 0 answers at once.
+    #[serde(default)]
+    pub wait_ms: u64,
 }
+
+/// The longest a request for work is held waiting for tiles (`WorkRequest::wait_ms`):
+/// well inside the worker's call timeout and the 30 s of a Kubernetes grace period.
+pub const MAX_WORK_WAIT: std::time::Duration = std::time::Duration::from_secs(20);
 
 /// How much work a worker asks for at once: enough that a big worker on small tiles
 /// asks and uploads about once every two seconds rather than hundreds of times a
@@ -80,6 +90,10 @@ pub enum WorkResponse {
     /// A batched lease: tiles to render in this order.
     Tiles {
         tiles: Vec<TileAssignment>,
+        /// The request was held before these were queued (`WorkRequest::wait_ms`): the
+        /// farm had nothing for a while, so asking ahead is likely to be in vain.
+        #[serde(default)]
+        waited: bool,
     },
     /// Nothing to do now; ask again after this many milliseconds.
     Idle {

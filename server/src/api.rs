@@ -889,26 +889,68 @@ async fn request_work(
     } else {
         serde_json::from_slice::<Option<WorkRequest>>(&body)
             .map_err(|e| ApiError::bad_request(format!("the request for work is not a WorkRequest: {e}")))?
-            .map(|r| r.work)
     };
-    let st2 = st.clone();
-    let tiles = blocking(move || {
-        let tiles = st2.book.lease_batch(&wid, asked.unwrap_or(0))?;
-        Ok::<_, BookError>(work_answer(&st2, tiles, asked.is_some()))
-    })
-    .await??;
-    Ok(Json(tiles))
+    let work = asked.as_ref().map(|r| r.work);
+    let wait = std::time::Duration::from_millis(asked.as_ref().map_or(0, |r| r.wait_ms));
+    Ok(Json(lease_or_wait(&st, &wid, work, wait).await?))
+}
+
+/// Leases tiles for a worker; when there are none and it may wait (`wait`, at most
+/// `MAX_WORK_WAIT`), holds the request until tiles are queued, its wait is up or the
+/// server stops (`work_wait`). `work`: None asks for one tile, else a batch.
+async fn lease_or_wait(
+    st: &Arc<AppState>,
+    wid: &str,
+    work: Option<u64>,
+    wait: std::time::Duration,
+) -> ApiResult<WorkResponse> {
+    let wait = wait.min(MAX_WORK_WAIT);
+    let deadline = tokio::time::Instant::now() + wait;
+    let waits = st.book.waits();
+    // Held only while a place is free; else answered at once, as without a wait.
+    let place = if wait.is_zero() { None } else { waits.park() };
+    let mut woken = false;
+    loop {
+        // Registered before looking, so that tiles queued meanwhile wake it.
+        let ready = waits.ready().notified();
+        tokio::pin!(ready);
+        ready.as_mut().enable();
+        let (st2, wid2) = (st.clone(), wid.to_string());
+        let tiles = blocking(move || st2.book.lease_batch(&wid2, work.unwrap_or(0))).await??;
+        let idle = tiles.is_empty();
+        if !idle && woken {
+            // There may be more for the next waiter.
+            waits.pass_on();
+        }
+        let round_ending = idle && st.book.round_ending();
+        if !idle || place.is_none() || round_ending || waits.stopping() {
+            return Ok(work_answer(st, tiles, work.is_some(), round_ending, woken));
+        }
+        tokio::select! {
+            _ = &mut ready => woken = true,
+            _ = tokio::time::sleep_until(deadline) => {
+                // The wait is up: ask again at once (the wait is what spaces the asks).
+                return Ok(WorkResponse::Idle { retry_ms: 0 });
+            }
+        }
+    }
 }
 
 /// Leased tiles as the answer to a request for work: one tile (to an empty request), a
 /// batch, or when to ask again.
-fn work_answer(st: &AppState, mut tiles: Vec<TileAssignment>, batched: bool) -> WorkResponse {
+fn work_answer(
+    st: &AppState,
+    mut tiles: Vec<TileAssignment>,
+    batched: bool,
+    round_ending: bool,
+    waited: bool,
+) -> WorkResponse {
     match tiles.len() {
         // A round of an adaptive image ends when its tiles in flight are in, and the
         // next is planned at once: ask again soon, so the barrier costs little.
-        0 if st.book.round_ending() => WorkResponse::Idle { retry_ms: 20 },
+        0 if round_ending => WorkResponse::Idle { retry_ms: 20 },
         0 => WorkResponse::Idle { retry_ms: st.book.idle_retry().as_millis() as u64 },
-        _ if batched => WorkResponse::Tiles { tiles },
+        _ if batched => WorkResponse::Tiles { tiles, waited },
         _ => WorkResponse::Tile(tiles.pop().expect("one tile")),
     }
 }
@@ -981,6 +1023,9 @@ async fn upload_tile(
 struct ResultsQuery {
     /// Pixel-samples of work wanted next (as `WorkRequest::work`): the answer's `next`.
     work: Option<u64>,
+    /// With `work`: when there is none, hold the answer up to this many milliseconds
+    /// until tiles are queued (as `WorkRequest::wait_ms`; the results are in before).
+    wait_ms: Option<u64>,
 }
 
 #[utoipa::path(post, path = "/api/v1/workers/{wid}/results", tag = "workers", security(("worker_secret" = [])),
@@ -996,20 +1041,23 @@ async fn upload_results(
     QueryParams(q): QueryParams<ResultsQuery>,
     RawBody(body): RawBody,
 ) -> ApiResult<Json<ResultsResponse>> {
-    let st2 = st.clone();
+    let (st2, wid2) = (st.clone(), wid.clone());
     let (records, outcomes, next, drop) = blocking(move || {
         let records = decode_results(&body).map_err(|e| ApiError::bad_request(format!("a batch of results: {e}")))?;
         let results: Vec<TileResult> =
             records.iter().map(|r| TileResult { job: r.job_id, tile: r.tile, bytes: r.pixels }).collect();
-        let outcomes = st2.book.complete_tiles(&wid, &results);
-        let drop = st2.book.heartbeat_all(&wid)?;
+        let outcomes = st2.book.complete_tiles(&wid2, &results);
+        let drop = st2.book.heartbeat_all(&wid2)?;
         // The results are in whatever the lease does: a failure here only costs the
         // worker a request of its own for work.
-        let next = match q.work.map(|w| st2.book.lease_batch(&wid, w)) {
+        let next = match q.work.map(|w| st2.book.lease_batch(&wid2, w)) {
             None => None,
-            Some(Ok(tiles)) => Some(work_answer(&st2, tiles, true)),
+            Some(Ok(tiles)) => {
+                let round_ending = tiles.is_empty() && st2.book.round_ending();
+                Some(work_answer(&st2, tiles, true, round_ending, false))
+            }
             Some(Err(e)) => {
-                tracing::warn!(worker = %wid, "no batch beside the results: {e}");
+                tracing::warn!(worker = %wid2, "no batch beside the results: {e}");
                 None
             }
         };
@@ -1039,6 +1087,13 @@ async fn upload_results(
         }
         results.push(answer);
     }
+    // The results are stored and their images assembling: now the answer may wait.
+    let next = match (next, q.wait_ms) {
+        (Some(WorkResponse::Idle { .. }), Some(ms)) if ms > 0 => {
+            Some(lease_or_wait(&st, &wid, q.work, std::time::Duration::from_millis(ms)).await?)
+        }
+        (next, _) => next,
+    };
     Ok(Json(ResultsResponse { results, next, drop }))
 }
 

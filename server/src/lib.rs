@@ -7,7 +7,8 @@
 //! folder), `upload` (multipart and archives → checked files), `tiles` (tile planning
 //! and the job caps), `assemble` (tiles → images), `preview` (bounded previews of
 //! unfinished images), `pool` (local worker processes), `standby` (a server waiting for
-//! the store another one owns), `error` (the JSON error type).
+//! the store another one owns), `work_wait` (idle workers' requests held until tiles are
+//! queued), `error` (the JSON error type).
 
 pub mod api;
 pub mod assemble;
@@ -25,6 +26,7 @@ pub mod standby;
 pub mod tile_log;
 pub mod tiles;
 pub mod upload;
+pub mod work_wait;
 
 use anyhow::{Context, Result};
 use clap::Parser;
@@ -119,7 +121,8 @@ pub struct Config {
     /// turn, so that clients listing in a loop cannot crowd out the workers' calls.
     #[arg(long, env = "TESSERA_MAX_LIST_RATE", default_value_t = 1000)]
     pub max_list_rate: u32,
-    /// Most connections open at once; more wait in the kernel's queue.
+    /// Most connections open at once; more wait in the kernel's queue. Idle workers'
+    /// requests held waiting for tiles take at most half of them.
     #[arg(long, env = "TESSERA_MAX_CONNECTIONS", default_value_t = 512)]
     pub max_connections: usize,
     /// Seconds a client may take to send a request's headers (and an idle connection
@@ -264,6 +267,9 @@ pub fn open_state(
         config.keep_tiles,
         config.max_adaptive_pixels,
     )?;
+    // Half the connections at most to idle workers' held requests: the other half for
+    // uploads and clients.
+    book.waits().set_max_parked(config.max_connections.max(1) / 2);
     let st = Arc::new(AppState {
         book,
         loopback_only: !exposed && !tokens.clients_need_token(),
@@ -402,7 +408,15 @@ pub async fn run(config: Config) -> Result<()> {
     );
     // SIGTERM: no new connections, requests in flight finish (their writes included),
     // then the assemblies still running finish writing their outputs.
-    listen::serve(&listener, app, limits, shutdown_signal()).await;
+    // Held requests for work answer at once then, so that they do not hold it up.
+    let stop = {
+        let st = st.clone();
+        async move {
+            shutdown_signal().await;
+            st.book.waits().stop();
+        }
+    };
+    listen::serve(&listener, app, limits, stop).await;
     drop(listener);
     let running = std::mem::take(&mut *st.assemblies.lock().unwrap_or_else(|e| e.into_inner()));
     running.join_all().await;

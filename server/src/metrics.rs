@@ -29,6 +29,7 @@ pub struct Metrics {
     jobs: Family<StateLabel, Gauge>,
     tiles: Family<StateLabel, Gauge>,
     workers: Gauge,
+    workers_waiting: Gauge,
     render_seconds: Histogram,
     round_trip_seconds: Histogram,
     uploaded_bytes: Family<KindLabel, Counter>,
@@ -44,6 +45,12 @@ impl Default for Metrics {
         registry.register("tiles", "Tiles queued and leased (of active jobs) and done", tiles.clone());
         let workers = Gauge::default();
         registry.register("workers", "Workers registered", workers.clone());
+        let workers_waiting = Gauge::default();
+        registry.register(
+            "workers_waiting",
+            "Idle workers' requests for work held until tiles are queued",
+            workers_waiting.clone(),
+        );
         // 1 ms to about 9 minutes.
         let render_seconds = Histogram::new(exponential_buckets(0.001, 2.0, 20));
         registry.register("tile_render_seconds", "Tile render time, as workers report it", render_seconds.clone());
@@ -57,7 +64,17 @@ impl Default for Metrics {
         registry.register("uploaded_bytes", "Bytes received: job uploads and tile results", uploaded_bytes.clone());
         let pixel_samples = Counter::default();
         registry.register("pixel_samples", "Pixel-samples of finished tiles", pixel_samples.clone());
-        Metrics { registry, jobs, tiles, workers, render_seconds, round_trip_seconds, uploaded_bytes, pixel_samples }
+        Metrics {
+            registry,
+            jobs,
+            tiles,
+            workers,
+            workers_waiting,
+            render_seconds,
+            round_trip_seconds,
+            uploaded_bytes,
+            pixel_samples,
+        }
     }
 }
 
@@ -91,6 +108,7 @@ impl Metrics {
             self.tiles.get_or_create(&StateLabel { state: state.into() }).set(n as i64);
         }
         self.workers.set(counts.workers as i64);
+        self.workers_waiting.set(counts.workers_waiting as i64);
         let mut out = String::new();
         prometheus_client::encoding::text::encode(&mut out, &self.registry).expect("writing to a String");
         out
@@ -106,12 +124,13 @@ mod tests {
         let m = Metrics::default();
         m.tile_done(48, Some(Duration::from_millis(20)), Some(Duration::from_millis(30)), 16);
         m.job_uploaded(1000);
-        let counts = Counts { tiles_done: 1, workers: 2, ..Counts::default() };
+        let counts = Counts { tiles_done: 1, workers: 2, workers_waiting: 1, ..Counts::default() };
         let text = m.render(&counts);
         for line in [
             "tessera_jobs{state=\"queued\"} 0",
             "tessera_tiles{state=\"done\"} 1",
             "tessera_workers 2",
+            "tessera_workers_waiting 1",
             "tessera_tile_render_seconds_count 1",
             "tessera_tile_round_trip_seconds_count 1",
             "tessera_uploaded_bytes_total{kind=\"job\"} 1000",

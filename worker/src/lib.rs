@@ -524,6 +524,12 @@ struct Holding {
     /// the server hands out one at a time) the worker keeps only `AHEAD` queued, as
     /// before it knew its speed.
     batched: bool,
+    /// The server had nothing when last asked (and has not since answered tiles without
+    /// waiting): ask again only once all held is rendered, with its upload, which may
+    /// then wait at the server; not ahead, nor every idle wait meanwhile. On a farm
+    /// with idle workers, any tile queued goes to one of them at once, so asks ahead
+    /// would be in vain: one request a batch, not three (SCALING.md).
+    told_idle: bool,
 }
 
 impl Holding {
@@ -531,7 +537,7 @@ impl Holding {
     /// rendering; and, once the speed is known and batches come, while less than half a
     /// `LEASE_TARGET` of work is left to render.
     fn wants_work(&self) -> bool {
-        if self.held.len() >= MAX_HELD {
+        if self.held.len() >= MAX_HELD || (self.told_idle && self.unrendered > 0) {
             return false;
         }
         let few = self.held.len().saturating_sub(self.pending.len()) <= AHEAD;
@@ -602,12 +608,49 @@ impl Comms {
         }
     }
 
-    /// One request for work of `work` pixel-samples (0: one tile).
-    fn ask(&self, work: u64) -> Result<WorkResponse, CallError> {
+    /// One request for work of `work` pixel-samples (0: one tile). With `wait`, the
+    /// server holds it until tiles are queued (up to `MAX_WORK_WAIT`): a worker that holds
+    /// nothing asks that way. The held call runs on a thread of its own, so that a
+    /// signal meanwhile stops the worker at once (signing off then, the server leases
+    /// nothing more to it).
+    fn ask(&self, work: u64, wait: bool) -> Result<WorkResponse, CallError> {
         exit_if_orphaned(self.parent);
         let path = format!("/workers/{}/work", self.worker);
-        let req = WorkRequest { work };
-        self.retrying("asking for work", || json::<WorkResponse>(self.client.post(&path).send_json(&req)))
+        let wait_ms = if wait { MAX_WORK_WAIT.as_millis() as u64 } else { 0 };
+        let req = WorkRequest { work, wait_ms };
+        if !wait {
+            return self.retrying("asking for work", || json::<WorkResponse>(self.client.post(&path).send_json(&req)));
+        }
+        self.retrying("asking for work", || {
+            let (client, path, req) = (self.client.clone(), path.clone(), req.clone());
+            // Stopped meanwhile: nothing was asked for, as far as this worker knows (its
+            // sign-off hands back anything the server leased it after all).
+            self.held_call(move || json::<WorkResponse>(client.post(&path).send_json(&req)))
+                .unwrap_or(Ok(WorkResponse::Idle { retry_ms: 0 }))
+        })
+    }
+
+    /// Runs a call the server may hold (a long poll) on a thread of its own, so that a
+    /// signal meanwhile is seen at once: `None` then (the call is left to end on its own
+    /// or with the process).
+    fn held_call<T: Send + 'static>(
+        &self,
+        call: impl FnOnce() -> Result<T, CallError> + Send + 'static,
+    ) -> Option<Result<T, CallError>> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let _ = tx.send(call());
+        });
+        loop {
+            match rx.recv_timeout(STOP_POLL) {
+                Ok(r) => return Some(r),
+                Err(RecvTimeoutError::Timeout) if stopping() => return None,
+                Err(RecvTimeoutError::Timeout) => exit_if_orphaned(self.parent),
+                Err(RecvTimeoutError::Disconnected) => {
+                    return Some(Err(CallError::Other(anyhow!("the call's thread ended"))))
+                }
+            }
+        }
     }
 
     /// Tells the server this worker is leaving: the tiles it still holds go back to the
@@ -658,6 +701,7 @@ impl Comms {
         &self,
         results: Vec<(TileAssignment, Vec<u8>, f64)>,
         want: Option<u64>,
+        hold: bool,
     ) -> Result<(Option<WorkResponse>, Vec<TileKey>), CallError> {
         let mut next = None;
         let mut drop = Vec::new();
@@ -674,8 +718,12 @@ impl Comms {
             let (batch, after) = rest.split_at(n);
             rest = after;
             let mut path = format!("/workers/{}/results", self.worker);
+            let held = hold && rest.is_empty() && want.is_some();
             if let (true, Some(w)) = (rest.is_empty(), want) {
                 path.push_str(&format!("?work={w}"));
+                if held {
+                    path.push_str(&format!("&wait_ms={}", MAX_WORK_WAIT.as_millis()));
+                }
             }
             let mut left: Vec<&(TileAssignment, Vec<u8>, f64)> = batch.iter().collect();
             self.retrying("uploading results", || {
@@ -689,8 +737,23 @@ impl Comms {
                     })
                     .collect();
                 let body = encode_results(&records);
-                let answer: ResultsResponse =
-                    json(self.client.post(&path).header("Content-Type", "application/octet-stream").send(&body[..]))?;
+                let send = {
+                    let (client, path) = (self.client.clone(), path.clone());
+                    move || -> Result<ResultsResponse, CallError> {
+                        json(client.post(&path).header("Content-Type", "application/octet-stream").send(&body[..]))
+                    }
+                };
+                let answer = if held {
+                    // Stopped while the answer waits for work: the results are in (the
+                    // server stores them before it waits), or go again with the tiles
+                    // the sign-off hands back.
+                    match self.held_call(send) {
+                        Some(a) => a?,
+                        None => return Err(CallError::Stopped),
+                    }
+                } else {
+                    send()?
+                };
                 if answer.results.len() != left.len() {
                     return Err(CallError::Other(anyhow!(
                         "the server answered {} outcomes for {} results",
@@ -744,19 +807,30 @@ impl Comms {
             while h.wants_work() && !stopping() {
                 // Results in hand go with the request for more: one request, not two.
                 let mut answer = None;
+                // Nothing left to render: the request (an upload's, or one of its own)
+                // may wait at the server for tiles.
+                let mut held_ask = h.unrendered == 0;
                 if !h.pending.is_empty() {
                     let want = h.ask_for();
-                    answer = self.upload_pending(&mut h, Some(want))?;
+                    answer = self.upload_pending(&mut h, Some(want), held_ask)?;
                     last_beat = Instant::now();
                 }
+                held_ask &= answer.is_some() || h.held.is_empty();
                 let answer = match answer {
                     Some(a) => a,
-                    None => self.ask(h.ask_for())?,
+                    None => self.ask(h.ask_for(), held_ask)?,
                 };
                 let batch = match answer {
                     WorkResponse::Tile(a) => vec![a],
-                    WorkResponse::Tiles { tiles } => tiles,
+                    WorkResponse::Tiles { tiles, waited } => {
+                        // Tiles that were there when asked: asking ahead pays again.
+                        h.told_idle &= waited;
+                        tiles
+                    }
+                    // The upload of the last results found nothing: now ask and wait.
+                    WorkResponse::Idle { .. } if !held_ask && h.held.is_empty() && !stopping() => continue,
                     WorkResponse::Idle { retry_ms } => {
+                        h.told_idle = true;
                         wait = wait.min(Duration::from_millis(retry_ms.clamp(10, 5000)));
                         break;
                     }
@@ -783,7 +857,7 @@ impl Comms {
                 next = done.try_recv().map_err(|e| e == TryRecvError::Disconnected);
             };
             if ended || stopping() || h.upload_due(gather) {
-                self.upload_pending(&mut h, None)?;
+                self.upload_pending(&mut h, None, false)?;
                 // The upload extended every lease held.
                 last_beat = Instant::now();
             }
@@ -846,7 +920,14 @@ impl Comms {
 
     /// Uploads the results waiting (asking for `want` work beside them); the answer to
     /// that ask.
-    fn upload_pending(&self, h: &mut Holding, want: Option<u64>) -> Result<Option<WorkResponse>, CallError> {
+    /// Uploads the waiting results, asking for `want` more; with `hold`, the answer may
+    /// wait at the server for tiles (the worker has nothing else left to render).
+    fn upload_pending(
+        &self,
+        h: &mut Holding,
+        want: Option<u64>,
+        hold: bool,
+    ) -> Result<Option<WorkResponse>, CallError> {
         if h.pending.is_empty() {
             return Ok(None);
         }
@@ -855,7 +936,7 @@ impl Comms {
         let keys: HashSet<TileKey> = pending.iter().map(|r| tile_key(&r.tile)).collect();
         let results =
             pending.into_iter().filter_map(|r| Some((r.tile, encode_pixels(&r.result.ok()?), r.render_ms))).collect();
-        let (next, drop) = self.upload(results, want)?;
+        let (next, drop) = self.upload(results, want, hold)?;
         h.held.retain(|k| !keys.contains(k));
         self.taken_back(h, drop);
         // The rest of a job that ended is not rendered.

@@ -27,6 +27,7 @@ use crate::files::{sha256_hex, DataDir, TileWrite};
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tile_log;
 use crate::tiles::plan_round;
+use crate::work_wait::WorkWaits;
 use scheduler::{Completion, FailureOutcome, Job, NextRound, Scheduler, TileState};
 use store::{LoadedJob, NewJob, StoredResult, StoredWorker};
 
@@ -153,6 +154,8 @@ pub struct JobBook {
     /// Pixels of images rendered to a target error that may render at once (their sums
     /// are kept in memory, 48 bytes a pixel).
     max_adaptive_pixels: u64,
+    /// Requests for work waiting for tiles, woken when some are queued.
+    waits: WorkWaits,
 }
 
 /// What assembling an image takes.
@@ -250,7 +253,13 @@ impl JobBook {
                 files.remove_job(&folder)?;
             }
         }
-        let book = JobBook { inner: Mutex::new(Inner { sched, db }), files, keep_tiles, max_adaptive_pixels };
+        let book = JobBook {
+            inner: Mutex::new(Inner { sched, db }),
+            files,
+            keep_tiles,
+            max_adaptive_pixels,
+            waits: WorkWaits::default(),
+        };
         {
             let mut inner = book.lock();
             // Images rendered to a target error: their finished passes added again in
@@ -292,6 +301,7 @@ impl JobBook {
             NextRound::Round(tiles) => {
                 inner.db.add_tiles(job, &tiles)?;
                 inner.sched.apply_round(job, image, tiles, now);
+                self.waits.tiles_queued();
                 Ok(None)
             }
         }
@@ -373,6 +383,7 @@ impl JobBook {
         };
         let rec = inner.db.insert_job(&new, new_job_id)?;
         inner.sched.add_job(rec.clone(), &vec![false; rec.images.len()], sub.tiles);
+        self.waits.tiles_queued();
         Ok(rec)
     }
 
@@ -434,6 +445,11 @@ impl JobBook {
         Ok(picks.iter().map(|p| inner.sched.apply_lease(p, worker, now)).collect())
     }
 
+    /// Requests for work waiting for tiles.
+    pub fn waits(&self) -> &WorkWaits {
+        &self.waits
+    }
+
     /// How long an idle worker waits before asking again (longer on a big farm).
     pub fn idle_retry(&self) -> Duration {
         self.lock().sched.idle_retry()
@@ -452,7 +468,11 @@ impl JobBook {
             return Err(Refusal::UnknownWorker(worker.to_string()).into());
         }
         inner.db.remove_workers(&[worker.to_string()])?;
-        Ok(inner.sched.sign_off(worker)?)
+        let n = inner.sched.sign_off(worker)?;
+        if n > 0 {
+            self.waits.tiles_queued();
+        }
+        Ok(n)
     }
 
     /// Extends every lease the worker holds (a batch upload counts as its heartbeat);
@@ -620,6 +640,9 @@ impl JobBook {
             inner.db.set_state(job, JobState::Failed, Some(&msg), Some(now_unix()))?;
         }
         inner.sched.apply_failure(worker, job, tile, error, &outcome, now_unix());
+        if outcome == FailureOutcome::Requeue {
+            self.waits.tiles_queued();
+        }
         Ok(matches!(outcome, FailureOutcome::FailJob(_)))
     }
 
@@ -729,6 +752,9 @@ impl JobBook {
     pub fn expire(&self) -> usize {
         let mut inner = self.lock();
         let (n, gone) = inner.sched.expire(Instant::now());
+        if n > 0 {
+            self.waits.tiles_queued();
+        }
         if !gone.is_empty() {
             if let Err(e) = inner.db.remove_workers(&gone) {
                 tracing::warn!("cannot remove the rows of {} forgotten workers: {e:#}", gone.len());
@@ -815,7 +841,9 @@ impl JobBook {
     }
 
     pub fn counts(&self) -> Counts {
-        self.lock().sched.counts()
+        let mut c = self.lock().sched.counts();
+        c.workers_waiting = self.waits.parked();
+        c
     }
 
     pub fn workers(&self) -> Vec<WorkerView> {

@@ -21,7 +21,7 @@
 //!   its share of a job's queue, so no one worker can sit on a job's tiles. A worker whose results for a job
 //!   failed `MAX_WORKER_FAILURES` times gets no more of that job's tiles.
 
-use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
+use std::collections::{BTreeMap, BinaryHeap, HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
 use tessera_common::adaptive::{AdaptiveError, AdaptiveImage, SamplesPerPixel, TileRun};
@@ -57,7 +57,8 @@ pub fn idle_retry(workers: usize) -> Duration {
     Duration::from_millis((workers as u64 * 1000 / IDLE_ASKS_PER_SEC).clamp(200, 5000))
 }
 
-/// A batched lease takes at most 1/min(workers, this) of a job's queued tiles: with two
+/// A batched lease takes at most 1/min(workers, this) of a job's queued tiles (unless
+/// that is less than half the batch asked for, `pick_batch`): with two
 /// workers, half each rather than one holding the job while the other idles; on a big
 /// farm, batches that stay within few jobs (a worker keeps two scenes built). In the
 /// simulation of 1,000 workers (SCALING.md), 8 in place of 2 made leases of 0.8 s
@@ -247,6 +248,8 @@ pub struct Counts {
     pub tiles_leased: u64,
     pub tiles_done: u64,
     pub workers: usize,
+    /// Requests for work held waiting (`work_wait`; the book fills it in).
+    pub workers_waiting: usize,
 }
 
 /// What a result means, once checked.
@@ -274,6 +277,39 @@ pub struct Pick {
     pub tile: u32,
     /// The job is queued: leasing this tile starts it.
     pub starts_job: bool,
+}
+
+/// A job's place in dispatch: the highest priority first; among equals, the furthest
+/// from its target error, then the oldest (the greatest `DispatchOrder` goes first).
+struct DispatchOrder {
+    priority: i64,
+    urgency: f64,
+    seq: i64,
+    /// Where the job is in `pick_batch`'s list.
+    at: usize,
+}
+
+impl DispatchOrder {
+    fn cmp_key(&self, o: &Self) -> std::cmp::Ordering {
+        self.priority.cmp(&o.priority).then(self.urgency.total_cmp(&o.urgency)).then(o.seq.cmp(&self.seq))
+    }
+}
+
+impl PartialEq for DispatchOrder {
+    fn eq(&self, o: &Self) -> bool {
+        self.cmp_key(o).is_eq()
+    }
+}
+impl Eq for DispatchOrder {}
+impl PartialOrd for DispatchOrder {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for DispatchOrder {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        self.cmp_key(o)
+    }
 }
 
 #[derive(Debug)]
@@ -479,9 +515,15 @@ impl Scheduler {
     /// may hold): a batched lease, decided with one pass over the jobs. A batch takes
     /// at most a share of each job's queue (the queue over the registered workers, up to
     /// `BATCH_SPREAD`), so that the others find tiles of it too: batches are there to
-    /// spare the coordinator requests, not to leave workers idle at a job's end.
+    /// spare the coordinator requests, not to leave workers idle at a job's end. Once the
+    /// batch holds half of `max_work`, though, not below: a job's end is not cut into
+    /// ever smaller batches, each a request.
     pub fn pick_batch(&mut self, worker: &str, now: Instant, max_work: u64) -> Result<Vec<Pick>, Refusal> {
         self.worker_known(worker)?;
+        // An ask is a sign of life: an idle worker is not forgotten for asking in vain.
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.last_seen = now;
+        }
         // Tile by tile, a worker holds a few; in batches, up to the most one may hold.
         let cap = if max_work == 0 { MAX_SINGLE_LEASES.min(self.max_leases) } else { self.max_leases };
         let room = cap.saturating_sub(self.workers[worker].tiles.len());
@@ -489,18 +531,25 @@ impl Scheduler {
             return Ok(Vec::new());
         }
         let workers = self.workers.len().clamp(1, BATCH_SPREAD);
-        let mut candidates: Vec<(f64, &mut Job)> = self
-            .jobs
-            .values_mut()
-            .filter(|j| !j.rec.state.is_final() && !j.queue.is_empty() && j.accepts_worker(worker))
-            .map(|j| (j.urgency(), j))
-            .collect();
-        candidates.sort_by(|(ua, a), (ub, b)| {
-            b.rec.priority.cmp(&a.rec.priority).then(ub.total_cmp(ua)).then(a.rec.seq.cmp(&b.rec.seq))
-        });
+        let mut jobs: Vec<Option<&mut Job>> = Vec::new();
+        let mut order = BinaryHeap::new();
+        for j in self.jobs.values_mut() {
+            if !j.rec.state.is_final() && !j.queue.is_empty() && j.accepts_worker(worker) {
+                order.push(DispatchOrder {
+                    priority: j.rec.priority,
+                    urgency: j.urgency(),
+                    seq: j.rec.seq,
+                    at: jobs.len(),
+                });
+                jobs.push(Some(j));
+            }
+        }
+        // A heap, not a sort: a batch mostly fills from the first job or two, and a big
+        // farm has thousands of jobs in flight.
         let mut out = Vec::new();
         let mut work = 0u64;
-        for (_, job) in candidates {
+        while let Some(DispatchOrder { at, .. }) = order.pop() {
+            let job = jobs[at].take().expect("each job is in the heap once");
             while job.queue.front().is_some_and(|&i| job.tiles[i as usize].state != TileState::Queued) {
                 job.queue.pop_front();
             }
@@ -528,7 +577,10 @@ impl Scheduler {
                 if work >= max_work || out.len() >= room {
                     return Ok(out);
                 }
-                if taken >= share {
+                // Half the queue, unless that is under half of what was asked: past
+                // there, splitting a small job further trades a request a split for
+                // under a second of latency (SCALING.md).
+                if taken >= share && 2 * work >= max_work {
                     break;
                 }
             }
@@ -803,8 +855,13 @@ impl Scheduler {
                 continue;
             }
             for t in j.tiles.iter_mut().rev() {
-                if let TileState::Leased { expires, .. } = &t.state {
+                if let TileState::Leased { expires, worker } = &t.state {
                     if *expires <= now {
+                        // It holds the tile no more (a late result is still taken: the
+                        // tile remembers its last holder).
+                        if let Some(w) = self.workers.get_mut(worker) {
+                            w.tiles.remove(&TileKey { job_id: j.rec.id.clone(), tile: t.rec.index });
+                        }
                         t.state = TileState::Queued;
                         j.queue.push_front(t.rec.index);
                         n += 1;
@@ -1059,8 +1116,13 @@ impl Scheduler {
     pub fn remove_job(&mut self, job: &str) {
         if let Some(j) = self.jobs.remove(job) {
             self.order.remove(&j.rec.seq);
-            for w in self.workers.values_mut() {
-                w.tiles.retain(|k| k.job_id != job);
+            // Only a worker once handed a tile of the job can name it (not every worker
+            // of a big farm).
+            let holders: HashSet<&String> = j.tiles.iter().filter_map(|t| t.last_holder.as_ref()).collect();
+            for id in holders {
+                if let Some(w) = self.workers.get_mut(id) {
+                    w.tiles.retain(|k| k.job_id != job);
+                }
             }
         }
     }
@@ -1110,6 +1172,13 @@ impl Scheduler {
         assert_eq!(self.order.len(), self.jobs.len(), "order and jobs differ");
         for (id, w) in &self.workers {
             assert!(w.tiles.len() <= self.max_leases, "worker {id} holds {} tiles", w.tiles.len());
+            // What `remove_job` relies on to visit only a job's holders.
+            for k in &w.tiles {
+                if let Some(j) = self.jobs.get(&k.job_id) {
+                    let t = &j.tiles[k.tile as usize];
+                    assert_eq!(t.last_holder.as_ref(), Some(id), "{id} holds {k:?} last handed to another");
+                }
+            }
         }
     }
 }
@@ -1316,11 +1385,15 @@ mod tests {
         let work = tiles[0].work();
         s.add_job(rec, &[false], tiles);
         let (w1, w2) = (s.register("h".into(), 1, secret(), t0), s.register("h".into(), 1, secret(), t0));
-        let big = s.pick_batch(&w1, t0, 100 * work).unwrap();
+        let big = s.pick_batch(&w1, t0, 10 * work).unwrap();
         assert_eq!(big.len(), 5, "half of nine tiles, rounded up");
         big.iter().for_each(|p| drop(s.apply_lease(p, &w1, t0)));
-        let rest = s.pick_batch(&w2, t0, 100 * work).unwrap();
+        let rest = s.pick_batch(&w2, t0, 4 * work).unwrap();
         assert_eq!(rest.len(), 2, "half of the four left");
+        rest.iter().for_each(|p| drop(s.apply_lease(p, &w2, t0)));
+        // Half of the two left is under half of what w1 asks for: it takes both, rather
+        // than split the job's end into ever smaller batches.
+        assert_eq!(s.pick_batch(&w1, t0, 10 * work).unwrap().len(), 2);
         s.assert_invariants();
     }
 
