@@ -14,13 +14,14 @@
 //! speaks it. Without, the protocol before batches: a tile a request, a 200 ms wait.
 
 use std::cmp::Reverse;
-use std::collections::{BinaryHeap, HashMap};
+use std::collections::{BinaryHeap, HashMap, VecDeque};
 use std::time::{Duration, Instant};
 
 use super::scheduler::{Completion, Scheduler};
 use crate::auth::WorkerSecret;
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tiles::plan_tiles;
+use tessera_common::wire::MAX_WORK_WAIT;
 
 /// One run's settings.
 #[derive(Debug, Clone)]
@@ -75,6 +76,10 @@ pub struct SimReport {
     pub latency_p95_s: f64,
     /// Mean lease length (first tile handed out → last result in) on its worker.
     pub mean_lease_s: f64,
+    /// Results taken in, in tiles and in bytes of pixels a (virtual) second: what the
+    /// store and the network must carry whatever the requests.
+    pub tiles_per_s: f64,
+    pub result_bytes_per_s: f64,
     pub deaths: usize,
     /// The scheduler's own CPU (this process's time inside its calls) a virtual second,
     /// for leases, results, heartbeats, lease expiry, and arrivals and registrations:
@@ -82,6 +87,8 @@ pub struct SimReport {
     pub scheduler_share: [f64; 5],
     /// Real seconds the run took.
     pub wall_s: f64,
+    tiles_in: u64,
+    result_bytes: u64,
 }
 
 /// How long an idle worker waited before batches (the server's idle answer then).
@@ -111,6 +118,30 @@ enum Event {
         worker: usize,
         gen: u64,
     },
+    /// Tiles were queued while its request was held: the server looks again.
+    Woken {
+        worker: usize,
+        gen: u64,
+        hold: u64,
+    },
+    /// Its held request's wait is up (`MAX_WORK_WAIT`): answered idle, it asks again.
+    WaitUp {
+        worker: usize,
+        gen: u64,
+        hold: u64,
+    },
+    /// Less than half a lease target of work is left: it asks for more.
+    AskDue {
+        worker: usize,
+        gen: u64,
+        token: u64,
+    },
+    /// Its first waiting result has waited 3 s: the results go alone.
+    Gather {
+        worker: usize,
+        gen: u64,
+        token: u64,
+    },
     Beat {
         worker: usize,
         gen: u64,
@@ -137,6 +168,17 @@ struct SimWorker {
     /// When the current request-free stretch began (for heartbeats).
     last_request: Duration,
     busy_since: Option<Duration>,
+    /// Its request held at the server (with the policy: `work_wait`), by number.
+    held: Option<u64>,
+    /// With the policy: results rendered and not yet handed in, since when; when the
+    /// batches held are rendered; the number of its current `AskDue`/`Gather`.
+    pending: Vec<(String, u32)>,
+    pending_since: Duration,
+    busy_until: Duration,
+    token: u64,
+    /// Its last ask found nothing, and no tiles came since without a wait: it asks only
+    /// when all is rendered (`told_idle` in tessera-worker).
+    told_idle: bool,
 }
 
 /// xorshift64*: the run depends on its seed alone.
@@ -223,6 +265,12 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
             batches: Vec::new(),
             last_request: Duration::ZERO,
             busy_since: None,
+            held: None,
+            pending: Vec::new(),
+            pending_since: Duration::ZERO,
+            busy_until: Duration::ZERO,
+            token: 0,
+            told_idle: false,
         })
         .collect();
     report.cores = workers.iter().map(|w| w.cores as u64).sum();
@@ -244,7 +292,19 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
     let mut alive_cores = 0u64;
     let mut last_t = Duration::ZERO;
     let mut lease_lengths = (0.0f64, 0u64);
-    let mut ended: Vec<String> = Vec::new();
+    // Held requests in the order they were held (`work_wait`): tiles queued wake the
+    // first, and a woken one that leased wakes the next. Entries of requests answered
+    // since are skipped.
+    let mut held: VecDeque<(usize, u64)> = VecDeque::new();
+    let mut holds = 0u64;
+    let wake_one = |held: &mut VecDeque<(usize, u64)>, workers: &[SimWorker]| {
+        while let Some((k, hold)) = held.pop_front() {
+            if workers[k].alive && workers[k].held == Some(hold) {
+                return Some((k, workers[k].gen, hold));
+            }
+        }
+        None
+    };
 
     while let Some(Reverse((t, _, ev))) = events.pop() {
         if t > end {
@@ -260,13 +320,21 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
                 let s = Instant::now();
                 sched.add_job(rec, &[false], tiles);
                 in_sched[ARRIVE] += s.elapsed();
+                if let Some((worker, gen, hold)) = wake_one(&mut held, &workers) {
+                    push(&mut events, t, Event::Woken { worker, gen, hold });
+                }
                 report.jobs_arrived += 1;
                 push(&mut events, t + Duration::from_secs_f64(rng.exp(1.0 / arrivals_per_s)), Event::Arrives);
             }
             Event::Expire => {
                 let s = Instant::now();
-                sched.expire(at(t));
+                let (requeued, _) = sched.expire(at(t));
                 in_sched[EXPIRE] += s.elapsed();
+                if requeued > 0 {
+                    if let Some((worker, gen, hold)) = wake_one(&mut held, &workers) {
+                        push(&mut events, t, Event::Woken { worker, gen, hold });
+                    }
+                }
                 push(&mut events, t + cfg.lease / 4, Event::Expire);
             }
             Event::Joins { worker } => {
@@ -306,6 +374,9 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
                 w.alive = false;
                 w.gen += 1;
                 w.batches.clear();
+                w.held = None;
+                w.pending.clear();
+                w.busy_until = Duration::ZERO;
                 alive_cores -= w.cores as u64;
                 report.deaths += 1;
                 push(&mut events, t + cfg.rejoin, Event::Joins { worker });
@@ -318,15 +389,18 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
                 // tessera-worker beats on its own clock, every third of a lease; with the
                 // policy an upload is the sign of life, and a beat goes only when a worker
                 // holding tiles has sent nothing for that long.
+                let holding = !w.batches.is_empty() || !w.pending.is_empty();
                 let due = match cfg.policy {
                     None => true,
-                    Some(_) => !w.batches.is_empty() && t.saturating_sub(w.last_request) >= beat,
+                    Some(_) => holding && t.saturating_sub(w.last_request) >= beat,
                 };
                 let held: Vec<_> = if due {
                     w.batches
                         .iter()
                         .flatten()
-                        .map(|(j, k, _)| tessera_common::wire::TileKey { job_id: j.clone(), tile: *k })
+                        .map(|(j, k, _)| (j, k))
+                        .chain(w.pending.iter().map(|(j, k)| (j, k)))
+                        .map(|(j, k)| tessera_common::wire::TileKey { job_id: j.clone(), tile: *k })
                         .collect()
                 } else {
                     Vec::new()
@@ -340,7 +414,8 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
                 }
                 push(&mut events, t + beat, Event::Beat { worker, gen });
             }
-            Event::Finished { worker, gen } | Event::Ask { worker, gen } => {
+            // One tile a request (the protocol before batches).
+            Event::Finished { worker, gen } | Event::Ask { worker, gen } if cfg.policy.is_none() => {
                 let finished = matches!(ev, Event::Finished { .. });
                 let w = &mut workers[worker];
                 if w.gen != gen || !w.alive {
@@ -352,62 +427,24 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
                     let work: u64 = batch.iter().map(|b| b.2).sum();
                     lease_lengths.0 += work as f64 / speed;
                     lease_lengths.1 += 1;
-                    // One upload a tile, or one for the batch with the policy.
-                    report.by_kind[UPLOAD] += if cfg.policy.is_some() { 1 } else { batch.len() as u64 };
+                    report.by_kind[UPLOAD] += batch.len() as u64;
                     let s = Instant::now();
-                    for (job, tile, _) in &batch {
-                        if let Ok(Completion::Accept(rec)) =
-                            sched.check_result(&w.id, job, *tile, result_len(&sched, job, *tile))
-                        {
-                            if sched.apply_done(job, *tile, &w.id, Stored::Log(0)).is_some() {
-                                let ends = sched.check_assembled(job, rec.image).unwrap_or(false);
-                                sched.apply_assembled(job, rec.image, ends, at(t), 0);
-                                if ends {
-                                    ended.push(job.clone());
-                                    if let Some(a) = arrived.remove(job) {
-                                        latencies.push((t - a).as_secs_f64());
-                                        report.jobs_done += 1;
-                                    }
-                                }
-                            }
-                        }
-                    }
+                    let tiles: Vec<(String, u32)> = batch.into_iter().map(|(j, k, _)| (j, k)).collect();
+                    hand_in(&mut sched, &w.id, &tiles, at(t), t, &mut arrived, &mut latencies, &mut report);
                     in_sched[RESULTS] += s.elapsed();
-                    // Finished jobs leave the book (retention, untimed: a real server
-                    // removes a job once, days later).
-                    for job in ended.drain(..) {
-                        sched.remove_job(&job);
-                    }
                     w.last_request = t;
                     if let Some(since) = w.busy_since.take() {
                         busy += w.cores as f64 * (t - since).as_secs_f64();
                     }
                 }
-                // Keep the one rendering and the ones fetched ahead (tessera-worker keeps
-                // two tiles ahead; with the policy, one batch ahead).
-                let ahead = if cfg.policy.is_some() { 2 } else { 1 + 2 };
-                let speed = w.cores as f64 * cfg.core_speed;
+                // Keep the one rendering and two fetched ahead, as tessera-worker did.
                 let mut got_any = false;
-                let mut asked = false;
-                while w.batches.len() < ahead {
-                    let target = cfg.policy.map_or(0.0, |d| d.as_secs_f64() * speed);
-                    let mut batch = Vec::new();
+                while w.batches.len() < 3 {
                     let s = Instant::now();
-                    let picks = sched.pick_batch(&w.id, at(t), target as u64).unwrap_or_default();
-                    for pick in &picks {
-                        let a = sched.apply_lease(pick, &w.id, at(t));
-                        let tw = a.rect.area() as u64 * (a.samples_end - a.samples_start) as u64;
-                        batch.push((a.job_id, a.tile, tw));
-                    }
+                    let picks = sched.pick_batch(&w.id, at(t), 0).unwrap_or_default();
+                    let batch: Vec<_> = picks.iter().map(|p| lease(&mut sched, p, &w.id, at(t))).collect();
                     in_sched[LEASES] += s.elapsed();
-                    // Without the policy each tile is its own request; with it, the
-                    // first batch asked for rides on the upload.
-                    if cfg.policy.is_none() {
-                        report.by_kind[WORK] += batch.len().max(1) as u64;
-                    } else if !finished || asked {
-                        report.by_kind[WORK] += 1;
-                    }
-                    asked = true;
+                    report.by_kind[WORK] += 1;
                     w.last_request = t;
                     if batch.is_empty() {
                         break;
@@ -416,21 +453,152 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
                     w.batches.push(batch);
                 }
                 if w.batches.is_empty() {
-                    // Idle: the server says when to ask again.
-                    let wait = match cfg.policy {
-                        None => IDLE_RETRY,
-                        Some(_) => sched.idle_retry(),
-                    };
-                    push(&mut events, t + wait, Event::Ask { worker, gen });
+                    push(&mut events, t + IDLE_RETRY, Event::Ask { worker, gen });
                 } else if w.busy_since.is_none() && (finished || got_any) {
-                    // The first held batch starts rendering now.
                     let work: u64 = w.batches[0].iter().map(|b| b.2).sum();
                     w.busy_since = Some(t);
+                    let speed = w.cores as f64 * cfg.core_speed;
                     push(
                         &mut events,
                         t + Duration::from_secs_f64(work as f64 / speed),
                         Event::Finished { worker, gen },
                     );
+                }
+            }
+            // Batched leases, as tessera-worker asks for them: a worker renders its batches
+            // in turn (`busy_until` is when it runs out), asks for the next 2 s when less
+            // than 1 s is left (`AskDue`), and hands its results in with that request; or
+            // alone when nothing is left to render, or when the first has waited 3 s.
+            // Holding nothing, it asks with a wait: the request is held until tiles are
+            // queued (`Woken`) or its wait is up (`WaitUp`).
+            Event::Finished { worker, gen }
+            | Event::Ask { worker, gen }
+            | Event::Woken { worker, gen, .. }
+            | Event::WaitUp { worker, gen, .. }
+            | Event::AskDue { worker, gen, .. }
+            | Event::Gather { worker, gen, .. } => {
+                let target = cfg.policy.expect("batched").as_secs_f64();
+                let w = &mut workers[worker];
+                if w.gen != gen || !w.alive {
+                    continue;
+                }
+                let speed = w.cores as f64 * cfg.core_speed;
+                // What this event makes the worker send: results, and whether it asks.
+                let mut upload = false;
+                let mut ask = false;
+                let mut counted = false;
+                match ev {
+                    Event::Woken { hold, .. } | Event::WaitUp { hold, .. } if w.held != Some(hold) => continue,
+                    Event::AskDue { token, .. } | Event::Gather { token, .. } if w.token != token => continue,
+                    // The held request looks again (counted when it was sent).
+                    Event::Woken { .. } => {
+                        ask = true;
+                        counted = true;
+                    }
+                    // Answered idle when its wait is up: it asks anew.
+                    Event::WaitUp { .. } | Event::Ask { .. } => {
+                        w.held = None;
+                        ask = true;
+                    }
+                    Event::AskDue { .. } => {
+                        upload = !w.pending.is_empty();
+                        ask = true;
+                    }
+                    Event::Gather { .. } => upload = !w.pending.is_empty(),
+                    Event::Finished { .. } => {
+                        let batch = w.batches.remove(0);
+                        let work: u64 = batch.iter().map(|b| b.2).sum();
+                        lease_lengths.0 += work as f64 / speed;
+                        lease_lengths.1 += 1;
+                        if w.pending.is_empty() {
+                            w.pending_since = t;
+                        }
+                        w.pending.extend(batch.into_iter().map(|(j, k, _)| (j, k)));
+                        if w.batches.is_empty() {
+                            // Nothing left to render: the results go now, asking for more.
+                            if let Some(since) = w.busy_since.take() {
+                                busy += w.cores as f64 * (t - since).as_secs_f64();
+                            }
+                            upload = true;
+                            ask = true;
+                        } else {
+                            // They wait for the next request, or 3 s.
+                            let gather = w.pending_since + (cfg.lease / 3).min(Duration::from_secs(3));
+                            push(&mut events, gather.max(t), Event::Gather { worker, gen, token: w.token });
+                        }
+                    }
+                    Event::Beat { .. } | Event::Dies { .. } | Event::Joins { .. } | Event::Arrives | Event::Expire => {
+                        unreachable!("handled above")
+                    }
+                }
+                if upload && !w.pending.is_empty() {
+                    report.by_kind[UPLOAD] += 1;
+                    counted = true;
+                    let s = Instant::now();
+                    let tiles = std::mem::take(&mut w.pending);
+                    hand_in(&mut sched, &w.id, &tiles, at(t), t, &mut arrived, &mut latencies, &mut report);
+                    in_sched[RESULTS] += s.elapsed();
+                }
+                let mut got = false;
+                let woken = matches!(ev, Event::Woken { .. });
+                if ask {
+                    if !counted {
+                        report.by_kind[WORK] += 1;
+                    }
+                    let s = Instant::now();
+                    let picks = sched.pick_batch(&w.id, at(t), (target * speed) as u64).unwrap_or_default();
+                    let batch: Vec<_> = picks.iter().map(|p| lease(&mut sched, p, &w.id, at(t))).collect();
+                    in_sched[LEASES] += s.elapsed();
+                    if !batch.is_empty() {
+                        got = true;
+                        w.held = None;
+                        let work: u64 = batch.iter().map(|b| b.2).sum();
+                        let start = w.busy_until.max(t);
+                        w.busy_until = start + Duration::from_secs_f64(work as f64 / speed);
+                        if w.batches.is_empty() {
+                            w.busy_since = Some(t);
+                        }
+                        w.batches.push(batch);
+                        push(&mut events, w.busy_until, Event::Finished { worker, gen });
+                    }
+                    // Told nothing, it asks again only once all is rendered, until tiles
+                    // come without a wait (`WorkResponse::Tiles::waited`).
+                    if !got {
+                        w.told_idle = true;
+                    } else if !woken {
+                        w.told_idle = false;
+                    }
+                }
+                if upload || ask {
+                    w.last_request = t;
+                }
+                if ask && !w.batches.is_empty() {
+                    // The next ask: when 1 s of work is left; after an answer of nothing,
+                    // only once all is rendered (the `Finished` above).
+                    w.token += 1;
+                    if got && !w.told_idle {
+                        let due = w.busy_until.saturating_sub(Duration::from_secs_f64(target / 2.0)).max(t);
+                        push(&mut events, due, Event::AskDue { worker, gen, token: w.token });
+                    }
+                    if !w.pending.is_empty() {
+                        let gather = w.pending_since + (cfg.lease / 3).min(Duration::from_secs(3));
+                        push(&mut events, gather.max(t), Event::Gather { worker, gen, token: w.token });
+                    }
+                } else if ask && w.batches.is_empty() {
+                    // Holding nothing: the request (an upload's too) is held at the
+                    // server; a woken one that found nothing is held again.
+                    if !woken {
+                        holds += 1;
+                        w.held = Some(holds);
+                        push(&mut events, t + MAX_WORK_WAIT, Event::WaitUp { worker, gen, hold: holds });
+                    }
+                    held.push_back((worker, w.held.expect("held")));
+                }
+                if got && woken {
+                    // Its lease may have left tiles: the next held request looks.
+                    if let Some((worker, gen, hold)) = wake_one(&mut held, &workers) {
+                        push(&mut events, t, Event::Woken { worker, gen, hold });
+                    }
                 }
             }
         }
@@ -449,10 +617,57 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
         |p: f64| latencies.get(((latencies.len() as f64 * p) as usize).min(latencies.len().saturating_sub(1))).copied();
     report.latency_p50_s = q(0.5).unwrap_or(f64::NAN);
     report.latency_p95_s = q(0.95).unwrap_or(f64::NAN);
+    report.tiles_per_s = report.tiles_in as f64 / span;
+    report.result_bytes_per_s = report.result_bytes as f64 / span;
     report.mean_lease_s = if lease_lengths.1 > 0 { lease_lengths.0 / lease_lengths.1 as f64 } else { 0.0 };
     report.scheduler_share = in_sched.map(|d| d.as_secs_f64() / span);
     report.wall_s = wall.elapsed().as_secs_f64();
     report
+}
+
+/// Leases a picked tile: (job, tile, its pixel-samples).
+fn lease(sched: &mut Scheduler, pick: &super::scheduler::Pick, worker: &str, now: Instant) -> (String, u32, u64) {
+    let a = sched.apply_lease(pick, worker, now);
+    let work = a.rect.area() as u64 * (a.samples_end - a.samples_start) as u64;
+    (a.job_id, a.tile, work)
+}
+
+/// A worker's results handed in: each checked and marked done; a job whose images are
+/// all in is done (its latency recorded) and leaves the book (as retention would, days
+/// later, in a real server).
+#[allow(clippy::too_many_arguments)]
+fn hand_in(
+    sched: &mut Scheduler,
+    worker: &str,
+    tiles: &[(String, u32)],
+    now: Instant,
+    t: Duration,
+    arrived: &mut HashMap<String, Duration>,
+    latencies: &mut Vec<f64>,
+    report: &mut SimReport,
+) {
+    let mut ended = Vec::new();
+    for (job, tile) in tiles {
+        let len = result_len(sched, job, *tile);
+        if let Ok(Completion::Accept(rec)) = sched.check_result(worker, job, *tile, len) {
+            report.tiles_in += 1;
+            report.result_bytes += len as u64;
+            if sched.apply_done(job, *tile, worker, Stored::Log(0)).is_some() {
+                let ends = sched.check_assembled(job, rec.image).unwrap_or(false);
+                sched.apply_assembled(job, rec.image, ends, now, 0);
+                if ends {
+                    ended.push(job.clone());
+                    if let Some(a) = arrived.remove(job) {
+                        latencies.push((t - a).as_secs_f64());
+                        report.jobs_done += 1;
+                    }
+                }
+            }
+        }
+    }
+    for job in ended {
+        sched.remove_job(&job);
+    }
 }
 
 fn result_len(sched: &Scheduler, job: &str, tile: u32) -> usize {
