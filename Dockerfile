@@ -6,7 +6,9 @@ COPY . .
 RUN cargo build --release --locked -p tessera-server -p tessera-worker
 
 FROM debian:bookworm-slim
-RUN useradd --create-home tessera
+# Trusted roots, for TLS to a PostgreSQL store (`sslmode=require`).
+RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates \
+    && rm -rf /var/lib/apt/lists/* && useradd --create-home tessera
 COPY --from=build /src/target/release/tessera-server /src/target/release/tessera-worker /usr/local/bin/
 USER tessera
 WORKDIR /home/tessera

@@ -50,7 +50,8 @@ pub struct Config {
     #[arg(long, env = "TESSERA_DATA", default_value = "./tessera-data")]
     pub data: PathBuf,
     /// Where the job book keeps its rows: `sqlite:` (the embedded store, DATA/tessera.sqlite),
-    /// `sqlite:PATH`, or `postgres://USER[:PASSWORD]@HOST[:PORT]/DB`.
+    /// `sqlite:PATH`, or `postgres://USER[:PASSWORD]@HOST[:PORT]/DB` (add
+    /// `?sslmode=require[&sslrootcert=CA.pem]` for TLS, the server's certificate verified).
     #[arg(long, env = "TESSERA_STORE", default_value = "sqlite:", hide_env_values = true)]
     pub store: book::StoreSpec,
     /// Local worker processes to start (0: only external workers).

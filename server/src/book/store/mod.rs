@@ -8,6 +8,7 @@
 //! old rows mean), their JSON, and the checks that turn rows back into jobs, where a row
 //! that does not parse is an error naming its job. The engines only move rows.
 
+mod pg_tls;
 mod postgres;
 mod sqlite;
 

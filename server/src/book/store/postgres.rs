@@ -21,6 +21,8 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use postgres::{Client, Config, NoTls, Statement, Transaction};
+
+use super::pg_tls::{connector, is_local, split_url, StoreTls};
 use std::collections::{HashMap, HashSet};
 use std::str::FromStr;
 use std::time::Duration;
@@ -59,6 +61,7 @@ const SCHEMA: &str = "
 
 pub struct PgStore {
     config: Config,
+    tls: StoreTls,
     /// The URL without its password, for messages.
     name: String,
     /// Always `Some` but while being dropped.
@@ -104,22 +107,29 @@ impl PgStore {
     /// Connects, takes the store's server lock and brings the schema to `SCHEMA_VERSION`.
     pub fn open(url: &str) -> Result<PgStore> {
         let name = super::StoreSpec::Postgres(url.to_string()).to_string();
-        let mut config = Config::from_str(url).with_context(|| format!("{name}: not a PostgreSQL URL"))?;
+        let (url, tls) = split_url(url).with_context(|| format!("{name}: its TLS options"))?;
+        let mut config = Config::from_str(&url).with_context(|| format!("{name}: not a PostgreSQL URL"))?;
+        if tls == StoreTls::Plain && !is_local(&config) {
+            tracing::warn!(
+                store = %name,
+                "the connection to the store is plain TCP: add sslmode=require (and sslrootcert=CA.pem) to its URL"
+            );
+        }
         config.application_name("tessera-server");
         if config.get_connect_timeout().is_none() {
             config.connect_timeout(Duration::from_secs(10));
         }
-        let mut client = connect(&config, &name)?;
+        let mut client = connect(&config, &tls, &name)?;
         migrate(&mut client).with_context(|| format!("cannot bring {name} to schema version {SCHEMA_VERSION}"))?;
         let hot = Hot::prepare(&mut client)?;
-        Ok(PgStore { config, name, client: Some(client), hot })
+        Ok(PgStore { config, tls, name, client: Some(client), hot })
     }
 
     /// The connection, opened again (and the lock taken again) if it dropped.
     fn client(&mut self) -> Result<&mut Client> {
         if self.client.as_ref().is_none_or(Client::is_closed) {
             tracing::warn!(store = %self.name, "the connection to the store dropped; connecting again");
-            match connect(&self.config, &self.name) {
+            match connect(&self.config, &self.tls, &self.name) {
                 Ok(mut c) => {
                     self.hot = Hot::prepare(&mut c)?;
                     self.client = Some(c);
@@ -165,8 +175,12 @@ impl Drop for PgStore {
     }
 }
 
-fn connect(config: &Config, name: &str) -> Result<Client> {
-    let mut client = config.connect(NoTls).with_context(|| format!("cannot connect to {name}"))?;
+fn connect(config: &Config, tls: &StoreTls, name: &str) -> Result<Client> {
+    let client = match tls {
+        StoreTls::Plain => config.connect(NoTls),
+        StoreTls::Verified { roots } => config.connect(connector(roots.as_deref())?),
+    };
+    let mut client = client.with_context(|| format!("cannot connect to {name}"))?;
     let locked: bool = client.query_one("SELECT pg_try_advisory_lock($1)", &[&SERVER_LOCK])?.get(0);
     if !locked {
         return Err(StoreHeld(name.to_string()).into());
@@ -558,6 +572,37 @@ mod tests {
         // Dropped: the lock is free again, and the newer version is refused.
         let e = PgStore::open(&url).err().expect("a newer schema is refused");
         assert!(format!("{e:#}").contains("version 99"), "{e:#}");
+        admin.batch_execute(&format!("DROP DATABASE {db} WITH (FORCE)")).unwrap();
+    }
+
+    /// TLS to the store: `sslmode=verify-full` with the server's CA (`sslrootcert`)
+    /// verifies and encrypts; `require` without it (the system's roots do not hold a
+    /// self-signed certificate) is refused, naming the certificate; no `sslmode` is plain
+    /// TCP. `TESSERA_TEST_POSTGRES_CA` names the throw-away server's CA certificate
+    /// (`scripts/throwaway-postgres.sh` writes it); under `CI=true` it must.
+    #[test]
+    fn the_store_speaks_verified_tls_when_its_url_asks() {
+        let env = |k: &str| std::env::var(k).ok().filter(|s| !s.is_empty());
+        let (Some(base), Some(ca)) = (env("TESSERA_TEST_POSTGRES"), env("TESSERA_TEST_POSTGRES_CA")) else {
+            assert!(env("CI").as_deref() != Some("true"), "CI=true needs TESSERA_TEST_POSTGRES and _CA");
+            eprintln!("TESSERA_TEST_POSTGRES(_CA) is not set: TLS to the store is not exercised");
+            return;
+        };
+        let base = base.trim_end_matches('/');
+        let db = format!("tls_{}", std::process::id());
+        let mut admin = Client::connect(&format!("{base}/postgres"), NoTls).unwrap();
+        admin.batch_execute(&format!("DROP DATABASE IF EXISTS {db} WITH (FORCE)")).unwrap();
+        admin.batch_execute(&format!("CREATE DATABASE {db}")).unwrap();
+        let ssl = |url: &str| -> bool {
+            let mut store = PgStore::open(url).unwrap_or_else(|e| panic!("{url}: {e:#}"));
+            let row =
+                store.client().unwrap().query_one("SELECT ssl FROM pg_stat_ssl WHERE pid = pg_backend_pid()", &[]);
+            row.unwrap().get(0)
+        };
+        assert!(ssl(&format!("{base}/{db}?sslmode=verify-full&sslrootcert={ca}")), "not encrypted");
+        assert!(!ssl(&format!("{base}/{db}")), "plain TCP was asked for");
+        let e = PgStore::open(&format!("{base}/{db}?sslmode=require")).err().expect("an unknown issuer is refused");
+        assert!(format!("{e:#}").to_lowercase().contains("certificate"), "{e:#}");
         admin.batch_execute(&format!("DROP DATABASE {db} WITH (FORCE)")).unwrap();
     }
 }
