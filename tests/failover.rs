@@ -83,7 +83,12 @@ fn the_standby_takes_over_a_killed_server_and_nothing_is_rendered_or_assembled_t
     let (code, e) = get(&format!("{url_b}/api/v1/jobs"));
     assert_eq!((code, e["error"]["code"].as_str()), (503, Some("standby")), "{e}");
 
+    // Four times the samples of `slow_scene`: workers hand results in by the batch (at
+    // least a second apart), and the kill must come with most of the job still to do.
     let scene = slow_scene(&tmp.path().join("scene"));
+    let xml =
+        std::fs::read_to_string(&scene).unwrap().replace("<NumSamples>96</NumSamples>", "<NumSamples>384</NumSamples>");
+    std::fs::write(&scene, xml).unwrap();
     let out = tessera(&["submit", scene.to_str().unwrap(), "--server", &url_a, "--tile-size", "24"]);
     let job = out.lines().next().unwrap().trim().to_string();
     let total = get(&format!("{url_a}/api/v1/jobs/{job}")).1["tiles_total"].as_u64().unwrap() as usize;
@@ -94,7 +99,7 @@ fn the_standby_takes_over_a_killed_server_and_nothing_is_rendered_or_assembled_t
     let start = Instant::now();
     let done_at_kill = loop {
         let done = get(&format!("{url_a}/api/v1/jobs/{job}")).1["tiles_done"].as_u64().unwrap_or(0) as usize;
-        if done >= total / 3 {
+        if done >= 1 {
             break done;
         }
         assert!(start.elapsed() < Duration::from_secs(120), "{done} of {total} tiles after 2 min");

@@ -922,8 +922,10 @@ async fn lease_or_wait(
             // There may be more for the next waiter.
             waits.pass_on();
         }
-        let round_ending = idle && st.book.round_ending();
-        if !idle || place.is_none() || round_ending || waits.stopping() {
+        // A held request also waits out an adaptive round's end: its next round's tiles
+        // are queued (and wake it) as soon as the round's last tile is in.
+        if !idle || place.is_none() || waits.stopping() {
+            let round_ending = idle && st.book.round_ending();
             return Ok(work_answer(st, tiles, work.is_some(), round_ending, woken));
         }
         tokio::select! {
