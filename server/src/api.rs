@@ -1091,8 +1091,15 @@ async fn upload_results(
     }
     // The results are stored and their images assembling: now the answer may wait.
     let next = match (next, q.wait_ms) {
+        // As above, a failure costs the worker a request, not its results' outcomes.
         (Some(WorkResponse::Idle { .. }), Some(ms)) if ms > 0 => {
-            Some(lease_or_wait(&st, &wid, q.work, std::time::Duration::from_millis(ms)).await?)
+            match lease_or_wait(&st, &wid, q.work, std::time::Duration::from_millis(ms)).await {
+                Ok(next) => Some(next),
+                Err(e) => {
+                    tracing::warn!(worker = %wid, "no batch beside the results: {}", e.message);
+                    None
+                }
+            }
         }
         (next, _) => next,
     };

@@ -745,11 +745,14 @@ impl Comms {
                 };
                 let answer = if held {
                     // Stopped while the answer waits for work: the results are in (the
-                    // server stores them before it waits), or go again with the tiles
-                    // the sign-off hands back.
+                    // server stores them before it waits), or, if the sign-off comes
+                    // first, their tiles are handed back with it and rendered again.
                     match self.held_call(send) {
                         Some(a) => a?,
-                        None => return Err(CallError::Stopped),
+                        None => {
+                            self.sign_off();
+                            return Err(CallError::Stopped);
+                        }
                     }
                 } else {
                     send()?
@@ -918,10 +921,9 @@ impl Comms {
         Ok(())
     }
 
-    /// Uploads the results waiting (asking for `want` work beside them); the answer to
-    /// that ask.
-    /// Uploads the waiting results, asking for `want` more; with `hold`, the answer may
-    /// wait at the server for tiles (the worker has nothing else left to render).
+    /// Uploads the waiting results, asking for `want` more beside them (the answer to that
+    /// ask is returned); with `hold`, the answer may wait at the server for tiles (the
+    /// worker has nothing else left to render).
     fn upload_pending(
         &self,
         h: &mut Holding,
