@@ -162,11 +162,6 @@ fn wait_for_metric(server: &Server, line: &str) {
     }
 }
 
-fn sigterm(child: &std::process::Child) {
-    let ok = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
-    assert!(ok.success());
-}
-
 /// An idle worker's request for work waits at the server (a long poll): it is answered
 /// with tiles as soon as a job is submitted, idle when its wait is up, and at once when
 /// the server stops; an upload of a worker's last results may wait so too, its results
@@ -225,22 +220,15 @@ fn an_idle_workers_request_for_work_waits_for_tiles() {
     // SIGTERM rather than when its wait is up.
     let mut w = start_worker(&server.url, &tmp.path().join("cache"), None);
     wait_for_metric(&server, "tessera_workers_waiting 1");
-    sigterm(&w);
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(s) = w.try_wait().unwrap() {
-            break s;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(10), "the idle worker still runs 10 s after SIGTERM");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    signal(&w, "-TERM");
+    let (status, _) = exit_within(&mut w, Duration::from_secs(10), "the idle worker");
     assert!(status.success(), "{status}");
 
     // A request held when the server stops is answered, and the server does not wait
     // for its 20 s.
     let waiting = held(&a);
     wait_for_metric(&server, "tessera_workers_waiting 1");
-    sigterm(&server.child);
+    signal(&server.child, "-TERM");
     let t0 = Instant::now();
     let (code, v) = waiting.join().unwrap();
     assert_eq!((code, v["kind"].as_str()), (200, Some("idle")), "{v}");

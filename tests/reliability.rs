@@ -9,7 +9,7 @@ mod support;
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::Child;
 use std::time::{Duration, Instant};
 use support::*;
 use ureq::unversioned::multipart::{Form, Part};
@@ -70,10 +70,6 @@ fn rendered_tiles(logs: &[PathBuf]) -> usize {
 fn submit(server: &Server, scene: &Path) -> String {
     let out = tessera(&["submit", scene.to_str().unwrap(), "--server", &server.url, "--tile-size", "24"]);
     out.lines().next().unwrap().trim().to_string()
-}
-
-fn signal(child: &Child, sig: &str) {
-    assert!(Command::new("kill").args([sig, &child.id().to_string()]).status().unwrap().success());
 }
 
 /// xorshift64 with a fixed seed: the "random" moments are the same every run.
@@ -313,13 +309,6 @@ fn a_worker_stops_on_sigterm_when_its_server_is_gone() {
     // Let it notice: its calls now fail and it backs off.
     std::thread::sleep(Duration::from_millis(500));
     signal(&worker, "-TERM");
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(status) = worker.try_wait().unwrap() {
-            break status;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(15), "the worker still runs 15 s after SIGTERM");
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    eprintln!("a worker whose server is gone stopped {:.1} s after SIGTERM ({status})", t0.elapsed().as_secs_f64());
+    let (status, took) = exit_within(&mut worker, Duration::from_secs(15), "the worker");
+    eprintln!("a worker whose server is gone stopped {:.1} s after SIGTERM ({status})", took.as_secs_f64());
 }

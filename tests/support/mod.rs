@@ -303,6 +303,24 @@ pub fn free_port() -> u16 {
 /// A `tessera-worker` of one thread on `url`, caching bundles in `cache`. With `log`, it
 /// logs each rendered tile there (the reliability tests count them); otherwise errors
 /// only.
+/// Sends `sig` (`-TERM`, `-STOP`, …) to a child process.
+pub fn signal(child: &Child, sig: &str) {
+    assert!(Command::new("kill").args([sig, &child.id().to_string()]).status().unwrap().success());
+}
+
+/// Waits for a child to exit, failing the test (naming `what`) if it still runs after
+/// `limit`. Returns its status and how long it took.
+pub fn exit_within(child: &mut Child, limit: Duration, what: &str) -> (std::process::ExitStatus, Duration) {
+    let t0 = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return (status, t0.elapsed());
+        }
+        assert!(t0.elapsed() < limit, "{what} still runs {} s after the signal", limit.as_secs());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 pub fn start_worker(url: &str, cache: &Path, log: Option<&Path>) -> Child {
     start_worker_with(url, cache, log, None)
 }

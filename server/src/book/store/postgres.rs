@@ -540,6 +540,18 @@ mod tests {
     use super::super::tests::store_contract;
     use super::*;
 
+    /// A new empty database `{prefix}_{pid}` on the server at `base`: the admin connection
+    /// (to drop it after), its name and its URL.
+    fn fresh_database(base: &str, prefix: &str) -> (Client, String, String) {
+        let base = base.trim_end_matches('/');
+        let db = format!("{prefix}_{}", std::process::id());
+        let mut admin = Client::connect(&format!("{base}/postgres"), NoTls).unwrap();
+        admin.batch_execute(&format!("DROP DATABASE IF EXISTS {db} WITH (FORCE)")).unwrap();
+        admin.batch_execute(&format!("CREATE DATABASE {db}")).unwrap();
+        let url = format!("{base}/{db}");
+        (admin, db, url)
+    }
+
     /// The store contract against a real PostgreSQL, when `TESSERA_TEST_POSTGRES` names
     /// a server to make a database on (`postgres://USER@HOST:PORT`, whose `postgres` database
     /// the test connects to; `.ci/run` starts one); under `CI=true` it must.
@@ -550,12 +562,7 @@ mod tests {
             eprintln!("TESSERA_TEST_POSTGRES is not set: the PostgreSQL store is not exercised");
             return;
         };
-        let base = base.trim_end_matches('/');
-        let db = format!("contract_{}", std::process::id());
-        let mut admin = Client::connect(&format!("{base}/postgres"), NoTls).unwrap();
-        admin.batch_execute(&format!("DROP DATABASE IF EXISTS {db} WITH (FORCE)")).unwrap();
-        admin.batch_execute(&format!("CREATE DATABASE {db}")).unwrap();
-        let url = format!("{base}/{db}");
+        let (mut admin, db, url) = fresh_database(&base, "contract");
         {
             let mut store = PgStore::open(&url).unwrap();
             let second = PgStore::open(&url).err().expect("a second server on the store is refused");
@@ -588,20 +595,16 @@ mod tests {
             eprintln!("TESSERA_TEST_POSTGRES(_CA) is not set: TLS to the store is not exercised");
             return;
         };
-        let base = base.trim_end_matches('/');
-        let db = format!("tls_{}", std::process::id());
-        let mut admin = Client::connect(&format!("{base}/postgres"), NoTls).unwrap();
-        admin.batch_execute(&format!("DROP DATABASE IF EXISTS {db} WITH (FORCE)")).unwrap();
-        admin.batch_execute(&format!("CREATE DATABASE {db}")).unwrap();
+        let (mut admin, db, url) = fresh_database(&base, "tls");
         let ssl = |url: &str| -> bool {
             let mut store = PgStore::open(url).unwrap_or_else(|e| panic!("{url}: {e:#}"));
             let row =
                 store.client().unwrap().query_one("SELECT ssl FROM pg_stat_ssl WHERE pid = pg_backend_pid()", &[]);
             row.unwrap().get(0)
         };
-        assert!(ssl(&format!("{base}/{db}?sslmode=verify-full&sslrootcert={ca}")), "not encrypted");
-        assert!(!ssl(&format!("{base}/{db}")), "plain TCP was asked for");
-        let e = PgStore::open(&format!("{base}/{db}?sslmode=require")).err().expect("an unknown issuer is refused");
+        assert!(ssl(&format!("{url}?sslmode=verify-full&sslrootcert={ca}")), "not encrypted");
+        assert!(!ssl(&url), "plain TCP was asked for");
+        let e = PgStore::open(&format!("{url}?sslmode=require")).err().expect("an unknown issuer is refused");
         assert!(format!("{e:#}").to_lowercase().contains("certificate"), "{e:#}");
         admin.batch_execute(&format!("DROP DATABASE {db} WITH (FORCE)")).unwrap();
     }
