@@ -24,7 +24,12 @@ fn stdout(o: &Output) -> String {
 #[test]
 fn submit_wait_rides_out_a_server_restart() {
     let tmp = tempfile::tempdir().unwrap();
+    // Four times the samples of `slow_scene`: the worker hands results in by the batch
+    // (up to 3 s apart), and the restart must come with most of the job still to do.
     let scene = slow_scene(&tmp.path().join("scene"));
+    let xml =
+        std::fs::read_to_string(&scene).unwrap().replace("<NumSamples>96</NumSamples>", "<NumSamples>384</NumSamples>");
+    std::fs::write(&scene, xml).unwrap();
     let data = tmp.path().join("data");
     let listen = format!("127.0.0.1:{}", free_port());
     let args = ["--tile-size", "32"];
