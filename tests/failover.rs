@@ -10,7 +10,7 @@ mod support;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 use support::*;
 
@@ -18,7 +18,7 @@ const IMAGES: [&str; 2] = ["showcase_front", "showcase_top"];
 
 /// A server on `store` and `data`, its log (info) in `log`; returns it with its URL once
 /// it listens (a standby listens too).
-fn start_server(data: &Path, store: &str, log: &Path) -> (Child, String) {
+fn start_server(data: &Path, store: &str, log: &Path) -> (KillOnDrop, String) {
     let f = std::fs::File::create(log).unwrap();
     let mut child = Command::new(bin("tessera-server"))
         .args(["--listen", "127.0.0.1:0", "--data"])
@@ -33,7 +33,7 @@ fn start_server(data: &Path, store: &str, log: &Path) -> (Child, String) {
     let mut line = String::new();
     BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
     let url = line.split_whitespace().find(|w| w.starts_with("http://")).expect("a banner").to_string();
-    (child, url)
+    (KillOnDrop(child), url)
 }
 
 fn get(url: &str) -> (u16, serde_json::Value) {
@@ -67,7 +67,7 @@ fn the_standby_takes_over_a_killed_server_and_nothing_is_rendered_or_assembled_t
         assert!(start.elapsed() < Duration::from_secs(20), "A does not come up");
         std::thread::sleep(Duration::from_millis(20));
     }
-    let (mut b, url_b) = start_server(&data, &store, &logs[1]);
+    let (b, url_b) = start_server(&data, &store, &logs[1]);
     // B waits: not ready, alive, and every route says it is a standby.
     let start = Instant::now();
     loop {
@@ -95,7 +95,7 @@ fn the_standby_takes_over_a_killed_server_and_nothing_is_rendered_or_assembled_t
     let both = format!("{url_a},{url_b}");
     let cache = tmp.path().join("cache");
     let wlogs: Vec<PathBuf> = (0..2).map(|k| tmp.path().join(format!("w{k}.log"))).collect();
-    let mut workers: Vec<Child> = wlogs.iter().map(|l| start_worker(&both, &cache, Some(l))).collect();
+    let _workers: Vec<KillOnDrop> = wlogs.iter().map(|l| KillOnDrop(start_worker(&both, &cache, Some(l)))).collect();
     let start = Instant::now();
     let done_at_kill = loop {
         let done = get(&format!("{url_a}/api/v1/jobs/{job}")).1["tiles_done"].as_u64().unwrap_or(0) as usize;
@@ -138,10 +138,4 @@ fn the_standby_takes_over_a_killed_server_and_nothing_is_rendered_or_assembled_t
     assert_eq!(rendered, total, "a tile was rendered twice (or lost)");
     assert_eq!(assembled, IMAGES.len(), "an image was assembled twice");
     assert_eq!(count_lines(&logs[..1], "image assembled") + count_lines(&logs[..1], "job done"), 0);
-    for w in &mut workers {
-        let _ = w.kill();
-        let _ = w.wait();
-    }
-    let _ = b.kill();
-    let _ = b.wait();
 }

@@ -15,14 +15,16 @@ fn one_refusal(format: &str) -> (String, String) {
     let tmp = tempfile::tempdir().unwrap();
     let log = tmp.path().join("server.log");
     let port = free_port();
-    let mut child = Command::new(bin("tessera-server"))
-        .args(["--listen", &format!("127.0.0.1:{port}"), "--workers", "0", "--log-format", format, "--data"])
-        .arg(tmp.path().join("data"))
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::null())
-        .stderr(Stdio::from(std::fs::File::create(&log).unwrap()))
-        .spawn()
-        .unwrap();
+    let mut child = KillOnDrop(
+        Command::new(bin("tessera-server"))
+            .args(["--listen", &format!("127.0.0.1:{port}"), "--workers", "0", "--log-format", format, "--data"])
+            .arg(tmp.path().join("data"))
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::from(std::fs::File::create(&log).unwrap()))
+            .spawn()
+            .unwrap(),
+    );
     let url = format!("http://127.0.0.1:{port}/api/v1/jobs/nope");
     let t0 = Instant::now();
     let id = loop {
