@@ -67,7 +67,7 @@ fn the_standby_takes_over_a_killed_server_and_nothing_is_rendered_or_assembled_t
         assert!(start.elapsed() < Duration::from_secs(20), "A does not come up");
         std::thread::sleep(Duration::from_millis(20));
     }
-    let (b, url_b) = start_server(&data, &store, &logs[1]);
+    let (_b, url_b) = start_server(&data, &store, &logs[1]);
     // B waits: not ready, alive, and every route says it is a standby.
     let start = Instant::now();
     loop {

@@ -60,6 +60,41 @@ pub enum AdaptiveError {
     NoTile(usize),
     #[error("{0:?} is not a run of whole tiles of one grid row")]
     NotARun(Rect),
+    #[error("the run from tile {tile} reports rays that are not two integers below 2^24")]
+    BadRays { tile: usize },
+}
+
+/// The f32 values a run's result gives each of its grid tiles' rays.
+pub const RAY_WORDS: usize = 2;
+
+/// A ray count as two f32 holding integers below 2^24 (exact, finite), most significant
+/// first: a result is f32 throughout, and the allocation needs the count exactly (summed
+/// in any grouping of passes, it must come out the same on the farm as in one process).
+pub fn encode_rays(rays: u64) -> [f32; RAY_WORDS] {
+    let rays = rays.min((1 << 48) - 1);
+    [(rays >> 24) as f32, (rays & 0xff_ffff) as f32]
+}
+
+/// `encode_rays` back; None unless both are integers in [0, 2^24).
+pub fn decode_rays([hi, lo]: [f32; RAY_WORDS]) -> Option<u64> {
+    let word = |v: f32| (v >= 0.0 && v < (1 << 24) as f32 && v.fract() == 0.0).then_some(v as u64);
+    Some(word(hi)? << 24 | word(lo)?)
+}
+
+/// The rays of each grid tile of a run over `rect` (left to right), from its pixels'
+/// rays (row-major, as `render::render_passes` gives them).
+pub fn rays_by_tile(rect: Rect, pixel_rays: &[u64]) -> Vec<u64> {
+    let mut out = vec![0u64; rect.width.div_ceil(TILE_SIDE) as usize];
+    for (i, &r) in pixel_rays.iter().enumerate() {
+        out[(i % rect.width as usize) / TILE_SIDE as usize] += r;
+    }
+    out
+}
+
+/// Values in the result of a run over `rect` of `passes` passes: the sums, and with
+/// `rays` each grid tile's rays (`RAY_WORDS` values a tile).
+pub fn run_result_len(rect: Rect, passes: usize, rays: bool) -> usize {
+    rect.area() * 3 * passes + if rays { rect.width.div_ceil(TILE_SIDE) as usize * RAY_WORDS } else { 0 }
 }
 
 /// The pass length of a render capped at `cap` samples: a function of the cap alone.
@@ -100,6 +135,9 @@ struct TileSums {
     even: Vec<f64>,
     /// The estimate, once the tile has both an even and an odd pass.
     error: Option<f64>,
+    /// Rays traced for its passes so far (0 where its results carried none: an image
+    /// submitted to a farm before tiles reported them).
+    rays: u64,
 }
 
 impl AdaptiveImage {
@@ -110,7 +148,7 @@ impl AdaptiveImage {
             for x in (0..width).step_by(TILE_SIDE as usize) {
                 let rect = Rect { x, y, width: TILE_SIDE.min(width - x), height: TILE_SIDE.min(height - y) };
                 let n = rect.area() * 3;
-                tiles.push(TileSums { rect, passes: 0, sums: vec![0.0; n], even: vec![0.0; n], error: None });
+                tiles.push(TileSums { rect, passes: 0, sums: vec![0.0; n], even: vec![0.0; n], error: None, rays: 0 });
             }
         }
         AdaptiveImage { width, height, cap, pass_len: pass_len(cap), tiles }
@@ -163,15 +201,21 @@ impl AdaptiveImage {
         runs.into_iter().map(|(run, _)| run).collect()
     }
 
-    /// Adds a run's result: for each of its passes in order, the sums of its whole
-    /// rectangle, row-major.
+    /// Adds a run's result (`run_result_len` values): for each of its passes in order,
+    /// the sums of its whole rectangle, row-major; then, when it carries them, each grid
+    /// tile's rays (`encode_rays`), left to right.
     pub fn add_run(&mut self, run: &TileRun, data: &[f32]) -> Result<(), AdaptiveError> {
         let area = run.rect.area();
-        let want = area * 3 * run.passes.len();
+        let sums = area * 3 * run.passes.len();
         let first = self.tile_at(run.rect.x, run.rect.y).ok_or(AdaptiveError::NotARun(run.rect))?;
-        if data.len() != want {
-            return Err(AdaptiveError::WrongSize { tile: first, got: data.len(), want });
+        let with_rays = run_result_len(run.rect, run.passes.len(), true);
+        if data.len() != sums && data.len() != with_rays {
+            return Err(AdaptiveError::WrongSize { tile: first, got: data.len(), want: with_rays });
         }
+        let rays: Vec<u64> = data[sums..]
+            .chunks_exact(RAY_WORDS)
+            .map(|w| decode_rays([w[0], w[1]]).ok_or(AdaptiveError::BadRays { tile: first }))
+            .collect::<Result<_, _>>()?;
         // The tiles the run covers, left to right, each with its column offset.
         let mut covered = Vec::new();
         let mut x = run.rect.x;
@@ -184,6 +228,9 @@ impl AdaptiveImage {
             }
             covered.push((t, (x - run.rect.x) as usize));
             x += r.width;
+        }
+        if !rays.is_empty() && rays.len() != covered.len() {
+            return Err(AdaptiveError::NotARun(run.rect));
         }
         for &(t, _) in &covered {
             if self.tiles[t].passes != run.passes.start {
@@ -206,6 +253,9 @@ impl AdaptiveImage {
                 }
                 self.add(t, p, &buf)?;
             }
+        }
+        for (&(t, _), r) in covered.iter().zip(rays) {
+            self.tiles[t].rays += r;
         }
         Ok(())
     }
@@ -278,9 +328,10 @@ impl AdaptiveImage {
     /// The next round's work: nothing when the estimate is at most `target` or no tile
     /// can take more samples. The first round gives every tile two passes (one of each
     /// half). A later one moves every tile towards the allocation that would meet the
-    /// target with the fewest samples: a tile's estimate is its per-sample variance σ²
-    /// over its samples n, so the image's is Σ aσ²/n (a the tile's area), least for a
-    /// given Σ an when n ∝ σ (Lagrange), tiles that would pass the cap held at it. A tile
+    /// target in the least time: a tile's estimate is its per-sample variance σ² over its
+    /// samples n, so the image's is Σ aσ²/n (a the tile's area), least for a given cost
+    /// Σ acn (c its rays per pixel-sample, counted, so deterministic where time is not)
+    /// when n ∝ σ/√c (Lagrange), tiles that would pass the cap held at it. A tile
     /// grows at most `MAX_GROWTH` times in a round (its σ is itself estimated), in whole
     /// pairs of passes, and gets at least `FLOOR_SHARE` of the mean allocation. With a target of 0 (a time limit alone) each round aims at a
     /// quarter of the estimate. Ties go to the lower tile index: the round is a function
@@ -304,6 +355,14 @@ impl AdaptiveImage {
         let n: Vec<f64> = (0..self.tiles.len()).map(|t| self.tile_samples(t) as f64).collect();
         let sigma: Vec<f64> = self.tiles.iter().zip(&n).map(|(t, &n)| (t.error.unwrap_or(0.0) * n).sqrt()).collect();
         let cap = self.cap as f64;
+        // The square root of each tile's cost per sample: its rays per pixel-sample, at
+        // least the camera ray's 1 (and 1 where no rays were reported).
+        let rc: Vec<f64> = self
+            .tiles
+            .iter()
+            .zip(&n)
+            .map(|(t, &n)| if t.rays == 0 { 1.0 } else { (t.rays as f64 / (n * t.rect.area() as f64)).max(1.0).sqrt() })
+            .collect();
         // Water-filling: k σ samples each, the tiles it would put past the cap held there.
         let mut at_cap: Vec<bool> = n.iter().map(|&n| n >= cap).collect();
         let k = loop {
@@ -312,7 +371,7 @@ impl AdaptiveImage {
                 if at_cap[t] {
                     fixed += area(tile) * sigma[t] * sigma[t] / cap;
                 } else {
-                    free += area(tile) * sigma[t];
+                    free += area(tile) * sigma[t] * rc[t];
                 }
             }
             if goal - fixed <= 0.0 {
@@ -321,7 +380,7 @@ impl AdaptiveImage {
             let k = free / (goal - fixed);
             let mut moved = false;
             for t in 0..self.tiles.len() {
-                if !at_cap[t] && k * sigma[t] >= cap {
+                if !at_cap[t] && k * sigma[t] / rc[t] >= cap {
                     at_cap[t] = true;
                     moved = true;
                 }
@@ -334,7 +393,7 @@ impl AdaptiveImage {
         // sample has found yet looks smooth, and would otherwise never be looked at again.
         // (k is infinite when the target cannot be met under the cap: every tile with any
         // deviation is then bound for the cap.)
-        let alloc = |t: usize| if sigma[t] == 0.0 { 0.0 } else { (k * sigma[t]).min(cap) };
+        let alloc = |t: usize| if sigma[t] == 0.0 { 0.0 } else { (k * sigma[t] / rc[t]).min(cap) };
         let mean = self.tiles.iter().enumerate().map(|(t, tile)| area(tile) * alloc(t)).sum::<f64>() / pixels;
         let floor = mean * FLOOR_SHARE;
         let mut round = Vec::new();
@@ -353,10 +412,11 @@ impl AdaptiveImage {
         }
         if round.is_empty() {
             // The allocation is met, yet the estimate is not (passes are whole): one pair
-            // more for the tile with the most error per sample.
+            // more for the tile with the most error per sample and cost.
             let best =
                 (0..self.tiles.len()).filter(|&t| self.tiles[t].passes < total && sigma[t] > 0.0).max_by(|&a, &b| {
-                    (sigma[a] * sigma[a] / n[a] / n[a]).total_cmp(&(sigma[b] * sigma[b] / n[b] / n[b])).then(b.cmp(&a))
+                    let gain = |t: usize| sigma[t] * sigma[t] / n[t] / n[t] / (rc[t] * rc[t]);
+                    gain(a).total_cmp(&gain(b)).then(b.cmp(&a))
                 });
             if let Some(t) = best {
                 let from = self.tiles[t].passes;
@@ -567,7 +627,9 @@ fn render_round(
                 if late() {
                     return (rays, true);
                 }
-                rays += render_rect_into(world, camera, tile.rect, pass_samples[p as usize].clone(), &mut buf).rays;
+                let r = render_rect_into(world, camera, tile.rect, pass_samples[p as usize].clone(), &mut buf).rays;
+                rays += r;
+                tile.rays += r;
                 add_pass(tile, t, p, total, halves[p as usize], &buf).expect("passes are given in order");
             }
             (rays, false)
@@ -708,6 +770,60 @@ mod tests {
         assert!(matches!(img.add_run(run, &data), Err(AdaptiveError::OutOfOrder { .. })));
         let bad = TileRun { rect: rect(16, 32, 32, 8), passes: 0..1 };
         assert_eq!(img.add_run(&bad, &[0.0; 32 * 8 * 3]), Err(AdaptiveError::NotARun(bad.rect)));
+    }
+
+    #[test]
+    fn ray_counts_travel_as_exact_f32_pairs() {
+        for rays in [0u64, 1, (1 << 24) - 1, 1 << 24, 123_456_789_012, (1 << 48) - 1] {
+            let words = encode_rays(rays);
+            assert!(words.iter().all(|w| w.is_finite() && *w >= 0.0));
+            assert_eq!(decode_rays(words), Some(rays));
+        }
+        for bad in [[0.5, 0.0], [-1.0, 0.0], [0.0, 16_777_216.0], [f32::NAN, 0.0], [0.0, f32::INFINITY]] {
+            assert_eq!(decode_rays(bad), None, "{bad:?}");
+        }
+        // A run's rays by grid tile, from its pixels' (the last tile narrower).
+        let rect = Rect { x: 32, y: 0, width: 40, height: 2 };
+        let px: Vec<u64> = (0..80).map(|i| (i % 40) as u64).collect();
+        assert_eq!(rays_by_tile(rect, &px), vec![2 * (0..32).sum::<u64>(), 2 * (32..40).sum::<u64>()]);
+    }
+
+    #[test]
+    fn a_run_with_rays_adds_them_to_its_tiles_and_bad_words_are_refused() {
+        let mut img = AdaptiveImage::new(80, 32, 64);
+        let run = TileRun { rect: Rect { x: 0, y: 0, width: 80, height: 32 }, passes: 0..2 };
+        let mut data = vec![1.0f32; run_result_len(run.rect, 2, false)];
+        data.extend([7u64, 1 << 30, 5].into_iter().flat_map(encode_rays));
+        assert_eq!(data.len(), run_result_len(run.rect, 2, true));
+        let mut bad = data.clone();
+        *bad.last_mut().unwrap() = 0.5;
+        assert_eq!(img.add_run(&run, &bad), Err(AdaptiveError::BadRays { tile: 0 }));
+        assert!(matches!(img.add_run(&run, &data[..data.len() - 1]), Err(AdaptiveError::WrongSize { .. })));
+        img.add_run(&run, &data).unwrap();
+        assert_eq!(img.tiles.iter().map(|t| t.rays).collect::<Vec<_>>(), [7, 1 << 30, 5]);
+    }
+
+    #[test]
+    fn a_tile_of_costlier_samples_gets_fewer_of_them() {
+        // Two tiles of the same noise; tile 1's samples trace four times the rays. The
+        // least time to the target gives it half tile 0's samples (n ∝ σ/√c).
+        let mut img = AdaptiveImage::new(64, 32, 4096);
+        let area = 32 * 32;
+        for p in 0..2 {
+            for t in 0..2 {
+                let n = img.pass_samples(p).len() as f32;
+                img.add(t, p, &vec![n * (1.0 + 0.5 * p as f32); area * 3]).unwrap();
+                img.tiles[t].rays += (area as u64) * n as u64 * [2, 8][t];
+            }
+        }
+        assert_eq!(img.tile_error(0), img.tile_error(1));
+        let target = img.estimate().unwrap() / 2.0;
+        let round = img.next_round(target);
+        let after: Vec<u32> = (0..2)
+            .map(|t| round.iter().find(|w| w.tile == t).map_or(16, |w| img.pass_samples(w.passes.end - 1).end))
+            .collect();
+        // σ/√c: 1/√2 against 1/√8, so twice the samples, within a pair of passes.
+        assert!((after[0] as f64 / after[1] as f64 - 2.0).abs() <= 0.5, "{after:?}");
     }
 
     #[test]

@@ -104,7 +104,8 @@ pub fn render_rect(world: &World, camera: usize, rect: Rect, samples: Range<u32>
 /// samples per pixel: what a farm tile of an image rendered to a target error returns.
 /// `pass_len` 0 is one pass. Each pixel renders all its passes in turn (the same sums as
 /// a `render_rect` per pass), so the threads meet once per tile rather than once per
-/// pass.
+/// pass. Also returns each pixel's rays (row-major), which an adaptive image's
+/// allocation weighs its tiles by.
 pub fn render_passes(
     world: &World,
     camera: usize,
@@ -112,25 +113,22 @@ pub fn render_passes(
     samples: Range<u32>,
     pass_len: u32,
     count: u32,
-) -> (Vec<f32>, RenderStats) {
+) -> (Vec<f32>, Vec<u64>) {
     let step = if pass_len == 0 { samples.len().max(1) as u32 } else { pass_len };
     let passes: Vec<Range<u32>> =
         (samples.start..samples.end).step_by(step as usize).map(|s0| s0..(s0 + step).min(samples.end)).collect();
     let w = rect.width as usize;
     // Pixel-major while rendering, then laid out pass by pass.
     let mut by_pixel = vec![0.0f32; rect.area() * 3 * passes.len()];
-    let rays: u64 = by_pixel
-        .par_chunks_mut(3 * passes.len())
-        .enumerate()
-        .map(|(i, px)| {
-            let mut tracer = Whitted::new(world);
-            let (x, y) = (rect.x + (i % w) as u32, rect.y + (i / w) as u32);
-            for (k, pass) in passes.iter().enumerate() {
-                px[k * 3..k * 3 + 3].copy_from_slice(&render_pixel(&mut tracer, camera, x, y, pass.clone(), count));
-            }
-            tracer.rays
-        })
-        .sum();
+    let mut rays = vec![0u64; rect.area()];
+    by_pixel.par_chunks_mut(3 * passes.len()).zip(rays.par_iter_mut()).enumerate().for_each(|(i, (px, rays))| {
+        let mut tracer = Whitted::new(world);
+        let (x, y) = (rect.x + (i % w) as u32, rect.y + (i / w) as u32);
+        for (k, pass) in passes.iter().enumerate() {
+            px[k * 3..k * 3 + 3].copy_from_slice(&render_pixel(&mut tracer, camera, x, y, pass.clone(), count));
+        }
+        *rays = tracer.rays;
+    });
     let mut out = vec![0.0f32; by_pixel.len()];
     let area = rect.area();
     for (i, px) in by_pixel.chunks_exact(3 * passes.len()).enumerate() {
@@ -138,7 +136,7 @@ pub fn render_passes(
             out[(k * area + i) * 3..][..3].copy_from_slice(&px[k * 3..k * 3 + 3]);
         }
     }
-    (out, RenderStats { rays })
+    (out, rays)
 }
 
 /// `render_rect` into `out` (`rect.area() * 3` values).
@@ -332,14 +330,17 @@ mod determinism_tests {
     fn passes_rendered_together_are_each_pass_rendered_alone() {
         let world = showcase();
         let r = Rect { x: 90, y: 40, width: 7, height: 5 };
-        let (all, _) = render_passes(&world, 0, r, 4..15, 4, 64);
-        let mut alone = Vec::new();
+        let (all, rays) = render_passes(&world, 0, r, 4..15, 4, 64);
+        let (mut alone, mut alone_rays) = (Vec::new(), 0);
         for pass in [4..8, 8..12, 12..15] {
             let mut px = vec![0.0; r.area() * 3];
-            render_rect_counted(&world, 0, r, pass, 64, &mut px);
+            alone_rays += render_rect_counted(&world, 0, r, pass, 64, &mut px).rays;
             alone.extend(px);
         }
         assert!(all.iter().zip(&alone).all(|(a, b)| a.to_bits() == b.to_bits()) && all.len() == alone.len());
+        // The rays too, which an adaptive image's allocation weighs by: the farm's count
+        // is the one process's.
+        assert_eq!(rays.iter().sum::<u64>(), alone_rays);
     }
 
     #[test]

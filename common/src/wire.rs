@@ -52,6 +52,11 @@ pub struct TileAssignment {
     /// image rendered to a target error); 0: the camera's.
     #[serde(default)]
     pub num_samples: u32,
+    /// Whether the result ends with the rays of each grid tile of the rectangle
+    /// (`adaptive::encode_rays`, left to right): the tiles of an image rendered to a
+    /// target error, whose allocation weighs a tile's samples by their cost.
+    #[serde(default)]
+    pub ray_counts: bool,
 }
 
 /// A request for work (the body of `POST /workers/{id}/work`; an empty body asks for

@@ -372,8 +372,11 @@ async fn submit_job(
             }
         }
     }
-    let adaptive = (target_error.is_some() || time_limit.is_some())
-        .then(|| AdaptiveSpec { target_error: target_error.unwrap_or(0.0), time_limit_s: time_limit });
+    let adaptive = (target_error.is_some() || time_limit.is_some()).then(|| AdaptiveSpec {
+        target_error: target_error.unwrap_or(0.0),
+        time_limit_s: time_limit,
+        ray_counts: true,
+    });
     if adaptive.is_none() && max_samples.is_some() {
         return Err(ApiError::bad_request("max_samples caps a render to target_error or time_limit; give one of them"));
     }

@@ -384,7 +384,16 @@ mod tests {
 
     fn tile(index: u32, stored: Option<Stored>) -> TileRecord {
         let rect = tessera_common::render::Rect { x: 0, y: 0, width: 1, height: 1 };
-        TileRecord { index, image: 0, rect, samples_start: 0, samples_end: 1, pass_samples: 0, stored }
+        TileRecord {
+            index,
+            image: 0,
+            rect,
+            samples_start: 0,
+            samples_end: 1,
+            pass_samples: 0,
+            ray_counts: false,
+            stored,
+        }
     }
 
     #[test]

@@ -36,6 +36,10 @@ pub struct AdaptiveSpec {
     pub target_error: f64,
     /// Seconds from the image's first tile; past them no tile is handed out.
     pub time_limit_s: Option<f64>,
+    /// Whether its tiles report their rays, which the allocation weighs samples by
+    /// (`ray_counts` of the assignment); false for an image submitted before they did,
+    /// which goes on allocating as it began.
+    pub ray_counts: bool,
 }
 
 impl ImageInfo {
@@ -46,6 +50,11 @@ impl ImageInfo {
         } else {
             0
         }
+    }
+
+    /// Whether the image's tiles report their rays (see `AdaptiveSpec::ray_counts`).
+    pub fn ray_counts(&self) -> bool {
+        self.adaptive.is_some_and(|a| a.ray_counts)
     }
 
     /// Whether the scene asked for a Radiance `.hdr` file (served beside the EXR).
@@ -95,6 +104,8 @@ pub struct TileRecord {
     /// Passes of this many samples (the last may be shorter) when the tile carries
     /// several, each pass's sums in turn (an adaptive image's tiles); 0: one pass.
     pub pass_samples: u32,
+    /// Whether the result ends with its grid tiles' rays (`ImageInfo::ray_counts`).
+    pub ray_counts: bool,
     /// Where the finished result is kept; `None` while the tile is not finished.
     pub stored: Option<Stored>,
 }
@@ -126,8 +137,9 @@ impl TileRecord {
         }
     }
 
-    /// Bytes of a result: f32 RGB per pixel and pass.
+    /// Bytes of a result: f32 RGB per pixel and pass, and its grid tiles' rays when it
+    /// carries them.
     pub fn result_bytes(&self) -> usize {
-        self.rect.area() * 3 * 4 * self.pass_count() as usize
+        4 * tessera_common::adaptive::run_result_len(self.rect, self.pass_count() as usize, self.ray_counts)
     }
 }

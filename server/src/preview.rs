@@ -109,7 +109,7 @@ impl Previews {
             let bytes = source.read(t)?;
             let mut px = decode_pixels(&bytes).context("a tile file is not f32 data")?;
             let (area, passes) = (t.rect.area() * 3, t.pass_count() as usize);
-            anyhow::ensure!(px.len() == area * passes, "tile {} has {} values", t.index, px.len());
+            anyhow::ensure!(px.len() * 4 == t.result_bytes(), "tile {} has {} values", t.index, px.len());
             // A tile of several passes (an adaptive image's) is drawn with all of them.
             for k in 1..passes {
                 for i in 0..area {
@@ -198,6 +198,7 @@ mod tests {
             samples_start: s0,
             samples_end: s1,
             pass_samples: 0,
+            ray_counts: false,
             stored: Some(Stored::File),
         };
         g.add(&t(0, 3), &[3.0; 24]);

@@ -136,6 +136,7 @@ pub fn plan_round(
                 samples_start: samples.start,
                 samples_end: samples.end,
                 pass_samples: info.pass_samples(),
+                ray_counts: info.ray_counts(),
                 stored: None,
             }
         })
@@ -180,6 +181,7 @@ pub fn plan_tiles(images: &[ImageInfo], requested_side: u32) -> Vec<TileRecord> 
                     samples_start: pass.start,
                     samples_end: pass.end,
                     pass_samples: 0,
+                    ray_counts: false,
                     stored: None,
                 });
             }
@@ -286,7 +288,7 @@ mod tests {
         // One grid tile whose halves always differ: refined round after round to the cap,
         // as fast as a tile may grow.
         let mut i = info(32, 32, MAX_CAP);
-        i.adaptive = Some(crate::job::AdaptiveSpec { target_error: 0.0, time_limit_s: None });
+        i.adaptive = Some(crate::job::AdaptiveSpec { target_error: 0.0, time_limit_s: None, ray_counts: true });
         let mut img = AdaptiveImage::new(32, 32, MAX_CAP);
         let mut largest = 0;
         loop {

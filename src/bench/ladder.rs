@@ -254,13 +254,16 @@ pub fn reference(s: &SceneSetup, opts: &Options) -> Result<Reference> {
     let mut h = Sha256::new();
     h.update(&xml);
     h.update(format!("{}|{}|{}", s.camera.id, s.scale, opts.ref_spp).as_bytes());
+    for set in &s.scene.reference_set {
+        h.update(format!("|{set}").as_bytes());
+    }
     h.update(opts.tracer_hash);
     let key: String = h.finalize().iter().take(6).map(|b| format!("{b:02x}")).collect();
     let cached = opts.refs.join(format!("{}-{}spp-{key}.exr", s.scene.name, opts.ref_spp));
     if !cached.exists() {
         eprintln!("{}: rendering a converged reference ({} spp)", s.scene.name, opts.ref_spp);
         let tmp = opts.refs.join(format!("tmp-{}", s.scene.name));
-        let run = render(opts.this_bin, s, Rung::Samples(opts.ref_spp), 1, &[], &tmp, opts)?;
+        let run = render(opts.this_bin, s, Rung::Samples(opts.ref_spp), 1, &s.scene.reference_set, &tmp, opts)?;
         std::fs::rename(&run.exr, &cached).with_context(|| format!("cannot keep {}", cached.display()))?;
         let _ = std::fs::remove_dir_all(&tmp);
     }
@@ -269,7 +272,12 @@ pub fn reference(s: &SceneSetup, opts: &Options) -> Result<Reference> {
     Ok(Reference {
         hdr: Some(hdr),
         ldr,
-        what: format!("converged render, {} spp, seed 1 ({})", opts.ref_spp, cached.display()),
+        what: format!(
+            "converged render, {} spp, seed 1{} ({})",
+            opts.ref_spp,
+            s.scene.reference_set.iter().map(|set| format!(", {set}")).collect::<String>(),
+            cached.display()
+        ),
     })
 }
 

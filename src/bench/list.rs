@@ -1,6 +1,9 @@
 //! Benchmark scene lists: one scene per line, `NAME PATH [key=value ...]`, paths relative
 //! to the list file, `#` starting a comment. Keys: `scale=` (of the resolution),
-//! `reference=` (an image to judge against: a PNG or EXR the course shipped), `camera=`.
+//! `reference=` (an image to judge against: a PNG or EXR the course shipped), `camera=`,
+//! `reference_set=KEY=VALUE` (a `--set` for the converged reference's render alone, such
+//! as a sampler of less variance: an unbiased estimator of the same image, whose own
+//! noise then weighs less in the errors it measures).
 
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
@@ -13,6 +16,8 @@ pub struct BenchScene {
     /// The course's image, when there is one; otherwise a converged render is made.
     pub reference: Option<PathBuf>,
     pub camera: Option<String>,
+    /// `--set` settings of the converged reference's render.
+    pub reference_set: Vec<String>,
 }
 
 /// Reads `inputs`: list files (`.txt`) are expanded, XML files stand for themselves.
@@ -24,7 +29,14 @@ pub fn read_inputs(inputs: &[PathBuf]) -> Result<Vec<BenchScene>> {
             scenes.extend(parse_list(&text, input)?);
         } else {
             let name = input.file_stem().and_then(|s| s.to_str()).unwrap_or("scene").to_string();
-            scenes.push(BenchScene { name, path: input.clone(), scale: 1.0, reference: None, camera: None });
+            scenes.push(BenchScene {
+                name,
+                path: input.clone(),
+                scale: 1.0,
+                reference: None,
+                camera: None,
+                reference_set: Vec::new(),
+            });
         }
     }
     let mut names = std::collections::HashSet::new();
@@ -49,8 +61,14 @@ pub fn parse_list(text: &str, file: &Path) -> Result<Vec<BenchScene>> {
         let (Some(name), Some(path)) = (words.next(), words.next()) else {
             bail!("{}: expected `NAME PATH [key=value ...]`", at());
         };
-        let mut scene =
-            BenchScene { name: name.to_string(), path: dir.join(path), scale: 1.0, reference: None, camera: None };
+        let mut scene = BenchScene {
+            name: name.to_string(),
+            path: dir.join(path),
+            scale: 1.0,
+            reference: None,
+            camera: None,
+            reference_set: Vec::new(),
+        };
         for kv in words {
             let (k, v) = kv.split_once('=').with_context(|| format!("{}: expected key=value, not `{kv}`", at()))?;
             match k {
@@ -63,8 +81,13 @@ pub fn parse_list(text: &str, file: &Path) -> Result<Vec<BenchScene>> {
                 }
                 "reference" => scene.reference = Some(dir.join(v)),
                 "camera" => scene.camera = Some(v.to_string()),
-                _ => bail!("{}: unknown key `{k}` (known: scale, reference, camera)", at()),
+                "reference_set" if v.contains('=') => scene.reference_set.push(v.to_string()),
+                "reference_set" => bail!("{}: reference_set takes KEY=VALUE (a --set), not `{v}`", at()),
+                _ => bail!("{}: unknown key `{k}` (known: scale, reference, camera, reference_set)", at()),
             }
+        }
+        if scene.reference.is_some() && !scene.reference_set.is_empty() {
+            bail!("{}: reference_set= is for a converged reference, not the course's image", at());
         }
         if scene.reference.is_some() && scene.scale != 1.0 {
             bail!("{}: a scene judged against the course's image renders at its size: drop scale=", at());
@@ -86,7 +109,16 @@ mod tests {
         assert_eq!(s[0].scale, 0.5);
         assert_eq!(s[1].reference.as_deref(), Some(Path::new("/b/r.png")));
         assert_eq!(s[1].camera.as_deref(), Some("2"));
-        for bad in ["a", "a x.xml scale=0", "a x.xml foo=1", "a x.xml reference=r.png scale=0.5"] {
+        let s = parse_list("c z.xml reference_set=sampler=importance", f).unwrap();
+        assert_eq!(s[0].reference_set, ["sampler=importance"]);
+        for bad in [
+            "a",
+            "a x.xml scale=0",
+            "a x.xml foo=1",
+            "a x.xml reference=r.png scale=0.5",
+            "a x.xml reference_set=importance",
+            "a x.xml reference=r.png reference_set=sampler=importance",
+        ] {
             let e = parse_list(bad, f).unwrap_err().to_string();
             assert!(e.starts_with("/b/list.txt:1:"), "{e}");
         }

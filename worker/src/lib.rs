@@ -12,6 +12,7 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use tessera_common::adaptive::{encode_rays, rays_by_tile};
 use tessera_common::bundle;
 use tessera_common::render::render_passes;
 use tessera_common::wire::*;
@@ -428,7 +429,12 @@ impl Worker {
             }))
         });
         match out {
-            Ok((px, _stats)) => Ok(px),
+            Ok((mut px, rays)) => {
+                if a.ray_counts {
+                    px.extend(rays_by_tile(a.rect, &rays).into_iter().flat_map(encode_rays));
+                }
+                Ok(px)
+            }
             Err(p) => {
                 let msg =
                     p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()));

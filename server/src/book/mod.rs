@@ -18,7 +18,7 @@ use anyhow::{Context, Result};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use tessera_common::adaptive::{AdaptiveImage, SamplesPerPixel};
+use tessera_common::adaptive::{decode_rays, run_result_len, AdaptiveImage, SamplesPerPixel, RAY_WORDS};
 use tessera_common::rest::{ImageTiles, ImageView, JobPage, JobView, TileMap, TileStateView, TileView, WorkerView};
 use tessera_common::wire::{decode_pixels, TileAssignment, TileKey};
 
@@ -498,6 +498,8 @@ impl JobBook {
     pub fn complete_tiles(&self, worker: &str, results: &[TileResult]) -> Vec<BookResult<TileOutcome>> {
         let mut out: Vec<Option<BookResult<TileOutcome>>> = results.iter().map(|_| None).collect();
         let mut images = vec![0u32; results.len()];
+        // Where each accepted result's ray counts begin, when it carries them.
+        let mut rays_at: Vec<Option<usize>> = vec![None; results.len()];
         {
             let inner = self.lock();
             let mut seen = std::collections::HashSet::new();
@@ -509,6 +511,7 @@ impl JobBook {
                         Ok(Completion::AlreadyDone) => Some(Ok(TileOutcome::Duplicate)),
                         Ok(Completion::Accept(t)) => {
                             images[i] = t.image;
+                            rays_at[i] = t.ray_counts.then(|| run_result_len(t.rect, t.pass_count() as usize, false));
                             None
                         }
                         Err(e) => Some(Err(e.into())),
@@ -521,7 +524,13 @@ impl JobBook {
         for i in (0..results.len()).filter(|&i| out[i].is_none()).collect::<Vec<_>>() {
             let r = &results[i];
             let px = decode_pixels(r.bytes).unwrap_or_default();
-            let bad = px.iter().filter(|v| !(v.is_finite() && **v >= 0.0)).count();
+            let mut bad = px.iter().filter(|v| !(v.is_finite() && **v >= 0.0)).count();
+            if let Some(at) = rays_at[i] {
+                bad += px[at.min(px.len())..]
+                    .chunks_exact(RAY_WORDS)
+                    .filter(|w| decode_rays([w[0], w[1]]).is_none())
+                    .count();
+            }
             if bad > 0 {
                 let refusal = Refusal::BadValues { tile: r.tile, bad, total: px.len() };
                 out[i] = Some(match self.fail_tile(worker, r.job, r.tile, &refusal.to_string()) {
@@ -1140,7 +1149,7 @@ mod tests {
     /// An image of 96×64 pixels (3 × 2 grid tiles) rendered to a target error under a
     /// cap of 64 samples.
     fn adaptive_submission() -> Submission {
-        let spec = crate::job::AdaptiveSpec { target_error: 1e-6, time_limit_s: None };
+        let spec = crate::job::AdaptiveSpec { target_error: 1e-6, time_limit_s: None, ray_counts: false };
         let mut sub = submission();
         sub.images[0].width = 96;
         sub.images[0].height = 64;

@@ -618,6 +618,7 @@ impl Scheduler {
             samples_end: tile.rec.samples_end,
             pass_samples: tile.rec.pass_samples,
             num_samples: if info.adaptive.is_some() { info.num_samples } else { 0 },
+            ray_counts: tile.rec.ray_counts,
         }
     }
 
@@ -1222,6 +1223,7 @@ mod tests {
                 samples_start: 0,
                 samples_end: 1,
                 pass_samples: 0,
+                ray_counts: false,
                 stored: None,
             })
             .collect();
@@ -1267,7 +1269,8 @@ mod tests {
     /// A job whose one image renders to `target` under a cap of 64 samples.
     fn adaptive_job(id: &str, seq: i64, target: f64) -> (JobRecord, Vec<TileRecord>) {
         let (mut rec, tiles) = job(id, seq, 0, 2);
-        rec.images[0].adaptive = Some(AdaptiveSpec { target_error: target, time_limit_s: Some(1.0) });
+        rec.images[0].adaptive =
+            Some(AdaptiveSpec { target_error: target, time_limit_s: Some(1.0), ray_counts: false });
         rec.images[0].num_samples = 64;
         (rec, tiles)
     }
@@ -1322,7 +1325,7 @@ mod tests {
 
     #[test]
     fn the_time_to_the_target_follows_the_last_two_rounds_in_log_log() {
-        let spec = AdaptiveSpec { target_error: 6.25e-4, time_limit_s: None };
+        let spec = AdaptiveSpec { target_error: 6.25e-4, time_limit_s: None, ray_counts: false };
         let spp = SamplesPerPixel { mean: 0.0, min: 0, max: 0 };
         let mut a = AdaptiveProgress { spec, sums: None, estimate: None, spp, history: vec![(1.0, 1e-2)] };
         assert_eq!(a.time_to_target(), None, "one round says nothing of the slope");

@@ -236,6 +236,9 @@ pub struct StoredResult {
 struct StoredAdaptive {
     target_error: f64,
     time_limit_s: Option<f64>,
+    /// Absent from the images of servers before tiles reported rays.
+    #[serde(default)]
+    ray_counts: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -272,7 +275,11 @@ impl From<&ImageInfo> for StoredImage {
                     Gamma::Srgb => StoredGamma::Srgb,
                 },
             }),
-            adaptive: i.adaptive.map(|a| StoredAdaptive { target_error: a.target_error, time_limit_s: a.time_limit_s }),
+            adaptive: i.adaptive.map(|a| StoredAdaptive {
+                target_error: a.target_error,
+                time_limit_s: a.time_limit_s,
+                ray_counts: a.ray_counts,
+            }),
         }
     }
 }
@@ -296,7 +303,11 @@ impl From<StoredImage> for ImageInfo {
                     StoredGamma::Srgb => Gamma::Srgb,
                 },
             }),
-            adaptive: s.adaptive.map(|a| AdaptiveSpec { target_error: a.target_error, time_limit_s: a.time_limit_s }),
+            adaptive: s.adaptive.map(|a| AdaptiveSpec {
+                target_error: a.target_error,
+                time_limit_s: a.time_limit_s,
+                ray_counts: a.ray_counts,
+            }),
         }
     }
 }
@@ -446,6 +457,7 @@ fn loaded_job(row: JobRow, images: Vec<ImageRow>, tiles: Vec<TileRow>) -> Result
             samples_start: s0,
             samples_end: s1,
             pass_samples: info.pass_samples(),
+            ray_counts: info.ray_counts(),
             stored: match (t.done, t.stored_at) {
                 (false, _) => None,
                 (true, None) => Some(Stored::File),
@@ -500,6 +512,7 @@ pub(crate) mod tests {
             samples_start: 0,
             samples_end: 1,
             pass_samples: 0,
+            ray_counts: false,
             stored: None,
         }
     }
