@@ -1149,7 +1149,7 @@ mod tests {
     /// An image of 96×64 pixels (3 × 2 grid tiles) rendered to a target error under a
     /// cap of 64 samples.
     fn adaptive_submission() -> Submission {
-        let spec = crate::job::AdaptiveSpec { target_error: 1e-6, time_limit_s: None, ray_counts: false };
+        let spec = crate::job::AdaptiveSpec { target_error: 1e-6, time_limit_s: None, ray_counts: true };
         let mut sub = submission();
         sub.images[0].width = 96;
         sub.images[0].height = 64;
@@ -1161,7 +1161,8 @@ mod tests {
 
     /// A worker's result for an adaptive tile: 1 a sample everywhere, and in the grid's
     /// left column 1 more on odd passes (noise that never averages away, so those tiles
-    /// are refined to the cap and the others stop after the first round).
+    /// are refined to the cap and the others stop after the first round), then three
+    /// rays a pixel-sample for each grid tile.
     fn result(a: &TileAssignment) -> Vec<u8> {
         let mut px = Vec::new();
         let len = a.pass_samples.max(1);
@@ -1174,7 +1175,37 @@ mod tests {
                 }
             }
         }
+        if a.ray_counts {
+            let pixel_rays = vec![3 * (a.samples_end - a.samples_start) as u64; a.rect.area()];
+            px.extend(
+                tessera_common::adaptive::rays_by_tile(a.rect, &pixel_rays)
+                    .into_iter()
+                    .flat_map(tessera_common::adaptive::encode_rays),
+            );
+        }
         tessera_common::wire::encode_pixels(&px)
+    }
+
+    #[test]
+    fn ray_counts_that_are_not_integers_are_bad_values_and_the_job_goes_on() {
+        let d = tempfile::tempdir().unwrap();
+        let book = book(d.path());
+        let job = book.submit(adaptive_submission(), || Ok(())).unwrap().id;
+        let (w, _, _) = book.register("h".into(), 1, false).unwrap();
+        let a = book.lease_next(&w).unwrap().unwrap();
+        assert!(a.ray_counts);
+        let good = result(&a);
+        let mut bad = good.clone();
+        let n = bad.len();
+        bad[n - 4..].copy_from_slice(&0.5f32.to_le_bytes());
+        let out = book.complete_tile(&w, &job, a.tile, &bad);
+        assert!(matches!(out, Err(BookError::Refused(Refusal::BadValues { bad: 1, .. }))), "{out:?}");
+        // Queued again, not failed: the next worker's good result is taken.
+        let v = book.view(&job, &Caller::anyone()).unwrap();
+        assert!(!v.state.is_final(), "{v:?}");
+        let again = book.lease_next(&w).unwrap().unwrap();
+        assert_eq!(again.tile, a.tile);
+        assert!(matches!(book.complete_tile(&w, &job, a.tile, &good), Ok(TileOutcome::Stored { .. })));
     }
 
     /// Hands in up to `n` tiles; returns the images that became complete.
