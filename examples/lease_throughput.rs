@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 
 use tessera_common::wire::{
     encode_results, RegisterRequest, RegisterResponse, ResultRecord, ResultsResponse, TileAssignment, WorkRequest,
-    WorkResponse,
+    WorkResponse, PROTOCOL,
 };
 
 fn bin(name: &str) -> PathBuf {
@@ -89,7 +89,7 @@ fn measure(url: &str, n: usize, batch: u64, secs: f64) -> (f64, f64) {
             std::thread::spawn(move || {
                 let reg: RegisterResponse = agent
                     .post(&format!("{url}/api/v1/workers"))
-                    .send_json(RegisterRequest { hostname: "bench".into(), threads: 1 })
+                    .send_json(RegisterRequest { hostname: "bench".into(), threads: 1, protocol: PROTOCOL })
                     .unwrap()
                     .body_mut()
                     .read_json()

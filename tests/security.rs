@@ -175,9 +175,18 @@ fn workers_need_the_worker_token_and_their_own_secret() {
     // Registration: no token, a client token, a wrong token: 401.
     for token in [None, Some(ALICE), Some("worker-token-9876543210")] {
         let r = with_token(agent().post(&format!("{}/api/v1/workers", server.url)), token)
-            .send_json(json!({ "hostname": "x", "threads": 1 }));
+            .send_json(json!({ "hostname": "x", "threads": 1, "protocol": tessera_common::wire::PROTOCOL }));
         let (code, v) = as_json(http(r));
         assert_eq!(code, 401, "{token:?}: {v}");
+    }
+    // The right token, another release's protocol (or none, as before it was sent): 409,
+    // naming both.
+    for body in [json!({ "hostname": "x", "threads": 1, "protocol": 1 }), json!({ "hostname": "x", "threads": 1 })] {
+        let r = with_token(agent().post(&format!("{}/api/v1/workers", server.url)), Some(WORKERS)).send_json(&body);
+        let (code, v) = as_json(http(r));
+        assert_eq!((code, v["error"]["code"].as_str()), (409, Some("protocol")), "{body}: {v}");
+        let msg = v["error"]["message"].as_str().unwrap();
+        assert!(msg.contains(&format!("this server {}", tessera_common::wire::PROTOCOL)), "{msg}");
     }
     let mallory = FakeWorker::register(&server.url, Some(WORKERS));
     let honest = FakeWorker::register(&server.url, Some(WORKERS));

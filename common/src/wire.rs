@@ -12,11 +12,19 @@ pub const API_PREFIX: &str = "/api/v1";
 /// the server's metrics; never trusted for anything else).
 pub const RENDER_MS_HEADER: &str = "x-tessera-render-ms";
 
+/// The worker protocol's version, which a worker registers with: it changes when a worker
+/// of one release would misread a server of another, which then refuses it by name
+/// rather than its results by size. 2: an adaptive image's tiles report their rays.
+pub const PROTOCOL: u32 = 2;
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct RegisterRequest {
     pub hostname: String,
     pub threads: usize,
+    /// `PROTOCOL` of the worker's release (absent, 0, from workers before it was sent).
+    #[serde(default)]
+    pub protocol: u32,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

@@ -841,13 +841,27 @@ async fn get_bundle(
 /// worker's id and the secret its later calls present.
 #[utoipa::path(post, path = "/api/v1/workers", tag = "workers", security(("worker_token" = [])),
     request_body = RegisterRequest,
-    responses((status = 200, description = "The worker's id, its secret and the lease length", body = RegisterResponse)))]
+    responses(
+        (status = 200, description = "The worker's id, its secret and the lease length", body = RegisterResponse),
+        (status = 409, description = "A worker of another release: its `protocol` is not the server's", body = ErrorBody),
+    ))]
 async fn register_worker(
     State(st): State<Arc<AppState>>,
     headers: HeaderMap,
     JsonBody(req): JsonBody<RegisterRequest>,
 ) -> ApiResult<Json<RegisterResponse>> {
     st.tokens.check_registration(&headers)?;
+    if req.protocol != PROTOCOL {
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "protocol",
+            format!(
+                "this worker speaks protocol {}, this server {PROTOCOL}: run the tessera-worker of the server's release",
+                req.protocol
+            ),
+        )
+        .with_details(json!({ "worker": req.protocol, "server": PROTOCOL })));
+    }
     let hostname: String = req.hostname.chars().filter(|c| !c.is_control()).take(255).collect();
     let (st2, local) = (st.clone(), st.tokens.is_pool(&headers));
     let (id, secret, lease) = blocking(move || st2.book.register(hostname, req.threads, local)).await??;

@@ -402,7 +402,9 @@ impl FakeWorker {
         if let Some(t) = token {
             req = req.header("Authorization", format!("Bearer {t}"));
         }
-        let (code, b) = http(req.send_json(serde_json::json!({ "hostname": "test", "threads": 1 })));
+        let (code, b) = http(req.send_json(
+            serde_json::json!({ "hostname": "test", "threads": 1, "protocol": tessera_common::wire::PROTOCOL }),
+        ));
         assert_eq!(code, 200, "registering: {}", String::from_utf8_lossy(&b));
         let v: serde_json::Value = serde_json::from_slice(&b).unwrap();
         FakeWorker {

@@ -307,6 +307,10 @@ pub fn run(config: Config) -> Result<()> {
                     "the server needs a worker token (--worker-token or TESSERA_WORKER_TOKEN)"
                 }
             ),
+            // Another release's server: retrying will not make it this one's.
+            Err(CallError::Refused { status: 409, message }) => {
+                bail!("{} refused the registration (409): {message}", w.client.base())
+            }
             Err(e) => {
                 if let CallError::Other(e) = &e {
                     tracing::warn!("cannot register with {}: {e:#}", w.client.base());
@@ -352,7 +356,11 @@ fn host_name() -> String {
 impl Worker {
     fn register(&self) -> Result<RegisterResponse, CallError> {
         let client = Client { bearer: self.worker_token.clone(), ..self.client.clone() };
-        json(client.post("/workers").send_json(RegisterRequest { hostname: host_name(), threads: self.threads }))
+        json(client.post("/workers").send_json(RegisterRequest {
+            hostname: host_name(),
+            threads: self.threads,
+            protocol: PROTOCOL,
+        }))
     }
 
     /// Renders tiles until the connection is lost or the server forgets us. A comms
