@@ -20,6 +20,13 @@ pub struct BenchScene {
     pub reference_set: Vec<String>,
 }
 
+impl BenchScene {
+    /// A scene at its own size and camera, judged against a converged render.
+    fn new(name: String, path: PathBuf) -> Self {
+        BenchScene { name, path, scale: 1.0, reference: None, camera: None, reference_set: Vec::new() }
+    }
+}
+
 /// Reads `inputs`: list files (`.txt`) are expanded, XML files stand for themselves.
 pub fn read_inputs(inputs: &[PathBuf]) -> Result<Vec<BenchScene>> {
     let mut scenes = Vec::new();
@@ -29,14 +36,7 @@ pub fn read_inputs(inputs: &[PathBuf]) -> Result<Vec<BenchScene>> {
             scenes.extend(parse_list(&text, input)?);
         } else {
             let name = input.file_stem().and_then(|s| s.to_str()).unwrap_or("scene").to_string();
-            scenes.push(BenchScene {
-                name,
-                path: input.clone(),
-                scale: 1.0,
-                reference: None,
-                camera: None,
-                reference_set: Vec::new(),
-            });
+            scenes.push(BenchScene::new(name, input.clone()));
         }
     }
     let mut names = std::collections::HashSet::new();
@@ -61,14 +61,7 @@ pub fn parse_list(text: &str, file: &Path) -> Result<Vec<BenchScene>> {
         let (Some(name), Some(path)) = (words.next(), words.next()) else {
             bail!("{}: expected `NAME PATH [key=value ...]`", at());
         };
-        let mut scene = BenchScene {
-            name: name.to_string(),
-            path: dir.join(path),
-            scale: 1.0,
-            reference: None,
-            camera: None,
-            reference_set: Vec::new(),
-        };
+        let mut scene = BenchScene::new(name.to_string(), dir.join(path));
         for kv in words {
             let (k, v) = kv.split_once('=').with_context(|| format!("{}: expected key=value, not `{kv}`", at()))?;
             match k {
