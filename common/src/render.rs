@@ -121,14 +121,19 @@ pub fn render_passes(
     // Pixel-major while rendering, then laid out pass by pass.
     let mut by_pixel = vec![0.0f32; rect.area() * 3 * passes.len()];
     let mut rays = vec![0u64; rect.area()];
-    by_pixel.par_chunks_mut(3 * passes.len()).zip(rays.par_iter_mut()).enumerate().for_each(|(i, (px, rays))| {
-        let mut tracer = Whitted::new(world);
-        let (x, y) = (rect.x + (i % w) as u32, rect.y + (i / w) as u32);
-        for (k, pass) in passes.iter().enumerate() {
-            px[k * 3..k * 3 + 3].copy_from_slice(&render_pixel(&mut tracer, camera, x, y, pass.clone(), count));
-        }
-        *rays = tracer.rays;
-    });
+    by_pixel
+        .par_chunks_mut(3 * passes.len())
+        .zip(rays.par_iter_mut())
+        .enumerate()
+        .with_max_len(leaf_len(rect.area()))
+        .for_each(|(i, (px, rays))| {
+            let mut tracer = Whitted::new(world);
+            let (x, y) = (rect.x + (i % w) as u32, rect.y + (i / w) as u32);
+            for (k, pass) in passes.iter().enumerate() {
+                px[k * 3..k * 3 + 3].copy_from_slice(&render_pixel(&mut tracer, camera, x, y, pass.clone(), count));
+            }
+            *rays = tracer.rays;
+        });
     let mut out = vec![0.0f32; by_pixel.len()];
     let area = rect.area();
     for (i, px) in by_pixel.chunks_exact(3 * passes.len()).enumerate() {
@@ -137,6 +142,17 @@ pub fn render_passes(
         }
     }
     (out, rays)
+}
+
+/// The most pixels one rayon job renders of a rectangle of `pixels`. Rayon cuts a loop
+/// into about two leaves per thread and cuts further only the ones another thread
+/// steals, and a leaf once started runs to its end: so the last leaf of a farm tile (or
+/// of a band) could hold a quarter of it, and with uneven pixels one core idled while
+/// the other finished it, 5–10% of a farm's time. With 64 leaves per thread the wait is
+/// a small part of a thread's share, and a leaf is still long enough that cutting costs
+/// nothing beside it (whole-process times of 1-sample scenes did not move).
+fn leaf_len(pixels: usize) -> usize {
+    pixels.div_ceil(rayon::current_num_threads() * 64).max(1)
 }
 
 /// `render_rect` into `out` (`rect.area() * 3` values).
@@ -161,6 +177,7 @@ pub fn render_rect_counted(
     let rays: u64 = out
         .par_chunks_mut(3)
         .enumerate()
+        .with_max_len(leaf_len(rect.area()))
         .map(|(i, px)| {
             let mut tracer = Whitted::new(world);
             let (col, row) = ((i % w) as u32, (i / w) as u32);
