@@ -51,10 +51,25 @@ fn srgb_encode(v: f64) -> f64 {
 /// bisection on the f64 values themselves, with the same encoding arithmetic, and a
 /// byte is then a search among them: the same byte as the pow per channel it replaces
 /// (a pow per channel was a third of a small HDR render's whole process).
+///
+/// The search starts from a table indexed by v's exponent and top 7 mantissa bits
+/// (`BUCKET_SHIFT`): within one such bucket v changes by under 1%, so the byte by at most
+/// two, and a byte costs one or two comparisons instead of a binary search of eight
+/// poorly predicted steps (a sixth of a small HDR render's tone mapping).
 struct Quantizer {
     /// `thresholds[k − 1]`: the least v with byte(v) ≥ k, for k = 1..=255.
     thresholds: [f64; 255],
+    /// The bucket of `thresholds[0]`: the table's first entry.
+    base: usize,
+    /// `start[i]`: the byte of the least v of bucket `base + i`, up to 1's bucket.
+    start: Vec<u8>,
 }
+
+/// v's bucket is `v.to_bits() >> BUCKET_SHIFT`: for v ≥ 0, bits order as values do.
+const BUCKET_SHIFT: u32 = 52 - 7;
+/// The table's most entries; a gamma so steep that its first threshold lies further below
+/// 1 falls back to the binary search for the values under the table.
+const MAX_BUCKETS: usize = 1 << 16;
 
 impl Quantizer {
     fn new(gamma: Gamma) -> Quantizer {
@@ -84,13 +99,32 @@ impl Quantizer {
             }
             *t = f64::from_bits(lo);
         }
-        Quantizer { thresholds }
+        let search = |v: f64| thresholds.partition_point(|&t| t <= v) as u8;
+        let top = (1f64.to_bits() >> BUCKET_SHIFT) as usize;
+        let base =
+            ((thresholds[0].to_bits() >> BUCKET_SHIFT) as usize).min(top).max(top.saturating_sub(MAX_BUCKETS - 1));
+        let start = (base..=top).map(|b| search(f64::from_bits((b as u64) << BUCKET_SHIFT))).collect();
+        Quantizer { thresholds, base, start }
     }
 
     /// The byte of v (NaN gives 0, as the cast did).
     #[inline]
     fn byte(&self, v: f64) -> u8 {
-        self.thresholds.partition_point(|&t| t <= v) as u8
+        // Black (and NaN) first: the commonest byte of all.
+        if v.is_nan() || v < self.thresholds[0] {
+            return 0;
+        }
+        let bucket = (v.to_bits() >> BUCKET_SHIFT) as usize;
+        match bucket.checked_sub(self.base).and_then(|i| self.start.get(i)) {
+            Some(&b) => {
+                let mut b = b as usize;
+                while b < 255 && self.thresholds[b] <= v {
+                    b += 1;
+                }
+                b as u8
+            }
+            None => self.thresholds.partition_point(|&t| t <= v) as u8,
+        }
     }
 }
 
@@ -260,7 +294,9 @@ mod tests {
 
     #[test]
     fn the_quantizer_gives_the_byte_of_the_pow_it_replaces() {
-        for gamma in [Gamma::Srgb, Gamma::Power(2.2), Gamma::Power(1.0), Gamma::Power(1.8), Gamma::Power(0.5)] {
+        let gammas = [Gamma::Srgb, Gamma::Power(2.2), Gamma::Power(1.0), Gamma::Power(1.8), Gamma::Power(0.5)];
+        // 100: a first threshold (2^-800) below the table's reach, so the search serves it.
+        for gamma in gammas.into_iter().chain([Gamma::Power(100.0)]) {
             let q = Quantizer::new(gamma);
             let direct = |v: f64| {
                 let e = match gamma {
@@ -281,7 +317,14 @@ mod tests {
                 let v = (rng.next_f32() as f64).powi(3);
                 assert_eq!(q.byte(v), direct(v), "{gamma:?} at {v:e}");
             }
-            for v in [0.0, 1.0, f64::NAN] {
+            // Each bucket's least value and the one below it, where the table's start changes.
+            for b in q.base..q.base + q.start.len() {
+                let low = f64::from_bits((b as u64) << BUCKET_SHIFT);
+                for v in [f64::from_bits(low.to_bits() - 1), low] {
+                    assert_eq!(q.byte(v), direct(v), "{gamma:?} at {v:e}");
+                }
+            }
+            for v in [0.0, 1.0, f64::NAN, 1e-300, f64::MIN_POSITIVE] {
                 assert_eq!(q.byte(v), direct(v), "{gamma:?} at {v}");
             }
         }
