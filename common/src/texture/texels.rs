@@ -50,8 +50,11 @@ impl TexImage {
     #[inline]
     fn texel(&self, x: i64, y: i64, wrap: Wrap) -> Vec3A {
         let (w, h) = (self.width as i64, self.height as i64);
+        // Most coordinates are inside already: the division of rem_euclid, two per texel
+        // and four texels per bilinear lookup, was most of a textured hit's lookup.
+        let repeat = |i: i64, n: i64| if (0..n).contains(&i) { i } else { i.rem_euclid(n) };
         let (x, y) = match wrap {
-            Wrap::Repeat => (x.rem_euclid(w), y.rem_euclid(h)),
+            Wrap::Repeat => (repeat(x, w), repeat(y, h)),
             Wrap::Clamp => (x.clamp(0, w - 1), y.clamp(0, h - 1)),
         };
         let i = (y * w + x) as usize;
