@@ -39,23 +39,49 @@ impl HdrImage {
 
     /// The image as EXR bytes: float RGB, ZIP (lossless).
     pub fn encode_exr(&self) -> Result<Vec<u8>, ImageError> {
+        self.encode_exr_at(crate::exr_zip::LEVEL)
+    }
+
+    /// `encode_exr` with the deflate at `level` (0–9; the benchmarks compare them).
+    pub fn encode_exr_at(&self, level: u32) -> Result<Vec<u8>, ImageError> {
+        use exr::block::chunk::{Chunk, CompressedBlock, CompressedScanLineBlock};
+        use exr::block::writer::ChunksWriter;
         use exr::prelude::*;
+        use rayon::prelude::*;
         let (w, h) = (self.width as usize, self.height as usize);
-        let data = &self.data;
-        let channels = SpecificChannels::rgb(|p: Vec2<usize>| {
-            let i = (p.y() * w + p.x()) * 3;
-            (data[i], data[i + 1], data[i + 2])
-        });
-        let layer = Layer::new(
-            (w, h),
-            LayerAttributes::named("tessera"),
-            // Increasing line order makes the file's bytes independent of how many
-            // threads compressed it, so equal images give equal files.
-            Encoding { compression: Compression::ZIP16, blocks: Blocks::ScanLines, line_order: LineOrder::Increasing },
-            channels,
-        );
+        // The header exr's own writer gives this layer. Increasing line order makes the
+        // file's bytes independent of how many threads compressed it.
+        let channels = SpecificChannels::rgb(|_: Vec2<usize>| (0.0f32, 0.0f32, 0.0f32));
+        let encoding =
+            Encoding { compression: Compression::ZIP16, blocks: Blocks::ScanLines, line_order: LineOrder::Increasing };
+        let layer = Layer::new((w, h), LayerAttributes::named("tessera"), encoding, channels);
+        let headers = Image::from_layer(layer).write().infer_meta_data();
+        let lines = Compression::ZIP16.scan_lines_per_block();
+        // A block holds its lines one after another, and within a line each channel's row
+        // in the header's (alphabetical) order: B, G, R.
+        let row = w * 3;
+        let blocks: Vec<Vec<u8>> = self
+            .data
+            .par_chunks(row * lines)
+            .map(|block| {
+                let mut planar = Vec::with_capacity(block.len());
+                for line in block.chunks_exact(row) {
+                    for c in [2, 1, 0] {
+                        planar.extend(line.chunks_exact(3).map(|px| px[c]));
+                    }
+                }
+                crate::exr_zip::compress_block(&planar, level)
+            })
+            .collect();
         let mut out = std::io::Cursor::new(Vec::new());
-        Image::from_layer(layer).write().to_buffered(&mut out).map_err(|e| encode_err("EXR")(e.to_string()))?;
+        exr::block::writer::write_chunks_with(&mut out, headers, true, |_, writer| {
+            for (i, pixels) in blocks.into_iter().enumerate() {
+                let block = CompressedScanLineBlock { y_coordinate: (i * lines) as i32, compressed_pixels_le: pixels };
+                writer.write_chunk(i, Chunk { layer_index: 0, compressed_block: CompressedBlock::ScanLine(block) })?;
+            }
+            Ok(())
+        })
+        .map_err(|e| encode_err("EXR")(e.to_string()))?;
         Ok(out.into_inner())
     }
 
@@ -174,6 +200,56 @@ mod tests {
         let p = d.path().join("a.exr");
         img.write_exr(&p).unwrap();
         assert_eq!(HdrImage::read_exr(&p).unwrap(), img);
+    }
+
+    fn bits(img: &HdrImage) -> Vec<u32> {
+        img.data.iter().map(|v| v.to_bits()).collect()
+    }
+
+    /// An image of `w`×`h` whose values come from `value(i)`, written and read back.
+    fn round_trip(w: u32, h: u32, value: impl Fn(usize) -> f32) -> (HdrImage, HdrImage, Vec<u8>) {
+        let mut img = HdrImage::new(w, h);
+        for (i, v) in img.data.iter_mut().enumerate() {
+            *v = value(i);
+        }
+        let bytes = img.encode_exr().unwrap();
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("a.exr");
+        std::fs::write(&p, &bytes).unwrap();
+        (img, HdrImage::read_exr(&p).unwrap(), bytes)
+    }
+
+    #[test]
+    fn exr_blocks_of_every_kind_read_back_bit_for_bit() {
+        // 37 lines: two full ZIP16 blocks and a short one; an odd width; NaN, infinities,
+        // negatives, subnormals and -0 among smooth values.
+        let special = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -2.5, 1e-40, -0.0];
+        let (img, back, _) =
+            round_trip(13, 37, |i| if i % 7 == 0 { special[i / 7 % 6] } else { (i as f32 * 0.01).sin() });
+        assert_eq!((back.width, back.height), (13, 37));
+        assert_eq!(bits(&back), bits(&img));
+        // Noise does not compress: its blocks are stored as they are, and read back too.
+        let mut rng = crate::sampling::SampleRng::new(7, 7, 7, 7);
+        let noise: Vec<f32> =
+            (0..64 * 40 * 3).map(|_| f32::from_bits((rng.next_f32() * u32::MAX as f32) as u32)).collect();
+        let (img, back, bytes) = round_trip(64, 40, |i| noise[i]);
+        assert!(bytes.len() > img.data.len() * 4, "stored, not compressed: {} bytes", bytes.len());
+        assert_eq!(bits(&back), bits(&img));
+    }
+
+    #[test]
+    fn exr_files_are_zip16_increasing_and_the_same_bytes_on_any_thread_count() {
+        let value = |i: usize| (i as f32 * 0.37).cos() * 4.0;
+        let (_, _, bytes) = round_trip(50, 70, value);
+        let meta = exr::meta::MetaData::read_from_buffered(std::io::Cursor::new(&bytes), true).unwrap();
+        let header = &meta.headers[0];
+        assert_eq!(header.compression, exr::compression::Compression::ZIP16);
+        assert_eq!(header.line_order, exr::meta::attribute::LineOrder::Increasing);
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let three = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
+        let (a, _, _) = round_trip(50, 70, value);
+        assert_eq!(one.install(|| a.encode_exr().unwrap()), bytes);
+        assert_eq!(three.install(|| a.encode_exr().unwrap()), bytes);
     }
 
     #[test]

@@ -13,6 +13,7 @@ pub mod bundle;
 pub mod camera;
 pub mod compare;
 pub mod envmap;
+pub mod exr_zip;
 pub mod geometry;
 pub mod image;
 pub mod lights;
