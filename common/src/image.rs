@@ -49,6 +49,9 @@ impl HdrImage {
         use exr::prelude::*;
         use rayon::prelude::*;
         let (w, h) = (self.width as usize, self.height as usize);
+        if w == 0 || h == 0 {
+            return Err(encode_err("EXR")(format!("the image is {w}x{h}: EXR has no empty images")));
+        }
         // The header exr's own writer gives this layer. Increasing line order makes the
         // file's bytes independent of how many threads compressed it.
         let channels = SpecificChannels::rgb(|_: Vec2<usize>| (0.0f32, 0.0f32, 0.0f32));
@@ -235,6 +238,12 @@ mod tests {
         let (img, back, bytes) = round_trip(64, 40, |i| noise[i]);
         assert!(bytes.len() > img.data.len() * 4, "stored, not compressed: {} bytes", bytes.len());
         assert_eq!(bits(&back), bits(&img));
+    }
+
+    #[test]
+    fn an_empty_image_is_an_error_not_a_panic() {
+        let e = HdrImage::new(0, 4).encode_exr().unwrap_err();
+        assert!(e.to_string().contains("0x4"), "{e}");
     }
 
     #[test]
