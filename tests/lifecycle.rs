@@ -450,14 +450,22 @@ fn a_second_server_on_the_same_data_refuses_to_start() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     // The embedded store's folder lock (servers of a PostgreSQL store share folders).
+    // The first server's banner means its folder is taken: the second is refused at once.
     let _first = Server::start(&data, 0, &["--store", "sqlite:"]);
-    let out = std::process::Command::new(bin("tessera-server"))
-        .args(["--listen", "127.0.0.1:0", "--workers", "0", "--data"])
-        .arg(&data)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "the second server started");
+    let mut second = KillOnDrop(
+        std::process::Command::new(bin("tessera-server"))
+            .args(["--listen", "127.0.0.1:0", "--workers", "0", "--data"])
+            .arg(&data)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    // Bounded: a second server that did start would otherwise hold the test for ever.
+    let (status, _) = exit_within(&mut second, Duration::from_secs(30), "the second server");
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut second.0.stderr.take().unwrap(), &mut err).unwrap();
+    assert!(!status.success(), "the second server started");
     assert!(err.contains("another tessera-server") && err.contains("--data"), "{err}");
 }
 

@@ -315,17 +315,22 @@ pub async fn run(config: Config) -> Result<()> {
         .await
         .with_context(|| format!("cannot listen on {}", config.listen))?;
     let addr = listener.local_addr()?;
-    println!("tessera-server listening on http://{addr} (data in {}, {})", config.data.display(), config.store);
+    let banner =
+        || println!("tessera-server listening on http://{addr} (data in {}, {})", config.data.display(), config.store);
     let limits = listen::ConnLimits {
         max_connections: config.max_connections.max(1),
         header_timeout: secs(config.header_timeout_secs),
     };
     // With PostgreSQL, another server may own the store: wait as its standby.
+    // (A standby answers on the address its banner gives while it waits.)
     let owned = match &config.store {
-        book::StoreSpec::Postgres(_) => match standby::wait_for_store(&config.store, &listener, limits).await? {
-            Some(store) => Some(store),
-            None => return Ok(()),
-        },
+        book::StoreSpec::Postgres(_) => {
+            banner();
+            match standby::wait_for_store(&config.store, &listener, limits).await? {
+                Some(store) => Some(store),
+                None => return Ok(()),
+            }
+        }
         book::StoreSpec::Sqlite(_) => None,
     };
     // Opening the store blocks (and PostgreSQL's blocking client must not run on an
@@ -334,6 +339,12 @@ pub async fn run(config: Config) -> Result<()> {
         let (config, token) = (config.clone(), pool_token.clone());
         tokio::task::spawn_blocking(move || open_state(&config, Some(&token), owned)).await??
     };
+    // The embedded store's banner comes once its folder is locked: whoever reads the
+    // banner (a script, a test) may start another server on the same folder at once, and
+    // that one must be refused, not take the folder from a server still opening it.
+    if matches!(config.store, book::StoreSpec::Sqlite(_)) {
+        banner();
+    }
     // Images whose tiles all arrived before a restart.
     for (job, image) in pending {
         st.spawn_assembly(job, image);
