@@ -140,7 +140,7 @@ pub fn tonemap_photographic(img: &HdrImage, t: &TonemapDesc) -> LdrImage {
 pub fn tonemap_photographic_over(img: &HdrImage, t: &TonemapDesc, rendered: Option<&[bool]>) -> LdrImage {
     let lum: Vec<f64> = img
         .data
-        .chunks_exact(3)
+        .par_chunks_exact(3)
         .map(|c| {
             let l = luminance([c[0], c[1], c[2]]);
             if l.is_finite() {
@@ -151,24 +151,20 @@ pub fn tonemap_photographic_over(img: &HdrImage, t: &TonemapDesc, rendered: Opti
         })
         .collect();
     let counted = |i: usize| rendered.is_none_or(|m| m.get(i).copied().unwrap_or(false));
-    let n = (0..lum.len()).filter(|&i| counted(i)).count().max(1);
-    let log_sum: f64 =
-        lum.iter().enumerate().filter(|(i, _)| counted(*i)).map(|(_, &l)| (LOG_AVERAGE_DELTA + l).ln()).sum();
-    let log_avg = (log_sum / n as f64).exp();
+    let n = match rendered {
+        None => lum.len(),
+        Some(_) => (0..lum.len()).filter(|&i| counted(i)).count(),
+    }
+    .max(1);
+    let log_avg = (log_sum(&lum, &counted) / n as f64).exp();
     let scale = t.key as f64 / log_avg;
-    let scaled: Vec<f64> = lum.iter().map(|&l| l * scale).collect();
     let l_white = {
-        let mut ranked: Vec<f64> = scaled.iter().enumerate().filter(|(i, _)| counted(*i)).map(|(_, &l)| l).collect();
         let burn = t.burn_percent as f64 / 100.0;
-        // The luminance at the (100 − burn)th percentile; burn 0 is the maximum. Only
-        // that rank is needed: a selection, not a sort (the same element either way).
+        // The luminance at the (100 − burn)th percentile; burn 0 is the maximum. Scaling
+        // by a positive factor keeps the order, so it is the scaled luminance of the
+        // pixel of that rank.
         let idx = (((1.0 - burn) * n as f64) as usize).min(n - 1);
-        if ranked.is_empty() {
-            0.0
-        } else {
-            let idx = idx.min(ranked.len() - 1);
-            *ranked.select_nth_unstable_by(idx, |a, b| a.total_cmp(b)).1
-        }
+        nth_smallest(&lum, &counted, idx).map_or(0.0, |l| l * scale)
     };
     let lw2 = l_white * l_white;
     let gamma = Quantizer::new(t.gamma);
@@ -176,26 +172,96 @@ pub fn tonemap_photographic_over(img: &HdrImage, t: &TonemapDesc, rendered: Opti
     // Each pixel on its own, in parallel (the sums above stay sequential: their order
     // is part of the result).
     let mut out = vec![0u8; img.data.len()];
-    out.par_chunks_exact_mut(3).zip(img.data.par_chunks_exact(3)).zip(lum.par_iter().zip(scaled.par_iter())).for_each(
-        |((o, c), (l_in, &l))| {
-            let ld = if lw2 > 0.0 && lw2.is_finite() { l * (1.0 + l / lw2) / (1.0 + l) } else { l / (1.0 + l) };
-            for (o, &ch) in o.iter_mut().zip(c) {
-                let ratio = if *l_in > 0.0 {
-                    let r = ch.max(0.0) as f64 / l_in;
-                    // x¹ is x exactly: the usual saturation of 1 costs no pow.
-                    if saturation == 1.0 {
-                        r
-                    } else {
-                        r.powf(saturation)
-                    }
+    out.par_chunks_exact_mut(3).zip(img.data.par_chunks_exact(3)).zip(lum.par_iter()).for_each(|((o, c), l_in)| {
+        let l = l_in * scale;
+        let ld = if lw2 > 0.0 && lw2.is_finite() { l * (1.0 + l / lw2) / (1.0 + l) } else { l / (1.0 + l) };
+        for (o, &ch) in o.iter_mut().zip(c) {
+            let ratio = if *l_in > 0.0 {
+                let r = ch.max(0.0) as f64 / l_in;
+                // x¹ is x exactly: the usual saturation of 1 costs no pow.
+                if saturation == 1.0 {
+                    r
                 } else {
-                    0.0
-                };
-                *o = gamma.byte((ld * ratio).clamp(0.0, 1.0));
-            }
-        },
-    );
+                    r.powf(saturation)
+                }
+            } else {
+                0.0
+            };
+            *o = gamma.byte((ld * ratio).clamp(0.0, 1.0));
+        }
+    });
     LdrImage { width: img.width, height: img.height, data: out }
+}
+
+/// Σ ln(δ + l) over the counted luminances. Each term is a positive normal f64 (l is
+/// finite and not negative), m·2^e with m in [1, 2): the sum is taken as Σ ln(Π m) over
+/// runs of 16 terms (a product under 2^16, exact to a few ulps) plus (Σ e)·ln 2, one ln
+/// for 16 pixels where a ln each was a third of tone mapping. The runs and the chunks
+/// summed in parallel are fixed by pixel index, so the result is the same bits on any
+/// number of threads.
+fn log_sum(lum: &[f64], counted: &(impl Fn(usize) -> bool + Sync)) -> f64 {
+    const CHUNK: usize = 1 << 12;
+    const MANTISSA: u64 = (1 << 52) - 1;
+    let chunk_sums: Vec<f64> = lum
+        .par_chunks(CHUNK)
+        .enumerate()
+        .map(|(c, chunk)| {
+            let (mut sum, mut exponents, mut product, mut run) = (0.0f64, 0i64, 1.0f64, 0);
+            for (j, &l) in chunk.iter().enumerate() {
+                if !counted(c * CHUNK + j) {
+                    continue;
+                }
+                let bits = (LOG_AVERAGE_DELTA + l).to_bits();
+                exponents += (bits >> 52) as i64 - 1023;
+                product *= f64::from_bits(bits & MANTISSA | 1.0f64.to_bits());
+                run += 1;
+                if run == 16 {
+                    sum += product.ln();
+                    (product, run) = (1.0, 0);
+                }
+            }
+            sum + product.ln() + exponents as f64 * std::f64::consts::LN_2
+        })
+        .collect();
+    chunk_sums.iter().sum()
+}
+
+/// The counted value of rank `idx` in `total_cmp` order (clamped to the last), the
+/// element `select_nth_unstable_by` would give, found from a histogram of the top 16 bits
+/// of an order-keeping integer key and a selection within the one bucket that holds
+/// that rank: a few operations a pixel, where the selection over all of them was half
+/// of tone mapping. `None` when nothing is counted.
+fn nth_smallest(values: &[f64], counted: &impl Fn(usize) -> bool, idx: usize) -> Option<f64> {
+    // total_cmp's order as unsigned integers: negatives flipped below the positives.
+    let key = |v: f64| {
+        let b = v.to_bits();
+        if b >> 63 == 1 {
+            !b
+        } else {
+            b | 1 << 63
+        }
+    };
+    let bucket = |v: f64| (key(v) >> 48) as usize;
+    let mut histogram = vec![0usize; 1 << 16];
+    let mut total = 0;
+    for (i, &v) in values.iter().enumerate() {
+        if counted(i) {
+            histogram[bucket(v)] += 1;
+            total += 1;
+        }
+    }
+    if total == 0 {
+        return None;
+    }
+    let idx = idx.min(total - 1);
+    let (mut below, mut b) = (0, 0);
+    while below + histogram[b] <= idx {
+        below += histogram[b];
+        b += 1;
+    }
+    let mut within: Vec<f64> =
+        values.iter().enumerate().filter(|&(i, &v)| bucket(v) == b && counted(i)).map(|(_, &v)| v).collect();
+    Some(*within.select_nth_unstable_by(idx - below, |x, y| x.total_cmp(y)).1)
 }
 
 #[cfg(test)]
@@ -326,6 +392,55 @@ mod tests {
             }
             for v in [0.0, 1.0, f64::NAN, 1e-300, f64::MIN_POSITIVE] {
                 assert_eq!(q.byte(v), direct(v), "{gamma:?} at {v}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_rank_selection_gives_the_element_a_full_selection_gives() {
+        let mut rng = crate::sampling::SampleRng::new(5, 6, 7, 8);
+        // Mostly one narrow range (so most values share a bucket), wide outliers, ties,
+        // and the zeros, negative zeros and negatives total_cmp orders.
+        let mut values: Vec<f64> = (0..20_000)
+            .map(|i| match i % 10 {
+                0 => (rng.next_f32() as f64 * 80.0 - 40.0).exp2(),
+                1 => 0.25,
+                2 => 0.0,
+                3 => -0.0,
+                4 => -(rng.next_f32() as f64),
+                _ => 1.0 + rng.next_f32() as f64 * 1e-3,
+            })
+            .collect();
+        values.push(f64::MAX);
+        let mask: Vec<bool> = (0..values.len()).map(|i| i % 3 != 0).collect();
+        for masked in [false, true] {
+            let counted = |i: usize| !masked || mask[i];
+            let mut all: Vec<f64> = values.iter().enumerate().filter(|&(i, _)| counted(i)).map(|(_, &v)| v).collect();
+            all.sort_by(|a, b| a.total_cmp(b));
+            for idx in [0, 1, 2000, 6000, all.len() / 2, all.len() - 2, all.len() - 1, all.len() + 5] {
+                let want = all[idx.min(all.len() - 1)];
+                let got = nth_smallest(&values, &counted, idx).unwrap();
+                assert_eq!(got.to_bits(), want.to_bits(), "rank {idx}, masked {masked}");
+            }
+        }
+        assert_eq!(nth_smallest(&values, &|_| false, 0), None);
+    }
+
+    #[test]
+    fn the_log_sum_is_the_sum_of_logs_and_the_same_bits_on_any_thread_count() {
+        let mut rng = crate::sampling::SampleRng::new(9, 8, 7, 6);
+        let lum: Vec<f64> =
+            (0..50_001).map(|i| if i % 7 == 0 { 0.0 } else { (rng.next_f32() as f64 * 60.0 - 30.0).exp2() }).collect();
+        let mask: Vec<bool> = (0..lum.len()).map(|i| i % 5 != 1).collect();
+        for masked in [false, true] {
+            let counted = |i: usize| !masked || mask[i];
+            let naive: f64 =
+                lum.iter().enumerate().filter(|&(i, _)| counted(i)).map(|(_, &l)| (LOG_AVERAGE_DELTA + l).ln()).sum();
+            let sum = log_sum(&lum, &counted);
+            assert!((sum - naive).abs() <= 1e-12 * naive.abs(), "{sum} against {naive}");
+            for threads in [1, 3] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                assert_eq!(pool.install(|| log_sum(&lum, &counted)).to_bits(), sum.to_bits(), "{threads} threads");
             }
         }
     }
