@@ -1,6 +1,7 @@
 //! HDR image buffers and their files: EXR (float RGB, ZIP — lossless) in and out, and
 //! 8-bit PNG/PPM out. Which files a camera writes is decided by its ImageName.
 
+use exr::math::Vec2;
 use std::path::{Path, PathBuf};
 
 /// Linear RGB, row-major from the top-left, three f32 per pixel.
@@ -66,15 +67,18 @@ impl HdrImage {
         let blocks: Vec<Vec<u8>> = self
             .data
             .par_chunks(row * lines)
-            .map(|block| {
-                let mut planar = Vec::with_capacity(block.len());
-                for line in block.chunks_exact(row) {
-                    for c in [2, 1, 0] {
-                        planar.extend(line.chunks_exact(3).map(|px| px[c]));
+            .map_init(
+                || crate::exr_zip::BlockCompressor::new(level),
+                |compressor, block| {
+                    let mut planar = Vec::with_capacity(block.len());
+                    for line in block.chunks_exact(row) {
+                        for c in [2, 1, 0] {
+                            planar.extend(line.chunks_exact(3).map(|px| px[c]));
+                        }
                     }
-                }
-                crate::exr_zip::compress_block(&planar, level)
-            })
+                    compressor.compress(&planar)
+                },
+            )
             .collect();
         let mut out = std::io::Cursor::new(Vec::new());
         exr::block::writer::write_chunks_with(&mut out, headers, true, |_, writer| {
@@ -130,6 +134,16 @@ impl HdrImage {
 
     /// Reads the first RGB(A) layer of an EXR file as f32.
     pub fn read_exr(path: &Path) -> Result<HdrImage, ImageError> {
+        let file = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
+        match read_exr_rgb_blocks(std::io::BufReader::new(file)) {
+            Ok(Some(img)) => Ok(img),
+            Ok(None) => Self::read_exr_any_layout(path),
+            Err(e) => Err(io_err(path, format!("cannot read EXR: {e}"))),
+        }
+    }
+
+    /// `read_exr` through exr's image reader, for the files `read_exr_rgb_blocks` leaves.
+    fn read_exr_any_layout(path: &Path) -> Result<HdrImage, ImageError> {
         use exr::prelude::*;
         let image = read()
             .no_deep_data()
@@ -149,6 +163,86 @@ impl HdrImage {
             .map_err(|e| io_err(path, format!("cannot read EXR: {e}")))?;
         Ok(image.layer_data.channel_data.pixels)
     }
+}
+
+/// The largest EXR we read, in pixels (16k × 8k, 1.5 GiB as float RGB): the file's header
+/// says how large an image is, and a small file of ZIP blocks can claim a vast one.
+pub const MAX_EXR_PIXELS: usize = 1 << 27;
+
+/// An EXR file of one layer of scan lines, whose R, G and B channels are floats of either
+/// width sampled at every pixel (every texture and environment map the course ships, and
+/// every file we write), read block by block: the blocks decompress in parallel on the
+/// caller's rayon pool, each straight into its rows of the image. `None` for any other
+/// file, which exr's general reader then reads. That reader decompresses on a pool it
+/// starts per file and hands the pixels over one closure call each; for a 2.7 MB map it
+/// was most of a small scene's build.
+fn read_exr_rgb_blocks(file: impl std::io::Read + std::io::Seek) -> Result<Option<HdrImage>, exr::error::Error> {
+    use exr::block::chunk::Chunk;
+    use exr::block::UncompressedBlock;
+    use exr::error::Error;
+    use exr::meta::attribute::SampleType;
+    use rayon::prelude::*;
+    let reader = exr::block::read(file, false)?;
+    let meta = reader.meta_data().clone();
+    for header in &meta.headers {
+        if header.layer_size.area() > MAX_EXR_PIXELS {
+            let Vec2(w, h) = header.layer_size;
+            return Err(Error::Invalid(format!("{w}x{h} pixels, more than the {MAX_EXR_PIXELS} we read").into()));
+        }
+    }
+    let [header] = meta.headers.as_slice() else { return Ok(None) };
+    let channels = &header.channels.list;
+    let find = |name: &str| channels.iter().position(|c| c.name == *name);
+    let (Some(r), Some(g), Some(b)) = (find("R"), find("G"), find("B")) else { return Ok(None) };
+    let floats = [r, g, b].iter().all(|&i| matches!(channels[i].sample_type, SampleType::F16 | SampleType::F32));
+    let scan_lines = header.blocks == exr::meta::BlockDescription::ScanLines;
+    if header.deep || !scan_lines || !floats || channels.iter().any(|c| c.sampling != Vec2(1, 1)) {
+        return Ok(None);
+    }
+    // The channel index to its place in an RGB pixel.
+    let slot = |channel: usize| [r, g, b].iter().position(|&i| i == channel);
+    let Vec2(w, h) = header.layer_size;
+    if w == 0 || h == 0 {
+        return Ok(None);
+    }
+    let lines = header.compression.scan_lines_per_block();
+    // Each block's chunk in its place: block i holds lines 16i.. (for ZIP16) of the image.
+    let mut blocks: Vec<Option<Chunk>> = (0..h.div_ceil(lines)).map(|_| None).collect();
+    for chunk in reader.all_chunks(false)? {
+        let chunk = chunk?;
+        let i = header.get_block_data_indices(&chunk.compressed_block)?.tile_index.y();
+        match blocks.get_mut(i) {
+            Some(place @ None) => *place = Some(chunk),
+            Some(Some(_)) => return Err(Error::Invalid(format!("two blocks for lines {}..", i * lines).into())),
+            None => return Err(Error::Invalid(format!("a block for lines {}.., past the image", i * lines).into())),
+        }
+    }
+    let mut img = HdrImage::new(w as u32, h as u32);
+    img.data.par_chunks_mut(lines * w * 3).zip(blocks).try_for_each(|(rows, chunk)| {
+        // A block the file lacks stays black, as exr's general reader leaves it.
+        let Some(chunk) = chunk else { return Ok(()) };
+        let block = UncompressedBlock::decompress_chunk(chunk, &meta, false)?;
+        let top = block.index.pixel_position.y();
+        for line in block.lines(&header.channels) {
+            let Some(c) = slot(line.location.channel) else { continue };
+            let y = line.location.position.y() - top;
+            let Some(row) = rows.get_mut(y * w * 3..(y + 1) * w * 3) else {
+                return Err(Error::Invalid("a block's lines".into()));
+            };
+            let out = row.iter_mut().skip(c).step_by(3);
+            if channels[line.location.channel].sample_type == SampleType::F32 {
+                for (o, s) in out.zip(line.value.chunks_exact(4)) {
+                    *o = f32::from_ne_bytes([s[0], s[1], s[2], s[3]]);
+                }
+            } else {
+                for (o, s) in out.zip(line.value.chunks_exact(2)) {
+                    *o = exr::prelude::f16::from_ne_bytes([s[0], s[1]]).to_f32();
+                }
+            }
+        }
+        Ok(())
+    })?;
+    Ok(Some(img))
 }
 
 /// An 8-bit RGB image.
@@ -259,6 +353,79 @@ mod tests {
         let (a, _, _) = round_trip(50, 70, value);
         assert_eq!(one.install(|| a.encode_exr().unwrap()), bytes);
         assert_eq!(three.install(|| a.encode_exr().unwrap()), bytes);
+    }
+
+    /// What the block reader makes of a file, and exr's general reader.
+    fn both_readers(p: &Path) -> (Option<HdrImage>, HdrImage) {
+        let file = std::io::BufReader::new(std::fs::File::open(p).unwrap());
+        (read_exr_rgb_blocks(file).unwrap(), HdrImage::read_exr_any_layout(p).unwrap())
+    }
+
+    #[test]
+    fn the_block_reader_reads_what_exrs_general_reader_reads() {
+        use exr::prelude::*;
+        let d = tempfile::tempdir().unwrap();
+        // Odd sizes (a short last block for every compression), a data window away from
+        // the origin, values of every sign and size.
+        let (w, h) = (37, 41);
+        let v =
+            |p: Vec2<usize>, c: usize| ((p.x() * 7 + p.y() * 13 + c * 5) as f32 * 0.173).sin() * 3.0f32.powi(c as i32);
+        let compressions = [
+            Compression::Uncompressed,
+            Compression::RLE,
+            Compression::ZIP1,
+            Compression::ZIP16,
+            Compression::PIZ,
+            Compression::PXR24,
+        ];
+        for (i, compression) in compressions.into_iter().enumerate() {
+            let encoding = Encoding { compression, blocks: Blocks::ScanLines, line_order: LineOrder::Increasing };
+            let mut attributes = LayerAttributes::named("x");
+            attributes.layer_position = Vec2(-3, 5);
+            let f32_rgb = d.path().join(format!("f32-{i}.exr"));
+            let rgb = SpecificChannels::rgb(|p: Vec2<usize>| (v(p, 0), v(p, 1), v(p, 2)));
+            Image::from_layer(Layer::new((w, h), attributes.clone(), encoding, rgb))
+                .write()
+                .to_file(&f32_rgb)
+                .unwrap();
+            let f16_rgba = d.path().join(format!("f16-{i}.exr"));
+            let rgba = SpecificChannels::rgba(|p: Vec2<usize>| {
+                (f16::from_f32(v(p, 0)), f16::from_f32(v(p, 1)), f16::from_f32(v(p, 2)), f16::from_f32(0.5))
+            });
+            Image::from_layer(Layer::new((w, h), attributes, encoding, rgba)).write().to_file(&f16_rgba).unwrap();
+            for p in [f32_rgb, f16_rgba] {
+                let (blocks, general) = both_readers(&p);
+                let blocks = blocks.unwrap_or_else(|| panic!("{compression:?}: the block reader takes it"));
+                assert_eq!((blocks.width, blocks.height), (w as u32, h as u32));
+                assert_eq!(bits(&blocks), bits(&general), "{compression:?} {}", p.display());
+                assert_eq!(bits(&HdrImage::read_exr(&p).unwrap()), bits(&general));
+            }
+        }
+        // Tiles are left to exr's reader, through which read_exr still reads them.
+        let tiles = Blocks::Tiles(Vec2(16, 16));
+        let encoding = Encoding { compression: Compression::ZIP16, blocks: tiles, line_order: LineOrder::Increasing };
+        let p = d.path().join("tiles.exr");
+        let rgb = SpecificChannels::rgb(|p: Vec2<usize>| (v(p, 0), v(p, 1), v(p, 2)));
+        Image::from_layer(Layer::new((w, h), LayerAttributes::named("x"), encoding, rgb)).write().to_file(&p).unwrap();
+        let (blocks, general) = both_readers(&p);
+        assert!(blocks.is_none());
+        assert_eq!(bits(&HdrImage::read_exr(&p).unwrap()), bits(&general));
+    }
+
+    #[test]
+    fn an_exr_claiming_more_pixels_than_we_read_is_refused_before_it_is_read() {
+        let mut bytes = HdrImage::new(4, 4).encode_exr().unwrap();
+        // The header's dataWindow (box2i: xmin, ymin, xmax, ymax) made 20001 × 20001.
+        let at = bytes.windows(17).position(|w| w == b"dataWindow\0box2i\0").unwrap() + 17 + 4;
+        bytes[at + 8..at + 16].copy_from_slice(&[20000i32.to_le_bytes(), 20000i32.to_le_bytes()].concat());
+        // And its chunkCount (int) made to agree, as a crafted file's would.
+        let at = bytes.windows(15).position(|w| w == b"chunkCount\0int\0").unwrap() + 15 + 4;
+        bytes[at..at + 4].copy_from_slice(&((20001i32 + 15) / 16).to_le_bytes());
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("vast.exr");
+        std::fs::write(&p, bytes).unwrap();
+        let e = HdrImage::read_exr(&p).unwrap_err().to_string();
+        assert!(e.contains("20001x20001 pixels, more than the 134217728 we read"), "{e}");
     }
 
     #[test]

@@ -12,7 +12,8 @@ use crate::scene::desc::{Interpolation, Wrap};
 #[derive(Debug)]
 enum Texels {
     Ldr(Vec<[u8; 3]>),
-    Hdr(Vec<[f32; 3]>),
+    /// Three floats a texel: the image's own buffer, kept as it was read.
+    Hdr(Vec<f32>),
 }
 
 #[derive(Debug)]
@@ -28,8 +29,7 @@ impl TexImage {
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
         if ext == "exr" || ext == "hdr" {
             let img = HdrImage::read_hdr_file(path)?;
-            let texels = img.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-            return Ok(TexImage { width: img.width, height: img.height, texels: Texels::Hdr(texels) });
+            return Ok(TexImage { width: img.width, height: img.height, texels: Texels::Hdr(img.data) });
         }
         let img = image::open(path).map_err(|e| ImageError::Io {
             path: path.to_path_buf(),
@@ -60,7 +60,7 @@ impl TexImage {
         let i = (y * w + x) as usize;
         match &self.texels {
             Texels::Ldr(t) => Vec3A::new(t[i][0] as f32, t[i][1] as f32, t[i][2] as f32),
-            Texels::Hdr(t) => Vec3A::from_array(t[i]),
+            Texels::Hdr(t) => Vec3A::from_slice(&t[i * 3..i * 3 + 3]),
         }
     }
 
