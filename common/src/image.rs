@@ -384,10 +384,7 @@ mod tests {
             attributes.layer_position = Vec2(-3, 5);
             let f32_rgb = d.path().join(format!("f32-{i}.exr"));
             let rgb = SpecificChannels::rgb(|p: Vec2<usize>| (v(p, 0), v(p, 1), v(p, 2)));
-            Image::from_layer(Layer::new((w, h), attributes.clone(), encoding, rgb))
-                .write()
-                .to_file(&f32_rgb)
-                .unwrap();
+            Image::from_layer(Layer::new((w, h), attributes.clone(), encoding, rgb)).write().to_file(&f32_rgb).unwrap();
             let f16_rgba = d.path().join(format!("f16-{i}.exr"));
             let rgba = SpecificChannels::rgba(|p: Vec2<usize>| {
                 (f16::from_f32(v(p, 0)), f16::from_f32(v(p, 1)), f16::from_f32(v(p, 2)), f16::from_f32(0.5))

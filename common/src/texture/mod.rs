@@ -164,7 +164,10 @@ impl Textures {
         (t, b, n)
     }
 
-    /// A tangent-space normal map: RGB in [0, 1] ↦ [-1, 1]³ along (T, B, N).
+    /// A tangent-space normal map: RGB in [0, 1] ↦ [-1, 1]³ along (T, B, N). Not inlined
+    /// (nor `bump`): inlined, the tangent frame they share was hoisted out of `apply`'s
+    /// loop and computed for every textured hit, a quarter of a colour lookup's cost.
+    #[inline(never)]
     fn normal_map(&self, t: &Texture, at: &TexPoint) -> Vec3A {
         let Source::Image { image, interpolation, wrap } = t.source else {
             return at.n;
@@ -183,6 +186,7 @@ impl Textures {
     /// A bump map: the texture's height (mean of RGB, normalised; or the Perlin value)
     /// times BumpFactor displaces the surface along N; the normal of the displaced
     /// surface is the new shading normal.
+    #[inline(never)]
     fn bump(&self, t: &Texture, at: &TexPoint) -> Vec3A {
         let n = at.n;
         let bumped = match t.source {

@@ -57,7 +57,12 @@ impl TexImage {
             Wrap::Repeat => (repeat(x, w), repeat(y, h)),
             Wrap::Clamp => (x.clamp(0, w - 1), y.clamp(0, h - 1)),
         };
-        let i = (y * w + x) as usize;
+        self.texel_at((y * w + x) as usize)
+    }
+
+    /// The texel at index `i` of the row-major image.
+    #[inline]
+    fn texel_at(&self, i: usize) -> Vec3A {
         match &self.texels {
             Texels::Ldr(t) => Vec3A::new(t[i][0] as f32, t[i][1] as f32, t[i][2] as f32),
             Texels::Hdr(t) => Vec3A::from_slice(&t[i * 3..i * 3 + 3]),
@@ -82,8 +87,17 @@ impl TexImage {
                 let (x0, y0) = (x.floor(), y.floor());
                 let (dx, dy) = (x - x0, y - y0);
                 let (x0, y0) = (x0 as i64, y0 as i64);
-                let top = self.texel(x0, y0, wrap) * (1.0 - dx) + self.texel(x0 + 1, y0, wrap) * dx;
-                let bottom = self.texel(x0, y0 + 1, wrap) * (1.0 - dx) + self.texel(x0 + 1, y0 + 1, wrap) * dx;
+                let (w, h) = (self.width as i64, self.height as i64);
+                // Away from the last row and column (nearly every lookup) the four texels
+                // are at i, i + 1, i + w and i + w + 1 whatever the wrap mode.
+                let [t00, t10, t01, t11] = if (0..w - 1).contains(&x0) && (0..h - 1).contains(&y0) {
+                    let (i, w) = ((y0 * w + x0) as usize, w as usize);
+                    [self.texel_at(i), self.texel_at(i + 1), self.texel_at(i + w), self.texel_at(i + w + 1)]
+                } else {
+                    [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)].map(|(x, y)| self.texel(x, y, wrap))
+                };
+                let top = t00 * (1.0 - dx) + t10 * dx;
+                let bottom = t01 * (1.0 - dx) + t11 * dx;
                 top * (1.0 - dy) + bottom * dy
             }
         }
@@ -132,5 +146,30 @@ mod tests {
         // Repeat blends the last column with the first.
         let r = t.lookup(Vec2::new(0.75, 0.0), Interpolation::Bilinear, Wrap::Repeat);
         assert_eq!(r.x, 50.0);
+    }
+
+    #[test]
+    fn bilinear_blends_the_same_texels_inside_and_at_the_edges() {
+        // A 5×4 image of distinct texels; lookups all over it, past its edges too, against
+        // the four texels fetched one by one with the wrap mode.
+        let texels: Vec<[u8; 3]> = (0..20u8).map(|i| [i * 12, 255 - i * 7, (i * 37) % 251]).collect();
+        let t = TexImage::from_ldr(5, 4, texels);
+        let mut rng = crate::sampling::SampleRng::new(3, 1, 4, 1);
+        for wrap in [Wrap::Repeat, Wrap::Clamp] {
+            for _ in 0..2000 {
+                let uv = Vec2::new(rng.next_f32() * 1.6 - 0.3, rng.next_f32() * 1.6 - 0.3);
+                let (u, v) = match wrap {
+                    Wrap::Repeat => (uv.x - uv.x.floor(), uv.y - uv.y.floor()),
+                    Wrap::Clamp => (uv.x.clamp(0.0, 1.0), uv.y.clamp(0.0, 1.0)),
+                };
+                let (x, y) = (u * 5.0, v * 4.0);
+                let (x0, y0) = (x.floor(), y.floor());
+                let (dx, dy) = (x - x0, y - y0);
+                let at = |i: i64, j: i64| t.texel(x0 as i64 + i, y0 as i64 + j, wrap);
+                let want =
+                    (at(0, 0) * (1.0 - dx) + at(1, 0) * dx) * (1.0 - dy) + (at(0, 1) * (1.0 - dx) + at(1, 1) * dx) * dy;
+                assert_eq!(t.lookup(uv, Interpolation::Bilinear, wrap), want, "{wrap:?} at {uv}");
+            }
+        }
     }
 }
