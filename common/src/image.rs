@@ -68,15 +68,15 @@ impl HdrImage {
             .data
             .par_chunks(row * lines)
             .map_init(
-                || crate::exr_zip::BlockCompressor::new(level),
-                |compressor, block| {
-                    let mut planar = Vec::with_capacity(block.len());
+                || (crate::exr_zip::BlockCompressor::new(level), Vec::new()),
+                |(compressor, planar), block| {
+                    planar.clear();
                     for line in block.chunks_exact(row) {
                         for c in [2, 1, 0] {
                             planar.extend(line.chunks_exact(3).map(|px| px[c]));
                         }
                     }
-                    compressor.compress(&planar)
+                    compressor.compress(planar)
                 },
             )
             .collect();
