@@ -169,8 +169,7 @@ pub fn tonemap_photographic_over(img: &HdrImage, t: &TonemapDesc, rendered: Opti
     let lw2 = l_white * l_white;
     let gamma = Quantizer::new(t.gamma);
     let saturation = t.saturation as f64;
-    // Each pixel on its own, in parallel (the sums above stay sequential: their order
-    // is part of the result).
+    // Each pixel on its own, in parallel.
     let mut out = vec![0u8; img.data.len()];
     out.par_chunks_exact_mut(3).zip(img.data.par_chunks_exact(3)).zip(lum.par_iter()).for_each(|((o, c), l_in)| {
         let l = l_in * scale;

@@ -166,7 +166,7 @@ impl Textures {
 
     /// A tangent-space normal map: RGB in [0, 1] ↦ [-1, 1]³ along (T, B, N). Not inlined
     /// (nor `bump`): inlined, the tangent frame they share was hoisted out of `apply`'s
-    /// loop and computed for every textured hit, a quarter of a colour lookup's cost.
+    /// loop and computed for every textured hit, nearly a third of a textured colour's cost.
     #[inline(never)]
     fn normal_map(&self, t: &Texture, at: &TexPoint) -> Vec3A {
         let Source::Image { image, interpolation, wrap } = t.source else {
