@@ -325,3 +325,84 @@ fn every_error_is_the_json_error_body() {
         assert_eq!(got, (status, code.to_string()), "{what}");
     }
 }
+
+/// Status and body of a raw request written whole (`Host` and the rest as given).
+fn raw(addr: &str, request: &str) -> (String, String) {
+    use std::io::{Read, Write};
+    let mut c = std::net::TcpStream::connect(addr).unwrap();
+    c.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    c.write_all(request.as_bytes()).unwrap();
+    let mut answer = Vec::new();
+    let _ = c.read_to_end(&mut answer);
+    let text = String::from_utf8_lossy(&answer).to_string();
+    (text.chars().skip(9).take(3).collect(), text)
+}
+
+#[test]
+fn scenes_past_the_xml_limits_are_refused_naming_the_limit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    // 40,000 nested elements (228 KB): overflowed a thread's stack and aborted the server.
+    let d = 40_000;
+    let nested = format!("<Scene>{}{}</Scene>", "<a>".repeat(d), "</a>".repeat(d));
+    let (code, body) = http(agent().post(&format!("{}/api/v1/scenes/assets", server.url)).send(nested.as_bytes()));
+    let v: Value = serde_json::from_slice(&body).unwrap();
+    let msg = refused("nested XML to /scenes/assets", (code, v), 422, "invalid_scene");
+    assert!(msg.contains("nested more than 64 deep"), "{msg}");
+    let msg = refused(
+        "nested XML to /jobs",
+        post(&server, Form::new().part("scene", xml_part(&nested))),
+        422,
+        "invalid_scene",
+    );
+    assert!(msg.contains("s.xml:1:") && msg.contains("nested more than 64 deep"), "{msg}");
+    // A million and one empty elements (4 MB; each ~150 bytes in a tree).
+    let many = format!("<Scene>{}</Scene>", "<a/>".repeat(1_000_001));
+    let msg =
+        refused("a million elements", post(&server, Form::new().part("scene", xml_part(&many))), 422, "invalid_scene");
+    assert!(msg.contains("more than 1000000 elements and attributes"), "{msg}");
+    // 100,000 attributes on one element: quick-xml's duplicate check is quadratic in them.
+    let attrs = format!("<Scene><a {}/></Scene>", (0..100_000).map(|i| format!("x{i}=\"\" ")).collect::<String>());
+    let msg =
+        refused("100,000 attributes", post(&server, Form::new().part("scene", xml_part(&attrs))), 422, "invalid_scene");
+    assert!(msg.contains("more than 64 attributes"), "{msg}");
+    // The same files given to `tessera render` are refused the same way.
+    let file = tmp.path().join("nested.xml");
+    std::fs::write(&file, &nested).unwrap();
+    let out = std::process::Command::new(bin("tessera")).args(["render"]).arg(&file).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("nested more than 64 deep"), "{err}");
+    // The server is still there.
+    assert_eq!(server.get("/api/v1/health").0, 200);
+}
+
+#[test]
+fn long_names_and_repeated_hosts_are_the_clients_errors_and_are_quoted_briefly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let xml = scene("ball.png", "");
+    // An asset name longer than a file system takes: 400, not the 500 of a failed create.
+    let long = format!("{}.ply", "a".repeat(300));
+    let form = Form::new().part("scene", xml_part(&xml)).part("assets", Part::bytes(b"ply").file_name(&long));
+    let msg = refused("a 304-byte asset name", post(&server, form), 400, "bad_request");
+    assert!(msg.contains("the limit is 255") && msg.len() < 600, "{msg}");
+    // A 1 MiB ImageName is quoted by a short prefix, in the message and the details.
+    let name = format!("{}.png", "b".repeat(1 << 20));
+    let (code, body) = http(
+        agent()
+            .post(&format!("{}/api/v1/jobs", server.url))
+            .send(Form::new().part("scene", xml_part(&scene(&name, "")))),
+    );
+    assert_eq!(code, 422);
+    assert!(body.len() < 2000, "the answer quotes the name whole: {} bytes", body.len());
+    let v: Value = serde_json::from_slice(&body).unwrap();
+    assert!(v["error"]["message"].as_str().unwrap().contains(&format!("({} bytes)", name.len())), "{v}");
+    // Two Host headers: one may pass a check the other fails.
+    let addr = server.url.trim_start_matches("http://");
+    let (status, text) = raw(
+        addr,
+        &format!("GET /api/v1/jobs HTTP/1.1\r\nHost: {addr}\r\nHost: evil.example\r\nConnection: close\r\n\r\n"),
+    );
+    assert_eq!(status, "400", "{text}");
+    assert_eq!(server.get("/api/v1/jobs").0, 200);
+}

@@ -408,3 +408,47 @@ fn a_worker_given_an_https_url_says_why_it_cannot_go_on() {
         assert!(t0.elapsed() < Duration::from_secs(120), "{url}: it took {:?}", t0.elapsed());
     }
 }
+
+#[test]
+fn with_client_tokens_only_worker_routes_still_answer_only_to_loopback_names() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Client tokens and no worker token: registration is open, so the page of a name
+    // that resolves to 127.0.0.1 (DNS rebinding) must not get to register, lease or
+    // read bundles.
+    let server = Server::start(&tmp.path().join("data"), 0, &["--token", ALICE]);
+    let addr = server.url.trim_start_matches("http://").to_string();
+    let evil = format!("evil.example:{}", addr.rsplit(':').next().unwrap());
+    let raw_with = |method: &str, path: &str, host: &str, headers: &str, body: &str| {
+        let mut c = TcpStream::connect(&addr).unwrap();
+        c.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+        let req = format!(
+            "{method} {path} HTTP/1.1\r\nHost: {host}\r\nOrigin: http://{host}\r\n{headers}Content-Type: application/json\r\n\
+             Content-Length: {}\r\nConnection: close\r\n\r\n{body}",
+            body.len()
+        );
+        c.write_all(req.as_bytes()).unwrap();
+        let mut answer = Vec::new();
+        let _ = c.read_to_end(&mut answer);
+        let text = String::from_utf8_lossy(&answer).to_string();
+        (text.chars().skip(9).take(3).collect::<String>(), text)
+    };
+    let raw = |method: &str, path: &str, host: &str, body: &str| raw_with(method, path, host, "", body);
+    let registration =
+        json!({ "hostname": "page", "threads": 1, "protocol": tessera_common::wire::PROTOCOL }).to_string();
+    let (code, text) = raw("POST", "/api/v1/workers", &evil, &registration);
+    assert_eq!(code, "403", "{text}");
+    assert!(text.contains("--worker-token"), "{text}");
+    let bundle = format!("/api/v1/bundles/{}", "a".repeat(64));
+    assert_eq!(raw("GET", &bundle, &evil, "").0, "403");
+    // A worker call with a real worker's id and secret, from that page: refused too.
+    let w = FakeWorker::register(&server.url, None);
+    let auth = format!("Authorization: {}\r\n", w.bearer());
+    let (code, text) = raw_with("POST", &format!("/api/v1/workers/{}/work", w.id), &evil, &auth, r#"{"work": 1}"#);
+    assert_eq!(code, "403", "{text}");
+    // The job routes have their token: another name is fine there (a proxy's), and
+    // loopback names still register.
+    let (code, text) = raw("POST", "/api/v1/workers", &addr, &registration);
+    assert_eq!(code, "200", "{text}");
+    let (code, text) = raw_with("GET", "/api/v1/jobs", &evil, &format!("Authorization: Bearer {ALICE}\r\n"), "");
+    assert_eq!(code, "200", "{text}");
+}

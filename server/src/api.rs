@@ -122,6 +122,10 @@ pub fn documented(state: Arc<AppState>) -> (Router<Arc<AppState>>, utoipa::opena
         .routes(routes!(list_workers))
         .routes(routes!(metrics))
         .route_layer(from_fn_with_state(state.clone(), auth::require_admin));
+    // Registration: the worker token, before the body.
+    let registration = OpenApiRouter::new()
+        .routes(limited(routes!(register_worker), MAX_JSON_BYTES))
+        .route_layer(from_fn_with_state(state.clone(), auth::require_registration));
     // Worker routes after registration: the bearer is that worker's own secret.
     let worker = OpenApiRouter::new()
         .routes(routes!(sign_off))
@@ -137,10 +141,10 @@ pub fn documented(state: Arc<AppState>) -> (Router<Arc<AppState>>, utoipa::opena
         .routes(routes!(dashboard))
         .routes(routes!(health))
         .routes(routes!(openapi_json))
-        // Registration checks the worker token itself; bundles go to workers and owners.
-        .routes(limited(routes!(register_worker), MAX_JSON_BYTES))
+        // Bundles go to workers and owners: the handler tells which.
         .routes(routes!(get_bundle))
         .merge(jobs)
+        .merge(registration)
         .merge(admin)
         .merge(worker)
         .split_for_parts();
@@ -196,6 +200,9 @@ async fn dashboard() -> Html<&'static str> {
 }
 
 fn multipart_err(e: axum::extract::multipart::MultipartError) -> ApiError {
+    if crate::body_pace::is_too_slow(&e) {
+        return crate::error::too_slow(e.body_text());
+    }
     let status = e.status();
     if status == StatusCode::PAYLOAD_TOO_LARGE {
         ApiError::too_large(format!("the upload exceeds the limit: {}", e.body_text()))
@@ -656,10 +663,14 @@ async fn job_tiles(
         (status = 422, description = "The XML does not parse (the message names the line)", body = ErrorBody),
     ))]
 async fn scene_assets(RawBody(body): RawBody) -> ApiResult<Json<SceneAssets>> {
-    let text = std::str::from_utf8(&body)
-        .map_err(|_| ApiError::unprocessable("invalid_scene", "the scene is not UTF-8 text"))?;
-    let refs = referenced_files(std::path::Path::new("scene.xml"), text)
-        .map_err(|e| ApiError::unprocessable("invalid_scene", e.to_string()))?;
+    // Parsing a large XML takes seconds: on a blocking thread, not a runtime one.
+    let refs = blocking(move || {
+        let text = std::str::from_utf8(&body)
+            .map_err(|_| ApiError::unprocessable("invalid_scene", "the scene is not UTF-8 text"))?;
+        referenced_files(std::path::Path::new("scene.xml"), text)
+            .map_err(|e| ApiError::unprocessable("invalid_scene", e.to_string()))
+    })
+    .await??;
     let files = refs.into_iter().map(|r| AssetView { path: r.path, line: r.line, element: r.element }).collect();
     Ok(Json(SceneAssets { files }))
 }
@@ -850,7 +861,6 @@ async fn register_worker(
     headers: HeaderMap,
     JsonBody(req): JsonBody<RegisterRequest>,
 ) -> ApiResult<Json<RegisterResponse>> {
-    st.tokens.check_registration(&headers)?;
     if req.protocol != PROTOCOL {
         return Err(ApiError::new(
             StatusCode::CONFLICT,

@@ -118,6 +118,11 @@ impl Tokens {
         }
     }
 
+    /// Whether anyone may register as a worker (no worker token is configured).
+    pub fn registration_open(&self) -> bool {
+        self.open_registration
+    }
+
     /// Whether job routes need a token.
     pub fn clients_need_token(&self) -> bool {
         !self.clients.is_empty() || !self.admins.is_empty()
@@ -205,13 +210,32 @@ impl std::fmt::Debug for WorkerSecret {
 }
 
 /// A refusal made before the handler read the body. What the client is still sending is
-/// read and dropped first (up to 1 MiB, for at most 2 s): a socket closed with unread
-/// bytes is reset, and the client would see a broken pipe instead of this answer.
+/// read and dropped first (up to 1 MiB, for at most 2 s, while bytes keep coming): a
+/// socket closed with unread bytes is reset, and the client would see a broken pipe
+/// instead of this answer. A body that pauses for 250 ms is not waited for, and at most
+/// `MAX_DRAINS` refusals drain at once (the rest answer at once): a caller without
+/// credentials cannot hold connections by sending slowly.
 async fn refuse(req: Request, e: ApiError) -> Response {
-    let drain = axum::body::to_bytes(req.into_body(), 1 << 20);
-    let _ = tokio::time::timeout(std::time::Duration::from_secs(2), drain).await;
+    use http_body_util::BodyExt;
+    static DRAINS: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(MAX_DRAINS);
+    if let Ok(_permit) = DRAINS.try_acquire() {
+        let mut body = req.into_body();
+        let (total, pause) = (std::time::Duration::from_secs(2), std::time::Duration::from_millis(250));
+        let until = tokio::time::Instant::now() + total;
+        let mut left = 1usize << 20;
+        while left > 0 {
+            let next = tokio::time::timeout_at(until.min(tokio::time::Instant::now() + pause), body.frame());
+            match next.await {
+                Ok(Some(Ok(frame))) => left = left.saturating_sub(frame.data_ref().map_or(0, |d| d.len())),
+                _ => break,
+            }
+        }
+    }
     e.into_response()
 }
+
+/// Refusals draining their bodies at once.
+const MAX_DRAINS: usize = 32;
 
 /// Job routes: the caller goes into the request's extensions, or 401 before the handler.
 pub async fn require_client(State(st): State<Arc<AppState>>, mut req: Request, next: Next) -> Response {
@@ -229,6 +253,15 @@ pub async fn require_admin(State(st): State<Arc<AppState>>, req: Request, next: 
     match st.tokens.caller(req.headers()) {
         Ok(c) if c.admin => next.run(req).await,
         Ok(_) => refuse(req, ApiError::forbidden("this route needs the admin token")).await,
+        Err(e) => refuse(req, e).await,
+    }
+}
+
+/// Registration: the worker token (unless none is configured), checked before the body
+/// is read, so that a caller without it cannot hold a connection by sending slowly.
+pub async fn require_registration(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+    match st.tokens.check_registration(req.headers()) {
+        Ok(()) => next.run(req).await,
         Err(e) => refuse(req, e).await,
     }
 }
@@ -256,10 +289,12 @@ pub async fn require_worker(
 /// Every route: a request from another site's page is refused (403) before anything
 /// runs. Browsers send `Origin` with every cross-origin request that could change state
 /// (and with `fetch` reads); one that does not name the host the request was sent to
-/// comes from a page of another origin. With no client token configured and a loopback
-/// address, the `Host` must be a loopback name too: a page that made its own name resolve
-/// to 127.0.0.1 (DNS rebinding) sends its own name. With tokens, the bearer header is the
-/// guard: a page of another origin cannot make a browser send it.
+/// comes from a page of another origin. On a loopback address, a route whose credential
+/// is not configured (no client token for job routes, no worker token for registration,
+/// worker calls and bundles) needs a loopback `Host` too: a page that made its own name
+/// resolve to 127.0.0.1 (DNS rebinding) sends its own name. Where the credential is
+/// configured, the bearer header is the guard: a page of another origin cannot make a
+/// browser send it.
 pub async fn same_origin(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Response {
     let headers = req.headers();
     let host = headers.get(axum::http::header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("");
@@ -273,15 +308,47 @@ pub async fn same_origin(State(st): State<Arc<AppState>>, req: Request, next: Ne
             )));
         }
     }
-    if refusal.is_none() && st.loopback_only && !is_loopback_host(host) {
-        refusal = Some(ApiError::forbidden(format!(
-            "this server answers only to loopback names without a client token (Host `{host}`); start it with --token \
-             to serve other names"
-        )));
+    // Two headers could each pass one check: `Host` is one value or none.
+    if refusal.is_none() && headers.get_all(axum::http::header::HOST).iter().nth(1).is_some() {
+        refusal = Some(ApiError::bad_request("a request names one Host"));
+    }
+    if refusal.is_none() && !st.exposed {
+        let (open, flag) = match Guard::of(req.uri().path()) {
+            Guard::Worker => (st.tokens.registration_open(), "--worker-token"),
+            Guard::Client => (!st.tokens.clients_need_token(), "--token"),
+        };
+        if open && !is_loopback_host(host) {
+            refusal = Some(ApiError::forbidden(format!(
+                "this server answers this route only to loopback names, since it has no {flag} (Host `{host}`); \
+                 start it with {flag} to serve other names"
+            )));
+        }
     }
     match refusal {
         Some(e) => refuse(req, e).await,
         None => next.run(req).await,
+    }
+}
+
+/// Which credential guards a route: workers' (registration, the worker routes, bundles)
+/// or clients' (everything else; routes open to all are harmless to read from any name).
+#[derive(Debug, PartialEq, Eq)]
+enum Guard {
+    Worker,
+    Client,
+}
+
+impl Guard {
+    fn of(path: &str) -> Guard {
+        // `GET /api/v1/workers` (the admin's list) shares registration's path: it falls
+        // under both rules, which is only stricter.
+        let worker =
+            path.starts_with("/api/v1/workers/") || path == "/api/v1/workers" || path.starts_with("/api/v1/bundles/");
+        if worker {
+            Guard::Worker
+        } else {
+            Guard::Client
+        }
     }
 }
 
@@ -378,6 +445,16 @@ mod tests {
         }
         for h in ["", "evil.example", "evil.example:8080", "10.0.0.1:8080", "localhost.evil.example", "[::2]:80"] {
             assert!(!is_loopback_host(h), "{h}");
+        }
+    }
+
+    #[test]
+    fn worker_calls_and_bundles_are_guarded_by_the_worker_credential() {
+        for p in ["/api/v1/workers", "/api/v1/workers/w1/work", "/api/v1/bundles/ab", "/api/v1/workers/"] {
+            assert_eq!(Guard::of(p), Guard::Worker, "{p}");
+        }
+        for p in ["/api/v1/jobs", "/api/v1/workersx", "/", "/metrics", "/api/v1/bundles"] {
+            assert_eq!(Guard::of(p), Guard::Client, "{p}");
         }
     }
 

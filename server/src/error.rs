@@ -55,6 +55,26 @@ impl ApiError {
     }
 }
 
+/// Longest piece of a request an error quotes back.
+pub const MAX_QUOTE: usize = 200;
+
+/// `text` as an error quotes it: at most `MAX_QUOTE` bytes (on a character boundary),
+/// then how long it was. A 60 MiB name in a request is not sent back in the answer.
+pub fn quoted(text: &str) -> String {
+    if text.len() <= MAX_QUOTE {
+        return text.to_string();
+    }
+    let mut end = MAX_QUOTE;
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}… ({} bytes)", &text[..end], text.len())
+}
+
+/// Longest message an error carries; past it the message is cut (a safety net: the
+/// messages that quote a request quote it with `quoted`).
+const MAX_MESSAGE: usize = 16 << 10;
+
 impl From<anyhow::Error> for ApiError {
     fn from(e: anyhow::Error) -> Self {
         ApiError::internal(format!("{e:#}"))
@@ -62,7 +82,16 @@ impl From<anyhow::Error> for ApiError {
 }
 
 impl IntoResponse for ApiError {
-    fn into_response(self) -> Response {
+    fn into_response(mut self) -> Response {
+        if self.message.len() > MAX_MESSAGE {
+            let mut end = MAX_MESSAGE;
+            while !self.message.is_char_boundary(end) {
+                end -= 1;
+            }
+            let total = self.message.len();
+            self.message.truncate(end);
+            self.message.push_str(&format!("… (cut from {total} bytes)"));
+        }
         let body = json!({ "error": { "code": self.code, "message": self.message, "details": self.details } });
         let mut r = (self.status, Json(body)).into_response();
         if self.status == StatusCode::UNAUTHORIZED {
@@ -84,10 +113,18 @@ fn rejected(status: StatusCode, text: String) -> ApiError {
     ApiError::new(status, code, text)
 }
 
+/// 408: a body that fell behind its pace (`body_pace`).
+pub fn too_slow(text: String) -> ApiError {
+    ApiError::new(StatusCode::REQUEST_TIMEOUT, "too_slow", text)
+}
+
 macro_rules! rejection_is_api_error {
     ($($t:ty),*) => {$(
         impl From<$t> for ApiError {
             fn from(r: $t) -> Self {
+                if crate::body_pace::is_too_slow(&r) {
+                    return too_slow(r.body_text());
+                }
                 rejected(r.status(), r.body_text())
             }
         }

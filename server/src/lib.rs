@@ -13,6 +13,7 @@
 pub mod api;
 pub mod assemble;
 pub mod auth;
+pub mod body_pace;
 pub mod book;
 pub mod error;
 pub mod files;
@@ -127,12 +128,21 @@ pub struct Config {
     #[arg(long, env = "TESSERA_MAX_CONNECTIONS", default_value_t = 512)]
     pub max_connections: usize,
     /// Seconds a client may take to send a request's headers (and an idle connection
-    /// stays open); then the connection is closed.
-    #[arg(long, env = "TESSERA_HEADER_TIMEOUT_SECS", default_value_t = 30.0)]
+    /// stays open); then the connection is closed. Shorter than a lease, so that an idle
+    /// socket never outlives one. When every connection is taken, the one that has waited
+    /// longest for a request's headers is closed for a new one.
+    #[arg(long, env = "TESSERA_HEADER_TIMEOUT_SECS", default_value_t = 10.0)]
     pub header_timeout_secs: f64,
     /// Seconds a request body may go without sending a byte; then the request fails.
     #[arg(long, env = "TESSERA_BODY_TIMEOUT_SECS", default_value_t = 60.0)]
     pub body_timeout_secs: f64,
+    /// Seconds a request body may take before --min-body-rate applies.
+    #[arg(long, env = "TESSERA_BODY_GRACE_SECS", default_value_t = 10.0)]
+    pub body_grace_secs: f64,
+    /// Bytes a second a request body must average past --body-grace-secs, or the request
+    /// fails with 408 (a body of N bytes has at most grace + N / rate seconds).
+    #[arg(long, env = "TESSERA_MIN_BODY_RATE", default_value_t = 16384)]
+    pub min_body_rate: u64,
     /// Log lines as text or as JSON objects (one a line, for log collectors).
     #[arg(long, env = "TESSERA_LOG_FORMAT", value_enum, default_value_t)]
     pub log_format: tessera_common::logging::LogFormat,
@@ -159,9 +169,9 @@ pub struct AppState {
     pub tokens: auth::Tokens,
     /// Serving beyond loopback without tokens (`--insecure`): the dashboard says so.
     pub insecure: bool,
-    /// Loopback without client tokens: requests must name a loopback host
-    /// (`auth::same_origin`).
-    pub loopback_only: bool,
+    /// Listening beyond loopback. On loopback, routes whose credential is not configured
+    /// answer only to loopback host names (`auth::same_origin`).
+    pub exposed: bool,
     pub limits: Limits,
     pub caps: JobCaps,
     pub config_tile_size: u32,
@@ -248,6 +258,12 @@ pub fn open_state(
         config.insecure,
     )?;
     let tokens = auth::Tokens::new(&t.clients, &t.admins, &t.workers, pool_token);
+    if !exposed && tokens.clients_need_token() && tokens.registration_open() {
+        tracing::warn!(
+            "client tokens but no --worker-token: anyone on this machine may register as a worker (and read \
+             bundles); worker routes answer only to loopback names"
+        );
+    }
     let insecure = exposed && (!tokens.clients_need_token() || t.workers.is_empty());
     let embedded = matches!(config.store, book::StoreSpec::Sqlite(_));
     // PostgreSQL's lock first: only the store's owner opens (and cleans) the folder.
@@ -273,7 +289,7 @@ pub fn open_state(
     book.waits().set_max_parked(config.max_connections.max(1) / 2);
     let st = Arc::new(AppState {
         book,
-        loopback_only: !exposed && !tokens.clients_need_token(),
+        exposed,
         tokens,
         insecure,
         limits: Limits {
@@ -414,9 +430,11 @@ pub async fn run(config: Config) -> Result<()> {
         let cache = config.data.join("worker-cache");
         tokio::spawn(pool::run_pool(config.workers, config.threads, url, cache, pool_token))
     });
+    let pace = body_pace::BodyPace { grace: secs(config.body_grace_secs), min_rate: config.min_body_rate };
     let app = api::with_request_log(
         api::router(st.clone())
-            .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(secs(config.body_timeout_secs))),
+            .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(secs(config.body_timeout_secs)))
+            .layer(axum::middleware::from_fn(move |req, next| body_pace::pace_bodies(pace, req, next))),
     );
     // SIGTERM: no new connections, requests in flight finish (their writes included),
     // then the assemblies still running finish writing their outputs.

@@ -17,7 +17,7 @@ use tessera_common::scene::assets::referenced_files;
 use tessera_common::scene::ply::check_ply_header;
 use tessera_common::scene::{parse_scene_outline, SceneWarning};
 
-use crate::error::ApiError;
+use crate::error::{quoted, ApiError};
 use crate::job::ImageInfo;
 
 #[derive(Debug, Clone, Copy)]
@@ -38,8 +38,18 @@ pub struct Limits {
 const RATIO_FLOOR: u64 = 64 << 20;
 
 /// Normalises a relative path from an upload, rejecting anything that could escape the job.
+/// Longest file or folder name in a job, in bytes (the common file systems' limit).
+pub const MAX_NAME_BYTES: usize = 255;
+/// Longest path in a job, in bytes.
+pub const MAX_PATH_BYTES: usize = 1024;
+
 pub fn clean_path(raw: &str) -> Result<String, ApiError> {
-    let bad = |why: &str| ApiError::bad_request(format!("path `{raw}` {why}")).with_details(json!({ "path": raw }));
+    let bad = |why: &str| {
+        ApiError::bad_request(format!("path `{}` {why}", quoted(raw))).with_details(json!({ "path": quoted(raw) }))
+    };
+    if raw.len() > MAX_PATH_BYTES {
+        return Err(bad(&format!("is {} bytes long; the limit is {MAX_PATH_BYTES}", raw.len())));
+    }
     let raw_norm = raw.replace('\\', "/");
     if raw_norm.starts_with('/') || raw_norm.contains(':') {
         return Err(bad("is absolute; paths must be relative to the scene"));
@@ -55,7 +65,15 @@ pub fn clean_path(raw: &str) -> Result<String, ApiError> {
     let mut parts = Vec::new();
     for c in Path::new(&raw_norm).components() {
         match c {
-            Component::Normal(p) => parts.push(p.to_str().ok_or_else(|| bad("is not UTF-8"))?.to_string()),
+            Component::Normal(p) => {
+                let p = p.to_str().ok_or_else(|| bad("is not UTF-8"))?;
+                // Longer names fail to be created (ENAMETOOLONG): refuse them as the
+                // client's error, not the server's.
+                if p.len() > MAX_NAME_BYTES {
+                    return Err(bad(&format!("has a name of {} bytes; the limit is {MAX_NAME_BYTES}", p.len())));
+                }
+                parts.push(p.to_string())
+            }
             Component::CurDir => {}
             Component::ParentDir => {
                 if parts.pop().is_none() {
@@ -355,9 +373,13 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
         check_image_name(&cam.image_name).and_then(|()| check_image_name(&name)).map_err(|why| {
             ApiError::unprocessable(
                 "invalid_scene",
-                format!("camera `{}`: ImageName `{}` {why}; it must be a plain file name", cam.id, cam.image_name),
+                format!(
+                    "camera `{}`: ImageName `{}` {why}; it must be a plain file name",
+                    quoted(&cam.id),
+                    quoted(&cam.image_name)
+                ),
             )
-            .with_details(json!({ "camera": cam.id, "image_name": cam.image_name }))
+            .with_details(json!({ "camera": quoted(&cam.id), "image_name": quoted(&cam.image_name) }))
         })?;
         if !seen.insert(name.clone()) {
             return Err(ApiError::unprocessable(
