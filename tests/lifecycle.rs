@@ -513,3 +513,25 @@ fn tiles_are_kept_on_request() {
     // Four 16² tiles, each a 16-byte record header and f32 RGB.
     assert_eq!(tile_log_bytes(&data.join("jobs").join(&job)), 4 * (16 + 16 * 16 * 12));
 }
+
+#[test]
+fn a_tile_that_fails_on_every_worker_of_a_small_farm_fails_its_job() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let job = submit_ok(&server, &sphere_xml(32, 32, 1), Some(16));
+    // Two workers (fewer than the three distinct failures that fail a tile), each
+    // reporting every tile it gets as failed: once both are kept off, nobody would
+    // render the job, which stayed "running" for ever.
+    let ws = [register(&server), register(&server)];
+    for _ in 0..3 {
+        for w in &ws {
+            let t = w.lease()["tile"].as_u64().unwrap();
+            let (code, v) = w.post(&format!("/jobs/{job}/tiles/{t}/failure"), json!({ "error": "no such texture" }));
+            assert_eq!(code, 200, "{v}");
+        }
+    }
+    let view = server.wait_state(&job, "failed", Duration::from_secs(10));
+    let error = view["error"].as_str().unwrap_or("");
+    assert!(error.contains("tile ") && error.contains("every registered worker (2)"), "{view}");
+    assert!(error.contains("no such texture"), "{view}");
+}

@@ -13,7 +13,8 @@
 //!   done tile is a duplicate and is ignored.
 //! - job: queued → running (first tile handed out) → done (every image assembled);
 //!   queued/running → cancelled (DELETE), or failed (a tile failed on
-//!   `MAX_DISTINCT_FAILURES` workers or `MAX_ATTEMPTS` times, or assembly failed). Final
+//!   `MAX_DISTINCT_FAILURES` workers or `MAX_ATTEMPTS` times, a failure left every
+//!   registered worker kept off the job, or assembly failed). Final
 //!   jobs change no more; deletion removes them.
 //! - worker: registered (with its secret, which every later call presents) → forgotten
 //!   after ten leases of silence. A worker holds at most `MAX_SINGLE_LEASES` tiles asked
@@ -768,6 +769,20 @@ impl Scheduler {
         if distinct >= MAX_DISTINCT_FAILURES || t.attempts >= MAX_ATTEMPTS {
             return Ok(FailureOutcome::FailJob(format!("tile {tile} failed on {distinct} workers")));
         }
+        // Once this failure keeps its worker off the job, would any registered worker
+        // still take the job's tiles? If not, nobody would render it: on a farm of
+        // fewer workers than MAX_DISTINCT_FAILURES the job would stay running for ever.
+        let kept_off = |w: &str| {
+            let failures = j.failures_by_worker.get(w).copied().unwrap_or(0) + u32::from(w == worker);
+            failures >= MAX_WORKER_FAILURES
+        };
+        if self.workers.keys().all(|w| kept_off(w)) {
+            return Ok(FailureOutcome::FailJob(format!(
+                "tile {tile} failed; every registered worker ({}) failed this job's tiles {MAX_WORKER_FAILURES} times \
+                 and is kept off it",
+                self.workers.len()
+            )));
+        }
         Ok(FailureOutcome::Requeue)
     }
 
@@ -1504,6 +1519,7 @@ mod tests {
         let mut s = Scheduler::new(Duration::from_secs(10));
         let (a, at) = job("a", 1, 0, 8);
         s.add_job(a, &[false], at);
+        let good = s.register("good".into(), 1, secret(), t0);
         let bad = s.register("bad".into(), 1, secret(), t0);
         for _ in 0..MAX_WORKER_FAILURES {
             let t = lease(&mut s, &bad, t0).unwrap();
@@ -1512,11 +1528,38 @@ mod tests {
             s.apply_failure(&bad, "a", t.tile, "garbage", &o, 0);
         }
         assert_eq!(s.pick(&bad, Instant::now()).unwrap(), None, "kept off the job");
-        let good = s.register("good".into(), 1, secret(), t0);
         assert!(s.pick(&good, Instant::now()).unwrap().is_some());
         // Someone else's failure report for a tile they do not hold is refused.
         assert!(matches!(s.check_failure(&good, "a", 0), Err(Refusal::NotLeaseHolder { .. })));
         s.assert_invariants();
+    }
+
+    #[test]
+    fn a_job_no_registered_worker_will_take_fails_naming_the_tile() {
+        // Two workers, each failing every tile: fewer than MAX_DISTINCT_FAILURES, so
+        // no tile fails on enough workers; once both are kept off, the job fails.
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(10));
+        let (a, at) = job("a", 1, 0, 8);
+        s.add_job(a, &[false], at);
+        let ws = [s.register("w1".into(), 1, secret(), t0), s.register("w2".into(), 1, secret(), t0)];
+        let mut outcomes = Vec::new();
+        for _ in 0..MAX_WORKER_FAILURES {
+            for w in &ws {
+                let t = lease(&mut s, w, t0).unwrap();
+                let o = s.check_failure(w, "a", t.tile).unwrap();
+                s.apply_failure(w, "a", t.tile, "cannot build the scene", &o, 0);
+                outcomes.push(o);
+                s.assert_invariants();
+            }
+        }
+        let last = outcomes.pop().unwrap();
+        assert!(outcomes.iter().all(|o| *o == FailureOutcome::Requeue), "{outcomes:?}");
+        assert!(matches!(last, FailureOutcome::FailJob(_)), "{last:?}");
+        let j = s.job("a").unwrap();
+        assert_eq!(j.rec.state, JobState::Failed);
+        let e = j.rec.error.as_ref().unwrap();
+        assert!(e.contains("tile ") && e.contains("every registered worker (2)") && e.contains("cannot build"), "{e}");
     }
 
     #[test]
