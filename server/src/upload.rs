@@ -144,8 +144,17 @@ impl Upload {
             return Err(ApiError::too_large(format!("the job has more than {} files", self.limits.max_files)));
         }
         let p = self.path_of(rel);
-        // A file and a folder of the same name (`a` and `a/b`) cannot both be.
-        if self.files.keys().any(|k| k.starts_with(&format!("{rel}/")) || rel.starts_with(&format!("{k}/"))) {
+        // A file and a folder of the same name (`a` and `a/b`) cannot both be. Looked up
+        // in the ordered map, not by a scan of every name: a scan made an archive of
+        // 20,000 files take 49 s.
+        let folder = format!("{rel}/");
+        let files_below = self
+            .files
+            .range::<str, _>((std::ops::Bound::Included(folder.as_str()), std::ops::Bound::Unbounded))
+            .next()
+            .is_some_and(|(k, _)| k.starts_with(&folder));
+        let file_above = rel.match_indices('/').any(|(i, _)| self.files.contains_key(&rel[..i]));
+        if files_below || file_above {
             return Err(ApiError::bad_request(format!("`{rel}` is both a file and a folder in the upload")));
         }
         if let Some(d) = p.parent() {
@@ -509,5 +518,12 @@ mod tests {
         assert!(up.begin_file("a/b.ply").is_err());
         assert!(up.begin_file("a").is_err());
         assert!(up.begin_file("a/b.ply/c").is_err());
+        // Neighbours in the map's order are not clashes.
+        up.begin_file("a0").unwrap();
+        up.begin_file("a.ply").unwrap();
+        up.begin_file("a/b.plz").unwrap();
+        assert!(up.begin_file("a0/x").is_err());
+        up.begin_file("x/y/z").unwrap();
+        assert!(up.begin_file("x/y").is_err() && up.begin_file("x").is_err() && up.begin_file("x/y/z/w").is_err());
     }
 }
