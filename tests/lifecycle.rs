@@ -535,3 +535,25 @@ fn a_tile_that_fails_on_every_worker_of_a_small_farm_fails_its_job() {
     assert!(error.contains("tile ") && error.contains("every registered worker (2)"), "{view}");
     assert!(error.contains("no such texture"), "{view}");
 }
+
+#[test]
+fn a_cancelled_jobs_tile_is_abandoned_mid_render_and_the_worker_moves_on() {
+    let tmp = tempfile::tempdir().unwrap();
+    // 3 s leases: the worker heartbeats every second while it renders.
+    let server = Server::start(&tmp.path().join("data"), 0, &["--lease-ms", "3000"]);
+    let log = tmp.path().join("worker.log");
+    let mut w = start_worker(&server.url, &tmp.path().join("cache"), Some(&log));
+    // One tile of 128x128 at 20,000 samples: minutes on the worker's one thread.
+    let big = submit_ok(&server, &sphere_xml(128, 128, 20_000), Some(128));
+    server.wait_state(&big, "running", Duration::from_secs(60));
+    let (code, v) = http(agent().post(&format!("{}/api/v1/jobs/{big}/cancel", server.url)).send_empty());
+    assert_eq!(code, 200, "{}", String::from_utf8_lossy(&v));
+    let t0 = Instant::now();
+    let small = submit_ok(&server, &sphere_xml(16, 16, 1), None);
+    server.wait_state(&small, "done", Duration::from_secs(60));
+    eprintln!("a small job submitted after cancelling a job mid-tile was done in {:?}", t0.elapsed());
+    w.kill().unwrap();
+    let _ = w.wait();
+    let log = std::fs::read_to_string(&log).unwrap();
+    assert!(log.contains("tile abandoned"), "the worker finished the cancelled tile:\n{log}");
+}

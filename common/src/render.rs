@@ -7,6 +7,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::image::HdrImage;
 use crate::path::PathTracer;
@@ -106,6 +107,11 @@ pub fn render_rect(world: &World, camera: usize, rect: Rect, samples: Range<u32>
 /// a `render_rect` per pass), so the threads meet once per tile rather than once per
 /// pass. Also returns each pixel's rays (row-major), which an adaptive image's
 /// allocation weighs its tiles by.
+///
+/// `stop` is looked at before each pixel: once it is set the remaining pixels are
+/// skipped and the answer is `None` (a farm tile whose job was cancelled, or that was
+/// taken back, is abandoned within a pixel's time rather than finished). Unset, the
+/// answer is the same bits as ever.
 pub fn render_passes(
     world: &World,
     camera: usize,
@@ -113,7 +119,8 @@ pub fn render_passes(
     samples: Range<u32>,
     pass_len: u32,
     count: u32,
-) -> (Vec<f32>, Vec<u64>) {
+    stop: &AtomicBool,
+) -> Option<(Vec<f32>, Vec<u64>)> {
     let step = if pass_len == 0 { samples.len().max(1) as u32 } else { pass_len };
     let passes: Vec<Range<u32>> =
         (samples.start..samples.end).step_by(step as usize).map(|s0| s0..(s0 + step).min(samples.end)).collect();
@@ -127,6 +134,9 @@ pub fn render_passes(
         .enumerate()
         .with_max_len(leaf_len(rect.area()))
         .for_each(|(i, (px, rays))| {
+            if stop.load(Ordering::Relaxed) {
+                return;
+            }
             let mut tracer = Whitted::new(world);
             let (x, y) = (rect.x + (i % w) as u32, rect.y + (i / w) as u32);
             for (k, pass) in passes.iter().enumerate() {
@@ -134,6 +144,9 @@ pub fn render_passes(
             }
             *rays = tracer.rays;
         });
+    if stop.load(Ordering::Relaxed) {
+        return None;
+    }
     let mut out = vec![0.0f32; by_pixel.len()];
     let area = rect.area();
     for (i, px) in by_pixel.chunks_exact(3 * passes.len()).enumerate() {
@@ -141,7 +154,7 @@ pub fn render_passes(
             out[(k * area + i) * 3..][..3].copy_from_slice(&px[k * 3..k * 3 + 3]);
         }
     }
-    (out, rays)
+    Some((out, rays))
 }
 
 /// The most pixels one rayon job renders of a rectangle of `pixels`. Rayon cuts a loop
@@ -347,7 +360,8 @@ mod determinism_tests {
     fn passes_rendered_together_are_each_pass_rendered_alone() {
         let world = showcase();
         let r = Rect { x: 90, y: 40, width: 7, height: 5 };
-        let (all, rays) = render_passes(&world, 0, r, 4..15, 4, 64);
+        let (all, rays) = render_passes(&world, 0, r, 4..15, 4, 64, &AtomicBool::new(false)).unwrap();
+        assert!(render_passes(&world, 0, r, 4..15, 4, 64, &AtomicBool::new(true)).is_none(), "a stopped tile");
         let (mut alone, mut alone_rays) = (Vec::new(), 0);
         for pass in [4..8, 8..12, 12..15] {
             let mut px = vec![0.0; r.area() * 3];

@@ -373,7 +373,7 @@ impl Worker {
         let (tile_tx, tile_rx) = std::sync::mpsc::channel::<TileAssignment>();
         let (done_tx, done_rx) = std::sync::mpsc::channel::<Rendered>();
         let failed = Arc::new(AtomicBool::new(false));
-        let dropped = Arc::new(Mutex::new(HashSet::new()));
+        let dropped = Arc::new(Dropped::default());
         let comms = Comms {
             client: self.client.clone(),
             worker: reg.worker_id.clone(),
@@ -398,14 +398,16 @@ impl Worker {
             };
             // A tile the server took back (its job ended) is not rendered; the comms
             // thread forgets it.
-            if dropped.lock().unwrap_or_else(|e| e.into_inner()).contains(&tile_key(&a)) {
+            if !dropped.begin(tile_key(&a)) {
                 if done_tx.send(Rendered { tile: a, result: Ok(Vec::new()), render_ms: 0.0 }).is_err() {
                     break;
                 }
                 continue;
             }
             let t0 = std::time::Instant::now();
-            let result = self.render(&a);
+            // An abandoned tile comes back empty; the comms thread has it as dropped.
+            let result = self.render(&a, &dropped.abandon).map(Option::unwrap_or_default);
+            dropped.end();
             let render_ms = t0.elapsed().as_secs_f64() * 1e3;
             tracing::debug!(job = %a.job_id, tile = a.tile, render_ms, "rendered");
             if done_tx.send(Rendered { tile: a, result, render_ms }).is_err() {
@@ -424,7 +426,8 @@ impl Worker {
         }
     }
 
-    fn render(&mut self, a: &TileAssignment) -> Result<Vec<f32>> {
+    /// Renders a tile; `None` when `abandon` was set meanwhile.
+    fn render(&mut self, a: &TileAssignment, abandon: &AtomicBool) -> Result<Option<Vec<f32>>> {
         let world = self.world(&a.bundle, &a.scene_path)?;
         if a.camera as usize >= world.cameras.len() {
             bail!("the scene has no camera {}", a.camera);
@@ -433,15 +436,19 @@ impl Worker {
         let count = if a.num_samples > 0 { a.num_samples } else { world.cameras[a.camera as usize].num_samples };
         let out = self.pool.install(|| {
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                render_passes(&world, a.camera as usize, a.rect, range, a.pass_samples, count)
+                render_passes(&world, a.camera as usize, a.rect, range, a.pass_samples, count, abandon)
             }))
         });
         match out {
-            Ok((mut px, rays)) => {
+            Ok(None) => {
+                tracing::info!(job = %a.job_id, tile = a.tile, "tile abandoned: the server took it back");
+                Ok(None)
+            }
+            Ok(Some((mut px, rays))) => {
                 if a.ray_counts {
                     px.extend(rays_by_tile(a.rect, &rays).into_iter().flat_map(encode_rays));
                 }
-                Ok(px)
+                Ok(Some(px))
             }
             Err(p) => {
                 let msg =
@@ -506,6 +513,56 @@ fn tile_work(a: &TileAssignment) -> u64 {
     u64::from(a.rect.width) * u64::from(a.rect.height) * u64::from(a.samples_end.saturating_sub(a.samples_start))
 }
 
+/// Tiles the server took back, and the one the render loop is rendering, under one
+/// lock: a tile taken back while it renders is abandoned (`abandon`, which the tracer
+/// looks at before each pixel), and one taken back before it begins is not begun.
+#[derive(Default)]
+struct Dropped {
+    state: Mutex<DroppedState>,
+    abandon: AtomicBool,
+}
+
+#[derive(Default)]
+struct DroppedState {
+    keys: HashSet<TileKey>,
+    rendering: Option<TileKey>,
+}
+
+impl Dropped {
+    fn lock(&self) -> std::sync::MutexGuard<'_, DroppedState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The server took `k` back.
+    fn insert(&self, k: TileKey) {
+        let mut s = self.lock();
+        if s.rendering.as_ref() == Some(&k) {
+            self.abandon.store(true, Ordering::Relaxed);
+        }
+        s.keys.insert(k);
+    }
+
+    /// Forgets `k`; whether it had been taken back.
+    fn remove(&self, k: &TileKey) -> bool {
+        self.lock().keys.remove(k)
+    }
+
+    /// The render loop begins `k`, unless it was taken back (false).
+    fn begin(&self, k: TileKey) -> bool {
+        let mut s = self.lock();
+        if s.keys.contains(&k) {
+            return false;
+        }
+        s.rendering = Some(k);
+        self.abandon.store(false, Ordering::Relaxed);
+        true
+    }
+
+    fn end(&self) {
+        self.lock().rendering = None;
+    }
+}
+
 /// The worker's side of the protocol, on its own thread.
 struct Comms {
     client: Client,
@@ -514,7 +571,7 @@ struct Comms {
     parent: Option<u32>,
     /// Tiles the server took back (heartbeat answers, ended jobs), shared with the render
     /// loop so that it skips those still queued.
-    dropped: Arc<Mutex<HashSet<TileKey>>>,
+    dropped: Arc<Dropped>,
     /// Jobs whose results the server refused because they ended or went.
     ended_jobs: Mutex<HashSet<String>>,
 }
@@ -903,7 +960,7 @@ impl Comms {
                 h.pending.remove(i);
                 h.held.retain(|x| *x != k);
             } else if h.held.contains(&k) {
-                self.dropped.lock().unwrap_or_else(|e| e.into_inner()).insert(k);
+                self.dropped.insert(k);
             }
         }
         if h.pending.is_empty() {
@@ -916,7 +973,7 @@ impl Comms {
     fn rendered(&self, h: &mut Holding, r: Rendered) -> Result<(), CallError> {
         let k = tile_key(&r.tile);
         h.unrendered = h.unrendered.saturating_sub(tile_work(&r.tile));
-        if self.dropped.lock().unwrap_or_else(|e| e.into_inner()).remove(&k) {
+        if self.dropped.remove(&k) {
             tracing::info!(job = %k.job_id, tile = k.tile, "tile dropped by the server");
             h.held.retain(|x| *x != k);
             return Ok(());
@@ -958,8 +1015,9 @@ impl Comms {
         // The rest of a job that ended is not rendered.
         let ended = std::mem::take(&mut *self.ended_jobs.lock().unwrap_or_else(|e| e.into_inner()));
         if !ended.is_empty() {
-            let mut dropped = self.dropped.lock().unwrap_or_else(|e| e.into_inner());
-            dropped.extend(h.held.iter().filter(|k| ended.contains(&k.job_id)).cloned());
+            for k in h.held.iter().filter(|k| ended.contains(&k.job_id)) {
+                self.dropped.insert(k.clone());
+            }
         }
         Ok(next)
     }
