@@ -543,9 +543,14 @@ fn a_cancelled_jobs_tile_is_abandoned_mid_render_and_the_worker_moves_on() {
     let server = Server::start(&tmp.path().join("data"), 0, &["--lease-ms", "3000"]);
     let log = tmp.path().join("worker.log");
     let mut w = start_worker(&server.url, &tmp.path().join("cache"), Some(&log));
-    // One tile of 128x128 at 20,000 samples: minutes on the worker's one thread.
-    let big = submit_ok(&server, &sphere_xml(128, 128, 20_000), Some(128));
-    server.wait_state(&big, "running", Duration::from_secs(60));
+    // One tile of 1024x1024 at 64 samples (one pass): seconds to minutes on the worker's
+    // one thread. Cancelled once the worker has begun rendering it.
+    let big = submit_ok(&server, &sphere_xml(1024, 1024, 64), Some(1024));
+    let t0 = Instant::now();
+    while !std::fs::read_to_string(&log).unwrap_or_default().contains(&format!("rendering job={big}")) {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the worker never began the tile");
+        std::thread::sleep(Duration::from_millis(20));
+    }
     let (code, v) = http(agent().post(&format!("{}/api/v1/jobs/{big}/cancel", server.url)).send_empty());
     assert_eq!(code, 200, "{}", String::from_utf8_lossy(&v));
     let t0 = Instant::now();

@@ -404,6 +404,7 @@ impl Worker {
                 }
                 continue;
             }
+            tracing::debug!(job = %a.job_id, tile = a.tile, "rendering");
             let t0 = std::time::Instant::now();
             // An abandoned tile comes back empty; the comms thread has it as dropped.
             let result = self.render(&a, &dropped.abandon).map(Option::unwrap_or_default);
