@@ -97,6 +97,19 @@ fn probe(addr: &str, n: usize) -> Vec<Duration> {
     times
 }
 
+/// Once the attack's sockets fill the slots (50 of them closed and reopened), 40 health
+/// requests are each answered, well within the bound; prints their latencies.
+fn health_holds_under(addr: &str, attack: &Attack, what: &str) {
+    let t0 = Instant::now();
+    while attack.reopened.load(Ordering::Relaxed) < 50 && t0.elapsed() < Duration::from_secs(30) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(attack.reopened.load(Ordering::Relaxed) >= 50, "the attack's sockets were never closed");
+    let times = probe(addr, 40);
+    report(what, &times, attack.reopened.load(Ordering::Relaxed));
+    assert!(times[times.len() - 1] < Duration::from_secs(10), "health waited {:?}", times[times.len() - 1]);
+}
+
 fn report(what: &str, times: &[Duration], reopened: usize) {
     let at = |q: f64| times[((times.len() - 1) as f64 * q).round() as usize];
     eprintln!(
@@ -125,15 +138,7 @@ fn slowloris_sockets_cannot_keep_a_prompt_client_out() {
         b"X-Padding: aaaaaaaa\r\n",
         Duration::from_millis(200),
     );
-    // Let the sockets fill the slots first.
-    let t0 = Instant::now();
-    while attack.reopened.load(Ordering::Relaxed) < 50 && t0.elapsed() < Duration::from_secs(30) {
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    assert!(attack.reopened.load(Ordering::Relaxed) >= 50, "the attack's sockets were never closed");
-    let times = probe(&addr, 40);
-    report("200 slowloris sockets, 64 slots", &times, attack.reopened.load(Ordering::Relaxed));
-    assert!(times[times.len() - 1] < Duration::from_secs(10), "health waited {:?}", times[times.len() - 1]);
+    health_holds_under(&addr, &attack, "200 slowloris sockets, 64 slots");
 }
 
 #[test]
@@ -164,13 +169,7 @@ fn unauthenticated_bodies_are_refused_before_they_are_read() {
         "POST /api/v1/workers HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n\r\n"
     );
     let attack = Attack::start(&addr, 200, start, b"{\"a\": 1}", Duration::from_secs(1));
-    let t0 = Instant::now();
-    while attack.reopened.load(Ordering::Relaxed) < 50 && t0.elapsed() < Duration::from_secs(30) {
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let times = probe(&addr, 40);
-    report("200 unauthenticated trickling bodies, 64 slots", &times, attack.reopened.load(Ordering::Relaxed));
-    assert!(times[times.len() - 1] < Duration::from_secs(10), "health waited {:?}", times[times.len() - 1]);
+    health_holds_under(&addr, &attack, "200 unauthenticated trickling bodies, 64 slots");
 }
 
 #[test]
