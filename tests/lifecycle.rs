@@ -537,6 +537,53 @@ fn a_tile_that_fails_on_every_worker_of_a_small_farm_fails_its_job() {
 }
 
 #[test]
+fn one_hosts_registrations_neither_hoard_a_job_nor_fail_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    // 2 s leases: hoarded tiles come back within the test.
+    let server = Server::start(&tmp.path().join("data"), 0, &["--lease-ms", "2000"]);
+    // 64 tiles of 8x8.
+    let job = submit_ok(&server, &sphere_xml(64, 64, 1), Some(8));
+    // Five registrations ask for 1e18 pixel-samples, again and again: before any of them
+    // handed in a result, each holds a few tiles (the first took every tile before).
+    let hoarders: Vec<FakeWorker> = (0..5).map(|_| register(&server)).collect();
+    let mut held = Vec::new();
+    for w in &hoarders {
+        let mut n = 0;
+        for _ in 0..8 {
+            let (code, v) = w.post("/work", json!({ "work": 1_000_000_000_000_000_000u64 }));
+            assert_eq!(code, 200, "{v}");
+            n += match v["kind"].as_str() {
+                Some("tile") => 1,
+                Some("tiles") => v["tiles"].as_array().map_or(0, Vec::len),
+                _ => 0,
+            };
+        }
+        held.push(n);
+    }
+    assert_eq!(held, [4; 5], "tiles each registration holds after asking for 1e18 eight times");
+    // Three registrations from this one address each lease a tile and report it failed,
+    // twice over: one witness, not three, and the job goes on.
+    let accusers = [register(&server), register(&server), register(&server)];
+    for _ in 0..2 {
+        for w in &accusers {
+            let v = w.ask();
+            if v["kind"] == "tile" {
+                let t = v["tile"].as_u64().unwrap();
+                let (code, v) = w.post(&format!("/jobs/{job}/tiles/{t}/failure"), json!({ "error": "forged" }));
+                assert_eq!(code, 200, "{v}");
+            }
+        }
+    }
+    let view = server.json(&format!("/api/v1/jobs/{job}"));
+    assert_ne!(view["state"], "failed", "one host's registrations failed the job: {view}");
+    // A real worker finishes it once the hoarded leases run out.
+    let mut w = start_worker(&server.url, &tmp.path().join("cache"), None);
+    server.wait_state(&job, "done", Duration::from_secs(60));
+    w.kill().unwrap();
+    w.wait().unwrap();
+}
+
+#[test]
 fn a_cancelled_jobs_tile_is_abandoned_mid_render_and_the_worker_moves_on() {
     let tmp = tempfile::tempdir().unwrap();
     // 3 s leases: the worker heartbeats every second while it renders.

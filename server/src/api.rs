@@ -5,13 +5,14 @@
 //! routes take the caller they make, worker routes need that worker's secret.
 
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, State};
+use axum::extract::{ConnectInfo, DefaultBodyLimit, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::middleware::from_fn_with_state;
 use axum::response::{Html, IntoResponse, Response};
 use axum::{Extension, Json, Router};
 use serde::Deserialize;
 use serde_json::json;
+use std::net::SocketAddr;
 use std::sync::Arc;
 use utoipa_axum::router::{OpenApiRouter, UtoipaMethodRouter};
 use utoipa_axum::routes;
@@ -859,6 +860,7 @@ async fn get_bundle(
 async fn register_worker(
     State(st): State<Arc<AppState>>,
     headers: HeaderMap,
+    peer: Option<Extension<ConnectInfo<SocketAddr>>>,
     JsonBody(req): JsonBody<RegisterRequest>,
 ) -> ApiResult<Json<RegisterResponse>> {
     if req.protocol != PROTOCOL {
@@ -874,7 +876,8 @@ async fn register_worker(
     }
     let hostname: String = req.hostname.chars().filter(|c| !c.is_control()).take(255).collect();
     let (st2, local) = (st.clone(), st.tokens.is_pool(&headers));
-    let (id, secret, lease) = blocking(move || st2.book.register(hostname, req.threads, local)).await??;
+    let peer = peer.map(|Extension(ConnectInfo(a))| a.ip().to_canonical());
+    let (id, secret, lease) = blocking(move || st2.book.register(hostname, req.threads, local, peer)).await??;
     Ok(Json(RegisterResponse { worker_id: id, secret, lease_ms: lease.as_millis() as u64 }))
 }
 

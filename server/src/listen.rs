@@ -141,7 +141,7 @@ pub async fn serve(listener: &TcpListener, app: Router, limits: ConnLimits, shut
     let mut warned_full = false;
     let mut next_id = 0u64;
     loop {
-        let (stream, _peer) = tokio::select! {
+        let (stream, peer) = tokio::select! {
             r = listener.accept() => match r {
                 Ok(c) => c,
                 Err(e) => {
@@ -180,7 +180,9 @@ pub async fn serve(listener: &TcpListener, app: Router, limits: ConnLimits, shut
             let (app, conn_state, open) = (app.clone(), conn_state.clone(), open.clone());
             TowerToHyperService::new(tower::service_fn(move |req: axum::http::Request<hyper::body::Incoming>| {
                 let in_flight = InFlight::begin(&conn_state, &open);
-                let (app, req) = (app.clone(), req.map(axum::body::Body::new));
+                let (app, mut req) = (app.clone(), req.map(axum::body::Body::new));
+                // Handlers that tell callers apart by address (worker registration).
+                req.extensions_mut().insert(axum::extract::ConnectInfo(peer));
                 async move {
                     let res = app.oneshot(req).await?;
                     Ok::<_, std::convert::Infallible>(

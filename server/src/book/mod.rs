@@ -242,7 +242,10 @@ impl JobBook {
                 .ok_or_else(|| anyhow::anyhow!("worker `{}`: its stored secret hash does not parse", w.id))?;
             let age = Duration::from_secs(now_unix().saturating_sub(w.registered_unix).max(0) as u64);
             let registered = now.checked_sub(age).unwrap_or(now);
-            sched.add_worker(w.id, w.hostname, w.threads.clamp(1, 1 << 16) as usize, secret, registered, now);
+            // Its address is not kept: after a restart it is a witness of its own.
+            let witness = format!("{}, registered before a restart", w.id);
+            let threads = w.threads.clamp(1, 1 << 16) as usize;
+            sched.add_worker(w.id, scheduler::Worker::new(w.hostname, threads, secret, witness, registered, now));
         }
         for (job, tile, worker) in held {
             sched.restore_lease(&job, tile, &worker, now);
@@ -390,7 +393,15 @@ impl JobBook {
     /// Registers a worker: its id, the secret it must present on every later call (kept
     /// here only as a hash), and the lease.
     /// `local`: one of this server's own pool, which dies with it (not kept across a restart).
-    pub fn register(&self, hostname: String, threads: usize, local: bool) -> BookResult<(String, String, Duration)> {
+    /// `peer`: the address it called from, which tells its failures' witness apart from
+    /// others' (`scheduler::MAX_DISTINCT_FAILURES`).
+    pub fn register(
+        &self,
+        hostname: String,
+        threads: usize,
+        local: bool,
+        peer: Option<std::net::IpAddr>,
+    ) -> BookResult<(String, String, Duration)> {
         let secret = new_secret()?;
         let hash = WorkerSecret::of(&secret);
         let mut inner = self.lock();
@@ -404,7 +415,12 @@ impl JobBook {
             local,
         })?;
         let now = Instant::now();
-        inner.sched.add_worker(id.clone(), hostname, threads, hash, now, now);
+        // The server's own pool are processes it started, each a witness of its own.
+        let witness = match peer {
+            Some(ip) if !local => ip.to_string(),
+            _ => format!("{id}, of the local pool"),
+        };
+        inner.sched.add_worker(id.clone(), scheduler::Worker::new(hostname, threads, hash, witness, now, now));
         Ok((id, secret, inner.sched.lease()))
     }
 
@@ -621,9 +637,10 @@ impl JobBook {
         failed_jobs: &mut Vec<(String, String)>,
     ) -> BookResult<TileOutcome> {
         let Accepted { job, tile, image, stored, pixels: px } = a;
-        let round_trip = inner.sched.lease_age(job, tile, Instant::now());
+        let now = Instant::now();
+        let round_trip = inner.sched.lease_age(job, tile, now);
         let work = inner.sched.job(job).and_then(|j| j.tile_record(tile)).map_or(0, |t| t.work());
-        let mut image_complete = inner.sched.apply_done(job, tile, worker, stored);
+        let mut image_complete = inner.sched.apply_done(job, tile, worker, stored, now);
         let adaptive = inner.sched.job(job).is_some_and(|j| j.rec.images[image as usize].adaptive.is_some());
         if adaptive && !failed_jobs.iter().any(|(j, _)| j == job) {
             // Checked against its record's size already; a run that does not fit the
@@ -1044,7 +1061,7 @@ mod tests {
         let job = {
             let book = book(d.path());
             let job = book.submit(submission(), || Ok(())).unwrap().id;
-            let (w, _, _) = book.register("h".into(), 1, false).unwrap();
+            let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
             let a = book.lease_next(&w).unwrap().unwrap();
             let px = vec![0u8; 4 * 4 * 12];
             assert!(matches!(book.complete_tile(&w, &job, a.tile, &px), Ok(TileOutcome::Stored { .. })));
@@ -1075,14 +1092,14 @@ mod tests {
         let (job, w, secret, held, gone) = {
             let book = book(d.path());
             let job = book.submit(submission(), || Ok(())).unwrap().id;
-            let (w, secret, _) = book.register("h".into(), 1, false).unwrap();
-            let (gone, _, _) = book.register("g".into(), 1, false).unwrap();
+            let (w, secret, _) = book.register("h".into(), 1, false, None).unwrap();
+            let (gone, _, _) = book.register("g".into(), 1, false, None).unwrap();
             let held = book.lease_next(&w).unwrap().unwrap();
             let other = book.lease_next(&gone).unwrap().unwrap();
             book.sign_off(&gone).unwrap();
             assert_ne!(held.tile, other.tile);
             // A worker of the local pool dies with its server: not kept, its tile queued.
-            let (local, _, _) = book.register("l".into(), 1, true).unwrap();
+            let (local, _, _) = book.register("l".into(), 1, true, None).unwrap();
             book.lease_next(&local).unwrap().unwrap();
             (job, w, secret, held, (gone, local))
         };
@@ -1093,7 +1110,7 @@ mod tests {
             assert!(matches!(book.authenticate_worker(id, "x"), Err(BookError::Refused(Refusal::UnknownWorker(_)))));
         }
         // The tile w held is still w's: a new worker gets the others, never it.
-        let (w2, _, _) = book.register("h2".into(), 1, false).unwrap();
+        let (w2, _, _) = book.register("h2".into(), 1, false, None).unwrap();
         let mut handed = Vec::new();
         while let Some(a) = book.lease_next(&w2).unwrap() {
             handed.push(a.tile);
@@ -1116,10 +1133,11 @@ mod tests {
         let job = {
             let book = book(d.path());
             let job = book.submit(submission(), || Ok(())).unwrap().id;
-            let (w, _, _) = book.register("h".into(), 1, false).unwrap();
-            let (other, _, _) = book.register("o".into(), 1, false).unwrap();
+            let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
+            let (other, _, _) = book.register("o".into(), 1, false, None).unwrap();
             // Four tiles of 16 pixel-samples; asked for three tiles' work, w gets its
             // share of the queue: half of it.
+            book.lock().sched.grant_credit(&w, 1e9, Instant::now());
             let batch = book.lease_batch(&w, 3 * 16).unwrap();
             assert_eq!(batch.len(), 2);
             let theirs = book.lease_next(&other).unwrap().unwrap();
@@ -1191,7 +1209,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let book = book(d.path());
         let job = book.submit(adaptive_submission(), || Ok(())).unwrap().id;
-        let (w, _, _) = book.register("h".into(), 1, false).unwrap();
+        let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
         let a = book.lease_next(&w).unwrap().unwrap();
         assert!(a.ray_counts);
         let good = result(&a);
@@ -1235,7 +1253,7 @@ mod tests {
         let (job, image) = {
             let book = book(straight.path());
             let job = book.submit(adaptive_submission(), || Ok(())).unwrap().id;
-            let (w, _, _) = book.register("h".into(), 1, false).unwrap();
+            let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
             assert_eq!(work(&book, &w, &job, 1000), vec![0]);
             let v = book.view(&job, &Caller::anyone()).unwrap();
             let spp = v.images[0].spp.unwrap();
@@ -1254,14 +1272,14 @@ mod tests {
         let job2 = book(d.path()).submit(adaptive_submission(), || Ok(())).unwrap().id;
         for n in [1, 2] {
             let book = book(d.path());
-            let (w, _, _) = book.register("h".into(), 1, false).unwrap();
+            let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
             assert!(work(&book, &w, &job2, n).is_empty());
         }
         let files = Arc::new(DataDir::open(d.path()).unwrap());
         let (book, pending) =
             JobBook::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 1 << 20).unwrap();
         assert!(pending.is_empty());
-        let (w, _, _) = book.register("h".into(), 1, false).unwrap();
+        let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
         assert_eq!(work(&book, &w, &job2, 1000), vec![0]);
         assert!(final_sums(&book, &job2) == image, "the restarted job's image differs");
         let tiles = |b: &JobBook, j: &str| b.view(j, &Caller::anyone()).unwrap().tiles_total;

@@ -13,14 +13,20 @@
 //!   done tile is a duplicate and is ignored.
 //! - job: queued → running (first tile handed out) → done (every image assembled);
 //!   queued/running → cancelled (DELETE), or failed (a tile failed on
-//!   `MAX_DISTINCT_FAILURES` workers or `MAX_ATTEMPTS` times, a failure left every
-//!   registered worker kept off the job, or assembly failed). Final
-//!   jobs change no more; deletion removes them.
+//!   `MAX_DISTINCT_FAILURES` witnesses, or `MAX_ATTEMPTS` times with failures from two,
+//!   a failure left every registered worker kept off the job, or assembly failed). Final
+//!   jobs change no more; deletion removes them. A witness is a worker's address (each
+//!   of the server's own pool is one of its own): registrations from one host are one
+//!   witness, so one bad actor cannot fail a job that others render.
 //! - worker: registered (with its secret, which every later call presents) → forgotten
 //!   after ten leases of silence. A worker holds at most `MAX_SINGLE_LEASES` tiles asked
 //!   for one at a time, `MAX_LEASES_PER_WORKER` in batches, and a batch takes at most
-//!   its share of a job's queue, so no one worker can sit on a job's tiles. A worker whose results for a job
-//!   failed `MAX_WORKER_FAILURES` times gets no more of that job's tiles.
+//!   its share of a job's queue, so no one worker can sit on a job's tiles. Batches are
+//!   bounded by what the worker showed it renders: it may hold at most twice the work it
+//!   handed in over the last lease (`Worker::credit`), and until it has handed in any it
+//!   asks tile by tile. A worker that let a lease run out holds one tile at a time until
+//!   its next result. A worker whose results for a job failed `MAX_WORKER_FAILURES`
+//!   times gets no more of that job's tiles.
 
 use std::collections::{BTreeMap, BinaryHeap, HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
@@ -33,10 +39,12 @@ use super::Refusal;
 use crate::auth::WorkerSecret;
 use crate::job::{AdaptiveSpec, JobRecord, JobState, Stored, TileRecord};
 
-/// A tile that fails on this many different workers fails its job: one bad worker should
-/// not sink a job, but a scene that cannot render should not retry forever.
+/// A tile that fails on this many witnesses (workers told apart by address) fails its
+/// job: one bad worker, or one host's many registrations, should not sink a job, but a
+/// scene that cannot render should not retry forever.
 pub const MAX_DISTINCT_FAILURES: usize = 3;
-/// Attempts of one tile in all (the same worker may fail it repeatedly).
+/// Attempts of one tile in all (the same worker may fail it repeatedly) that fail its
+/// job once its failures came from two witnesses.
 pub const MAX_ATTEMPTS: usize = 10;
 /// Failed or refused results after which a worker is kept off a job.
 pub const MAX_WORKER_FAILURES: u32 = 3;
@@ -80,7 +88,8 @@ struct Tile {
     /// Who was last handed the tile (kept when its lease runs out), and when.
     last_holder: Option<String>,
     leased_at: Option<Instant>,
-    failed_on: HashSet<String>,
+    /// Its failures' witnesses, each with the worker that failed it there.
+    failed_on: BTreeMap<String, String>,
     attempts: usize,
 }
 
@@ -239,6 +248,50 @@ pub struct Worker {
     /// Tiles taken back from it (their image's time ran out before it began them), to
     /// tell it on its next upload or heartbeat.
     pub taken_back: Vec<TileKey>,
+    /// Who vouches for its failures: its address, or its id for one of the server's own
+    /// pool (see `MAX_DISTINCT_FAILURES`).
+    pub witness: String,
+    /// Work it handed in, decaying by e every lease (at `credit_at`): about its speed
+    /// times a lease. What it may hold in batches is bounded by twice this.
+    credit: f64,
+    credit_at: Instant,
+    /// A lease of it ran out: it holds one tile at a time until its next result.
+    throttled: bool,
+}
+
+impl Worker {
+    /// A worker holding nothing, with no credit; `registered` is when it registered
+    /// (earlier for one loaded from the store), `now` its first sign of life to this
+    /// server.
+    pub fn new(
+        hostname: String,
+        threads: usize,
+        secret: WorkerSecret,
+        witness: String,
+        registered: Instant,
+        now: Instant,
+    ) -> Worker {
+        Worker {
+            hostname,
+            threads,
+            secret,
+            last_seen: now,
+            registered,
+            tiles: HashSet::new(),
+            tiles_done: 0,
+            taken_back: Vec::new(),
+            witness,
+            credit: 0.0,
+            credit_at: now,
+            throttled: false,
+        }
+    }
+
+    /// Its credit at `now` (see `credit`).
+    fn credit(&self, now: Instant, lease: Duration) -> f64 {
+        let age = now.saturating_duration_since(self.credit_at).as_secs_f64();
+        self.credit * (-age / lease.as_secs_f64().max(1e-3)).exp()
+    }
 }
 
 /// What the farm holds, counted (for `/metrics`).
@@ -395,7 +448,7 @@ impl Scheduler {
                 rec,
                 last_holder: None,
                 leased_at: None,
-                failed_on: HashSet::new(),
+                failed_on: BTreeMap::new(),
                 attempts: 0,
             })
             .collect();
@@ -406,8 +459,17 @@ impl Scheduler {
     #[cfg(test)]
     pub fn register(&mut self, hostname: String, threads: usize, secret: WorkerSecret, now: Instant) -> String {
         let id = self.new_worker_id();
-        self.add_worker(id.clone(), hostname, threads, secret, now, now);
+        self.add_worker(id.clone(), Worker::new(hostname, threads, secret, id.clone(), now, now));
         id
+    }
+
+    /// Credits a worker with `work` handed in at `now`, as results would (tests of
+    /// batches, which need a worker that has shown its speed).
+    #[cfg(test)]
+    pub fn grant_credit(&mut self, worker: &str, work: f64, now: Instant) {
+        let w = self.workers.get_mut(worker).expect("a known worker");
+        w.credit = work;
+        w.credit_at = now;
     }
 
     /// A worker id not used before: a number after every known worker's, and a random
@@ -420,34 +482,14 @@ impl Scheduler {
         id
     }
 
-    /// Adds a worker: just registered, or registered before and loaded from the store
-    /// (`registered` then is when, `now` its first sign of life to this server).
-    pub fn add_worker(
-        &mut self,
-        id: String,
-        hostname: String,
-        threads: usize,
-        secret: WorkerSecret,
-        registered: Instant,
-        now: Instant,
-    ) {
+    /// Adds a worker (`Worker::new`): just registered, or registered before and loaded
+    /// from the store.
+    pub fn add_worker(&mut self, id: String, worker: Worker) {
         let n = id.strip_prefix('w').and_then(|r| r.split('-').next()).and_then(|n| n.parse::<u64>().ok());
         if let Some(n) = n {
             self.next_worker = self.next_worker.max(n + 1);
         }
-        self.workers.insert(
-            id,
-            Worker {
-                hostname,
-                threads,
-                secret,
-                last_seen: now,
-                registered,
-                tiles: HashSet::new(),
-                tiles_done: 0,
-                taken_back: Vec::new(),
-            },
-        );
+        self.workers.insert(id, worker);
     }
 
     /// Gives a loaded tile back to the worker that held it when the store was last
@@ -525,9 +567,25 @@ impl Scheduler {
         if let Some(w) = self.workers.get_mut(worker) {
             w.last_seen = now;
         }
-        // Tile by tile, a worker holds a few; in batches, up to the most one may hold.
-        let cap = if max_work == 0 { MAX_SINGLE_LEASES.min(self.max_leases) } else { self.max_leases };
-        let room = cap.saturating_sub(self.workers[worker].tiles.len());
+        // Tile by tile, a worker holds a few; in batches, up to the most one may hold, and
+        // no more work than twice what it handed in over the last lease: an ask is a
+        // wish, not a measure (asking for 1e18 pixel-samples must not take a job).
+        let w = &self.workers[worker];
+        let held: u64 = w
+            .tiles
+            .iter()
+            .filter_map(|k| self.jobs.get(&k.job_id)?.tiles.get(k.tile as usize))
+            .map(|t| t.rec.work())
+            .sum();
+        let allowance = (2.0 * w.credit(now, self.lease)) as u64;
+        let (cap, max_work) = if w.throttled {
+            (1, 0)
+        } else if max_work == 0 || allowance <= held {
+            (MAX_SINGLE_LEASES, 0)
+        } else {
+            (self.max_leases, max_work.min(allowance - held))
+        };
+        let room = cap.min(self.max_leases).saturating_sub(w.tiles.len());
         if room == 0 {
             return Ok(Vec::new());
         }
@@ -733,7 +791,7 @@ impl Scheduler {
     }
 
     /// Marks a stored tile done. Returns the image index if that image is now complete.
-    pub fn apply_done(&mut self, job: &str, tile: u32, worker: &str, stored: Stored) -> Option<u32> {
+    pub fn apply_done(&mut self, job: &str, tile: u32, worker: &str, stored: Stored, now: Instant) -> Option<u32> {
         if let Some(w) = self.workers.get_mut(worker) {
             w.tiles.remove(&TileKey { job_id: job.to_string(), tile });
         }
@@ -744,8 +802,12 @@ impl Scheduler {
         }
         t.state = TileState::Done;
         t.rec.stored = Some(stored);
+        let lease = self.lease;
         if let Some(w) = self.workers.get_mut(worker) {
             w.tiles_done += 1;
+            w.credit = w.credit(now, lease) + t.rec.work() as f64;
+            w.credit_at = now;
+            w.throttled = false;
         }
         let img = &mut j.images[t.rec.image as usize];
         img.tiles_done += 1;
@@ -765,9 +827,18 @@ impl Scheduler {
             return Err(Refusal::TileDone { job: job.to_string(), tile });
         }
         Self::check_holder(t, worker, job)?;
-        let distinct = t.failed_on.len() + usize::from(!t.failed_on.contains(worker));
-        if distinct >= MAX_DISTINCT_FAILURES || t.attempts >= MAX_ATTEMPTS {
-            return Ok(FailureOutcome::FailJob(format!("tile {tile} failed on {distinct} workers")));
+        let witness = &self.workers[worker].witness;
+        let distinct = t.failed_on.len() + usize::from(!t.failed_on.contains_key(witness));
+        if distinct >= MAX_DISTINCT_FAILURES || (t.attempts >= MAX_ATTEMPTS && distinct >= 2) {
+            let mut who: Vec<String> = t.failed_on.iter().map(|(at, w)| format!("{w} ({at})")).collect();
+            if !t.failed_on.contains_key(witness) {
+                who.push(format!("{worker} ({witness})"));
+            }
+            return Ok(FailureOutcome::FailJob(format!(
+                "tile {tile} failed on {distinct} workers of distinct hosts after {} attempts: {}",
+                t.attempts,
+                who.join(", ")
+            )));
         }
         // Once this failure keeps its worker off the job, would any registered worker
         // still take the job's tiles? If not, nobody would render it: on a farm of
@@ -796,15 +867,17 @@ impl Scheduler {
         outcome: &FailureOutcome,
         finished_unix: i64,
     ) {
+        let mut witness = worker.to_string();
         if let Some(w) = self.workers.get_mut(worker) {
             w.tiles.remove(&TileKey { job_id: job.to_string(), tile });
+            witness.clone_from(&w.witness);
         }
         let Some(j) = self.jobs.get_mut(job) else { return };
         *j.failures_by_worker.entry(worker.to_string()).or_default() += 1;
         let t = &mut j.tiles[tile as usize];
-        t.failed_on.insert(worker.to_string());
         let errors = &mut j.images[t.rec.image as usize].errors;
-        errors.push_back(format!("tile {tile} on worker {worker}: {error}"));
+        errors.push_back(format!("tile {tile} on worker {worker} ({witness}): {error}"));
+        t.failed_on.insert(witness, worker.to_string());
         if errors.len() > MAX_IMAGE_ERRORS {
             errors.pop_front();
         }
@@ -877,6 +950,8 @@ impl Scheduler {
                         // tile remembers its last holder).
                         if let Some(w) = self.workers.get_mut(worker) {
                             w.tiles.remove(&TileKey { job_id: j.rec.id.clone(), tile: t.rec.index });
+                            w.throttled = true;
+                            w.credit = 0.0;
                         }
                         t.state = TileState::Queued;
                         j.queue.push_front(t.rec.index);
@@ -993,7 +1068,7 @@ impl Scheduler {
                 state: TileState::Queued,
                 last_holder: None,
                 leased_at: None,
-                failed_on: HashSet::new(),
+                failed_on: BTreeMap::new(),
                 attempts: 0,
             });
         }
@@ -1261,11 +1336,12 @@ mod tests {
         }
         assert_eq!(lease(&mut s, &w, t0), None, "a fifth tile asked for alone");
         s.check_result(&w, "a", 0, 48).unwrap();
-        s.apply_done("a", 0, &w, Stored::Log(0));
+        s.apply_done("a", 0, &w, Stored::Log(0), t0);
         assert!(lease(&mut s, &w, t0).is_some(), "a lease again once one is handed in");
         // In batches, up to the most one worker holds (the share of one registered worker
-        // is the whole queue).
+        // is the whole queue), once it has shown it renders that much.
         let work = s.jobs["a"].tiles[0].rec.work();
+        s.grant_credit(&w, 1e12, t0);
         let batch = s.pick_batch(&w, t0, u64::MAX).unwrap();
         assert_eq!(batch.len(), MAX_LEASES_PER_WORKER - MAX_SINGLE_LEASES);
         batch.iter().for_each(|p| drop(s.apply_lease(p, &w, t0)));
@@ -1371,10 +1447,11 @@ mod tests {
             // Each handed in at once: tile by tile, a worker holds a few at most.
             let p = one.pick(&w1, t0).unwrap().unwrap();
             one.apply_lease(&p, &w1, t0);
-            one.apply_done(&p.job, p.tile, &w1, Stored::Log(0));
+            one.apply_done(&p.job, p.tile, &w1, Stored::Log(0), t0);
             singles.push((p.job, p.tile));
         }
         let work = one.job("a").unwrap().tile_record(0).unwrap().work();
+        batched.grant_credit(&w2, 1e12, t0);
         let picks = batched.pick_batch(&w2, t0, 9 * work).unwrap();
         let got: Vec<(String, u32)> = picks.iter().map(|p| (p.job.clone(), p.tile)).collect();
         assert_eq!(got, singles);
@@ -1403,6 +1480,8 @@ mod tests {
         let work = tiles[0].work();
         s.add_job(rec, &[false], tiles);
         let (w1, w2) = (s.register("h".into(), 1, secret(), t0), s.register("h".into(), 1, secret(), t0));
+        s.grant_credit(&w1, 1e12, t0);
+        s.grant_credit(&w2, 1e12, t0);
         let big = s.pick_batch(&w1, t0, 10 * work).unwrap();
         assert_eq!(big.len(), 5, "half of nine tiles, rounded up");
         big.iter().for_each(|p| drop(s.apply_lease(p, &w1, t0)));
@@ -1456,7 +1535,7 @@ mod tests {
         assert_eq!(again.tile, t.tile);
         assert!(matches!(s.check_result(&w1, "a", t.tile, 48), Err(Refusal::NotLeaseHolder { .. })));
         assert!(matches!(s.check_result(&w2, "a", t.tile, 48), Ok(Completion::Accept(_))));
-        assert_eq!(s.apply_done("a", t.tile, &w2, Stored::Log(0)), None);
+        assert_eq!(s.apply_done("a", t.tile, &w2, Stored::Log(0), t0), None);
         assert_eq!(s.check_result(&w2, "a", t.tile, 48), Ok(Completion::AlreadyDone));
         s.assert_invariants();
     }
@@ -1471,7 +1550,7 @@ mod tests {
         lease(&mut s, &w, t0).unwrap();
         s.expire(t0 + Duration::from_secs(2));
         assert!(matches!(s.check_result(&w, "a", 0, 48), Ok(Completion::Accept(_))));
-        assert_eq!(s.apply_done("a", 0, &w, Stored::Log(0)), Some(0));
+        assert_eq!(s.apply_done("a", 0, &w, Stored::Log(0), t0), Some(0));
         // The stale queue entry is skipped: nothing left to hand out.
         assert_eq!(s.pick(&w, Instant::now()).unwrap(), None);
         s.assert_invariants();
@@ -1511,6 +1590,94 @@ mod tests {
         let j = s.job("a").unwrap();
         assert_eq!(j.rec.state, JobState::Failed);
         assert!(j.rec.error.as_ref().unwrap().contains("boom"));
+    }
+
+    #[test]
+    fn registrations_from_one_host_are_one_witness_and_the_job_error_names_them() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(10));
+        let (a, at) = job("a", 1, 0, 1);
+        s.add_job(a, &[false], at);
+        let add = |s: &mut Scheduler, host: &str| {
+            let id = s.new_worker_id();
+            s.add_worker(id.clone(), Worker::new("x".into(), 1, secret(), host.into(), t0, t0));
+            id
+        };
+        // Five registrations from one address fail tile 0 again and again: one witness,
+        // and the honest worker keeps taking the job, so it is not failed.
+        let honest = add(&mut s, "10.0.0.9");
+        for _ in 0..MAX_ATTEMPTS + 2 {
+            let w = add(&mut s, "10.0.0.1");
+            let t = lease(&mut s, &w, t0).unwrap();
+            let o = s.check_failure(&w, "a", t.tile).unwrap();
+            assert_eq!(o, FailureOutcome::Requeue, "one host's registrations failed the job");
+            s.apply_failure(&w, "a", t.tile, "forged", &o, 0);
+            s.assert_invariants();
+        }
+        assert!(s.pick(&honest, t0).unwrap().is_some(), "the honest worker still gets the tile");
+        s.apply_failure(&honest, "a", 0, "boom", &FailureOutcome::Requeue, 0);
+        // A third host: three witnesses, and the error names each with its address.
+        let w = add(&mut s, "10.0.0.3");
+        let t = lease(&mut s, &w, t0).unwrap();
+        let o = s.check_failure(&w, "a", t.tile).unwrap();
+        let FailureOutcome::FailJob(msg) = &o else { panic!("{o:?}") };
+        for host in ["10.0.0.1", "10.0.0.9", "10.0.0.3"] {
+            assert!(msg.contains(host), "{msg}");
+        }
+        assert!(msg.contains(&w) && msg.contains(&honest), "{msg}");
+    }
+
+    #[test]
+    fn an_ask_is_bounded_by_the_work_the_worker_handed_in() {
+        let t0 = Instant::now();
+        let lease_for = Duration::from_secs(10);
+        let mut s = Scheduler::new(lease_for);
+        let (a, at) = job("a", 1, 0, 600);
+        let work = at[0].work();
+        s.add_job(a, &[false], at);
+        let w = s.register("h".into(), 1, secret(), t0);
+        let other = s.register("o".into(), 1, secret(), t0);
+        // Before it handed anything in, an ask for 1e18 pixel-samples is one tile, and
+        // it holds at most a few.
+        let mut held = Vec::new();
+        for _ in 0..MAX_SINGLE_LEASES + 2 {
+            for p in s.pick_batch(&w, t0, 1_000_000_000_000_000_000).unwrap() {
+                held.push(s.apply_lease(&p, &w, t0));
+            }
+        }
+        assert_eq!(held.len(), MAX_SINGLE_LEASES);
+        // Each tile handed in allows twice its work held: batches grow with results.
+        let mut sizes = Vec::new();
+        for _ in 0..5 {
+            for t in held.drain(..) {
+                s.check_result(&w, "a", t.tile, 48).unwrap();
+                s.apply_done("a", t.tile, &w, Stored::Log(0), t0);
+            }
+            let batch = s.pick_batch(&w, t0, u64::MAX).unwrap();
+            sizes.push(batch.len());
+            held.extend(batch.iter().map(|p| s.apply_lease(p, &w, t0)));
+        }
+        // The last takes the 276 left: half the queue is under half of what it may hold.
+        assert_eq!(sizes, [8, 24, 72, 216, 276], "twice the tiles handed in");
+        let credit = s.workers[&w].credit(t0, lease_for);
+        assert_eq!(credit, (4 + 8 + 24 + 72 + 216) as f64 * work as f64);
+        // Its credit decays by e every lease.
+        let later = s.workers[&w].credit(t0 + lease_for, lease_for);
+        assert!((later / credit - (-1f64).exp()).abs() < 1e-9);
+        // Its leases run out: the tiles go back, and it holds one at a time until a
+        // result of it is kept; the others find the job's tiles.
+        s.expire(t0 + lease_for * 2);
+        assert!(s.workers[&w].tiles.is_empty());
+        let t1 = t0 + lease_for * 2;
+        let one = s.pick_batch(&w, t1, u64::MAX).unwrap();
+        assert_eq!(one.len(), 1);
+        let t = s.apply_lease(&one[0], &w, t1);
+        assert!(s.pick_batch(&w, t1, u64::MAX).unwrap().is_empty(), "throttled: one tile held");
+        assert!(!s.pick_batch(&other, t1, 0).unwrap().is_empty());
+        s.check_result(&w, "a", t.tile, 48).unwrap();
+        s.apply_done("a", t.tile, &w, Stored::Log(0), t1);
+        assert_eq!(s.pick_batch(&w, t1, u64::MAX).unwrap().len(), 2, "a result lifts the throttle");
+        s.assert_invariants();
     }
 
     #[test]
@@ -1592,7 +1759,7 @@ mod tests {
         assert!(matches!(s.check_assembled("a", 0), Err(Refusal::ImageIncomplete { .. })));
         let t = lease(&mut s, &w, t0).unwrap();
         s.check_result(&w, "a", t.tile, 48).unwrap();
-        assert_eq!(s.apply_done("a", t.tile, &w, Stored::Log(0)), Some(0));
+        assert_eq!(s.apply_done("a", t.tile, &w, Stored::Log(0), t0), Some(0));
         assert_eq!(s.check_assembled("a", 0), Ok(true));
         s.apply_assembled("a", 0, true, t0, 2);
         assert_eq!(s.job("a").unwrap().rec.state, JobState::Done);
@@ -1645,7 +1812,7 @@ mod tests {
                     2 | 3 if !held.is_empty() => {
                         let (w, j, t) = held.swap_remove(next(held.len() as u64) as usize);
                         if let Ok(Completion::Accept(_)) = s.check_result(&w, &j, t, 48) {
-                            if let Some(img) = s.apply_done(&j, t, &w, Stored::Log(0)) {
+                            if let Some(img) = s.apply_done(&j, t, &w, Stored::Log(0), now) {
                                 if let Ok(f) = s.check_assembled(&j, img) {
                                     s.apply_assembled(&j, img, f, now, 0);
                                 }
@@ -1680,7 +1847,7 @@ mod tests {
                     s.check_result(&w, &a.job_id, a.tile, 48),
                     Ok(Completion::Accept(s.job(&a.job_id).unwrap().tiles[a.tile as usize].rec))
                 );
-                if let Some(img) = s.apply_done(&a.job_id, a.tile, &w, Stored::Log(0)) {
+                if let Some(img) = s.apply_done(&a.job_id, a.tile, &w, Stored::Log(0), now) {
                     let f = s.check_assembled(&a.job_id, img).unwrap();
                     s.apply_assembled(&a.job_id, img, f, now, 0);
                 }
@@ -1693,7 +1860,7 @@ mod tests {
             while let Some(p) = s.pick(&w, Instant::now()).unwrap() {
                 let a = s.apply_lease(&p, &w, now);
                 s.check_result(&w, &a.job_id, a.tile, 48).unwrap();
-                if let Some(img) = s.apply_done(&a.job_id, a.tile, &w, Stored::Log(0)) {
+                if let Some(img) = s.apply_done(&a.job_id, a.tile, &w, Stored::Log(0), now) {
                     let f = s.check_assembled(&a.job_id, img).unwrap();
                     s.apply_assembled(&a.job_id, img, f, now, 0);
                 }

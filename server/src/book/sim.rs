@@ -17,7 +17,7 @@ use std::cmp::Reverse;
 use std::collections::{BinaryHeap, HashMap, VecDeque};
 use std::time::{Duration, Instant};
 
-use super::scheduler::{Completion, Scheduler};
+use super::scheduler::{Completion, Scheduler, Worker};
 use crate::auth::WorkerSecret;
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tiles::plan_tiles;
@@ -341,14 +341,15 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
                 let w = &mut workers[worker];
                 let s = Instant::now();
                 w.id = sched.new_worker_id();
-                sched.add_worker(
-                    w.id.clone(),
+                let joined = Worker::new(
                     format!("sim{worker}"),
                     w.cores as usize,
                     WorkerSecret::of("sim"),
+                    w.id.clone(),
                     at(t),
                     at(t),
                 );
+                sched.add_worker(w.id.clone(), joined);
                 in_sched[ARRIVE] += s.elapsed();
                 report.by_kind[REGISTER] += 1;
                 w.alive = true;
@@ -652,7 +653,7 @@ fn hand_in(
         if let Ok(Completion::Accept(rec)) = sched.check_result(worker, job, *tile, len) {
             report.tiles_in += 1;
             report.result_bytes += len as u64;
-            if sched.apply_done(job, *tile, worker, Stored::Log(0)).is_some() {
+            if sched.apply_done(job, *tile, worker, Stored::Log(0), now).is_some() {
                 let ends = sched.check_assembled(job, rec.image).unwrap_or(false);
                 sched.apply_assembled(job, rec.image, ends, now, 0);
                 if ends {
