@@ -190,13 +190,25 @@ fn an_idle_workers_request_for_work_waits_for_tiles() {
     assert_eq!(server.json(&format!("/api/v1/jobs/{job}"))["state"], "running");
     wait_for_metric(&server, "tessera_workers_waiting 0");
     // The only worker takes the rest of the job (sixteen tiles of 256 pixel-samples),
-    // then hands all in asking for more: the results are stored at once, and the answer
-    // waits for the next job's tiles.
-    let mut mine: Vec<u64> = v["tiles"].as_array().unwrap().iter().map(|t| t["tile"].as_u64().unwrap()).collect();
-    let (_, v) = a.post("/work", json!({ "work": 16 * 256 }));
-    mine.extend(v["tiles"].as_array().unwrap().iter().map(|t| t["tile"].as_u64().unwrap()));
-    assert_eq!(mine.len(), 16, "{v}");
+    // handing results in as it goes (it is given what its results showed it renders),
+    // then hands the last in asking for more: the results are stored at once, and the
+    // answer waits for the next job's tiles.
+    let tiles = |v: &Value| -> Vec<u64> {
+        v["tiles"].as_array().unwrap().iter().map(|t| t["tile"].as_u64().unwrap()).collect()
+    };
     let good = pixels(16 * 16, 0.5);
+    let mut mine = tiles(&v);
+    let mut leased = mine.len();
+    while leased < 16 {
+        for t in mine.drain(..) {
+            assert_eq!(a.hand_in(&job, t, &good).0, 200);
+        }
+        let (_, v) = a.post("/work", json!({ "work": 16 * 256 }));
+        mine = tiles(&v);
+        assert!(!mine.is_empty(), "{v}");
+        leased += mine.len();
+    }
+    assert_eq!(leased, 16);
     let upload = {
         let a = FakeWorker { id: a.id.clone(), secret: a.secret.clone(), url: a.url.clone() };
         let job = job.clone();
@@ -241,19 +253,32 @@ fn an_idle_workers_request_for_work_waits_for_tiles() {
 fn batched_leases_take_a_share_and_batched_results_are_checked_one_by_one() {
     let tmp = tempfile::tempdir().unwrap();
     let server = Server::start(&tmp.path().join("data"), 0, &[]);
-    let xml = sphere_xml(64, 64, 1);
+    let xml = sphere_xml(128, 64, 1);
     let job = submit_ok(&server, &xml, Some(16));
     let (a, b) = (register(&server), register(&server));
-    // Sixteen tiles of 256 pixel-samples; asked for sixteen tiles' work, a gets its
-    // share of the queue between the two workers.
+    let good = pixels(16 * 16, 0.5);
+    // Thirty-two tiles of 256 pixel-samples. Until a hands in results, it is given one
+    // tile an ask; then at most twice the work it handed in.
+    let mut sizes = Vec::new();
+    for _ in 0..3 {
+        let (code, v) = a.post("/work", json!({ "work": 16 * 256 }));
+        assert_eq!(code, 200, "{v}");
+        let got = v["tiles"].as_array().unwrap();
+        sizes.push(got.len());
+        for t in got {
+            assert_eq!(a.hand_in(&job, t["tile"].as_u64().unwrap(), &good).0, 200);
+        }
+    }
+    assert_eq!(sizes, [1, 2, 6]);
+    // Asked for sixteen tiles' work (it may hold eighteen), a gets its share of the 23
+    // queued between the two workers.
     let (code, v) = a.post("/work", json!({ "work": 16 * 256 }));
     assert_eq!((code, v["kind"].as_str()), (200, Some("tiles")), "{v}");
     let mine: Vec<u64> = v["tiles"].as_array().unwrap().iter().map(|t| t["tile"].as_u64().unwrap()).collect();
-    assert_eq!(mine.len(), 8, "{v}");
+    assert_eq!(mine.len(), 12, "{v}");
     let theirs = b.lease()["tile"].as_u64().unwrap();
     assert!(!mine.contains(&theirs));
 
-    let good = pixels(16 * 16, 0.5);
     let mut nan = good.clone();
     nan[40..44].copy_from_slice(&f32::NAN.to_le_bytes());
     let mut batch: Vec<(&str, u64, &[u8])> = mine[..6].iter().map(|&t| (job.as_str(), t, &good[..])).collect();
@@ -267,7 +292,7 @@ fn batched_leases_take_a_share_and_batched_results_are_checked_one_by_one() {
     let mut want = vec![(200, None); 6];
     want.extend([(422, Some("wrong_size")), (422, Some("bad_values")), (409, Some("not_lease_holder"))]);
     assert_eq!(got, want, "{v}");
-    assert_eq!(server.json(&format!("/api/v1/jobs/{job}"))["tiles_done"], 6);
+    assert_eq!(server.json(&format!("/api/v1/jobs/{job}"))["tiles_done"], 9 + 6);
     // The same batch again: the six are duplicates, kept once.
     let (_, v) = hand_in_batch(&a, &batch[..6]);
     assert!(v["results"].as_array().unwrap().iter().all(|o| o["status"] == 200 && o["duplicate"] == true), "{v}");
@@ -297,7 +322,7 @@ fn batched_leases_take_a_share_and_batched_results_are_checked_one_by_one() {
     let v = server.wait_state(&job, "done", Duration::from_secs(60));
     w.kill().unwrap();
     let _ = w.wait();
-    assert_eq!(v["tiles_done"], 16, "{v}");
+    assert_eq!(v["tiles_done"], 32, "{v}");
 }
 
 #[test]
