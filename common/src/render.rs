@@ -12,7 +12,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use crate::image::HdrImage;
 use crate::path::PathTracer;
 use crate::sampling::{pixel_offset, SampleRng};
-use crate::scene::desc::Renderer;
+use crate::scene::desc::{Renderer, MAX_RAY_TREE};
 use crate::whitted::Whitted;
 use crate::world::World;
 
@@ -75,7 +75,10 @@ pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples
             cam.ray(x as f32 + dx, y as f32 + dy)
         };
         let c = match cam.renderer {
-            Renderer::Whitted => tracer.trace(o, d, 0, None, &mut rng),
+            Renderer::Whitted => {
+                tracer.budget = MAX_RAY_TREE;
+                tracer.trace(o, d, 0, None, &mut rng)
+            }
             Renderer::Path(params) => {
                 let mut path = PathTracer::new(tracer.world, params);
                 path.time = tracer.time;
@@ -315,6 +318,68 @@ mod tests {
         let p = sample_passes(1600);
         assert_eq!(p.len(), 25);
         assert_eq!(p.last().unwrap().end, 1600);
+    }
+}
+
+#[cfg(test)]
+mod ray_tree_tests {
+    use super::*;
+    use crate::scene::desc::MAX_RAY_TREE;
+    use crate::scene::parse::parse_scene;
+    use crate::World;
+
+    /// Glass spheres inside a mirror sphere seen from within: every ray splits at the
+    /// glass and comes back from the mirror, for ever.
+    fn hall_of_glass(depth: u32) -> String {
+        // Vertex 1 is the mirror's centre, 2 to 7 the glass spheres'.
+        let glass: String = (2..8)
+            .map(|k| format!("<Sphere><Material>2</Material><Center>{k}</Center><Radius>0.4</Radius></Sphere>"))
+            .collect();
+        let vertices = "0 0 -2\n1.2 0.3 -1.5\n-1.2 -0.3 -1.5\n0 1.2 -1\n0 -1.2 -2.5\n0.5 0.5 2";
+        format!(
+            r#"<Scene><MaxRecursionDepth>{depth}</MaxRecursionDepth>
+            <Cameras><Camera id="1"><Position>0 0 0</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>
+              <NearPlane>-0.1 0.1 -0.1 0.1</NearPlane><NearDistance>0.1</NearDistance>
+              <ImageResolution>1 1</ImageResolution><ImageName>o.png</ImageName></Camera></Cameras>
+            <Lights><AmbientLight>10 10 10</AmbientLight>
+              <PointLight id="1"><Position>0 0.5 0</Position><Intensity>100 100 100</Intensity></PointLight></Lights>
+            <Materials>
+              <Material id="1" type="mirror"><AmbientReflectance>0.1 0.1 0.1</AmbientReflectance>
+                <DiffuseReflectance>0.1 0.1 0.1</DiffuseReflectance><MirrorReflectance>0.9 0.9 0.9</MirrorReflectance></Material>
+              <Material id="2" type="dielectric"><AmbientReflectance>0 0 0</AmbientReflectance>
+                <DiffuseReflectance>0 0 0</DiffuseReflectance><RefractionIndex>1.5</RefractionIndex>
+                <AbsorptionCoefficient>0 0 0</AbsorptionCoefficient></Material></Materials>
+            <VertexData>0 0 0
+            {vertices}</VertexData>
+            <Objects><Sphere><Material>1</Material><Center>1</Center><Radius>5</Radius></Sphere>{glass}</Objects></Scene>"#
+        )
+    }
+
+    #[test]
+    fn a_whitted_samples_ray_tree_is_bounded_and_said_so() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("hall.xml");
+        for (depth, warned) in [(11, false), (12, true), (64, true)] {
+            let desc = parse_scene(&file, &hall_of_glass(depth)).unwrap();
+            let said = desc.warnings.iter().any(|w| w.element == "MaxRecursionDepth" && w.message.contains("4096"));
+            assert_eq!(said, warned, "depth {depth}: {:?}", desc.warnings);
+            let world = World::build(&desc).unwrap();
+            let (px, stats) = render_rect(&world, 0, Rect { x: 0, y: 0, width: 1, height: 1 }, 0..1);
+            assert!(px.iter().all(|v| v.is_finite()));
+            // Each traced ray adds at most one shadow ray (one light); the siblings
+            // pending when the budget runs out add at most one ray per level.
+            let bound = 2 * (u64::from(MAX_RAY_TREE) + u64::from(depth));
+            assert!(stats.rays <= bound, "depth {depth}: {} rays for one sample", stats.rays);
+            if depth == 64 {
+                assert!(stats.rays > u64::from(MAX_RAY_TREE), "the tree did not reach its bound: {}", stats.rays);
+                // The same sample twice is the same pixel, bit for bit.
+                let (again, _) = render_rect(&world, 0, Rect { x: 0, y: 0, width: 1, height: 1 }, 0..1);
+                assert_eq!(
+                    px.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    again.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                );
+            }
+        }
     }
 }
 

@@ -8,7 +8,7 @@ use glam::{Vec2, Vec3A};
 use crate::brdf::{fresnel_conductor, fresnel_dielectric, reflect, reflected};
 use crate::geometry::offset::spawn_origin;
 use crate::sampling::SampleRng;
-use crate::scene::desc::MaterialKind;
+use crate::scene::desc::{MaterialKind, MAX_RAY_TREE};
 use crate::world::World;
 
 /// Traces rays through one world and counts them.
@@ -20,6 +20,8 @@ pub struct Whitted<'a> {
     /// The current pixel's position on the image, in [0, 1]² from the top left: where
     /// camera rays that miss look up a background texture.
     pub screen: Vec2,
+    /// Rays the current camera sample may still spawn (`MAX_RAY_TREE`, set per sample).
+    pub budget: u32,
 }
 
 /// The course's glossy perturbation: the direction moved within a square of side
@@ -39,7 +41,7 @@ pub(crate) fn glossy(r: Vec3A, roughness: f32, rng: &mut SampleRng) -> Vec3A {
 
 impl<'a> Whitted<'a> {
     pub fn new(world: &'a World) -> Self {
-        Whitted { world, rays: 0, time: 0.0, screen: Vec2::ZERO }
+        Whitted { world, rays: 0, time: 0.0, screen: Vec2::ZERO, budget: MAX_RAY_TREE }
     }
 
     /// Radiance along o + t·d (d unit length). `absorption` is the coefficient of the
@@ -48,6 +50,7 @@ impl<'a> Whitted<'a> {
     pub fn trace(&mut self, o: Vec3A, d: Vec3A, depth: u32, absorption: Option<Vec3A>, rng: &mut SampleRng) -> Vec3A {
         let w = self.world;
         self.rays += 1;
+        self.budget = self.budget.saturating_sub(1);
         let hit = w.accel.hit_at_depth(o, d, depth, self.time);
         let Some(hit) = hit else {
             if let Some(env) = &w.env {
@@ -107,7 +110,7 @@ impl<'a> Whitted<'a> {
             }
         }
 
-        if depth < w.max_depth {
+        if depth < w.max_depth && self.budget > 0 {
             let cos_i = wo.dot(ns).clamp(0.0, 1.0);
             let rough = m.roughness;
             // The reflected ray, drawn only by the kinds that reflect (a plain fn: as a

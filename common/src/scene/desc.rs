@@ -5,6 +5,13 @@
 use glam::{Mat4, Vec2, Vec3};
 use std::path::PathBuf;
 
+/// Rays a Whitted camera sample may spawn (its ray tree's nodes, shadow rays apart):
+/// dielectrics split every ray in two, so MaxRecursionDepth 64 would be 2^65 rays. Past
+/// this, the sample's remaining rays add no further bounces, in the same depth-first
+/// order everywhere, so farm and direct renders still agree. A full binary tree of depth
+/// 11 fits; the course's files go to depth 8.
+pub const MAX_RAY_TREE: u32 = 4096;
+
 #[derive(Debug, Clone)]
 pub struct SceneDesc {
     /// The XML file the scene came from; asset paths are relative to its folder.

@@ -432,6 +432,23 @@ impl Parser {
             }
         }
 
+        // Where a Whitted sample's ray tree can outgrow its bound, say so: its deepest
+        // bounces are dropped, which the user should hear of.
+        let splits = materials.iter().any(|m| m.kind == MaterialKind::Dielectric);
+        let whitted = cameras.iter().any(|c| c.renderer == Renderer::Whitted);
+        let tree = 2u64.saturating_pow(max_recursion_depth + 1) - 1;
+        if let (true, true, true, Some(el)) =
+            (splits, whitted, tree > u64::from(MAX_RAY_TREE), root.child("MaxRecursionDepth"))
+        {
+            self.warn(
+                el,
+                format!(
+                    "with dielectrics, MaxRecursionDepth {max_recursion_depth} allows {tree} rays a camera sample; \
+                     past {MAX_RAY_TREE}, a sample's further bounces are not traced"
+                ),
+            );
+        }
+
         Ok(SceneDesc {
             file: self.file,
             max_recursion_depth,
