@@ -406,3 +406,68 @@ fn long_names_and_repeated_hosts_are_the_clients_errors_and_are_quoted_briefly()
     assert_eq!(status, "400", "{text}");
     assert_eq!(server.get("/api/v1/jobs").0, 200);
 }
+
+#[test]
+fn bundles_and_images_are_streamed_with_their_length_and_byte_ranges() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let pid = server.child.id();
+    // A 48 MiB asset the scene does not need: a bundle far larger than the server's
+    // idle memory.
+    let big: Vec<u8> = (0..48u32 << 20).map(|i| (i.wrapping_mul(2_654_435_761) >> 24) as u8).collect();
+    let xml = scene("o.png", "");
+    let form = Form::new().part("scene", xml_part(&xml)).part("assets", Part::bytes(&big).file_name("extra.bin"));
+    let (code, v) = post(&server, form);
+    assert_eq!(code, 201, "{v}");
+    let job = v["id"].as_str().unwrap().to_string();
+    let w = FakeWorker::register(&server.url, None);
+    let t = w.lease();
+    let url = format!("{}/api/v1/bundles/{}", server.url, t["bundle"].as_str().unwrap());
+    let get = |range: Option<&str>, if_range: Option<&str>| {
+        let mut r = agent().get(&url).header("Authorization", w.bearer());
+        if let Some(v) = range {
+            r = r.header("Range", v);
+        }
+        if let Some(v) = if_range {
+            r = r.header("If-Range", v);
+        }
+        let mut res = r.call().unwrap();
+        let h = |n: &str| res.headers().get(n).map(|v| v.to_str().unwrap().to_string());
+        let (len, etag, content_range) = (h("content-length"), h("etag"), h("content-range"));
+        let status = res.status().as_u16();
+        let body = res.body_mut().with_config().limit(u64::MAX).read_to_vec().unwrap();
+        (status, len, etag, content_range, body)
+    };
+    let before = vm_hwm(pid);
+    let (status, len, etag, _, whole) = get(None, None);
+    assert_eq!(status, 200);
+    let size = whole.len();
+    assert!(size > 48 << 20, "{size}");
+    assert_eq!(len, Some(size.to_string()), "a bundle is served with its length");
+    let etag = etag.expect("an ETag");
+    // A download cut at 1 MiB resumes from there (a bundle's bytes never change under
+    // its name, so a range needs no If-Range).
+    let (status, len, _, content_range, rest) = get(Some("bytes=1048576-"), Some(&etag));
+    assert_eq!((status, content_range), (206, Some(format!("bytes 1048576-{}/{size}", size - 1))));
+    assert_eq!(len, Some((size - (1 << 20)).to_string()));
+    assert!(rest == whole[1 << 20..], "the range is the bundle's tail");
+    let (status, ..) = get(Some(&format!("bytes={}-", size + 10)), None);
+    assert_eq!(status, 416);
+    let grew = vm_hwm(pid).saturating_sub(before);
+    eprintln!("five fetches of a {} MiB bundle grew the server's peak memory by {} KiB", size >> 20, grew >> 10);
+    assert!(grew < 16 << 20, "serving the bundle grew the server's peak memory by {} KiB", grew >> 10);
+    // Finished images are served the same way, by their own ETag.
+    let (code, v) = w.hand_in(&job, t["tile"].as_u64().unwrap(), &vec![0u8; 16 * 16 * 12]);
+    assert_eq!(code, 200, "{v}");
+    server.wait_state(&job, "done", Duration::from_secs(30));
+    let img = format!("{}/api/v1/jobs/{job}/images/o.exr", server.url);
+    let res = agent().get(&img).call().unwrap();
+    let tag = res.headers().get("etag").unwrap().to_str().unwrap().to_string();
+    let n: usize = res.headers().get("content-length").unwrap().to_str().unwrap().parse().unwrap();
+    let res = agent().get(&img).header("If-None-Match", &tag).call().unwrap();
+    assert_eq!(res.status().as_u16(), 304);
+    let mut res = agent().get(&img).header("Range", "bytes=0-3").call().unwrap();
+    assert_eq!(res.status().as_u16(), 206);
+    assert_eq!(res.body_mut().read_to_vec().unwrap(), [0x76, 0x2f, 0x31, 0x01], "the EXR magic number");
+    assert!(n > 4);
+}

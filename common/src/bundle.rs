@@ -88,27 +88,51 @@ fn plain(path: &Path) -> bool {
 }
 
 /// Receives a bundle from `src` into `cache/{expected}`: streamed to a temporary file
-/// while hashed, refused unless the hash is `expected`, unpacked into a temporary folder
-/// (regular files at plain paths only) and renamed into place, so that a worker killed
-/// midway never leaves a bundle that looks complete. Returns the folder.
+/// while hashed, refused unless the hash is `expected`, then unpacked (`unpack_checked`).
+/// Returns the folder.
 pub fn receive(src: impl Read, expected: &str, cache: &Path) -> Result<PathBuf, BundleError> {
-    let dest = cache.join(expected);
     std::fs::create_dir_all(cache).map_err(io_err(format!("cannot create {}", cache.display())))?;
+    // Named `.download-` + random: what a worker's cache removes at start if no one holds it.
     let mut tmp = tempfile::Builder::new()
         .prefix(".download-")
         .tempfile_in(cache)
         .map_err(io_err(format!("cannot create a file in {}", cache.display())))?;
     let mut reader = Hashing { inner: src, hasher: Sha256::new() };
     io::copy(&mut reader, tmp.as_file_mut()).map_err(io_err(format!("cannot download bundle {expected}")))?;
-    let got = hex(&reader.hasher.finalize());
+    check_hash(expected, reader.hasher)?;
+    let file = tmp.reopen().map_err(io_err("cannot reopen the downloaded bundle"))?;
+    unpack_checked(file, expected, cache)
+}
+
+/// Unpacks the bundle downloaded to `archive` into `cache/{expected}` once its hash is
+/// checked (a download resumed across attempts is hashed whole here). Returns the folder.
+pub fn unpack(archive: &Path, expected: &str, cache: &Path) -> Result<PathBuf, BundleError> {
+    let what = || format!("cannot read {}", archive.display());
+    let mut file = File::open(archive).map_err(io_err(what()))?;
+    let mut hashing = Hashing { inner: io::sink(), hasher: Sha256::new() };
+    io::copy(&mut file, &mut hashing).map_err(io_err(what()))?;
+    check_hash(expected, hashing.hasher)?;
+    unpack_checked(File::open(archive).map_err(io_err(what()))?, expected, cache)
+}
+
+fn check_hash(expected: &str, hasher: Sha256) -> Result<(), BundleError> {
+    let got = hex(&hasher.finalize());
     if got != expected {
         return Err(BundleError::HashMismatch { expected: expected.to_string(), got });
     }
+    Ok(())
+}
+
+/// Unpacks a bundle whose hash was checked into a temporary folder (regular files at
+/// plain paths only) and renames it into `cache/{expected}`, so that a worker killed
+/// midway never leaves a bundle that looks complete.
+fn unpack_checked(file: File, expected: &str, cache: &Path) -> Result<PathBuf, BundleError> {
+    let dest = cache.join(expected);
+    std::fs::create_dir_all(cache).map_err(io_err(format!("cannot create {}", cache.display())))?;
     let unpack_dir = tempfile::Builder::new()
         .prefix(".unpack-")
         .tempdir_in(cache)
         .map_err(io_err(format!("cannot create a folder in {}", cache.display())))?;
-    let file = tmp.reopen().map_err(io_err("cannot reopen the downloaded bundle"))?;
     let mut ar = tar::Archive::new(file);
     for entry in ar.entries().map_err(io_err("cannot read the bundle"))? {
         let mut e = entry.map_err(io_err("cannot read the bundle"))?;
@@ -168,6 +192,13 @@ mod tests {
         assert!(matches!(receive(&bad[..], &a.hash, &d.path().join("c2")), Err(BundleError::HashMismatch { .. })));
         assert!(matches!(receive(&bytes[..], &other, &d.path().join("c2")), Err(BundleError::HashMismatch { .. })));
         assert!(!d.path().join("c2").join(&other).exists());
+        // From a downloaded file: the same checks.
+        let file = d.path().join("download");
+        std::fs::write(&file, &bad).unwrap();
+        assert!(matches!(unpack(&file, &a.hash, &d.path().join("c3")), Err(BundleError::HashMismatch { .. })));
+        std::fs::write(&file, &bytes).unwrap();
+        let dir = unpack(&file, &a.hash, &d.path().join("c3")).unwrap();
+        assert_eq!(std::fs::read(dir.join("s.xml")).unwrap(), b"<Scene/>");
     }
 
     #[test]

@@ -687,6 +687,39 @@ fn client_has(headers: &HeaderMap, etag: &str) -> bool {
     v.split(',').map(str::trim).any(|t| t == "*" || t == etag || t.strip_prefix("W/") == Some(etag))
 }
 
+/// A file from disk, streamed in blocks rather than read whole, with its length, an
+/// ETag (of its size and time), conditional requests and byte ranges (a worker resumes an
+/// interrupted bundle download): tower-http's `ServeFile`, given the client's
+/// conditional and range headers.
+async fn serve_file(path: &std::path::Path, headers: &HeaderMap, content_type: &'static str) -> ApiResult<Response> {
+    use tower::ServiceExt;
+    let mut req = axum::http::Request::new(axum::body::Body::empty());
+    for name in [
+        header::RANGE,
+        header::IF_RANGE,
+        header::IF_NONE_MATCH,
+        header::IF_MATCH,
+        header::IF_MODIFIED_SINCE,
+        header::IF_UNMODIFIED_SINCE,
+    ] {
+        if let Some(v) = headers.get(&name) {
+            req.headers_mut().insert(name, v.clone());
+        }
+    }
+    let Ok(res) = tower_http::services::ServeFile::new(path).oneshot(req).await;
+    if res.status() == StatusCode::NOT_FOUND {
+        return Err(ApiError::not_found(format!(
+            "`{}` is gone",
+            path.file_name().unwrap_or_default().to_string_lossy()
+        )));
+    }
+    let mut res = res.map(axum::body::Body::new);
+    let h = res.headers_mut();
+    h.insert(header::CONTENT_TYPE, header::HeaderValue::from_static(content_type));
+    h.insert(header::CACHE_CONTROL, header::HeaderValue::from_static("private, no-cache"));
+    Ok(res)
+}
+
 /// 304 when the client has this version, else the body with its tag. `no-cache` makes a
 /// browser ask again every time, sending the tag it has, so a poller that sees nothing
 /// new costs a status line.
@@ -756,9 +789,11 @@ struct ImageQuery {
     responses(
         (status = 200, description = "The image (or, with `preview=1`, the tiles done so far, tone-mapped over them)",
             content(("image/png"), ("image/x-exr"), ("image/vnd.radiance")),
-            headers(("etag" = String, description = "Send back as If-None-Match"))),
+            headers(("etag" = String, description = "Send back as If-None-Match (or If-Range)"))),
+        (status = 206, description = "The byte range asked for (`Range`) of a finished image"),
         (status = 304, description = "Unchanged since the ETag sent"),
         (status = 404, description = "No such job, image or format", body = ErrorBody),
+        (status = 416, description = "A range outside the image"),
         (status = 409, description = "The image is not finished (ask with `preview=1`)", body = ErrorBody),
     ))]
 async fn get_image(
@@ -789,18 +824,15 @@ async fn get_image(
     }
     // A finished image never changes; a preview changes only when a tile is done.
     // Hashed: an image name may hold characters an entity tag may not.
-    let version = if assembled { "final".to_string() } else { done_tiles.len().to_string() };
-    let etag = etag_of(format!("{id}\n{stem}\n{ext}\n{version}").as_bytes());
-    if (assembled || preview) && client_has(&headers, &etag) {
+    let output = st.files().output_path(&id, &format!("{}.{ext}", info.name))?;
+    if assembled {
+        return serve_file(&output, &headers, content_type).await;
+    }
+    let etag = etag_of(format!("{id}\n{stem}\n{ext}\n{}", done_tiles.len()).as_bytes());
+    if preview && client_has(&headers, &etag) {
         return Ok(tagged(&headers, etag, content_type, axum::body::Body::empty()));
     }
-    let output = st.files().output_path(&id, &format!("{}.{ext}", info.name))?;
-    let read_output = || async {
-        tokio::fs::read(&output).await.map_err(|e| ApiError::internal(format!("{}: {e}", output.display())))
-    };
-    let bytes = if assembled {
-        read_output().await?
-    } else if preview && ext == "hdr" {
+    let bytes = if preview && ext == "hdr" {
         return Err(ApiError::conflict(format!("previews are served as .png or .exr; `{stem}` is not finished")));
     } else if preview {
         let png = ext == "png";
@@ -809,7 +841,7 @@ async fn get_image(
             Ok(bytes) => bytes,
             // The image may have been assembled meanwhile (its tile log goes then).
             Err(e) => match st.book.image(&id, stem, &caller)? {
-                Some(now) if now.assembled => read_output().await?,
+                Some(now) if now.assembled => return serve_file(&output, &headers, content_type).await,
                 _ => return Err(e.into()),
             },
         }
@@ -826,8 +858,11 @@ async fn get_image(
 #[utoipa::path(get, path = "/api/v1/bundles/{hash}", tag = "workers", security(("worker_secret" = []), ("client" = [])),
     params(("hash" = String, Path, description = "The bundle's SHA-256, lower-case hex", pattern = "^[0-9a-f]{64}$")),
     responses(
-        (status = 200, description = "The job's files as a tar archive", content_type = "application/x-tar", body = Vec<u8>),
+        (status = 200, description = "The job's files as a tar archive", content_type = "application/x-tar", body = Vec<u8>,
+            headers(("etag" = String, description = "Send back as If-Range to resume"))),
+        (status = 206, description = "The byte range asked for (`Range`): a download resumed"),
         (status = 404, description = "No such bundle (or none the caller may fetch)", body = ErrorBody),
+        (status = 416, description = "A range outside the bundle"),
     ))]
 async fn get_bundle(
     State(st): State<Arc<AppState>>,
@@ -844,9 +879,7 @@ async fn get_bundle(
             Some(_) => ApiError::not_found(format!("no bundle `{hash}`")),
         });
     }
-    let p = st.files().blob_path(&hash);
-    let bytes = tokio::fs::read(&p).await.map_err(|_| ApiError::not_found(format!("no bundle `{hash}`")))?;
-    Ok(([(header::CONTENT_TYPE, "application/x-tar")], bytes).into_response())
+    serve_file(&st.files().blob_path(&hash), &headers, "application/x-tar").await
 }
 
 /// Registration: the worker token (unless none is configured); the answer carries the

@@ -61,6 +61,10 @@ pub struct Config {
     /// Threads per local worker (default: all cores).
     #[arg(long, env = "TESSERA_THREADS")]
     pub threads: Option<usize>,
+    /// Megabytes the local workers' bundle cache (DATA/worker-cache) may hold: past this,
+    /// the bundles used least recently go.
+    #[arg(long, env = "TESSERA_WORKER_CACHE_MB", default_value_t = 10240)]
+    pub worker_cache_mb: u64,
     /// Tile side in pixels (0: chosen from the image and its sample count).
     #[arg(long, env = "TESSERA_TILE_SIZE", default_value_t = 0)]
     pub tile_size: u32,
@@ -428,6 +432,7 @@ pub async fn run(config: Config) -> Result<()> {
     let pool = (config.workers > 0).then(|| {
         let url = format!("http://{addr}");
         let cache = config.data.join("worker-cache");
+        let cache = pool::Cache { dir: cache, mb: config.worker_cache_mb };
         tokio::spawn(pool::run_pool(config.workers, config.threads, url, cache, pool_token))
     });
     let pace = body_pace::BodyPace { grace: secs(config.body_grace_secs), min_rate: config.min_body_rate };

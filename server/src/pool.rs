@@ -24,7 +24,14 @@ pub fn worker_binary() -> PathBuf {
 /// Keeps `count` workers alive against `server_url` until the task is dropped. They
 /// register with `token` (passed in the environment, not on the command line that `ps`
 /// shows).
-pub async fn run_pool(count: usize, threads: Option<usize>, server_url: String, cache: PathBuf, token: String) {
+/// The bundle cache the pool's workers share, and the megabytes it may hold.
+#[derive(Debug, Clone)]
+pub struct Cache {
+    pub dir: PathBuf,
+    pub mb: u64,
+}
+
+pub async fn run_pool(count: usize, threads: Option<usize>, server_url: String, cache: Cache, token: String) {
     let bin = worker_binary();
     let mut handles = Vec::new();
     for k in 0..count {
@@ -32,7 +39,13 @@ pub async fn run_pool(count: usize, threads: Option<usize>, server_url: String, 
         handles.push(tokio::spawn(async move {
             loop {
                 let mut cmd = Command::new(&bin);
-                cmd.arg("--server").arg(&url).arg("--cache").arg(&cache).arg("--exit-with-parent").kill_on_drop(true);
+                cmd.arg("--server")
+                    .arg(&url)
+                    .arg("--cache")
+                    .arg(&cache.dir)
+                    .arg("--exit-with-parent")
+                    .kill_on_drop(true);
+                cmd.arg("--cache-mb").arg(cache.mb.to_string());
                 cmd.env("TESSERA_WORKER_TOKEN", &token);
                 if let Some(t) = threads {
                     cmd.arg("--threads").arg(t.to_string());

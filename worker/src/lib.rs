@@ -12,8 +12,10 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+mod cache;
+
+use cache::BundleCache;
 use tessera_common::adaptive::{encode_rays, rays_by_tile};
-use tessera_common::bundle;
 use tessera_common::render::render_passes;
 use tessera_common::wire::*;
 use tessera_common::{load_scene, World};
@@ -35,6 +37,10 @@ pub struct Config {
     /// Where scene bundles are cached (default: a folder in the system's temp dir).
     #[arg(long, env = "TESSERA_CACHE")]
     pub cache: Option<PathBuf>,
+    /// Megabytes the bundle cache may hold: past this, the bundles used least recently go
+    /// (a bundle larger than this is refused).
+    #[arg(long, env = "TESSERA_CACHE_MB", default_value_t = 10240)]
+    pub cache_mb: u64,
     /// Exit when the process that started this one exits (the server's local pool uses
     /// this, so that a killed server leaves no workers behind).
     #[arg(long)]
@@ -255,7 +261,7 @@ struct Worker {
     parent: Option<u32>,
     client: Client,
     worker_token: Option<String>,
-    cache_dir: PathBuf,
+    cache: BundleCache,
     worlds: Vec<((String, String), Arc<World>)>,
     threads: usize,
     pool: rayon::ThreadPool,
@@ -268,7 +274,7 @@ pub fn run(config: Config) -> Result<()> {
     let threads = config.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let cache_dir = config.cache.clone().unwrap_or_else(|| std::env::temp_dir().join("tessera-worker-cache"));
-    std::fs::create_dir_all(&cache_dir).with_context(|| format!("cannot create {}", cache_dir.display()))?;
+    let cache = BundleCache::open(cache_dir, config.cache_mb.saturating_mul(1 << 20))?;
     let agent: ureq::Agent = ureq::Agent::config_builder()
         .http_status_as_error(false)
         .timeout_connect(Some(Duration::from_secs(5)))
@@ -283,7 +289,7 @@ pub fn run(config: Config) -> Result<()> {
         parent,
         client: Client { agent, bases: bases.into(), current: Arc::new(AtomicUsize::new(0)), bearer: None },
         worker_token: config.worker_token.clone().filter(|t| !t.is_empty()),
-        cache_dir,
+        cache,
         worlds: Vec::new(),
         threads,
         pool,
@@ -483,18 +489,32 @@ impl Worker {
         if hash.len() != 64 || !hash.bytes().all(|b| b.is_ascii_hexdigit()) {
             bail!("bad bundle hash `{hash}`");
         }
-        let dir = self.cache_dir.join(hash);
-        if dir.is_dir() {
-            return Ok(dir);
-        }
-        let mut r = match answer(self.client.get(&format!("/bundles/{hash}")).call()) {
-            Ok(r) => r,
-            Err(CallError::Unregistered | CallError::Stopped) => bail!("the server refused the bundle download"),
-            Err(CallError::Refused { status, message }) => bail!("the server refused the bundle ({status}): {message}"),
-            Err(CallError::Other(e)) => return Err(e),
+        let refused = |e: CallError| -> anyhow::Error {
+            match e {
+                CallError::Unregistered | CallError::Stopped => anyhow!("the server refused the bundle download"),
+                CallError::Refused { status, message } => {
+                    anyhow!("the server refused the bundle ({status}): {message}")
+                }
+                CallError::Other(e) => e,
+            }
         };
-        let body = r.body_mut().with_config().limit(u64::MAX).reader();
-        Ok(bundle::receive(body, hash, &self.cache_dir)?)
+        let mut fetch = |from: u64| -> Result<(u64, Box<dyn std::io::Read>)> {
+            let path = format!("/bundles/{hash}");
+            let r = if from > 0 {
+                match answer(self.client.get(&path).header("Range", format!("bytes={from}-")).call()) {
+                    // What was kept is not a prefix the server can extend: start again.
+                    Err(CallError::Refused { status: 416, .. }) => answer(self.client.get(&path).call()),
+                    r => r,
+                }
+            } else {
+                answer(self.client.get(&path).call())
+            };
+            let r = r.map_err(refused)?;
+            let start = if r.status().as_u16() == 206 { from } else { 0 };
+            let body = r.into_body().into_with_config().limit(u64::MAX).reader();
+            Ok((start, Box::new(body)))
+        };
+        self.cache.get(hash, &mut fetch)
     }
 }
 
