@@ -69,14 +69,84 @@ impl<L> Bvh8<L> {
     /// Builds over primitives whose boxes are `boxes` (at least one), padded as the node
     /// test needs (see `accel::padded`); `leaf` makes a leaf of one to `per_leaf` (at
     /// most four) primitives' indices.
-    pub fn build(boxes: &[Aabb], per_leaf: u32, leaf: impl FnMut(&[u32]) -> L) -> Bvh8<L> {
+    ///
+    /// Many primitives with one and the same box (a mesh instanced in one place 60,000
+    /// times, a mesh of one triangle repeated) make PLOC quadratic: every node finds all
+    /// its neighbours equally good and pairs with the farthest, so one pair merges a
+    /// round. Such a group (over `SAME_BOX_GROUP`) goes to obvhs as one box, and becomes
+    /// a balanced subtree of its own here.
+    pub fn build(boxes: &[Aabb], per_leaf: u32, mut leaf: impl FnMut(&[u32]) -> L) -> Bvh8<L> {
         assert!(!boxes.is_empty(), "a BVH over nothing");
         assert!((1..=4).contains(&per_leaf));
         let params = BvhBuildParams { max_prims_per_leaf: per_leaf, ..BvhBuildParams::medium_build() };
-        let bvh2 = build_bvh2(boxes, params, &mut Duration::default());
+        let groups = same_box_groups(boxes);
         let mut out = Bvh8 { nodes: vec![EMPTY_NODE], leaves: Vec::new() };
-        out.collapse(&bvh2, per_leaf as usize, leaf);
+        if groups.is_empty() {
+            let bvh2 = build_bvh2(boxes, params, &mut Duration::default());
+            out.collapse(&bvh2, per_leaf as usize, &mut |prims: &[u32], _: &mut Self| Err(leaf(prims)));
+            return out;
+        }
+        // One box a group (its first member), and every primitive of no group.
+        let mut grouped = vec![u32::MAX; boxes.len()];
+        for (g, members) in groups.iter().enumerate() {
+            for &m in members {
+                grouped[m as usize] = g as u32;
+            }
+        }
+        let standing: Vec<u32> = (0..boxes.len() as u32)
+            .filter(|&i| grouped[i as usize] == u32::MAX || groups[grouped[i as usize] as usize][0] == i)
+            .collect();
+        let shown: Vec<Aabb> = standing.iter().map(|&i| boxes[i as usize]).collect();
+        let bvh2 = build_bvh2(&shown, params, &mut Duration::default());
+        let per = per_leaf as usize;
+        out.collapse(&bvh2, per, &mut |prims: &[u32], out: &mut Self| {
+            let mut items = Vec::new();
+            for &p in prims {
+                let i = standing[p as usize];
+                match grouped[i as usize] {
+                    u32::MAX => items.push(i),
+                    g => items.extend_from_slice(&groups[g as usize]),
+                }
+            }
+            if items.len() <= per {
+                return Err(leaf(&items));
+            }
+            Ok(out.subtree(&items, boxes, per, &mut leaf))
+        });
         out
+    }
+
+    /// A balanced subtree over `items` (leaves of `per_leaf`, nodes of eight, in order);
+    /// returns its root's reference.
+    fn subtree(&mut self, items: &[u32], boxes: &[Aabb], per_leaf: usize, leaf: &mut impl FnMut(&[u32]) -> L) -> u32 {
+        let union = |ids: &[u32]| ids.iter().fold(Aabb::INVALID, |b, &i| b.union(&boxes[i as usize]));
+        let mut level: Vec<(Aabb, u32)> = items
+            .chunks(per_leaf)
+            .map(|c| {
+                self.leaves.push(leaf(c));
+                (union(c), LEAF | (self.leaves.len() - 1) as u32)
+            })
+            .collect();
+        while level.len() > 1 {
+            level = level
+                .chunks(8)
+                .map(|c| {
+                    let mut node = EMPTY_NODE;
+                    let mut b = Aabb::INVALID;
+                    for (lane, (cb, child)) in c.iter().enumerate() {
+                        for a in 0..3 {
+                            node.bounds[a][lane] = cb.min[a];
+                            node.bounds[a + 3][lane] = cb.max[a];
+                        }
+                        node.child[lane] = *child;
+                        b = b.union(cb);
+                    }
+                    self.nodes.push(node);
+                    (b, (self.nodes.len() - 1) as u32)
+                })
+                .collect();
+        }
+        level[0].1
     }
 
     /// Bytes on the heap.
@@ -87,7 +157,9 @@ impl<L> Bvh8<L> {
     /// Collapses the binary tree: each node takes its binary node's two children, opened
     /// largest surface first until there are eight or only leaves remain. A loop over a
     /// work list rather than recursion, since nothing bounds a binary tree's depth much.
-    fn collapse(&mut self, bvh2: &Bvh2, per_leaf: usize, mut leaf: impl FnMut(&[u32]) -> L) {
+    /// `leaf` makes a binary leaf's primitives a leaf (`Err`), or a subtree of its own
+    /// (`Ok`, its reference).
+    fn collapse(&mut self, bvh2: &Bvh2, per_leaf: usize, leaf: &mut impl FnMut(&[u32], &mut Self) -> Result<u32, L>) {
         let n2 = &bvh2.nodes;
         // Binary nodes waiting, each with the node it fills.
         let mut work = vec![(0usize, 0usize)];
@@ -127,8 +199,13 @@ impl<L> Bvh8<L> {
                         "obvhs made a leaf of {} primitives (asked for {per_leaf} at most)",
                         prims.len()
                     );
-                    self.leaves.push(leaf(prims));
-                    LEAF | (self.leaves.len() - 1) as u32
+                    match leaf(prims, self) {
+                        Ok(subtree) => subtree,
+                        Err(l) => {
+                            self.leaves.push(l);
+                            LEAF | (self.leaves.len() - 1) as u32
+                        }
+                    }
                 } else {
                     self.nodes.push(EMPTY_NODE);
                     work.push((k, self.nodes.len() - 1));
@@ -379,6 +456,26 @@ impl Stack {
     }
 }
 
+/// Primitives sharing one box, in groups of more than this, are built as one
+/// (`Bvh8::build`); fewer cost PLOC little.
+const SAME_BOX_GROUP: usize = 16;
+
+/// The groups of more than `SAME_BOX_GROUP` primitives with bit-identical boxes, each in
+/// index order, the groups in order of their first member.
+fn same_box_groups(boxes: &[Aabb]) -> Vec<Vec<u32>> {
+    let key = |b: &Aabb| {
+        let (lo, hi) = (b.min.to_array(), b.max.to_array());
+        [lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]].map(f32::to_bits)
+    };
+    let mut by_box: std::collections::HashMap<[u32; 6], Vec<u32>> = std::collections::HashMap::new();
+    for (i, b) in boxes.iter().enumerate() {
+        by_box.entry(key(b)).or_default().push(i as u32);
+    }
+    let mut groups: Vec<Vec<u32>> = by_box.into_values().filter(|g| g.len() > SAME_BOX_GROUP).collect();
+    groups.sort_unstable_by_key(|g| g[0]);
+    groups
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -454,6 +551,41 @@ mod tests {
             culled += (front != expect) as u32;
         }
         assert!(hits > 500 && culled > 100, "{hits} hits, {culled} changed by culling");
+    }
+
+    /// A soup with groups of one triangle repeated thousands of times (which made the
+    /// build quadratic) is walked as testing every triangle finds, and builds at once.
+    #[test]
+    fn triangles_repeated_thousands_of_times_build_at_once_and_walk_right() {
+        let mut next = test_rng(0x5a_3e_b0);
+        let mut tris = soup(&mut next, 500);
+        let repeated = [tris[7], tris[300]];
+        for k in 0..20_000 {
+            tris.push(repeated[k % 2]);
+        }
+        // And one repeated 17 times, just past the group size, at the end.
+        tris.extend(std::iter::repeat_n(tris[42], SAME_BOX_GROUP + 1));
+        let groups = same_box_groups(&boxes(&tris));
+        assert_eq!(groups.iter().map(Vec::len).collect::<Vec<_>>(), [10_001, SAME_BOX_GROUP + 2, 10_001]);
+        let t0 = std::time::Instant::now();
+        let bvh = MeshBvh::over_triangles(&tris, &boxes(&tris));
+        eprintln!("built over {} triangles in {:?}", tris.len(), t0.elapsed());
+        let mut hits = 0;
+        for _ in 0..2000 {
+            let o = vec3a(next(), next(), next()) * 30.0 - 15.0;
+            // Half the rays aimed at a repeated triangle.
+            let d = if next() < 0.5 {
+                let t = repeated[(next() * 2.0) as usize % 2];
+                ((t[0] + t[1] + t[2]) / 3.0 - o).normalize()
+            } else {
+                vec3a(next(), next(), next()) * 2.0 - 1.0
+            };
+            let ours = bvh.closest::<false>(o, d, f32::INFINITY).map(|h| h.0);
+            assert_eq!(ours, brute(&tris, o, d, f32::INFINITY, false), "o {o} d {d}");
+            assert_eq!(bvh.occluded(o, d, f32::INFINITY), ours.is_some());
+            hits += ours.is_some() as u32;
+        }
+        assert!(hits > 1000, "{hits} hits");
     }
 
     #[test]
