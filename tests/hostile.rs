@@ -471,3 +471,35 @@ fn bundles_and_images_are_streamed_with_their_length_and_byte_ranges() {
     assert_eq!(res.body_mut().read_to_vec().unwrap(), [0x76, 0x2f, 0x31, 0x01], "the EXR magic number");
     assert!(n > 4);
 }
+
+#[test]
+fn a_scene_whose_images_decode_past_the_budget_is_refused_naming_the_image() {
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(&tmp.path().join("data"), 0, &["--max-texture-mb", "1"]);
+    let png = |w: u32, h: u32| {
+        let mut out = std::io::Cursor::new(Vec::new());
+        image::RgbImage::new(w, h).write_to(&mut out, image::ImageFormat::Png).unwrap();
+        out.into_inner()
+    };
+    let xml = |image: &str| {
+        format!(
+            r#"<Scene><Cameras><Camera id="1"><Position>0 0 5</Position><Gaze>0 0 -1</Gaze><Up>0 1 0</Up>
+            <NearPlane>-1 1 -1 1</NearPlane><NearDistance>2</NearDistance><ImageResolution>8 8</ImageResolution>
+            <ImageName>o.png</ImageName></Camera></Cameras>
+            <Textures><Images><Image id="1">{image}</Image></Images>
+              <TextureMap id="1" type="image"><ImageId>1</ImageId><DecalMode>replace_kd</DecalMode></TextureMap></Textures>
+            <Materials><Material id="1"><DiffuseReflectance>1 1 1</DiffuseReflectance></Material></Materials>
+            <VertexData>0 0 0</VertexData>
+            <Objects><Sphere id="1"><Material>1</Material><Textures>1</Textures><Center>1</Center><Radius>1</Radius></Sphere></Objects></Scene>"#
+        )
+    };
+    // 1000×600 texels are 1.7 MiB as the tracer keeps them, from a file of a few KB.
+    let (big, small) = (png(1000, 600), png(400, 400));
+    let (x1, x2) = (xml("big.png"), xml("small.png"));
+    let form = Form::new().part("scene", xml_part(&x1)).part("assets", Part::bytes(&big).file_name("big.png"));
+    let msg = refused("a texture past --max-texture-mb", post(&server, form), 422, "images_too_large");
+    assert!(msg.contains("big.png") && msg.contains("--max-texture-mb") && msg.contains(":5"), "{msg}");
+    let form = Form::new().part("scene", xml_part(&x2)).part("assets", Part::bytes(&small).file_name("small.png"));
+    let (code, v) = post(&server, form);
+    assert_eq!(code, 201, "{v}");
+}

@@ -12,6 +12,7 @@ use crate::image::HdrImage;
 use crate::lights::{Light, TriangleLight};
 use crate::scene::desc::{DecalMode, MeshDesc, SceneDesc, TextureSource};
 use crate::scene::error::SceneError;
+use crate::scene::image_cost::{check_image_budget, DEFAULT_MAX_TEXTURE_MB};
 use crate::texture::{TexImage, Texture, Textures};
 use std::sync::Arc;
 
@@ -147,9 +148,16 @@ fn affine(m: &Mat4) -> Affine3A {
 impl World {
     /// Builds the world; a scene that uses a feature not rendered yet is an error naming it.
     pub fn build(desc: &SceneDesc) -> Result<World, SceneError> {
+        Self::build_within(desc, DEFAULT_MAX_TEXTURE_MB << 20)
+    }
+
+    /// `build`, refusing (before decoding any) images that take more than
+    /// `image_budget` bytes decoded in all (`image_cost`).
+    pub fn build_within(desc: &SceneDesc, image_budget: u64) -> Result<World, SceneError> {
         if !desc.unsupported.is_empty() {
             return Err(SceneError::Unsupported { file: desc.file.clone(), feature: desc.unsupported.join("; ") });
         }
+        check_image_budget(desc, image_budget)?;
         Self::build_inner(desc, Vec::new())
     }
 

@@ -80,6 +80,10 @@ pub struct Config {
     /// Largest scene XML, in MiB (it is parsed in memory).
     #[arg(long, env = "TESSERA_MAX_SCENE_MB", default_value_t = 64)]
     pub max_scene_mb: u64,
+    /// Megabytes a job's images (texture maps, environment map) may take decoded, in all:
+    /// checked from their headers at upload (the workers check again before decoding).
+    #[arg(long, env = "TESSERA_MAX_TEXTURE_MB", default_value_t = tessera_common::scene::image_cost::DEFAULT_MAX_TEXTURE_MB)]
+    pub max_texture_mb: u64,
     /// How many times its own size an uploaded archive may unpack to (past 64 MiB).
     #[arg(long, env = "TESSERA_MAX_UNPACK_RATIO", default_value_t = 100)]
     pub max_unpack_ratio: u64,
@@ -302,6 +306,7 @@ pub fn open_state(
             max_files: 100_000,
             max_scene_bytes: config.max_scene_mb.saturating_mul(1 << 20),
             max_unpack_ratio: config.max_unpack_ratio.max(1),
+            max_texture_bytes: config.max_texture_mb.saturating_mul(1 << 20),
         },
         caps: JobCaps {
             max_pixel_samples: config.max_pixel_samples,

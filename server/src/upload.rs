@@ -14,6 +14,7 @@ use std::path::{Component, Path, PathBuf};
 use serde_json::json;
 use tessera_common::output::image_stem;
 use tessera_common::scene::assets::referenced_files;
+use tessera_common::scene::image_cost::check_image_budget;
 use tessera_common::scene::ply::check_ply_header;
 use tessera_common::scene::{parse_scene_outline, SceneWarning};
 
@@ -31,6 +32,8 @@ pub struct Limits {
     pub max_scene_bytes: u64,
     /// How many times its own size an archive may unpack to (past `RATIO_FLOOR`).
     pub max_unpack_ratio: u64,
+    /// Bytes the scene's images may take decoded, in all (`image_cost`).
+    pub max_texture_bytes: u64,
 }
 
 /// Unpacked bytes an archive may reach whatever its ratio: small archives of text
@@ -365,6 +368,11 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
     let root = up.dir.path().join("files");
     let desc = parse_scene_outline(&root.join(&scene_path), text)
         .map_err(|e| ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), &root)))?;
+    // Read from the images' headers: what workers would decode.
+    check_image_budget(&desc, up.limits.max_texture_bytes).map_err(|e| {
+        ApiError::unprocessable("images_too_large", strip_dir(&e.to_string(), &root))
+            .with_details(json!({ "flag": "--max-texture-mb", "limit_mb": up.limits.max_texture_bytes >> 20 }))
+    })?;
     if !desc.unsupported.is_empty() {
         return Err(ApiError::unprocessable(
             "unsupported_feature",
@@ -496,6 +504,7 @@ mod tests {
             max_files: 10,
             max_scene_bytes: 1 << 20,
             max_unpack_ratio: 100,
+            max_texture_bytes: 1 << 30,
         };
         let mut up = Upload::new(d.path(), limits).unwrap();
         let e = up.unpack_archive(&archive, "b.zip").err().unwrap();
@@ -512,6 +521,7 @@ mod tests {
             max_files: 10,
             max_scene_bytes: 1 << 20,
             max_unpack_ratio: 100,
+            max_texture_bytes: 1 << 30,
         };
         let mut up = Upload::new(d.path(), limits).unwrap();
         up.begin_file("a/b.ply").unwrap();

@@ -41,6 +41,10 @@ pub struct Config {
     /// (a bundle larger than this is refused).
     #[arg(long, env = "TESSERA_CACHE_MB", default_value_t = 10240)]
     pub cache_mb: u64,
+    /// Megabytes a scene's images may take decoded, in all (the server's
+    /// --max-texture-mb): a scene past it fails its tiles before any image is decoded.
+    #[arg(long, env = "TESSERA_MAX_TEXTURE_MB", default_value_t = tessera_common::scene::image_cost::DEFAULT_MAX_TEXTURE_MB)]
+    pub max_texture_mb: u64,
     /// Exit when the process that started this one exits (the server's local pool uses
     /// this, so that a killed server leaves no workers behind).
     #[arg(long)]
@@ -265,6 +269,7 @@ struct Worker {
     worlds: Vec<((String, String), Arc<World>)>,
     threads: usize,
     pool: rayon::ThreadPool,
+    max_texture_bytes: u64,
 }
 
 pub fn run(config: Config) -> Result<()> {
@@ -293,6 +298,7 @@ pub fn run(config: Config) -> Result<()> {
         worlds: Vec::new(),
         threads,
         pool,
+        max_texture_bytes: config.max_texture_mb.saturating_mul(1 << 20),
     };
     handle_signals().context("cannot handle SIGTERM")?;
     let mut backoff = Backoff::new();
@@ -477,7 +483,8 @@ impl Worker {
         let dir = self.fetch_bundle(bundle)?;
         let desc = load_scene(&dir.join(scene_path))
             .map_err(|e| anyhow!("{}", e.to_string().replace(&format!("{}/", dir.display()), "")))?;
-        let world = Arc::new(self.pool.install(|| World::build(&desc))?);
+        let budget = self.max_texture_bytes;
+        let world = Arc::new(self.pool.install(|| World::build_within(&desc, budget))?);
         self.worlds.push((key, world.clone()));
         if self.worlds.len() > WORLD_CACHE {
             self.worlds.remove(0);

@@ -1,10 +1,12 @@
 //! Scene description: the CENG795 XML format read into plain data (`desc`), with its
-//! element tree (`dom`), PLY reader (`ply`) and errors (`error`).
+//! element tree (`dom`), PLY reader (`ply`), errors (`error`) and what its images cost
+//! decoded (`image_cost`).
 
 pub mod assets;
 pub mod desc;
 pub mod dom;
 pub mod error;
+pub mod image_cost;
 pub mod parse;
 pub mod ply;
 pub mod relocate;
