@@ -235,6 +235,12 @@ pub struct Health {
     /// answers 503 (200 with `?live`).
     #[serde(default)]
     pub standby: bool,
+    /// Megabytes free on the data folder's disk.
+    #[serde(default)]
+    pub disk_free_mb: u64,
+    /// Under the server's --min-free-mb: new jobs are refused (507) until space returns.
+    #[serde(default)]
+    pub disk_low: bool,
 }
 
 /// Every error answer: `{"error": {"code", "message", "details"}}`.

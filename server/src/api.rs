@@ -185,7 +185,15 @@ impl From<BookError> for ApiError {
     responses((status = 200, description = "The server is up; whether job routes need a token", body = Health),
         (status = 503, description = "A standby: another server owns the store (200 with `?live`)", body = Health)))]
 async fn health(State(st): State<Arc<AppState>>) -> Json<Health> {
-    Json(Health { ok: true, auth: st.tokens.clients_need_token(), insecure: st.insecure, standby: false })
+    let (free, low) = st.disk.look();
+    Json(Health {
+        ok: true,
+        auth: st.tokens.clients_need_token(),
+        insecure: st.insecure,
+        standby: false,
+        disk_free_mb: free >> 20,
+        disk_low: low,
+    })
 }
 
 #[utoipa::path(get, path = "/api/v1/openapi.json", tag = "operations",
@@ -306,6 +314,7 @@ async fn submit_job(
     Extension(caller): Extension<Caller>,
     MultipartBody(mut mp): MultipartBody,
 ) -> ApiResult<impl IntoResponse> {
+    st.disk.refuse_if_low()?;
     let mut up = Upload::new(&st.files().tmp_dir(), st.limits)?;
     let mut scene_file: Option<String> = None;
     let mut scene_field: Option<String> = None;
@@ -918,7 +927,7 @@ async fn register_worker(
 #[utoipa::path(get, path = "/metrics", tag = "operations", security(("admin" = [])),
     responses((status = 200, description = "Prometheus' text format (`tessera_*`)", content_type = "application/openmetrics-text", body = String)))]
 async fn metrics(State(st): State<Arc<AppState>>) -> Response {
-    let text = st.metrics.render(&st.book.counts());
+    let text = st.metrics.render(&st.book.counts(), st.disk.look());
     ([(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], text).into_response()
 }
 

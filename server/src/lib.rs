@@ -15,6 +15,7 @@ pub mod assemble;
 pub mod auth;
 pub mod body_pace;
 pub mod book;
+pub mod disk;
 pub mod error;
 pub mod files;
 pub mod job;
@@ -84,6 +85,10 @@ pub struct Config {
     /// checked from their headers at upload (the workers check again before decoding).
     #[arg(long, env = "TESSERA_MAX_TEXTURE_MB", default_value_t = tessera_common::scene::image_cost::DEFAULT_MAX_TEXTURE_MB)]
     pub max_texture_mb: u64,
+    /// Megabytes of free disk below which new jobs are refused (507) until space
+    /// returns, kept for the jobs already accepted and the store.
+    #[arg(long, env = "TESSERA_MIN_FREE_MB", default_value_t = 512)]
+    pub min_free_mb: u64,
     /// How many times its own size an uploaded archive may unpack to (past 64 MiB).
     #[arg(long, env = "TESSERA_MAX_UNPACK_RATIO", default_value_t = 100)]
     pub max_unpack_ratio: u64,
@@ -186,6 +191,8 @@ pub struct AppState {
     pub previews: preview::Previews,
     pub lists: api::ListCache,
     pub metrics: metrics::Metrics,
+    /// The data folder's free space (new jobs are refused when it is low).
+    pub disk: disk::DiskWatch,
     /// Assemblies running, awaited at shutdown (their outputs are being written).
     assemblies: std::sync::Mutex<tokio::task::JoinSet<()>>,
 }
@@ -317,6 +324,7 @@ pub fn open_state(
         previews: preview::Previews::default(),
         lists: api::ListCache::new(config.max_list_rate),
         metrics: Default::default(),
+        disk: disk::DiskWatch::new(config.data.clone(), config.min_free_mb.saturating_mul(1 << 20)),
         assemblies: Default::default(),
     });
     Ok((st, pending))

@@ -30,6 +30,8 @@ pub struct Metrics {
     tiles: Family<StateLabel, Gauge>,
     workers: Gauge,
     workers_waiting: Gauge,
+    disk_free: Gauge,
+    disk_low: Gauge,
     render_seconds: Histogram,
     round_trip_seconds: Histogram,
     uploaded_bytes: Family<KindLabel, Counter>,
@@ -45,6 +47,10 @@ impl Default for Metrics {
         registry.register("tiles", "Tiles queued and leased (of active jobs) and done", tiles.clone());
         let workers = Gauge::default();
         registry.register("workers", "Workers registered", workers.clone());
+        let disk_free = Gauge::default();
+        registry.register("disk_free_bytes", "Bytes free on the data folder's disk", disk_free.clone());
+        let disk_low = Gauge::default();
+        registry.register("disk_low", "1 while free disk is under --min-free-mb (new jobs refused)", disk_low.clone());
         let workers_waiting = Gauge::default();
         registry.register(
             "workers_waiting",
@@ -70,6 +76,8 @@ impl Default for Metrics {
             tiles,
             workers,
             workers_waiting,
+            disk_free,
+            disk_low,
             render_seconds,
             round_trip_seconds,
             uploaded_bytes,
@@ -97,7 +105,10 @@ impl Metrics {
     }
 
     /// The text exposition, with the book's counts of now.
-    pub fn render(&self, counts: &Counts) -> String {
+    /// `disk`: the data folder's free bytes, and whether that is under the floor.
+    pub fn render(&self, counts: &Counts, disk: (u64, bool)) -> String {
+        self.disk_free.set(disk.0.min(i64::MAX as u64) as i64);
+        self.disk_low.set(i64::from(disk.1));
         for s in JobState::ALL {
             let n = counts.jobs.get(&s).copied().unwrap_or(0);
             self.jobs.get_or_create(&StateLabel { state: s.as_str().into() }).set(n as i64);
@@ -125,12 +136,14 @@ mod tests {
         m.tile_done(48, Some(Duration::from_millis(20)), Some(Duration::from_millis(30)), 16);
         m.job_uploaded(1000);
         let counts = Counts { tiles_done: 1, workers: 2, workers_waiting: 1, ..Counts::default() };
-        let text = m.render(&counts);
+        let text = m.render(&counts, (1 << 30, false));
         for line in [
             "tessera_jobs{state=\"queued\"} 0",
             "tessera_tiles{state=\"done\"} 1",
             "tessera_workers 2",
             "tessera_workers_waiting 1",
+            "tessera_disk_free_bytes 1073741824",
+            "tessera_disk_low 0",
             "tessera_tile_render_seconds_count 1",
             "tessera_tile_round_trip_seconds_count 1",
             "tessera_uploaded_bytes_total{kind=\"job\"} 1000",

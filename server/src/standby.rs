@@ -85,7 +85,8 @@ pub fn router() -> Router {
 
 async fn health(RawQuery(q): RawQuery) -> Response {
     let live = q.is_some_and(|q| q.split('&').any(|p| p == "live" || p.starts_with("live=")));
-    let body = Json(Health { ok: false, auth: false, insecure: false, standby: true });
+    let body =
+        Json(Health { ok: false, auth: false, insecure: false, standby: true, disk_free_mb: 0, disk_low: false });
     let status = if live { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     (status, [(header::RETRY_AFTER, "1")], body).into_response()
 }
