@@ -343,6 +343,10 @@ fn jobs_over_the_caps_are_refused_at_once_without_memory() {
     assert_eq!((code, v["error"]["details"]["flag"].as_str()), (422, Some("--max-tiles")), "{v}");
     let (code, v) = post_scene(&server, &sphere_xml(64, 64, 1), Some(1));
     assert_eq!((code, v["error"]["details"]["flag"].as_str()), (422, Some("--min-tile-size")), "{v}");
+    // 16384² would take some 10 GiB to assemble.
+    let (code, v) = post_scene(&server, &sphere_xml(16384, 16384, 1), None);
+    assert_eq!((code, v["error"]["details"]["flag"].as_str()), (422, Some("--max-assembly-mb")), "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains("10240 MiB"), "{v}");
     let grew = (vm_hwm(pid) / 1024).saturating_sub(before);
     eprintln!("caps: refused in {took:?}; the server's peak memory grew by {grew} KiB");
     assert!(grew < 20 * 1024, "refusing grew the server's peak memory by {grew} KiB");

@@ -28,7 +28,9 @@ fn scene(w: u32, h: u32) -> String {
 
 /// A server whose idle peak memory has been reached (one small job accepted).
 fn warm_server(dir: &Path) -> (Server, u64) {
-    let server = Server::start(dir, 0, &["--max-job-mb", "6000", "--max-upload-mb", "6000"]);
+    // A 16384² job (whose preview is drawn) is accepted: it is never assembled here.
+    let server =
+        Server::start(dir, 0, &["--max-job-mb", "6000", "--max-upload-mb", "6000", "--max-assembly-mb", "16384"]);
     let xml = scene(8, 8);
     let form = Form::new().part("scene", Part::bytes(xml.as_bytes()).file_name("s.xml"));
     let (code, _) = http(agent().post(&format!("{}/api/v1/jobs", server.url)).send(form));
@@ -198,4 +200,47 @@ fn a_preview_of_a_16k_image_is_drawn_small() {
 fn pixels_for(a: &Value) -> Vec<u8> {
     let n = a["rect"]["width"].as_u64().unwrap() * a["rect"]["height"].as_u64().unwrap() * 3;
     std::iter::repeat_n(0.5f32.to_le_bytes(), n as usize).flatten().collect()
+}
+
+#[test]
+fn a_4096_image_is_assembled_in_a_bounded_number_of_bytes_a_pixel() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (server, _) = warm_server(&tmp.path().join("data"));
+    let side = 4096u32;
+    let xml = scene(side, side);
+    let form = Form::new().part("scene", Part::bytes(xml.as_bytes()).file_name("s.xml")).text("tile_size", "512");
+    let (code, v) = post(&server, form);
+    assert_eq!(code, 201, "{v}");
+    let job = v["id"].as_str().unwrap().to_string();
+    // Every tile handed in by a worker of our own, with values as noisy as a render's
+    // (the EXR does not compress them away).
+    let w = FakeWorker::register(&server.url, None);
+    let mut state = 0x9e37_79b9u32;
+    let (mut handed, mut before) = (0, 0);
+    while handed < 64 {
+        let a = w.lease();
+        let (jid, tile) = (a["job_id"].as_str().unwrap(), a["tile"].as_u64().unwrap());
+        let n = (a["rect"]["width"].as_u64().unwrap() * a["rect"]["height"].as_u64().unwrap() * 3) as usize;
+        let px: Vec<u8> = (0..n)
+            .flat_map(|_| {
+                state ^= state << 13;
+                state ^= state >> 17;
+                state ^= state << 5;
+                (0.2 + (state >> 8) as f32 / (1u32 << 24) as f32 * 0.1).to_le_bytes()
+            })
+            .collect();
+        if jid == job && handed == 63 {
+            // The last tile starts the assembly: its peak is measured from here.
+            before = vm_hwm(server.child.id());
+        }
+        let (code, v) = w.hand_in(jid, tile, &px);
+        assert_eq!(code, 200, "{v}");
+        handed += usize::from(jid == job);
+    }
+    server.wait_state(&job, "done", std::time::Duration::from_secs(120));
+    let grew = vm_hwm(server.child.id()).saturating_sub(before);
+    let per_pixel = grew as f64 / (side as f64 * side as f64);
+    eprintln!("{side}² assembly: peak memory +{} MiB, {per_pixel:.1} bytes a pixel", grew / MIB);
+    // The server plans assemblies at 40 bytes a pixel (--max-assembly-mb); it took 48.
+    assert!(per_pixel < 40.0, "assembling {side}² took {per_pixel:.1} bytes a pixel");
 }

@@ -3,61 +3,192 @@
 //! then the outputs written durably from the complete image.
 
 use anyhow::{Context, Result};
+use std::sync::{Condvar, Mutex};
 
 use tessera_common::image::HdrImage;
 use tessera_common::output::finish_outputs;
 use tessera_common::render::ImageAccumulator;
 use tessera_common::wire::decode_pixels;
+use tessera_common::Rect;
 
 use crate::files::DataDir;
 use crate::job::{ImageInfo, TileRecord};
 
-fn accumulate(
-    files: &DataDir,
-    job: &str,
-    image: u32,
-    info: &ImageInfo,
-    tiles: &[TileRecord],
-) -> Result<ImageAccumulator> {
-    let mut acc = ImageAccumulator::new(info.width, info.height);
-    let mut tiles: Vec<&TileRecord> = tiles.iter().collect();
-    // Pass order per pixel is what makes the sum reproducible.
-    tiles.sort_by_key(|t| (t.samples_start, t.index));
-    let mut source = files.tile_source(job, image);
+/// The image's tiles summed, band by band: a grid's tiles share their rows, so a band of
+/// tile rows is summed (in f64, 28 bytes a pixel) and divided on its own, and only the
+/// f32 image (12 bytes a pixel) is whole. Each pixel still adds its tiles in pass order.
+fn accumulate(files: &DataDir, job: &str, image: u32, info: &ImageInfo, tiles: &[TileRecord]) -> Result<HdrImage> {
+    let (w, h) = (info.width, info.height);
+    let bands = bands_of(tiles, h);
+    let mut by_band: Vec<Vec<&TileRecord>> = vec![Vec::new(); bands.len()];
     for t in tiles {
-        let bytes = source.read(t)?;
-        let px = decode_pixels(&bytes).context("a tile's result is not f32 data")?;
-        anyhow::ensure!(
-            px.len() == t.rect.area() * 3,
-            "tile {} has {} values, expected {}",
-            t.index,
-            px.len(),
-            t.rect.area() * 3
-        );
-        acc.add(t.rect, &px, t.samples_end - t.samples_start);
+        let b = bands.partition_point(|&(y0, _)| y0 <= t.rect.y) - 1;
+        by_band[b].push(t);
     }
-    Ok(acc)
+    let mut img = HdrImage::new(w, h);
+    let mut source = files.tile_source(job, image);
+    for (&(y0, rows), mut band) in bands.iter().zip(by_band) {
+        let mut acc = ImageAccumulator::new(w, rows);
+        // Pass order per pixel is what makes the sum reproducible.
+        band.sort_by_key(|t| (t.samples_start, t.index));
+        for t in band {
+            let bytes = source.read(t)?;
+            let px = decode_pixels(&bytes).context("a tile's result is not f32 data")?;
+            anyhow::ensure!(
+                px.len() == t.rect.area() * 3,
+                "tile {} has {} values, expected {}",
+                t.index,
+                px.len(),
+                t.rect.area() * 3
+            );
+            acc.add(Rect { y: t.rect.y - y0, ..t.rect }, &px, t.samples_end - t.samples_start);
+        }
+        let part = acc.finish(info.num_samples);
+        let at = y0 as usize * w as usize * 3;
+        img.data[at..at + part.data.len()].copy_from_slice(&part.data);
+    }
+    Ok(img)
+}
+
+/// The bands of rows the tiles fall in, as (first row, rows): the tiles' own row ranges
+/// when they cut the image into bands (a grid), else the whole image as one.
+fn bands_of(tiles: &[TileRecord], height: u32) -> Vec<(u32, u32)> {
+    let mut rows: Vec<(u32, u32)> = tiles.iter().map(|t| (t.rect.y, t.rect.height)).collect();
+    rows.sort_unstable();
+    rows.dedup();
+    let mut next = 0;
+    for &(y, h) in &rows {
+        if y != next {
+            return vec![(0, height)];
+        }
+        next = y + h;
+    }
+    if next == height {
+        rows
+    } else {
+        vec![(0, height)]
+    }
 }
 
 /// Assembles a complete image and writes `{name}.exr`, `{name}.png` (tone-mapped or
 /// clamped as the camera asks) and, when the scene asked for one, `{name}.hdr`.
 pub fn assemble_image(files: &DataDir, job: &str, image: u32, info: &ImageInfo, tiles: &[TileRecord]) -> Result<()> {
-    let acc = accumulate(files, job, image, info, tiles)?;
-    let img = acc.finish(info.num_samples);
+    let img = accumulate(files, job, image, info, tiles)?;
     write_outputs(files, job, info, &img)
 }
 
+/// What an image's assembly takes at its peak, about (`ASSEMBLY_BYTES_PER_PIXEL`).
+pub fn memory_of(info: &ImageInfo) -> u64 {
+    u64::from(info.width) * u64::from(info.height) * crate::tiles::ASSEMBLY_BYTES_PER_PIXEL
+}
+
+/// Memory for assemblies at once (`--max-assembly-mb`): each takes its share before it
+/// begins and waits while the others hold too much. Every image was checked at submit to
+/// fit in the whole, so a wait always ends.
+pub struct MemoryBudget {
+    total: u64,
+    used: Mutex<u64>,
+    freed: Condvar,
+}
+
+/// A share of the budget, given back when dropped.
+pub struct Share<'a> {
+    budget: &'a MemoryBudget,
+    bytes: u64,
+}
+
+impl MemoryBudget {
+    pub fn new(total: u64) -> MemoryBudget {
+        MemoryBudget { total, used: Mutex::new(0), freed: Condvar::new() }
+    }
+
+    /// Waits until `bytes` fit beside what the others hold (an image larger than the whole
+    /// budget, from before the limit was lowered, waits until it is alone).
+    pub fn take(&self, bytes: u64) -> Share<'_> {
+        let mut used = self.used.lock().unwrap_or_else(|e| e.into_inner());
+        while *used > 0 && *used + bytes > self.total {
+            used = self.freed.wait(used).unwrap_or_else(|e| e.into_inner());
+        }
+        *used += bytes;
+        Share { budget: self, bytes }
+    }
+}
+
+impl Drop for Share<'_> {
+    fn drop(&mut self) {
+        let mut used = self.budget.used.lock().unwrap_or_else(|e| e.into_inner());
+        *used -= self.bytes;
+        self.budget.freed.notify_all();
+    }
+}
+
+/// Images of more pixels than this encode their EXR and PNG one after the other: at
+/// once, both encoders' buffers sit beside the image.
+const ENCODE_APART_PIXELS: usize = 1 << 22;
+
 pub fn write_outputs(files: &DataDir, job: &str, info: &ImageInfo, img: &HdrImage) -> Result<()> {
-    // The EXR compresses while the 8-bit image is tone-mapped and encoded.
-    let (exr, png) = rayon::join(
-        || img.encode_exr(),
-        || finish_outputs(img, &info.image_name, info.tonemap.as_ref()).ldr.encode_png(),
-    );
-    files.write_output(job, &format!("{}.exr", info.name), &exr?)?;
+    let exr_name = format!("{}.exr", info.name);
+    let png = || finish_outputs(img, &info.image_name, info.tonemap.as_ref()).ldr.encode_png();
+    let png = if img.data.len() / 3 > ENCODE_APART_PIXELS {
+        files.write_output(job, &exr_name, &img.encode_exr()?)?;
+        png()?
+    } else {
+        // The EXR compresses while the 8-bit image is tone-mapped and encoded.
+        let (exr, png) = rayon::join(|| img.encode_exr(), png);
+        files.write_output(job, &exr_name, &exr?)?;
+        png?
+    };
     if info.wants_hdr() {
         let hdr = img.encode_hdr()?;
         files.write_output(job, &format!("{}.hdr", info.name), &hdr)?;
     }
-    files.write_output(job, &format!("{}.png", info.name), &png?)?;
+    files.write_output(job, &format!("{}.png", info.name), &png)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tile(x: u32, y: u32, width: u32, height: u32) -> TileRecord {
+        TileRecord {
+            index: 0,
+            image: 0,
+            rect: Rect { x, y, width, height },
+            samples_start: 0,
+            samples_end: 1,
+            pass_samples: 0,
+            ray_counts: false,
+            stored: None,
+        }
+    }
+
+    #[test]
+    fn assemblies_wait_for_their_share_of_the_memory() {
+        let budget = std::sync::Arc::new(MemoryBudget::new(100));
+        let a = budget.take(60);
+        let waited = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let t = {
+            let (budget, waited) = (budget.clone(), waited.clone());
+            std::thread::spawn(move || {
+                let _b = budget.take(60);
+                waited.store(true, std::sync::atomic::Ordering::SeqCst);
+            })
+        };
+        drop(a);
+        t.join().unwrap();
+        assert!(waited.load(std::sync::atomic::Ordering::SeqCst));
+        // Alone, an image past the whole budget still goes; every share came back.
+        drop(budget.take(500));
+        assert_eq!(*budget.used.lock().unwrap(), 0);
+    }
+
+    #[test]
+    fn a_grid_is_summed_by_its_rows_and_anything_else_whole() {
+        let grid = [tile(0, 0, 8, 8), tile(8, 0, 8, 8), tile(0, 8, 8, 5), tile(8, 8, 8, 5)];
+        assert_eq!(bands_of(&grid, 13), [(0, 8), (8, 5)]);
+        let skewed = [tile(0, 0, 8, 8), tile(8, 0, 8, 6), tile(0, 8, 8, 5), tile(8, 6, 8, 7)];
+        assert_eq!(bands_of(&skewed, 13), [(0, 13)]);
+        assert_eq!(bands_of(&grid[..2], 13), [(0, 13)], "rows no tile covers");
+    }
 }

@@ -92,6 +92,10 @@ pub struct Config {
     /// How many times its own size an uploaded archive may unpack to (past 64 MiB).
     #[arg(long, env = "TESSERA_MAX_UNPACK_RATIO", default_value_t = 100)]
     pub max_unpack_ratio: u64,
+    /// Megabytes the server may spend assembling images at once (about 40 bytes a pixel
+    /// each): an image past it is refused at submit, and assemblies wait their turn.
+    #[arg(long, env = "TESSERA_MAX_ASSEMBLY_MB", default_value_t = 4096)]
+    pub max_assembly_mb: u64,
     /// Most pixel-samples (width × height × samples, summed over cameras) one job may ask for.
     #[arg(long, env = "TESSERA_MAX_PIXEL_SAMPLES", default_value_t = 100_000_000_000)]
     pub max_pixel_samples: u64,
@@ -193,6 +197,8 @@ pub struct AppState {
     pub metrics: metrics::Metrics,
     /// The data folder's free space (new jobs are refused when it is low).
     pub disk: disk::DiskWatch,
+    /// What assemblies running at once may take: each waits for its share.
+    pub assembly_memory: assemble::MemoryBudget,
     /// Assemblies running, awaited at shutdown (their outputs are being written).
     assemblies: std::sync::Mutex<tokio::task::JoinSet<()>>,
 }
@@ -210,6 +216,10 @@ impl AppState {
         while running.try_join_next().is_some() {}
         running.spawn_blocking(move || {
             let Some(input) = st.book.assembly_input(&job, image) else { return };
+            let info = match &input {
+                AssemblyInput::Tiles(info, _) | AssemblyInput::Adaptive(info, _) => info,
+            };
+            let _memory = st.assembly_memory.take(assemble::memory_of(info));
             let (info, written) = match input {
                 AssemblyInput::Tiles(info, tiles) => {
                     let r = assemble::assemble_image(st.files(), &job, image, &info, &tiles);
@@ -319,7 +329,9 @@ pub fn open_state(
             max_pixel_samples: config.max_pixel_samples,
             max_tiles: config.max_tiles,
             min_tile_side: config.min_tile_size.max(1),
+            max_assembly_bytes: config.max_assembly_mb.saturating_mul(1 << 20),
         },
+        assembly_memory: assemble::MemoryBudget::new(config.max_assembly_mb.saturating_mul(1 << 20)),
         config_tile_size: config.tile_size,
         previews: preview::Previews::default(),
         lists: api::ListCache::new(config.max_list_rate),

@@ -22,7 +22,15 @@ pub struct JobCaps {
     pub max_pixel_samples: u64,
     pub max_tiles: u64,
     pub min_tile_side: u32,
+    /// Bytes the assembly of one image may take (`ASSEMBLY_BYTES_PER_PIXEL` a pixel).
+    pub max_assembly_bytes: u64,
 }
+
+/// The server's peak memory a pixel while it assembles an image: measured 36.8 at 4096²
+/// (`memory::a_4096_image_is_assembled_in_a_bounded_number_of_bytes_a_pixel`), rounded
+/// up. Its f32 image (12), the EXR's compressed blocks and the file's bytes, or the
+/// tone-mapped copy and the PNG.
+pub const ASSEMBLY_BYTES_PER_PIXEL: u64 = 40;
 
 fn cap_error(cap: &str, flag: &str, limit: u64, value: u64, msg: String) -> ApiError {
     ApiError::unprocessable("job_too_large", msg)
@@ -76,6 +84,26 @@ pub fn check_caps(images: &[ImageInfo], requested_side: u32, caps: &JobCaps) -> 
                 caps.max_tiles
             ),
         ));
+    }
+    for i in images {
+        let bytes = u64::from(i.width) * u64::from(i.height) * ASSEMBLY_BYTES_PER_PIXEL;
+        if bytes > caps.max_assembly_bytes {
+            return Err(cap_error(
+                "max_assembly_mb",
+                "--max-assembly-mb",
+                caps.max_assembly_bytes >> 20,
+                bytes >> 20,
+                format!(
+                    "image `{}` is {}×{}: assembling it would take about {} MiB, more than the server's limit of {} \
+                     MiB (--max-assembly-mb)",
+                    i.name,
+                    i.width,
+                    i.height,
+                    bytes >> 20,
+                    caps.max_assembly_bytes >> 20
+                ),
+            ));
+        }
     }
     Ok(tiles)
 }
@@ -271,7 +299,12 @@ mod tests {
 
     #[test]
     fn caps_refuse_before_planning() {
-        let caps = JobCaps { max_pixel_samples: 100_000_000_000, max_tiles: 100_000, min_tile_side: 8 };
+        let caps = JobCaps {
+            max_pixel_samples: 100_000_000_000,
+            max_tiles: 100_000,
+            min_tile_side: 8,
+            max_assembly_bytes: u64::MAX,
+        };
         let huge = info(16384, 16384, 1_000_000);
         let e = check_caps(&[huge], 0, &caps).unwrap_err();
         assert_eq!((e.status.as_u16(), e.details["flag"].as_str()), (422, Some("--max-pixel-samples")));
