@@ -244,3 +244,24 @@ fn a_4096_image_is_assembled_in_a_bounded_number_of_bytes_a_pixel() {
     // The server plans assemblies at 40 bytes a pixel (--max-assembly-mb); it took 48.
     assert!(per_pixel < 40.0, "assembling {side}² took {per_pixel:.1} bytes a pixel");
 }
+
+#[test]
+fn a_scene_of_millions_of_elements_is_refused_within_four_times_its_size() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (server, idle) = warm_server(&tmp.path().join("data"));
+    // 60 MiB of `<a/>`: 15 million elements, past the million the reader keeps.
+    let mut xml = String::from("<Scene>");
+    while xml.len() < 60 << 20 {
+        xml.push_str("<a/>");
+    }
+    xml.push_str("</Scene>");
+    let t0 = Instant::now();
+    let form = Form::new().part("scene", Part::bytes(xml.as_bytes()).file_name("s.xml"));
+    let (code, v) = post(&server, form);
+    let took = t0.elapsed();
+    assert_eq!((code, v["error"]["code"].as_str()), (422, Some("invalid_scene")), "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains("1000000"), "{v}");
+    let grew = vm_hwm(server.child.id()).saturating_sub(idle);
+    eprintln!("a 60 MiB scene of 15M elements: refused in {took:?}, peak memory +{} MiB", grew / MIB);
+    assert!(grew < 4 * 60 * MIB, "parsing 60 MiB grew the server's peak memory by {} MiB", grew / MIB);
+}
