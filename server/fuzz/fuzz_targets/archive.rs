@@ -19,6 +19,7 @@ fuzz_target!(|data: &[u8]| {
         max_files: 1000,
         max_scene_bytes: 1 << 20,
         max_unpack_ratio: 100,
+        max_texture_bytes: 1 << 24,
     };
     let mut up = Upload::new(&root, limits).unwrap();
     let _ = up.unpack_archive(&archive, name);
