@@ -453,6 +453,13 @@ fn bundles_and_images_are_streamed_with_their_length_and_byte_ranges() {
     assert!(rest == whole[1 << 20..], "the range is the bundle's tail");
     let (status, ..) = get(Some(&format!("bytes={}-", size + 10)), None);
     assert_eq!(status, 416);
+    // A range under another ETag, or one that is not a plain byte range, gets it whole.
+    for (range, if_range) in
+        [("bytes=0-9", Some("\"another\"")), ("bytes=abc", None), ("bytes=0-1,5-9", None), ("items=0-1", None)]
+    {
+        let (status, len, ..) = get(Some(range), if_range);
+        assert_eq!((status, len), (200, Some(size.to_string())), "{range} {if_range:?}");
+    }
     let grew = vm_hwm(pid).saturating_sub(before);
     eprintln!("five fetches of a {} MiB bundle grew the server's peak memory by {} KiB", size >> 20, grew >> 10);
     assert!(grew < 16 << 20, "serving the bundle grew the server's peak memory by {} KiB", grew >> 10);

@@ -572,8 +572,9 @@ fn one_hosts_registrations_neither_hoard_a_job_nor_fail_it() {
     let server = Server::start(&tmp.path().join("data"), 0, &["--lease-ms", "2000"]);
     // 64 tiles of 8x8.
     let job = submit_ok(&server, &sphere_xml(64, 64, 1), Some(8));
-    // Five registrations ask for 1e18 pixel-samples, again and again: before any of them
-    // handed in a result, each holds a few tiles (the first took every tile before).
+    // Five registrations from this address ask for 1e18 pixel-samples, again and again:
+    // before any of them handed in a result, they hold a host's few tiles among them
+    // (the first took every tile before).
     let hoarders: Vec<FakeWorker> = (0..5).map(|_| register(&server)).collect();
     let mut held = Vec::new();
     for w in &hoarders {
@@ -589,9 +590,14 @@ fn one_hosts_registrations_neither_hoard_a_job_nor_fail_it() {
         }
         held.push(n);
     }
-    assert_eq!(held, [4; 5], "tiles each registration holds after asking for 1e18 eight times");
+    assert_eq!(held.iter().sum::<usize>(), 4, "tiles the registrations hold after asking for 1e18: {held:?}");
+    for w in &hoarders {
+        let (code, _) = http(agent().delete(&w.url("")).header("Authorization", w.bearer()).call());
+        assert_eq!(code, 204);
+    }
     // Three registrations from this one address each lease a tile and report it failed,
     // twice over: one witness, not three, and the job goes on.
+    let mut reported = 0;
     let accusers = [register(&server), register(&server), register(&server)];
     for _ in 0..2 {
         for w in &accusers {
@@ -600,9 +606,11 @@ fn one_hosts_registrations_neither_hoard_a_job_nor_fail_it() {
                 let t = v["tile"].as_u64().unwrap();
                 let (code, v) = w.post(&format!("/jobs/{job}/tiles/{t}/failure"), json!({ "error": "forged" }));
                 assert_eq!(code, 200, "{v}");
+                reported += 1;
             }
         }
     }
+    assert_eq!(reported, 6);
     let view = server.json(&format!("/api/v1/jobs/{job}"));
     assert_ne!(view["state"], "failed", "one host's registrations failed the job: {view}");
     // A real worker finishes it once the hoarded leases run out.

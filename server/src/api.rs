@@ -700,22 +700,32 @@ fn client_has(headers: &HeaderMap, etag: &str) -> bool {
 /// ETag (of its size and time), conditional requests and byte ranges (a worker resumes an
 /// interrupted bundle download): tower-http's `ServeFile`, given the client's
 /// conditional and range headers.
+///
+/// What `ServeFile` does not: a `Range` that is not one plain byte range (malformed, or
+/// several) is ignored and the whole file sent, as RFC 9110 asks; and a range is served
+/// only while `If-Range` names the file's current ETag or date.
 async fn serve_file(path: &std::path::Path, headers: &HeaderMap, content_type: &'static str) -> ApiResult<Response> {
     use tower::ServiceExt;
-    let mut req = axum::http::Request::new(axum::body::Body::empty());
-    for name in [
-        header::RANGE,
-        header::IF_RANGE,
-        header::IF_NONE_MATCH,
-        header::IF_MATCH,
-        header::IF_MODIFIED_SINCE,
-        header::IF_UNMODIFIED_SINCE,
-    ] {
-        if let Some(v) = headers.get(&name) {
-            req.headers_mut().insert(name, v.clone());
+    let serve = |method: axum::http::Method, range: bool| {
+        let mut req = axum::http::Request::new(axum::body::Body::empty());
+        *req.method_mut() = method;
+        for name in [header::IF_NONE_MATCH, header::IF_MATCH, header::IF_MODIFIED_SINCE, header::IF_UNMODIFIED_SINCE] {
+            if let Some(v) = headers.get(&name) {
+                req.headers_mut().insert(name, v.clone());
+            }
         }
+        if let (true, Some(v)) = (range, headers.get(header::RANGE)) {
+            req.headers_mut().insert(header::RANGE, v.clone());
+        }
+        tower_http::services::ServeFile::new(path).oneshot(req)
+    };
+    let mut range = headers.get(header::RANGE).and_then(|v| v.to_str().ok()).is_some_and(one_byte_range);
+    if let (true, Some(wanted)) = (range, headers.get(header::IF_RANGE)) {
+        let Ok(head) = serve(axum::http::Method::HEAD, false).await;
+        let current = [header::ETAG, header::LAST_MODIFIED].map(|n| head.headers().get(n).cloned());
+        range = current.iter().flatten().any(|c| c == wanted);
     }
-    let Ok(res) = tower_http::services::ServeFile::new(path).oneshot(req).await;
+    let Ok(res) = serve(axum::http::Method::GET, range).await;
     if res.status() == StatusCode::NOT_FOUND {
         return Err(ApiError::not_found(format!(
             "`{}` is gone",
@@ -727,6 +737,14 @@ async fn serve_file(path: &std::path::Path, headers: &HeaderMap, content_type: &
     h.insert(header::CONTENT_TYPE, header::HeaderValue::from_static(content_type));
     h.insert(header::CACHE_CONTROL, header::HeaderValue::from_static("private, no-cache"));
     Ok(res)
+}
+
+/// Whether a `Range` header asks for one plain byte range (`bytes=A-B`, `A-`, `-N`).
+fn one_byte_range(v: &str) -> bool {
+    let Some(spec) = v.strip_prefix("bytes=") else { return false };
+    let Some((a, b)) = spec.split_once('-') else { return false };
+    let digits = |s: &str| s.bytes().all(|c| c.is_ascii_digit());
+    digits(a) && digits(b) && !(a.is_empty() && b.is_empty())
 }
 
 /// 304 when the client has this version, else the body with its tag. `no-cache` makes a

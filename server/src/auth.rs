@@ -310,7 +310,7 @@ pub async fn same_origin(State(st): State<Arc<AppState>>, req: Request, next: Ne
     }
     // Two headers could each pass one check: `Host` is one value or none.
     if refusal.is_none() && headers.get_all(axum::http::header::HOST).iter().nth(1).is_some() {
-        refusal = Some(ApiError::bad_request("a request names one Host"));
+        refusal = Some(ApiError::bad_request("a request carries one Host header; this one carries several"));
     }
     if refusal.is_none() && !st.exposed {
         let (open, flag) = match Guard::of(req.uri().path()) {

@@ -14,7 +14,7 @@ use std::path::{Component, Path, PathBuf};
 use serde_json::json;
 use tessera_common::output::image_stem;
 use tessera_common::scene::assets::referenced_files;
-use tessera_common::scene::image_cost::check_image_budget;
+use tessera_common::scene::image_cost::{check_costs, image_costs};
 use tessera_common::scene::ply::check_ply_header;
 use tessera_common::scene::{parse_scene_outline, SceneWarning};
 
@@ -369,7 +369,9 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
     let desc = parse_scene_outline(&root.join(&scene_path), text)
         .map_err(|e| ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), &root)))?;
     // Read from the images' headers: what workers would decode.
-    check_image_budget(&desc, up.limits.max_texture_bytes).map_err(|e| {
+    let costs =
+        image_costs(&desc).map_err(|e| ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), &root)))?;
+    check_costs(&desc, &costs, up.limits.max_texture_bytes).map_err(|e| {
         ApiError::unprocessable("images_too_large", strip_dir(&e.to_string(), &root))
             .with_details(json!({ "flag": "--max-texture-mb", "limit_mb": up.limits.max_texture_bytes >> 20 }))
     })?;

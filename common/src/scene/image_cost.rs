@@ -22,22 +22,34 @@ pub struct ImageCost {
     pub bytes: u64,
 }
 
-/// Bytes `path` takes decoded, from its header: 8-bit images keep three bytes a texel,
-/// EXR and Radiance HDR images three floats.
+/// Bytes `path` takes at the peak of its decoding, from its header: EXR images are read
+/// straight into three floats a texel; other images are decoded as they are stored (a
+/// 16-bit RGBA PNG, eight bytes a texel) and then copied into what we keep (three bytes,
+/// or three floats for Radiance HDR), both held for a moment.
 pub fn decoded_bytes(path: &Path) -> Result<u64, String> {
+    use image::ImageDecoder;
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-    let (w, h, texel) = if ext == "exr" {
+    if ext == "exr" {
         let meta = exr::meta::MetaData::read_from_file(path, false).map_err(|e| format!("cannot read EXR: {e}"))?;
         let size = meta.headers.first().ok_or("an EXR without a header")?.layer_size;
-        (size.width() as u64, size.height() as u64, 12)
-    } else {
-        let reader = image::ImageReader::open(path)
-            .and_then(|r| r.with_guessed_format())
-            .map_err(|e| format!("cannot read the image: {e}"))?;
-        let (w, h) = reader.into_dimensions().map_err(|e| format!("cannot read the image's size: {e}"))?;
-        (u64::from(w), u64::from(h), if ext == "hdr" { 12 } else { 3 })
-    };
-    Ok(w * h * texel)
+        return Ok(size.width() as u64 * size.height() as u64 * 12);
+    }
+    let decoder = image::ImageReader::open(path)
+        .and_then(|r| r.with_guessed_format())
+        .map_err(|e| format!("cannot read the image: {e}"))?
+        .into_decoder()
+        .map_err(|e| format!("cannot read the image: {e}"))?;
+    let (w, h) = decoder.dimensions();
+    let stored = u64::from(decoder.color_type().bytes_per_pixel());
+    let kept = if ext == "hdr" { 12 } else { 3 };
+    // An 8-bit RGB image is kept as it was decoded, without a copy.
+    let peak = if decoder.color_type() == image::ColorType::Rgb8 { 3 } else { stored + kept };
+    Ok(u64::from(w) * u64::from(h) * peak)
+}
+
+/// A size in MiB with one decimal (a small image is not "0 MiB").
+fn mib(bytes: u64) -> String {
+    format!("{:.1} MiB", bytes as f64 / f64::from(1 << 20))
 }
 
 /// Every distinct image the scene names, with its decoded size.
@@ -71,8 +83,14 @@ pub fn image_costs(desc: &SceneDesc) -> Result<Vec<ImageCost>, SceneError> {
 /// Checks that the scene's images fit in `budget` bytes decoded; the error names the
 /// image that crosses it, the sum and the flag. Returns the sum.
 pub fn check_image_budget(desc: &SceneDesc, budget: u64) -> Result<u64, SceneError> {
+    check_costs(desc, &image_costs(desc)?, budget)
+}
+
+/// `check_image_budget` over costs already read (an image that cannot be read is another
+/// error than one that is too large).
+pub fn check_costs(desc: &SceneDesc, costs: &[ImageCost], budget: u64) -> Result<u64, SceneError> {
     let mut total = 0u64;
-    for c in image_costs(desc)? {
+    for c in costs {
         total += c.bytes;
         if total > budget {
             return Err(SceneError::Element {
@@ -80,12 +98,12 @@ pub fn check_image_budget(desc: &SceneDesc, budget: u64) -> Result<u64, SceneErr
                 line: c.line,
                 element: c.element.into(),
                 message: format!(
-                    "{} takes {} MiB decoded, which brings the scene's images to {} MiB, past the budget of {} MiB \
+                    "{} takes {} decoded, which brings the scene's images to {}, past the budget of {} \
                      (--max-texture-mb)",
                     c.path.display(),
-                    c.bytes >> 20,
-                    total >> 20,
-                    budget >> 20
+                    mib(c.bytes),
+                    mib(total),
+                    mib(budget)
                 ),
             });
         }
@@ -121,6 +139,9 @@ mod tests {
         let costs = image_costs(&desc).unwrap();
         // The PNG once, though two maps name it.
         assert_eq!(costs.iter().map(|c| c.bytes).collect::<Vec<_>>(), [6_000_000, 720_000], "{costs:?}");
+        // A 16-bit RGBA PNG is decoded at eight bytes a texel, then copied to three.
+        image::ImageBuffer::<image::Rgba<u16>, _>::new(100, 10).save(d.path().join("deep.png")).unwrap();
+        assert_eq!(decoded_bytes(&d.path().join("deep.png")).unwrap(), 100 * 10 * (8 + 3));
         assert_eq!(check_image_budget(&desc, 7 << 20).unwrap(), 6_720_000);
         let e = check_image_budget(&desc, 6 << 20).unwrap_err().to_string();
         assert!(

@@ -208,6 +208,9 @@ impl Parser {
                 if v < 0.0 {
                     return Err(self.err(el, "expected a non-negative depth"));
                 }
+                if v > 64.0 {
+                    self.warn(el, format!("MaxRecursionDepth {v} is more than 64, the deepest traced; 64 is used"));
+                }
                 (v as u32).min(64)
             }
             None => 0,

@@ -416,7 +416,9 @@ impl JobBook {
         })?;
         let now = Instant::now();
         // The server's own pool are processes it started, each a witness of its own.
+        // Every loopback address is this machine: 127.0.0.2 is no second witness.
         let witness = match peer {
+            Some(ip) if !local && ip.is_loopback() => "this machine (loopback)".to_string(),
             Some(ip) if !local => ip.to_string(),
             _ => format!("{id}, of the local pool"),
         };
@@ -1125,6 +1127,24 @@ mod tests {
         let ids: Vec<String> = book.workers().into_iter().map(|v| v.id).collect();
         assert!(ids.contains(&w) && ids.contains(&w2) && !ids.contains(&gone), "{ids:?}");
         assert_ne!(w2, w, "numbering goes on after the loaded workers");
+    }
+
+    #[test]
+    fn every_loopback_address_is_one_witness_and_the_pool_one_each() {
+        let d = tempfile::tempdir().unwrap();
+        let book = book(d.path());
+        let ip = |s: &str| Some(s.parse::<std::net::IpAddr>().unwrap());
+        let (a, _, _) = book.register("a".into(), 1, false, ip("127.0.0.1")).unwrap();
+        let (b, _, _) = book.register("b".into(), 1, false, ip("127.0.0.2")).unwrap();
+        let (c, _, _) = book.register("c".into(), 1, false, ip("::1")).unwrap();
+        let (r, _, _) = book.register("r".into(), 1, false, ip("10.1.2.3")).unwrap();
+        let (p, _, _) = book.register("p".into(), 1, true, ip("127.0.0.1")).unwrap();
+        let inner = book.lock();
+        let witness = |id: &str| inner.sched.workers().find(|(w, _)| *w == id).unwrap().1.witness.clone();
+        assert_eq!(witness(&a), witness(&b));
+        assert_eq!(witness(&a), witness(&c));
+        assert_eq!(witness(&r), "10.1.2.3");
+        assert!(witness(&p).contains(&p) && witness(&p) != witness(&a));
     }
 
     #[test]

@@ -73,6 +73,13 @@ pub fn idle_retry(workers: usize) -> Duration {
 /// simulation of 1,000 workers (SCALING.md), 8 in place of 2 made leases of 0.8 s
 /// instead of 1.4 s and 40% more requests, for no gain in utilisation or latency.
 pub const BATCH_SPREAD: usize = 2;
+/// A batch goes past its share of a job's queue only while it holds fewer tiles of it
+/// than this (and less than half of what was asked): a job's last few tiles.
+pub const MIN_SHARE: usize = 8;
+/// Leases a tile may be held, heartbeats or not, before it is taken back and its holder
+/// throttled: a holder that renders returns its tiles long before (a batch is about two
+/// seconds of its work, a tile a fraction of one), one that only heartbeats does not.
+pub const MAX_HOLD_LEASES: u32 = 4;
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum TileState {
@@ -285,6 +292,11 @@ impl Worker {
             credit_at: now,
             throttled: false,
         }
+    }
+
+    /// It has shown nothing: no result kept since it registered or let a lease run out.
+    fn unproven(&self) -> bool {
+        self.throttled || self.credit == 0.0
     }
 
     /// Its credit at `now` (see `credit`).
@@ -585,7 +597,15 @@ impl Scheduler {
         } else {
             (self.max_leases, max_work.min(allowance - held))
         };
-        let room = cap.min(self.max_leases).saturating_sub(w.tiles.len());
+        let mut room = cap.min(self.max_leases).saturating_sub(w.tiles.len());
+        // Workers that have shown nothing share what one such worker may hold, a host's
+        // worth: twenty registrations from one address held 80 tiles of a 64-tile job.
+        if w.unproven() {
+            let witness = &w.witness;
+            let theirs: usize =
+                self.workers.values().filter(|o| o.unproven() && o.witness == *witness).map(|o| o.tiles.len()).sum();
+            room = room.min(MAX_SINGLE_LEASES.saturating_sub(theirs));
+        }
         if room == 0 {
             return Ok(Vec::new());
         }
@@ -636,10 +656,11 @@ impl Scheduler {
                 if work >= max_work || out.len() >= room {
                     return Ok(out);
                 }
-                // Half the queue, unless that is under half of what was asked: past
-                // there, splitting a small job further trades a request a split for
-                // under a second of latency (SCALING.md).
-                if taken >= share && 2 * work >= max_work {
+                // Half the queue, unless that is a few tiles (under `MIN_SHARE`) and
+                // under half of what was asked: splitting a job's last tiles further
+                // trades a request a split for under a second of latency (SCALING.md).
+                // A big ask does not take more than half of a big queue.
+                if taken >= share && (2 * work >= max_work || taken >= MIN_SHARE) {
                     break;
                 }
             }
@@ -695,9 +716,12 @@ impl Scheduler {
                     return None;
                 }
                 let t = j.tiles.get_mut(key.tile as usize)?;
+                let held_until = t.leased_at.map(|at| at + lease * MAX_HOLD_LEASES);
                 match &mut t.state {
                     TileState::Leased { worker: w, expires } if w == worker => {
-                        *expires = now + lease;
+                        // Not past its hold: then it runs out and is taken back.
+                        let next = now + lease;
+                        *expires = held_until.map_or(next, |h| next.min(h)).max(*expires);
                         Some(())
                     }
                     _ => None,
@@ -1657,8 +1681,9 @@ mod tests {
             sizes.push(batch.len());
             held.extend(batch.iter().map(|p| s.apply_lease(p, &w, t0)));
         }
-        // The last takes the 276 left: half the queue is under half of what it may hold.
-        assert_eq!(sizes, [8, 24, 72, 216, 276], "twice the tiles handed in");
+        // The last takes half of the 276 left: however much it may hold, the other
+        // registered worker finds the rest.
+        assert_eq!(sizes, [8, 24, 72, 216, 138], "twice the tiles handed in");
         let credit = s.workers[&w].credit(t0, lease_for);
         assert_eq!(credit, (4 + 8 + 24 + 72 + 216) as f64 * work as f64);
         // Its credit decays by e every lease.
@@ -1677,6 +1702,44 @@ mod tests {
         s.check_result(&w, "a", t.tile, 48).unwrap();
         s.apply_done("a", t.tile, &w, Stored::Log(0), t1);
         assert_eq!(s.pick_batch(&w, t1, u64::MAX).unwrap().len(), 2, "a result lifts the throttle");
+        s.assert_invariants();
+    }
+
+    #[test]
+    fn one_hosts_new_registrations_share_a_few_tiles_and_heartbeats_do_not_hold_them_for_ever() {
+        let t0 = Instant::now();
+        let lease_for = Duration::from_secs(10);
+        let mut s = Scheduler::new(lease_for);
+        let (a, at) = job("a", 1, 0, 64);
+        s.add_job(a, &[false], at);
+        let add = |s: &mut Scheduler, host: &str| {
+            let id = s.new_worker_id();
+            s.add_worker(id.clone(), Worker::new("x".into(), 1, secret(), host.into(), t0, t0));
+            id
+        };
+        // Twenty registrations from one address, each asking for everything: four tiles
+        // among them, a host's worth; another host gets its own four.
+        let sybils: Vec<String> = (0..20).map(|_| add(&mut s, "10.0.0.1")).collect();
+        let mut held = Vec::new();
+        for w in &sybils {
+            for p in s.pick_batch(w, t0, u64::MAX).unwrap() {
+                held.push((w.clone(), s.apply_lease(&p, w, t0)));
+            }
+        }
+        assert_eq!(held.len(), MAX_SINGLE_LEASES);
+        let other = add(&mut s, "10.0.0.2");
+        assert_eq!(s.pick_batch(&other, t0, u64::MAX).unwrap().len(), 1);
+        // Heartbeats keep a tile at most MAX_HOLD_LEASES leases from its lease: then it
+        // runs out, goes back and its holder is throttled.
+        let mut now = t0;
+        for _ in 0..MAX_HOLD_LEASES * 2 {
+            now += lease_for / 2;
+            for (w, t) in &held {
+                s.heartbeat(w, &[TileKey { job_id: "a".into(), tile: t.tile }], now).unwrap();
+            }
+            s.expire(now);
+        }
+        assert!(held.iter().all(|(w, _)| s.workers[w].tiles.is_empty() && s.workers[w].throttled));
         s.assert_invariants();
     }
 
