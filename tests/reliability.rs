@@ -86,7 +86,9 @@ impl Moments {
 #[test]
 fn workers_killed_every_two_seconds_ten_times_lose_nothing() {
     let tmp = tempfile::tempdir().unwrap();
-    let scene = three_camera_scene(&tmp.path().join("scene"), (384, 216, 1024));
+    // Long enough to outlast ten kills: a restarted worker asks tile by tile until its
+    // results show its speed, so a kill loses little and the job goes fast.
+    let scene = three_camera_scene(&tmp.path().join("scene"), (384, 216, 2048));
     let server = Server::start(&tmp.path().join("data"), 0, &["--lease-ms", "600"]);
     let job = submit(&server, &scene);
     let started = std::time::Instant::now();

@@ -76,10 +76,12 @@ pub const BATCH_SPREAD: usize = 2;
 /// A batch goes past its share of a job's queue only while it holds fewer tiles of it
 /// than this (and less than half of what was asked): a job's last few tiles.
 pub const MIN_SHARE: usize = 8;
-/// Leases a tile may be held, heartbeats or not, before it is taken back and its holder
-/// throttled: a holder that renders returns its tiles long before (a batch is about two
-/// seconds of its work, a tile a fraction of one), one that only heartbeats does not.
+/// How long a tile may be held, heartbeats or not, before it is taken back and its
+/// holder throttled: four leases, and at least a minute (a batch is about two seconds of
+/// its worker's work, a tile a fraction of one, whatever the lease), so a holder that
+/// renders returns its tiles long before and one that only heartbeats does not.
 pub const MAX_HOLD_LEASES: u32 = 4;
+pub const MIN_HOLD: Duration = Duration::from_secs(60);
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum TileState {
@@ -716,7 +718,7 @@ impl Scheduler {
                     return None;
                 }
                 let t = j.tiles.get_mut(key.tile as usize)?;
-                let held_until = t.leased_at.map(|at| at + lease * MAX_HOLD_LEASES);
+                let held_until = t.leased_at.map(|at| at + (lease * MAX_HOLD_LEASES).max(MIN_HOLD));
                 match &mut t.state {
                     TileState::Leased { worker: w, expires } if w == worker => {
                         // Not past its hold: then it runs out and is taken back.
@@ -1729,10 +1731,10 @@ mod tests {
         assert_eq!(held.len(), MAX_SINGLE_LEASES);
         let other = add(&mut s, "10.0.0.2");
         assert_eq!(s.pick_batch(&other, t0, u64::MAX).unwrap().len(), 1);
-        // Heartbeats keep a tile at most MAX_HOLD_LEASES leases from its lease: then it
-        // runs out, goes back and its holder is throttled.
+        // Heartbeats keep a tile at most MAX_HOLD_LEASES leases (and MIN_HOLD) from its
+        // lease: then it runs out, goes back and its holder is throttled.
         let mut now = t0;
-        for _ in 0..MAX_HOLD_LEASES * 2 {
+        for _ in 0..MAX_HOLD_LEASES * 2 + 4 {
             now += lease_for / 2;
             for (w, t) in &held {
                 s.heartbeat(w, &[TileKey { job_id: "a".into(), tile: t.tile }], now).unwrap();
