@@ -209,7 +209,12 @@ fn workers_need_the_worker_token_and_their_own_secret() {
         assert!(held.len() <= 8, "a worker was handed more than 8 tiles at once");
     }
     assert_eq!(held.len(), 4, "the lease cap");
-    // Its result for a tile it holds lands; for the honest worker's tile it is refused.
+    // Until one of them hands a result in, registrations from one host share that cap:
+    // the other gets a tile once mallory gives one back.
+    assert_eq!(honest.ask()["kind"], "idle", "a second registration from this host got a tile");
+    let (code, v) = mallory.post(&format!("/jobs/{job}/tiles/{}/failure", held[0]["tile"]), json!({ "error": "x" }));
+    assert_eq!(code, 200, "{v}");
+    // Its result for the honest worker's tile is refused.
     let theirs = honest.lease();
     let n = (theirs["rect"]["width"].as_u64().unwrap() * theirs["rect"]["height"].as_u64().unwrap() * 3) as usize;
     let red: Vec<u8> = std::iter::repeat_n(1.0f32.to_le_bytes(), n).flatten().collect();
