@@ -118,6 +118,7 @@ pub fn documented(state: Arc<AppState>) -> (Router<Arc<AppState>>, utoipa::opena
         .routes(routes!(get_image))
         // The XML alone, read in memory: the scene limit (--max-scene-mb) bounds it.
         .routes(limited(routes!(scene_assets), state.limits.max_scene_bytes as usize))
+        .route_layer(from_fn_with_state(state.clone(), auth::refuse_jobs_when_disk_low))
         .route_layer(from_fn_with_state(state.clone(), auth::require_client));
     let admin = OpenApiRouter::new()
         .routes(routes!(list_workers))
@@ -314,7 +315,6 @@ async fn submit_job(
     Extension(caller): Extension<Caller>,
     MultipartBody(mut mp): MultipartBody,
 ) -> ApiResult<impl IntoResponse> {
-    st.disk.refuse_if_low()?;
     let mut up = Upload::new(&st.files().tmp_dir(), st.limits)?;
     let mut scene_file: Option<String> = None;
     let mut scene_field: Option<String> = None;

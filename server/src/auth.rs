@@ -234,6 +234,17 @@ async fn refuse(req: Request, e: ApiError) -> Response {
     e.into_response()
 }
 
+/// A new job while the disk is low: 507 (`disk`), its body drained as a refusal's is, so
+/// that a client still sending it reads the answer rather than a broken pipe.
+pub async fn refuse_jobs_when_disk_low(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+    if req.method() == axum::http::Method::POST && req.uri().path() == "/api/v1/jobs" {
+        if let Err(e) = st.disk.refuse_if_low() {
+            return refuse(req, e).await;
+        }
+    }
+    next.run(req).await
+}
+
 /// Refusals draining their bodies at once.
 const MAX_DRAINS: usize = 32;
 
