@@ -20,7 +20,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use tessera_common::wire::{
+use tessera_proto::wire::{
     encode_results, RegisterRequest, RegisterResponse, ResultRecord, ResultsResponse, TileAssignment, WorkRequest,
     WorkResponse, PROTOCOL,
 };

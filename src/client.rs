@@ -1,7 +1,7 @@
 //! Farm commands of the command line: submit a scene (with every file it references) to a
 //! server, follow jobs with a progress bar per image, show jobs and workers as tables,
 //! fetch results, cancel and delete. Answers are read as the REST contract's types
-//! (`tessera_common::rest`), the same the server writes. Every error names the URL and
+//! (`tessera_proto::rest`), the same the server writes. Every error names the URL and
 //! says what went wrong in words.
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use ureq::unversioned::multipart::{Form, Part};
 
-use tessera_common::rest::{ErrorBody, JobPage, JobState, JobView, SubmitAnswer, WorkerView};
-use tessera_common::scene::assets::referenced_files;
+use tessera_proto::rest::{ErrorBody, JobPage, JobState, JobView, SubmitAnswer, WorkerView};
+use tessera_tracer::scene::assets::referenced_files;
 
 /// Which server, and the client token it wants (if any): every farm command's flags.
 #[derive(Args, Clone)]
@@ -421,7 +421,7 @@ fn job_table(page: &JobPage) -> String {
 }
 
 /// An image rendered to a target error: its estimate against its target.
-fn error_words(i: &tessera_common::rest::ImageView) -> Option<String> {
+fn error_words(i: &tessera_proto::rest::ImageView) -> Option<String> {
     let target = i.target_error?;
     let estimate = i.estimated_error.map_or("not estimated yet".to_string(), |e| format!("{e:.2e}"));
     let spp = i.spp.map_or(String::new(), |s| format!(", {:.0} spp (min {}, max {})", s.mean, s.min, s.max));

@@ -9,8 +9,8 @@ use glam::{Mat4, Vec3};
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
-use tessera_common::scene::desc::MeshDesc;
-use tessera_common::{load_scene, World};
+use tessera_tracer::scene::desc::MeshDesc;
+use tessera_tracer::{load_scene, World};
 
 use crate::ply_out::write_ply;
 

@@ -9,15 +9,15 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use tessera_common::adaptive::render_adaptive;
-use tessera_common::compare::{block_diff, diff_ldr, diff_picture, read_png, relative_mse};
-use tessera_common::output::finish_outputs;
-use tessera_common::scene::desc::{EnvSampler, PathParams, Renderer};
-use tessera_common::scene::desc::{Gamma, TonemapDesc};
-use tessera_common::tonemap::tonemap_photographic;
-use tessera_common::HdrImage;
-use tessera_common::SceneDesc;
-use tessera_common::{load_scene, render_image, World};
+use tessera_tracer::adaptive::render_adaptive;
+use tessera_tracer::compare::{block_diff, diff_ldr, diff_picture, read_png, relative_mse};
+use tessera_tracer::output::finish_outputs;
+use tessera_tracer::scene::desc::{EnvSampler, PathParams, Renderer};
+use tessera_tracer::scene::desc::{Gamma, TonemapDesc};
+use tessera_tracer::tonemap::tonemap_photographic;
+use tessera_tracer::HdrImage;
+use tessera_tracer::SceneDesc;
+use tessera_tracer::{load_scene, render_image, World};
 
 mod bench;
 mod chart;
@@ -154,7 +154,7 @@ fn main() -> std::process::ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
-    tessera_common::logging::init(tessera_common::logging::LogFormat::Text, "warn");
+    tessera_tracer::logging::init(tessera_tracer::logging::LogFormat::Text, "warn");
     let result = match Cli::parse().command {
         Command::Render {
             scene,
@@ -371,7 +371,7 @@ fn render(
         if a.time_limit.is_some_and(|t| !(t > 0.0 && t.is_finite())) {
             bail!("--time-limit must be a positive number of seconds");
         }
-        let top = tessera_common::adaptive::MAX_CAP;
+        let top = tessera_tracer::adaptive::MAX_CAP;
         if options.max_samples.is_some_and(|m| !(2..=top).contains(&m)) {
             bail!(
                 "with --target-error or --time-limit, --max-samples must be from 2 (the error is estimated from two \
@@ -384,7 +384,7 @@ fn render(
         c.height = ((c.height as f32 * options.scale).round() as u32).max(1);
         if options.adaptive.is_some() {
             // The cap is what a pixel's sample positions are laid out for.
-            c.num_samples = options.max_samples.unwrap_or(tessera_common::adaptive::DEFAULT_CAP);
+            c.num_samples = options.max_samples.unwrap_or(tessera_tracer::adaptive::DEFAULT_CAP);
         } else if let Some(m) = options.max_samples {
             c.num_samples = c.num_samples.min(m.max(1));
         }
@@ -468,7 +468,7 @@ fn render(
         let t_render = t2.elapsed().as_secs_f64();
         // The HDR file is written while the 8-bit one is tone-mapped and encoded: EXR's
         // compression is the largest cost after the render on small HDR scenes.
-        let hdr_name = tessera_common::output::hdr_name(&cam.image_name)
+        let hdr_name = tessera_tracer::output::hdr_name(&cam.image_name)
             .or_else(|| exr.then(|| format!("{}.exr", cam.image_stem())));
         let hdr_path = hdr_name.map(|h| out.join(h));
         let ((ldr_path, ldr_written), hdr_written) = rayon::join(

@@ -7,8 +7,8 @@ mod support;
 
 use std::path::Path;
 use support::*;
-use tessera_common::compare::hdr_errors;
-use tessera_common::HdrImage;
+use tessera_tracer::compare::hdr_errors;
+use tessera_tracer::HdrImage;
 
 /// `tessera render ARGS --json`: the report of its one camera.
 fn render_json(args: &[&str]) -> serde_json::Value {
@@ -79,7 +79,7 @@ fn an_adaptive_render_is_the_same_on_one_thread_and_spends_samples_unevenly() {
         let spp = &report["spp"];
         assert!(spp["min"].as_u64() < spp["max"].as_u64(), "every tile got the same samples: {spp}");
         let map = out.join("path_cornell_spp.png");
-        let map = tessera_common::compare::read_png(&map).unwrap();
+        let map = tessera_tracer::compare::read_png(&map).unwrap();
         assert_eq!((map.width, map.height), (128, 128));
         images.push(std::fs::read(out.join("path_cornell.exr")).unwrap());
     }

@@ -6,7 +6,7 @@ mod support;
 
 use std::path::{Path, PathBuf};
 use support::*;
-use tessera_common::scene::load_scene;
+use tessera_tracer::scene::load_scene;
 
 /// Shared scenes whose typed materials are all mirrors or dielectrics, and whose untyped
 /// ones neither reflect nor refract: the scenes the untyped form can say.
@@ -79,7 +79,7 @@ fn untyped_mirrors_and_glass_render_as_typed_ones() {
         let (typed, untyped) = (load_scene(&scene).unwrap(), load_scene(&copy).unwrap());
         assert_eq!(typed.materials, untyped.materials, "{name}: the restated materials differ");
         assert!(
-            untyped.materials.iter().any(|m| m.kind != tessera_common::scene::desc::MaterialKind::Plain),
+            untyped.materials.iter().any(|m| m.kind != tessera_tracer::scene::desc::MaterialKind::Plain),
             "{name}: nothing reflects"
         );
 

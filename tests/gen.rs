@@ -43,7 +43,7 @@ fn generated_scenes_render_and_export() {
     let ply = dir.join("forest.ply");
     let rays = dir.join("forest.rays");
     support::tessera(&["export", &forest, "--ply", ply.to_str().unwrap(), "--rays", rays.to_str().unwrap()]);
-    let mesh = tessera_common::scene::ply::read_ply(&ply).unwrap();
+    let mesh = tessera_tracer::scene::ply::read_ply(&ply).unwrap();
     assert_eq!(mesh.triangles.len() as u64, 2 + 50 * (stored - 2));
     assert_eq!(std::fs::metadata(&rays).unwrap().len(), 32 * 32 * 6 * 4);
     // The exported triangles are where the scene puts them: inside its bounds, above

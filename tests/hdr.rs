@@ -6,11 +6,11 @@ mod support;
 
 use std::path::Path;
 use support::*;
-use tessera_common::compare::{diff_ldr, read_png};
-use tessera_common::image::LdrImage;
-use tessera_common::scene::desc::{Gamma, TonemapDesc};
-use tessera_common::tonemap::tonemap_photographic;
-use tessera_common::HdrImage;
+use tessera_tracer::compare::{diff_ldr, read_png};
+use tessera_tracer::image::LdrImage;
+use tessera_tracer::scene::desc::{Gamma, TonemapDesc};
+use tessera_tracer::tonemap::tonemap_photographic;
+use tessera_tracer::HdrImage;
 
 const PAIRS: &[(&str, f32, f32)] = &[
     ("2019/hw5/outputs/glass_sphere_env", 0.18, 1.0),
@@ -184,8 +184,8 @@ fn all_three_env_samplers_converge_to_the_same_image() {
         tessera(&["render", p.to_str().unwrap(), "--out", out.to_str().unwrap(), "--scale", "0.15"]);
         imgs.push(HdrImage::read_exr(&out.join(format!("{sampler}.exr"))).unwrap());
     }
-    let uniform = tessera_common::compare::relative_mse(&imgs[0], &imgs[2]);
-    let cosine = tessera_common::compare::relative_mse(&imgs[1], &imgs[2]);
+    let uniform = tessera_tracer::compare::relative_mse(&imgs[0], &imgs[2]);
+    let cosine = tessera_tracer::compare::relative_mse(&imgs[1], &imgs[2]);
     eprintln!("relative MSE against importance at 256 spp: uniform {uniform:.2e}, cosine {cosine:.2e}");
     // A biased sampler (a pdf off by any constant factor) gives relative MSE above 0.1.
     assert!(uniform < 3e-3 && cosine < 1e-3, "uniform {uniform:.2e}, cosine {cosine:.2e}");

@@ -140,7 +140,7 @@ fn hand_in_batch(w: &FakeWorker, results: &[(&str, u64, &[u8])]) -> (u16, Value)
 
 /// A batch upload to `path` (`/results` with a query).
 fn hand_in_batch_to(w: &FakeWorker, path: &str, results: &[(&str, u64, &[u8])]) -> (u16, Value) {
-    use tessera_common::wire::{encode_results, ResultRecord};
+    use tessera_proto::wire::{encode_results, ResultRecord};
     let records: Vec<ResultRecord> = results
         .iter()
         .map(|&(job_id, tile, pixels)| ResultRecord { job_id, tile: tile as u32, render_us: 1000, pixels })
@@ -297,7 +297,7 @@ fn batched_leases_take_a_share_and_batched_results_are_checked_one_by_one() {
     let (_, v) = hand_in_batch(&a, &batch[..6]);
     assert!(v["results"].as_array().unwrap().iter().all(|o| o["status"] == 200 && o["duplicate"] == true), "{v}");
     // A body that is not a sequence of records is refused whole, and names where.
-    let body = tessera_common::wire::encode_results(&[tessera_common::wire::ResultRecord {
+    let body = tessera_proto::wire::encode_results(&[tessera_proto::wire::ResultRecord {
         job_id: &job,
         tile: mine[6] as u32,
         render_us: 0,

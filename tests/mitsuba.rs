@@ -8,8 +8,8 @@ mod support;
 
 use std::process::Command;
 use support::*;
-use tessera_common::compare::block_diff;
-use tessera_common::HdrImage;
+use tessera_tracer::compare::block_diff;
+use tessera_tracer::HdrImage;
 
 /// Whether Python can import Mitsuba; with CI=true its absence is a failure.
 fn mitsuba_available() -> bool {

@@ -8,7 +8,7 @@ mod support;
 
 use std::path::Path;
 use support::*;
-use tessera_common::compare::{diff_ldr, diff_picture, read_png};
+use tessera_tracer::compare::{diff_ldr, diff_picture, read_png};
 
 /// Scenes with a course reference: (scene, reference), both relative to the course folder.
 const REFERENCED: &[(&str, &str)] = &[
@@ -132,7 +132,7 @@ fn distribution_scenes_render() {
         render_quick(&root.join(scene), &out);
     }
     for p in assert_exrs_finite(&out) {
-        let img = tessera_common::HdrImage::read_exr(&p).unwrap();
+        let img = tessera_tracer::HdrImage::read_exr(&p).unwrap();
         // cornellbox_boxes_dynamic is black seen from outside its front wall (the
         // course's renderers cull that wall's back face; ours is two-sided).
         if !p.to_string_lossy().contains("boxes_dynamic") {
@@ -172,8 +172,8 @@ fn camera_rays_see_through_back_faces() {
 /// (The ellipsoid is lit by the course's own rule for a stretched LightSphere; SCENES.md.)
 #[test]
 fn object_lights_match_the_course_within_its_noise() {
-    use tessera_common::compare::block_diff;
-    use tessera_common::HdrImage;
+    use tessera_tracer::compare::block_diff;
+    use tessera_tracer::HdrImage;
     let Some(root) = course_scenes() else { return };
     let dir = root.join("2019/hw6/directLighting");
     let mut failures = Vec::new();

@@ -161,7 +161,7 @@ fn bundle_hash(dir: &std::path::Path, xml: &str) -> String {
     let p = dir.join("bundle-ball.xml");
     std::fs::write(&p, xml).unwrap();
     let files = std::collections::BTreeMap::from([("ball.xml".to_string(), p)]);
-    tessera_common::bundle::pack(&files, std::io::sink()).unwrap().0.hash
+    tessera_proto::bundle::pack(&files, std::io::sink()).unwrap().0.hash
 }
 
 #[test]
@@ -175,7 +175,7 @@ fn workers_need_the_worker_token_and_their_own_secret() {
     // Registration: no token, a client token, a wrong token: 401.
     for token in [None, Some(ALICE), Some("worker-token-9876543210")] {
         let r = with_token(agent().post(&format!("{}/api/v1/workers", server.url)), token)
-            .send_json(json!({ "hostname": "x", "threads": 1, "protocol": tessera_common::wire::PROTOCOL }));
+            .send_json(json!({ "hostname": "x", "threads": 1, "protocol": tessera_proto::wire::PROTOCOL }));
         let (code, v) = as_json(http(r));
         assert_eq!(code, 401, "{token:?}: {v}");
     }
@@ -186,7 +186,7 @@ fn workers_need_the_worker_token_and_their_own_secret() {
         let (code, v) = as_json(http(r));
         assert_eq!((code, v["error"]["code"].as_str()), (409, Some("protocol")), "{body}: {v}");
         let msg = v["error"]["message"].as_str().unwrap();
-        assert!(msg.contains(&format!("this server {}", tessera_common::wire::PROTOCOL)), "{msg}");
+        assert!(msg.contains(&format!("this server {}", tessera_proto::wire::PROTOCOL)), "{msg}");
     }
     let mallory = FakeWorker::register(&server.url, Some(WORKERS));
     let honest = FakeWorker::register(&server.url, Some(WORKERS));
@@ -439,7 +439,7 @@ fn with_client_tokens_only_worker_routes_still_answer_only_to_loopback_names() {
     };
     let raw = |method: &str, path: &str, host: &str, body: &str| raw_with(method, path, host, "", body);
     let registration =
-        json!({ "hostname": "page", "threads": 1, "protocol": tessera_common::wire::PROTOCOL }).to_string();
+        json!({ "hostname": "page", "threads": 1, "protocol": tessera_proto::wire::PROTOCOL }).to_string();
     let (code, text) = raw("POST", "/api/v1/workers", &evil, &registration);
     assert_eq!(code, "403", "{text}");
     assert!(text.contains("--worker-token"), "{text}");

@@ -8,10 +8,10 @@ mod support;
 use glam::Vec3;
 use std::path::Path;
 
-use tessera_common::compare::diff_ldr;
-use tessera_common::image::LdrImage;
-use tessera_common::output::finish_outputs;
-use tessera_common::{load_scene, render_image, HdrImage, SceneDesc, World};
+use tessera_tracer::compare::diff_ldr;
+use tessera_tracer::image::LdrImage;
+use tessera_tracer::output::finish_outputs;
+use tessera_tracer::{load_scene, render_image, HdrImage, SceneDesc, World};
 
 /// Renders camera 0 of `desc` and returns the HDR image and its 8-bit output.
 fn render(desc: &SceneDesc) -> (HdrImage, LdrImage) {
@@ -46,7 +46,7 @@ fn keep(name: &str, image: &LdrImage, expected: &LdrImage) {
     let dir = support::out_dir("stability");
     image.write(&dir.join(format!("{name}.png"))).unwrap();
     expected.write(&dir.join(format!("{name}-expected.png"))).unwrap();
-    tessera_common::compare::diff_picture(image, expected).write(&dir.join(format!("{name}-diff.png"))).unwrap();
+    tessera_tracer::compare::diff_picture(image, expected).write(&dir.join(format!("{name}-diff.png"))).unwrap();
 }
 
 const RELOCATED: [&str; 5] =
@@ -285,14 +285,14 @@ fn grazing_rays_and_rays_leaving_a_surface() {
         let n = Vec3::new(0.8 * a.cos(), 0.6, 0.8 * a.sin());
         let h = closest(n * 4.0, -n).unwrap();
         let sp = world.accel.surface(&h);
-        let out = tessera_common::geometry::offset::spawn_origin(sp.p, sp.ng, world.shadow_epsilon);
+        let out = tessera_tracer::geometry::offset::spawn_origin(sp.p, sp.ng, world.shadow_epsilon);
         let tangent = n.cross(Vec3::Z).normalize();
         for lean in [1.0f32, 1e-2, 1e-3] {
             let d = (tangent + n * lean).normalize();
             let again = world.accel.closest(out, d.into(), f32::INFINITY);
             assert!(again.is_none_or(|a| a.instance != h.instance), "self-hit leaving the sphere at {n}, lean {lean}");
         }
-        let inward = tessera_common::geometry::offset::spawn_origin(sp.p, -sp.ng, world.shadow_epsilon);
+        let inward = tessera_tracer::geometry::offset::spawn_origin(sp.p, -sp.ng, world.shadow_epsilon);
         let d = (-n + tangent * 0.5).normalize();
         let far = world.accel.closest(inward, d.into(), f32::INFINITY).expect("the far side");
         let chord = 2.0 * n.dot(-d) * fr.scale;
@@ -516,11 +516,11 @@ fn ten_thousand_samples_accumulate_without_drift() {
     let (mut worst_ours, mut worst_f32) = (0.0f64, 0.0f64);
     for y in 0..3u32 {
         for x in 0..3u32 {
-            let r = tessera_common::Rect { x, y, width: 1, height: 1 };
+            let r = tessera_tracer::Rect { x, y, width: 1, height: 1 };
             let mut exact = 0.0f64;
             let mut naive = 0.0f32;
             for s in 0..10_000u32 {
-                let (v, _) = tessera_common::render_rect(&world, 0, r, s..s + 1);
+                let (v, _) = tessera_tracer::render_rect(&world, 0, r, s..s + 1);
                 exact += v[0] as f64;
                 naive += v[0];
             }

@@ -11,8 +11,8 @@ mod support;
 
 use std::path::{Path, PathBuf};
 use support::*;
-use tessera_common::compare::{diff_ldr, diff_picture, read_png, LdrDiff};
-use tessera_common::image::LdrImage;
+use tessera_tracer::compare::{diff_ldr, diff_picture, read_png, LdrDiff};
+use tessera_tracer::image::LdrImage;
 
 const HW4: &str = "2019/hw4";
 

@@ -17,11 +17,11 @@ use std::sync::Arc;
 use utoipa_axum::router::{OpenApiRouter, UtoipaMethodRouter};
 use utoipa_axum::routes;
 
-use tessera_common::rest::{
+use tessera_proto::rest::{
     AssetView, ErrorBody, Health, JobPage, JobState, JobView, SceneAssets, SubmitAnswer, WorkerView,
 };
-use tessera_common::scene::assets::referenced_files;
-use tessera_common::wire::*;
+use tessera_proto::wire::*;
+use tessera_tracer::scene::assets::referenced_files;
 
 use crate::auth::{self, Caller};
 use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome, TileResult};
@@ -376,7 +376,7 @@ async fn submit_job(
                 time_limit = Some(number_field(field, "time_limit", "a positive number of seconds", valid).await?);
             }
             ("max_samples", None) => {
-                let cap = tessera_common::adaptive::MAX_CAP;
+                let cap = tessera_tracer::adaptive::MAX_CAP;
                 // The error is estimated from two halves of the samples.
                 let rule = format!("a whole number from 2 to {cap}");
                 max_samples = Some(number_field(field, "max_samples", &rule, |v: &u32| (2..=cap).contains(v)).await?);
@@ -426,7 +426,7 @@ async fn submit_job(
         if let Some(spec) = adaptive {
             for i in &mut validated.images {
                 i.adaptive = Some(spec);
-                i.num_samples = max_samples.unwrap_or(tessera_common::adaptive::DEFAULT_CAP);
+                i.num_samples = max_samples.unwrap_or(tessera_tracer::adaptive::DEFAULT_CAP);
             }
         }
         if strict && !validated.warnings.is_empty() {
@@ -650,7 +650,7 @@ async fn get_job(
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}/tiles", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
     responses(
-        (status = 200, description = "Every tile of the job with its state, by image", body = tessera_common::rest::TileMap,
+        (status = 200, description = "Every tile of the job with its state, by image", body = tessera_proto::rest::TileMap,
             headers(("etag" = String, description = "Send back as If-None-Match"))),
         (status = 304, description = "Unchanged since the ETag sent"),
         (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),

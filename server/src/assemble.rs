@@ -5,11 +5,11 @@
 use anyhow::{Context, Result};
 use std::sync::{Condvar, Mutex};
 
-use tessera_common::image::HdrImage;
-use tessera_common::output::finish_outputs;
-use tessera_common::render::ImageAccumulator;
-use tessera_common::wire::decode_pixels;
-use tessera_common::Rect;
+use tessera_proto::wire::decode_pixels;
+use tessera_tracer::image::HdrImage;
+use tessera_tracer::output::finish_outputs;
+use tessera_tracer::render::ImageAccumulator;
+use tessera_tracer::Rect;
 
 use crate::files::DataDir;
 use crate::job::{ImageInfo, TileRecord};

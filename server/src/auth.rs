@@ -40,7 +40,7 @@ fn contains(set: &[TokenHash], h: &TokenHash) -> bool {
 pub fn new_secret() -> Result<String> {
     let mut b = [0u8; 32];
     getrandom::fill(&mut b).map_err(|e| anyhow::anyhow!("no randomness for a secret: {e}"))?;
-    Ok(tessera_common::bundle::hex(&b))
+    Ok(tessera_proto::bundle::hex(&b))
 }
 
 /// The configured tokens, as hashes.
@@ -138,10 +138,10 @@ impl Tokens {
         })?;
         let h = hash_token(token);
         if contains(&self.admins, &h) {
-            return Ok(Caller { owner: tessera_common::bundle::hex(&h), admin: true });
+            return Ok(Caller { owner: tessera_proto::bundle::hex(&h), admin: true });
         }
         if contains(&self.clients, &h) {
-            return Ok(Caller { owner: tessera_common::bundle::hex(&h), admin: false });
+            return Ok(Caller { owner: tessera_proto::bundle::hex(&h), admin: false });
         }
         Err(ApiError::unauthorized("the client token is not one this server accepts"))
     }
@@ -188,7 +188,7 @@ impl WorkerSecret {
 
     /// The hash as the store keeps it (hex; the secret itself is never stored).
     pub fn to_hex(&self) -> String {
-        tessera_common::bundle::hex(&self.0)
+        tessera_proto::bundle::hex(&self.0)
     }
 
     pub fn from_hex(hex: &str) -> Option<WorkerSecret> {

@@ -15,7 +15,7 @@ use sha2::{Digest, Sha256};
 use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use tessera_common::bundle::{self, Packed};
+use tessera_proto::bundle::{self, Packed};
 
 use crate::job::{Stored, TileRecord};
 use crate::tile_log::{TileLogReader, TileLogs};
@@ -383,7 +383,7 @@ mod tests {
     }
 
     fn tile(index: u32, stored: Option<Stored>) -> TileRecord {
-        let rect = tessera_common::render::Rect { x: 0, y: 0, width: 1, height: 1 };
+        let rect = tessera_tracer::render::Rect { x: 0, y: 0, width: 1, height: 1 };
         TileRecord {
             index,
             image: 0,

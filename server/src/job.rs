@@ -1,12 +1,12 @@
 //! The farm's domain types: a job, its images and tiles, as the job book and the
 //! planner see them. The database keeps its own row types (`book::db`) and the REST
-//! answers theirs (`tessera_common::rest`); these are what the code between them shares.
+//! answers theirs (`tessera_proto::rest`); these are what the code between them shares.
 
-use tessera_common::render::Rect;
-use tessera_common::scene::desc::TonemapDesc;
-use tessera_common::scene::SceneWarning;
+use tessera_tracer::render::Rect;
+use tessera_tracer::scene::desc::TonemapDesc;
+use tessera_tracer::scene::SceneWarning;
 
-pub use tessera_common::rest::JobState;
+pub use tessera_proto::rest::JobState;
 
 /// What the server needs to know of one camera's image without reading the scene again.
 #[derive(Debug, Clone, PartialEq)]
@@ -23,7 +23,7 @@ pub struct ImageInfo {
     /// Samples per pixel; for an image rendered to a target error, the cap.
     pub num_samples: u32,
     pub tonemap: Option<TonemapDesc>,
-    /// Rendered to a target error or for a time (`tessera_common::adaptive`) rather than
+    /// Rendered to a target error or for a time (`tessera_tracer::adaptive`) rather than
     /// at `num_samples` everywhere.
     pub adaptive: Option<AdaptiveSpec>,
 }
@@ -46,7 +46,7 @@ impl ImageInfo {
     /// The length of the image's passes when tiles carry several (0: one pass a tile).
     pub fn pass_samples(&self) -> u32 {
         if self.adaptive.is_some() {
-            tessera_common::adaptive::pass_len(self.num_samples)
+            tessera_tracer::adaptive::pass_len(self.num_samples)
         } else {
             0
         }
@@ -140,6 +140,6 @@ impl TileRecord {
     /// Bytes of a result: f32 RGB per pixel and pass, and its grid tiles' rays when it
     /// carries them.
     pub fn result_bytes(&self) -> usize {
-        4 * tessera_common::adaptive::run_result_len(self.rect, self.pass_count() as usize, self.ray_counts)
+        4 * tessera_tracer::adaptive::run_result_len(self.rect, self.pass_count() as usize, self.ray_counts)
     }
 }

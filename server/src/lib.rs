@@ -83,7 +83,7 @@ pub struct Config {
     pub max_scene_mb: u64,
     /// Megabytes a job's images (texture maps, environment map) may take decoded, in all:
     /// checked from their headers at upload (the workers check again before decoding).
-    #[arg(long, env = "TESSERA_MAX_TEXTURE_MB", default_value_t = tessera_common::scene::image_cost::DEFAULT_MAX_TEXTURE_MB)]
+    #[arg(long, env = "TESSERA_MAX_TEXTURE_MB", default_value_t = tessera_tracer::scene::image_cost::DEFAULT_MAX_TEXTURE_MB)]
     pub max_texture_mb: u64,
     /// Megabytes of free disk below which new jobs are refused (507) until space
     /// returns, kept for the jobs already accepted and the store.
@@ -161,8 +161,8 @@ pub struct Config {
     #[arg(long, env = "TESSERA_MIN_BODY_RATE", default_value_t = 16384)]
     pub min_body_rate: u64,
     /// Log lines as text or as JSON objects (one a line, for log collectors).
-    #[arg(long, env = "TESSERA_LOG_FORMAT", value_enum, default_value_t)]
-    pub log_format: tessera_common::logging::LogFormat,
+    #[arg(long, env = "TESSERA_LOG_FORMAT", default_value = "text", value_name = "text|json")]
+    pub log_format: tessera_tracer::logging::LogFormat,
     /// Do not serve: ask the server at --listen for /api/v1/health and exit 0 if it
     /// answers (a container health check).
     #[arg(long)]

@@ -5,7 +5,7 @@ use clap::Parser;
 #[tokio::main]
 async fn main() -> std::process::ExitCode {
     let config = tessera_server::Config::parse();
-    tessera_common::logging::init(config.log_format, "info");
+    tessera_tracer::logging::init(config.log_format, "info");
     let result = if config.probe { tessera_server::probe(config.listen) } else { tessera_server::run(config).await };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -21,7 +21,7 @@ worker token (registration) or the worker's own secret. Every refusal is `{\"err
         (name = "operations", description = "Health, workers, metrics and this document"),
         (name = "workers", description = "The protocol between the server and `tessera-worker`"),
     ),
-    components(schemas(tessera_common::rest::ErrorBody)),
+    components(schemas(tessera_proto::rest::ErrorBody)),
     modifiers(&Shared)
 )]
 pub struct ApiDoc;

@@ -9,9 +9,9 @@ use anyhow::{Context, Result};
 use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 
-use tessera_common::image::HdrImage;
-use tessera_common::tonemap::{clamp_to_8bit, tonemap_photographic_over};
-use tessera_common::wire::decode_pixels;
+use tessera_proto::wire::decode_pixels;
+use tessera_tracer::image::HdrImage;
+use tessera_tracer::tonemap::{clamp_to_8bit, tonemap_photographic_over};
 
 use crate::files::DataDir;
 use crate::job::{ImageInfo, TileRecord};
@@ -171,7 +171,7 @@ impl Previews {
 mod tests {
     use super::*;
     use crate::job::Stored;
-    use tessera_common::render::Rect;
+    use tessera_tracer::render::Rect;
 
     fn info(w: u32, h: u32) -> ImageInfo {
         ImageInfo {

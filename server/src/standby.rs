@@ -16,7 +16,7 @@ use tokio::net::TcpListener;
 use crate::book::{open_store, Store, StoreHeld, StoreSpec};
 use crate::error::ApiError;
 use crate::listen::{self, ConnLimits};
-use tessera_common::rest::Health;
+use tessera_proto::rest::Health;
 
 /// How often a standby tries the store's lock.
 const RETRY: Duration = Duration::from_millis(500);

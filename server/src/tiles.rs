@@ -5,8 +5,8 @@
 //! that asks for a huge render costs nothing.
 
 use serde_json::json;
-use tessera_common::adaptive::{AdaptiveImage, Work};
-use tessera_common::render::{sample_passes, Rect, PASS_SAMPLES};
+use tessera_tracer::adaptive::{AdaptiveImage, Work};
+use tessera_tracer::render::{sample_passes, Rect, PASS_SAMPLES};
 
 use crate::error::ApiError;
 use crate::job::{ImageInfo, TileRecord};
@@ -317,7 +317,7 @@ mod tests {
 
     #[test]
     fn the_largest_round_at_the_largest_cap_fits_a_tile_body() {
-        use tessera_common::adaptive::MAX_CAP;
+        use tessera_tracer::adaptive::MAX_CAP;
         // One grid tile whose halves always differ: refined round after round to the cap,
         // as fast as a tile may grow.
         let mut i = info(32, 32, MAX_CAP);

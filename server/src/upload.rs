@@ -12,11 +12,11 @@ use std::io::{Read, Write};
 use std::path::{Component, Path, PathBuf};
 
 use serde_json::json;
-use tessera_common::output::image_stem;
-use tessera_common::scene::assets::referenced_files;
-use tessera_common::scene::image_cost::{check_costs, image_costs};
-use tessera_common::scene::ply::check_ply_header;
-use tessera_common::scene::{parse_scene_outline, SceneWarning};
+use tessera_tracer::output::image_stem;
+use tessera_tracer::scene::assets::referenced_files;
+use tessera_tracer::scene::image_cost::{check_costs, image_costs};
+use tessera_tracer::scene::ply::check_ply_header;
+use tessera_tracer::scene::{parse_scene_outline, SceneWarning};
 
 use crate::error::{quoted, ApiError};
 use crate::job::ImageInfo;

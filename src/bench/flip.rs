@@ -2,7 +2,7 @@
 //! `nv-flip` bindings to its reference implementation: the mean error of two 8-bit
 //! images, and its error map in the magma colour scale as the difference picture.
 
-use tessera_common::image::LdrImage;
+use tessera_tracer::image::LdrImage;
 
 fn flip_map(test: &LdrImage, reference: &LdrImage) -> nv_flip::FlipImageFloat {
     let r = nv_flip::FlipImageRgb8::with_data(reference.width, reference.height, &reference.data);

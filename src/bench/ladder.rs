@@ -8,11 +8,11 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-use tessera_common::compare::{diff_ldr, hdr_errors, mse_ldr, psnr, HdrErrors};
-use tessera_common::image::LdrImage;
-use tessera_common::output::finish_outputs;
-use tessera_common::scene::desc::CameraDesc;
-use tessera_common::{load_scene, HdrImage};
+use tessera_tracer::compare::{diff_ldr, hdr_errors, mse_ldr, psnr, HdrErrors};
+use tessera_tracer::image::LdrImage;
+use tessera_tracer::output::finish_outputs;
+use tessera_tracer::scene::desc::CameraDesc;
+use tessera_tracer::{load_scene, HdrImage};
 
 use super::list::BenchScene;
 
@@ -247,7 +247,7 @@ pub fn reference(s: &SceneSetup, opts: &Options) -> Result<Reference> {
             let ldr = ldr_of(&hdr, &s.camera);
             return Ok(Reference { hdr: Some(hdr), ldr, what: format!("course image {}", p.display()) });
         }
-        let ldr = tessera_common::compare::read_png(p)?;
+        let ldr = tessera_tracer::compare::read_png(p)?;
         return Ok(Reference { hdr: None, ldr, what: format!("course image {}", p.display()) });
     }
     let xml = std::fs::read(&s.scene.path).with_context(|| format!("cannot read {}", s.scene.path.display()))?;

@@ -128,8 +128,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
             let ladder_points = ladder::climb(&setup, v, &reference, &opts)?;
             // The false-colour difference of the most-sampled render against the reference.
             if let Some(last) = ladder_points.last() {
-                let img = tessera_common::HdrImage::read_hdr_file(&last.exr)?;
-                let ldr = tessera_common::output::finish_outputs(
+                let img = tessera_tracer::HdrImage::read_hdr_file(&last.exr)?;
+                let ldr = tessera_tracer::output::finish_outputs(
                     &img,
                     &setup.camera.image_name,
                     setup.camera.tonemap.as_ref(),

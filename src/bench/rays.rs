@@ -9,9 +9,9 @@ use rayon::prelude::*;
 use std::path::Path;
 use std::time::Instant;
 
-use tessera_common::geometry::offset::spawn_origin;
-use tessera_common::sampling::SampleRng;
-use tessera_common::{load_scene, World};
+use tessera_tracer::geometry::offset::spawn_origin;
+use tessera_tracer::sampling::SampleRng;
+use tessera_tracer::{load_scene, World};
 
 pub struct RayBench {
     pub triangles: usize,

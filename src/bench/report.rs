@@ -21,7 +21,7 @@ pub fn csv(points: &[Point]) -> String {
     );
     for p in points {
         let e = &p.errors;
-        let hdr = |f: fn(&tessera_common::compare::HdrErrors) -> String| e.hdr.as_ref().map(f).unwrap_or_default();
+        let hdr = |f: fn(&tessera_tracer::compare::HdrErrors) -> String| e.hdr.as_ref().map(f).unwrap_or_default();
         let _ = writeln!(
             s,
             "{},{},{},{:.4},{:.4},{},{},{},{},{},{},{},{},{:.3},{:.4},{:.5},{},{}",

@@ -311,7 +311,7 @@ pub fn assert_exrs_finite(dir: &Path) -> Vec<PathBuf> {
     for e in std::fs::read_dir(dir).unwrap() {
         let p = e.unwrap().path();
         if p.extension().is_some_and(|x| x == "exr") {
-            let img = tessera_common::HdrImage::read_exr(&p).unwrap();
+            let img = tessera_tracer::HdrImage::read_exr(&p).unwrap();
             assert!(img.data.iter().all(|v| v.is_finite()), "{} has NaN or inf", p.display());
             checked.push(p);
         }
@@ -403,7 +403,7 @@ impl FakeWorker {
             req = req.header("Authorization", format!("Bearer {t}"));
         }
         let (code, b) = http(req.send_json(
-            serde_json::json!({ "hostname": "test", "threads": 1, "protocol": tessera_common::wire::PROTOCOL }),
+            serde_json::json!({ "hostname": "test", "threads": 1, "protocol": tessera_proto::wire::PROTOCOL }),
         ));
         assert_eq!(code, 200, "registering: {}", String::from_utf8_lossy(&b));
         let v: serde_json::Value = serde_json::from_slice(&b).unwrap();

@@ -15,7 +15,7 @@ use std::io::{self, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
-use tessera_common::bundle;
+use tessera_proto::bundle;
 
 /// How long after its last use a bundle is safe from removal (another worker of a shared
 /// cache may be building its scene from it).

@@ -15,10 +15,10 @@ use std::time::{Duration, Instant};
 mod cache;
 
 use cache::BundleCache;
-use tessera_common::adaptive::{encode_rays, rays_by_tile};
-use tessera_common::render::render_passes;
-use tessera_common::wire::*;
-use tessera_common::{load_scene, World};
+use tessera_proto::wire::*;
+use tessera_tracer::adaptive::{encode_rays, rays_by_tile};
+use tessera_tracer::render::render_passes;
+use tessera_tracer::{load_scene, World};
 
 #[derive(Parser, Debug, Clone)]
 #[command(name = "tessera-worker", version, about = "Renders tiles for a Tessera server")]
@@ -43,15 +43,15 @@ pub struct Config {
     pub cache_mb: u64,
     /// Megabytes a scene's images may take decoded, in all (the server's
     /// --max-texture-mb): a scene past it fails its tiles before any image is decoded.
-    #[arg(long, env = "TESSERA_MAX_TEXTURE_MB", default_value_t = tessera_common::scene::image_cost::DEFAULT_MAX_TEXTURE_MB)]
+    #[arg(long, env = "TESSERA_MAX_TEXTURE_MB", default_value_t = tessera_tracer::scene::image_cost::DEFAULT_MAX_TEXTURE_MB)]
     pub max_texture_mb: u64,
     /// Exit when the process that started this one exits (the server's local pool uses
     /// this, so that a killed server leaves no workers behind).
     #[arg(long)]
     pub exit_with_parent: bool,
     /// Log lines as text or as JSON objects.
-    #[arg(long, env = "TESSERA_LOG_FORMAT", value_enum, default_value_t)]
-    pub log_format: tessera_common::logging::LogFormat,
+    #[arg(long, env = "TESSERA_LOG_FORMAT", default_value = "text", value_name = "text|json")]
+    pub log_format: tessera_tracer::logging::LogFormat,
 }
 
 /// Exits the process if its parent has gone (we were re-parented).
@@ -192,7 +192,7 @@ fn answer(r: HttpResult) -> Result<ureq::http::Response<ureq::Body>, CallError> 
             let mut r = r;
             let body = r.body_mut().read_to_string().unwrap_or_default();
             let message =
-                serde_json::from_str::<tessera_common::rest::ErrorBody>(&body).map(|e| e.error.message).unwrap_or(body);
+                serde_json::from_str::<tessera_proto::rest::ErrorBody>(&body).map(|e| e.error.message).unwrap_or(body);
             Err(CallError::Refused { status: code, message })
         }
         code => {

@@ -4,7 +4,7 @@ use clap::Parser;
 
 fn main() -> std::process::ExitCode {
     let config = tessera_worker::Config::parse();
-    tessera_common::logging::init(config.log_format, "info");
+    tessera_tracer::logging::init(config.log_format, "info");
     match tessera_worker::run(config) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

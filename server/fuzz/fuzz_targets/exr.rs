@@ -9,6 +9,6 @@ use libfuzzer_sys::fuzz_target;
 fuzz_target!(|data: &[u8]| {
     let path = std::env::temp_dir().join(format!("tessera-fuzz-{}.exr", std::process::id()));
     std::fs::write(&path, data).unwrap();
-    let _ = tessera_common::scene::image_cost::decoded_bytes(&path);
-    let _ = tessera_common::image::HdrImage::read_exr(&path);
+    let _ = tessera_tracer::scene::image_cost::decoded_bytes(&path);
+    let _ = tessera_tracer::image::HdrImage::read_exr(&path);
 });

@@ -7,5 +7,5 @@ use libfuzzer_sys::fuzz_target;
 fuzz_target!(|data: &[u8]| {
     let path = std::env::temp_dir().join(format!("tessera-fuzz-{}.ply", std::process::id()));
     std::fs::write(&path, data).unwrap();
-    let _ = tessera_common::scene::ply::read_ply(&path);
+    let _ = tessera_tracer::scene::ply::read_ply(&path);
 });

@@ -4,7 +4,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use tessera_common::wire::{decode_pixels, decode_results};
+use tessera_proto::wire::{decode_pixels, decode_results};
 
 fuzz_target!(|data: &[u8]| {
     if let Ok(records) = decode_results(data) {

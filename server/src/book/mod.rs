@@ -18,9 +18,9 @@ use anyhow::{Context, Result};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use tessera_common::adaptive::{decode_rays, run_result_len, AdaptiveImage, SamplesPerPixel, RAY_WORDS};
-use tessera_common::rest::{ImageTiles, ImageView, JobPage, JobView, TileMap, TileStateView, TileView, WorkerView};
-use tessera_common::wire::{decode_pixels, TileAssignment, TileKey};
+use tessera_proto::rest::{ImageTiles, ImageView, JobPage, JobView, TileMap, TileStateView, TileView, WorkerView};
+use tessera_proto::wire::{decode_pixels, TileAssignment, TileKey};
+use tessera_tracer::adaptive::{decode_rays, run_result_len, AdaptiveImage, SamplesPerPixel, RAY_WORDS};
 
 use crate::auth::{new_secret, Caller, WorkerSecret};
 use crate::files::{sha256_hex, DataDir, TileWrite};
@@ -87,7 +87,7 @@ pub struct Submission {
     pub priority: i64,
     /// The submitting caller's owner id (`Caller::owner`).
     pub owner: String,
-    pub warnings: Vec<tessera_common::scene::SceneWarning>,
+    pub warnings: Vec<tessera_tracer::scene::SceneWarning>,
     /// The bundle (a tar of the job's files), already stored as a blob under this hash.
     pub bundle: String,
     pub scene_path: String,
@@ -1162,7 +1162,7 @@ mod tests {
             assert_eq!(batch.len(), 2);
             let theirs = book.lease_next(&other).unwrap().unwrap();
             let px = vec![0u8; 4 * 4 * 12];
-            let nan = tessera_common::wire::encode_pixels(&[f32::NAN; 48]);
+            let nan = tessera_proto::wire::encode_pixels(&[f32::NAN; 48]);
             let results = [
                 TileResult { job: &job, tile: batch[0].tile, bytes: &px },
                 TileResult { job: &job, tile: batch[0].tile, bytes: &px },
@@ -1216,12 +1216,12 @@ mod tests {
         if a.ray_counts {
             let pixel_rays = vec![3 * (a.samples_end - a.samples_start) as u64; a.rect.area()];
             px.extend(
-                tessera_common::adaptive::rays_by_tile(a.rect, &pixel_rays)
+                tessera_tracer::adaptive::rays_by_tile(a.rect, &pixel_rays)
                     .into_iter()
-                    .flat_map(tessera_common::adaptive::encode_rays),
+                    .flat_map(tessera_tracer::adaptive::encode_rays),
             );
         }
-        tessera_common::wire::encode_pixels(&px)
+        tessera_proto::wire::encode_pixels(&px)
     }
 
     #[test]

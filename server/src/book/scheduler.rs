@@ -31,9 +31,9 @@
 use std::collections::{BTreeMap, BinaryHeap, HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
-use tessera_common::adaptive::{AdaptiveError, AdaptiveImage, SamplesPerPixel, TileRun};
-use tessera_common::rest::MAX_IMAGE_ERRORS;
-use tessera_common::wire::{TileAssignment, TileKey};
+use tessera_proto::rest::MAX_IMAGE_ERRORS;
+use tessera_proto::wire::{TileAssignment, TileKey};
+use tessera_tracer::adaptive::{AdaptiveError, AdaptiveImage, SamplesPerPixel, TileRun};
 
 use super::Refusal;
 use crate::auth::WorkerSecret;
@@ -1035,7 +1035,7 @@ impl Scheduler {
         job: &str,
         image: u32,
         now: Instant,
-        plan: impl FnOnce(&AdaptiveImage, &[tessera_common::adaptive::Work], u32) -> Vec<TileRecord>,
+        plan: impl FnOnce(&AdaptiveImage, &[tessera_tracer::adaptive::Work], u32) -> Vec<TileRecord>,
     ) -> NextRound {
         let Some(j) = self.jobs.get(job) else { return NextRound::Wait };
         let Some(img) = j.images.get(image as usize) else { return NextRound::Wait };
@@ -1304,7 +1304,7 @@ impl Scheduler {
 mod tests {
     use super::*;
     use crate::job::ImageInfo;
-    use tessera_common::render::Rect;
+    use tessera_tracer::render::Rect;
 
     pub(crate) fn job(id: &str, seq: i64, priority: i64, tiles: u32) -> (JobRecord, Vec<TileRecord>) {
         let rec = JobRecord {

@@ -21,7 +21,7 @@ use super::scheduler::{Completion, Scheduler, Worker};
 use crate::auth::WorkerSecret;
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tiles::plan_tiles;
-use tessera_common::wire::MAX_WORK_WAIT;
+use tessera_proto::wire::MAX_WORK_WAIT;
 
 /// One run's settings.
 #[derive(Debug, Clone)]
@@ -401,7 +401,7 @@ pub fn simulate(cfg: &SimConfig) -> SimReport {
                         .flatten()
                         .map(|(j, k, _)| (j, k))
                         .chain(w.pending.iter().map(|(j, k)| (j, k)))
-                        .map(|(j, k)| tessera_common::wire::TileKey { job_id: j.clone(), tile: *k })
+                        .map(|(j, k)| tessera_proto::wire::TileKey { job_id: j.clone(), tile: *k })
                         .collect()
                 } else {
                     Vec::new()

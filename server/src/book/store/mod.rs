@@ -18,9 +18,9 @@ use std::collections::HashSet;
 use std::fmt;
 use std::path::Path;
 
-use tessera_common::render::Rect;
-use tessera_common::scene::desc::{Gamma, TonemapDesc};
-use tessera_common::scene::SceneWarning;
+use tessera_tracer::render::Rect;
+use tessera_tracer::scene::desc::{Gamma, TonemapDesc};
+use tessera_tracer::scene::SceneWarning;
 
 use crate::job::{AdaptiveSpec, ImageInfo, JobRecord, JobState, Stored, TileRecord};
 

@@ -467,7 +467,7 @@ mod tests {
     use super::super::tests::{sample_job, store_contract};
     use super::*;
     use crate::job::JobState;
-    use tessera_common::scene::desc::Gamma;
+    use tessera_tracer::scene::desc::Gamma;
 
     /// The schema of version 1, exactly as the first server created it.
     const SCHEMA_V1: &str = "

@@ -1,6 +1,6 @@
-//! Tessera's shared tracer: scene loading, acceleration, shading, the tile rendering API,
-//! images and tone mapping, the wire types that the server and workers exchange, and the
-//! REST contract between the server and its users.
+//! Tessera's tracer: scene loading, acceleration, shading, the tile rendering API, images
+//! and tone mapping. It knows nothing of the farm; of `tessera-proto` it uses only the
+//! value types both sides name (`Rect`, `SceneWarning`, `SamplesPerPixel`).
 //!
 //! The path of a render: `scene::load_scene` (file → `SceneDesc`) → `World::build`
 //! (→ BVHs and render types) → `render::render_rect` (any rectangle and sample range →
@@ -9,7 +9,6 @@
 
 pub mod adaptive;
 pub mod brdf;
-pub mod bundle;
 pub mod camera;
 pub mod compare;
 pub mod envmap;
@@ -22,13 +21,11 @@ pub mod material;
 pub mod output;
 pub mod path;
 pub mod render;
-pub mod rest;
 pub mod sampling;
 pub mod scene;
 pub mod texture;
 pub mod tonemap;
 pub mod whitted;
-pub mod wire;
 pub mod world;
 
 pub use image::HdrImage;

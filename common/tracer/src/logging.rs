@@ -4,11 +4,24 @@
 
 use std::io::IsTerminal;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum LogFormat {
     #[default]
     Text,
     Json,
+}
+
+/// `text` or `json`, as the binaries' `--log-format` takes it (clap parses through this,
+/// so the tracer need not depend on clap).
+impl std::str::FromStr for LogFormat {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "text" => Ok(LogFormat::Text),
+            "json" => Ok(LogFormat::Json),
+            _ => Err(format!("`{s}` is not a log format (text or json)")),
+        }
+    }
 }
 
 /// Installs the global subscriber; `default_level` applies when `RUST_LOG` is unset.

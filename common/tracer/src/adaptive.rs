@@ -530,14 +530,7 @@ fn heat(level: f32) -> [u8; 3] {
     std::array::from_fn(|c| (STOPS[i][c] + (STOPS[i + 1][c] - STOPS[i][c]) * f).round() as u8)
 }
 
-/// Samples per pixel over an image.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-pub struct SamplesPerPixel {
-    pub mean: f64,
-    pub min: u32,
-    pub max: u32,
-}
+pub use tessera_proto::rest::SamplesPerPixel;
 
 /// What a render to a target error ended with.
 #[derive(Debug, Clone)]

@@ -19,24 +19,7 @@ use crate::world::World;
 /// Samples per pass: the unit of work in sample space.
 pub const PASS_SAMPLES: u32 = 64;
 
-/// A rectangle of an image, in pixels from the top-left corner.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-pub struct Rect {
-    pub x: u32,
-    pub y: u32,
-    pub width: u32,
-    pub height: u32,
-}
-
-impl Rect {
-    pub fn full(width: u32, height: u32) -> Self {
-        Rect { x: 0, y: 0, width, height }
-    }
-    pub fn area(&self) -> usize {
-        self.width as usize * self.height as usize
-    }
-}
+pub use tessera_proto::Rect;
 
 /// The fixed sample passes of a pixel with `num_samples` samples.
 pub fn sample_passes(num_samples: u32) -> Vec<Range<u32>> {

@@ -2,7 +2,6 @@
 //! what was expected (a warning for an unknown element also suggests the known name it
 //! is closest to).
 
-use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
@@ -23,31 +22,7 @@ impl SceneError {
     }
 }
 
-/// Something in a scene that is read but ignored or changed: an unknown element, a value
-/// capped, a second definition replacing the first. Data, so that it can travel (the
-/// farm keeps a job's warnings and shows them).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-pub struct SceneWarning {
-    /// The scene file, as the caller named it.
-    pub file: String,
-    pub line: usize,
-    pub element: String,
-    pub message: String,
-    /// For an unknown element: the known one its name is closest to.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub suggestion: Option<String>,
-}
-
-impl std::fmt::Display for SceneWarning {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}:{}: <{}>: {}", self.file, self.line, self.element, self.message)?;
-        if let Some(s) = &self.suggestion {
-            write!(f, " (did you mean <{s}>?)")?;
-        }
-        Ok(())
-    }
-}
+pub use tessera_proto::SceneWarning;
 
 /// The known name closest to `name`, if it is close enough to be a typo: an edit
 /// distance (ignoring case) of at most a third of the name, and at least 1.

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-pub use crate::scene::error::SceneWarning;
+pub use crate::warning::SceneWarning;
 
 /// Where a job is in its life. `queued` and `running` are active; the rest are final.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -84,7 +84,7 @@ pub struct ImageView {
     pub estimated_error: Option<f64>,
     /// ... and the samples its pixels have (`samples` is then the cap).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub spp: Option<crate::adaptive::SamplesPerPixel>,
+    pub spp: Option<SamplesPerPixel>,
 }
 
 /// How many tile errors an image keeps for its view.
@@ -272,4 +272,13 @@ mod tests {
         }
         assert_eq!(JobState::parse("Running"), None);
     }
+}
+
+/// Samples per pixel over an image.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct SamplesPerPixel {
+    pub mean: f64,
+    pub min: u32,
+    pub max: u32,
 }

@@ -87,23 +87,6 @@ fn plain(path: &Path) -> bool {
         && path.components().any(|c| matches!(c, Component::Normal(_)))
 }
 
-/// Receives a bundle from `src` into `cache/{expected}`: streamed to a temporary file
-/// while hashed, refused unless the hash is `expected`, then unpacked (`unpack_checked`).
-/// Returns the folder.
-pub fn receive(src: impl Read, expected: &str, cache: &Path) -> Result<PathBuf, BundleError> {
-    std::fs::create_dir_all(cache).map_err(io_err(format!("cannot create {}", cache.display())))?;
-    // Named `.download-` + random: what a worker's cache removes at start if no one holds it.
-    let mut tmp = tempfile::Builder::new()
-        .prefix(".download-")
-        .tempfile_in(cache)
-        .map_err(io_err(format!("cannot create a file in {}", cache.display())))?;
-    let mut reader = Hashing { inner: src, hasher: Sha256::new() };
-    io::copy(&mut reader, tmp.as_file_mut()).map_err(io_err(format!("cannot download bundle {expected}")))?;
-    check_hash(expected, reader.hasher)?;
-    let file = tmp.reopen().map_err(io_err("cannot reopen the downloaded bundle"))?;
-    unpack_checked(file, expected, cache)
-}
-
 /// Unpacks the bundle downloaded to `archive` into `cache/{expected}` once its hash is
 /// checked (a download resumed across attempts is hashed whole here). Returns the folder.
 pub fn unpack(archive: &Path, expected: &str, cache: &Path) -> Result<PathBuf, BundleError> {
@@ -162,6 +145,13 @@ fn unpack_checked(file: File, expected: &str, cache: &Path) -> Result<PathBuf, B
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `bytes` downloaded to a file beside `cache`, then unpacked as a worker does.
+    fn receive(bytes: &[u8], expected: &str, cache: &Path) -> Result<PathBuf, BundleError> {
+        let download = tempfile::NamedTempFile::new().unwrap();
+        std::fs::write(download.path(), bytes).unwrap();
+        unpack(download.path(), expected, cache)
+    }
 
     #[test]
     fn packs_canonically_and_receives_verified() {

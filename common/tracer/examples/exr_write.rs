@@ -5,7 +5,7 @@
 //! Usage: cargo run --release -p tessera-common --example exr_write -- IMAGE.exr... [--runs N]
 
 use std::time::Instant;
-use tessera_common::image::HdrImage;
+use tessera_tracer::image::HdrImage;
 
 /// A named way of writing an image's EXR bytes.
 type Writer = (String, Box<dyn Fn(&HdrImage) -> Vec<u8>>);

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::render::Rect;
+use crate::rect::Rect;
 
 pub const API_PREFIX: &str = "/api/v1";
 
