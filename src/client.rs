@@ -10,7 +10,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use ureq::unversioned::multipart::{Form, Part};
 
-use tessera_proto::rest::{ErrorBody, JobPage, JobState, JobView, SubmitAnswer, WorkerView};
+use tessera_client::{answer_bytes, transport_words, Api, CallError};
+use tessera_proto::rest::{JobPage, JobState, JobView, SubmitAnswer, WorkerView};
 use tessera_tracer::scene::assets::referenced_files;
 
 /// Which server, and the client token it wants (if any): every farm command's flags.
@@ -98,119 +99,45 @@ pub enum FarmCommand {
     },
 }
 
-/// A server to talk to: its normalised base URL, the token, one connection pool.
+/// A server to talk to: the client crate's API with this command line's wording of
+/// failures.
 struct Farm {
-    base: String,
-    token: Option<String>,
-    agent: ureq::Agent,
-}
-
-/// What a call's failure was: the server's answer, or no answer at all.
-enum CallError {
-    /// The server answered this status with this message.
-    Status(u16, String),
-    /// No answer: refused, reset, timed out.
-    Transport(ureq::Error),
-}
-
-/// `http://host:port` from what a user typed: `host:port` gets `http://`, a trailing
-/// slash goes. This client speaks plain HTTP only.
-fn normalise(url: &str) -> Result<String> {
-    let url = url.trim().trim_end_matches('/');
-    let with_scheme = if url.contains("://") { url.to_string() } else { format!("http://{url}") };
-    if with_scheme.starts_with("https://") {
-        bail!("{with_scheme}: tessera speaks plain HTTP only; reach the server over http:// (or a tunnel)");
-    }
-    let rest = with_scheme
-        .strip_prefix("http://")
-        .ok_or_else(|| anyhow!("{with_scheme}: the server's URL must be http://HOST:PORT"))?;
-    if rest.is_empty() || rest.contains('/') {
-        bail!("{with_scheme}: the server's URL is http://HOST:PORT, without a path");
-    }
-    Ok(with_scheme)
+    api: Api,
 }
 
 impl Farm {
     fn new(arg: &ServerArg) -> Result<Farm> {
-        let agent = ureq::Agent::config_builder()
-            .http_status_as_error(false)
-            .timeout_connect(Some(Duration::from_secs(10)))
-            .timeout_global(Some(Duration::from_secs(3600)))
-            .build()
-            .into();
-        Ok(Farm { base: normalise(&arg.server)?, token: arg.token.clone().filter(|t| !t.is_empty()), agent })
+        let agent = tessera_client::agent(Duration::from_secs(10), Duration::from_secs(3600));
+        Ok(Farm { api: Api::new(&arg.server, arg.token.clone(), agent).map_err(|e| anyhow!(e))? })
     }
 
     fn url(&self, path: &str) -> String {
-        format!("{}/api/v1{path}", self.base)
+        self.api.url(path)
     }
 
-    fn authed<B>(&self, r: ureq::RequestBuilder<B>) -> ureq::RequestBuilder<B> {
-        match &self.token {
-            Some(t) => r.header("Authorization", format!("Bearer {t}")),
-            None => r,
-        }
-    }
-
-    /// The body of a 2xx answer, or what went wrong.
-    fn answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> Result<(u16, Vec<u8>), CallError> {
-        let mut r = r.map_err(CallError::Transport)?;
-        let status = r.status().as_u16();
-        let body = r.body_mut().with_config().limit(u64::MAX).read_to_vec().map_err(CallError::Transport)?;
-        if (200..300).contains(&status) {
-            return Ok((status, body));
-        }
-        let msg = serde_json::from_slice::<ErrorBody>(&body)
-            .map(|e| e.error.message)
-            .unwrap_or_else(|_| String::from_utf8_lossy(&body).into_owned());
-        Err(CallError::Status(status, msg))
-    }
-
-    /// A failed call as the user reads it: the URL, then the server's words or what
-    /// happened to the connection.
+    /// A failed call as the user reads it: the URL, then the server's words (with the
+    /// flag that decides them, where one does) or what happened to the connection.
     fn explain(&self, what: &str, path: &str, e: CallError) -> anyhow::Error {
         let url = self.url(path);
+        let hint = match e.status() {
+            Some(401) => " (pass --token or set TESSERA_TOKEN)",
+            Some(413) => " (the server's limits: --max-upload-mb, --max-job-mb)",
+            _ => "",
+        };
         match e {
-            CallError::Status(401, m) => anyhow!("{what}: {url} answered 401: {m} (pass --token or set TESSERA_TOKEN)"),
-            CallError::Status(403, m) => anyhow!("{what}: {url} answered 403: {m}"),
-            CallError::Status(413, m) => {
-                anyhow!("{what}: {url} answered 413: {m} (the server's limits: --max-upload-mb, --max-job-mb)")
-            }
-            CallError::Status(s, m) => anyhow!("{what}: {url} answered {s}: {m}"),
-            CallError::Transport(e) => anyhow!("{what}: {url}: {}", transport_words(&e)),
+            CallError::Status { .. } => anyhow!("{what}: {url} {e}{hint}"),
+            CallError::Transport(_) => anyhow!("{what}: {url}: {e}"),
         }
     }
 
     fn get(&self, what: &str, path: &str) -> Result<Vec<u8>> {
-        Self::answer(self.authed(self.agent.get(&self.url(path))).call())
-            .map(|(_, b)| b)
-            .map_err(|e| self.explain(what, path, e))
+        answer_bytes(self.api.get(path).call()).map(|(_, b)| b).map_err(|e| self.explain(what, path, e))
     }
 
     fn get_json<T: serde::de::DeserializeOwned>(&self, what: &str, path: &str) -> Result<T> {
         let body = self.get(what, path)?;
         serde_json::from_slice(&body)
             .with_context(|| format!("{what}: {}: the answer is not what this client expects", self.url(path)))
-    }
-}
-
-/// What happened to a connection, in words.
-fn transport_words(e: &ureq::Error) -> String {
-    let text = e.to_string();
-    let io = match e {
-        ureq::Error::Io(io) => Some(io.kind()),
-        _ => None,
-    };
-    match io {
-        Some(std::io::ErrorKind::ConnectionRefused) => {
-            "nothing listens there (connection refused); is tessera-server running?".into()
-        }
-        Some(std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionReset) => format!(
-            "the server closed the connection ({text}); an upload past its limit (--max-upload-mb) is cut off so"
-        ),
-        Some(std::io::ErrorKind::TimedOut) => format!("no answer in time ({text})"),
-        _ if matches!(e, ureq::Error::HostNotFound) => "the host name does not resolve".into(),
-        _ => text,
     }
 }
 
@@ -259,7 +186,7 @@ fn submit(farm: &Farm, scene: &Path, o: &SubmitOptions) -> Result<SubmitAnswer> 
     for (name, bytes) in &files {
         form = form.part("assets", Part::bytes(bytes).file_name(name));
     }
-    let r = Farm::answer(farm.authed(farm.agent.post(&farm.url("/jobs"))).send(form));
+    let r = answer_bytes(farm.api.post("/jobs").send(form));
     let (_, body) = r.map_err(|e| farm.explain("submit", "/jobs", e))?;
     Ok(serde_json::from_slice(&body)?)
 }
@@ -278,7 +205,7 @@ fn follow(farm: &Farm, job: &str) -> Result<JobView> {
     let mut wait = Duration::from_millis(250);
     let mut away_since: Option<Instant> = None;
     loop {
-        let r = Farm::answer(farm.authed(farm.agent.get(&farm.url(&path))).call());
+        let r = answer_bytes(farm.api.get(&path).call());
         let v: JobView = match r {
             Ok((_, body)) => {
                 if let Some(t) = away_since.take() {
@@ -297,7 +224,7 @@ fn follow(farm: &Farm, job: &str) -> Result<JobView> {
                 continue;
             }
             // 5xx: the server is in trouble, perhaps briefly; anything else is final.
-            Err(CallError::Status(s, m)) if s >= 500 => {
+            Err(CallError::Status { status: s, message: m }) if s >= 500 => {
                 say(&bars, format!("{} answered {s}: {m}; retrying", farm.url(&path)));
                 std::thread::sleep(Duration::from_secs(1));
                 continue;
@@ -372,7 +299,7 @@ fn fetch(farm: &Farm, v: &JobView, out: &Path) -> Result<Vec<PathBuf>> {
 /// DELETE once: the job's view if it was cancelled, `None` if it was removed.
 fn delete_once(farm: &Farm, job: &str) -> Result<Option<JobView>> {
     let path = format!("/jobs/{job}");
-    let r = Farm::answer(farm.authed(farm.agent.delete(&farm.url(&path))).call());
+    let r = answer_bytes(farm.api.delete(&path).call());
     let (status, body) = r.map_err(|e| farm.explain("delete", &path, e))?;
     Ok(if status == 204 { None } else { Some(serde_json::from_slice(&body)?) })
 }
@@ -553,9 +480,9 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
         FarmCommand::Cancel { job, server } => {
             let farm = Farm::new(&server)?;
             let path = format!("/jobs/{job}/cancel");
-            let r = Farm::answer(farm.authed(farm.agent.post(&farm.url(&path))).send_empty());
+            let r = answer_bytes(farm.api.post(&path).send_empty());
             let (_, body) = r.map_err(|e| match e {
-                CallError::Status(409, m) => anyhow!("job {job} cannot be cancelled: {m}"),
+                CallError::Status { status: 409, message: m } => anyhow!("job {job} cannot be cancelled: {m}"),
                 e => farm.explain("cancel", &path, e),
             })?;
             let v: JobView = serde_json::from_slice(&body)?;
@@ -589,15 +516,6 @@ mod tests {
     #[test]
     fn path_segments_are_percent_encoded() {
         assert_eq!(encode_segment("front view #2 100%.png"), "front%20view%20%232%20100%25.png");
-    }
-
-    #[test]
-    fn server_urls_are_normalised() {
-        assert_eq!(normalise("127.0.0.1:8080").unwrap(), "http://127.0.0.1:8080");
-        assert_eq!(normalise("http://h:1/").unwrap(), "http://h:1");
-        assert!(normalise("https://h:1").unwrap_err().to_string().contains("plain HTTP"));
-        assert!(normalise("ftp://h").is_err());
-        assert!(normalise("http://h:1/api").unwrap_err().to_string().contains("without a path"));
     }
 
     #[test]

@@ -284,12 +284,21 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
     // Cancel asks first: declined, the job goes on; accepted, it is cancelled.
     b.goto(&format!("{}/#/jobs/{slow_job}", server.url));
     b.wait_for("document.getElementById('cancel')", Duration::from_secs(10));
-    b.eval("window.asked = []; window.confirm = m => { asked.push(m); return false; }; document.getElementById('cancel').click(); true");
-    b.wait_for("asked.length === 1", Duration::from_secs(5));
+    // Every request the page makes that is not a GET is recorded. The click handler runs
+    // synchronously up to its request, so once `click()` has returned, a declined confirm
+    // that sent nothing has sent nothing for good.
+    b.eval(
+        "window.sent = []; window.fetch = (f => (u, o) => { \
+           if (o && o.method && o.method !== 'GET') sent.push(o.method + ' ' + u); return f(u, o); })(window.fetch); \
+         window.asked = []; window.confirm = m => { asked.push(m); return false; }; \
+         document.getElementById('cancel').click(); true",
+    );
+    assert_eq!(b.eval("asked.length"), json!(1));
     assert!(b.eval("asked[0]").as_str().unwrap().contains(&format!("Cancel job {slow_job}")));
-    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(b.eval("sent"), json!([]), "a declined cancel sent a request");
     assert_eq!(server.json(&format!("/api/v1/jobs/{slow_job}"))["state"], "running");
     b.eval("window.confirm = m => { asked.push(m); return true; }; document.getElementById('cancel').click(); true");
+    assert_eq!(b.eval("sent.length"), json!(1), "an accepted cancel sends one request");
     b.wait_for(
         "document.querySelector('#job .badge.s-cancelled') && document.getElementById('delete')",
         Duration::from_secs(10),

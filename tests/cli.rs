@@ -37,10 +37,13 @@ fn submit_wait_rides_out_a_server_restart() {
     // The URL as a user might type it: no scheme, a trailing slash.
     let loose = format!("{listen}/");
     let out = tmp.path().join("out");
+    // Its stderr goes to a file, read while it runs: the restart waits for it to say it
+    // is retrying.
+    let said = tmp.path().join("client.err");
     let client = Command::new(bin("tessera"))
         .args(["submit", scene.to_str().unwrap(), "--server", &loose, "--wait", out.to_str().unwrap()])
         .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
+        .stderr(std::fs::File::create(&said).unwrap())
         .spawn()
         .unwrap();
     // Some tiles in, the server goes away for a while and comes back on the same data.
@@ -54,16 +57,20 @@ fn submit_wait_rides_out_a_server_restart() {
         std::thread::sleep(Duration::from_millis(50));
     }
     server.kill();
-    std::thread::sleep(Duration::from_secs(2));
+    let t0 = Instant::now();
+    while !std::fs::read_to_string(&said).unwrap().contains("retrying") {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the client did not notice the server had gone");
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let server = Server::start_at(&data, &listen, 1, &args);
     let done = client.wait_with_output().unwrap();
-    assert!(done.status.success(), "submit --wait failed across the restart: {}", stderr(&done));
+    let err = std::fs::read_to_string(&said).unwrap();
+    assert!(done.status.success(), "submit --wait failed across the restart: {err}");
     let lines = stdout(&done);
     assert!(lines.lines().next().unwrap().starts_with('j'), "{lines}");
     for f in ["showcase_front.exr", "showcase_front.png", "showcase_top.exr", "showcase_top.png"] {
         assert!(out.join(f).exists(), "{f} missing: {lines}");
     }
-    let err = stderr(&done);
     assert!(err.contains("retrying") && err.contains("the server is back"), "{err}");
 
     // Tables: the job list, one job, the workers.

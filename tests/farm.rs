@@ -278,15 +278,16 @@ fn cancel_stops_handing_out_tiles() {
     let job = submit(&server, &scene, None);
     let (code, body) = http(agent().delete(&format!("{}/api/v1/jobs/{job}", server.url)).call());
     assert_eq!(code, 200, "{}", String::from_utf8_lossy(&body));
-    let mut w = start_worker(&server.url, &tmp.path().join("cache"), None);
-    std::thread::sleep(Duration::from_millis(800));
+    // A worker asking for work is told there is none: the server's answer, not a wait
+    // in which nothing happened to be handed out.
+    let w = FakeWorker::register(&server.url, None);
+    let v = w.ask();
+    assert_eq!(v["kind"], "idle", "a cancelled job's tile was handed out: {v}");
     let v = server.json(&format!("/api/v1/jobs/{job}"));
     assert_eq!(v["state"], "cancelled");
     assert_eq!(v["tiles_done"], 0);
     let (code, _) = server.get(&format!("/api/v1/jobs/{job}/images/showcase_front.png"));
     assert_eq!(code, 409);
-    w.kill().unwrap();
-    let _ = w.wait();
 }
 
 /// The pids of a process's children (Linux: each thread lists the children it started).

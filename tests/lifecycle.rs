@@ -179,7 +179,7 @@ fn an_idle_workers_request_for_work_waits_for_tiles() {
 
     // Held when the job comes: answered with its tiles.
     let held = |a: &FakeWorker| {
-        let a = FakeWorker { id: a.id.clone(), secret: a.secret.clone(), url: a.url.clone() };
+        let a = a.clone();
         std::thread::spawn(move || a.post("/work", json!({ "work": 1000, "wait_ms": 20_000 })))
     };
     let waiting = held(&a);
@@ -210,7 +210,7 @@ fn an_idle_workers_request_for_work_waits_for_tiles() {
     }
     assert_eq!(leased, 16);
     let upload = {
-        let a = FakeWorker { id: a.id.clone(), secret: a.secret.clone(), url: a.url.clone() };
+        let a = a.clone();
         let job = job.clone();
         std::thread::spawn(move || {
             let batch: Vec<(&str, u64, &[u8])> = mine.iter().map(|&t| (job.as_str(), t, &good[..])).collect();

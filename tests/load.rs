@@ -99,7 +99,10 @@ fn list_calls_over_2000_jobs_beside_a_worker() {
                 }
             });
         }
-        std::thread::sleep(Duration::from_millis(300));
+        // The hand-ins start once the callers have had 100 answers: the flood is on.
+        while calls.lock().unwrap().len() < 100 {
+            std::thread::sleep(Duration::from_millis(10));
+        }
         let busy = hand_in(&worker, 600);
         stop.store(true, Ordering::Relaxed);
         busy

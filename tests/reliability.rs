@@ -143,11 +143,7 @@ fn upload_job(url: &str, xml: &str, big: &[u8]) -> Option<String> {
     let form = Form::new()
         .part("scene", Part::bytes(xml.as_bytes()).file_name("ball.xml"))
         .part("assets", Part::bytes(big).file_name("padding.bin"));
-    let agent: ureq::Agent = ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .timeout_global(Some(Duration::from_secs(30)))
-        .build()
-        .into();
+    let agent = tessera_client::agent(Duration::from_secs(10), Duration::from_secs(30));
     let mut r = agent.post(&format!("{url}/api/v1/jobs")).send(form).ok()?;
     if r.status().as_u16() != 201 {
         return None;
@@ -301,15 +297,20 @@ fn a_worker_stops_on_sigterm_when_its_server_is_gone() {
     let scene = three_camera_scene(&tmp.path().join("scene"), (384, 216, 1024));
     let mut server = Server::start(&tmp.path().join("data"), 0, &[]);
     let job = submit(&server, &scene);
-    let mut worker = start_worker(&server.url, &tmp.path().join("cache"), None);
+    let log = tmp.path().join("worker.log");
+    let mut worker = start_worker(&server.url, &tmp.path().join("cache"), Some(&log));
     let start = Instant::now();
     while server.json(&format!("/api/v1/jobs/{job}"))["tiles_done"].as_u64().unwrap() < 2 {
         assert!(start.elapsed() < Duration::from_secs(60), "no tiles done");
         std::thread::sleep(Duration::from_millis(20));
     }
     server.kill();
-    // Let it notice: its calls now fail and it backs off.
-    std::thread::sleep(Duration::from_millis(500));
+    // Once it has noticed (its calls fail and it backs off, retrying), it is told to stop.
+    let start = Instant::now();
+    while !std::fs::read_to_string(&log).unwrap_or_default().contains("lost the server") {
+        assert!(start.elapsed() < Duration::from_secs(60), "the worker did not notice its server had gone");
+        std::thread::sleep(Duration::from_millis(20));
+    }
     signal(&worker, "-TERM");
     let (status, took) = exit_within(&mut worker, Duration::from_secs(15), "the worker");
     eprintln!("a worker whose server is gone stopped {:.1} s after SIGTERM ({status})", took.as_secs_f64());

@@ -403,7 +403,12 @@ fn slow_clients_are_cut_off_and_the_server_keeps_answering() {
 
 #[test]
 fn a_worker_given_an_https_url_says_why_it_cannot_go_on() {
-    for (url, says) in [("https://127.0.0.1:9", "plain HTTP"), ("127.0.0.1:9", "http://")] {
+    // (A bare `HOST:PORT` is taken as `http://HOST:PORT`, as the command line takes it.)
+    for (url, says) in [
+        ("https://127.0.0.1:9", "plain HTTP"),
+        ("ftp://127.0.0.1:9", "http://"),
+        ("http://127.0.0.1:9/api", "without a path"),
+    ] {
         let t0 = Instant::now();
         let out = Command::new(bin("tessera-worker")).args(["--server", url]).output().unwrap();
         assert!(!out.status.success());

@@ -176,8 +176,8 @@ pub fn probe(listen: SocketAddr) -> Result<()> {
         addr.set_ip(std::net::Ipv4Addr::LOCALHOST.into());
     }
     let url = format!("http://{addr}/api/v1/health");
-    let agent: ureq::Agent = ureq::Agent::config_builder().timeout_global(Some(Duration::from_secs(5))).build().into();
-    agent.get(&url).call().with_context(|| format!("{url} does not answer"))?;
+    let agent = tessera_client::agent(Duration::from_secs(5), Duration::from_secs(5));
+    tessera_client::answer(agent.get(&url).call()).map_err(|e| anyhow::anyhow!("{url}: {e}"))?;
     Ok(())
 }
 

@@ -286,8 +286,10 @@ pub fn http(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> (u16, V
     }
 }
 
+/// The client crate's connection pool, as the command line and workers use it; every
+/// status comes back as an answer.
 pub fn agent() -> ureq::Agent {
-    ureq::Agent::config_builder().http_status_as_error(false).build().into()
+    tessera_client::agent(Duration::from_secs(10), Duration::from_secs(900))
 }
 
 /// A folder under target/test-output for a test's images (kept for inspection).
@@ -389,27 +391,30 @@ pub fn vm_hwm(pid: u32) -> u64 {
 
 /// A worker played by the test: registered (with `token` when the server needs one), it
 /// sends its secret on every call, as `tessera-worker` does.
+#[derive(Clone)]
 pub struct FakeWorker {
     pub id: String,
     pub secret: String,
     /// The server's base URL.
     pub url: String,
+    /// The client crate's API of that server; each call carries `secret` (a test may
+    /// forge one).
+    pub api: tessera_client::Api,
 }
 
 impl FakeWorker {
     pub fn register(url: &str, token: Option<&str>) -> FakeWorker {
-        let mut req = agent().post(&format!("{url}/api/v1/workers"));
-        if let Some(t) = token {
-            req = req.header("Authorization", format!("Bearer {t}"));
-        }
-        let (code, b) = http(req.send_json(
+        let api = tessera_client::Api::new(url, token.map(str::to_string), agent()).unwrap();
+        let (code, b) = http(api.post("/workers").send_json(
             serde_json::json!({ "hostname": "test", "threads": 1, "protocol": tessera_proto::wire::PROTOCOL }),
         ));
         assert_eq!(code, 200, "registering: {}", String::from_utf8_lossy(&b));
         let v: serde_json::Value = serde_json::from_slice(&b).unwrap();
+        let secret = v["secret"].as_str().unwrap().to_string();
         FakeWorker {
             id: v["worker_id"].as_str().unwrap().to_string(),
-            secret: v["secret"].as_str().unwrap().to_string(),
+            api: api.with_bearer(None),
+            secret,
             url: url.to_string(),
         }
     }
@@ -419,19 +424,23 @@ impl FakeWorker {
         format!("{}/api/v1/workers/{}{path}", self.url, self.id)
     }
 
+    fn path(&self, path: &str) -> String {
+        format!("/workers/{}{path}", self.id)
+    }
+
     fn answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> (u16, serde_json::Value) {
         let (code, b) = http(r);
         (code, serde_json::from_slice(&b).unwrap_or(serde_json::Value::Null))
     }
 
     pub fn post(&self, path: &str, body: serde_json::Value) -> (u16, serde_json::Value) {
-        Self::answer(agent().post(&self.url(path)).header("Authorization", self.bearer()).send_json(body))
+        Self::answer(self.api.post(&self.path(path)).header("Authorization", self.bearer()).send_json(body))
     }
 
     pub fn post_bytes(&self, path: &str, bytes: &[u8]) -> (u16, serde_json::Value) {
         Self::answer(
-            agent()
-                .post(&self.url(path))
+            self.api
+                .post(&self.path(path))
                 .header("Authorization", self.bearer())
                 .header("Content-Type", "application/octet-stream")
                 .send(bytes),
@@ -439,7 +448,7 @@ impl FakeWorker {
     }
 
     pub fn put(&self, path: &str, bytes: &[u8]) -> (u16, serde_json::Value) {
-        Self::answer(agent().put(&self.url(path)).header("Authorization", self.bearer()).send(bytes))
+        Self::answer(self.api.put(&self.path(path)).header("Authorization", self.bearer()).send(bytes))
     }
 
     pub fn bearer(&self) -> String {

@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 mod cache;
 
 use cache::BundleCache;
+use tessera_client::{self as client, Api, Backoff};
 use tessera_proto::wire::*;
 use tessera_tracer::adaptive::{encode_rays, rays_by_tile};
 use tessera_tracer::render::render_passes;
@@ -80,12 +81,12 @@ const MAX_HELD: usize = 1024;
 /// How often an idle render loop looks whether it should stop.
 const STOP_POLL: Duration = Duration::from_millis(100);
 
+/// The servers this worker may call, and the token its calls carry.
 #[derive(Clone)]
 struct Client {
-    agent: ureq::Agent,
     /// The servers, in the order given; `current` is the one calls go to, shared by every
     /// clone (the comms thread and registration move on together).
-    bases: Arc<[String]>,
+    servers: Arc<[Api]>,
     current: Arc<AtomicUsize>,
     /// Sent as `Authorization: Bearer …`: the worker token to register, then the
     /// worker's own secret.
@@ -137,35 +138,6 @@ fn handle_signals() -> Result<()> {
 /// inside Kubernetes' default grace period of 30 s (deploy/k8s), which then kills.
 const STOP_GRACE: Duration = Duration::from_secs(25);
 
-/// Capped, jittered exponential backoff for calls to a server that cannot be reached:
-/// 100 ms doubling to 5 s, each wait drawn from half to all of that, so that a farm's
-/// workers do not all come back at the same instant.
-struct Backoff {
-    delay: Duration,
-    rng: u64,
-}
-
-impl Backoff {
-    const FIRST: Duration = Duration::from_millis(100);
-    const CAP: Duration = Duration::from_secs(5);
-
-    fn new() -> Self {
-        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
-        Backoff { delay: Self::FIRST, rng: (now ^ ((std::process::id() as u64) << 32)) | 1 }
-    }
-
-    /// The next wait; the one after it doubles, up to the cap.
-    fn next_wait(&mut self) -> Duration {
-        // xorshift64: a few bits of spread, not a random-number service.
-        self.rng ^= self.rng << 13;
-        self.rng ^= self.rng >> 7;
-        self.rng ^= self.rng << 17;
-        let wait = self.delay.mul_f64(0.5 + (self.rng % 1000) as f64 / 2000.0);
-        self.delay = (self.delay * 2).min(Self::CAP);
-        wait
-    }
-}
-
 impl From<ureq::Error> for CallError {
     fn from(e: ureq::Error) -> Self {
         CallError::Other(e.into())
@@ -178,29 +150,19 @@ impl From<std::io::Error> for CallError {
     }
 }
 
-type HttpResult = Result<ureq::http::Response<ureq::Body>, ureq::Error>;
+type HttpResult = Result<tessera_client::Response, ureq::Error>;
 
-/// The body of a successful answer; 401 means the server no longer knows us.
-fn answer(r: HttpResult) -> Result<ureq::http::Response<ureq::Body>, CallError> {
-    let r = r?;
-    match r.status().as_u16() {
-        200..=299 => Ok(r),
-        401 => Err(CallError::Unregistered),
-        // Any other 4xx is the server's considered answer (409: the lease moved on or
-        // the job ended; 422: a bad result; 404: the job was deleted): final.
-        code @ 400..=499 => {
-            let mut r = r;
-            let body = r.body_mut().read_to_string().unwrap_or_default();
-            let message =
-                serde_json::from_str::<tessera_proto::rest::ErrorBody>(&body).map(|e| e.error.message).unwrap_or(body);
-            Err(CallError::Refused { status: code, message })
-        }
-        code => {
-            let mut r = r;
-            let body = r.body_mut().read_to_string().unwrap_or_default();
-            Err(CallError::Other(anyhow!("server answered {code}: {body}")))
-        }
-    }
+/// A successful answer, or what its failure means to a worker: 401 that the server no
+/// longer knows it, another 4xx the server's final word, the rest worth retrying.
+fn answer(r: HttpResult) -> Result<tessera_client::Response, CallError> {
+    tessera_client::answer(r).map_err(|e| match e {
+        client::CallError::Status { status: 401, .. } => CallError::Unregistered,
+        // 409: the lease moved on or the job ended; 422: a bad result; 404: the job was
+        // deleted.
+        client::CallError::Status { status: status @ 400..=499, message } => CallError::Refused { status, message },
+        e @ client::CallError::Status { .. } => CallError::Other(anyhow!("the server {e}")),
+        client::CallError::Transport(e) => CallError::Other(e.into()),
+    })
 }
 
 fn json<T: serde::de::DeserializeOwned>(r: HttpResult) -> Result<T, CallError> {
@@ -208,57 +170,38 @@ fn json<T: serde::de::DeserializeOwned>(r: HttpResult) -> Result<T, CallError> {
 }
 
 impl Client {
+    fn server(&self) -> &Api {
+        &self.servers[self.current.load(Ordering::Relaxed) % self.servers.len()]
+    }
+
     fn base(&self) -> &str {
-        &self.bases[self.current.load(Ordering::Relaxed) % self.bases.len()]
+        self.server().base()
     }
 
     /// The call failed to reach the server or found it unable to serve: the next calls
     /// go to the next server of the list (with one server, to the same).
     fn fail_over(&self) {
-        if self.bases.len() > 1 {
-            let next = (self.current.fetch_add(1, Ordering::Relaxed) + 1) % self.bases.len();
-            tracing::info!(server = %self.bases[next], "trying the next server");
+        if self.servers.len() > 1 {
+            let next = (self.current.fetch_add(1, Ordering::Relaxed) + 1) % self.servers.len();
+            tracing::info!(server = %self.servers[next].base(), "trying the next server");
         }
     }
 
-    fn url(&self, path: &str) -> String {
-        format!("{}{API_PREFIX}{path}", self.base())
-    }
-
-    fn authed<B>(&self, r: ureq::RequestBuilder<B>) -> ureq::RequestBuilder<B> {
-        match &self.bearer {
-            Some(t) => r.header("Authorization", format!("Bearer {t}")),
-            None => r,
-        }
+    fn api(&self) -> Api {
+        self.server().with_bearer(self.bearer.clone())
     }
 
     fn get(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithoutBody> {
-        self.authed(self.agent.get(&self.url(path)))
+        self.api().get(path)
     }
 
     fn post(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithBody> {
-        self.authed(self.agent.post(&self.url(path)))
+        self.api().post(path)
     }
 
     fn delete(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithoutBody> {
-        self.authed(self.agent.delete(&self.url(path)))
+        self.api().delete(path)
     }
-}
-
-/// The server's URL, checked: this worker speaks plain HTTP (put a TLS proxy's
-/// plain-HTTP side, or a tunnel, between it and a server reached over HTTPS).
-fn check_server_url(url: &str) -> Result<String> {
-    let base = url.trim_end_matches('/');
-    if base.starts_with("https://") {
-        bail!(
-            "{base}: tessera-worker speaks plain HTTP only (no TLS); reach the server over http:// \
-             (on a private network, or through a tunnel or the TLS proxy's plain side)"
-        );
-    }
-    if !base.starts_with("http://") || base.len() <= "http://".len() {
-        bail!("{base}: the server's URL must start with http://, e.g. http://127.0.0.1:8080");
-    }
-    Ok(base.to_string())
 }
 
 struct Worker {
@@ -273,26 +216,22 @@ struct Worker {
 }
 
 pub fn run(config: Config) -> Result<()> {
-    let bases = config.server.split(',').map(str::trim).filter(|s| !s.is_empty()).map(check_server_url);
-    let bases: Vec<String> = bases.collect::<Result<_>>()?;
-    anyhow::ensure!(!bases.is_empty(), "--server names no server");
+    let agent = tessera_client::agent(Duration::from_secs(5), Duration::from_secs(600));
+    let servers = config.server.split(',').map(str::trim).filter(|s| !s.is_empty());
+    let servers: Vec<Api> =
+        servers.map(|url| Api::new(url, None, agent.clone()).map_err(|e| anyhow!(e))).collect::<Result<_>>()?;
+    anyhow::ensure!(!servers.is_empty(), "--server names no server");
     let threads = config.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let cache_dir = config.cache.clone().unwrap_or_else(|| std::env::temp_dir().join("tessera-worker-cache"));
     let cache = BundleCache::open(cache_dir, config.cache_mb.saturating_mul(1 << 20))?;
-    let agent: ureq::Agent = ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .timeout_connect(Some(Duration::from_secs(5)))
-        .timeout_global(Some(Duration::from_secs(600)))
-        .build()
-        .into();
     #[cfg(unix)]
     let parent = config.exit_with_parent.then(std::os::unix::process::parent_id);
     #[cfg(not(unix))]
     let parent: Option<u32> = None;
     let mut w = Worker {
         parent,
-        client: Client { agent, bases: bases.into(), current: Arc::new(AtomicUsize::new(0)), bearer: None },
+        client: Client { servers: servers.into(), current: Arc::new(AtomicUsize::new(0)), bearer: None },
         worker_token: config.worker_token.clone().filter(|t| !t.is_empty()),
         cache,
         worlds: Vec::new(),

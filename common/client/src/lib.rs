@@ -1,0 +1,283 @@
+//! One HTTP client for everything that calls a Tessera server: the command line, the
+//! workers and the tests. It owns what they must agree on: which URLs are a server's
+//! (plain `http://HOST:PORT`; a bare `HOST:PORT` gets the scheme), how a bearer token is
+//! sent, what an answer that is not 2xx means (the REST error body's message, or the
+//! text), how a connection's failure reads in words, and how a caller backs off while a
+//! server cannot be reached.
+
+use std::time::Duration;
+
+use tessera_proto::rest::ErrorBody;
+use tessera_proto::wire::API_PREFIX;
+
+pub use ureq;
+
+/// A server's base URL from what a user typed: `HOST:PORT` gets `http://`, a trailing
+/// slash goes. Tessera speaks plain HTTP (a TLS proxy's plain side, or a tunnel, stands
+/// between a caller and a server reached over HTTPS), so `https://` is refused, as is a
+/// path after the host.
+pub fn base_url(url: &str) -> Result<String, String> {
+    let url = url.trim();
+    // The trailing slash goes after the scheme is known: `http://` alone is no host.
+    let (scheme, host) = url.split_once("://").unwrap_or(("http", url));
+    let with_scheme = format!("{scheme}://{}", host.trim_end_matches('/'));
+    if with_scheme.starts_with("https://") {
+        return Err(format!(
+            "{with_scheme}: Tessera speaks plain HTTP only (no TLS); reach the server over http:// \
+             (on a private network, or through a tunnel or the TLS proxy's plain side)"
+        ));
+    }
+    let rest = with_scheme
+        .strip_prefix("http://")
+        .ok_or_else(|| format!("{url}: the server's URL must be http://HOST:PORT"))?;
+    if rest.is_empty() || rest.contains('/') {
+        return Err(format!("{with_scheme}: the server's URL is http://HOST:PORT, without a path"));
+    }
+    Ok(with_scheme)
+}
+
+/// A connection pool that hands every status back as an answer (the caller decides what
+/// a 4xx means), connecting within `connect` and ending any call after `total`.
+pub fn agent(connect: Duration, total: Duration) -> ureq::Agent {
+    ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_connect(Some(connect))
+        .timeout_global(Some(total))
+        .build()
+        .into()
+}
+
+/// One server's API: its base URL, the bearer token calls carry, a connection pool.
+/// Cheap to clone (the pool is shared).
+#[derive(Clone)]
+pub struct Api {
+    base: String,
+    bearer: Option<String>,
+    agent: ureq::Agent,
+}
+
+impl Api {
+    /// `base` as `base_url` checks it; an empty token is none.
+    pub fn new(base: &str, bearer: Option<String>, agent: ureq::Agent) -> Result<Api, String> {
+        Ok(Api { base: base_url(base)?, bearer: bearer.filter(|t| !t.is_empty()), agent })
+    }
+
+    /// The same server and pool with another token (a worker's own secret after it
+    /// registered with the worker token).
+    pub fn with_bearer(&self, bearer: Option<String>) -> Api {
+        Api { bearer: bearer.filter(|t| !t.is_empty()), ..self.clone() }
+    }
+
+    pub fn base(&self) -> &str {
+        &self.base
+    }
+
+    pub fn bearer(&self) -> Option<&str> {
+        self.bearer.as_deref()
+    }
+
+    /// The URL of an API path (`/jobs` → `http://host:port/api/v1/jobs`).
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{API_PREFIX}{path}", self.base)
+    }
+
+    fn authed<B>(&self, r: ureq::RequestBuilder<B>) -> ureq::RequestBuilder<B> {
+        match &self.bearer {
+            Some(t) => r.header("Authorization", format!("Bearer {t}")),
+            None => r,
+        }
+    }
+
+    pub fn get(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithoutBody> {
+        self.authed(self.agent.get(&self.url(path)))
+    }
+
+    pub fn delete(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithoutBody> {
+        self.authed(self.agent.delete(&self.url(path)))
+    }
+
+    pub fn post(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithBody> {
+        self.authed(self.agent.post(&self.url(path)))
+    }
+
+    pub fn put(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithBody> {
+        self.authed(self.agent.put(&self.url(path)))
+    }
+}
+
+/// Why a call has no 2xx answer.
+#[derive(Debug)]
+pub enum CallError {
+    /// The server answered `status`; `message` is its error body's message (or the body).
+    Status { status: u16, message: String },
+    /// No answer: refused, reset, timed out, or the body broke off.
+    Transport(ureq::Error),
+}
+
+impl CallError {
+    /// The status the server answered, if it answered.
+    pub fn status(&self) -> Option<u16> {
+        match self {
+            CallError::Status { status, .. } => Some(*status),
+            CallError::Transport(_) => None,
+        }
+    }
+}
+
+impl std::fmt::Display for CallError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            CallError::Status { status, message } => write!(f, "answered {status}: {message}"),
+            CallError::Transport(e) => f.write_str(&transport_words(e)),
+        }
+    }
+}
+
+impl std::error::Error for CallError {}
+
+impl From<ureq::Error> for CallError {
+    fn from(e: ureq::Error) -> Self {
+        CallError::Transport(e)
+    }
+}
+
+pub type Response = ureq::http::Response<ureq::Body>;
+
+/// A 2xx answer as it came, or why there is none (a non-2xx answer's body is read for
+/// its message).
+pub fn answer(r: Result<Response, ureq::Error>) -> Result<Response, CallError> {
+    let mut r = r?;
+    let status = r.status().as_u16();
+    if (200..300).contains(&status) {
+        return Ok(r);
+    }
+    // An error body is small; a hostile one is cut off rather than read whole.
+    let body = r.body_mut().with_config().limit(1 << 20).read_to_vec().unwrap_or_default();
+    let message = serde_json::from_slice::<ErrorBody>(&body)
+        .map(|e| e.error.message)
+        .unwrap_or_else(|_| String::from_utf8_lossy(&body).into_owned());
+    Err(CallError::Status { status, message })
+}
+
+/// A 2xx answer's status and whole body.
+pub fn answer_bytes(r: Result<Response, ureq::Error>) -> Result<(u16, Vec<u8>), CallError> {
+    let mut r = answer(r)?;
+    let status = r.status().as_u16();
+    Ok((status, r.body_mut().with_config().limit(u64::MAX).read_to_vec()?))
+}
+
+/// A 2xx answer's JSON body.
+pub fn answer_json<T: serde::de::DeserializeOwned>(r: Result<Response, ureq::Error>) -> Result<T, CallError> {
+    Ok(answer(r)?.body_mut().with_config().limit(u64::MAX).read_json::<T>()?)
+}
+
+/// What happened to a connection, in words.
+pub fn transport_words(e: &ureq::Error) -> String {
+    let text = e.to_string();
+    let io = match e {
+        ureq::Error::Io(io) => Some(io.kind()),
+        _ => None,
+    };
+    match io {
+        Some(std::io::ErrorKind::ConnectionRefused) => {
+            "nothing listens there (connection refused); is tessera-server running?".into()
+        }
+        Some(std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionReset) => format!(
+            "the server closed the connection ({text}); an upload past its limit (--max-upload-mb) is cut off so"
+        ),
+        Some(std::io::ErrorKind::TimedOut) => format!("no answer in time ({text})"),
+        _ if matches!(e, ureq::Error::HostNotFound) => "the host name does not resolve".into(),
+        _ => text,
+    }
+}
+
+/// Capped, jittered exponential backoff for calls to a server that cannot be reached:
+/// 100 ms doubling to 5 s, each wait drawn from half to all of that, so that a farm's
+/// workers do not all come back at the same instant.
+pub struct Backoff {
+    delay: Duration,
+    rng: u64,
+}
+
+impl Default for Backoff {
+    fn default() -> Self {
+        Backoff::new()
+    }
+}
+
+impl Backoff {
+    pub const FIRST: Duration = Duration::from_millis(100);
+    pub const CAP: Duration = Duration::from_secs(5);
+
+    pub fn new() -> Self {
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
+        Backoff { delay: Self::FIRST, rng: (now ^ ((std::process::id() as u64) << 32)) | 1 }
+    }
+
+    /// The next wait; the one after it doubles, up to the cap.
+    pub fn next_wait(&mut self) -> Duration {
+        // xorshift64: a few bits of spread, not a random-number service.
+        self.rng ^= self.rng << 13;
+        self.rng ^= self.rng >> 7;
+        self.rng ^= self.rng << 17;
+        let wait = self.delay.mul_f64(0.5 + (self.rng % 1000) as f64 / 2000.0);
+        self.delay = (self.delay * 2).min(Self::CAP);
+        wait
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn base_urls_are_plain_http_without_a_path() {
+        assert_eq!(base_url("127.0.0.1:8080/").unwrap(), "http://127.0.0.1:8080");
+        assert_eq!(base_url(" http://farm:80 ").unwrap(), "http://farm:80");
+        assert!(base_url("https://farm").unwrap_err().contains("plain HTTP only"));
+        assert!(base_url("http://farm/api").unwrap_err().contains("without a path"));
+        assert!(base_url("http://").unwrap_err().contains("without a path"));
+        assert!(base_url("ftp://farm").unwrap_err().contains("must be http://"));
+    }
+
+    #[test]
+    fn backoff_doubles_to_its_cap_with_jitter() {
+        let mut b = Backoff::new();
+        let waits: Vec<Duration> = (0..10).map(|_| b.next_wait()).collect();
+        assert!(waits[0] >= Backoff::FIRST / 2 && waits[0] <= Backoff::FIRST);
+        assert!(waits.iter().all(|w| *w <= Backoff::CAP));
+        assert!(waits[9] >= Backoff::CAP / 2, "{waits:?}");
+    }
+
+    #[test]
+    fn an_error_answer_reads_as_its_message() {
+        // A server of one answer on loopback: a 409 with the REST error body.
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = listener.local_addr().unwrap();
+        let server = std::thread::spawn(move || {
+            use std::io::{Read, Write};
+            let (mut s, _) = listener.accept().unwrap();
+            let mut buf = [0u8; 4096];
+            let _ = s.read(&mut buf).unwrap();
+            let body = r#"{"error":{"code":"conflict","message":"the job has ended","details":null}}"#;
+            let head = format!("HTTP/1.1 409 Conflict\r\ncontent-type: application/json\r\ncontent-length: {}\r\nconnection: close\r\n\r\n", body.len());
+            s.write_all(head.as_bytes()).unwrap();
+            s.write_all(body.as_bytes()).unwrap();
+        });
+        let api = Api::new(&addr.to_string(), Some("t".into()), agent(Duration::from_secs(5), Duration::from_secs(5)))
+            .unwrap();
+        let e = answer(api.get("/jobs/x").call()).unwrap_err();
+        server.join().unwrap();
+        assert_eq!(e.status(), Some(409));
+        assert_eq!(e.to_string(), "answered 409: the job has ended");
+    }
+
+    #[test]
+    fn a_refused_connection_reads_in_words() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let api = Api::new(&format!("127.0.0.1:{port}"), None, agent(Duration::from_secs(5), Duration::from_secs(5)))
+            .unwrap();
+        let e = answer(api.get("/health").call()).unwrap_err();
+        assert!(e.to_string().contains("connection refused"), "{e}");
+    }
+}
