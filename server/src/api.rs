@@ -23,15 +23,16 @@ use tessera_proto::rest::{
 use tessera_proto::wire::*;
 use tessera_tracer::scene::assets::referenced_files;
 
-use crate::auth::{self, Caller};
+use crate::auth;
 use crate::book::{BookError, Refusal, Removal, Submission, TileOutcome, TileResult};
+use crate::credentials::Caller;
 use crate::error::{method_not_allowed, ApiError, JsonBody, MultipartBody, PathParams, QueryParams, RawBody};
 use crate::files::{is_sha256_hex, sha256_hex};
 use crate::job::AdaptiveSpec;
 use crate::openapi::{add_shared_errors, ApiDoc};
+use crate::state::AppState;
 use crate::tiles::{check_caps, plan_tiles, MAX_TILE_BYTES};
 use crate::upload::{choose_scene, clean_path, validate, Upload};
-use crate::AppState;
 
 type ApiResult<T> = Result<T, ApiError>;
 
@@ -492,100 +493,6 @@ struct ListQuery {
     state: Option<String>,
 }
 
-/// How stale a list page may be. A page is built under the book's lock and is the
-/// largest answer the API gives; a hundred clients listing in a loop must not starve
-/// the workers (RELIABILITY.md), so pages are kept this long (and dropped at once when a
-/// job is submitted, cancelled or deleted).
-const LIST_FRESH: std::time::Duration = std::time::Duration::from_millis(250);
-
-/// Recent list pages by query, serialised, and the budget of list answers: how many at
-/// once and how many a second.
-pub struct ListCache {
-    pages: std::sync::Mutex<std::collections::HashMap<String, CachedPage>>,
-    /// List answers being built or sent at once: the rest wait (costing nothing, and
-    /// out of the runtime's queue) so that clients listing in a loop leave the cores
-    /// and the runtime's threads to the workers' calls.
-    in_flight: Arc<tokio::sync::Semaphore>,
-    /// The next free slot of the list's pace (`--max-list-rate`), and the interval
-    /// between slots; `None`: no pace. Answers are cheap one by one, but the runtime
-    /// serves connections in turn, so a hundred clients listing in a loop put a worker's
-    /// every call behind a hundred pages (its tile rate fell to 0.4 of the quiet one);
-    /// paced, they wait asleep and the worker's calls go first.
-    pace: Option<(std::sync::Mutex<tokio::time::Instant>, std::time::Duration)>,
-}
-
-/// A serialised page, when it was built, and its entity tag.
-type CachedPage = (std::time::Instant, Bytes, String);
-
-impl ListCache {
-    /// A cache whose answers go out at most `rate` a second (0: no limit).
-    pub fn new(rate: u32) -> Self {
-        let pace = (rate > 0)
-            .then(|| (std::sync::Mutex::new(tokio::time::Instant::now()), std::time::Duration::from_secs(1) / rate));
-        ListCache { pages: Default::default(), in_flight: Arc::new(tokio::sync::Semaphore::new(2)), pace }
-    }
-
-    /// Waits for this answer's slot of the pace.
-    async fn paced(&self) {
-        let Some((next, interval)) = &self.pace else { return };
-        let slot = {
-            let mut next = next.lock().unwrap_or_else(|e| e.into_inner());
-            let slot = (*next).max(tokio::time::Instant::now());
-            *next = slot + *interval;
-            slot
-        };
-        tokio::time::sleep_until(slot).await;
-    }
-}
-
-/// A response body that keeps a list permit until it has been handed to the socket (a
-/// handler returns long before its answer is written, and the writing is the cost).
-struct PermitBody {
-    bytes: Option<Bytes>,
-    len: u64,
-    _permit: tokio::sync::OwnedSemaphorePermit,
-}
-
-impl http_body::Body for PermitBody {
-    type Data = Bytes;
-    type Error = std::convert::Infallible;
-
-    fn poll_frame(
-        mut self: std::pin::Pin<&mut Self>,
-        _: &mut std::task::Context<'_>,
-    ) -> std::task::Poll<Option<Result<http_body::Frame<Bytes>, Self::Error>>> {
-        std::task::Poll::Ready(self.bytes.take().map(|b| Ok(http_body::Frame::data(b))))
-    }
-
-    fn is_end_stream(&self) -> bool {
-        self.bytes.is_none()
-    }
-
-    fn size_hint(&self) -> http_body::SizeHint {
-        http_body::SizeHint::with_exact(self.len)
-    }
-}
-
-impl ListCache {
-    fn get(&self, key: &str) -> Option<(Bytes, String)> {
-        let map = self.pages.lock().unwrap_or_else(|e| e.into_inner());
-        map.get(key).filter(|(at, ..)| at.elapsed() < LIST_FRESH).map(|(_, b, t)| (b.clone(), t.clone()))
-    }
-
-    fn put(&self, key: String, page: Bytes, etag: String) {
-        let mut map = self.pages.lock().unwrap_or_else(|e| e.into_inner());
-        // Queries are the client's to choose: keep a few, never many.
-        if map.len() >= 64 {
-            map.clear();
-        }
-        map.insert(key, (std::time::Instant::now(), page, etag));
-    }
-
-    pub fn clear(&self) {
-        self.pages.lock().unwrap_or_else(|e| e.into_inner()).clear();
-    }
-}
-
 #[utoipa::path(get, path = "/api/v1/jobs", tag = "jobs", security(("client" = [])), params(ListQuery),
     responses(
         (status = 200, description = "A page of the caller's jobs, newest first", body = JobPage,
@@ -617,8 +524,7 @@ async fn list_jobs(
         q.after.as_deref().unwrap_or(""),
         state.map_or("", JobState::as_str)
     );
-    st.lists.paced().await;
-    let permit = st.lists.in_flight.clone().acquire_owned().await.map_err(ApiError::internal)?;
+    let permit = st.lists.turn().await;
     let (page, etag) = match st.lists.get(&key) {
         Some(cached) => cached,
         None => {
@@ -629,8 +535,7 @@ async fn list_jobs(
             (bytes, etag)
         }
     };
-    let body = PermitBody { len: page.len() as u64, bytes: Some(page), _permit: permit };
-    Ok(tagged(&headers, etag, "application/json", axum::body::Body::new(body)))
+    Ok(tagged(&headers, etag, "application/json", permit.body(page)))
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
@@ -900,8 +805,8 @@ async fn get_bundle(
         return Err(ApiError::bad_request("a bundle is named by its SHA-256 in lower-case hex"));
     }
     let caller = st.tokens.caller(&headers).ok();
-    if !st.book.may_fetch_bundle(&hash, auth::bearer(&headers), caller.as_ref()) {
-        return Err(match auth::bearer(&headers) {
+    if !st.book.may_fetch_bundle(&hash, crate::credentials::bearer(&headers), caller.as_ref()) {
+        return Err(match crate::credentials::bearer(&headers) {
             None => ApiError::unauthorized("bundles are served to registered workers and to their jobs' owners"),
             Some(_) => ApiError::not_found(format!("no bundle `{hash}`")),
         });

@@ -79,7 +79,7 @@ pub struct JobRecord {
     pub finished_unix: Option<i64>,
     pub priority: i64,
     /// Who submitted it: the SHA-256 (hex) of the client token used, "" when the server
-    /// had no client tokens (`auth::Caller`).
+    /// had no client tokens (`credentials::Caller`).
     pub owner: String,
     pub state: JobState,
     pub error: Option<String>,

@@ -52,7 +52,7 @@ pub async fn wait_for_store(
     let stop = async {
         tokio::select! {
             r = &mut rx => got = r.ok(),
-            _ = crate::shutdown_signal() => {}
+            _ = crate::tasks::shutdown_signal() => {}
         }
     };
     listen::serve(listener, router(), limits, stop).await;

@@ -111,7 +111,7 @@ impl TileLogs {
         let file = match File::options().append(true).create_new(true).open(path) {
             Ok(f) => {
                 // The new name must be as durable as the records in it.
-                crate::files::sync_dir(path.parent().context("a log without a folder")?)?;
+                crate::durable::sync_dir(path.parent().context("a log without a folder")?)?;
                 f
             }
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {

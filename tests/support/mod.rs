@@ -38,6 +38,9 @@ pub fn bin(name: &str) -> PathBuf {
             BUILT.call_once(|| {
                 let mut cmd = Command::new(env!("CARGO"));
                 cmd.current_dir(repo()).args(["build", "-p", "tessera-server", "-p", "tessera-worker", "--bins"]);
+                // The features this test run built the server with (the tests' dependency
+                // turns on the simulator), so that this build is the same one, not another.
+                cmd.args(["--features", "tessera-server/sim"]);
                 // The same profile as this run's `tessera` (target/release or target/debug).
                 if tessera.parent().is_some_and(|d| d.ends_with("release")) {
                     cmd.arg("--release");

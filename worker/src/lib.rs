@@ -2,6 +2,36 @@
 //! the shared tracer and uploads its HDR sample sums, heartbeating while it renders.
 //! Scene bundles are fetched once by content hash and cached on disk; the built world is
 //! kept in memory for the next tile of the same job.
+//!
+//! Register → ask for work → fetch the bundle once by hash (`cache`: downloaded to
+//! `.download-{hash}` under a file lock, resumed by byte range when cut, verified and
+//! unpacked by `tessera_proto::bundle`, renamed into the cache; least recently used
+//! bundles removed past `--cache-mb`, litter removed at start) → build the world once
+//! per job → render tiles on its own thread pool. A comms thread holds the protocol and
+//! measures the worker's speed (pixel-samples a second, a moving average over its
+//! tiles). Until it knows it, it keeps two tiles fetched beyond the one rendering, one a
+//! request; then it asks for `wire::LEASE_TARGET` (2 s) of its own work, and while
+//! batches come (more than one tile an answer) asks again whenever less than half of
+//! that is left to render; a single tile for an answer (a job's last tiles, or a time-
+//! limited image's) puts it back to two ahead. Once told `idle`, it asks again only when
+//! all it holds is rendered (until tiles come without a wait, `waited` false): on a farm
+//! with idle workers every tile queued goes to a held request at once, so asks ahead are
+//! in vain. With nothing left to render, its request (the last results' upload, or one
+//! of its own) carries `wait_ms`: a long poll, on a thread of its own so that SIGTERM
+//! meanwhile stops it at once. So a worker makes about one request a batch (SCALING.md).
+//! Results go in batches: with the request for the next batch when one is due, else once
+//! the first has waited 3 s (or a lease's third, if shorter) or nothing is left to
+//! render. A big worker on small tiles thus makes about one request per 2 s of work, not
+//! hundreds a second (SCALING.md). It heartbeats every tile held when it has sent
+//! nothing for a third of the lease; tiles the server takes back (a heartbeat's or an
+//! upload's `drop`) and the rest of a job whose results were refused because it ended
+//! are skipped unrendered, and the one rendering is abandoned (the tracer looks at a
+//! flag before each pixel). The render loop takes its next tile from the queue, so it
+//! never waits for an upload or a request in progress (farm overhead in BENCHMARKS.md).
+//! Calls retry with capped, jittered backoff while the server cannot be reached, keeping
+//! the worker's id and its finished tiles (`--server` may list several servers of one
+//! store: a failed call moves to the next); SIGTERM finishes the tile in hand, uploads
+//! it, signs off (handing the queued ones back) and exits.
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;

@@ -372,7 +372,7 @@ mod determinism_tests {
     use crate::{load_scene, World};
 
     fn showcase() -> World {
-        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/demo/showcase.xml");
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/demo/showcase.xml");
         World::build(&load_scene(&p).unwrap()).unwrap()
     }
 

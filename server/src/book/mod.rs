@@ -11,6 +11,9 @@
 //! and heartbeats are not (a loaded lease starts afresh).
 
 mod scheduler;
+/// The farm in virtual time (SCALING.md): only for `examples/farm_sim`, behind the
+/// `sim` feature, so it does not ship in the server.
+#[cfg(feature = "sim")]
 pub mod sim;
 mod store;
 
@@ -22,7 +25,7 @@ use tessera_proto::rest::{ImageTiles, ImageView, JobPage, JobView, TileMap, Tile
 use tessera_proto::wire::{decode_pixels, TileAssignment, TileKey};
 use tessera_tracer::adaptive::{decode_rays, run_result_len, AdaptiveImage, SamplesPerPixel, RAY_WORDS};
 
-use crate::auth::{new_secret, Caller, WorkerSecret};
+use crate::credentials::{new_secret, Caller, WorkerSecret};
 use crate::files::{sha256_hex, DataDir, TileWrite};
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tile_log;

@@ -36,7 +36,7 @@ use tessera_proto::wire::{TileAssignment, TileKey};
 use tessera_tracer::adaptive::{AdaptiveError, AdaptiveImage, SamplesPerPixel, TileRun};
 
 use super::Refusal;
-use crate::auth::WorkerSecret;
+use crate::credentials::WorkerSecret;
 use crate::job::{AdaptiveSpec, JobRecord, JobState, Stored, TileRecord};
 
 /// A tile that fails on this many witnesses (workers told apart by address) fails its
@@ -541,7 +541,7 @@ impl Scheduler {
     pub fn is_worker_secret(&self, presented: &str) -> bool {
         // Hashed once; every worker is compared, so the time says nothing of which one
         // matched.
-        let h = crate::auth::hash_token(presented);
+        let h = crate::credentials::hash_token(presented);
         self.workers.values().fold(false, |found, w| w.secret.matches_hash(&h) | found)
     }
 

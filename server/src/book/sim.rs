@@ -18,7 +18,7 @@ use std::collections::{BinaryHeap, HashMap, VecDeque};
 use std::time::{Duration, Instant};
 
 use super::scheduler::{Completion, Scheduler, Worker};
-use crate::auth::WorkerSecret;
+use crate::credentials::WorkerSecret;
 use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
 use crate::tiles::plan_tiles;
 use tessera_proto::wire::MAX_WORK_WAIT;

@@ -1,0 +1,78 @@
+//! The assembly service: each image whose last tile is in is assembled on a blocking
+//! thread (`assemble` does the work), holding its share of `--max-assembly-mb`; the book
+//! then marks it done, or the job failed. The server's stop waits for the assemblies
+//! running, since their outputs are being written.
+
+use std::sync::{Arc, Mutex};
+use tokio::task::JoinSet;
+
+use crate::assemble::{self, MemoryBudget};
+use crate::book::{AssemblyInput, JobBook};
+use crate::preview::Previews;
+
+pub struct Assembler {
+    shared: Arc<Shared>,
+    running: Mutex<JoinSet<()>>,
+}
+
+/// What an assembly running on its own thread needs.
+struct Shared {
+    book: Arc<JobBook>,
+    /// An image's preview is dropped once the image is: its files are served instead.
+    previews: Arc<Previews>,
+    /// What assemblies running at once may take: each waits for its share.
+    memory: MemoryBudget,
+}
+
+impl Assembler {
+    pub fn new(book: Arc<JobBook>, previews: Arc<Previews>, max_bytes: u64) -> Assembler {
+        let shared = Arc::new(Shared { book, previews, memory: MemoryBudget::new(max_bytes) });
+        Assembler { shared, running: Mutex::default() }
+    }
+
+    /// Assembles a complete image off the request path; the book marks it (and the job,
+    /// when it was the last) done, or the job failed.
+    pub fn spawn(&self, job: String, image: u32) {
+        let st = self.shared.clone();
+        let mut running = self.running.lock().unwrap_or_else(|e| e.into_inner());
+        while running.try_join_next().is_some() {}
+        running.spawn_blocking(move || {
+            let Some(input) = st.book.assembly_input(&job, image) else { return };
+            let info = match &input {
+                AssemblyInput::Tiles(info, _) | AssemblyInput::Adaptive(info, _) => info,
+            };
+            let _memory = st.memory.take(assemble::memory_of(info));
+            let (info, written) = match input {
+                AssemblyInput::Tiles(info, tiles) => {
+                    let r = assemble::assemble_image(st.book.files(), &job, image, &info, &tiles);
+                    (info, r)
+                }
+                AssemblyInput::Adaptive(info, sums) => {
+                    let r = assemble::write_outputs(st.book.files(), &job, &info, &sums.image());
+                    (info, r)
+                }
+            };
+            let result = written.and_then(|()| st.book.image_assembled(&job, image).map_err(anyhow::Error::from));
+            if result.is_ok() {
+                st.previews.forget(&job);
+            }
+            match result {
+                Ok(true) => tracing::info!(job = %job, "job done"),
+                Ok(false) => tracing::info!(job = %job, image = %info.name, "image assembled"),
+                Err(e) => {
+                    let msg = format!("assembling image `{}` failed: {e:#}", info.name);
+                    tracing::error!(job = %job, "{msg}");
+                    if let Err(e) = st.book.assembly_failed(&job, &msg) {
+                        tracing::error!(job = %job, "cannot record the failure: {e:#}");
+                    }
+                }
+            }
+        });
+    }
+
+    /// Waits for the assemblies running (at shutdown, once no request can start one).
+    pub async fn finish(&self) {
+        let running = std::mem::take(&mut *self.running.lock().unwrap_or_else(|e| e.into_inner()));
+        running.join_all().await;
+    }
+}
