@@ -70,8 +70,11 @@ fn the_document_lists_exactly_the_routes_served() {
     assert_eq!((code, body["error"]["message"].as_str()), (404, Some("no such route")));
     // The only routes outside the document are its viewer's; the router registers every
     // other route through `routes!`, which documents it.
-    let api = std::fs::read_to_string(repo().join("server/src/api.rs")).unwrap();
-    assert!(!api.contains(".route("), "server/src/api.rs registers a route outside the document");
+    for f in std::fs::read_dir(repo().join("server/src/api")).unwrap() {
+        let path = f.unwrap().path();
+        let api = std::fs::read_to_string(&path).unwrap();
+        assert!(!api.contains(".route("), "{} registers a route outside the document", path.display());
+    }
     let (code, page) = http(agent().get(&format!("{}/api/docs/", server.url)).call());
     assert_eq!(code, 200);
     assert!(String::from_utf8_lossy(&page).contains("swagger"), "the docs page is not Swagger UI");

@@ -473,8 +473,13 @@ fn bundles_and_images_are_streamed_with_their_length_and_byte_ranges() {
     let n: usize = res.headers().get("content-length").unwrap().to_str().unwrap().parse().unwrap();
     let res = agent().get(&img).header("If-None-Match", &tag).call().unwrap();
     assert_eq!(res.status().as_u16(), 304);
+    // A 304 (or 416) carries no file, so it names no file type.
+    assert_eq!(res.headers().get("content-type"), None, "a 304 with a content type");
+    let res = agent().get(&img).header("Range", format!("bytes={}-", n + 10)).call().unwrap();
+    assert_eq!((res.status().as_u16(), res.headers().get("content-type")), (416, None));
     let mut res = agent().get(&img).header("Range", "bytes=0-3").call().unwrap();
     assert_eq!(res.status().as_u16(), 206);
+    assert_eq!(res.headers().get("content-type").map(|v| v.to_str().unwrap()), Some("image/x-exr"));
     assert_eq!(res.body_mut().read_to_vec().unwrap(), [0x76, 0x2f, 0x31, 0x01], "the EXR magic number");
     assert!(n > 4);
 }

@@ -161,3 +161,9 @@ pub struct MultipartBody(pub axum::extract::Multipart);
 pub async fn method_not_allowed() -> ApiError {
     ApiError::new(StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed", "this route does not take that method")
 }
+
+/// Runs blocking work (a parse, a hash, a store commit) off the runtime's threads; a
+/// panic in it is an internal error, not a lost connection.
+pub async fn blocking<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f).await.map_err(ApiError::internal)
+}

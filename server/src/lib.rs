@@ -16,6 +16,7 @@ pub mod disk;
 pub mod durable;
 pub mod error;
 pub mod files;
+pub mod intake;
 pub mod job;
 pub mod list_cache;
 pub mod listen;

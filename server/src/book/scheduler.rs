@@ -405,6 +405,7 @@ impl Scheduler {
         }
     }
 
+    #[cfg(any(test, feature = "sim"))]
     pub fn set_max_leases(&mut self, n: usize) {
         self.max_leases = n.max(1);
     }
@@ -1350,6 +1351,13 @@ mod tests {
         WorkerSecret::of("a-worker-secret")
     }
 
+    /// A registration from `host` (its witness), registered at `t0`.
+    fn add_at(s: &mut Scheduler, t0: Instant, host: &str) -> String {
+        let id = s.new_worker_id();
+        s.add_worker(id.clone(), Worker::new("x".into(), 1, secret(), host.into(), t0, t0));
+        id
+    }
+
     #[test]
     fn a_worker_holds_a_few_leases_and_calls_with_its_own_secret() {
         let t0 = Instant::now();
@@ -1624,16 +1632,11 @@ mod tests {
         let mut s = Scheduler::new(Duration::from_secs(10));
         let (a, at) = job("a", 1, 0, 1);
         s.add_job(a, &[false], at);
-        let add = |s: &mut Scheduler, host: &str| {
-            let id = s.new_worker_id();
-            s.add_worker(id.clone(), Worker::new("x".into(), 1, secret(), host.into(), t0, t0));
-            id
-        };
         // Five registrations from one address fail tile 0 again and again: one witness,
         // and the honest worker keeps taking the job, so it is not failed.
-        let honest = add(&mut s, "10.0.0.9");
+        let honest = add_at(&mut s, t0, "10.0.0.9");
         for _ in 0..MAX_ATTEMPTS + 2 {
-            let w = add(&mut s, "10.0.0.1");
+            let w = add_at(&mut s, t0, "10.0.0.1");
             let t = lease(&mut s, &w, t0).unwrap();
             let o = s.check_failure(&w, "a", t.tile).unwrap();
             assert_eq!(o, FailureOutcome::Requeue, "one host's registrations failed the job");
@@ -1643,7 +1646,7 @@ mod tests {
         assert!(s.pick(&honest, t0).unwrap().is_some(), "the honest worker still gets the tile");
         s.apply_failure(&honest, "a", 0, "boom", &FailureOutcome::Requeue, 0);
         // A third host: three witnesses, and the error names each with its address.
-        let w = add(&mut s, "10.0.0.3");
+        let w = add_at(&mut s, t0, "10.0.0.3");
         let t = lease(&mut s, &w, t0).unwrap();
         let o = s.check_failure(&w, "a", t.tile).unwrap();
         let FailureOutcome::FailJob(msg) = &o else { panic!("{o:?}") };
@@ -1714,14 +1717,9 @@ mod tests {
         let mut s = Scheduler::new(lease_for);
         let (a, at) = job("a", 1, 0, 64);
         s.add_job(a, &[false], at);
-        let add = |s: &mut Scheduler, host: &str| {
-            let id = s.new_worker_id();
-            s.add_worker(id.clone(), Worker::new("x".into(), 1, secret(), host.into(), t0, t0));
-            id
-        };
         // Twenty registrations from one address, each asking for everything: four tiles
         // among them, a host's worth; another host gets its own four.
-        let sybils: Vec<String> = (0..20).map(|_| add(&mut s, "10.0.0.1")).collect();
+        let sybils: Vec<String> = (0..20).map(|_| add_at(&mut s, t0, "10.0.0.1")).collect();
         let mut held = Vec::new();
         for w in &sybils {
             for p in s.pick_batch(w, t0, u64::MAX).unwrap() {
@@ -1729,7 +1727,7 @@ mod tests {
             }
         }
         assert_eq!(held.len(), MAX_SINGLE_LEASES);
-        let other = add(&mut s, "10.0.0.2");
+        let other = add_at(&mut s, t0, "10.0.0.2");
         assert_eq!(s.pick_batch(&other, t0, u64::MAX).unwrap().len(), 1);
         // Heartbeats keep a tile at most MAX_HOLD_LEASES leases (and MIN_HOLD) from its
         // lease: then it runs out, goes back and its holder is throttled.

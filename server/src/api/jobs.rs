@@ -1,0 +1,302 @@
+//! Job routes, for users: submit (the multipart form), list, view, tiles, images,
+//! cancel and delete, and the scene-assets helper the dashboard uses.
+
+use super::*;
+
+/// The submit form, for the document only (the handler reads the parts as they stream).
+#[derive(utoipa::ToSchema)]
+#[allow(dead_code)]
+pub(super) struct SubmitForm {
+    /// The scene XML as a file part, or with `bundle` the XML's path inside the archive
+    /// as a text field (needed only when it holds several).
+    #[schema(value_type = Option<String>, format = Binary)]
+    scene: Option<Vec<u8>>,
+    /// The scene's files, each as a file part named by its path relative to the XML.
+    #[schema(value_type = Option<Vec<String>>)]
+    assets: Option<Vec<Vec<u8>>>,
+    /// A .tar, .tar.gz or .zip holding the scene and its files.
+    #[schema(value_type = Option<String>, format = Binary)]
+    bundle: Option<Vec<u8>>,
+    /// Higher first; 0 when not given.
+    priority: Option<i64>,
+    /// The tile side in pixels (the server's `--tile-size` when not given).
+    tile_size: Option<u32>,
+    /// Render each image until its estimated relative MSE (the bench's capped metric,
+    /// estimated from the samples) is at most this, samples going where the estimate says
+    /// the error is; the result is the same as `tessera render --target-error`.
+    target_error: Option<f64>,
+    /// Render each image for about this many seconds from its first tile, samples going
+    /// where the error is (with `target_error`: whichever comes first).
+    time_limit: Option<f64>,
+    /// With `target_error` or `time_limit`: the most samples a pixel gets (4096 when not
+    /// given).
+    max_samples: Option<u32>,
+    /// `1` to refuse a scene with warnings (422).
+    #[schema(value_type = Option<String>, pattern = "^(1|0|true|false)?$")]
+    strict: Option<String>,
+}
+
+/// POST /api/v1/jobs: the upload is streamed to disk, checked, packed into its bundle
+/// (the one copy kept) and handed to the book; 201 with the job's id and images.
+#[utoipa::path(post, path = "/api/v1/jobs", tag = "jobs", security(("client" = [])),
+    request_body(content = inline(SubmitForm), content_type = "multipart/form-data",
+        description = "Either `bundle` (an archive) or `scene` (the XML as a file part) with `assets` parts, each named by its path beside the XML"),
+    responses(
+        (status = 201, description = "Accepted: the job's id, images, tiles and the scene's warnings", body = SubmitAnswer),
+        (status = 413, description = "The upload or a file in it is past a limit (the message names its flag)", body = ErrorBody),
+        (status = 422, description = "The scene cannot be rendered as sent: invalid XML, a missing file, a feature not implemented, warnings under `strict`, a job past the caps", body = ErrorBody),
+        (status = 503, description = "Images rendered to a target error would hold more pixels in memory than `--max-adaptive-pixels` allows with those already rendering: submit again later", body = ErrorBody),
+    ))]
+pub(super) async fn submit_job(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    MultipartBody(mp): MultipartBody,
+) -> ApiResult<impl IntoResponse> {
+    let form = SubmittedForm::read(mp, &st.files().tmp_dir(), st.limits, st.config_tile_size).await?;
+    let uploaded = form.upload.total_bytes();
+    let st2 = st.clone();
+    let (rec, tiles_total) = blocking(move || form.accept(&st2, caller)).await??;
+    st.lists.clear();
+    st.metrics.job_uploaded(uploaded);
+    tracing::info!(job = %rec.id, tiles = tiles_total, warnings = rec.warnings.len(), "job accepted");
+    for w in &rec.warnings {
+        tracing::warn!(job = %rec.id, "scene warning: {w}");
+    }
+    let answer = SubmitAnswer {
+        id: rec.id,
+        images: rec.images.iter().map(|i| i.name.clone()).collect(),
+        tiles: tiles_total,
+        warnings: rec.warnings,
+    };
+    Ok((StatusCode::CREATED, Json(answer)))
+}
+
+/// The most jobs one list page holds.
+pub(super) const MAX_PAGE: usize = 1000;
+
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub(super) struct ListQuery {
+    /// Jobs per page (100 when not given).
+    #[param(minimum = 1, maximum = 1000)]
+    limit: Option<usize>,
+    /// The last job of the previous page (its `next`).
+    after: Option<String>,
+    /// Only jobs in this state.
+    #[param(value_type = Option<JobState>)]
+    state: Option<String>,
+}
+
+#[utoipa::path(get, path = "/api/v1/jobs", tag = "jobs", security(("client" = [])), params(ListQuery),
+    responses(
+        (status = 200, description = "A page of the caller's jobs, newest first", body = JobPage,
+            headers(("etag" = String, description = "Send back as If-None-Match"))),
+        (status = 304, description = "Unchanged since the ETag sent"),
+        (status = 404, description = "`after` names no job of the caller's", body = ErrorBody),
+    ))]
+pub(super) async fn list_jobs(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    headers: HeaderMap,
+    QueryParams(q): QueryParams<ListQuery>,
+) -> ApiResult<Response> {
+    let state = match q.state.as_deref() {
+        None | Some("") => None,
+        Some(s) => Some(JobState::parse(s).ok_or_else(|| {
+            ApiError::bad_request(format!("state `{s}` is none of queued, running, done, failed, cancelled"))
+        })?),
+    };
+    let limit = q.limit.unwrap_or(100);
+    if !(1..=MAX_PAGE).contains(&limit) {
+        return Err(ApiError::bad_request(format!("limit must be 1 to {MAX_PAGE}, got {limit}")));
+    }
+    // Pages are cached per caller: a page holds only what its caller may see.
+    let key = format!(
+        "{}|{}|{limit}|{}|{}",
+        caller.owner,
+        caller.admin,
+        q.after.as_deref().unwrap_or(""),
+        state.map_or("", JobState::as_str)
+    );
+    let permit = st.lists.turn().await;
+    let (page, etag) = match st.lists.get(&key) {
+        Some(cached) => cached,
+        None => {
+            let page: JobPage = st.book.list(state, q.after.as_deref(), limit, &caller)?;
+            let bytes = Bytes::from(serde_json::to_vec(&page).map_err(ApiError::internal)?);
+            let etag = etag_of(&bytes);
+            st.lists.put(key, bytes.clone(), etag.clone());
+            (bytes, etag)
+        }
+    };
+    Ok(tagged(&headers, etag, "application/json", permit.body(page)))
+}
+
+#[utoipa::path(get, path = "/api/v1/jobs/{id}", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 200, description = "The job", body = JobView, headers(("etag" = String, description = "Send back as If-None-Match"))),
+        (status = 304, description = "Unchanged since the ETag sent"),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+    ))]
+pub(super) async fn get_job(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    headers: HeaderMap,
+    PathParams(id): PathParams<String>,
+) -> ApiResult<Response> {
+    json_tagged(&headers, &st.book.view(&id, &caller)?)
+}
+
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/tiles", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 200, description = "Every tile of the job with its state, by image", body = tessera_proto::rest::TileMap,
+            headers(("etag" = String, description = "Send back as If-None-Match"))),
+        (status = 304, description = "Unchanged since the ETag sent"),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+    ))]
+pub(super) async fn job_tiles(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    headers: HeaderMap,
+    PathParams(id): PathParams<String>,
+) -> ApiResult<Response> {
+    json_tagged(&headers, &st.book.tile_map(&id, &caller)?)
+}
+
+/// The files a scene XML references, read from the XML alone (nothing is stored): a
+/// client lists what is missing before it uploads.
+#[utoipa::path(post, path = "/api/v1/scenes/assets", tag = "jobs", security(("client" = [])),
+    request_body(content = String, content_type = "application/xml", description = "A scene XML"),
+    responses(
+        (status = 200, description = "The files the scene needs beside it", body = SceneAssets),
+        (status = 422, description = "The XML does not parse (the message names the line)", body = ErrorBody),
+    ))]
+pub(super) async fn scene_assets(RawBody(body): RawBody) -> ApiResult<Json<SceneAssets>> {
+    // Parsing a large XML takes seconds: on a blocking thread, not a runtime one.
+    let refs = blocking(move || {
+        let text = std::str::from_utf8(&body)
+            .map_err(|_| ApiError::unprocessable("invalid_scene", "the scene is not UTF-8 text"))?;
+        referenced_files(std::path::Path::new("scene.xml"), text)
+            .map_err(|e| ApiError::unprocessable("invalid_scene", e.to_string()))
+    })
+    .await??;
+    let files = refs.into_iter().map(|r| AssetView { path: r.path, line: r.line, element: r.element }).collect();
+    Ok(Json(SceneAssets { files }))
+}
+
+/// DELETE: an active job is cancelled (200 with its view); an ended one is removed (204).
+#[utoipa::path(delete, path = "/api/v1/jobs/{id}", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 200, description = "The job was active and is now cancelled", body = JobView),
+        (status = 204, description = "The job had ended and is now removed with its results"),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+    ))]
+pub(super) async fn delete_job(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    PathParams(id): PathParams<String>,
+) -> ApiResult<Response> {
+    let st2 = st.clone();
+    let id2 = id.clone();
+    let removal = blocking(move || st2.book.cancel_or_delete(&id2, &caller)).await??;
+    st.previews.forget(&id);
+    st.lists.clear();
+    match removal {
+        Removal::Cancelled(view) => Ok(Json(view).into_response()),
+        Removal::Deleted => Ok(StatusCode::NO_CONTENT.into_response()),
+    }
+}
+
+/// Cancels an active job (200 with its view); an ended job is 409 and keeps its results.
+#[utoipa::path(post, path = "/api/v1/jobs/{id}/cancel", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 200, description = "Cancelled", body = JobView),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+        (status = 409, description = "The job has ended; its results are kept", body = ErrorBody),
+    ))]
+pub(super) async fn cancel_job(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    PathParams(id): PathParams<String>,
+) -> ApiResult<Json<JobView>> {
+    let st2 = st.clone();
+    let view = blocking(move || st2.book.cancel(&id, &caller)).await??;
+    st.lists.clear();
+    Ok(Json(view))
+}
+
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub(super) struct ImageQuery {
+    /// `1` for the tiles done so far of an unfinished image (PNG or EXR).
+    preview: Option<String>,
+}
+
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/images/{file}", tag = "jobs", security(("client" = [])),
+    params(("id" = String, Path, description = "The job's id"), ("file" = String, Path, description = "NAME.exr, NAME.png, or NAME.hdr when the scene asked for .hdr"), ImageQuery),
+    responses(
+        (status = 200, description = "The image (or, with `preview=1`, the tiles done so far, tone-mapped over them)",
+            content(("image/png"), ("image/x-exr"), ("image/vnd.radiance")),
+            headers(("etag" = String, description = "Send back as If-None-Match (or If-Range)"))),
+        (status = 206, description = "The byte range asked for (`Range`) of a finished image"),
+        (status = 304, description = "Unchanged since the ETag sent"),
+        (status = 404, description = "No such job, image or format", body = ErrorBody),
+        (status = 416, description = "A range outside the image"),
+        (status = 409, description = "The image is not finished (ask with `preview=1`)", body = ErrorBody),
+    ))]
+pub(super) async fn get_image(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    headers: HeaderMap,
+    PathParams((id, file)): PathParams<(String, String)>,
+    QueryParams(q): QueryParams<ImageQuery>,
+) -> ApiResult<Response> {
+    let (stem, ext) =
+        file.rsplit_once('.').ok_or_else(|| ApiError::not_found(format!("`{file}`: ask for NAME.exr or NAME.png")))?;
+    let content_type = match ext {
+        "exr" => "image/x-exr",
+        "png" => "image/png",
+        "hdr" => "image/vnd.radiance",
+        _ => return Err(ApiError::not_found(format!("`{file}`: images are served as .exr or .png"))),
+    };
+    let preview = q.preview.as_deref().is_some_and(|v| v == "1" || v == "true");
+    let found = st
+        .book
+        .image(&id, stem, &caller)?
+        .ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{stem}`")))?;
+    let crate::book::ImageLookup { index, info, assembled, done_tiles } = found;
+    if ext == "hdr" && !info.wants_hdr() {
+        return Err(ApiError::not_found(format!(
+            "image `{stem}` was not asked for as .hdr; its HDR result is {stem}.exr"
+        )));
+    }
+    // A finished image never changes; a preview changes only when a tile is done.
+    // Hashed: an image name may hold characters an entity tag may not.
+    let output = st.files().output_path(&id, &format!("{}.{ext}", info.name))?;
+    if assembled {
+        return serve_file(&output, &headers, content_type).await;
+    }
+    let etag = etag_of(format!("{id}\n{stem}\n{ext}\n{}", done_tiles.len()).as_bytes());
+    if preview && client_has(&headers, &etag) {
+        return Ok(tagged(&headers, etag, content_type, axum::body::Body::empty()));
+    }
+    let bytes = if preview && ext == "hdr" {
+        return Err(ApiError::conflict(format!("previews are served as .png or .exr; `{stem}` is not finished")));
+    } else if preview {
+        let png = ext == "png";
+        let (st2, job) = (st.clone(), id.clone());
+        match blocking(move || st2.previews.render(st2.files(), &job, index, &info, &done_tiles, png)).await? {
+            Ok(bytes) => bytes,
+            // The image may have been assembled meanwhile (its tile log goes then).
+            Err(e) => match st.book.image(&id, stem, &caller)? {
+                Some(now) if now.assembled => return serve_file(&output, &headers, content_type).await,
+                _ => return Err(e.into()),
+            },
+        }
+    } else {
+        return Err(ApiError::conflict(format!(
+            "image `{stem}` is not finished; add ?preview=1 for the tiles done so far"
+        )));
+    };
+    Ok(tagged(&headers, etag, content_type, bytes.into()))
+}

@@ -1,0 +1,249 @@
+//! One intake for new jobs. `SubmittedForm::read` streams a submission's multipart form
+//! into a typed value: the files received under the limits (or an archive unpacked
+//! under them), the scene chosen, every option parsed and checked. `accept` then
+//! validates the scene (one parse: its outline, cameras and references), holds the job
+//! to the caps, stores its bundle and commits it to the book.
+
+use axum::http::StatusCode;
+use serde_json::json;
+use std::path::Path;
+
+use crate::book::Submission;
+use crate::credentials::Caller;
+use crate::error::{blocking, too_slow, ApiError};
+use crate::job::{AdaptiveSpec, JobRecord};
+use crate::state::AppState;
+use crate::tiles::{check_caps, plan_tiles};
+use crate::upload::{choose_scene, clean_path, validate, Limits, Upload};
+
+type ApiResult<T> = Result<T, ApiError>;
+
+/// A submission as its form gave it: the files on disk and what was asked of them.
+pub struct SubmittedForm {
+    pub upload: Upload,
+    /// The scene's path within the upload.
+    pub scene_path: String,
+    pub priority: i64,
+    pub tile_size: u32,
+    /// Refuse a scene with warnings.
+    pub strict: bool,
+    /// Render to a target error or for a time, and the samples cap of that.
+    pub adaptive: Option<AdaptiveSpec>,
+    pub max_samples: Option<u32>,
+}
+
+impl SubmittedForm {
+    /// Reads the form as it streams: `scene` + `assets` file parts, or a `bundle`
+    /// archive (with the scene's path as a `scene` text field when it holds several),
+    /// and the option fields. Every size is checked as bytes arrive.
+    pub async fn read(
+        mut mp: axum::extract::Multipart,
+        tmp_dir: &Path,
+        limits: Limits,
+        default_tile_size: u32,
+    ) -> ApiResult<SubmittedForm> {
+        let mut up = Upload::new(tmp_dir, limits)?;
+        let mut scene_file: Option<String> = None;
+        let mut scene_field: Option<String> = None;
+        let mut bundle: Option<String> = None;
+        let mut priority = 0i64;
+        let mut tile_size = default_tile_size;
+        let mut strict = false;
+        let (mut target_error, mut time_limit, mut max_samples) = (None, None, None);
+        while let Some(mut field) = mp.next_field().await.map_err(multipart_err)? {
+            let name = field.name().unwrap_or("").to_string();
+            let file_name = field.file_name().map(str::to_string);
+            match (name.as_str(), file_name) {
+                ("scene" | "assets", Some(f)) => {
+                    let rel = clean_path(&f)?;
+                    let path = up.begin_file(&rel)?;
+                    receive_part(&mut field, &path, |n| up.add_bytes(&rel, n)).await?;
+                    if name == "scene" {
+                        scene_file = Some(rel);
+                    }
+                }
+                ("scene", None) => scene_field = Some(small_text(field, "scene").await?),
+                ("bundle", Some(f)) => {
+                    if bundle.is_some() {
+                        return Err(ApiError::bad_request("the upload holds two bundles"));
+                    }
+                    // The request's own size limit bounds the archive; what it unpacks to is
+                    // bounded as it unpacks.
+                    receive_part(&mut field, &up.scratch("bundle"), |_| Ok(())).await?;
+                    bundle = Some(f);
+                }
+                ("priority", None) => {
+                    let t = small_text(field, "priority").await?;
+                    priority = t
+                        .trim()
+                        .parse()
+                        .map_err(|_| ApiError::bad_request(format!("priority must be an integer, got `{t}`")))?;
+                }
+                ("strict", None) => {
+                    let t = small_text(field, "strict").await?;
+                    strict = match t.trim() {
+                        "1" | "true" => true,
+                        "0" | "false" | "" => false,
+                        other => return Err(ApiError::bad_request(format!("strict must be 1 or 0, got `{other}`"))),
+                    };
+                }
+                ("tile_size", None) => {
+                    let t = small_text(field, "tile_size").await?;
+                    tile_size = t
+                        .trim()
+                        .parse()
+                        .map_err(|_| ApiError::bad_request(format!("tile_size must be a whole number, got `{t}`")))?;
+                }
+                ("target_error", None) => {
+                    let valid = |v: &f64| v.is_finite() && *v >= 0.0;
+                    target_error = Some(number_field(field, "target_error", "a finite number >= 0", valid).await?);
+                }
+                ("time_limit", None) => {
+                    let valid = |v: &f64| v.is_finite() && *v > 0.0;
+                    time_limit = Some(number_field(field, "time_limit", "a positive number of seconds", valid).await?);
+                }
+                ("max_samples", None) => {
+                    let cap = tessera_tracer::adaptive::MAX_CAP;
+                    // The error is estimated from two halves of the samples.
+                    let rule = format!("a whole number from 2 to {cap}");
+                    max_samples =
+                        Some(number_field(field, "max_samples", &rule, |v: &u32| (2..=cap).contains(v)).await?);
+                }
+                (other, _) => {
+                    return Err(ApiError::bad_request(format!(
+                        "unexpected form field `{other}` (expected scene, assets, bundle, priority, tile_size, \
+                         target_error, time_limit, max_samples, strict)"
+                    )))
+                }
+            }
+        }
+        let adaptive = (target_error.is_some() || time_limit.is_some()).then(|| AdaptiveSpec {
+            target_error: target_error.unwrap_or(0.0),
+            time_limit_s: time_limit,
+            ray_counts: true,
+        });
+        if adaptive.is_none() && max_samples.is_some() {
+            return Err(ApiError::bad_request(
+                "max_samples caps a render to target_error or time_limit; give one of them",
+            ));
+        }
+        let (up, scene_path) = match bundle {
+            Some(name) => {
+                if scene_file.is_some() || !up.is_empty() {
+                    return Err(ApiError::bad_request("send either a bundle or scene and assets parts, not both"));
+                }
+                blocking(move || -> ApiResult<_> {
+                    let mut up = up;
+                    let archive = up.scratch("bundle");
+                    up.unpack_archive(&archive, &name)?;
+                    let _ = std::fs::remove_file(&archive);
+                    let scene = choose_scene(&up, scene_field.as_deref())?;
+                    Ok((up, scene))
+                })
+                .await??
+            }
+            None => {
+                let scene = scene_file
+                    .ok_or_else(|| ApiError::bad_request("the upload has no `scene` file part and no `bundle`"))?;
+                (up, scene)
+            }
+        };
+        Ok(SubmittedForm { upload: up, scene_path, priority, tile_size, strict, adaptive, max_samples })
+    }
+
+    /// Validates, caps, stores and commits the job (blocking: it parses, hashes and
+    /// commits); the job's record and its tiles.
+    pub fn accept(self, st: &AppState, caller: Caller) -> ApiResult<(JobRecord, u64)> {
+        let SubmittedForm { upload: up, scene_path, priority, tile_size, strict, adaptive, max_samples } = self;
+        let mut validated = validate(&up, scene_path)?;
+        if let Some(spec) = adaptive {
+            for i in &mut validated.images {
+                i.adaptive = Some(spec);
+                i.num_samples = max_samples.unwrap_or(tessera_tracer::adaptive::DEFAULT_CAP);
+            }
+        }
+        if strict && !validated.warnings.is_empty() {
+            let list: Vec<String> = validated.warnings.iter().map(ToString::to_string).collect();
+            return Err(ApiError::unprocessable(
+                "scene_warnings",
+                format!("the scene has {} warnings (strict): {}", list.len(), list.join("; ")),
+            )
+            .with_details(json!({ "warnings": validated.warnings })));
+        }
+        let bound = check_caps(&validated.images, tile_size, &st.caps)?;
+        let files = up.file_map();
+        let packed = st.files().store_bundle(&files)?;
+        let tiles = plan_tiles(&validated.images, tile_size);
+        // An image rendered to a target error is planned a round at a time: `bound` is
+        // the most its rounds can add up to.
+        debug_assert!(tiles.len() as u64 <= bound);
+        let tiles_total = tiles.len() as u64;
+        let sub = Submission {
+            priority,
+            owner: caller.owner,
+            bundle: packed.hash.clone(),
+            scene_path: validated.scene_path,
+            images: validated.images,
+            warnings: validated.warnings,
+            files: packed.files.into_iter().map(|(p, h, _)| (p, h)).collect(),
+            tiles,
+        };
+        let rec = st.book.submit(sub, || st.files().store_bundle(&files).map(drop))?;
+        // `up` (the received files) is removed here: the bundle is the one copy kept.
+        drop(up);
+        Ok((rec, tiles_total))
+    }
+}
+
+fn multipart_err(e: axum::extract::multipart::MultipartError) -> ApiError {
+    if crate::body_pace::is_too_slow(&e) {
+        return too_slow(e.body_text());
+    }
+    let status = e.status();
+    if status == StatusCode::PAYLOAD_TOO_LARGE {
+        ApiError::too_large(format!("the upload exceeds the limit: {}", e.body_text()))
+    } else {
+        ApiError::bad_request(format!("malformed multipart upload: {}", e.body_text()))
+    }
+}
+
+/// Streams one multipart file part to `path`, counting its bytes as they arrive.
+async fn receive_part(
+    field: &mut axum::extract::multipart::Field<'_>,
+    path: &std::path::Path,
+    mut count: impl FnMut(u64) -> ApiResult<()>,
+) -> ApiResult<()> {
+    use tokio::io::AsyncWriteExt;
+    let mut f = tokio::fs::File::create(path).await.map_err(ApiError::internal)?;
+    while let Some(chunk) = field.chunk().await.map_err(multipart_err)? {
+        count(chunk.len() as u64)?;
+        f.write_all(&chunk).await.map_err(ApiError::internal)?;
+    }
+    f.flush().await.map_err(ApiError::internal)
+}
+
+/// A short text field, refused past 4 KiB before more of it is read.
+async fn small_text(mut field: axum::extract::multipart::Field<'_>, what: &str) -> ApiResult<String> {
+    let mut buf = Vec::new();
+    while let Some(chunk) = field.chunk().await.map_err(multipart_err)? {
+        buf.extend_from_slice(&chunk);
+        if buf.len() > 4096 {
+            return Err(ApiError::bad_request(format!("the `{what}` field is longer than 4096 bytes")));
+        }
+    }
+    String::from_utf8(buf).map_err(|_| ApiError::bad_request(format!("the `{what}` field is not UTF-8")))
+}
+
+/// A numeric form field, parsed and held to `valid` (`rule` says what it must be).
+async fn number_field<T: std::str::FromStr>(
+    field: axum::extract::multipart::Field<'_>,
+    name: &str,
+    rule: &str,
+    valid: impl Fn(&T) -> bool,
+) -> ApiResult<T> {
+    let t = small_text(field, name).await?;
+    match t.trim().parse::<T>() {
+        Ok(v) if valid(&v) => Ok(v),
+        _ => Err(ApiError::bad_request(format!("{name} must be {rule}, got `{t}`"))),
+    }
+}
