@@ -307,7 +307,7 @@ fn a_worker_stops_on_sigterm_when_its_server_is_gone() {
     server.kill();
     // Once it has noticed (its calls fail and it backs off, retrying), it is told to stop.
     let start = Instant::now();
-    while !std::fs::read_to_string(&log).unwrap_or_default().contains("lost the server") {
+    while !std::fs::read_to_string(&log).unwrap_or_default().contains("retrying") {
         assert!(start.elapsed() < Duration::from_secs(60), "the worker did not notice its server had gone");
         std::thread::sleep(Duration::from_millis(20));
     }

@@ -37,7 +37,10 @@ impl Assembler {
         let mut running = self.running.lock().unwrap_or_else(|e| e.into_inner());
         while running.try_join_next().is_some() {}
         running.spawn_blocking(move || {
-            let Some(input) = st.book.assembly_input(&job, image) else { return };
+            let (j, i) = (job.clone(), image);
+            let Ok(Some(input)) = st.book.call_blocking(move |b| b.assembly_input(&j, i)) else { return };
+            // However this ends (a panic included), the image's claim goes with it.
+            let _claim = Claim { book: st.book.clone(), job: job.clone(), image };
             let info = match &input {
                 AssemblyInput::Tiles(info, _) | AssemblyInput::Adaptive(info, _) => info,
             };
@@ -52,7 +55,13 @@ impl Assembler {
                     (info, r)
                 }
             };
-            let result = written.and_then(|()| st.book.image_assembled(&job, image).map_err(anyhow::Error::from));
+            let result = written.and_then(|()| {
+                let j = job.clone();
+                st.book
+                    .call_blocking(move |b| b.image_assembled(&j, image))
+                    .and_then(|r| r)
+                    .map_err(anyhow::Error::from)
+            });
             if result.is_ok() {
                 st.previews.forget(&job);
             }
@@ -62,7 +71,8 @@ impl Assembler {
                 Err(e) => {
                     let msg = format!("assembling image `{}` failed: {e:#}", info.name);
                     tracing::error!(job = %job, "{msg}");
-                    if let Err(e) = st.book.assembly_failed(&job, &msg) {
+                    let (j, m) = (job.clone(), msg.clone());
+                    if let Err(e) = st.book.call_blocking(move |b| b.assembly_failed(&j, image, &m)).and_then(|r| r) {
                         tracing::error!(job = %job, "cannot record the failure: {e:#}");
                     }
                 }
@@ -74,5 +84,20 @@ impl Assembler {
     pub async fn finish(&self) {
         let running = std::mem::take(&mut *self.running.lock().unwrap_or_else(|e| e.into_inner()));
         running.join_all().await;
+    }
+}
+
+/// An image's claim in the book, given up when the assembly ends however it ends (the
+/// book's verdict gives it up first; giving it up twice is nothing).
+struct Claim {
+    book: Arc<JobBook>,
+    job: String,
+    image: u32,
+}
+
+impl Drop for Claim {
+    fn drop(&mut self) {
+        let (job, image) = (std::mem::take(&mut self.job), self.image);
+        let _ = self.book.call_blocking(move |b| b.release_assembly(&job, image));
     }
 }

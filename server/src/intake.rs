@@ -188,7 +188,8 @@ impl SubmittedForm {
             files: packed.files.into_iter().map(|(p, h, _)| (p, h)).collect(),
             tiles,
         };
-        let rec = st.book.submit(sub, || st.files().store_bundle(&files).map(drop))?;
+        let dir = st.book.files_arc();
+        let rec = st.book.call_blocking(move |b| b.submit(sub, || dir.store_bundle(&files).map(drop)))??;
         // `up` (the received files) is removed here: the bundle is the one copy kept.
         drop(up);
         Ok((rec, tiles_total))

@@ -80,7 +80,7 @@ pub async fn run(config: Config) -> Result<()> {
     };
     // Opening the store blocks (and PostgreSQL's blocking client must not run on an
     // async thread), as every store call does: each runs on a blocking thread.
-    let (st, pending) = {
+    let (st, events) = {
         let (config, token) = (config.clone(), pool_token.clone());
         tokio::task::spawn_blocking(move || open_state(&config, Some(&token), owned)).await??
     };
@@ -90,10 +90,8 @@ pub async fn run(config: Config) -> Result<()> {
     if matches!(config.store, book::StoreSpec::Sqlite(_)) {
         banner();
     }
-    // Images whose tiles all arrived before a restart.
-    for (job, image) in pending {
-        st.spawn_assembly(job, image);
-    }
+    // What the book tells (from images whose tiles all arrived before a restart on).
+    let book_events = tasks::book_events(st.clone(), events);
     let expiry = tasks::lease_expiry(st.clone());
     let time_limits = tasks::time_limits(st.clone());
     let retention = (config.keep_days > 0.0)
@@ -125,6 +123,7 @@ pub async fn run(config: Config) -> Result<()> {
     st.assembler.finish().await;
     tracing::info!("stopped");
     expiry.abort();
+    book_events.abort();
     time_limits.abort();
     if let Some(r) = retention {
         r.abort();

@@ -28,8 +28,9 @@ pub struct ListCache {
     pace: Option<(std::sync::Mutex<tokio::time::Instant>, std::time::Duration)>,
 }
 
-/// A serialised page, when it was built, and its entity tag.
-type CachedPage = (std::time::Instant, Bytes, String);
+/// A serialised page: when it was built, at which of the book's `jobs_version`s, and
+/// its entity tag.
+type CachedPage = (std::time::Instant, u64, Bytes, String);
 
 impl ListCache {
     /// A cache whose answers go out at most `rate` a second (0: no limit).
@@ -99,21 +100,21 @@ impl http_body::Body for PermitBody {
 }
 
 impl ListCache {
-    pub fn get(&self, key: &str) -> Option<(Bytes, String)> {
+    /// The page cached for `key`, if it is fresh and was built at the book's `version`
+    /// (a job submitted, cancelled, ended or removed since makes it stale at once).
+    pub fn get(&self, key: &str, version: u64) -> Option<(Bytes, String)> {
         let map = self.pages.lock().unwrap_or_else(|e| e.into_inner());
-        map.get(key).filter(|(at, ..)| at.elapsed() < LIST_FRESH).map(|(_, b, t)| (b.clone(), t.clone()))
+        map.get(key)
+            .filter(|(at, v, ..)| *v == version && at.elapsed() < LIST_FRESH)
+            .map(|(_, _, b, t)| (b.clone(), t.clone()))
     }
 
-    pub fn put(&self, key: String, page: Bytes, etag: String) {
+    pub fn put(&self, key: String, version: u64, page: Bytes, etag: String) {
         let mut map = self.pages.lock().unwrap_or_else(|e| e.into_inner());
         // Queries are the client's to choose: keep a few, never many.
         if map.len() >= 64 {
             map.clear();
         }
-        map.insert(key, (std::time::Instant::now(), page, etag));
-    }
-
-    pub fn clear(&self) {
-        self.pages.lock().unwrap_or_else(|e| e.into_inner()).clear();
+        map.insert(key, (std::time::Instant::now(), version, page, etag));
     }
 }

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::assembler::Assembler;
-use crate::book::{self, JobBook, PendingAssembly};
+use crate::book::{self, BookEvents, JobBook};
 use crate::config::{Config, ConfiguredTokens};
 use crate::files::DataDir;
 use crate::list_cache::ListCache;
@@ -38,11 +38,6 @@ impl AppState {
     pub fn files(&self) -> &DataDir {
         self.book.files()
     }
-
-    /// Assembles a complete image off the request path (`Assembler::spawn`).
-    pub fn spawn_assembly(&self, job: String, image: u32) {
-        self.assembler.spawn(job, image);
-    }
 }
 
 /// Opens the store (unless `owned` is one already opened, its lock held), the data
@@ -52,7 +47,7 @@ pub fn open_state(
     config: &Config,
     pool_token: Option<&str>,
     owned: Option<Box<dyn book::Store>>,
-) -> Result<(Arc<AppState>, PendingAssembly)> {
+) -> Result<(Arc<AppState>, BookEvents)> {
     let t = ConfiguredTokens::of(config)?;
     let exposed = !config.listen.ip().is_loopback();
     crate::config::check_exposure(
@@ -81,7 +76,7 @@ pub fn open_state(
         Some(s) => s,
         None => book::open_store(&config.store, &files.database_path())?,
     };
-    let (book, pending) = JobBook::open(
+    let (book, events) = JobBook::open(
         files,
         store,
         Duration::from_millis(config.lease_ms.max(100)),
@@ -120,5 +115,5 @@ pub fn open_state(
         metrics: Default::default(),
         disk: disk::DiskWatch::new(config.data.clone(), config.min_free_mb.saturating_mul(1 << 20)),
     });
-    Ok((st, pending))
+    Ok((st, events))
 }

@@ -1,13 +1,28 @@
-//! The server's background tasks, each a named loop over the shared state: lease expiry
+//! The server's background tasks, each a named loop over the shared state: the book's
+//! events (`book_events`: assembly, previews), lease expiry
 //! (`lease_expiry`), time limits and re-planning (`time_limits`), retention
-//! (`retention`), and the stop signal they all end at (`shutdown_signal`). Each store
-//! call runs on a blocking thread.
+//! (`retention`), and the stop signal they all end at (`shutdown_signal`). Each sends
+//! its work to the book's thread and awaits it.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::task::JoinHandle;
 
+use crate::book::{BookEvent, BookEvents};
 use crate::state::AppState;
+
+/// Acts on what the book tells, in the order it happened: an image complete is
+/// assembled, a removed job's previews are dropped. The only place these happen.
+pub fn book_events(st: Arc<AppState>, mut events: BookEvents) -> JoinHandle<()> {
+    tokio::spawn(async move {
+        while let Some(e) = events.recv().await {
+            match e {
+                BookEvent::ImageComplete { job, image } => st.assembler.spawn(job, image),
+                BookEvent::JobRemoved(job) => st.previews.forget(&job),
+            }
+        }
+    })
+}
 
 /// Takes back the tiles whose lease ran out, four times a lease. A tick far later than
 /// asked means the process was stopped meanwhile: leases do not run out for time the
@@ -23,10 +38,9 @@ pub fn lease_expiry(st: Arc<AppState>) -> JoinHandle<()> {
             if gap > period * 4 {
                 let away = gap - period;
                 tracing::warn!("the server was not running for {away:?}; leases are extended by that");
-                st.book.extend_leases(away);
+                let _ = st.book.call(move |b| b.extend_leases(away)).await;
             }
-            let book = st.clone();
-            let n = tokio::task::spawn_blocking(move || book.book.expire()).await.unwrap_or(0);
+            let n = st.book.call(|b| b.expire()).await.unwrap_or(0);
             if n > 0 {
                 tracing::warn!("{n} tiles lost their lease and were queued again");
             }
@@ -35,21 +49,14 @@ pub fn lease_expiry(st: Arc<AppState>) -> JoinHandle<()> {
 }
 
 /// Ends images whose time limit is up, on a tick of its own far shorter than a lease,
-/// and plans again a round whose planning failed to commit when its last tile came;
-/// the images this completes are assembled.
+/// and plans again a round whose planning failed to commit when its last tile came.
 pub fn time_limits(st: Arc<AppState>) -> JoinHandle<()> {
     tokio::spawn(async move {
         loop {
             tokio::time::sleep(Duration::from_millis(100)).await;
-            let book = st.clone();
-            match tokio::task::spawn_blocking(move || book.book.advance_adaptive()).await {
-                Ok(Ok(done)) => {
-                    for (job, image) in done {
-                        st.spawn_assembly(job, image);
-                    }
-                }
-                Ok(Err(e)) => tracing::error!("cannot stop the images whose time is up: {e:#}"),
-                Err(e) => tracing::error!("the time-limit tick failed: {e}"),
+            // The images this completes are the book's events.
+            if let Err(e) = st.book.call(|b| b.advance_adaptive()).await.and_then(|r| r) {
+                tracing::error!("cannot stop the images whose time is up: {e:#}");
             }
         }
     })
@@ -60,8 +67,7 @@ pub fn time_limits(st: Arc<AppState>) -> JoinHandle<()> {
 pub fn retention(st: Arc<AppState>, age: Duration) -> JoinHandle<()> {
     tokio::spawn(async move {
         loop {
-            let book = st.clone();
-            match tokio::task::spawn_blocking(move || book.book.remove_ended_before(age)).await {
+            match st.book.call(move |b| b.remove_ended_before(age)).await {
                 Ok(Err(e)) => tracing::error!("retention: {e:#}"),
                 Err(e) => tracing::error!("retention: {e}"),
                 Ok(Ok(_)) => {}

@@ -56,7 +56,6 @@ pub(super) async fn submit_job(
     let uploaded = form.upload.total_bytes();
     let st2 = st.clone();
     let (rec, tiles_total) = blocking(move || form.accept(&st2, caller)).await??;
-    st.lists.clear();
     st.metrics.job_uploaded(uploaded);
     tracing::info!(job = %rec.id, tiles = tiles_total, warnings = rec.warnings.len(), "job accepted");
     for w in &rec.warnings {
@@ -119,13 +118,17 @@ pub(super) async fn list_jobs(
         state.map_or("", JobState::as_str)
     );
     let permit = st.lists.turn().await;
-    let (page, etag) = match st.lists.get(&key) {
+    // The version is read before the page is built: a change meanwhile makes the page
+    // stale rather than cached as new.
+    let version = st.book.jobs_version();
+    let (page, etag) = match st.lists.get(&key, version) {
         Some(cached) => cached,
         None => {
-            let page: JobPage = st.book.list(state, q.after.as_deref(), limit, &caller)?;
+            let after = q.after.clone();
+            let page: JobPage = st.book.call(move |b| b.list(state, after.as_deref(), limit, &caller)).await??;
             let bytes = Bytes::from(serde_json::to_vec(&page).map_err(ApiError::internal)?);
             let etag = etag_of(&bytes);
-            st.lists.put(key, bytes.clone(), etag.clone());
+            st.lists.put(key, version, bytes.clone(), etag.clone());
             (bytes, etag)
         }
     };
@@ -144,7 +147,7 @@ pub(super) async fn get_job(
     headers: HeaderMap,
     PathParams(id): PathParams<String>,
 ) -> ApiResult<Response> {
-    json_tagged(&headers, &st.book.view(&id, &caller)?)
+    json_tagged(&headers, &st.book.call(move |b| b.view(&id, &caller)).await??)
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}/tiles", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
@@ -160,7 +163,7 @@ pub(super) async fn job_tiles(
     headers: HeaderMap,
     PathParams(id): PathParams<String>,
 ) -> ApiResult<Response> {
-    json_tagged(&headers, &st.book.tile_map(&id, &caller)?)
+    json_tagged(&headers, &st.book.call(move |b| b.tile_map(&id, &caller)).await??)
 }
 
 /// The files a scene XML references, read from the XML alone (nothing is stored): a
@@ -196,11 +199,8 @@ pub(super) async fn delete_job(
     Extension(caller): Extension<Caller>,
     PathParams(id): PathParams<String>,
 ) -> ApiResult<Response> {
-    let st2 = st.clone();
     let id2 = id.clone();
-    let removal = blocking(move || st2.book.cancel_or_delete(&id2, &caller)).await??;
-    st.previews.forget(&id);
-    st.lists.clear();
+    let removal = st.book.call(move |b| b.cancel_or_delete(&id2, &caller)).await??;
     match removal {
         Removal::Cancelled(view) => Ok(Json(view).into_response()),
         Removal::Deleted => Ok(StatusCode::NO_CONTENT.into_response()),
@@ -219,9 +219,7 @@ pub(super) async fn cancel_job(
     Extension(caller): Extension<Caller>,
     PathParams(id): PathParams<String>,
 ) -> ApiResult<Json<JobView>> {
-    let st2 = st.clone();
-    let view = blocking(move || st2.book.cancel(&id, &caller)).await??;
-    st.lists.clear();
+    let view = st.book.call(move |b| b.cancel(&id, &caller)).await??;
     Ok(Json(view))
 }
 
@@ -260,9 +258,8 @@ pub(super) async fn get_image(
         _ => return Err(ApiError::not_found(format!("`{file}`: images are served as .exr or .png"))),
     };
     let preview = q.preview.as_deref().is_some_and(|v| v == "1" || v == "true");
-    let found = st
-        .book
-        .image(&id, stem, &caller)?
+    let found = image_lookup(&st, &id, stem, &caller)
+        .await?
         .ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{stem}`")))?;
     let crate::book::ImageLookup { index, info, assembled, done_tiles } = found;
     if ext == "hdr" && !info.wants_hdr() {
@@ -288,7 +285,7 @@ pub(super) async fn get_image(
         match blocking(move || st2.previews.render(st2.files(), &job, index, &info, &done_tiles, png)).await? {
             Ok(bytes) => bytes,
             // The image may have been assembled meanwhile (its tile log goes then).
-            Err(e) => match st.book.image(&id, stem, &caller)? {
+            Err(e) => match image_lookup(&st, &id, stem, &caller).await? {
                 Some(now) if now.assembled => return serve_file(&output, &headers, content_type).await,
                 _ => return Err(e.into()),
             },
@@ -299,4 +296,15 @@ pub(super) async fn get_image(
         )));
     };
     Ok(tagged(&headers, etag, content_type, bytes.into()))
+}
+
+/// The book's record of a job's image, as `caller` may see it.
+async fn image_lookup(
+    st: &AppState,
+    id: &str,
+    stem: &str,
+    caller: &Caller,
+) -> ApiResult<Option<crate::book::ImageLookup>> {
+    let (id, stem, caller) = (id.to_string(), stem.to_string(), caller.clone());
+    Ok(st.book.call(move |b| b.image(&id, &stem, &caller)).await??)
 }

@@ -174,6 +174,7 @@ impl From<BookError> for ApiError {
                     Refusal::JobEnded { .. } => ApiError::new(StatusCode::CONFLICT, "job_ended", msg),
                     Refusal::TileDone { .. } => ApiError::new(StatusCode::CONFLICT, "tile_done", msg),
                     Refusal::ImageIncomplete { .. } => ApiError::conflict(msg),
+                    Refusal::Assembling(_) => ApiError::new(StatusCode::CONFLICT, "assembling", msg),
                     Refusal::WrongSize { .. } => ApiError::unprocessable("wrong_size", msg),
                     Refusal::BadValues { .. } => ApiError::unprocessable("bad_values", msg),
                     Refusal::AdaptiveBudget { asked, limit } => {

@@ -37,13 +37,14 @@ pub(super) async fn dashboard() -> Html<&'static str> {
 /// Prometheus' scrape (the admin token when the server has tokens).
 #[utoipa::path(get, path = "/metrics", tag = "operations", security(("admin" = [])),
     responses((status = 200, description = "Prometheus' text format (`tessera_*`)", content_type = "application/openmetrics-text", body = String)))]
-pub(super) async fn metrics(State(st): State<Arc<AppState>>) -> Response {
-    let text = st.metrics.render(&st.book.counts(), st.disk.look());
-    ([(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], text).into_response()
+pub(super) async fn metrics(State(st): State<Arc<AppState>>) -> ApiResult<Response> {
+    let counts = st.book.call(|b| b.counts()).await?;
+    let text = st.metrics.render(&counts, st.disk.look());
+    Ok(([(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], text).into_response())
 }
 
 #[utoipa::path(get, path = "/api/v1/workers", tag = "operations", security(("admin" = [])),
     responses((status = 200, description = "The workers registered now", body = Vec<WorkerView>)))]
-pub(super) async fn list_workers(State(st): State<Arc<AppState>>) -> Json<Vec<WorkerView>> {
-    Json(st.book.workers())
+pub(super) async fn list_workers(State(st): State<Arc<AppState>>) -> ApiResult<Json<Vec<WorkerView>>> {
+    Ok(Json(st.book.call(|b| b.workers()).await?))
 }

@@ -23,7 +23,8 @@ pub(super) async fn get_bundle(
         return Err(ApiError::bad_request("a bundle is named by its SHA-256 in lower-case hex"));
     }
     let caller = st.tokens.caller(&headers).ok();
-    if !st.book.may_fetch_bundle(&hash, crate::credentials::bearer(&headers), caller.as_ref()) {
+    let (wanted, secret) = (hash.clone(), crate::credentials::bearer(&headers).map(str::to_string));
+    if !st.book.call(move |b| b.may_fetch_bundle(&wanted, secret.as_deref(), caller.as_ref())).await? {
         return Err(match crate::credentials::bearer(&headers) {
             None => ApiError::unauthorized("bundles are served to registered workers and to their jobs' owners"),
             Some(_) => ApiError::not_found(format!("no bundle `{hash}`")),
@@ -58,9 +59,9 @@ pub(super) async fn register_worker(
         .with_details(json!({ "worker": req.protocol, "server": PROTOCOL })));
     }
     let hostname: String = req.hostname.chars().filter(|c| !c.is_control()).take(255).collect();
-    let (st2, local) = (st.clone(), st.tokens.is_pool(&headers));
+    let local = st.tokens.is_pool(&headers);
     let peer = peer.map(|Extension(ConnectInfo(a))| a.ip().to_canonical());
-    let (id, secret, lease) = blocking(move || st2.book.register(hostname, req.threads, local, peer)).await??;
+    let (id, secret, lease) = st.book.call(move |b| b.register(hostname, req.threads, local, peer)).await??;
     Ok(Json(RegisterResponse { worker_id: id, secret, lease_ms: lease.as_millis() as u64 }))
 }
 
@@ -71,8 +72,8 @@ pub(super) async fn sign_off(
     State(st): State<Arc<AppState>>,
     PathParams(wid): PathParams<String>,
 ) -> ApiResult<StatusCode> {
-    let (st2, wid2) = (st.clone(), wid.clone());
-    let n = blocking(move || st2.book.sign_off(&wid2)).await??;
+    let wid2 = wid.clone();
+    let n = st.book.call(move |b| b.sign_off(&wid2)).await??;
     tracing::info!(worker = %wid, handed_back = n, "worker signed off");
     Ok(StatusCode::NO_CONTENT)
 }
@@ -117,18 +118,24 @@ pub(super) async fn lease_or_wait(
         let ready = waits.ready().notified();
         tokio::pin!(ready);
         ready.as_mut().enable();
-        let (st2, wid2) = (st.clone(), wid.to_string());
-        let tiles = blocking(move || st2.book.lease_batch(&wid2, work.unwrap_or(0))).await??;
+        let wid2 = wid.to_string();
+        let (tiles, round_ending, idle_retry) = st
+            .book
+            .call(move |b| {
+                let tiles = b.lease_batch(&wid2, work.unwrap_or(0))?;
+                // A held request also waits out an adaptive round's end: its next
+                // round's tiles are queued (and wake it) as soon as its last tile is in.
+                let round_ending = tiles.is_empty() && b.round_ending();
+                Ok::<_, crate::book::BookError>((tiles, round_ending, b.idle_retry()))
+            })
+            .await??;
         let idle = tiles.is_empty();
         if !idle && woken {
             // There may be more for the next waiter.
             waits.pass_on();
         }
-        // A held request also waits out an adaptive round's end: its next round's tiles
-        // are queued (and wake it) as soon as the round's last tile is in.
         if !idle || place.is_none() || waits.stopping() {
-            let round_ending = idle && st.book.round_ending();
-            return Ok(work_answer(st, tiles, work.is_some(), round_ending, woken));
+            return Ok(work_answer(tiles, work.is_some(), round_ending, woken, idle_retry));
         }
         tokio::select! {
             _ = &mut ready => woken = true,
@@ -143,17 +150,17 @@ pub(super) async fn lease_or_wait(
 /// Leased tiles as the answer to a request for work: one tile (to an empty request), a
 /// batch, or when to ask again.
 pub(super) fn work_answer(
-    st: &AppState,
     mut tiles: Vec<TileAssignment>,
     batched: bool,
     round_ending: bool,
     waited: bool,
+    idle_retry: std::time::Duration,
 ) -> WorkResponse {
     match tiles.len() {
         // A round of an adaptive image ends when its tiles in flight are in, and the
         // next is planned at once: ask again soon, so the barrier costs little.
         0 if round_ending => WorkResponse::Idle { retry_ms: 20 },
-        0 => WorkResponse::Idle { retry_ms: st.book.idle_retry().as_millis() as u64 },
+        0 => WorkResponse::Idle { retry_ms: idle_retry.as_millis() as u64 },
         _ if batched => WorkResponse::Tiles { tiles, waited },
         _ => WorkResponse::Tile(tiles.pop().expect("one tile")),
     }
@@ -167,7 +174,7 @@ pub(super) async fn heartbeat(
     PathParams(wid): PathParams<String>,
     JsonBody(req): JsonBody<HeartbeatRequest>,
 ) -> ApiResult<Json<HeartbeatResponse>> {
-    Ok(Json(HeartbeatResponse { drop: st.book.heartbeat(&wid, &req.tiles)? }))
+    Ok(Json(HeartbeatResponse { drop: st.book.call(move |b| b.heartbeat(&wid, &req.tiles)).await?? }))
 }
 
 /// The answer to a tile handed in.
@@ -205,17 +212,13 @@ pub(super) async fn upload_tile(
         .get(RENDER_MS_HEADER)
         .and_then(|v| v.to_str().ok()?.parse::<f64>().ok())
         .and_then(|ms| std::time::Duration::try_from_secs_f64(ms / 1e3).ok());
-    let st2 = st.clone();
     let job2 = job.clone();
     let bytes = body.len();
-    let outcome = blocking(move || st2.book.complete_tile(&wid, &job2, tile, &body)).await??;
+    let outcome = st.book.call(move |b| b.complete_tile(&wid, &job2, tile, &body)).await??;
     match outcome {
         TileOutcome::Duplicate => Ok(Json(TileAccepted { accepted: true, duplicate: true })),
-        TileOutcome::Stored { image_complete, round_trip, work } => {
+        TileOutcome::Stored { round_trip, work, .. } => {
             st.metrics.tile_done(bytes, render, round_trip, work);
-            if let Some(image) = image_complete {
-                st.spawn_assembly(job, image);
-            }
             Ok(Json(TileAccepted { accepted: true, duplicate: false }))
         }
     }
@@ -245,43 +248,43 @@ pub(super) async fn upload_results(
     QueryParams(q): QueryParams<ResultsQuery>,
     RawBody(body): RawBody,
 ) -> ApiResult<Json<ResultsResponse>> {
-    let (st2, wid2) = (st.clone(), wid.clone());
-    let (records, outcomes, next, drop) = blocking(move || {
-        let records = decode_results(&body).map_err(|e| ApiError::bad_request(format!("a batch of results: {e}")))?;
-        let results: Vec<TileResult> =
-            records.iter().map(|r| TileResult { job: r.job_id, tile: r.tile, bytes: r.pixels }).collect();
-        let outcomes = st2.book.complete_tiles(&wid2, &results);
-        let drop = st2.book.heartbeat_all(&wid2)?;
-        // The results are in whatever the lease does: a failure here only costs the
-        // worker a request of its own for work.
-        let next = match q.work.map(|w| st2.book.lease_batch(&wid2, w)) {
-            None => None,
-            Some(Ok(tiles)) => {
-                let round_ending = tiles.is_empty() && st2.book.round_ending();
-                Some(work_answer(&st2, tiles, true, round_ending, false))
-            }
-            Some(Err(e)) => {
-                tracing::warn!(worker = %wid2, "no batch beside the results: {e}");
-                None
-            }
-        };
-        let keys: Vec<(String, u32, usize, u32)> =
-            records.iter().map(|r| (r.job_id.to_string(), r.tile, r.pixels.len(), r.render_us)).collect();
-        Ok::<_, ApiError>((keys, outcomes, next, drop))
-    })
-    .await??;
+    let (wid2, work) = (wid.clone(), q.work);
+    let (records, outcomes, next, drop) = st
+        .book
+        .call(move |b| {
+            let records =
+                decode_results(&body).map_err(|e| ApiError::bad_request(format!("a batch of results: {e}")))?;
+            let results: Vec<TileResult> =
+                records.iter().map(|r| TileResult { job: r.job_id, tile: r.tile, bytes: r.pixels }).collect();
+            let outcomes = b.complete_tiles(&wid2, &results);
+            let drop = b.heartbeat_all(&wid2)?;
+            // The results are in whatever the lease does: a failure here only costs the
+            // worker a request of its own for work.
+            let next = match work.map(|w| b.lease_batch(&wid2, w)) {
+                None => None,
+                Some(Ok(tiles)) => {
+                    let round_ending = tiles.is_empty() && b.round_ending();
+                    Some(work_answer(tiles, true, round_ending, false, b.idle_retry()))
+                }
+                Some(Err(e)) => {
+                    tracing::warn!(worker = %wid2, "no batch beside the results: {e}");
+                    None
+                }
+            };
+            let keys: Vec<(String, u32, usize, u32)> =
+                records.iter().map(|r| (r.job_id.to_string(), r.tile, r.pixels.len(), r.render_us)).collect();
+            Ok::<_, ApiError>((keys, outcomes, next, drop))
+        })
+        .await??;
     let mut results = Vec::with_capacity(records.len());
     for ((job, tile, bytes, render_us), outcome) in records.into_iter().zip(outcomes) {
         let mut answer =
             ResultOutcome { job_id: job.clone(), tile, status: 200, duplicate: false, code: None, message: None };
         match outcome {
             Ok(TileOutcome::Duplicate) => answer.duplicate = true,
-            Ok(TileOutcome::Stored { image_complete, round_trip, work }) => {
+            Ok(TileOutcome::Stored { round_trip, work, .. }) => {
                 let render = Some(std::time::Duration::from_micros(render_us.into()));
                 st.metrics.tile_done(bytes, render, round_trip, work);
-                if let Some(image) = image_complete {
-                    st.spawn_assembly(job, image);
-                }
             }
             Err(e) => {
                 let e = ApiError::from(e);
@@ -321,9 +324,8 @@ pub(super) async fn report_failure(
     JsonBody(f): JsonBody<TileFailure>,
 ) -> ApiResult<Json<FailureAnswer>> {
     tracing::warn!(worker = %wid, job = %job, tile, "tile failed: {:.1000}", f.error);
-    let st2 = st.clone();
     // The worker's words are kept on the image (20 at most): a line's worth of each.
     let error: String = f.error.chars().take(1000).collect();
-    let failed = blocking(move || st2.book.fail_tile(&wid, &job, tile, &error)).await??;
+    let failed = st.book.call(move |b| b.fail_tile(&wid, &job, tile, &error)).await??;
     Ok(Json(FailureAnswer { job_failed: failed }))
 }

@@ -10,6 +10,7 @@
 //! taking the store over, knows them and takes what they finished); a lease's expiry
 //! and heartbeats are not (a loaded lease starts afresh).
 
+mod actor;
 mod scheduler;
 /// The farm in virtual time (SCALING.md): only for `examples/farm_sim`, behind the
 /// `sim` feature, so it does not ship in the server.
@@ -34,6 +35,7 @@ use crate::work_wait::WorkWaits;
 use scheduler::{Completion, FailureOutcome, Job, NextRound, Scheduler, TileState};
 use store::{LoadedJob, NewJob, StoredResult, StoredWorker};
 
+pub use actor::JobBook;
 pub use scheduler::{Counts, MAX_ATTEMPTS, MAX_DISTINCT_FAILURES, MAX_WORKER_FAILURES};
 pub use store::{open as open_store, Store, StoreHeld, StoreSpec, SCHEMA_VERSION};
 
@@ -61,6 +63,8 @@ pub enum Refusal {
     BadValues { tile: u32, bad: usize, total: usize },
     #[error("image {image} of job `{job}` is not complete")]
     ImageIncomplete { job: String, image: u32 },
+    #[error("an image of job `{0}` is being written; delete it again in a moment")]
+    Assembling(String),
     #[error(
         "the images rendered to a target error would hold {asked} pixels in memory with those already rendering, \
          more than the server's {limit} (--max-adaptive-pixels); submit again when some have finished"
@@ -107,7 +111,7 @@ pub struct TileResult<'a> {
     pub bytes: &'a [u8],
 }
 
-/// A result checked, written and committed, for `JobBook::apply_done`.
+/// A result checked, written and committed, for `Book::apply_done`.
 struct Accepted<'a> {
     job: &'a str,
     tile: u32,
@@ -148,9 +152,16 @@ pub struct ImageLookup {
 struct Inner {
     sched: Scheduler,
     db: Box<dyn Store>,
+    /// Images being assembled (`assembly_input` to `image_assembled` or
+    /// `assembly_failed`): their job cannot be removed meanwhile, or the assembly would
+    /// write its outputs into a folder of no job.
+    assembling: std::collections::HashSet<(String, u32)>,
 }
 
-pub struct JobBook {
+/// The book itself: run only on its own thread, by the commands `JobBook` sends it
+/// (the lock is taken by that thread alone; it stays so that the book's methods can
+/// keep `&self`).
+pub struct Book {
     inner: Mutex<Inner>,
     files: Arc<DataDir>,
     keep_tiles: bool,
@@ -158,8 +169,26 @@ pub struct JobBook {
     /// are kept in memory, 48 bytes a pixel).
     max_adaptive_pixels: u64,
     /// Requests for work waiting for tiles, woken when some are queued.
-    waits: WorkWaits,
+    waits: Arc<WorkWaits>,
+    events: tokio::sync::mpsc::UnboundedSender<BookEvent>,
+    /// Counts the changes to what job lists show (a job submitted, cancelled, ended or
+    /// removed): a cached list page is good only for the version it was built at.
+    jobs_version: Arc<std::sync::atomic::AtomicU64>,
 }
+
+/// What the book tells the rest of the server, as it happens (`tasks::book_events` acts
+/// on each): no handler assembles an image or forgets a preview by hand. (Job lists
+/// follow `jobs_version` instead, which changes before the call that changed a job
+/// returns, so that a client reads its own writes.)
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BookEvent {
+    /// Every tile of an image is in (or its time is up): assemble it.
+    ImageComplete { job: String, image: u32 },
+    /// A job was removed with its files: its previews go too.
+    JobRemoved(String),
+}
+
+pub type BookEvents = tokio::sync::mpsc::UnboundedReceiver<BookEvent>;
 
 /// What assembling an image takes.
 pub enum AssemblyInput {
@@ -182,7 +211,7 @@ fn new_job_id(seq: i64) -> String {
     format!("j{seq}-{}", &h[..10])
 }
 
-impl JobBook {
+impl Book {
     /// Opens the book on a data folder: loads every job (tiles in flight go back to the
     /// queue, finished tiles stay finished), removes what no job owns any more (tile
     /// files of assembled images unless `keep_tiles`, folders and bundles of no job), and
@@ -193,7 +222,8 @@ impl JobBook {
         lease: Duration,
         keep_tiles: bool,
         max_adaptive_pixels: u64,
-    ) -> Result<(JobBook, PendingAssembly)> {
+        events: tokio::sync::mpsc::UnboundedSender<BookEvent>,
+    ) -> Result<(Book, PendingAssembly)> {
         let mut sched = Scheduler::new(lease);
         let mut pending = Vec::new();
         let loaded = db.load_all().context("cannot load the jobs")?;
@@ -259,12 +289,14 @@ impl JobBook {
                 files.remove_job(&folder)?;
             }
         }
-        let book = JobBook {
-            inner: Mutex::new(Inner { sched, db }),
+        let book = Book {
+            inner: Mutex::new(Inner { sched, db, assembling: Default::default() }),
             files,
             keep_tiles,
             max_adaptive_pixels,
-            waits: WorkWaits::default(),
+            waits: Arc::default(),
+            events,
+            jobs_version: Arc::default(),
         };
         {
             let mut inner = book.lock();
@@ -326,6 +358,7 @@ impl JobBook {
                 tracing::info!(job = %job, image, "the image's time limit is up: no more of its tiles are handed out");
             }
             if let Some(k) = self.advance(&mut inner, &job, image)? {
+                self.emit(BookEvent::ImageComplete { job: job.clone(), image: k });
                 complete.push((job, k));
             }
         }
@@ -340,6 +373,16 @@ impl JobBook {
 
     pub fn files(&self) -> &DataDir {
         &self.files
+    }
+
+    /// Tells the server (a closed receiver, in tests, hears nothing).
+    fn emit(&self, e: BookEvent) {
+        let _ = self.events.send(e);
+    }
+
+    /// What job lists show has changed.
+    fn jobs_changed(&self) {
+        self.jobs_version.fetch_add(1, std::sync::atomic::Ordering::Release);
     }
 
     pub fn lease_duration(&self) -> Duration {
@@ -390,6 +433,7 @@ impl JobBook {
         let rec = inner.db.insert_job(&new, new_job_id)?;
         inner.sched.add_job(rec.clone(), &vec![false; rec.images.len()], sub.tiles);
         self.waits.tiles_queued();
+        self.jobs_changed();
         Ok(rec)
     }
 
@@ -618,7 +662,7 @@ impl JobBook {
         }
         drop(inner);
         for (job, msg) in failed_jobs {
-            if let Err(e) = self.assembly_failed(&job, &msg) {
+            if let Err(e) = self.fail_job(&job, &msg) {
                 tracing::error!(job, "cannot fail the job: {e}");
             }
         }
@@ -658,6 +702,9 @@ impl JobBook {
             }
             image_complete = self.advance(inner, job, image)?;
         }
+        if let Some(image) = image_complete {
+            self.emit(BookEvent::ImageComplete { job: job.to_string(), image });
+        }
         Ok(TileOutcome::Stored { image_complete, round_trip, work })
     }
 
@@ -669,6 +716,7 @@ impl JobBook {
         if let FailureOutcome::FailJob(msg) = &outcome {
             let msg = format!("{msg}; last error: {error}");
             inner.db.set_state(job, JobState::Failed, Some(&msg), Some(now_unix()))?;
+            self.jobs_changed();
         }
         inner.sched.apply_failure(worker, job, tile, error, &outcome, now_unix());
         if outcome == FailureOutcome::Requeue {
@@ -688,6 +736,7 @@ impl JobBook {
         let now = now_unix();
         inner.db.set_state(job, JobState::Cancelled, None, Some(now))?;
         inner.sched.apply_end(job, JobState::Cancelled, None, now);
+        self.jobs_changed();
         Ok(job_view(inner.sched.job(job).expect("checked above"), Instant::now()))
     }
 
@@ -700,8 +749,12 @@ impl JobBook {
             let now = now_unix();
             inner.db.set_state(job, JobState::Cancelled, None, Some(now))?;
             inner.sched.apply_end(job, JobState::Cancelled, None, now);
+            self.jobs_changed();
             let j = inner.sched.job(job).expect("checked above");
             return Ok(Removal::Cancelled(job_view(j, Instant::now())));
+        }
+        if inner.assembling.iter().any(|(j, _)| j == job) {
+            return Err(Refusal::Assembling(job.to_string()).into());
         }
         self.delete_locked(&mut inner, job)?;
         Ok(Removal::Deleted)
@@ -713,6 +766,8 @@ impl JobBook {
         // The rows are gone: a crash from here on leaves files that the next start removes.
         self.files.remove_job(job)?;
         self.collect_blobs(inner)?;
+        self.jobs_changed();
+        self.emit(BookEvent::JobRemoved(job.to_string()));
         Ok(())
     }
 
@@ -720,7 +775,9 @@ impl JobBook {
     pub fn remove_ended_before(&self, age: Duration) -> Result<usize> {
         let cutoff = now_unix() - age.as_secs() as i64;
         let mut inner = self.lock();
-        let ids = inner.sched.ended_before(cutoff);
+        let mut ids = inner.sched.ended_before(cutoff);
+        // A job whose image is still being written goes at the next look.
+        ids.retain(|id| !inner.assembling.iter().any(|(j, _)| j == id));
         for id in &ids {
             self.delete_locked(&mut inner, id)?;
             tracing::info!(job = %id, "removed by the retention setting");
@@ -730,15 +787,25 @@ impl JobBook {
 
     /// What assembling an image needs: its settings and its tiles, or an adaptive
     /// image's sums.
+    /// Claims the image until `image_assembled`, `assembly_failed` or `release_assembly`:
+    /// its job is not removed meanwhile. `None` when there is nothing to assemble (the
+    /// job is gone, or another assembly of the image holds the claim).
     pub fn assembly_input(&self, job: &str, image: u32) -> Option<AssemblyInput> {
-        let inner = self.lock();
+        let mut inner = self.lock();
         let j = inner.sched.job(job)?;
         let info = j.rec.images.get(image as usize)?.clone();
-        if info.adaptive.is_some() {
+        let input = if info.adaptive.is_some() {
             let sums = inner.sched.adaptive_sums(job, image)?.clone();
-            return Some(AssemblyInput::Adaptive(info, Box::new(sums)));
-        }
-        Some(AssemblyInput::Tiles(info, j.image_tiles(image, false)))
+            AssemblyInput::Adaptive(info, Box::new(sums))
+        } else {
+            AssemblyInput::Tiles(info, j.image_tiles(image, false))
+        };
+        inner.assembling.insert((job.to_string(), image)).then_some(input)
+    }
+
+    /// Gives up an image's claim (an assembly that ended without a verdict).
+    pub fn release_assembly(&self, job: &str, image: u32) {
+        self.lock().assembling.remove(&(job.to_string(), image));
     }
 
     /// Records an image whose outputs are on disk; then removes its tile files (unless
@@ -746,6 +813,7 @@ impl JobBook {
     pub fn image_assembled(&self, job: &str, image: u32) -> BookResult<bool> {
         let (finishes, tiles) = {
             let mut inner = self.lock();
+            inner.assembling.remove(&(job.to_string(), image));
             let finishes = inner.sched.check_assembled(job, image)?;
             let now = now_unix();
             let result = inner.sched.job(job).and_then(|j| j.images[image as usize].adaptive.as_ref()).map(|a| {
@@ -753,6 +821,9 @@ impl JobBook {
             });
             inner.db.assemble_image(job, image, finishes.then_some(now), result.as_ref())?;
             inner.sched.apply_assembled(job, image, finishes, Instant::now(), now);
+            if finishes {
+                self.jobs_changed();
+            }
             (finishes, inner.sched.job(job).map(|j| j.image_tiles(image, false)).unwrap_or_default())
         };
         if !self.keep_tiles {
@@ -762,12 +833,19 @@ impl JobBook {
     }
 
     /// Assembly failed: the job fails with `msg`.
-    pub fn assembly_failed(&self, job: &str, msg: &str) -> BookResult<()> {
+    pub fn assembly_failed(&self, job: &str, image: u32, msg: &str) -> BookResult<()> {
+        self.lock().assembling.remove(&(job.to_string(), image));
+        self.fail_job(job, msg)
+    }
+
+    /// Fails an active job with `msg` (an ended one keeps its state).
+    fn fail_job(&self, job: &str, msg: &str) -> BookResult<()> {
         let mut inner = self.lock();
         if inner.sched.check_cancel(job)? {
             let now = now_unix();
             inner.db.set_state(job, JobState::Failed, Some(msg), Some(now))?;
             inner.sched.apply_end(job, JobState::Failed, Some(msg), now);
+            self.jobs_changed();
         }
         Ok(())
     }
@@ -1030,9 +1108,14 @@ mod tests {
         open_store(&StoreSpec::Sqlite(None), &files.database_path()).unwrap()
     }
 
-    fn book(dir: &std::path::Path) -> JobBook {
+    /// Events nobody listens to (the book's tests look at its answers).
+    fn no_events() -> tokio::sync::mpsc::UnboundedSender<BookEvent> {
+        tokio::sync::mpsc::unbounded_channel().0
+    }
+
+    fn book(dir: &std::path::Path) -> Book {
         let files = Arc::new(DataDir::open(dir).unwrap());
-        JobBook::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 1 << 20).unwrap().0
+        Book::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 1 << 20, no_events()).unwrap().0
     }
 
     fn submission() -> Submission {
@@ -1058,6 +1141,37 @@ mod tests {
             files: vec![],
             tiles,
         }
+    }
+
+    #[test]
+    fn a_complete_image_is_told_and_its_job_is_not_removed_while_it_is_written() {
+        let d = tempfile::tempdir().unwrap();
+        let files = Arc::new(DataDir::open(d.path()).unwrap());
+        let (tell, mut heard) = tokio::sync::mpsc::unbounded_channel();
+        let book = Book::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 1 << 20, tell).unwrap().0;
+        let version = book.jobs_version.load(std::sync::atomic::Ordering::Acquire);
+        let job = book.submit(submission(), || Ok(())).unwrap().id;
+        assert!(book.jobs_version.load(std::sync::atomic::Ordering::Acquire) > version, "a submission changes lists");
+        let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
+        let px = vec![0u8; 4 * 4 * 12];
+        for _ in 0..4 {
+            let a = book.lease_next(&w).unwrap().unwrap();
+            book.complete_tile(&w, &job, a.tile, &px).unwrap();
+        }
+        assert_eq!(heard.try_recv(), Ok(BookEvent::ImageComplete { job: job.clone(), image: 0 }));
+        assert!(heard.try_recv().is_err(), "told once");
+        // Claimed by its assembly: a second claim gets nothing; the job, cancelled, is
+        // not removed until the claim goes.
+        assert!(book.assembly_input(&job, 0).is_some());
+        assert!(book.assembly_input(&job, 0).is_none(), "two assemblies of one image");
+        assert!(matches!(book.cancel_or_delete(&job, &Caller::anyone()), Ok(Removal::Cancelled(_))));
+        let e = book.cancel_or_delete(&job, &Caller::anyone()).err().expect("removed while being written");
+        assert!(matches!(e, BookError::Refused(Refusal::Assembling(_))), "{e}");
+        assert_eq!(book.remove_ended_before(Duration::ZERO).unwrap(), 0, "retention waits for the claim too");
+        book.release_assembly(&job, 0);
+        assert!(matches!(book.cancel_or_delete(&job, &Caller::anyone()), Ok(Removal::Deleted)));
+        assert_eq!(heard.try_recv(), Ok(BookEvent::JobRemoved(job.clone())));
+        assert!(!files.job_dir(&job).exists());
     }
 
     #[test]
@@ -1250,7 +1364,7 @@ mod tests {
     }
 
     /// Hands in up to `n` tiles; returns the images that became complete.
-    fn work(book: &JobBook, w: &str, job: &str, n: usize) -> Vec<u32> {
+    fn work(book: &Book, w: &str, job: &str, n: usize) -> Vec<u32> {
         let mut complete = Vec::new();
         for _ in 0..n {
             let Some(a) = book.lease_next(w).unwrap() else { break };
@@ -1263,7 +1377,7 @@ mod tests {
         complete
     }
 
-    fn final_sums(book: &JobBook, job: &str) -> Vec<f32> {
+    fn final_sums(book: &Book, job: &str) -> Vec<f32> {
         match book.assembly_input(job, 0) {
             Some(AssemblyInput::Adaptive(_, sums)) => sums.image().data,
             _ => panic!("no adaptive sums"),
@@ -1300,12 +1414,12 @@ mod tests {
         }
         let files = Arc::new(DataDir::open(d.path()).unwrap());
         let (book, pending) =
-            JobBook::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 1 << 20).unwrap();
+            Book::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 1 << 20, no_events()).unwrap();
         assert!(pending.is_empty());
         let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
         assert_eq!(work(&book, &w, &job2, 1000), vec![0]);
         assert!(final_sums(&book, &job2) == image, "the restarted job's image differs");
-        let tiles = |b: &JobBook, j: &str| b.view(j, &Caller::anyone()).unwrap().tiles_total;
+        let tiles = |b: &Book, j: &str| b.view(j, &Caller::anyone()).unwrap().tiles_total;
         assert_eq!(tiles(&book, &job2), tiles(&self::book(straight.path()), &job));
     }
 
@@ -1314,7 +1428,9 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let files = Arc::new(DataDir::open(d.path()).unwrap());
         let book =
-            JobBook::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 96 * 64 * 3 / 2).unwrap().0;
+            Book::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 96 * 64 * 3 / 2, no_events())
+                .unwrap()
+                .0;
         book.submit(adaptive_submission(), || Ok(())).unwrap();
         let second = book.submit(adaptive_submission(), || Ok(()));
         assert!(matches!(second, Err(BookError::Refused(Refusal::AdaptiveBudget { .. }))));
