@@ -284,11 +284,19 @@ fn fetch(farm: &Farm, v: &JobView, out: &Path) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut written = Vec::new();
     for img in &v.images {
-        for ext in ["exr", "png"] {
+        // A server of the release before `files` was named: its EXR and PNG.
+        let before = [format!("{}.exr", img.name), format!("{}.png", img.name)];
+        let files = if img.files.is_empty() { &before[..] } else { &img.files[..] };
+        for name in files {
+            // A file name from the server: a plain name in `out`, never a path out of it.
+            anyhow::ensure!(
+                !name.is_empty() && !name.contains(['/', '\\']) && name != ".." && name != ".",
+                "fetch: the server names an image file `{name}`, which is not a plain file name"
+            );
             // Image names may hold spaces, `#` or `%`: the path segment is encoded.
-            let path = format!("/jobs/{}/images/{}", v.id, encode_segment(&format!("{}.{ext}", img.name)));
+            let path = format!("/jobs/{}/images/{}", v.id, encode_segment(name));
             let bytes = farm.get("fetch", &path)?;
-            let p = out.join(format!("{}.{ext}", img.name));
+            let p = out.join(name);
             std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))?;
             written.push(p);
         }

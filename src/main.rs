@@ -11,7 +11,8 @@ use std::time::Instant;
 
 use tessera_tracer::adaptive::render_adaptive;
 use tessera_tracer::compare::{block_diff, diff_ldr, diff_picture, read_png, relative_mse};
-use tessera_tracer::output::finish_outputs;
+use tessera_tracer::image::LdrImage;
+use tessera_tracer::output::{encode, ldr_image, output_files, Format, OutputFile};
 use tessera_tracer::scene::desc::{EnvSampler, PathParams, Renderer};
 use tessera_tracer::scene::desc::{Gamma, TonemapDesc};
 use tessera_tracer::tonemap::tonemap_photographic;
@@ -466,24 +467,27 @@ fn render(
         };
         bar.finish_and_clear();
         let t_render = t2.elapsed().as_secs_f64();
-        // The HDR file is written while the 8-bit one is tone-mapped and encoded: EXR's
+        // The files ImageName asks for (`output::output_files`, the farm's rule too). The
+        // HDR ones are written while the 8-bit ones are tone-mapped and encoded: EXR's
         // compression is the largest cost after the render on small HDR scenes.
-        let hdr_name = tessera_tracer::output::hdr_name(&cam.image_name)
-            .or_else(|| exr.then(|| format!("{}.exr", cam.image_stem())));
-        let hdr_path = hdr_name.map(|h| out.join(h));
-        let ((ldr_path, ldr_written), hdr_written) = rayon::join(
+        let also: &[Format] = if exr { &[Format::Exr] } else { &[] };
+        let (hdr, ldr): (Vec<OutputFile>, Vec<OutputFile>) =
+            output_files(&cam.image_name, also).into_iter().partition(|f| f.format.is_hdr());
+        let write = |f: &OutputFile, eight_bit: Option<&LdrImage>| -> Result<String> {
+            let p = out.join(&f.name);
+            std::fs::write(&p, encode(f.format, &img, eight_bit)?)
+                .with_context(|| format!("cannot write {}", p.display()))?;
+            Ok(p.display().to_string())
+        };
+        let (ldr_written, hdr_written) = rayon::join(
             || {
-                let outputs = finish_outputs(&img, &cam.image_name, cam.tonemap.as_ref());
-                let p = out.join(&outputs.ldr_name);
-                let w = outputs.ldr.write(&p);
-                (p, w)
+                let eight_bit = ldr_image(&img, cam.tonemap.as_ref());
+                ldr.iter().map(|f| write(f, Some(&eight_bit))).collect::<Result<Vec<String>>>()
             },
-            || hdr_path.as_ref().map(|p| img.write_hdr_file(p)).transpose(),
+            || hdr.iter().map(|f| write(f, None)).collect::<Result<Vec<String>>>(),
         );
-        ldr_written?;
-        hdr_written?;
-        let mut written = vec![ldr_path.display().to_string()];
-        written.extend(hdr_path.map(|p| p.display().to_string()));
+        let mut written = ldr_written?;
+        written.extend(hdr_written?);
         let spp = match &adaptive {
             None => format!("x{} spp", cam.num_samples),
             Some(r) => {

@@ -95,6 +95,58 @@ fn farm_matches_direct(scene: &str, image: &str) {
     assert_same_files(&direct, &out, &[image]);
 }
 
+/// A scene whose ImageNames ask for a .ppm and a .hdr gets them from the farm too, the
+/// bytes `tessera render` writes, beside the EXR and PNG every image is served as; and
+/// `tessera fetch` brings them.
+#[test]
+fn the_farm_writes_the_files_an_image_name_asks_for() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("scene");
+    std::fs::create_dir_all(dir.join("ply")).unwrap();
+    for f in ["icosahedron.ply", "box.ply"] {
+        std::fs::copy(repo().join("scenes/demo/ply").join(f), dir.join("ply").join(f)).unwrap();
+    }
+    let xml = std::fs::read_to_string(repo().join(SHOWCASE))
+        .unwrap()
+        .replace("showcase_front.png", "showcase_front.ppm")
+        .replace("showcase_top.png", "showcase_top.hdr");
+    let scene = dir.join("showcase.xml");
+    std::fs::write(&scene, xml).unwrap();
+    let direct = tmp.path().join("direct");
+    direct_render(&scene, &direct);
+    let server = Server::start(&tmp.path().join("data"), 1, &[]);
+    let job = submit(&server, &scene, Some(32));
+    let v = server.wait_state(&job, "done", Duration::from_secs(120));
+    let files: Vec<&str> = v["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|i| i["files"].as_array().unwrap())
+        .map(|f| f.as_str().unwrap())
+        .collect();
+    assert_eq!(
+        files,
+        [
+            "showcase_front.ppm",
+            "showcase_front.exr",
+            "showcase_front.png",
+            "showcase_top.hdr",
+            "showcase_top.png",
+            "showcase_top.exr"
+        ]
+    );
+    let out = tmp.path().join("farm");
+    fetch(&server, &job, &out);
+    for f in ["showcase_front.ppm", "showcase_front.exr", "showcase_top.hdr", "showcase_top.png", "showcase_top.exr"] {
+        let (a, b) = (std::fs::read(direct.join(f)).unwrap(), std::fs::read(out.join(f)).unwrap());
+        assert!(a == b, "{f} differs between the farm and `tessera render`");
+    }
+    let (code, _) = server.get(&format!("/api/v1/jobs/{job}/images/showcase_front.hdr"));
+    assert_eq!(code, 404, "an image served as a file its name did not ask for");
+    let res = agent().get(&format!("{}/api/v1/jobs/{job}/images/showcase_front.ppm", server.url)).call().unwrap();
+    assert_eq!(res.headers().get("content-type").unwrap(), "image/x-portable-pixmap");
+}
+
 fn tiles_done(server: &Server, job: &str) -> u64 {
     server.json(&format!("/api/v1/jobs/{job}"))["tiles_done"].as_u64().unwrap()
 }

@@ -10,7 +10,7 @@ use std::path::Path;
 
 use tessera_tracer::compare::diff_ldr;
 use tessera_tracer::image::LdrImage;
-use tessera_tracer::output::finish_outputs;
+use tessera_tracer::output::ldr_image;
 use tessera_tracer::{load_scene, render_image, HdrImage, SceneDesc, World};
 
 /// Renders camera 0 of `desc` and returns the HDR image and its 8-bit output.
@@ -18,7 +18,7 @@ fn render(desc: &SceneDesc) -> (HdrImage, LdrImage) {
     let world = World::build(desc).unwrap_or_else(|e| panic!("{e}"));
     let (img, _) = render_image(&world, 0, |_, _| {});
     let cam = &desc.cameras[0];
-    let ldr = finish_outputs(&img, &cam.image_name, cam.tonemap.as_ref()).ldr;
+    let ldr = ldr_image(&img, cam.tonemap.as_ref());
     (img, ldr)
 }
 

@@ -7,7 +7,7 @@ use std::sync::{Condvar, Mutex};
 
 use tessera_proto::wire::decode_pixels;
 use tessera_tracer::image::HdrImage;
-use tessera_tracer::output::finish_outputs;
+use tessera_tracer::output::{encode, ldr_image, OutputFile};
 use tessera_tracer::render::ImageAccumulator;
 use tessera_tracer::Rect;
 
@@ -126,24 +126,30 @@ impl Drop for Share<'_> {
 /// once, both encoders' buffers sit beside the image.
 const ENCODE_APART_PIXELS: usize = 1 << 22;
 
+/// Writes the files a complete image becomes (`ImageInfo::outputs`), each durably.
 pub fn write_outputs(files: &DataDir, job: &str, info: &ImageInfo, img: &HdrImage) -> Result<()> {
-    let exr_name = format!("{}.exr", info.name);
-    let png = || finish_outputs(img, &info.image_name, info.tonemap.as_ref()).ldr.encode_png();
-    let png = if img.data.len() / 3 > ENCODE_APART_PIXELS {
-        files.write_output(job, &exr_name, &img.encode_exr()?)?;
-        png()?
+    let (hdr, ldr): (Vec<OutputFile>, Vec<OutputFile>) = info.outputs().into_iter().partition(|f| f.format.is_hdr());
+    let write_hdr = || -> Result<()> {
+        for f in &hdr {
+            files.write_output(job, &f.name, &encode(f.format, img, None)?)?;
+        }
+        Ok(())
+    };
+    let write_ldr = || -> Result<()> {
+        let eight_bit = ldr_image(img, info.tonemap.as_ref());
+        for f in &ldr {
+            files.write_output(job, &f.name, &encode(f.format, img, Some(&eight_bit))?)?;
+        }
+        Ok(())
+    };
+    if img.data.len() / 3 > ENCODE_APART_PIXELS {
+        write_hdr()?;
+        write_ldr()
     } else {
         // The EXR compresses while the 8-bit image is tone-mapped and encoded.
-        let (exr, png) = rayon::join(|| img.encode_exr(), png);
-        files.write_output(job, &exr_name, &exr?)?;
-        png?
-    };
-    if info.wants_hdr() {
-        let hdr = img.encode_hdr()?;
-        files.write_output(job, &format!("{}.hdr", info.name), &hdr)?;
+        let (h, l) = rayon::join(write_hdr, write_ldr);
+        h.and(l)
     }
-    files.write_output(job, &format!("{}.png", info.name), &png)?;
-    Ok(())
 }
 
 #[cfg(test)]

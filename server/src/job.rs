@@ -57,9 +57,11 @@ impl ImageInfo {
         self.adaptive.is_some_and(|a| a.ray_counts)
     }
 
-    /// Whether the scene asked for a Radiance `.hdr` file (served beside the EXR).
-    pub fn wants_hdr(&self) -> bool {
-        self.image_name.to_ascii_lowercase().ends_with(".hdr")
+    /// The files the image becomes and is served as: what its ImageName asks for, and
+    /// EXR and PNG for every image (`output::output_files`).
+    pub fn outputs(&self) -> Vec<tessera_tracer::output::OutputFile> {
+        use tessera_tracer::output::{output_files, Format};
+        output_files(&self.image_name, &[Format::Exr, Format::Png])
     }
 
     /// Pixel-samples of the whole image.

@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use tessera_tracer::compare::{diff_ldr, hdr_errors, mse_ldr, psnr, HdrErrors};
 use tessera_tracer::image::LdrImage;
-use tessera_tracer::output::finish_outputs;
+use tessera_tracer::output::ldr_image;
 use tessera_tracer::scene::desc::CameraDesc;
 use tessera_tracer::{load_scene, HdrImage};
 
@@ -232,7 +232,7 @@ pub fn run_json(mut cmd: Command, what: &str) -> Result<(serde_json::Value, f64)
 }
 
 fn ldr_of(img: &HdrImage, cam: &CameraDesc) -> LdrImage {
-    finish_outputs(img, &cam.image_name, cam.tonemap.as_ref()).ldr
+    ldr_image(img, cam.tonemap.as_ref())
 }
 
 /// The course's image where the list names one; else a converged render (`ref_spp`

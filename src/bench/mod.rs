@@ -129,12 +129,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             // The false-colour difference of the most-sampled render against the reference.
             if let Some(last) = ladder_points.last() {
                 let img = tessera_tracer::HdrImage::read_hdr_file(&last.exr)?;
-                let ldr = tessera_tracer::output::finish_outputs(
-                    &img,
-                    &setup.camera.image_name,
-                    setup.camera.tonemap.as_ref(),
-                )
-                .ldr;
+                let ldr = tessera_tracer::output::ldr_image(&img, setup.camera.tonemap.as_ref());
                 let p = args.out.join("diffs").join(format!("{}-{}.png", scene.name, ladder::slug(&v.label)));
                 flip::flip_picture(&ldr, &reference.ldr).write(&p)?;
             }

@@ -55,6 +55,10 @@ pub struct ImageView {
     /// ImageName without its extension: results are served as `{name}.exr` and `{name}.png`.
     pub name: String,
     pub image_name: String,
+    /// The files the image is served as, once done (`{name}.exr`, `{name}.png`, and what
+    /// ImageName asked for beside them: a `.hdr` or a `.ppm`).
+    #[serde(default)]
+    pub files: Vec<String>,
     pub camera: String,
     pub width: u32,
     pub height: u32,

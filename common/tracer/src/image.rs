@@ -270,15 +270,16 @@ impl LdrImage {
         Ok(out)
     }
 
+    /// The image as a binary PPM (P6) file's bytes.
+    pub fn encode_ppm(&self) -> Vec<u8> {
+        let mut b = format!("P6\n{} {}\n255\n", self.width, self.height).into_bytes();
+        b.extend_from_slice(&self.data);
+        b
+    }
+
     pub fn write(&self, path: &Path) -> Result<(), ImageError> {
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-        let bytes = if ext == "ppm" {
-            let mut b = format!("P6\n{} {}\n255\n", self.width, self.height).into_bytes();
-            b.extend_from_slice(&self.data);
-            b
-        } else {
-            self.encode_png().map_err(|e| io_err(path, e))?
-        };
+        let bytes = if ext == "ppm" { self.encode_ppm() } else { self.encode_png().map_err(|e| io_err(path, e))? };
         std::fs::write(path, bytes).map_err(|e| io_err(path, e))
     }
 }

@@ -2,6 +2,7 @@
 //! cancel and delete, and the scene-assets helper the dashboard uses.
 
 use super::*;
+use tessera_tracer::output::Format;
 
 /// The submit form, for the document only (the handler reads the parts as they stream).
 #[derive(utoipa::ToSchema)]
@@ -231,10 +232,10 @@ pub(super) struct ImageQuery {
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}/images/{file}", tag = "jobs", security(("client" = [])),
-    params(("id" = String, Path, description = "The job's id"), ("file" = String, Path, description = "NAME.exr, NAME.png, or NAME.hdr when the scene asked for .hdr"), ImageQuery),
+    params(("id" = String, Path, description = "The job's id"), ("file" = String, Path, description = "NAME.exr or NAME.png, or NAME.hdr or NAME.ppm when the scene's ImageName asked for one (the image's `files`)"), ImageQuery),
     responses(
         (status = 200, description = "The image (or, with `preview=1`, the tiles done so far, tone-mapped over them)",
-            content(("image/png"), ("image/x-exr"), ("image/vnd.radiance")),
+            content(("image/png"), ("image/x-exr"), ("image/vnd.radiance"), ("image/x-portable-pixmap")),
             headers(("etag" = String, description = "Send back as If-None-Match (or If-Range)"))),
         (status = 206, description = "The byte range asked for (`Range`) of a finished image"),
         (status = 304, description = "Unchanged since the ETag sent"),
@@ -251,25 +252,23 @@ pub(super) async fn get_image(
 ) -> ApiResult<Response> {
     let (stem, ext) =
         file.rsplit_once('.').ok_or_else(|| ApiError::not_found(format!("`{file}`: ask for NAME.exr or NAME.png")))?;
-    let content_type = match ext {
-        "exr" => "image/x-exr",
-        "png" => "image/png",
-        "hdr" => "image/vnd.radiance",
-        _ => return Err(ApiError::not_found(format!("`{file}`: images are served as .exr or .png"))),
-    };
+    let format = Format::of_extension(ext).ok_or_else(|| {
+        ApiError::not_found(format!("`{file}`: images are served as .exr and .png (and .hdr or .ppm when asked)"))
+    })?;
+    let content_type = format.content_type();
     let preview = q.preview.as_deref().is_some_and(|v| v == "1" || v == "true");
     let found = image_lookup(&st, &id, stem, &caller)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{stem}`")))?;
     let crate::book::ImageLookup { index, info, assembled, done_tiles } = found;
-    if ext == "hdr" && !info.wants_hdr() {
-        return Err(ApiError::not_found(format!(
-            "image `{stem}` was not asked for as .hdr; its HDR result is {stem}.exr"
-        )));
-    }
+    let outputs = info.outputs();
+    let Some(output) = outputs.iter().find(|f| f.format == format) else {
+        let served: Vec<&str> = outputs.iter().map(|f| f.name.as_str()).collect();
+        return Err(ApiError::not_found(format!("image `{stem}` is served as {}", served.join(", "))));
+    };
     // A finished image never changes; a preview changes only when a tile is done.
     // Hashed: an image name may hold characters an entity tag may not.
-    let output = st.files().output_path(&id, &format!("{}.{ext}", info.name))?;
+    let output = st.files().output_path(&id, &output.name)?;
     if assembled {
         return serve_file(&output, &headers, content_type).await;
     }
@@ -277,10 +276,10 @@ pub(super) async fn get_image(
     if preview && client_has(&headers, &etag) {
         return Ok(tagged(&headers, etag, content_type, axum::body::Body::empty()));
     }
-    let bytes = if preview && ext == "hdr" {
+    let bytes = if preview && !matches!(format, Format::Png | Format::Exr) {
         return Err(ApiError::conflict(format!("previews are served as .png or .exr; `{stem}` is not finished")));
     } else if preview {
-        let png = ext == "png";
+        let png = format == Format::Png;
         let (st2, job) = (st.clone(), id.clone());
         match blocking(move || st2.previews.render(st2.files(), &job, index, &info, &done_tiles, png)).await? {
             Ok(bytes) => bytes,

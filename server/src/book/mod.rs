@@ -1066,6 +1066,7 @@ fn job_view(j: &Job, now: Instant) -> JobView {
             ImageView {
                 name: info.name.clone(),
                 image_name: info.image_name.clone(),
+                files: info.outputs().into_iter().map(|f| f.name).collect(),
                 camera: info.camera_id.clone(),
                 width: info.width,
                 height: info.height,
