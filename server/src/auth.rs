@@ -101,10 +101,9 @@ pub async fn require_worker(
         let e = ApiError::unauthorized("worker calls need the worker's secret: `Authorization: Bearer SECRET`");
         return refuse(req, e).await;
     };
-    let (wid, secret) = (wid.clone(), secret.to_string());
-    match st.book.call(move |b| b.authenticate_worker(&wid, &secret)).await {
-        Ok(Ok(())) => next.run(req).await,
-        Ok(Err(e)) | Err(e) => refuse(req, ApiError::from(e)).await,
+    match st.book.authenticate_worker(wid, secret) {
+        Ok(()) => next.run(req).await,
+        Err(e) => refuse(req, ApiError::from(e)).await,
     }
 }
 

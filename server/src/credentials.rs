@@ -174,6 +174,35 @@ pub fn bearer(headers: &HeaderMap) -> Option<&str> {
     scheme.eq_ignore_ascii_case("bearer").then(|| token.trim()).filter(|t| !t.is_empty())
 }
 
+/// Every registered worker's secret by its id, readable from any thread without the
+/// job book: the worker routes' credential is checked from it before a body is read,
+/// with no call to the book's thread. The scheduler keeps it as it adds and removes
+/// workers.
+#[derive(Clone, Default)]
+pub struct WorkerSecrets(std::sync::Arc<std::sync::RwLock<std::collections::HashMap<String, WorkerSecret>>>);
+
+impl std::fmt::Debug for WorkerSecrets {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "WorkerSecrets({} workers)", self.0.read().unwrap_or_else(|e| e.into_inner()).len())
+    }
+}
+
+impl WorkerSecrets {
+    pub fn insert(&self, id: &str, secret: WorkerSecret) {
+        self.0.write().unwrap_or_else(|e| e.into_inner()).insert(id.to_string(), secret);
+    }
+
+    pub fn remove(&self, id: &str) {
+        self.0.write().unwrap_or_else(|e| e.into_inner()).remove(id);
+    }
+
+    /// Whether `presented` is worker `id`'s secret; `None` when no such worker is
+    /// registered.
+    pub fn verify(&self, id: &str, presented: &str) -> Option<bool> {
+        self.0.read().unwrap_or_else(|e| e.into_inner()).get(id).map(|s| s.matches(presented))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -14,6 +14,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use super::{Book, BookError, BookEvent, BookEvents, BookResult, Store};
+use crate::credentials::WorkerSecrets;
 use crate::files::DataDir;
 use crate::work_wait::WorkWaits;
 
@@ -26,6 +27,7 @@ pub struct JobBook {
     waits: Arc<WorkWaits>,
     lease: Duration,
     jobs_version: Arc<std::sync::atomic::AtomicU64>,
+    secrets: WorkerSecrets,
 }
 
 impl JobBook {
@@ -45,6 +47,7 @@ impl JobBook {
             let _ = tell.send(BookEvent::ImageComplete { job, image });
         }
         let (waits, lease, jobs_version) = (book.waits.clone(), book.lease_duration(), book.jobs_version.clone());
+        let secrets = book.lock().sched.secrets();
         let (commands, queue) = mpsc::channel::<Command>();
         std::thread::Builder::new().name("tessera-book".into()).spawn(move || {
             for command in queue {
@@ -56,7 +59,7 @@ impl JobBook {
                 }
             }
         })?;
-        Ok((JobBook { commands, files, waits, lease, jobs_version }, events))
+        Ok((JobBook { commands, files, waits, lease, jobs_version, secrets }, events))
     }
 
     fn send<R: Send + 'static>(
@@ -97,6 +100,12 @@ impl JobBook {
 
     pub fn lease_duration(&self) -> Duration {
         self.lease
+    }
+
+    /// Whether `presented` is worker `id`'s secret, answered here, not on the book's
+    /// thread: every worker request is checked so, before its body is read.
+    pub fn authenticate_worker(&self, id: &str, presented: &str) -> BookResult<()> {
+        Ok(super::scheduler::authenticate(&self.secrets, id, presented)?)
     }
 
     /// Changes whenever what job lists show changes (`Book::jobs_changed`), before the

@@ -36,7 +36,7 @@ use tessera_proto::wire::{TileAssignment, TileKey};
 use tessera_tracer::adaptive::{AdaptiveError, AdaptiveImage, SamplesPerPixel, TileRun};
 
 use super::Refusal;
-use crate::credentials::WorkerSecret;
+use crate::credentials::{WorkerSecret, WorkerSecrets};
 use crate::job::{AdaptiveSpec, JobRecord, JobState, Stored, TileRecord};
 
 /// A tile that fails on this many witnesses (workers told apart by address) fails its
@@ -391,6 +391,17 @@ pub struct Scheduler {
     /// Tiles one worker may hold at once (`MAX_LEASES_PER_WORKER`; the simulation's
     /// batched leases raise it).
     max_leases: usize,
+    /// The workers' secrets, kept beside `workers` for the routes' credential check.
+    secrets: WorkerSecrets,
+}
+
+/// Whether `presented` is worker `id`'s secret, by the table every thread may read.
+pub fn authenticate(secrets: &WorkerSecrets, id: &str, presented: &str) -> Result<(), Refusal> {
+    match secrets.verify(id, presented) {
+        None => Err(Refusal::UnknownWorker(id.to_string())),
+        Some(false) => Err(Refusal::WrongSecret(id.to_string())),
+        Some(true) => Ok(()),
+    }
 }
 
 impl Scheduler {
@@ -402,7 +413,13 @@ impl Scheduler {
             lease,
             next_worker: 1,
             max_leases: MAX_LEASES_PER_WORKER,
+            secrets: WorkerSecrets::default(),
         }
+    }
+
+    /// The workers' secrets, as every thread may read them.
+    pub fn secrets(&self) -> WorkerSecrets {
+        self.secrets.clone()
     }
 
     #[cfg(any(test, feature = "sim"))]
@@ -504,6 +521,7 @@ impl Scheduler {
         if let Some(n) = n {
             self.next_worker = self.next_worker.max(n + 1);
         }
+        self.secrets.insert(&id, worker.secret);
         self.workers.insert(id, worker);
     }
 
@@ -530,12 +548,7 @@ impl Scheduler {
 
     /// Whether `presented` is the secret worker `id` registered with.
     pub fn authenticate(&self, id: &str, presented: &str) -> Result<(), Refusal> {
-        let w = self.workers.get(id).ok_or_else(|| Refusal::UnknownWorker(id.to_string()))?;
-        if w.secret.matches(presented) {
-            Ok(())
-        } else {
-            Err(Refusal::WrongSecret(id.to_string()))
-        }
+        authenticate(&self.secrets, id, presented)
     }
 
     /// Whether `presented` is the secret of some registered worker.
@@ -942,6 +955,7 @@ impl Scheduler {
     /// Returns how many.
     pub fn sign_off(&mut self, worker: &str) -> Result<usize, Refusal> {
         let w = self.workers.remove(worker).ok_or_else(|| Refusal::UnknownWorker(worker.to_string()))?;
+        self.secrets.remove(worker);
         let mut n = 0;
         // Last first, each to the front: the queue gets them back in their own order.
         let mut keys: Vec<TileKey> = w.tiles.into_iter().collect();
@@ -996,6 +1010,7 @@ impl Scheduler {
             .collect();
         for id in &gone {
             self.workers.remove(id);
+            self.secrets.remove(id);
         }
         (n, gone)
     }
@@ -1384,6 +1399,17 @@ mod tests {
         assert_eq!(s.authenticate(&w, "yours"), Err(Refusal::WrongSecret(w.clone())));
         assert!(matches!(s.authenticate("w9-forged", "mine"), Err(Refusal::UnknownWorker(_))));
         assert!(s.is_worker_secret("mine") && !s.is_worker_secret("yours"));
+        // The table every thread reads follows the workers: a signed-off one is gone,
+        // and so is one silent for ten leases.
+        let table = s.secrets();
+        assert_eq!(table.verify(&w, "mine"), Some(true));
+        s.sign_off(&w).unwrap();
+        assert_eq!(table.verify(&w, "mine"), None);
+        let quiet = s.new_worker_id();
+        s.add_worker(quiet.clone(), Worker::new("h".into(), 1, WorkerSecret::of("q"), "h".into(), t0, t0));
+        assert_eq!(table.verify(&quiet, "q"), Some(true));
+        s.expire(t0 + s.lease() * 11);
+        assert_eq!(table.verify(&quiet, "q"), None, "a forgotten worker's secret stays in the table");
     }
 
     fn lease(s: &mut Scheduler, w: &str, now: Instant) -> Option<TileAssignment> {
