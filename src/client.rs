@@ -12,7 +12,7 @@ use ureq::unversioned::multipart::{Form, Part};
 
 use tessera_client::{answer_bytes, transport_words, Api, CallError};
 use tessera_proto::rest::{JobPage, JobState, JobView, SubmitAnswer, WorkerView};
-use tessera_tracer::scene::assets::referenced_files;
+use tessera_tracer::scene::referenced_files;
 
 /// Which server, and the client token it wants (if any): every farm command's flags.
 #[derive(Args, Clone)]

@@ -13,7 +13,6 @@ use std::path::{Component, Path, PathBuf};
 
 use serde_json::json;
 use tessera_tracer::output::image_stem;
-use tessera_tracer::scene::assets::referenced_files;
 use tessera_tracer::scene::image_cost::{check_costs, image_costs};
 use tessera_tracer::scene::ply::check_ply_header;
 use tessera_tracer::scene::{parse_scene_outline, SceneWarning};
@@ -331,11 +330,15 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
     let xml = std::fs::read(up.path_of(&scene_path)).map_err(ApiError::internal)?;
     let text = std::str::from_utf8(&xml)
         .map_err(|_| ApiError::unprocessable("invalid_scene", format!("`{scene_path}` is not UTF-8 text")))?;
+    // One reading of the XML (its meshes not read): the scene's outline, its errors and
+    // warnings, and the files it names. Parsed where the files are, so that errors
+    // naming assets resolve; the folder is stripped from messages again.
+    let root = up.dir.path().join("files");
+    let desc = parse_scene_outline(&root.join(&scene_path), text)
+        .map_err(|e| ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), &root)))?;
     let scene_dir = Path::new(&scene_path).parent().map(Path::to_path_buf).unwrap_or_default();
-    let refs = referenced_files(Path::new(&scene_path), text)
-        .map_err(|e| ApiError::unprocessable("invalid_scene", e.to_string()))?;
     let mut missing = Vec::new();
-    for r in &refs {
+    for r in &desc.assets {
         let joined = scene_dir.join(&r.path);
         let key = clean_path(&joined.to_string_lossy()).map_err(|e| {
             ApiError::unprocessable(
@@ -350,10 +353,8 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
     // Meshes are not read here, but a PLY header that claims more than its file holds is
     // refused now rather than on every worker.
     for (rel, _) in up.files.iter().filter(|(k, _)| k.to_ascii_lowercase().ends_with(".ply")) {
-        check_ply_header(&up.path_of(rel)).map_err(|e| {
-            let root = up.dir.path().join("files");
-            ApiError::unprocessable("invalid_mesh", strip_dir(&e.to_string(), &root))
-        })?;
+        check_ply_header(&up.path_of(rel))
+            .map_err(|e| ApiError::unprocessable("invalid_mesh", strip_dir(&e.to_string(), &root)))?;
     }
     if !missing.is_empty() {
         let names: Vec<String> = missing.iter().filter_map(|m| m["path"].as_str().map(String::from)).collect();
@@ -363,11 +364,6 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
         )
         .with_details(json!({ "missing": missing })));
     }
-    // Parsed where the files are, so that errors naming assets resolve; the folder is
-    // stripped from messages again.
-    let root = up.dir.path().join("files");
-    let desc = parse_scene_outline(&root.join(&scene_path), text)
-        .map_err(|e| ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), &root)))?;
     // Read from the images' headers: what workers would decode.
     let costs =
         image_costs(&desc).map_err(|e| ApiError::unprocessable("invalid_scene", strip_dir(&e.to_string(), &root)))?;

@@ -21,7 +21,7 @@ use tessera_proto::rest::{
     AssetView, ErrorBody, Health, JobPage, JobState, JobView, SceneAssets, SubmitAnswer, WorkerView,
 };
 use tessera_proto::wire::*;
-use tessera_tracer::scene::assets::referenced_files;
+use tessera_tracer::scene::referenced_files;
 
 use crate::auth;
 use crate::book::{BookError, Refusal, Removal, TileOutcome, TileResult};

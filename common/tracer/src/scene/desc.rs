@@ -39,6 +39,18 @@ pub struct SceneDesc {
     pub unsupported: Vec<String>,
     /// One line per unknown element name or capped value.
     pub warnings: Vec<super::error::SceneWarning>,
+    /// Every file the scene names (PLY meshes, images, environment maps), in document
+    /// order, each once: what an upload must hold beside the XML.
+    pub assets: Vec<AssetRef>,
+}
+
+/// A file a scene names, where it names it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AssetRef {
+    /// As written in the file, relative to the XML's folder.
+    pub path: String,
+    pub line: usize,
+    pub element: String,
 }
 
 #[derive(Debug, Clone, PartialEq)]

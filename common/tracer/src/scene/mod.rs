@@ -2,7 +2,6 @@
 //! element tree (`dom`), PLY reader (`ply`), errors (`error`) and what its images cost
 //! decoded (`image_cost`).
 
-pub mod assets;
 pub mod desc;
 pub mod dom;
 pub mod error;
@@ -13,4 +12,4 @@ pub mod relocate;
 
 pub use desc::SceneDesc;
 pub use error::{SceneError, SceneWarning};
-pub use parse::{load_scene, parse_scene, parse_scene_outline};
+pub use parse::{load_scene, parse_scene, parse_scene_outline, referenced_files};

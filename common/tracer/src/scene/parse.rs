@@ -36,6 +36,13 @@ pub fn parse_scene_outline(path: &Path, text: &str) -> Result<SceneDesc, SceneEr
     parse_with(path, text, false)
 }
 
+/// Every file a scene names (`SceneDesc::assets`), from its XML alone: what a client
+/// uploads beside it, and what the server checks an upload holds. The same reading as
+/// `parse_scene_outline`, so a scene that lists its files also parses.
+pub fn referenced_files(path: &Path, text: &str) -> Result<Vec<AssetRef>, SceneError> {
+    Ok(parse_scene_outline(path, text)?.assets)
+}
+
 fn parse_with(path: &Path, text: &str, read_meshes: bool) -> Result<SceneDesc, SceneError> {
     let root = parse_document(path, text)?;
     let mut parser = Parser::new(path);
@@ -54,6 +61,8 @@ struct Parser {
     warnings: Vec<SceneWarning>,
     /// Read PLY files (false: their meshes stay empty, see `parse_scene_outline`).
     read_meshes: bool,
+    /// The files the scene names, as they are read (`SceneDesc::assets`).
+    assets: Vec<AssetRef>,
 }
 
 /// Element names the parser knows, by parent; anything else warns once.
@@ -98,6 +107,15 @@ impl Parser {
             unsupported: Vec::new(),
             warnings: Vec::new(),
             read_meshes: true,
+            assets: Vec::new(),
+        }
+    }
+
+    /// `el` names the file `path` (relative to the scene's folder).
+    fn asset(&mut self, el: &Element, path: &str) {
+        let path = path.trim();
+        if !path.is_empty() {
+            self.assets.push(AssetRef { path: path.to_string(), line: el.line, element: el.name.clone() });
         }
     }
 
@@ -232,6 +250,7 @@ impl Parser {
         for tex in root.children_named("Textures") {
             for c in tex.children_named("Images") {
                 for im in c.children_named("Image") {
+                    self.asset(im, &im.text);
                     images.insert(self.id_attr(im), im.text.trim().to_string());
                 }
             }
@@ -241,6 +260,7 @@ impl Parser {
             None => TextureTable::default(),
         };
         if let Some(bg) = root.child("BackgroundTexture") {
+            self.asset(bg, &bg.text);
             let index = texture_table.textures.len();
             texture_table.textures.push(TextureDesc {
                 id: "BackgroundTexture".into(),
@@ -470,6 +490,14 @@ impl Parser {
             textures: texture_table.textures,
             unsupported: self.unsupported,
             warnings: self.warnings,
+            assets: {
+                // Document order, each file once (two meshes may share a PLY file).
+                let mut assets = self.assets;
+                assets.sort_by_key(|a| a.line);
+                let mut seen = std::collections::HashSet::new();
+                assets.retain(|a| seen.insert(a.path.clone()));
+                assets
+            },
         })
     }
 
@@ -779,7 +807,7 @@ impl Parser {
         Ok(LightDesc::Area { corner: position - (u + v) * 0.5, edge1: u, edge2: v, radiance })
     }
 
-    fn env_light(&self, l: &Element, images: &HashMap<String, String>) -> Result<EnvLightDesc, SceneError> {
+    fn env_light(&mut self, l: &Element, images: &HashMap<String, String>) -> Result<EnvLightDesc, SceneError> {
         let path = if let Some(id_el) = l.child("ImageId") {
             let id = id_el.text.trim();
             images
@@ -789,6 +817,7 @@ impl Parser {
                 })?
                 .clone()
         } else if let Some(n) = l.child("EnvMapName") {
+            self.asset(n, &n.text);
             n.text.trim().to_string()
         } else {
             return Err(self.err(l, "needs <ImageId> or <EnvMapName>"));
@@ -1073,6 +1102,7 @@ impl Parser {
         } else {
             let el = self.child(o, "Faces")?;
             if let Some(ply) = el.attr("plyFile") {
+                self.asset(el, ply);
                 if el.attr("binaryFile").is_some() {
                     self.unsupported(el, "Faces@binaryFile");
                 }
@@ -1582,6 +1612,22 @@ mod tests {
         let lights = scene("<Lights><PointLigth id=\"1\"/></Lights>");
         let d = parse_scene(Path::new("t.xml"), &lights).unwrap();
         assert_eq!(d.warnings[0].suggestion.as_deref(), Some("PointLight"), "{:?}", d.warnings);
+    }
+
+    #[test]
+    fn the_files_a_scene_names_are_listed_once_in_document_order_but_not_its_outputs() {
+        let body = r#"<Textures><Images><Image id="1">textures/a.jpg</Image></Images>
+            <Texture id="8"><ImageName>perlin</ImageName></Texture>
+            <Texture id="9"><ImageName>t/b.png</ImageName></Texture></Textures>
+            <Lights><SphericalDirectionalLight id="1"><EnvMapName>env.exr</EnvMapName></SphericalDirectionalLight></Lights>
+            <Objects><Mesh id="1"><Material>1</Material><Faces plyFile="ply/m.ply"/></Mesh>
+            <Mesh id="2"><Material>1</Material><Faces plyFile="ply/m.ply"/></Mesh></Objects>"#;
+        let refs = referenced_files(Path::new("s.xml"), &scene(body)).unwrap();
+        let paths: Vec<&str> = refs.iter().map(|a| a.path.as_str()).collect();
+        assert_eq!(paths, ["textures/a.jpg", "t/b.png", "env.exr", "ply/m.ply"], "the camera's a.png is an output");
+        assert_eq!((refs[3].element.as_str(), refs[3].line), ("Faces", 11), "named where the first mesh names it");
+        // The reading is the outline's: a scene that does not parse lists nothing.
+        assert!(referenced_files(Path::new("s.xml"), "<Scene><Cameras/>").is_err());
     }
 
     #[test]

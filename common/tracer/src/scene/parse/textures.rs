@@ -205,6 +205,9 @@ impl Parser {
         }
         let name_el = self.child(t, "ImageName")?;
         let name = name_el.text.trim();
+        if name != "perlin" && name != "checkerboard" {
+            self.asset(name_el, name);
+        }
         let appearance = t.child("Appearance").map(|a| (a, a.text.trim()));
         let source = if name == "perlin" {
             let conversion = match appearance {
