@@ -1,11 +1,11 @@
-//! The 10-to-10,000-worker simulation (`tessera_server::book::sim`): the real scheduler
+//! The 10-to-10,000-worker simulation (`tessera_server::sim`): the real scheduler
 //! in virtual time, with and without batched leases; prints SCALING.md's table and,
 //! with `--plot DIR`, draws its curves (`scaling-requests.png`, `scaling-latency.png`).
 //!
 //!     cargo run --release --example farm_sim -- [--workers 10,100,1000,10000] [--seconds 120] [--policy one|batched] [--plot DIR]
 
 use std::time::Duration;
-use tessera_server::book::sim::{simulate, SimConfig, BEATS, EXPIRE, LEASES, RESULTS};
+use tessera_server::sim::{simulate, SimConfig, BEATS, EXPIRE, LEASES, RESULTS};
 
 // The command line's charts, shared by including the file (an example cannot use a
 // binary's modules).

@@ -71,7 +71,7 @@ impl WorkerSecret {
     }
 
     /// The hash as the store keeps it (hex; the secret itself is never stored).
-    pub fn to_hex(&self) -> String {
+    pub fn to_hex(self) -> String {
         tessera_proto::bundle::hex(&self.0)
     }
 

@@ -74,6 +74,7 @@ pub fn is_sha256_hex(s: &str) -> bool {
 impl DataDir {
     /// Creates the layout, locks the folder (a second server on it fails here, naming the
     /// folder), and removes temporaries that a crash left behind.
+    #[cfg(test)]
     pub fn open(root: &Path) -> Result<DataDir> {
         Self::open_with(root, true)
     }
@@ -93,10 +94,6 @@ impl DataDir {
             tracing::info!("removed {removed} temporary files left by an earlier run");
         }
         Ok(dir)
-    }
-
-    pub fn root(&self) -> &Path {
-        &self.root
     }
 
     pub fn database_path(&self) -> PathBuf {
@@ -171,6 +168,7 @@ impl DataDir {
     }
 
     /// Appends a finished tile's pixels to its image's log, durably; where they lie.
+    #[cfg(test)]
     pub fn write_tile(&self, job: &str, image: u32, tile: u32, bytes: &[u8]) -> Result<Stored> {
         self.write_tiles(&[TileWrite { job, image, tile, bytes }]).pop().expect("one result for one tile")
     }

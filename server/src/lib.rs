@@ -4,41 +4,48 @@
 //! the local pool (`pool`), the router (`api`) and the listener (`listen`).
 //! ARCHITECTURE.md has the map of the modules.
 
-pub mod api;
-pub mod assemble;
-pub mod assembler;
-pub mod auth;
-pub mod body_pace;
-pub mod book;
-pub mod config;
-pub mod credentials;
-pub mod disk;
-pub mod durable;
-pub mod error;
-pub mod files;
-pub mod intake;
-pub mod job;
-pub mod list_cache;
-pub mod listen;
-pub mod metrics;
-pub mod openapi;
-pub mod pool;
-pub mod preview;
-pub mod probe;
-pub mod standby;
-pub mod state;
-pub mod tasks;
-pub mod tile_log;
-pub mod tiles;
+mod api;
+mod assemble;
+mod assembler;
+mod auth;
+mod body_pace;
+mod book;
+mod config;
+mod credentials;
+mod disk;
+mod durable;
+mod error;
+mod files;
+mod intake;
+mod job;
+mod list_cache;
+mod listen;
+mod metrics;
+mod openapi;
+mod pool;
+mod preview;
+mod probe;
+mod standby;
+mod state;
+mod tasks;
+mod tile_log;
+mod tiles;
+/// Public for the archive fuzz target (`server/fuzz`), which unpacks archives as an
+/// upload does.
 pub mod upload;
-pub mod work_wait;
+mod work_wait;
 
 use anyhow::{Context, Result};
 use std::time::Duration;
 
+// The facade: what the binary, the tests and the examples use. Everything else is the
+// crate's own.
+#[cfg(feature = "sim")]
+pub use book::sim;
 pub use config::Config;
 pub use probe::probe;
-pub use state::{open_state, AppState};
+
+use state::open_state;
 
 use config::secs;
 

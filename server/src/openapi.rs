@@ -78,27 +78,3 @@ pub fn add_shared_errors(doc: &mut OpenApi) {
         }
     }
 }
-
-/// Every (method, path) the document holds, sorted: what the router serves.
-pub fn operations(doc: &OpenApi) -> Vec<(&'static str, String)> {
-    let mut out = Vec::new();
-    for (path, item) in &doc.paths.paths {
-        let ops = [
-            ("GET", &item.get),
-            ("PUT", &item.put),
-            ("POST", &item.post),
-            ("DELETE", &item.delete),
-            ("PATCH", &item.patch),
-            ("HEAD", &item.head),
-            ("OPTIONS", &item.options),
-            ("TRACE", &item.trace),
-        ];
-        for (m, op) in ops {
-            if op.is_some() {
-                out.push((m, path.clone()));
-            }
-        }
-    }
-    out.sort_by(|a, b| (&a.1, a.0).cmp(&(&b.1, b.0)));
-    out
-}

@@ -65,6 +65,7 @@ pub struct TileLogs {
 impl TileLogs {
     /// Appends `payload` as tile `tile`'s record to the log at `path` (created, and its
     /// folder synced, if new) and syncs it. Returns the record's offset.
+    #[cfg(test)]
     pub fn append(&self, path: &Path, tile: u32, payload: &[u8]) -> Result<u64> {
         let at = self.append_unsynced(path, tile, payload)?;
         self.sync(path)?;

@@ -36,8 +36,8 @@ use scheduler::{Completion, FailureOutcome, Job, NextRound, Scheduler, TileState
 use store::{LoadedJob, NewJob, StoredResult, StoredWorker};
 
 pub use actor::JobBook;
-pub use scheduler::{Counts, MAX_ATTEMPTS, MAX_DISTINCT_FAILURES, MAX_WORKER_FAILURES};
-pub use store::{open as open_store, Store, StoreHeld, StoreSpec, SCHEMA_VERSION};
+pub use scheduler::Counts;
+pub use store::{open as open_store, Store, StoreHeld, StoreSpec};
 
 /// Why the book refused a call: the caller's mistake or a transition the state machine
 /// does not allow. Each maps to one HTTP status.
@@ -371,6 +371,7 @@ impl Book {
         self.inner.lock().unwrap_or_else(|e| e.into_inner())
     }
 
+    #[cfg(test)]
     pub fn files(&self) -> &DataDir {
         &self.files
     }
@@ -473,7 +474,9 @@ impl Book {
         Ok((id, secret, inner.sched.lease()))
     }
 
-    /// Whether `presented` is worker `id`'s secret.
+    /// Whether `presented` is worker `id`'s secret (the handle answers it from the
+    /// secrets table; this is the same check, for the book's tests).
+    #[cfg(test)]
     pub fn authenticate_worker(&self, id: &str, presented: &str) -> BookResult<()> {
         Ok(self.lock().sched.authenticate(id, presented)?)
     }
@@ -491,6 +494,7 @@ impl Book {
     }
 
     /// Leases the next tile to a worker; the job's start is committed first.
+    #[cfg(test)]
     pub fn lease_next(&self, worker: &str) -> BookResult<Option<TileAssignment>> {
         Ok(self.lease_batch(worker, 0)?.pop())
     }
@@ -508,11 +512,6 @@ impl Book {
         let rows: Vec<(&str, u32)> = picks.iter().map(|p| (p.job.as_str(), p.tile)).collect();
         inner.db.lease_tiles(worker, &rows)?;
         Ok(picks.iter().map(|p| inner.sched.apply_lease(p, worker, now)).collect())
-    }
-
-    /// Requests for work waiting for tiles.
-    pub fn waits(&self) -> &WorkWaits {
-        &self.waits
     }
 
     /// How long an idle worker waits before asking again (longer on a big farm).
@@ -978,11 +977,6 @@ impl Book {
             .collect();
         v.sort_by(|a, b| a.id.cmp(&b.id));
         v
-    }
-
-    /// The database's own consistency check ("ok").
-    pub fn integrity_check(&self) -> Result<String> {
-        self.lock().db.integrity_check()
     }
 }
 

@@ -547,6 +547,7 @@ impl Scheduler {
     }
 
     /// Whether `presented` is the secret worker `id` registered with.
+    #[cfg(test)]
     pub fn authenticate(&self, id: &str, presented: &str) -> Result<(), Refusal> {
         authenticate(&self.secrets, id, presented)
     }

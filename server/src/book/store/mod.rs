@@ -141,6 +141,7 @@ pub trait Store: Send {
     /// Every job, oldest first. A row that does not parse is an error naming its job.
     fn load_all(&mut self) -> Result<Vec<LoadedJob>>;
     /// The engine's own consistency check: "ok" when sound, else what it found.
+    #[cfg(test)]
     fn integrity_check(&mut self) -> Result<String>;
 }
 

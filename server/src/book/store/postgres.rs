@@ -433,6 +433,7 @@ impl Store for PgStore {
     /// The rows that must hang together: no image, file or tile row of a job that is
     /// not there, and a job counter at or past every job's number. (The engine checks
     /// its own pages; `amcheck` is for its administrator.)
+    #[cfg(test)]
     fn integrity_check(&mut self) -> Result<String> {
         let c = self.client()?;
         let mut problems = Vec::new();

@@ -312,6 +312,7 @@ impl Store for SqliteStore {
     }
 
     /// `PRAGMA integrity_check`'s answer.
+    #[cfg(test)]
     fn integrity_check(&mut self) -> Result<String> {
         Ok(self.conn.query_row("PRAGMA integrity_check", [], |r| r.get(0))?)
     }
