@@ -100,10 +100,7 @@ fn schemathesis() -> Option<std::path::PathBuf> {
     if let Some(p) = scripts.filter(|p| runs(p)) {
         return Some(p);
     }
-    if std::env::var("CI").is_ok_and(|v| v == "true") {
-        panic!("schemathesis is not installed (pip install schemathesis); .ci/run installs it");
-    }
-    eprintln!("skipping: schemathesis is not installed (pip install schemathesis)");
+    skip(&current_test(), "schemathesis is not installed (pip install schemathesis; .ci/run installs it)");
     None
 }
 

@@ -158,11 +158,8 @@ impl Drop for Browser {
 fn browser() -> Option<Browser> {
     match chromium() {
         Some(bin) => Some(Browser::start(&bin)),
-        None if std::env::var("CI").as_deref() == Ok("true") => {
-            panic!("chromium is not installed (CI=true): `apt-get install chromium`")
-        }
         None => {
-            eprintln!("skipping: chromium is not installed (apt-get install chromium)");
+            skip(&current_test(), "chromium is not installed (apt-get install chromium)");
             None
         }
     }

@@ -13,8 +13,7 @@ use yaml_rust2::{Yaml, YamlLoader};
 fn tool(name: &str) -> bool {
     let found = Command::new(name).arg("--help").output().is_ok_and(|o| o.status.success());
     if !found {
-        assert!(std::env::var("CI").as_deref() != Ok("true"), "CI=true but {name} is missing");
-        eprintln!("notice: {name} is missing; skipping");
+        support::skip(&support::current_test(), &format!("{name} is missing"));
     }
     found
 }

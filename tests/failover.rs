@@ -50,8 +50,10 @@ fn count_lines(logs: &[PathBuf], needle: &str) -> usize {
 #[test]
 fn the_standby_takes_over_a_killed_server_and_nothing_is_rendered_or_assembled_twice() {
     let Ok(base) = std::env::var("TESSERA_TEST_POSTGRES") else {
-        assert!(std::env::var("CI").as_deref() != Ok("true"), "CI=true needs TESSERA_TEST_POSTGRES");
-        eprintln!("notice: TESSERA_TEST_POSTGRES is not set; skipping the fail-over test");
+        skip(
+            &current_test(),
+            "TESSERA_TEST_POSTGRES is not set (a PostgreSQL server to test against; .ci/run starts one)",
+        );
         return;
     };
     assert!(!base.is_empty());

@@ -15,8 +15,7 @@ use tessera_tracer::HdrImage;
 fn mitsuba_available() -> bool {
     let ok = Command::new("python3").args(["-c", "import mitsuba"]).status().is_ok_and(|s| s.success());
     if !ok {
-        assert!(std::env::var("CI").map_or(true, |v| v != "true"), "CI=true but Python's mitsuba is missing");
-        eprintln!("notice: Python's mitsuba is missing; skipping");
+        skip(&current_test(), "Python's mitsuba is missing (pip install mitsuba)");
     }
     ok
 }

@@ -12,18 +12,31 @@ pub fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// `../shared/scenes/ceng795`, or `None` (with a notice) outside CI when it is missing.
-/// Under CI=true a missing folder fails the test.
+/// What a test needs is missing (`what`, and how to get it): under CI=true the test
+/// fails; elsewhere it says so on the terminal, past the test harness's capture (which
+/// would hide a skip inside a pass), and the caller returns without testing.
+pub fn skip(test: &str, what: &str) {
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("CI=true but {what}");
+    }
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr().lock(), "\nSKIPPED {test}: {what}\n");
+}
+
+/// `../shared/scenes/ceng795`, or `None` (the test skipped, loudly) outside CI when it is
+/// missing. Under CI=true a missing folder fails the test.
 pub fn course_scenes() -> Option<PathBuf> {
     let p = repo().join("../shared/scenes/ceng795");
     if p.join("INDEX.md").exists() {
         return Some(p);
     }
-    if std::env::var("CI").is_ok_and(|v| v == "true") {
-        panic!("CI=true but the course scenes are missing at {}", p.display());
-    }
-    eprintln!("notice: {} is missing; skipping", p.display());
+    skip(&current_test(), &format!("the course scenes are missing at {}", p.display()));
     None
+}
+
+/// The name of the test running on this thread (the harness names its threads so).
+pub fn current_test() -> String {
+    std::thread::current().name().unwrap_or("a test").to_string()
 }
 
 /// A binary of the workspace, built for this test run. `tessera` is this package's own;

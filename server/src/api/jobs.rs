@@ -255,46 +255,55 @@ pub(super) async fn get_image(
     let format = Format::of_extension(ext).ok_or_else(|| {
         ApiError::not_found(format!("`{file}`: images are served as .exr and .png (and .hdr or .ppm when asked)"))
     })?;
-    let content_type = format.content_type();
-    let preview = q.preview.as_deref().is_some_and(|v| v == "1" || v == "true");
     let found = image_lookup(&st, &id, stem, &caller)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{stem}`")))?;
-    let crate::book::ImageLookup { index, info, assembled, done_tiles } = found;
-    let outputs = info.outputs();
+    let outputs = found.info.outputs();
     let Some(output) = outputs.iter().find(|f| f.format == format) else {
         let served: Vec<&str> = outputs.iter().map(|f| f.name.as_str()).collect();
         return Err(ApiError::not_found(format!("image `{stem}` is served as {}", served.join(", "))));
     };
-    // A finished image never changes; a preview changes only when a tile is done.
-    // Hashed: an image name may hold characters an entity tag may not.
-    let output = st.files().output_path(&id, &output.name)?;
-    if assembled {
-        return serve_file(&output, &headers, content_type).await;
+    let path = st.files().output_path(&id, &output.name)?;
+    if found.assembled {
+        return serve_file(&path, &headers, format.content_type()).await;
     }
-    let etag = etag_of(format!("{id}\n{stem}\n{ext}\n{}", done_tiles.len()).as_bytes());
-    if preview && client_has(&headers, &etag) {
-        return Ok(tagged(&headers, etag, content_type, axum::body::Body::empty()));
-    }
-    let bytes = if preview && !matches!(format, Format::Png | Format::Exr) {
-        return Err(ApiError::conflict(format!("previews are served as .png or .exr; `{stem}` is not finished")));
-    } else if preview {
-        let png = format == Format::Png;
-        let (st2, job) = (st.clone(), id.clone());
-        match blocking(move || st2.previews.render(st2.files(), &job, index, &info, &done_tiles, png)).await? {
-            Ok(bytes) => bytes,
-            // The image may have been assembled meanwhile (its tile log goes then).
-            Err(e) => match image_lookup(&st, &id, stem, &caller).await? {
-                Some(now) if now.assembled => return serve_file(&output, &headers, content_type).await,
-                _ => return Err(e.into()),
-            },
-        }
-    } else {
+    if !q.preview.as_deref().is_some_and(|v| v == "1" || v == "true") {
         return Err(ApiError::conflict(format!(
             "image `{stem}` is not finished; add ?preview=1 for the tiles done so far"
         )));
-    };
-    Ok(tagged(&headers, etag, content_type, bytes.into()))
+    }
+    preview(&st, &caller, &headers, (&id, stem), format, found, &path).await
+}
+
+/// An unfinished image's preview: the tiles done so far, as PNG or EXR. Its tag changes
+/// only when a tile is done (hashed: an image name may hold characters a tag may not).
+async fn preview(
+    st: &Arc<AppState>,
+    caller: &Caller,
+    headers: &HeaderMap,
+    (id, stem): (&str, &str),
+    format: Format,
+    found: crate::book::ImageLookup,
+    output: &std::path::Path,
+) -> ApiResult<Response> {
+    if !matches!(format, Format::Png | Format::Exr) {
+        return Err(ApiError::conflict(format!("previews are served as .png or .exr; `{stem}` is not finished")));
+    }
+    let content_type = format.content_type();
+    let crate::book::ImageLookup { index, info, done_tiles, .. } = found;
+    let etag = etag_of(format!("{id}\n{stem}\n{}\n{}", format.extension(), done_tiles.len()).as_bytes());
+    if client_has(headers, &etag) {
+        return Ok(tagged(headers, etag, content_type, axum::body::Body::empty()));
+    }
+    let (st2, job, png) = (st.clone(), id.to_string(), format == Format::Png);
+    match blocking(move || st2.previews.render(st2.files(), &job, index, &info, &done_tiles, png)).await? {
+        Ok(bytes) => Ok(tagged(headers, etag, content_type, bytes.into())),
+        // The image may have been assembled meanwhile (its tile log goes then).
+        Err(e) => match image_lookup(st, id, stem, caller).await? {
+            Some(now) if now.assembled => serve_file(output, headers, content_type).await,
+            _ => Err(e.into()),
+        },
+    }
 }
 
 /// The book's record of a job's image, as `caller` may see it.

@@ -276,24 +276,8 @@ pub(super) async fn upload_results(
             Ok::<_, ApiError>((keys, outcomes, next, drop))
         })
         .await??;
-    let mut results = Vec::with_capacity(records.len());
-    for ((job, tile, bytes, render_us), outcome) in records.into_iter().zip(outcomes) {
-        let mut answer =
-            ResultOutcome { job_id: job.clone(), tile, status: 200, duplicate: false, code: None, message: None };
-        match outcome {
-            Ok(TileOutcome::Duplicate) => answer.duplicate = true,
-            Ok(TileOutcome::Stored { round_trip, work, .. }) => {
-                let render = Some(std::time::Duration::from_micros(render_us.into()));
-                st.metrics.tile_done(bytes, render, round_trip, work);
-            }
-            Err(e) => {
-                let e = ApiError::from(e);
-                (answer.status, answer.code, answer.message) =
-                    (e.status.as_u16(), Some(e.code.into()), Some(e.message));
-            }
-        }
-        results.push(answer);
-    }
+    let results =
+        records.into_iter().zip(outcomes).map(|(record, outcome)| result_outcome(&st, record, outcome)).collect();
     // The results are stored and their images assembling: now the answer may wait.
     let next = match (next, q.wait_ms) {
         // As above, a failure costs the worker a request, not its results' outcomes.
@@ -309,6 +293,28 @@ pub(super) async fn upload_results(
         (next, _) => next,
     };
     Ok(Json(ResultsResponse { results, next, drop }))
+}
+
+/// One result's outcome as a single tile's upload would have had it; a stored one is
+/// counted in the metrics.
+fn result_outcome(
+    st: &AppState,
+    (job, tile, bytes, render_us): (String, u32, usize, u32),
+    outcome: Result<TileOutcome, crate::book::BookError>,
+) -> ResultOutcome {
+    let mut answer = ResultOutcome { job_id: job, tile, status: 200, duplicate: false, code: None, message: None };
+    match outcome {
+        Ok(TileOutcome::Duplicate) => answer.duplicate = true,
+        Ok(TileOutcome::Stored { round_trip, work, .. }) => {
+            let render = Some(std::time::Duration::from_micros(render_us.into()));
+            st.metrics.tile_done(bytes, render, round_trip, work);
+        }
+        Err(e) => {
+            let e = ApiError::from(e);
+            (answer.status, answer.code, answer.message) = (e.status.as_u16(), Some(e.code.into()), Some(e.message));
+        }
+    }
+    answer
 }
 
 #[utoipa::path(post, path = "/api/v1/workers/{wid}/jobs/{job}/tiles/{tile}/failure", tag = "workers", security(("worker_secret" = [])),
