@@ -145,3 +145,81 @@ impl TileRecord {
         4 * tessera_tracer::adaptive::run_result_len(self.rect, self.pass_count() as usize, self.ray_counts)
     }
 }
+
+/// A job as the book knew it at one moment: what the API's views are made of
+/// (`api::views`), so that the book hands out its state, not REST answers.
+#[derive(Debug, Clone)]
+pub struct JobSnapshot {
+    pub rec: JobRecord,
+    /// One a camera, in the record's order.
+    pub images: Vec<ImageSnapshot>,
+}
+
+#[cfg(test)]
+impl JobSnapshot {
+    pub fn tiles_done(&self) -> u32 {
+        self.images.iter().map(|i| i.tiles_done).sum()
+    }
+
+    pub fn tiles_total(&self) -> u32 {
+        self.images.iter().map(|i| i.tiles_total).sum()
+    }
+}
+
+/// Where one image of a job stood.
+#[derive(Debug, Clone)]
+pub struct ImageSnapshot {
+    pub tiles_done: u32,
+    pub tiles_total: u32,
+    /// Pixel-samples done and in all.
+    pub work_done: u64,
+    pub work_total: u64,
+    pub assembled: bool,
+    /// Seconds since its first tile was handed out (to its end, once it ended).
+    pub elapsed_s: f64,
+    /// The latest tile failures.
+    pub errors: Vec<String>,
+    pub adaptive: Option<AdaptiveSnapshot>,
+}
+
+/// An image rendered to a target error, or for a time.
+#[derive(Debug, Clone)]
+pub struct AdaptiveSnapshot {
+    pub spec: AdaptiveSpec,
+    pub estimate: Option<f64>,
+    /// The first round's estimate: where progress in error is measured from.
+    pub first_estimate: Option<f64>,
+    pub spp: tessera_proto::rest::SamplesPerPixel,
+    /// Seconds from the image's first tile at which the estimate would reach the target,
+    /// along the last two rounds' log–log line.
+    pub time_to_target: Option<f64>,
+}
+
+/// A tile's state as a snapshot tells it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum TileStatus {
+    Queued,
+    /// Leased to this worker.
+    Leased(String),
+    Done,
+}
+
+/// Every tile of a job with its state.
+#[derive(Debug, Clone)]
+pub struct TilesSnapshot {
+    pub rec: JobRecord,
+    pub tiles: Vec<(TileRecord, TileStatus)>,
+}
+
+/// A registered worker.
+#[derive(Debug, Clone)]
+pub struct WorkerSnapshot {
+    pub id: String,
+    pub hostname: String,
+    pub threads: usize,
+    /// The tiles it holds, by job and tile.
+    pub held: Vec<tessera_proto::wire::TileKey>,
+    pub tiles_done: u64,
+    pub since_seen: std::time::Duration,
+    pub since_registered: std::time::Duration,
+}

@@ -126,7 +126,8 @@ pub(super) async fn list_jobs(
         Some(cached) => cached,
         None => {
             let after = q.after.clone();
-            let page: JobPage = st.book.call(move |b| b.list(state, after.as_deref(), limit, &caller)).await??;
+            let (jobs, more) = st.book.call(move |b| b.list(state, after.as_deref(), limit, &caller)).await??;
+            let page: JobPage = views::job_page(&jobs, more);
             let bytes = Bytes::from(serde_json::to_vec(&page).map_err(ApiError::internal)?);
             let etag = etag_of(&bytes);
             st.lists.put(key, version, bytes.clone(), etag.clone());
@@ -148,7 +149,7 @@ pub(super) async fn get_job(
     headers: HeaderMap,
     PathParams(id): PathParams<String>,
 ) -> ApiResult<Response> {
-    json_tagged(&headers, &st.book.call(move |b| b.view(&id, &caller)).await??)
+    json_tagged(&headers, &views::job_view(&st.book.call(move |b| b.view(&id, &caller)).await??))
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}/tiles", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
@@ -164,7 +165,7 @@ pub(super) async fn job_tiles(
     headers: HeaderMap,
     PathParams(id): PathParams<String>,
 ) -> ApiResult<Response> {
-    json_tagged(&headers, &st.book.call(move |b| b.tile_map(&id, &caller)).await??)
+    json_tagged(&headers, &views::tile_map(&st.book.call(move |b| b.tile_map(&id, &caller)).await??))
 }
 
 /// The files a scene XML references, read from the XML alone (nothing is stored): a
@@ -203,7 +204,7 @@ pub(super) async fn delete_job(
     let id2 = id.clone();
     let removal = st.book.call(move |b| b.cancel_or_delete(&id2, &caller)).await??;
     match removal {
-        Removal::Cancelled(view) => Ok(Json(view).into_response()),
+        Removal::Cancelled(job) => Ok(Json(views::job_view(&job)).into_response()),
         Removal::Deleted => Ok(StatusCode::NO_CONTENT.into_response()),
     }
 }
@@ -220,8 +221,8 @@ pub(super) async fn cancel_job(
     Extension(caller): Extension<Caller>,
     PathParams(id): PathParams<String>,
 ) -> ApiResult<Json<JobView>> {
-    let view = st.book.call(move |b| b.cancel(&id, &caller)).await??;
-    Ok(Json(view))
+    let job = st.book.call(move |b| b.cancel(&id, &caller)).await??;
+    Ok(Json(views::job_view(&job)))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]

@@ -36,6 +36,7 @@ use crate::tiles::MAX_TILE_BYTES;
 mod cache;
 mod jobs;
 mod ops;
+mod views;
 mod workers;
 
 use cache::{client_has, etag_of, json_tagged, serve_file, tagged};

@@ -46,5 +46,5 @@ pub(super) async fn metrics(State(st): State<Arc<AppState>>) -> ApiResult<Respon
 #[utoipa::path(get, path = "/api/v1/workers", tag = "operations", security(("admin" = [])),
     responses((status = 200, description = "The workers registered now", body = Vec<WorkerView>)))]
 pub(super) async fn list_workers(State(st): State<Arc<AppState>>) -> ApiResult<Json<Vec<WorkerView>>> {
-    Ok(Json(st.book.call(|b| b.workers()).await?))
+    Ok(Json(st.book.call(|b| b.workers()).await?.iter().map(views::worker_view).collect()))
 }

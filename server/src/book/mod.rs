@@ -22,13 +22,15 @@ use anyhow::{Context, Result};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use tessera_proto::rest::{ImageTiles, ImageView, JobPage, JobView, TileMap, TileStateView, TileView, WorkerView};
 use tessera_proto::wire::{decode_pixels, TileAssignment, TileKey};
 use tessera_tracer::adaptive::{decode_rays, run_result_len, AdaptiveImage, SamplesPerPixel, RAY_WORDS};
 
 use crate::credentials::{new_secret, Caller, WorkerSecret};
 use crate::files::{sha256_hex, DataDir, TileWrite};
-use crate::job::{ImageInfo, JobRecord, JobState, Stored, TileRecord};
+use crate::job::{
+    AdaptiveSnapshot, ImageInfo, ImageSnapshot, JobRecord, JobSnapshot, JobState, Stored, TileRecord, TileStatus,
+    TilesSnapshot, WorkerSnapshot,
+};
 use crate::tile_log;
 use crate::tiles::plan_round;
 use crate::work_wait::WorkWaits;
@@ -134,7 +136,7 @@ pub enum TileOutcome {
 #[derive(Debug)]
 pub enum Removal {
     /// The job was active and is cancelled now (a second DELETE removes it).
-    Cancelled(JobView),
+    Cancelled(Box<JobSnapshot>),
     /// The job had ended; its rows and files are gone.
     Deleted,
 }
@@ -725,7 +727,7 @@ impl Book {
     }
 
     /// Cancels an active job; an ended one is refused (its results stay).
-    pub fn cancel(&self, job: &str, caller: &Caller) -> BookResult<JobView> {
+    pub fn cancel(&self, job: &str, caller: &Caller) -> BookResult<JobSnapshot> {
         let mut inner = self.lock();
         visible(&inner, job, caller)?;
         if !inner.sched.check_cancel(job)? {
@@ -736,7 +738,7 @@ impl Book {
         inner.db.set_state(job, JobState::Cancelled, None, Some(now))?;
         inner.sched.apply_end(job, JobState::Cancelled, None, now);
         self.jobs_changed();
-        Ok(job_view(inner.sched.job(job).expect("checked above"), Instant::now()))
+        Ok(snapshot(inner.sched.job(job).expect("checked above"), Instant::now()))
     }
 
     /// DELETE: cancels an active job; removes an ended one (rows, files, its bundle if
@@ -750,7 +752,7 @@ impl Book {
             inner.sched.apply_end(job, JobState::Cancelled, None, now);
             self.jobs_changed();
             let j = inner.sched.job(job).expect("checked above");
-            return Ok(Removal::Cancelled(job_view(j, Instant::now())));
+            return Ok(Removal::Cancelled(Box::new(snapshot(j, Instant::now()))));
         }
         if inner.assembling.iter().any(|(j, _)| j == job) {
             return Err(Refusal::Assembling(job.to_string()).into());
@@ -881,53 +883,38 @@ impl Book {
         Ok(Some(ImageLookup { index: k as u32, info: j.rec.images[k].clone(), assembled, done_tiles }))
     }
 
-    /// Every tile of a job with its state, by image.
-    pub fn tile_map(&self, job: &str, caller: &Caller) -> BookResult<TileMap> {
+    /// Every tile of a job with its state.
+    pub fn tile_map(&self, job: &str, caller: &Caller) -> BookResult<TilesSnapshot> {
         let inner = self.lock();
         let j = visible(&inner, job, caller)?;
-        let mut images: Vec<ImageTiles> = j
-            .rec
-            .images
-            .iter()
-            .map(|i| ImageTiles { name: i.name.clone(), width: i.width, height: i.height, tiles: Vec::new() })
+        let tiles = j
+            .tile_states()
+            .map(|(rec, state)| {
+                let status = match state {
+                    TileState::Queued => TileStatus::Queued,
+                    TileState::Leased { worker, .. } => TileStatus::Leased(worker.clone()),
+                    TileState::Done => TileStatus::Done,
+                };
+                (*rec, status)
+            })
             .collect();
-        for (rec, state) in j.tile_states() {
-            let (state, worker) = match state {
-                TileState::Queued => (TileStateView::Queued, None),
-                TileState::Leased { worker, .. } => (TileStateView::Leased, Some(worker.clone())),
-                TileState::Done => (TileStateView::Done, None),
-            };
-            if let Some(img) = images.get_mut(rec.image as usize) {
-                img.tiles.push(TileView {
-                    index: rec.index,
-                    x: rec.rect.x,
-                    y: rec.rect.y,
-                    width: rec.rect.width,
-                    height: rec.rect.height,
-                    samples_start: rec.samples_start,
-                    samples_end: rec.samples_end,
-                    state,
-                    worker,
-                });
-            }
-        }
-        Ok(TileMap { job: j.rec.id.clone(), state: j.rec.state, images })
+        Ok(TilesSnapshot { rec: j.rec.clone(), tiles })
     }
 
-    pub fn view(&self, job: &str, caller: &Caller) -> BookResult<JobView> {
+    pub fn view(&self, job: &str, caller: &Caller) -> BookResult<JobSnapshot> {
         let inner = self.lock();
-        Ok(job_view(visible(&inner, job, caller)?, Instant::now()))
+        Ok(snapshot(visible(&inner, job, caller)?, Instant::now()))
     }
 
     /// A page of the caller's jobs, newest first, after the job `after`, of one state if
-    /// given.
+    /// given; whether more follow.
     pub fn list(
         &self,
         state: Option<JobState>,
         after: Option<&str>,
         limit: usize,
         caller: &Caller,
-    ) -> BookResult<JobPage> {
+    ) -> BookResult<(Vec<JobSnapshot>, bool)> {
         let inner = self.lock();
         let after_seq = match after {
             Some(id) => Some(visible(&inner, id, caller)?.rec.seq),
@@ -942,10 +929,9 @@ impl Book {
                 more = true;
                 break;
             }
-            jobs.push(job_view(j, now));
+            jobs.push(snapshot(j, now));
         }
-        let next = if more { jobs.last().map(|j: &JobView| j.id.clone()) } else { None };
-        Ok(JobPage { jobs, next })
+        Ok((jobs, more))
     }
 
     pub fn counts(&self) -> Counts {
@@ -954,25 +940,24 @@ impl Book {
         c
     }
 
-    pub fn workers(&self) -> Vec<WorkerView> {
+    pub fn workers(&self) -> Vec<WorkerSnapshot> {
         let inner = self.lock();
         let now = Instant::now();
-        let mut v: Vec<WorkerView> = inner
+        let mut v: Vec<WorkerSnapshot> = inner
             .sched
             .workers()
-            .map(|(id, w)| WorkerView {
+            .map(|(id, w)| WorkerSnapshot {
                 id: id.clone(),
                 hostname: w.hostname.clone(),
                 threads: w.threads,
-                tiles: w.tiles.len(),
-                current: {
+                held: {
                     let mut held: Vec<TileKey> = w.tiles.iter().cloned().collect();
                     held.sort_by(|a, b| (&a.job_id, a.tile).cmp(&(&b.job_id, b.tile)));
                     held
                 },
                 tiles_done: w.tiles_done,
-                last_seen_ms: now.duration_since(w.last_seen).as_millis() as u64,
-                registered_ms: now.duration_since(w.registered).as_millis() as u64,
+                since_seen: now.duration_since(w.last_seen),
+                since_registered: now.duration_since(w.registered),
             })
             .collect();
         v.sort_by(|a, b| a.id.cmp(&b.id));
@@ -1015,83 +1000,33 @@ fn recover_tiles(files: &DataDir, db: &mut dyn Store, job: &mut LoadedJob) -> Re
     Ok(())
 }
 
-fn job_view(j: &Job, now: Instant) -> JobView {
-    let images: Vec<ImageView> = j
-        .rec
+/// A job's snapshot at `now`.
+fn snapshot(j: &Job, now: Instant) -> JobSnapshot {
+    let images = j
         .images
         .iter()
-        .zip(&j.images)
-        .map(|(info, p)| {
-            let elapsed = match (p.finished_after, p.first_tile_at) {
+        .map(|p| ImageSnapshot {
+            tiles_done: p.tiles_done,
+            tiles_total: p.tiles_total,
+            work_done: p.work_done,
+            work_total: p.work_total,
+            assembled: p.assembled,
+            elapsed_s: match (p.finished_after, p.first_tile_at) {
                 (Some(d), _) => d.as_secs_f64(),
                 (None, Some(t)) => now.duration_since(t).as_secs_f64(),
                 _ => 0.0,
-            };
-            let mut frac = if p.work_total > 0 { p.work_done as f64 / p.work_total as f64 } else { 0.0 };
-            let mut eta = if p.assembled {
-                Some(0.0)
-            } else if frac > 0.0 && !j.rec.state.is_final() {
-                Some(elapsed * (1.0 - frac) / frac)
-            } else {
-                None
-            };
-            if let (Some(a), false) = (&p.adaptive, p.assembled) {
-                // Progress in error: how far the estimate has come from the first round's
-                // towards the target, on a log scale; the time left along the log–log
-                // line of the last two rounds.
-                let first = a.history.first().map(|h| h.1);
-                frac = match (first, a.estimate) {
-                    (Some(e0), Some(e)) if e0 > a.spec.target_error && a.spec.target_error > 0.0 => {
-                        ((e0 / e).ln() / (e0 / a.spec.target_error).ln()).clamp(0.0, 0.99)
-                    }
-                    _ => 0.0,
-                };
-                eta = if j.rec.state.is_final() {
-                    None
-                } else {
-                    let to_target = a.time_to_target().map(|t| (t - elapsed).max(0.0));
-                    let to_limit = a.spec.time_limit_s.map(|l| (l - elapsed).max(0.0));
-                    match (to_target, to_limit) {
-                        (Some(a), Some(b)) => Some(a.min(b)),
-                        (a, b) => a.or(b),
-                    }
-                };
-            }
-            ImageView {
-                name: info.name.clone(),
-                image_name: info.image_name.clone(),
-                files: info.outputs().into_iter().map(|f| f.name).collect(),
-                camera: info.camera_id.clone(),
-                width: info.width,
-                height: info.height,
-                samples: info.num_samples,
-                tiles_done: p.tiles_done,
-                tiles_total: p.tiles_total,
-                progress: frac,
-                done: p.assembled,
-                elapsed_s: elapsed,
-                eta_s: eta,
-                errors: p.errors.iter().cloned().collect(),
-                target_error: p.adaptive.as_ref().map(|a| a.spec.target_error),
-                time_limit_s: p.adaptive.as_ref().and_then(|a| a.spec.time_limit_s),
-                estimated_error: p.adaptive.as_ref().and_then(|a| a.estimate),
-                spp: p.adaptive.as_ref().map(|a| a.spp),
-            }
+            },
+            errors: p.errors.iter().cloned().collect(),
+            adaptive: p.adaptive.as_ref().map(|a| AdaptiveSnapshot {
+                spec: a.spec,
+                estimate: a.estimate,
+                first_estimate: a.history.first().map(|h| h.1),
+                spp: a.spp,
+                time_to_target: a.time_to_target(),
+            }),
         })
         .collect();
-    JobView {
-        id: j.rec.id.clone(),
-        state: j.rec.state,
-        priority: j.rec.priority,
-        created: j.rec.created_unix,
-        finished: j.rec.finished_unix,
-        scene: j.rec.scene_path.clone(),
-        error: j.rec.error.clone(),
-        tiles_done: images.iter().map(|i| i.tiles_done).sum(),
-        tiles_total: images.iter().map(|i| i.tiles_total).sum(),
-        images,
-        warnings: j.rec.warnings.clone(),
-    }
+    JobSnapshot { rec: j.rec.clone(), images }
 }
 
 #[cfg(test)]
@@ -1190,11 +1125,11 @@ mod tests {
         };
         let book = book(d.path());
         let v = book.view(&job, &Caller::anyone()).unwrap();
-        assert_eq!((v.tiles_done, v.tiles_total), (2, 4), "{v:?}");
+        assert_eq!((v.tiles_done(), v.tiles_total()), (2, 4), "{v:?}");
         assert_eq!(std::fs::metadata(book.files().tile_log_path(&job, 0)).unwrap().len(), 2 * (16 + 4 * 4 * 12));
         drop(book);
         assert_eq!(
-            self::book(d.path()).view(&job, &Caller::anyone()).unwrap().tiles_done,
+            self::book(d.path()).view(&job, &Caller::anyone()).unwrap().tiles_done(),
             2,
             "recovered once, committed"
         );
@@ -1293,7 +1228,7 @@ mod tests {
             job
         };
         let v = book(d.path()).view(&job, &Caller::anyone()).unwrap();
-        assert_eq!(v.tiles_done, 1, "the one good result is committed: {v:?}");
+        assert_eq!(v.tiles_done(), 1, "the one good result is committed: {v:?}");
     }
 
     /// An image of 96×64 pixels (3 × 2 grid tiles) rendered to a target error under a
@@ -1352,7 +1287,7 @@ mod tests {
         assert!(matches!(out, Err(BookError::Refused(Refusal::BadValues { bad: 1, .. }))), "{out:?}");
         // Queued again, not failed: the next worker's good result is taken.
         let v = book.view(&job, &Caller::anyone()).unwrap();
-        assert!(!v.state.is_final(), "{v:?}");
+        assert!(!v.rec.state.is_final(), "{v:?}");
         let again = book.lease_next(&w).unwrap().unwrap();
         assert_eq!(again.tile, a.tile);
         assert!(matches!(book.complete_tile(&w, &job, a.tile, &good), Ok(TileOutcome::Stored { .. })));
@@ -1388,12 +1323,12 @@ mod tests {
             let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
             assert_eq!(work(&book, &w, &job, 1000), vec![0]);
             let v = book.view(&job, &Caller::anyone()).unwrap();
-            let spp = v.images[0].spp.unwrap();
+            let spp = v.images[0].adaptive.as_ref().unwrap().spp;
             // The left column (a third of the image) at the cap, the rest at 16.
             assert_eq!((spp.min, spp.max), (16, 64), "{v:?}");
             assert!((spp.mean - (64.0 + 2.0 * 16.0) / 3.0).abs() < 1e-9, "{spp:?}");
             // The left column's 0.25 / (1.5² + 0.01) over a third of the image.
-            let e = v.images[0].estimated_error.unwrap();
+            let e = v.images[0].adaptive.as_ref().and_then(|a| a.estimate).unwrap();
             assert!((e - 0.25 / 2.26 / 3.0).abs() < 1e-9, "{e}");
             let image = final_sums(&book, &job);
             (job, image)
@@ -1414,7 +1349,7 @@ mod tests {
         let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
         assert_eq!(work(&book, &w, &job2, 1000), vec![0]);
         assert!(final_sums(&book, &job2) == image, "the restarted job's image differs");
-        let tiles = |b: &Book, j: &str| b.view(j, &Caller::anyone()).unwrap().tiles_total;
+        let tiles = |b: &Book, j: &str| b.view(j, &Caller::anyone()).unwrap().tiles_total();
         assert_eq!(tiles(&book, &job2), tiles(&self::book(straight.path()), &job));
     }
 

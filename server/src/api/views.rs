@@ -1,0 +1,129 @@
+//! The book's snapshots as the REST contract's answers (`tessera_proto::rest`): the one
+//! place that decides how a job, its tiles and the workers are shown — progress and the
+//! time left included.
+
+use tessera_proto::rest::{ImageTiles, ImageView, JobPage, JobView, TileMap, TileStateView, TileView, WorkerView};
+
+use crate::job::{ImageSnapshot, JobSnapshot, TileStatus, TilesSnapshot, WorkerSnapshot};
+
+pub(super) fn job_view(j: &JobSnapshot) -> JobView {
+    let ended = j.rec.state.is_final();
+    let images: Vec<ImageView> =
+        j.rec.images.iter().zip(&j.images).map(|(info, p)| image_view(info, p, ended)).collect();
+    JobView {
+        id: j.rec.id.clone(),
+        state: j.rec.state,
+        priority: j.rec.priority,
+        created: j.rec.created_unix,
+        finished: j.rec.finished_unix,
+        scene: j.rec.scene_path.clone(),
+        error: j.rec.error.clone(),
+        tiles_done: images.iter().map(|i| i.tiles_done).sum(),
+        tiles_total: images.iter().map(|i| i.tiles_total).sum(),
+        images,
+        warnings: j.rec.warnings.clone(),
+    }
+}
+
+/// Progress is the share of the image's pixel-samples done, and the time left follows
+/// the rate so far. For an image rendered to a target error, progress is how far the
+/// estimate has come from the first round's towards the target, on a log scale, and the
+/// time left follows the log–log line of its last two rounds (or its time limit).
+fn image_view(info: &crate::job::ImageInfo, p: &ImageSnapshot, ended: bool) -> ImageView {
+    let elapsed = p.elapsed_s;
+    let mut progress = if p.work_total > 0 { p.work_done as f64 / p.work_total as f64 } else { 0.0 };
+    let mut eta = if p.assembled {
+        Some(0.0)
+    } else if progress > 0.0 && !ended {
+        Some(elapsed * (1.0 - progress) / progress)
+    } else {
+        None
+    };
+    if let (Some(a), false) = (&p.adaptive, p.assembled) {
+        let target = a.spec.target_error;
+        progress = match (a.first_estimate, a.estimate) {
+            (Some(e0), Some(e)) if e0 > target && target > 0.0 => ((e0 / e).ln() / (e0 / target).ln()).clamp(0.0, 0.99),
+            _ => 0.0,
+        };
+        eta = if ended {
+            None
+        } else {
+            let to_target = a.time_to_target.map(|t| (t - elapsed).max(0.0));
+            let to_limit = a.spec.time_limit_s.map(|l| (l - elapsed).max(0.0));
+            match (to_target, to_limit) {
+                (Some(a), Some(b)) => Some(a.min(b)),
+                (a, b) => a.or(b),
+            }
+        };
+    }
+    ImageView {
+        name: info.name.clone(),
+        image_name: info.image_name.clone(),
+        files: info.outputs().into_iter().map(|f| f.name).collect(),
+        camera: info.camera_id.clone(),
+        width: info.width,
+        height: info.height,
+        samples: info.num_samples,
+        tiles_done: p.tiles_done,
+        tiles_total: p.tiles_total,
+        progress,
+        done: p.assembled,
+        elapsed_s: elapsed,
+        eta_s: eta,
+        errors: p.errors.clone(),
+        target_error: p.adaptive.as_ref().map(|a| a.spec.target_error),
+        time_limit_s: p.adaptive.as_ref().and_then(|a| a.spec.time_limit_s),
+        estimated_error: p.adaptive.as_ref().and_then(|a| a.estimate),
+        spp: p.adaptive.as_ref().map(|a| a.spp),
+    }
+}
+
+/// A page of jobs; `more`: the next page starts after its last.
+pub(super) fn job_page(jobs: &[JobSnapshot], more: bool) -> JobPage {
+    let jobs: Vec<JobView> = jobs.iter().map(job_view).collect();
+    let next = if more { jobs.last().map(|j| j.id.clone()) } else { None };
+    JobPage { jobs, next }
+}
+
+pub(super) fn tile_map(t: &TilesSnapshot) -> TileMap {
+    let mut images: Vec<ImageTiles> = t
+        .rec
+        .images
+        .iter()
+        .map(|i| ImageTiles { name: i.name.clone(), width: i.width, height: i.height, tiles: Vec::new() })
+        .collect();
+    for (rec, status) in &t.tiles {
+        let (state, worker) = match status {
+            TileStatus::Queued => (TileStateView::Queued, None),
+            TileStatus::Leased(w) => (TileStateView::Leased, Some(w.clone())),
+            TileStatus::Done => (TileStateView::Done, None),
+        };
+        if let Some(img) = images.get_mut(rec.image as usize) {
+            img.tiles.push(TileView {
+                index: rec.index,
+                x: rec.rect.x,
+                y: rec.rect.y,
+                width: rec.rect.width,
+                height: rec.rect.height,
+                samples_start: rec.samples_start,
+                samples_end: rec.samples_end,
+                state,
+                worker,
+            });
+        }
+    }
+    TileMap { job: t.rec.id.clone(), state: t.rec.state, images }
+}
+
+pub(super) fn worker_view(w: &WorkerSnapshot) -> WorkerView {
+    WorkerView {
+        id: w.id.clone(),
+        hostname: w.hostname.clone(),
+        threads: w.threads,
+        tiles: w.held.len(),
+        current: w.held.clone(),
+        tiles_done: w.tiles_done,
+        last_seen_ms: w.since_seen.as_millis() as u64,
+        registered_ms: w.since_registered.as_millis() as u64,
+    }
+}
