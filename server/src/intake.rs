@@ -13,7 +13,7 @@ use crate::credentials::Caller;
 use crate::error::{blocking, too_slow, ApiError};
 use crate::job::{AdaptiveSpec, JobRecord};
 use crate::state::AppState;
-use crate::tiles::{check_caps, plan_tiles};
+use crate::tiles::check_caps;
 use crate::upload::{choose_scene, clean_path, validate, Limits, Upload};
 
 type ApiResult<T> = Result<T, ApiError>;
@@ -173,11 +173,6 @@ impl SubmittedForm {
         let bound = check_caps(&validated.images, tile_size, &st.caps)?;
         let files = up.file_map();
         let packed = st.files().store_bundle(&files)?;
-        let tiles = plan_tiles(&validated.images, tile_size);
-        // An image rendered to a target error is planned a round at a time: `bound` is
-        // the most its rounds can add up to.
-        debug_assert!(tiles.len() as u64 <= bound);
-        let tiles_total = tiles.len() as u64;
         let sub = Submission {
             priority,
             owner: caller.owner,
@@ -186,10 +181,14 @@ impl SubmittedForm {
             images: validated.images,
             warnings: validated.warnings,
             files: packed.files.into_iter().map(|(p, h, _)| (p, h)).collect(),
-            tiles,
+            tile_size,
         };
         let dir = st.book.files_arc();
-        let rec = st.book.call_blocking(move |b| b.submit(sub, || dir.store_bundle(&files).map(drop)))??;
+        let (rec, tiles_total) =
+            st.book.call_blocking(move |b| b.submit(sub, || dir.store_bundle(&files).map(drop)))??;
+        // An image rendered to a target error is planned a round at a time: `bound` is
+        // the most its rounds can add up to.
+        debug_assert!(tiles_total <= bound);
         // `up` (the received files) is removed here: the bundle is the one copy kept.
         drop(up);
         Ok((rec, tiles_total))

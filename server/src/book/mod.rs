@@ -32,7 +32,7 @@ use crate::job::{
     TilesSnapshot, WorkerSnapshot,
 };
 use crate::tile_log;
-use crate::tiles::plan_round;
+use crate::tiles::{plan_round, plan_tiles};
 use crate::work_wait::WorkWaits;
 use scheduler::{Completion, FailureOutcome, Job, NextRound, Scheduler, TileState};
 use store::{LoadedJob, NewJob, StoredResult, StoredWorker};
@@ -103,7 +103,8 @@ pub struct Submission {
     pub images: Vec<ImageInfo>,
     /// Each file's path and SHA-256.
     pub files: Vec<(String, String)>,
-    pub tiles: Vec<TileRecord>,
+    /// The side of its tiles (`tiles::plan_tiles`; the book plans every round).
+    pub tile_size: u32,
 }
 
 /// A tile result as a worker hands it in: the job, the tile's index, its pixels.
@@ -406,10 +407,12 @@ impl Book {
         Ok(n)
     }
 
-    /// Accepts a job: its rows in one transaction, then it is queued. `store_bundle`
-    /// stores the job's bundle again should blob collection have removed it since it was
-    /// first stored (collection runs under this lock, so it cannot strike after the check).
-    pub fn submit(&self, sub: Submission, store_bundle: impl FnOnce() -> Result<()>) -> BookResult<JobRecord> {
+    /// Accepts a job: its tiles planned (an image rendered to a target error, its first
+    /// round), its rows in one transaction, then it is queued. `store_bundle` stores the
+    /// job's bundle again should blob collection have removed it since it was first
+    /// stored (collection runs on this thread, so it cannot strike after the check).
+    /// Returns the record and how many tiles were planned.
+    pub fn submit(&self, sub: Submission, store_bundle: impl FnOnce() -> Result<()>) -> BookResult<(JobRecord, u64)> {
         let mut inner = self.lock();
         let asked: u64 =
             sub.images.iter().filter(|i| i.adaptive.is_some()).map(|i| i.width as u64 * i.height as u64).sum();
@@ -422,6 +425,7 @@ impl Book {
         if !self.files.blob_path(&sub.bundle).exists() {
             store_bundle()?;
         }
+        let tiles = plan_tiles(&sub.images, sub.tile_size);
         let new = NewJob {
             created_unix: now_unix(),
             priority: sub.priority,
@@ -431,13 +435,14 @@ impl Book {
             scene_path: &sub.scene_path,
             images: &sub.images,
             files: &sub.files,
-            tiles: &sub.tiles,
+            tiles: &tiles,
         };
         let rec = inner.db.insert_job(&new, new_job_id)?;
-        inner.sched.add_job(rec.clone(), &vec![false; rec.images.len()], sub.tiles);
+        let planned = tiles.len() as u64;
+        inner.sched.add_job(rec.clone(), &vec![false; rec.images.len()], tiles);
         self.waits.tiles_queued();
         self.jobs_changed();
-        Ok(rec)
+        Ok((rec, planned))
     }
 
     /// Registers a worker: its id, the secret it must present on every later call (kept
@@ -1032,7 +1037,6 @@ fn snapshot(j: &Job, now: Instant) -> JobSnapshot {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::tiles::plan_tiles;
 
     fn sqlite(files: &DataDir) -> Box<dyn Store> {
         open_store(&StoreSpec::Sqlite(None), &files.database_path()).unwrap()
@@ -1060,7 +1064,6 @@ mod tests {
             tonemap: None,
             adaptive: None,
         }];
-        let tiles = plan_tiles(&images, 4);
         Submission {
             priority: 0,
             owner: String::new(),
@@ -1069,7 +1072,7 @@ mod tests {
             scene_path: "s.xml".into(),
             images,
             files: vec![],
-            tiles,
+            tile_size: 4,
         }
     }
 
@@ -1080,7 +1083,7 @@ mod tests {
         let (tell, mut heard) = tokio::sync::mpsc::unbounded_channel();
         let book = Book::open(files.clone(), sqlite(&files), Duration::from_secs(30), false, 1 << 20, tell).unwrap().0;
         let version = book.jobs_version.load(std::sync::atomic::Ordering::Acquire);
-        let job = book.submit(submission(), || Ok(())).unwrap().id;
+        let job = book.submit(submission(), || Ok(())).unwrap().0.id;
         assert!(book.jobs_version.load(std::sync::atomic::Ordering::Acquire) > version, "a submission changes lists");
         let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
         let px = vec![0u8; 4 * 4 * 12];
@@ -1109,7 +1112,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let job = {
             let book = book(d.path());
-            let job = book.submit(submission(), || Ok(())).unwrap().id;
+            let job = book.submit(submission(), || Ok(())).unwrap().0.id;
             let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
             let a = book.lease_next(&w).unwrap().unwrap();
             let px = vec![0u8; 4 * 4 * 12];
@@ -1140,7 +1143,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let (job, w, secret, held, gone) = {
             let book = book(d.path());
-            let job = book.submit(submission(), || Ok(())).unwrap().id;
+            let job = book.submit(submission(), || Ok(())).unwrap().0.id;
             let (w, secret, _) = book.register("h".into(), 1, false, None).unwrap();
             let (gone, _, _) = book.register("g".into(), 1, false, None).unwrap();
             let held = book.lease_next(&w).unwrap().unwrap();
@@ -1199,7 +1202,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let job = {
             let book = book(d.path());
-            let job = book.submit(submission(), || Ok(())).unwrap().id;
+            let job = book.submit(submission(), || Ok(())).unwrap().0.id;
             let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
             let (other, _, _) = book.register("o".into(), 1, false, None).unwrap();
             // Four tiles of 16 pixel-samples; asked for three tiles' work, w gets its
@@ -1240,7 +1243,7 @@ mod tests {
         sub.images[0].height = 64;
         sub.images[0].num_samples = 64;
         sub.images[0].adaptive = Some(spec);
-        sub.tiles = plan_tiles(&sub.images, 0);
+        sub.tile_size = 0;
         sub
     }
 
@@ -1275,7 +1278,7 @@ mod tests {
     fn ray_counts_that_are_not_integers_are_bad_values_and_the_job_goes_on() {
         let d = tempfile::tempdir().unwrap();
         let book = book(d.path());
-        let job = book.submit(adaptive_submission(), || Ok(())).unwrap().id;
+        let job = book.submit(adaptive_submission(), || Ok(())).unwrap().0.id;
         let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
         let a = book.lease_next(&w).unwrap().unwrap();
         assert!(a.ray_counts);
@@ -1319,7 +1322,7 @@ mod tests {
         let straight = tempfile::tempdir().unwrap();
         let (job, image) = {
             let book = book(straight.path());
-            let job = book.submit(adaptive_submission(), || Ok(())).unwrap().id;
+            let job = book.submit(adaptive_submission(), || Ok(())).unwrap().0.id;
             let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
             assert_eq!(work(&book, &w, &job, 1000), vec![0]);
             let v = book.view(&job, &Caller::anyone()).unwrap();
@@ -1336,7 +1339,7 @@ mod tests {
         // The same job (four tiles: a row each in the first round, the left column's two
         // in the second), the server stopped in the middle of each round.
         let d = tempfile::tempdir().unwrap();
-        let job2 = book(d.path()).submit(adaptive_submission(), || Ok(())).unwrap().id;
+        let job2 = book(d.path()).submit(adaptive_submission(), || Ok(())).unwrap().0.id;
         for n in [1, 2] {
             let book = book(d.path());
             let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
