@@ -8,7 +8,7 @@ use std::path::Path;
 fuzz_target!(|data: &[u8]| {
     let Ok(text) = std::str::from_utf8(data) else { return };
     let path = Path::new("/nonexistent/fuzz/scene.xml");
-    let _ = tessera_tracer::scene::assets::referenced_files(path, text);
+    let _ = tessera_tracer::scene::referenced_files(path, text);
     if let Ok(desc) = tessera_tracer::scene::parse_scene_outline(path, text) {
         let _ = tessera_tracer::World::build(&desc);
     }
