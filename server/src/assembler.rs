@@ -7,7 +7,7 @@ use std::sync::{Arc, Mutex};
 use tokio::task::JoinSet;
 
 use crate::assemble::{self, MemoryBudget};
-use crate::book::{AssemblyInput, JobBook};
+use crate::book::{AssemblyInput, BookError, JobBook, Refusal};
 use crate::preview::Previews;
 
 pub struct Assembler {
@@ -65,9 +65,17 @@ impl Assembler {
             if result.is_ok() {
                 st.previews.forget(&job);
             }
+            // A job cancelled or removed while its image was written: nothing failed.
+            let ended =
+                result.as_ref().err().and_then(|e| e.downcast_ref::<BookError>()).is_some_and(|e| {
+                    matches!(e, BookError::Refused(Refusal::JobEnded { .. } | Refusal::UnknownJob(_)))
+                });
             match result {
-                Ok(true) => tracing::info!(job = %job, "job done"),
+                Ok(true) => tracing::info!(job = %job, image = %info.name, "image assembled; job done"),
                 Ok(false) => tracing::info!(job = %job, image = %info.name, "image assembled"),
+                Err(_) if ended => {
+                    tracing::info!(job = %job, image = %info.name, "the job ended while its image was written")
+                }
                 Err(e) => {
                     let msg = format!("assembling image `{}` failed: {e:#}", info.name);
                     tracing::error!(job = %job, "{msg}");

@@ -12,6 +12,6 @@ pub fn probe(listen: SocketAddr) -> Result<()> {
     }
     let url = format!("http://{addr}/api/v1/health");
     let agent = tessera_client::agent(Duration::from_secs(5), Duration::from_secs(5));
-    tessera_client::answer(agent.get(&url).call()).map_err(|e| anyhow::anyhow!("{url}: {e}"))?;
+    tessera_client::answer(agent.get(&url).call()).map_err(|e| anyhow::anyhow!("{url} does not answer: {e}"))?;
     Ok(())
 }

@@ -441,7 +441,8 @@ pub fn check_image_name(name: &str) -> Result<(), &'static str> {
     if name.is_empty() || name == "." || name == ".." {
         return Err("has no file name");
     }
-    if name.contains(['/', '\\']) || name.contains("..") {
+    // `b..hdr` is a plain name: only a separator (or `.`/`..` alone) names a folder.
+    if name.contains(['/', '\\']) {
         return Err("names a folder");
     }
     if name.starts_with('.') {
@@ -477,7 +478,7 @@ mod tests {
 
     #[test]
     fn image_names_are_plain_file_names() {
-        for ok in ["a", "front view", "a#1", "100%", "x.y"] {
+        for ok in ["a", "front view", "a#1", "100%", "x.y", "b..hdr", "b."] {
             assert!(check_image_name(ok).is_ok(), "{ok}");
         }
         for bad in ["", "..", "/srv/x/escape", "a/b", "a\\b", "..x", ".hidden", "a\nb"] {

@@ -18,20 +18,37 @@ pub use ureq;
 /// path after the host.
 pub fn base_url(url: &str) -> Result<String, String> {
     let url = url.trim();
+    if url.is_empty() {
+        return Err("no server given: the server's URL is http://HOST:PORT".into());
+    }
+    if url.contains(',') {
+        return Err(format!("{url}: one server's URL is http://HOST:PORT, not a list"));
+    }
     // The trailing slash goes after the scheme is known: `http://` alone is no host.
     let (scheme, host) = url.split_once("://").unwrap_or(("http", url));
-    let with_scheme = format!("{scheme}://{}", host.trim_end_matches('/'));
-    if with_scheme.starts_with("https://") {
+    let scheme = scheme.to_ascii_lowercase();
+    let host = host.trim_end_matches('/');
+    let with_scheme = format!("{scheme}://{host}");
+    if scheme == "https" {
         return Err(format!(
             "{with_scheme}: Tessera speaks plain HTTP only (no TLS); reach the server over http:// \
              (on a private network, or through a tunnel or the TLS proxy's plain side)"
         ));
     }
-    let rest = with_scheme
-        .strip_prefix("http://")
-        .ok_or_else(|| format!("{url}: the server's URL must be http://HOST:PORT"))?;
-    if rest.is_empty() || rest.contains('/') {
-        return Err(format!("{with_scheme}: the server's URL is http://HOST:PORT, without a path"));
+    if scheme != "http" {
+        return Err(format!("{url}: the server's URL must be http://HOST:PORT"));
+    }
+    if host.is_empty() || host.contains(['/', '?', '#']) {
+        return Err(format!("{with_scheme}: the server's URL is http://HOST:PORT, without a path, query or fragment"));
+    }
+    if host.contains('@') {
+        return Err(format!("{with_scheme}: the server's URL takes no user or password (send a token instead)"));
+    }
+    // A port, when given, is one a server can listen on.
+    if let Some((_, port)) = host.rsplit_once(':').filter(|(h, _)| !h.ends_with(']') || host.starts_with('[')) {
+        if !host.ends_with(']') && !matches!(port.parse::<u16>(), Ok(1..)) {
+            return Err(format!("{with_scheme}: `{port}` is not a port (1 to 65535)"));
+        }
     }
     Ok(with_scheme)
 }
@@ -238,6 +255,20 @@ mod tests {
         assert!(base_url("http://farm/api").unwrap_err().contains("without a path"));
         assert!(base_url("http://").unwrap_err().contains("without a path"));
         assert!(base_url("ftp://farm").unwrap_err().contains("must be http://"));
+        assert_eq!(base_url("HTTP://farm:80").unwrap(), "http://farm:80", "schemes are case-insensitive");
+        for (url, says) in [
+            ("http://farm:1?x=1", "query"),
+            ("http://farm:1#top", "fragment"),
+            ("http://user:pw@farm:1", "no user"),
+            ("http://farm:99999", "not a port"),
+            ("http://farm:0", "not a port"),
+            ("", "no server given"),
+            ("http://a:1,http://b:2", "not a list"),
+            ("http:/farm:1", "path"),
+        ] {
+            assert!(base_url(url).unwrap_err().contains(says), "{url}: {:?}", base_url(url));
+        }
+        assert_eq!(base_url("[::1]:8080").unwrap(), "http://[::1]:8080");
     }
 
     #[test]

@@ -269,9 +269,12 @@ pub(super) async fn get_image(
         return serve_file(&path, &headers, format.content_type()).await;
     }
     if !q.preview.as_deref().is_some_and(|v| v == "1" || v == "true") {
-        return Err(ApiError::conflict(format!(
-            "image `{stem}` is not finished; add ?preview=1 for the tiles done so far"
-        )));
+        let how = if matches!(format, Format::Png | Format::Exr) {
+            "add ?preview=1 for the tiles done so far"
+        } else {
+            "it is written when the image is done; the tiles done so far are served as .png or .exr with ?preview=1"
+        };
+        return Err(ApiError::conflict(format!("image `{stem}` is not finished; {how}")));
     }
     preview(&st, &caller, &headers, (&id, stem), format, found, &path).await
 }

@@ -1212,6 +1212,23 @@ impl Scheduler {
             for a in j.images.iter_mut().filter_map(|i| i.adaptive.as_mut()) {
                 a.sums = None;
             }
+            // Its leased tiles are nobody's any more: left in their holders' sets, they
+            // would count against what each holder may lease, and a worker that held a
+            // batch of a cancelled job would get nothing else (its leases of an ended
+            // job never run out).
+            let held: Vec<(String, u32)> = j
+                .tiles
+                .iter()
+                .filter_map(|t| match &t.state {
+                    TileState::Leased { worker, .. } => Some((worker.clone(), t.rec.index)),
+                    _ => None,
+                })
+                .collect();
+            for (worker, tile) in held {
+                if let Some(w) = self.workers.get_mut(&worker) {
+                    w.tiles.remove(&TileKey { job_id: job.to_string(), tile });
+                }
+            }
         }
     }
 
@@ -1372,6 +1389,29 @@ mod tests {
         let id = s.new_worker_id();
         s.add_worker(id.clone(), Worker::new("x".into(), 1, secret(), host.into(), t0, t0));
         id
+    }
+
+    /// An outsider's stall: a worker held a batch of a job that was then cancelled, and
+    /// got no tile of the next job for as long as the cancelled one stayed in the book.
+    #[test]
+    fn the_tiles_of_an_ended_job_are_no_longer_held_against_their_holder() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(1));
+        let (rec, tiles) = job("a", 1, 0, MAX_LEASES_PER_WORKER as u32);
+        s.add_job(rec, &[false], tiles);
+        let w = s.register("h".into(), 1, secret(), t0);
+        s.grant_credit(&w, 1e12, t0);
+        for p in s.pick_batch(&w, t0, u64::MAX).unwrap() {
+            drop(s.apply_lease(&p, &w, t0));
+        }
+        let (rec, tiles) = job("b", 2, 0, 4);
+        s.add_job(rec, &[false], tiles);
+        assert!(s.pick_batch(&w, t0, u64::MAX).unwrap().is_empty(), "it holds all it may");
+        assert!(s.check_cancel("a").unwrap());
+        s.apply_end("a", JobState::Cancelled, None, 0);
+        assert!(s.workers[&w].tiles.is_empty(), "{:?}", s.workers[&w].tiles);
+        let next = s.pick_batch(&w, t0, u64::MAX).unwrap();
+        assert!(!next.is_empty() && next.iter().all(|p| p.job == "b"), "the next job's tiles go to it");
     }
 
     #[test]

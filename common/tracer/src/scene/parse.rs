@@ -713,9 +713,18 @@ impl Parser {
             }
             None => 1,
         };
-        let image_name = self.child(c, "ImageName")?.text.trim().to_string();
+        let name_el = self.child(c, "ImageName")?;
+        let image_name = name_el.text.trim().to_string();
         if image_name.is_empty() {
             return Err(self.err(c, "ImageName is empty"));
+        }
+        let ext = Path::new(&image_name).extension().and_then(|e| e.to_str()).unwrap_or("");
+        if crate::output::Format::of_extension(ext).is_none() {
+            let stem = crate::output::image_stem(&image_name);
+            self.warn(
+                name_el,
+                format!("`{image_name}` is written as {stem}.png (images are written as .png, .ppm, .exr or .hdr)"),
+            );
         }
         let tonemap = match c.child("Tonemap") {
             Some(t) => Some(self.tonemap(t)?),
@@ -1612,6 +1621,13 @@ mod tests {
         let lights = scene("<Lights><PointLigth id=\"1\"/></Lights>");
         let d = parse_scene(Path::new("t.xml"), &lights).unwrap();
         assert_eq!(d.warnings[0].suggestion.as_deref(), Some("PointLight"), "{:?}", d.warnings);
+    }
+
+    #[test]
+    fn an_image_name_of_no_format_we_write_is_warned_of() {
+        let d = parse_scene(Path::new("s.xml"), &scene("").replace("a.png", "a.jpg")).unwrap();
+        assert!(d.warnings.iter().any(|w| w.element == "ImageName" && w.message.contains("a.png")), "{:?}", d.warnings);
+        assert!(parse_scene(Path::new("s.xml"), &scene("")).unwrap().warnings.is_empty());
     }
 
     #[test]
