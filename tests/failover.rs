@@ -135,9 +135,10 @@ fn the_standby_takes_over_a_killed_server_and_nothing_is_rendered_or_assembled_t
         }
     }
     let rendered = count_lines(&wlogs, " rendered");
-    let assembled = count_lines(&logs, "image assembled") + count_lines(&logs, "job done");
+    // Every assembly says "image assembled" (the job's last adds "; job done").
+    let assembled = count_lines(&logs, "image assembled");
     eprintln!("fail-over: {rendered} tiles rendered for {total}; {assembled} assemblies for {} images", IMAGES.len());
     assert_eq!(rendered, total, "a tile was rendered twice (or lost)");
     assert_eq!(assembled, IMAGES.len(), "an image was assembled twice");
-    assert_eq!(count_lines(&logs[..1], "image assembled") + count_lines(&logs[..1], "job done"), 0);
+    assert_eq!(count_lines(&logs[..1], "image assembled"), 0);
 }
