@@ -17,9 +17,14 @@ use tessera_tracer::scene::referenced_files;
 /// Which server, and the client token it wants (if any): every farm command's flags.
 #[derive(Args, Clone)]
 pub struct ServerArg {
-    /// The server's base URL (`http://` is assumed when no scheme is given).
+    /// The server's base URL (`http://` is assumed when no scheme is given); `https://`
+    /// and a path prefix reach it through a TLS proxy (`https://lab.example/tessera`).
     #[arg(long, env = "TESSERA_SERVER", default_value = "http://127.0.0.1:8080")]
     server: String,
+    /// The CA certificate (PEM) that vouches for an `https://` server, instead of the
+    /// system's roots: for a proxy whose certificate a private CA signed.
+    #[arg(long, env = "TESSERA_CA_FILE", value_name = "PEM")]
+    ca_file: Option<PathBuf>,
     /// The client token, when the server has --token: sent as `Authorization: Bearer`.
     #[arg(long, env = "TESSERA_TOKEN", hide_env_values = true)]
     token: Option<String>,
@@ -119,7 +124,8 @@ struct Farm {
 
 impl Farm {
     fn new(arg: &ServerArg) -> Result<Farm> {
-        let agent = tessera_client::agent(Duration::from_secs(10), Duration::from_secs(3600));
+        let roots = tessera_client::trust_roots(arg.ca_file.as_deref()).map_err(|e| anyhow!(e))?;
+        let agent = tessera_client::agent(Duration::from_secs(10), Duration::from_secs(3600), roots);
         Ok(Farm { api: Api::new(&arg.server, arg.token.clone(), agent).map_err(|e| anyhow!(e))? })
     }
 

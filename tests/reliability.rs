@@ -143,7 +143,7 @@ fn upload_job(url: &str, xml: &str, big: &[u8]) -> Option<String> {
     let form = Form::new()
         .part("scene", Part::bytes(xml.as_bytes()).file_name("ball.xml"))
         .part("assets", Part::bytes(big).file_name("padding.bin"));
-    let agent = tessera_client::agent(Duration::from_secs(10), Duration::from_secs(30));
+    let agent = tessera_client::agent(Duration::from_secs(10), Duration::from_secs(30), Vec::new());
     let mut r = agent.post(&format!("{url}/api/v1/jobs")).send(form).ok()?;
     if r.status().as_u16() != 201 {
         return None;

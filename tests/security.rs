@@ -402,15 +402,25 @@ fn slow_clients_are_cut_off_and_the_server_keeps_answering() {
 }
 
 #[test]
-fn a_worker_given_an_https_url_says_why_it_cannot_go_on() {
-    // (A bare `HOST:PORT` is taken as `http://HOST:PORT`, as the command line takes it.)
-    for (url, says) in [
-        ("https://127.0.0.1:9", "plain HTTP"),
-        ("ftp://127.0.0.1:9", "http://"),
-        ("http://127.0.0.1:9/api", "without a path"),
+fn a_worker_given_a_url_it_cannot_use_says_why() {
+    // (A bare `HOST:PORT` is taken as `http://HOST:PORT`, as the command line takes it;
+    // `https://` and a path prefix reach a server through a TLS proxy: tests/tls_proxy.rs.)
+    let tmp = tempfile::tempdir().unwrap();
+    let no_ca = tmp.path().join("ca.pem");
+    std::fs::write(&no_ca, "no certificate here\n").unwrap();
+    for (url, ca, says) in [
+        ("ftp://127.0.0.1:9", None, "http://"),
+        ("http://127.0.0.1:9/api/v1", None, "without /api/v1"),
+        ("http://127.0.0.1:9?x=1", None, "query"),
+        ("https://127.0.0.1:9/tessera", Some(&no_ca), "no PEM certificate"),
     ] {
         let t0 = Instant::now();
-        let out = Command::new(bin("tessera-worker")).args(["--server", url]).output().unwrap();
+        let mut cmd = Command::new(bin("tessera-worker"));
+        cmd.args(["--server", url]);
+        if let Some(ca) = ca {
+            cmd.arg("--ca-file").arg(ca);
+        }
+        let out = cmd.output().unwrap();
         assert!(!out.status.success());
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(says), "{url}: {err}");

@@ -10,8 +10,9 @@ pub fn probe(listen: SocketAddr) -> Result<()> {
     if addr.ip().is_unspecified() {
         addr.set_ip(std::net::Ipv4Addr::LOCALHOST.into());
     }
+    // Plain HTTP on the server's own address: no TLS, so no roots to trust.
     let url = format!("http://{addr}/api/v1/health");
-    let agent = tessera_client::agent(Duration::from_secs(5), Duration::from_secs(5));
+    let agent = tessera_client::agent(Duration::from_secs(5), Duration::from_secs(5), Vec::new());
     tessera_client::answer(agent.get(&url).call()).map_err(|e| anyhow::anyhow!("{url} does not answer: {e}"))?;
     Ok(())
 }

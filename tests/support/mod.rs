@@ -305,7 +305,7 @@ pub fn http(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> (u16, V
 /// The client crate's connection pool, as the command line and workers use it; every
 /// status comes back as an answer.
 pub fn agent() -> ureq::Agent {
-    tessera_client::agent(Duration::from_secs(10), Duration::from_secs(900))
+    tessera_client::agent(Duration::from_secs(10), Duration::from_secs(900), Vec::new())
 }
 
 /// A folder under target/test-output for a test's images (kept for inspection).
@@ -342,9 +342,6 @@ pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
-/// A `tessera-worker` of one thread on `url`, caching bundles in `cache`. With `log`, it
-/// logs each rendered tile there (the reliability tests count them); otherwise errors
-/// only.
 /// Sends `sig` (`-TERM`, `-STOP`, …) to a child process.
 pub fn signal(child: &Child, sig: &str) {
     assert!(Command::new("kill").args([sig, &child.id().to_string()]).status().unwrap().success());
@@ -363,6 +360,9 @@ pub fn exit_within(child: &mut Child, limit: Duration, what: &str) -> (std::proc
     }
 }
 
+/// A `tessera-worker` of one thread on `url`, caching bundles in `cache`. With `log`, it
+/// logs each rendered tile there (the reliability tests count them); otherwise errors
+/// only.
 pub fn start_worker(url: &str, cache: &Path, log: Option<&Path>) -> Child {
     start_worker_with(url, cache, log, None)
 }

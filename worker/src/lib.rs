@@ -58,11 +58,16 @@ use tessera_proto::wire::*;
 #[derive(Parser, Debug, Clone)]
 #[command(name = "tessera-worker", version, about = "Renders tiles for a Tessera server")]
 pub struct Config {
-    /// The server's base URL, e.g. http://127.0.0.1:8080; several, comma-separated, for
+    /// The server's base URL, e.g. http://127.0.0.1:8080 or https://lab.example/tessera
+    /// (through a TLS proxy, under its path prefix); several, comma-separated, for
     /// servers that share one store: a call that cannot reach one (or finds a standby)
     /// goes to the next.
     #[arg(long, env = "TESSERA_SERVER")]
     pub server: String,
+    /// The CA certificate (PEM) that vouches for an `https://` server, instead of the
+    /// system's roots: for a TLS proxy whose certificate a private CA signed.
+    #[arg(long, env = "TESSERA_CA_FILE", value_name = "PEM")]
+    pub ca_file: Option<PathBuf>,
     /// The token the server's --worker-token names (needed to register when it has one).
     #[arg(long, env = "TESSERA_WORKER_TOKEN", hide_env_values = true)]
     pub worker_token: Option<String>,
@@ -153,7 +158,8 @@ struct Worker {
 }
 
 pub fn run(config: Config) -> Result<()> {
-    let agent = tessera_client::agent(Duration::from_secs(5), Duration::from_secs(600));
+    let roots = tessera_client::trust_roots(config.ca_file.as_deref()).map_err(|e| anyhow!(e))?;
+    let agent = tessera_client::agent(Duration::from_secs(5), Duration::from_secs(600), roots);
     let servers = config.server.split(',').map(str::trim).filter(|s| !s.is_empty());
     let servers: Vec<Api> =
         servers.map(|url| Api::new(url, None, agent.clone()).map_err(|e| anyhow!(e))).collect::<Result<_>>()?;

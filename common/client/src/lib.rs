@@ -1,10 +1,13 @@
 //! One HTTP client for everything that calls a Tessera server: the command line, the
 //! workers and the tests. It owns what they must agree on: which URLs are a server's
-//! (plain `http://HOST:PORT`; a bare `HOST:PORT` gets the scheme), how a bearer token is
-//! sent, what an answer that is not 2xx means (the REST error body's message, or the
-//! text), how a connection's failure reads in words, and how a caller backs off while a
-//! server cannot be reached.
+//! (`http://` or `https://HOST[:PORT][/PREFIX]`; a bare `HOST:PORT` gets `http://`),
+//! which certificates vouch for an `https://` one (the system's, or `--ca-file`), how a
+//! bearer token is sent, what an answer that is not 2xx means (the REST error body's
+//! message, or the text), how a connection's failure reads in words, and how a caller
+//! backs off while a server cannot be reached.
 
+use std::path::Path;
+use std::sync::Arc;
 use std::time::Duration;
 
 use tessera_proto::rest::ErrorBody;
@@ -13,9 +16,9 @@ use tessera_proto::wire::API_PREFIX;
 pub use ureq;
 
 /// A server's base URL from what a user typed: `HOST:PORT` gets `http://`, a trailing
-/// slash goes. Tessera speaks plain HTTP (a TLS proxy's plain side, or a tunnel, stands
-/// between a caller and a server reached over HTTPS), so `https://` is refused, as is a
-/// path after the host.
+/// slash goes. The server itself speaks plain HTTP; `https://` reaches it through a TLS
+/// proxy, and a path after the host is the prefix that proxy serves it under
+/// (`https://lab.example/tessera`).
 pub fn base_url(url: &str) -> Result<String, String> {
     let url = url.trim();
     if url.is_empty() {
@@ -25,24 +28,30 @@ pub fn base_url(url: &str) -> Result<String, String> {
         return Err(format!("{url}: one server's URL is http://HOST:PORT, not a list"));
     }
     // The trailing slash goes after the scheme is known: `http://` alone is no host.
-    let (scheme, host) = url.split_once("://").unwrap_or(("http", url));
+    let (scheme, rest) = url.split_once("://").unwrap_or(("http", url));
     let scheme = scheme.to_ascii_lowercase();
-    let host = host.trim_end_matches('/');
-    let with_scheme = format!("{scheme}://{host}");
-    if scheme == "https" {
-        return Err(format!(
-            "{with_scheme}: Tessera speaks plain HTTP only (no TLS); reach the server over http:// \
-             (on a private network, or through a tunnel or the TLS proxy's plain side)"
-        ));
+    if scheme != "http" && scheme != "https" {
+        return Err(format!("{url}: the server's URL must be http:// or https://HOST[:PORT][/PREFIX]"));
     }
-    if scheme != "http" {
-        return Err(format!("{url}: the server's URL must be http://HOST:PORT"));
+    let rest = rest.trim_end_matches('/');
+    let (host, prefix) = rest.split_at(rest.find('/').unwrap_or(rest.len()));
+    let with_scheme = format!("{scheme}://{rest}");
+    if rest.contains(['?', '#']) {
+        return Err(format!("{with_scheme}: the server's URL takes no query or fragment"));
     }
-    if host.is_empty() || host.contains(['/', '?', '#']) {
-        return Err(format!("{with_scheme}: the server's URL is http://HOST:PORT, without a path, query or fragment"));
+    if host.is_empty() {
+        return Err(format!("{with_scheme}: the server's URL names no host (http://HOST:PORT)"));
     }
     if host.contains('@') {
         return Err(format!("{with_scheme}: the server's URL takes no user or password (send a token instead)"));
+    }
+    if prefix.split('/').skip(1).any(|s| s.is_empty() || s == "." || s == "..") {
+        return Err(format!("{with_scheme}: `{prefix}` is not a path prefix (empty, `.` or `..` segments)"));
+    }
+    // The API's own path is added to every call; a URL that already ends in it would
+    // double it and reach nothing.
+    if prefix.ends_with(API_PREFIX) {
+        return Err(format!("{with_scheme}: give the server's URL without {API_PREFIX} (it is added to every call)"));
     }
     // A port, when given, is one a server can listen on.
     if let Some((_, port)) = host.rsplit_once(':').filter(|(h, _)| !h.ends_with(']') || host.starts_with('[')) {
@@ -53,13 +62,52 @@ pub fn base_url(url: &str) -> Result<String, String> {
     Ok(with_scheme)
 }
 
+/// The certificates that vouch for an `https://` server: those in `ca_file` (PEM) when
+/// given — a farm's own CA, as curl's `--cacert` — otherwise the system's.
+pub fn trust_roots(ca_file: Option<&Path>) -> Result<Vec<ureq::tls::Certificate<'static>>, String> {
+    let Some(path) = ca_file else {
+        // A system without its CA bundle can still reach plain http:// servers; an
+        // https:// one then fails its handshake, and `transport_words` names --ca-file.
+        let found = rustls_native_certs::load_native_certs();
+        return Ok(found.certs.iter().map(|c| ureq::tls::Certificate::from_der(c.as_ref()).to_owned()).collect());
+    };
+    let pem = std::fs::read(path).map_err(|e| format!("--ca-file {}: {e}", path.display()))?;
+    let mut certs = Vec::new();
+    for item in ureq::tls::parse_pem(&pem) {
+        match item.map_err(|e| format!("--ca-file {}: {e}", path.display()))? {
+            ureq::tls::PemItem::Certificate(c) => certs.push(c),
+            _ => {
+                return Err(format!(
+                    "--ca-file {}: holds a private key; give the CA's certificate only",
+                    path.display()
+                ))
+            }
+        }
+    }
+    if certs.is_empty() {
+        return Err(format!("--ca-file {}: no PEM certificate in it (-----BEGIN CERTIFICATE-----)", path.display()));
+    }
+    Ok(certs)
+}
+
 /// A connection pool that hands every status back as an answer (the caller decides what
-/// a 4xx means), connecting within `connect` and ending any call after `total`.
-pub fn agent(connect: Duration, total: Duration) -> ureq::Agent {
+/// a 4xx means), connecting within `connect`, ending any call after `total`, and
+/// trusting `roots` (`trust_roots`) for `https://`. TLS is rustls with the ring
+/// provider, the one the server's PostgreSQL link already builds.
+pub fn agent(connect: Duration, total: Duration, roots: Vec<ureq::tls::Certificate<'static>>) -> ureq::Agent {
+    // ring rather than rustls' default aws-lc-rs (whose key exchange adds post-quantum
+    // groups): ring builds with the C compiler alone, aws-lc-rs needs cmake and minutes.
+    #[allow(deprecated)]
+    let tls = ureq::tls::TlsConfig::builder()
+        .provider(ureq::tls::TlsProvider::Rustls)
+        .unversioned_rustls_crypto_provider(Arc::new(rustls::crypto::ring::default_provider()))
+        .root_certs(ureq::tls::RootCerts::Specific(Arc::new(roots)))
+        .build();
     ureq::Agent::config_builder()
         .http_status_as_error(false)
         .timeout_connect(Some(connect))
         .timeout_global(Some(total))
+        .tls_config(tls)
         .build()
         .into()
 }
@@ -93,7 +141,8 @@ impl Api {
         self.bearer.as_deref()
     }
 
-    /// The URL of an API path (`/jobs` → `http://host:port/api/v1/jobs`).
+    /// The URL of an API path (`/jobs` → `http://host:port/api/v1/jobs`, or under the
+    /// base's prefix: `https://host/tessera/api/v1/jobs`).
     pub fn url(&self, path: &str) -> String {
         format!("{}{API_PREFIX}{path}", self.base)
     }
@@ -195,6 +244,9 @@ pub fn transport_words(e: &ureq::Error) -> String {
         ureq::Error::Io(io) => Some(io.kind()),
         _ => None,
     };
+    // rustls' refusals of a certificate come wrapped in an I/O error.
+    let tls = matches!(e, ureq::Error::Rustls(_) | ureq::Error::Tls(_))
+        || matches!(e, ureq::Error::Io(io) if io.get_ref().is_some_and(|inner| inner.is::<rustls::Error>()));
     match io {
         Some(std::io::ErrorKind::ConnectionRefused) => {
             "nothing listens there (connection refused); is tessera-server running?".into()
@@ -204,6 +256,9 @@ pub fn transport_words(e: &ureq::Error) -> String {
         ),
         Some(std::io::ErrorKind::TimedOut) => format!("no answer in time ({text})"),
         _ if matches!(e, ureq::Error::HostNotFound) => "the host name does not resolve".into(),
+        _ if tls => format!(
+            "TLS failed ({text}); a server whose certificate a private CA signed needs that CA: --ca-file (TESSERA_CA_FILE)"
+        ),
         _ => text,
     }
 }
@@ -248,15 +303,16 @@ mod tests {
     use super::*;
 
     #[test]
-    fn base_urls_are_plain_http_without_a_path() {
+    fn base_urls_are_http_or_https_with_an_optional_prefix() {
         assert_eq!(base_url("127.0.0.1:8080/").unwrap(), "http://127.0.0.1:8080");
         assert_eq!(base_url(" http://farm:80 ").unwrap(), "http://farm:80");
-        assert!(base_url("https://farm").unwrap_err().contains("plain HTTP only"));
-        assert!(base_url("http://farm/api").unwrap_err().contains("without a path"));
-        assert!(base_url("http://").unwrap_err().contains("without a path"));
-        assert!(base_url("ftp://farm").unwrap_err().contains("must be http://"));
+        assert_eq!(base_url("https://farm").unwrap(), "https://farm");
+        assert_eq!(base_url("HTTPS://lab.example/tessera/").unwrap(), "https://lab.example/tessera");
+        assert_eq!(base_url("http://farm:1/a/b").unwrap(), "http://farm:1/a/b");
         assert_eq!(base_url("HTTP://farm:80").unwrap(), "http://farm:80", "schemes are case-insensitive");
         for (url, says) in [
+            ("http://", "no host"),
+            ("ftp://farm", "must be http:// or https://"),
             ("http://farm:1?x=1", "query"),
             ("http://farm:1#top", "fragment"),
             ("http://user:pw@farm:1", "no user"),
@@ -264,11 +320,35 @@ mod tests {
             ("http://farm:0", "not a port"),
             ("", "no server given"),
             ("http://a:1,http://b:2", "not a list"),
-            ("http:/farm:1", "path"),
+            ("http:/farm:1", "not a port"),
+            ("http://farm//x", "not a path prefix"),
+            ("http://farm/a/../b", "not a path prefix"),
+            ("https://farm/tessera/api/v1", "without /api/v1"),
         ] {
             assert!(base_url(url).unwrap_err().contains(says), "{url}: {:?}", base_url(url));
         }
         assert_eq!(base_url("[::1]:8080").unwrap(), "http://[::1]:8080");
+    }
+
+    #[test]
+    fn api_paths_go_under_the_prefix() {
+        let agent = agent(Duration::from_secs(1), Duration::from_secs(1), Vec::new());
+        let api = Api::new("https://lab.example/tessera/", None, agent).unwrap();
+        assert_eq!(api.url("/jobs"), "https://lab.example/tessera/api/v1/jobs");
+    }
+
+    #[test]
+    fn a_ca_file_must_hold_certificates_only() {
+        let dir = std::env::temp_dir().join(format!("tessera-client-ca-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let empty = dir.join("empty.pem");
+        std::fs::write(&empty, "not a certificate\n").unwrap();
+        assert!(trust_roots(Some(&empty)).unwrap_err().contains("no PEM certificate"));
+        let key = dir.join("key.pem");
+        std::fs::write(&key, "-----BEGIN PRIVATE KEY-----\nMC4CAQAwBQYDK2VwBCIEIJ+DYvh6SEqVTm50DFtMDoQikTmiCqirVv9mWG9qfSnF\n-----END PRIVATE KEY-----\n").unwrap();
+        assert!(trust_roots(Some(&key)).unwrap_err().contains("private key"));
+        assert!(trust_roots(Some(&dir.join("missing.pem"))).unwrap_err().contains("missing.pem"));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
@@ -295,8 +375,12 @@ mod tests {
             s.write_all(head.as_bytes()).unwrap();
             s.write_all(body.as_bytes()).unwrap();
         });
-        let api = Api::new(&addr.to_string(), Some("t".into()), agent(Duration::from_secs(5), Duration::from_secs(5)))
-            .unwrap();
+        let api = Api::new(
+            &addr.to_string(),
+            Some("t".into()),
+            agent(Duration::from_secs(5), Duration::from_secs(5), Vec::new()),
+        )
+        .unwrap();
         let e = answer(api.get("/jobs/x").call()).unwrap_err();
         server.join().unwrap();
         assert_eq!(e.status(), Some(409));
@@ -306,8 +390,12 @@ mod tests {
     #[test]
     fn a_refused_connection_reads_in_words() {
         let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-        let api = Api::new(&format!("127.0.0.1:{port}"), None, agent(Duration::from_secs(5), Duration::from_secs(5)))
-            .unwrap();
+        let api = Api::new(
+            &format!("127.0.0.1:{port}"),
+            None,
+            agent(Duration::from_secs(5), Duration::from_secs(5), Vec::new()),
+        )
+        .unwrap();
         let e = answer(api.get("/health").call()).unwrap_err();
         assert!(e.to_string().contains("connection refused"), "{e}");
     }

@@ -128,9 +128,10 @@ impl Repeats {
 /// (`routes!`): the document served at /api/v1/openapi.json is what this serves.
 pub fn router(state: Arc<AppState>) -> Router {
     let (app, doc) = documented(state.clone());
-    // The viewer reads the document from its own documented route.
+    // The viewer reads the document from its own documented route, relative to the
+    // viewer's page so that it loads under a proxy's path prefix too.
     let swagger = utoipa_swagger_ui::SwaggerUi::new("/api/docs").config(
-        utoipa_swagger_ui::Config::new(["/api/v1/openapi.json"]).persist_authorization(true).validator_url("none"),
+        utoipa_swagger_ui::Config::new(["../v1/openapi.json"]).persist_authorization(true).validator_url("none"),
     );
     app.merge(swagger)
         .layer(Extension(Arc::new(doc)))
