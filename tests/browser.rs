@@ -277,6 +277,11 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
         Duration::from_secs(30),
     );
     b.screenshot("workers.png");
+    // Held tiles read one line a job, as ranges, not one line a tile.
+    let held = b.eval(
+        "heldTiles([{job_id:'j',tile:9},{job_id:'j',tile:3},{job_id:'j',tile:4},{job_id:'j',tile:5},{job_id:'k',tile:1}])",
+    );
+    assert_eq!(held, json!("<a href=\"#/jobs/j\">j</a>: 4 tiles (3–5, 9)<br><a href=\"#/jobs/k\">k</a>: 1 tile (1)"));
 
     // Cancel asks first: declined, the job goes on; accepted, it is cancelled.
     b.goto(&format!("{}/#/jobs/{slow_job}", server.url));
@@ -303,4 +308,34 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
     assert_eq!(server.json(&format!("/api/v1/jobs/{slow_job}"))["state"], "cancelled");
     // A cancelled job shows no preview (and asks for none).
     assert_eq!(b.eval("document.getElementById('img-0').classList.contains('hidden')"), json!(true));
+
+    // The list filters by state and searches ids and scene files, on the server.
+    let all = server.json("/api/v1/jobs")["jobs"].as_array().unwrap().len();
+    assert!(all >= 2, "{all} jobs");
+    b.goto(&format!("{}/#/", server.url));
+    let rows = "document.querySelectorAll('#jobs tr').length";
+    b.wait_for(&format!("{rows} === {all}"), Duration::from_secs(10));
+    b.eval("{ const f = document.getElementById('fstate'); f.value = 'cancelled'; f.dispatchEvent(new Event('change')); } true");
+    b.wait_for(
+        &format!(
+            "{rows} === 1 && document.querySelector('#jobs tr').dataset.job === '{slow_job}' && \
+             document.querySelector('#jobs tr .badge.s-cancelled') !== null"
+        ),
+        Duration::from_secs(10),
+    );
+    b.eval("{ const s = document.getElementById('fsearch'); s.value = 'no such scene'; s.dispatchEvent(new Event('input')); } true");
+    b.wait_for(
+        &format!("{rows} === 0 && !document.getElementById('empty').hidden && document.getElementById('empty').textContent === 'No jobs match.'"),
+        Duration::from_secs(10),
+    );
+    b.eval(&format!(
+        "{{ const f = document.getElementById('fstate'); f.value = ''; f.dispatchEvent(new Event('change')); \
+         const s = document.getElementById('fsearch'); s.value = '{}'; s.dispatchEvent(new Event('input')); }} true",
+        slow_job.to_uppercase()
+    ));
+    b.wait_for(
+        &format!("{rows} === 1 && document.querySelector('#jobs tr').dataset.job === '{slow_job}'"),
+        Duration::from_secs(10),
+    );
+    b.screenshot("jobs-filtered.png");
 }

@@ -427,6 +427,16 @@ fn delete_cancels_then_removes_and_the_list_pages() {
     }
     let (code, _) = server.get("/api/v1/jobs?state=sleeping");
     assert_eq!(code, 400);
+    // Search finds jobs by their id in any case, with the state filter too,
+    // and pages through the found ones alone.
+    let piece = ids[1].to_uppercase();
+    let found = server.json(&format!("/api/v1/jobs?search={piece}&state=queued&limit=1"));
+    assert_eq!(found["jobs"][0]["id"], ids[1].as_str(), "{found}");
+    assert!(found["next"].is_null(), "{found}");
+    assert_eq!(server.json("/api/v1/jobs?search=no%7Csuch")["jobs"], serde_json::json!([]));
+    let (code, body) = server.get(&format!("/api/v1/jobs?search={}", "x".repeat(201)));
+    assert_eq!(code, 400);
+    assert!(String::from_utf8_lossy(&body).contains("at most 200"));
     for bad in ["0", "1001"] {
         let (code, body) = server.get(&format!("/api/v1/jobs?limit={bad}"));
         assert_eq!(code, 400, "limit={bad} must be refused, not capped");

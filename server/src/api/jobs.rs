@@ -2,6 +2,7 @@
 //! cancel and delete, and the scene-assets helper the dashboard uses.
 
 use super::*;
+use crate::book::JobFilter;
 use tessera_tracer::output::Format;
 
 /// The submit form, for the document only (the handler reads the parts as they stream).
@@ -89,11 +90,17 @@ pub(super) struct ListQuery {
     /// Only jobs in this state.
     #[param(value_type = Option<JobState>)]
     state: Option<String>,
+    /// Only jobs whose id or scene file holds this text (case-insensitive).
+    #[param(max_length = 200)]
+    search: Option<String>,
 }
 
+/// The longest `search` text a list takes, in characters.
+const MAX_SEARCH_CHARS: usize = 200;
+
 impl ListQuery {
-    /// The state asked for, and the page's length.
-    fn checked(&self) -> ApiResult<(Option<JobState>, usize)> {
+    /// The jobs asked for, and the page's length.
+    fn checked(&self) -> ApiResult<(JobFilter, usize)> {
         let state = match self.state.as_deref() {
             None | Some("") => None,
             Some(s) => Some(JobState::parse(s).ok_or_else(|| {
@@ -104,7 +111,11 @@ impl ListQuery {
         if !(1..=MAX_PAGE).contains(&limit) {
             return Err(ApiError::bad_request(format!("limit must be 1 to {MAX_PAGE}, got {limit}")));
         }
-        Ok((state, limit))
+        let search = self.search.as_deref().map(str::trim).filter(|q| !q.is_empty());
+        if search.is_some_and(|q| q.chars().count() > MAX_SEARCH_CHARS) {
+            return Err(ApiError::bad_request(format!("search is at most {MAX_SEARCH_CHARS} characters")));
+        }
+        Ok((JobFilter { state, search: search.map(str::to_lowercase) }, limit))
     }
 }
 
@@ -121,14 +132,16 @@ pub(super) async fn list_jobs(
     headers: HeaderMap,
     QueryParams(q): QueryParams<ListQuery>,
 ) -> ApiResult<Response> {
-    let (state, limit) = q.checked()?;
-    // Pages are cached per caller: a page holds only what its caller may see.
+    let (filter, limit) = q.checked()?;
+    // Pages are cached per caller: a page holds only what its caller may see. The
+    // client's texts are quoted (`{:?}`), so that no `|` in them can make two keys one.
     let key = format!(
-        "{}|{}|{limit}|{}|{}",
+        "{}|{}|{limit}|{:?}|{}|{:?}",
         caller.owner,
         caller.admin,
         q.after.as_deref().unwrap_or(""),
-        state.map_or("", JobState::as_str)
+        filter.state.map_or("", JobState::as_str),
+        filter.search.as_deref().unwrap_or("")
     );
     let permit = st.lists.turn().await;
     // The version is read before the page is built: a change meanwhile makes the page
@@ -138,7 +151,7 @@ pub(super) async fn list_jobs(
         Some(cached) => cached,
         None => {
             let after = q.after.clone();
-            let (jobs, more) = st.book.call(move |b| b.list(state, after.as_deref(), limit, &caller)).await??;
+            let (jobs, more) = st.book.call(move |b| b.list(&filter, after.as_deref(), limit, &caller)).await??;
             let page: JobPage = views::job_page(&jobs, more);
             let bytes = Bytes::from(serde_json::to_vec(&page).map_err(ApiError::internal)?);
             let etag = etag_of(&bytes);

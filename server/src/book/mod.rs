@@ -158,6 +158,25 @@ pub struct ImageLookup {
     pub done_tiles: Vec<TileRecord>,
 }
 
+/// Which jobs a list shows: of one state, and whose id or scene file holds a text
+/// (case-insensitive), when given.
+#[derive(Debug, Clone, Default)]
+pub struct JobFilter {
+    pub state: Option<JobState>,
+    /// Lower-case.
+    pub search: Option<String>,
+}
+
+impl JobFilter {
+    fn lets_through(&self, job: &JobRecord) -> bool {
+        self.state.is_none_or(|s| job.state == s)
+            && self
+                .search
+                .as_deref()
+                .is_none_or(|q| job.id.to_lowercase().contains(q) || job.scene_path.to_lowercase().contains(q))
+    }
+}
+
 struct Inner {
     sched: Scheduler,
     db: Box<dyn Store>,
@@ -980,11 +999,11 @@ impl Book {
         Ok(snapshot(visible(&inner, job, caller)?, Instant::now()))
     }
 
-    /// A page of the caller's jobs, newest first, after the job `after`, of one state if
-    /// given; whether more follow.
+    /// A page of the caller's jobs, newest first, after the job `after`, of those
+    /// `filter` lets through; whether more follow.
     pub fn list(
         &self,
-        state: Option<JobState>,
+        filter: &JobFilter,
         after: Option<&str>,
         limit: usize,
         caller: &Caller,
@@ -998,7 +1017,7 @@ impl Book {
         let mut jobs = Vec::with_capacity(limit.min(256));
         let mut more = false;
         let mine = inner.sched.jobs_newest_first(after_seq).filter(|j| caller.may_see(&j.rec.owner));
-        for j in mine.filter(|j| state.is_none_or(|s| j.rec.state == s)) {
+        for j in mine.filter(|j| filter.lets_through(&j.rec)) {
             if jobs.len() == limit {
                 more = true;
                 break;
