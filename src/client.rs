@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use ureq::unversioned::multipart::{Form, Part};
 
 use tessera_client::{answer_bytes, transport_words, Api, CallError};
-use tessera_proto::rest::{JobPage, JobState, JobView, SubmitAnswer, WorkerView};
+use tessera_proto::rest::{JobChange, JobPage, JobState, JobView, SubmitAnswer, WorkerView};
 use tessera_tracer::scene::referenced_files;
 
 /// Which server, and the client token it wants (if any): every farm command's flags.
@@ -99,6 +99,14 @@ pub enum FarmCommand {
         /// Follow the job until it ends instead of refusing an unfinished one.
         #[arg(long)]
         wait: bool,
+        #[command(flatten)]
+        server: ServerArg,
+    },
+    /// Change a queued or running job's priority (higher is rendered first).
+    Priority {
+        job: String,
+        #[arg(allow_negative_numbers = true)]
+        priority: i64,
         #[command(flatten)]
         server: ServerArg,
     },
@@ -581,6 +589,17 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
             for p in fetch(&farm, &v, &out)? {
                 println!("{}", p.display());
             }
+        }
+        FarmCommand::Priority { job, priority, server } => {
+            let farm = Farm::new(&server)?;
+            let path = format!("/jobs/{job}");
+            let r = answer_bytes(farm.api.patch(&path).send_json(JobChange { priority }));
+            let (_, body) = r.map_err(|e| match e {
+                CallError::Status { status: 409, message: m } => anyhow!("job {job}'s priority cannot change: {m}"),
+                e => farm.explain("change", &path, e),
+            })?;
+            let v: JobView = serde_json::from_slice(&body)?;
+            println!("job {job} ({}) has priority {}", v.state, v.priority);
         }
         FarmCommand::Cancel { job, server } => {
             let farm = Farm::new(&server)?;

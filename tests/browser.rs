@@ -283,8 +283,14 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
     );
     assert_eq!(held, json!("<a href=\"#/jobs/j\">j</a>: 4 tiles (3–5, 9)<br><a href=\"#/jobs/k\">k</a>: 1 tile (1)"));
 
-    // Cancel asks first: declined, the job goes on; accepted, it is cancelled.
+    // A running job's priority changes from its page.
     b.goto(&format!("{}/#/jobs/{slow_job}", server.url));
+    b.wait_for("document.getElementById('setprio')", Duration::from_secs(10));
+    b.eval("document.getElementById('prio').value = '7'; document.getElementById('setprio').click(); true");
+    b.wait_for("document.getElementById('priomsg').textContent === 'priority 7'", Duration::from_secs(10));
+    assert_eq!(server.json(&format!("/api/v1/jobs/{slow_job}"))["priority"], 7);
+
+    // Cancel asks first: declined, the job goes on; accepted, it is cancelled.
     b.wait_for("document.getElementById('cancel')", Duration::from_secs(10));
     // Every request the page makes that is not a GET is recorded. The click handler runs
     // synchronously up to its request, so once `click()` has returned, a declined confirm

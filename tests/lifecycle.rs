@@ -427,6 +427,20 @@ fn delete_cancels_then_removes_and_the_list_pages() {
     }
     let (code, _) = server.get("/api/v1/jobs?state=sleeping");
     assert_eq!(code, 400);
+    // A waiting job's priority changes (`tessera priority`); an ended one's cannot, and a
+    // change names only what it may change.
+    let text = tessera(&["priority", &ids[2], "-3", "--server", &server.url]);
+    assert!(text.contains("has priority -3"), "{text}");
+    assert_eq!(server.json(&format!("/api/v1/jobs/{}", ids[2]))["priority"], -3);
+    let patch = |id: &str, body: &str| {
+        http(agent().patch(&format!("{}/api/v1/jobs/{id}", server.url)).content_type("application/json").send(body))
+    };
+    assert_eq!(patch(&ids[2], r#"{"priority": 2, "state": "done"}"#).0, 422);
+    assert_eq!(patch(&ids[2], r#"{"priority": 1.5}"#).0, 422);
+    assert_eq!(patch("j999-nosuchjob", r#"{"priority": 1}"#).0, 404);
+    assert_eq!(delete(&server, &format!("/api/v1/jobs/{}", ids[4])).0, 200, "cancelled");
+    let (code, body) = patch(&ids[4], r#"{"priority": 1}"#);
+    assert_eq!(code, 409, "{}", String::from_utf8_lossy(&body));
     // Search finds jobs by their id in any case, with the state filter too,
     // and pages through the found ones alone.
     let piece = ids[1].to_uppercase();
@@ -495,11 +509,12 @@ fn a_second_server_on_the_same_data_refuses_to_start() {
 }
 
 #[test]
-fn a_cancel_survives_a_restart_and_old_jobs_are_retired() {
+fn a_cancel_and_a_priority_survive_a_restart_and_old_jobs_are_retired() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     let mut server = Server::start(&data, 0, &[]);
     let cancelled = submit_ok(&server, &sphere_xml(64, 64, 16), Some(16));
+    tessera(&["priority", &cancelled, "4", "--server", &server.url]);
     // Lease a tile so the job is running, then cancel it.
     let w = register(&server);
     w.lease();
@@ -512,6 +527,7 @@ fn a_cancel_survives_a_restart_and_old_jobs_are_retired() {
     let server = Server::start(&data, 1, &["--keep-days", "0.0001"]);
     let v = server.json(&format!("/api/v1/jobs/{cancelled}"));
     assert_eq!(v["state"], "cancelled", "{v}");
+    assert_eq!(v["priority"], 4, "{v}");
     assert_eq!(v["tiles_done"], 0, "a cancelled job rendered after the restart: {v}");
     let job = submit_ok(&server, &sphere_xml(16, 16, 1), None);
     server.wait_state(&job, "done", Duration::from_secs(60));

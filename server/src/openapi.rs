@@ -58,7 +58,9 @@ fn error_response(description: &str) -> utoipa::openapi::Response {
 /// annotations list only what is particular to them.
 pub fn add_shared_errors(doc: &mut OpenApi) {
     for item in doc.paths.paths.values_mut() {
-        for op in [&mut item.get, &mut item.put, &mut item.post, &mut item.delete].into_iter().flatten() {
+        for op in
+            [&mut item.get, &mut item.put, &mut item.post, &mut item.patch, &mut item.delete].into_iter().flatten()
+        {
             let secured = op.security.as_ref().is_some_and(|s| !s.is_empty());
             let has_body = op.request_body.is_some();
             let mut add = |code: &str, what: &str| {

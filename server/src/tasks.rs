@@ -26,6 +26,9 @@ pub fn book_events(st: Arc<AppState>, mut events: BookEvents) -> JoinHandle<()> 
                 // Logged by its handler, with its tiles and warnings.
                 BookEvent::JobSubmitted { upload_bytes, .. } => st.metrics.job_uploaded(upload_bytes),
                 BookEvent::JobStarted(job) => tracing::info!(job = %job, "job started"),
+                BookEvent::JobPriority { job, priority } => {
+                    tracing::info!(job = %job, priority, "job priority changed")
+                }
                 BookEvent::TileStored { bytes, render, round_trip, work } => {
                     st.metrics.tile_done(bytes, render, round_trip, work)
                 }

@@ -169,6 +169,10 @@ impl Api {
     pub fn put(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithBody> {
         self.authed(self.agent.put(&self.url(path)))
     }
+
+    pub fn patch(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithBody> {
+        self.authed(self.agent.patch(&self.url(path)))
+    }
 }
 
 /// Why a call has no 2xx answer.

@@ -98,6 +98,25 @@ pub struct ImageView {
 /// How many tile errors an image keeps for its view.
 pub const MAX_IMAGE_ERRORS: usize = 20;
 
+/// A change to a waiting or running job (`PATCH /api/v1/jobs/{id}`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct JobChange {
+    /// Its new priority: jobs of a higher one are rendered first, from their next tile.
+    #[serde(deserialize_with = "whole_number")]
+    pub priority: i64,
+}
+
+/// An integer as JSON Schema counts one: `7` and `7.0` alike (a JSON number whose
+/// fraction is zero), within i64; `7.5` is refused.
+fn whole_number<'de, D: serde::Deserializer<'de>>(d: D) -> Result<i64, D::Error> {
+    let n = serde_json::Number::deserialize(d)?;
+    let whole =
+        n.as_i64().or_else(|| n.as_f64().filter(|f| f.fract() == 0.0 && f.abs() < 2f64.powi(53)).map(|f| f as i64));
+    whole.ok_or_else(|| serde::de::Error::custom(format!("{n} is not a whole number (an i64)")))
+}
+
 /// A job as users see it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -270,6 +289,18 @@ pub struct ErrorDetail {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn a_priority_is_a_whole_number_as_json_schema_counts_one() {
+        let parse = |body: &str| serde_json::from_str::<JobChange>(body).map(|c| c.priority);
+        assert_eq!(parse(r#"{"priority": 7}"#).unwrap(), 7);
+        assert_eq!(parse(r#"{"priority": -7.0}"#).unwrap(), -7);
+        for bad in
+            [r#"{"priority": 7.5}"#, r#"{"priority": 1e300}"#, r#"{"priority": "7"}"#, r#"{"priority": 1, "x": 2}"#]
+        {
+            assert!(parse(bad).is_err(), "{bad}");
+        }
+    }
     use super::*;
 
     #[test]

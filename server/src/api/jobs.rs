@@ -234,6 +234,25 @@ pub(super) async fn delete_job(
     }
 }
 
+/// Changes a waiting or running job: its priority (200 with its view); an ended job is
+/// 409.
+#[utoipa::path(patch, path = "/api/v1/jobs/{id}", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    request_body = JobChange,
+    responses(
+        (status = 200, description = "Changed", body = JobView),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+        (status = 409, description = "The job has ended", body = ErrorBody),
+    ))]
+pub(super) async fn change_job(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    PathParams(id): PathParams<String>,
+    JsonBody(change): JsonBody<JobChange>,
+) -> ApiResult<Json<JobView>> {
+    let job = st.book.call(move |b| b.set_priority(&id, change.priority, &caller)).await??;
+    Ok(Json(views::job_view(&job)))
+}
+
 /// Cancels an active job (200 with its view); an ended job is 409 and keeps its results.
 #[utoipa::path(post, path = "/api/v1/jobs/{id}/cancel", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
     responses(

@@ -18,7 +18,7 @@ use utoipa_axum::router::{OpenApiRouter, UtoipaMethodRouter};
 use utoipa_axum::routes;
 
 use tessera_proto::rest::{
-    AssetView, ErrorBody, Health, JobPage, JobState, JobView, SceneAssets, SubmitAnswer, WorkerView,
+    AssetView, ErrorBody, Health, JobChange, JobPage, JobState, JobView, SceneAssets, SubmitAnswer, WorkerView,
 };
 use tessera_proto::wire::*;
 use tessera_tracer::scene::referenced_files;
@@ -165,7 +165,7 @@ pub fn documented(state: Arc<AppState>) -> (Router<Arc<AppState>>, utoipa::opena
     // Job routes: the caller (by client or admin token) is known before the handler.
     let jobs = OpenApiRouter::new()
         .routes(routes!(jobs::submit_job, jobs::list_jobs))
-        .routes(routes!(jobs::get_job, jobs::delete_job))
+        .routes(limited(routes!(jobs::get_job, jobs::delete_job, jobs::change_job), MAX_JSON_BYTES))
         .routes(routes!(jobs::cancel_job))
         .routes(routes!(jobs::job_tiles))
         .routes(routes!(jobs::get_image))

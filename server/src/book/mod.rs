@@ -220,6 +220,8 @@ pub enum BookEvent {
     JobSubmitted { job: String, upload_bytes: u64 },
     /// A job's first tile was handed out.
     JobStarted(String),
+    /// A user changed a waiting or running job's priority.
+    JobPriority { job: String, priority: i64 },
     /// A tile's result was stored (not a duplicate): `bytes` of it, `render` as its
     /// worker reports it, `round_trip` since it was handed out, `work` pixel-samples.
     TileStored { bytes: usize, render: Option<Duration>, round_trip: Option<Duration>, work: u64 },
@@ -818,14 +820,25 @@ impl Book {
     pub fn cancel(&self, job: &str, caller: &Caller) -> BookResult<JobSnapshot> {
         let mut inner = self.lock();
         visible(&inner, job, caller)?;
-        if !inner.sched.check_cancel(job)? {
-            let state = inner.sched.job(job).map(|j| j.rec.state).unwrap_or(JobState::Done);
-            return Err(Refusal::JobEnded { job: job.to_string(), state }.into());
-        }
+        still_active(&inner, job)?;
         let now = now_unix();
         inner.db.set_state(job, JobState::Cancelled, None, Some(now))?;
         inner.sched.apply_end(job, JobState::Cancelled, None, now);
         self.job_ended(job, JobState::Cancelled);
+        Ok(snapshot(inner.sched.job(job).expect("checked above"), Instant::now()))
+    }
+
+    /// A waiting or running job's new priority: from its next tile on, it is handed out
+    /// before jobs of a lower one. An ended job's is not changed (there is nothing left
+    /// to order).
+    pub fn set_priority(&self, job: &str, priority: i64, caller: &Caller) -> BookResult<JobSnapshot> {
+        let mut inner = self.lock();
+        visible(&inner, job, caller)?;
+        still_active(&inner, job)?;
+        inner.db.set_priority(job, priority)?;
+        inner.sched.set_priority(job, priority);
+        self.jobs_changed();
+        self.emit(BookEvent::JobPriority { job: job.to_string(), priority });
         Ok(snapshot(inner.sched.job(job).expect("checked above"), Instant::now()))
     }
 
@@ -1056,6 +1069,16 @@ impl Book {
         v.sort_by(|a, b| a.id.cmp(&b.id));
         v
     }
+}
+
+/// Refuses a job that has ended (`Refusal::JobEnded`): there is nothing left to cancel
+/// or to order.
+fn still_active(inner: &Inner, job: &str) -> BookResult<()> {
+    if !inner.sched.check_cancel(job)? {
+        let state = inner.sched.job(job).map(|j| j.rec.state).unwrap_or(JobState::Done);
+        return Err(Refusal::JobEnded { job: job.to_string(), state }.into());
+    }
+    Ok(())
 }
 
 /// A job the caller may see; to anyone else it does not exist (404, not 403: ids are not

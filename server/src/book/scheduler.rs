@@ -1201,6 +1201,13 @@ impl Scheduler {
         Ok(!j.rec.state.is_final())
     }
 
+    /// A job's new priority; dispatch reads it at every pick.
+    pub fn set_priority(&mut self, job: &str, priority: i64) {
+        if let Some(j) = self.jobs.get_mut(job) {
+            j.rec.priority = priority;
+        }
+    }
+
     /// Ends an active job as cancelled or failed (assembly trouble).
     pub fn apply_end(&mut self, job: &str, state: JobState, error: Option<&str>, finished_unix: i64) {
         debug_assert!(matches!(state, JobState::Cancelled | JobState::Failed));
@@ -1616,6 +1623,23 @@ mod tests {
         assert_eq!(s.expire(t0 + Duration::from_secs(2)).0, 2);
         let w2 = s.register("h2".into(), 1, secret(), t0);
         assert_eq!(lease(&mut s, &w2, t0 + Duration::from_secs(2)).unwrap().job_id, "b");
+        s.assert_invariants();
+    }
+
+    #[test]
+    fn a_changed_priority_orders_the_next_pick() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(1));
+        let (a, at) = job("a", 1, 0, 4);
+        let (b, bt) = job("b", 2, 0, 4);
+        s.add_job(a, &[false], at);
+        s.add_job(b, &[false], bt);
+        let w = s.register("h".into(), 1, secret(), t0);
+        assert_eq!(lease(&mut s, &w, t0).unwrap().job_id, "a", "the older first among equals");
+        s.set_priority("b", 3);
+        assert_eq!(lease(&mut s, &w, t0).unwrap().job_id, "b");
+        s.set_priority("b", -1);
+        assert_eq!(lease(&mut s, &w, t0).unwrap().job_id, "a");
         s.assert_invariants();
     }
 

@@ -106,6 +106,8 @@ pub trait Store: Send {
     /// Records that an image's time limit stopped it.
     fn stop_image(&mut self, job: &str, image: u32) -> Result<()>;
     fn set_state(&mut self, id: &str, state: JobState, error: Option<&str>, finished: Option<i64>) -> Result<()>;
+    /// A job's new priority (a user's change while it waits or runs).
+    fn set_priority(&mut self, id: &str, priority: i64) -> Result<()>;
     /// Marks tiles finished (a worker's batch of results), in one transaction that does
     /// not wait for the disk: their records in the tile logs are durable already, and
     /// `JobBook::open` finds again a commit that a power loss took. Halves the flushes

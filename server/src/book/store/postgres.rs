@@ -251,6 +251,13 @@ impl Store for PgStore {
         Ok(tx.commit()?)
     }
 
+    fn set_priority(&mut self, id: &str, priority: i64) -> Result<()> {
+        let mut tx = self.durable()?;
+        let n = tx.execute("UPDATE jobs SET priority = $2 WHERE id = $1", &[&id, &priority])?;
+        ensure_one(n, id)?;
+        Ok(tx.commit()?)
+    }
+
     /// One statement, not flushed (the session's `synchronous_commit` is off).
     fn mark_tiles_done(&mut self, tiles: &[(&str, u32, Stored)]) -> Result<()> {
         if tiles.is_empty() {

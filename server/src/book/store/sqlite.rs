@@ -143,6 +143,11 @@ impl Store for SqliteStore {
         ensure_one(n, id)
     }
 
+    fn set_priority(&mut self, id: &str, priority: i64) -> Result<()> {
+        let n = self.conn.execute("UPDATE jobs SET priority = ?2 WHERE id = ?1", params![id, priority])?;
+        ensure_one(n, id)
+    }
+
     /// `synchronous=NORMAL` for this one commit.
     fn mark_tiles_done(&mut self, tiles: &[(&str, u32, Stored)]) -> Result<()> {
         if tiles.is_empty() {
