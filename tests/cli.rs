@@ -125,9 +125,11 @@ fn network_errors_name_the_url_and_say_what_happened() {
     assert!(!o.status.success());
     let e = stderr(&o);
     assert!(e.contains(&format!("http://{free}/api/v1/jobs")) && e.contains("connection refused"), "{e}");
-    // https and paths are refused before any call.
-    let o = run(&["status", "--server", "https://127.0.0.1:9"]);
-    assert!(stderr(&o).contains("plain HTTP"), "{}", stderr(&o));
+    // A URL that cannot name a server is refused before any call (https:// and a path
+    // prefix reach one through a TLS proxy: tests/tls_proxy.rs).
+    let o = run(&["status", "--server", "https://127.0.0.1:9/api/v1"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("without /api/v1"), "{}", stderr(&o));
     // An upload over the server's limit names the flag.
     let server = Server::start(&tmp.path().join("data"), 0, &["--max-upload-mb", "1"]);
     let dir = tmp.path().join("big");
