@@ -302,7 +302,7 @@ fn follow(farm: &Farm, job: &str) -> Result<JobView> {
         .expect("static template")
         .progress_chars("=> ");
     let mut per_image: Vec<ProgressBar> = Vec::new();
-    let path = format!("/jobs/{job}");
+    let path = format!("/jobs/{}", encode_segment(job));
     let mut wait = Duration::from_millis(250);
     let mut away_since: Option<Instant> = None;
     loop {
@@ -395,7 +395,7 @@ fn fetch(farm: &Farm, v: &JobView, out: &Path) -> Result<Vec<PathBuf>> {
                 "fetch: the server names an image file `{name}`, which is not a plain file name"
             );
             // Image names may hold spaces, `#` or `%`: the path segment is encoded.
-            let path = format!("/jobs/{}/images/{}", v.id, encode_segment(name));
+            let path = format!("/jobs/{}/images/{}", encode_segment(&v.id), encode_segment(name));
             let bytes = farm.get("fetch", &path)?;
             let p = out.join(name);
             std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))?;
@@ -407,7 +407,7 @@ fn fetch(farm: &Farm, v: &JobView, out: &Path) -> Result<Vec<PathBuf>> {
 
 /// DELETE once: the job's view if it was cancelled, `None` if it was removed.
 fn delete_once(farm: &Farm, job: &str) -> Result<Option<JobView>> {
-    let path = format!("/jobs/{job}");
+    let path = format!("/jobs/{}", encode_segment(job));
     let r = answer_bytes(farm.api.delete(&path).call());
     let (status, body) = r.map_err(|e| farm.explain("delete", &path, e))?;
     Ok(if status == 204 { None } else { Some(serde_json::from_slice(&body)?) })
@@ -562,7 +562,7 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
             let farm = Farm::new(&server)?;
             match &job {
                 Some(j) => {
-                    let v: JobView = farm.get_json("status", &format!("/jobs/{j}"))?;
+                    let v: JobView = farm.get_json("status", &format!("/jobs/{}", encode_segment(j)))?;
                     print!("{}", if json { serde_json::to_string_pretty(&v)? + "\n" } else { job_details(&v) });
                 }
                 None => {
@@ -578,7 +578,11 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
         }
         FarmCommand::Fetch { job, out, wait, server } => {
             let farm = Farm::new(&server)?;
-            let v: JobView = if wait { follow(&farm, &job)? } else { farm.get_json("fetch", &format!("/jobs/{job}"))? };
+            let v: JobView = if wait {
+                follow(&farm, &job)?
+            } else {
+                farm.get_json("fetch", &format!("/jobs/{}", encode_segment(&job)))?
+            };
             match v.state {
                 JobState::Done => {}
                 JobState::Queued | JobState::Running => {
@@ -592,7 +596,7 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
         }
         FarmCommand::Priority { job, priority, server } => {
             let farm = Farm::new(&server)?;
-            let path = format!("/jobs/{job}");
+            let path = format!("/jobs/{}", encode_segment(&job));
             let r = answer_bytes(farm.api.patch(&path).send_json(JobChange { priority }));
             let (_, body) = r.map_err(|e| match e {
                 CallError::Status { status: 409, message: m } => anyhow!("job {job}'s priority cannot change: {m}"),
@@ -603,7 +607,7 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
         }
         FarmCommand::Cancel { job, server } => {
             let farm = Farm::new(&server)?;
-            let path = format!("/jobs/{job}/cancel");
+            let path = format!("/jobs/{}/cancel", encode_segment(&job));
             let r = answer_bytes(farm.api.post(&path).send_empty());
             let (_, body) = r.map_err(|e| match e {
                 CallError::Status { status: 409, message: m } => anyhow!("job {job} cannot be cancelled: {m}"),

@@ -432,6 +432,14 @@ fn delete_cancels_then_removes_and_the_list_pages() {
     let text = tessera(&["priority", &ids[2], "-3", "--server", &server.url]);
     assert!(text.contains("has priority -3"), "{text}");
     assert_eq!(server.json(&format!("/api/v1/jobs/{}", ids[2]))["priority"], -3);
+    // A job id is one path segment: `ID?x` names no job, not ID with a query.
+    let odd = format!("{}?x", ids[2]);
+    let out = std::process::Command::new(bin("tessera"))
+        .args(["priority", &odd, "5", "--server", &server.url])
+        .output()
+        .unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("404"), "{out:?}");
+    assert_eq!(server.json(&format!("/api/v1/jobs/{}", ids[2]))["priority"], -3);
     let patch = |id: &str, body: &str| {
         http(agent().patch(&format!("{}/api/v1/jobs/{id}", server.url)).content_type("application/json").send(body))
     };
@@ -448,6 +456,9 @@ fn delete_cancels_then_removes_and_the_list_pages() {
     assert_eq!(found["jobs"][0]["id"], ids[1].as_str(), "{found}");
     assert!(found["next"].is_null(), "{found}");
     assert_eq!(server.json("/api/v1/jobs?search=no%7Csuch")["jobs"], serde_json::json!([]));
+    assert_eq!(server.json("/api/v1/jobs?after=&limit=1")["jobs"][0]["id"], ids[4].as_str(), "an empty cursor is none");
+    let (code, _) = server.get(&format!("/api/v1/jobs?search={}x", "%20".repeat(200)));
+    assert_eq!(code, 400, "spaces count towards the bound");
     let (code, body) = server.get(&format!("/api/v1/jobs?search={}", "x".repeat(201)));
     assert_eq!(code, 400);
     assert!(String::from_utf8_lossy(&body).contains("at most 200"));

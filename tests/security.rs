@@ -408,11 +408,17 @@ fn a_worker_given_a_url_it_cannot_use_says_why() {
     let tmp = tempfile::tempdir().unwrap();
     let no_ca = tmp.path().join("ca.pem");
     std::fs::write(&no_ca, "no certificate here\n").unwrap();
+    // A server that is there, under another path than the URL's prefix: 404, for good.
+    let server = Server::start(&tmp.path().join("data"), 0, &[]);
+    let wrong_prefix = format!("{}/nope", server.url);
     for (url, ca, says) in [
         ("ftp://127.0.0.1:9", None, "http://"),
         ("http://127.0.0.1:9/api/v1", None, "without /api/v1"),
         ("http://127.0.0.1:9?x=1", None, "query"),
+        ("https://[::1:9/tessera", None, "no host"),
+        ("https://lab host:9/t", None, "not a host name"),
         ("https://127.0.0.1:9/tessera", Some(&no_ca), "no PEM certificate"),
+        (&wrong_prefix, None, "answered 404 to the registration"),
     ] {
         let t0 = Instant::now();
         let mut cmd = Command::new(bin("tessera-worker"));

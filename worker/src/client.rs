@@ -36,8 +36,10 @@ pub(crate) enum CallError {
 }
 
 impl From<ureq::Error> for CallError {
+    /// In the words the command line uses too (a certificate no root vouches for names
+    /// --ca-file, a refused connection asks whether the server runs).
     fn from(e: ureq::Error) -> Self {
-        CallError::Other(e.into())
+        CallError::Other(anyhow::anyhow!(tessera_client::transport_words(&e)))
     }
 }
 

@@ -204,6 +204,12 @@ pub fn run(config: Config) -> Result<()> {
             Err(CallError::Refused { status: 409, message }) => {
                 bail!("{} refused the registration (409): {message}", w.client.base())
             }
+            // No Tessera API at this URL (a proxy's page for another path, or another
+            // service): retrying will not make it one.
+            Err(CallError::Refused { status: status @ (400 | 403 | 404 | 405), message }) => bail!(
+                "{} answered {status} to the registration: {message}; is that URL a Tessera server's (its host, scheme and path prefix)?",
+                w.client.base()
+            ),
             Err(e) => {
                 if let CallError::Other(e) = &e {
                     tracing::warn!("cannot register with {}: {e:#}", w.client.base());

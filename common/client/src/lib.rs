@@ -29,6 +29,10 @@ pub fn base_url(url: &str) -> Result<String, String> {
     }
     // The trailing slash goes after the scheme is known: `http://` alone is no host.
     let (scheme, rest) = url.split_once("://").unwrap_or(("http", url));
+    let lower = url.to_ascii_lowercase();
+    if !url.contains("://") && (lower.starts_with("http:") || lower.starts_with("https:")) {
+        return Err(format!("{url}: write the scheme with two slashes (http://HOST:PORT or https://HOST/PREFIX)"));
+    }
     let scheme = scheme.to_ascii_lowercase();
     if scheme != "http" && scheme != "https" {
         return Err(format!("{url}: the server's URL must be http:// or https://HOST[:PORT][/PREFIX]"));
@@ -39,11 +43,24 @@ pub fn base_url(url: &str) -> Result<String, String> {
     if rest.contains(['?', '#']) {
         return Err(format!("{with_scheme}: the server's URL takes no query or fragment"));
     }
-    if host.is_empty() {
-        return Err(format!("{with_scheme}: the server's URL names no host (http://HOST:PORT)"));
-    }
+    // (Not echoed: what stands before the `@` may be a password.)
     if host.contains('@') {
-        return Err(format!("{with_scheme}: the server's URL takes no user or password (send a token instead)"));
+        return Err("the server's URL takes no user or password (send a token instead)".into());
+    }
+    let name = match host.strip_prefix('[') {
+        Some(v6) => v6.split_once(']').map(|(addr, _)| addr),
+        None => Some(host.split(':').next().unwrap_or("")),
+    };
+    let Some(name) = name.filter(|n| !n.is_empty()) else {
+        return Err(format!("{with_scheme}: the server's URL names no host (http://HOST:PORT)"));
+    };
+    // A host name, an IPv4 address or an IPv6 one between brackets: nothing else
+    // reaches a server, and a worker would retry such a URL for ever.
+    if !name.chars().all(|c| c.is_ascii_alphanumeric() || "-._:%".contains(c)) {
+        return Err(format!("{with_scheme}: `{name}` is not a host name or address"));
+    }
+    if prefix.chars().any(|c| c.is_whitespace() || c.is_control() || "<>\"\\^`{|}".contains(c)) {
+        return Err(format!("{with_scheme}: `{prefix}` is not a path prefix (spaces or characters a URL cannot hold)"));
     }
     if prefix.split('/').skip(1).any(|s| s.is_empty() || s == "." || s == "..") {
         return Err(format!("{with_scheme}: `{prefix}` is not a path prefix (empty, `.` or `..` segments)"));
@@ -90,6 +107,9 @@ pub fn trust_roots(ca_file: Option<&Path>) -> Result<Vec<ureq::tls::Certificate<
     Ok(certs)
 }
 
+/// How long after a request is sent its answer may take to begin.
+pub const ANSWER_WITHIN: Duration = Duration::from_secs(300);
+
 /// A connection pool that hands every status back as an answer (the caller decides what
 /// a 4xx means), connecting within `connect`, ending any call after `total`, and
 /// trusting `roots` (`trust_roots`) for `https://`. TLS is rustls with the ring
@@ -106,6 +126,9 @@ pub fn agent(connect: Duration, total: Duration, roots: Vec<ureq::tls::Certifica
     ureq::Agent::config_builder()
         .http_status_as_error(false)
         .timeout_connect(Some(connect))
+        // A server answers at once, or after a held ask (20 s) or a stored upload: one
+        // that accepted the connection and says nothing is not waited for an hour.
+        .timeout_recv_response(Some(ANSWER_WITHIN.min(total)))
         .timeout_global(Some(total))
         .tls_config(tls)
         .build()
@@ -225,8 +248,21 @@ pub fn answer(r: Result<Response, ureq::Error>) -> Result<Response, CallError> {
     let body = r.body_mut().with_config().limit(1 << 20).read_to_vec().unwrap_or_default();
     let message = serde_json::from_slice::<ErrorBody>(&body)
         .map(|e| e.error.message)
-        .unwrap_or_else(|_| String::from_utf8_lossy(&body).into_owned());
+        .unwrap_or_else(|_| foreign_message(&String::from_utf8_lossy(&body)));
     Err(CallError::Status { status, message })
+}
+
+/// The gist of an error body that is not the API's, at most 200 characters: a proxy's
+/// HTML page by its title, other text by its first line.
+fn foreign_message(body: &str) -> String {
+    let title = body.split_once("<title>").and_then(|(_, t)| t.split_once("</title>")).map(|(t, _)| t);
+    let line = title.unwrap_or_else(|| body.lines().map(str::trim).find(|l| !l.is_empty()).unwrap_or(""));
+    let gist: String = line.trim().chars().take(200).collect();
+    if title.is_some() {
+        format!("{gist} (an HTML page, not the Tessera API's answer)")
+    } else {
+        gist
+    }
 }
 
 /// A 2xx answer's status and whole body.
@@ -248,9 +284,13 @@ pub fn transport_words(e: &ureq::Error) -> String {
         ureq::Error::Io(io) => Some(io.kind()),
         _ => None,
     };
-    // rustls' refusals of a certificate come wrapped in an I/O error.
-    let tls = matches!(e, ureq::Error::Rustls(_) | ureq::Error::Tls(_))
-        || matches!(e, ureq::Error::Io(io) if io.get_ref().is_some_and(|inner| inner.is::<rustls::Error>()));
+    // rustls' refusals come wrapped in an I/O error.
+    let rustls_error = match e {
+        ureq::Error::Rustls(r) => Some(r),
+        ureq::Error::Io(io) => io.get_ref().and_then(|inner| inner.downcast_ref::<rustls::Error>()),
+        _ => None,
+    };
+    let tls = rustls_error.is_some() || matches!(e, ureq::Error::Tls(_));
     match io {
         Some(std::io::ErrorKind::ConnectionRefused) => {
             "nothing listens there (connection refused); is tessera-server running?".into()
@@ -260,10 +300,25 @@ pub fn transport_words(e: &ureq::Error) -> String {
         ),
         Some(std::io::ErrorKind::TimedOut) => format!("no answer in time ({text})"),
         _ if matches!(e, ureq::Error::HostNotFound) => "the host name does not resolve".into(),
-        _ if tls => format!(
-            "TLS failed ({text}); a server whose certificate a private CA signed needs that CA: --ca-file (TESSERA_CA_FILE)"
-        ),
+        _ if tls => format!("TLS failed ({text}){}", tls_hint(rustls_error)),
         _ => text,
+    }
+}
+
+/// What to do about a failed TLS handshake, for the errors a user can fix.
+fn tls_hint(e: Option<&rustls::Error>) -> &'static str {
+    use rustls::{CertificateError, Error};
+    match e {
+        Some(Error::InvalidCertificate(CertificateError::UnknownIssuer)) => {
+            "; a server whose certificate a private CA signed needs that CA: --ca-file (TESSERA_CA_FILE)"
+        }
+        Some(Error::InvalidCertificate(
+            CertificateError::NotValidForName | CertificateError::NotValidForNameContext { .. },
+        )) => "; the certificate is for another name: reach the server by a name it names",
+        Some(Error::InvalidMessage(_)) => {
+            "; that port does not speak TLS (is it the server's own plain port? use http://)"
+        }
+        _ => "",
     }
 }
 
@@ -324,14 +379,30 @@ mod tests {
             ("http://farm:0", "not a port"),
             ("", "no server given"),
             ("http://a:1,http://b:2", "not a list"),
-            ("http:/farm:1", "not a port"),
+            ("http:/farm:1", "two slashes"),
             ("http://farm//x", "not a path prefix"),
             ("http://farm/a/../b", "not a path prefix"),
             ("https://farm/tessera/api/v1", "without /api/v1"),
+            ("https:/farm:1/t", "two slashes"),
+            ("https://:8443/t", "no host"),
+            ("https://[::1:8443/t", "no host"),
+            ("https://lab host/t", "not a host name"),
+            ("https://farm/tes sera", "not a path prefix"),
         ] {
             assert!(base_url(url).unwrap_err().contains(says), "{url}: {:?}", base_url(url));
         }
         assert_eq!(base_url("[::1]:8080").unwrap(), "http://[::1]:8080");
+        assert_eq!(base_url("https://[::1]:8443/t").unwrap(), "https://[::1]:8443/t");
+        let e = base_url("https://u:secretpw@farm/t").unwrap_err();
+        assert!(!e.contains("secretpw"), "{e}");
+    }
+
+    #[test]
+    fn a_proxys_error_page_reads_as_its_title() {
+        let page = "<html>\r\n<head><title>404 Not Found</title></head>\r\n<body><center><h1>404 Not Found</h1></center></body></html>";
+        assert_eq!(foreign_message(page), "404 Not Found (an HTML page, not the Tessera API's answer)");
+        assert_eq!(foreign_message("\n  busy\nsecond line"), "busy");
+        assert_eq!(foreign_message(&"x".repeat(5000)).len(), 200);
     }
 
     #[test]

@@ -114,7 +114,7 @@ fn whole_number<'de, D: serde::Deserializer<'de>>(d: D) -> Result<i64, D::Error>
     let n = serde_json::Number::deserialize(d)?;
     let whole =
         n.as_i64().or_else(|| n.as_f64().filter(|f| f.fract() == 0.0 && f.abs() < 2f64.powi(53)).map(|f| f as i64));
-    whole.ok_or_else(|| serde::de::Error::custom(format!("{n} is not a whole number (an i64)")))
+    whole.ok_or_else(|| serde::de::Error::custom(format!("{n} is not a whole number within i64's range")))
 }
 
 /// A job as users see it.

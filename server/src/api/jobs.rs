@@ -111,10 +111,11 @@ impl ListQuery {
         if !(1..=MAX_PAGE).contains(&limit) {
             return Err(ApiError::bad_request(format!("limit must be 1 to {MAX_PAGE}, got {limit}")));
         }
-        let search = self.search.as_deref().map(str::trim).filter(|q| !q.is_empty());
-        if search.is_some_and(|q| q.chars().count() > MAX_SEARCH_CHARS) {
+        // The bound is on what was sent, spaces included.
+        if self.search.as_deref().is_some_and(|q| q.chars().count() > MAX_SEARCH_CHARS) {
             return Err(ApiError::bad_request(format!("search is at most {MAX_SEARCH_CHARS} characters")));
         }
+        let search = self.search.as_deref().map(str::trim).filter(|q| !q.is_empty());
         Ok((JobFilter { state, search: search.map(str::to_lowercase) }, limit))
     }
 }
@@ -150,7 +151,8 @@ pub(super) async fn list_jobs(
     let (page, etag) = match st.lists.get(&key, version) {
         Some(cached) => cached,
         None => {
-            let after = q.after.clone();
+            // An empty cursor is none, as an empty state is no filter.
+            let after = q.after.clone().filter(|a| !a.is_empty());
             let (jobs, more) = st.book.call(move |b| b.list(&filter, after.as_deref(), limit, &caller)).await??;
             let page: JobPage = views::job_page(&jobs, more);
             let bytes = Bytes::from(serde_json::to_vec(&page).map_err(ApiError::internal)?);
