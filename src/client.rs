@@ -1,6 +1,7 @@
 //! Farm commands of the command line: submit a scene (with every file it references) to a
 //! server, follow jobs with a progress bar per image, show jobs and workers as tables,
-//! fetch results, cancel and delete. Answers are read as the REST contract's types
+//! fetch results, change priority, pause and resume, cancel, requeue, re-run, read a
+//! job's event log, and delete. Answers are read as the REST contract's types
 //! (`tessera_proto::rest`), the same the server writes. Every error names the URL and
 //! says what went wrong in words.
 
@@ -11,7 +12,7 @@ use std::time::{Duration, Instant};
 use ureq::unversioned::multipart::{Form, Part};
 
 use tessera_client::{answer_bytes, transport_words, Api, CallError};
-use tessera_proto::rest::{JobChange, JobPage, JobState, JobView, SubmitAnswer, WorkerView};
+use tessera_proto::rest::{JobChange, JobEvents, JobPage, JobState, JobView, SubmitAnswer, WorkerView};
 use tessera_tracer::scene::referenced_files;
 
 /// Which server, and the client token it wants (if any): every farm command's flags.
@@ -42,8 +43,12 @@ pub enum FarmCommand {
         scene_in_archive: Option<String>,
         #[command(flatten)]
         server: ServerArg,
+        /// What to call the job (lists show it and search it); the scene file's name
+        /// without its extension when not given.
+        #[arg(long)]
+        name: Option<String>,
         /// Jobs with a higher priority are rendered first.
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = whole_number)]
         priority: i64,
         /// Tile side in pixels (0: the server's choice).
         #[arg(long)]
@@ -105,8 +110,44 @@ pub enum FarmCommand {
     /// Change a queued or running job's priority (higher is rendered first).
     Priority {
         job: String,
-        #[arg(allow_negative_numbers = true)]
+        #[arg(allow_negative_numbers = true, value_parser = whole_number)]
         priority: i64,
+        #[command(flatten)]
+        server: ServerArg,
+    },
+    /// Pause a queued or running job: no more of its tiles are handed out (those being
+    /// rendered finish), and its time limit stands still.
+    Pause {
+        job: String,
+        #[command(flatten)]
+        server: ServerArg,
+    },
+    /// Resume a paused job.
+    Resume {
+        job: String,
+        #[command(flatten)]
+        server: ServerArg,
+    },
+    /// Make a failed or cancelled job active again: its unfinished tiles are queued anew
+    /// (what was finished is kept).
+    Requeue {
+        job: String,
+        #[command(flatten)]
+        server: ServerArg,
+    },
+    /// Submit a job again as a new job (the same files, settings and priority); prints
+    /// the new job's id.
+    Rerun {
+        job: String,
+        #[command(flatten)]
+        server: ServerArg,
+    },
+    /// A job's event log: submitted, started, paused, tiles failed and why, images
+    /// written, its end.
+    Events {
+        job: String,
+        #[arg(long)]
+        json: bool,
         #[command(flatten)]
         server: ServerArg,
     },
@@ -170,6 +211,7 @@ impl Farm {
 /// What a submission asks of the server beside the scene.
 #[derive(Default)]
 struct SubmitOptions {
+    name: Option<String>,
     priority: i64,
     tile_size: Option<u32>,
     strict: bool,
@@ -233,6 +275,7 @@ fn submit(farm: &Farm, path: &Path, in_archive: Option<&str>, o: &SubmitOptions)
         ("samples", o.samples.map(|t| t.to_string())),
         ("scale", o.scale.map(|t| t.to_string())),
         ("strict", o.strict.then(|| "1".to_string())),
+        ("name", o.name.clone()),
     ]
     .into_iter()
     .filter_map(|(k, v)| Some((k, v?)))
@@ -434,14 +477,16 @@ fn when(unix: i64) -> String {
 
 fn job_table(page: &JobPage) -> String {
     let mut out = format!(
-        "{:<16} {:<9} {:>6} {:>7} {:>8}  {:<16}  SCENE\n",
-        "JOB", "STATE", "DONE", "IMAGES", "TILES", "CREATED (UTC)"
+        "{:<16} {:<20} {:<9} {:>6} {:>7} {:>8}  {:<16}  SCENE\n",
+        "JOB", "NAME", "STATE", "DONE", "IMAGES", "TILES", "CREATED (UTC)"
     );
     for j in &page.jobs {
+        let name: String = j.name.chars().take(20).collect();
         out += &format!(
-            "{:<16} {:<9} {:>5.1}% {:>7} {:>8}  {:<16}  {}{}\n",
+            "{:<16} {:<20} {:<9} {:>5.1}% {:>7} {:>8}  {:<16}  {}{}\n",
             j.id,
-            j.state,
+            name,
+            if j.paused { "paused".to_string() } else { j.state.to_string() },
             percent(j),
             j.images.len(),
             format!("{}/{}", j.tiles_done, j.tiles_total),
@@ -470,10 +515,12 @@ fn error_words(i: &tessera_proto::rest::ImageView) -> Option<String> {
 
 fn job_details(v: &JobView) -> String {
     let mut out = format!(
-        "job {} ({}): {}, {:.1}% done, {} of {} tiles, created {}\n",
+        "job {} \"{}\" ({}): {}{}, {:.1}% done, {} of {} tiles, created {}\n",
         v.id,
+        v.name,
         v.scene,
         v.state,
+        if v.paused { ", paused" } else { "" },
         percent(v),
         v.tiles_done,
         v.tiles_total,
@@ -527,12 +574,55 @@ fn worker_table(workers: &[WorkerView]) -> String {
     out
 }
 
+/// PATCH a job; a 409 (it has ended) in words.
+fn change(farm: &Farm, job: &str, c: JobChange) -> Result<JobView> {
+    let path = format!("/jobs/{}", encode_segment(job));
+    let r = answer_bytes(farm.api.patch(&path).send_json(c));
+    let (_, body) = r.map_err(|e| match e {
+        CallError::Status { status: 409, message: m } => anyhow!("job {job} cannot change: {m}"),
+        e => farm.explain("change", &path, e),
+    })?;
+    Ok(serde_json::from_slice(&body)?)
+}
+
+fn set_paused(server: &ServerArg, job: &str, paused: bool) -> Result<()> {
+    let farm = Farm::new(server)?;
+    let v = change(&farm, job, JobChange { priority: None, paused: Some(paused) })?;
+    println!("job {job} ({}) is {}", v.state, if v.paused { "paused" } else { "not paused" });
+    Ok(())
+}
+
+/// A whole number, as the API takes one: `7` and `7.0`, not `7.5`.
+fn whole_number(s: &str) -> Result<i64, String> {
+    if let Ok(n) = s.parse::<i64>() {
+        return Ok(n);
+    }
+    match s.parse::<f64>() {
+        Ok(f) if f.fract() == 0.0 && f.abs() < 2f64.powi(53) => Ok(f as i64),
+        _ => Err(format!("`{s}` is not a whole number")),
+    }
+}
+
+/// A job's event log, a line an event.
+fn event_lines(log: &JobEvents) -> String {
+    let mut out = String::new();
+    for e in &log.events {
+        let kind = serde_json::to_value(e.kind).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
+        out += &format!("{}  {:<15} {}\n", when(e.at), kind, e.detail);
+    }
+    if log.truncated {
+        out += "(the log is at its bound: later events of its kinds are not kept)\n";
+    }
+    out
+}
+
 pub fn run(cmd: FarmCommand) -> Result<()> {
     match cmd {
         FarmCommand::Submit {
             scene,
             scene_in_archive,
             server,
+            name,
             priority,
             tile_size,
             wait: wait_dir,
@@ -544,8 +634,17 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
             scale,
         } => {
             let farm = Farm::new(&server)?;
-            let options =
-                SubmitOptions { priority, tile_size, strict, target_error, time_limit, max_samples, samples, scale };
+            let options = SubmitOptions {
+                name,
+                priority,
+                tile_size,
+                strict,
+                target_error,
+                time_limit,
+                max_samples,
+                samples,
+                scale,
+            };
             let answer = submit(&farm, &scene, scene_in_archive.as_deref(), &options)?;
             for w in &answer.warnings {
                 eprintln!("warning: {w}");
@@ -596,14 +695,34 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
         }
         FarmCommand::Priority { job, priority, server } => {
             let farm = Farm::new(&server)?;
-            let path = format!("/jobs/{}", encode_segment(&job));
-            let r = answer_bytes(farm.api.patch(&path).send_json(JobChange { priority }));
+            let v = change(&farm, &job, JobChange { priority: Some(priority), paused: None })?;
+            println!("job {job} ({}) has priority {}", v.state, v.priority);
+        }
+        FarmCommand::Pause { job, server } => set_paused(&server, &job, true)?,
+        FarmCommand::Resume { job, server } => set_paused(&server, &job, false)?,
+        FarmCommand::Requeue { job, server } => {
+            let farm = Farm::new(&server)?;
+            let path = format!("/jobs/{}/requeue", encode_segment(&job));
+            let r = answer_bytes(farm.api.post(&path).send_empty());
             let (_, body) = r.map_err(|e| match e {
-                CallError::Status { status: 409, message: m } => anyhow!("job {job}'s priority cannot change: {m}"),
-                e => farm.explain("change", &path, e),
+                CallError::Status { status: 409, message: m } => anyhow!("job {job} cannot be requeued: {m}"),
+                e => farm.explain("requeue", &path, e),
             })?;
             let v: JobView = serde_json::from_slice(&body)?;
-            println!("job {job} ({}) has priority {}", v.state, v.priority);
+            println!("job {job} is {} again ({} of {} tiles were done)", v.state, v.tiles_done, v.tiles_total);
+        }
+        FarmCommand::Rerun { job, server } => {
+            let farm = Farm::new(&server)?;
+            let path = format!("/jobs/{}/rerun", encode_segment(&job));
+            let r = answer_bytes(farm.api.post(&path).send_empty());
+            let (_, body) = r.map_err(|e| farm.explain("rerun", &path, e))?;
+            let answer: SubmitAnswer = serde_json::from_slice(&body)?;
+            println!("{}", answer.id);
+        }
+        FarmCommand::Events { job, json, server } => {
+            let farm = Farm::new(&server)?;
+            let log: JobEvents = farm.get_json("events", &format!("/jobs/{}/events", encode_segment(&job)))?;
+            print!("{}", if json { serde_json::to_string_pretty(&log)? + "\n" } else { event_lines(&log) });
         }
         FarmCommand::Cancel { job, server } => {
             let farm = Farm::new(&server)?;

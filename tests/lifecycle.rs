@@ -669,3 +669,81 @@ fn a_cancelled_jobs_tile_is_abandoned_mid_render_and_the_worker_moves_on() {
     let log = std::fs::read_to_string(&log).unwrap();
     assert!(log.contains("tile abandoned"), "the worker finished the cancelled tile:\n{log}");
 }
+
+/// A job's life as a farm user drives it from the command line: named at submission, it
+/// fails, is requeued, paused (and stays paused through a restart: a worker asking gets
+/// nothing), resumed and finished; a re-run of it makes the same bytes; its event log
+/// tells each step.
+#[test]
+fn a_failed_job_is_requeued_paused_resumed_and_rerun_to_the_same_bytes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let scene = tmp.path().join("sphere.xml");
+    std::fs::write(&scene, sphere_xml(32, 32, 4)).unwrap();
+    let mut server = Server::start(&data, 0, &[]);
+    let url = server.url.clone();
+    let out = tessera(&[
+        "submit",
+        scene.to_str().unwrap(),
+        "--name",
+        "  Sphere study ",
+        "--tile-size",
+        "16",
+        "--server",
+        &url,
+    ]);
+    let job = out.lines().last().unwrap().trim().to_string();
+    let v = server.json(&format!("/api/v1/jobs/{job}"));
+    assert_eq!((v["name"].as_str(), v["paused"].as_bool()), (Some("Sphere study"), Some(false)), "{v}");
+    // Found by its name, case-insensitively.
+    let page = server.json("/api/v1/jobs?search=sphere%20STUDY");
+    assert_eq!(page["jobs"].as_array().map(Vec::len), Some(1), "{page}");
+    // Two workers fail every tile they get, until the job fails.
+    let ws = [register(&server), register(&server)];
+    'failing: for _ in 0..3 {
+        for w in &ws {
+            let t = w.ask();
+            if t["kind"] != "tile" {
+                break 'failing;
+            }
+            let tile = t["tile"].as_u64().unwrap();
+            w.post(&format!("/jobs/{job}/tiles/{tile}/failure"), json!({ "error": "no such texture" }));
+        }
+    }
+    server.wait_state(&job, "failed", Duration::from_secs(10));
+    let err = std::process::Command::new(bin("tessera")).args(["pause", &job, "--server", &url]).output().unwrap();
+    let words = String::from_utf8_lossy(&err.stderr);
+    assert!(!err.status.success() && words.contains("cannot change") && words.contains("failed"), "{words}");
+    let out = tessera(&["requeue", &job, "--server", &url]);
+    assert!(out.contains("again"), "{out}");
+    assert_eq!(server.json(&format!("/api/v1/jobs/{job}"))["error"], Value::Null);
+    tessera(&["pause", &job, "--server", &url]);
+    tessera(&["priority", &job, "3.0", "--server", &url]);
+    server.kill();
+    let mut server = Server::start(&data, 0, &[]);
+    let v = server.json(&format!("/api/v1/jobs/{job}"));
+    assert_eq!((v["paused"].as_bool(), v["priority"].as_i64()), (Some(true), Some(3)), "{v}");
+    assert_eq!(register(&server).ask()["kind"], "idle", "a paused job handed out a tile");
+    server.kill();
+    let server = Server::start(&data, 1, &[]);
+    let url = server.url.clone();
+    tessera(&["resume", &job, "--server", &url]);
+    server.wait_state(&job, "done", Duration::from_secs(60));
+    let out = tessera(&["rerun", &job, "--server", &url]);
+    let again = out.lines().last().unwrap().trim().to_string();
+    assert_ne!(again, job);
+    let v = server.wait_state(&again, "done", Duration::from_secs(60));
+    assert_eq!((v["name"].as_str(), v["priority"].as_i64()), (Some("Sphere study"), Some(3)), "{v}");
+    let (_, first) = server.get(&format!("/api/v1/jobs/{job}/images/ball.exr"));
+    let (_, second) = server.get(&format!("/api/v1/jobs/{again}/images/ball.exr"));
+    assert!(first.len() > 1000 && first == second, "a re-run made other bytes");
+    let log = tessera(&["events", &job, "--server", &url]);
+    let kinds: Vec<&str> = log.lines().filter_map(|l| l.split_whitespace().nth(2)).collect();
+    for k in ["submitted", "started", "tile_failed", "failed", "requeued", "paused", "priority", "resumed"] {
+        assert!(kinds.contains(&k), "no {k} in the log:\n{log}");
+    }
+    assert_eq!(kinds.last(), Some(&"done"), "{log}");
+    assert!(log.contains("no such texture"), "{log}");
+    let v = server.json(&format!("/api/v1/jobs/{again}/events"));
+    assert!(v["events"][0]["detail"].as_str().unwrap().contains(&job), "{v}");
+}

@@ -47,7 +47,11 @@ async fn refuse(req: Request, e: ApiError) -> Response {
 /// A new job while the disk is low: 507 (`disk`), its body drained as a refusal's is, so
 /// that a client still sending it reads the answer rather than a broken pipe.
 pub async fn refuse_jobs_when_disk_low(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Response {
-    if req.method() == axum::http::Method::POST && req.uri().path() == "/api/v1/jobs" {
+    // A submission, a re-run or a requeue: each makes a job that will write tiles and outputs.
+    let path = req.uri().path();
+    let new_job = path == "/api/v1/jobs"
+        || (path.starts_with("/api/v1/jobs/") && (path.ends_with("/rerun") || path.ends_with("/requeue")));
+    if req.method() == axum::http::Method::POST && new_job {
         if let Err(e) = st.disk.refuse_if_low() {
             return refuse(req, e).await;
         }

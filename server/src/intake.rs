@@ -23,6 +23,8 @@ pub struct SubmittedForm {
     pub upload: Upload,
     /// The scene's path within the upload.
     pub scene_path: String,
+    /// The `name` field; `None`: the scene file's stem.
+    pub name: Option<String>,
     pub priority: i64,
     pub tile_size: u32,
     /// Refuse a scene with warnings.
@@ -51,6 +53,7 @@ impl SubmittedForm {
         let mut scene_field: Option<String> = None;
         let mut bundle: Option<String> = None;
         let mut priority = 0i64;
+        let mut job_name = None;
         let mut tile_size = default_tile_size;
         let mut strict = false;
         let (mut target_error, mut time_limit, mut max_samples) = (None, None, None);
@@ -85,6 +88,7 @@ impl SubmittedForm {
                     receive_part(&mut field, &up.scratch("bundle"), |_| Ok(())).await?;
                     bundle = Some(f);
                 }
+                ("name", None) => job_name = checked_name(&small_text(field, "name").await?)?,
                 ("priority", None) => {
                     let t = small_text(field, "priority").await?;
                     priority = t
@@ -134,7 +138,7 @@ impl SubmittedForm {
                 }
                 (other, _) => {
                     return Err(ApiError::bad_request(format!(
-                        "unexpected form field `{other}` (expected scene, assets, bundle, priority, tile_size, \
+                        "unexpected form field `{other}` (expected scene, assets, bundle, name, priority, tile_size, \
                          target_error, time_limit, max_samples, samples, scale, strict)"
                     )))
                 }
@@ -176,7 +180,18 @@ impl SubmittedForm {
                 (up, scene)
             }
         };
-        Ok(SubmittedForm { upload: up, scene_path, priority, tile_size, strict, adaptive, max_samples, samples, scale })
+        Ok(SubmittedForm {
+            upload: up,
+            scene_path,
+            name: job_name,
+            priority,
+            tile_size,
+            strict,
+            adaptive,
+            max_samples,
+            samples,
+            scale,
+        })
     }
 
     /// Validates, caps, stores and commits the job (blocking: it parses, hashes and
@@ -185,6 +200,7 @@ impl SubmittedForm {
         let SubmittedForm {
             upload: up,
             scene_path,
+            name,
             priority,
             tile_size,
             strict,
@@ -224,6 +240,7 @@ impl SubmittedForm {
         let files = up.file_map();
         let packed = st.files().store_bundle(&files)?;
         let sub = Submission {
+            name: name.unwrap_or_else(|| crate::job::default_name(&validated.scene_path)),
             priority,
             owner: caller.owner,
             bundle: packed.hash.clone(),
@@ -244,6 +261,22 @@ impl SubmittedForm {
         drop(up);
         Ok((rec, tiles_total))
     }
+}
+
+/// The longest job name, in characters.
+pub const MAX_NAME_CHARS: usize = 200;
+
+/// A job's `name` field: trimmed, at most `MAX_NAME_CHARS`, no control characters (a
+/// name is shown in lists and logs); empty means the scene file's stem.
+fn checked_name(text: &str) -> ApiResult<Option<String>> {
+    let name = text.trim();
+    if name.chars().count() > MAX_NAME_CHARS {
+        return Err(ApiError::bad_request(format!("name is longer than {MAX_NAME_CHARS} characters")));
+    }
+    if name.chars().any(char::is_control) {
+        return Err(ApiError::bad_request("name holds a control character (a line break, a tab, …)"));
+    }
+    Ok((!name.is_empty()).then(|| name.to_string()))
 }
 
 fn multipart_err(e: axum::extract::multipart::MultipartError) -> ApiError {

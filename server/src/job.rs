@@ -76,6 +76,8 @@ impl ImageInfo {
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobRecord {
     pub id: String,
+    /// What users call it: the submit field `name`, else the scene file's stem.
+    pub name: String,
     /// Submission order; FIFO among equal priorities, newest first in lists.
     pub seq: i64,
     pub created_unix: i64,
@@ -86,6 +88,10 @@ pub struct JobRecord {
     /// had no client tokens (`credentials::Caller`).
     pub owner: String,
     pub state: JobState,
+    /// No tile of a paused job is handed out (`Book::set_paused`).
+    pub paused: bool,
+    /// When its first tile was handed out.
+    pub started_unix: Option<i64>,
     pub error: Option<String>,
     /// The SHA-256 of the job's bundle: a tar of its files, what workers fetch.
     pub bundle: String,
@@ -95,6 +101,23 @@ pub struct JobRecord {
     /// What the scene reader ignored or changed, as the submit answer gave it.
     pub warnings: Vec<SceneWarning>,
 }
+
+/// A job's name when its submission gave none: its scene file's name without the
+/// extension (`hw1/cornellbox.xml` → `cornellbox`).
+pub fn default_name(scene_path: &str) -> String {
+    let file = scene_path.rsplit('/').next().unwrap_or(scene_path);
+    file.rsplit_once('.').map_or(file, |(stem, _)| stem).to_string()
+}
+
+/// One line of a job's event log, as the book keeps it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobEvent {
+    pub at_unix: i64,
+    pub kind: JobEventKind,
+    pub detail: String,
+}
+
+pub use tessera_proto::rest::JobEventKind;
 
 /// One unit of work: a rectangle of one image over one pass of samples.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -178,10 +178,7 @@ pub fn plan_tiles(images: &[ImageInfo], requested_side: u32) -> Vec<TileRecord> 
     let mut out = Vec::new();
     for (ii, info) in images.iter().enumerate() {
         if let Some(spec) = info.adaptive {
-            let img = AdaptiveImage::new(info.width, info.height, info.num_samples);
-            let round = img.next_round(spec.target_error);
-            let first = out.len() as u32;
-            out.extend(plan_round(ii as u32, info, &img, &round, first));
+            out.extend(first_round(ii as u32, info, spec, out.len() as u32));
             continue;
         }
         let side = tile_side(info, requested_side).max(1);
@@ -218,6 +215,31 @@ pub fn plan_tiles(images: &[ImageInfo], requested_side: u32) -> Vec<TileRecord> 
     out
 }
 
+/// The first round of an image rendered to a target error.
+fn first_round(image: u32, info: &ImageInfo, spec: crate::job::AdaptiveSpec, first: u32) -> Vec<TileRecord> {
+    let img = AdaptiveImage::new(info.width, info.height, info.num_samples);
+    let round = img.next_round(spec.target_error);
+    plan_round(image, info, &img, &round, first)
+}
+
+/// The tiles of a re-run: the same images rendered as `old` (the first job's tiles)
+/// planned them, so that the re-run's tiles, and so its bytes, are the first job's.
+/// Images of sample counts get `old`'s tiles again, unfinished; an image rendered to a
+/// target error its first round (the book plans the others, as for any job).
+pub fn replan(images: &[ImageInfo], old: &[TileRecord]) -> Vec<TileRecord> {
+    let mut out: Vec<TileRecord> = Vec::new();
+    for (ii, info) in images.iter().enumerate() {
+        if let Some(spec) = info.adaptive {
+            out.extend(first_round(ii as u32, info, spec, out.len() as u32));
+            continue;
+        }
+        for t in old.iter().filter(|t| t.image == ii as u32) {
+            out.push(TileRecord { index: out.len() as u32, stored: None, ..*t });
+        }
+    }
+    out
+}
+
 fn gcd(a: u64, b: u64) -> u64 {
     if b == 0 {
         a
@@ -229,6 +251,7 @@ fn gcd(a: u64, b: u64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::job::Stored;
 
     fn info(w: u32, h: u32, spp: u32) -> ImageInfo {
         ImageInfo {
@@ -264,6 +287,18 @@ mod tests {
             assert!(t.iter().enumerate().all(|(i, t)| t.index == i as u32));
             assert_eq!(t.len() as u64, tile_count(&info(w, h, spp), side));
         }
+    }
+
+    #[test]
+    fn a_re_run_gets_the_tiles_its_first_job_was_planned() {
+        let mut adaptive = info(40, 30, 64);
+        adaptive.adaptive = Some(crate::job::AdaptiveSpec { target_error: 1e-3, time_limit_s: None, ray_counts: true });
+        let images = [info(37, 23, 300), adaptive, info(5, 3, 1)];
+        let first = plan_tiles(&images, 8);
+        // The first job's adaptive rounds went on and its tiles finished: a re-run starts over.
+        let mut old: Vec<TileRecord> = first.iter().map(|t| TileRecord { stored: Some(Stored::File), ..*t }).collect();
+        old.extend(plan_tiles(&images[1..2], 0).into_iter().map(|t| TileRecord { image: 1, ..t }));
+        assert_eq!(replan(&images, &old), first);
     }
 
     proptest::proptest! {

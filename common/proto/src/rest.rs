@@ -98,14 +98,28 @@ pub struct ImageView {
 /// How many tile errors an image keeps for its view.
 pub const MAX_IMAGE_ERRORS: usize = 20;
 
-/// A change to a waiting or running job (`PATCH /api/v1/jobs/{id}`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// A change to a waiting or running job (`PATCH /api/v1/jobs/{id}`): at least one field.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct JobChange {
     /// Its new priority: jobs of a higher one are rendered first, from their next tile.
-    #[serde(deserialize_with = "whole_number")]
-    pub priority: i64,
+    #[serde(default, deserialize_with = "some_whole_number", skip_serializing_if = "Option::is_none")]
+    pub priority: Option<i64>,
+    /// `true` pauses the job: no tile of it is handed out (those being rendered finish),
+    /// and its time limits stand still; `false` resumes it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub paused: Option<bool>,
+}
+
+impl JobChange {
+    pub fn is_empty(&self) -> bool {
+        self.priority.is_none() && self.paused.is_none()
+    }
+}
+
+fn some_whole_number<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<i64>, D::Error> {
+    whole_number(d).map(Some)
 }
 
 /// An integer as JSON Schema counts one: `7` and `7.0` alike (a JSON number whose
@@ -122,10 +136,20 @@ fn whole_number<'de, D: serde::Deserializer<'de>>(d: D) -> Result<i64, D::Error>
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct JobView {
     pub id: String,
+    /// What the job is called: the submit field `name`, else the scene file's name
+    /// without its extension.
+    #[serde(default)]
+    pub name: String,
     pub state: JobState,
+    /// A paused job hands out no tiles until it is resumed (`PATCH {"paused": false}`).
+    #[serde(default)]
+    pub paused: bool,
     pub priority: i64,
     /// Unix seconds.
     pub created: i64,
+    /// Unix seconds when its first tile was handed out.
+    #[serde(default)]
+    pub started: Option<i64>,
     /// Unix seconds when the job reached a final state.
     pub finished: Option<i64>,
     /// The scene XML's path within the job's files.
@@ -139,6 +163,95 @@ pub struct JobView {
     #[serde(default)]
     pub warnings: Vec<SceneWarning>,
 }
+
+/// What happened to a job (`GET /api/v1/jobs/{id}/events`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum JobEventKind {
+    Submitted,
+    /// Its first tile was handed out.
+    Started,
+    Paused,
+    Resumed,
+    Priority,
+    /// A worker could not render a tile (the detail says which and why).
+    TileFailed,
+    /// An image's outputs were written.
+    ImageAssembled,
+    Done,
+    Failed,
+    Cancelled,
+    /// A failed or cancelled job was made active again: its unfinished tiles queued anew.
+    Requeued,
+}
+
+impl JobEventKind {
+    pub const ALL: [JobEventKind; 11] = [
+        JobEventKind::Submitted,
+        JobEventKind::Started,
+        JobEventKind::Paused,
+        JobEventKind::Resumed,
+        JobEventKind::Priority,
+        JobEventKind::TileFailed,
+        JobEventKind::ImageAssembled,
+        JobEventKind::Done,
+        JobEventKind::Failed,
+        JobEventKind::Cancelled,
+        JobEventKind::Requeued,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobEventKind::Submitted => "submitted",
+            JobEventKind::Started => "started",
+            JobEventKind::Paused => "paused",
+            JobEventKind::Resumed => "resumed",
+            JobEventKind::Priority => "priority",
+            JobEventKind::TileFailed => "tile_failed",
+            JobEventKind::ImageAssembled => "image_assembled",
+            JobEventKind::Done => "done",
+            JobEventKind::Failed => "failed",
+            JobEventKind::Cancelled => "cancelled",
+            JobEventKind::Requeued => "requeued",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<JobEventKind> {
+        JobEventKind::ALL.into_iter().find(|k| k.as_str() == s)
+    }
+
+    /// Whether the event ends the job (it is always kept, however long the log).
+    pub fn is_final(self) -> bool {
+        matches!(self, JobEventKind::Done | JobEventKind::Failed | JobEventKind::Cancelled)
+    }
+}
+
+/// One line of a job's event log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct JobEventView {
+    /// Unix seconds.
+    pub at: i64,
+    pub kind: JobEventKind,
+    /// What it was: the failure's words, the image's name, the new priority, who re-ran it.
+    pub detail: String,
+}
+
+/// A job's event log, oldest first (`GET /api/v1/jobs/{id}/events`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct JobEvents {
+    pub events: Vec<JobEventView>,
+    /// Events past the log's bound (`MAX_JOB_EVENTS`, tile failures past
+    /// `MAX_LOGGED_FAILURES`) were not kept; the job's end always is.
+    pub truncated: bool,
+}
+
+/// The most events a job's log keeps.
+pub const MAX_JOB_EVENTS: usize = 200;
+/// The most tile failures a job's log keeps (the image views keep the latest).
+pub const MAX_LOGGED_FAILURES: usize = 20;
 
 /// One page of `GET /api/v1/jobs`, newest first.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -293,8 +406,10 @@ mod tests {
     #[test]
     fn a_priority_is_a_whole_number_as_json_schema_counts_one() {
         let parse = |body: &str| serde_json::from_str::<JobChange>(body).map(|c| c.priority);
-        assert_eq!(parse(r#"{"priority": 7}"#).unwrap(), 7);
-        assert_eq!(parse(r#"{"priority": -7.0}"#).unwrap(), -7);
+        assert_eq!(parse(r#"{"priority": 7}"#).unwrap(), Some(7));
+        assert_eq!(parse(r#"{"priority": -7.0}"#).unwrap(), Some(-7));
+        assert_eq!(parse(r#"{"paused": true}"#).unwrap(), None);
+        assert!(serde_json::from_str::<JobChange>("{}").unwrap().is_empty());
         for bad in
             [r#"{"priority": 7.5}"#, r#"{"priority": 1e300}"#, r#"{"priority": "7"}"#, r#"{"priority": 1, "x": 2}"#]
         {

@@ -1,5 +1,6 @@
-//! Job routes, for users: submit (the multipart form), list, view, tiles, images,
-//! cancel and delete, and the scene-assets helper the dashboard uses.
+//! Job routes, for users: submit (the multipart form), list, view, change (priority,
+//! pause), tiles, images, events, cancel, requeue, re-run and delete, and the
+//! scene-assets helper the dashboard uses.
 
 use super::*;
 use crate::book::JobFilter;
@@ -236,12 +237,13 @@ pub(super) async fn delete_job(
     }
 }
 
-/// Changes a waiting or running job: its priority (200 with its view); an ended job is
-/// 409.
+/// Changes a waiting or running job: its priority, or paused (200 with its view); an
+/// ended job is 409.
 #[utoipa::path(patch, path = "/api/v1/jobs/{id}", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
     request_body = JobChange,
     responses(
         (status = 200, description = "Changed", body = JobView),
+        (status = 400, description = "Nothing to change was named", body = ErrorBody),
         (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
         (status = 409, description = "The job has ended", body = ErrorBody),
     ))]
@@ -251,8 +253,82 @@ pub(super) async fn change_job(
     PathParams(id): PathParams<String>,
     JsonBody(change): JsonBody<JobChange>,
 ) -> ApiResult<Json<JobView>> {
-    let job = st.book.call(move |b| b.set_priority(&id, change.priority, &caller)).await??;
+    if change.is_empty() {
+        return Err(ApiError::bad_request("name what to change: priority (a whole number) or paused (true or false)"));
+    }
+    let job = st
+        .book
+        .call(move |b| {
+            let mut job = None;
+            if let Some(p) = change.priority {
+                job = Some(b.set_priority(&id, p, &caller)?);
+            }
+            if let Some(paused) = change.paused {
+                job = Some(b.set_paused(&id, paused, &caller)?);
+            }
+            Ok::<_, crate::book::BookError>(job.expect("one change at least"))
+        })
+        .await??;
     Ok(Json(views::job_view(&job)))
+}
+
+/// Makes a failed or cancelled job active again: its unfinished tiles are queued anew,
+/// what was finished is kept (200 with its view).
+#[utoipa::path(post, path = "/api/v1/jobs/{id}/requeue", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 200, description = "Active again", body = JobView),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+        (status = 409, description = "The job is not failed or cancelled", body = ErrorBody),
+        (status = 503, description = "Its images rendered to a target error do not fit the server's budget now", body = ErrorBody),
+    ))]
+pub(super) async fn requeue_job(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    PathParams(id): PathParams<String>,
+) -> ApiResult<Json<JobView>> {
+    let job = st.book.call(move |b| b.requeue(&id, &caller)).await??;
+    Ok(Json(views::job_view(&job)))
+}
+
+/// Submits a job again as a new job: the same files, settings, priority and tiles, so its
+/// images come out byte-identical to the first job's (201 with the new job).
+#[utoipa::path(post, path = "/api/v1/jobs/{id}/rerun", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 201, description = "The new job", body = SubmitAnswer),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+        (status = 503, description = "Its images rendered to a target error do not fit the server's budget now", body = ErrorBody),
+    ))]
+pub(super) async fn rerun_job(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    PathParams(id): PathParams<String>,
+) -> ApiResult<Response> {
+    let of = id.clone();
+    let (rec, tiles) = st.book.call(move |b| b.rerun(&id, &caller)).await??;
+    tracing::info!(job = %rec.id, of = %of, tiles, "job submitted as a re-run");
+    let answer = SubmitAnswer {
+        id: rec.id,
+        images: rec.images.iter().map(|i| i.name.clone()).collect(),
+        tiles,
+        warnings: rec.warnings,
+    };
+    Ok((StatusCode::CREATED, Json(answer)).into_response())
+}
+
+/// What happened to a job, oldest first: submitted, started, paused, tiles failed and why,
+/// images written, its end (`JobEvents`).
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/events", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 200, description = "The job's event log", body = JobEvents),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+    ))]
+pub(super) async fn job_events(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    PathParams(id): PathParams<String>,
+) -> ApiResult<Json<JobEvents>> {
+    let (events, truncated) = st.book.call(move |b| b.events(&id, &caller)).await??;
+    Ok(Json(views::job_events(events, truncated)))
 }
 
 /// Cancels an active job (200 with its view); an ended job is 409 and keeps its results.

@@ -18,7 +18,8 @@ use utoipa_axum::router::{OpenApiRouter, UtoipaMethodRouter};
 use utoipa_axum::routes;
 
 use tessera_proto::rest::{
-    AssetView, ErrorBody, Health, JobChange, JobPage, JobState, JobView, SceneAssets, SubmitAnswer, WorkerView,
+    AssetView, ErrorBody, Health, JobChange, JobEvents, JobPage, JobState, JobView, SceneAssets, SubmitAnswer,
+    WorkerView,
 };
 use tessera_proto::wire::*;
 use tessera_tracer::scene::referenced_files;
@@ -167,6 +168,9 @@ pub fn documented(state: Arc<AppState>) -> (Router<Arc<AppState>>, utoipa::opena
         .routes(routes!(jobs::submit_job, jobs::list_jobs))
         .routes(limited(routes!(jobs::get_job, jobs::delete_job, jobs::change_job), MAX_JSON_BYTES))
         .routes(routes!(jobs::cancel_job))
+        .routes(routes!(jobs::requeue_job))
+        .routes(routes!(jobs::rerun_job))
+        .routes(routes!(jobs::job_events))
         .routes(routes!(jobs::job_tiles))
         .routes(routes!(jobs::get_image))
         // The XML alone, read in memory: the scene limit (--max-scene-mb) bounds it.
@@ -224,6 +228,7 @@ impl From<BookError> for ApiError {
                     Refusal::TileDone { .. } => ApiError::new(StatusCode::CONFLICT, "tile_done", msg),
                     Refusal::ImageIncomplete { .. } => ApiError::conflict(msg),
                     Refusal::Assembling(_) => ApiError::new(StatusCode::CONFLICT, "assembling", msg),
+                    Refusal::NotRequeueable { .. } => ApiError::new(StatusCode::CONFLICT, "not_requeueable", msg),
                     Refusal::WrongSize { .. } => ApiError::unprocessable("wrong_size", msg),
                     Refusal::BadValues { .. } => ApiError::unprocessable("bad_values", msg),
                     Refusal::AdaptiveBudget { asked, limit } => {

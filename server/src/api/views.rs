@@ -2,19 +2,25 @@
 //! place that decides how a job, its tiles and the workers are shown — progress and the
 //! time left included.
 
-use tessera_proto::rest::{ImageTiles, ImageView, JobPage, JobView, TileMap, TileStateView, TileView, WorkerView};
+use tessera_proto::rest::{
+    ImageTiles, ImageView, JobEventView, JobEvents, JobPage, JobView, TileMap, TileStateView, TileView, WorkerView,
+};
 
-use crate::job::{ImageSnapshot, JobSnapshot, TileStatus, TilesSnapshot, WorkerSnapshot};
+use crate::job::{ImageSnapshot, JobEvent, JobSnapshot, TileStatus, TilesSnapshot, WorkerSnapshot};
 
 pub(super) fn job_view(j: &JobSnapshot) -> JobView {
-    let ended = j.rec.state.is_final();
+    // Neither an ended nor a paused job has a time left to show.
+    let stalled = j.rec.state.is_final() || j.rec.paused;
     let images: Vec<ImageView> =
-        j.rec.images.iter().zip(&j.images).map(|(info, p)| image_view(info, p, ended)).collect();
+        j.rec.images.iter().zip(&j.images).map(|(info, p)| image_view(info, p, stalled)).collect();
     JobView {
         id: j.rec.id.clone(),
+        name: j.rec.name.clone(),
         state: j.rec.state,
+        paused: j.rec.paused,
         priority: j.rec.priority,
         created: j.rec.created_unix,
+        started: j.rec.started_unix,
         finished: j.rec.finished_unix,
         scene: j.rec.scene_path.clone(),
         error: j.rec.error.clone(),
@@ -25,17 +31,22 @@ pub(super) fn job_view(j: &JobSnapshot) -> JobView {
     }
 }
 
+pub(super) fn job_events(events: Vec<JobEvent>, truncated: bool) -> JobEvents {
+    let events = events.into_iter().map(|e| JobEventView { at: e.at_unix, kind: e.kind, detail: e.detail }).collect();
+    JobEvents { events, truncated }
+}
+
 /// Progress is the share of the image's pixel-samples done, and the time left follows
 /// the rate so far. For an image rendered to a target error, progress is how far the
 /// lowest estimate so far has come from the first round's towards the target, on a log
 /// scale (so it never runs backwards), and the time left follows the log–log line of
 /// its last two rounds (or its time limit).
-fn image_view(info: &crate::job::ImageInfo, p: &ImageSnapshot, ended: bool) -> ImageView {
+fn image_view(info: &crate::job::ImageInfo, p: &ImageSnapshot, stalled: bool) -> ImageView {
     let elapsed = p.elapsed_s;
     let mut progress = if p.work_total > 0 { p.work_done as f64 / p.work_total as f64 } else { 0.0 };
     let mut eta = if p.assembled {
         Some(0.0)
-    } else if progress > 0.0 && !ended {
+    } else if progress > 0.0 && !stalled {
         Some(elapsed * (1.0 - progress) / progress)
     } else {
         None
@@ -46,7 +57,7 @@ fn image_view(info: &crate::job::ImageInfo, p: &ImageSnapshot, ended: bool) -> I
             (Some(e0), Some(e)) if e0 > target && target > 0.0 => ((e0 / e).ln() / (e0 / target).ln()).clamp(0.0, 0.99),
             _ => 0.0,
         };
-        eta = if ended {
+        eta = if stalled {
             None
         } else {
             let to_target = a.time_to_target.map(|t| (t - elapsed).max(0.0));

@@ -28,11 +28,11 @@ use tessera_tracer::adaptive::{decode_rays, run_result_len, AdaptiveImage, Sampl
 use crate::credentials::{new_secret, Caller, WorkerSecret};
 use crate::files::{sha256_hex, DataDir, TileWrite};
 use crate::job::{
-    AdaptiveSnapshot, ImageInfo, ImageSnapshot, JobRecord, JobSnapshot, JobState, Stored, TileRecord, TileStatus,
-    TilesSnapshot, WorkerSnapshot,
+    AdaptiveSnapshot, ImageInfo, ImageSnapshot, JobEvent, JobEventKind, JobRecord, JobSnapshot, JobState, Stored,
+    TileRecord, TileStatus, TilesSnapshot, WorkerSnapshot,
 };
 use crate::tile_log;
-use crate::tiles::{plan_round, plan_tiles};
+use crate::tiles::{plan_round, plan_tiles, replan};
 use crate::work_wait::WorkWaits;
 use scheduler::{Completion, FailureOutcome, Job, NextRound, Scheduler, TileState};
 use store::{LoadedJob, NewJob, StoredResult, StoredWorker};
@@ -67,6 +67,8 @@ pub enum Refusal {
     ImageIncomplete { job: String, image: u32 },
     #[error("an image of job `{0}` is being written; delete it again in a moment")]
     Assembling(String),
+    #[error("job `{job}` is {state}: only a failed or cancelled job is requeued (re-run a finished one)")]
+    NotRequeueable { job: String, state: JobState },
     #[error(
         "the images rendered to a target error would hold {asked} pixels in memory with those already rendering, \
          more than the server's {limit} (--max-adaptive-pixels); submit again when some have finished"
@@ -93,6 +95,8 @@ pub type BookResult<T> = Result<T, BookError>;
 
 /// What a submission hands the book, its files already checked.
 pub struct Submission {
+    /// What users call the job (`JobRecord::name`).
+    pub name: String,
     pub priority: i64,
     /// The submitting caller's owner id (`Caller::owner`).
     pub owner: String,
@@ -158,7 +162,7 @@ pub struct ImageLookup {
     pub done_tiles: Vec<TileRecord>,
 }
 
-/// Which jobs a list shows: of one state, and whose id or scene file holds a text
+/// Which jobs a list shows: of one state, and whose id, name or scene file holds a text
 /// (case-insensitive), when given.
 #[derive(Debug, Clone, Default)]
 pub struct JobFilter {
@@ -173,7 +177,7 @@ impl JobFilter {
             && self
                 .search
                 .as_deref()
-                .is_none_or(|q| job.id.to_lowercase().contains(q) || job.scene_path.to_lowercase().contains(q))
+                .is_none_or(|q| [&job.id, &job.name, &job.scene_path].iter().any(|t| t.to_lowercase().contains(q)))
     }
 }
 
@@ -270,6 +274,19 @@ pub fn now_unix() -> i64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs() as i64).unwrap_or(0)
 }
 
+/// The longest detail a line of a job's event log keeps, in bytes.
+const MAX_EVENT_DETAIL: usize = 1000;
+
+/// Whether a job's event log has room for an event of `kind`: the last lines are kept for
+/// its end, and tile failures have a bound of their own.
+fn log_has_room(counts: store::EventCounts, kind: JobEventKind) -> bool {
+    use tessera_proto::rest::{MAX_JOB_EVENTS, MAX_LOGGED_FAILURES};
+    // A job can end, be requeued and end again: its ends have room of their own too.
+    let room = if kind.is_final() { MAX_JOB_EVENTS } else { MAX_JOB_EVENTS - 10 };
+    (counts.lines as usize) < room
+        && (kind != JobEventKind::TileFailed || (counts.failures as usize) < MAX_LOGGED_FAILURES)
+}
+
 fn new_job_id(seq: i64) -> String {
     let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
     let h = sha256_hex(format!("{seq}-{nanos}-{}", std::process::id()).as_bytes());
@@ -321,6 +338,7 @@ impl Book {
             }
             ids.insert(id.clone());
             sched.add_job(job.rec, &job.assembled, job.tiles);
+            *sched.log_mut(&id).expect("added above") = job.events;
             for (i, r) in results.iter().enumerate() {
                 if let Some(r) = r {
                     let spp = SamplesPerPixel { mean: r.spp_mean, min: r.spp_min, max: r.spp_max };
@@ -365,19 +383,8 @@ impl Book {
         };
         {
             let mut inner = book.lock();
-            // Images rendered to a target error: their finished passes added again in
-            // tile order (a grid tile's rounds are in increasing tile numbers), then the
-            // same decision as when their last tile came.
             for (job, image, tiles, stopped) in adaptive {
-                let mut source = book.files.tile_source(&job, image);
-                for t in tiles.iter().filter(|t| t.done()) {
-                    let px = decode_pixels(&source.read(t)?).context("a tile's result is not f32 data")?;
-                    inner.sched.add_adaptive_result(&job, t.index, &px).with_context(|| format!("job `{job}`"))?;
-                }
-                if stopped {
-                    inner.sched.apply_stop(&job, image);
-                }
-                if let Some(k) = book.advance(&mut inner, &job, image)? {
+                if let Some(k) = book.resume_adaptive(&mut inner, &job, image, &tiles, stopped)? {
                     pending.push((job, k));
                 }
             }
@@ -457,6 +464,40 @@ impl Book {
         self.emit(BookEvent::JobEnded { job: job.to_string(), state });
     }
 
+    /// Appends a line to a job's event log, within its bounds (`MAX_JOB_EVENTS`, of
+    /// them `MAX_LOGGED_FAILURES` tile failures, and room kept for its end). A line the
+    /// store cannot write is a warning: the log is not what the job needs to finish.
+    fn log(&self, inner: &mut Inner, job: &str, kind: JobEventKind, detail: String) {
+        let Some(counts) = inner.sched.log_mut(job) else { return };
+        if !log_has_room(*counts, kind) {
+            return;
+        }
+        let mut detail = detail;
+        if detail.len() > MAX_EVENT_DETAIL {
+            let cut = (0..=MAX_EVENT_DETAIL).rev().find(|&i| detail.is_char_boundary(i)).unwrap_or(0);
+            detail.truncate(cut);
+            detail.push('…');
+        }
+        let n = counts.lines;
+        let event = JobEvent { at_unix: now_unix(), kind, detail };
+        match inner.db.add_event(job, n, &event) {
+            Ok(()) => {
+                let counts = inner.sched.log_mut(job).expect("found above");
+                counts.lines += 1;
+                counts.failures += u32::from(kind == JobEventKind::TileFailed);
+            }
+            Err(e) => tracing::warn!(job, "cannot write a line of the job's event log: {e:#}"),
+        }
+    }
+
+    /// A job's event log, oldest first, and whether it reached its bounds.
+    pub fn events(&self, job: &str, caller: &Caller) -> BookResult<(Vec<JobEvent>, bool)> {
+        let mut inner = self.lock();
+        let counts = visible(&inner, job, caller)?.log;
+        let full = !log_has_room(counts, JobEventKind::Priority) || !log_has_room(counts, JobEventKind::TileFailed);
+        Ok((inner.db.load_events(job)?, full))
+    }
+
     pub fn lease_duration(&self) -> Duration {
         self.lock().sched.lease()
     }
@@ -482,19 +523,64 @@ impl Book {
     /// Returns the record and how many tiles were planned.
     pub fn submit(&self, sub: Submission, store_bundle: impl FnOnce() -> Result<()>) -> BookResult<(JobRecord, u64)> {
         let mut inner = self.lock();
-        let asked: u64 =
-            sub.images.iter().filter(|i| i.adaptive.is_some()).map(|i| i.width as u64 * i.height as u64).sum();
+        self.check_adaptive_budget(&inner, &sub.images)?;
+        if !self.files.blob_path(&sub.bundle).exists() {
+            store_bundle()?;
+        }
+        let tiles = plan_tiles(&sub.images, sub.tile_size);
+        let detail = format!("{} tiles, priority {}", tiles.len(), sub.priority);
+        self.add_job(&mut inner, sub, tiles, detail)
+    }
+
+    /// Submits a job again, as a new job: the same files, settings, priority and owner,
+    /// and the same tiles, so its images are the first job's to the bit. The first job
+    /// stays as it is, whatever its state.
+    pub fn rerun(&self, job: &str, caller: &Caller) -> BookResult<(JobRecord, u64)> {
+        let mut inner = self.lock();
+        let j = visible(&inner, job, caller)?;
+        let (rec, old_tiles) = (j.rec.clone(), j.tile_records());
+        self.check_adaptive_budget(&inner, &rec.images)?;
+        let files = inner.db.job_files(job)?;
+        let tiles = replan(&rec.images, &old_tiles);
+        let sub = Submission {
+            name: rec.name,
+            priority: rec.priority,
+            owner: rec.owner,
+            warnings: rec.warnings,
+            bundle: rec.bundle,
+            scene_path: rec.scene_path,
+            images: rec.images,
+            files,
+            tile_size: 0,
+            upload_bytes: 0,
+        };
+        let detail = format!("a re-run of {job}: {} tiles, priority {}", tiles.len(), sub.priority);
+        self.add_job(&mut inner, sub, tiles, detail)
+    }
+
+    /// Refuses images rendered to a target error past `--max-adaptive-pixels`, with those
+    /// already rendering.
+    fn check_adaptive_budget(&self, inner: &Inner, images: &[ImageInfo]) -> BookResult<()> {
+        let asked: u64 = images.iter().filter(|i| i.adaptive.is_some()).map(|i| i.width as u64 * i.height as u64).sum();
         if asked > 0 {
             let total = inner.sched.adaptive_pixels().saturating_add(asked);
             if total > self.max_adaptive_pixels {
                 return Err(Refusal::AdaptiveBudget { asked: total, limit: self.max_adaptive_pixels }.into());
             }
         }
-        if !self.files.blob_path(&sub.bundle).exists() {
-            store_bundle()?;
-        }
-        let tiles = plan_tiles(&sub.images, sub.tile_size);
+        Ok(())
+    }
+
+    /// Stores and queues a new job of `tiles` (its bundle is stored already).
+    fn add_job(
+        &self,
+        inner: &mut Inner,
+        sub: Submission,
+        tiles: Vec<TileRecord>,
+        detail: String,
+    ) -> BookResult<(JobRecord, u64)> {
         let new = NewJob {
+            name: &sub.name,
             created_unix: now_unix(),
             priority: sub.priority,
             owner: &sub.owner,
@@ -510,6 +596,7 @@ impl Book {
         inner.sched.add_job(rec.clone(), &vec![false; rec.images.len()], tiles);
         self.waits.tiles_queued();
         self.jobs_changed();
+        self.log(inner, &rec.id, JobEventKind::Submitted, detail);
         self.emit(BookEvent::JobSubmitted { job: rec.id.clone(), upload_bytes: sub.upload_bytes });
         Ok((rec, planned))
     }
@@ -584,8 +671,9 @@ impl Book {
         let picks = inner.sched.pick_batch(worker, now, max_work)?;
         let mut started: Vec<&str> = picks.iter().filter(|p| p.starts_job).map(|p| p.job.as_str()).collect();
         started.dedup();
+        let at = now_unix();
         for job in &started {
-            inner.db.set_state(job, JobState::Running, None, None)?;
+            inner.db.start_job(job, at)?;
         }
         let rows: Vec<(&str, u32)> = picks.iter().map(|p| (p.job.as_str(), p.tile)).collect();
         inner.db.lease_tiles(worker, &rows)?;
@@ -594,6 +682,8 @@ impl Book {
             self.jobs_changed();
         }
         for job in started {
+            inner.sched.set_started(job, at);
+            self.log(&mut inner, job, JobEventKind::Started, format!("its first tile went to worker {worker}"));
             self.emit(BookEvent::JobStarted(job.to_string()));
         }
         Ok(leased)
@@ -803,12 +893,24 @@ impl Book {
     pub fn fail_tile(&self, worker: &str, job: &str, tile: u32, error: &str) -> BookResult<bool> {
         let mut inner = self.lock();
         let outcome = inner.sched.check_failure(worker, job, tile)?;
+        let mut failed = None;
         if let FailureOutcome::FailJob(msg) = &outcome {
             let msg = format!("{msg}; last error: {error}");
             inner.db.set_state(job, JobState::Failed, Some(&msg), Some(now_unix()))?;
             self.job_ended(job, JobState::Failed);
+            failed = Some(msg);
         }
         inner.sched.apply_failure(worker, job, tile, error, &outcome, now_unix());
+        if outcome == FailureOutcome::Requeue {
+            // Its failing worker is not its holder after a restart.
+            if let Err(e) = inner.db.release_tiles(job, Some(tile)) {
+                tracing::warn!(job, tile, "cannot forget a failed tile's holder: {e:#}");
+            }
+        }
+        self.log(&mut inner, job, JobEventKind::TileFailed, format!("tile {tile} on worker {worker}: {error}"));
+        if let Some(msg) = failed {
+            self.log(&mut inner, job, JobEventKind::Failed, msg);
+        }
         if outcome == FailureOutcome::Requeue {
             self.waits.tiles_queued();
         }
@@ -825,6 +927,7 @@ impl Book {
         inner.db.set_state(job, JobState::Cancelled, None, Some(now))?;
         inner.sched.apply_end(job, JobState::Cancelled, None, now);
         self.job_ended(job, JobState::Cancelled);
+        self.log(&mut inner, job, JobEventKind::Cancelled, String::new());
         Ok(snapshot(inner.sched.job(job).expect("checked above"), Instant::now()))
     }
 
@@ -835,11 +938,106 @@ impl Book {
         let mut inner = self.lock();
         visible(&inner, job, caller)?;
         still_active(&inner, job)?;
+        let was = inner.sched.job(job).map_or(0, |j| j.rec.priority);
+        if was == priority {
+            return Ok(snapshot(inner.sched.job(job).expect("checked above"), Instant::now()));
+        }
         inner.db.set_priority(job, priority)?;
         inner.sched.set_priority(job, priority);
         self.jobs_changed();
+        self.log(&mut inner, job, JobEventKind::Priority, format!("{was} → {priority}"));
         self.emit(BookEvent::JobPriority { job: job.to_string(), priority });
         Ok(snapshot(inner.sched.job(job).expect("checked above"), Instant::now()))
+    }
+
+    /// Pauses a waiting or running job (no tile of it is handed out; those held are
+    /// rendered and taken), or resumes it. Pausing a paused job changes nothing.
+    pub fn set_paused(&self, job: &str, paused: bool, caller: &Caller) -> BookResult<JobSnapshot> {
+        let mut inner = self.lock();
+        visible(&inner, job, caller)?;
+        still_active(&inner, job)?;
+        if inner.sched.job(job).is_some_and(|j| j.rec.paused != paused) {
+            inner.db.set_paused(job, paused)?;
+            inner.sched.set_paused(job, paused, Instant::now());
+            self.jobs_changed();
+            let kind = if paused { JobEventKind::Paused } else { JobEventKind::Resumed };
+            self.log(&mut inner, job, kind, String::new());
+            if !paused {
+                self.waits.tiles_queued();
+            }
+            tracing::info!(job, "{}", if paused { "paused" } else { "resumed" });
+        }
+        Ok(snapshot(inner.sched.job(job).expect("checked above"), Instant::now()))
+    }
+
+    /// Makes a failed or cancelled job active again: every unfinished tile is queued
+    /// anew and the failures counted against its tiles and workers are forgotten; what
+    /// was finished stays finished. An image whose tiles were all in is assembled again
+    /// (it is what failed, or what a cancel came before), and an image rendered to a
+    /// target error gets its sums back from its tile log. Its time limits start again.
+    pub fn requeue(&self, job: &str, caller: &Caller) -> BookResult<JobSnapshot> {
+        let mut inner = self.lock();
+        let j = visible(&inner, job, caller)?;
+        if !matches!(j.rec.state, JobState::Failed | JobState::Cancelled) {
+            return Err(Refusal::NotRequeueable { job: job.to_string(), state: j.rec.state }.into());
+        }
+        let unassembled: Vec<ImageInfo> =
+            j.rec.images.iter().zip(&j.images).filter(|(_, p)| !p.assembled).map(|(i, _)| i.clone()).collect();
+        self.check_adaptive_budget(&inner, &unassembled)?;
+        let started = j.rec.started_unix.is_some();
+        let state = if started { JobState::Running } else { JobState::Queued };
+        inner.db.release_tiles(job, None)?;
+        inner.db.set_state(job, state, None, None)?;
+        let scheduler::TakenJob { mut rec, assembled, stopped, tiles, log } =
+            inner.sched.take_job(job).expect("found above");
+        (rec.state, rec.error, rec.finished_unix) = (state, None, None);
+        let queued = tiles.iter().filter(|t| !t.done()).count();
+        inner.sched.add_job(rec, &assembled, tiles.clone());
+        *inner.sched.log_mut(job).expect("added above") = log;
+        let mut complete = Vec::new();
+        for (k, info) in inner.sched.job(job).expect("added above").rec.images.clone().iter().enumerate() {
+            let image_tiles: Vec<TileRecord> = tiles.iter().filter(|t| t.image == k as u32).copied().collect();
+            if assembled[k] {
+                continue;
+            }
+            if info.adaptive.is_some() {
+                if let Some(img) = self.resume_adaptive(&mut inner, job, k as u32, &image_tiles, stopped[k])? {
+                    complete.push(img);
+                }
+            } else if image_tiles.iter().all(|t| t.done()) {
+                complete.push(k as u32);
+            }
+        }
+        self.waits.tiles_queued();
+        self.jobs_changed();
+        self.log(&mut inner, job, JobEventKind::Requeued, format!("{queued} unfinished tiles queued again"));
+        tracing::info!(job, queued, "requeued");
+        for image in complete {
+            self.emit(BookEvent::ImageComplete { job: job.to_string(), image });
+        }
+        Ok(snapshot(inner.sched.job(job).expect("added above"), Instant::now()))
+    }
+
+    /// An adaptive image of an active job, loaded or requeued: its finished passes added
+    /// again in tile order (a grid tile's rounds are in increasing tile numbers), then the
+    /// same decision as when its last tile came. Returns the image when it is complete.
+    fn resume_adaptive(
+        &self,
+        inner: &mut Inner,
+        job: &str,
+        image: u32,
+        tiles: &[TileRecord],
+        stopped: bool,
+    ) -> BookResult<Option<u32>> {
+        let mut source = self.files.tile_source(job, image);
+        for t in tiles.iter().filter(|t| t.done()) {
+            let px = decode_pixels(&source.read(t)?).context("a tile's result is not f32 data")?;
+            inner.sched.add_adaptive_result(job, t.index, &px).with_context(|| format!("job `{job}`"))?;
+        }
+        if stopped {
+            inner.sched.apply_stop(job, image);
+        }
+        self.advance(inner, job, image)
     }
 
     /// DELETE: cancels an active job; removes an ended one (rows, files, its bundle if
@@ -852,6 +1050,7 @@ impl Book {
             inner.db.set_state(job, JobState::Cancelled, None, Some(now))?;
             inner.sched.apply_end(job, JobState::Cancelled, None, now);
             self.job_ended(job, JobState::Cancelled);
+            self.log(&mut inner, job, JobEventKind::Cancelled, String::new());
             let j = inner.sched.job(job).expect("checked above");
             return Ok(Removal::Cancelled(Box::new(snapshot(j, Instant::now()))));
         }
@@ -923,8 +1122,11 @@ impl Book {
             });
             inner.db.assemble_image(job, image, finishes.then_some(now), result.as_ref())?;
             inner.sched.apply_assembled(job, image, finishes, Instant::now(), now);
+            let name = inner.sched.job(job).map(|j| j.rec.images[image as usize].name.clone()).unwrap_or_default();
+            self.log(&mut inner, job, JobEventKind::ImageAssembled, name);
             if finishes {
                 self.job_ended(job, JobState::Done);
+                self.log(&mut inner, job, JobEventKind::Done, String::new());
             }
             (finishes, inner.sched.job(job).map(|j| j.image_tiles(image, false)).unwrap_or_default())
         };
@@ -948,6 +1150,7 @@ impl Book {
             inner.db.set_state(job, JobState::Failed, Some(msg), Some(now))?;
             inner.sched.apply_end(job, JobState::Failed, Some(msg), now);
             self.job_ended(job, JobState::Failed);
+            self.log(&mut inner, job, JobEventKind::Failed, msg.to_string());
         }
         Ok(())
     }
@@ -1118,6 +1321,8 @@ fn recover_tiles(files: &DataDir, db: &mut dyn Store, job: &mut LoadedJob) -> Re
 
 /// A job's snapshot at `now`.
 fn snapshot(j: &Job, now: Instant) -> JobSnapshot {
+    // A paused job's clocks stand still.
+    let now = j.paused_since().unwrap_or(now);
     let images = j
         .images
         .iter()
@@ -1178,6 +1383,7 @@ mod tests {
             scale: None,
         }];
         Submission {
+            name: "s".into(),
             priority: 0,
             owner: String::new(),
             warnings: vec![],
@@ -1235,6 +1441,67 @@ mod tests {
         book.sign_off(&w).unwrap();
         let gone = BookEvent::WorkerGone { worker: w, why: WorkerLeft::SignedOff, handed_back: 0 };
         assert_eq!(heard.try_recv(), Ok(gone));
+    }
+
+    #[test]
+    fn a_paused_job_waits_a_requeued_one_goes_on_and_a_rerun_gets_the_same_tiles() {
+        let d = tempfile::tempdir().unwrap();
+        let anyone = Caller::anyone();
+        let px = vec![0u8; 4 * 4 * 12];
+        let job = {
+            let book = book(d.path());
+            let job = book.submit(submission(), || Ok(())).unwrap().0.id;
+            let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
+            assert!(book.set_paused(&job, true, &anyone).unwrap().rec.paused);
+            assert!(book.lease_next(&w).unwrap().is_none(), "a paused job hands out nothing");
+            assert!(!book.set_paused(&job, false, &anyone).unwrap().rec.paused);
+            let a = book.lease_next(&w).unwrap().expect("resumed, it hands out tiles");
+            book.complete_tile(&w, &job, a.tile, &px).unwrap();
+            book.cancel(&job, &anyone).unwrap();
+            let e = book.set_paused(&job, true, &anyone).expect_err("an ended job does not pause");
+            assert!(matches!(e, BookError::Refused(Refusal::JobEnded { .. })), "{e}");
+            job
+        };
+        // After a restart: requeued, it keeps its finished tile and renders the rest.
+        let book = book(d.path());
+        let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
+        let v = book.requeue(&job, &anyone).unwrap();
+        assert_eq!((v.rec.state, v.tiles_done(), v.rec.error.as_deref()), (JobState::Running, 1, None));
+        let e = book.requeue(&job, &anyone).expect_err("an active job is not requeued");
+        assert!(matches!(e, BookError::Refused(Refusal::NotRequeueable { .. })), "{e}");
+        while let Some(a) = book.lease_next(&w).unwrap() {
+            book.complete_tile(&w, &job, a.tile, &px).unwrap();
+        }
+        assert!(book.assembly_input(&job, 0).is_some());
+        assert!(book.image_assembled(&job, 0).unwrap(), "the job is done");
+        // A re-run is a new job of the first one's tiles, owned as it was.
+        let (again, planned) = book.rerun(&job, &anyone).unwrap();
+        assert_ne!(again.id, job);
+        let tiles = |id: &str| -> Vec<(tessera_tracer::render::Rect, u32, u32)> {
+            let inner = book.lock();
+            let j = inner.sched.job(id).unwrap();
+            j.tile_records().iter().map(|t| (t.rect, t.samples_start, t.samples_end)).collect()
+        };
+        assert_eq!((planned, tiles(&again.id)), (4, tiles(&job)));
+        assert_eq!((again.name.as_str(), again.state), ("s", JobState::Queued));
+        let (log, full) = book.events(&job, &anyone).unwrap();
+        use JobEventKind::*;
+        let kinds: Vec<JobEventKind> = log.iter().map(|e| e.kind).collect();
+        assert_eq!(kinds, [Submitted, Paused, Resumed, Started, Cancelled, Requeued, ImageAssembled, Done]);
+        assert!(!full);
+        assert!(book.events(&again.id, &anyone).unwrap().0[0].detail.contains(&format!("a re-run of {job}")));
+    }
+
+    #[test]
+    fn an_event_log_is_bounded_and_keeps_room_for_the_end() {
+        use tessera_proto::rest::{MAX_JOB_EVENTS, MAX_LOGGED_FAILURES};
+        let at = |lines: usize, failures: usize| store::EventCounts { lines: lines as u32, failures: failures as u32 };
+        assert!(log_has_room(at(0, 0), JobEventKind::TileFailed));
+        assert!(!log_has_room(at(MAX_LOGGED_FAILURES, MAX_LOGGED_FAILURES), JobEventKind::TileFailed));
+        assert!(log_has_room(at(MAX_LOGGED_FAILURES, MAX_LOGGED_FAILURES), JobEventKind::Priority));
+        assert!(!log_has_room(at(MAX_JOB_EVENTS - 10, 0), JobEventKind::Priority));
+        assert!(log_has_room(at(MAX_JOB_EVENTS - 10, 0), JobEventKind::Failed), "an end has room of its own");
+        assert!(!log_has_room(at(MAX_JOB_EVENTS, 0), JobEventKind::Done));
     }
 
     #[test]

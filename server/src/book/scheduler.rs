@@ -35,6 +35,7 @@ use tessera_proto::rest::MAX_IMAGE_ERRORS;
 use tessera_proto::wire::{TileAssignment, TileKey};
 use tessera_tracer::adaptive::{AdaptiveError, AdaptiveImage, SamplesPerPixel, TileRun};
 
+use super::store::EventCounts;
 use super::Refusal;
 use crate::credentials::{WorkerSecret, WorkerSecrets};
 use crate::job::{AdaptiveSpec, JobRecord, JobState, Stored, TileRecord};
@@ -173,6 +174,16 @@ pub enum NextRound {
     Complete,
 }
 
+/// A job as `Scheduler::take_job` hands it back: its record, which images are assembled
+/// or stopped, its tiles and its log's length.
+pub struct TakenJob {
+    pub rec: JobRecord,
+    pub assembled: Vec<bool>,
+    pub stopped: Vec<bool>,
+    pub tiles: Vec<TileRecord>,
+    pub log: EventCounts,
+}
+
 #[derive(Debug)]
 pub struct Job {
     pub rec: JobRecord,
@@ -182,6 +193,10 @@ pub struct Job {
     queue: VecDeque<u32>,
     pub images: Vec<ImageProgress>,
     failures_by_worker: HashMap<String, u32>,
+    /// Since when it is paused (`rec.paused`): its time limits stand still meanwhile.
+    paused_at: Option<Instant>,
+    /// The length of its event log (the book keeps the log bounded by it).
+    pub log: EventCounts,
 }
 
 impl ImageProgress {
@@ -214,6 +229,16 @@ impl Job {
             .filter(|t| t.rec.image == image && (!done_only || t.state == TileState::Done))
             .map(|t| t.rec)
             .collect()
+    }
+
+    /// Since when the job is paused.
+    pub fn paused_since(&self) -> Option<Instant> {
+        self.paused_at
+    }
+
+    /// Every tile's record, in index order.
+    pub fn tile_records(&self) -> Vec<TileRecord> {
+        self.tiles.iter().map(|t| t.rec).collect()
     }
 
     /// Every tile with its state, in index order (for the job page's tile map).
@@ -485,7 +510,17 @@ impl Scheduler {
             })
             .collect();
         self.order.insert(rec.seq, rec.id.clone());
-        self.jobs.insert(rec.id.clone(), Job { rec, tiles, queue, images, failures_by_worker: HashMap::new() });
+        let paused_at = rec.paused.then(Instant::now);
+        let job = Job {
+            rec,
+            tiles,
+            queue,
+            images,
+            failures_by_worker: HashMap::new(),
+            paused_at,
+            log: EventCounts::default(),
+        };
+        self.jobs.insert(job.rec.id.clone(), job);
     }
 
     #[cfg(test)]
@@ -630,7 +665,7 @@ impl Scheduler {
         let mut jobs: Vec<Option<&mut Job>> = Vec::new();
         let mut order = BinaryHeap::new();
         for j in self.jobs.values_mut() {
-            if !j.rec.state.is_final() && !j.queue.is_empty() && j.accepts_worker(worker) {
+            if !j.rec.state.is_final() && !j.rec.paused && !j.queue.is_empty() && j.accepts_worker(worker) {
                 order.push(DispatchOrder {
                     priority: j.rec.priority,
                     urgency: j.urgency(),
@@ -1135,8 +1170,10 @@ impl Scheduler {
         for j in self.jobs.values().filter(|j| !j.rec.state.is_final()) {
             for (k, img) in j.images.iter().enumerate() {
                 let live = img.adaptive.as_ref().is_some_and(|a| a.sums.is_some()) && !img.assembled && !img.complete;
-                if live && (img.closed(now) || img.tiles_done == img.tiles_total) {
-                    out.push((j.rec.id.clone(), k as u32, img.overdue(now) && !img.stopped));
+                // A paused job's time stands still: it is not overdue until resumed.
+                let overdue = !j.rec.paused && img.overdue(now);
+                if live && (img.stopped || overdue || img.tiles_done == img.tiles_total) {
+                    out.push((j.rec.id.clone(), k as u32, overdue && !img.stopped));
                 }
             }
         }
@@ -1206,6 +1243,50 @@ impl Scheduler {
         if let Some(j) = self.jobs.get_mut(job) {
             j.rec.priority = priority;
         }
+    }
+
+    /// Pauses or resumes a job. Resumed, its images' clocks move on by the pause, so a
+    /// time limit counts only the time it could render.
+    pub fn set_paused(&mut self, job: &str, paused: bool, now: Instant) {
+        let Some(j) = self.jobs.get_mut(job) else { return };
+        if j.rec.paused == paused {
+            return;
+        }
+        j.rec.paused = paused;
+        if paused {
+            j.paused_at = Some(now);
+        } else if let Some(at) = j.paused_at.take() {
+            let pause = now.saturating_duration_since(at);
+            for t in j.images.iter_mut().filter_map(|i| i.first_tile_at.as_mut()) {
+                *t += pause;
+            }
+        }
+    }
+
+    /// A job's first tile was handed out at `at_unix`.
+    pub fn set_started(&mut self, job: &str, at_unix: i64) {
+        if let Some(j) = self.jobs.get_mut(job) {
+            j.rec.started_unix.get_or_insert(at_unix);
+        }
+    }
+
+    /// The length of a job's event log, to be kept bounded.
+    pub fn log_mut(&mut self, job: &str) -> Option<&mut EventCounts> {
+        self.jobs.get_mut(job).map(|j| &mut j.log)
+    }
+
+    /// Forgets a job and returns what adding it again takes (`Book::requeue`).
+    pub fn take_job(&mut self, job: &str) -> Option<TakenJob> {
+        let j = self.jobs.get(job)?;
+        let taken = TakenJob {
+            rec: j.rec.clone(),
+            assembled: j.images.iter().map(|i| i.assembled).collect(),
+            stopped: j.images.iter().map(|i| i.stopped).collect(),
+            tiles: j.tile_records(),
+            log: j.log,
+        };
+        self.remove_job(job);
+        Some(taken)
     }
 
     /// Ends an active job as cancelled or failed (assembly trouble).
@@ -1353,6 +1434,9 @@ mod tests {
     pub(crate) fn job(id: &str, seq: i64, priority: i64, tiles: u32) -> (JobRecord, Vec<TileRecord>) {
         let rec = JobRecord {
             id: id.into(),
+            name: "s".into(),
+            paused: false,
+            started_unix: None,
             seq,
             created_unix: 0,
             finished_unix: None,

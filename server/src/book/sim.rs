@@ -218,6 +218,9 @@ fn random_job(rng: &mut Rng, seq: i64) -> (JobRecord, Vec<TileRecord>) {
     let tiles = plan_tiles(std::slice::from_ref(&info), 0);
     let rec = JobRecord {
         id: format!("j{seq}"),
+        name: "s".into(),
+        paused: false,
+        started_unix: None,
         seq,
         created_unix: 0,
         finished_unix: None,

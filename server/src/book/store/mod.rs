@@ -22,14 +22,14 @@ use tessera_tracer::render::Rect;
 use tessera_tracer::scene::desc::{Gamma, TonemapDesc};
 use tessera_tracer::scene::SceneWarning;
 
-use crate::job::{AdaptiveSpec, ImageInfo, JobRecord, JobState, Stored, TileRecord};
+use crate::job::{AdaptiveSpec, ImageInfo, JobEvent, JobEventKind, JobRecord, JobState, Stored, TileRecord};
 
 pub use self::postgres::PgStore;
 pub use sqlite::SqliteStore;
 
 /// The schema version both engines are brought to. SQLite's versions 1–6 came before
 /// the PostgreSQL store, whose databases start at 7; every later version is a step in both.
-pub const SCHEMA_VERSION: i64 = 7;
+pub const SCHEMA_VERSION: i64 = 8;
 
 /// Where the book keeps its rows: `--store`.
 #[derive(Debug, Clone, PartialEq)]
@@ -108,6 +108,17 @@ pub trait Store: Send {
     fn set_state(&mut self, id: &str, state: JobState, error: Option<&str>, finished: Option<i64>) -> Result<()>;
     /// A job's new priority (a user's change while it waits or runs).
     fn set_priority(&mut self, id: &str, priority: i64) -> Result<()>;
+    /// A job's first tile was handed out: it is running since `at`.
+    fn start_job(&mut self, id: &str, at: i64) -> Result<()>;
+    /// A job paused or resumed.
+    fn set_paused(&mut self, id: &str, paused: bool) -> Result<()>;
+    /// Appends line `n` (0-based) of a job's event log, in a commit that does not wait
+    /// for the disk: a log line a power loss takes is not work lost.
+    fn add_event(&mut self, job: &str, n: u32, event: &JobEvent) -> Result<()>;
+    /// A job's event log, oldest first.
+    fn load_events(&mut self, job: &str) -> Result<Vec<JobEvent>>;
+    /// A job's files: each path and its SHA-256 (what a re-run of it stores again).
+    fn job_files(&mut self, job: &str) -> Result<Vec<(String, String)>>;
     /// Marks tiles finished (a worker's batch of results), in one transaction that does
     /// not wait for the disk: their records in the tile logs are durable already, and
     /// `JobBook::open` finds again a commit that a power loss took. Halves the flushes
@@ -136,6 +147,10 @@ pub trait Store: Send {
     /// store took is handed out again. Each names an unfinished tile, or nothing is
     /// recorded.
     fn lease_tiles(&mut self, worker: &str, tiles: &[(&str, u32)]) -> Result<()>;
+    /// Forgets who holds a tile (one that failed and went back to the queue), or every
+    /// tile of a job (`None`: a requeued job), so that a restart does not hand it back to
+    /// its last holder. Not flushed: a holder a crash keeps only gets the tile again.
+    fn release_tiles(&mut self, job: &str, tile: Option<u32>) -> Result<()>;
     /// Every registered worker.
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>>;
     /// Every bundle some job still references.
@@ -158,6 +173,15 @@ pub struct LoadedJob {
     pub tiles: Vec<TileRecord>,
     /// Unfinished tiles and the worker each was last handed to.
     pub holders: Vec<(u32, String)>,
+    /// How long its event log is, and how many of its lines are tile failures.
+    pub events: EventCounts,
+}
+
+/// The length of a job's event log (what the book needs to keep it bounded).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EventCounts {
+    pub lines: u32,
+    pub failures: u32,
 }
 
 /// A registered worker as the store keeps it (`workers`).
@@ -175,6 +199,7 @@ pub struct StoredWorker {
 
 /// What a submission stores; the store gives it its sequence number and id.
 pub struct NewJob<'a> {
+    pub name: &'a str,
     pub created_unix: i64,
     pub priority: i64,
     pub owner: &'a str,
@@ -192,6 +217,9 @@ impl NewJob<'_> {
     fn record(&self, seq: i64, make_id: fn(i64) -> String) -> JobRecord {
         JobRecord {
             id: make_id(seq),
+            name: self.name.to_string(),
+            paused: false,
+            started_unix: None,
             seq,
             created_unix: self.created_unix,
             finished_unix: None,
@@ -356,6 +384,9 @@ impl From<StoredWarning> for SceneWarning {
 /// A `jobs` row as either engine reads it.
 struct JobRow {
     id: String,
+    name: String,
+    paused: bool,
+    started: Option<i64>,
     seq: i64,
     created: i64,
     finished: Option<i64>,
@@ -399,7 +430,7 @@ fn stored_at(stored: Stored) -> Result<Option<i64>> {
 
 /// One job back from its rows, checked: every column parses and fits, images are
 /// numbered 0.., tiles are numbered 0.. and name an image of the job.
-fn loaded_job(row: JobRow, images: Vec<ImageRow>, tiles: Vec<TileRow>) -> Result<LoadedJob> {
+fn loaded_job(row: JobRow, images: Vec<ImageRow>, tiles: Vec<TileRow>, events: EventCounts) -> Result<LoadedJob> {
     let id = row.id;
     let warnings: Vec<StoredWarning> =
         serde_json::from_str(&row.warnings).with_context(|| format!("job `{id}`: its stored warnings do not parse"))?;
@@ -407,6 +438,9 @@ fn loaded_job(row: JobRow, images: Vec<ImageRow>, tiles: Vec<TileRow>) -> Result
         JobState::parse(&row.state).ok_or_else(|| anyhow!("job `{id}` has an unknown state `{}`", row.state))?;
     let mut rec = JobRecord {
         id: id.clone(),
+        name: if row.name.is_empty() { crate::job::default_name(&row.scene_path) } else { row.name },
+        paused: row.paused,
+        started_unix: row.started,
         seq: row.seq,
         created_unix: row.created,
         finished_unix: row.finished,
@@ -473,7 +507,14 @@ fn loaded_job(row: JobRow, images: Vec<ImageRow>, tiles: Vec<TileRow>) -> Result
             },
         });
     }
-    Ok(LoadedJob { rec, assembled, stopped, results, tiles: out, holders })
+    Ok(LoadedJob { rec, assembled, stopped, results, tiles: out, holders, events })
+}
+
+/// An `job_events` row back as an event; a kind this server does not know is an error
+/// naming its job.
+fn loaded_event(job: &str, at: i64, kind: &str, detail: String) -> Result<JobEvent> {
+    let kind = JobEventKind::parse(kind).ok_or_else(|| anyhow!("job `{job}` has an event of unknown kind `{kind}`"))?;
+    Ok(JobEvent { at_unix: at, kind, detail })
 }
 
 #[cfg(test)]
@@ -486,6 +527,7 @@ pub(crate) mod tests {
         files: &'a [(String, String)],
     ) -> NewJob<'a> {
         NewJob {
+            name: "s",
             created_unix: 5,
             priority: 0,
             owner: "o",
@@ -599,8 +641,34 @@ pub(crate) mod tests {
         assert!(db.mark_tiles_done(&[(&d.id, 1, Stored::Log(9)), (&d.id, 7, Stored::Log(9))]).is_err());
         db.remove_workers(&["w1".into()]).unwrap();
         assert_eq!(db.load_workers().unwrap(), [w("w2")]);
+        db.release_tiles(&d.id, Some(1)).unwrap();
+        let held = db.load_all().unwrap().into_iter().find(|j| j.rec.id == d.id).unwrap().holders;
+        assert!(held.is_empty(), "{held:?}");
+        db.lease_tiles("w2", &[(&d.id, 1)]).unwrap();
+        db.release_tiles(&d.id, None).unwrap();
+        let held = db.load_all().unwrap().into_iter().find(|j| j.rec.id == d.id).unwrap().holders;
+        assert!(held.is_empty(), "{held:?}");
+        db.lease_tiles("w2", &[(&d.id, 1)]).unwrap();
         let d = db.load_all().unwrap().into_iter().find(|j| j.rec.id == d.id).unwrap();
         assert_eq!(d.holders, [(1, "w2".to_string())]);
+        // A job's name, start, pause and event log; its files for a re-run.
+        assert_eq!((d.rec.name.as_str(), d.rec.paused, d.rec.started_unix), ("s", false, None));
+        db.start_job(&d.rec.id, 77).unwrap();
+        db.set_paused(&d.rec.id, true).unwrap();
+        assert!(db.set_paused("nope", true).is_err() && db.start_job("nope", 1).is_err());
+        let ev = |at, kind, detail: &str| JobEvent { at_unix: at, kind, detail: detail.into() };
+        let log = [ev(1, JobEventKind::Submitted, ""), ev(2, JobEventKind::TileFailed, "tile 3: «x»\n")];
+        for (n, e) in log.iter().enumerate() {
+            db.add_event(&d.rec.id, n as u32, e).unwrap();
+        }
+        assert!(db.add_event(&d.rec.id, 1, &log[0]).is_err(), "a line number is used once");
+        assert_eq!(db.load_events(&d.rec.id).unwrap(), log);
+        assert_eq!(db.job_files(&d.rec.id).unwrap(), [("s.xml".to_string(), "h".to_string())]);
+        let d = db.load_all().unwrap().into_iter().find(|j| j.rec.id == d.rec.id).unwrap();
+        assert_eq!((d.rec.state, d.rec.paused, d.rec.started_unix), (JobState::Running, true, Some(77)));
+        assert_eq!(d.events, EventCounts { lines: 2, failures: 1 });
+        db.delete_job(&d.rec.id).unwrap();
+        assert!(db.load_events(&d.rec.id).unwrap().is_empty(), "the log goes with its job");
     }
 
     #[test]

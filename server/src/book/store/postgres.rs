@@ -28,10 +28,10 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use super::{
-    image_settings, loaded_job, stored_at, ImageRow, JobRow, LoadedJob, NewJob, Store, StoreHeld, StoredResult,
-    StoredWorker, TileRow, SCHEMA_VERSION,
+    image_settings, loaded_event, loaded_job, stored_at, EventCounts, ImageRow, JobRow, LoadedJob, NewJob, Store,
+    StoreHeld, StoredResult, StoredWorker, TileRow, SCHEMA_VERSION,
 };
-use crate::job::{JobRecord, JobState, Stored, TileRecord};
+use crate::job::{JobEvent, JobRecord, JobState, Stored, TileRecord};
 
 /// The advisory lock key one server holds on its store ("tessera" in ASCII).
 const SERVER_LOCK: i64 = 0x0074_6573_7365_7261;
@@ -42,7 +42,11 @@ const SCHEMA: &str = "
         id TEXT PRIMARY KEY, seq BIGINT NOT NULL UNIQUE, created BIGINT NOT NULL, finished BIGINT,
         priority BIGINT NOT NULL, state TEXT NOT NULL, error TEXT,
         bundle TEXT NOT NULL, scene_path TEXT NOT NULL, owner TEXT NOT NULL DEFAULT '',
-        warnings TEXT NOT NULL DEFAULT '[]');
+        warnings TEXT NOT NULL DEFAULT '[]', name TEXT NOT NULL DEFAULT '', paused BOOLEAN NOT NULL DEFAULT FALSE,
+        started BIGINT);
+    CREATE TABLE job_events (
+        job_id TEXT NOT NULL, n BIGINT NOT NULL, at BIGINT NOT NULL, kind TEXT NOT NULL, detail TEXT NOT NULL,
+        PRIMARY KEY (job_id, n));
     CREATE TABLE images (
         job_id TEXT NOT NULL, idx BIGINT NOT NULL, settings TEXT NOT NULL, assembled BOOLEAN NOT NULL,
         stopped BOOLEAN NOT NULL DEFAULT FALSE, result TEXT, PRIMARY KEY (job_id, idx));
@@ -58,6 +62,15 @@ const SCHEMA: &str = "
     CREATE TABLE workers (
         id TEXT PRIMARY KEY, hostname TEXT NOT NULL, threads BIGINT NOT NULL, secret TEXT NOT NULL,
         registered BIGINT NOT NULL, local BOOLEAN NOT NULL DEFAULT FALSE);";
+
+/// Version 8: as SQLite's (`sqlite::MIGRATE_V7_TO_V8`).
+const MIGRATE_V7_TO_V8: &str = "
+    ALTER TABLE jobs ADD COLUMN name TEXT NOT NULL DEFAULT '';
+    ALTER TABLE jobs ADD COLUMN paused BOOLEAN NOT NULL DEFAULT FALSE;
+    ALTER TABLE jobs ADD COLUMN started BIGINT;
+    CREATE TABLE job_events (
+        job_id TEXT NOT NULL, n BIGINT NOT NULL, at BIGINT NOT NULL, kind TEXT NOT NULL, detail TEXT NOT NULL,
+        PRIMARY KEY (job_id, n));";
 
 pub struct PgStore {
     config: Config,
@@ -196,8 +209,9 @@ impl Store for PgStore {
             tx.query_one("UPDATE counters SET value = value + 1 WHERE name = 'job_seq' RETURNING value", &[])?.get(0);
         let rec = new.record(seq, make_id);
         tx.execute(
-            "INSERT INTO jobs (id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings)
-             VALUES ($1, $2, $3, NULL, $4, $5, NULL, $6, $7, $8, $9)",
+            "INSERT INTO jobs (id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings,
+                               name)
+             VALUES ($1, $2, $3, NULL, $4, $5, NULL, $6, $7, $8, $9, $10)",
             &[
                 &rec.id,
                 &seq,
@@ -208,6 +222,7 @@ impl Store for PgStore {
                 &rec.scene_path,
                 &rec.owner,
                 &new.warnings_json()?,
+                &rec.name,
             ],
         )?;
         let settings = new.images.iter().map(image_settings).collect::<Result<Vec<_>>>()?;
@@ -258,6 +273,41 @@ impl Store for PgStore {
         Ok(tx.commit()?)
     }
 
+    fn start_job(&mut self, id: &str, at: i64) -> Result<()> {
+        let mut tx = self.durable()?;
+        let n = tx
+            .execute("UPDATE jobs SET state = 'running', started = COALESCE(started, $2) WHERE id = $1", &[&id, &at])?;
+        ensure_one(n, id)?;
+        Ok(tx.commit()?)
+    }
+
+    fn set_paused(&mut self, id: &str, paused: bool) -> Result<()> {
+        let mut tx = self.durable()?;
+        let n = tx.execute("UPDATE jobs SET paused = $2 WHERE id = $1", &[&id, &paused])?;
+        ensure_one(n, id)?;
+        Ok(tx.commit()?)
+    }
+
+    /// Not flushed (the session's `synchronous_commit` is off).
+    fn add_event(&mut self, job: &str, n: u32, e: &JobEvent) -> Result<()> {
+        self.client()?.execute(
+            "INSERT INTO job_events (job_id, n, at, kind, detail) VALUES ($1, $2, $3, $4, $5)",
+            &[&job, &i64::from(n), &e.at_unix, &e.kind.as_str(), &e.detail],
+        )?;
+        Ok(())
+    }
+
+    fn load_events(&mut self, job: &str) -> Result<Vec<JobEvent>> {
+        let rows =
+            self.client()?.query("SELECT at, kind, detail FROM job_events WHERE job_id = $1 ORDER BY n", &[&job])?;
+        rows.iter().map(|r| loaded_event(job, r.try_get(0)?, r.try_get::<_, &str>(1)?, r.try_get(2)?)).collect()
+    }
+
+    fn job_files(&mut self, job: &str) -> Result<Vec<(String, String)>> {
+        let rows = self.client()?.query("SELECT path, blob FROM job_files WHERE job_id = $1 ORDER BY path", &[&job])?;
+        rows.iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).collect()
+    }
+
     /// One statement, not flushed (the session's `synchronous_commit` is off).
     fn mark_tiles_done(&mut self, tiles: &[(&str, u32, Stored)]) -> Result<()> {
         if tiles.is_empty() {
@@ -305,7 +355,7 @@ impl Store for PgStore {
 
     fn delete_job(&mut self, id: &str) -> Result<()> {
         let mut tx = self.durable()?;
-        for table in ["tiles", "job_files", "images"] {
+        for table in ["tiles", "job_files", "images", "job_events"] {
             tx.execute(&format!("DELETE FROM {table} WHERE job_id = $1"), &[&id])?;
         }
         let n = tx.execute("DELETE FROM jobs WHERE id = $1", &[&id])?;
@@ -343,6 +393,18 @@ impl Store for PgStore {
         ensure_all(c.execute(&hot.lease, &[&worker, &jobs, &idx])?, &jobs)
     }
 
+    /// Not flushed (the session's `synchronous_commit` is off).
+    fn release_tiles(&mut self, job: &str, tile: Option<u32>) -> Result<()> {
+        let c = self.client()?;
+        match tile {
+            Some(t) => {
+                c.execute("UPDATE tiles SET holder = NULL WHERE job_id = $1 AND idx = $2", &[&job, &i64::from(t)])?
+            }
+            None => c.execute("UPDATE tiles SET holder = NULL WHERE job_id = $1", &[&job])?,
+        };
+        Ok(())
+    }
+
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
         let rows = self
             .client()?
@@ -375,9 +437,19 @@ impl Store for PgStore {
             .read_only(true)
             .start()?;
         let jobs = tx.query(
-            "SELECT id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings FROM jobs ORDER BY seq",
+            "SELECT id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings,
+                    name, paused, started
+             FROM jobs ORDER BY seq",
             &[],
         )?;
+        let mut events: HashMap<String, EventCounts> = HashMap::new();
+        for r in tx.query(
+            "SELECT job_id, COUNT(*), COUNT(*) FILTER (WHERE kind = 'tile_failed') FROM job_events GROUP BY job_id",
+            &[],
+        )? {
+            let (lines, failures): (i64, i64) = (r.try_get(1)?, r.try_get(2)?);
+            events.insert(r.try_get(0)?, EventCounts { lines: lines as u32, failures: failures as u32 });
+        }
         let mut images: HashMap<String, Vec<ImageRow>> = HashMap::new();
         for r in
             tx.query("SELECT job_id, idx, settings, assembled, stopped, result FROM images ORDER BY job_id, idx", &[])?
@@ -427,12 +499,16 @@ impl Store for PgStore {
                     scene_path: r.try_get(8)?,
                     owner: r.try_get(9)?,
                     warnings: r.try_get(10)?,
+                    name: r.try_get(11)?,
+                    paused: r.try_get(12)?,
+                    started: r.try_get(13)?,
                 })
             })()
             .with_context(|| format!("job `{id}`: its row does not parse"))?;
             let imgs = images.remove(&id).unwrap_or_default();
             let t = tiles.remove(&id).unwrap_or_default();
-            out.push(loaded_job(row, imgs, t)?);
+            let counts = events.remove(&id).unwrap_or_default();
+            out.push(loaded_job(row, imgs, t, counts)?);
         }
         Ok(out)
     }
@@ -444,7 +520,7 @@ impl Store for PgStore {
     fn integrity_check(&mut self) -> Result<String> {
         let c = self.client()?;
         let mut problems = Vec::new();
-        for table in ["images", "job_files", "tiles"] {
+        for table in ["images", "job_files", "tiles", "job_events"] {
             let n: i64 = c
                 .query_one(
                     &format!(
@@ -516,7 +592,7 @@ fn insert_tiles(tx: &mut Transaction, job: &str, tiles: &[TileRecord]) -> Result
 }
 
 /// Creates the schema in an empty database, or checks the version of an existing one.
-/// Each later version will be one step here, one transaction each, as in SQLite's.
+/// Each later version is one step here, in the one transaction.
 fn migrate(client: &mut Client) -> Result<()> {
     let mut tx = client.transaction()?;
     let exists: bool = tx.query_one("SELECT to_regclass('schema_version') IS NOT NULL", &[])?.get(0);
@@ -537,8 +613,12 @@ fn migrate(client: &mut Client) -> Result<()> {
     if version > SCHEMA_VERSION {
         bail!("the database is of schema version {version}, newer than this server's {SCHEMA_VERSION}: run a newer tessera-server");
     }
-    if version < SCHEMA_VERSION {
+    if version < 7 {
         bail!("the database is of schema version {version}, which no PostgreSQL store ever had (the first is 7)");
+    }
+    if version == 7 {
+        tx.batch_execute(MIGRATE_V7_TO_V8)?;
+        tx.execute("UPDATE schema_version SET version = 8", &[])?;
     }
     Ok(tx.commit()?)
 }
@@ -582,6 +662,22 @@ mod tests {
                 .batch_execute("INSERT INTO tiles VALUES ('ghost', 0, 0, 0, 0, 1, 1, 0, 1, FALSE, NULL)")
                 .unwrap();
             assert_eq!(store.integrity_check().unwrap(), "1 tiles rows of no job");
+            store.client().unwrap().batch_execute("DELETE FROM tiles WHERE job_id = 'ghost'").unwrap();
+            // Back to version 7 as it was, then brought to 8 again with its jobs.
+            store
+                .client()
+                .unwrap()
+                .batch_execute(
+                    "ALTER TABLE jobs DROP COLUMN name; ALTER TABLE jobs DROP COLUMN paused;
+                     ALTER TABLE jobs DROP COLUMN started; DROP TABLE job_events;
+                     UPDATE schema_version SET version = 7",
+                )
+                .unwrap();
+        }
+        {
+            let mut store = PgStore::open(&url).unwrap();
+            let jobs = store.load_all().unwrap();
+            assert!(!jobs.is_empty() && jobs.iter().all(|j| j.rec.name == "s" && !j.rec.paused));
             store.client().unwrap().batch_execute("UPDATE schema_version SET version = 99").unwrap();
         }
         // Dropped: the lock is free again, and the newer version is refused.

@@ -30,10 +30,10 @@ use std::collections::HashSet;
 use std::path::Path;
 
 use super::{
-    image_settings, loaded_job, ImageRow, JobRow, LoadedJob, NewJob, Store, StoredImage, StoredResult, StoredWorker,
-    TileRow, SCHEMA_VERSION,
+    image_settings, loaded_event, loaded_job, EventCounts, ImageRow, JobRow, LoadedJob, NewJob, Store, StoredImage,
+    StoredResult, StoredWorker, TileRow, SCHEMA_VERSION,
 };
-use crate::job::{JobRecord, JobState, Stored, TileRecord};
+use crate::job::{JobEvent, JobRecord, JobState, Stored, TileRecord};
 
 /// The schema of `SCHEMA_VERSION`, for a new database.
 const SCHEMA: &str = "
@@ -41,7 +41,11 @@ const SCHEMA: &str = "
         id TEXT PRIMARY KEY, seq INTEGER NOT NULL UNIQUE, created INTEGER NOT NULL, finished INTEGER,
         priority INTEGER NOT NULL, state TEXT NOT NULL, error TEXT,
         bundle TEXT NOT NULL, scene_path TEXT NOT NULL, owner TEXT NOT NULL DEFAULT '',
-        warnings TEXT NOT NULL DEFAULT '[]');
+        warnings TEXT NOT NULL DEFAULT '[]', name TEXT NOT NULL DEFAULT '', paused INTEGER NOT NULL DEFAULT 0,
+        started INTEGER);
+    CREATE TABLE job_events (
+        job_id TEXT NOT NULL, n INTEGER NOT NULL, at INTEGER NOT NULL, kind TEXT NOT NULL, detail TEXT NOT NULL,
+        PRIMARY KEY (job_id, n));
     CREATE TABLE images (
         job_id TEXT NOT NULL, idx INTEGER NOT NULL, settings TEXT NOT NULL, assembled INTEGER NOT NULL,
         stopped INTEGER NOT NULL DEFAULT 0, result TEXT, PRIMARY KEY (job_id, idx));
@@ -57,6 +61,16 @@ const SCHEMA: &str = "
     CREATE TABLE workers (
         id TEXT PRIMARY KEY, hostname TEXT NOT NULL, threads INTEGER NOT NULL, secret TEXT NOT NULL,
         registered INTEGER NOT NULL, local INTEGER NOT NULL DEFAULT 0);";
+
+/// Version 8: jobs' names, starts and pauses, and their event logs. An older job's name
+/// stays empty, and is read as its scene file's stem (`job::default_name`).
+const MIGRATE_V7_TO_V8: &str = "
+    ALTER TABLE jobs ADD COLUMN name TEXT NOT NULL DEFAULT '';
+    ALTER TABLE jobs ADD COLUMN paused INTEGER NOT NULL DEFAULT 0;
+    ALTER TABLE jobs ADD COLUMN started INTEGER;
+    CREATE TABLE job_events (
+        job_id TEXT NOT NULL, n INTEGER NOT NULL, at INTEGER NOT NULL, kind TEXT NOT NULL, detail TEXT NOT NULL,
+        PRIMARY KEY (job_id, n));";
 
 pub struct SqliteStore {
     conn: Connection,
@@ -96,8 +110,9 @@ impl Store for SqliteStore {
             })?;
         let rec = new.record(seq, make_id);
         tx.execute(
-            "INSERT INTO jobs (id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings)
-             VALUES (?1, ?2, ?3, NULL, ?4, ?5, NULL, ?6, ?7, ?8, ?9)",
+            "INSERT INTO jobs (id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings,
+                               name)
+             VALUES (?1, ?2, ?3, NULL, ?4, ?5, NULL, ?6, ?7, ?8, ?9, ?10)",
             params![
                 rec.id,
                 seq,
@@ -107,7 +122,8 @@ impl Store for SqliteStore {
                 rec.bundle,
                 rec.scene_path,
                 rec.owner,
-                new.warnings_json()?
+                new.warnings_json()?,
+                rec.name
             ],
         )?;
         let settings = new.images.iter().map(image_settings).collect::<Result<Vec<_>>>()?;
@@ -146,6 +162,41 @@ impl Store for SqliteStore {
     fn set_priority(&mut self, id: &str, priority: i64) -> Result<()> {
         let n = self.conn.execute("UPDATE jobs SET priority = ?2 WHERE id = ?1", params![id, priority])?;
         ensure_one(n, id)
+    }
+
+    fn start_job(&mut self, id: &str, at: i64) -> Result<()> {
+        let n = self.conn.execute(
+            "UPDATE jobs SET state = 'running', started = COALESCE(started, ?2) WHERE id = ?1",
+            params![id, at],
+        )?;
+        ensure_one(n, id)
+    }
+
+    fn set_paused(&mut self, id: &str, paused: bool) -> Result<()> {
+        let n = self.conn.execute("UPDATE jobs SET paused = ?2 WHERE id = ?1", params![id, paused])?;
+        ensure_one(n, id)
+    }
+
+    fn add_event(&mut self, job: &str, n: u32, e: &JobEvent) -> Result<()> {
+        self.unflushed(|tx| {
+            tx.prepare_cached("INSERT INTO job_events (job_id, n, at, kind, detail) VALUES (?1, ?2, ?3, ?4, ?5)")?
+                .execute(params![job, n, e.at_unix, e.kind.as_str(), e.detail])?;
+            Ok(())
+        })
+    }
+
+    fn load_events(&mut self, job: &str) -> Result<Vec<JobEvent>> {
+        let mut st =
+            self.conn.prepare_cached("SELECT at, kind, detail FROM job_events WHERE job_id = ?1 ORDER BY n")?;
+        let rows: Vec<(i64, String, String)> =
+            st.query_map([job], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?.collect::<Result<_, _>>()?;
+        rows.into_iter().map(|(at, kind, detail)| loaded_event(job, at, &kind, detail)).collect()
+    }
+
+    fn job_files(&mut self, job: &str) -> Result<Vec<(String, String)>> {
+        let mut st = self.conn.prepare_cached("SELECT path, blob FROM job_files WHERE job_id = ?1 ORDER BY path")?;
+        let rows = st.query_map([job], |r| Ok((r.get(0)?, r.get(1)?)))?;
+        Ok(rows.collect::<Result<_, _>>()?)
     }
 
     /// `synchronous=NORMAL` for this one commit.
@@ -192,7 +243,7 @@ impl Store for SqliteStore {
 
     fn delete_job(&mut self, id: &str) -> Result<()> {
         let tx = self.conn.transaction()?;
-        for table in ["tiles", "job_files", "images"] {
+        for table in ["tiles", "job_files", "images", "job_events"] {
             tx.execute(&format!("DELETE FROM {table} WHERE job_id = ?1"), [id])?;
         }
         let n = tx.execute("DELETE FROM jobs WHERE id = ?1", [id])?;
@@ -232,6 +283,18 @@ impl Store for SqliteStore {
         })
     }
 
+    fn release_tiles(&mut self, job: &str, tile: Option<u32>) -> Result<()> {
+        self.unflushed(|tx| {
+            match tile {
+                Some(t) => {
+                    tx.execute("UPDATE tiles SET holder = NULL WHERE job_id = ?1 AND idx = ?2", params![job, t])?
+                }
+                None => tx.execute("UPDATE tiles SET holder = NULL WHERE job_id = ?1", params![job])?,
+            };
+            Ok(())
+        })
+    }
+
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
         let mut st =
             self.conn.prepare("SELECT id, hostname, threads, secret, registered, local FROM workers ORDER BY id")?;
@@ -256,7 +319,9 @@ impl Store for SqliteStore {
 
     fn load_all(&mut self) -> Result<Vec<LoadedJob>> {
         let mut st = self.conn.prepare(
-            "SELECT id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings FROM jobs ORDER BY seq",
+            "SELECT id, seq, created, finished, priority, state, error, bundle, scene_path, owner, warnings,
+                    name, paused, started
+             FROM jobs ORDER BY seq",
         )?;
         let rows: Vec<JobRow> = st
             .query_map([], |r| {
@@ -272,6 +337,9 @@ impl Store for SqliteStore {
                     scene_path: r.get(8)?,
                     owner: r.get(9)?,
                     warnings: r.get(10)?,
+                    name: r.get(11)?,
+                    paused: r.get(12)?,
+                    started: r.get(13)?,
                 })
             })?
             .collect::<Result<_, _>>()?;
@@ -281,9 +349,14 @@ impl Store for SqliteStore {
         let mut tiles = self.conn.prepare(
             "SELECT idx, image, x, y, w, h, s0, s1, done, stored_at, holder FROM tiles WHERE job_id = ?1 ORDER BY idx",
         )?;
+        let mut events = self
+            .conn
+            .prepare("SELECT COUNT(*), COALESCE(SUM(kind = 'tile_failed'), 0) FROM job_events WHERE job_id = ?1")?;
         let mut out = Vec::with_capacity(rows.len());
         for row in rows {
             let id = row.id.clone();
+            let (lines, failures): (i64, i64) = events.query_row([&id], |r| Ok((r.get(0)?, r.get(1)?)))?;
+            let counts = EventCounts { lines: lines as u32, failures: failures as u32 };
             let imgs = images
                 .query_map([&id], |r| {
                     Ok(ImageRow {
@@ -311,7 +384,7 @@ impl Store for SqliteStore {
                 })?
                 .collect::<Result<Vec<_>, _>>()
                 .with_context(|| format!("job `{id}`: a tile row does not parse"))?;
-            out.push(loaded_job(row, imgs, t)?);
+            out.push(loaded_job(row, imgs, t, counts)?);
         }
         Ok(out)
     }
@@ -434,6 +507,13 @@ fn migrate(conn: &mut Connection) -> Result<()> {
         )?;
         tx.pragma_update(None, "user_version", 7)?;
         tx.commit()?;
+        version = 7;
+    }
+    if version == 7 {
+        let tx = conn.transaction()?;
+        tx.execute_batch(MIGRATE_V7_TO_V8)?;
+        tx.pragma_update(None, "user_version", 8)?;
+        tx.commit()?;
     }
     Ok(())
 }
@@ -530,6 +610,29 @@ mod tests {
     }
 
     #[test]
+    fn a_version_7_database_gets_names_pauses_and_event_logs() {
+        let d = tempfile::tempdir().unwrap();
+        let path = d.path().join("t.sqlite");
+        {
+            let mut db = SqliteStore::open(&path).unwrap();
+            sample_job(&mut db);
+            db.conn
+                .execute_batch(
+                    "ALTER TABLE jobs DROP COLUMN name; ALTER TABLE jobs DROP COLUMN paused;
+                     ALTER TABLE jobs DROP COLUMN started; DROP TABLE job_events; PRAGMA user_version = 7;",
+                )
+                .unwrap();
+        }
+        let mut db = SqliteStore::open(&path).unwrap();
+        let v: i64 = db.conn.query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
+        assert_eq!(v, SCHEMA_VERSION);
+        let jobs = db.load_all().unwrap();
+        // Its scene is `s.xml`: an old job is called by its scene file's stem.
+        assert_eq!((jobs[0].rec.name.as_str(), jobs[0].rec.paused, jobs[0].rec.started_unix), ("s", false, None));
+        assert!(db.load_events(&jobs[0].rec.id).unwrap().is_empty());
+    }
+
+    #[test]
     fn a_row_that_does_not_parse_names_its_job() {
         let d = tempfile::tempdir().unwrap();
         let mut db = SqliteStore::open(&d.path().join("t.sqlite")).unwrap();
@@ -557,7 +660,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let mut db = SqliteStore::open(&d.path().join("t.sqlite")).unwrap();
         store_contract(&mut db);
-        for table in ["tiles", "job_files", "images"] {
+        for table in ["tiles", "job_files", "images", "job_events"] {
             let n: i64 = db
                 .conn
                 .query_row(&format!("SELECT COUNT(*) FROM {table} WHERE job_id = 'j2'"), [], |r| r.get(0))
