@@ -558,17 +558,21 @@ fn job_details(v: &JobView) -> String {
 }
 
 fn worker_table(workers: &[WorkerView]) -> String {
-    let mut out =
-        format!("{:<22} {:<24} {:>7} {:>5} {:>6} {:>10}\n", "WORKER", "HOST", "THREADS", "HELD", "DONE", "LAST SEEN");
+    let mut out = format!(
+        "{:<22} {:<9} {:<24} {:>7} {:>5} {:>6} {:>10}  REASON\n",
+        "WORKER", "STATE", "HOST", "THREADS", "HELD", "DONE", "LAST SEEN"
+    );
     for w in workers {
         out += &format!(
-            "{:<22} {:<24} {:>7} {:>5} {:>6} {:>8.1} s\n",
+            "{:<22} {:<9} {:<24} {:>7} {:>5} {:>6} {:>8.1} s  {}\n",
             w.id,
+            w.state.as_str(),
             w.hostname,
             w.threads,
             w.tiles,
             w.tiles_done,
-            w.last_seen_ms as f64 / 1000.0
+            w.last_seen_ms as f64 / 1000.0,
+            w.reason
         );
     }
     out

@@ -276,7 +276,17 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
         &format!("document.getElementById('workers').textContent.includes('{slow_job}')"),
         Duration::from_secs(30),
     );
+    // Drained from the page with a reason, then made active again.
+    b.eval("document.getElementById('wreason').value = 'new disk'; document.querySelector('#workers button[data-act=\"draining\"]').click(); true");
+    b.wait_for(
+        "(() => { const t = document.getElementById('workers').textContent; return /drain/.test(t) && t.includes('new disk'); })()",
+        Duration::from_secs(10),
+    );
+    let ws = server.json("/api/v1/workers");
+    assert_eq!((ws[0]["state"].as_str(), ws[0]["reason"].as_str()), (Some("draining"), Some("new disk")), "{ws}");
     b.screenshot("workers.png");
+    b.eval("document.getElementById('wreason').value = ''; document.querySelector('#workers button[data-act=\"active\"]').click(); true");
+    b.wait_for("document.querySelector('#workers .badge.s-active') !== null", Duration::from_secs(10));
     // Held tiles read one line a job, as ranges, not one line a tile.
     let held = b.eval(
         "heldTiles([{job_id:'j',tile:9},{job_id:'j',tile:3},{job_id:'j',tile:4},{job_id:'j',tile:5},{job_id:'k',tile:1}])",
@@ -289,6 +299,19 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
     b.eval("document.getElementById('prio').value = '7'; document.getElementById('setprio').click(); true");
     b.wait_for("document.getElementById('priomsg').textContent === 'priority 7'", Duration::from_secs(10));
     assert_eq!(server.json(&format!("/api/v1/jobs/{slow_job}"))["priority"], 7);
+    // Paused from its page, it says so; resumed, it goes on.
+    b.eval("document.getElementById('pause').click(); true");
+    b.wait_for(
+        "document.querySelector('#job .badge.s-paused') && document.getElementById('pause').textContent === 'Resume'",
+        Duration::from_secs(10),
+    );
+    assert_eq!(server.json(&format!("/api/v1/jobs/{slow_job}"))["paused"], true);
+    b.eval("document.getElementById('pause').click(); true");
+    b.wait_for(
+        "!document.querySelector('#job .badge.s-paused') && document.getElementById('pause').textContent === 'Pause'",
+        Duration::from_secs(10),
+    );
+    assert_eq!(server.json(&format!("/api/v1/jobs/{slow_job}"))["paused"], false);
 
     // Cancel asks first: declined, the job goes on; accepted, it is cancelled.
     b.wait_for("document.getElementById('cancel')", Duration::from_secs(10));
@@ -314,6 +337,19 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
     assert_eq!(server.json(&format!("/api/v1/jobs/{slow_job}"))["state"], "cancelled");
     // A cancelled job shows no preview (and asks for none).
     assert_eq!(b.eval("document.getElementById('img-0').classList.contains('hidden')"), json!(true));
+    // Requeued, it runs again from what it had; its event log tells each step.
+    b.eval("document.getElementById('requeue').click(); true");
+    b.wait_for(
+        "document.querySelector('#job .badge.s-running') && document.getElementById('cancel')",
+        Duration::from_secs(10),
+    );
+    b.wait_for(
+        "['submitted', 'started', 'priority', 'paused', 'resumed', 'cancelled', 'requeued']\
+           .every(k => document.querySelector(`#events tr[data-kind=\"${k}\"]`))",
+        Duration::from_secs(10),
+    );
+    b.screenshot("job-events.png");
+    server.tessera(&["cancel", &slow_job, "--server", &server.url]);
 
     // The list filters by state and searches ids and scene files, on the server.
     let all = server.json("/api/v1/jobs")["jobs"].as_array().unwrap().len();
@@ -344,4 +380,40 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
         Duration::from_secs(10),
     );
     b.screenshot("jobs-filtered.png");
+
+    // A finished job's page: no tile grid; its images at full size in the viewer, the
+    // scene's tone mapping first, then the EXR at an exposure.
+    b.goto(&format!("{}/#/jobs/{job}", server.url));
+    b.wait_for(
+        "document.getElementById('rerun') && document.querySelector('button[data-view=\"0\"]')",
+        Duration::from_secs(10),
+    );
+    assert_eq!(
+        b.eval("document.getElementById('tiles-0') === null && !document.querySelector('.legend')"),
+        json!(true)
+    );
+    assert_eq!(b.eval("!!document.getElementById('alltar')"), json!(true), "no download of every image");
+    b.eval("document.querySelector('button[data-view=\"0\"]').click(); true");
+    let shown = |look: &str| {
+        format!("(() => {{ const i = document.getElementById('vimg'); return i.dataset.look === '{look}' && i.complete && i.naturalWidth > 0; }})()")
+    };
+    b.wait_for(&shown("scene"), Duration::from_secs(10));
+    b.eval("{ const e = document.getElementById('vexp'); e.value = '2'; e.dispatchEvent(new Event('input')); } true");
+    b.wait_for(&shown("2/srgb"), Duration::from_secs(10));
+    let width = server.json(&format!("/api/v1/jobs/{job}"))["images"][0]["width"].clone();
+    assert_eq!(b.eval("document.getElementById('vimg').naturalWidth"), width, "the viewer is not full size");
+    b.screenshot("viewer.png");
+
+    // Re-run from a finished job's page: a new job, the same images to the byte.
+    b.eval("document.getElementById('rerun').click(); true");
+    b.wait_for(
+        &format!("location.hash.startsWith('#/jobs/') && location.hash !== '#/jobs/{job}'"),
+        Duration::from_secs(10),
+    );
+    let again = b.eval("location.hash.slice('#/jobs/'.length)").as_str().unwrap().to_string();
+    let v = server.wait_state(&again, "done", Duration::from_secs(120));
+    let exr =
+        |id: &str| server.get(&format!("/api/v1/jobs/{id}/images/{}.exr", v["images"][0]["name"].as_str().unwrap()));
+    let (first, second) = (exr(&job), exr(&again));
+    assert!(first.0 == 200 && first.1.len() > 1000 && first == second, "a re-run made other bytes");
 }

@@ -698,6 +698,17 @@ fn a_failed_job_is_requeued_paused_resumed_and_rerun_to_the_same_bytes() {
     // Found by its name, case-insensitively.
     let page = server.json("/api/v1/jobs?search=sphere%20STUDY");
     assert_eq!(page["jobs"].as_array().map(Vec::len), Some(1), "{page}");
+    // A name is one line of at most 200 characters.
+    let long = "n".repeat(201);
+    for bad in ["two\nlines", long.as_str()] {
+        let xml = sphere_xml(8, 8, 1);
+        let form = Form::new().part("scene", Part::bytes(xml.as_bytes()).file_name("ball.xml")).text("name", bad);
+        let (code, body) = http(agent().post(&format!("{url}/api/v1/jobs")).send(form));
+        assert_eq!(code, 400, "{}", String::from_utf8_lossy(&body));
+    }
+    // Nothing finished: no archive, and no view at an exposure.
+    assert_eq!(server.get(&format!("/api/v1/jobs/{job}/outputs")).0, 409);
+    assert_eq!(server.get(&format!("/api/v1/jobs/{job}/images/ball.png?exposure=1")).0, 409);
     // Two workers fail every tile they get, until the job fails.
     let ws = [register(&server), register(&server)];
     'failing: for _ in 0..3 {
@@ -737,6 +748,40 @@ fn a_failed_job_is_requeued_paused_resumed_and_rerun_to_the_same_bytes() {
     let (_, first) = server.get(&format!("/api/v1/jobs/{job}/images/ball.exr"));
     let (_, second) = server.get(&format!("/api/v1/jobs/{again}/images/ball.exr"));
     assert!(first.len() > 1000 && first == second, "a re-run made other bytes");
+    // Every finished file in one tar, under the job's id, the bytes served one by one.
+    let (code, tar_bytes) = server.get(&format!("/api/v1/jobs/{job}/outputs"));
+    assert_eq!(code, 200);
+    let mut names = Vec::new();
+    for entry in tar::Archive::new(&tar_bytes[..]).entries().unwrap() {
+        let mut entry = entry.unwrap();
+        let name = entry.path().unwrap().to_string_lossy().into_owned();
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut entry, &mut bytes).unwrap();
+        let file = name.strip_prefix(&format!("{job}/")).unwrap_or_else(|| panic!("{name} is not under the job's id"));
+        assert_eq!(server.get(&format!("/api/v1/jobs/{job}/images/{file}")).1, bytes, "{name}");
+        names.push(file.to_string());
+    }
+    names.sort();
+    assert_eq!(names, ["ball.exr", "ball.png"]);
+    // The viewer's look: the EXR at an exposure and gamma, as a PNG of the image's size;
+    // out of bounds, or asked of the EXR, it is refused.
+    let (code, png) = server.get(&format!("/api/v1/jobs/{job}/images/ball.png?exposure=1.5&gamma=2.2"));
+    assert_eq!(code, 200);
+    let view = image::load_from_memory(&png).unwrap();
+    assert_eq!((view.width(), view.height()), (32, 32));
+    let scene_png = server.get(&format!("/api/v1/jobs/{job}/images/ball.png")).1;
+    assert_ne!(png, scene_png, "the scene's PNG, not a look");
+    // A scene that clamps (no tone mapping) at 0 stops and gamma 1 is its own PNG, to
+    // the rounding.
+    let (_, flat) = server.get(&format!("/api/v1/jobs/{job}/images/ball.png?exposure=0&gamma=1"));
+    let (a, b) =
+        (image::load_from_memory(&flat).unwrap().to_rgb8(), image::load_from_memory(&scene_png).unwrap().to_rgb8());
+    let worst = a.as_raw().iter().zip(b.as_raw()).map(|(x, y)| x.abs_diff(*y)).max();
+    assert!(worst.is_some_and(|d| d <= 1), "0 stops is {worst:?} from the scene's PNG");
+    for bad in ["ball.png?exposure=25", "ball.png?gamma=0", "ball.png?exposure=NaN", "ball.exr?exposure=1"] {
+        let (code, body) = server.get(&format!("/api/v1/jobs/{job}/images/{bad}"));
+        assert!(code == 400 || code == 409, "{bad}: {code} {}", String::from_utf8_lossy(&body));
+    }
     let log = tessera(&["events", &job, "--server", &url]);
     let kinds: Vec<&str> = log.lines().filter_map(|l| l.split_whitespace().nth(2)).collect();
     for k in ["submitted", "started", "tile_failed", "failed", "requeued", "paused", "priority", "resumed"] {

@@ -478,3 +478,78 @@ fn with_client_tokens_only_worker_routes_still_answer_only_to_loopback_names() {
     let (code, text) = raw_with("GET", "/api/v1/jobs", &evil, &format!("Authorization: Bearer {ALICE}\r\n"), "");
     assert_eq!(code, "200", "{text}");
 }
+
+/// An admin drains, disables and removes workers, the reason kept through a restart;
+/// nobody else may, and a worker cannot change itself.
+#[test]
+fn the_admin_drains_disables_and_removes_workers_and_nobody_else_may() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let mut server = secured(&data, 0);
+    let (code, v) = submit(&server, Some(ALICE), &ball_xml(64, 1));
+    assert_eq!(code, 201, "{v}");
+    let job = v["id"].as_str().unwrap().to_string();
+    let w = FakeWorker::register(&server.url, Some(WORKERS));
+    let put = |server: &Server, token: Option<&str>, wid: &str, body: Value| {
+        as_json(http(
+            with_token(agent().put(&format!("{}/api/v1/workers/{wid}/state", server.url)), token).send_json(body),
+        ))
+    };
+    let body = json!({ "state": "disabled", "reason": "fan noise" });
+    // A client, the worker's own secret, no token: refused; nothing changed.
+    for token in [Some(ALICE), None] {
+        assert!(matches!(put(&server, token, &w.id, body.clone()).0, 401 | 403), "{token:?}");
+    }
+    let own = agent().put(&format!("{}/api/v1/workers/{}/state", server.url, w.id)).header("Authorization", w.bearer());
+    assert!(matches!(http(own.send_json(&body)).0, 401 | 403), "a worker changed itself");
+    let held = w.ask();
+    assert_eq!(held["kind"], "tile", "a refused change took effect");
+    // The admin: disabled, the worker is given nothing, and its tile goes back at once.
+    let (code, v) = put(&server, Some(ADMIN), &w.id, body.clone());
+    assert_eq!(
+        (code, v["state"].as_str(), v["reason"].as_str(), v["tiles"].as_u64()),
+        (200, Some("disabled"), Some("fan noise"), Some(0)),
+        "{v}"
+    );
+    assert_eq!(w.ask()["kind"], "idle");
+    let other = FakeWorker::register(&server.url, Some(WORKERS));
+    assert_eq!(other.ask()["kind"], "tile", "the disabled worker's tile was not handed out again");
+    // It is cut off: what it still renders is refused, and an ask of it is not held
+    // (a held ask takes wake-ups the active workers need; held to its end it says
+    // `retry_ms: 0`).
+    let tile = held["tile"].as_u64().unwrap();
+    let (code, v) = w.hand_in(&job, tile, &vec![0u8; 16 * 16 * 12]);
+    assert_eq!((code, v["error"]["code"].as_str()), (409, Some("worker_disabled")), "{v}");
+    let (code, v) = w.post("/work", json!({ "wait_ms": 20000 }));
+    assert!(code == 200 && v["kind"] == "idle" && v["retry_ms"].as_u64() > Some(0), "{v}");
+    // A change names its state: a reason alone is refused, not read as `active`.
+    assert_eq!(put(&server, Some(ADMIN), &w.id, json!({ "reason": "ticket 42" })).0, 422);
+    assert_eq!(w.ask()["kind"], "idle");
+    // Bad input: an unknown state, a two-line reason, an unknown worker.
+    assert_eq!(put(&server, Some(ADMIN), &w.id, json!({ "state": "asleep" })).0, 422);
+    for reason in ["a\nb", "right\u{202e}to left"] {
+        assert_eq!(put(&server, Some(ADMIN), &w.id, json!({ "state": "draining", "reason": reason })).0, 400);
+    }
+    assert_eq!(put(&server, Some(ADMIN), "w999-nope", json!({ "state": "draining" })).0, 404);
+    // Kept through a restart (on the same address, which the worker calls), with its reason.
+    server.kill();
+    let addr = server.url.trim_start_matches("http://").to_string();
+    let tokens = format!("{ALICE},{BOB}");
+    let server =
+        Server::start_at(&data, &addr, 0, &["--token", &tokens, "--admin-token", ADMIN, "--worker-token", WORKERS]);
+    let (_, list) = get(&server, Some(ADMIN), "/api/v1/workers");
+    let mine = list.as_array().unwrap().iter().find(|x| x["id"] == w.id.as_str()).cloned().unwrap_or_default();
+    assert_eq!((mine["state"].as_str(), mine["reason"].as_str()), (Some("disabled"), Some("fan noise")), "{list}");
+    assert_eq!(w.ask()["kind"], "idle", "a restart forgot the worker was disabled");
+    // Removed: it is gone, and its next call is refused as unknown.
+    let remove = |token: Option<&str>, wid: &str| {
+        as_json(http(
+            with_token(agent().post(&format!("{}/api/v1/workers/{wid}/remove", server.url)), token)
+                .send_json(json!({ "reason": "retired" })),
+        ))
+    };
+    assert!(matches!(remove(Some(BOB), &w.id).0, 401 | 403));
+    assert_eq!(remove(Some(ADMIN), &w.id).0, 204);
+    assert_eq!(remove(Some(ADMIN), &w.id).0, 404);
+    assert_eq!(w.post("/work", Value::Null).0, 401);
+}

@@ -123,6 +123,25 @@ fn rejected(status: StatusCode, text: String) -> ApiError {
 }
 
 /// 408: a body that fell behind its pace (`body_pace`).
+/// The longest label a user gives a thing (a job's name, a reason), in characters.
+pub const MAX_LABEL_CHARS: usize = 200;
+
+/// A label a user gives (a job's name, a worker's reason): at most `MAX_LABEL_CHARS` as
+/// sent, one line without control characters or bidirectional overrides (which would
+/// reorder the rest of a list's row in a terminal or a page); trimmed.
+pub fn checked_label(what: &str, text: &str) -> Result<String, ApiError> {
+    if text.chars().count() > MAX_LABEL_CHARS {
+        return Err(ApiError::bad_request(format!("{what} is longer than {MAX_LABEL_CHARS} characters")));
+    }
+    let bidi = |c: char| matches!(c, '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}');
+    if text.chars().any(|c| c.is_control() || bidi(c)) {
+        return Err(ApiError::bad_request(format!(
+            "{what} holds a control character (a line break, a tab, a direction override): give one plain line"
+        )));
+    }
+    Ok(text.trim().to_string())
+}
+
 pub fn too_slow(text: String) -> ApiError {
     ApiError::new(StatusCode::REQUEST_TIMEOUT, "too_slow", text)
 }

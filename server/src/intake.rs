@@ -263,20 +263,10 @@ impl SubmittedForm {
     }
 }
 
-/// The longest job name, in characters.
-pub const MAX_NAME_CHARS: usize = 200;
-
-/// A job's `name` field: trimmed, at most `MAX_NAME_CHARS`, no control characters (a
-/// name is shown in lists and logs); empty means the scene file's stem.
+/// A job's `name` field (`error::checked_label`); empty means the scene file's stem.
 fn checked_name(text: &str) -> ApiResult<Option<String>> {
-    let name = text.trim();
-    if name.chars().count() > MAX_NAME_CHARS {
-        return Err(ApiError::bad_request(format!("name is longer than {MAX_NAME_CHARS} characters")));
-    }
-    if name.chars().any(char::is_control) {
-        return Err(ApiError::bad_request("name holds a control character (a line break, a tab, …)"));
-    }
-    Ok((!name.is_empty()).then(|| name.to_string()))
+    let name = crate::error::checked_label("name", text)?;
+    Ok((!name.is_empty()).then_some(name))
 }
 
 fn multipart_err(e: axum::extract::multipart::MultipartError) -> ApiError {

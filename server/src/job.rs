@@ -117,7 +117,7 @@ pub struct JobEvent {
     pub detail: String,
 }
 
-pub use tessera_proto::rest::JobEventKind;
+pub use tessera_proto::rest::{JobEventKind, WorkerMode};
 
 /// One unit of work: a rectangle of one image over one pass of samples.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -199,6 +199,9 @@ pub struct ImageSnapshot {
     /// Pixel-samples done and in all.
     pub work_done: u64,
     pub work_total: u64,
+    /// Of `work_done`, what was done before `elapsed_s` began (before a restart or a
+    /// requeue): the rate so far counts only what this run did.
+    pub work_before: u64,
     pub assembled: bool,
     /// Seconds since its first tile was handed out (to its end, once it ended).
     pub elapsed_s: f64,
@@ -250,4 +253,6 @@ pub struct WorkerSnapshot {
     pub tiles_done: u64,
     pub since_seen: std::time::Duration,
     pub since_registered: std::time::Duration,
+    pub mode: WorkerMode,
+    pub reason: String,
 }

@@ -18,6 +18,7 @@ mod error;
 mod files;
 mod intake;
 mod job;
+mod job_archive;
 mod list_cache;
 mod listen;
 mod metrics;
@@ -33,6 +34,7 @@ mod tiles;
 /// Public for the archive fuzz target (`server/fuzz`), which unpacks archives as an
 /// upload does.
 pub mod upload;
+mod viewer;
 mod work_wait;
 
 use anyhow::{Context, Result};

@@ -32,6 +32,8 @@ pub struct AppState {
     pub disk: disk::DiskWatch,
     /// The assemblies running, and the memory they share.
     pub assembler: Assembler,
+    /// Finished images at an exposure and gamma, one at a time.
+    pub viewer: crate::viewer::Viewer,
 }
 
 impl AppState {
@@ -115,6 +117,7 @@ pub fn open_state(
         lists: ListCache::new(config.max_list_rate),
         metrics: Default::default(),
         disk: disk::DiskWatch::new(config.data.clone(), config.min_free_mb.saturating_mul(1 << 20)),
+        viewer: crate::viewer::Viewer::new(config.max_assembly_mb.saturating_mul(1 << 20)),
     });
     Ok((st, events))
 }

@@ -102,13 +102,16 @@ pub const MAX_IMAGE_ERRORS: usize = 20;
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
+#[cfg_attr(feature = "openapi", schema(min_properties = 1))]
 pub struct JobChange {
     /// Its new priority: jobs of a higher one are rendered first, from their next tile.
     #[serde(default, deserialize_with = "some_whole_number", skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(value_type = i64))]
     pub priority: Option<i64>,
     /// `true` pauses the job: no tile of it is handed out (those being rendered finish),
     /// and its time limits stand still; `false` resumes it.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default, deserialize_with = "some_bool", skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(value_type = bool))]
     pub paused: Option<bool>,
 }
 
@@ -118,8 +121,13 @@ impl JobChange {
     }
 }
 
+/// A field that may be left out but, when given, is not null (as the schema says).
 fn some_whole_number<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<i64>, D::Error> {
     whole_number(d).map(Some)
+}
+
+fn some_bool<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<bool>, D::Error> {
+    bool::deserialize(d).map(Some)
 }
 
 /// An integer as JSON Schema counts one: `7` and `7.0` alike (a JSON number whose
@@ -225,6 +233,11 @@ impl JobEventKind {
     pub fn is_final(self) -> bool {
         matches!(self, JobEventKind::Done | JobEventKind::Failed | JobEventKind::Cancelled)
     }
+
+    /// Whether it is a user's change to a waiting or running job.
+    pub fn is_change(self) -> bool {
+        matches!(self, JobEventKind::Priority | JobEventKind::Paused | JobEventKind::Resumed)
+    }
 }
 
 /// One line of a job's event log.
@@ -243,8 +256,9 @@ pub struct JobEventView {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct JobEvents {
     pub events: Vec<JobEventView>,
-    /// Events past the log's bound (`MAX_JOB_EVENTS`, tile failures past
-    /// `MAX_LOGGED_FAILURES`) were not kept; the job's end always is.
+    /// Events past the log's bounds (`MAX_JOB_EVENTS`; tile failures past
+    /// `MAX_LOGGED_FAILURES`, a user's changes past `MAX_LOGGED_CHANGES`) were not kept;
+    /// the job's end always is.
     pub truncated: bool,
 }
 
@@ -252,6 +266,9 @@ pub struct JobEvents {
 pub const MAX_JOB_EVENTS: usize = 200;
 /// The most tile failures a job's log keeps (the image views keep the latest).
 pub const MAX_LOGGED_FAILURES: usize = 20;
+/// The most changes a user makes (priority, pause, resume) that a job's log keeps: a
+/// flood of them leaves the rest of the log its room.
+pub const MAX_LOGGED_CHANGES: usize = 50;
 
 /// One page of `GET /api/v1/jobs`, newest first.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -275,6 +292,65 @@ pub struct SubmitAnswer {
     pub warnings: Vec<SceneWarning>,
 }
 
+/// Whether a worker is given tiles (an admin's choice, `PUT /api/v1/workers/{wid}/state`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum WorkerMode {
+    #[default]
+    Active,
+    /// Given no new tiles; those it holds it finishes.
+    Draining,
+    /// Given no tiles, and those it held are queued again at once.
+    Disabled,
+}
+
+impl WorkerMode {
+    pub const ALL: [WorkerMode; 3] = [WorkerMode::Active, WorkerMode::Draining, WorkerMode::Disabled];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            WorkerMode::Active => "active",
+            WorkerMode::Draining => "draining",
+            WorkerMode::Disabled => "disabled",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<WorkerMode> {
+        WorkerMode::ALL.into_iter().find(|m| m.as_str() == s)
+    }
+}
+
+/// An admin's change to a worker (`PUT /api/v1/workers/{wid}/state`): its state, always
+/// named (a body without one is refused, not read as `active`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct WorkerChange {
+    pub state: WorkerMode,
+    /// Why, kept with the worker and shown beside it: one line of at most 200 characters.
+    #[serde(default)]
+    #[cfg_attr(
+        feature = "openapi",
+        schema(max_length = 200, pattern = "^[^\\u0000-\\u001f\\u007f-\\u009f\\u202a-\\u202e\\u2066-\\u2069]*$")
+    )]
+    pub reason: String,
+}
+
+/// An admin's removal of a worker (`POST /api/v1/workers/{wid}/remove`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct WorkerRemoval {
+    /// Why, for the server's log: one line of at most 200 characters.
+    #[serde(default)]
+    #[cfg_attr(
+        feature = "openapi",
+        schema(max_length = 200, pattern = "^[^\\u0000-\\u001f\\u007f-\\u009f\\u202a-\\u202e\\u2066-\\u2069]*$")
+    )]
+    pub reason: String,
+}
+
 /// A worker as operators see it (`GET /api/v1/workers`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -295,6 +371,11 @@ pub struct WorkerView {
     /// Milliseconds since it registered.
     #[serde(default)]
     pub registered_ms: u64,
+    /// Whether it is given tiles, and why not, as an admin said.
+    #[serde(default)]
+    pub state: WorkerMode,
+    #[serde(default)]
+    pub reason: String,
 }
 
 /// Where one tile is (`GET /api/v1/jobs/{id}/tiles`).
@@ -410,6 +491,7 @@ mod tests {
         assert_eq!(parse(r#"{"priority": -7.0}"#).unwrap(), Some(-7));
         assert_eq!(parse(r#"{"paused": true}"#).unwrap(), None);
         assert!(serde_json::from_str::<JobChange>("{}").unwrap().is_empty());
+        assert!(serde_json::from_str::<JobChange>(r#"{"paused": null}"#).is_err(), "null is not left out");
         for bad in
             [r#"{"priority": 7.5}"#, r#"{"priority": 1e300}"#, r#"{"priority": "7"}"#, r#"{"priority": 1, "x": 2}"#]
         {

@@ -31,6 +31,23 @@ pub fn clamp_to_8bit(img: &HdrImage) -> LdrImage {
     LdrImage { width: img.width, height: img.height, data: img.data.par_iter().map(|&v| to_byte(v)).collect() }
 }
 
+/// An image viewer's look at HDR: radiance times `scale` (2^stops of an exposure),
+/// clamped to [0, 1], encoded with `gamma` (sRGB's curve or a power) and rounded to
+/// bytes. Display values for looking at an image, not the scene's tone mapping
+/// (`tonemap_photographic`).
+pub fn exposed(img: &HdrImage, scale: f64, gamma: Gamma) -> LdrImage {
+    let encode = |v: f32| {
+        // `max` maps NaN to 0.
+        let x = (v.max(0.0) as f64 * scale).min(1.0);
+        let e = match gamma {
+            Gamma::Srgb => srgb_encode(x),
+            Gamma::Power(g) => x.powf(1.0 / g as f64),
+        };
+        to_byte((255.0 * e) as f32)
+    };
+    LdrImage { width: img.width, height: img.height, data: img.data.par_iter().map(|&v| encode(v)).collect() }
+}
+
 #[inline]
 fn luminance(c: [f32; 3]) -> f64 {
     0.2126 * c[0].max(0.0) as f64 + 0.7152 * c[1].max(0.0) as f64 + 0.0722 * c[2].max(0.0) as f64
@@ -442,5 +459,20 @@ mod tests {
                 assert_eq!(pool.install(|| log_sum(&lum, &counted)).to_bits(), sum.to_bits(), "{threads} threads");
             }
         }
+    }
+
+    #[test]
+    fn an_exposure_scales_by_stops_and_a_gamma_encodes() {
+        let img = HdrImage {
+            width: 4,
+            height: 1,
+            data: vec![0.25, 0.5, 1.0, 2.0, f32::NAN, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        };
+        let linear = exposed(&img, 1.0, Gamma::Power(1.0)).data;
+        assert_eq!(&linear[..6], [64, 128, 255, 255, 0, 0]);
+        // One stop up doubles; sRGB lifts the middle (0.5 → 188).
+        assert_eq!(&exposed(&img, 2.0, Gamma::Power(1.0)).data[..3], [128, 255, 255]);
+        assert_eq!(exposed(&img, 1.0, Gamma::Srgb).data[1], 188);
+        assert_eq!(exposed(&img, 1.0, Gamma::Power(2.0)).data[0], 128);
     }
 }

@@ -4,6 +4,7 @@
 
 use super::*;
 use crate::book::JobFilter;
+use crate::viewer::Look;
 use tessera_tracer::output::Format;
 
 /// The submit form, for the document only (the handler reads the parts as they stream).
@@ -20,6 +21,10 @@ pub(super) struct SubmitForm {
     /// A .tar, .tar.gz or .zip holding the scene and its files.
     #[schema(value_type = Option<String>, format = Binary)]
     bundle: Option<Vec<u8>>,
+    /// What lists show and search (the scene file's name without its extension when not
+    /// given): one line of at most 200 characters.
+    #[schema(value_type = Option<String>, max_length = 200, pattern = "^[^\\u0000-\\u001f\\u007f-\\u009f\\u202a-\\u202e\\u2066-\\u2069]*$")]
+    name: Option<String>,
     /// Higher first; 0 when not given.
     priority: Option<i64>,
     /// The tile side in pixels (the server's `--tile-size` when not given).
@@ -91,7 +96,7 @@ pub(super) struct ListQuery {
     /// Only jobs in this state.
     #[param(value_type = Option<JobState>)]
     state: Option<String>,
-    /// Only jobs whose id or scene file holds this text (case-insensitive).
+    /// Only jobs whose id, name or scene file holds this text (case-insensitive).
     #[param(max_length = 200)]
     search: Option<String>,
 }
@@ -291,7 +296,8 @@ pub(super) async fn requeue_job(
 }
 
 /// Submits a job again as a new job: the same files, settings, priority and tiles, so its
-/// images come out byte-identical to the first job's (201 with the new job).
+/// images come out byte-identical to the first job's, but for images rendered for a time
+/// (201 with the new job).
 #[utoipa::path(post, path = "/api/v1/jobs/{id}/rerun", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
     responses(
         (status = 201, description = "The new job", body = SubmitAnswer),
@@ -352,6 +358,11 @@ pub(super) async fn cancel_job(
 pub(super) struct ImageQuery {
     /// `1` for the tiles done so far of an unfinished image (PNG or EXR).
     preview: Option<String>,
+    /// A finished image's PNG made from its EXR at this exposure, in stops (-20 to 20),
+    /// instead of the scene's tone mapping: an image viewer's look at the HDR.
+    exposure: Option<String>,
+    /// With it (or alone): `srgb` (the default) or a power from 0.1 to 10.
+    gamma: Option<String>,
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}/images/{file}", tag = "jobs", security(("client" = [])),
@@ -387,6 +398,26 @@ pub(super) async fn get_image(
         return Err(ApiError::not_found(format!("image `{stem}` is served as {}", served.join(", "))));
     };
     let path = st.files().output_path(&id, &output.name)?;
+    if let Some(look) = Look::from_query(q.exposure.as_deref(), q.gamma.as_deref())? {
+        if format != Format::Png {
+            return Err(ApiError::bad_request(format!(
+                "exposure and gamma make a PNG from the EXR: ask for `{stem}.png?exposure=…`"
+            )));
+        }
+        if !found.assembled {
+            return Err(ApiError::conflict(format!(
+                "image `{stem}` is not finished: exposure and gamma are for a finished image's EXR"
+            )));
+        }
+        // A finished image never changes: its look's tag holds for good.
+        let etag = etag_of(format!("view\n{id}\n{stem}\n{}", look.key()).as_bytes());
+        if client_has(&headers, &etag) {
+            return Ok(tagged(&headers, etag, format.content_type(), axum::body::Body::empty()));
+        }
+        let exr = st.files().output_path(&id, &format!("{stem}.exr"))?;
+        let png = st.viewer.png(exr, &found.info, look).await?;
+        return Ok(tagged(&headers, etag, format.content_type(), png.into()));
+    }
     if found.assembled {
         return serve_file(&path, &headers, format.content_type()).await;
     }
@@ -399,6 +430,41 @@ pub(super) async fn get_image(
         return Err(ApiError::conflict(format!("image `{stem}` is not finished; {how}")));
     }
     preview(&st, &caller, &headers, (&id, stem), format, found, &path).await
+}
+
+/// Every finished image's files as one tar, under a folder named by the job's id
+/// (`{name}.exr`, `{name}.png`, and a `.hdr` or `.ppm` where ImageName asked for one).
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/outputs", tag = "jobs", security(("client" = [])), params(("id" = String, Path, description = "The job's id")),
+    responses(
+        (status = 200, description = "A tar of the finished images' files", content_type = "application/x-tar"),
+        (status = 404, description = "No such job (or not the caller's)", body = ErrorBody),
+        (status = 409, description = "No image of the job is finished yet", body = ErrorBody),
+    ))]
+pub(super) async fn job_outputs(
+    State(st): State<Arc<AppState>>,
+    Extension(caller): Extension<Caller>,
+    PathParams(id): PathParams<String>,
+) -> ApiResult<Response> {
+    let id2 = id.clone();
+    let job = st.book.call(move |b| b.view(&id2, &caller)).await??;
+    let mut files = Vec::new();
+    for (info, _) in job.rec.images.iter().zip(&job.images).filter(|(_, p)| p.assembled) {
+        for f in info.outputs() {
+            files.push((f.name.clone(), st.files().output_path(&id, &f.name)?));
+        }
+    }
+    if files.is_empty() {
+        return Err(ApiError::conflict(format!("no image of job `{id}` is finished yet")));
+    }
+    let disposition = format!("attachment; filename=\"{id}.tar\"");
+    Ok((
+        [
+            (axum::http::header::CONTENT_TYPE, "application/x-tar".to_string()),
+            (axum::http::header::CONTENT_DISPOSITION, disposition),
+        ],
+        crate::job_archive::tar_body(id, files),
+    )
+        .into_response())
 }
 
 /// An unfinished image's preview: the tiles done so far, as PNG or EXR. Its tag changes

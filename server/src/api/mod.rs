@@ -19,7 +19,7 @@ use utoipa_axum::routes;
 
 use tessera_proto::rest::{
     AssetView, ErrorBody, Health, JobChange, JobEvents, JobPage, JobState, JobView, SceneAssets, SubmitAnswer,
-    WorkerView,
+    WorkerChange, WorkerRemoval, WorkerView,
 };
 use tessera_proto::wire::*;
 use tessera_tracer::scene::referenced_files;
@@ -171,6 +171,7 @@ pub fn documented(state: Arc<AppState>) -> (Router<Arc<AppState>>, utoipa::opena
         .routes(routes!(jobs::requeue_job))
         .routes(routes!(jobs::rerun_job))
         .routes(routes!(jobs::job_events))
+        .routes(routes!(jobs::job_outputs))
         .routes(routes!(jobs::job_tiles))
         .routes(routes!(jobs::get_image))
         // The XML alone, read in memory: the scene limit (--max-scene-mb) bounds it.
@@ -179,6 +180,8 @@ pub fn documented(state: Arc<AppState>) -> (Router<Arc<AppState>>, utoipa::opena
         .route_layer(from_fn_with_state(state.clone(), auth::require_client));
     let admin = OpenApiRouter::new()
         .routes(routes!(ops::list_workers))
+        .routes(limited(routes!(ops::set_worker_state), MAX_JSON_BYTES))
+        .routes(limited(routes!(ops::remove_worker), MAX_JSON_BYTES))
         .route_layer(from_fn_with_state(state.clone(), auth::require_admin));
     let scrape = OpenApiRouter::new()
         .routes(routes!(ops::metrics))
@@ -228,6 +231,7 @@ impl From<BookError> for ApiError {
                     Refusal::TileDone { .. } => ApiError::new(StatusCode::CONFLICT, "tile_done", msg),
                     Refusal::ImageIncomplete { .. } => ApiError::conflict(msg),
                     Refusal::Assembling(_) => ApiError::new(StatusCode::CONFLICT, "assembling", msg),
+                    Refusal::WorkerDisabled(_) => ApiError::new(StatusCode::CONFLICT, "worker_disabled", msg),
                     Refusal::NotRequeueable { .. } => ApiError::new(StatusCode::CONFLICT, "not_requeueable", msg),
                     Refusal::WrongSize { .. } => ApiError::unprocessable("wrong_size", msg),
                     Refusal::BadValues { .. } => ApiError::unprocessable("bad_values", msg),

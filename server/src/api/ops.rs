@@ -1,7 +1,8 @@
-//! Operations routes: health, the OpenAPI document, the dashboard page, metrics and
-//! the workers list.
+//! Operations routes: health, the OpenAPI document, the dashboard page, metrics, and
+//! the workers: their list, and an admin's drain, disable and removal.
 
 use super::*;
+use crate::error::{checked_label, quoted};
 
 /// What a client needs to know before it calls anything else: whether job routes need a
 /// token, and whether the server is exposed without tokens (`--insecure`).
@@ -47,4 +48,53 @@ pub(super) async fn metrics(State(st): State<Arc<AppState>>) -> ApiResult<Respon
     responses((status = 200, description = "The workers registered now", body = Vec<WorkerView>)))]
 pub(super) async fn list_workers(State(st): State<Arc<AppState>>) -> ApiResult<Json<Vec<WorkerView>>> {
     Ok(Json(st.book.call(|b| b.workers()).await?.iter().map(views::worker_view).collect()))
+}
+
+/// A worker the admin names: unknown is 404 here (to a worker's own calls it is 401,
+/// which tells the worker to register again).
+fn admin_refusal(e: crate::book::BookError) -> ApiError {
+    match e {
+        BookError::Refused(Refusal::UnknownWorker(w)) => ApiError::not_found(format!("no worker `{}`", quoted(&w))),
+        e => e.into(),
+    }
+}
+
+/// Makes a worker active, draining (no new tiles; those it holds it finishes) or
+/// disabled (no tiles; those it held are queued again at once), with the reason kept.
+#[utoipa::path(put, path = "/api/v1/workers/{wid}/state", tag = "operations", security(("admin" = [])),
+    params(("wid" = String, Path, description = "The worker's id")),
+    request_body = WorkerChange,
+    responses(
+        (status = 200, description = "The worker as it is now", body = WorkerView),
+        (status = 400, description = "The reason is not one line of at most 200 characters", body = ErrorBody),
+        (status = 404, description = "No such worker", body = ErrorBody),
+    ))]
+pub(super) async fn set_worker_state(
+    State(st): State<Arc<AppState>>,
+    PathParams(wid): PathParams<String>,
+    JsonBody(change): JsonBody<WorkerChange>,
+) -> ApiResult<Json<WorkerView>> {
+    let reason = checked_label("reason", &change.reason)?;
+    let w = st.book.call(move |b| b.set_worker_mode(&wid, change.state, &reason)).await?.map_err(admin_refusal)?;
+    Ok(Json(views::worker_view(&w)))
+}
+
+/// Removes a worker, as if it signed off: the tiles it held are queued again. One that
+/// is still running registers again as a new worker (disable it to keep it idle).
+#[utoipa::path(post, path = "/api/v1/workers/{wid}/remove", tag = "operations", security(("admin" = [])),
+    params(("wid" = String, Path, description = "The worker's id")),
+    request_body = WorkerRemoval,
+    responses(
+        (status = 204, description = "Removed"),
+        (status = 400, description = "The reason is not one line of at most 200 characters", body = ErrorBody),
+        (status = 404, description = "No such worker", body = ErrorBody),
+    ))]
+pub(super) async fn remove_worker(
+    State(st): State<Arc<AppState>>,
+    PathParams(wid): PathParams<String>,
+    JsonBody(removal): JsonBody<WorkerRemoval>,
+) -> ApiResult<StatusCode> {
+    let reason = checked_label("reason", &removal.reason)?;
+    st.book.call(move |b| b.remove_worker(&wid, &reason)).await?.map_err(admin_refusal)?;
+    Ok(StatusCode::NO_CONTENT)
 }

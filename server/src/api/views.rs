@@ -9,15 +9,17 @@ use tessera_proto::rest::{
 use crate::job::{ImageSnapshot, JobEvent, JobSnapshot, TileStatus, TilesSnapshot, WorkerSnapshot};
 
 pub(super) fn job_view(j: &JobSnapshot) -> JobView {
+    // A pause ends with its job (it is not shown on an ended one).
+    let paused = j.rec.paused && !j.rec.state.is_final();
     // Neither an ended nor a paused job has a time left to show.
-    let stalled = j.rec.state.is_final() || j.rec.paused;
+    let stalled = j.rec.state.is_final() || paused;
     let images: Vec<ImageView> =
         j.rec.images.iter().zip(&j.images).map(|(info, p)| image_view(info, p, stalled)).collect();
     JobView {
         id: j.rec.id.clone(),
         name: j.rec.name.clone(),
         state: j.rec.state,
-        paused: j.rec.paused,
+        paused,
         priority: j.rec.priority,
         created: j.rec.created_unix,
         started: j.rec.started_unix,
@@ -44,10 +46,13 @@ pub(super) fn job_events(events: Vec<JobEvent>, truncated: bool) -> JobEvents {
 fn image_view(info: &crate::job::ImageInfo, p: &ImageSnapshot, stalled: bool) -> ImageView {
     let elapsed = p.elapsed_s;
     let mut progress = if p.work_total > 0 { p.work_done as f64 / p.work_total as f64 } else { 0.0 };
+    // The rate is this run's: work done before a restart or a requeue took none of
+    // `elapsed` (counting it made a requeued job's time left near zero).
+    let since = p.work_done.saturating_sub(p.work_before);
     let mut eta = if p.assembled {
         Some(0.0)
-    } else if progress > 0.0 && !stalled {
-        Some(elapsed * (1.0 - progress) / progress)
+    } else if since > 0 && !stalled {
+        Some(elapsed * p.work_total.saturating_sub(p.work_done) as f64 / since as f64)
     } else {
         None
     };
@@ -138,6 +143,8 @@ pub(super) fn worker_view(w: &WorkerSnapshot) -> WorkerView {
         tiles_done: w.tiles_done,
         last_seen_ms: w.since_seen.as_millis() as u64,
         registered_ms: w.since_registered.as_millis() as u64,
+        state: w.mode,
+        reason: w.reason.clone(),
     }
 }
 
@@ -146,8 +153,8 @@ mod tests {
     use super::*;
     use crate::job::{AdaptiveSnapshot, AdaptiveSpec, ImageInfo};
 
-    fn adaptive_image(estimate: f64, best: f64) -> ImageView {
-        let info = ImageInfo {
+    fn adaptive_info() -> ImageInfo {
+        ImageInfo {
             camera: 0,
             camera_id: "c".into(),
             image_name: "a.png".into(),
@@ -158,12 +165,17 @@ mod tests {
             tonemap: None,
             adaptive: Some(AdaptiveSpec { target_error: 1e-3, time_limit_s: None, ray_counts: true }),
             scale: None,
-        };
+        }
+    }
+
+    fn adaptive_image(estimate: f64, best: f64) -> ImageView {
+        let info = adaptive_info();
         let snapshot = ImageSnapshot {
             tiles_done: 1,
             tiles_total: 2,
             work_done: 1,
             work_total: 2,
+            work_before: 0,
             assembled: false,
             elapsed_s: 1.0,
             errors: vec![],
@@ -188,5 +200,34 @@ mod tests {
         let after = adaptive_image(3e-2, 1e-2);
         assert!((before.progress - 0.5).abs() < 1e-9, "{}", before.progress);
         assert_eq!(after.progress, before.progress);
+    }
+
+    /// After a requeue or a restart, the time left follows this run's rate, not the
+    /// work done before it (which made a requeued job's time left near zero).
+    #[test]
+    fn the_time_left_follows_what_this_run_rendered() {
+        let info = ImageInfo { adaptive: None, ..adaptive_info() };
+        let p = ImageSnapshot {
+            tiles_done: 6,
+            tiles_total: 10,
+            work_done: 60,
+            work_total: 100,
+            work_before: 50,
+            assembled: false,
+            elapsed_s: 10.0,
+            errors: vec![],
+            adaptive: None,
+        };
+        assert_eq!(image_view(&info, &p, false).eta_s, Some(40.0));
+        assert_eq!(
+            image_view(&info, &ImageSnapshot { work_before: 0, ..p.clone() }, false).eta_s,
+            Some(10.0 * 40.0 / 60.0)
+        );
+        assert_eq!(
+            image_view(&info, &ImageSnapshot { work_before: 60, ..p.clone() }, false).eta_s,
+            None,
+            "no rate yet"
+        );
+        assert_eq!(image_view(&info, &p, true).eta_s, None, "stalled");
     }
 }

@@ -123,11 +123,14 @@ pub(super) async fn lease_or_wait(
         let wid2 = wid.to_string();
         let leased = st.book.call(move |b| Leased::look(b, &wid2, work)).await??;
         let idle = leased.tiles.is_empty();
-        if !idle && woken {
-            // There may be more for the next waiter.
+        if woken && (!idle || !leased.active) {
+            // There may be more for the next waiter (or this one, drained or disabled
+            // since it parked, may take none: the wake-up is another's).
             waits.pass_on();
         }
-        if !idle || place.is_none() || waits.stopping() {
+        // A drained or disabled worker is never held: a wake-up it took would be lost
+        // to the workers that may render (a new job waited out their whole hold).
+        if !idle || place.is_none() || waits.stopping() || !leased.active {
             return Ok(leased.answer(work.is_some(), woken));
         }
         tokio::select! {
@@ -146,6 +149,8 @@ pub(super) struct Leased {
     /// Nothing to hand out only because an adaptive round is ending.
     round_ending: bool,
     idle_retry: std::time::Duration,
+    /// The worker may be given tiles (an admin has not drained or disabled it).
+    active: bool,
 }
 
 impl Leased {
@@ -154,7 +159,7 @@ impl Leased {
         // A held request also waits out an adaptive round's end: its next round's
         // tiles are queued (and wake it) as soon as its last tile is in.
         let round_ending = tiles.is_empty() && b.round_ending();
-        Ok(Leased { tiles, round_ending, idle_retry: b.idle_retry() })
+        Ok(Leased { tiles, round_ending, idle_retry: b.idle_retry(), active: b.worker_is_active(wid) })
     }
 
     fn answer(self, batched: bool, waited: bool) -> WorkResponse {

@@ -67,6 +67,8 @@ pub enum Refusal {
     ImageIncomplete { job: String, image: u32 },
     #[error("an image of job `{0}` is being written; delete it again in a moment")]
     Assembling(String),
+    #[error("worker `{0}` is disabled: its results are not taken (an admin can make it active)")]
+    WorkerDisabled(String),
     #[error("job `{job}` is {state}: only a failed or cancelled job is requeued (re-run a finished one)")]
     NotRequeueable { job: String, state: JobState },
     #[error(
@@ -280,11 +282,12 @@ const MAX_EVENT_DETAIL: usize = 1000;
 /// Whether a job's event log has room for an event of `kind`: the last lines are kept for
 /// its end, and tile failures have a bound of their own.
 fn log_has_room(counts: store::EventCounts, kind: JobEventKind) -> bool {
-    use tessera_proto::rest::{MAX_JOB_EVENTS, MAX_LOGGED_FAILURES};
+    use tessera_proto::rest::{MAX_JOB_EVENTS, MAX_LOGGED_CHANGES, MAX_LOGGED_FAILURES};
     // A job can end, be requeued and end again: its ends have room of their own too.
     let room = if kind.is_final() { MAX_JOB_EVENTS } else { MAX_JOB_EVENTS - 10 };
     (counts.lines as usize) < room
         && (kind != JobEventKind::TileFailed || (counts.failures as usize) < MAX_LOGGED_FAILURES)
+        && (!kind.is_change() || (counts.changes as usize) < MAX_LOGGED_CHANGES)
 }
 
 fn new_job_id(seq: i64) -> String {
@@ -361,7 +364,9 @@ impl Book {
             // Its address is not kept: after a restart it is a witness of its own.
             let witness = format!("{}, registered before a restart", w.id);
             let threads = w.threads.clamp(1, 1 << 16) as usize;
-            sched.add_worker(w.id, scheduler::Worker::new(w.hostname, threads, secret, witness, registered, now));
+            let mut worker = scheduler::Worker::new(w.hostname, threads, secret, witness, registered, now);
+            (worker.mode, worker.reason) = (w.mode, w.reason);
+            sched.add_worker(w.id, worker);
         }
         for (job, tile, worker) in held {
             sched.restore_lease(&job, tile, &worker, now);
@@ -485,6 +490,7 @@ impl Book {
                 let counts = inner.sched.log_mut(job).expect("found above");
                 counts.lines += 1;
                 counts.failures += u32::from(kind == JobEventKind::TileFailed);
+                counts.changes += u32::from(kind.is_change());
             }
             Err(e) => tracing::warn!(job, "cannot write a line of the job's event log: {e:#}"),
         }
@@ -494,7 +500,9 @@ impl Book {
     pub fn events(&self, job: &str, caller: &Caller) -> BookResult<(Vec<JobEvent>, bool)> {
         let mut inner = self.lock();
         let counts = visible(&inner, job, caller)?.log;
-        let full = !log_has_room(counts, JobEventKind::Priority) || !log_has_room(counts, JobEventKind::TileFailed);
+        let full = [JobEventKind::Started, JobEventKind::Priority, JobEventKind::TileFailed]
+            .into_iter()
+            .any(|k| !log_has_room(counts, k));
         Ok((inner.db.load_events(job)?, full))
     }
 
@@ -533,8 +541,8 @@ impl Book {
     }
 
     /// Submits a job again, as a new job: the same files, settings, priority and owner,
-    /// and the same tiles, so its images are the first job's to the bit. The first job
-    /// stays as it is, whatever its state.
+    /// and the same tiles, so its images are the first job's to the bit (but for images
+    /// rendered for a time, which depend on time). The first job stays as it is.
     pub fn rerun(&self, job: &str, caller: &Caller) -> BookResult<(JobRecord, u64)> {
         let mut inner = self.lock();
         let j = visible(&inner, job, caller)?;
@@ -624,6 +632,8 @@ impl Book {
             secret: hash.to_hex(),
             registered_unix: now_unix(),
             local,
+            mode: crate::job::WorkerMode::Active,
+            reason: String::new(),
         })?;
         let now = Instant::now();
         // The server's own pool are processes it started, each a witness of its own.
@@ -712,6 +722,44 @@ impl Book {
             self.waits.tiles_queued();
         }
         self.emit(BookEvent::WorkerGone { worker: worker.to_string(), why: WorkerLeft::SignedOff, handed_back: n });
+        Ok(n)
+    }
+
+    /// An admin's choice for a worker (`WorkerMode`), with the reason kept and shown.
+    /// Disabled, its tiles go back to the queue at once. Returns its view.
+    pub fn set_worker_mode(
+        &self,
+        worker: &str,
+        mode: crate::job::WorkerMode,
+        reason: &str,
+    ) -> BookResult<WorkerSnapshot> {
+        let mut inner = self.lock();
+        if !inner.sched.knows_worker(worker) {
+            return Err(Refusal::UnknownWorker(worker.to_string()).into());
+        }
+        inner.db.set_worker_mode(worker, mode, reason)?;
+        let n = inner.sched.set_worker_mode(worker, mode, reason)?;
+        // Tiles handed back, or a worker that may work again (its held ask wakes).
+        if n > 0 || mode == crate::job::WorkerMode::Active {
+            self.waits.tiles_queued();
+        }
+        tracing::info!(worker, mode = mode.as_str(), reason, handed_back = n, "worker set {}", mode.as_str());
+        drop(inner);
+        Ok(self.workers().into_iter().find(|w| w.id == worker).expect("known above"))
+    }
+
+    /// Whether a worker may be given tiles (it is registered and neither draining nor
+    /// disabled).
+    pub fn worker_is_active(&self, worker: &str) -> bool {
+        self.lock().sched.worker_mode(worker) == Some(crate::job::WorkerMode::Active)
+    }
+
+    /// An admin removes a worker: as if it signed off (its tiles go back to the queue).
+    /// A worker still running registers again, as a new worker: to keep one from
+    /// working, disable it instead.
+    pub fn remove_worker(&self, worker: &str, reason: &str) -> BookResult<usize> {
+        let n = self.sign_off(worker)?;
+        tracing::info!(worker, reason, handed_back = n, "worker removed by an admin");
         Ok(n)
     }
 
@@ -990,7 +1038,11 @@ impl Book {
         inner.db.set_state(job, state, None, None)?;
         let scheduler::TakenJob { mut rec, assembled, stopped, tiles, log } =
             inner.sched.take_job(job).expect("found above");
-        (rec.state, rec.error, rec.finished_unix) = (state, None, None);
+        if rec.paused {
+            // A pause ends with its job: requeued, it renders.
+            inner.db.set_paused(job, false)?;
+        }
+        (rec.state, rec.error, rec.finished_unix, rec.paused) = (state, None, None, false);
         let queued = tiles.iter().filter(|t| !t.done()).count();
         inner.sched.add_job(rec, &assembled, tiles.clone());
         *inner.sched.log_mut(job).expect("added above") = log;
@@ -1196,11 +1248,14 @@ impl Book {
     pub fn tile_map(&self, job: &str, caller: &Caller) -> BookResult<TilesSnapshot> {
         let inner = self.lock();
         let j = visible(&inner, job, caller)?;
+        // An ended job's tiles are nobody's: one leased when it ended is not rendering.
+        let ended = j.rec.state.is_final();
         let tiles = j
             .tile_states()
             .map(|(rec, state)| {
                 let status = match state {
                     TileState::Queued => TileStatus::Queued,
+                    TileState::Leased { .. } if ended => TileStatus::Queued,
                     TileState::Leased { worker, .. } => TileStatus::Leased(worker.clone()),
                     TileState::Done => TileStatus::Done,
                 };
@@ -1267,6 +1322,8 @@ impl Book {
                 tiles_done: w.tiles_done,
                 since_seen: now.duration_since(w.last_seen),
                 since_registered: now.duration_since(w.registered),
+                mode: w.mode,
+                reason: w.reason.clone(),
             })
             .collect();
         v.sort_by(|a, b| a.id.cmp(&b.id));
@@ -1331,6 +1388,7 @@ fn snapshot(j: &Job, now: Instant) -> JobSnapshot {
             tiles_total: p.tiles_total,
             work_done: p.work_done,
             work_total: p.work_total,
+            work_before: p.work_before,
             assembled: p.assembled,
             elapsed_s: match (p.finished_after, p.first_tile_at) {
                 (Some(d), _) => d.as_secs_f64(),
@@ -1457,6 +1515,8 @@ mod tests {
             assert!(!book.set_paused(&job, false, &anyone).unwrap().rec.paused);
             let a = book.lease_next(&w).unwrap().expect("resumed, it hands out tiles");
             book.complete_tile(&w, &job, a.tile, &px).unwrap();
+            // Cancelled while paused: a requeue is not paused.
+            book.set_paused(&job, true, &anyone).unwrap();
             book.cancel(&job, &anyone).unwrap();
             let e = book.set_paused(&job, true, &anyone).expect_err("an ended job does not pause");
             assert!(matches!(e, BookError::Refused(Refusal::JobEnded { .. })), "{e}");
@@ -1466,7 +1526,10 @@ mod tests {
         let book = book(d.path());
         let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
         let v = book.requeue(&job, &anyone).unwrap();
-        assert_eq!((v.rec.state, v.tiles_done(), v.rec.error.as_deref()), (JobState::Running, 1, None));
+        assert_eq!(
+            (v.rec.state, v.tiles_done(), v.rec.error.as_deref(), v.rec.paused),
+            (JobState::Running, 1, None, false)
+        );
         let e = book.requeue(&job, &anyone).expect_err("an active job is not requeued");
         assert!(matches!(e, BookError::Refused(Refusal::NotRequeueable { .. })), "{e}");
         while let Some(a) = book.lease_next(&w).unwrap() {
@@ -1487,7 +1550,7 @@ mod tests {
         let (log, full) = book.events(&job, &anyone).unwrap();
         use JobEventKind::*;
         let kinds: Vec<JobEventKind> = log.iter().map(|e| e.kind).collect();
-        assert_eq!(kinds, [Submitted, Paused, Resumed, Started, Cancelled, Requeued, ImageAssembled, Done]);
+        assert_eq!(kinds, [Submitted, Paused, Resumed, Started, Paused, Cancelled, Requeued, ImageAssembled, Done]);
         assert!(!full);
         assert!(book.events(&again.id, &anyone).unwrap().0[0].detail.contains(&format!("a re-run of {job}")));
     }
@@ -1495,13 +1558,20 @@ mod tests {
     #[test]
     fn an_event_log_is_bounded_and_keeps_room_for_the_end() {
         use tessera_proto::rest::{MAX_JOB_EVENTS, MAX_LOGGED_FAILURES};
-        let at = |lines: usize, failures: usize| store::EventCounts { lines: lines as u32, failures: failures as u32 };
+        let at = |lines: usize, failures: usize| store::EventCounts {
+            lines: lines as u32,
+            failures: failures as u32,
+            changes: 0,
+        };
         assert!(log_has_room(at(0, 0), JobEventKind::TileFailed));
         assert!(!log_has_room(at(MAX_LOGGED_FAILURES, MAX_LOGGED_FAILURES), JobEventKind::TileFailed));
         assert!(log_has_room(at(MAX_LOGGED_FAILURES, MAX_LOGGED_FAILURES), JobEventKind::Priority));
         assert!(!log_has_room(at(MAX_JOB_EVENTS - 10, 0), JobEventKind::Priority));
         assert!(log_has_room(at(MAX_JOB_EVENTS - 10, 0), JobEventKind::Failed), "an end has room of its own");
         assert!(!log_has_room(at(MAX_JOB_EVENTS, 0), JobEventKind::Done));
+        // A flood of pauses and resumes leaves the rest its room.
+        let flood = store::EventCounts { changes: tessera_proto::rest::MAX_LOGGED_CHANGES as u32, ..at(60, 0) };
+        assert!(!log_has_room(flood, JobEventKind::Paused) && log_has_room(flood, JobEventKind::Requeued));
     }
 
     #[test]

@@ -38,7 +38,7 @@ use tessera_tracer::adaptive::{AdaptiveError, AdaptiveImage, SamplesPerPixel, Ti
 use super::store::EventCounts;
 use super::Refusal;
 use crate::credentials::{WorkerSecret, WorkerSecrets};
-use crate::job::{AdaptiveSpec, JobRecord, JobState, Stored, TileRecord};
+use crate::job::{AdaptiveSpec, JobRecord, JobState, Stored, TileRecord, WorkerMode};
 
 /// A tile that fails on this many witnesses (workers told apart by address) fails its
 /// job: one bad worker, or one host's many registrations, should not sink a job, but a
@@ -110,6 +110,9 @@ pub struct ImageProgress {
     /// Pixel-samples finished, for the fraction done when tiles differ in size.
     pub work_done: u64,
     pub work_total: u64,
+    /// Work done before this run (loaded done at a restart, or kept by a requeue): the
+    /// time since `first_tile_at` did not make it.
+    pub work_before: u64,
     pub assembled: bool,
     pub first_tile_at: Option<Instant>,
     pub finished_after: Option<Duration>,
@@ -172,6 +175,14 @@ pub enum NextRound {
     Round(Vec<TileRecord>),
     /// Nothing more: the target is met, every tile is at the cap, or the time is up.
     Complete,
+}
+
+/// An ended job's images stop their clocks: their time is what they had when it ended.
+fn stop_clocks(j: &mut Job) {
+    let now = j.paused_at.unwrap_or_else(Instant::now);
+    for img in j.images.iter_mut().filter(|i| i.finished_after.is_none()) {
+        img.finished_after = img.first_tile_at.map(|t| now.saturating_duration_since(t));
+    }
 }
 
 /// A job as `Scheduler::take_job` hands it back: its record, which images are assembled
@@ -291,6 +302,9 @@ pub struct Worker {
     credit_at: Instant,
     /// A lease of it ran out: it holds one tile at a time until its next result.
     throttled: bool,
+    /// Whether it is given tiles (an admin's choice), and why not.
+    pub mode: WorkerMode,
+    pub reason: String,
 }
 
 impl Worker {
@@ -318,6 +332,8 @@ impl Worker {
             credit: 0.0,
             credit_at: now,
             throttled: false,
+            mode: WorkerMode::Active,
+            reason: String::new(),
         }
     }
 
@@ -484,6 +500,7 @@ impl Scheduler {
         }
         for (img, &a) in images.iter_mut().zip(assembled) {
             img.assembled = a;
+            img.work_before = img.work_done;
         }
         for (img, info) in images.iter_mut().zip(&rec.images) {
             if let (Some(spec), false) = (info.adaptive, img.assembled || rec.state.is_final()) {
@@ -635,6 +652,11 @@ impl Scheduler {
         // no more work than twice what it handed in over the last lease: an ask is a
         // wish, not a measure (asking for 1e18 pixel-samples must not take a job).
         let w = &self.workers[worker];
+        // A draining or disabled worker is given nothing; it goes on asking, and hears
+        // of work again once an admin makes it active.
+        if w.mode != WorkerMode::Active {
+            return Ok(Vec::new());
+        }
         let held: u64 = w
             .tiles
             .iter()
@@ -829,6 +851,10 @@ impl Scheduler {
     /// Checks a result of `len` bytes before it is stored.
     pub fn check_result(&self, worker: &str, job: &str, tile: u32, len: usize) -> Result<Completion, Refusal> {
         self.worker_known(worker)?;
+        // Disabled, a worker is cut off: what it still renders is not taken.
+        if self.workers[worker].mode == WorkerMode::Disabled {
+            return Err(Refusal::WorkerDisabled(worker.to_string()));
+        }
         let (j, t) = self.tile_of(job, tile)?;
         if matches!(j.rec.state, JobState::Cancelled | JobState::Failed) {
             return Err(Refusal::JobEnded { job: job.to_string(), state: j.rec.state });
@@ -970,6 +996,7 @@ impl Scheduler {
                 j.rec.error = Some(format!("{msg}; last error: {error}"));
                 j.rec.finished_unix = Some(finished_unix);
                 j.queue.clear();
+                stop_clocks(j);
             }
         }
     }
@@ -995,9 +1022,14 @@ impl Scheduler {
     pub fn sign_off(&mut self, worker: &str) -> Result<usize, Refusal> {
         let w = self.workers.remove(worker).ok_or_else(|| Refusal::UnknownWorker(worker.to_string()))?;
         self.secrets.remove(worker);
+        Ok(self.queue_again(worker, w.tiles.into_iter().collect()))
+    }
+
+    /// Puts the tiles `worker` held back at the front of their jobs' queues (those of
+    /// active jobs it still holds); returns how many.
+    fn queue_again(&mut self, worker: &str, mut keys: Vec<TileKey>) -> usize {
         let mut n = 0;
         // Last first, each to the front: the queue gets them back in their own order.
-        let mut keys: Vec<TileKey> = w.tiles.into_iter().collect();
         keys.sort_by(|a, b| (&b.job_id, b.tile).cmp(&(&a.job_id, a.tile)));
         for key in keys {
             let Some(j) = self.jobs.get_mut(&key.job_id) else { continue };
@@ -1011,7 +1043,25 @@ impl Scheduler {
                 n += 1;
             }
         }
-        Ok(n)
+        n
+    }
+
+    pub fn worker_mode(&self, worker: &str) -> Option<WorkerMode> {
+        self.workers.get(worker).map(|w| w.mode)
+    }
+
+    /// An admin's choice for a worker. Disabled, the tiles it holds go back to the front
+    /// of their queues at once (it hears of it on its next call, `take_back_notes`), so
+    /// that others render them; draining, it keeps them. Returns how many went back.
+    pub fn set_worker_mode(&mut self, worker: &str, mode: WorkerMode, reason: &str) -> Result<usize, Refusal> {
+        let w = self.workers.get_mut(worker).ok_or_else(|| Refusal::UnknownWorker(worker.to_string()))?;
+        (w.mode, w.reason) = (mode, reason.to_string());
+        if mode != WorkerMode::Disabled {
+            return Ok(0);
+        }
+        let keys: Vec<TileKey> = w.tiles.drain().collect();
+        w.taken_back.extend(keys.iter().cloned());
+        Ok(self.queue_again(worker, keys))
     }
 
     /// Puts tiles whose lease ran out back at the front of their job's queue, and forgets
@@ -1300,6 +1350,7 @@ impl Scheduler {
             j.rec.error = error.map(str::to_string);
             j.rec.finished_unix = Some(finished_unix);
             j.queue.clear();
+            stop_clocks(j);
             for a in j.images.iter_mut().filter_map(|i| i.adaptive.as_mut()) {
                 a.sums = None;
             }
@@ -1783,6 +1834,31 @@ mod tests {
         let w2 = s.register("h2".into(), 1, secret(), t0);
         assert_eq!(lease(&mut s, &w2, t0).unwrap().tile, first.tile, "handed out again at once, in order");
         assert!(matches!(s.sign_off(&w), Err(Refusal::UnknownWorker(_))));
+        s.assert_invariants();
+    }
+
+    #[test]
+    fn a_draining_worker_finishes_what_it_holds_and_a_disabled_one_hands_it_back() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(60));
+        let (a, at) = job("a", 1, 0, 4);
+        s.add_job(a, &[false], at);
+        let w = s.register("h".into(), 1, secret(), t0);
+        let first = lease(&mut s, &w, t0).unwrap();
+        assert_eq!(s.set_worker_mode(&w, WorkerMode::Draining, "new disk"), Ok(0));
+        assert!(lease(&mut s, &w, t0).is_none(), "a draining worker got a tile");
+        assert_eq!(s.workers[&w].tiles.len(), 1, "it keeps what it holds");
+        assert_eq!(s.set_worker_mode(&w, WorkerMode::Disabled, "bad GPU"), Ok(1));
+        assert!(s.workers[&w].tiles.is_empty() && s.workers[&w].reason == "bad GPU");
+        assert_eq!(s.take_back_notes(&w), [TileKey { job_id: "a".into(), tile: first.tile }], "it is told");
+        let w2 = s.register("h2".into(), 1, secret(), t0);
+        assert_eq!(lease(&mut s, &w2, t0).unwrap().tile, first.tile, "another worker renders it at once");
+        assert!(lease(&mut s, &w, t0).is_none(), "a disabled worker got a tile");
+        let late = s.check_result(&w, "a", first.tile, first.rect.width as usize * first.rect.height as usize * 12);
+        assert_eq!(late, Err(Refusal::WorkerDisabled(w.clone())), "a disabled worker's result was taken");
+        assert_eq!(s.set_worker_mode(&w, WorkerMode::Active, ""), Ok(0));
+        assert!(lease(&mut s, &w, t0).is_some(), "active again, it gets tiles");
+        assert!(matches!(s.set_worker_mode("nobody", WorkerMode::Disabled, ""), Err(Refusal::UnknownWorker(_))));
         s.assert_invariants();
     }
 

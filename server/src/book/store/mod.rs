@@ -140,6 +140,8 @@ pub trait Store: Send {
     /// A worker registered (its secret only as a hash), so that another server taking
     /// over the store, or this one restarted, still knows it and its leases.
     fn add_worker(&mut self, w: &StoredWorker) -> Result<()>;
+    /// An admin's choice for a worker, and why.
+    fn set_worker_mode(&mut self, id: &str, mode: crate::job::WorkerMode, reason: &str) -> Result<()>;
     /// Workers that signed off or went silent.
     fn remove_workers(&mut self, ids: &[String]) -> Result<()>;
     /// Records the worker tiles were handed to (a batched lease), in one transaction,
@@ -173,7 +175,7 @@ pub struct LoadedJob {
     pub tiles: Vec<TileRecord>,
     /// Unfinished tiles and the worker each was last handed to.
     pub holders: Vec<(u32, String)>,
-    /// How long its event log is, and how many of its lines are tile failures.
+    /// How long its event log is, and how many of its lines are tile failures and changes.
     pub events: EventCounts,
 }
 
@@ -182,6 +184,8 @@ pub struct LoadedJob {
 pub struct EventCounts {
     pub lines: u32,
     pub failures: u32,
+    /// A user's changes (`JobEventKind::is_change`).
+    pub changes: u32,
 }
 
 /// A registered worker as the store keeps it (`workers`).
@@ -195,6 +199,9 @@ pub struct StoredWorker {
     pub registered_unix: i64,
     /// One of the server's local pool (it dies with the server; dropped at start).
     pub local: bool,
+    /// An admin's choice (`active`, `draining`, `disabled`) and why.
+    pub mode: crate::job::WorkerMode,
+    pub reason: String,
 }
 
 /// What a submission stores; the store gives it its sequence number and id.
@@ -510,6 +517,12 @@ fn loaded_job(row: JobRow, images: Vec<ImageRow>, tiles: Vec<TileRow>, events: E
     Ok(LoadedJob { rec, assembled, stopped, results, tiles: out, holders, events })
 }
 
+/// A `workers.mode` value back as a mode; one this server does not know is an error
+/// naming the worker.
+fn loaded_mode(worker: &str, mode: &str) -> Result<crate::job::WorkerMode> {
+    crate::job::WorkerMode::parse(mode).ok_or_else(|| anyhow!("worker `{worker}` has an unknown state `{mode}`"))
+}
+
 /// An `job_events` row back as an event; a kind this server does not know is an error
 /// naming its job.
 fn loaded_event(job: &str, at: i64, kind: &str, detail: String) -> Result<JobEvent> {
@@ -626,6 +639,8 @@ pub(crate) mod tests {
             secret: "ab".repeat(32),
             registered_unix: 3,
             local: id == "w2",
+            mode: crate::job::WorkerMode::Active,
+            reason: String::new(),
         };
         db.add_worker(&w("w1")).unwrap();
         db.add_worker(&w("w2")).unwrap();
@@ -641,6 +656,11 @@ pub(crate) mod tests {
         assert!(db.mark_tiles_done(&[(&d.id, 1, Stored::Log(9)), (&d.id, 7, Stored::Log(9))]).is_err());
         db.remove_workers(&["w1".into()]).unwrap();
         assert_eq!(db.load_workers().unwrap(), [w("w2")]);
+        db.set_worker_mode("w2", crate::job::WorkerMode::Draining, "new disk").unwrap();
+        assert!(db.set_worker_mode("w9", crate::job::WorkerMode::Draining, "").is_err());
+        let loaded = db.load_workers().unwrap();
+        assert_eq!((loaded[0].mode, loaded[0].reason.as_str()), (crate::job::WorkerMode::Draining, "new disk"));
+        db.set_worker_mode("w2", crate::job::WorkerMode::Active, "").unwrap();
         db.release_tiles(&d.id, Some(1)).unwrap();
         let held = db.load_all().unwrap().into_iter().find(|j| j.rec.id == d.id).unwrap().holders;
         assert!(held.is_empty(), "{held:?}");
@@ -666,7 +686,7 @@ pub(crate) mod tests {
         assert_eq!(db.job_files(&d.rec.id).unwrap(), [("s.xml".to_string(), "h".to_string())]);
         let d = db.load_all().unwrap().into_iter().find(|j| j.rec.id == d.rec.id).unwrap();
         assert_eq!((d.rec.state, d.rec.paused, d.rec.started_unix), (JobState::Running, true, Some(77)));
-        assert_eq!(d.events, EventCounts { lines: 2, failures: 1 });
+        assert_eq!(d.events, EventCounts { lines: 2, failures: 1, changes: 0 });
         db.delete_job(&d.rec.id).unwrap();
         assert!(db.load_events(&d.rec.id).unwrap().is_empty(), "the log goes with its job");
     }

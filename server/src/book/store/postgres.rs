@@ -28,8 +28,8 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use super::{
-    image_settings, loaded_event, loaded_job, stored_at, EventCounts, ImageRow, JobRow, LoadedJob, NewJob, Store,
-    StoreHeld, StoredResult, StoredWorker, TileRow, SCHEMA_VERSION,
+    image_settings, loaded_event, loaded_job, loaded_mode, stored_at, EventCounts, ImageRow, JobRow, LoadedJob, NewJob,
+    Store, StoreHeld, StoredResult, StoredWorker, TileRow, SCHEMA_VERSION,
 };
 use crate::job::{JobEvent, JobRecord, JobState, Stored, TileRecord};
 
@@ -61,13 +61,16 @@ const SCHEMA: &str = "
     INSERT INTO counters VALUES ('job_seq', 0);
     CREATE TABLE workers (
         id TEXT PRIMARY KEY, hostname TEXT NOT NULL, threads BIGINT NOT NULL, secret TEXT NOT NULL,
-        registered BIGINT NOT NULL, local BOOLEAN NOT NULL DEFAULT FALSE);";
+        registered BIGINT NOT NULL, local BOOLEAN NOT NULL DEFAULT FALSE, mode TEXT NOT NULL DEFAULT 'active',
+        reason TEXT NOT NULL DEFAULT '');";
 
 /// Version 8: as SQLite's (`sqlite::MIGRATE_V7_TO_V8`).
 const MIGRATE_V7_TO_V8: &str = "
     ALTER TABLE jobs ADD COLUMN name TEXT NOT NULL DEFAULT '';
     ALTER TABLE jobs ADD COLUMN paused BOOLEAN NOT NULL DEFAULT FALSE;
     ALTER TABLE jobs ADD COLUMN started BIGINT;
+    ALTER TABLE workers ADD COLUMN mode TEXT NOT NULL DEFAULT 'active';
+    ALTER TABLE workers ADD COLUMN reason TEXT NOT NULL DEFAULT '';
     CREATE TABLE job_events (
         job_id TEXT NOT NULL, n BIGINT NOT NULL, at BIGINT NOT NULL, kind TEXT NOT NULL, detail TEXT NOT NULL,
         PRIMARY KEY (job_id, n));";
@@ -406,21 +409,33 @@ impl Store for PgStore {
     }
 
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
-        let rows = self
-            .client()?
-            .query("SELECT id, hostname, threads, secret, registered, local FROM workers ORDER BY id", &[])?;
+        let rows = self.client()?.query(
+            "SELECT id, hostname, threads, secret, registered, local, mode, reason FROM workers ORDER BY id",
+            &[],
+        )?;
         rows.iter()
             .map(|r| {
+                let id: String = r.try_get(0)?;
                 Ok(StoredWorker {
-                    id: r.try_get(0)?,
+                    mode: loaded_mode(&id, r.try_get(6)?)?,
+                    id,
                     hostname: r.try_get(1)?,
                     threads: r.try_get(2)?,
                     secret: r.try_get(3)?,
                     registered_unix: r.try_get(4)?,
                     local: r.try_get(5)?,
+                    reason: r.try_get(7)?,
                 })
             })
             .collect()
+    }
+
+    fn set_worker_mode(&mut self, id: &str, mode: crate::job::WorkerMode, reason: &str) -> Result<()> {
+        let mut tx = self.durable()?;
+        let n =
+            tx.execute("UPDATE workers SET mode = $2, reason = $3 WHERE id = $1", &[&id, &mode.as_str(), &reason])?;
+        ensure_one(n, id)?;
+        Ok(tx.commit()?)
     }
 
     fn referenced_bundles(&mut self) -> Result<HashSet<String>> {
@@ -444,11 +459,14 @@ impl Store for PgStore {
         )?;
         let mut events: HashMap<String, EventCounts> = HashMap::new();
         for r in tx.query(
-            "SELECT job_id, COUNT(*), COUNT(*) FILTER (WHERE kind = 'tile_failed') FROM job_events GROUP BY job_id",
+            "SELECT job_id, COUNT(*), COUNT(*) FILTER (WHERE kind = 'tile_failed'),
+                    COUNT(*) FILTER (WHERE kind IN ('priority', 'paused', 'resumed'))
+             FROM job_events GROUP BY job_id",
             &[],
         )? {
-            let (lines, failures): (i64, i64) = (r.try_get(1)?, r.try_get(2)?);
-            events.insert(r.try_get(0)?, EventCounts { lines: lines as u32, failures: failures as u32 });
+            let (lines, failures, changes): (i64, i64, i64) = (r.try_get(1)?, r.try_get(2)?, r.try_get(3)?);
+            let counts = EventCounts { lines: lines as u32, failures: failures as u32, changes: changes as u32 };
+            events.insert(r.try_get(0)?, counts);
         }
         let mut images: HashMap<String, Vec<ImageRow>> = HashMap::new();
         for r in
@@ -670,6 +688,7 @@ mod tests {
                 .batch_execute(
                     "ALTER TABLE jobs DROP COLUMN name; ALTER TABLE jobs DROP COLUMN paused;
                      ALTER TABLE jobs DROP COLUMN started; DROP TABLE job_events;
+                     ALTER TABLE workers DROP COLUMN mode; ALTER TABLE workers DROP COLUMN reason;
                      UPDATE schema_version SET version = 7",
                 )
                 .unwrap();

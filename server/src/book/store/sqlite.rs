@@ -30,8 +30,8 @@ use std::collections::HashSet;
 use std::path::Path;
 
 use super::{
-    image_settings, loaded_event, loaded_job, EventCounts, ImageRow, JobRow, LoadedJob, NewJob, Store, StoredImage,
-    StoredResult, StoredWorker, TileRow, SCHEMA_VERSION,
+    image_settings, loaded_event, loaded_job, loaded_mode, EventCounts, ImageRow, JobRow, LoadedJob, NewJob, Store,
+    StoredImage, StoredResult, StoredWorker, TileRow, SCHEMA_VERSION,
 };
 use crate::job::{JobEvent, JobRecord, JobState, Stored, TileRecord};
 
@@ -60,7 +60,8 @@ const SCHEMA: &str = "
     INSERT INTO counters VALUES ('job_seq', 0);
     CREATE TABLE workers (
         id TEXT PRIMARY KEY, hostname TEXT NOT NULL, threads INTEGER NOT NULL, secret TEXT NOT NULL,
-        registered INTEGER NOT NULL, local INTEGER NOT NULL DEFAULT 0);";
+        registered INTEGER NOT NULL, local INTEGER NOT NULL DEFAULT 0, mode TEXT NOT NULL DEFAULT 'active',
+        reason TEXT NOT NULL DEFAULT '');";
 
 /// Version 8: jobs' names, starts and pauses, and their event logs. An older job's name
 /// stays empty, and is read as its scene file's stem (`job::default_name`).
@@ -68,6 +69,8 @@ const MIGRATE_V7_TO_V8: &str = "
     ALTER TABLE jobs ADD COLUMN name TEXT NOT NULL DEFAULT '';
     ALTER TABLE jobs ADD COLUMN paused INTEGER NOT NULL DEFAULT 0;
     ALTER TABLE jobs ADD COLUMN started INTEGER;
+    ALTER TABLE workers ADD COLUMN mode TEXT NOT NULL DEFAULT 'active';
+    ALTER TABLE workers ADD COLUMN reason TEXT NOT NULL DEFAULT '';
     CREATE TABLE job_events (
         job_id TEXT NOT NULL, n INTEGER NOT NULL, at INTEGER NOT NULL, kind TEXT NOT NULL, detail TEXT NOT NULL,
         PRIMARY KEY (job_id, n));";
@@ -296,19 +299,32 @@ impl Store for SqliteStore {
     }
 
     fn load_workers(&mut self) -> Result<Vec<StoredWorker>> {
-        let mut st =
-            self.conn.prepare("SELECT id, hostname, threads, secret, registered, local FROM workers ORDER BY id")?;
-        let rows = st.query_map([], |r| {
-            Ok(StoredWorker {
-                id: r.get(0)?,
-                hostname: r.get(1)?,
-                threads: r.get(2)?,
-                secret: r.get(3)?,
-                registered_unix: r.get(4)?,
-                local: r.get(5)?,
-            })
-        })?;
-        Ok(rows.collect::<Result<_, _>>()?)
+        let mut st = self.conn.prepare(
+            "SELECT id, hostname, threads, secret, registered, local, mode, reason FROM workers ORDER BY id",
+        )?;
+        let rows: Vec<(StoredWorker, String)> = st
+            .query_map([], |r| {
+                let w = StoredWorker {
+                    id: r.get(0)?,
+                    hostname: r.get(1)?,
+                    threads: r.get(2)?,
+                    secret: r.get(3)?,
+                    registered_unix: r.get(4)?,
+                    local: r.get(5)?,
+                    mode: Default::default(),
+                    reason: r.get(7)?,
+                };
+                Ok((w, r.get(6)?))
+            })?
+            .collect::<Result<_, _>>()?;
+        rows.into_iter().map(|(w, mode)| Ok(StoredWorker { mode: loaded_mode(&w.id, &mode)?, ..w })).collect()
+    }
+
+    fn set_worker_mode(&mut self, id: &str, mode: crate::job::WorkerMode, reason: &str) -> Result<()> {
+        let n = self
+            .conn
+            .execute("UPDATE workers SET mode = ?2, reason = ?3 WHERE id = ?1", params![id, mode.as_str(), reason])?;
+        ensure_one(n, id)
     }
 
     fn referenced_bundles(&mut self) -> Result<HashSet<String>> {
@@ -349,14 +365,17 @@ impl Store for SqliteStore {
         let mut tiles = self.conn.prepare(
             "SELECT idx, image, x, y, w, h, s0, s1, done, stored_at, holder FROM tiles WHERE job_id = ?1 ORDER BY idx",
         )?;
-        let mut events = self
-            .conn
-            .prepare("SELECT COUNT(*), COALESCE(SUM(kind = 'tile_failed'), 0) FROM job_events WHERE job_id = ?1")?;
+        let mut events = self.conn.prepare(
+            "SELECT COUNT(*), COALESCE(SUM(kind = 'tile_failed'), 0),
+                        COALESCE(SUM(kind IN ('priority', 'paused', 'resumed')), 0)
+                 FROM job_events WHERE job_id = ?1",
+        )?;
         let mut out = Vec::with_capacity(rows.len());
         for row in rows {
             let id = row.id.clone();
-            let (lines, failures): (i64, i64) = events.query_row([&id], |r| Ok((r.get(0)?, r.get(1)?)))?;
-            let counts = EventCounts { lines: lines as u32, failures: failures as u32 };
+            let (lines, failures, changes): (i64, i64, i64) =
+                events.query_row([&id], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?;
+            let counts = EventCounts { lines: lines as u32, failures: failures as u32, changes: changes as u32 };
             let imgs = images
                 .query_map([&id], |r| {
                     Ok(ImageRow {
@@ -619,7 +638,9 @@ mod tests {
             db.conn
                 .execute_batch(
                     "ALTER TABLE jobs DROP COLUMN name; ALTER TABLE jobs DROP COLUMN paused;
-                     ALTER TABLE jobs DROP COLUMN started; DROP TABLE job_events; PRAGMA user_version = 7;",
+                     ALTER TABLE jobs DROP COLUMN started; DROP TABLE job_events;
+                     ALTER TABLE workers DROP COLUMN mode; ALTER TABLE workers DROP COLUMN reason;
+                     PRAGMA user_version = 7;",
                 )
                 .unwrap();
         }
