@@ -77,7 +77,7 @@ pub enum FarmCommand {
         samples: Option<u32>,
         /// Every camera at this many times its resolution (as `tessera render --scale`):
         /// a quick look on the farm.
-        #[arg(long)]
+        #[arg(long, value_parser = resolution_scale)]
         scale: Option<f32>,
     },
     /// Show one job (its images, warnings and errors), or list the jobs, as a table.
@@ -188,7 +188,8 @@ impl Farm {
         let url = self.url(path);
         let hint = match e.status() {
             Some(401) => " (pass --token or set TESSERA_TOKEN)",
-            Some(413) => " (the server's limits: --max-upload-mb, --max-job-mb)",
+            // The server's own words name the limit they hit, where they do.
+            Some(413) if !e.to_string().contains("--max-") => " (the server's limits: --max-upload-mb, --max-job-mb)",
             _ => "",
         };
         match e {
@@ -529,6 +530,9 @@ fn job_details(v: &JobView) -> String {
     if let Some(e) = &v.error {
         out += &format!("error: {e}\n");
     }
+    if let Some(w) = &v.waiting {
+        out += &format!("waiting: {w}\n");
+    }
     out += &format!("{:<24} {:>11} {:>6} {:>11} {:>7} {:>9}\n", "IMAGE", "SIZE", "SPP", "TILES", "DONE", "LEFT");
     for i in &v.images {
         out += &format!(
@@ -594,6 +598,19 @@ fn set_paused(server: &ServerArg, job: &str, paused: bool) -> Result<()> {
     let v = change(&farm, job, JobChange { priority: None, paused: Some(paused) })?;
     println!("job {job} ({}) is {}", v.state, if v.paused { "paused" } else { "not paused" });
     Ok(())
+}
+
+/// A resolution scale, in (0, MAX_SCALE]: checked as written, since `1e-300` is 0 once
+/// an f32, and "not 0" would name what nobody typed.
+pub(crate) fn resolution_scale(s: &str) -> Result<f32, String> {
+    let top = tessera_tracer::scene::desc::MAX_SCALE;
+    match s.trim().parse::<f64>() {
+        Ok(v) if v > 0.0 && v <= f64::from(top) && v as f32 > 0.0 => Ok(v as f32),
+        Ok(v) if v > 0.0 && v <= f64::from(top) => {
+            Err(format!("`{s}` is too small a scale (it is 0 as a 32-bit float)"))
+        }
+        _ => Err(format!("must be a number in (0, {top}], not `{s}`")),
+    }
 }
 
 /// A whole number, as the API takes one: `7` and `7.0`, not `7.5`.

@@ -53,7 +53,7 @@ enum Command {
         #[arg(long)]
         exr: bool,
         /// Scale every camera's resolution (the view stays the same): for quick looks.
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, value_parser = client::resolution_scale)]
         scale: f32,
         /// Render at most this many samples per pixel (with --target-error or
         /// --time-limit: the cap, 4096 unless given).

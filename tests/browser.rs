@@ -264,10 +264,13 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
     b.goto(&format!("{}/#/jobs/{slow_job}", server.url));
     b.wait_for(
         "(() => { const c = document.getElementById('tiles-0'), i = document.getElementById('img-0'); \
-           return c && +c.dataset.done > 2 && +c.dataset.leased > 0 && i.complete && i.naturalWidth > 0; })()",
+           return c && +c.dataset.done > 2 && +c.dataset.rendering > 0 && i.complete && i.naturalWidth > 0; })()",
         Duration::from_secs(120),
     );
     b.screenshot("job-page.png");
+    // One worker renders one tile at a time: one outlined, however many it fetched ahead.
+    let outlined = b.eval("+document.getElementById('tiles-0').dataset.rendering");
+    assert_eq!(outlined, json!(1), "only the tile being rendered is outlined");
     assert_eq!(server.json(&format!("/api/v1/jobs/{slow_job}"))["state"], "running");
 
     // The workers page: the local worker, the slow job's tile in its hands.
@@ -292,6 +295,28 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
         "heldTiles([{job_id:'j',tile:9},{job_id:'j',tile:3},{job_id:'j',tile:4},{job_id:'j',tile:5},{job_id:'k',tile:1}])",
     );
     assert_eq!(held, json!("<a href=\"#/jobs/j\">j</a>: 4 tiles (3–5, 9)<br><a href=\"#/jobs/k\">k</a>: 1 tile (1)"));
+    // The overlay keeps the preview's brightness: a tile with some of its samples in is
+    // not veiled (only a bar along its bottom edge), one with none is; the one rendering
+    // is outlined, its inside clear. Drawn on a canvas of the test's own, 96×32 pixels.
+    let alphas = b.eval(
+        "(() => { const c = document.createElement('canvas'); c.id = 'tiles-0'; \
+           c.style.width = '96px'; c.style.height = '32px'; document.body.appendChild(c); \
+           const t = (x, s0, s1, state) => ({ index: 0, x, y: 0, width: 32, height: 32, samples_start: s0, samples_end: s1, state }); \
+           drawTiles({ images: [{ width: 96, height: 32, tiles: [ \
+             t(0, 0, 8, 'queued'), t(0, 8, 16, 'queued'), \
+             t(32, 0, 8, 'done'), t(32, 8, 16, 'queued'), \
+             t(64, 0, 8, 'done'), t(64, 8, 16, 'rendering') ] }] }); \
+           const g = c.getContext('2d'), s = c.width / 96; \
+           const a = (x, y) => g.getImageData(Math.floor(x * s), Math.floor(y * s), 1, 1).data[3]; \
+           const r = { queued: a(16, 12), partly: a(48, 12), rendering_inside: a(80, 12), rendering_edge: a(64.5, 12), \
+                       bar: a(40, 31.5), veiled: +c.dataset.veiled }; c.remove(); return r; })()",
+    );
+    assert!(alphas["queued"].as_u64().unwrap() > 150, "nothing in: veiled {alphas}");
+    assert_eq!(alphas["partly"], json!(0), "half its samples in: the preview shows as it is {alphas}");
+    assert_eq!(alphas["rendering_inside"], json!(0), "{alphas}");
+    assert!(alphas["rendering_edge"].as_u64().unwrap() > 200, "the rendering tile is outlined {alphas}");
+    assert!(alphas["bar"].as_u64().unwrap() > 200, "the share of samples in is a bar {alphas}");
+    assert_eq!(alphas["veiled"], json!(1), "{alphas}");
 
     // A running job's priority changes from its page.
     b.goto(&format!("{}/#/jobs/{slow_job}", server.url));

@@ -179,7 +179,8 @@ fn metrics_have_a_credential_of_their_own() {
     assert_eq!(get("/metrics", "metrics-admin-token-0123").0, 200);
     assert_eq!(get("/metrics", CLIENT).0, 403);
     assert_eq!(get("/metrics", "metrics-nobody-token-0123").0, 401);
-    for path in ["/api/v1/jobs", "/api/v1/workers"] {
+    let bundle = format!("/api/v1/bundles/{}", "a".repeat(64));
+    for path in ["/api/v1/jobs", "/api/v1/workers", bundle.as_str()] {
         assert_eq!(get(path, SCRAPE).0, 401, "the metrics token opened {path}");
     }
     // A server with a metrics token and no client token answers the scrape to any Host

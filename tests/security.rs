@@ -231,7 +231,9 @@ fn workers_need_the_worker_token_and_their_own_secret() {
     };
     assert_eq!(fetch(Some(honest.bearer())), 200);
     assert_eq!(fetch(None), 401);
-    assert_eq!(fetch(Some(format!("Bearer {WORKERS}"))), 404, "the registration token is not a worker's secret");
+    // A token that is neither a worker's secret nor a client's is told so (401); a client
+    // who may not see the bundle is not told it exists (404, above).
+    assert_eq!(fetch(Some(format!("Bearer {WORKERS}"))), 401, "the registration token is not a worker's secret");
 
     // A worker without the token says so and exits, instead of retrying for ever.
     let out = Command::new(bin("tessera-worker"))
@@ -512,7 +514,18 @@ fn the_admin_drains_disables_and_removes_workers_and_nobody_else_may() {
         "{v}"
     );
     assert_eq!(w.ask()["kind"], "idle");
+    // Its only worker disabled, the job says why it waits, on its page and in the CLI.
+    let waiting = |server: &Server| get(server, Some(ALICE), &format!("/api/v1/jobs/{job}")).1["waiting"].clone();
+    let why = waiting(&server);
+    assert!(why.as_str().is_some_and(|s| s.contains("no worker is active: 0 draining, 1 disabled")), "{why}");
+    let out = Command::new(bin("tessera"))
+        .args(["status", &job, "--server", &server.url])
+        .env("TESSERA_TOKEN", ALICE)
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("waiting: no worker is active"), "{out:?}");
     let other = FakeWorker::register(&server.url, Some(WORKERS));
+    assert_eq!(waiting(&server), Value::Null, "an active worker is there");
     assert_eq!(other.ask()["kind"], "tile", "the disabled worker's tile was not handed out again");
     // It is cut off: what it still renders is refused, and an ask of it is not held
     // (a held ask takes wake-ups the active workers need; held to its end it says

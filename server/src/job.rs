@@ -178,6 +178,8 @@ pub struct JobSnapshot {
     pub rec: JobRecord,
     /// One a camera, in the record's order.
     pub images: Vec<ImageSnapshot>,
+    /// Why its queued tiles go to nobody (no worker active), in words.
+    pub waiting: Option<String>,
 }
 
 #[cfg(test)]
@@ -230,8 +232,10 @@ pub struct AdaptiveSnapshot {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum TileStatus {
     Queued,
-    /// Leased to this worker.
-    Leased(String),
+    /// Leased to this worker, which said at its last call it is rendering it.
+    Rendering(String),
+    /// Leased to this worker and not begun as far as the server knows (fetched ahead).
+    Held(String),
     Done,
 }
 
@@ -251,6 +255,8 @@ pub struct WorkerSnapshot {
     /// The tiles it holds, by job and tile.
     pub held: Vec<tessera_proto::wire::TileKey>,
     pub tiles_done: u64,
+    /// The held tile it said at its last call it is rendering.
+    pub rendering: Option<tessera_proto::wire::TileKey>,
     pub since_seen: std::time::Duration,
     pub since_registered: std::time::Duration,
     pub mode: WorkerMode,

@@ -6,7 +6,7 @@
 //! parsed (without its meshes' contents), its referenced files checked present and its
 //! cameras read: what a job needs, not the whole world.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::{Read, Write};
 use std::path::{Component, Path, PathBuf};
@@ -96,6 +96,8 @@ pub struct Upload {
     dir: tempfile::TempDir,
     /// Relative path → size.
     files: BTreeMap<String, u64>,
+    /// Each path in lower case → the path: two that differ only in case are refused.
+    folded: HashMap<String, String>,
     total: u64,
     limits: Limits,
     /// While an archive unpacks: its own size, for the ratio limit.
@@ -106,7 +108,7 @@ impl Upload {
     pub fn new(tmp: &Path, limits: Limits) -> Result<Upload, ApiError> {
         let dir = tempfile::Builder::new().prefix("upload-").tempdir_in(tmp).map_err(ApiError::internal)?;
         std::fs::create_dir(dir.path().join("files")).map_err(ApiError::internal)?;
-        Ok(Upload { dir, files: BTreeMap::new(), total: 0, limits, archive_size: None })
+        Ok(Upload { dir, files: BTreeMap::new(), folded: HashMap::new(), total: 0, limits, archive_size: None })
     }
 
     pub fn path_of(&self, rel: &str) -> PathBuf {
@@ -145,6 +147,15 @@ impl Upload {
         if self.files.len() >= self.limits.max_files {
             return Err(ApiError::too_large(format!("the job has more than {} files", self.limits.max_files)));
         }
+        // A worker on a file system that ignores case (macOS, Windows) would keep one of
+        // the two, and render another scene than the one uploaded.
+        if let Some(other) = self.folded.get(&rel.to_lowercase()) {
+            return Err(ApiError::bad_request(format!(
+                "the upload holds `{other}` and `{rel}`, which differ only in case: a worker on a file system \
+                 that ignores case (macOS, Windows) would keep one of them; rename one"
+            ))
+            .with_details(json!({ "path": rel, "other": other })));
+        }
         let p = self.path_of(rel);
         // A file and a folder of the same name (`a` and `a/b`) cannot both be. Looked up
         // in the ordered map, not by a scan of every name: a scan made an archive of
@@ -163,6 +174,7 @@ impl Upload {
             std::fs::create_dir_all(d).map_err(ApiError::internal)?;
         }
         self.files.insert(rel.to_string(), 0);
+        self.folded.insert(rel.to_lowercase(), rel.to_string());
         Ok(p)
     }
 
@@ -687,5 +699,10 @@ mod tests {
         assert!(up.begin_file("a0/x").is_err());
         up.begin_file("x/y/z").unwrap();
         assert!(up.begin_file("x/y").is_err() && up.begin_file("x").is_err() && up.begin_file("x/y/z/w").is_err());
+        // Names that differ only in case clash on the file systems of some workers.
+        up.begin_file("Box.ply").unwrap();
+        let e = up.begin_file("box.ply").expect_err("Box.ply and box.ply");
+        assert!(e.message.contains("`Box.ply` and `box.ply`, which differ only in case"), "{}", e.message);
+        assert!(up.begin_file("A/B.PLY").is_err(), "a/b.ply in other case");
     }
 }

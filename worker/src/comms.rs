@@ -18,6 +18,11 @@ use crate::client::CallError;
 use crate::link::{Link, Uploaded};
 use crate::{AHEAD, MAX_HELD};
 
+/// How long a tile renders before the server is told of it, by a heartbeat of its own
+/// if no other call goes first: slow tiles are outlined on the dashboard within about
+/// this long, and fast ones cost no request more (they ride on the uploads).
+pub(crate) const REPORT_AFTER: Duration = Duration::from_secs(1);
+
 /// A tile the render loop is done with, for the comms thread to hand in.
 pub(crate) struct Rendered {
     pub tile: TileAssignment,
@@ -46,7 +51,8 @@ pub(crate) struct Dropped {
 #[derive(Default)]
 struct DroppedState {
     keys: HashSet<TileKey>,
-    rendering: Option<TileKey>,
+    /// The tile rendering, and since when.
+    rendering: Option<(TileKey, Instant)>,
 }
 
 impl Dropped {
@@ -57,7 +63,7 @@ impl Dropped {
     /// The server took `k` back.
     fn insert(&self, k: TileKey) {
         let mut s = self.lock();
-        if s.rendering.as_ref() == Some(&k) {
+        if s.rendering.as_ref().is_some_and(|(r, _)| *r == k) {
             self.abandon.store(true, Ordering::Relaxed);
         }
         s.keys.insert(k);
@@ -74,9 +80,14 @@ impl Dropped {
         if s.keys.contains(&k) {
             return false;
         }
-        s.rendering = Some(k);
+        s.rendering = Some((k, Instant::now()));
         self.abandon.store(false, Ordering::Relaxed);
         true
+    }
+
+    /// The tile the render loop is rendering, and since when.
+    pub(crate) fn rendering(&self) -> Option<(TileKey, Instant)> {
+        self.lock().rendering.clone()
     }
 
     pub(crate) fn end(&self) {
@@ -125,6 +136,8 @@ pub(crate) struct Holding {
     /// Jobs whose tiles the server has taken back, each said once in the log (a deleted
     /// job's tiles are dropped by the hundred).
     dropped_jobs: std::collections::HashSet<String>,
+    /// The tile the server was last told is rendering.
+    reported: Option<TileKey>,
 }
 
 impl Holding {
@@ -242,6 +255,15 @@ impl<L: Link> Comms<L> {
             if let Some(t) = h.pending_since {
                 wait = wait.min(gather.saturating_sub(t.elapsed()));
             }
+            // A tile rendering for `REPORT_AFTER` is told of (below): wake for it, or, with
+            // tiles still to begin, look again within that long.
+            match self.dropped.rendering() {
+                Some((k, t0)) if h.reported.as_ref() != Some(&k) => {
+                    wait = wait.min(REPORT_AFTER.saturating_sub(t0.elapsed()));
+                }
+                _ if h.unrendered > 0 => wait = wait.min(REPORT_AFTER),
+                _ => {}
+            }
             // Everything rendered by now; `ended` when the render loop has stopped.
             let mut next = done.recv_timeout(wait).map_err(|e| e == RecvTimeoutError::Disconnected);
             let ended = loop {
@@ -263,8 +285,16 @@ impl<L: Link> Comms<L> {
                 }
                 return Ok(());
             }
-            if last_beat.elapsed() >= self.beat {
-                let drop = self.link.heartbeat(&h.held)?;
+            // A slow tile (one rendering `REPORT_AFTER` and more) is told of at once, so
+            // the server's map outlines it; a fast one only with the calls made anyway.
+            let rendering = self.dropped.rendering();
+            let unreported = rendering
+                .as_ref()
+                .is_some_and(|(k, t0)| h.reported.as_ref() != Some(k) && t0.elapsed() >= REPORT_AFTER);
+            if last_beat.elapsed() >= self.beat || unreported {
+                let now = rendering.map(|(k, _)| k);
+                let drop = self.link.heartbeat(&h.held, now.as_ref())?;
+                h.reported = now;
                 self.taken_back(&mut h, drop);
                 last_beat = Instant::now();
             }
@@ -330,7 +360,9 @@ impl<L: Link> Comms<L> {
         let keys: HashSet<TileKey> = pending.iter().map(|r| tile_key(&r.tile)).collect();
         let results =
             pending.into_iter().filter_map(|r| Some((r.tile, encode_pixels(&r.result.ok()?), r.render_ms))).collect();
-        let Uploaded { next, drop, ended_jobs: ended } = self.link.upload(results, want, hold)?;
+        let rendering = self.dropped.rendering().map(|(k, _)| k);
+        let Uploaded { next, drop, ended_jobs: ended } = self.link.upload(results, want, hold, rendering.as_ref())?;
+        h.reported = rendering;
         h.held.retain(|k| !keys.contains(k));
         self.taken_back(h, drop);
         // The rest of a job that ended is not rendered.
@@ -369,6 +401,8 @@ mod tests {
         asks: Mutex<Vec<(u64, bool)>>,
         uploads: Mutex<Vec<Upload>>,
         beats: Mutex<Vec<Vec<TileKey>>>,
+        /// What each heartbeat said was rendering.
+        told_rendering: Mutex<Vec<Option<TileKey>>>,
         take_back: Mutex<Vec<TileKey>>,
         failures: Mutex<Vec<u32>>,
         signed_off: AtomicBool,
@@ -384,14 +418,16 @@ mod tests {
             results: Vec<(TileAssignment, Vec<u8>, f64)>,
             want: Option<u64>,
             hold: bool,
+            _rendering: Option<&TileKey>,
         ) -> Result<Uploaded, CallError> {
             self.uploads.lock().unwrap().push((results.iter().map(|r| r.0.tile).collect(), want, hold));
             let next =
                 want.map(|_| self.answers.lock().unwrap().pop_front().unwrap_or(WorkResponse::Idle { retry_ms: 10 }));
             Ok(Uploaded { next, ..Default::default() })
         }
-        fn heartbeat(&self, held: &[TileKey]) -> Result<Vec<TileKey>, CallError> {
+        fn heartbeat(&self, held: &[TileKey], rendering: Option<&TileKey>) -> Result<Vec<TileKey>, CallError> {
             self.beats.lock().unwrap().push(held.to_vec());
+            self.told_rendering.lock().unwrap().push(rendering.cloned());
             Ok(std::mem::take(&mut *self.take_back.lock().unwrap()))
         }
         fn report_failure(&self, a: &TileAssignment, _: &anyhow::Error) -> Result<(), CallError> {
@@ -489,16 +525,19 @@ mod tests {
             .push_back(WorkResponse::Tiles { tiles: (0..3).map(|t| tile("j", t, 8)).collect(), waited: true });
         let stop = Arc::new(AtomicBool::new(false));
         let c = comms(&server, &stop);
+        let dropped = c.dropped.clone();
         let (tile_tx, tile_rx) = std::sync::mpsc::channel();
         let (done_tx, done_rx) = std::sync::mpsc::channel();
         let thread = std::thread::spawn(move || c.run(tile_tx, done_rx));
-        // The render loop: each tile rendered in 10 ms; told to stop after the third.
+        // The render loop: each tile rendered at once; told to stop after the third.
         for n in 0..3 {
             let a: TileAssignment = tile_rx.recv_timeout(Duration::from_secs(10)).expect("a tile");
             assert_eq!(a.tile, n);
+            assert!(dropped.begin(tile_key(&a)));
             if n == 2 {
                 stop.store(true, Ordering::Relaxed);
             }
+            dropped.end();
             done_tx.send(Rendered { tile: a, result: Ok(vec![0.5; 8 * 8 * 3]), render_ms: 10.0 }).unwrap();
         }
         drop(done_tx);
@@ -510,5 +549,41 @@ mod tests {
         assert_eq!(handed, [0, 1, 2], "every result handed in once, in order: {uploads:?}");
         assert!(server.signed_off.load(Ordering::Relaxed), "stopping, it signs off");
         assert!(server.beats.lock().unwrap().is_empty(), "no heartbeat needed within a lease");
+    }
+
+    /// A tile that renders for `REPORT_AFTER` is told of while it renders (the map
+    /// outlines it); the fast ones above cost no heartbeat.
+    #[test]
+    fn a_slow_tile_is_told_of_while_it_renders() {
+        let server = Arc::new(Scripted::default());
+        server
+            .answers
+            .lock()
+            .unwrap()
+            .push_back(WorkResponse::Tiles { tiles: (0..2).map(|t| tile("j", t, 8)).collect(), waited: true });
+        let stop = Arc::new(AtomicBool::new(false));
+        let c = comms(&server, &stop);
+        let dropped = c.dropped.clone();
+        let (tile_tx, tile_rx) = std::sync::mpsc::channel();
+        let (done_tx, done_rx) = std::sync::mpsc::channel();
+        let thread = std::thread::spawn(move || c.run(tile_tx, done_rx));
+        let a: TileAssignment = tile_rx.recv_timeout(Duration::from_secs(10)).expect("a tile");
+        assert!(dropped.begin(tile_key(&a)));
+        // Still rendering: wait until the server hears of it (within REPORT_AFTER and a
+        // margin for a loaded machine).
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while server.told_rendering.lock().unwrap().is_empty() {
+            assert!(Instant::now() < deadline, "a tile rendering for over {REPORT_AFTER:?} was never told of");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let told = server.told_rendering.lock().unwrap().clone();
+        assert_eq!(told, [Some(tile_key(&a))], "one heartbeat, naming the tile rendering");
+        assert_eq!(server.beats.lock().unwrap()[0].len(), 2, "it names every tile held as well");
+        stop.store(true, Ordering::Relaxed);
+        dropped.end();
+        done_tx.send(Rendered { tile: a, result: Ok(vec![0.5; 8 * 8 * 3]), render_ms: 1500.0 }).unwrap();
+        drop(done_tx);
+        thread.join().unwrap().unwrap();
+        assert_eq!(server.told_rendering.lock().unwrap().len(), 1, "told once, not on every wake");
     }
 }

@@ -20,15 +20,18 @@ pub(crate) trait Link {
     /// server may hold it until tiles are queued.
     fn ask(&self, work: u64, wait: bool) -> Result<WorkResponse, CallError>;
     /// Hands results in (tile, pixels, render ms); with `want`, the last upload asks for
-    /// that much work (held at the server with `hold`).
+    /// that much work (held at the server with `hold`). `rendering`: the tile being
+    /// rendered now, for the server's tile map.
     fn upload(
         &self,
         results: Vec<(TileAssignment, Vec<u8>, f64)>,
         want: Option<u64>,
         hold: bool,
+        rendering: Option<&TileKey>,
     ) -> Result<Uploaded, CallError>;
-    /// Extends the leases of the tiles held; the ones the server took back.
-    fn heartbeat(&self, held: &[TileKey]) -> Result<Vec<TileKey>, CallError>;
+    /// Extends the leases of the tiles held, saying which one is rendering now; the ones
+    /// the server took back.
+    fn heartbeat(&self, held: &[TileKey], rendering: Option<&TileKey>) -> Result<Vec<TileKey>, CallError>;
     /// A tile failed here (the tracer's error), so it goes to another worker.
     fn report_failure(&self, a: &TileAssignment, e: &anyhow::Error) -> Result<(), CallError>;
     /// The worker leaves: what it holds goes back to the queue at once.
@@ -146,14 +149,13 @@ impl Link for HttpLink {
     }
 
     /// Extends the leases of the tiles held; returns those the server took back.
-    fn heartbeat(&self, held: &[TileKey]) -> Result<Vec<TileKey>, CallError> {
+    fn heartbeat(&self, held: &[TileKey], rendering: Option<&TileKey>) -> Result<Vec<TileKey>, CallError> {
         if held.is_empty() {
             return Ok(Vec::new());
         }
         let path = format!("/workers/{}/heartbeat", self.worker);
-        let h: HeartbeatResponse = self.retrying("heartbeat", || {
-            json(self.client.post(&path).send_json(HeartbeatRequest { tiles: held.to_vec() }))
-        })?;
+        let req = HeartbeatRequest { tiles: held.to_vec(), rendering: rendering.cloned() };
+        let h: HeartbeatResponse = self.retrying("heartbeat", || json(self.client.post(&path).send_json(&req)))?;
         Ok(h.drop)
     }
 
@@ -180,6 +182,7 @@ impl Link for HttpLink {
         results: Vec<(TileAssignment, Vec<u8>, f64)>,
         want: Option<u64>,
         hold: bool,
+        rendering: Option<&TileKey>,
     ) -> Result<Uploaded, CallError> {
         let mut next = None;
         let mut drop = Vec::new();
@@ -218,8 +221,13 @@ impl Link for HttpLink {
                 let body = encode_results(&records);
                 let send = {
                     let (client, path) = (self.client.clone(), path.clone());
+                    let rendering = rendering.cloned();
                     move || -> Result<ResultsResponse, CallError> {
-                        json(client.post(&path).header("Content-Type", "application/octet-stream").send(&body[..]))
+                        let mut call = client.post(&path).header("Content-Type", "application/octet-stream");
+                        if let Some(k) = &rendering {
+                            call = call.query("rendering_job", &k.job_id).query("rendering_tile", k.tile.to_string());
+                        }
+                        json(call.send(&body[..]))
                     }
                 };
                 let answer = if held {

@@ -92,7 +92,15 @@ pub fn trust_roots(ca_file: Option<&Path>) -> Result<Vec<ureq::tls::Certificate<
     let mut certs = Vec::new();
     for item in ureq::tls::parse_pem(&pem) {
         match item.map_err(|e| format!("--ca-file {}: {e}", path.display()))? {
-            ureq::tls::PemItem::Certificate(c) => certs.push(c),
+            ureq::tls::PemItem::Certificate(c) => {
+                // A block that is not a certificate (mangled, or another kind of DER) is
+                // refused now, not at the first handshake as an unknown issuer.
+                let der = rustls::pki_types::CertificateDer::from(c.der());
+                rustls::RootCertStore::empty().add(der).map_err(|e| {
+                    format!("--ca-file {}: a PEM block there is not a certificate ({e})", path.display())
+                })?;
+                certs.push(c)
+            }
             _ => {
                 return Err(format!(
                     "--ca-file {}: holds a private key; give the CA's certificate only",
@@ -423,6 +431,10 @@ mod tests {
         std::fs::write(&key, "-----BEGIN PRIVATE KEY-----\nMC4CAQAwBQYDK2VwBCIEIJ+DYvh6SEqVTm50DFtMDoQikTmiCqirVv9mWG9qfSnF\n-----END PRIVATE KEY-----\n").unwrap();
         assert!(trust_roots(Some(&key)).unwrap_err().contains("private key"));
         assert!(trust_roots(Some(&dir.join("missing.pem"))).unwrap_err().contains("missing.pem"));
+        // A CERTIFICATE block of base64 that is no certificate: refused now, by name.
+        let fake = dir.join("fake.pem");
+        std::fs::write(&fake, "-----BEGIN CERTIFICATE-----\naGVsbG8gd29ybGQ=\n-----END CERTIFICATE-----\n").unwrap();
+        assert!(trust_roots(Some(&fake)).unwrap_err().contains("is not a certificate"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

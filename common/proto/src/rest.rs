@@ -152,6 +152,10 @@ pub struct JobView {
     /// A paused job hands out no tiles until it is resumed (`PATCH {"paused": false}`).
     #[serde(default)]
     pub paused: bool,
+    /// Why its queued tiles go to nobody, when the farm has no active worker (no worker
+    /// registered, or all drained or disabled). Given by `GET /jobs/{id}` only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub waiting: Option<String>,
     pub priority: i64,
     /// Unix seconds.
     pub created: i64,
@@ -363,6 +367,10 @@ pub struct WorkerView {
     /// The tiles it holds now, by job and tile index.
     #[serde(default)]
     pub current: Vec<crate::wire::TileKey>,
+    /// The held tile it said at its last call it is rendering (the rest of `current`
+    /// is fetched ahead).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rendering: Option<crate::wire::TileKey>,
     /// Tiles it has handed in and the farm kept, since it registered.
     #[serde(default)]
     pub tiles_done: u64,
@@ -384,8 +392,10 @@ pub struct WorkerView {
 #[serde(rename_all = "snake_case")]
 pub enum TileStateView {
     Queued,
-    /// A worker holds it and is rendering it.
+    /// A worker holds it, fetched ahead: not begun, as far as the server knows.
     Leased,
+    /// A worker holds it and said at its last call that it is rendering it.
+    Rendering,
     Done,
 }
 

@@ -8,8 +8,8 @@
 //! | `POST /workers` `{hostname, threads, protocol}`, `Authorization: Bearer WORKER_TOKEN` | register | `{worker_id, secret, lease_ms}`; 401 without the worker token (when the server has one); 409 `protocol` when `protocol` is not the server's `wire::PROTOCOL` (a worker of another release, which stops with the message rather than have its results refused by size) |
 //! | `POST /workers/{id}/work` (no body) | lease the next tile | `{"kind":"tile", job_id, tile, bundle, scene_path, camera, rect, samples_start, samples_end, pass_samples, num_samples}` or `{"kind":"idle", retry_ms}`; `pass_samples` > 0: the samples are passes of that length and the result holds each pass's sums in turn; `num_samples` > 0: the image's sample count (an adaptive image's cap) in place of the camera's; `ray_counts`: the result ends with each grid tile's rays (`adaptive::encode_rays`, left to right) |
 //! | `POST /workers/{id}/work` `{work, wait_ms}` | a batched lease of about `work` pixel-samples; with `wait_ms`, held up to that long (≤ 20 s) until tiles are queued | `{"kind":"tiles", tiles: [tile…], waited}` (at least one; `waited`: the request was held before they were queued) or `{"kind":"idle", retry_ms}` (`retry_ms` 0 after a held request's wait) |
-//! | `POST /workers/{id}/results[?work=N[&wait_ms=M]]` | results of several tiles, each a record: four little-endian u32 (job id length, tile, pixel bytes, render µs), the job id, the pixels (`wire::encode_results`; at most 1024 records and 12 MiB of pixels) | `{results: [{job_id, tile, status, duplicate, code, message}…], next, drop}`: each status as the tile's `PUT` would have had it; `next` the batch `N` asked for (with `wait_ms`, held as a request for work would be, after the results are stored); `drop` tiles taken back (their image's time is up); 400 for a body that is not records; extends every lease the worker holds |
-//! | `POST /workers/{id}/heartbeat` `{tiles}` | extend the leases held | `{drop}`: tiles to abandon (job ended, lease moved on) |
+//! | `POST /workers/{id}/results[?work=N[&wait_ms=M]][&rendering_job=J&rendering_tile=T]` | results of several tiles (and the tile being rendered now), each a record: four little-endian u32 (job id length, tile, pixel bytes, render µs), the job id, the pixels (`wire::encode_results`; at most 1024 records and 12 MiB of pixels) | `{results: [{job_id, tile, status, duplicate, code, message}…], next, drop}`: each status as the tile's `PUT` would have had it; `next` the batch `N` asked for (with `wait_ms`, held as a request for work would be, after the results are stored); `drop` tiles taken back (their image's time is up); 400 for a body that is not records; extends every lease the worker holds |
+//! | `POST /workers/{id}/heartbeat` `{tiles, rendering}` | extend the leases held; `rendering` the tile being rendered now | `{drop}`: tiles to abandon (job ended, lease moved on) |
 //! | `PUT /workers/{id}/jobs/{job}/tiles/{tile}` | a result: `rect.width × rect.height × 3` f32 sample sums (per pass, when the tile has `pass_samples`), then two f32 per grid tile of rays when it has `ray_counts` | 200 (`duplicate` if already done); 401 unknown worker; 409 not the lease holder or job ended; 422 wrong size or values not finite and ≥ 0 (the tile is queued again) |
 //! | `POST /workers/{id}/jobs/{job}/tiles/{tile}/failure` `{error}` | the worker could not render it | `{job_failed}`; 409 if it does not hold the tile |
 //! | `DELETE /workers/{id}` | sign off: the tiles held go back to the queue | 204 |
@@ -253,6 +253,10 @@ pub struct TileKey {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct HeartbeatRequest {
     pub tiles: Vec<TileKey>,
+    /// The tile the worker is rendering now, among `tiles` (absent: none, or a worker
+    /// that does not say): the dashboard outlines it, not the tiles fetched ahead.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rendering: Option<TileKey>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

@@ -20,6 +20,7 @@ pub(super) fn job_view(j: &JobSnapshot) -> JobView {
         name: j.rec.name.clone(),
         state: j.rec.state,
         paused,
+        waiting: j.waiting.clone(),
         priority: j.rec.priority,
         created: j.rec.created_unix,
         started: j.rec.started_unix,
@@ -113,7 +114,8 @@ pub(super) fn tile_map(t: &TilesSnapshot) -> TileMap {
     for (rec, status) in &t.tiles {
         let (state, worker) = match status {
             TileStatus::Queued => (TileStateView::Queued, None),
-            TileStatus::Leased(w) => (TileStateView::Leased, Some(w.clone())),
+            TileStatus::Rendering(w) => (TileStateView::Rendering, Some(w.clone())),
+            TileStatus::Held(w) => (TileStateView::Leased, Some(w.clone())),
             TileStatus::Done => (TileStateView::Done, None),
         };
         if let Some(img) = images.get_mut(rec.image as usize) {
@@ -140,6 +142,7 @@ pub(super) fn worker_view(w: &WorkerSnapshot) -> WorkerView {
         threads: w.threads,
         tiles: w.held.len(),
         current: w.held.clone(),
+        rendering: w.rendering.clone(),
         tiles_done: w.tiles_done,
         last_seen_ms: w.since_seen.as_millis() as u64,
         registered_ms: w.since_registered.as_millis() as u64,

@@ -24,11 +24,18 @@ pub(super) async fn get_bundle(
         return Err(ApiError::bad_request("a bundle is named by its SHA-256 in lower-case hex"));
     }
     let caller = st.tokens.caller(&headers).ok();
+    let known = caller.is_some();
     let (wanted, secret) = (hash.clone(), crate::credentials::bearer(&headers).map(str::to_string));
     if !st.book.call(move |b| b.may_fetch_bundle(&wanted, secret.as_deref(), caller.as_ref())).await? {
         return Err(match crate::credentials::bearer(&headers) {
             None => ApiError::unauthorized("bundles are served to registered workers and to their jobs' owners"),
-            Some(_) => ApiError::not_found(format!("no bundle `{hash}`")),
+            // A client who may not see it is not told it exists.
+            Some(_) if known => ApiError::not_found(format!("no bundle `{hash}`")),
+            // Neither a worker's secret nor a client token (the metrics token, say).
+            Some(_) => ApiError::unauthorized(
+                "the token sent is neither a registered worker's secret nor a client token: bundles are served \
+                 to registered workers and to their jobs' owners",
+            ),
         });
     }
     serve_file(&st.files().blob_path(&hash), &headers, "application/x-tar").await
@@ -194,7 +201,9 @@ pub(super) async fn heartbeat(
     PathParams(wid): PathParams<String>,
     JsonBody(req): JsonBody<HeartbeatRequest>,
 ) -> ApiResult<Json<HeartbeatResponse>> {
-    Ok(Json(HeartbeatResponse { drop: st.book.call(move |b| b.heartbeat(&wid, &req.tiles)).await?? }))
+    Ok(Json(HeartbeatResponse {
+        drop: st.book.call(move |b| b.heartbeat(&wid, &req.tiles, req.rendering.as_ref())).await??,
+    }))
 }
 
 /// The answer to a tile handed in.
@@ -250,6 +259,10 @@ pub(super) struct ResultsQuery {
     /// With `work`: when there is none, hold the answer up to this many milliseconds
     /// until tiles are queued (as `WorkRequest::wait_ms`; the results are in before).
     wait_ms: Option<u64>,
+    /// The job of the tile the worker is rendering now (with `rendering_tile`).
+    rendering_job: Option<String>,
+    /// The tile the worker is rendering now, of `rendering_job`.
+    rendering_tile: Option<u32>,
 }
 
 #[utoipa::path(post, path = "/api/v1/workers/{wid}/results", tag = "workers", security(("worker_secret" = [])),
@@ -266,7 +279,8 @@ pub(super) async fn upload_results(
     RawBody(body): RawBody,
 ) -> ApiResult<Json<ResultsResponse>> {
     let (wid2, work) = (wid.clone(), q.work);
-    let taken = st.book.call(move |b| TakenResults::take(b, &wid2, &body, work)).await??;
+    let rendering = q.rendering_job.zip(q.rendering_tile).map(|(job_id, tile)| TileKey { job_id, tile });
+    let taken = st.book.call(move |b| TakenResults::take(b, &wid2, &body, work, rendering.as_ref())).await??;
     let results = taken.keys.into_iter().zip(taken.outcomes).map(|(key, o)| result_outcome(key, o)).collect();
     // The results are stored and their images assembling: now the answer may wait.
     let next = match (taken.next, q.wait_ms) {
@@ -295,7 +309,13 @@ struct TakenResults {
 }
 
 impl TakenResults {
-    fn take(b: &Book, wid: &str, body: &[u8], work: Option<u64>) -> ApiResult<TakenResults> {
+    fn take(
+        b: &Book,
+        wid: &str,
+        body: &[u8],
+        work: Option<u64>,
+        rendering: Option<&TileKey>,
+    ) -> ApiResult<TakenResults> {
         let records = decode_results(body).map_err(|e| ApiError::bad_request(format!("a batch of results: {e}")))?;
         let results: Vec<TileResult> = records
             .iter()
@@ -307,7 +327,7 @@ impl TakenResults {
             })
             .collect();
         let outcomes = b.complete_tiles(wid, &results);
-        let drop = b.heartbeat_all(wid)?;
+        let drop = b.heartbeat_all(wid, rendering)?;
         // The results are in whatever the lease does: a failure here only costs the
         // worker a request of its own for work.
         let next = match work.map(|w| Leased::look(b, wid, Some(w))) {

@@ -26,6 +26,7 @@ use tessera_proto::wire::{decode_pixels, TileAssignment, TileKey};
 use tessera_tracer::adaptive::{decode_rays, run_result_len, AdaptiveImage, SamplesPerPixel, RAY_WORDS};
 
 use crate::credentials::{new_secret, Caller, WorkerSecret};
+use crate::error::quoted;
 use crate::files::{sha256_hex, DataDir, TileWrite};
 use crate::job::{
     AdaptiveSnapshot, ImageInfo, ImageSnapshot, JobEvent, JobEventKind, JobRecord, JobSnapshot, JobState, Stored,
@@ -45,13 +46,14 @@ pub use store::{open as open_store, Store, StoreHeld, StoreSpec};
 /// does not allow. Each maps to one HTTP status.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Refusal {
-    #[error("no job `{0}`")]
+    // Ids a caller sent are quoted cut (`quoted`): a 5000-character id is not echoed.
+    #[error("no job `{}`", quoted(.0))]
     UnknownJob(String),
-    #[error("worker `{0}` is not registered; register again")]
+    #[error("worker `{}` is not registered; register again", quoted(.0))]
     UnknownWorker(String),
-    #[error("the secret sent is not worker `{0}`'s")]
+    #[error("the secret sent is not worker `{}`'s", quoted(.0))]
     WrongSecret(String),
-    #[error("job `{job}` has no tile or image {tile}")]
+    #[error("job `{}` has no tile or image {tile}", quoted(job))]
     UnknownTile { job: String, tile: u32 },
     #[error("worker `{worker}` does not hold the lease of tile {tile} of job `{job}`")]
     NotLeaseHolder { job: String, tile: u32, worker: String },
@@ -765,12 +767,19 @@ impl Book {
 
     /// Extends every lease the worker holds (a batch upload counts as its heartbeat);
     /// returns the tiles it should drop, taken back since it last heard.
-    pub fn heartbeat_all(&self, worker: &str) -> BookResult<Vec<TileKey>> {
-        Ok(self.lock().sched.heartbeat_all(worker, Instant::now())?)
+    /// `rendering`: the tile it is rendering now, as it says (for the tile map).
+    pub fn heartbeat_all(&self, worker: &str, rendering: Option<&TileKey>) -> BookResult<Vec<TileKey>> {
+        let mut inner = self.lock();
+        let drop = inner.sched.heartbeat_all(worker, Instant::now())?;
+        inner.sched.note_rendering(worker, rendering);
+        Ok(drop)
     }
 
-    pub fn heartbeat(&self, worker: &str, tiles: &[TileKey]) -> BookResult<Vec<TileKey>> {
-        Ok(self.lock().sched.heartbeat(worker, tiles, Instant::now())?)
+    pub fn heartbeat(&self, worker: &str, tiles: &[TileKey], rendering: Option<&TileKey>) -> BookResult<Vec<TileKey>> {
+        let mut inner = self.lock();
+        let drop = inner.sched.heartbeat(worker, tiles, Instant::now())?;
+        inner.sched.note_rendering(worker, rendering);
+        Ok(drop)
     }
 
     /// A worker's result for a tile: checked (the lease holder, the size, every value
@@ -1256,7 +1265,12 @@ impl Book {
                 let status = match state {
                     TileState::Queued => TileStatus::Queued,
                     TileState::Leased { .. } if ended => TileStatus::Queued,
-                    TileState::Leased { worker, .. } => TileStatus::Leased(worker.clone()),
+                    TileState::Leased { worker, .. }
+                        if inner.sched.is_rendering(worker, &TileKey { job_id: job.to_string(), tile: rec.index }) =>
+                    {
+                        TileStatus::Rendering(worker.clone())
+                    }
+                    TileState::Leased { worker, .. } => TileStatus::Held(worker.clone()),
                     TileState::Done => TileStatus::Done,
                 };
                 (*rec, status)
@@ -1265,9 +1279,16 @@ impl Book {
         Ok(TilesSnapshot { rec: j.rec.clone(), tiles })
     }
 
+    /// One job, with why it waits when the farm has no active worker for it (only here,
+    /// not in lists: a list page is cached by the jobs' changes, not the workers').
     pub fn view(&self, job: &str, caller: &Caller) -> BookResult<JobSnapshot> {
         let inner = self.lock();
-        Ok(snapshot(visible(&inner, job, caller)?, Instant::now()))
+        let j = visible(&inner, job, caller)?;
+        let mut s = snapshot(j, Instant::now());
+        if !j.rec.state.is_final() && !j.rec.paused && j.has_queued_tile() {
+            s.waiting = inner.sched.no_active_worker();
+        }
+        Ok(s)
     }
 
     /// A page of the caller's jobs, newest first, after the job `after`, of those
@@ -1320,6 +1341,7 @@ impl Book {
                     held
                 },
                 tiles_done: w.tiles_done,
+                rendering: w.rendering.clone().filter(|k| w.tiles.contains(k)),
                 since_seen: now.duration_since(w.last_seen),
                 since_registered: now.duration_since(w.registered),
                 mode: w.mode,
@@ -1406,7 +1428,7 @@ fn snapshot(j: &Job, now: Instant) -> JobSnapshot {
             }),
         })
         .collect();
-    JobSnapshot { rec: j.rec.clone(), images }
+    JobSnapshot { rec: j.rec.clone(), images, waiting: None }
 }
 
 #[cfg(test)]
@@ -1499,6 +1521,55 @@ mod tests {
         book.sign_off(&w).unwrap();
         let gone = BookEvent::WorkerGone { worker: w, why: WorkerLeft::SignedOff, handed_back: 0 };
         assert_eq!(heard.try_recv(), Ok(gone));
+    }
+
+    /// An id a caller sent is quoted cut in the refusal, not echoed whole.
+    #[test]
+    fn refusals_quote_long_ids_cut() {
+        let long = "j".repeat(5000);
+        for r in [
+            Refusal::UnknownJob(long.clone()),
+            Refusal::UnknownWorker(long.clone()),
+            Refusal::UnknownTile { job: long.clone(), tile: 3 },
+        ] {
+            let m = r.to_string();
+            assert!(m.len() < 400 && m.contains("(5000 bytes)"), "{m}");
+        }
+        assert_eq!(Refusal::UnknownJob("j1-ab".into()).to_string(), "no job `j1-ab`");
+    }
+
+    /// The tile map outlines only the tile a worker says it renders; those fetched ahead
+    /// are held. A worker cannot mark a tile it does not hold.
+    #[test]
+    fn the_map_shows_rendering_only_what_the_worker_says_it_renders() {
+        let d = tempfile::tempdir().unwrap();
+        let anyone = Caller::anyone();
+        let book = book(d.path());
+        let job = book.submit(submission(), || Ok(())).unwrap().0.id;
+        let (w, _, _) = book.register("h".into(), 1, false, None).unwrap();
+        let (other, _, _) = book.register("o".into(), 1, false, None).unwrap();
+        let held: Vec<u32> = (0..3).map(|_| book.lease_next(&w).unwrap().unwrap().tile).collect();
+        let theirs = book.lease_next(&other).unwrap().unwrap().tile;
+        let states = |book: &Book| -> Vec<TileStatus> {
+            book.tile_map(&job, &anyone).unwrap().tiles.into_iter().map(|(_, s)| s).collect()
+        };
+        let key = |tile| TileKey { job_id: job.clone(), tile };
+        assert!(states(&book).iter().all(|s| !matches!(s, TileStatus::Rendering(_))), "nobody said so yet");
+        book.heartbeat(&w, &[key(held[0])], Some(&key(held[1]))).unwrap();
+        let now = states(&book);
+        assert_eq!(now[held[1] as usize], TileStatus::Rendering(w.clone()));
+        assert_eq!(now[held[0] as usize], TileStatus::Held(w.clone()), "fetched ahead");
+        assert_eq!(now[theirs as usize], TileStatus::Held(other.clone()));
+        let views = book.workers();
+        assert_eq!(views.iter().find(|v| v.id == w).unwrap().rendering, Some(key(held[1])));
+        // Another worker's tile, or one never leased, is not taken.
+        book.heartbeat_all(&w, Some(&key(theirs))).unwrap();
+        assert!(states(&book).iter().all(|s| !matches!(s, TileStatus::Rendering(_))));
+        book.heartbeat_all(&w, Some(&key(held[2]))).unwrap();
+        // Handed in, it is done, not rendering.
+        book.complete_tile(&w, &job, held[2], &[0u8; 4 * 4 * 12]).unwrap();
+        assert_eq!(states(&book)[held[2] as usize], TileStatus::Done);
+        assert!(book.workers().iter().find(|v| v.id == w).unwrap().rendering.is_none());
     }
 
     #[test]

@@ -222,11 +222,15 @@ impl ImageProgress {
         self.adaptive.as_ref().is_some_and(|a| a.spec.time_limit_s.is_some())
     }
 
-    /// Whether the image's time limit has passed.
+    /// Whether the image's time limit has passed, once its first round is in: a limit
+    /// never cuts the first round (every pixel its first passes, as Cycles renders at
+    /// least one sample), so a limit shorter than that round ends with the round, not
+    /// with a black or half-drawn image called done.
     pub fn overdue(&self, now: Instant) -> bool {
-        let limit = self.adaptive.as_ref().and_then(|a| a.spec.time_limit_s);
-        match (limit, self.first_tile_at) {
-            (Some(l), Some(t)) => now.saturating_duration_since(t).as_secs_f64() >= l,
+        let Some(a) = &self.adaptive else { return false };
+        let first_round_in = a.estimate.is_some();
+        match (a.spec.time_limit_s, self.first_tile_at) {
+            (Some(l), Some(t)) => first_round_in && now.saturating_duration_since(t).as_secs_f64() >= l,
             _ => false,
         }
     }
@@ -253,6 +257,11 @@ impl Job {
     }
 
     /// Every tile with its state, in index order (for the job page's tile map).
+    /// Whether a tile of it waits to be handed out.
+    pub fn has_queued_tile(&self) -> bool {
+        self.tiles.iter().any(|t| matches!(t.state, TileState::Queued))
+    }
+
     pub fn tile_states(&self) -> impl Iterator<Item = (&TileRecord, &TileState)> {
         self.tiles.iter().map(|t| (&t.rec, &t.state))
     }
@@ -305,6 +314,9 @@ pub struct Worker {
     /// Whether it is given tiles (an admin's choice), and why not.
     pub mode: WorkerMode,
     pub reason: String,
+    /// The tile it said at its last call it was rendering (`note_rendering`); the
+    /// others it holds are fetched ahead.
+    pub rendering: Option<TileKey>,
 }
 
 impl Worker {
@@ -328,6 +340,7 @@ impl Worker {
             tiles: HashSet::new(),
             tiles_done: 0,
             taken_back: Vec::new(),
+            rendering: None,
             witness,
             credit: 0.0,
             credit_at: now,
@@ -474,6 +487,27 @@ impl Scheduler {
 
     pub fn job(&self, id: &str) -> Option<&Job> {
         self.jobs.get(id)
+    }
+
+    /// Why no tile is handed out to anyone, when that is the farm's doing: no worker
+    /// registered, or none active (drained or disabled by an admin). `None` while one is
+    /// active.
+    pub fn no_active_worker(&self) -> Option<String> {
+        if self.workers.is_empty() {
+            return Some(
+                "no worker is registered: start one (`tessera-worker --server URL`) or the server's own (--workers N)"
+                    .into(),
+            );
+        }
+        let count = |m: WorkerMode| self.workers.values().filter(|w| w.mode == m).count();
+        (count(WorkerMode::Active) == 0).then(|| {
+            format!(
+                "no worker is active: {} draining, {} disabled (an admin makes one active again on the workers page, \
+                 or PUT /api/v1/workers/ID/state)",
+                count(WorkerMode::Draining),
+                count(WorkerMode::Disabled)
+            )
+        })
     }
 
     /// Jobs newest first, starting after the job `after` (exclusive) when given.
@@ -821,6 +855,19 @@ impl Scheduler {
 
     /// Extends every lease a worker holds (its batch upload is its sign of life);
     /// returns the tiles taken back from it meanwhile.
+    /// What `worker` said it is rendering now: kept only while it holds that tile (a
+    /// worker names no other's tile, and one it no longer holds is not rendering here).
+    pub fn note_rendering(&mut self, worker: &str, rendering: Option<&TileKey>) {
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.rendering = rendering.filter(|k| w.tiles.contains(*k)).cloned();
+        }
+    }
+
+    /// Whether `worker` said at its last call that it is rendering `key` and still holds it.
+    pub fn is_rendering(&self, worker: &str, key: &TileKey) -> bool {
+        self.workers.get(worker).is_some_and(|w| w.rendering.as_ref() == Some(key) && w.tiles.contains(key))
+    }
+
     pub fn heartbeat_all(&mut self, worker: &str, now: Instant) -> Result<Vec<TileKey>, Refusal> {
         self.worker_known(worker)?;
         let held: Vec<TileKey> = self.workers[worker].tiles.iter().cloned().collect();
@@ -1245,8 +1292,11 @@ impl Scheduler {
                 let t = self.jobs.get(&k.job_id)?.tiles.get(k.tile as usize)?;
                 matches!(&t.state, TileState::Leased { worker, .. } if worker == id).then_some(t.leased_at?)
             };
+            // The tile it says it renders stays; without word from it, its oldest lease
+            // (the one it renders first).
             let oldest = w.tiles.iter().filter_map(|k| Some((leased_at(k)?, k))).min_by_key(|(at, _)| *at);
-            let oldest = oldest.map(|(_, k)| k.clone());
+            let said = w.rendering.clone().filter(|k| leased_at(k).is_some());
+            let oldest = said.or(oldest.map(|(_, k)| k.clone()));
             let back: Vec<TileKey> = w
                 .tiles
                 .iter()
@@ -1632,6 +1682,42 @@ mod tests {
         assert!(matches!(s.check_result(&w, "a", second, 48), Err(Refusal::NotLeaseHolder { .. })));
         assert!(s.pick(&w, t0).unwrap().is_none(), "a stopped image's tiles are not handed out");
         s.assert_invariants();
+    }
+
+    /// A worker that said which tile it renders keeps that one, not its oldest lease.
+    #[test]
+    fn a_stopped_image_leaves_the_worker_the_tile_it_said_it_renders() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(10));
+        let (rec, tiles) = adaptive_job("a", 1, 1e-3);
+        s.add_job(rec, &[false], tiles);
+        let w = s.register("h".into(), 1, secret(), t0);
+        let first = lease(&mut s, &w, t0).unwrap().tile;
+        let second = lease(&mut s, &w, t0 + Duration::from_millis(5)).unwrap().tile;
+        s.note_rendering(&w, Some(&TileKey { job_id: "a".into(), tile: second }));
+        s.apply_stop("a", 0);
+        assert_eq!(s.take_back_notes(&w), [TileKey { job_id: "a".into(), tile: first }]);
+        assert!(matches!(s.check_result(&w, "a", second, 48), Ok(Completion::Accept(_))));
+        s.assert_invariants();
+    }
+
+    /// A time limit shorter than the first round does not cut it: the image is not
+    /// overdue until every pixel has its first passes (an estimate exists).
+    #[test]
+    fn a_time_limit_never_cuts_the_first_round() {
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(Duration::from_secs(10));
+        let (rec, tiles) = adaptive_job("a", 1, 1e-3);
+        s.add_job(rec, &[false], tiles);
+        let w = s.register("h".into(), 1, secret(), t0);
+        lease(&mut s, &w, t0).unwrap();
+        let late = t0 + Duration::from_secs(5);
+        assert!(!s.jobs["a"].images[0].overdue(late), "past its 1 s, but the first round is not in");
+        assert!(s.images_to_advance(late).iter().all(|(_, _, stop)| !stop));
+        assert!(lease(&mut s, &w, late).is_some(), "the first round's tiles are still handed out");
+        let spp = SamplesPerPixel { mean: 2.0, min: 2, max: 2 };
+        s.set_adaptive_summary("a", 0, Some(5e-3), spp);
+        assert!(s.jobs["a"].images[0].overdue(late), "the first round in, the limit holds");
     }
 
     #[test]
