@@ -13,6 +13,7 @@ use tessera_tracer::adaptive::render_adaptive;
 use tessera_tracer::compare::{block_diff, diff_ldr, diff_picture, read_png, relative_mse};
 use tessera_tracer::image::LdrImage;
 use tessera_tracer::output::{encode, ldr_image, output_files, Format, OutputFile};
+use tessera_tracer::passes::{AuxImage, Pass};
 use tessera_tracer::scene::desc::{EnvSampler, PathParams, Renderer};
 use tessera_tracer::scene::desc::{Gamma, TonemapDesc};
 use tessera_tracer::tonemap::tonemap_photographic;
@@ -76,6 +77,11 @@ enum Command {
         /// pixel as STEM_spp.png (log scale; dark blue few, yellow the cap).
         #[arg(long)]
         sample_map: bool,
+        /// Render passes beside the beauty, as layers of STEM.exr (written with them):
+        /// albedo, normal, depth, spp, comma-separated (albedo.R/G/B, normal.X/Y/Z,
+        /// depth.Z, spp.V). Their rays are extra: a render without passes is unchanged.
+        #[arg(long, value_name = "LIST", value_parser = pass_list)]
+        passes: Option<PassList>,
         /// Another independent set of sample positions (for converged references).
         #[arg(long, default_value_t = 0)]
         seed: u32,
@@ -187,6 +193,7 @@ fn main() -> std::process::ExitCode {
             target_error,
             time_limit,
             sample_map,
+            passes,
             seed,
             settings,
             json,
@@ -197,7 +204,8 @@ fn main() -> std::process::ExitCode {
                 time_limit,
                 sample_map,
             });
-            let options = RenderOptions { scale, max_samples, samples, adaptive, seed, settings, json, strict };
+            let passes = passes.map(|p| p.0).unwrap_or_default();
+            let options = RenderOptions { scale, max_samples, samples, adaptive, passes, seed, settings, json, strict };
             if sample_map && options.adaptive.is_none() {
                 Err(anyhow::anyhow!(
                     "--sample-map needs --target-error or --time-limit (otherwise every pixel has the same samples)"
@@ -403,10 +411,20 @@ struct RenderOptions {
     max_samples: Option<u32>,
     samples: Option<u32>,
     adaptive: Option<Adaptive>,
+    /// Render passes written as layers of the EXR (`--passes`).
+    passes: Vec<Pass>,
     seed: u32,
     settings: Vec<String>,
     json: bool,
     strict: bool,
+}
+
+/// `--passes`' list, one value to clap (a `Vec` would be read as many).
+#[derive(Debug, Clone)]
+struct PassList(Vec<Pass>);
+
+fn pass_list(s: &str) -> Result<PassList, String> {
+    tessera_tracer::passes::parse_passes(s).map(PassList)
 }
 
 /// A render to a target error or for a time (`--target-error`, `--time-limit`).
@@ -589,13 +607,25 @@ fn render(
         // The files ImageName asks for (`output::output_files`, the farm's rule too). The
         // HDR ones are written while the 8-bit ones are tone-mapped and encoded: EXR's
         // compression is the largest cost after the render on small HDR scenes.
-        let also: &[Format] = if exr { &[Format::Exr] } else { &[] };
+        // Passes go into the EXR, which is then written whatever ImageName asks.
+        let also: &[Format] = if exr || !options.passes.is_empty() { &[Format::Exr] } else { &[] };
         let (hdr, ldr): (Vec<OutputFile>, Vec<OutputFile>) =
             output_files(&cam.image_name, also).into_iter().partition(|f| f.format.is_hdr());
+        let layers = if options.passes.is_empty() {
+            Vec::new()
+        } else {
+            let aux = AuxImage::render(&world, ci, cam.num_samples);
+            let counts = adaptive.as_ref().map(|r| r.image.pixel_samples());
+            let spp = |i: usize| counts.as_ref().map_or(cam.num_samples, |c| c[i]) as f32;
+            aux.channels(&options.passes, world.frame.scale, &spp)
+        };
         let write = |f: &OutputFile, eight_bit: Option<&LdrImage>| -> Result<String> {
             let p = out.join(&f.name);
-            std::fs::write(&p, encode(f.format, &img, eight_bit)?)
-                .with_context(|| format!("cannot write {}", p.display()))?;
+            let bytes = match f.format {
+                Format::Exr if !layers.is_empty() => img.encode_exr_with(&layers)?,
+                _ => encode(f.format, &img, eight_bit)?,
+            };
+            std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))?;
             Ok(p.display().to_string())
         };
         let (ldr_written, hdr_written) = rayon::join(

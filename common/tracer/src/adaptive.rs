@@ -452,6 +452,19 @@ impl AdaptiveImage {
         SamplesPerPixel { mean: weighted / px, min: counts.clone().min().unwrap_or(0), max: counts.max().unwrap_or(0) }
     }
 
+    /// Each pixel's samples, row-major (the `spp` render pass).
+    pub fn pixel_samples(&self) -> Vec<u32> {
+        let mut out = vec![0u32; self.width as usize * self.height as usize];
+        for (t, tile) in self.tiles.iter().enumerate() {
+            let (r, n) = (tile.rect, self.tile_samples(t));
+            for row in 0..r.height as usize {
+                let start = (r.y as usize + row) * self.width as usize + r.x as usize;
+                out[start..start + r.width as usize].fill(n);
+            }
+        }
+        out
+    }
+
     /// A heat map of samples per pixel, on a log scale from 1 to the cap (dark blue few,
     /// yellow many).
     pub fn sample_map(&self) -> LdrImage {

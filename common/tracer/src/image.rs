@@ -4,6 +4,14 @@
 use exr::math::Vec2;
 use std::path::{Path, PathBuf};
 
+/// One more channel of an EXR (`HdrImage::encode_exr_with`): its name and a value a
+/// pixel, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExrChannel {
+    pub name: String,
+    pub values: Vec<f32>,
+}
+
 /// Linear RGB, row-major from the top-left, three f32 per pixel.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HdrImage {
@@ -82,6 +90,76 @@ impl HdrImage {
             .collect();
         let mut out = std::io::Cursor::new(Vec::new());
         exr::block::writer::write_chunks_with(&mut out, headers, true, |_, writer| {
+            for (i, pixels) in blocks.into_iter().enumerate() {
+                let block = CompressedScanLineBlock { y_coordinate: (i * lines) as i32, compressed_pixels_le: pixels };
+                writer.write_chunk(i, Chunk { layer_index: 0, compressed_block: CompressedBlock::ScanLine(block) })?;
+            }
+            Ok(())
+        })
+        .map_err(|e| encode_err("EXR")(e.to_string()))?;
+        Ok(out.into_inner())
+    }
+
+    /// The image as EXR bytes with more channels beside R, G and B (render passes, named
+    /// `layer.channel`): one part, float, ZIP, every channel a value a pixel. The
+    /// beauty-only file is `encode_exr`'s, unchanged.
+    pub fn encode_exr_with(&self, extra: &[ExrChannel]) -> Result<Vec<u8>, ImageError> {
+        use exr::block::chunk::{Chunk, CompressedBlock, CompressedScanLineBlock};
+        use exr::block::writer::ChunksWriter;
+        use exr::meta::attribute::{ChannelDescription, SampleType};
+        use exr::meta::header::Header;
+        use exr::prelude::*;
+        use rayon::prelude::*;
+        let (w, h) = (self.width as usize, self.height as usize);
+        if w == 0 || h == 0 {
+            return Err(encode_err("EXR")(format!("the image is {w}x{h}: EXR has no empty images")));
+        }
+        // Every channel as a plane, in the header's order (sorted by name, as EXR wants).
+        let beauty: Vec<(String, Vec<f32>)> = ["R", "G", "B"]
+            .iter()
+            .enumerate()
+            .map(|(c, n)| (n.to_string(), self.data.chunks_exact(3).map(|px| px[c]).collect()))
+            .collect();
+        let mut planes: Vec<(&str, &[f32])> = beauty.iter().map(|(n, v)| (n.as_str(), v.as_slice())).collect();
+        for c in extra {
+            if c.values.len() != w * h {
+                return Err(encode_err("EXR")(format!("channel {} has {} values for {w}x{h}", c.name, c.values.len())));
+            }
+            planes.push((&c.name, &c.values));
+        }
+        planes.sort_by(|a, b| a.0.cmp(b.0));
+        if planes.windows(2).any(|p| p[0].0 == p[1].0) {
+            return Err(encode_err("EXR")("a channel name is given twice".into()));
+        }
+        let names = planes.iter().map(|(n, _)| {
+            Text::new_or_none(*n).ok_or_else(|| encode_err("EXR")(format!("`{n}` cannot name an EXR channel")))
+        });
+        let channels = names
+            .map(|n| Ok(ChannelDescription::named(n?, SampleType::F32)))
+            .collect::<std::result::Result<SmallVec<[ChannelDescription; 5]>, ImageError>>()?;
+        let header = Header::new(Text::from("tessera"), (w, h), channels).with_encoding(
+            Compression::ZIP16,
+            exr::meta::BlockDescription::ScanLines,
+            LineOrder::Increasing,
+        );
+        let lines = Compression::ZIP16.scan_lines_per_block();
+        let blocks: Vec<Vec<u8>> = (0..h.div_ceil(lines))
+            .into_par_iter()
+            .map_init(
+                || (crate::exr_zip::BlockCompressor::new(crate::exr_zip::LEVEL), Vec::new()),
+                |(compressor, planar), b| {
+                    planar.clear();
+                    for y in b * lines..((b + 1) * lines).min(h) {
+                        for (_, v) in &planes {
+                            planar.extend_from_slice(&v[y * w..(y + 1) * w]);
+                        }
+                    }
+                    compressor.compress(planar)
+                },
+            )
+            .collect();
+        let mut out = std::io::Cursor::new(Vec::new());
+        exr::block::writer::write_chunks_with(&mut out, SmallVec::from_elem(header, 1), true, |_, writer| {
             for (i, pixels) in blocks.into_iter().enumerate() {
                 let block = CompressedScanLineBlock { y_coordinate: (i * lines) as i32, compressed_pixels_le: pixels };
                 writer.write_chunk(i, Chunk { layer_index: 0, compressed_block: CompressedBlock::ScanLine(block) })?;

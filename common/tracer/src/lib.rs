@@ -19,6 +19,7 @@ pub mod lights;
 pub mod logging;
 pub mod material;
 pub mod output;
+pub mod passes;
 pub mod path;
 pub mod render;
 pub mod sampling;

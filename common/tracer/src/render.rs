@@ -32,6 +32,49 @@ pub struct RenderStats {
     pub rays: u64,
 }
 
+/// A camera sample: its ray and its shutter time (drawn first, then the lens point).
+pub(crate) struct CameraSample {
+    pub o: glam::Vec3A,
+    pub d: glam::Vec3A,
+    pub time: f32,
+}
+
+/// Sample `s` of `n` of pixel (x, y): the camera ray `render_pixel` makes, for the
+/// passes (`passes`), so that they see the beauty's rays. `key` and `hash` are the
+/// pixel's (`pixel_key`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn camera_sample(
+    world: &World,
+    camera: usize,
+    key: u32,
+    hash: u64,
+    x: u32,
+    y: u32,
+    s: u32,
+    n: u32,
+) -> CameraSample {
+    let cam = &world.cameras[camera];
+    let (dx, dy) = pixel_offset(hash, s, n);
+    let mut rng = SampleRng::new(key, x, y, s);
+    let time = if world.has_motion { rng.next_f32() } else { 0.0 };
+    let (o, d) = if cam.has_lens() {
+        let (a, b) = (rng.next_f32(), rng.next_f32());
+        cam.lens_ray(x as f32 + dx, y as f32 + dy, a, b)
+    } else {
+        cam.ray(x as f32 + dx, y as f32 + dy)
+    };
+    CameraSample { o, d, time }
+}
+
+/// The sample key and hash of a pixel of `camera`: its seed picks another, independent
+/// sample set; 0 (the default) keeps camera ids.
+#[inline(always)]
+pub(crate) fn pixel_key(world: &World, camera: usize, x: u32, y: u32) -> (u32, u64) {
+    let key = camera as u32 ^ world.cameras[camera].seed.wrapping_mul(0x9e37_79b9);
+    (key, SampleRng::pixel_hash(key, x, y))
+}
+
 /// One pixel's radiance summed over `samples`, accumulated in f64 so that long passes
 /// do not drift.
 /// `count` is the pixel's sample count as the image has it (one sample is the pixel's
@@ -47,10 +90,11 @@ pub fn render_pixel(tracer: &mut Whitted, camera: usize, x: u32, y: u32, samples
     // for pixel, as the course's references show (per-sample positions would blur it).
     tracer.screen = glam::Vec2::new(x as f32 / cam.width as f32, y as f32 / cam.height as f32);
     for s in samples {
+        // As `camera_sample` makes it, written out here: calling it cost a Whitted scene
+        // 1.15% more instructions, against 0.6% (callgrind, showcase at half size).
         let (dx, dy) = pixel_offset(hash, s, n);
         let mut rng = SampleRng::new(key, x, y, s);
         tracer.time = if tracer.world.has_motion { rng.next_f32() } else { 0.0 };
-
         let (o, d) = if cam.has_lens() {
             let (a, b) = (rng.next_f32(), rng.next_f32());
             cam.lens_ray(x as f32 + dx, y as f32 + dy, a, b)

@@ -1,0 +1,89 @@
+//! Render passes as a compositor meets them: `tessera render --passes` writes one EXR
+//! whose layers OpenEXR's own Python reader sees (albedo, normal, depth, spp beside the
+//! beauty), the beauty's values and the PNG unchanged by asking for passes, and a bad
+//! list refused by name.
+
+mod support;
+
+use std::process::Command;
+use support::*;
+
+fn render(scene: &std::path::Path, out: &std::path::Path, extra: &[&str]) {
+    let o = Command::new(bin("tessera"))
+        .arg("render")
+        .arg(scene)
+        .arg("--out")
+        .arg(out)
+        .args(["--scale", "0.25", "--samples", "4"])
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn passes_are_layers_of_the_exr_that_openexr_reads_and_leave_the_beauty_as_it_was() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = repo().join("scenes/demo/textures.xml");
+    let (plain, with) = (tmp.path().join("plain"), tmp.path().join("with"));
+    render(&scene, &plain, &["--exr"]);
+    render(&scene, &with, &["--passes", "spp,albedo,normal,depth"]);
+    assert_eq!(
+        std::fs::read(plain.join("textures.png")).unwrap(),
+        std::fs::read(with.join("textures.png")).unwrap(),
+        "asking for passes changed the PNG"
+    );
+    // OpenEXR's reader (the library compositors build on): every layer, the beauty's
+    // values equal to the file without passes, the passes in range.
+    let check = r#"
+import sys, OpenEXR, numpy as np
+plain = OpenEXR.File(sys.argv[1]).parts[0].channels
+part = OpenEXR.File(sys.argv[2]).parts[0]
+ch = part.channels
+names = sorted(ch)
+assert names == ['RGB', 'albedo', 'depth.Z', 'normal.X', 'normal.Y', 'normal.Z', 'spp.V'], names
+assert np.array_equal(ch['RGB'].pixels, plain['RGB'].pixels), 'the beauty changed'
+a = ch['albedo'].pixels
+assert a.shape == ch['RGB'].pixels.shape and a.min() >= 0 and a.max() <= 1, (a.min(), a.max())
+n = np.stack([ch['normal.' + c].pixels for c in 'XYZ'], -1)
+length = np.linalg.norm(n, axis=-1)
+assert length.max() <= 1.0001, length.max()
+# The floor and the objects face the camera: most normals are near unit length.
+assert (length > 0.9).mean() > 0.5, (length > 0.9).mean()
+d = ch['depth.Z'].pixels
+hit = d < 1e10
+assert hit.mean() > 0.5 and d[hit].min() > 0, (hit.mean(), d[hit].min())
+assert np.all(ch['spp.V'].pixels == 4), np.unique(ch['spp.V'].pixels)
+print('ok')
+"#;
+    let o = Command::new("python3")
+        .args(["-c", check])
+        .arg(plain.join("textures.exr"))
+        .arg(with.join("textures.exr"))
+        .output()
+        .expect("python3 with OpenEXR and numpy (.ci/run installs them)");
+    assert!(
+        o.status.success() && String::from_utf8_lossy(&o.stdout).contains("ok"),
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+#[test]
+fn an_unknown_or_repeated_pass_is_refused_by_name() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = repo().join("scenes/demo/textures.xml");
+    for (list, says) in [("albedo,shadow", "`shadow` is not a pass"), ("depth,depth", "named twice")] {
+        let o = Command::new(bin("tessera"))
+            .arg("render")
+            .arg(&scene)
+            .arg("--out")
+            .arg(tmp.path())
+            .args(["--passes", list])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(says), "{list}: {err}");
+    }
+}
