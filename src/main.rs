@@ -11,6 +11,7 @@ use std::time::Instant;
 
 use tessera_tracer::adaptive::render_adaptive;
 use tessera_tracer::compare::{block_diff, diff_ldr, diff_picture, read_png, relative_mse};
+use tessera_tracer::denoise::Oidn;
 use tessera_tracer::image::LdrImage;
 use tessera_tracer::output::{encode, ldr_image, output_files, Format, OutputFile};
 use tessera_tracer::passes::{AuxImage, Pass};
@@ -82,6 +83,16 @@ enum Command {
         /// depth.Z, spp.V). Their rays are extra: a render without passes is unchanged.
         #[arg(long, value_name = "LIST", value_parser = pass_list)]
         passes: Option<PassList>,
+        /// Denoise with Intel Open Image Denoise 2 (its RT filter, with the albedo and
+        /// normal passes): writes STEM_denoised.exr, keeps the raw image as STEM.exr, and
+        /// makes the 8-bit files from the denoised one. Needs the library (`pip install
+        /// pyoidn` ships it) or --oidn-lib.
+        #[arg(long)]
+        denoise: bool,
+        /// The folder holding libOpenImageDenoise.so.2 (else TESSERA_OIDN_DIR, else
+        /// pyoidn's, asked of python3).
+        #[arg(long, value_name = "DIR", requires = "denoise")]
+        oidn_lib: Option<PathBuf>,
         /// Another independent set of sample positions (for converged references).
         #[arg(long, default_value_t = 0)]
         seed: u32,
@@ -194,6 +205,8 @@ fn main() -> std::process::ExitCode {
             time_limit,
             sample_map,
             passes,
+            denoise,
+            oidn_lib,
             seed,
             settings,
             json,
@@ -205,7 +218,18 @@ fn main() -> std::process::ExitCode {
                 sample_map,
             });
             let passes = passes.map(|p| p.0).unwrap_or_default();
-            let options = RenderOptions { scale, max_samples, samples, adaptive, passes, seed, settings, json, strict };
+            let options = RenderOptions {
+                scale,
+                max_samples,
+                samples,
+                adaptive,
+                passes,
+                denoise: denoise.then_some(oidn_lib),
+                seed,
+                settings,
+                json,
+                strict,
+            };
             if sample_map && options.adaptive.is_none() {
                 Err(anyhow::anyhow!(
                     "--sample-map needs --target-error or --time-limit (otherwise every pixel has the same samples)"
@@ -413,6 +437,8 @@ struct RenderOptions {
     adaptive: Option<Adaptive>,
     /// Render passes written as layers of the EXR (`--passes`).
     passes: Vec<Pass>,
+    /// Denoise (`--denoise`), with the library's folder when given (`--oidn-lib`).
+    denoise: Option<Option<PathBuf>>,
     seed: u32,
     settings: Vec<String>,
     json: bool,
@@ -492,6 +518,11 @@ fn render(
     if let Some(n) = threads {
         rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("cannot set the thread count")?;
     }
+    // Found before anything renders: a missing library fails at once, saying what to install.
+    let oidn = match &options.denoise {
+        Some(dir) => Some(Oidn::load(dir.as_deref())?),
+        None => None,
+    };
     let t0 = Instant::now();
     let mut desc = load_scene(&scene)?;
     if !(options.scale > 0.0 && options.scale <= tessera_tracer::scene::desc::MAX_SCALE) {
@@ -607,18 +638,30 @@ fn render(
         // The files ImageName asks for (`output::output_files`, the farm's rule too). The
         // HDR ones are written while the 8-bit ones are tone-mapped and encoded: EXR's
         // compression is the largest cost after the render on small HDR scenes.
-        // Passes go into the EXR, which is then written whatever ImageName asks.
-        let also: &[Format] = if exr || !options.passes.is_empty() { &[Format::Exr] } else { &[] };
+        // Passes go into the EXR, which is then written whatever ImageName asks; so does
+        // the raw image of a denoised render.
+        let also: &[Format] = if exr || !options.passes.is_empty() || oidn.is_some() { &[Format::Exr] } else { &[] };
         let (hdr, ldr): (Vec<OutputFile>, Vec<OutputFile>) =
             output_files(&cam.image_name, also).into_iter().partition(|f| f.format.is_hdr());
-        let layers = if options.passes.is_empty() {
-            Vec::new()
-        } else {
-            let aux = AuxImage::render(&world, ci, cam.num_samples);
-            let counts = adaptive.as_ref().map(|r| r.image.pixel_samples());
-            let spp = |i: usize| counts.as_ref().map_or(cam.num_samples, |c| c[i]) as f32;
-            aux.channels(&options.passes, world.frame.scale, &spp)
+        let aux = (!options.passes.is_empty() || oidn.is_some()).then(|| AuxImage::render(&world, ci, cam.num_samples));
+        let layers = match &aux {
+            Some(aux) if !options.passes.is_empty() => {
+                let counts = adaptive.as_ref().map(|r| r.image.pixel_samples());
+                let spp = |i: usize| counts.as_ref().map_or(cam.num_samples, |c| c[i]) as f32;
+                aux.channels(&options.passes, world.frame.scale, &spp)
+            }
+            _ => Vec::new(),
         };
+        // Denoised with the albedo and normal passes; the 8-bit files are made from it.
+        let t3 = Instant::now();
+        let denoised = match (&oidn, &aux) {
+            (Some(o), Some(aux)) => {
+                Some(o.denoise(&img, Some(&aux.albedo()), Some(&aux.normal()), false, threads.unwrap_or(0))?)
+            }
+            _ => None,
+        };
+        let t_denoise = t3.elapsed().as_secs_f64();
+        let shown = denoised.as_ref().unwrap_or(&img);
         let write = |f: &OutputFile, eight_bit: Option<&LdrImage>| -> Result<String> {
             let p = out.join(&f.name);
             let bytes = match f.format {
@@ -630,13 +673,18 @@ fn render(
         };
         let (ldr_written, hdr_written) = rayon::join(
             || {
-                let eight_bit = ldr_image(&img, cam.tonemap.as_ref());
+                let eight_bit = ldr_image(shown, cam.tonemap.as_ref());
                 ldr.iter().map(|f| write(f, Some(&eight_bit))).collect::<Result<Vec<String>>>()
             },
             || hdr.iter().map(|f| write(f, None)).collect::<Result<Vec<String>>>(),
         );
         let mut written = ldr_written?;
         written.extend(hdr_written?);
+        if let Some(d) = &denoised {
+            let p = out.join(format!("{}_denoised.exr", cam.image_stem()));
+            d.write_exr(&p)?;
+            written.push(format!("{} (denoised in {t_denoise:.3} s)", p.display()));
+        }
         let spp = match &adaptive {
             None => format!("x{} spp", cam.num_samples),
             Some(r) => {

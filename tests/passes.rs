@@ -1,7 +1,9 @@
 //! Render passes as a compositor meets them: `tessera render --passes` writes one EXR
 //! whose layers OpenEXR's own Python reader sees (albedo, normal, depth, spp beside the
 //! beauty), the beauty's values and the PNG unchanged by asking for passes, and a bad
-//! list refused by name.
+//! list refused by name. And `--denoise` with Open Image Denoise (the `pyoidn` wheel's
+//! library, which .ci/run installs): nearer a converged image than the raw one, the
+//! same bits twice, and a clear error without the library.
 
 mod support;
 
@@ -9,16 +11,73 @@ use std::process::Command;
 use support::*;
 
 fn render(scene: &std::path::Path, out: &std::path::Path, extra: &[&str]) {
+    render_at(scene, out, &["--scale", "0.25", "--samples", "4"], extra);
+}
+
+fn render_at(scene: &std::path::Path, out: &std::path::Path, size: &[&str], extra: &[&str]) {
     let o = Command::new(bin("tessera"))
         .arg("render")
         .arg(scene)
         .arg("--out")
         .arg(out)
-        .args(["--scale", "0.25", "--samples", "4"])
+        .args(size)
         .args(extra)
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// `tessera compare`'s relative MSE of `image` against `reference`.
+fn relative_mse(image: &std::path::Path, reference: &std::path::Path) -> f64 {
+    let o = Command::new(bin("tessera")).arg("compare").arg(image).arg(reference).output().unwrap();
+    let text = String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr);
+    let after = text.split("relative MSE ").nth(1).unwrap_or_else(|| panic!("no relative MSE in {text}"));
+    after.split(',').next().unwrap().trim().parse().unwrap_or_else(|e| panic!("{e}: {text}"))
+}
+
+/// The path-traced box at 64² and 16 spp, denoised: the denoised image is far nearer a
+/// 512-spp render than the raw one (relative MSE), and a second run gives the same bits.
+#[test]
+fn denoising_brings_a_noisy_render_near_the_converged_one_and_repeats_to_the_bit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = repo().join("scenes/demo/path_cornell.xml");
+    let size = ["--scale", "0.5", "--threads", "2"];
+    let (a, b, reference) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("ref"));
+    for out in [&a, &b] {
+        render_at(&scene, out, &size, &["--samples", "16", "--denoise"]);
+    }
+    render_at(&scene, &reference, &size, &["--samples", "512", "--exr"]);
+    let converged = reference.join("path_cornell.exr");
+    let raw = relative_mse(&a.join("path_cornell.exr"), &converged);
+    let denoised = relative_mse(&a.join("path_cornell_denoised.exr"), &converged);
+    assert!(denoised < raw / 4.0, "denoised {denoised:.3e} against raw {raw:.3e}");
+    assert_eq!(
+        std::fs::read(a.join("path_cornell_denoised.exr")).unwrap(),
+        std::fs::read(b.join("path_cornell_denoised.exr")).unwrap(),
+        "two denoises of one image differ"
+    );
+    // The PNG is the denoised image's: not the raw one's.
+    render_at(&scene, &tmp.path().join("plain"), &size, &["--samples", "16"]);
+    assert_ne!(
+        std::fs::read(a.join("path_cornell.png")).unwrap(),
+        std::fs::read(tmp.path().join("plain/path_cornell.png")).unwrap()
+    );
+}
+
+#[test]
+fn denoising_without_the_library_says_what_to_install() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = Command::new(bin("tessera"))
+        .arg("render")
+        .arg(repo().join("scenes/demo/path_cornell.xml"))
+        .arg("--out")
+        .arg(tmp.path())
+        .args(["--denoise", "--oidn-lib", "/nonexistent-oidn"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("pip install pyoidn"), "{err}");
+    assert!(std::fs::read_dir(tmp.path()).unwrap().next().is_none(), "nothing is rendered first");
 }
 
 #[test]

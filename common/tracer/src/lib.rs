@@ -11,6 +11,7 @@ pub mod adaptive;
 pub mod brdf;
 pub mod camera;
 pub mod compare;
+pub mod denoise;
 pub mod envmap;
 pub mod exr_zip;
 pub mod geometry;

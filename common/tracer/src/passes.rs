@@ -214,6 +214,21 @@ impl AuxImage {
         }
     }
 
+    /// The mean albedo (`offset` 0) or normal (3) of each pixel, three f32 a pixel,
+    /// row-major: the denoiser's auxiliary images.
+    fn triples(&self, offset: usize) -> Vec<f32> {
+        let inv = 1.0 / self.aux_samples.max(1) as f32;
+        self.sums.chunks_exact(AUX_FLOATS).flat_map(|px| [0, 1, 2].map(|k| px[offset + k] * inv)).collect()
+    }
+
+    pub fn albedo(&self) -> Vec<f32> {
+        self.triples(0)
+    }
+
+    pub fn normal(&self) -> Vec<f32> {
+        self.triples(3)
+    }
+
     /// The EXR channels of `passes`, one value a pixel each: albedo and normal the means
     /// over the pixel's samples, depth the mean over those that hit (`NO_HIT_DEPTH`
     /// where none did) in file units (`world_scale`: world units per file unit), and
