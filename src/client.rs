@@ -79,6 +79,10 @@ pub enum FarmCommand {
         /// a quick look on the farm.
         #[arg(long, value_parser = resolution_scale)]
         scale: Option<f32>,
+        /// Render passes as layers of each image's EXR (as `tessera render --passes`):
+        /// albedo, normal, depth, spp, comma-separated.
+        #[arg(long, value_name = "LIST", value_parser = pass_names)]
+        passes: Option<String>,
     },
     /// Show one job (its images, warnings and errors), or list the jobs, as a table.
     Status {
@@ -221,6 +225,7 @@ struct SubmitOptions {
     max_samples: Option<u32>,
     samples: Option<u32>,
     scale: Option<f32>,
+    passes: Option<String>,
 }
 
 /// The archives the server unpacks as a job's bundle.
@@ -275,6 +280,7 @@ fn submit(farm: &Farm, path: &Path, in_archive: Option<&str>, o: &SubmitOptions)
         ("max_samples", o.max_samples.map(|t| t.to_string())),
         ("samples", o.samples.map(|t| t.to_string())),
         ("scale", o.scale.map(|t| t.to_string())),
+        ("passes", o.passes.clone()),
         ("strict", o.strict.then(|| "1".to_string())),
         ("name", o.name.clone()),
     ]
@@ -539,7 +545,8 @@ fn job_details(v: &JobView) -> String {
             "{:<24} {:>11} {:>6} {:>11} {:>6.1}% {:>9}\n",
             i.name,
             format!("{}x{}", i.width, i.height),
-            i.samples,
+            // An image of varying samples shows their mean, not its cap.
+            i.spp.map_or(i.samples.to_string(), |s| format!("{:.0}", s.mean)),
             format!("{}/{}", i.tiles_done, i.tiles_total),
             100.0 * i.progress,
             match (i.done, i.eta_s) {
@@ -613,6 +620,11 @@ pub(crate) fn resolution_scale(s: &str) -> Result<f32, String> {
     }
 }
 
+/// A pass list as `tessera render --passes` takes it, checked here and sent as written.
+fn pass_names(s: &str) -> Result<String, String> {
+    tessera_tracer::passes::parse_passes(s).map(|_| s.to_string())
+}
+
 /// A whole number, as the API takes one: `7` and `7.0`, not `7.5`.
 fn whole_number(s: &str) -> Result<i64, String> {
     if let Ok(n) = s.parse::<i64>() {
@@ -653,6 +665,7 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
             max_samples,
             samples,
             scale,
+            passes,
         } => {
             let farm = Farm::new(&server)?;
             let options = SubmitOptions {
@@ -665,6 +678,7 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
                 max_samples,
                 samples,
                 scale,
+                passes,
             };
             let answer = submit(&farm, &scene, scene_in_archive.as_deref(), &options)?;
             for w in &answer.warnings {

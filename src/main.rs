@@ -648,7 +648,7 @@ fn render(
             Some(aux) if !options.passes.is_empty() => {
                 let counts = adaptive.as_ref().map(|r| r.image.pixel_samples());
                 let spp = |i: usize| counts.as_ref().map_or(cam.num_samples, |c| c[i]) as f32;
-                aux.channels(&options.passes, world.frame.scale, &spp)
+                aux.channels(&options.passes, &spp)
             }
             _ => Vec::new(),
         };

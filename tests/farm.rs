@@ -168,6 +168,42 @@ fn the_farm_renders_samples_and_scale_overrides_as_tessera_render_does() {
     assert_eq!(code, 409, "{}", String::from_utf8_lossy(&body));
 }
 
+/// Render passes through the farm: each rectangle's first tile carries them, the server
+/// writes them as layers of the EXR, and both files equal `tessera render --passes`'s to
+/// the bit. 70 samples are two sample passes, so the second pass's tiles carry none.
+#[test]
+fn render_passes_through_the_farm_are_bit_identical() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = repo().join(SHOWCASE);
+    let s = scene.to_str().unwrap();
+    let direct = tmp.path().join("direct");
+    let options = ["--samples", "70", "--scale", "0.25", "--passes", "albedo,normal,depth,spp"];
+    let mut args = vec!["render", s, "--out", direct.to_str().unwrap()];
+    args.extend(options);
+    tessera(&args);
+    let server = Server::start(&tmp.path().join("data"), 1, &[]);
+    let mut args = vec!["submit", s, "--server", &server.url, "--tile-size", "16"];
+    args.extend(options);
+    let out = server.tessera(&args);
+    let job = out.lines().next().unwrap().trim().to_string();
+    server.wait_state(&job, "done", Duration::from_secs(120));
+    let farm = tmp.path().join("farm");
+    fetch(&server, &job, &farm);
+    assert_same_files(&direct, &farm, &IMAGES);
+    // The layers are there (not two files without passes that happen to agree).
+    let exr = std::fs::read(farm.join("showcase_front.exr")).unwrap();
+    for name in ["albedo.R", "normal.X", "depth.Z", "spp.V"] {
+        assert!(exr.windows(name.len()).any(|w| w == name.as_bytes()), "no {name} channel in the farm's EXR");
+    }
+    // Passes of an image of varying samples are not offered on the farm yet, and say so.
+    let o = Command::new(bin("tessera"))
+        .args(["submit", s, "--server", &server.url, "--passes", "albedo", "--target-error", "0.01"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("not offered on the farm yet"), "{err}");
+}
+
 #[test]
 fn the_farm_writes_the_files_an_image_name_asks_for() {
     let tmp = tempfile::tempdir().unwrap();

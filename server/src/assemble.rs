@@ -6,8 +6,10 @@ use anyhow::{Context, Result};
 use std::sync::{Condvar, Mutex};
 
 use tessera_proto::wire::decode_pixels;
+use tessera_tracer::image::ExrChannel;
 use tessera_tracer::image::HdrImage;
-use tessera_tracer::output::{encode, ldr_image, OutputFile};
+use tessera_tracer::output::{encode, ldr_image, Format, OutputFile};
+use tessera_tracer::passes::{aux_samples, AuxImage, AUX_FLOATS};
 use tessera_tracer::render::ImageAccumulator;
 use tessera_tracer::Rect;
 
@@ -17,7 +19,13 @@ use crate::job::{ImageInfo, TileRecord};
 /// The image's tiles summed, band by band: a grid's tiles share their rows, so a band of
 /// tile rows is summed (in f64, 28 bytes a pixel) and divided on its own, and only the
 /// f32 image (12 bytes a pixel) is whole. Each pixel still adds its tiles in pass order.
-fn accumulate(files: &DataDir, job: &str, image: u32, info: &ImageInfo, tiles: &[TileRecord]) -> Result<HdrImage> {
+fn accumulate(
+    files: &DataDir,
+    job: &str,
+    image: u32,
+    info: &ImageInfo,
+    tiles: &[TileRecord],
+) -> Result<(HdrImage, Option<AuxImage>)> {
     let (w, h) = (info.width, info.height);
     let bands = bands_of(tiles, h);
     let mut by_band: Vec<Vec<&TileRecord>> = vec![Vec::new(); bands.len()];
@@ -26,6 +34,13 @@ fn accumulate(files: &DataDir, job: &str, image: u32, info: &ImageInfo, tiles: &
         by_band[b].push(t);
     }
     let mut img = HdrImage::new(w, h);
+    // The passes' sums, from the tiles that carry them (each pixel's once).
+    let mut aux = (!info.passes.is_empty()).then(|| AuxImage {
+        width: w,
+        height: h,
+        sums: vec![0.0; w as usize * h as usize * AUX_FLOATS],
+        aux_samples: aux_samples(info.num_samples),
+    });
     let mut source = files.tile_source(job, image);
     for (&(y0, rows), mut band) in bands.iter().zip(by_band) {
         let mut acc = ImageAccumulator::new(w, rows);
@@ -34,20 +49,28 @@ fn accumulate(files: &DataDir, job: &str, image: u32, info: &ImageInfo, tiles: &
         for t in band {
             let bytes = source.read(t)?;
             let px = decode_pixels(&bytes).context("a tile's result is not f32 data")?;
+            let beauty = t.rect.area() * 3;
             anyhow::ensure!(
-                px.len() == t.rect.area() * 3,
+                px.len() == beauty + t.aux_len(),
                 "tile {} has {} values, expected {}",
                 t.index,
                 px.len(),
-                t.rect.area() * 3
+                beauty + t.aux_len()
             );
-            acc.add(Rect { y: t.rect.y - y0, ..t.rect }, &px, t.samples_end - t.samples_start);
+            acc.add(Rect { y: t.rect.y - y0, ..t.rect }, &px[..beauty], t.samples_end - t.samples_start);
+            if let (Some(a), true) = (aux.as_mut(), t.aux) {
+                let row = t.rect.width as usize * AUX_FLOATS;
+                for (r, line) in px[beauty..].chunks_exact(row).enumerate() {
+                    let at = ((t.rect.y as usize + r) * w as usize + t.rect.x as usize) * AUX_FLOATS;
+                    a.sums[at..at + row].copy_from_slice(line);
+                }
+            }
         }
         let part = acc.finish(info.num_samples);
         let at = y0 as usize * w as usize * 3;
         img.data[at..at + part.data.len()].copy_from_slice(&part.data);
     }
-    Ok(img)
+    Ok((img, aux))
 }
 
 /// The bands of rows the tiles fall in, as (first row, rows): the tiles' own row ranges
@@ -73,13 +96,17 @@ fn bands_of(tiles: &[TileRecord], height: u32) -> Vec<(u32, u32)> {
 /// Assembles a complete image and writes `{name}.exr`, `{name}.png` (tone-mapped or
 /// clamped as the camera asks) and, when the scene asked for one, `{name}.hdr`.
 pub fn assemble_image(files: &DataDir, job: &str, image: u32, info: &ImageInfo, tiles: &[TileRecord]) -> Result<()> {
-    let img = accumulate(files, job, image, info, tiles)?;
-    write_outputs(files, job, info, &img)
+    let (img, aux) = accumulate(files, job, image, info, tiles)?;
+    // Every pixel has the image's samples: the spp pass is that count.
+    let layers = aux.map(|a| a.channels(&info.passes, &|_| info.num_samples as f32)).unwrap_or_default();
+    write_outputs(files, job, info, &img, &layers)
 }
 
-/// What an image's assembly takes at its peak, about (`ASSEMBLY_BYTES_PER_PIXEL`).
+/// What an image's assembly takes at its peak, about (`ASSEMBLY_BYTES_PER_PIXEL`, and
+/// the passes' sums and channels when it has them).
 pub fn memory_of(info: &ImageInfo) -> u64 {
-    u64::from(info.width) * u64::from(info.height) * crate::tiles::ASSEMBLY_BYTES_PER_PIXEL
+    let per_pixel = crate::tiles::ASSEMBLY_BYTES_PER_PIXEL + crate::tiles::passes_bytes_per_pixel(&info.passes);
+    u64::from(info.width) * u64::from(info.height) * per_pixel
 }
 
 /// Memory for assemblies at once (`--max-assembly-mb`): each takes its share before it
@@ -126,12 +153,23 @@ impl Drop for Share<'_> {
 /// once, both encoders' buffers sit beside the image.
 const ENCODE_APART_PIXELS: usize = 1 << 22;
 
-/// Writes the files a complete image becomes (`ImageInfo::outputs`), each durably.
-pub fn write_outputs(files: &DataDir, job: &str, info: &ImageInfo, img: &HdrImage) -> Result<()> {
+/// Writes the files a complete image becomes (`ImageInfo::outputs`), each durably; the
+/// EXR with `layers` (the render passes) beside the beauty.
+pub fn write_outputs(
+    files: &DataDir,
+    job: &str,
+    info: &ImageInfo,
+    img: &HdrImage,
+    layers: &[ExrChannel],
+) -> Result<()> {
     let (hdr, ldr): (Vec<OutputFile>, Vec<OutputFile>) = info.outputs().into_iter().partition(|f| f.format.is_hdr());
     let write_hdr = || -> Result<()> {
         for f in &hdr {
-            files.write_output(job, &f.name, &encode(f.format, img, None)?)?;
+            let bytes = match f.format {
+                Format::Exr if !layers.is_empty() => img.encode_exr_with(layers)?,
+                _ => encode(f.format, img, None)?,
+            };
+            files.write_output(job, &f.name, &bytes)?;
         }
         Ok(())
     };
@@ -165,6 +203,7 @@ mod tests {
             samples_end: 1,
             pass_samples: 0,
             ray_counts: false,
+            aux: false,
             stored: None,
         }
     }

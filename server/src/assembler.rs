@@ -51,7 +51,7 @@ impl Assembler {
                     (info, r)
                 }
                 AssemblyInput::Adaptive(info, sums) => {
-                    let r = assemble::write_outputs(st.book.files(), &job, &info, &sums.image());
+                    let r = assemble::write_outputs(st.book.files(), &job, &info, &sums.image(), &[]);
                     (info, r)
                 }
             };

@@ -365,6 +365,7 @@ mod tests {
             samples_end: 1,
             pass_samples: 0,
             ray_counts: false,
+            aux: false,
             stored,
         }
     }

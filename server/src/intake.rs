@@ -36,6 +36,8 @@ pub struct SubmittedForm {
     pub samples: Option<u32>,
     /// Every camera at this many times its resolution (`tessera render --scale`).
     pub scale: Option<f32>,
+    /// Render passes for every image (`tessera render --passes`).
+    pub passes: Vec<tessera_tracer::passes::Pass>,
 }
 
 impl SubmittedForm {
@@ -58,6 +60,7 @@ impl SubmittedForm {
         let mut strict = false;
         let (mut target_error, mut time_limit, mut max_samples) = (None, None, None);
         let (mut samples, mut scale) = (None, None);
+        let mut passes = Vec::new();
         // A setting given twice is refused, not taken last-wins: the two cannot both hold.
         let mut settings_seen: Vec<String> = Vec::new();
         while let Some(mut field) = mp.next_field().await.map_err(multipart_err)? {
@@ -136,10 +139,21 @@ impl SubmittedForm {
                     let rule = format!("a number in (0, {top}]");
                     scale = Some(number_field(field, "scale", &rule, |v: &f32| *v > 0.0 && *v <= top).await?);
                 }
+                ("passes", None) => {
+                    let list = small_text(field, "passes").await?;
+                    passes = tessera_tracer::passes::parse_passes(&list)
+                        .map_err(|e| ApiError::bad_request(format!("passes: {e}")))?;
+                }
+                // Named, so that nobody takes the refusal for a typo of theirs.
+                ("denoise", _) => {
+                    return Err(ApiError::bad_request(
+                        "`denoise` is not offered on the farm yet: denoise with `tessera render --denoise` for now",
+                    ))
+                }
                 (other, _) => {
                     return Err(ApiError::bad_request(format!(
                         "unexpected form field `{other}` (expected scene, assets, bundle, name, priority, tile_size, \
-                         target_error, time_limit, max_samples, samples, scale, strict)"
+                         target_error, time_limit, max_samples, samples, scale, passes, strict)"
                     )))
                 }
             }
@@ -191,6 +205,7 @@ impl SubmittedForm {
             max_samples,
             samples,
             scale,
+            passes,
         })
     }
 
@@ -208,6 +223,7 @@ impl SubmittedForm {
             max_samples,
             samples,
             scale,
+            passes,
         } = self;
         let mut validated = validate(&up, scene_path)?;
         // As `tessera render --scale --samples` changes the scene's cameras, so that the
@@ -220,8 +236,15 @@ impl SubmittedForm {
             if let Some(n) = samples {
                 i.num_samples = n;
             }
+            i.passes = passes.clone();
         }
         if let Some(spec) = adaptive {
+            if !passes.is_empty() {
+                return Err(ApiError::bad_request(
+                    "passes with target_error or time_limit are not offered on the farm yet (an image of varying \
+                     samples): `tessera render --passes` renders them",
+                ));
+            }
             for i in &mut validated.images {
                 i.adaptive = Some(spec);
                 i.num_samples = max_samples.unwrap_or(tessera_tracer::adaptive::DEFAULT_CAP);

@@ -28,6 +28,8 @@ pub struct ImageInfo {
     pub adaptive: Option<AdaptiveSpec>,
     /// The resolution scale its job asked for (`width` and `height` are the scaled ones).
     pub scale: Option<f32>,
+    /// The render passes its job asked for (`passes`), written as layers of its EXR.
+    pub passes: Vec<tessera_tracer::passes::Pass>,
 }
 
 /// What an image rendered to a target error aims at (the submit fields `target_error`
@@ -45,6 +47,13 @@ pub struct AdaptiveSpec {
 }
 
 impl ImageInfo {
+    /// Whether a tile from sample `samples_start` on carries the render passes: the
+    /// first tile of each rectangle, when the image has passes (they are traced over
+    /// the image's first samples, as `tessera render --passes` traces them).
+    pub fn carries_aux(&self, samples_start: u32) -> bool {
+        !self.passes.is_empty() && samples_start == 0
+    }
+
     /// The length of the image's passes when tiles carry several (0: one pass a tile).
     pub fn pass_samples(&self) -> u32 {
         if self.adaptive.is_some() {
@@ -133,6 +142,8 @@ pub struct TileRecord {
     pub pass_samples: u32,
     /// Whether the result ends with its grid tiles' rays (`ImageInfo::ray_counts`).
     pub ray_counts: bool,
+    /// Whether the result ends with the render passes' sums (`ImageInfo::carries_aux`).
+    pub aux: bool,
     /// Where the finished result is kept; `None` while the tile is not finished.
     pub stored: Option<Stored>,
 }
@@ -167,7 +178,17 @@ impl TileRecord {
     /// Bytes of a result: f32 RGB per pixel and pass, and its grid tiles' rays when it
     /// carries them.
     pub fn result_bytes(&self) -> usize {
-        4 * tessera_tracer::adaptive::run_result_len(self.rect, self.pass_count() as usize, self.ray_counts)
+        4 * (tessera_tracer::adaptive::run_result_len(self.rect, self.pass_count() as usize, self.ray_counts)
+            + self.aux_len())
+    }
+
+    /// f32 values of the render passes' sums at the result's end (0 without them).
+    pub fn aux_len(&self) -> usize {
+        if self.aux {
+            self.rect.area() * tessera_tracer::passes::AUX_FLOATS
+        } else {
+            0
+        }
     }
 }
 

@@ -185,6 +185,7 @@ mod tests {
             tonemap: None,
             adaptive: None,
             scale: None,
+            passes: Vec::new(),
         }
     }
 
@@ -200,6 +201,7 @@ mod tests {
             samples_end: s1,
             pass_samples: 0,
             ray_counts: false,
+            aux: false,
             stored: Some(Stored::File),
         };
         g.add(&t(0, 3), &[3.0; 24]);

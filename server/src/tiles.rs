@@ -32,6 +32,16 @@ pub struct JobCaps {
 /// tone-mapped copy and the PNG.
 pub const ASSEMBLY_BYTES_PER_PIXEL: u64 = 40;
 
+/// Bytes a pixel the render passes add to an assembly: their sums (`AUX_FLOATS` f32)
+/// and their channels (an f32 each), and the EXR's planes of every channel.
+pub fn passes_bytes_per_pixel(passes: &[tessera_tracer::passes::Pass]) -> u64 {
+    if passes.is_empty() {
+        return 0;
+    }
+    let channels: usize = passes.iter().map(|p| p.channels().len()).sum();
+    (4 * tessera_tracer::passes::AUX_FLOATS + 8 * (channels + 3)) as u64
+}
+
 fn cap_error(cap: &str, flag: &str, limit: u64, value: u64, msg: String) -> ApiError {
     ApiError::unprocessable("job_too_large", msg)
         .with_details(json!({ "cap": cap, "limit": limit, "value": value, "flag": flag }))
@@ -86,7 +96,8 @@ pub fn check_caps(images: &[ImageInfo], requested_side: u32, caps: &JobCaps) -> 
         ));
     }
     for i in images {
-        let bytes = u64::from(i.width) * u64::from(i.height) * ASSEMBLY_BYTES_PER_PIXEL;
+        let bytes =
+            u64::from(i.width) * u64::from(i.height) * (ASSEMBLY_BYTES_PER_PIXEL + passes_bytes_per_pixel(&i.passes));
         if bytes > caps.max_assembly_bytes {
             return Err(cap_error(
                 "max_assembly_mb",
@@ -165,6 +176,7 @@ pub fn plan_round(
                 samples_end: samples.end,
                 pass_samples: info.pass_samples(),
                 ray_counts: info.ray_counts(),
+                aux: false,
                 stored: None,
             }
         })
@@ -207,6 +219,7 @@ pub fn plan_tiles(images: &[ImageInfo], requested_side: u32) -> Vec<TileRecord> 
                     samples_end: pass.end,
                     pass_samples: 0,
                     ray_counts: false,
+                    aux: info.carries_aux(pass.start),
                     stored: None,
                 });
             }
@@ -265,6 +278,7 @@ mod tests {
             tonemap: None,
             adaptive: None,
             scale: None,
+            passes: Vec::new(),
         }
     }
 

@@ -515,6 +515,7 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
             tonemap: cam.tonemap,
             adaptive: None,
             scale: None,
+            passes: Vec::new(),
         });
     }
     // Kept on the job and answered in every view of it: a scene of many unknown names

@@ -133,6 +133,7 @@ mod tests {
             tonemap: None,
             adaptive: None,
             scale: None,
+            passes: Vec::new(),
         };
         let look = Look { stops: 0.0, gamma: Gamma::Srgb };
         // No such file: refused before it is opened.

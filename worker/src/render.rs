@@ -12,6 +12,7 @@ use crate::cache::BundleCache;
 use crate::client::{answer, CallError, Client};
 use tessera_proto::wire::TileAssignment;
 use tessera_tracer::adaptive::{encode_rays, rays_by_tile};
+use tessera_tracer::passes::render_aux_rect;
 use tessera_tracer::render::render_passes;
 use tessera_tracer::{load_scene, World};
 
@@ -43,7 +44,11 @@ impl Renderer {
         let count = if a.num_samples > 0 { a.num_samples } else { world.cameras[a.camera as usize].num_samples };
         let out = self.pool.install(|| {
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                render_passes(&world, a.camera as usize, a.rect, range, a.pass_samples, count, abandon)
+                let beauty = render_passes(&world, a.camera as usize, a.rect, range, a.pass_samples, count, abandon)?;
+                // The render passes over the image's first samples, as `tessera render
+                // --passes` traces them (the same sums, so the same EXR).
+                let aux = a.aux.then(|| render_aux_rect(&world, a.camera as usize, a.rect, 0..count, count));
+                Some((beauty, aux))
             }))
         });
         match out {
@@ -51,10 +56,11 @@ impl Renderer {
                 tracing::info!(job = %a.job_id, tile = a.tile, "tile abandoned: the server took it back");
                 Ok(None)
             }
-            Ok(Some((mut px, rays))) => {
+            Ok(Some(((mut px, rays), aux))) => {
                 if a.ray_counts {
                     px.extend(rays_by_tile(a.rect, &rays).into_iter().flat_map(encode_rays));
                 }
+                px.extend(aux.unwrap_or_default());
                 Ok(Some(px))
             }
             Err(p) => {

@@ -36,8 +36,9 @@ pub const RENDER_MS_HEADER: &str = "x-tessera-render-ms";
 /// The worker protocol's version, which a worker registers with: it changes when a worker
 /// of one release would misread a server of another, which then refuses it by name
 /// rather than its results by size. 2: an adaptive image's tiles report their rays. 3:
-/// a tile may carry its image's resolution scale.
-pub const PROTOCOL: u32 = 3;
+/// a tile may carry its image's resolution scale. 4: a tile may carry its image's render
+/// passes (`TileAssignment::aux`).
+pub const PROTOCOL: u32 = 4;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -93,6 +94,12 @@ pub struct TileAssignment {
     /// scene's own.
     #[serde(default)]
     pub scale: f32,
+    /// Whether the result ends with the render passes' sums of the rectangle
+    /// (`tessera_tracer::passes::render_aux_rect` over the image's first samples:
+    /// `AUX_FLOATS` f32 a pixel, row-major): the first tile of each rectangle of an
+    /// image whose job asked for passes.
+    #[serde(default)]
+    pub aux: bool,
 }
 
 /// A request for work (the body of `POST /workers/{id}/work`; an empty body asks for

@@ -158,8 +158,8 @@ fn aux_sample(w: &World, mut o: Vec3A, mut d: Vec3A, time: f32) -> AuxSample {
 
 /// The passes' sums over the samples `samples` ∩ [0, `PASS_SAMPLES`) of each pixel of
 /// `rect` (an image of `count` samples a pixel): `AUX_FLOATS` floats a pixel, row-major:
-/// albedo and normal summed over the samples, depth over those that hit, and how many
-/// hit (`AuxImage::channels` makes them means). Deterministic: a pixel's sums depend on
+/// albedo and normal summed over the samples, depth (in file units) over those that
+/// hit, and how many hit (`AuxImage::channels` makes them means). Deterministic: a pixel's sums depend on
 /// the scene, camera, pixel and sample indices only.
 pub fn render_aux_rect(world: &World, camera: usize, rect: Rect, samples: Range<u32>, count: u32) -> Vec<f32> {
     let samples = samples.start.min(PASS_SAMPLES)..samples.end.min(PASS_SAMPLES);
@@ -170,6 +170,8 @@ pub fn render_aux_rect(world: &World, camera: usize, rect: Rect, samples: Range<
             let x = rect.x + col as u32;
             let (key, hash) = pixel_key(world, camera, x, y);
             let mut sum = [0.0f64; AUX_FLOATS];
+            // Depth in the scene file's units (the frame's scale is a power of two: exact).
+            let per_unit = 1.0 / world.frame.scale as f64;
             for s in samples.clone() {
                 let c = camera_sample(world, camera, key, hash, x, y, s, count);
                 let a = aux_sample(world, c.o, c.d, c.time);
@@ -178,7 +180,7 @@ pub fn render_aux_rect(world: &World, camera: usize, rect: Rect, samples: Range<
                     sum[3 + k] += a.normal[k] as f64;
                 }
                 if let Some(t) = a.depth {
-                    sum[6] += t as f64;
+                    sum[6] += t as f64 * per_unit;
                     sum[7] += 1.0;
                 }
             }
@@ -188,6 +190,11 @@ pub fn render_aux_rect(world: &World, camera: usize, rect: Rect, samples: Range<
         }
     });
     out
+}
+
+/// The samples a pixel's passes are over, in an image of `count` samples a pixel.
+pub fn aux_samples(count: u32) -> u32 {
+    count.clamp(1, PASS_SAMPLES)
 }
 
 /// The passes of a whole image, from `render_aux_rect`'s sums.
@@ -205,7 +212,7 @@ impl AuxImage {
     pub fn render(world: &World, camera: usize, count: u32) -> AuxImage {
         let cam = &world.cameras[camera];
         let rect = Rect { x: 0, y: 0, width: cam.width, height: cam.height };
-        let n = count.clamp(1, PASS_SAMPLES);
+        let n = aux_samples(count);
         AuxImage {
             width: cam.width,
             height: cam.height,
@@ -231,9 +238,8 @@ impl AuxImage {
 
     /// The EXR channels of `passes`, one value a pixel each: albedo and normal the means
     /// over the pixel's samples, depth the mean over those that hit (`NO_HIT_DEPTH`
-    /// where none did) in file units (`world_scale`: world units per file unit), and
-    /// spp `spp` of each pixel (row-major).
-    pub fn channels(&self, passes: &[Pass], world_scale: f32, spp: &dyn Fn(usize) -> f32) -> Vec<ExrChannel> {
+    /// where none did), and spp `spp` of each pixel (row-major).
+    pub fn channels(&self, passes: &[Pass], spp: &dyn Fn(usize) -> f32) -> Vec<ExrChannel> {
         let n = (self.width * self.height) as usize;
         let inv = 1.0 / self.aux_samples.max(1) as f32;
         let px = |i: usize| &self.sums[i * AUX_FLOATS..(i + 1) * AUX_FLOATS];
@@ -247,7 +253,7 @@ impl AuxImage {
                         match p {
                             Pass::Albedo => s[k] * inv,
                             Pass::Normal => s[3 + k] * inv,
-                            Pass::Depth if s[7] > 0.0 => s[6] / s[7] / world_scale,
+                            Pass::Depth if s[7] > 0.0 => s[6] / s[7],
                             Pass::Depth => NO_HIT_DEPTH,
                             Pass::Spp => spp(i),
                         }
@@ -282,7 +288,7 @@ mod tests {
         let desc = parse_scene(Path::new("p.xml"), &text).unwrap();
         let world = World::build(&desc).unwrap();
         let aux = AuxImage::render(&world, 0, 1);
-        aux.channels(&Pass::ALL, world.frame.scale, &|_| 1.0).into_iter().map(|c| (c.name, c.values[0])).collect()
+        aux.channels(&Pass::ALL, &|_| 1.0).into_iter().map(|c| (c.name, c.values[0])).collect()
     }
 
     fn value(passes: &[(String, f32)], name: &str) -> f32 {
@@ -328,7 +334,7 @@ mod tests {
             <VertexData>0 0 0</VertexData>
             <Objects><Sphere id="1"><Material>1</Material><Center>1</Center><Radius>1</Radius></Sphere></Objects></Scene>"#;
         let world = World::build(&parse_scene(Path::new("p.xml"), text).unwrap()).unwrap();
-        let c = AuxImage::render(&world, 0, 1).channels(&[Pass::Depth], world.frame.scale, &|_| 1.0);
+        let c = AuxImage::render(&world, 0, 1).channels(&[Pass::Depth], &|_| 1.0);
         assert_eq!(c[0].values, [NO_HIT_DEPTH], "looking away from the sphere");
     }
 

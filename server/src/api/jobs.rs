@@ -45,6 +45,11 @@ pub(super) struct SubmitForm {
     /// Every camera at this many times its resolution, the view unchanged (as `tessera
     /// render --scale`), in (0, 16]: for quick looks.
     scale: Option<f32>,
+    /// Render passes written as layers of each image's EXR (as `tessera render
+    /// --passes`), comma-separated, each at most once; not with `target_error` or
+    /// `time_limit` yet.
+    #[schema(value_type = Option<String>, pattern = "^(albedo|normal|depth|spp)(,(albedo|normal|depth|spp)){0,3}$")]
+    passes: Option<String>,
     /// `1` to refuse a scene with warnings (422).
     #[schema(value_type = Option<String>, pattern = "^(1|0|true|false)?$")]
     strict: Option<String>,

@@ -59,10 +59,13 @@ fn image_view(info: &crate::job::ImageInfo, p: &ImageSnapshot, stalled: bool) ->
     };
     if let (Some(a), false) = (&p.adaptive, p.assembled) {
         let target = a.spec.target_error;
-        progress = match (a.first_estimate, a.best_estimate) {
+        let to_error = match (a.first_estimate, a.best_estimate) {
             (Some(e0), Some(e)) if e0 > target && target > 0.0 => ((e0 / e).ln() / (e0 / target).ln()).clamp(0.0, 0.99),
             _ => 0.0,
         };
+        // Rendered for a time: how much of it has gone (whichever ends it first).
+        let to_time = a.spec.time_limit_s.map_or(0.0, |l| (elapsed / l.max(f64::MIN_POSITIVE)).clamp(0.0, 0.99));
+        progress = to_error.max(to_time);
         eta = if stalled {
             None
         } else {
@@ -73,6 +76,11 @@ fn image_view(info: &crate::job::ImageInfo, p: &ImageSnapshot, stalled: bool) ->
                 (a, b) => a.or(b),
             }
         };
+    }
+    // An assembled image is done, whatever share of its planned tiles a time limit or
+    // a met target left unrendered.
+    if p.assembled {
+        progress = 1.0;
     }
     ImageView {
         name: info.name.clone(),
@@ -168,6 +176,7 @@ mod tests {
             tonemap: None,
             adaptive: Some(AdaptiveSpec { target_error: 1e-3, time_limit_s: None, ray_counts: true }),
             scale: None,
+            passes: Vec::new(),
         }
     }
 

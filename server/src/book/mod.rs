@@ -800,6 +800,8 @@ impl Book {
         let mut images = vec![0u32; results.len()];
         // Where each accepted result's ray counts begin, when it carries them.
         let mut rays_at: Vec<Option<usize>> = vec![None; results.len()];
+        // Where its render passes' sums begin, when it carries them.
+        let mut aux_at: Vec<Option<usize>> = vec![None; results.len()];
         {
             let inner = self.lock();
             let mut seen = std::collections::HashSet::new();
@@ -812,6 +814,7 @@ impl Book {
                         Ok(Completion::Accept(t)) => {
                             images[i] = t.image;
                             rays_at[i] = t.ray_counts.then(|| run_result_len(t.rect, t.pass_count() as usize, false));
+                            aux_at[i] = t.aux.then(|| run_result_len(t.rect, t.pass_count() as usize, t.ray_counts));
                             None
                         }
                         Err(e) => Some(Err(e.into())),
@@ -824,9 +827,16 @@ impl Book {
         for i in (0..results.len()).filter(|&i| out[i].is_none()).collect::<Vec<_>>() {
             let r = &results[i];
             let px = decode_pixels(r.bytes).unwrap_or_default();
-            let mut bad = px.iter().filter(|v| !(v.is_finite() && **v >= 0.0)).count();
+            let aux = aux_at[i].unwrap_or(px.len()).min(px.len());
+            let mut bad = px[..aux].iter().filter(|v| !(v.is_finite() && **v >= 0.0)).count();
+            // The passes: finite, and all but the normal's three at least 0.
+            bad += px[aux..]
+                .chunks_exact(tessera_tracer::passes::AUX_FLOATS)
+                .flat_map(|p| p.iter().enumerate())
+                .filter(|(k, v)| !(v.is_finite() && (matches!(k, 3..=5) || **v >= 0.0)))
+                .count();
             if let Some(at) = rays_at[i] {
-                bad += px[at.min(px.len())..]
+                bad += px[at.min(aux)..aux]
                     .chunks_exact(RAY_WORDS)
                     .filter(|w| decode_rays([w[0], w[1]]).is_none())
                     .count();
@@ -1286,7 +1296,7 @@ impl Book {
         let j = visible(&inner, job, caller)?;
         let mut s = snapshot(j, Instant::now());
         if !j.rec.state.is_final() && !j.rec.paused && j.has_queued_tile() {
-            s.waiting = inner.sched.no_active_worker();
+            s.waiting = inner.sched.no_active_worker(Instant::now());
         }
         Ok(s)
     }
@@ -1461,6 +1471,7 @@ mod tests {
             tonemap: None,
             adaptive: None,
             scale: None,
+            passes: Vec::new(),
         }];
         Submission {
             name: "s".into(),

@@ -490,20 +490,32 @@ impl Scheduler {
     }
 
     /// Why no tile is handed out to anyone, when that is the farm's doing: no worker
-    /// registered, or none active (drained or disabled by an admin). `None` while one is
-    /// active.
-    pub fn no_active_worker(&self) -> Option<String> {
+    /// registered, or none active (drained or disabled by an admin, or silent for two
+    /// leases: killed, or cut off, and not yet forgotten). `None` while one is active.
+    pub fn no_active_worker(&self, now: Instant) -> Option<String> {
         if self.workers.is_empty() {
             return Some(
                 "no worker is registered: start one (`tessera-worker --server URL`) or the server's own (--workers N)"
                     .into(),
             );
         }
-        let count = |m: WorkerMode| self.workers.values().filter(|w| w.mode == m).count();
+        let silent = |w: &Worker| now.saturating_duration_since(w.last_seen) > self.lease * 2;
+        let count = |m: WorkerMode| {
+            self.workers.values().filter(|w| w.mode == m && (m != WorkerMode::Active || !silent(w))).count()
+        };
+        let quiet = self.workers.values().filter(|w| w.mode == WorkerMode::Active && silent(w)).count();
         (count(WorkerMode::Active) == 0).then(|| {
+            let quiet = if quiet > 0 {
+                format!(
+                    "{quiet} silent for over {} s (killed or cut off; forgotten after 10 leases), ",
+                    (self.lease * 2).as_secs()
+                )
+            } else {
+                String::new()
+            };
             format!(
-                "no worker is active: {} draining, {} disabled (an admin makes one active again on the workers page, \
-                 or PUT /api/v1/workers/ID/state)",
+                "no worker is active: {quiet}{} draining, {} disabled (an admin makes one active again on the \
+                 workers page, or PUT /api/v1/workers/ID/state)",
                 count(WorkerMode::Draining),
                 count(WorkerMode::Disabled)
             )
@@ -810,6 +822,7 @@ impl Scheduler {
             num_samples: info.num_samples,
             ray_counts: tile.rec.ray_counts,
             scale: info.scale.unwrap_or(0.0),
+            aux: tile.rec.aux,
         }
     }
 
@@ -1559,6 +1572,7 @@ mod tests {
                 tonemap: None,
                 adaptive: None,
                 scale: None,
+                passes: Vec::new(),
             }],
         };
         let tiles = (0..tiles)
@@ -1570,6 +1584,7 @@ mod tests {
                 samples_end: 1,
                 pass_samples: 0,
                 ray_counts: false,
+                aux: false,
                 stored: None,
             })
             .collect();

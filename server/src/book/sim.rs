@@ -214,6 +214,7 @@ fn random_job(rng: &mut Rng, seq: i64) -> (JobRecord, Vec<TileRecord>) {
         tonemap: None,
         adaptive: None,
         scale: None,
+        passes: Vec::new(),
     };
     let tiles = plan_tiles(std::slice::from_ref(&info), 0);
     let rec = JobRecord {

@@ -23,6 +23,7 @@ use tessera_tracer::scene::desc::{Gamma, TonemapDesc};
 use tessera_tracer::scene::SceneWarning;
 
 use crate::job::{AdaptiveSpec, ImageInfo, JobEvent, JobEventKind, JobRecord, JobState, Stored, TileRecord};
+use tessera_tracer::passes::Pass;
 
 pub use self::postgres::PgStore;
 pub use sqlite::SqliteStore;
@@ -262,6 +263,9 @@ struct StoredImage {
     /// Absent from images of servers before a submit could scale its job.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     scale: Option<f32>,
+    /// The render passes asked for, by name; absent without them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    passes: Vec<String>,
 }
 
 /// What an image rendered to a target error ended with (`images.result`).
@@ -322,6 +326,7 @@ impl From<&ImageInfo> for StoredImage {
                 ray_counts: a.ray_counts,
             }),
             scale: i.scale,
+            passes: i.passes.iter().map(|p| p.name().to_string()).collect(),
         }
     }
 }
@@ -351,6 +356,9 @@ impl From<StoredImage> for ImageInfo {
                 ray_counts: a.ray_counts,
             }),
             scale: s.scale,
+            // Names are checked at the submit; a release that adds a pass bumps the
+            // schema version, so that an older server never meets a name it lacks.
+            passes: s.passes.iter().filter_map(|n| Pass::ALL.into_iter().find(|p| p.name() == n)).collect(),
         }
     }
 }
@@ -507,6 +515,7 @@ fn loaded_job(row: JobRow, images: Vec<ImageRow>, tiles: Vec<TileRow>, events: E
             samples_end: s1,
             pass_samples: info.pass_samples(),
             ray_counts: info.ray_counts(),
+            aux: info.carries_aux(s0),
             stored: match (t.done, t.stored_at) {
                 (false, _) => None,
                 (true, None) => Some(Stored::File),
@@ -565,6 +574,7 @@ pub(crate) mod tests {
             tonemap: None,
             adaptive: None,
             scale: None,
+            passes: Vec::new(),
         }
     }
 
@@ -577,6 +587,7 @@ pub(crate) mod tests {
             samples_end: 1,
             pass_samples: 0,
             ray_counts: false,
+            aux: false,
             stored: None,
         }
     }
