@@ -444,6 +444,16 @@ fn cancel_stops_handing_out_tiles() {
     let v = server.json(&format!("/api/v1/jobs/{job}"));
     assert_eq!(v["state"], "cancelled");
     assert_eq!(v["tiles_done"], 0);
+    // Its map says no tile will be rendered, not that they wait in the queue.
+    let map = server.json(&format!("/api/v1/jobs/{job}/tiles"));
+    let states: Vec<&str> = map["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|i| i["tiles"].as_array().unwrap())
+        .map(|t| t["state"].as_str().unwrap())
+        .collect();
+    assert!(!states.is_empty() && states.iter().all(|s| *s == "skipped"), "{map}");
     let (code, _) = server.get(&format!("/api/v1/jobs/{job}/images/showcase_front.png"));
     assert_eq!(code, 409);
 }

@@ -258,6 +258,8 @@ pub enum TileStatus {
     /// Leased to this worker and not begun as far as the server knows (fetched ahead).
     Held(String),
     Done,
+    /// Never to be rendered: its job ended, or its image's time ran out.
+    Skipped,
 }
 
 /// Every tile of a job with its state.

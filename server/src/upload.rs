@@ -6,7 +6,7 @@
 //! parsed (without its meshes' contents), its referenced files checked present and its
 //! cameras read: what a job needs, not the whole world.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{Read, Write};
 use std::path::{Component, Path, PathBuf};
@@ -96,8 +96,9 @@ pub struct Upload {
     dir: tempfile::TempDir,
     /// Relative path → size.
     files: BTreeMap<String, u64>,
-    /// Each path in lower case → the path: two that differ only in case are refused.
-    folded: HashMap<String, String>,
+    /// Each path in lower case → the path: two that differ only in case are refused, and
+    /// so are a file and a folder that do (ordered, for the folder's look-up).
+    folded: BTreeMap<String, String>,
     total: u64,
     limits: Limits,
     /// While an archive unpacks: its own size, for the ratio limit.
@@ -108,7 +109,7 @@ impl Upload {
     pub fn new(tmp: &Path, limits: Limits) -> Result<Upload, ApiError> {
         let dir = tempfile::Builder::new().prefix("upload-").tempdir_in(tmp).map_err(ApiError::internal)?;
         std::fs::create_dir(dir.path().join("files")).map_err(ApiError::internal)?;
-        Ok(Upload { dir, files: BTreeMap::new(), folded: HashMap::new(), total: 0, limits, archive_size: None })
+        Ok(Upload { dir, files: BTreeMap::new(), folded: BTreeMap::new(), total: 0, limits, archive_size: None })
     }
 
     pub fn path_of(&self, rel: &str) -> PathBuf {
@@ -147,15 +148,6 @@ impl Upload {
         if self.files.len() >= self.limits.max_files {
             return Err(ApiError::too_large(format!("the job has more than {} files", self.limits.max_files)));
         }
-        // A worker on a file system that ignores case (macOS, Windows) would keep one of
-        // the two, and render another scene than the one uploaded.
-        if let Some(other) = self.folded.get(&rel.to_lowercase()) {
-            return Err(ApiError::bad_request(format!(
-                "the upload holds `{other}` and `{rel}`, which differ only in case: a worker on a file system \
-                 that ignores case (macOS, Windows) would keep one of them; rename one"
-            ))
-            .with_details(json!({ "path": rel, "other": other })));
-        }
         let p = self.path_of(rel);
         // A file and a folder of the same name (`a` and `a/b`) cannot both be. Looked up
         // in the ordered map, not by a scan of every name: a scan made an archive of
@@ -169,6 +161,29 @@ impl Upload {
         let file_above = rel.match_indices('/').any(|(i, _)| self.files.contains_key(&rel[..i]));
         if files_below || file_above {
             return Err(ApiError::bad_request(format!("`{rel}` is both a file and a folder in the upload")));
+        }
+        // A worker on a file system that ignores case (macOS, Windows) would keep one of
+        // the two, and render another scene than the one uploaded.
+        let lower = rel.to_lowercase();
+        let lower_folder = format!("{lower}/");
+        let below = self
+            .folded
+            .range::<str, _>((std::ops::Bound::Included(lower_folder.as_str()), std::ops::Bound::Unbounded))
+            .next()
+            .filter(|(k, _)| k.starts_with(&lower_folder));
+        let above = lower.match_indices('/').find_map(|(i, _)| self.folded.get(&lower[..i]));
+        if let Some(other) = self.folded.get(&lower).or(below.map(|(_, v)| v)).or(above) {
+            return Err(ApiError::bad_request(format!(
+                "the upload holds `{other}` and `{rel}`, whose names differ only in case: a worker on a file \
+                 system that ignores case (macOS, Windows) would keep one of them; rename one"
+            ))
+            .with_details(json!({ "path": rel, "other": other })));
+        }
+        // Windows drops a name's trailing dots and spaces: `a.ply.` would be `a.ply` there.
+        if let Some(part) = rel.split('/').find(|p| p.ends_with('.') || p.ends_with(' ')) {
+            return Err(ApiError::bad_request(format!(
+                "`{rel}`: the name `{part}` ends with a dot or a space, which Windows drops; rename it"
+            )));
         }
         if let Some(d) = p.parent() {
             std::fs::create_dir_all(d).map_err(ApiError::internal)?;
@@ -703,7 +718,14 @@ mod tests {
         // Names that differ only in case clash on the file systems of some workers.
         up.begin_file("Box.ply").unwrap();
         let e = up.begin_file("box.ply").expect_err("Box.ply and box.ply");
-        assert!(e.message.contains("`Box.ply` and `box.ply`, which differ only in case"), "{}", e.message);
+        assert!(e.message.contains("`Box.ply` and `box.ply`, whose names differ only in case"), "{}", e.message);
         assert!(up.begin_file("A/B.PLY").is_err(), "a/b.ply in other case");
+        // A file and a folder of one name but for case, either way round.
+        assert!(up.begin_file("PLY").is_ok());
+        assert!(up.begin_file("ply/x").unwrap_err().message.contains("`PLY` and `ply/x`"));
+        assert!(up.begin_file("x/Y").unwrap_err().message.contains("differ only in case"), "x/y/z is a file below");
+        for name in ["box.ply.", "box.ply ", "dir./a"] {
+            assert!(up.begin_file(name).unwrap_err().message.contains("ends with a dot or a space"), "{name}");
+        }
     }
 }

@@ -18,9 +18,10 @@ use crate::client::CallError;
 use crate::link::{Link, Uploaded};
 use crate::{AHEAD, MAX_HELD};
 
-/// How long a tile renders before the server is told of it, by a heartbeat of its own
-/// if no other call goes first: slow tiles are outlined on the dashboard within about
-/// this long, and fast ones cost no request more (they ride on the uploads).
+/// The server hears which tile renders with every call, and by a heartbeat of its own
+/// when the tile rendering is not the one it was last told of and nothing went for this
+/// long: the dashboard's outline follows the worker within about this long, for at most
+/// one request more a second (none while one tile renders on).
 pub(crate) const REPORT_AFTER: Duration = Duration::from_secs(1);
 
 /// A tile the render loop is done with, for the comms thread to hand in.
@@ -106,6 +107,8 @@ pub(crate) struct Comms<L: Link> {
     /// Set when the worker is to stop (SIGTERM): the comms thread asks for nothing more,
     /// uploads what is rendered and signs off.
     pub stop: Arc<AtomicBool>,
+    /// `REPORT_AFTER` (a field, for the tests).
+    pub report_after: Duration,
 }
 
 /// What the comms thread holds: tiles handed to the render loop, results waiting for
@@ -255,13 +258,14 @@ impl<L: Link> Comms<L> {
             if let Some(t) = h.pending_since {
                 wait = wait.min(gather.saturating_sub(t.elapsed()));
             }
-            // A tile rendering for `REPORT_AFTER` is told of (below): wake for it, or, with
-            // tiles still to begin, look again within that long.
+            // A tile the server has not been told of is told of (below) once nothing went
+            // for `report_after`: wake for it, or, with tiles still to begin, look again
+            // within that long.
             match self.dropped.rendering() {
-                Some((k, t0)) if h.reported.as_ref() != Some(&k) => {
-                    wait = wait.min(REPORT_AFTER.saturating_sub(t0.elapsed()));
+                Some((k, _)) if h.reported.as_ref() != Some(&k) => {
+                    wait = wait.min(self.report_after.saturating_sub(last_beat.elapsed()));
                 }
-                _ if h.unrendered > 0 => wait = wait.min(REPORT_AFTER),
+                _ if h.unrendered > 0 => wait = wait.min(self.report_after),
                 _ => {}
             }
             // Everything rendered by now; `ended` when the render loop has stopped.
@@ -285,12 +289,10 @@ impl<L: Link> Comms<L> {
                 }
                 return Ok(());
             }
-            // A slow tile (one rendering `REPORT_AFTER` and more) is told of at once, so
-            // the server's map outlines it; a fast one only with the calls made anyway.
             let rendering = self.dropped.rendering();
             let unreported = rendering
                 .as_ref()
-                .is_some_and(|(k, t0)| h.reported.as_ref() != Some(k) && t0.elapsed() >= REPORT_AFTER);
+                .is_some_and(|(k, _)| h.reported.as_ref() != Some(k) && last_beat.elapsed() >= self.report_after);
             if last_beat.elapsed() >= self.beat || unreported {
                 let now = rendering.map(|(k, _)| k);
                 let drop = self.link.heartbeat(&h.held, now.as_ref())?;
@@ -440,7 +442,13 @@ mod tests {
     }
 
     fn comms(server: &Arc<Scripted>, stop: &Arc<AtomicBool>) -> Comms<Arc<Scripted>> {
-        Comms { link: server.clone(), beat: Duration::from_secs(60), dropped: Arc::default(), stop: stop.clone() }
+        Comms {
+            link: server.clone(),
+            beat: Duration::from_secs(60),
+            dropped: Arc::default(),
+            stop: stop.clone(),
+            report_after: Duration::from_secs(600),
+        }
     }
 
     #[test]
@@ -551,10 +559,11 @@ mod tests {
         assert!(server.beats.lock().unwrap().is_empty(), "no heartbeat needed within a lease");
     }
 
-    /// A tile that renders for `REPORT_AFTER` is told of while it renders (the map
-    /// outlines it); the fast ones above cost no heartbeat.
+    /// A tile the server was not told of is told of once nothing went for
+    /// `report_after`, while it renders (the map outlines it), and once only; the next
+    /// tile too. Within `report_after` of a call (above), none is sent.
     #[test]
-    fn a_slow_tile_is_told_of_while_it_renders() {
+    fn the_tile_rendering_is_told_of_once_nothing_went_for_a_while() {
         let server = Arc::new(Scripted::default());
         server
             .answers
@@ -562,7 +571,7 @@ mod tests {
             .unwrap()
             .push_back(WorkResponse::Tiles { tiles: (0..2).map(|t| tile("j", t, 8)).collect(), waited: true });
         let stop = Arc::new(AtomicBool::new(false));
-        let c = comms(&server, &stop);
+        let c = Comms { report_after: Duration::from_millis(200), ..comms(&server, &stop) };
         let dropped = c.dropped.clone();
         let (tile_tx, tile_rx) = std::sync::mpsc::channel();
         let (done_tx, done_rx) = std::sync::mpsc::channel();
@@ -573,17 +582,27 @@ mod tests {
         // margin for a loaded machine).
         let deadline = Instant::now() + Duration::from_secs(30);
         while server.told_rendering.lock().unwrap().is_empty() {
-            assert!(Instant::now() < deadline, "a tile rendering for over {REPORT_AFTER:?} was never told of");
+            assert!(Instant::now() < deadline, "the tile rendering was never told of");
             std::thread::sleep(Duration::from_millis(5));
         }
         let told = server.told_rendering.lock().unwrap().clone();
         assert_eq!(told, [Some(tile_key(&a))], "one heartbeat, naming the tile rendering");
         assert_eq!(server.beats.lock().unwrap()[0].len(), 2, "it names every tile held as well");
+        // The next tile begins: it is told of in turn, the first's result still waiting.
+        dropped.end();
+        done_tx.send(Rendered { tile: a.clone(), result: Ok(vec![0.5; 8 * 8 * 3]), render_ms: 1500.0 }).unwrap();
+        let b: TileAssignment = tile_rx.recv_timeout(Duration::from_secs(10)).expect("a second tile");
+        assert!(dropped.begin(tile_key(&b)));
+        while server.told_rendering.lock().unwrap().len() < 2 {
+            assert!(Instant::now() < deadline, "the second tile was never told of");
+            std::thread::sleep(Duration::from_millis(5));
+        }
         stop.store(true, Ordering::Relaxed);
         dropped.end();
-        done_tx.send(Rendered { tile: a, result: Ok(vec![0.5; 8 * 8 * 3]), render_ms: 1500.0 }).unwrap();
+        done_tx.send(Rendered { tile: b.clone(), result: Ok(vec![0.5; 8 * 8 * 3]), render_ms: 10.0 }).unwrap();
         drop(done_tx);
         thread.join().unwrap().unwrap();
-        assert_eq!(server.told_rendering.lock().unwrap().len(), 1, "told once, not on every wake");
+        let told = server.told_rendering.lock().unwrap().clone();
+        assert_eq!(told[..2], [Some(tile_key(&a)), Some(tile_key(&b))], "each told once, in turn: {told:?}");
     }
 }

@@ -280,6 +280,7 @@ impl Worker {
             beat: Duration::from_millis((reg.lease_ms / 3).max(10)),
             dropped: dropped.clone(),
             stop: STOP.clone(),
+            report_after: comms::REPORT_AFTER,
         };
         let comms_failed = failed.clone();
         let handle = std::thread::spawn(move || {

@@ -397,6 +397,9 @@ pub enum TileStateView {
     /// A worker holds it and said at its last call that it is rendering it.
     Rendering,
     Done,
+    /// Never to be rendered: its job ended (cancelled, failed, or done with a time
+    /// limit or a target met before its last tiles), or its image's time ran out.
+    Skipped,
 }
 
 /// One tile of an image: its pixels, its samples and its state.

@@ -125,6 +125,7 @@ pub(super) fn tile_map(t: &TilesSnapshot) -> TileMap {
             TileStatus::Rendering(w) => (TileStateView::Rendering, Some(w.clone())),
             TileStatus::Held(w) => (TileStateView::Leased, Some(w.clone())),
             TileStatus::Done => (TileStateView::Done, None),
+            TileStatus::Skipped => (TileStateView::Skipped, None),
         };
         if let Some(img) = images.get_mut(rec.image as usize) {
             img.tiles.push(TileView {

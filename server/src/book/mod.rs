@@ -1267,14 +1267,17 @@ impl Book {
     pub fn tile_map(&self, job: &str, caller: &Caller) -> BookResult<TilesSnapshot> {
         let inner = self.lock();
         let j = visible(&inner, job, caller)?;
-        // An ended job's tiles are nobody's: one leased when it ended is not rendering.
+        // An ended job's tiles are nobody's: one leased when it ended is not rendering,
+        // and none left is rendered; nor those of an image whose time ran out.
         let ended = j.rec.state.is_final();
+        let closed = |image: u32| j.images.get(image as usize).is_some_and(|i| i.stopped);
         let tiles = j
             .tile_states()
             .map(|(rec, state)| {
                 let status = match state {
+                    TileState::Queued | TileState::Leased { .. } if ended => TileStatus::Skipped,
+                    TileState::Queued if closed(rec.image) => TileStatus::Skipped,
                     TileState::Queued => TileStatus::Queued,
-                    TileState::Leased { .. } if ended => TileStatus::Queued,
                     TileState::Leased { worker, .. }
                         if inner.sched.is_rendering(worker, &TileKey { job_id: job.to_string(), tile: rec.index }) =>
                     {
