@@ -26,7 +26,8 @@ pub struct ServerArg {
     /// system's roots: for a proxy whose certificate a private CA signed.
     #[arg(long, env = "TESSERA_CA_FILE", value_name = "PEM")]
     ca_file: Option<PathBuf>,
-    /// The client token, when the server has --token: sent as `Authorization: Bearer`.
+    /// The token sent as `Authorization: Bearer`: a client token (the server's --token),
+    /// or the admin token (its --admin-token) for `workers` and others' jobs.
     #[arg(long, env = "TESSERA_TOKEN", hide_env_values = true)]
     token: Option<String>,
 }
@@ -355,6 +356,8 @@ fn follow(farm: &Farm, job: &str) -> Result<JobView> {
     let path = format!("/jobs/{}", encode_segment(job));
     let mut wait = Duration::from_millis(250);
     let mut away_since: Option<Instant> = None;
+    // Why the job waits (no worker registered, none active), said once each time it changes.
+    let mut said_waiting: Option<String> = None;
     loop {
         let r = answer_bytes(farm.api.get(&path).call());
         let v: JobView = match r {
@@ -382,6 +385,12 @@ fn follow(farm: &Farm, job: &str) -> Result<JobView> {
             }
             Err(e) => return Err(farm.explain("following the job", &path, e)),
         };
+        if v.waiting != said_waiting {
+            if let Some(w) = &v.waiting {
+                say(&bars, format!("job {job} waits: {w}"));
+            }
+            said_waiting.clone_from(&v.waiting);
+        }
         if per_image.is_empty() {
             for img in &v.images {
                 let b = bars.add(ProgressBar::new(img.tiles_total as u64).with_style(style.clone()));
@@ -570,12 +579,14 @@ fn job_details(v: &JobView) -> String {
 
 fn worker_table(workers: &[WorkerView]) -> String {
     let mut out = format!(
-        "{:<22} {:<9} {:<24} {:>7} {:>5} {:>6} {:>10}  REASON\n",
-        "WORKER", "STATE", "HOST", "THREADS", "HELD", "DONE", "LAST SEEN"
+        "{:<22} {:<9} {:<24} {:>7} {:>5} {:>6} {:>10}  {:<28} REASON\n",
+        "WORKER", "STATE", "HOST", "THREADS", "HELD", "DONE", "LAST SEEN", "RENDERING"
     );
     for w in workers {
+        // The tile it said it renders; the rest of what it holds is fetched ahead.
+        let rendering = w.rendering.as_ref().map_or("-".to_string(), |k| format!("{} tile {}", k.job_id, k.tile));
         out += &format!(
-            "{:<22} {:<9} {:<24} {:>7} {:>5} {:>6} {:>8.1} s  {}\n",
+            "{:<22} {:<9} {:<24} {:>7} {:>5} {:>6} {:>8.1} s  {:<28} {}\n",
             w.id,
             w.state.as_str(),
             w.hostname,
@@ -583,6 +594,7 @@ fn worker_table(workers: &[WorkerView]) -> String {
             w.tiles,
             w.tiles_done,
             w.last_seen_ms as f64 / 1000.0,
+            rendering,
             w.reason
         );
     }
@@ -798,6 +810,21 @@ mod tests {
     #[test]
     fn path_segments_are_percent_encoded() {
         assert_eq!(encode_segment("front view #2 100%.png"), "front%20view%20%232%20100%25.png");
+    }
+
+    #[test]
+    fn the_workers_table_names_the_tile_each_renders() {
+        let w: WorkerView = serde_json::from_value(serde_json::json!({
+            "id": "w1", "hostname": "h", "threads": 2, "tiles": 3, "last_seen_ms": 1500,
+            "current": [], "rendering": { "job_id": "j7", "tile": 12 }, "state": "draining", "reason": "disk"
+        }))
+        .unwrap();
+        let idle = WorkerView { id: "w2".into(), rendering: None, ..w.clone() };
+        let table = worker_table(&[w, idle]);
+        let lines: Vec<&str> = table.lines().collect();
+        assert!(lines[0].contains("RENDERING") && lines[0].ends_with("REASON"), "{table}");
+        assert!(lines[1].contains("j7 tile 12") && lines[1].ends_with("disk"), "{table}");
+        assert!(lines[2].contains(" - ") && !lines[2].contains("j7"), "{table}");
     }
 
     #[test]

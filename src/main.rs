@@ -190,6 +190,7 @@ fn main() -> std::process::ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    tessera_client::unset_empty_tessera_vars();
     tessera_tracer::logging::init(tessera_tracer::logging::LogFormat::Text, "warn");
     let result = match Cli::parse().command {
         Command::Render {

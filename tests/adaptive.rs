@@ -205,6 +205,8 @@ fn the_farm_refuses_bad_adaptive_fields() {
     assert!(refused(&["--target-error", "1e-3", "--max-samples", "1"])
         .contains("max_samples must be a whole number from 2"));
     assert!(refused(&["--max-samples", "64"]).contains("max_samples caps a render to target_error or time_limit"));
+    // A tile side the farm would not use is refused, not dropped.
+    assert!(refused(&["--time-limit", "5", "--tile-size", "64"]).contains("tile_size does not apply"));
     let (_, body) = server.get("/api/v1/jobs");
     assert!(String::from_utf8_lossy(&body).contains("\"jobs\":[]"), "a refused job was kept");
 }

@@ -108,7 +108,12 @@ fn fetch_of_an_unfinished_job_says_how_far_it_is() {
     let s = run(&["submit", scene.to_str().unwrap(), "--server", &server.url]);
     assert!(s.status.success(), "{}", stderr(&s));
     let job = stdout(&s).trim().to_string();
-    let f = run(&["fetch", &job, "--server", &server.url, "--out", tmp.path().join("o").to_str().unwrap()]);
+    // An empty TESSERA_CA_FILE (or any empty TESSERA_ variable) counts as unset.
+    let f = Command::new(bin("tessera"))
+        .args(["fetch", &job, "--server", &server.url, "--out", tmp.path().join("o").to_str().unwrap()])
+        .env("TESSERA_CA_FILE", "")
+        .output()
+        .unwrap();
     assert!(!f.status.success());
     assert!(stderr(&f).contains("not finished: 0.0% done (queued)") && stderr(&f).contains("--wait"), "{}", stderr(&f));
     let d = run(&["delete", &job, "--server", &server.url]);

@@ -397,6 +397,16 @@ fn long_names_and_repeated_hosts_are_the_clients_errors_and_are_quoted_briefly()
     assert!(body.len() < 2000, "the answer quotes the name whole: {} bytes", body.len());
     let v: Value = serde_json::from_slice(&body).unwrap();
     assert!(v["error"]["message"].as_str().unwrap().contains(&format!("({} bytes)", name.len())), "{v}");
+    // Long values in a query or a path are quoted briefly too.
+    let long = "c".repeat(4000);
+    for (path, status) in [(format!("/api/v1/jobs?state={long}"), 400), (format!("/api/v1/jobs/j/images/{long}"), 404)]
+    {
+        let (code, body) = server.get(&path);
+        assert_eq!(code, status, "{path:.40}");
+        let v: Value = serde_json::from_slice(&body).unwrap();
+        let msg = v["error"]["message"].as_str().unwrap();
+        assert!(msg.len() < 600 && msg.contains("(4000 bytes)"), "{msg}");
+    }
     // Two Host headers: one may pass a check the other fails.
     let addr = server.url.trim_start_matches("http://");
     let (status, text) = raw(

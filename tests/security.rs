@@ -186,7 +186,14 @@ fn workers_need_the_worker_token_and_their_own_secret() {
         let (code, v) = as_json(http(r));
         assert_eq!((code, v["error"]["code"].as_str()), (409, Some("protocol")), "{body}: {v}");
         let msg = v["error"]["message"].as_str().unwrap();
-        assert!(msg.contains(&format!("this server {}", tessera_proto::wire::PROTOCOL)), "{msg}");
+        let ours = tessera_proto::wire::PROTOCOL;
+        let named =
+            if body.get("protocol").is_some() { "this worker speaks protocol 1" } else { "names no `protocol`" };
+        assert!(
+            msg.contains(named)
+                && [format!("this server {ours}"), format!("speaks protocol {ours}")].iter().any(|s| msg.contains(s)),
+            "{msg}"
+        );
     }
     let mallory = FakeWorker::register(&server.url, Some(WORKERS));
     let honest = FakeWorker::register(&server.url, Some(WORKERS));
@@ -524,6 +531,23 @@ fn the_admin_drains_disables_and_removes_workers_and_nobody_else_may() {
         .output()
         .unwrap();
     assert!(String::from_utf8_lossy(&out.stdout).contains("waiting: no worker is active"), "{out:?}");
+    // And one following it (`fetch --wait`, as `submit --wait`) is told as well.
+    let mut follower = Command::new(bin("tessera"))
+        .args(["fetch", &job, "--wait", "--server", &server.url, "--out"])
+        .arg(tempfile::tempdir().unwrap().path())
+        .env("TESSERA_TOKEN", ALICE)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let lines = std::io::BufReader::new(follower.stderr.take().unwrap());
+    std::thread::spawn(move || std::io::BufRead::lines(lines).map_while(Result::ok).for_each(|l| drop(tx.send(l))));
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let told = std::iter::from_fn(|| rx.recv_timeout(deadline.saturating_duration_since(Instant::now())).ok())
+        .find(|l| l.contains("waits: no worker is active"));
+    follower.kill().unwrap();
+    follower.wait().unwrap();
+    assert!(told.is_some(), "fetch --wait never said why the job waits");
     let other = FakeWorker::register(&server.url, Some(WORKERS));
     assert_eq!(waiting(&server), Value::Null, "an active worker is there");
     assert_eq!(other.ask()["kind"], "tile", "the disabled worker's tile was not handed out again");

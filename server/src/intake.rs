@@ -57,6 +57,7 @@ impl SubmittedForm {
         let mut priority = 0i64;
         let mut job_name = None;
         let mut tile_size = default_tile_size;
+        let mut tile_size_given = false;
         let mut strict = false;
         let (mut target_error, mut time_limit, mut max_samples) = (None, None, None);
         let (mut samples, mut scale) = (None, None);
@@ -109,6 +110,7 @@ impl SubmittedForm {
                 }
                 ("tile_size", None) => {
                     let t = small_text(field, "tile_size").await?;
+                    tile_size_given = true;
                     tile_size = t
                         .trim()
                         .parse()
@@ -166,6 +168,14 @@ impl SubmittedForm {
         if adaptive.is_some() && samples.is_some() {
             return Err(ApiError::bad_request(
                 "samples fixes every pixel's count; a render to target_error or time_limit takes max_samples",
+            ));
+        }
+        if adaptive.is_some() && tile_size_given {
+            // Such an image is cut by its error grid, round by round: a tile side given
+            // would be dropped without a word.
+            return Err(ApiError::bad_request(
+                "tile_size does not apply to a render to target_error or time_limit: its tiles are runs of \
+                 its error grid's 32-pixel blocks, sized by each round's work; leave tile_size out",
             ));
         }
         if adaptive.is_none() && max_samples.is_some() {

@@ -96,8 +96,9 @@ pub struct Upload {
     dir: tempfile::TempDir,
     /// Relative path → size.
     files: BTreeMap<String, u64>,
-    /// Each path in lower case → the path: two that differ only in case are refused, and
-    /// so are a file and a folder that do (ordered, for the folder's look-up).
+    /// Each path in NFC and lower case → the path: two that differ only in case or Unicode
+    /// form are refused, and so are a file and a folder that do (ordered, for the folder's
+    /// look-up).
     folded: BTreeMap<String, String>,
     total: u64,
     limits: Limits,
@@ -164,7 +165,8 @@ impl Upload {
         }
         // A worker on a file system that ignores case (macOS, Windows) would keep one of
         // the two, and render another scene than the one uploaded.
-        let lower = rel.to_lowercase();
+        // macOS's file systems also take `é` as one character or two as one name.
+        let lower = icu_normalizer::ComposingNormalizerBorrowed::new_nfc().normalize(rel).to_lowercase();
         let lower_folder = format!("{lower}/");
         let below = self
             .folded
@@ -174,8 +176,8 @@ impl Upload {
         let above = lower.match_indices('/').find_map(|(i, _)| self.folded.get(&lower[..i]));
         if let Some(other) = self.folded.get(&lower).or(below.map(|(_, v)| v)).or(above) {
             return Err(ApiError::bad_request(format!(
-                "the upload holds `{other}` and `{rel}`, whose names differ only in case: a worker on a file \
-                 system that ignores case (macOS, Windows) would keep one of them; rename one"
+                "the upload holds `{other}` and `{rel}`, whose names differ only in case or Unicode form: a \
+                 worker on a file system that ignores them (macOS, Windows) would keep one of them; rename one"
             ))
             .with_details(json!({ "path": rel, "other": other })));
         }
@@ -724,6 +726,9 @@ mod tests {
         assert!(up.begin_file("PLY").is_ok());
         assert!(up.begin_file("ply/x").unwrap_err().message.contains("`PLY` and `ply/x`"));
         assert!(up.begin_file("x/Y").unwrap_err().message.contains("differ only in case"), "x/y/z is a file below");
+        // `é` as one character (NFC) and as `e` with a combining accent (NFD).
+        up.begin_file("caf\u{e9}.png").unwrap();
+        assert!(up.begin_file("cafe\u{301}.png").unwrap_err().message.contains("Unicode form"));
         for name in ["box.ply.", "box.ply ", "dir./a"] {
             assert!(up.begin_file(name).unwrap_err().message.contains("ends with a dot or a space"), "{name}");
         }

@@ -79,6 +79,19 @@ pub fn base_url(url: &str) -> Result<String, String> {
     Ok(with_scheme)
 }
 
+/// Removes the empty `TESSERA_*` variables of this process, before the command line is
+/// parsed: `TESSERA_CA_FILE= tessera ...` means no CA file, as a shell user expects, not
+/// an option given without its value.
+pub fn unset_empty_tessera_vars() {
+    let empty: Vec<_> = std::env::vars_os()
+        .filter(|(k, v)| v.is_empty() && k.to_str().is_some_and(|k| k.starts_with("TESSERA_")))
+        .map(|(k, _)| k)
+        .collect();
+    for k in empty {
+        std::env::remove_var(k);
+    }
+}
+
 /// The certificates that vouch for an `https://` server: those in `ca_file` (PEM) when
 /// given — a farm's own CA, as curl's `--cacert` — otherwise the system's.
 pub fn trust_roots(ca_file: Option<&Path>) -> Result<Vec<ureq::tls::Certificate<'static>>, String> {
@@ -96,8 +109,13 @@ pub fn trust_roots(ca_file: Option<&Path>) -> Result<Vec<ureq::tls::Certificate<
                 // A block that is not a certificate (mangled, or another kind of DER) is
                 // refused now, not at the first handshake as an unknown issuer.
                 let der = rustls::pki_types::CertificateDer::from(c.der());
-                rustls::RootCertStore::empty().add(der).map_err(|e| {
-                    format!("--ca-file {}: a PEM block there is not a certificate ({e})", path.display())
+                // rustls' own words ("invalid peer certificate: BadEncoding") speak of
+                // a peer; this is the file's block.
+                rustls::RootCertStore::empty().add(der).map_err(|_| {
+                    format!(
+                        "--ca-file {}: a CERTIFICATE block there does not parse as an X.509 certificate",
+                        path.display()
+                    )
                 })?;
                 certs.push(c)
             }
@@ -434,7 +452,7 @@ mod tests {
         // A CERTIFICATE block of base64 that is no certificate: refused now, by name.
         let fake = dir.join("fake.pem");
         std::fs::write(&fake, "-----BEGIN CERTIFICATE-----\naGVsbG8gd29ybGQ=\n-----END CERTIFICATE-----\n").unwrap();
-        assert!(trust_roots(Some(&fake)).unwrap_err().contains("is not a certificate"));
+        assert!(trust_roots(Some(&fake)).unwrap_err().contains("does not parse as an X.509 certificate"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -4,6 +4,7 @@
 
 use super::*;
 use crate::book::JobFilter;
+use crate::error::quoted;
 use crate::viewer::Look;
 use tessera_tracer::output::Format;
 
@@ -115,7 +116,10 @@ impl ListQuery {
         let state = match self.state.as_deref() {
             None | Some("") => None,
             Some(s) => Some(JobState::parse(s).ok_or_else(|| {
-                ApiError::bad_request(format!("state `{s}` is none of queued, running, done, failed, cancelled"))
+                ApiError::bad_request(format!(
+                    "state `{}` is none of queued, running, done, failed, cancelled",
+                    quoted(s)
+                ))
             })?),
         };
         let limit = self.limit.unwrap_or(100);
@@ -389,14 +393,18 @@ pub(super) async fn get_image(
     PathParams((id, file)): PathParams<(String, String)>,
     QueryParams(q): QueryParams<ImageQuery>,
 ) -> ApiResult<Response> {
-    let (stem, ext) =
-        file.rsplit_once('.').ok_or_else(|| ApiError::not_found(format!("`{file}`: ask for NAME.exr or NAME.png")))?;
+    let (stem, ext) = file
+        .rsplit_once('.')
+        .ok_or_else(|| ApiError::not_found(format!("`{}`: ask for NAME.exr or NAME.png", quoted(&file))))?;
     let format = Format::of_extension(ext).ok_or_else(|| {
-        ApiError::not_found(format!("`{file}`: images are served as .exr and .png (and .hdr or .ppm when asked)"))
+        ApiError::not_found(format!(
+            "`{}`: images are served as .exr and .png (and .hdr or .ppm when asked)",
+            quoted(&file)
+        ))
     })?;
     let found = image_lookup(&st, &id, stem, &caller)
         .await?
-        .ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{stem}`")))?;
+        .ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{}`", quoted(stem))))?;
     let outputs = found.info.outputs();
     let Some(output) = outputs.iter().find(|f| f.format == format) else {
         let served: Vec<&str> = outputs.iter().map(|f| f.name.as_str()).collect();

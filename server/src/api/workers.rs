@@ -3,6 +3,7 @@
 
 use super::*;
 use crate::book::{Book, BookResult};
+use crate::error::quoted;
 
 /// A job's bundle, for registered workers (by their secret) and for callers who may see
 /// a job that uses it.
@@ -30,7 +31,7 @@ pub(super) async fn get_bundle(
         return Err(match crate::credentials::bearer(&headers) {
             None => ApiError::unauthorized("bundles are served to registered workers and to their jobs' owners"),
             // A client who may not see it is not told it exists.
-            Some(_) if known => ApiError::not_found(format!("no bundle `{hash}`")),
+            Some(_) if known => ApiError::not_found(format!("no bundle `{}`", quoted(&hash))),
             // Neither a worker's secret nor a client token (the metrics token, say).
             Some(_) => ApiError::unauthorized(
                 "the token sent is neither a registered worker's secret nor a client token: bundles are served \
@@ -59,10 +60,20 @@ pub(super) async fn register_worker(
         return Err(ApiError::new(
             StatusCode::CONFLICT,
             "protocol",
-            format!(
-                "this worker speaks protocol {}, this server {PROTOCOL}: run the tessera-worker of the server's release",
-                req.protocol
-            ),
+            if req.protocol == 0 {
+                // `protocol` left out (serde's default): a hand-written client, or a worker
+                // from before the field.
+                format!(
+                    "the registration names no `protocol`: this server speaks protocol {PROTOCOL}; send \
+                     `\"protocol\": {PROTOCOL}`, or run the tessera-worker of the server's release"
+                )
+            } else {
+                format!(
+                    "this worker speaks protocol {}, this server {PROTOCOL}: run the tessera-worker of the server's \
+                     release",
+                    req.protocol
+                )
+            },
         )
         .with_details(json!({ "worker": req.protocol, "server": PROTOCOL })));
     }
