@@ -84,6 +84,11 @@ pub enum FarmCommand {
         /// albedo, normal, depth, spp, comma-separated.
         #[arg(long, value_name = "LIST", value_parser = pass_names)]
         passes: Option<String>,
+        /// Denoise each image once it is assembled, on the server (as `tessera render
+        /// --denoise`): STEM_denoised.exr beside the raw STEM.exr, the PNG from the
+        /// denoised one. The server needs Open Image Denoise (`pip install pyoidn`).
+        #[arg(long)]
+        denoise: bool,
     },
     /// Show one job (its images, warnings and errors), or list the jobs, as a table.
     Status {
@@ -227,6 +232,7 @@ struct SubmitOptions {
     samples: Option<u32>,
     scale: Option<f32>,
     passes: Option<String>,
+    denoise: bool,
 }
 
 /// The archives the server unpacks as a job's bundle.
@@ -282,6 +288,7 @@ fn submit(farm: &Farm, path: &Path, in_archive: Option<&str>, o: &SubmitOptions)
         ("samples", o.samples.map(|t| t.to_string())),
         ("scale", o.scale.map(|t| t.to_string())),
         ("passes", o.passes.clone()),
+        ("denoise", o.denoise.then(|| "1".to_string())),
         ("strict", o.strict.then(|| "1".to_string())),
         ("name", o.name.clone()),
     ]
@@ -678,6 +685,7 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
             samples,
             scale,
             passes,
+            denoise,
         } => {
             let farm = Farm::new(&server)?;
             let options = SubmitOptions {
@@ -691,6 +699,7 @@ pub fn run(cmd: FarmCommand) -> Result<()> {
                 samples,
                 scale,
                 passes,
+                denoise,
             };
             let answer = submit(&farm, &scene, scene_in_archive.as_deref(), &options)?;
             for w in &answer.warnings {

@@ -428,6 +428,55 @@ fn bad_uploads_get_clear_errors_and_the_server_keeps_serving() {
     assert_eq!(code, 404);
 }
 
+/// Denoised on the server once assembled, as `tessera render --denoise` denoises: the
+/// raw EXR, the denoised one and the PNG made from it equal the direct render's to the bit
+/// (OIDN on the CPU at the same thread count repeats itself, `tests/passes.rs`); the
+/// denoised EXR is fetched beside the raw one and the time is in the event log. A server
+/// told of a library that is not there does not start.
+#[test]
+fn denoised_on_the_farm_as_tessera_render_denoises() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = repo().join("scenes/demo/path_cornell.xml");
+    let s = scene.to_str().unwrap();
+    let options = ["--samples", "24", "--scale", "0.5"];
+    let direct = tmp.path().join("direct");
+    let mut args = vec!["render", s, "--out", direct.to_str().unwrap(), "--denoise"];
+    args.extend(options);
+    tessera(&args);
+    let server = Server::start(&tmp.path().join("data"), 1, &[]);
+    let mut args = vec!["submit", s, "--server", &server.url, "--tile-size", "16", "--denoise"];
+    args.extend(options);
+    let out = server.tessera(&args);
+    let job = out.lines().next().unwrap().trim().to_string();
+    let v = server.wait_state(&job, "done", Duration::from_secs(120));
+    let files = v["images"][0]["files"].as_array().unwrap();
+    assert!(files.iter().any(|f| f == "path_cornell_denoised.exr"), "{v}");
+    let farm = tmp.path().join("farm");
+    fetch(&server, &job, &farm);
+    assert_same_files(&direct, &farm, &["path_cornell"]);
+    let denoised = |dir: &Path| std::fs::read(dir.join("path_cornell_denoised.exr")).unwrap();
+    assert!(denoised(&direct) == denoised(&farm), "the farm's denoised EXR differs from tessera render's");
+    let events = server.json(&format!("/api/v1/jobs/{job}/events"));
+    assert!(events.to_string().contains("path_cornell, denoised in "), "{events}");
+    let (code, tar) = server.get(&format!("/api/v1/jobs/{job}/outputs"));
+    let name = b"path_cornell_denoised.exr";
+    assert!(code == 200 && tar.windows(name.len()).any(|w| w == name), "the archive lacks the denoised EXR");
+    // With a target error, not yet: said so.
+    let o = Command::new(bin("tessera"))
+        .args(["submit", s, "--server", &server.url, "--denoise", "--target-error", "0.01"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("not offered on the farm yet"), "{err}");
+    let o = Command::new(bin("tessera-server"))
+        .args(["--listen", "127.0.0.1:0", "--workers", "0", "--oidn-lib", "/nonexistent-oidn", "--data"])
+        .arg(tmp.path().join("data2"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--oidn-lib") && err.contains("pip install pyoidn"), "{err}");
+}
+
 #[test]
 fn cancel_stops_handing_out_tiles() {
     let tmp = tempfile::tempdir().unwrap();

@@ -62,10 +62,9 @@ fn the_farm_keeps_the_warnings_on_the_job_and_strict_refuses() {
         let (code, body) = http(agent().post(&format!("{}/api/v1/jobs", server.url)).send(form));
         (code, serde_json::from_slice::<Value>(&body).unwrap_or(Value::Null))
     };
-    // A field of what the farm does not offer yet is named as such, not as a typo; a
-    // pass it does not know is named.
+    // A field's bad value, and a pass the farm does not know, are named.
     for (field, value, says) in
-        [("denoise", "1", "not offered on the farm yet"), ("passes", "albedo,glow", "`glow` is not a pass")]
+        [("denoise", "yes", "denoise must be 1 or 0"), ("passes", "albedo,glow", "`glow` is not a pass")]
     {
         let form = Form::new().part("scene", Part::bytes(xml.as_bytes()).file_name("ball.xml")).text(field, value);
         let (code, body) = http(agent().post(&format!("{}/api/v1/jobs", server.url)).send(form));

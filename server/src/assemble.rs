@@ -35,7 +35,7 @@ fn accumulate(
     }
     let mut img = HdrImage::new(w, h);
     // The passes' sums, from the tiles that carry them (each pixel's once).
-    let mut aux = (!info.passes.is_empty()).then(|| AuxImage {
+    let mut aux = (!info.passes.is_empty() || info.denoise).then(|| AuxImage {
         width: w,
         height: h,
         sums: vec![0.0; w as usize * h as usize * AUX_FLOATS],
@@ -94,19 +94,39 @@ fn bands_of(tiles: &[TileRecord], height: u32) -> Vec<(u32, u32)> {
 }
 
 /// Assembles a complete image and writes `{name}.exr`, `{name}.png` (tone-mapped or
-/// clamped as the camera asks) and, when the scene asked for one, `{name}.hdr`.
-pub fn assemble_image(files: &DataDir, job: &str, image: u32, info: &ImageInfo, tiles: &[TileRecord]) -> Result<()> {
+/// clamped as the camera asks) and, when the scene asked for one, `{name}.hdr`; an image
+/// submitted with `denoise` is denoised as `tessera render --denoise` does (the RT
+/// filter with the albedo and normal passes, OIDN's own thread count), written as
+/// `{name}_denoised.exr`, and its 8-bit files made from that. Returns the denoise's
+/// seconds.
+pub fn assemble_image(
+    files: &DataDir,
+    job: &str,
+    image: u32,
+    info: &ImageInfo,
+    tiles: &[TileRecord],
+    denoiser: &crate::denoiser::Denoiser,
+) -> Result<Option<f64>> {
     let (img, aux) = accumulate(files, job, image, info, tiles)?;
     // Every pixel has the image's samples: the spp pass is that count.
-    let layers = aux.map(|a| a.channels(&info.passes, &|_| info.num_samples as f32)).unwrap_or_default();
-    write_outputs(files, job, info, &img, &layers)
+    let layers = aux.as_ref().map(|a| a.channels(&info.passes, &|_| info.num_samples as f32)).unwrap_or_default();
+    let denoised = match (&aux, info.denoise) {
+        (Some(aux), true) => {
+            let oidn = denoiser.get().map_err(|e| anyhow::anyhow!("denoising image `{}`: {e}", info.name))?;
+            let t = std::time::Instant::now();
+            let d = oidn.denoise(&img, Some(&aux.albedo()), Some(&aux.normal()), false, 0)?;
+            Some((d, t.elapsed().as_secs_f64()))
+        }
+        _ => None,
+    };
+    write_outputs(files, job, info, &img, &layers, denoised.as_ref().map(|(d, _)| d))?;
+    Ok(denoised.map(|(_, s)| s))
 }
 
 /// What an image's assembly takes at its peak, about (`ASSEMBLY_BYTES_PER_PIXEL`, and
-/// the passes' sums and channels when it has them).
+/// the passes' sums and channels, and the denoise's buffers, when it has them).
 pub fn memory_of(info: &ImageInfo) -> u64 {
-    let per_pixel = crate::tiles::ASSEMBLY_BYTES_PER_PIXEL + crate::tiles::passes_bytes_per_pixel(&info.passes);
-    u64::from(info.width) * u64::from(info.height) * per_pixel
+    u64::from(info.width) * u64::from(info.height) * crate::tiles::assembly_bytes_per_pixel(info)
 }
 
 /// Memory for assemblies at once (`--max-assembly-mb`): each takes its share before it
@@ -154,14 +174,20 @@ impl Drop for Share<'_> {
 const ENCODE_APART_PIXELS: usize = 1 << 22;
 
 /// Writes the files a complete image becomes (`ImageInfo::outputs`), each durably; the
-/// EXR with `layers` (the render passes) beside the beauty.
+/// EXR with `layers` (the render passes) beside the beauty; with `denoised`, that as
+/// `{name}_denoised.exr` and the 8-bit files from it.
 pub fn write_outputs(
     files: &DataDir,
     job: &str,
     info: &ImageInfo,
     img: &HdrImage,
     layers: &[ExrChannel],
+    denoised: Option<&HdrImage>,
 ) -> Result<()> {
+    if let (Some(d), Some(name)) = (denoised, info.denoised_output()) {
+        files.write_output(job, &name, &d.encode_exr()?)?;
+    }
+    let shown = denoised.unwrap_or(img);
     let (hdr, ldr): (Vec<OutputFile>, Vec<OutputFile>) = info.outputs().into_iter().partition(|f| f.format.is_hdr());
     let write_hdr = || -> Result<()> {
         for f in &hdr {
@@ -174,9 +200,9 @@ pub fn write_outputs(
         Ok(())
     };
     let write_ldr = || -> Result<()> {
-        let eight_bit = ldr_image(img, info.tonemap.as_ref());
+        let eight_bit = ldr_image(shown, info.tonemap.as_ref());
         for f in &ldr {
-            files.write_output(job, &f.name, &encode(f.format, img, Some(&eight_bit))?)?;
+            files.write_output(job, &f.name, &encode(f.format, shown, Some(&eight_bit))?)?;
         }
         Ok(())
     };

@@ -22,11 +22,18 @@ struct Shared {
     previews: Arc<Previews>,
     /// What assemblies running at once may take: each waits for its share.
     memory: MemoryBudget,
+    /// For the images submitted with `denoise`.
+    denoiser: Arc<crate::denoiser::Denoiser>,
 }
 
 impl Assembler {
-    pub fn new(book: Arc<JobBook>, previews: Arc<Previews>, max_bytes: u64) -> Assembler {
-        let shared = Arc::new(Shared { book, previews, memory: MemoryBudget::new(max_bytes) });
+    pub fn new(
+        book: Arc<JobBook>,
+        previews: Arc<Previews>,
+        denoiser: Arc<crate::denoiser::Denoiser>,
+        max_bytes: u64,
+    ) -> Assembler {
+        let shared = Arc::new(Shared { book, previews, memory: MemoryBudget::new(max_bytes), denoiser });
         Assembler { shared, running: Mutex::default() }
     }
 
@@ -47,18 +54,19 @@ impl Assembler {
             let _memory = st.memory.take(assemble::memory_of(info));
             let (info, written) = match input {
                 AssemblyInput::Tiles(info, tiles) => {
-                    let r = assemble::assemble_image(st.book.files(), &job, image, &info, &tiles);
+                    let r = assemble::assemble_image(st.book.files(), &job, image, &info, &tiles, &st.denoiser);
                     (info, r)
                 }
                 AssemblyInput::Adaptive(info, sums) => {
-                    let r = assemble::write_outputs(st.book.files(), &job, &info, &sums.image(), &[]);
+                    let r =
+                        assemble::write_outputs(st.book.files(), &job, &info, &sums.image(), &[], None).map(|()| None);
                     (info, r)
                 }
             };
-            let result = written.and_then(|()| {
+            let result = written.and_then(|denoised_s| {
                 let j = job.clone();
                 st.book
-                    .call_blocking(move |b| b.image_assembled(&j, image))
+                    .call_blocking(move |b| b.image_assembled(&j, image, denoised_s))
                     .and_then(|r| r)
                     .map_err(anyhow::Error::from)
             });

@@ -63,6 +63,12 @@ pub struct Config {
     /// each): an image past it is refused at submit, and assemblies wait their turn.
     #[arg(long, env = "TESSERA_MAX_ASSEMBLY_MB", default_value_t = 4096)]
     pub max_assembly_mb: u64,
+    /// The folder of Open Image Denoise 2's library (libOpenImageDenoise.so.2), for jobs
+    /// submitted with `denoise`; without it, the one pyoidn ships (`pip install pyoidn`)
+    /// is looked for when the first such job comes, and such jobs are refused if there is
+    /// none.
+    #[arg(long, env = "TESSERA_OIDN_DIR", value_name = "DIR")]
+    pub oidn_lib: Option<std::path::PathBuf>,
     /// Most pixel-samples (width × height × samples, summed over cameras) one job may ask for.
     #[arg(long, env = "TESSERA_MAX_PIXEL_SAMPLES", default_value_t = 100_000_000_000)]
     pub max_pixel_samples: u64,

@@ -38,6 +38,8 @@ pub struct SubmittedForm {
     pub scale: Option<f32>,
     /// Render passes for every image (`tessera render --passes`).
     pub passes: Vec<tessera_tracer::passes::Pass>,
+    /// Denoise each image after assembly (`denoise`).
+    pub denoise: bool,
 }
 
 impl SubmittedForm {
@@ -62,6 +64,7 @@ impl SubmittedForm {
         let (mut target_error, mut time_limit, mut max_samples) = (None, None, None);
         let (mut samples, mut scale) = (None, None);
         let mut passes = Vec::new();
+        let mut denoise = false;
         // A setting given twice is refused, not taken last-wins: the two cannot both hold.
         let mut settings_seen: Vec<String> = Vec::new();
         while let Some(mut field) = mp.next_field().await.map_err(multipart_err)? {
@@ -146,16 +149,18 @@ impl SubmittedForm {
                     passes = tessera_tracer::passes::parse_passes(&list)
                         .map_err(|e| ApiError::bad_request(format!("passes: {e}")))?;
                 }
-                // Named, so that nobody takes the refusal for a typo of theirs.
-                ("denoise", _) => {
-                    return Err(ApiError::bad_request(
-                        "`denoise` is not offered on the farm yet: denoise with `tessera render --denoise` for now",
-                    ))
+                ("denoise", None) => {
+                    let t = small_text(field, "denoise").await?;
+                    denoise = match t.trim() {
+                        "1" | "true" => true,
+                        "0" | "false" | "" => false,
+                        other => return Err(ApiError::bad_request(format!("denoise must be 1 or 0, got `{other}`"))),
+                    };
                 }
                 (other, _) => {
                     return Err(ApiError::bad_request(format!(
                         "unexpected form field `{other}` (expected scene, assets, bundle, name, priority, tile_size, \
-                         target_error, time_limit, max_samples, samples, scale, passes, strict)"
+                         target_error, time_limit, max_samples, samples, scale, passes, denoise, strict)"
                     )))
                 }
             }
@@ -216,6 +221,7 @@ impl SubmittedForm {
             samples,
             scale,
             passes,
+            denoise,
         })
     }
 
@@ -234,6 +240,7 @@ impl SubmittedForm {
             samples,
             scale,
             passes,
+            denoise,
         } = self;
         let mut validated = validate(&up, scene_path)?;
         // As `tessera render --scale --samples` changes the scene's cameras, so that the
@@ -247,8 +254,29 @@ impl SubmittedForm {
                 i.num_samples = n;
             }
             i.passes = passes.clone();
+            i.denoise = denoise;
+        }
+        if denoise {
+            // `STEM_denoised.exr` must not be another camera's output.
+            let stems: Vec<&str> =
+                validated.images.iter().map(|i| tessera_tracer::output::image_stem(&i.image_name)).collect();
+            if let Some(s) = stems.iter().find(|s| stems.contains(&format!("{s}_denoised").as_str())) {
+                return Err(ApiError::bad_request(format!(
+                    "denoise would write `{s}_denoised.exr`, which another camera's image is named; rename one"
+                )));
+            }
+            // Refused now, not at the assembly after the render: the server cannot denoise.
+            st.denoiser
+                .get()
+                .map_err(|e| ApiError::unprocessable("denoiser_missing", format!("the server's denoiser: {e}")))?;
         }
         if let Some(spec) = adaptive {
+            if denoise {
+                return Err(ApiError::bad_request(
+                    "denoise with target_error or time_limit is not offered on the farm yet (an image of varying \
+                     samples): `tessera render --denoise` denoises them",
+                ));
+            }
             if !passes.is_empty() {
                 return Err(ApiError::bad_request(
                     "passes with target_error or time_limit are not offered on the farm yet (an image of varying \

@@ -30,6 +30,9 @@ pub struct ImageInfo {
     pub scale: Option<f32>,
     /// The render passes its job asked for (`passes`), written as layers of its EXR.
     pub passes: Vec<tessera_tracer::passes::Pass>,
+    /// Denoised after assembly (the submit field `denoise`): `STEM_denoised.exr` beside
+    /// the raw EXR, the 8-bit files from the denoised image.
+    pub denoise: bool,
 }
 
 /// What an image rendered to a target error aims at (the submit fields `target_error`
@@ -49,9 +52,10 @@ pub struct AdaptiveSpec {
 impl ImageInfo {
     /// Whether a tile from sample `samples_start` on carries the render passes: the
     /// first tile of each rectangle, when the image has passes (they are traced over
-    /// the image's first samples, as `tessera render --passes` traces them).
+    /// the image's first samples, as `tessera render --passes` traces them); a denoised
+    /// image's too, for the albedo and normal the denoiser takes.
     pub fn carries_aux(&self, samples_start: u32) -> bool {
-        !self.passes.is_empty() && samples_start == 0
+        (!self.passes.is_empty() || self.denoise) && samples_start == 0
     }
 
     /// The length of the image's passes when tiles carry several (0: one pass a tile).
@@ -73,6 +77,12 @@ impl ImageInfo {
     pub fn outputs(&self) -> Vec<tessera_tracer::output::OutputFile> {
         use tessera_tracer::output::{output_files, Format};
         output_files(&self.image_name, &[Format::Exr, Format::Png])
+    }
+
+    /// The denoised EXR's name (`{stem}_denoised.exr`), for an image submitted with
+    /// `denoise`: served and fetched beside `outputs`.
+    pub fn denoised_output(&self) -> Option<String> {
+        self.denoise.then(|| format!("{}_denoised.exr", tessera_tracer::output::image_stem(&self.image_name)))
     }
 
     /// Pixel-samples of the whole image.

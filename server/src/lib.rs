@@ -12,6 +12,7 @@ mod body_pace;
 mod book;
 mod config;
 mod credentials;
+mod denoiser;
 mod disk;
 mod durable;
 mod error;

@@ -186,6 +186,7 @@ mod tests {
             adaptive: None,
             scale: None,
             passes: Vec::new(),
+            denoise: false,
         }
     }
 

@@ -34,6 +34,8 @@ pub struct AppState {
     pub assembler: Assembler,
     /// Finished images at an exposure and gamma, one at a time.
     pub viewer: crate::viewer::Viewer,
+    /// Open Image Denoise, for images submitted with `denoise` (shared with the assembler).
+    pub denoiser: Arc<crate::denoiser::Denoiser>,
 }
 
 impl AppState {
@@ -91,7 +93,13 @@ pub fn open_state(
     book.waits().set_max_parked(config.max_connections.max(1) / 2);
     let book = Arc::new(book);
     let previews = Arc::new(preview::Previews::default());
-    let assembler = Assembler::new(book.clone(), previews.clone(), config.max_assembly_mb.saturating_mul(1 << 20));
+    let denoiser = Arc::new(crate::denoiser::Denoiser::new(config.oidn_lib.clone())?);
+    let assembler = Assembler::new(
+        book.clone(),
+        previews.clone(),
+        denoiser.clone(),
+        config.max_assembly_mb.saturating_mul(1 << 20),
+    );
     let st = Arc::new(AppState {
         book,
         assembler,
@@ -118,6 +126,7 @@ pub fn open_state(
         metrics: Default::default(),
         disk: disk::DiskWatch::new(config.data.clone(), config.min_free_mb.saturating_mul(1 << 20)),
         viewer: crate::viewer::Viewer::new(config.max_assembly_mb.saturating_mul(1 << 20)),
+        denoiser,
     });
     Ok((st, events))
 }

@@ -42,6 +42,20 @@ pub fn passes_bytes_per_pixel(passes: &[tessera_tracer::passes::Pass]) -> u64 {
     (4 * tessera_tracer::passes::AUX_FLOATS + 8 * (channels + 3)) as u64
 }
 
+/// Bytes a pixel a denoise adds: the passes' sums, the albedo and normal taken out of
+/// them, OIDN's copies of its inputs and its output, and the denoised image's EXR
+/// (7 × 12 f32 triples and the sums' 32). OIDN's scratch comes on top, within the
+/// library's own cap.
+pub const DENOISE_BYTES_PER_PIXEL: u64 = 7 * 12 + 4 * tessera_tracer::passes::AUX_FLOATS as u64;
+
+/// An image's assembly at its peak, a pixel (`ASSEMBLY_BYTES_PER_PIXEL` and what its
+/// passes and denoise add).
+pub fn assembly_bytes_per_pixel(info: &ImageInfo) -> u64 {
+    ASSEMBLY_BYTES_PER_PIXEL
+        + passes_bytes_per_pixel(&info.passes)
+        + if info.denoise { DENOISE_BYTES_PER_PIXEL } else { 0 }
+}
+
 fn cap_error(cap: &str, flag: &str, limit: u64, value: u64, msg: String) -> ApiError {
     ApiError::unprocessable("job_too_large", msg)
         .with_details(json!({ "cap": cap, "limit": limit, "value": value, "flag": flag }))
@@ -96,8 +110,7 @@ pub fn check_caps(images: &[ImageInfo], requested_side: u32, caps: &JobCaps) -> 
         ));
     }
     for i in images {
-        let bytes =
-            u64::from(i.width) * u64::from(i.height) * (ASSEMBLY_BYTES_PER_PIXEL + passes_bytes_per_pixel(&i.passes));
+        let bytes = u64::from(i.width) * u64::from(i.height) * assembly_bytes_per_pixel(i);
         if bytes > caps.max_assembly_bytes {
             return Err(cap_error(
                 "max_assembly_mb",
@@ -279,6 +292,7 @@ mod tests {
             adaptive: None,
             scale: None,
             passes: Vec::new(),
+            denoise: false,
         }
     }
 

@@ -533,6 +533,7 @@ pub fn validate(up: &Upload, scene_path: String) -> Result<ValidatedJob, ApiErro
             adaptive: None,
             scale: None,
             passes: Vec::new(),
+            denoise: false,
         });
     }
     // Kept on the job and answered in every view of it: a scene of many unknown names

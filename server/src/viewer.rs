@@ -134,6 +134,7 @@ mod tests {
             adaptive: None,
             scale: None,
             passes: Vec::new(),
+            denoise: false,
         };
         let look = Look { stops: 0.0, gamma: Gamma::Srgb };
         // No such file: refused before it is opened.

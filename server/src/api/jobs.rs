@@ -51,6 +51,12 @@ pub(super) struct SubmitForm {
     /// `time_limit` yet.
     #[schema(value_type = Option<String>, pattern = "^(albedo|normal|depth|spp)(,(albedo|normal|depth|spp)){0,3}$")]
     passes: Option<String>,
+    /// `1` to denoise each image once assembled (Open Image Denoise's RT filter with the
+    /// albedo and normal, as `tessera render --denoise`): `NAME_denoised.exr` beside the
+    /// raw EXR, the PNG from it. 422 `denoiser_missing` when the server has no library;
+    /// not with `target_error` or `time_limit` yet.
+    #[schema(value_type = Option<String>, pattern = "^(1|0|true|false)?$")]
+    denoise: Option<String>,
     /// `1` to refuse a scene with warnings (422).
     #[schema(value_type = Option<String>, pattern = "^(1|0|true|false)?$")]
     strict: Option<String>,
@@ -402,9 +408,27 @@ pub(super) async fn get_image(
             quoted(&file)
         ))
     })?;
-    let found = image_lookup(&st, &id, stem, &caller)
-        .await?
-        .ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{}`", quoted(stem))))?;
+    let found = match image_lookup(&st, &id, stem, &caller).await? {
+        Some(found) => found,
+        // `{stem}_denoised.exr`: a denoised image's other EXR.
+        None => match stem.strip_suffix("_denoised") {
+            Some(raw) if format == Format::Exr => match image_lookup(&st, &id, raw, &caller).await? {
+                Some(f) if f.info.denoise => {
+                    if !f.assembled {
+                        return Err(ApiError::conflict(format!(
+                            "image `{raw}` is not finished; it is denoised once it is"
+                        )));
+                    }
+                    let name = f.info.denoised_output().unwrap_or_default();
+                    let path = st.files().output_path(&id, &name)?;
+                    return serve_file(&path, &headers, format.content_type()).await;
+                }
+                _ => None,
+            },
+            _ => None,
+        }
+        .ok_or_else(|| ApiError::not_found(format!("job `{id}` has no image `{}`", quoted(stem))))?,
+    };
     let outputs = found.info.outputs();
     let Some(output) = outputs.iter().find(|f| f.format == format) else {
         let served: Vec<&str> = outputs.iter().map(|f| f.name.as_str()).collect();
@@ -462,8 +486,9 @@ pub(super) async fn job_outputs(
     let job = st.book.call(move |b| b.view(&id2, &caller)).await??;
     let mut files = Vec::new();
     for (info, _) in job.rec.images.iter().zip(&job.images).filter(|(_, p)| p.assembled) {
-        for f in info.outputs() {
-            files.push((f.name.clone(), st.files().output_path(&id, &f.name)?));
+        for name in info.outputs().into_iter().map(|f| f.name).chain(info.denoised_output()) {
+            let path = st.files().output_path(&id, &name)?;
+            files.push((name, path));
         }
     }
     if files.is_empty() {

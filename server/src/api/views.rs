@@ -85,7 +85,7 @@ fn image_view(info: &crate::job::ImageInfo, p: &ImageSnapshot, stalled: bool) ->
     ImageView {
         name: info.name.clone(),
         image_name: info.image_name.clone(),
-        files: info.outputs().into_iter().map(|f| f.name).collect(),
+        files: info.outputs().into_iter().map(|f| f.name).chain(info.denoised_output()).collect(),
         camera: info.camera_id.clone(),
         width: info.width,
         height: info.height,
@@ -178,6 +178,7 @@ mod tests {
             adaptive: Some(AdaptiveSpec { target_error: 1e-3, time_limit_s: None, ray_counts: true }),
             scale: None,
             passes: Vec::new(),
+            denoise: false,
         }
     }
 

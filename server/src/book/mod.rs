@@ -1182,7 +1182,8 @@ impl Book {
 
     /// Records an image whose outputs are on disk; then removes its tile files (unless
     /// kept). Returns whether the job is done.
-    pub fn image_assembled(&self, job: &str, image: u32) -> BookResult<bool> {
+    /// `denoised_s`: how long its denoise took, for the event log.
+    pub fn image_assembled(&self, job: &str, image: u32, denoised_s: Option<f64>) -> BookResult<bool> {
         let (finishes, tiles) = {
             let mut inner = self.lock();
             inner.assembling.remove(&(job.to_string(), image));
@@ -1194,7 +1195,11 @@ impl Book {
             inner.db.assemble_image(job, image, finishes.then_some(now), result.as_ref())?;
             inner.sched.apply_assembled(job, image, finishes, Instant::now(), now);
             let name = inner.sched.job(job).map(|j| j.rec.images[image as usize].name.clone()).unwrap_or_default();
-            self.log(&mut inner, job, JobEventKind::ImageAssembled, name);
+            let detail = match denoised_s {
+                Some(s) => format!("{name}, denoised in {s:.2} s"),
+                None => name,
+            };
+            self.log(&mut inner, job, JobEventKind::ImageAssembled, detail);
             if finishes {
                 self.job_ended(job, JobState::Done);
                 self.log(&mut inner, job, JobEventKind::Done, String::new());
@@ -1475,6 +1480,7 @@ mod tests {
             adaptive: None,
             scale: None,
             passes: Vec::new(),
+            denoise: false,
         }];
         Submission {
             name: "s".into(),
@@ -1621,7 +1627,7 @@ mod tests {
             book.complete_tile(&w, &job, a.tile, &px).unwrap();
         }
         assert!(book.assembly_input(&job, 0).is_some());
-        assert!(book.image_assembled(&job, 0).unwrap(), "the job is done");
+        assert!(book.image_assembled(&job, 0, None).unwrap(), "the job is done");
         // A re-run is a new job of the first one's tiles, owned as it was.
         let (again, planned) = book.rerun(&job, &anyone).unwrap();
         assert_ne!(again.id, job);

@@ -1573,6 +1573,7 @@ mod tests {
                 adaptive: None,
                 scale: None,
                 passes: Vec::new(),
+                denoise: false,
             }],
         };
         let tiles = (0..tiles)

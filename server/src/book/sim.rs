@@ -215,6 +215,7 @@ fn random_job(rng: &mut Rng, seq: i64) -> (JobRecord, Vec<TileRecord>) {
         adaptive: None,
         scale: None,
         passes: Vec::new(),
+        denoise: false,
     };
     let tiles = plan_tiles(std::slice::from_ref(&info), 0);
     let rec = JobRecord {

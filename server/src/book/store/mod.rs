@@ -266,6 +266,9 @@ struct StoredImage {
     /// The render passes asked for, by name; absent without them.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     passes: Vec<String>,
+    /// Absent unless denoised.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    denoise: bool,
 }
 
 /// What an image rendered to a target error ended with (`images.result`).
@@ -327,6 +330,7 @@ impl From<&ImageInfo> for StoredImage {
             }),
             scale: i.scale,
             passes: i.passes.iter().map(|p| p.name().to_string()).collect(),
+            denoise: i.denoise,
         }
     }
 }
@@ -359,6 +363,7 @@ impl From<StoredImage> for ImageInfo {
             // Names are checked at the submit; a release that adds a pass bumps the
             // schema version, so that an older server never meets a name it lacks.
             passes: s.passes.iter().filter_map(|n| Pass::ALL.into_iter().find(|p| p.name() == n)).collect(),
+            denoise: s.denoise,
         }
     }
 }
@@ -575,6 +580,7 @@ pub(crate) mod tests {
             adaptive: None,
             scale: None,
             passes: Vec::new(),
+            denoise: false,
         }
     }
 
