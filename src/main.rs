@@ -644,7 +644,9 @@ fn render(
         let also: &[Format] = if exr || !options.passes.is_empty() || oidn.is_some() { &[Format::Exr] } else { &[] };
         let (hdr, ldr): (Vec<OutputFile>, Vec<OutputFile>) =
             output_files(&cam.image_name, also).into_iter().partition(|f| f.format.is_hdr());
+        let t_aux = Instant::now();
         let aux = (!options.passes.is_empty() || oidn.is_some()).then(|| AuxImage::render(&world, ci, cam.num_samples));
+        let t_aux = t_aux.elapsed().as_secs_f64();
         let layers = match &aux {
             Some(aux) if !options.passes.is_empty() => {
                 let counts = adaptive.as_ref().map(|r| r.image.pixel_samples());
@@ -681,10 +683,13 @@ fn render(
         );
         let mut written = ldr_written?;
         written.extend(hdr_written?);
+        let files = written.clone();
+        let mut denoised_file = None;
         if let Some(d) = &denoised {
             let p = out.join(format!("{}_denoised.exr", cam.image_stem()));
             d.write_exr(&p)?;
             written.push(format!("{} (denoised in {t_denoise:.3} s)", p.display()));
+            denoised_file = Some(p.display().to_string());
         }
         let spp = match &adaptive {
             None => format!("x{} spp", cam.num_samples),
@@ -737,8 +742,17 @@ fn render(
                 "instance_bytes": world.accel.instance_bytes(),
                 "instances": world.accel.instances.len(),
                 "peak_rss_bytes": peak_rss_bytes(),
-                "files": written,
+                "files": files,
             });
+            if aux.is_some() {
+                // What passes and a denoise cost beside the render: their camera rays,
+                // and the filter.
+                report["aux_s"] = t_aux.into();
+            }
+            if let Some(p) = denoised_file {
+                report["denoised"] = p.into();
+                report["denoise_s"] = t_denoise.into();
+            }
             if let (Some(r), Some(a)) = (&adaptive, &options.adaptive) {
                 let spp = r.image.samples_per_pixel();
                 let extra = serde_json::json!({

@@ -26,10 +26,14 @@ pub struct Variant {
     /// Rendered to each of the ladder's target errors with this sample cap
     /// (`--target-error E --max-samples CAP`) instead of at its sample counts.
     pub adaptive_cap: Option<u32>,
+    /// Denoised (`--denoise`): judged on the denoised image, timed with the passes'
+    /// rays and the filter.
+    pub denoise: bool,
 }
 
 /// `key=value[,key=value]`: `bin=PATH` picks another build, `adaptive=CAP` renders to
-/// the `--targets` errors under that sample cap, anything else is a render setting
+/// the `--targets` errors under that sample cap, `denoise=1` denoises each render (Open
+/// Image Denoise, as `tessera render --denoise`), anything else is a render setting
 /// (`sampler=importance`). The empty spec is this binary as it is.
 pub fn parse_variant(spec: &str, this_bin: &Path) -> Result<Variant> {
     let mut v = Variant {
@@ -37,6 +41,7 @@ pub fn parse_variant(spec: &str, this_bin: &Path) -> Result<Variant> {
         bin: this_bin.to_path_buf(),
         settings: Vec::new(),
         adaptive_cap: None,
+        denoise: false,
     };
     for kv in spec.split(',').filter(|s| !s.is_empty()) {
         let (k, val) = kv.split_once('=').with_context(|| format!("--variant: expected key=value, not `{kv}`"))?;
@@ -46,6 +51,13 @@ pub fn parse_variant(spec: &str, this_bin: &Path) -> Result<Variant> {
                 let cap = val.parse().ok().filter(|&c: &u32| c >= 2);
                 v.adaptive_cap =
                     Some(cap.with_context(|| format!("--variant adaptive=CAP: a sample cap >= 2, not `{val}`"))?);
+            }
+            "denoise" => {
+                v.denoise = match val {
+                    "1" => true,
+                    "0" => false,
+                    _ => bail!("--variant denoise=1 (or 0), not `{val}`"),
+                }
             }
             _ => v.settings.push(kv.to_string()),
         }
@@ -169,15 +181,16 @@ pub fn setup(scene: &BenchScene, opts: &Options) -> Result<SceneSetup> {
     Ok(SceneSetup { scene: scene.clone(), camera, scale })
 }
 
-fn render(
-    bin: &Path,
-    s: &SceneSetup,
-    rung: Rung,
+/// How one render is made beside its scene and rung: its seed, its `--set` settings
+/// and whether it is denoised.
+struct Recipe<'a> {
     seed: u32,
-    settings: &[String],
-    dir: &Path,
-    opts: &Options,
-) -> Result<Run> {
+    settings: &'a [String],
+    denoise: bool,
+}
+
+fn render(bin: &Path, s: &SceneSetup, rung: Rung, how: Recipe<'_>, dir: &Path, opts: &Options) -> Result<Run> {
+    let Recipe { seed, settings, denoise } = how;
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut cmd = Command::new(bin);
     cmd.arg("render").arg(&s.scene.path).arg("--out").arg(dir);
@@ -189,6 +202,9 @@ fn render(
         }
     };
     cmd.args(["--seed", &seed.to_string(), "--exr", "--json"]);
+    if denoise {
+        cmd.arg("--denoise");
+    }
     for kv in settings {
         cmd.args(["--set", kv]);
     }
@@ -196,16 +212,23 @@ fn render(
         cmd.args(["--threads", &t.to_string()]);
     }
     let (v, wall_s) = run_json(cmd, &format!("{} ({rung:?})", s.scene.name))?;
-    let exr = v["files"]
-        .as_array()
-        .and_then(|f| f.iter().filter_map(|x| x.as_str()).find(|x| x.ends_with(".exr") || x.ends_with(".hdr")))
-        .map(PathBuf::from)
-        .context("the render wrote no HDR image")?;
+    let exr = if denoise {
+        v["denoised"].as_str().map(PathBuf::from).context("the render wrote no denoised image")?
+    } else {
+        v["files"]
+            .as_array()
+            .and_then(|f| f.iter().filter_map(|x| x.as_str()).find(|x| x.ends_with(".exr") || x.ends_with(".hdr")))
+            .map(PathBuf::from)
+            .context("the render wrote no HDR image")?
+    };
+    // A denoised image costs its passes' rays and the filter as well.
+    let extra_s =
+        if denoise { v["aux_s"].as_f64().unwrap_or(0.0) + v["denoise_s"].as_f64().unwrap_or(0.0) } else { 0.0 };
     Ok(Run {
         exr,
         spp: v["spp"]["mean"].as_f64(),
         estimated: v["estimated_error"].as_f64(),
-        render_s: v["render_s"].as_f64().unwrap_or(f64::NAN),
+        render_s: v["render_s"].as_f64().unwrap_or(f64::NAN) + extra_s,
         wall_s,
         rays: v["rays"].as_u64().unwrap_or(0),
         peak_rss_bytes: v["peak_rss_bytes"].as_u64(),
@@ -263,7 +286,8 @@ pub fn reference(s: &SceneSetup, opts: &Options) -> Result<Reference> {
     if !cached.exists() {
         eprintln!("{}: rendering a converged reference ({} spp)", s.scene.name, opts.ref_spp);
         let tmp = opts.refs.join(format!("tmp-{}", s.scene.name));
-        let run = render(opts.this_bin, s, Rung::Samples(opts.ref_spp), 1, &s.scene.reference_set, &tmp, opts)?;
+        let how = Recipe { seed: 1, settings: &s.scene.reference_set, denoise: false };
+        let run = render(opts.this_bin, s, Rung::Samples(opts.ref_spp), how, &tmp, opts)?;
         std::fs::rename(&run.exr, &cached).with_context(|| format!("cannot keep {}", cached.display()))?;
         let _ = std::fs::remove_dir_all(&tmp);
     }
@@ -310,7 +334,8 @@ pub fn climb(s: &SceneSetup, v: &Variant, r: &Reference, opts: &Options) -> Resu
             Rung::Target { error, .. } => format!("e{error:e}"),
         };
         let dir = opts.out.join("renders").join(&s.scene.name).join(slug(&v.label)).join(name);
-        let run = render(&v.bin, s, rung, 0, &v.settings, &dir, opts)?;
+        let how = Recipe { seed: 0, settings: &v.settings, denoise: v.denoise };
+        let run = render(&v.bin, s, rung, how, &dir, opts)?;
         let img = HdrImage::read_hdr_file(&run.exr)?;
         let errors = errors(&img, &s.camera, r, opts.metric).with_context(|| s.scene.name.clone())?;
         let spp = match rung {
@@ -368,6 +393,9 @@ mod tests {
         assert!(parse_variant("sampler", me).is_err());
         assert_eq!(parse_variant("adaptive=512", me).unwrap().adaptive_cap, Some(512));
         assert!(parse_variant("adaptive=1", me).is_err());
+        let v = parse_variant("denoise=1", me).unwrap();
+        assert!(v.denoise && v.settings.is_empty(), "{v:?}");
+        assert!(parse_variant("denoise=yes", me).is_err());
         assert_eq!(slug("bin=/o/t,sampler=x"), "bin__o_t_sampler_x");
     }
 }
