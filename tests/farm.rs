@@ -461,6 +461,14 @@ fn denoised_on_the_farm_as_tessera_render_denoises() {
     let (code, tar) = server.get(&format!("/api/v1/jobs/{job}/outputs"));
     let name = b"path_cornell_denoised.exr";
     assert!(code == 200 && tar.windows(name.len()).any(|w| w == name), "the archive lacks the denoised EXR");
+    // The viewer's exposure applies to the denoised EXR unless asked for the raw one.
+    let view = |q: &str| server.get(&format!("/api/v1/jobs/{job}/images/path_cornell.png?{q}"));
+    let (d, raw) = (view("exposure=1&source=denoised"), view("exposure=1&source=raw"));
+    assert!(d.0 == 200 && raw.0 == 200 && d.1 != raw.1, "{} {}", d.0, raw.0);
+    assert_eq!(view("exposure=1").1, d.1, "the default is the denoised image");
+    for q in ["source=raw", "exposure=1&source=both"] {
+        assert_eq!(view(q).0, 400, "{q}");
+    }
     // With a target error, not yet: said so.
     let o = Command::new(bin("tessera"))
         .args(["submit", s, "--server", &server.url, "--denoise", "--target-error", "0.01"])

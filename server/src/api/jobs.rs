@@ -378,16 +378,20 @@ pub(super) struct ImageQuery {
     exposure: Option<String>,
     /// With it (or alone): `srgb` (the default) or a power from 0.1 to 10.
     gamma: Option<String>,
+    /// With an exposure or gamma, of a denoised image: which EXR they are applied to,
+    /// `denoised` (the default, as its PNG is made) or `raw`.
+    source: Option<String>,
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}/images/{file}", tag = "jobs", security(("client" = [])),
-    params(("id" = String, Path, description = "The job's id"), ("file" = String, Path, description = "NAME.exr or NAME.png, or NAME.hdr or NAME.ppm when the scene's ImageName asked for one (the image's `files`)"), ImageQuery),
+    params(("id" = String, Path, description = "The job's id"), ("file" = String, Path, description = "NAME.exr or NAME.png, or NAME.hdr or NAME.ppm when the scene's ImageName asked for one, and NAME_denoised.exr for a denoised image (the image's `files`)"), ImageQuery),
     responses(
         (status = 200, description = "The image (or, with `preview=1`, the tiles done so far, tone-mapped over them)",
             content(("image/png"), ("image/x-exr"), ("image/vnd.radiance"), ("image/x-portable-pixmap")),
             headers(("etag" = String, description = "Send back as If-None-Match (or If-Range)"))),
         (status = 206, description = "The byte range asked for (`Range`) of a finished image"),
         (status = 304, description = "Unchanged since the ETag sent"),
+        (status = 400, description = "An exposure, gamma or source out of its range, or a source without an exposure", body = ErrorBody),
         (status = 404, description = "No such job, image or format", body = ErrorBody),
         (status = 416, description = "A range outside the image"),
         (status = 409, description = "The image is not finished (ask with `preview=1`)", body = ErrorBody),
@@ -446,14 +450,31 @@ pub(super) async fn get_image(
                 "image `{stem}` is not finished: exposure and gamma are for a finished image's EXR"
             )));
         }
+        let raw = format!("{stem}.exr");
+        let source = match (q.source.as_deref(), found.info.denoised_output()) {
+            (None | Some("" | "denoised"), Some(denoised)) => denoised,
+            (None | Some("" | "raw"), _) => raw,
+            (Some("denoised"), None) => {
+                return Err(ApiError::bad_request(format!("image `{stem}` was not denoised: it has no denoised EXR")))
+            }
+            (Some(other), _) => {
+                return Err(ApiError::bad_request(format!("source is raw or denoised, not `{}`", quoted(other))))
+            }
+        };
         // A finished image never changes: its look's tag holds for good.
-        let etag = etag_of(format!("view\n{id}\n{stem}\n{}", look.key()).as_bytes());
+        let etag = etag_of(format!("view\n{id}\n{source}\n{}", look.key()).as_bytes());
         if client_has(&headers, &etag) {
             return Ok(tagged(&headers, etag, format.content_type(), axum::body::Body::empty()));
         }
-        let exr = st.files().output_path(&id, &format!("{stem}.exr"))?;
+        let exr = st.files().output_path(&id, &source)?;
         let png = st.viewer.png(exr, &found.info, look).await?;
         return Ok(tagged(&headers, etag, format.content_type(), png.into()));
+    }
+    if q.source.as_deref().is_some_and(|s| !s.is_empty()) {
+        return Err(ApiError::bad_request(
+            "source picks the EXR an exposure or gamma is applied to: add exposure (the PNG is the denoised image's; \
+             the EXRs are NAME.exr and NAME_denoised.exr)",
+        ));
     }
     if found.assembled {
         return serve_file(&path, &headers, format.content_type()).await;
