@@ -188,8 +188,14 @@ impl Farm {
         Ok(Farm { api: Api::new(&arg.server, arg.token.clone(), agent).map_err(|e| anyhow!(e))? })
     }
 
+    /// The URL of `path`, cut past 200 characters: a message names it, and a 5000-character
+    /// job id would bury the words that follow.
     fn url(&self, path: &str) -> String {
-        self.api.url(path)
+        let url = self.api.url(path);
+        match url.char_indices().nth(200) {
+            Some((at, _)) => format!("{}… ({} bytes)", &url[..at], url.len()),
+            None => url,
+        }
     }
 
     /// A failed call as the user reads it: the URL, then the server's words (with the

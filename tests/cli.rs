@@ -116,6 +116,10 @@ fn fetch_of_an_unfinished_job_says_how_far_it_is() {
         .unwrap();
     assert!(!f.status.success());
     assert!(stderr(&f).contains("not finished: 0.0% done (queued)") && stderr(&f).contains("--wait"), "{}", stderr(&f));
+    // A long id is named briefly, by the server's words and by the URL the CLI prints.
+    let long = "j".repeat(5000);
+    let f = run(&["status", &long, "--server", &server.url]);
+    assert!(!f.status.success() && stderr(&f).len() < 1000 && stderr(&f).contains("bytes)"), "{}", stderr(&f));
     let d = run(&["delete", &job, "--server", &server.url]);
     assert!(d.status.success());
     assert!(stdout(&d).contains("cancelled it") && stdout(&d).contains("deleted"), "{}", stdout(&d));

@@ -258,6 +258,10 @@ impl Link for HttpLink {
                     match o.status {
                         200..=299 => {}
                         500.. => again.push(*r),
+                        // The server finished the image without it (a time limit): expected.
+                        409 if o.code.as_deref() == Some("tile_not_wanted") => {
+                            tracing::debug!(job = %o.job_id, tile = o.tile, "result not wanted");
+                        }
                         status => {
                             tracing::debug!(job = %o.job_id, tile = o.tile, status, "result refused");
                             let message = o.message.as_deref().unwrap_or("");

@@ -228,6 +228,7 @@ impl From<BookError> for ApiError {
                     Refusal::WrongSecret(_) => ApiError::unauthorized(msg),
                     Refusal::NotLeaseHolder { .. } => ApiError::new(StatusCode::CONFLICT, "not_lease_holder", msg),
                     Refusal::JobEnded { .. } => ApiError::new(StatusCode::CONFLICT, "job_ended", msg),
+                    Refusal::NotWanted { .. } => ApiError::new(StatusCode::CONFLICT, "tile_not_wanted", msg),
                     Refusal::TileDone { .. } => ApiError::new(StatusCode::CONFLICT, "tile_done", msg),
                     Refusal::ImageIncomplete { .. } => ApiError::conflict(msg),
                     Refusal::Assembling(_) => ApiError::new(StatusCode::CONFLICT, "assembling", msg),

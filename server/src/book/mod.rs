@@ -59,6 +59,8 @@ pub enum Refusal {
     NotLeaseHolder { job: String, tile: u32, worker: String },
     #[error("job `{job}` is {state}")]
     JobEnded { job: String, state: JobState },
+    #[error("tile {tile} of job `{job}` is no longer wanted: its image was finished without it (a time limit or a target met)")]
+    NotWanted { job: String, tile: u32 },
     #[error("tile {tile} of job `{job}` is already done")]
     TileDone { job: String, tile: u32 },
     #[error("tile {tile} needs {expected} bytes of f32 RGB, got {got}")]

@@ -919,7 +919,15 @@ impl Scheduler {
         if matches!(j.rec.state, JobState::Cancelled | JobState::Failed) {
             return Err(Refusal::JobEnded { job: job.to_string(), state: j.rec.state });
         }
-        Self::check_holder(t, worker, job)?;
+        if let Err(e) = Self::check_holder(t, worker, job) {
+            // Taken back when its image's time ran out (or its job finished without it):
+            // not the worker's fault, and said so, not as a lost lease.
+            let image = j.images.get(t.rec.image as usize);
+            if j.rec.state == JobState::Done || image.is_some_and(|i| i.stopped || i.complete || i.assembled) {
+                return Err(Refusal::NotWanted { job: job.to_string(), tile });
+            }
+            return Err(e);
+        }
         if t.state == TileState::Done {
             return Ok(Completion::AlreadyDone);
         }
@@ -1695,7 +1703,9 @@ mod tests {
         assert_eq!(s.take_back_notes(&w), [], "told once");
         // The oldest lease is the one being rendered: it stays, and its result counts.
         assert!(matches!(s.check_result(&w, "a", first, 48), Ok(Completion::Accept(_))));
-        assert!(matches!(s.check_result(&w, "a", second, 48), Err(Refusal::NotLeaseHolder { .. })));
+        // The other's result is refused as not wanted (the worker logs it quietly), not
+        // as a lease lost.
+        assert!(matches!(s.check_result(&w, "a", second, 48), Err(Refusal::NotWanted { .. })));
         assert!(s.pick(&w, t0).unwrap().is_none(), "a stopped image's tiles are not handed out");
         s.assert_invariants();
     }
