@@ -103,14 +103,7 @@ impl SubmittedForm {
                         .parse()
                         .map_err(|_| ApiError::bad_request(format!("priority must be an integer, got `{t}`")))?;
                 }
-                ("strict", None) => {
-                    let t = small_text(field, "strict").await?;
-                    strict = match t.trim() {
-                        "1" | "true" => true,
-                        "0" | "false" | "" => false,
-                        other => return Err(ApiError::bad_request(format!("strict must be 1 or 0, got `{other}`"))),
-                    };
-                }
+                ("strict", None) => strict = flag_field(field, "strict").await?,
                 ("tile_size", None) => {
                     let t = small_text(field, "tile_size").await?;
                     tile_size_given = true;
@@ -149,14 +142,7 @@ impl SubmittedForm {
                     passes = tessera_tracer::passes::parse_passes(&list)
                         .map_err(|e| ApiError::bad_request(format!("passes: {e}")))?;
                 }
-                ("denoise", None) => {
-                    let t = small_text(field, "denoise").await?;
-                    denoise = match t.trim() {
-                        "1" | "true" => true,
-                        "0" | "false" | "" => false,
-                        other => return Err(ApiError::bad_request(format!("denoise must be 1 or 0, got `{other}`"))),
-                    };
-                }
+                ("denoise", None) => denoise = flag_field(field, "denoise").await?,
                 (other, _) => {
                     return Err(ApiError::bad_request(format!(
                         "unexpected form field `{other}` (expected scene, assets, bundle, name, priority, tile_size, \
@@ -370,6 +356,15 @@ async fn small_text(mut field: axum::extract::multipart::Field<'_>, what: &str) 
 }
 
 /// A numeric form field, parsed and held to `valid` (`rule` says what it must be).
+/// A yes-or-no field: `1` or `true`, `0`, `false` or empty.
+async fn flag_field(field: axum::extract::multipart::Field<'_>, name: &str) -> ApiResult<bool> {
+    match small_text(field, name).await?.trim() {
+        "1" | "true" => Ok(true),
+        "0" | "false" | "" => Ok(false),
+        other => Err(ApiError::bad_request(format!("{name} must be 1 or 0, got `{other}`"))),
+    }
+}
+
 async fn number_field<T: std::str::FromStr>(
     field: axum::extract::multipart::Field<'_>,
     name: &str,
