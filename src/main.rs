@@ -93,6 +93,11 @@ enum Command {
         /// pyoidn's, asked of python3).
         #[arg(long, value_name = "DIR", requires = "denoise")]
         oidn_lib: Option<PathBuf>,
+        /// The denoise's scratch memory, in MiB: past it Open Image Denoise filters the
+        /// image in overlapping tiles (slower; the same bits in our measurements).
+        #[arg(long, value_name = "MIB", requires = "denoise", default_value_t = tessera_tracer::denoise::DEFAULT_MAX_MEMORY_MB,
+              value_parser = clap::value_parser!(u32).range(16..=1 << 20))]
+        denoise_mb: u32,
         /// Another independent set of sample positions (for converged references).
         #[arg(long, default_value_t = 0)]
         seed: u32,
@@ -208,6 +213,7 @@ fn main() -> std::process::ExitCode {
             passes,
             denoise,
             oidn_lib,
+            denoise_mb,
             seed,
             settings,
             json,
@@ -225,7 +231,7 @@ fn main() -> std::process::ExitCode {
                 samples,
                 adaptive,
                 passes,
-                denoise: denoise.then_some(oidn_lib),
+                denoise: denoise.then_some(DenoiseOptions { lib: oidn_lib, max_memory_mb: denoise_mb }),
                 seed,
                 settings,
                 json,
@@ -429,6 +435,13 @@ fn compare(
     Ok(missed.is_empty())
 }
 
+/// A denoise's settings: the library's folder when given (`--oidn-lib`) and the
+/// filter's memory (`--denoise-mb`).
+struct DenoiseOptions {
+    lib: Option<PathBuf>,
+    max_memory_mb: u32,
+}
+
 /// How a render departs from the scene file: fewer pixels or other sample counts (for
 /// previews, tests and benchmarks), other settings, and the report's form.
 struct RenderOptions {
@@ -438,8 +451,8 @@ struct RenderOptions {
     adaptive: Option<Adaptive>,
     /// Render passes written as layers of the EXR (`--passes`).
     passes: Vec<Pass>,
-    /// Denoise (`--denoise`), with the library's folder when given (`--oidn-lib`).
-    denoise: Option<Option<PathBuf>>,
+    /// Denoise (`--denoise`).
+    denoise: Option<DenoiseOptions>,
     seed: u32,
     settings: Vec<String>,
     json: bool,
@@ -521,7 +534,7 @@ fn render(
     }
     // Found before anything renders: a missing library fails at once, saying what to install.
     let oidn = match &options.denoise {
-        Some(dir) => Some(Oidn::load(dir.as_deref())?),
+        Some(d) => Some((Oidn::load(d.lib.as_deref())?, d.max_memory_mb)),
         None => None,
     };
     let t0 = Instant::now();
@@ -658,8 +671,8 @@ fn render(
         // Denoised with the albedo and normal passes; the 8-bit files are made from it.
         let t3 = Instant::now();
         let denoised = match (&oidn, &aux) {
-            (Some(o), Some(aux)) => {
-                Some(o.denoise(&img, Some(&aux.albedo()), Some(&aux.normal()), false, threads.unwrap_or(0))?)
+            (Some((o, mb)), Some(aux)) => {
+                Some(o.denoise(&img, Some(&aux.albedo()), Some(&aux.normal()), false, threads.unwrap_or(0), *mb)?)
             }
             _ => None,
         };

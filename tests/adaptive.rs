@@ -156,6 +156,36 @@ fn the_farm_renders_to_a_target_error_as_tessera_render_does() {
     assert!(details.contains("(target 5.0e-3)"), "{details}");
 }
 
+/// Render passes and a denoise of an image rendered to a target error, on the farm as
+/// with `tessera render`: the first round's tiles carry the passes, the spp layer is each
+/// pixel's own count, and the EXR (beauty and layers), the denoised EXR and the PNG equal
+/// the direct render's to the bit, with two workers.
+#[test]
+fn passes_and_denoise_of_an_image_rendered_to_a_target_error_are_the_farms_too() {
+    let scene = repo().join("scenes/demo/path_cornell.xml");
+    let s = scene.to_str().unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let direct = tmp.path().join("direct");
+    let options = ["--scale", "0.5", "--target-error", "1e-2", "--passes", "spp,albedo", "--denoise"];
+    render_json(&[&[s, "--out", direct.to_str().unwrap()][..], &options].concat());
+    let server = Server::start(&tmp.path().join("data"), 2, &[]);
+    let answer = server.tessera(&[&["submit", s, "--server", &server.url][..], &options].concat());
+    let job = answer.lines().next().unwrap().trim().to_string();
+    let view = server.wait_state(&job, "done", std::time::Duration::from_secs(120));
+    let (min, max) = (&view["images"][0]["spp"]["min"], &view["images"][0]["spp"]["max"]);
+    assert!(min.as_u64() < max.as_u64(), "the samples did not vary: {view}");
+    let out = tmp.path().join("farm");
+    server.tessera(&["fetch", &job, "--out", out.to_str().unwrap(), "--server", &server.url]);
+    for name in ["path_cornell.exr", "path_cornell_denoised.exr", "path_cornell.png"] {
+        let (a, b) = (std::fs::read(direct.join(name)).unwrap(), std::fs::read(out.join(name)).unwrap());
+        assert!(a == b, "{name} differs between the direct render and the farm");
+    }
+    let exr = std::fs::read(out.join("path_cornell.exr")).unwrap();
+    for name in ["albedo.R", "spp.V"] {
+        assert!(exr.windows(name.len()).any(|w| w == name.as_bytes()), "no {name} channel in the farm's EXR");
+    }
+}
+
 /// A time limit on the farm stops handing out tiles when it is up: the image is
 /// assembled from what it has, with its estimate.
 #[test]

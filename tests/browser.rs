@@ -232,8 +232,13 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
          document.querySelectorAll('#plan .files .missing').length === 0 && !document.getElementById('send').disabled",
         Duration::from_secs(10),
     );
-    // Rendered to a target error: the job's row shows each image's estimate against it.
-    b.eval("document.getElementById('target_error').value = '2e-2'; document.getElementById('send').click(); true");
+    // Rendered to a target error, with the normal pass: the job's row shows each image's
+    // estimate against it.
+    b.eval(
+        "document.getElementById('target_error').value = '2e-2'; \
+         document.querySelector('input.pass[value=\"normal\"]').checked = true; \
+         document.getElementById('send').click(); true",
+    );
     b.wait_for("document.getElementById('msg').textContent.includes('accepted')", Duration::from_secs(30));
     let job = b.eval("document.querySelector('#msg a').textContent").as_str().unwrap().to_string();
     // It renders to the end and every thumbnail loads.
@@ -424,10 +429,17 @@ fn the_dashboard_submits_follows_and_cancels_jobs() {
     };
     b.wait_for(&shown("scene"), Duration::from_secs(10));
     b.eval("{ const e = document.getElementById('vexp'); e.value = '2'; e.dispatchEvent(new Event('input')); } true");
-    b.wait_for(&shown("2/srgb"), Duration::from_secs(10));
+    b.wait_for(&shown("2/srgb/raw"), Duration::from_secs(10));
     let width = server.json(&format!("/api/v1/jobs/{job}"))["images"][0]["width"].clone();
     assert_eq!(b.eval("document.getElementById('vimg').naturalWidth"), width, "the viewer is not full size");
     b.screenshot("viewer.png");
+    // The normal pass the job asked for, picked in the viewer.
+    let sources = b.eval("[...document.getElementById('vsource').options].map(o => o.value).join(',')");
+    assert_eq!(sources, json!("raw,normal"));
+    b.eval("{ const s = document.getElementById('vsource'); s.value = 'normal'; s.dispatchEvent(new Event('change')); } true");
+    b.wait_for(&shown("2/srgb/normal"), Duration::from_secs(10));
+    let said = b.eval("document.getElementById('vmsg').textContent");
+    assert!(said.as_str().unwrap().contains("the normal pass"), "{said}");
 
     // Re-run from a finished job's page: a new job, the same images to the byte.
     b.eval("document.getElementById('rerun').click(); true");

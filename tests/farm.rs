@@ -195,13 +195,22 @@ fn render_passes_through_the_farm_are_bit_identical() {
     for name in ["albedo.R", "normal.X", "depth.Z", "spp.V"] {
         assert!(exr.windows(name.len()).any(|w| w == name.as_bytes()), "no {name} channel in the farm's EXR");
     }
-    // Passes of an image of varying samples are not offered on the farm yet, and say so.
-    let o = Command::new(bin("tessera"))
-        .args(["submit", s, "--server", &server.url, "--passes", "albedo", "--target-error", "0.01"])
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("not offered on the farm yet"), "{err}");
+    // The viewer shows each pass (the job view lists them), each its own picture.
+    let v = server.json(&format!("/api/v1/jobs/{job}"));
+    assert_eq!(v["images"][0]["passes"], serde_json::json!(["albedo", "normal", "depth", "spp"]), "{v}");
+    let view = |q: &str| server.get(&format!("/api/v1/jobs/{job}/images/showcase_front.png?exposure=0&{q}"));
+    let mut seen = Vec::new();
+    for source in ["raw", "albedo", "normal", "depth", "spp"] {
+        let (code, png) = view(&format!("source={source}"));
+        assert_eq!((code, &png[1..4]), (200, &b"PNG"[..]), "{source}: {}", String::from_utf8_lossy(&png));
+        assert!(!seen.contains(&png), "the {source} view is another source's");
+        seen.push(png);
+    }
+    let (code, body) = view("source=denoised");
+    assert!(code == 400 && String::from_utf8_lossy(&body).contains("not denoised"), "{code}");
+    let (code, body) = view("source=shadow");
+    let text = String::from_utf8_lossy(&body);
+    assert!(code == 400 && text.contains("raw, albedo, normal, depth, spp"), "{code} {text}");
 }
 
 #[test]
@@ -469,13 +478,6 @@ fn denoised_on_the_farm_as_tessera_render_denoises() {
     for q in ["source=raw", "exposure=1&source=both"] {
         assert_eq!(view(q).0, 400, "{q}");
     }
-    // With a target error, not yet: said so.
-    let o = Command::new(bin("tessera"))
-        .args(["submit", s, "--server", &server.url, "--denoise", "--target-error", "0.01"])
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("not offered on the farm yet"), "{err}");
     let o = Command::new(bin("tessera-server"))
         .args(["--listen", "127.0.0.1:0", "--workers", "0", "--oidn-lib", "/nonexistent-oidn", "--data"])
         .arg(tmp.path().join("data2"))

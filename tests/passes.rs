@@ -35,17 +35,18 @@ fn relative_mse(image: &std::path::Path, reference: &std::path::Path) -> f64 {
     after.split(',').next().unwrap().trim().parse().unwrap_or_else(|e| panic!("{e}: {text}"))
 }
 
-/// The path-traced box at 64² and 16 spp, denoised: the denoised image is far nearer a
-/// 512-spp render than the raw one (relative MSE), and a second run gives the same bits.
+/// The path-traced box at 256² and 16 spp, denoised: the denoised image is far nearer a
+/// 512-spp render than the raw one (relative MSE), and a second run gives the same bits,
+/// with the filter's scratch bounded to 16 MiB too (OIDN then filters overlapping tiles;
+/// the docs promise the bits do not depend on --denoise-mb).
 #[test]
 fn denoising_brings_a_noisy_render_near_the_converged_one_and_repeats_to_the_bit() {
     let tmp = tempfile::tempdir().unwrap();
     let scene = repo().join("scenes/demo/path_cornell.xml");
     let size = ["--scale", "0.5", "--threads", "2"];
     let (a, b, reference) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("ref"));
-    for out in [&a, &b] {
-        render_at(&scene, out, &size, &["--samples", "16", "--denoise"]);
-    }
+    render_at(&scene, &a, &size, &["--samples", "16", "--denoise"]);
+    render_at(&scene, &b, &size, &["--samples", "16", "--denoise", "--denoise-mb", "16"]);
     render_at(&scene, &reference, &size, &["--samples", "512", "--exr"]);
     let converged = reference.join("path_cornell.exr");
     let raw = relative_mse(&a.join("path_cornell.exr"), &converged);

@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use std::sync::{Condvar, Mutex};
 
 use tessera_proto::wire::decode_pixels;
+use tessera_tracer::adaptive::AdaptiveImage;
 use tessera_tracer::image::ExrChannel;
 use tessera_tracer::image::HdrImage;
 use tessera_tracer::output::{encode, ldr_image, Format, OutputFile};
@@ -35,12 +36,7 @@ fn accumulate(
     }
     let mut img = HdrImage::new(w, h);
     // The passes' sums, from the tiles that carry them (each pixel's once).
-    let mut aux = (!info.passes.is_empty() || info.denoise).then(|| AuxImage {
-        width: w,
-        height: h,
-        sums: vec![0.0; w as usize * h as usize * AUX_FLOATS],
-        aux_samples: aux_samples(info.num_samples),
-    });
+    let mut aux = empty_aux(info);
     let mut source = files.tile_source(job, image);
     for (&(y0, rows), mut band) in bands.iter().zip(by_band) {
         let mut acc = ImageAccumulator::new(w, rows);
@@ -59,11 +55,7 @@ fn accumulate(
             );
             acc.add(Rect { y: t.rect.y - y0, ..t.rect }, &px[..beauty], t.samples_end - t.samples_start);
             if let (Some(a), true) = (aux.as_mut(), t.aux) {
-                let row = t.rect.width as usize * AUX_FLOATS;
-                for (r, line) in px[beauty..].chunks_exact(row).enumerate() {
-                    let at = ((t.rect.y as usize + r) * w as usize + t.rect.x as usize) * AUX_FLOATS;
-                    a.sums[at..at + row].copy_from_slice(line);
-                }
+                put_aux(a, t.rect, &px[beauty..]);
             }
         }
         let part = acc.finish(info.num_samples);
@@ -93,12 +85,28 @@ fn bands_of(tiles: &[TileRecord], height: u32) -> Vec<(u32, u32)> {
     }
 }
 
+/// The passes' sums of an image that has them (passes or a denoise), all zero.
+fn empty_aux(info: &ImageInfo) -> Option<AuxImage> {
+    (!info.passes.is_empty() || info.denoise).then(|| AuxImage {
+        width: info.width,
+        height: info.height,
+        sums: vec![0.0; info.width as usize * info.height as usize * AUX_FLOATS],
+        aux_samples: aux_samples(info.num_samples),
+    })
+}
+
+/// A tile's passes' sums (`values`, its rectangle's pixels in rows) into the image's.
+fn put_aux(aux: &mut AuxImage, rect: Rect, values: &[f32]) {
+    let row = rect.width as usize * AUX_FLOATS;
+    for (r, line) in values.chunks_exact(row).enumerate() {
+        let at = ((rect.y as usize + r) * aux.width as usize + rect.x as usize) * AUX_FLOATS;
+        aux.sums[at..at + row].copy_from_slice(line);
+    }
+}
+
 /// Assembles a complete image and writes `{name}.exr`, `{name}.png` (tone-mapped or
-/// clamped as the camera asks) and, when the scene asked for one, `{name}.hdr`; an image
-/// submitted with `denoise` is denoised as `tessera render --denoise` does (the RT
-/// filter with the albedo and normal passes, OIDN's own thread count), written as
-/// `{name}_denoised.exr`, and its 8-bit files made from that. Returns the denoise's
-/// seconds.
+/// clamped as the camera asks) and, when the scene asked for one, `{name}.hdr`
+/// (`finish_image`). Returns the denoise's seconds.
 pub fn assemble_image(
     files: &DataDir,
     job: &str,
@@ -109,24 +117,64 @@ pub fn assemble_image(
 ) -> Result<Option<f64>> {
     let (img, aux) = accumulate(files, job, image, info, tiles)?;
     // Every pixel has the image's samples: the spp pass is that count.
-    let layers = aux.as_ref().map(|a| a.channels(&info.passes, &|_| info.num_samples as f32)).unwrap_or_default();
-    let denoised = match (&aux, info.denoise) {
+    finish_image(files, job, info, &img, aux.as_ref(), &|_| info.num_samples as f32, denoiser)
+}
+
+/// Writes an image rendered to a target error from its passes' sums (`sums`), with the
+/// render passes its first round's tiles carried (`aux_tiles`) and each pixel's samples
+/// as the spp pass, as `tessera render --target-error --passes` writes it.
+pub fn assemble_adaptive(
+    files: &DataDir,
+    job: &str,
+    image: u32,
+    info: &ImageInfo,
+    sums: &AdaptiveImage,
+    aux_tiles: &[TileRecord],
+    denoiser: &crate::denoiser::Denoiser,
+) -> Result<Option<f64>> {
+    let mut aux = empty_aux(info);
+    if let Some(a) = aux.as_mut() {
+        let mut source = files.tile_source(job, image);
+        for t in aux_tiles.iter().filter(|t| t.aux) {
+            let px = decode_pixels(&source.read(t)?).context("a tile's result is not f32 data")?;
+            let at = px.len().checked_sub(t.aux_len());
+            let values = at.map(|at| &px[at..]).filter(|_| px.len() * 4 == t.result_bytes());
+            let values = values.with_context(|| format!("tile {} has {} values, not its size", t.index, px.len()))?;
+            put_aux(a, t.rect, values);
+        }
+    }
+    let counts = aux.as_ref().map(|_| sums.pixel_samples()).unwrap_or_default();
+    finish_image(files, job, info, &sums.image(), aux.as_ref(), &|i| counts[i] as f32, denoiser)
+}
+
+/// Writes an assembled image's files: its EXR with the render passes asked for as
+/// layers (`spp` gives each pixel's samples); an image submitted with `denoise` is
+/// denoised as `tessera render --denoise` does (the RT filter with the albedo and
+/// normal passes, OIDN's own thread count and the server's `--denoise-mb`), written as
+/// `{name}_denoised.exr`, and its 8-bit files made from that. Returns the denoise's
+/// seconds.
+fn finish_image(
+    files: &DataDir,
+    job: &str,
+    info: &ImageInfo,
+    img: &HdrImage,
+    aux: Option<&AuxImage>,
+    spp: &dyn Fn(usize) -> f32,
+    denoiser: &crate::denoiser::Denoiser,
+) -> Result<Option<f64>> {
+    let layers = aux.map(|a| a.channels(&info.passes, spp)).unwrap_or_default();
+    let denoised = match (aux, info.denoise) {
         (Some(aux), true) => {
             let oidn = denoiser.get().map_err(|e| anyhow::anyhow!("denoising image `{}`: {e}", info.name))?;
             let t = std::time::Instant::now();
-            let d = oidn.denoise(&img, Some(&aux.albedo()), Some(&aux.normal()), false, 0)?;
+            let mb = denoiser.max_memory_mb();
+            let d = oidn.denoise(img, Some(&aux.albedo()), Some(&aux.normal()), false, 0, mb)?;
             Some((d, t.elapsed().as_secs_f64()))
         }
         _ => None,
     };
-    write_outputs(files, job, info, &img, &layers, denoised.as_ref().map(|(d, _)| d))?;
+    write_outputs(files, job, info, img, &layers, denoised.as_ref().map(|(d, _)| d))?;
     Ok(denoised.map(|(_, s)| s))
-}
-
-/// What an image's assembly takes at its peak, about (`ASSEMBLY_BYTES_PER_PIXEL`, and
-/// the passes' sums and channels, and the denoise's buffers, when it has them).
-pub fn memory_of(info: &ImageInfo) -> u64 {
-    u64::from(info.width) * u64::from(info.height) * crate::tiles::assembly_bytes_per_pixel(info)
 }
 
 /// Memory for assemblies at once (`--max-assembly-mb`): each takes its share before it

@@ -49,17 +49,24 @@ impl Assembler {
             // However this ends (a panic included), the image's claim goes with it.
             let _claim = Claim { book: st.book.clone(), job: job.clone(), image };
             let info = match &input {
-                AssemblyInput::Tiles(info, _) | AssemblyInput::Adaptive(info, _) => info,
+                AssemblyInput::Tiles(info, _) | AssemblyInput::Adaptive(info, ..) => info,
             };
-            let _memory = st.memory.take(assemble::memory_of(info));
+            let _memory = st.memory.take(crate::tiles::assembly_bytes(info, st.denoiser.scratch_bytes()));
             let (info, written) = match input {
                 AssemblyInput::Tiles(info, tiles) => {
                     let r = assemble::assemble_image(st.book.files(), &job, image, &info, &tiles, &st.denoiser);
                     (info, r)
                 }
-                AssemblyInput::Adaptive(info, sums) => {
-                    let r =
-                        assemble::write_outputs(st.book.files(), &job, &info, &sums.image(), &[], None).map(|()| None);
+                AssemblyInput::Adaptive(info, sums, aux_tiles) => {
+                    let r = assemble::assemble_adaptive(
+                        st.book.files(),
+                        &job,
+                        image,
+                        &info,
+                        &sums,
+                        &aux_tiles,
+                        &st.denoiser,
+                    );
                     (info, r)
                 }
             };

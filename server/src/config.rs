@@ -69,6 +69,12 @@ pub struct Config {
     /// none.
     #[arg(long, env = "TESSERA_OIDN_DIR", value_name = "DIR")]
     pub oidn_lib: Option<std::path::PathBuf>,
+    /// The scratch memory of one denoise, in MiB, counted in --max-assembly-mb: past it
+    /// Open Image Denoise filters the image in overlapping tiles (slower; the same bits
+    /// in our measurements). `tessera render --denoise-mb` has the same default.
+    #[arg(long, env = "TESSERA_DENOISE_MB", value_name = "MIB", default_value_t = tessera_tracer::denoise::DEFAULT_MAX_MEMORY_MB,
+          value_parser = clap::value_parser!(u32).range(16..=1 << 20))]
+    pub denoise_mb: u32,
     /// Most pixel-samples (width × height × samples, summed over cameras) one job may ask for.
     #[arg(long, env = "TESSERA_MAX_PIXEL_SAMPLES", default_value_t = 100_000_000_000)]
     pub max_pixel_samples: u64,

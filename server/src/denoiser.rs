@@ -9,19 +9,31 @@ use tessera_tracer::denoise::Oidn;
 
 pub struct Denoiser {
     dir: Option<PathBuf>,
+    /// The filter's scratch bound (`--denoise-mb`).
+    max_memory_mb: u32,
     loaded: OnceLock<Result<Arc<Oidn>, String>>,
 }
 
 impl Denoiser {
     /// Loads the library now when `dir` is given (an error names the flag).
-    pub fn new(dir: Option<PathBuf>) -> anyhow::Result<Denoiser> {
-        let d = Denoiser { dir, loaded: OnceLock::new() };
+    pub fn new(dir: Option<PathBuf>, max_memory_mb: u32) -> anyhow::Result<Denoiser> {
+        let d = Denoiser { dir, max_memory_mb, loaded: OnceLock::new() };
         if d.dir.is_some() {
             if let Err(e) = d.get() {
                 anyhow::bail!("--oidn-lib: {e}");
             }
         }
         Ok(d)
+    }
+
+    /// OIDN's `maxMemoryMB` for every denoise.
+    pub fn max_memory_mb(&self) -> u32 {
+        self.max_memory_mb
+    }
+
+    /// What a denoise's scratch may take, in bytes (counted in `--max-assembly-mb`).
+    pub fn scratch_bytes(&self) -> u64 {
+        u64::from(self.max_memory_mb) << 20
     }
 
     /// The library, or why there is none (what to install, and the flag). Blocking: the

@@ -257,18 +257,6 @@ impl SubmittedForm {
                 .map_err(|e| ApiError::unprocessable("denoiser_missing", format!("the server's denoiser: {e}")))?;
         }
         if let Some(spec) = adaptive {
-            if denoise {
-                return Err(ApiError::bad_request(
-                    "denoise with target_error or time_limit is not offered on the farm yet (an image of varying \
-                     samples): `tessera render --denoise` denoises them",
-                ));
-            }
-            if !passes.is_empty() {
-                return Err(ApiError::bad_request(
-                    "passes with target_error or time_limit are not offered on the farm yet (an image of varying \
-                     samples): `tessera render --passes` renders them",
-                ));
-            }
             for i in &mut validated.images {
                 i.adaptive = Some(spec);
                 i.num_samples = max_samples.unwrap_or(tessera_tracer::adaptive::DEFAULT_CAP);

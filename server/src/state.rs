@@ -93,7 +93,7 @@ pub fn open_state(
     book.waits().set_max_parked(config.max_connections.max(1) / 2);
     let book = Arc::new(book);
     let previews = Arc::new(preview::Previews::default());
-    let denoiser = Arc::new(crate::denoiser::Denoiser::new(config.oidn_lib.clone())?);
+    let denoiser = Arc::new(crate::denoiser::Denoiser::new(config.oidn_lib.clone(), config.denoise_mb)?);
     let assembler = Assembler::new(
         book.clone(),
         previews.clone(),
@@ -120,6 +120,7 @@ pub fn open_state(
             max_tiles: config.max_tiles,
             min_tile_side: config.min_tile_size.max(1),
             max_assembly_bytes: config.max_assembly_mb.saturating_mul(1 << 20),
+            denoise_scratch_bytes: denoiser.scratch_bytes(),
         },
         config_tile_size: config.tile_size,
         lists: ListCache::new(config.max_list_rate),

@@ -22,8 +22,10 @@ pub struct JobCaps {
     pub max_pixel_samples: u64,
     pub max_tiles: u64,
     pub min_tile_side: u32,
-    /// Bytes the assembly of one image may take (`ASSEMBLY_BYTES_PER_PIXEL` a pixel).
+    /// Bytes the assembly of one image may take (`assembly_bytes`).
     pub max_assembly_bytes: u64,
+    /// The scratch of one denoise (`--denoise-mb`), counted in a denoised image's.
+    pub denoise_scratch_bytes: u64,
 }
 
 /// The server's peak memory a pixel while it assembles an image: measured 36.8 at 4096²
@@ -48,9 +50,16 @@ pub fn passes_bytes_per_pixel(passes: &[tessera_tracer::passes::Pass]) -> u64 {
 /// library's own cap.
 pub const DENOISE_BYTES_PER_PIXEL: u64 = 7 * 12 + 4 * tessera_tracer::passes::AUX_FLOATS as u64;
 
-/// An image's assembly at its peak, a pixel (`ASSEMBLY_BYTES_PER_PIXEL` and what its
-/// passes and denoise add).
-pub fn assembly_bytes_per_pixel(info: &ImageInfo) -> u64 {
+/// An image's assembly at its peak, about: `ASSEMBLY_BYTES_PER_PIXEL` a pixel and what
+/// its passes and denoise add, and the denoise's scratch (`denoise_scratch`, OIDN's
+/// `maxMemoryMB`) when it is denoised.
+pub fn assembly_bytes(info: &ImageInfo, denoise_scratch: u64) -> u64 {
+    let pixels = u64::from(info.width) * u64::from(info.height);
+    let scratch = if info.denoise { denoise_scratch } else { 0 };
+    pixels.saturating_mul(assembly_bytes_per_pixel(info)).saturating_add(scratch)
+}
+
+fn assembly_bytes_per_pixel(info: &ImageInfo) -> u64 {
     ASSEMBLY_BYTES_PER_PIXEL
         + passes_bytes_per_pixel(&info.passes)
         + if info.denoise { DENOISE_BYTES_PER_PIXEL } else { 0 }
@@ -110,7 +119,7 @@ pub fn check_caps(images: &[ImageInfo], requested_side: u32, caps: &JobCaps) -> 
         ));
     }
     for i in images {
-        let bytes = u64::from(i.width) * u64::from(i.height) * assembly_bytes_per_pixel(i);
+        let bytes = assembly_bytes(i, caps.denoise_scratch_bytes);
         if bytes > caps.max_assembly_bytes {
             return Err(cap_error(
                 "max_assembly_mb",
@@ -189,7 +198,8 @@ pub fn plan_round(
                 samples_end: samples.end,
                 pass_samples: info.pass_samples(),
                 ray_counts: info.ray_counts(),
-                aux: false,
+                // The first round's runs cover every pixel once, from sample 0.
+                aux: info.carries_aux(samples.start),
                 stored: None,
             }
         })
@@ -368,6 +378,7 @@ mod tests {
             max_tiles: 100_000,
             min_tile_side: 8,
             max_assembly_bytes: u64::MAX,
+            denoise_scratch_bytes: 0,
         };
         let huge = info(16384, 16384, 1_000_000);
         let e = check_caps(&[huge], 0, &caps).unwrap_err();

@@ -59,6 +59,10 @@ pub struct ImageView {
     /// ImageName asked for beside them: a `.hdr` or a `.ppm`).
     #[serde(default)]
     pub files: Vec<String>,
+    /// The render passes the job asked for (`albedo`, `normal`, `depth`, `spp`): layers
+    /// of `{name}.exr`, and what the viewer's `source` may show.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub passes: Vec<String>,
     pub camera: String,
     pub width: u32,
     pub height: u32,

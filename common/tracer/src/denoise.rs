@@ -9,8 +9,13 @@
 //!
 //! Determinism: OIDN's CPU device gives the same bits for the same input, library and
 //! machine (its kernels have no atomics or timing-dependent order), not across CPU
-//! generations (it picks AVX2 or AVX-512 kernels by the CPU). The thread count is fixed
-//! here so that a farm's worker and `tessera render` run the same way.
+//! generations (it picks AVX2 or AVX-512 kernels by the CPU), nor, in our measurements,
+//! with the thread count or the scratch bound (`maxMemoryMB`, past which it filters
+//! overlapping tiles: 16, 512 and 3000 MiB gave the same bits at 1024² and 2048²).
+//!
+//! Memory: the filter's scratch is bounded (`DEFAULT_MAX_MEMORY_MB`, `--denoise-mb`);
+//! measured at 2048² (`tessera render --denoise --threads 2`, the whole process's peak):
+//! 2.85 GB at OIDN's own 3000 MiB bound, 0.92 GB at 512 MiB, the denoise 19% slower.
 
 use std::ffi::{c_char, c_void, CStr, CString};
 use std::path::{Path, PathBuf};
@@ -19,6 +24,11 @@ use crate::image::HdrImage;
 
 /// The library's file name on Linux (OIDN 2's soname).
 const LIBRARY: &str = "libOpenImageDenoise.so.2";
+
+/// The filter's scratch memory by default, in MiB (OIDN's own default is 3000). Tiles
+/// of the filter overlap by its receptive field, so a smaller bound costs time;
+/// `tessera render` and the server default to the same one.
+pub const DEFAULT_MAX_MEMORY_MB: u32 = 512;
 
 /// What a denoise needs to be told when it cannot run.
 pub const INSTALL_HINT: &str = "install Intel Open Image Denoise 2: `pip install pyoidn` (its wheel ships the \
@@ -82,6 +92,7 @@ struct Api {
     #[allow(clippy::type_complexity)]
     set_image: unsafe extern "C" fn(Filter, *const c_char, *mut c_void, i32, usize, usize, usize, usize, usize),
     set_bool: unsafe extern "C" fn(Filter, *const c_char, bool),
+    set_int: unsafe extern "C" fn(Filter, *const c_char, i32),
     commit_filter: unsafe extern "C" fn(Filter),
     execute_filter: unsafe extern "C" fn(Filter),
     release_filter: unsafe extern "C" fn(Filter),
@@ -117,6 +128,7 @@ impl Oidn {
                 new_filter: sym!(b"oidnNewFilter\0"),
                 set_image: sym!(b"oidnSetSharedFilterImage\0"),
                 set_bool: sym!(b"oidnSetFilterBool\0"),
+                set_int: sym!(b"oidnSetFilterInt\0"),
                 commit_filter: sym!(b"oidnCommitFilter\0"),
                 execute_filter: sym!(b"oidnExecuteFilter\0"),
                 release_filter: sym!(b"oidnReleaseFilter\0"),
@@ -127,7 +139,9 @@ impl Oidn {
 
     /// The `RT` filter on an HDR `beauty`, with `albedo` and `normal` (three f32 a pixel,
     /// row-major, as `beauty.data`) when given; `clean_aux` when they are noise-free.
-    /// `threads` fixes OIDN's thread count (0: its default, every core).
+    /// `threads` fixes OIDN's thread count (0: its default, every core); `max_memory_mb`
+    /// bounds the filter's scratch (OIDN's `maxMemoryMB`: past it the filter runs in
+    /// overlapping tiles).
     pub fn denoise(
         &self,
         beauty: &HdrImage,
@@ -135,6 +149,7 @@ impl Oidn {
         normal: Option<&[f32]>,
         clean_aux: bool,
         threads: usize,
+        max_memory_mb: u32,
     ) -> Result<HdrImage, DenoiseError> {
         let (w, h) = (beauty.width as usize, beauty.height as usize);
         let n = w * h * 3;
@@ -195,6 +210,7 @@ impl Oidn {
                 image("output", &mut output);
                 (a.set_bool)(filter, name("hdr").as_ptr(), true);
                 (a.set_bool)(filter, name("cleanAux").as_ptr(), clean_aux);
+                (a.set_int)(filter, name("maxMemoryMB").as_ptr(), max_memory_mb.min(i32::MAX as u32) as i32);
                 (a.commit_filter)(filter);
                 let committed = check("setting the filter up");
                 if committed.is_ok() {

@@ -243,6 +243,32 @@ impl HdrImage {
     }
 }
 
+/// Named channels of an EXR's first layer (`layer.channel` names, as render passes are
+/// written), each as f32 values in row order, with the layer's width and height. Every
+/// channel of the layer is read (4 bytes a pixel each).
+pub fn read_exr_channels(path: &Path, names: &[&str]) -> std::result::Result<(u32, u32, Vec<Vec<f32>>), ImageError> {
+    use exr::prelude::*;
+    let image = read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .first_valid_layer()
+        .all_attributes()
+        .from_file(path)
+        .map_err(|e| io_err(path, format!("cannot read EXR: {e}")))?;
+    let layer = image.layer_data;
+    let Vec2(w, h) = layer.size;
+    let planes = names
+        .iter()
+        .map(|name| {
+            let ch = layer.channel_data.list.iter().find(|c| c.name == **name);
+            ch.map(|c| c.sample_data.values_as_f32().collect())
+                .ok_or_else(|| io_err(path, format!("the EXR has no channel {name}")))
+        })
+        .collect::<std::result::Result<Vec<Vec<f32>>, ImageError>>()?;
+    Ok((w as u32, h as u32, planes))
+}
+
 /// The largest EXR we read, in pixels (16k × 8k, 1.5 GiB as float RGB): the file's header
 /// says how large an image is, and a small file of ZIP blocks can claim a vast one.
 pub const MAX_EXR_PIXELS: usize = 1 << 27;

@@ -378,8 +378,11 @@ pub(super) struct ImageQuery {
     exposure: Option<String>,
     /// With it (or alone): `srgb` (the default) or a power from 0.1 to 10.
     gamma: Option<String>,
-    /// With an exposure or gamma, of a denoised image: which EXR they are applied to,
-    /// `denoised` (the default, as its PNG is made) or `raw`.
+    /// With an exposure or gamma: what they are applied to. `raw` (NAME.exr), `denoised`
+    /// (NAME_denoised.exr, the default for a denoised image, as its PNG is made), or one
+    /// of the image's render passes (`passes`), brought into [0, 1] first: `albedo` as it
+    /// is, `normal` as 0.5 + 0.5·n, `depth` white at the nearest hit to black at the
+    /// farthest (black where nothing was hit), `spp` over the most any pixel took.
     source: Option<String>,
 }
 
@@ -451,29 +454,41 @@ pub(super) async fn get_image(
             )));
         }
         let raw = format!("{stem}.exr");
+        let passes = &found.info.passes;
+        let pass = q.source.as_deref().and_then(|s| passes.iter().copied().find(|p| p.name() == s));
         let source = match (q.source.as_deref(), found.info.denoised_output()) {
+            // A pass is a layer of the raw EXR.
+            (Some(_), _) if pass.is_some() => raw,
             (None | Some("" | "denoised"), Some(denoised)) => denoised,
             (None | Some("" | "raw"), _) => raw,
             (Some("denoised"), None) => {
                 return Err(ApiError::bad_request(format!("image `{stem}` was not denoised: it has no denoised EXR")))
             }
             (Some(other), _) => {
-                return Err(ApiError::bad_request(format!("source is raw or denoised, not `{}`", quoted(other))))
+                let mut offered = vec!["raw"];
+                offered.extend(found.info.denoise.then_some("denoised"));
+                offered.extend(passes.iter().map(|p| p.name()));
+                return Err(ApiError::bad_request(format!(
+                    "source is one of {} for image `{stem}`, not `{}`",
+                    offered.join(", "),
+                    quoted(other)
+                )));
             }
         };
         // A finished image never changes: its look's tag holds for good.
-        let etag = etag_of(format!("view\n{id}\n{source}\n{}", look.key()).as_bytes());
+        let shown = pass.map_or(source.as_str(), |p| p.name());
+        let etag = etag_of(format!("view\n{id}\n{shown}\n{}", look.key()).as_bytes());
         if client_has(&headers, &etag) {
             return Ok(tagged(&headers, etag, format.content_type(), axum::body::Body::empty()));
         }
         let exr = st.files().output_path(&id, &source)?;
-        let png = st.viewer.png(exr, &found.info, look).await?;
+        let png = st.viewer.png(exr, &found.info, look, pass).await?;
         return Ok(tagged(&headers, etag, format.content_type(), png.into()));
     }
     if q.source.as_deref().is_some_and(|s| !s.is_empty()) {
         return Err(ApiError::bad_request(
-            "source picks the EXR an exposure or gamma is applied to: add exposure (the PNG is the denoised image's; \
-             the EXRs are NAME.exr and NAME_denoised.exr)",
+            "source picks what an exposure or gamma is applied to (raw, denoised, or a render pass): add exposure \
+             (the PNG is the denoised image's; the EXRs are NAME.exr and NAME_denoised.exr)",
         ));
     }
     if found.assembled {

@@ -86,6 +86,7 @@ fn image_view(info: &crate::job::ImageInfo, p: &ImageSnapshot, stalled: bool) ->
         name: info.name.clone(),
         image_name: info.image_name.clone(),
         files: info.outputs().into_iter().map(|f| f.name).chain(info.denoised_output()).collect(),
+        passes: info.passes.iter().map(|p| p.name().to_string()).collect(),
         camera: info.camera_id.clone(),
         width: info.width,
         height: info.height,

@@ -269,8 +269,9 @@ pub type BookEvents = tokio::sync::mpsc::UnboundedReceiver<BookEvent>;
 pub enum AssemblyInput {
     /// Tiles of sample passes, summed in pass order from the tile log.
     Tiles(ImageInfo, Vec<TileRecord>),
-    /// An image rendered to a target error: the sums of its passes.
-    Adaptive(ImageInfo, Box<AdaptiveImage>),
+    /// An image rendered to a target error: the sums of its passes, and the tiles of
+    /// its first round when they carry the render passes (`TileRecord::aux`).
+    Adaptive(ImageInfo, Box<AdaptiveImage>, Vec<TileRecord>),
 }
 
 /// (job, image) pairs whose tiles were all in at start but that were not assembled.
@@ -1170,7 +1171,8 @@ impl Book {
         let info = j.rec.images.get(image as usize)?.clone();
         let input = if info.adaptive.is_some() {
             let sums = inner.sched.adaptive_sums(job, image)?.clone();
-            AssemblyInput::Adaptive(info, Box::new(sums))
+            let aux = j.image_tiles(image, true).into_iter().filter(|t| t.aux).collect();
+            AssemblyInput::Adaptive(info, Box::new(sums), aux)
         } else {
             AssemblyInput::Tiles(info, j.image_tiles(image, false))
         };
@@ -1873,7 +1875,7 @@ mod tests {
 
     fn final_sums(book: &Book, job: &str) -> Vec<f32> {
         match book.assembly_input(job, 0) {
-            Some(AssemblyInput::Adaptive(_, sums)) => sums.image().data,
+            Some(AssemblyInput::Adaptive(_, sums, _)) => sums.image().data,
             _ => panic!("no adaptive sums"),
         }
     }

@@ -1182,7 +1182,9 @@ impl Scheduler {
         let Some(sums) = a.sums.as_mut() else { return Ok(()) };
         let len = rec.pass_samples.max(1);
         let passes = rec.samples_start / len..rec.samples_end.div_ceil(len);
-        sums.add_run(&TileRun { rect: rec.rect, passes }, pixels)?;
+        // The render passes' sums at the end are the assembly's, not the estimate's.
+        let run = pixels.len().saturating_sub(rec.aux_len());
+        sums.add_run(&TileRun { rect: rec.rect, passes }, &pixels[..run])?;
         a.refresh();
         Ok(())
     }
