@@ -1,6 +1,6 @@
 //! Render passes as a compositor meets them: `tessera render --passes` writes one EXR
 //! whose layers OpenEXR's own Python reader sees (albedo, normal, depth, spp beside the
-//! beauty), the beauty's values and the PNG unchanged by asking for passes, and a bad
+//! beauty, and no part name, which hid them from Blender), the beauty's values and the PNG unchanged by asking for passes, and a bad
 //! list refused by name. And `--denoise` with Open Image Denoise (the `pyoidn` wheel's
 //! library, which .ci/run installs): nearer a converged image than the raw one, the
 //! same bits twice, and a clear error without the library.
@@ -102,6 +102,9 @@ part = OpenEXR.File(sys.argv[2]).parts[0]
 ch = part.channels
 names = sorted(ch)
 assert names == ['RGB', 'albedo', 'depth.Z', 'normal.X', 'normal.Y', 'normal.Z', 'spp.V'], names
+# No part name: Blender takes one as the layer of every channel, and then offers none of
+# the passes (scripts/blender-reads-passes.py checks Blender itself).
+assert 'name' not in part.header, part.header.get('name')
 assert np.array_equal(ch['RGB'].pixels, plain['RGB'].pixels), 'the beauty changed'
 a = ch['albedo'].pixels
 assert a.shape == ch['RGB'].pixels.shape and a.min() >= 0 and a.max() <= 1, (a.min(), a.max())

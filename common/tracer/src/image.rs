@@ -137,11 +137,16 @@ impl HdrImage {
         let channels = names
             .map(|n| Ok(ChannelDescription::named(n?, SampleType::F32)))
             .collect::<std::result::Result<SmallVec<[ChannelDescription; 5]>, ImageError>>()?;
-        let header = Header::new(Text::from("tessera"), (w, h), channels).with_encoding(
+        let mut header = Header::new(Text::from("tessera"), (w, h), channels).with_encoding(
             Compression::ZIP16,
             exr::meta::BlockDescription::ScanLines,
             LineOrder::Increasing,
         );
+        // No part name (a single-part file needs none): Blender takes a part's name as
+        // the layer of every `layer.channel` in it, and showed the passes as the
+        // sub-layers of a layer `tessera` and the beauty as a pass of that name; without
+        // it, the beauty is its Combined pass and albedo, normal, depth, spp its passes.
+        header.own_attributes.layer_name = None;
         let lines = Compression::ZIP16.scan_lines_per_block();
         let blocks: Vec<Vec<u8>> = (0..h.div_ceil(lines))
             .into_par_iter()
