@@ -542,6 +542,12 @@ fn render(
     if !(options.scale > 0.0 && options.scale <= tessera_tracer::scene::desc::MAX_SCALE) {
         bail!("--scale must be in (0, {}], not {}", tessera_tracer::scene::desc::MAX_SCALE, options.scale);
     }
+    if options.denoise.is_some() {
+        let names = desc.cameras.iter().map(|c| c.image_name.as_str());
+        if let Some(name) = tessera_tracer::output::denoised_name_clash(names) {
+            bail!("--denoise would write {name}, which another camera's image is named; rename one");
+        }
+    }
     let top = tessera_tracer::scene::desc::MAX_SAMPLES;
     for (flag, n) in [("--samples", options.samples), ("--max-samples", options.max_samples)] {
         if n.is_some_and(|n| !(1..=top).contains(&n)) {

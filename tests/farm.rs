@@ -478,6 +478,28 @@ fn denoised_on_the_farm_as_tessera_render_denoises() {
     for q in ["source=raw", "exposure=1&source=both"] {
         assert_eq!(view(q).0, 400, "{q}");
     }
+    // A camera whose image is named as another's denoised EXR: refused on the farm and by
+    // `tessera render` alike, before anything renders.
+    let dir = tmp.path().join("clash");
+    std::fs::create_dir_all(dir.join("ply")).unwrap();
+    for f in ["icosahedron.ply", "box.ply"] {
+        std::fs::copy(repo().join("scenes/demo/ply").join(f), dir.join("ply").join(f)).unwrap();
+    }
+    let xml = std::fs::read_to_string(repo().join(SHOWCASE)).unwrap();
+    std::fs::write(dir.join("s.xml"), xml.replace("showcase_top.png", "showcase_front_denoised.png")).unwrap();
+    let clash = dir.join("s.xml");
+    for args in [
+        vec!["submit", clash.to_str().unwrap(), "--server", &server.url, "--denoise"],
+        vec!["render", clash.to_str().unwrap(), "--out", dir.to_str().unwrap(), "--denoise"],
+    ] {
+        let o = Command::new(bin("tessera")).args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("would write") && err.contains("showcase_front_denoised.exr"),
+            "{err}"
+        );
+    }
+    assert!(!dir.join("showcase_front.png").exists(), "rendered before the refusal");
     let o = Command::new(bin("tessera-server"))
         .args(["--listen", "127.0.0.1:0", "--workers", "0", "--oidn-lib", "/nonexistent-oidn", "--data"])
         .arg(tmp.path().join("data2"))
@@ -485,6 +507,45 @@ fn denoised_on_the_farm_as_tessera_render_denoises() {
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("--oidn-lib") && err.contains("pip install pyoidn"), "{err}");
+}
+
+/// A server killed after an image's last tile came in and before its denoise was written
+/// (1024², about 1.5 s of denoising on 2 cores) assembles and denoises it again when it
+/// starts: the files equal `tessera render --denoise`'s, and the log tells one denoise.
+#[test]
+fn a_server_killed_while_it_denoises_denoises_again_at_its_restart() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = repo().join("scenes/demo/path_cornell.xml");
+    let s = scene.to_str().unwrap();
+    let options = ["--samples", "1", "--scale", "2"];
+    let direct = tmp.path().join("direct");
+    tessera(&[&["render", s, "--out", direct.to_str().unwrap(), "--denoise"][..], &options].concat());
+    let data = tmp.path().join("data");
+    let mut server = Server::start(&data, 1, &[]);
+    let out = server.tessera(&[&["submit", s, "--server", &server.url, "--denoise"][..], &options].concat());
+    let job = out.lines().next().unwrap().trim().to_string();
+    let start = std::time::Instant::now();
+    loop {
+        let v = server.json(&format!("/api/v1/jobs/{job}"));
+        let image = &v["images"][0];
+        assert!(image["done"] == false, "the image was written before its last tile was seen in: {v}");
+        if v["tiles_done"] == v["tiles_total"] {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(120), "the tiles never all came in: {v}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    server.kill();
+    let server = Server::start(&data, 0, &[]);
+    let v = server.wait_state(&job, "done", Duration::from_secs(120));
+    assert!(v["images"][0]["files"].as_array().unwrap().iter().any(|f| f == "path_cornell_denoised.exr"), "{v}");
+    let farm = tmp.path().join("farm");
+    fetch(&server, &job, &farm);
+    assert_same_files(&direct, &farm, &["path_cornell"]);
+    let denoised = |dir: &Path| std::fs::read(dir.join("path_cornell_denoised.exr")).unwrap();
+    assert!(denoised(&direct) == denoised(&farm), "the denoise after the restart differs from tessera render's");
+    let events = server.json(&format!("/api/v1/jobs/{job}/events")).to_string();
+    assert_eq!(events.matches("denoised in ").count(), 1, "{events}");
 }
 
 #[test]

@@ -244,11 +244,10 @@ impl SubmittedForm {
         }
         if denoise {
             // `STEM_denoised.exr` must not be another camera's output.
-            let stems: Vec<&str> =
-                validated.images.iter().map(|i| tessera_tracer::output::image_stem(&i.image_name)).collect();
-            if let Some(s) = stems.iter().find(|s| stems.contains(&format!("{s}_denoised").as_str())) {
+            let names = validated.images.iter().map(|i| i.image_name.as_str());
+            if let Some(name) = tessera_tracer::output::denoised_name_clash(names) {
                 return Err(ApiError::bad_request(format!(
-                    "denoise would write `{s}_denoised.exr`, which another camera's image is named; rename one"
+                    "denoise would write `{name}`, which another camera's image is named; rename one"
                 )));
             }
             // Refused now, not at the assembly after the render: the server cannot denoise.

@@ -66,6 +66,14 @@ pub fn image_stem(image_name: &str) -> &str {
     Path::new(image_name).file_stem().and_then(|s| s.to_str()).unwrap_or(image_name)
 }
 
+/// The denoised EXR a denoise writes beside a camera's image (`STEM_denoised.exr`) that
+/// another camera's image would be written as too (its stem is `STEM_denoised`): its
+/// name, which a denoised render refuses.
+pub fn denoised_name_clash<'a>(image_names: impl Iterator<Item = &'a str> + Clone) -> Option<String> {
+    let stems: Vec<&str> = image_names.map(image_stem).collect();
+    stems.iter().find(|s| stems.contains(&format!("{s}_denoised").as_str())).map(|s| format!("{s}_denoised.exr"))
+}
+
 /// The files a camera's image becomes: the one its ImageName asks for (PNG when the
 /// extension is none of ours), a PNG beside an HDR one (the tone-mapped or clamped
 /// image), and the formats in `also` not there already. `tessera render` asks `also`
@@ -111,6 +119,14 @@ pub fn encode(format: Format, image: &HdrImage, ldr: Option<&LdrImage>) -> Resul
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_denoised_exr_named_as_another_cameras_image_is_found() {
+        let clash = |names: &[&str]| denoised_name_clash(names.iter().copied());
+        assert_eq!(clash(&["a.png", "a_denoised.exr"]), Some("a_denoised.exr".into()));
+        assert_eq!(clash(&["a_denoised.png", "a.hdr"]), Some("a_denoised.exr".into()));
+        assert_eq!(clash(&["a.png", "b_denoised.png", "a_denoised2.png"]), None);
+    }
 
     fn names(image_name: &str, also: &[Format]) -> Vec<String> {
         output_files(image_name, also).into_iter().map(|f| f.name).collect()
