@@ -678,7 +678,7 @@ fn render(
         let t3 = Instant::now();
         let denoised = match (&oidn, &aux) {
             (Some((o, mb)), Some(aux)) => {
-                Some(o.denoise(&img, Some(&aux.albedo()), Some(&aux.normal()), false, threads.unwrap_or(0), *mb)?)
+                Some(o.denoise(&img, &aux.albedo(), &aux.normal(), threads.unwrap_or(0), *mb)?)
             }
             _ => None,
         };

@@ -168,7 +168,7 @@ fn finish_image(
             let oidn = denoiser.get().map_err(|e| anyhow::anyhow!("denoising image `{}`: {e}", info.name))?;
             let t = std::time::Instant::now();
             let mb = denoiser.max_memory_mb();
-            let d = oidn.denoise(img, Some(&aux.albedo()), Some(&aux.normal()), false, 0, mb)?;
+            let d = oidn.denoise(img, &aux.albedo(), &aux.normal(), 0, mb)?;
             Some((d, t.elapsed().as_secs_f64()))
         }
         _ => None,

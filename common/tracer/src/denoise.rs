@@ -1,5 +1,6 @@
 //! Denoising with Intel Open Image Denoise 2, loaded at run time: its `RT` filter on
-//! the HDR beauty with the albedo and normal passes (`passes`) as auxiliary images.
+//! the HDR beauty with the albedo and normal passes (`passes`) as auxiliary images,
+//! each denoised first by a filter of its own (`Oidn::denoise`).
 //!
 //! No distribution packages OIDN; the `pyoidn` wheel on PyPI ships its official shared
 //! libraries (the CPU device and TBB). The library is found in `--oidn-lib DIR` /
@@ -137,94 +138,115 @@ impl Oidn {
         }
     }
 
-    /// The `RT` filter on an HDR `beauty`, with `albedo` and `normal` (three f32 a pixel,
-    /// row-major, as `beauty.data`) when given; `clean_aux` when they are noise-free.
+    /// The `RT` filter on an HDR `beauty` with its `albedo` and `normal` passes (three
+    /// f32 a pixel, row-major, as `beauty.data`). As Cycles' default ("accurate"
+    /// prefiltering) and OIDN's advice for final frames, each pass is first denoised by
+    /// an RT filter of its own and then taken as noise-free (`cleanAux`): measured on
+    /// `scenes/bench-denoise.txt`, it reaches the raw 1024-spp image's FLIP in 0.34–0.55
+    /// of its time where one filter on the noisy passes took 0.41–0.76 (BENCHMARKS.md).
     /// `threads` fixes OIDN's thread count (0: its default, every core); `max_memory_mb`
-    /// bounds the filter's scratch (OIDN's `maxMemoryMB`: past it the filter runs in
+    /// bounds each filter's scratch (OIDN's `maxMemoryMB`: past it the filter runs in
     /// overlapping tiles).
     pub fn denoise(
         &self,
         beauty: &HdrImage,
-        albedo: Option<&[f32]>,
-        normal: Option<&[f32]>,
-        clean_aux: bool,
+        albedo: &[f32],
+        normal: &[f32],
         threads: usize,
         max_memory_mb: u32,
     ) -> Result<HdrImage, DenoiseError> {
         let (w, h) = (beauty.width as usize, beauty.height as usize);
-        let n = w * h * 3;
         for (name, aux) in [("albedo", albedo), ("normal", normal)] {
-            if aux.is_some_and(|a| a.len() != n) {
+            if aux.len() != w * h * 3 {
                 return Err(DenoiseError::Input(format!("the {name} pass is not the beauty's size")));
             }
         }
-        if normal.is_some() && albedo.is_none() {
-            return Err(DenoiseError::Input("a normal pass needs the albedo pass too (OIDN's rule)".into()));
-        }
-        // OIDN reads and writes through these pointers; copies keep the caller's data
-        // immutable whatever it does.
-        let mut color = beauty.data.clone();
-        let mut albedo = albedo.map(<[f32]>::to_vec);
-        let mut normal = normal.map(<[f32]>::to_vec);
-        let mut output = vec![0.0f32; n];
         let a = &self.api;
-        let name = |s: &str| CString::new(s).expect("no NUL in a constant");
-        // SAFETY: every buffer outlives the filter's execution (released before they
-        // drop), each holds w·h float3 pixels, and the handles are released once.
+        // SAFETY: the device is released once, after every filter on it is.
         unsafe {
             let device = (a.new_device)(DEVICE_TYPE_CPU);
             if device.is_null() {
                 return Err(DenoiseError::Oidn("no CPU device".into()));
             }
             if threads > 0 {
-                (a.set_device_int)(device, name("numThreads").as_ptr(), threads.min(i32::MAX as usize) as i32);
+                (a.set_device_int)(device, cname("numThreads").as_ptr(), threads.min(i32::MAX as usize) as i32);
             }
             (a.commit_device)(device);
-            let check = |what: &str| -> Result<(), DenoiseError> {
-                let mut message: *const c_char = std::ptr::null();
-                let code = (a.device_error)(device, &mut message);
-                if code == ERROR_NONE {
-                    return Ok(());
-                }
-                let text = if message.is_null() {
-                    String::new()
-                } else {
-                    CStr::from_ptr(message).to_string_lossy().into_owned()
-                };
-                Err(DenoiseError::Oidn(format!("{what}: error {code}: {text}")))
+            let run = |inputs: Vec<(&str, Vec<f32>)>, hdr: bool, clean_aux: bool| {
+                self.filter(device, (w, h), inputs, hdr, clean_aux, max_memory_mb)
             };
-            let result = (|| {
-                check("the device")?;
-                let filter = (a.new_filter)(device, name("RT").as_ptr());
-                check("the RT filter")?;
-                let image = |label: &str, buf: &mut Vec<f32>| {
-                    (a.set_image)(filter, name(label).as_ptr(), buf.as_mut_ptr().cast(), FORMAT_FLOAT3, w, h, 0, 0, 0)
-                };
-                image("color", &mut color);
-                if let Some(b) = albedo.as_mut() {
-                    image("albedo", b);
-                }
-                if let Some(b) = normal.as_mut() {
-                    image("normal", b);
-                }
-                image("output", &mut output);
-                (a.set_bool)(filter, name("hdr").as_ptr(), true);
-                (a.set_bool)(filter, name("cleanAux").as_ptr(), clean_aux);
-                (a.set_int)(filter, name("maxMemoryMB").as_ptr(), max_memory_mb.min(i32::MAX as u32) as i32);
-                (a.commit_filter)(filter);
-                let committed = check("setting the filter up");
-                if committed.is_ok() {
-                    (a.execute_filter)(filter);
-                }
-                (a.release_filter)(filter);
-                committed?;
-                check("denoising")
-            })();
+            // Each filter reads and writes buffers of its own: the caller's stay as they are.
+            let result = self.check(device, "the device").and_then(|()| {
+                let albedo = run(vec![("albedo", albedo.to_vec())], false, false)?;
+                let normal = run(vec![("normal", normal.to_vec())], false, false)?;
+                run(vec![("color", beauty.data.clone()), ("albedo", albedo), ("normal", normal)], true, true)
+            });
             (a.release_device)(device);
-            result?;
+            Ok(HdrImage { width: beauty.width, height: beauty.height, data: result? })
         }
-        Ok(HdrImage { width: beauty.width, height: beauty.height, data: output })
     }
+
+    /// One `RT` filter on `device` over `inputs` (named as OIDN names them), returning
+    /// its output.
+    ///
+    /// # Safety
+    /// `device` is a committed device of this library, not yet released.
+    unsafe fn filter(
+        &self,
+        device: Device,
+        (w, h): (usize, usize),
+        mut inputs: Vec<(&str, Vec<f32>)>,
+        hdr: bool,
+        clean_aux: bool,
+        max_memory_mb: u32,
+    ) -> Result<Vec<f32>, DenoiseError> {
+        let a = &self.api;
+        let mut output = vec![0.0f32; w * h * 3];
+        // SAFETY: every buffer holds w·h float3 pixels and outlives the filter's
+        // execution (it is released before they drop).
+        let filter = (a.new_filter)(device, cname("RT").as_ptr());
+        self.check(device, "the RT filter")?;
+        let image = |label: &str, buf: &mut Vec<f32>| {
+            (a.set_image)(filter, cname(label).as_ptr(), buf.as_mut_ptr().cast(), FORMAT_FLOAT3, w, h, 0, 0, 0)
+        };
+        for (label, buf) in &mut inputs {
+            image(label, buf);
+        }
+        image("output", &mut output);
+        if hdr {
+            (a.set_bool)(filter, cname("hdr").as_ptr(), true);
+        }
+        (a.set_bool)(filter, cname("cleanAux").as_ptr(), clean_aux);
+        (a.set_int)(filter, cname("maxMemoryMB").as_ptr(), max_memory_mb.min(i32::MAX as u32) as i32);
+        (a.commit_filter)(filter);
+        let committed = self.check(device, "setting the filter up");
+        if committed.is_ok() {
+            (a.execute_filter)(filter);
+        }
+        (a.release_filter)(filter);
+        committed?;
+        self.check(device, "denoising")?;
+        Ok(output)
+    }
+
+    /// The device's last error, if any, as `what` failing.
+    ///
+    /// # Safety
+    /// `device` is a device of this library, not yet released.
+    unsafe fn check(&self, device: Device, what: &str) -> Result<(), DenoiseError> {
+        let mut message: *const c_char = std::ptr::null();
+        let code = (self.api.device_error)(device, &mut message);
+        if code == ERROR_NONE {
+            return Ok(());
+        }
+        let text =
+            if message.is_null() { String::new() } else { CStr::from_ptr(message).to_string_lossy().into_owned() };
+        Err(DenoiseError::Oidn(format!("{what}: error {code}: {text}")))
+    }
+}
+
+fn cname(s: &str) -> CString {
+    CString::new(s).expect("no NUL in a constant")
 }
 
 #[cfg(test)]
