@@ -127,12 +127,17 @@ pub fn check_caps(images: &[ImageInfo], requested_side: u32, caps: &JobCaps) -> 
                 caps.max_assembly_bytes >> 20,
                 bytes >> 20,
                 format!(
-                    "image `{}` is {}×{}: assembling it would take about {} MiB, more than the server's limit of {} \
+                    "image `{}` is {}×{}: assembling it would take about {} MiB{}, more than the server's limit of {} \
                      MiB (--max-assembly-mb)",
                     i.name,
                     i.width,
                     i.height,
                     bytes >> 20,
+                    if i.denoise {
+                        format!(" ({} MiB of it the denoise's scratch, --denoise-mb)", caps.denoise_scratch_bytes >> 20)
+                    } else {
+                        String::new()
+                    },
                     caps.max_assembly_bytes >> 20
                 ),
             ));
@@ -388,6 +393,15 @@ mod tests {
         let e = check_caps(&[info(64, 64, 1)], 4, &caps).unwrap_err();
         assert_eq!(e.details["flag"], "--min-tile-size");
         assert_eq!(check_caps(&[info(64, 64, 100)], 16, &caps).unwrap(), 16 * 2);
+        // A denoised image counts the filter's scratch: one that fits without it does
+        // not with it, and the message names the flag that sets it.
+        let caps = JobCaps { max_assembly_bytes: 64 << 20, denoise_scratch_bytes: 512 << 20, ..caps };
+        let mut denoised = info(256, 256, 4);
+        assert!(check_caps(std::slice::from_ref(&denoised), 0, &caps).is_ok());
+        denoised.denoise = true;
+        let e = check_caps(&[denoised], 0, &caps).unwrap_err();
+        assert_eq!(e.details["flag"], "--max-assembly-mb");
+        assert!(e.message.contains("512 MiB of it the denoise's scratch, --denoise-mb"), "{}", e.message);
     }
 
     #[test]
