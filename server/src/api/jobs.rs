@@ -47,14 +47,13 @@ pub(super) struct SubmitForm {
     /// render --scale`), in (0, 16]: for quick looks.
     scale: Option<f32>,
     /// Render passes written as layers of each image's EXR (as `tessera render
-    /// --passes`), comma-separated, each at most once; not with `target_error` or
-    /// `time_limit` yet.
+    /// --passes`), comma-separated, each at most once; with `target_error` or
+    /// `time_limit`, `spp` is each pixel's own count.
     #[schema(value_type = Option<String>, pattern = "^(albedo|normal|depth|spp)(,(albedo|normal|depth|spp)){0,3}$")]
     passes: Option<String>,
     /// `1` to denoise each image once assembled (Open Image Denoise's RT filter with the
-    /// albedo and normal, as `tessera render --denoise`): `NAME_denoised.exr` beside the
-    /// raw EXR, the PNG from it. 422 `denoiser_missing` when the server has no library;
-    /// not with `target_error` or `time_limit` yet.
+    /// albedo and normal, prefiltered, as `tessera render --denoise`): `NAME_denoised.exr` beside the
+    /// raw EXR, the PNG from it. 422 `denoiser_missing` when the server has no library.
     #[schema(value_type = Option<String>, pattern = "^(1|0|true|false)?$")]
     denoise: Option<String>,
     /// `1` to refuse a scene with warnings (422).
